@@ -1,0 +1,56 @@
+"""The versioned data layout (``docs/data-format.md``): readers and writers."""
+
+from study.data.demo import (
+    DATA_FORMAT_VERSION,
+    JOINT_COLUMNS,
+    QUATERNION_COLUMNS,
+    REQUIRED_COLUMNS,
+    DemoTable,
+    DemoWriter,
+    read_demo,
+    sidecar_path,
+    write_demo,
+)
+from study.data.jsonio import append_jsonl, read_json, read_jsonl, write_json_atomic
+from study.data.layout import (
+    Participant,
+    calibration_path,
+    demo_numbers,
+    demo_path,
+    modality_dir,
+    participant_dir,
+    participants_path,
+    read_participants,
+    reproduction_dir,
+    session_log_path,
+    tlx_path,
+    write_participants,
+)
+
+__all__ = [
+    "DATA_FORMAT_VERSION",
+    "JOINT_COLUMNS",
+    "QUATERNION_COLUMNS",
+    "REQUIRED_COLUMNS",
+    "DemoTable",
+    "DemoWriter",
+    "Participant",
+    "append_jsonl",
+    "calibration_path",
+    "demo_numbers",
+    "demo_path",
+    "modality_dir",
+    "participant_dir",
+    "participants_path",
+    "read_demo",
+    "read_json",
+    "read_jsonl",
+    "read_participants",
+    "reproduction_dir",
+    "session_log_path",
+    "sidecar_path",
+    "tlx_path",
+    "write_demo",
+    "write_json_atomic",
+    "write_participants",
+]

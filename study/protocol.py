@@ -1,0 +1,415 @@
+"""Study protocol files (TOML) turned into frozen, typed objects.
+
+A protocol describes one study: its modalities and repetitions, the reference contour on the phantom,
+the RCM point, tool geometry, the devices and their settings, and calibration acceptance thresholds.
+``protocols/tumor_resection.toml`` is the paper's study.  Every malformed file raises
+:class:`~study.errors.ProtocolError` naming the file, the key and what was expected.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import make_interp_spline
+
+from study.errors import ProtocolError
+
+__all__ = [
+    "PROTOCOL_FORMAT_VERSION",
+    "CalibrationSettings",
+    "Contour",
+    "HeadsetSettings",
+    "Modality",
+    "ProbeGeometry",
+    "Protocol",
+    "RcmSettings",
+    "RobotSettings",
+    "ToolGeometry",
+    "TrackerSettings",
+    "default_protocol_path",
+    "load_protocol",
+]
+
+PROTOCOL_FORMAT_VERSION = 1
+TRACKER_TYPES = ("polaris_vicra", "polaris_vega")
+COUNTERBALANCING = ("latin_square", "fixed")
+TLX_VARIANTS = ("raw", "weighted")
+DEVICES = ("robot", "tracker", "headset")
+
+
+def default_protocol_path() -> Path:
+    """The paper's protocol shipped with the platform (``protocols/tumor_resection.toml``)."""
+    return Path(__file__).resolve().parent.parent / "protocols" / "tumor_resection.toml"
+
+
+@dataclass(frozen=True)
+class Modality:
+    """One demonstration modality (the paper's M1 or M2)."""
+
+    id: str
+    name: str
+    description: str
+    devices: tuple[str, ...]
+    repetitions: int
+
+
+@dataclass(frozen=True, eq=False)
+class Contour:
+    """The reference trajectory on the phantom, in the robot base frame {B} (mm).
+
+    An open cubic spline through ``points_mm`` (chord-length parameterised), from the start dot
+    (first point) to the end dot (last point).
+    """
+
+    points_mm: np.ndarray  # (n, 3)
+
+    def sample(self, n: int = 500) -> np.ndarray:
+        """``n`` points evenly spaced in arc length along the contour, shape (n, 3), mm."""
+        dense = self._spline_points(max(20 * len(self.points_mm), 4 * n))
+        seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        targets = np.linspace(0.0, s[-1], n)
+        return np.column_stack([np.interp(targets, s, dense[:, k]) for k in range(3)])
+
+    def length_mm(self) -> float:
+        """Arc length of the contour (mm)."""
+        dense = self._spline_points(4000)
+        return float(np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1)))
+
+    def _spline_points(self, n: int) -> np.ndarray:
+        chord = np.linalg.norm(np.diff(self.points_mm, axis=0), axis=1)
+        u = np.concatenate([[0.0], np.cumsum(chord)])
+        k = min(3, len(self.points_mm) - 1)
+        spline = make_interp_spline(u, self.points_mm, k=k)
+        return spline(np.linspace(0.0, u[-1], n))
+
+
+@dataclass(frozen=True, eq=False)
+class RcmSettings:
+    point_mm: np.ndarray  # (3,) in {B}
+    max_error_mm: float
+    insertion_depth_mm: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class ToolGeometry:
+    shaft_length_mm: float
+    shaft_diameter_mm: float
+
+
+@dataclass(frozen=True)
+class ProbeGeometry:
+    shaft_length_mm: float
+    max_shaft_rcm_distance_mm: float
+
+
+@dataclass(frozen=True, eq=False)
+class RobotSettings:
+    model: str
+    home_deg: np.ndarray  # (7,)
+    fri_port: int
+    fri_cycle_ms: float
+    control_period_ms: float
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    type: str
+    rate_hz: float
+    noise_rms_mm: float
+    serial_port: str
+    host: str
+    port: int
+    probe_rom: Path
+    reference_rom: Path
+
+
+@dataclass(frozen=True)
+class HeadsetSettings:
+    igtl_port: int
+    bind_address: str
+    units: str
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    pivot_poses: int
+    hand_eye_poses: int
+    validation_positions: int
+    workspace_mm: tuple[float, float, float]
+    headset_points: int
+    accept_pivot_rms_mm: float
+    accept_hand_eye_median_mm: float
+    accept_headset_fre_mm: float
+
+
+@dataclass(frozen=True, eq=False)
+class Protocol:
+    """A whole study protocol; build it with :func:`load_protocol`."""
+
+    path: Path
+    format_version: int
+    name: str
+    task: str
+    participants_planned: int
+    counterbalancing: str
+    tlx: str
+    modalities: tuple[Modality, ...]
+    contour: Contour
+    rcm: RcmSettings
+    tool: ToolGeometry
+    probe: ProbeGeometry
+    robot: RobotSettings
+    tracker: TrackerSettings
+    headset: HeadsetSettings
+    calibration: CalibrationSettings
+
+    def modality(self, modality_id: str) -> Modality:
+        for m in self.modalities:
+            if m.id == modality_id:
+                return m
+        known = ", ".join(m.id for m in self.modalities)
+        raise ProtocolError(f"{self.path}: no modality {modality_id!r} (the protocol has {known})")
+
+    @property
+    def modality_ids(self) -> tuple[str, ...]:
+        return tuple(m.id for m in self.modalities)
+
+    def missing_files(self) -> list[str]:
+        """Files the protocol names that do not exist (ROM files), as messages."""
+        out = []
+        for key, p in (("tracker.probe_rom", self.tracker.probe_rom), ("tracker.reference_rom", self.tracker.reference_rom)):
+            if not p.is_file():
+                out.append(f"{self.path}: key '{key}': file {p} does not exist")
+        return out
+
+
+class _Table:
+    """A TOML table with the file and key path, so that every error names both."""
+
+    def __init__(self, path: Path, data: dict[str, Any], prefix: str = "") -> None:
+        self.path = path
+        self.data = data
+        self.prefix = prefix
+
+    def _key(self, key: str) -> str:
+        return f"{self.prefix}{key}"
+
+    def fail(self, key: str, expected: str, got: Any = None, *, missing: bool = False) -> ProtocolError:
+        if missing:
+            return ProtocolError(f"{self.path}: key '{self._key(key)}' is missing: expected {expected}")
+        return ProtocolError(f"{self.path}: key '{self._key(key)}': expected {expected}, got {got!r}")
+
+    def get(self, key: str, expected: str) -> Any:
+        if key not in self.data:
+            raise self.fail(key, expected, missing=True)
+        return self.data[key]
+
+    def table(self, key: str) -> _Table:
+        value = self.get(key, "a table")
+        if not isinstance(value, dict):
+            raise self.fail(key, "a table", value)
+        return _Table(self.path, value, f"{self._key(key)}.")
+
+    def tables(self, key: str) -> list[_Table]:
+        value = self.get(key, "an array of tables ([[...]])")
+        if not isinstance(value, list) or not value or not all(isinstance(v, dict) for v in value):
+            raise self.fail(key, "a non-empty array of tables ([[...]])", value)
+        return [_Table(self.path, v, f"{self._key(key)}[{i}].") for i, v in enumerate(value)]
+
+    def str(self, key: str, choices: tuple[str, ...] | None = None, *, allow_empty: bool = False) -> str:
+        if choices:
+            expected = f"one of {', '.join(choices)}"
+        else:
+            expected = "a string" if allow_empty else "a non-empty string"
+        value = self.get(key, expected)
+        bad_choice = choices is not None and value not in choices
+        if not isinstance(value, str) or bad_choice or (not allow_empty and not value.strip()):
+            raise self.fail(key, expected, value)
+        return value
+
+    def int(self, key: str, *, minimum: int = 1, maximum: int | None = None) -> int:
+        expected = f"an integer >= {minimum}" + (f" and <= {maximum}" if maximum is not None else "")
+        value = self.get(key, expected)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum or (maximum is not None and value > maximum):
+            raise self.fail(key, expected, value)
+        return value
+
+    def float(self, key: str, *, positive: bool = True) -> float:
+        expected = "a positive number" if positive else "a number"
+        value = self.get(key, expected)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or (positive and value <= 0):
+            raise self.fail(key, expected, value)
+        return float(value)
+
+    def vector(self, key: str, length: int) -> np.ndarray:
+        expected = f"a list of {length} numbers"
+        value = self.get(key, expected)
+        if (
+            not isinstance(value, list)
+            or len(value) != length
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+            or not np.all(np.isfinite(value))
+        ):
+            raise self.fail(key, expected, value)
+        return np.array(value, dtype=float)
+
+    def points(self, key: str, *, min_points: int) -> np.ndarray:
+        expected = f"a list of at least {min_points} [x, y, z] points"
+        value = self.get(key, expected)
+        if not isinstance(value, list) or len(value) < min_points:
+            raise self.fail(key, expected, value)
+        rows = []
+        for i, row in enumerate(value):
+            if (
+                not isinstance(row, list)
+                or len(row) != 3
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row)
+                or not np.all(np.isfinite(row))
+            ):
+                raise self.fail(f"{key}[{i}]", "an [x, y, z] point of 3 numbers", row)
+            rows.append(row)
+        return np.array(rows, dtype=float)
+
+    def str_list(self, key: str, choices: tuple[str, ...]) -> tuple[str, ...]:
+        expected = f"a non-empty list drawn from {', '.join(choices)}"
+        value = self.get(key, expected)
+        if not isinstance(value, list) or not value or not all(isinstance(v, str) and v in choices for v in value):
+            raise self.fail(key, expected, value)
+        return tuple(value)
+
+
+def load_protocol(path: str | Path | None = None) -> Protocol:
+    """Read and validate a protocol file.
+
+    Parameters
+    ----------
+    path : path-like, optional
+        The TOML file; default :func:`default_protocol_path`.
+
+    Raises
+    ------
+    ProtocolError
+        If the file is missing, is not valid TOML, or any key is missing or of the wrong kind.
+    """
+    path = Path(path) if path is not None else default_protocol_path()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ProtocolError(f"{path}: protocol file not found; pass the path of a .toml protocol file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProtocolError(f"{path}: cannot read the protocol file: {exc}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProtocolError(f"{path}: not valid TOML: {exc}") from None
+
+    top = _Table(path, raw)
+    version = top.int("format_version", minimum=1)
+    if version != PROTOCOL_FORMAT_VERSION:
+        raise top.fail("format_version", f"{PROTOCOL_FORMAT_VERSION} (the version this platform reads)", version)
+
+    study = top.table("study")
+    modalities = []
+    for t in top.tables("modalities"):
+        modalities.append(
+            Modality(
+                id=t.str("id"),
+                name=t.str("name"),
+                description=t.str("description", allow_empty=True),
+                devices=t.str_list("devices", DEVICES),
+                repetitions=t.int("repetitions", minimum=1, maximum=100),
+            )
+        )
+    ids = [m.id for m in modalities]
+    if len(set(ids)) != len(ids):
+        raise top.fail("modalities", "modality ids that are unique", ids)
+
+    contour_t = top.table("contour")
+    contour_t.str("kind", ("points",))
+    contour = Contour(points_mm=contour_t.points("points_mm", min_points=2))
+
+    rcm_t = top.table("rcm")
+    depth = rcm_t.vector("insertion_depth_mm", 2)
+    if not 0.0 <= depth[0] < depth[1]:
+        raise rcm_t.fail("insertion_depth_mm", "[min, max] with 0 <= min < max", depth.tolist())
+    rcm = RcmSettings(
+        point_mm=rcm_t.vector("point_mm", 3),
+        max_error_mm=rcm_t.float("max_error_mm"),
+        insertion_depth_mm=(float(depth[0]), float(depth[1])),
+    )
+
+    tool_t = top.table("tool")
+    tool = ToolGeometry(tool_t.float("shaft_length_mm"), tool_t.float("shaft_diameter_mm"))
+    probe_t = top.table("probe")
+    probe = ProbeGeometry(probe_t.float("shaft_length_mm"), probe_t.float("max_shaft_rcm_distance_mm"))
+
+    robot_t = top.table("robot")
+    cycle = robot_t.float("fri_cycle_ms")
+    if not 1.0 <= cycle <= 100.0:
+        raise robot_t.fail("fri_cycle_ms", "a cycle between 1 and 100 ms (KRL friOpen)", cycle)
+    robot = RobotSettings(
+        model=robot_t.str("model", ("kuka_lwr4plus",)),
+        home_deg=robot_t.vector("home_deg", 7),
+        fri_port=robot_t.int("fri_port", minimum=1, maximum=65535),
+        fri_cycle_ms=cycle,
+        control_period_ms=robot_t.float("control_period_ms"),
+    )
+
+    tracker_t = top.table("tracker")
+    base = path.parent
+    tracker = TrackerSettings(
+        type=tracker_t.str("type", TRACKER_TYPES),
+        rate_hz=tracker_t.float("rate_hz"),
+        noise_rms_mm=tracker_t.float("noise_rms_mm", positive=False),
+        serial_port=tracker_t.str("serial_port", allow_empty=True),
+        host=tracker_t.str("host"),
+        port=tracker_t.int("port", minimum=1, maximum=65535),
+        probe_rom=base / tracker_t.str("probe_rom"),
+        reference_rom=base / tracker_t.str("reference_rom"),
+    )
+
+    headset_t = top.table("headset")
+    headset = HeadsetSettings(
+        igtl_port=headset_t.int("igtl_port", minimum=1, maximum=65535),
+        bind_address=headset_t.str("bind_address"),
+        units=headset_t.str("units", ("m", "mm")),
+    )
+
+    cal_t = top.table("calibration")
+    ws = cal_t.vector("workspace_mm", 3)
+    if np.any(ws <= 0):
+        raise cal_t.fail("workspace_mm", "three positive extents", ws.tolist())
+    calibration = CalibrationSettings(
+        pivot_poses=cal_t.int("pivot_poses", minimum=4),
+        hand_eye_poses=cal_t.int("hand_eye_poses", minimum=3),
+        validation_positions=cal_t.int("validation_positions", minimum=1),
+        workspace_mm=(float(ws[0]), float(ws[1]), float(ws[2])),
+        headset_points=cal_t.int("headset_points", minimum=3),
+        accept_pivot_rms_mm=cal_t.float("accept_pivot_rms_mm"),
+        accept_hand_eye_median_mm=cal_t.float("accept_hand_eye_median_mm"),
+        accept_headset_fre_mm=cal_t.float("accept_headset_fre_mm"),
+    )
+
+    return Protocol(
+        path=path,
+        format_version=version,
+        name=study.str("name"),
+        task=study.str("task"),
+        participants_planned=study.int("participants_planned", minimum=1),
+        counterbalancing=study.str("counterbalancing", COUNTERBALANCING),
+        tlx=study.str("tlx", TLX_VARIANTS),
+        modalities=tuple(modalities),
+        contour=contour,
+        rcm=rcm,
+        tool=tool,
+        probe=probe,
+        robot=robot,
+        tracker=tracker,
+        headset=headset,
+        calibration=calibration,
+    )

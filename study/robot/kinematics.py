@@ -1,0 +1,163 @@
+"""KUKA LWR 4+ kinematics in numpy: forward kinematics of every link, geometric Jacobians, limits.
+
+The chain (``docs/robot.md``; source: the LWR 4+ URDF used by the ROS community): every joint
+origin is a pure z offset from its parent at the zero configuration, and the joint axes alternate
++z, -y, +z, +y, +z, -y, +z.  Units are metres and radians inside this module.
+
+The instrument is a straight shaft along the flange z axis; its tip is ``flange2base @ [0, 0, L]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "JOINT_AXES",
+    "JOINT_OFFSETS_M",
+    "LWR4",
+    "POSITION_LIMITS_RAD",
+    "SOFT_LIMITS_RAD",
+    "TORQUE_LIMITS_NM",
+    "VELOCITY_LIMITS_RAD_S",
+    "LinkFrames",
+]
+
+#: z offset (m) from the parent joint (or the base) to each joint A1..A7, then A7 -> flange.
+JOINT_OFFSETS_M = np.array([0.11, 0.2005, 0.20, 0.20, 0.20, 0.19, 0.078])
+FLANGE_OFFSET_M = 0.0  # the flange coincides with the A7 frame (A6 -> flange = 0.078 m)
+#: joint axes in each joint's own frame
+JOINT_AXES = np.array(
+    [[0, 0, 1], [0, -1, 0], [0, 0, 1], [0, 1, 0], [0, 0, 1], [0, -1, 0], [0, 0, 1]], dtype=float
+)
+POSITION_LIMITS_RAD = np.radians([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 170.0])
+SOFT_LIMITS_RAD = np.radians([160.0, 110.0, 160.0, 110.0, 160.0, 110.0, 160.0])
+VELOCITY_LIMITS_RAD_S = np.radians([110.0, 110.0, 128.0, 128.0, 204.0, 184.0, 184.0])
+TORQUE_LIMITS_NM = np.array([176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0])
+WRIST_JOINT_INDEX = 5  # A6 (0-based): the paper's wrist point q_w of eq. (15)
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation about a unit coordinate axis (+-x, +-y, +-z)."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y, z = axis
+    # Rodrigues for a unit axis
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class LinkFrames:
+    """Forward kinematics of one configuration.
+
+    Attributes
+    ----------
+    joint2base : ndarray, shape (7, 4, 4)
+        Frame of each joint A1..A7 (after its rotation) in the base frame {B}.
+    flange2base : ndarray, shape (4, 4)
+        The flange / TCP frame {T}.
+    """
+
+    joint2base: np.ndarray
+    flange2base: np.ndarray
+
+    @property
+    def joint_positions_m(self) -> np.ndarray:
+        """(7, 3) origins of the joint frames."""
+        return self.joint2base[:, :3, 3]
+
+    @property
+    def joint_axes_in_base(self) -> np.ndarray:
+        """(7, 3) unit rotation axes in {B}."""
+        return np.einsum("kij,kj->ki", self.joint2base[:, :3, :3], JOINT_AXES)
+
+
+class LWR4:
+    """The KUKA LWR 4+ arm with a straight instrument of ``tool_length_m`` along the flange z axis."""
+
+    n_joints = 7
+    position_limits_rad = POSITION_LIMITS_RAD
+    velocity_limits_rad_s = VELOCITY_LIMITS_RAD_S
+
+    def __init__(self, tool_length_m: float = 0.0) -> None:
+        if tool_length_m < 0:
+            raise ValueError(f"tool_length_m must be >= 0, got {tool_length_m}")
+        self.tool_length_m = float(tool_length_m)
+
+    def check_q(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (7,):
+            raise ValueError(f"q: expected 7 joint angles in radians, shape (7,), got shape {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError("q: expected finite joint angles, got NaN or inf")
+        return q
+
+    def link_frames(self, q: np.ndarray) -> LinkFrames:
+        """Frames of every joint and of the flange at configuration ``q`` (7,) rad."""
+        q = self.check_q(q)
+        T = np.eye(4)
+        frames = np.empty((7, 4, 4))
+        for i in range(7):
+            T = T.copy()
+            T[:3, 3] += T[:3, 2] * JOINT_OFFSETS_M[i]
+            T[:3, :3] = T[:3, :3] @ _axis_rotation(JOINT_AXES[i], q[i])
+            frames[i] = T
+        flange = frames[6].copy()
+        flange[:3, 3] += flange[:3, 2] * FLANGE_OFFSET_M
+        return LinkFrames(joint2base=frames, flange2base=flange)
+
+    def flange_pose(self, q: np.ndarray) -> np.ndarray:
+        """``flange2base`` (4, 4), metres."""
+        return self.link_frames(q).flange2base
+
+    def tool_tip(self, q: np.ndarray) -> np.ndarray:
+        """Instrument tip position in {B} (3,), metres (eq. 12, X = phi(q))."""
+        F = self.flange_pose(q)
+        return F[:3, 3] + F[:3, 2] * self.tool_length_m
+
+    def tool_axis(self, q: np.ndarray) -> np.ndarray:
+        """Unit shaft direction in {B} (3,), pointing from the flange to the tip."""
+        return self.flange_pose(q)[:3, 2].copy()
+
+    def wrist_point(self, q: np.ndarray) -> np.ndarray:
+        """Origin of A6 (the wrist point q_w of eq. 15) in {B} (3,), metres."""
+        return self.link_frames(q).joint_positions_m[5].copy()
+
+    def jacobian(self, q: np.ndarray, point: str = "tool") -> np.ndarray:
+        """Geometric Jacobian (6, 7) of a point: rows vx vy vz wx wy wz in {B}.
+
+        Parameters
+        ----------
+        q : ndarray, shape (7,)
+        point : {"tool", "flange", "wrist"}
+            ``wrist`` is the A6 origin; only joints A1..A5 move it (columns 6 and 7 are zero).
+        """
+        lf = self.link_frames(q)
+        p_joint = lf.joint_positions_m
+        z = lf.joint_axes_in_base
+        if point == "tool":
+            p = lf.flange2base[:3, 3] + lf.flange2base[:3, 2] * self.tool_length_m
+            active = 7
+        elif point == "flange":
+            p = lf.flange2base[:3, 3]
+            active = 7
+        elif point == "wrist":
+            p = p_joint[5]
+            active = 5
+        else:
+            raise ValueError(f"point: expected 'tool', 'flange' or 'wrist', got {point!r}")
+        J = np.zeros((6, 7))
+        J[:3, :active] = np.cross(z[:active], p - p_joint[:active]).T
+        J[3:, :active] = z[:active].T
+        return J
+
+    def within_limits(self, q: np.ndarray, *, margin_rad: float = 0.0) -> bool:
+        q = self.check_q(q)
+        return bool(np.all(np.abs(q) <= self.position_limits_rad - margin_rad))

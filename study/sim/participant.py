@@ -1,0 +1,208 @@
+"""A model of a person tracing the reference contour, for the simulated rig.
+
+Each simulated participant has traits drawn once (individual differences); each demonstration then
+draws its own motion.  The model has four parts, all documented so that a reviewer can judge what
+the synthetic study can and cannot show:
+
+* **progress**: the tip moves along the contour at a speed that varies slowly (+-20 %), with smooth
+  starts and stops and occasional pauses (hesitations);
+* **path deviation**: a low-pass (below 0.5 Hz) lateral and vertical offset from the contour, larger
+  when hand-guiding the robot (M1: its mass and inertia make fine corrections hard) than with the
+  light probe (M2);
+* **tremor**: physiological tremor, band 8--12 Hz, about 0.1--0.2 mm RMS with the probe; the robot's
+  inertia filters most of it in M1;
+* **probe orientation** (M2): the probe's shaft points from the tip towards the RCM with a few degrees
+  of wobble, like an instrument held through a port.
+
+Defaults follow the direction and rough size of the paper's results (M2 faster and shorter, Fig. 9),
+not its exact numbers, which are for the analysis to reproduce.  Everything produced from this model
+is synthetic and is marked so in the data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.signal import butter, sosfiltfilt
+
+__all__ = ["DemoMotion", "ModalityStyle", "ParticipantTraits", "demonstrate", "DEFAULT_STYLES"]
+
+
+@dataclass(frozen=True)
+class ModalityStyle:
+    """Population means of how people trace the contour in one modality."""
+
+    speed_mm_s: float  # mean tracing speed
+    speed_sd_between: float  # between-participant sd, relative
+    deviation_rms_mm: float  # low-frequency path deviation
+    tremor_rms_mm: float
+    pause_rate_per_s: float
+    pause_s: float
+    orientation_wobble_deg: float
+
+
+DEFAULT_STYLES: dict[str, ModalityStyle] = {
+    # M1: hand-guiding the robot in gravity compensation
+    "kinesthetic": ModalityStyle(
+        speed_mm_s=6.5, speed_sd_between=0.20, deviation_rms_mm=1.6, tremor_rms_mm=0.03,
+        pause_rate_per_s=0.06, pause_s=0.8, orientation_wobble_deg=0.0,
+    ),
+    # M2: the light tracked probe with the AR hologram
+    "ar_assisted": ModalityStyle(
+        speed_mm_s=10.5, speed_sd_between=0.20, deviation_rms_mm=0.8, tremor_rms_mm=0.06,
+        pause_rate_per_s=0.04, pause_s=0.6, orientation_wobble_deg=3.0,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class ParticipantTraits:
+    """One simulated person: multipliers on the population style (1.0 = average)."""
+
+    speed_factor: float = 1.0
+    precision_factor: float = 1.0  # multiplies deviation (higher = less precise)
+    tremor_factor: float = 1.0
+    learning_rate: float = 0.03  # relative speed gain per repetition (practice effect)
+    styles: dict[str, ModalityStyle] = field(default_factory=lambda: dict(DEFAULT_STYLES))
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> ParticipantTraits:
+        """Draw a person: log-normal individual differences around the population."""
+        return cls(
+            speed_factor=float(np.exp(rng.normal(0.0, 0.18))),
+            precision_factor=float(np.exp(rng.normal(0.0, 0.25))),
+            tremor_factor=float(np.exp(rng.normal(0.0, 0.3))),
+            learning_rate=float(np.clip(rng.normal(0.03, 0.015), 0.0, 0.08)),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class DemoMotion:
+    """A densely sampled demonstration (the person's true motion, before any device measures it).
+
+    Attributes
+    ----------
+    t_s : ndarray, shape (m,)
+    tip_mm : ndarray, shape (m, 3)
+        True tool-tip positions in {B}.
+    shaft_dir : ndarray, shape (m, 3)
+        Unit vectors from the tip along the probe's shaft towards its handle (M2; in M1 the robot's
+        tool axis reversed).
+    """
+
+    t_s: np.ndarray
+    tip_mm: np.ndarray
+    shaft_dir: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0])
+
+    def at(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tip position and shaft direction at time(s) ``t`` (linear interpolation, clamped)."""
+        t = np.asarray(t, dtype=float)
+        tip = np.stack([np.interp(t, self.t_s, self.tip_mm[:, k]) for k in range(3)], axis=-1)
+        d = np.stack([np.interp(t, self.t_s, self.shaft_dir[:, k]) for k in range(3)], axis=-1)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        return tip, d
+
+
+def _band_noise(n: int, rate_hz: float, band: tuple[float | None, float], rms: float, rng: np.random.Generator, dims: int) -> np.ndarray:
+    if rms <= 0 or n < 20:
+        return np.zeros((n, dims))
+    white = rng.normal(size=(n, dims))
+    low, high = band
+    nyq = rate_hz / 2.0
+    if low is None:
+        sos = butter(2, min(high / nyq, 0.99), btype="low", output="sos")
+    else:
+        sos = butter(2, [low / nyq, min(high / nyq, 0.99)], btype="band", output="sos")
+    x = sosfiltfilt(sos, white, axis=0)
+    x -= x.mean(axis=0)
+    x *= rms / max(np.sqrt(np.mean(np.sum(x**2, axis=1))), 1e-12)
+    return x
+
+
+def demonstrate(
+    contour_mm: np.ndarray,
+    rcm_mm: np.ndarray,
+    traits: ParticipantTraits,
+    modality: str,
+    rng: np.random.Generator,
+    *,
+    repetition: int = 1,
+    rate_hz: float = 200.0,
+) -> DemoMotion:
+    """Simulate one demonstration of tracing ``contour_mm``.
+
+    Parameters
+    ----------
+    contour_mm : ndarray, shape (n, 3)
+        The reference contour, densely sampled in arc length, in {B}.
+    rcm_mm : ndarray, shape (3,)
+    traits : ParticipantTraits
+    modality : str
+        The modality *name* of the protocol (``"kinesthetic"`` or ``"ar_assisted"``).
+    rng : numpy.random.Generator
+    repetition : int
+        1-based repetition number (practice makes later repetitions a little faster).
+    rate_hz : float
+        Sampling rate of the returned motion (devices resample it).
+    """
+    if modality not in traits.styles:
+        raise ValueError(f"no simulated style for modality {modality!r}; known: {', '.join(traits.styles)}")
+    style = traits.styles[modality]
+    contour_mm = np.asarray(contour_mm, dtype=float)
+    seg = np.linalg.norm(np.diff(contour_mm, axis=0), axis=1)
+    s_knots = np.concatenate([[0.0], np.cumsum(seg)])
+    length = s_knots[-1]
+
+    speed = style.speed_mm_s * traits.speed_factor * (1.0 + traits.learning_rate * (repetition - 1))
+    speed *= float(np.exp(rng.normal(0.0, 0.06)))  # day-to-day, demo-to-demo variation
+    dt = 1.0 / rate_hz
+    # progress s(t): slowly varying speed, ramps at start and end, random pauses
+    est_n = int((length / speed) * rate_hz * 2.0) + int(5 * rate_hz)
+    modulation = 1.0 + _band_noise(est_n, rate_hz, (None, 0.3), 0.2, rng, 1)[:, 0]
+    pause_mask = np.zeros(est_n, dtype=bool)
+    n_pauses = rng.poisson(style.pause_rate_per_s * length / speed)
+    for start in rng.integers(int(rate_hz), max(int(rate_hz) + 1, int(est_n / 2)), size=n_pauses):
+        pause_mask[start : start + int(style.pause_s * rate_hz * rng.uniform(0.5, 1.5))] = True
+    s = [0.0]
+    i = 0
+    ramp_s = 0.6
+    while s[-1] < length and i < est_n - 1:
+        v = speed * max(modulation[i], 0.2)
+        t = i * dt
+        v *= min(1.0, (t + dt) / ramp_s)  # accelerate from rest
+        remaining = length - s[-1]
+        v *= min(1.0, max(remaining / (speed * ramp_s), 0.15))  # slow down into the end dot
+        if pause_mask[i]:
+            v = 0.0
+        s.append(min(s[-1] + v * dt, length))
+        i += 1
+    s = np.array(s)
+    m = len(s)
+    t_s = np.arange(m) * dt
+    path = np.column_stack([np.interp(s, s_knots, contour_mm[:, k]) for k in range(3)])
+
+    # lateral direction in the contour's local plane: tangent x vertical
+    tangent = np.gradient(path, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    up = np.array([0.0, 0.0, 1.0])
+    lateral = np.cross(up, tangent)
+    lateral /= np.maximum(np.linalg.norm(lateral, axis=1, keepdims=True), 1e-12)
+    dev = _band_noise(m, rate_hz, (None, 0.5), style.deviation_rms_mm * traits.precision_factor, rng, 2)
+    # the deviation fades in and out: people start on the red dot and end on the white one
+    envelope = np.clip(np.minimum(t_s, t_s[-1] - t_s) / 1.0, 0.0, 1.0)[:, None]
+    dev *= envelope
+    tip = path + lateral * dev[:, :1] + up * (0.3 * dev[:, 1:2])
+    tip += _band_noise(m, rate_hz, (8.0, 12.0), style.tremor_rms_mm * traits.tremor_factor, rng, 3)
+
+    to_rcm = np.asarray(rcm_mm, dtype=float) - tip
+    shaft = to_rcm / np.linalg.norm(to_rcm, axis=1, keepdims=True)
+    if style.orientation_wobble_deg > 0:
+        wobble = _band_noise(m, rate_hz, (None, 1.0), np.radians(style.orientation_wobble_deg), rng, 3)
+        shaft = shaft + np.cross(wobble, shaft)
+        shaft /= np.linalg.norm(shaft, axis=1, keepdims=True)
+    return DemoMotion(t_s=t_s, tip_mm=tip, shaft_dir=shaft)
