@@ -1,0 +1,95 @@
+"""Protocol loader: the shipped file, and every kind of malformed file."""
+
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from study.errors import ProtocolError
+from study.protocol import default_protocol_path, load_protocol
+
+GOOD = default_protocol_path().read_text(encoding="utf-8")
+
+
+def test_shipped_protocol_is_the_papers_study():
+    p = load_protocol()
+    assert p.modality_ids == ("M1", "M2")
+    assert [m.repetitions for m in p.modalities] == [6, 6]
+    assert p.modality("M1").devices == ("robot",)
+    assert set(p.modality("M2").devices) == {"tracker", "headset"}
+    np.testing.assert_array_equal(p.rcm.point_mm, [-334.3, 523.5, 224.8])
+    assert p.tlx == "weighted"
+    assert p.counterbalancing == "latin_square"
+    assert p.calibration.hand_eye_poses == 50
+
+
+def test_contour_sampling_is_even_in_arc_length():
+    c = load_protocol().contour
+    pts = c.sample(300)
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert steps.std() / steps.mean() < 0.02
+    np.testing.assert_allclose(pts[0], c.points_mm[0], atol=1e-9)
+    np.testing.assert_allclose(pts[-1], c.points_mm[-1], atol=1e-9)
+    # the polyline through the control points is a lower bound of the spline's length
+    chord = np.sum(np.linalg.norm(np.diff(c.points_mm, axis=0), axis=1))
+    assert chord <= c.length_mm() < 1.2 * chord
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "p.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _replace(old, new):
+    assert old in GOOD, old
+    return GOOD.replace(old, new, 1)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("this is = = not toml", "not valid TOML"),
+        (_replace("format_version = 1", "format_version = 7"), "key 'format_version'"),
+        (_replace('tlx = "weighted"', 'tlx = "heavy"'), r"key 'study.tlx': expected one of raw, weighted"),
+        (_replace("repetitions = 6", "repetitions = 0"), r"key 'modalities\[0\].repetitions': expected an integer >= 1"),
+        (_replace("repetitions = 6", 'repetitions = "six"'), r"modalities\[0\].repetitions"),
+        (_replace('devices = ["robot"]', 'devices = ["joystick"]'), r"modalities\[0\].devices"),
+        (_replace('id = "M2"', 'id = "M1"'), "unique"),
+        (_replace("point_mm = [-334.3, 523.5, 224.8]", "point_mm = [-334.3, 523.5]"), r"key 'rcm.point_mm': expected a list of 3 numbers"),
+        (_replace("insertion_depth_mm = [20.0, 220.0]", "insertion_depth_mm = [220.0, 20.0]"), "min < max"),
+        (_replace("    [-349.2, 545.0, 102.1],", "    [-349.2, 545.0],"), r"key 'contour.points_mm\[1\]'"),
+        (_replace("fri_cycle_ms = 1.0", "fri_cycle_ms = 0.1"), "between 1 and 100 ms"),
+        (_replace('type = "polaris_vicra"', 'type = "optitrack"'), r"key 'tracker.type'"),
+        (_replace("shaft_length_mm = 300.0", "shaft_length_mm = -3"), r"key 'tool.shaft_length_mm': expected a positive number"),
+        (_replace("port = 8765", "port = 99999"), r"key 'tracker.port'"),
+        (re.sub(r"\[headset\][^\[]*", "", GOOD), r"key 'headset' is missing: expected a table"),
+        (_replace("hand_eye_poses = 50\n", ""), r"key 'calibration.hand_eye_poses' is missing"),
+    ],
+)
+def test_malformed_protocol_names_file_key_and_expectation(tmp_path, text, message):
+    path = _write(tmp_path, text)
+    with pytest.raises(ProtocolError, match=message) as info:
+        load_protocol(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ProtocolError, match="protocol file not found"):
+        load_protocol(tmp_path / "nope.toml")
+
+
+def test_cli_check_reports_error_without_traceback(tmp_path):
+    path = _write(tmp_path, _replace("repetitions = 6", "repetitions = -1"))
+    proc = subprocess.run([sys.executable, "-m", "study", "protocol", "check", str(path)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "modalities[0].repetitions" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_check_good_file():
+    proc = subprocess.run([sys.executable, "-m", "study", "protocol", "check"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "valid protocol 'tumor_resection'" in proc.stdout
