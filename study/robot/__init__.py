@@ -1,0 +1,19 @@
+"""The robot layer: LWR 4+ model, RCM geometry and solver, reproduction controller (metres, radians).
+
+Pure numpy; no I/O except the reproduction run files (:mod:`study.robot.runfile`).
+"""
+
+from study.robot.kinematics import LWR4, ChainState, chain_state
+from study.robot.rcm import RcmIkResult, RcmStatus, insertion_depth, rcm_distance, reach_shell_m, solve_rcm_ik
+
+__all__ = [
+    "LWR4",
+    "ChainState",
+    "RcmIkResult",
+    "RcmStatus",
+    "chain_state",
+    "insertion_depth",
+    "rcm_distance",
+    "reach_shell_m",
+    "solve_rcm_ik",
+]

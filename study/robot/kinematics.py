@@ -17,6 +17,9 @@ __all__ = [
     "JOINT_AXES",
     "JOINT_OFFSETS_M",
     "LWR4",
+    "ChainState",
+    "WRIST_TO_FLANGE_M",
+    "chain_state",
     "POSITION_LIMITS_RAD",
     "SOFT_LIMITS_RAD",
     "TORQUE_LIMITS_NM",
@@ -161,3 +164,137 @@ class LWR4:
     def within_limits(self, q: np.ndarray, *, margin_rad: float = 0.0) -> bool:
         q = self.check_q(q)
         return bool(np.all(np.abs(q) <= self.position_limits_rad - margin_rad))
+
+    def state(self, q: np.ndarray) -> ChainState:
+        """Tip, shaft axis, wrist point and joint axes at ``q`` (7,) rad in one pass (:func:`chain_state`)."""
+        return chain_state(self.check_q(q), self.tool_length_m)
+
+    @property
+    def wrist_to_tip_m(self) -> float:
+        """Distance (m) from the wrist point to the tip; wrist, flange and tip lie on the shaft line."""
+        return WRIST_TO_FLANGE_M + self.tool_length_m
+
+
+#: distance (m) from the wrist point (A6 origin) to the flange along the flange z axis
+WRIST_TO_FLANGE_M = float(JOINT_OFFSETS_M[6] + FLANGE_OFFSET_M)
+# per joint: (axis letter, sign) of JOINT_AXES, for the scalar forward kinematics below
+_AXIS_KIND = tuple(("z" if a[2] != 0 else "y", float(a[2] if a[2] != 0 else a[1])) for a in JOINT_AXES)
+
+
+@dataclass(frozen=True, eq=False)
+class ChainState:
+    """What the controllers need from one configuration, computed in one pass.
+
+    Attributes
+    ----------
+    joint_positions_m : ndarray, shape (7, 3)
+        Origins of the joint frames A1..A7 in {B}.
+    joint_axes : ndarray, shape (7, 3)
+        Unit rotation axes of A1..A7 in {B}.
+    flange_rotation : ndarray, shape (3, 3)
+        Rotation block of ``flange2base``.
+    tip_m : ndarray, shape (3,)
+        Instrument tip in {B} (eq. 12, ``X = phi(q)``).
+    axis : ndarray, shape (3,)
+        Unit shaft direction (flange z axis) in {B}, from the flange towards the tip.
+    wrist_m : ndarray, shape (3,)
+        The wrist point q_w (A6 origin) of eq. (15).
+    """
+
+    joint_positions_m: np.ndarray
+    joint_axes: np.ndarray
+    flange_rotation: np.ndarray
+    tip_m: np.ndarray
+    axis: np.ndarray
+    wrist_m: np.ndarray
+
+    def position_jacobian(self, point: np.ndarray, n_active: int = 7) -> np.ndarray:
+        """Position Jacobian (3, 7) of a point fixed to link ``n_active`` (joints beyond it: zero columns).
+
+        Column i is ``z_i x (p - p_i)`` (revolute joints), in {B}, metres per radian.
+        """
+        z = self.joint_axes[:n_active]
+        r = point - self.joint_positions_m[:n_active]
+        J = np.zeros((3, 7))
+        J[0, :n_active] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]
+        J[1, :n_active] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
+        J[2, :n_active] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+        return J
+
+    def tip_jacobian(self) -> np.ndarray:
+        """The 3x7 position Jacobian J of the tool tip (eq. 13)."""
+        return self.position_jacobian(self.tip_m, 7)
+
+    def wrist_jacobian(self) -> np.ndarray:
+        """The 3x7 Jacobian J_w of the wrist point q_w (eq. 15); columns 5-7 are zero.
+
+        A5 rotates about the line A5-A6, so it does not move the A6 origin either.
+        """
+        return self.position_jacobian(self.wrist_m, 5)
+
+    def rotation_jacobian(self) -> np.ndarray:
+        """Angular-velocity Jacobian (3, 7) of the flange: the joint axes as columns."""
+        return self.joint_axes.T.copy()
+
+
+def chain_state(q: np.ndarray, tool_length_m: float) -> ChainState:
+    """Forward kinematics of the LWR 4+ in one pass of scalar arithmetic.
+
+    The same chain as :meth:`LWR4.link_frames` (the tests check them against each other), written
+    with Python floats because for a 7-joint chain that is several times faster than small numpy
+    matrix products; the controller calls it every 1 ms control period.
+
+    Parameters
+    ----------
+    q : ndarray, shape (7,)
+        Joint angles (rad); not validated here (call :meth:`LWR4.check_q` at the boundary).
+    tool_length_m : float
+        Shaft length from the flange to the tip (m).
+    """
+    from math import cos, sin
+
+    # columns of the running rotation R = [a | b | c]
+    ax_, ay_, az_ = 1.0, 0.0, 0.0
+    bx, by, bz = 0.0, 1.0, 0.0
+    cx, cy, cz = 0.0, 0.0, 1.0
+    px = py = pz = 0.0
+    pos = []
+    axes = []
+    for i in range(7):
+        d = _OFFSETS[i]
+        px += cx * d
+        py += cy * d
+        pz += cz * d
+        pos.append((px, py, pz))
+        kind, sign = _AXIS_KIND[i]
+        qi = float(q[i])
+        c = cos(qi)
+        s = sin(qi)
+        if kind == "z":  # R @ Rz(q): a' = c a + s b, b' = -s a + c b
+            ax_, ay_, az_, bx, by, bz = (
+                c * ax_ + s * bx, c * ay_ + s * by, c * az_ + s * bz,
+                c * bx - s * ax_, c * by - s * ay_, c * bz - s * az_,
+            )
+            axes.append((cx, cy, cz))
+        else:  # R @ Ry(sign q): a' = c a - s' c_, c' = s' a + c c_
+            s *= sign
+            ax_, ay_, az_, cx, cy, cz = (
+                c * ax_ - s * cx, c * ay_ - s * cy, c * az_ - s * cz,
+                s * ax_ + c * cx, s * ay_ + c * cy, s * az_ + c * cz,
+            )
+            axes.append((sign * bx, sign * by, sign * bz))
+    fx = px + cx * FLANGE_OFFSET_M
+    fy = py + cy * FLANGE_OFFSET_M
+    fz = pz + cz * FLANGE_OFFSET_M
+    L = tool_length_m
+    return ChainState(
+        joint_positions_m=np.array(pos),
+        joint_axes=np.array(axes),
+        flange_rotation=np.array([[ax_, bx, cx], [ay_, by, cy], [az_, bz, cz]]),
+        tip_m=np.array([fx + cx * L, fy + cy * L, fz + cz * L]),
+        axis=np.array([cx, cy, cz]),
+        wrist_m=np.array(pos[5]),
+    )
+
+
+_OFFSETS = tuple(float(d) for d in JOINT_OFFSETS_M)

@@ -1,0 +1,393 @@
+"""RCM geometry (eq. 17) and the RCM-constrained configuration solver of modality M2.
+
+The instrument is a straight shaft along the flange z axis, so the wrist point q_w (A6 origin), the
+flange and the tip all lie on the shaft line, the wrist ``L + 0.078 m`` behind the tip.  A
+configuration respects the remote centre of motion (RCM) when that line passes through the RCM
+point; its tip is at the target when ``phi(q) = X``.  Together that is a 5-dimensional task
+(3 for the tip, 2 for the direction of the shaft) for a 7-joint arm: the elbow swivel and the
+rotation of A7 about the shaft are free, and the solver spends them on staying close to the
+previous configuration (minimum-norm steps from the warm start).
+
+Everything here is in metres and radians, in the robot base frame {B}.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from study.robot.kinematics import JOINT_OFFSETS_M, LWR4, ChainState, chain_state
+
+__all__ = [
+    "RcmIkResult",
+    "RcmStatus",
+    "insertion_depth",
+    "rcm_distance",
+    "reach_shell_m",
+    "solve_rcm_ik",
+]
+
+log = logging.getLogger(__name__)
+
+#: shoulder (A2) height above the base plate, and the upper / lower arm lengths (A2-A4, A4-A6)
+_SHOULDER_M = np.array([0.0, 0.0, float(JOINT_OFFSETS_M[0] + JOINT_OFFSETS_M[1])])
+_UPPER_ARM_M = float(JOINT_OFFSETS_M[2] + JOINT_OFFSETS_M[3])
+_FOREARM_M = float(JOINT_OFFSETS_M[4] + JOINT_OFFSETS_M[5])
+
+
+class RcmStatus(str, Enum):
+    """Outcome of :func:`solve_rcm_ik`, shown live on the console and the headset."""
+
+    FEASIBLE = "feasible"
+    OUT_OF_REACH = "out_of_reach"  # the wrist point the RCM requires is outside the arm's reach
+    JOINT_LIMIT = "joint_limit"  # reachable in principle, but only beyond a joint limit
+    INSERTION_DEPTH = "insertion_depth"  # tip too shallow / too deep below the RCM (or above it)
+    NOT_CONVERGED = "not_converged"  # the iteration did not meet the tolerance (e.g. near a singularity)
+
+
+@dataclass(frozen=True, eq=False)
+class RcmIkResult:
+    """Result of :func:`solve_rcm_ik`.
+
+    Attributes
+    ----------
+    q : ndarray, shape (7,)
+        Best configuration found (rad), within the joint limits, also when infeasible (for display).
+    status : RcmStatus
+    tip_error_m : float
+        ``||phi(q) - X_target||``.
+    rcm_error_m : float
+        Distance from the RCM to the shaft line at ``q`` (eq. 17).
+    insertion_depth_m : float
+        Signed distance of the tip beyond the RCM along the shaft at ``q`` (negative: tip above it).
+    iterations : int
+        Newton / damped-least-squares iterations used.
+    message : str
+        One line for a person: what is wrong and by how much (empty when feasible).
+    cold_start : bool
+        True when the warm start did not converge and the solver restarted from a geometric seed
+        (the configuration may then jump away from ``q_prev``).
+    """
+
+    q: np.ndarray
+    status: RcmStatus
+    tip_error_m: float
+    rcm_error_m: float
+    insertion_depth_m: float
+    iterations: int = 0
+    message: str = ""
+    cold_start: bool = False
+
+    @property
+    def feasible(self) -> bool:
+        return self.status is RcmStatus.FEASIBLE
+
+
+def rcm_distance(rcm_m: np.ndarray, tip_m: np.ndarray, axis: np.ndarray) -> np.ndarray | float:
+    """Distance from the RCM point to the instrument axis line, eq. (17) right.
+
+    ``e_rcm = ||u1 x u2|| / ||u2||`` with ``u1 = X_r - P_rcm`` (RCM to tip) and ``u2`` the shaft
+    direction.  Any unit is fine as long as ``rcm_m`` and ``tip_m`` share it.
+
+    Parameters
+    ----------
+    rcm_m : array-like, shape (3,) or (n, 3)
+    tip_m : array-like, shape (3,) or (n, 3)
+    axis : array-like, shape (3,) or (n, 3)
+        Shaft direction (need not be unit length; must not be zero).
+
+    Returns
+    -------
+    float, or ndarray of shape (n,) when any input has rows.
+    """
+    rcm = np.asarray(rcm_m, dtype=float)
+    tip = np.asarray(tip_m, dtype=float)
+    u2 = np.asarray(axis, dtype=float)
+    for name, v in (("rcm_m", rcm), ("tip_m", tip), ("axis", u2)):
+        if v.shape[-1:] != (3,) or v.ndim > 2:
+            raise ValueError(f"rcm_distance: {name} must have shape (3,) or (n, 3), got shape {v.shape}")
+    norm2 = np.linalg.norm(u2, axis=-1)
+    if np.any(norm2 == 0) or not np.all(np.isfinite(norm2)):
+        raise ValueError("rcm_distance: axis must be a finite, non-zero direction")
+    u1 = tip - rcm
+    d = np.linalg.norm(np.cross(u1, u2), axis=-1) / norm2
+    return float(d) if np.ndim(d) == 0 else d
+
+
+def insertion_depth(rcm_m: np.ndarray, tip_m: np.ndarray, axis: np.ndarray) -> np.ndarray | float:
+    """Signed insertion depth: how far the tip is beyond the RCM along the unit shaft direction.
+
+    Parameters
+    ----------
+    rcm_m, tip_m, axis : array-like, shape (3,) or (n, 3)
+        ``axis`` points from the flange to the tip (unit length).
+    """
+    d = np.einsum("...i,...i->...", np.asarray(tip_m, float) - np.asarray(rcm_m, float), np.asarray(axis, float))
+    return float(d) if np.ndim(d) == 0 else d
+
+
+def reach_shell_m() -> tuple[float, float]:
+    """Radii (m) of the shell around the shoulder (A2) that the wrist point can reach.
+
+    The outer radius is the stretched arm (A2-A4 + A4-A6); the inner one is the distance with the
+    elbow A4 at its 120 degree limit.
+    """
+    a, b = _UPPER_ARM_M, _FOREARM_M
+    inner = float(np.sqrt(a * a + b * b - 2 * a * b * np.cos(np.pi - np.radians(120.0))))
+    return inner, a + b
+
+
+def _check_vec(name: str, v: np.ndarray, n: int) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    if v.shape != (n,):
+        raise ValueError(f"solve_rcm_ik: {name} must have shape ({n},), got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"solve_rcm_ik: {name} must be finite, got {v.tolist()}")
+    return v
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross is slow for a single pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _perp_basis(a: np.ndarray) -> np.ndarray:
+    """Two unit vectors (2, 3) orthogonal to the unit vector ``a`` and to each other."""
+    x, y, z = float(a[0]), float(a[1]), float(a[2])
+    if abs(x) < 0.9:  # u = a x e_x
+        u = (0.0, z, -y)
+    else:  # u = a x e_y
+        u = (-z, 0.0, x)
+    n = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) ** 0.5
+    u = (u[0] / n, u[1] / n, u[2] / n)
+    v = (y * u[2] - z * u[1], z * u[0] - x * u[2], x * u[1] - y * u[0])
+    return np.array([u, v])
+
+
+def solve_rcm_ik(
+    tip_target_m: np.ndarray,
+    rcm_m: np.ndarray,
+    q_prev: np.ndarray,
+    robot: LWR4,
+    *,
+    depth_range_m: tuple[float, float] = (0.02, 0.22),
+    q_limit_margin_rad: float = 0.0,
+    tolerance_m: float = 1e-7,
+    max_iterations: int = 60,
+    max_step_rad: float = 0.35,
+    damping: float = 1e-3,
+    port_normal: np.ndarray = (0.0, 0.0, 1.0),
+) -> RcmIkResult:
+    """A joint configuration with the shaft through the RCM and the tip at the target.
+
+    Newton iterations with damped least squares on the 5-dimensional task [tip position (3);
+    shaft direction (2)], the desired direction being ``(X - P_rcm) / ||X - P_rcm||``.  Each step
+    is the minimum-norm (damped) solution, so the free elbow swivel and the A7 roll stay as close
+    to ``q_prev`` as the task allows.  Joint limits (minus ``q_limit_margin_rad``) are enforced by
+    clamping: a joint that reaches its limit is held there and its column removed, and the rest
+    of the arm solves the task without it.
+
+    Parameters
+    ----------
+    tip_target_m : array-like, shape (3,)
+        Desired tool-tip position X in {B} (m).
+    rcm_m : array-like, shape (3,)
+        The RCM point P_rcm in {B} (m).
+    q_prev : array-like, shape (7,)
+        Warm start (rad): the previous frame's configuration.
+    robot : LWR4
+        The arm with its tool length.
+    depth_range_m : (float, float)
+        Allowed insertion depth of the tip below the RCM along the shaft (m).
+    q_limit_margin_rad : float
+        Keep this far inside the position limits.
+    tolerance_m : float
+        Convergence: tip error and RCM distance both below this (m).
+    max_iterations : int
+    max_step_rad : float
+        Largest joint change of one iteration (keeps a far cold start stable).
+    damping : float
+        Damping factor of the least-squares steps (m).
+    port_normal : array-like, shape (3,)
+        Outward normal of the abdominal wall at the port in {B} (default +z, up): the tip must be
+        on the other side of the wall.
+
+    Returns
+    -------
+    RcmIkResult
+        ``status`` is :attr:`RcmStatus.FEASIBLE` only when the tip and RCM errors meet the tolerance,
+        the depth is in range and the joints are within limits; otherwise it names the first
+        reason in the order out of reach, insertion depth, joint limit, not converged.  Bad input
+        shapes or values raise ``ValueError``; infeasibility never raises.
+    """
+    target = _check_vec("tip_target_m", tip_target_m, 3)
+    rcm = _check_vec("rcm_m", rcm_m, 3)
+    q = _check_vec("q_prev", q_prev, 7).copy()
+    lo_d, hi_d = (float(v) for v in depth_range_m)
+    if not 0.0 <= lo_d < hi_d:
+        raise ValueError(f"solve_rcm_ik: depth_range_m must be (min, max) with 0 <= min < max, got {depth_range_m}")
+    limits = robot.position_limits_rad - float(q_limit_margin_rad)
+    if np.any(limits <= 0):
+        raise ValueError(f"solve_rcm_ik: q_limit_margin_rad={q_limit_margin_rad} leaves no joint range")
+    L = robot.tool_length_m
+
+    # --- the geometry the target and the RCM demand, before iterating ---------------------------
+    inward = -_check_vec("port_normal", port_normal, 3)
+    inward /= np.linalg.norm(inward)
+    r = target - rcm
+    depth_wanted = float(np.linalg.norm(r))
+    reasons: list[tuple[RcmStatus, str]] = []
+    if depth_wanted < 1e-9:
+        a_des = None
+    else:
+        a_des = r / depth_wanted
+        if a_des @ inward < 0:  # tip outside the body: show the shaft pulled back through the port
+            a_des = -a_des
+            reasons.append(
+                (RcmStatus.INSERTION_DEPTH, f"the tip target is outside the body, {depth_wanted * 1e3:.1f} mm from the RCM on the outer side of the wall")
+            )
+    if reasons:
+        pass  # outside the body: already reported
+    elif a_des is None or depth_wanted >= L:
+        reasons.append(
+            (RcmStatus.INSERTION_DEPTH, f"the tip target is {depth_wanted * 1e3:.1f} mm from the RCM; the shaft is {L * 1e3:.0f} mm long")
+        )
+    elif not lo_d <= depth_wanted <= hi_d:
+        reasons.append(
+            (
+                RcmStatus.INSERTION_DEPTH,
+                f"insertion depth {depth_wanted * 1e3:.1f} mm is outside [{lo_d * 1e3:.0f}, {hi_d * 1e3:.0f}] mm",
+            )
+        )
+    if a_des is None:  # target on the RCM: any direction; keep the current one
+        a_des = chain_state(np.clip(q, -limits, limits), L).axis
+    wrist_wanted = target - robot.wrist_to_tip_m * a_des
+    inner, outer = reach_shell_m()
+    reach = float(np.linalg.norm(wrist_wanted - _SHOULDER_M))
+    if not inner <= reach <= outer:
+        reasons.insert(
+            0,
+            (
+                RcmStatus.OUT_OF_REACH,
+                f"the wrist would have to be {reach * 1e3:.0f} mm from the shoulder; the arm reaches {inner * 1e3:.0f}-{outer * 1e3:.0f} mm",
+            ),
+        )
+
+    # --- damped Newton iterations from the warm start; a geometric seed if that fails ------------
+    solve = dict(target=target, rcm=rcm, a_des=a_des, limits=limits, L=L, tolerance_m=tolerance_m,
+                 max_iterations=max_iterations, max_step_rad=max_step_rad, damping=damping)
+    q, st, converged, it, err = _iterate(np.clip(q, -limits, limits), **solve)
+    cold_start = False
+    if not converged and not (reasons and reasons[0][0] is RcmStatus.OUT_OF_REACH):
+        q2, st2, converged2, it2, err2 = _iterate(_seed(wrist_wanted, a_des, limits), **solve)
+        it += it2
+        if converged2 or err2 < err:
+            q, st, converged, cold_start = q2, st2, converged2, True
+    tip_err = float(np.linalg.norm(st.tip_m - target))
+    rcm_err = float(rcm_distance(rcm, st.tip_m, st.axis))
+    depth = float(insertion_depth(rcm, st.tip_m, st.axis))
+    at_limit = np.abs(q) >= limits - 1e-9
+    if not converged:
+        if at_limit.any():
+            names = ", ".join(f"A{i + 1}" for i in np.flatnonzero(at_limit))
+            reasons.append((RcmStatus.JOINT_LIMIT, f"{names} at the joint limit; tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm"))
+        reasons.append(
+            (RcmStatus.NOT_CONVERGED, f"no solution after {it} iterations: tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm")
+        )
+    if reasons:
+        status, message = reasons[0]
+    else:
+        status, message = RcmStatus.FEASIBLE, ""
+    if status is not RcmStatus.FEASIBLE:
+        log.debug("solve_rcm_ik: %s: %s", status.value, message)
+    return RcmIkResult(
+        q=q, status=status, tip_error_m=tip_err, rcm_error_m=rcm_err, insertion_depth_m=depth, iterations=it,
+        message=message, cold_start=cold_start,
+    )
+
+
+def _iterate(
+    q: np.ndarray, *, target: np.ndarray, rcm: np.ndarray, a_des: np.ndarray, limits: np.ndarray, L: float,
+    tolerance_m: float, max_iterations: int, max_step_rad: float, damping: float,
+) -> tuple[np.ndarray, ChainState, bool, int, float]:
+    """Damped Newton on [tip (3); shaft direction (2)] from ``q``; returns (q, state, converged, iterations, error)."""
+    eye5 = damping * damping * np.eye(5)
+    clamped = np.zeros(7, dtype=bool)
+    best_err, best_q, stalled = np.inf, q, 0
+    it = 0
+    st = chain_state(q, L)
+    for it in range(1, max_iterations + 1):
+        e_p = target - st.tip_m
+        a = st.axis
+        cross = _cross(a, a_des)
+        sin_t = np.linalg.norm(cross)
+        cos_t = float(a @ a_des)
+        if sin_t > 1e-12:
+            e_o = cross * (np.arctan2(sin_t, cos_t) / sin_t)  # rotation vector taking a to a_des
+        elif cos_t < 0:
+            e_o = _perp_basis(a)[0] * np.pi
+        else:
+            e_o = np.zeros(3)
+        if np.linalg.norm(e_p) <= tolerance_m and np.linalg.norm(_cross(st.tip_m - rcm, a)) <= tolerance_m:
+            return q, st, True, it - 1, 0.0
+        B = _perp_basis(a)
+        J = np.empty((5, 7))
+        J[:3] = st.tip_jacobian()
+        J[3:] = B @ st.joint_axes.T
+        e = np.concatenate([e_p, B @ e_o])
+        err = float(np.linalg.norm(e))
+        if err < best_err:
+            best_q = q
+        if err < 0.99 * best_err:
+            stalled = 0
+        else:
+            stalled += 1
+            if stalled >= 6:  # no progress: out of reach or against a limit
+                break
+        best_err = min(best_err, err)
+        # active set: a joint at its limit whose step would push it further is held there
+        clamped[:] = False
+        Jc = J
+        for _ in range(7):
+            dq = Jc.T @ np.linalg.solve(Jc @ Jc.T + eye5, e)
+            over = (~clamped) & (np.abs(q + dq) > limits) & (dq * q > 0)
+            if not over.any():
+                break
+            clamped |= over
+            Jc = J.copy()
+            Jc[:, clamped] = 0.0
+        step = np.max(np.abs(dq))
+        if step > max_step_rad:
+            dq *= max_step_rad / step
+        q = np.clip(q + dq, -limits, limits)
+        st = chain_state(q, L)
+    if best_q is not q:  # keep the best configuration seen, for display
+        q = best_q
+        st = chain_state(q, L)
+    return q, st, False, it, best_err
+
+
+def _seed(wrist_m: np.ndarray, a_des: np.ndarray, limits: np.ndarray) -> np.ndarray:
+    """A configuration near the solution from the arm's planar geometry (elbow up, A3 = A5 = A7 = 0).
+
+    A1 turns the arm's plane towards the wrist point (positive A2 leans the arm along -x at A1 = 0);
+    A2 and A4 solve the two-link triangle shoulder-elbow-wrist; A6 points the shaft's in-plane
+    component.  Used when the warm start does not converge (a far or singular previous frame).
+    """
+    wx, wy, wz = (float(v) for v in wrist_m)
+    q1 = float(np.arctan2(-wy, -wx))
+    rho = float(np.hypot(wx, wy))
+    h = wz - float(_SHOULDER_M[2])
+    a, b = _UPPER_ARM_M, _FOREARM_M
+    dist = float(np.clip(np.hypot(rho, h), abs(a - b) + 1e-6, a + b - 1e-6))
+    delta = float(np.arccos(np.clip((dist * dist - a * a - b * b) / (2 * a * b), -1.0, 1.0)))
+    phi = float(np.arctan2(rho, h)) - float(np.arctan2(b * np.sin(delta), a + b * np.cos(delta)))
+    psi = phi + delta  # forearm angle from the vertical, towards the wrist
+    out_dir = np.array([-np.cos(q1), -np.sin(q1), 0.0])  # "towards -x" of the turned plane
+    theta_shaft = float(np.arctan2(a_des @ out_dir, a_des[2]))
+    q6 = float(np.angle(np.exp(1j * (theta_shaft - psi))))
+    q = np.array([q1, phi, 0.0, -delta, 0.0, q6, 0.0])
+    return np.clip(q, -limits, limits)
