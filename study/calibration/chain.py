@@ -10,7 +10,7 @@ import numpy as np
 
 from study.geometry import make_transform
 
-__all__ = ["tip_in_base", "tip_transform"]
+__all__ = ["tip2base", "tip_in_base", "tip_transform"]
 
 
 def tip_transform(tip_in_stylus_mm: np.ndarray) -> np.ndarray:
@@ -41,3 +41,21 @@ def tip_in_base(tracker2base: np.ndarray, stylus2tracker: np.ndarray, tip_in_sty
     tip = np.append(np.asarray(tip_in_stylus_mm, dtype=float), 1.0)
     p_tracker = stylus2tracker @ tip
     return (np.asarray(tracker2base, dtype=float) @ p_tracker[..., :, None])[..., :3, 0]
+
+
+def tip2base(tracker2base: np.ndarray, stylus2tracker: np.ndarray, tip_in_stylus_mm: np.ndarray) -> np.ndarray:
+    """The whole chain of eq. (1) as transforms: ``tracker2base @ stylus2tracker @ tip2stylus``.
+
+    Parameters
+    ----------
+    tracker2base : ndarray, shape (4, 4)
+    stylus2tracker : ndarray, shape (4, 4) or (n, 4, 4)
+    tip_in_stylus_mm : ndarray, shape (3,)
+
+    Returns
+    -------
+    ndarray, shape (4, 4) or (n, 4, 4)
+        ^B_P T: the tip frame (marker orientation, tip position) in {B}, mm; its translation equals
+        :func:`tip_in_base`.
+    """
+    return np.asarray(tracker2base, dtype=float) @ np.asarray(stylus2tracker, dtype=float) @ tip_transform(tip_in_stylus_mm)
