@@ -1,0 +1,398 @@
+"""The live M2 loop: tracker frame -> RCM configuration -> feasibility -> headset stream (and recording).
+
+Two threads, so that capture never waits for anything:
+
+* **capture** reads the tracker (:class:`~study.devices.base.PoseSource`) and puts each frame on a
+  queue; it does nothing else.
+* **solver** drains the queue, solves the newest frame (:class:`~study.ar.feasibility.RcmEvaluator`),
+  packs it (:mod:`study.ar.messages`) and publishes it to the :class:`~study.ar.server.HeadsetServer`,
+  which drops stale frames per client rather than queueing them.  While a recording is open every
+  frame is written, in order: the newest solved, any older ones that arrived while the solver was
+  busy with position only (``feasible`` = nan), so nothing measured is ever lost.
+
+A tracker that drops out ends the loop: an open recording is closed with ``clean_stop: false`` and
+the reason, and :attr:`LiveLoop.error` holds the error.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from study.ar.feasibility import ArFrame, RcmEvaluator
+from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scene_transforms_mm
+from study.ar.recorder import M2Recorder
+from study.ar.server import HeadsetServer
+from study.devices.base import FrameStatus, PoseFrame, PoseSource
+from study.errors import DeviceError, StudyError
+
+__all__ = ["LiveLoop", "LiveStats", "ReplaySource", "SourceExhausted", "frames_from_motion", "run_live_demo"]
+
+log = logging.getLogger(__name__)
+
+
+class SourceExhausted(DeviceError):
+    """A finite source (a replay) has no more frames: the loop ends cleanly."""
+
+
+@dataclass
+class LiveStats:
+    """Counters and timings of a live loop.
+
+    ``latency_s`` holds, for each published frame, tracker reception -> frame handed to the sockets
+    (solve, message building and the non-blocking send included), seconds.
+    """
+
+    frames_received: int = 0
+    frames_solved: int = 0
+    frames_skipped: int = 0
+    frames_feasible: int = 0
+    frames_missing: int = 0
+    latency_s: list[float] | None = None
+
+
+class LiveLoop:
+    """Run the M2 loop on a pose source in background threads.
+
+    Parameters
+    ----------
+    source : PoseSource
+        The tracker (Polaris driver, or any source returning probe frames).  The loop calls
+        ``connect`` in :meth:`start` and ``close`` in :meth:`stop`.
+    evaluator : RcmEvaluator
+        Calibration, RCM and solver.
+    frames : HeadsetFrames
+        ``tracker2base``, ``tracker2headset`` and the RCM, for the stream.
+    server : HeadsetServer, optional
+        Where frames go (started by the caller); None runs the loop without a stream.
+    units : {"m", "mm"}
+        Translation unit on the wire.
+    probe_tool : str
+        The ``tool_id`` of the probe in the source's frames.
+    on_frame : callable, optional
+        Called in the solver thread with every solved :class:`ArFrame` (keep it short).
+    keep_latency : bool
+        Keep every frame's latency in :attr:`stats` (benchmarks and tests).
+    """
+
+    def __init__(
+        self,
+        source: PoseSource,
+        evaluator: RcmEvaluator,
+        frames: HeadsetFrames,
+        server: HeadsetServer | None = None,
+        *,
+        units: str = "m",
+        probe_tool: str = "probe",
+        on_frame: Callable[[ArFrame], None] | None = None,
+        keep_latency: bool = False,
+        read_timeout_s: float = 1.0,
+    ) -> None:
+        if units not in ("m", "mm"):
+            raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
+        self.source = source
+        self.evaluator = evaluator
+        self.frames = frames
+        self.server = server
+        self.units = units
+        self.probe_tool = probe_tool
+        self.on_frame = on_frame
+        self.read_timeout_s = read_timeout_s
+        self.stats = LiveStats(latency_s=[] if keep_latency else None)
+        self.error: BaseException | None = None
+        self.latest: ArFrame | None = None
+        self._queue: queue.SimpleQueue[tuple[int, float, PoseFrame | None] | None] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._capture_done = threading.Event()
+        self._rec_lock = threading.Lock()
+        self._recorder: M2Recorder | None = None
+        self._threads: list[threading.Thread] = []
+        self._wall_minus_mono = time.time() - time.monotonic()
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> LiveLoop:
+        """Connect the source and start both threads (raises DeviceError if the source cannot connect)."""
+        if self._threads:
+            return self
+        self.source.connect()
+        self._stop.clear()
+        self._capture_done.clear()
+        self._threads = [
+            threading.Thread(target=self._capture, name="ar-capture", daemon=True),
+            threading.Thread(target=self._solve, name="ar-solver", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop both threads, close an open recording cleanly and close the source; safe to call twice."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout_s)
+        self._threads = []
+        self.stop_recording()
+        try:
+            self.source.close()
+        except Exception as exc:  # closing must not hide what happened before
+            log.warning("closing the tracker failed: %s", exc)
+
+    @property
+    def running(self) -> bool:
+        return any(t.is_alive() for t in self._threads)
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until the source ends or fails (True) or the timeout passes (False)."""
+        if not self._capture_done.wait(timeout_s):
+            return False
+        for t in self._threads:
+            t.join(timeout_s)
+        return True
+
+    def __enter__(self) -> LiveLoop:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- recording -------------------------------------------------------------------------------
+    def start_recording(self, path: str | Path, meta: dict[str, Any] | None = None) -> M2Recorder:
+        """Record every following frame to a new ``demo-<k>.tsv`` (while streaming goes on)."""
+        with self._rec_lock:
+            if self._recorder is not None:
+                raise StudyError(f"already recording to {self._recorder.path}; stop that recording first")
+            self._recorder = M2Recorder(path, meta)
+            return self._recorder
+
+    def stop_recording(self, *, clean: bool = True, reason: str = "stopped") -> dict[str, Any] | None:
+        """Close the open recording (if any) and return its sidecar."""
+        with self._rec_lock:
+            rec, self._recorder = self._recorder, None
+        if rec is None:
+            return None
+        return rec.close(clean=clean, reason=reason)
+
+    # -- threads ---------------------------------------------------------------------------------
+    def _probe_of(self, frames: list[PoseFrame]) -> PoseFrame | None:
+        for f in frames:
+            if f.tool_id == self.probe_tool:
+                return f
+        return None
+
+    def _capture(self) -> None:
+        try:
+            while not self._stop.is_set():
+                frames = self.source.read(self.read_timeout_s)
+                probe = self._probe_of(frames)
+                if probe is None:
+                    if not frames:
+                        continue
+                    first = frames[0]
+                    self._queue.put((first.frame_number, first.host_time_s, None))
+                else:
+                    self._queue.put((probe.frame_number, probe.host_time_s, probe))
+        except SourceExhausted as exc:
+            log.info("tracker source ended: %s", exc)
+        except BaseException as exc:  # the device dropped out: end the loop, keep what was recorded
+            self.error = exc
+            log.error("tracker lost: %s", exc)
+        finally:
+            self._capture_done.set()
+            self._queue.put(None)
+
+    def _solve(self) -> None:
+        end = False
+        while not end:
+            try:
+                item = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                if self._stop.is_set():
+                    break
+                continue
+            batch = [item]
+            while True:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            if None in batch:
+                end = True
+                batch = [b for b in batch if b is not None]
+            if self._stop.is_set() and not batch:
+                break
+            if not batch:
+                continue
+            try:
+                self._handle(batch)
+            except BaseException as exc:
+                self.error = exc
+                log.exception("live AR loop failed")
+                self._stop.set()
+                break
+        if self.error is not None:
+            self.stop_recording(clean=False, reason=f"device lost: {self.error}")
+
+    def _handle(self, batch: list[tuple[int, float, PoseFrame | None]]) -> None:
+        self.stats.frames_received += len(batch)
+        with self._rec_lock:
+            rec = self._recorder
+        for number, host_time, probe in batch[:-1]:  # older frames that piled up: record, do not solve
+            self.stats.frames_skipped += 1
+            if rec is not None:
+                rec.write(self._unsolved(number, host_time, probe), evaluated=False)
+        number, host_time, probe = batch[-1]
+        ok = probe is not None and probe.status is FrameStatus.OK and probe.pose_mm is not None
+        frame = self.evaluator.evaluate(
+            probe.pose_mm if ok else None,  # type: ignore[union-attr]
+            frame_number=number,
+            host_time_s=host_time,
+            quality=probe.quality if probe is not None else float("nan"),
+        )
+        self.stats.frames_solved += 1
+        if frame.feasible:
+            self.stats.frames_feasible += 1
+        if not frame.probe_visible:
+            self.stats.frames_missing += 1
+        if self.server is not None:
+            transforms = scene_transforms_mm(frame, self.evaluator.robot, self.frames)
+            data = pack_messages(build_messages(frame, transforms, units=self.units, timestamp=host_time + self._wall_minus_mono))
+            self.server.publish(data)
+        if self.stats.latency_s is not None:
+            self.stats.latency_s.append(time.monotonic() - host_time)
+        self.latest = frame
+        if rec is not None:
+            rec.write(frame)
+        if self.on_frame is not None:
+            self.on_frame(frame)
+
+    def _unsolved(self, number: int, host_time: float, probe: PoseFrame | None) -> ArFrame:
+        ev = self.evaluator
+        if probe is None or not probe.ok:
+            return ev.evaluate(None, frame_number=number, host_time_s=host_time)
+        pose = np.asarray(probe.pose_mm, dtype=float)
+        s2b = ev.tracker2base @ pose
+        tip = (s2b @ np.append(ev.tip_in_stylus_mm, 1.0))[:3]
+        nan = float("nan")
+        return ArFrame(number, host_time, True, s2b, tip, np.full(7, np.nan), "not_evaluated", nan, nan, nan, nan, 0.0, probe.quality)
+
+
+class ReplaySource:
+    """A :class:`PoseSource` that plays back a sequence of tracker frames at a fixed rate.
+
+    Each frame is re-stamped with the host's monotonic time when it is handed out, as a driver would
+    stamp reception.  After the last frame :meth:`read` raises :class:`SourceExhausted`.  Used for
+    simulated demonstrations without the tracker simulator, and in tests.
+
+    Parameters
+    ----------
+    frames : sequence of list of PoseFrame
+        One list (one record per tool) per tracker frame.
+    rate_hz : float
+        Playback rate.
+    """
+
+    def __init__(self, frames: Sequence[list[PoseFrame]], rate_hz: float, *, name: str = "replay") -> None:
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
+        self._frames = list(frames)
+        self.rate_hz = float(rate_hz)
+        self.name = name
+        self._i = 0
+        self._next_t: float | None = None
+        self._open = False
+
+    def connect(self) -> None:
+        self._open = True
+        self._next_t = time.monotonic()
+
+    def read(self, timeout_s: float = 1.0) -> list[PoseFrame]:
+        if not self._open:
+            raise DeviceError(f"{self.name}: not connected; call connect() first")
+        if self._i >= len(self._frames):
+            raise SourceExhausted(f"{self.name}: all {len(self._frames)} frames played")
+        assert self._next_t is not None
+        delay = self._next_t - time.monotonic()
+        if delay > timeout_s:
+            raise DeviceError(f"{self.name}: no frame within {timeout_s} s")
+        if delay > 0:
+            time.sleep(delay)
+        self._next_t += 1.0 / self.rate_hz
+        now = time.monotonic()
+        out = [
+            PoseFrame(f.frame_number, now, f.tool_id, f.pose_mm, f.quality, f.status, f.device_time_s, f.joints_rad)
+            for f in self._frames[self._i]
+        ]
+        self._i += 1
+        return out
+
+    def close(self) -> None:
+        self._open = False
+
+
+def frames_from_motion(
+    tip_in_base_mm: np.ndarray,
+    shaft_dir_in_base: np.ndarray,
+    stylus_pose: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    *,
+    first_frame: int = 1,
+    quality_mm: float = 0.1,
+    missing: np.ndarray | None = None,
+) -> list[list[PoseFrame]]:
+    """Probe frames for a sampled motion (e.g. a simulated participant resampled at the tracker rate).
+
+    Parameters
+    ----------
+    tip_in_base_mm, shaft_dir_in_base : ndarray, shape (n, 3)
+    stylus_pose : callable
+        ``(tips (n, 3), dirs (n, 3)) -> stylus2tracker (n, 4, 4)``, e.g.
+        ``lambda p, d: stylus_pose_from_tip(p, d, rig)``.
+    missing : ndarray of bool, shape (n,), optional
+        Frames in which the probe is occluded.
+    """
+    poses = np.asarray(stylus_pose(np.asarray(tip_in_base_mm, float), np.asarray(shaft_dir_in_base, float)))
+    n = len(poses)
+    missing = np.zeros(n, dtype=bool) if missing is None else np.asarray(missing, dtype=bool)
+    out = []
+    for i in range(n):
+        if missing[i]:
+            f = PoseFrame(first_frame + i, 0.0, "probe", None, float("nan"), FrameStatus.MISSING)
+        else:
+            f = PoseFrame(first_frame + i, 0.0, "probe", poses[i], quality_mm, FrameStatus.OK)
+        out.append([f])
+    return out
+
+
+def run_live_demo(
+    loop: LiveLoop,
+    path: str | Path,
+    meta: dict[str, Any] | None = None,
+    *,
+    duration_s: float | None = None,
+) -> dict[str, Any]:
+    """Record one M2 demonstration while streaming, and return its sidecar.
+
+    Starts ``loop`` if needed, records until ``duration_s`` has passed or the source ends (a replay
+    of a simulated participant), then closes the recording; the loop keeps streaming if it is still
+    running.  A tracker that dropped out leaves the recording with ``clean_stop: false``.
+    """
+    loop.start()
+    loop.start_recording(path, meta)
+    ended = loop.wait(duration_s)
+    if loop.error is not None:
+        side = loop.stop_recording(clean=False, reason=f"device lost: {loop.error}")
+        if side is None:  # the solver thread already closed it
+            from study.data import read_json, sidecar_path
+
+            side = read_json(sidecar_path(path))
+        return side
+    side = loop.stop_recording(reason="stopped" if not ended else "stopped: end of the tracker stream")
+    assert side is not None
+    return side

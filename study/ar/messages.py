@@ -1,0 +1,197 @@
+"""What the headset receives for one frame: device names, frames, units, OpenIGTLink messages.
+
+Every pose is sent as an OpenIGTLink TRANSFORM (header version 2) expressed in the headset world
+frame {H}: ``X2headset = tracker2headset @ base2tracker @ X2base`` (eq. 5 for the registration; the
+hand-eye ``tracker2base`` of eqs. 2-4).  The full list of device names, their frames and units is in
+``docs/ar-stream.md``; :data:`DEVICE_NAMES` is the same list in code.  Translations are in metres
+(Unity's unit, the default) or millimetres (the OpenIGTLink convention) by option; rotations are unit
+free.  All messages of one frame carry the same timestamp and the tracker frame number as the
+extended header's message id, so a client can group them.
+
+pyigtl packs the messages (its ``PositionMessage`` is broken, so poses go as TRANSFORM).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import pyigtl
+
+from study.ar.feasibility import ArFrame
+from study.geometry import check_transform, invert
+from study.robot.kinematics import LWR4
+
+__all__ = [
+    "DEVICE_NAMES",
+    "HEADER_VERSION",
+    "JOINT_DEVICES",
+    "STATE_DEVICE",
+    "UNITS",
+    "HeadsetFrames",
+    "build_messages",
+    "format_state",
+    "pack_messages",
+    "parse_state",
+    "scene_transforms_mm",
+]
+
+HEADER_VERSION = 2
+UNITS = {"m": 1e-3, "mm": 1.0}  # factor from mm
+BASE_DEVICE = "RobotBase"
+JOINT_DEVICES = tuple(f"RobotA{i}" for i in range(1, 8))
+FLANGE_DEVICE = "RobotFlange"
+INSTRUMENT_DEVICE = "Instrument"
+PROBE_DEVICE = "ProbeTip"
+RCM_DEVICE = "RcmPort"
+STATE_DEVICE = "ArState"
+#: TRANSFORM device names in the order they are sent, then the STRING
+DEVICE_NAMES = (BASE_DEVICE, *JOINT_DEVICES, FLANGE_DEVICE, INSTRUMENT_DEVICE, PROBE_DEVICE, RCM_DEVICE, STATE_DEVICE)
+
+
+@dataclass(frozen=True, eq=False)
+class HeadsetFrames:
+    """The fixed transforms of the stream: robot base and RCM in {H}.
+
+    Parameters
+    ----------
+    tracker2base : ndarray, shape (4, 4)
+        ^B_N T (mm).
+    tracker2headset : ndarray, shape (4, 4)
+        The headset registration (eq. 5), mm.
+    rcm_mm : ndarray, shape (3,)
+        The RCM point in {B}.
+    """
+
+    tracker2base: np.ndarray
+    tracker2headset: np.ndarray
+    rcm_mm: np.ndarray
+
+    def __post_init__(self) -> None:
+        check_transform(self.tracker2base, name="tracker2base")
+        check_transform(self.tracker2headset, name="tracker2headset")
+
+    @property
+    def base2headset(self) -> np.ndarray:
+        """``tracker2headset @ base2tracker`` (4, 4), mm."""
+        return np.asarray(self.tracker2headset, dtype=float) @ invert(self.tracker2base)
+
+
+def scene_transforms_mm(frame: ArFrame, robot: LWR4, frames: HeadsetFrames) -> dict[str, np.ndarray]:
+    """Every pose of one frame in {H}, millimetres, keyed by device name (the STRING excluded).
+
+    ``ProbeTip`` is left out when the probe is not visible; the robot is drawn at ``frame.q_rad``
+    (the last solved configuration in that case).
+
+    Returns
+    -------
+    dict of str to ndarray, shape (4, 4)
+    """
+    base2h = frames.base2headset
+    lf = robot.link_frames(frame.q_rad)
+    out: dict[str, np.ndarray] = {BASE_DEVICE: base2h}
+    joints_mm = lf.joint2base.copy()
+    joints_mm[:, :3, 3] *= 1000.0
+    joints_h = base2h @ joints_mm
+    for name, T in zip(JOINT_DEVICES, joints_h):
+        out[name] = T
+    flange_mm = lf.flange2base.copy()
+    flange_mm[:3, 3] *= 1000.0
+    out[FLANGE_DEVICE] = base2h @ flange_mm
+    instrument = flange_mm.copy()
+    instrument[:3, 3] += flange_mm[:3, 2] * robot.tool_length_m * 1000.0
+    out[INSTRUMENT_DEVICE] = base2h @ instrument
+    if frame.probe_visible:
+        tip2base = np.array(frame.stylus2base_mm, dtype=float)
+        tip2base[:3, 3] = frame.tip_in_base_mm
+        out[PROBE_DEVICE] = base2h @ tip2base
+    rcm2base = np.eye(4)
+    rcm2base[:3, 3] = frames.rcm_mm
+    out[RCM_DEVICE] = base2h @ rcm2base
+    return out
+
+
+def _num(value: float, digits: int = 3) -> str:
+    return "nan" if not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def format_state(frame: ArFrame, units: str) -> str:
+    """The ``ArState`` STRING: the verdict first, then ``key=value`` fields separated by spaces.
+
+    Example: ``feasible frame=1203 units=m tip_err_mm=0.012 rcm_err_mm=0.004 depth_mm=121.5
+    probe_rcm_mm=2.1``.
+    """
+    return (
+        f"{frame.status} frame={frame.frame_number} units={units} "
+        f"tip_err_mm={_num(frame.tip_error_mm)} rcm_err_mm={_num(frame.rcm_error_mm)} "
+        f"depth_mm={_num(frame.insertion_depth_mm, 1)} probe_rcm_mm={_num(frame.probe_rcm_distance_mm, 1)}"
+    )
+
+
+def parse_state(text: str) -> dict[str, str]:
+    """Inverse of :func:`format_state`: ``{"status": ..., "frame": ..., "units": ..., ...}``.
+
+    Raises
+    ------
+    ValueError
+        If the text is empty or a field is not ``key=value``.
+    """
+    parts = text.split()
+    if not parts:
+        raise ValueError("ArState: empty string, expected '<status> key=value ...'")
+    out = {"status": parts[0]}
+    for p in parts[1:]:
+        key, sep, value = p.partition("=")
+        if not sep or not key:
+            raise ValueError(f"ArState: field {p!r} is not key=value (in {text!r})")
+        out[key] = value
+    return out
+
+
+def build_messages(
+    frame: ArFrame,
+    transforms_mm: Mapping[str, np.ndarray],
+    *,
+    units: str = "m",
+    timestamp: float | None = None,
+) -> list[pyigtl.MessageBase]:
+    """The OpenIGTLink messages of one frame: one TRANSFORM per device, then the ``ArState`` STRING.
+
+    Parameters
+    ----------
+    frame : ArFrame
+    transforms_mm : mapping of str to ndarray, shape (4, 4)
+        From :func:`scene_transforms_mm`.
+    units : {"m", "mm"}
+        Unit of the translations on the wire.
+    timestamp : float, optional
+        Seconds since 1970 (UTC) for every message; default now.
+    """
+    if units not in UNITS:
+        raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
+    scale = UNITS[units]
+    ts = timestamp if timestamp is not None else time.time()
+    msg_id = int(frame.frame_number) & 0xFFFFFFFF
+    out: list[pyigtl.MessageBase] = []
+    for name in DEVICE_NAMES[:-1]:
+        if name not in transforms_mm:
+            continue
+        T = np.array(transforms_mm[name], dtype=float)
+        T[:3, 3] *= scale
+        msg = pyigtl.TransformMessage(T, timestamp=ts, device_name=name)
+        msg.header_version = HEADER_VERSION
+        msg.message_id = msg_id
+        out.append(msg)
+    state = pyigtl.StringMessage(format_state(frame, units), timestamp=ts, device_name=STATE_DEVICE)
+    state.header_version = HEADER_VERSION
+    state.message_id = msg_id
+    out.append(state)
+    return out
+
+
+def pack_messages(messages: list[pyigtl.MessageBase]) -> bytes:
+    """The wire bytes of a list of messages, concatenated (one frame is sent as one block)."""
+    return b"".join(m.pack() for m in messages)

@@ -1,0 +1,329 @@
+"""The OpenIGTLink server the headset (and the desktop hologram) connect to.
+
+pyigtl packs the messages, but its ``OpenIGTLinkServer`` serves one client at a time from one shared
+queue (a message goes to whichever client pops it) and installs process signal handlers, so the
+socket side is written here: a TCP server on the configured bind address that serves any number of
+clients at once, each with a *latest-frame slot*.
+
+Publishing never blocks the caller.  A frame is handed to every client; it goes out at once with a
+non-blocking send if the client is idle, otherwise it waits in that client's slot, replacing (and
+counting as dropped) any older frame still waiting there.  A frame that has started on the wire is
+always finished, so a client never sees a torn message.  A slow, stalled or vanished client costs at
+most two frames of memory and never delays the others.  A newly connected client receives the latest
+frame immediately.  Whatever clients send (e.g. 3D Slicer's STATUS or GET_ queries) is read and
+ignored.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import selectors
+import socket
+import threading
+from dataclasses import dataclass, field
+
+from study.errors import DeviceError
+
+__all__ = ["ClientStats", "HeadsetServer", "ServerStats"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 18944
+
+
+@dataclass
+class ClientStats:
+    """Counters of one connection."""
+
+    address: str
+    frames_sent: int = 0
+    frames_dropped: int = 0
+    bytes_sent: int = 0
+
+
+@dataclass
+class ServerStats:
+    """Counters of the server since it started."""
+
+    frames_published: int = 0
+    connections: int = 0
+    disconnections: int = 0
+    clients: list[ClientStats] = field(default_factory=list)
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, address: str) -> None:
+        self.sock = sock
+        self.stats = ClientStats(address)
+        self.out: memoryview | None = None  # the frame on the wire (remainder)
+        self.next: bytes | None = None  # the newest frame waiting
+        self.want_write = False
+
+
+class HeadsetServer:
+    """A many-client OpenIGTLink server with stale-frame dropping.
+
+    Parameters
+    ----------
+    port : int
+        TCP port (0 picks a free one; :attr:`port` tells which after :meth:`start`).  Default 18944.
+    bind_address : str
+        Interface to listen on; ``127.0.0.1`` (default) keeps the stream on this PC, the lab
+        network's address (or ``0.0.0.0``) lets a HoloLens on the Wi-Fi connect.
+    max_clients : int
+        Further connections are refused (closed) beyond this.
+    """
+
+    def __init__(self, port: int = DEFAULT_PORT, bind_address: str = "127.0.0.1", *, max_clients: int = 8) -> None:
+        if not 0 <= int(port) <= 65535:
+            raise ValueError(f"port: expected 0..65535, got {port}")
+        if max_clients < 1:
+            raise ValueError(f"max_clients: expected >= 1, got {max_clients}")
+        self.bind_address = bind_address
+        self._requested_port = int(port)
+        self.port = int(port)
+        self.max_clients = max_clients
+        self._lock = threading.Lock()
+        self._clients: list[_Client] = []
+        self._latest: bytes | None = None
+        self._stats = ServerStats()
+        self._selector: selectors.BaseSelector | None = None
+        self._listener: socket.socket | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stopping = False
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> HeadsetServer:
+        """Bind and start serving in a background thread.
+
+        Raises
+        ------
+        DeviceError
+            If the address cannot be bound (port in use, address not on this PC).
+        """
+        if self._thread is not None:
+            return self
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind((self.bind_address, self._requested_port))
+        except OSError as exc:
+            listener.close()
+            hint = (
+                "another program (an earlier 'study ar-stream', 3D Slicer's OpenIGTLinkIF, PLUS) already "
+                "listens there: stop it or pass another --port"
+                if exc.errno == errno.EADDRINUSE
+                else "check that the bind address is one of this PC's interfaces (protocol [headset] bind_address)"
+            )
+            raise DeviceError(
+                f"OpenIGTLink server: cannot listen on {self.bind_address}:{self._requested_port} ({exc.strerror}); {hint}"
+            ) from None
+        listener.listen(16)
+        listener.setblocking(False)
+        self._listener = listener
+        self.port = listener.getsockname()[1]
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._selector = selectors.DefaultSelector()
+        self._selector.register(listener, selectors.EVENT_READ, "accept")
+        self._selector.register(self._wake_r, selectors.EVENT_READ, "wake")
+        self._stopping = False
+        self._thread = threading.Thread(target=self._serve, name=f"igtl-server-{self.port}", daemon=True)
+        self._thread.start()
+        log.info("OpenIGTLink server listening on %s:%d", self.bind_address, self.port)
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Close every connection and the listening socket; safe to call twice."""
+        if self._thread is None:
+            return
+        self._stopping = True
+        self._wake()
+        self._thread.join(timeout_s)
+        self._thread = None
+        with self._lock:
+            for c in self._clients:
+                self._close_client_locked(c, "server stopped")
+            self._clients.clear()
+        for s in (self._listener, self._wake_r, self._wake_w):
+            if s is not None:
+                s.close()
+        if self._selector is not None:
+            self._selector.close()
+        self._listener = self._wake_r = self._wake_w = None
+        self._selector = None
+        log.info("OpenIGTLink server on port %d stopped", self.port)
+
+    def __enter__(self) -> HeadsetServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- publishing ------------------------------------------------------------------------------
+    @property
+    def n_clients(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    def stats(self) -> ServerStats:
+        """A snapshot of the counters (one :class:`ClientStats` per open connection)."""
+        with self._lock:
+            return ServerStats(
+                frames_published=self._stats.frames_published,
+                connections=self._stats.connections,
+                disconnections=self._stats.disconnections,
+                clients=[ClientStats(**vars(c.stats)) for c in self._clients],
+            )
+
+    def publish(self, frame: bytes) -> int:
+        """Hand one frame (the packed messages of one tracker frame) to every client; never blocks.
+
+        Returns
+        -------
+        int
+            The number of connected clients the frame was handed to.
+        """
+        if not frame:
+            raise ValueError("publish: expected the packed bytes of at least one message, got nothing")
+        need_wake = False
+        with self._lock:
+            self._latest = frame
+            self._stats.frames_published += 1
+            n = len(self._clients)
+            for c in list(self._clients):
+                if c.out is None:
+                    c.out = memoryview(frame)
+                    self._send_locked(c)
+                else:
+                    if c.next is not None:
+                        c.stats.frames_dropped += 1
+                    c.next = frame
+                if c.out is not None and not c.want_write:
+                    need_wake = True
+        if need_wake:
+            self._wake()
+        return n
+
+    # -- internals -------------------------------------------------------------------------------
+    def _wake(self) -> None:
+        try:
+            if self._wake_w is not None:
+                self._wake_w.send(b"\0")
+        except (BlockingIOError, OSError):
+            pass  # a wake-up is already pending
+
+    def _send_locked(self, c: _Client) -> None:
+        """Send as much of the client's pending frame(s) as the socket takes now."""
+        while c.out is not None:
+            try:
+                n = c.sock.send(c.out)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                self._close_client_locked(c, f"send failed ({exc.strerror or exc})")
+                return
+            c.stats.bytes_sent += n
+            if n < len(c.out):
+                c.out = c.out[n:]
+                return
+            c.stats.frames_sent += 1
+            if c.next is not None:
+                c.out, c.next = memoryview(c.next), None
+            else:
+                c.out = None
+
+    def _close_client_locked(self, c: _Client, reason: str) -> None:
+        if c in self._clients:
+            self._clients.remove(c)
+            self._stats.disconnections += 1
+        if self._selector is not None:
+            try:
+                self._selector.unregister(c.sock)
+            except (KeyError, ValueError):
+                pass
+        try:
+            c.sock.close()
+        except OSError:
+            pass
+        c.out = c.next = None
+        log.info("OpenIGTLink client %s disconnected: %s", c.stats.address, reason)
+
+    def _accept(self) -> None:
+        assert self._listener is not None and self._selector is not None
+        while True:
+            try:
+                sock, addr = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                log.warning("OpenIGTLink server: accept failed: %s", exc)
+                return
+            address = f"{addr[0]}:{addr[1]}"
+            with self._lock:
+                if len(self._clients) >= self.max_clients:
+                    log.warning("OpenIGTLink server: refusing %s, already %d clients", address, self.max_clients)
+                    sock.close()
+                    continue
+                sock.setblocking(False)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                c = _Client(sock, address)
+                self._clients.append(c)
+                self._stats.connections += 1
+                self._selector.register(sock, selectors.EVENT_READ, c)
+                if self._latest is not None:
+                    c.out = memoryview(self._latest)
+                    self._send_locked(c)
+            log.info("OpenIGTLink client %s connected", address)
+
+    def _serve(self) -> None:
+        sel = self._selector
+        assert sel is not None
+        while not self._stopping:
+            with self._lock:
+                for c in self._clients:
+                    want = c.out is not None
+                    if want != c.want_write:
+                        events = selectors.EVENT_READ | (selectors.EVENT_WRITE if want else 0)
+                        sel.modify(c.sock, events, c)
+                        c.want_write = want
+            try:
+                ready = sel.select(timeout=0.5)
+            except OSError:
+                if self._stopping:
+                    return
+                raise
+            for key, events in ready:
+                if key.data == "accept":
+                    self._accept()
+                elif key.data == "wake":
+                    try:
+                        while self._wake_r is not None and self._wake_r.recv(4096):
+                            pass
+                    except (BlockingIOError, OSError):
+                        pass
+                else:
+                    c = key.data
+                    if events & selectors.EVENT_READ:
+                        self._read(c)
+                    if events & selectors.EVENT_WRITE:
+                        with self._lock:
+                            if c in self._clients:
+                                self._send_locked(c)
+
+    def _read(self, c: _Client) -> None:
+        try:
+            data = c.sock.recv(65536)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            with self._lock:
+                self._close_client_locked(c, f"receive failed ({exc.strerror or exc})")
+            return
+        if not data:
+            with self._lock:
+                self._close_client_locked(c, "closed by the client")
