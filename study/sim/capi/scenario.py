@@ -1,0 +1,295 @@
+"""What the simulated Polaris sees: a scripted probe motion and a reference tool on the robot flange.
+
+A :class:`TrackerScenario` is a pure function of the device frame number: :meth:`TrackerScenario.frame`
+returns the same poses for the same frame in the simulator process and in a test that checks what
+the real client read, so every comparison is against an independent recomputation of the truth.
+
+The probe is traced by a simulated participant (:func:`study.sim.participant.demonstrate`, modality
+M2) along the protocol's contour; ``stylus_pose_from_tip`` turns the true tip and shaft direction
+into the marker pose ``stylus2tracker`` through the rig's ground truth.  Demonstrations follow each
+other with rests at the start dot and the cycle repeats, so the simulator can run for hours.  The
+reference tool ``ref2tracker = base2tracker @ tcp2base(home) @ ref2tcp`` stays still.
+
+Measurement effects, each configurable and seeded per frame:
+
+* noise: isotropic Gaussian on the marker position (``noise_rms_mm`` is the 3-D RMS) and a small
+  rotation jitter; the reported RMS marker error is drawn around ``0.6 * noise_rms_mm``;
+* occlusion: episodes during which the probe is MISSING (scripted intervals and/or random ones);
+* out of volume: scripted excursions during which the probe is lifted away from the camera beyond
+  the far end of the measurement pyramid; the volume test itself is geometric (Polaris Vicra:
+  557-1336 mm in front of the camera, Spectra/Vega: 950-2400 mm).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from study.devices.base import FrameStatus
+from study.protocol import Protocol, load_protocol
+from study.robot.kinematics import LWR4
+from study.sim.participant import ParticipantTraits, demonstrate
+from study.sim.rig import SimulatedRig, stylus_pose_from_tip
+
+__all__ = ["MODELS", "ToolSample", "TrackerModel", "TrackerScenario", "ScenarioConfig", "in_volume"]
+
+
+@dataclass(frozen=True)
+class TrackerModel:
+    """A tracker model: its name, frame rate, firmware freeze tag and measurement pyramid."""
+
+    name: str
+    rate_hz: float
+    freeze_tag: str  # the `Freeze Tag:` line of VER:0 (selects TX or BX in the client)
+    volume_near_mm: float
+    volume_far_mm: float
+    half_angle_deg: float  # half opening angle of the pyramid (approximate, square section)
+
+
+MODELS = {
+    # Vicra: BX replies (its freeze tag is not on the client's TX list)
+    "vicra": TrackerModel("Polaris Vicra", 20.0, " Polaris Vicra 007", 557.0, 1336.0, 22.0),
+    # Vega: the client uses TX for " Polaris Vega 008"
+    "vega": TrackerModel("Polaris Vega", 60.0, " Polaris Vega 008", 950.0, 2400.0, 23.0),
+}
+
+
+def in_volume(p_in_tracker_mm: np.ndarray, model: TrackerModel) -> bool:
+    """Whether a point lies in the model's measurement pyramid (the camera looks along its -z)."""
+    x, y, z = np.asarray(p_in_tracker_mm, dtype=float)
+    depth = -z
+    if not model.volume_near_mm <= depth <= model.volume_far_mm:
+        return False
+    half = depth * math.tan(math.radians(model.half_angle_deg))
+    return abs(x) <= half and abs(y) <= half
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Everything that defines a scenario; JSON-serialisable so the simulator process can receive it.
+
+    Attributes
+    ----------
+    model : str
+        ``"vicra"`` (20 Hz, BX) or ``"vega"`` (60 Hz, TX).
+    rate_hz : float or None
+        Frame rate; None uses the model's.
+    motion : str
+        ``"trace"`` (a simulated participant traces the contour) or ``"static"`` (the probe rests on
+        the start dot).
+    seed : int
+        Seeds the participant, the demonstrations and the per-frame noise.
+    noise_rms_mm : float
+        3-D RMS of the position noise.
+    n_demos : int
+        Demonstrations per cycle.
+    rest_s : float
+        Rest at the start dot before each demonstration.
+    occlusions_s : list of [start, end]
+        Scripted MISSING episodes, seconds since the simulator's epoch (frame ``first_frame``).
+    occlusion_rate_per_s, occlusion_mean_s : float
+        Random MISSING episodes (Poisson onsets, exponential durations) within each cycle.
+    out_of_volume_s : list of [start, end]
+        Scripted excursions beyond the far end of the volume.
+    first_frame : int
+        The frame number of the first frame.
+    protocol : str or None
+        Protocol file for the contour and RCM; None uses the paper's protocol.
+    """
+
+    model: str = "vicra"
+    rate_hz: float | None = None
+    motion: str = "trace"
+    seed: int = 7
+    noise_rms_mm: float = 0.25
+    n_demos: int = 3
+    rest_s: float = 2.0
+    occlusions_s: tuple[tuple[float, float], ...] = ()
+    occlusion_rate_per_s: float = 0.0
+    occlusion_mean_s: float = 0.4
+    out_of_volume_s: tuple[tuple[float, float], ...] = ()
+    first_frame: int = 1
+    protocol: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"scenario model must be one of {', '.join(MODELS)}, got {self.model!r}")
+        if self.motion not in ("trace", "static"):
+            raise ValueError(f"scenario motion must be 'trace' or 'static', got {self.motion!r}")
+        if self.rate_hz is not None and not 1.0 <= self.rate_hz <= 500.0:
+            raise ValueError(f"scenario rate_hz must be between 1 and 500 Hz, got {self.rate_hz}")
+        if self.noise_rms_mm < 0 or self.occlusion_rate_per_s < 0 or self.occlusion_mean_s <= 0:
+            raise ValueError("scenario noise_rms_mm and occlusion_rate_per_s must be >= 0, occlusion_mean_s > 0")
+        for name in ("occlusions_s", "out_of_volume_s"):
+            for iv in getattr(self, name):
+                if len(iv) != 2 or not iv[0] < iv[1]:
+                    raise ValueError(f"scenario {name}: expected [start, end] intervals with start < end, got {iv!r}")
+        if self.first_frame < 0:
+            raise ValueError(f"scenario first_frame must be >= 0, got {self.first_frame}")
+
+    @property
+    def tracker_model(self) -> TrackerModel:
+        return MODELS[self.model]
+
+    @property
+    def frame_rate_hz(self) -> float:
+        return float(self.rate_hz or self.tracker_model.rate_hz)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ScenarioConfig:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"scenario: unknown key(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}")
+        data = dict(data)
+        for name in ("occlusions_s", "out_of_volume_s"):
+            if name in data:
+                data[name] = tuple(tuple(float(v) for v in iv) for iv in data[name])
+        return cls(**data)
+
+    @classmethod
+    def from_json(cls, text: str) -> ScenarioConfig:
+        return cls.from_dict(json.loads(text))
+
+    @classmethod
+    def load(cls, path: str | Path) -> ScenarioConfig:
+        """Read a scenario JSON file (keys as the attributes above)."""
+        path = Path(path)
+        try:
+            return cls.from_json(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ValueError(f"{path}: scenario file not found") from None
+        except (json.JSONDecodeError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: not a valid scenario: {exc}") from None
+
+
+@dataclass(frozen=True, eq=False)
+class ToolSample:
+    """The truth of one tool in one frame, as the simulated tracker reports it.
+
+    ``pose_mm`` is ``tool2tracker`` (4, 4) or None when MISSING; an OUT_OF_VOLUME tool keeps its
+    pose (the client asks for transforms not normally reported, reply option 0x0800).
+    """
+
+    tool_id: str
+    status: FrameStatus
+    pose_mm: np.ndarray | None
+    rms_mm: float
+
+
+@dataclass(eq=False)
+class TrackerScenario:
+    """A deterministic scripted scene: :meth:`frame` gives the tools' samples for a frame number."""
+
+    config: ScenarioConfig = field(default_factory=ScenarioConfig)
+    rig: SimulatedRig = field(default_factory=SimulatedRig.default)
+    tools: tuple[str, ...] = ("probe", "reference")
+
+    @cached_property
+    def protocol(self) -> Protocol:
+        return load_protocol(self.config.protocol)
+
+    @property
+    def rate_hz(self) -> float:
+        return self.config.frame_rate_hz
+
+    @cached_property
+    def _cycle(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(stylus2tracker (n, 4, 4), tip_in_base (n, 3), random MISSING mask (n,)) for one cycle."""
+        cfg = self.config
+        rate = self.rate_hz
+        contour = self.protocol.contour.sample(500)
+        rcm = self.protocol.rcm.point_mm
+        rng = np.random.default_rng([cfg.seed, 1])
+        rest_n = max(1, int(round(cfg.rest_s * rate)))
+        tips, dirs = [], []
+        start_dir = (rcm - contour[0]) / np.linalg.norm(rcm - contour[0])
+        if cfg.motion == "static":
+            tips.append(np.repeat(contour[:1], max(rest_n, int(rate)), axis=0))
+            dirs.append(np.repeat(start_dir[None], len(tips[-1]), axis=0))
+        else:
+            traits = ParticipantTraits.sample(rng)
+            for k in range(cfg.n_demos):
+                motion = demonstrate(contour, rcm, traits, "ar_assisted", rng, repetition=k + 1, rate_hz=rate)
+                tips.append(np.repeat(motion.tip_mm[:1], rest_n, axis=0))
+                dirs.append(np.repeat(motion.shaft_dir[:1], rest_n, axis=0))
+                tips.append(motion.tip_mm)
+                dirs.append(motion.shaft_dir)
+        tip = np.concatenate(tips)
+        shaft = np.concatenate(dirs)
+        roll = np.radians(20.0) * np.sin(np.arange(len(tip)) / rate * 0.3)
+        stylus2tracker = stylus_pose_from_tip(tip, shaft, self.rig, roll)
+        missing = np.zeros(len(tip), dtype=bool)
+        if cfg.occlusion_rate_per_s > 0:
+            t = 0.0
+            duration = len(tip) / rate
+            while True:
+                t += rng.exponential(1.0 / cfg.occlusion_rate_per_s)
+                if t >= duration:
+                    break
+                length = rng.exponential(cfg.occlusion_mean_s)
+                missing[int(t * rate):int((t + length) * rate) + 1] = True
+        return stylus2tracker, tip, missing
+
+    @property
+    def cycle_frames(self) -> int:
+        """Frames in one cycle of the scripted motion."""
+        return len(self._cycle[0])
+
+    @cached_property
+    def ref2tracker(self) -> np.ndarray:
+        """The reference tool on the flange at the robot's home pose, (4, 4) mm."""
+        q = np.radians(self.protocol.robot.home_deg)
+        tcp2base = LWR4().flange_pose(q)
+        tcp2base[:3, 3] *= 1000.0  # kinematics is in metres; tracker poses are in mm
+        return self.rig.base2tracker @ tcp2base @ self.rig.ref2tcp
+
+    def time_s(self, frame_number: int) -> float:
+        """Seconds since the simulator's epoch at which ``frame_number`` is measured."""
+        return (frame_number - self.config.first_frame) / self.rate_hz
+
+    def true_tip_in_base(self, frame_number: int) -> np.ndarray:
+        """The true probe-tip position (3,) mm in {B} at ``frame_number`` (before any noise)."""
+        _, tip, _ = self._cycle
+        return tip[(frame_number - self.config.first_frame) % len(tip)].copy()
+
+    def frame(self, frame_number: int) -> list[ToolSample]:
+        """The samples of every tool (in :attr:`tools` order) for one frame."""
+        cfg = self.config
+        stylus2tracker, _, random_missing = self._cycle
+        i = (frame_number - cfg.first_frame) % len(stylus2tracker)
+        t = self.time_s(frame_number)
+        rng = np.random.default_rng([cfg.seed, 2, frame_number & 0xFFFFFFFF])
+        out = []
+        for tool in self.tools:
+            if tool == "probe":
+                pose = stylus2tracker[i].copy()
+                if any(a <= t < b for a, b in cfg.out_of_volume_s):
+                    # lifted away from the camera, beyond the far end of the pyramid
+                    pose[:3, 3] += np.array([0.0, 0.0, -1.0]) * (self.config.tracker_model.volume_far_mm + 150.0 + pose[2, 3])
+                missing = bool(random_missing[i]) or any(a <= t < b for a, b in cfg.occlusions_s)
+            else:
+                pose = self.ref2tracker.copy()
+                missing = False
+            noise = rng.normal(size=6)
+            rms = abs(0.6 * cfg.noise_rms_mm * (1.0 + 0.2 * rng.normal()))
+            if missing:
+                out.append(ToolSample(tool, FrameStatus.MISSING, None, math.nan))
+                continue
+            if cfg.noise_rms_mm > 0:
+                pose[:3, 3] += noise[:3] * cfg.noise_rms_mm / math.sqrt(3.0)
+                jitter = Rotation.from_rotvec(noise[3:] * math.radians(0.02)).as_matrix()
+                pose[:3, :3] = pose[:3, :3] @ jitter
+            status = FrameStatus.OK if in_volume(pose[:3, 3], cfg.tracker_model) else FrameStatus.OUT_OF_VOLUME
+            out.append(ToolSample(tool, status, pose, rms))
+        return out
