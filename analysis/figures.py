@@ -1,0 +1,361 @@
+"""The report's figures (paper Figs. 8-10 and calibration quality), drawn with matplotlib.
+
+Figures are built on :class:`matplotlib.figure.Figure` with the Agg canvas, never through
+``pyplot``, so nothing here touches a GUI backend or global state.  Each ``plot_*`` helper draws on
+the axes it is given; each ``figure_*`` function returns a whole figure or None when the data lack
+what it shows.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+import numpy as np
+
+from analysis.dataset import TLX_SUBSCALES, RunRecord
+from analysis.results import Results
+from analysis.stats import significance_stars
+from study.data import read_demo
+from study.errors import DataFormatError
+
+__all__ = ["FIGURES", "figure_calibration", "figure_fig8ab", "figure_fig8c", "figure_fig9", "figure_fig10", "save_figure", "select_example"]
+
+log = logging.getLogger(__name__)
+
+COLORS = {"M1": "#d95f02", "M2": "#1b9e77"}
+_FALLBACK = ("#7570b3", "#e7298a", "#66a61e")
+
+
+def _color(mod: str, i: int = 0) -> str:
+    return COLORS.get(mod, _FALLBACK[i % len(_FALLBACK)])
+
+
+def _new_figure(w: float, h: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig, out_dir: Path, name: str) -> dict[str, Path]:
+    """Write ``name.png`` (110 dpi) and ``name.svg`` into ``out_dir``; returns both paths."""
+    out = {"png": out_dir / f"{name}.png", "svg": out_dir / f"{name}.svg"}
+    fig.savefig(out["png"], dpi=110)
+    fig.savefig(out["svg"])
+    return out
+
+
+def _run_modality(run: RunRecord, modalities: tuple[str, ...]) -> str | None:
+    for m in modalities:
+        if re.search(rf"(^|[/\\]){re.escape(m)}([/\\]|$)", run.source):
+            return m
+    return None
+
+
+def select_example(res: Results) -> tuple[str, str, RunRecord | None] | None:
+    """The participant, modality and run shown in Fig. 8: one with a reproduction run and a learned
+    trajectory if there is one, else one with a learned trajectory, else the first with demos."""
+    data = res.data
+    pref = res.pair[1] if res.pair else (data.modalities[0] if data.modalities else None)
+    for run in data.runs:
+        mod = _run_modality(run, data.modalities) or pref
+        if mod and (run.participant_id, mod) in data.gmr_paths:
+            return run.participant_id, mod, run
+    for run in data.runs:
+        mod = _run_modality(run, data.modalities) or pref
+        if mod:
+            return run.participant_id, mod, run
+    for (pid, mod) in sorted(data.gmr_paths):
+        return pid, mod, None
+    for d in data.demos:
+        if d.modality == pref:
+            return d.participant_id, d.modality, None
+    if data.demos:
+        return data.demos[0].participant_id, data.demos[0].modality, None
+    return None
+
+
+def _read(path: Path):
+    try:
+        return read_demo(path)
+    except DataFormatError as exc:
+        log.warning("figure: cannot read %s: %s", path, exc)
+        return None
+
+
+def _set_equal_3d(ax, pts: np.ndarray) -> None:
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        return
+    mid = (pts.max(axis=0) + pts.min(axis=0)) / 2
+    half = max(float((pts.max(axis=0) - pts.min(axis=0)).max()) / 2, 1.0)
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+
+
+def figure_fig8ab(res: Results):
+    """Fig. 8a-b: the demonstrations of one participant and modality, the GMR mean with its
+    +-2 sigma tube, and the reproduced trajectory.  Returns None if there is nothing to show."""
+    pick = select_example(res)
+    if pick is None:
+        return None
+    pid, mod, run = pick
+    data = res.data
+    demos = [d for d in data.demos if d.participant_id == pid and d.modality == mod]
+    tables = [t for t in (_read(d.path) for d in demos) if t is not None]
+    gmr = _read(data.gmr_paths[(pid, mod)]) if (pid, mod) in data.gmr_paths else None
+    run_t = _read(run.path) if run is not None else None
+    fig = _new_figure(12, 8)
+    ax_a = fig.add_subplot(2, 2, 1, projection="3d")
+    ax_b = fig.add_subplot(2, 2, 2, projection="3d")
+    axes_t = [fig.add_subplot(6, 2, 2 * i + 8) for i in range(3)]
+    ax_top = fig.add_subplot(2, 2, 3)
+    every = []
+    for i, t in enumerate(tables):
+        p = t.points_mm
+        step = max(1, len(p) // 2000)
+        ax_a.plot(p[::step, 0], p[::step, 1], p[::step, 2], lw=0.8, label=f"demo {demos[i].demo}")
+        ax_b.plot(p[::step, 0], p[::step, 1], p[::step, 2], lw=0.5, color="0.75")
+        ax_top.plot(p[::step, 0], p[::step, 1], lw=0.5, color="0.75")
+        every.append(p)
+    ax_a.set_title(f"(a) {len(tables)} demonstrations, {pid} {mod}")
+    ax_a.legend(fontsize=7, loc="upper left")
+    if gmr is not None:
+        gp = gmr.points_mm
+        ax_b.plot(gp[:, 0], gp[:, 1], gp[:, 2], color="k", lw=2, label="GMR mean X_d")
+        ax_top.plot(gp[:, 0], gp[:, 1], color="k", lw=2, label="GMR mean X_d")
+        cov_cols = ("cov_xx_mm2", "cov_yy_mm2", "cov_zz_mm2")
+        sd = np.sqrt(np.column_stack([gmr.column(c) for c in cov_cols])) if all(gmr.has(c) for c in cov_cols) else None
+        for k, axk in enumerate(axes_t):
+            axk.plot(gmr.t_s, gp[:, k], color="k", lw=1.5)
+            if sd is not None:
+                axk.fill_between(gmr.t_s, gp[:, k] - 2 * sd[:, k], gp[:, k] + 2 * sd[:, k], color="k", alpha=0.15, lw=0)
+        if sd is not None:  # the tube's outline in the top view: +-2 sigma across the path in x-y
+            tang = np.gradient(gp[:, :2], axis=0)
+            tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+            normal = np.column_stack([-tang[:, 1], tang[:, 0]])
+            width = 2 * np.sqrt((normal[:, 0] * sd[:, 0]) ** 2 + (normal[:, 1] * sd[:, 1]) ** 2)
+            for sgn in (-1, 1):
+                edge = gp[:, :2] + sgn * normal * width[:, None]
+                ax_top.plot(edge[:, 0], edge[:, 1], color="k", lw=0.6, ls="--", label="+-2 sigma" if sgn > 0 else None)
+        every.append(gp)
+    else:
+        ax_b.text2D(0.05, 0.9, f"no gmr.tsv for {pid} {mod}", transform=ax_b.transAxes)
+    if run_t is not None:
+        rp = run_t.points_mm
+        ax_b.plot(rp[:, 0], rp[:, 1], rp[:, 2], color="#e41a1c", lw=1.2, ls="--", label=f"reproduced (run {run.run})")
+        ax_top.plot(rp[:, 0], rp[:, 1], color="#e41a1c", lw=1.0, ls="--", label=f"reproduced (run {run.run})")
+        every.append(rp)
+    for t in tables:
+        p = t.points_mm
+        step = max(1, len(p) // 2000)
+        for k, axk in enumerate(axes_t):
+            axk.plot(t.t_s[::step], p[::step, k], lw=0.5, color="0.7")
+    if run_t is not None:
+        for k, axk in enumerate(axes_t):
+            axk.plot(run_t.t_s, run_t.points_mm[:, k], lw=1.0, ls="--", color="#e41a1c")
+    for k, axk in enumerate(axes_t):
+        axk.set_ylabel(f"{'xyz'[k]} (mm)")
+    axes_t[-1].set_xlabel("t (s)")
+    axes_t[0].set_title("GMR mean +-2 sigma (grey: demos, red: reproduced)", fontsize=9)
+    ax_b.set_title("(b) GMR result and reproduction")
+    ax_b.legend(fontsize=7, loc="upper left")
+    ax_top.set_title("(b) top view, robot base frame")
+    ax_top.set_xlabel("x (mm)")
+    ax_top.set_ylabel("y (mm)")
+    ax_top.set_aspect("equal", adjustable="datalim")
+    ax_top.legend(fontsize=7)
+    if every:
+        allp = np.concatenate(every)
+        for ax in (ax_a, ax_b):
+            _set_equal_3d(ax, allp)
+            ax.set_xlabel("x (mm)")
+            ax.set_ylabel("y (mm)")
+            ax.set_zlabel("z (mm)")
+    return fig
+
+
+def figure_fig8c(res: Results):
+    """Fig. 8c: e_tra and e_rcm over time for the run shown in Fig. 8b (None without runs)."""
+    pick = select_example(res)
+    if pick is None or pick[2] is None:
+        return None
+    run = pick[2]
+    t = _read(run.path)
+    if t is None:
+        return None
+    fig = _new_figure(10, 4.5)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    from analysis.metrics import rcm_error, tracking_error
+
+    xd = t.data[:, [t.columns.index(c) for c in ("xd_mm", "yd_mm", "zd_mm")]]
+    e_tra = tracking_error(xd, t.points_mm)
+    ax1.plot(t.t_s, e_tra, color="#377eb8")
+    ax1.set_ylabel("e_tra (mm)")
+    ax1.set_title(f"(c) {run.participant_id} run {run.run}: e_tra max {run.e_tra.max_mm:.3f} mm" + (f", e_rcm max {run.e_rcm.max_mm:.3f} mm" if run.e_rcm else ""))
+    rcm = np.array(run.rcm_mm) if run.rcm_mm is not None else None
+    if rcm is not None and all(t.has(c) for c in ("ax", "ay", "az")):
+        axis = t.data[:, [t.columns.index(c) for c in ("ax", "ay", "az")]]
+        good = np.linalg.norm(np.nan_to_num(axis), axis=1) > 1e-12
+        e_rcm = np.full(len(t.t_s), np.nan)
+        e_rcm[good] = rcm_error(rcm, t.points_mm[good], axis[good])
+    elif t.has("e_rcm_mm"):
+        e_rcm = t.column("e_rcm_mm")
+    else:
+        e_rcm = None
+    if e_rcm is not None:
+        ax2.plot(t.t_s, e_rcm, color="#984ea3")
+    else:
+        ax2.text(0.05, 0.5, "no RCM point or shaft axis in this run", transform=ax2.transAxes)
+    ax2.set_ylabel("e_rcm (mm)")
+    ax2.set_xlabel("t (s)")
+    return fig
+
+
+def _box_with_points(ax, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator) -> None:
+    clean = [v[np.isfinite(v)] for v in values]
+    ax.boxplot(clean, tick_labels=labels, widths=0.5, showfliers=False, medianprops={"color": "k"})
+    for i, v in enumerate(clean):
+        jitter = rng.uniform(-0.12, 0.12, size=len(v))
+        ax.scatter(np.full(len(v), i + 1.0) + jitter, v, s=14, color=_color(labels[i], i), alpha=0.8, zorder=3, edgecolor="none")
+    if pairs is not None and len(pairs) <= 60:  # paired lines, legible up to a few dozen people
+        for x, y in pairs:
+            if np.isfinite(x) and np.isfinite(y):
+                ax.plot([1, 2], [x, y], color="0.6", lw=0.5, zorder=2)
+
+
+def _stars(ax, p: float, label: str) -> None:
+    mark = significance_stars(p)
+    if not mark:
+        return
+    lo, hi = ax.get_ylim()
+    y = hi + 0.02 * (hi - lo)
+    ax.plot([1, 1, 2, 2], [y, y + 0.02 * (hi - lo), y + 0.02 * (hi - lo), y], color="k", lw=0.8)
+    ax.text(1.5, y + 0.03 * (hi - lo), f"{mark}  ({label} p = {p:.2g})", ha="center", va="bottom", fontsize=8)
+    ax.set_ylim(lo, hi + 0.15 * (hi - lo))
+
+
+def _p_of(res: Results, metric: str, test: str = "signed_rank") -> float:
+    s = res.stats
+    row = s[(s["metric"] == metric) & (s["test"] == test)]
+    return float(row["p_value"].iloc[0]) if len(row) else float("nan")
+
+
+def _pairs(res: Results, metric: str) -> np.ndarray | None:
+    if res.pair is None:
+        return None
+    wide = res.per_participant.pivot(index="participant_id", columns="modality", values=metric)
+    if not all(m in wide.columns for m in res.pair):
+        return None
+    return wide[list(res.pair)].to_numpy(float)
+
+
+def figure_fig9(res: Results):
+    """Fig. 9: L_tra, T_tot, V_avg (per-participant medians) and the TLX total per modality, with
+    individual points, paired lines and the signed-rank significance marks."""
+    if res.pair is None or len(res.per_participant) == 0:
+        return None
+    per = res.per_participant
+    total = "tlx_weighted" if np.isfinite(per["tlx_weighted"]).any() else "tlx_raw"
+    panels = [
+        ("L_tra_mm", "(a) trajectory length L_tra (mm)"),
+        ("T_tot_s", "(b) time T_tot (s)"),
+        ("V_avg_mm_s", "(c) average velocity V_avg (mm/s)"),
+        (total, f"(d) NASA-TLX total ({'weighted' if total == 'tlx_weighted' else 'raw'}, 0-100)"),
+    ]
+    fig = _new_figure(13, 3.8)
+    axes = fig.subplots(1, 4)
+    rng = np.random.default_rng(0)
+    for ax, (metric, title) in zip(axes, panels):
+        vals = [per.loc[per["modality"] == m, metric].to_numpy(float) for m in res.pair]
+        if not any(np.isfinite(v).any() for v in vals):
+            ax.text(0.5, 0.5, "no data", ha="center", transform=ax.transAxes)
+            ax.set_title(title, fontsize=9)
+            continue
+        _box_with_points(ax, vals, list(res.pair), _pairs(res, metric), rng)
+        _stars(ax, _p_of(res, metric), "signed-rank")
+        ax.set_title(title, fontsize=9)
+    fig.suptitle("Per-participant values (demonstration metrics: median of each participant's demos). * p<0.05, ** p<0.01, *** p<0.001, signed-rank", fontsize=9)
+    return fig
+
+
+def figure_fig10(res: Results):
+    """Fig. 10: the six NASA-TLX subscales per modality (None without TLX)."""
+    if res.pair is None:
+        return None
+    per = res.per_participant
+    if not np.isfinite(per[list(TLX_SUBSCALES)].to_numpy(float)).any():
+        return None
+    fig = _new_figure(11, 4)
+    ax = fig.subplots()
+    rng = np.random.default_rng(1)
+    width = 0.35
+    for j, mod in enumerate(res.pair):
+        sub = per[per["modality"] == mod]
+        vals = [sub[s].to_numpy(float) for s in TLX_SUBSCALES]
+        vals = [v[np.isfinite(v)] for v in vals]
+        pos = np.arange(len(TLX_SUBSCALES)) + (j - 0.5) * width
+        bp = ax.boxplot(vals, positions=pos, widths=width * 0.8, showfliers=False, patch_artist=True, medianprops={"color": "k"})
+        for patch in bp["boxes"]:
+            patch.set_facecolor(_color(mod, j))
+            patch.set_alpha(0.35)
+        for p, v in zip(pos, vals):
+            ax.scatter(p + rng.uniform(-0.05, 0.05, len(v)), v, s=8, color=_color(mod, j), zorder=3)
+        ax.plot([], [], color=_color(mod, j), lw=6, alpha=0.5, label=mod)
+    ymax = np.nanmax(per[list(TLX_SUBSCALES)].to_numpy(float))
+    for i, s in enumerate(TLX_SUBSCALES):
+        s_row = res.stats_detail[(res.stats_detail["metric"] == s) & (res.stats_detail["test"] == "signed_rank")]
+        if len(s_row):
+            p_h = float(s_row["p_holm"].iloc[0])
+            mark = significance_stars(p_h)
+            ax.text(i, ymax * 1.05, mark, ha="center", fontsize=8)
+    ax.set_xticks(np.arange(len(TLX_SUBSCALES)), TLX_SUBSCALES)
+    ax.set_ylim(top=ymax * 1.15 + 1e-9)
+    ax.set_ylabel(res.subscale_scale)
+    ax.set_title(f"NASA-TLX subscales per modality ({res.subscale_scale}); marks: signed-rank, Holm-corrected over the six", fontsize=9)
+    ax.legend()
+    return fig
+
+
+def figure_calibration(res: Results):
+    """Calibration quality per participant against the acceptance thresholds (None without files)."""
+    cal = res.calibration
+    if len(cal) == 0:
+        return None
+    items = [
+        ("pivot_max_mm", "pivot max (mm)", "pivot_threshold_mm"),
+        ("pivot_rms_mm", "pivot RMS (mm)", "pivot_threshold_mm"),
+        ("validation_median_mm", "eye-to-hand validation median (mm)", "hand_eye_threshold_mm"),
+        ("headset_fre_mm", "headset FRE (mm)", None),
+    ]
+    items = [it for it in items if np.isfinite(cal[it[0]]).any()]
+    if not items:
+        return None
+    fig = _new_figure(3.2 * len(items), 3.6)
+    axes = np.atleast_1d(fig.subplots(1, len(items)))
+    rng = np.random.default_rng(2)
+    for ax, (col, label, thr) in zip(axes, items):
+        v = cal[col].to_numpy(float)
+        ax.scatter(rng.uniform(-0.1, 0.1, len(v)), v, s=16, color="#377eb8")
+        if thr and np.isfinite(cal[thr]).any():
+            ax.axhline(float(np.nanmedian(cal[thr])), color="#e41a1c", ls="--", lw=1, label="acceptance threshold")
+            ax.legend(fontsize=7)
+        ax.set_xticks([])
+        ax.set_xlim(-0.5, 0.5)
+        ax.set_title(label, fontsize=9)
+    fig.suptitle(f"Calibration quality, {len(cal)} participants", fontsize=9)
+    return fig
+
+
+FIGURES = (
+    ("fig8ab_demonstrations_gmr", "Fig. 8a-b: demonstrations, GMR tube and reproduced trajectory", figure_fig8ab),
+    ("fig8c_reproduction_errors", "Fig. 8c: e_tra and e_rcm over time during reproduction", figure_fig8c),
+    ("fig9_performance", "Fig. 9: L_tra, T_tot, V_avg and NASA-TLX total per modality", figure_fig9),
+    ("fig10_tlx_subscales", "Fig. 10: NASA-TLX subscales per modality", figure_fig10),
+    ("calibration_quality", "Calibration quality", figure_calibration),
+)

@@ -1,0 +1,326 @@
+"""``study report``: a data root in, tables, figures and a self-contained HTML report out.
+
+Written into ``out_dir``:
+
+==========================  ===========================================================
+``metrics.csv``             one row per usable demonstration (eq. (16), T_tot, V_avg)
+``stats.csv``               one row per metric and test (rank-sum, signed-rank)
+``reproduction.csv``        e_tra and e_rcm max/mean/RMS per reproduction run (eq. (17))
+``per_participant.csv``     the unit of analysis: per participant and modality
+``stats_detail.csv``        the tests with group summaries, Holm families, notes
+``mixed_model.csv``         the mixed model's fixed effects
+``power.csv``               follow-up planning
+``calibration.csv``         calibration errors per participant
+``demo_quality.csv``        samples, invalid samples and gaps per demonstration
+``skipped.csv``             every file or participant left out, and why
+``report.html``             everything above, figures embedded (base64 PNG)
+``<figure>.png/.svg``       Figs. 8a-b, 8c, 9, 10 and calibration quality
+``report.pdf``              optional: the figures and tables as PDF pages
+==========================  ===========================================================
+
+The data root is only read.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import logging
+import math
+import string
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from analysis.dataset import StudyData, find_data_root, load_study
+from analysis.figures import FIGURES, save_figure
+from analysis.paper import paper_comparison
+from analysis.results import Results, compute_results
+from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED
+from study.errors import StudyError
+
+__all__ = ["ReportSummary", "build_report", "render_html"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ReportSummary:
+    """What :func:`build_report` wrote and what it left out."""
+
+    out_dir: Path
+    files: list[Path]
+    n_participants: int
+    n_demos: int
+    synthetic: bool
+    skipped: list[tuple[str, str]]
+    figures_missing: list[str] = field(default_factory=list)
+    results: Results | None = None
+
+
+def _check_out_dir(root: Path, out_dir: Path) -> None:
+    root_r, out_r = root.resolve(), out_dir.resolve()
+    if out_r == root_r:
+        raise StudyError(f"{out_dir}: the report must not be written into the data root itself; choose another --out folder")
+    try:
+        rel = out_r.relative_to(root_r)
+    except ValueError:
+        return
+    if rel.parts and rel.parts[0].startswith("sub-"):
+        raise StudyError(f"{out_dir}: lies inside a participant folder of the data root; choose a folder outside {root}")
+
+
+def _fmt_cell(v: object) -> str:
+    if isinstance(v, (float, np.floating)):
+        if not math.isfinite(float(v)):
+            return "n/a"
+        a = abs(float(v))
+        if a != 0 and (a < 1e-3 or a >= 1e6):
+            return f"{float(v):.3g}"
+        return f"{float(v):.4g}" if a < 1 else f"{float(v):.4f}".rstrip("0").rstrip(".") if a < 1000 else f"{float(v):.1f}"
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    return html.escape(str(v))
+
+
+def _table(df: pd.DataFrame, empty: str, max_rows: int | None = None) -> str:
+    if df is None or len(df) == 0:
+        return f'<p class="note">{html.escape(empty)}</p>'
+    shown = df if max_rows is None or len(df) <= max_rows else df.head(max_rows)
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in shown.columns)
+    body = []
+    for row in shown.itertuples(index=False):
+        cells = []
+        for v in row:
+            cls = ' class="num"' if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) else ""
+            cells.append(f"<td{cls}>{_fmt_cell(v)}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    more = f'<p class="note">First {max_rows} of {len(df)} rows; all of them are in the CSV file.</p>' if shown is not df else ""
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>{more}"
+
+
+def _list(items: list[str], empty: str) -> str:
+    if not items:
+        return f'<p class="note">{html.escape(empty)}</p>'
+    return "<ul>" + "".join(f"<li>{html.escape(i)}</li>" for i in items) + "</ul>"
+
+
+def _methods(res: Results) -> str:
+    a, b = res.pair or ("first", "second")
+    return f"""<ul>
+<li><b>Demonstration metrics</b> (L_tra eq. (16), T_tot, V_avg = L_tra/T_tot): computed per demonstration
+(<code>metrics.csv</code>). A segment between two samples counts only if both are valid; a gap of invalid
+(occluded) samples adds neither length nor time, and its share is reported per demonstration
+(<code>invalid_fraction</code>; gaps in <code>demo_quality.csv</code>).</li>
+<li><b>Unit of analysis of the tests: the participant.</b> For L_tra, T_tot and V_avg each participant contributes
+the median of their demonstrations in each modality; TLX scores are one questionnaire per participant and modality.</li>
+<li><b>Primary test</b> (within-subject design): Wilcoxon signed-rank on the per-participant pairs
+(<code>scipy.stats.wilcoxon</code>, default arguments). <b>The paper's test</b>, reported for comparison:
+Wilcoxon rank-sum, two-sided (<code>scipy.stats.mannwhitneyu</code>, method auto), which ignores the pairing.
+The rank-sum over pooled demonstrations is in <code>stats_detail.csv</code> only: demonstrations of one person are not independent.</li>
+<li><b>Effect sizes</b>: rank-biserial correlations (matched-pairs for the signed-rank test), positive when {a} &gt; {b},
+with percentile-bootstrap 95 % CIs ({res.n_boot} resamples, seed {res.seed}; participants resampled for the paired test).</li>
+<li><b>Multiple comparisons</b>: Holm within families, per test: the three demonstration metrics; the two TLX totals;
+the six TLX subscales. <code>p_holm</code> is the corrected p-value.</li>
+<li><b>NASA-TLX scaling</b>: raw TLX = mean of the six ratings (0-100); weighted TLX = &Sigma; w&middot;r / 15 (0-100).
+Subscales are compared as <b>{res.subscale_scale}</b>; the paper's subscale values (7.30, 4.37) are on the weighted adjusted scale.</li>
+<li><b>Learning effects</b>: linear mixed model over all demonstrations (metric ~ modality + repetition, random intercept per participant).</li>
+</ul>"""
+
+
+def _banner(data: StudyData) -> str:
+    if not data.synthetic:
+        return ""
+    return '<div class="banner">SYNTHETIC DATA: these results come from simulated participants and devices, not from people.' + _list(data.synthetic_reasons, "") + "</div>"
+
+
+def _quality(res: Results) -> str:
+    q = res.quality
+    if len(q) == 0:
+        return '<p class="note">No usable demonstrations.</p>'
+    parts = []
+    for mod, g in q.groupby("modality"):
+        rates = ", ".join(f"{r:g}" for r in sorted(set(g["rate_hz"].dropna())))
+        parts.append(
+            f"{mod}: {len(g)} demos, {int(g['n_samples'].sum())} samples at {rates or 'unknown'} Hz, "
+            f"invalid fraction median {g['invalid_fraction'].median():.3f} (max {g['invalid_fraction'].max():.3f}), "
+            f"{int((g['n_invalid'] > 0).sum())} demos with gaps totalling {g['gap_s'].sum():.2f} s"
+        )
+    with_gaps = q[q["n_invalid"] > 0]
+    return _list(parts, "") + _table(with_gaps, "No demonstration has invalid samples.", max_rows=50)
+
+
+def _figures_html(fig_files: list[tuple[str, str, dict[str, Path]]], missing: list[str]) -> str:
+    out = []
+    for name, caption, paths in fig_files:
+        b64 = base64.b64encode(paths["png"].read_bytes()).decode("ascii")
+        out.append(f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{b64}"><figcaption>{html.escape(caption)} '
+                   f'(<code>{paths["png"].name}</code>, <code>{paths["svg"].name}</code>)</figcaption></figure>')
+    if missing:
+        out.append(_list(missing, ""))
+    return "\n".join(out)
+
+
+def _rate_notes(res: Results) -> list[str]:
+    q = res.quality
+    if len(q) == 0:
+        return []
+    rates = {m: sorted(set(g["rate_hz"].dropna())) for m, g in q.groupby("modality")}
+    flat = {r for rs in rates.values() for r in rs}
+    if len(flat) > 1:
+        desc = "; ".join(f"{m} at {', '.join(f'{r:g}' for r in rs)} Hz" for m, rs in rates.items())
+        return [f"sampling rates differ ({desc}): L_tra (eq. (16)) sums every sample-to-sample step, so measurement noise adds more length at a higher rate; compare L_tra and V_avg across modalities with this in mind"]
+    return []
+
+
+def render_html(res: Results, fig_files: list[tuple[str, str, dict[str, Path]]], missing_figs: list[str], files: list[str]) -> str:
+    """Fill the report template (``analysis/templates/report.html``, :class:`string.Template`)."""
+    from study import __version__
+
+    data = res.data
+    template = string.Template(resources.files("analysis").joinpath("templates/report.html").read_text(encoding="utf-8"))
+    a, b = res.pair or ("-", "-")
+    paper = pd.DataFrame([(r.what, r.paper, r.ours) for r in paper_comparison(res)], columns=["item", "paper", "ours"])
+    summary_cols = [c for c in res.stats_detail.columns if c.startswith(("n_", "median_", "mean_", "sd_"))]
+    summary = res.stats_detail[res.stats_detail["test"] == "signed_rank"][["metric", "unit", "scale", *summary_cols]] if len(res.stats_detail) and "unit" in res.stats_detail else pd.DataFrame()
+    stats = res.stats_detail[["metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high", "stars", "note"]] if len(res.stats_detail) and "stars" in res.stats_detail else res.stats
+    notes = list(data.notes) + list(res.notes) + _rate_notes(res)
+    return template.substitute(
+        title="AR-assisted robot learning study: report" + (" (SYNTHETIC DATA)" if data.synthetic else ""),
+        banner=_banner(data),
+        data_root=html.escape(data.root.name),
+        generated_utc=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        version=html.escape(__version__),
+        n_participants=len(data.participants),
+        n_demos=len(data.demos),
+        modalities=html.escape(", ".join(data.modalities) or "none"),
+        comparison=html.escape(f"{a} vs {b}" if res.pair else "not possible (fewer than two modalities)"),
+        methods=_methods(res),
+        paper_table=_table(paper, ""),
+        figures=_figures_html(fig_files, missing_figs),
+        first=html.escape(a),
+        second=html.escape(b),
+        n_boot=res.n_boot,
+        seed=res.seed,
+        subscale_scale=html.escape(res.subscale_scale),
+        stats_table=_table(stats, "No tests: the comparison needs two modalities."),
+        summary_table=_table(summary, "No group summaries."),
+        mixed_table=_table(res.mixed, "No mixed model."),
+        power_table=_table(res.power, "No power analysis."),
+        reproduction_table=_table(res.reproduction, "No reproduction runs in the data (reproduction/run-<k>.tsv).", max_rows=100),
+        calibration_table=_table(res.calibration, "No calibration.json in the data.", max_rows=100),
+        quality=_quality(res),
+        skipped=_table(pd.DataFrame([(s.what, s.reason) for s in data.skipped], columns=["what", "why skipped"]), "Nothing was skipped.", max_rows=200),
+        notes=_list(notes, "No further notes."),
+        files=_list(files, ""),
+    )
+
+
+def _write_pdf(path: Path, res: Results, figs: list) -> None:
+    from matplotlib.backends.backend_pdf import PdfPages
+    from matplotlib.figure import Figure
+
+    with PdfPages(path) as pdf:
+        page = Figure(figsize=(8.27, 11.69))
+        text = ["AR-assisted robot learning study: report", ""]
+        if res.data.synthetic:
+            text += ["SYNTHETIC DATA: simulated participants and devices", ""]
+        text += [f"{len(res.data.participants)} participants, {len(res.data.demos)} demonstrations", "", "Primary test: Wilcoxon signed-rank on per-participant values", ""]
+        for r in res.stats.itertuples():
+            text.append(f"{r.metric:14s} {r.test:12s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  r={r.effect_size:.2f} [{r.ci_low:.2f}, {r.ci_high:.2f}]")
+        text += ["", "The paper beside ours:"]
+        for row in paper_comparison(res):
+            text.append(f"- {row.what}: paper {row.paper}")
+            text.append(f"    ours {row.ours}")
+        page.text(0.04, 0.98, "\n".join(text), va="top", ha="left", family="monospace", fontsize=5.5, wrap=True)
+        pdf.savefig(page)
+        for fig in figs:
+            pdf.savefig(fig)
+
+
+def build_report(data_dir: str | Path, out_dir: str | Path, *, pdf: bool = False, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED, figures: bool = True) -> ReportSummary:
+    """Analyse a data root and write the report files into ``out_dir``.
+
+    Parameters
+    ----------
+    data_dir : path-like
+        The data root (``participants.tsv`` and ``sub-*``), or the folder ``study demo --out`` wrote.
+    out_dir : path-like
+        Created if needed; existing report files in it are replaced.
+    pdf : bool
+        Also write ``report.pdf``.
+    n_boot, seed : int
+        Bootstrap resamples and seed of the effect-size CIs.
+    figures : bool
+        Draw the figures (False: tables and HTML only, for quick runs).
+
+    Raises
+    ------
+    StudyError
+        The data folder is not a data root, or ``out_dir`` lies inside a participant's folder.
+    """
+    root = find_data_root(data_dir)
+    out = Path(out_dir)
+    _check_out_dir(root, out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_study(root)
+    res = compute_results(data, n_boot=n_boot, seed=seed)
+    written: list[Path] = []
+
+    def csv(df: pd.DataFrame, name: str) -> None:
+        path = out / name
+        df.to_csv(path, index=False, float_format="%.10g", na_rep="nan", lineterminator="\n")
+        written.append(path)
+
+    csv(res.metrics, "metrics.csv")
+    csv(res.stats, "stats.csv")
+    csv(res.reproduction, "reproduction.csv")
+    csv(res.per_participant, "per_participant.csv")
+    csv(res.stats_detail, "stats_detail.csv")
+    csv(res.mixed, "mixed_model.csv")
+    csv(res.power, "power.csv")
+    csv(res.calibration, "calibration.csv")
+    csv(res.quality, "demo_quality.csv")
+    csv(pd.DataFrame([(s.what, s.reason) for s in data.skipped], columns=["what", "reason"]), "skipped.csv")
+    fig_files: list[tuple[str, str, dict[str, Path]]] = []
+    missing: list[str] = []
+    figs = []
+    if figures:
+        for name, caption, make in FIGURES:
+            try:
+                fig = make(res)
+            except Exception as exc:  # a figure must never stop the report; say what failed
+                log.exception("figure %s failed", name)
+                missing.append(f"{caption}: not drawn ({type(exc).__name__}: {exc})")
+                continue
+            if fig is None:
+                missing.append(f"{caption}: not drawn, the data lack what it shows")
+                continue
+            paths = save_figure(fig, out, name)
+            written.extend(paths.values())
+            fig_files.append((name, caption, paths))
+            figs.append(fig)
+    else:
+        missing.append("figures were not requested")
+    names = [p.name for p in written] + ["report.html"] + (["report.pdf"] if pdf else [])
+    html_path = out / "report.html"
+    html_path.write_text(render_html(res, fig_files, missing, names), encoding="utf-8")
+    written.append(html_path)
+    if pdf:
+        _write_pdf(out / "report.pdf", res, figs)
+        written.append(out / "report.pdf")
+    log.info("report of %d participants, %d demos written to %s", len(data.participants), len(data.demos), out)
+    return ReportSummary(
+        out_dir=out,
+        files=written,
+        n_participants=len(data.participants),
+        n_demos=len(data.demos),
+        synthetic=data.synthetic,
+        skipped=[(s.what, s.reason) for s in data.skipped],
+        figures_missing=missing,
+        results=res,
+    )

@@ -1,0 +1,303 @@
+"""From a loaded study to the report's tables (pandas DataFrames), no plotting and no files.
+
+Tables
+------
+``metrics``      one row per demonstration (``metrics.csv``).
+``quality``      the same demonstrations with sample counts, gaps and device (``demo_quality.csv``).
+``per_participant``  per participant and modality: medians of the demonstration metrics and the
+                 TLX scores -- the unit of analysis of the tests (``per_participant.csv``).
+``stats``        one row per metric and test (``stats.csv``).
+``stats_detail`` the same with group summaries, the Holm family, stars and notes, plus the rank-sum
+                 test over pooled demonstrations for comparison (``stats_detail.csv``).
+``mixed``        mixed-model fixed effects per demonstration metric (``mixed_model.csv``).
+``power``        follow-up planning per metric (``power.csv``).
+``reproduction`` e_tra and e_rcm max/mean/RMS per run (``reproduction.csv``).
+``calibration``  calibration errors per participant (``calibration.csv``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from analysis.dataset import TLX_SUBSCALES, StudyData
+from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED, holm, mixed_model, power_analysis, rank_sum, signed_rank, significance_stars
+
+__all__ = [
+    "DEMO_METRICS",
+    "METRICS_COLUMNS",
+    "STATS_COLUMNS",
+    "STATS_METRICS",
+    "REPRODUCTION_COLUMNS",
+    "Results",
+    "compute_results",
+]
+
+log = logging.getLogger(__name__)
+
+DEMO_METRICS = ("L_tra_mm", "T_tot_s", "V_avg_mm_s")
+STATS_METRICS = DEMO_METRICS + ("tlx_raw", "tlx_weighted") + TLX_SUBSCALES
+METRICS_COLUMNS = ("participant_id", "modality", "demo", "L_tra_mm", "T_tot_s", "V_avg_mm_s", "invalid_fraction")
+STATS_COLUMNS = ("metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high")
+REPRODUCTION_COLUMNS = (
+    "participant_id",
+    "run",
+    "source",
+    "target",
+    "n_samples",
+    "duration_s",
+    "e_tra_max_mm",
+    "e_tra_mean_mm",
+    "e_tra_rms_mm",
+    "e_rcm_max_mm",
+    "e_rcm_mean_mm",
+    "e_rcm_rms_mm",
+    "e_rcm_source",
+)
+# Holm families: the tests within one family are corrected together (docs/analysis.md).
+FAMILIES = {m: "demonstration" for m in DEMO_METRICS} | {"tlx_raw": "tlx_total", "tlx_weighted": "tlx_total"} | {s: "tlx_subscale" for s in TLX_SUBSCALES}
+UNIT_DEMO = "participant (median of that participant's demonstrations per modality)"
+UNIT_TLX = "participant (one questionnaire per modality)"
+
+
+@dataclass
+class Results:
+    """The report's tables and what they were computed from."""
+
+    data: StudyData
+    pair: tuple[str, str] | None
+    metrics: pd.DataFrame
+    quality: pd.DataFrame
+    per_participant: pd.DataFrame
+    stats: pd.DataFrame
+    stats_detail: pd.DataFrame
+    mixed: pd.DataFrame
+    power: pd.DataFrame
+    reproduction: pd.DataFrame
+    calibration: pd.DataFrame
+    subscale_scale: str
+    n_boot: int
+    seed: int
+    notes: list[str] = field(default_factory=list)
+
+
+def _metrics_tables(data: StudyData) -> tuple[pd.DataFrame, pd.DataFrame]:
+    rows, quality = [], []
+    for d in data.demos:
+        m = d.metrics
+        rows.append((d.participant_id, d.modality, d.demo, m.L_tra_mm, m.T_tot_s, m.V_avg_mm_s, m.invalid_fraction))
+        quality.append((d.participant_id, d.modality, d.demo, m.n_samples, m.n_invalid, m.invalid_fraction, m.n_gaps, m.gap_s, d.rate_hz, d.source_device, "yes" if d.synthetic else "no"))
+    metrics = pd.DataFrame(rows, columns=list(METRICS_COLUMNS))
+    q = pd.DataFrame(quality, columns=["participant_id", "modality", "demo", "n_samples", "n_invalid", "invalid_fraction", "n_gaps", "gap_s", "rate_hz", "source_device", "synthetic"])
+    key = ["participant_id", "modality", "demo"]
+    return metrics.sort_values(key, ignore_index=True), q.sort_values(key, ignore_index=True)
+
+
+def _per_participant(data: StudyData, metrics: pd.DataFrame, use_adjusted: bool) -> pd.DataFrame:
+    cols = ["participant_id", "modality", "n_demos", *DEMO_METRICS, "tlx_raw", "tlx_weighted", *TLX_SUBSCALES]
+    keys = sorted({(r.participant_id, r.modality) for r in metrics.itertuples()} | set(data.tlx))
+    med = metrics.groupby(["participant_id", "modality"])[list(DEMO_METRICS)].median() if len(metrics) else None
+    counts = metrics.groupby(["participant_id", "modality"]).size() if len(metrics) else None
+    rows = []
+    for pid, mod in keys:
+        row: dict[str, object] = {"participant_id": pid, "modality": mod}
+        if med is not None and (pid, mod) in med.index:
+            row.update(med.loc[(pid, mod)].to_dict())
+            row["n_demos"] = int(counts.loc[(pid, mod)])
+        else:
+            row.update({m: math.nan for m in DEMO_METRICS})
+            row["n_demos"] = 0
+        t = data.tlx.get((pid, mod))
+        row["tlx_raw"] = t.raw if t else math.nan
+        row["tlx_weighted"] = t.weighted if t else math.nan
+        for s in TLX_SUBSCALES:
+            if t is None:
+                row[s] = math.nan
+            elif use_adjusted:
+                row[s] = t.adjusted[s] if t.adjusted else math.nan
+            else:
+                row[s] = t.ratings[s]
+        rows.append(row)
+    return pd.DataFrame(rows, columns=cols)
+
+
+def _describe(v: np.ndarray) -> dict[str, float]:
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0, "median": math.nan, "mean": math.nan, "sd": math.nan}
+    return {"n": int(v.size), "median": float(np.median(v)), "mean": float(np.mean(v)), "sd": float(np.std(v, ddof=1)) if v.size > 1 else math.nan}
+
+
+def _stats_tables(per: pd.DataFrame, metrics: pd.DataFrame, pair: tuple[str, str], n_boot: int, seed: int, subscale_scale: str) -> tuple[pd.DataFrame, pd.DataFrame]:
+    a, b = pair
+    wide = per.pivot(index="participant_id", columns="modality")
+    detail = []
+    for metric in STATS_METRICS:
+        xa = per.loc[per["modality"] == a, metric].to_numpy(float)
+        ya = per.loc[per["modality"] == b, metric].to_numpy(float)
+        if (metric, a) in wide.columns and (metric, b) in wide.columns:
+            xp = wide[(metric, a)].to_numpy(float)
+            yp = wide[(metric, b)].to_numpy(float)
+        else:
+            xp = yp = np.array([])
+        unit = UNIT_DEMO if metric in DEMO_METRICS else UNIT_TLX
+        scale = subscale_scale if metric in TLX_SUBSCALES else ""
+        da, db = _describe(xa), _describe(ya)
+        for res in (rank_sum(xa, ya, n_boot=n_boot, seed=seed), signed_rank(xp, yp, n_boot=n_boot, seed=seed)):
+            detail.append(
+                {
+                    "metric": metric, "test": res.test, "n": res.n, "statistic": res.statistic, "p_value": res.p_value,
+                    "effect_size": res.effect_size, "ci_low": res.ci_low, "ci_high": res.ci_high,
+                    "family": FAMILIES[metric], "unit": unit, "scale": scale,
+                    f"n_{a}": da["n"], f"median_{a}": da["median"], f"mean_{a}": da["mean"], f"sd_{a}": da["sd"],
+                    f"n_{b}": db["n"], f"median_{b}": db["median"], f"mean_{b}": db["mean"], f"sd_{b}": db["sd"],
+                    "note": res.note,
+                }
+            )
+    df = pd.DataFrame(detail)
+    df["p_holm"] = math.nan
+    for (family, test), idx in df.groupby(["family", "test"]).groups.items():
+        df.loc[idx, "p_holm"] = holm(df.loc[idx, "p_value"].to_numpy(float))
+    df["stars"] = [significance_stars(p) for p in df["p_value"]]
+    # for comparison only: the paper may have pooled all demonstrations (not independent samples)
+    pooled = []
+    for metric in DEMO_METRICS:
+        xa = metrics.loc[metrics["modality"] == a, metric].to_numpy(float)
+        ya = metrics.loc[metrics["modality"] == b, metric].to_numpy(float)
+        res = rank_sum(xa, ya, n_boot=n_boot, seed=seed)
+        da, db = _describe(xa), _describe(ya)
+        pooled.append(
+            {
+                "metric": metric, "test": "rank_sum_pooled_demos", "n": res.n, "statistic": res.statistic, "p_value": res.p_value,
+                "p_holm": math.nan, "effect_size": res.effect_size, "ci_low": res.ci_low, "ci_high": res.ci_high,
+                "family": "", "unit": "demonstration (pooled; demonstrations of one person are not independent)", "scale": "",
+                f"n_{a}": da["n"], f"median_{a}": da["median"], f"mean_{a}": da["mean"], f"sd_{a}": da["sd"],
+                f"n_{b}": db["n"], f"median_{b}": db["median"], f"mean_{b}": db["mean"], f"sd_{b}": db["sd"],
+                "note": "for comparison only", "stars": significance_stars(res.p_value),
+            }
+        )
+    detail_df = pd.concat([df, pd.DataFrame(pooled)], ignore_index=True)
+    front = ["metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high", "stars", "family", "unit", "scale"]
+    detail_df = detail_df[front + [c for c in detail_df.columns if c not in front]]
+    return df[list(STATS_COLUMNS)].copy(), detail_df
+
+
+def _mixed_table(metrics: pd.DataFrame, pair: tuple[str, str]) -> pd.DataFrame:
+    rows = []
+    sub = metrics[metrics["modality"].isin(pair)]
+    for metric in DEMO_METRICS:
+        res = mixed_model(metric, sub[metric].to_numpy(float), list(sub["modality"]), sub["demo"].to_numpy(float), list(sub["participant_id"]), reference=pair[0])
+        if not res.terms:
+            rows.append({"metric": metric, "term": "", "estimate": math.nan, "se": math.nan, "ci_low": math.nan, "ci_high": math.nan, "p_value": math.nan, "n_obs": res.n_obs, "n_participants": res.n_groups, "group_var": math.nan, "converged": False, "note": res.note})
+        for t in res.terms:
+            rows.append({"metric": metric, "term": t.term, "estimate": t.estimate, "se": t.se, "ci_low": t.ci_low, "ci_high": t.ci_high, "p_value": t.p_value, "n_obs": res.n_obs, "n_participants": res.n_groups, "group_var": res.group_var, "converged": res.converged, "note": res.note})
+    return pd.DataFrame(rows)
+
+
+def _power_table(per: pd.DataFrame, pair: tuple[str, str]) -> pd.DataFrame:
+    a, b = pair
+    wide = per.pivot(index="participant_id", columns="modality")
+    rows = []
+    for metric in STATS_METRICS:
+        if (metric, a) not in wide.columns or (metric, b) not in wide.columns:
+            continue
+        r = power_analysis(metric, wide[(metric, a)].to_numpy(float), wide[(metric, b)].to_numpy(float))
+        rows.append({"metric": metric, "n_pairs": r.n_pairs, "effect_dz": r.effect_dz, "power_observed": r.power_observed, "n_pairs_t_test_80": r.n_t_test, "n_pairs_signed_rank_80": r.n_signed_rank, "note": r.note})
+    return pd.DataFrame(rows, columns=["metric", "n_pairs", "effect_dz", "power_observed", "n_pairs_t_test_80", "n_pairs_signed_rank_80", "note"])
+
+
+def _reproduction_table(data: StudyData) -> pd.DataFrame:
+    rows = []
+    for r in data.runs:
+        nan3 = (math.nan, math.nan, math.nan)
+        rc = (r.e_rcm.max_mm, r.e_rcm.mean_mm, r.e_rcm.rms_mm) if r.e_rcm else nan3
+        rows.append((r.participant_id, r.run, r.source, r.target, r.e_tra.n, r.duration_s, r.e_tra.max_mm, r.e_tra.mean_mm, r.e_tra.rms_mm, *rc, r.e_rcm_source))
+    return pd.DataFrame(rows, columns=list(REPRODUCTION_COLUMNS))
+
+
+def _get(d: dict, *keys: str) -> float:
+    for k in keys:
+        if not isinstance(d, dict):
+            return math.nan
+        d = d.get(k)
+    try:
+        return float(d)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _calibration_table(data: StudyData) -> pd.DataFrame:
+    rows = []
+    for pid, s in sorted(data.calibration.items()):
+        rows.append(
+            {
+                "participant_id": pid,
+                "pivot_rms_mm": _get(s, "pivot", "rms_mm"),
+                "pivot_max_mm": _get(s, "pivot", "max_mm"),
+                "pivot_threshold_mm": _get(s, "pivot", "threshold_mm"),
+                "hand_eye_n_poses": _get(s, "hand_eye", "n_poses"),
+                "hand_eye_residual_rms_mm": _get(s, "hand_eye", "residual_rms_mm"),
+                "validation_median_mm": _get(s, "hand_eye", "validation", "median_mm"),
+                "validation_sd_mm": _get(s, "hand_eye", "validation", "sd_mm"),
+                "validation_max_mm": _get(s, "hand_eye", "validation", "max_mm"),
+                "validation_n": _get(s, "hand_eye", "validation", "n"),
+                "hand_eye_threshold_mm": _get(s, "hand_eye", "threshold_mm"),
+                "headset_fre_mm": _get(s, "headset", "fre_mm"),
+                "headset_tre_mm": _get(s, "headset", "tre_mm"),
+                "method": str(s.get("hand_eye", {}).get("method", "")) if isinstance(s.get("hand_eye"), dict) else "",
+            }
+        )
+    return pd.DataFrame(rows, columns=["participant_id", "pivot_rms_mm", "pivot_max_mm", "pivot_threshold_mm", "hand_eye_n_poses", "hand_eye_residual_rms_mm", "validation_median_mm", "validation_sd_mm", "validation_max_mm", "validation_n", "hand_eye_threshold_mm", "headset_fre_mm", "headset_tre_mm", "method"])
+
+
+def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> Results:
+    """Compute every table of the report from a loaded study.
+
+    Parameters
+    ----------
+    data : StudyData
+        From :func:`analysis.dataset.load_study`.
+    n_boot : int
+        Bootstrap resamples for the effect-size CIs.
+    seed : int
+        Seed of the bootstrap (the same data and seed give the same CIs).
+    """
+    metrics, quality = _metrics_tables(data)
+    pair = data.comparison
+    tlx_pair = [t for t in data.tlx.values() if pair is None or t.modality in pair]
+    use_adjusted = bool(tlx_pair) and all(t.adjusted is not None for t in tlx_pair)
+    subscale_scale = "weighted adjusted score w*r/15" if use_adjusted else "raw rating 0-100"
+    notes = []
+    if tlx_pair and not use_adjusted:
+        notes.append("not every tlx.json has pairwise weights: subscales are compared on their raw ratings (0-100)")
+    per = _per_participant(data, metrics, use_adjusted)
+    if pair is not None:
+        stats, detail = _stats_tables(per, metrics, pair, n_boot, seed, subscale_scale)
+        mixed = _mixed_table(metrics, pair)
+        power = _power_table(per, pair)
+    else:
+        stats = pd.DataFrame(columns=list(STATS_COLUMNS))
+        detail = pd.DataFrame(columns=list(STATS_COLUMNS))
+        mixed = pd.DataFrame(columns=["metric", "term", "estimate", "se", "ci_low", "ci_high", "p_value", "n_obs", "n_participants", "group_var", "converged", "note"])
+        power = pd.DataFrame(columns=["metric", "n_pairs", "effect_dz", "power_observed", "n_pairs_t_test_80", "n_pairs_signed_rank_80", "note"])
+    return Results(
+        data=data,
+        pair=pair,
+        metrics=metrics,
+        quality=quality,
+        per_participant=per,
+        stats=stats,
+        stats_detail=detail,
+        mixed=mixed,
+        power=power,
+        reproduction=_reproduction_table(data),
+        calibration=_calibration_table(data),
+        subscale_scale=subscale_scale,
+        n_boot=n_boot,
+        seed=seed,
+        notes=notes,
+    )

@@ -1,0 +1,480 @@
+"""Statistics for the two-modality comparison (paper Sec. III-B3 and IV-B/C).
+
+Pure numpy/scipy/statsmodels, no I/O.  Throughout, ``x`` is the first modality (M1, kinesthetic
+teaching: the reference) and ``y`` the second (M2, AR-assisted).
+
+Unit of analysis
+----------------
+Each participant performs both modalities (within-subject design).  For the demonstration metrics
+(L_tra, T_tot, V_avg) the unit is the **participant**: each participant contributes the median of
+their demonstrations in each modality.  TLX scores are one value per participant and modality
+already.  The mixed model (:func:`mixed_model`) instead uses **every demonstration**, with a random
+intercept per participant, so repetition (learning) effects are visible.
+
+Tests
+-----
+* :func:`rank_sum` -- the paper's test, Wilcoxon rank-sum (Mann-Whitney U, two-sided); its p-value
+  is ``scipy.stats.mannwhitneyu(x, y, alternative="two-sided", method="auto")``.  It ignores the
+  pairing and is reported for comparison with the paper.
+* :func:`signed_rank` -- the primary test for the paired design, Wilcoxon signed-rank on the
+  per-participant pairs; its p-value is ``scipy.stats.wilcoxon(x, y)`` with default arguments
+  (zero differences dropped, no continuity correction, exact or normal approximation by n).
+* Effect sizes: rank-biserial correlations (Kerby 2014), positive when ``x`` (M1) tends to be larger
+  than ``y`` (M2), each with a seeded percentile-bootstrap 95 % CI.
+* :func:`holm` -- Holm's step-down correction (statsmodels ``multipletests``) within a family.
+* :func:`power_analysis` -- sample size for a follow-up study from the observed effect.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats as sps
+
+__all__ = [
+    "MixedModelResult",
+    "MixedModelTerm",
+    "PowerResult",
+    "TestResult",
+    "bootstrap_ci_rank_biserial_paired",
+    "bootstrap_ci_rank_biserial_unpaired",
+    "holm",
+    "mixed_model",
+    "power_analysis",
+    "rank_biserial_paired",
+    "rank_biserial_unpaired",
+    "rank_sum",
+    "signed_rank",
+    "significance_stars",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_BOOTSTRAP = 2000
+DEFAULT_SEED = 0
+
+
+@dataclass(frozen=True)
+class TestResult:
+    """One test of one metric.
+
+    Attributes
+    ----------
+    test : str
+        ``rank_sum`` or ``signed_rank``.
+    n : int
+        Observations used: ``len(x) + len(y)`` for the rank-sum test, the number of pairs for the
+        signed-rank test (pairs with zero difference included; scipy drops them internally).
+    statistic : float
+        scipy's statistic: U of ``x`` (rank-sum); min(W+, W-) (signed-rank, two-sided).
+    p_value : float
+    effect_size : float
+        Rank-biserial correlation in [-1, 1]; positive when ``x`` tends to exceed ``y``.
+    ci_low, ci_high : float
+        Percentile-bootstrap 95 % CI of the effect size (NaN when it cannot be computed).
+    note : str
+        Why a value is NaN, or other caveats (ties, all differences zero, ...).
+    """
+
+    test: str
+    n: int
+    statistic: float
+    p_value: float
+    effect_size: float
+    ci_low: float
+    ci_high: float
+    note: str = ""
+
+
+def _clean(values: np.ndarray, name: str) -> np.ndarray:
+    v = np.asarray(values, dtype=float).ravel()
+    return v[np.isfinite(v)]
+
+
+def rank_biserial_unpaired(x: np.ndarray, y: np.ndarray) -> float:
+    """Rank-biserial correlation of two independent samples: ``2 U_x / (n_x n_y) - 1``.
+
+    Equals P(X > Y) - P(X < Y) with ties counted half (midranks), i.e. Cliff's delta.
+
+    Parameters
+    ----------
+    x : array-like, shape (n_x,)
+    y : array-like, shape (n_y,)
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if len(x) == 0 or len(y) == 0:
+        raise ValueError("rank_biserial_unpaired: both samples need at least one value")
+    ranks = sps.rankdata(np.concatenate([x, y]))
+    u_x = ranks[: len(x)].sum() - len(x) * (len(x) + 1) / 2.0
+    return float(2.0 * u_x / (len(x) * len(y)) - 1.0)
+
+
+def rank_biserial_paired(x: np.ndarray, y: np.ndarray) -> float:
+    """Matched-pairs rank-biserial correlation ``(W+ - W-) / (W+ + W-)``.
+
+    ``d = x - y``; zero differences are dropped (as ``scipy.stats.wilcoxon``'s default
+    ``zero_method="wilcox"``); the absolute differences are ranked with midranks.
+
+    Parameters
+    ----------
+    x, y : array-like, shape (n,)
+        Paired values (row i of both is participant i).
+
+    Returns
+    -------
+    float
+        NaN when every difference is zero.
+    """
+    d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
+    d = d[d != 0]
+    if d.size == 0:
+        return math.nan
+    r = sps.rankdata(np.abs(d))
+    w_plus = r[d > 0].sum()
+    w_minus = r[d < 0].sum()
+    return float((w_plus - w_minus) / (w_plus + w_minus))
+
+
+def bootstrap_ci_rank_biserial_unpaired(
+    x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED, level: float = 0.95
+) -> tuple[float, float]:
+    """Percentile-bootstrap CI of :func:`rank_biserial_unpaired`, resampling x and y independently.
+
+    Vectorised: one ``rankdata`` call over an (n_boot, n_x + n_y) array.
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    nx, ny = len(x), len(y)
+    if nx < 2 or ny < 2:
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    bx = x[rng.integers(0, nx, size=(n_boot, nx))]
+    by = y[rng.integers(0, ny, size=(n_boot, ny))]
+    ranks = sps.rankdata(np.concatenate([bx, by], axis=1), axis=1)
+    u_x = ranks[:, :nx].sum(axis=1) - nx * (nx + 1) / 2.0
+    r = 2.0 * u_x / (nx * ny) - 1.0
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(r, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def bootstrap_ci_rank_biserial_paired(
+    x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED, level: float = 0.95
+) -> tuple[float, float]:
+    """Percentile-bootstrap CI of :func:`rank_biserial_paired`, resampling participants (pairs).
+
+    Resamples in which every difference is zero have no effect size and are left out.
+    """
+    d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
+    n = len(d)
+    if n < 2 or np.all(d == 0):
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    bd = d[rng.integers(0, n, size=(n_boot, n))]
+    ranks = sps.rankdata(np.abs(bd), axis=1)
+    zeros = (bd == 0).sum(axis=1, keepdims=True)
+    ranks = ranks - zeros  # the zeros tie at the bottom; the others' ranks among non-zeros
+    w_plus = np.where(bd > 0, ranks, 0.0).sum(axis=1)
+    w_minus = np.where(bd < 0, ranks, 0.0).sum(axis=1)
+    total = w_plus + w_minus
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = (w_plus - w_minus) / total
+    r = r[total > 0]
+    if r.size == 0:
+        return math.nan, math.nan
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(r, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def rank_sum(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> TestResult:
+    """Wilcoxon rank-sum test (two-sided), the paper's test.
+
+    Parameters
+    ----------
+    x : array-like, shape (n_x,)
+        Values of the first modality (M1); NaN values are dropped.
+    y : array-like, shape (n_y,)
+        Values of the second modality (M2).
+
+    Returns
+    -------
+    TestResult
+        ``p_value`` is ``scipy.stats.mannwhitneyu(x, y, alternative="two-sided", method="auto")``.
+    """
+    x = _clean(x, "x")
+    y = _clean(y, "y")
+    n = len(x) + len(y)
+    if len(x) < 1 or len(y) < 1:
+        return TestResult("rank_sum", n, math.nan, math.nan, math.nan, math.nan, math.nan, "needs at least one value per modality")
+    res = sps.mannwhitneyu(x, y, alternative="two-sided", method="auto")
+    es = rank_biserial_unpaired(x, y)
+    lo, hi = bootstrap_ci_rank_biserial_unpaired(x, y, n_boot=n_boot, seed=seed)
+    n_ties = len(np.concatenate([x, y])) - len(np.unique(np.concatenate([x, y])))
+    note = f"{n_ties} tied values" if n_ties else ""
+    return TestResult("rank_sum", n, float(res.statistic), float(res.pvalue), es, lo, hi, note)
+
+
+def signed_rank(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> TestResult:
+    """Wilcoxon signed-rank test on paired values, the primary test of the within-subject design.
+
+    Parameters
+    ----------
+    x, y : array-like, shape (n,)
+        Per-participant values of M1 and M2, row i of both being participant i.  Pairs with a NaN
+        on either side are dropped.
+
+    Returns
+    -------
+    TestResult
+        ``p_value`` is ``scipy.stats.wilcoxon(x, y)`` (default arguments).
+    """
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    if x.shape != y.shape:
+        raise ValueError(f"signed_rank: x and y must be paired (same length), got {len(x)} and {len(y)}")
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    n = len(x)
+    d = x - y
+    if n < 1:
+        return TestResult("signed_rank", n, math.nan, math.nan, math.nan, math.nan, math.nan, "no complete pairs")
+    if np.all(d == 0):
+        return TestResult("signed_rank", n, math.nan, math.nan, math.nan, math.nan, math.nan, "every paired difference is zero")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = sps.wilcoxon(x, y)
+    es = rank_biserial_paired(x, y)
+    lo, hi = bootstrap_ci_rank_biserial_paired(x, y, n_boot=n_boot, seed=seed)
+    notes = []
+    n_zero = int(np.sum(d == 0))
+    if n_zero:
+        notes.append(f"{n_zero} zero differences dropped")
+    absd = np.abs(d[d != 0])
+    n_ties = len(absd) - len(np.unique(absd))
+    if n_ties:
+        notes.append(f"{n_ties} tied |differences|")
+    notes.extend(str(w.message) for w in caught)
+    return TestResult("signed_rank", n, float(res.statistic), float(res.pvalue), es, lo, hi, "; ".join(notes))
+
+
+def holm(p_values: list[float] | np.ndarray, alpha: float = 0.05) -> np.ndarray:
+    """Holm-corrected p-values of one family (statsmodels ``multipletests(method="holm")``).
+
+    NaN entries (tests that could not run) stay NaN and are not counted in the family.
+
+    Parameters
+    ----------
+    p_values : array-like, shape (m,)
+
+    Returns
+    -------
+    ndarray, shape (m,)
+    """
+    from statsmodels.stats.multitest import multipletests
+
+    p = np.asarray(p_values, dtype=float)
+    out = np.full(p.shape, math.nan)
+    ok = np.isfinite(p)
+    if ok.any():
+        out[ok] = multipletests(p[ok], alpha=alpha, method="holm")[1]
+    return out
+
+
+def significance_stars(p: float) -> str:
+    """The paper's marks: ``*`` p < 0.05, ``**`` p < 0.01, ``***`` p < 0.001, ``n.s.`` otherwise."""
+    if not np.isfinite(p):
+        return ""
+    if p < 0.001:
+        return "***"
+    if p < 0.01:
+        return "**"
+    if p < 0.05:
+        return "*"
+    return "n.s."
+
+
+@dataclass(frozen=True)
+class MixedModelTerm:
+    """One fixed effect of the mixed model (units of the metric)."""
+
+    term: str
+    estimate: float
+    se: float
+    ci_low: float
+    ci_high: float
+    p_value: float
+
+
+@dataclass(frozen=True)
+class MixedModelResult:
+    """``metric ~ modality + repetition`` with a random intercept per participant.
+
+    Attributes
+    ----------
+    metric : str
+    n_obs, n_groups : int
+    terms : list of MixedModelTerm
+        Intercept, the modality contrast (``modality[T.<second>]``: second minus first) and the slope
+        per repetition.
+    group_var : float
+        Variance of the random intercept.
+    converged : bool
+    note : str
+        Warnings raised while fitting, or the error if it failed (then ``terms`` is empty).
+    """
+
+    metric: str
+    n_obs: int
+    n_groups: int
+    terms: list[MixedModelTerm] = field(default_factory=list)
+    group_var: float = math.nan
+    converged: bool = False
+    note: str = ""
+
+
+def mixed_model(metric: str, values: np.ndarray, modality: list[str], repetition: np.ndarray, participant: list[str], reference: str | None = None) -> MixedModelResult:
+    """Fit a linear mixed model over every demonstration (statsmodels ``mixedlm``).
+
+    ``value ~ modality + repetition``, random intercept per participant, REML.  Never raises for a
+    fit that fails: the failure is returned in ``note`` with ``converged=False``.
+
+    Parameters
+    ----------
+    metric : str
+        Name, for the result.
+    values : array-like, shape (n,)
+    modality : sequence of str, length n
+    repetition : array-like, shape (n,)
+        1-based demo number within the participant and modality.
+    participant : sequence of str, length n
+    reference : str, optional
+        The reference modality (default: the first in sorted order).
+    """
+    import pandas as pd
+    import statsmodels.formula.api as smf
+
+    df = pd.DataFrame({"value": np.asarray(values, dtype=float), "modality": list(modality), "repetition": np.asarray(repetition, dtype=float), "participant": list(participant)})
+    df = df[np.isfinite(df["value"])]
+    n_obs, n_groups = len(df), df["participant"].nunique()
+    levels = sorted(df["modality"].unique())
+    if reference is not None and reference in levels:
+        levels.remove(reference)
+        levels.insert(0, reference)
+    if len(levels) < 2 or n_groups < 2 or n_obs < 6:
+        return MixedModelResult(metric, n_obs, n_groups, note=f"too little data to fit (observations {n_obs}, participants {n_groups}, modalities {len(levels)})")
+    formula = f"value ~ C(modality, Treatment(reference={levels[0]!r})) + repetition"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            fit = smf.mixedlm(formula, df, groups=df["participant"]).fit(reml=True)
+        except Exception as exc:  # singular design, failed optimisation: report, do not crash
+            log.warning("mixed model for %s failed: %s", metric, exc)
+            return MixedModelResult(metric, n_obs, n_groups, note=f"fit failed: {type(exc).__name__}: {exc}")
+    notes = sorted({str(w.message).splitlines()[0] for w in caught})
+    ci = fit.conf_int()
+    terms = []
+    for name in fit.fe_params.index:
+        label = name
+        if name.startswith("C(modality"):
+            label = "modality[T." + name.split("[T.")[-1].rstrip("]") + "]"
+        terms.append(
+            MixedModelTerm(
+                term=label,
+                estimate=float(fit.fe_params[name]),
+                se=float(fit.bse_fe[name]),
+                ci_low=float(ci.loc[name, 0]),
+                ci_high=float(ci.loc[name, 1]),
+                p_value=float(fit.pvalues[name]),
+            )
+        )
+    group_var = float(np.asarray(fit.cov_re)[0, 0]) if np.size(fit.cov_re) else math.nan
+    converged = bool(getattr(fit, "converged", True))
+    return MixedModelResult(metric, n_obs, n_groups, terms, group_var, converged, "; ".join(notes))
+
+
+@dataclass(frozen=True)
+class PowerResult:
+    """Planning a follow-up study from an observed paired effect.
+
+    Attributes
+    ----------
+    metric : str
+    n_pairs : int
+        Pairs observed.
+    effect_dz : float
+        Cohen's d_z = mean(d) / sd(d) of the paired differences ``d = x - y``.
+    power_observed : float
+        Power of a two-sided paired t-test with ``n_pairs`` at ``alpha`` for ``effect_dz``.
+    n_t_test : float
+        Pairs for ``target_power`` with the paired t-test (statsmodels ``TTestPower``).
+    n_signed_rank : float
+        The same divided by the Wilcoxon signed-rank test's asymptotic relative efficiency, 3/pi
+        (Lehmann 1975): a planning figure for the nonparametric test.
+    note : str
+    """
+
+    metric: str
+    n_pairs: int
+    effect_dz: float
+    power_observed: float
+    n_t_test: float
+    n_signed_rank: float
+    note: str = ""
+
+
+def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 0.05, target_power: float = 0.8) -> PowerResult:
+    """Power and follow-up sample size from per-participant pairs (statsmodels ``TTestPower``).
+
+    Parameters
+    ----------
+    metric : str
+    x, y : array-like, shape (n,)
+        Paired per-participant values (M1, M2).
+    """
+    from statsmodels.stats.power import TTestPower
+
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    ok = np.isfinite(x) & np.isfinite(y)
+    d = x[ok] - y[ok]
+    n = len(d)
+    if n < 3:
+        return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, "needs at least 3 pairs")
+    sd = float(np.std(d, ddof=1))
+    if sd == 0:
+        return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, "paired differences have zero spread")
+    dz = float(np.mean(d) / sd)
+    analysis = TTestPower()
+    notes = []
+
+    def power_at(nobs: float) -> float:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pw = float(analysis.power(effect_size=abs(dz), nobs=nobs, alpha=alpha, alternative="two-sided"))
+        if not np.isfinite(pw):  # the noncentral t fails for very large effects: normal approximation
+            pw = float(sps.norm.sf(sps.norm.isf(alpha / 2.0) - abs(dz) * math.sqrt(nobs)))
+            if "normal approximation" not in " ".join(notes):
+                notes.append("power from the normal approximation (noncentral t overflowed)")
+        return pw
+
+    power = power_at(n)
+    if power_at(2) >= target_power:
+        n_t = 2.0
+        notes.append(f"2 pairs already reach power {target_power}")
+    else:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                n_t = float(analysis.solve_power(effect_size=abs(dz), alpha=alpha, power=target_power, alternative="two-sided"))
+            if not np.isfinite(n_t):
+                raise ValueError("no finite solution")
+        except Exception as exc:  # vanishing effects have no finite solution
+            n_t = math.nan
+            notes.append(f"no sample size found for power {target_power} ({exc})")
+    return PowerResult(metric, n, dz, power, n_t, n_t / (3.0 / math.pi), "; ".join(notes))
