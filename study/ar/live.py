@@ -383,8 +383,15 @@ def run_live_demo(
     of a simulated participant), then closes the recording; the loop keeps streaming if it is still
     running.  A tracker that dropped out leaves the recording with ``clean_stop: false``.
     """
-    loop.start()
-    loop.start_recording(path, meta)
+    if loop.running:
+        loop.start_recording(path, meta)
+    else:  # open the file first, so the very first tracker frame is in it
+        loop.start_recording(path, meta)
+        try:
+            loop.start()
+        except BaseException as exc:
+            loop.stop_recording(clean=False, reason=f"device lost: {exc}")
+            raise
     ended = loop.wait(duration_s)
     if loop.error is not None:
         side = loop.stop_recording(clean=False, reason=f"device lost: {loop.error}")

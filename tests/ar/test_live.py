@@ -1,0 +1,123 @@
+"""The live loop on a replayed tracker stream: recording, verdicts, stream, and a tracker drop-out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyigtl
+import pytest
+
+from study.ar.live import LiveLoop, ReplaySource, frames_from_motion, run_live_demo
+from study.ar.server import HeadsetServer
+from study.data import read_demo
+from study.devices.base import FrameStatus, PoseFrame
+from study.errors import DeviceError, StudyError
+from study.robot.kinematics import LWR4
+from study.sim.rig import stylus_pose_from_tip
+
+
+def scripted_stream(proto, rig, n_good=40):
+    """Frames: n_good on the contour aimed at the RCM, 10 out of reach, 5 occluded, 10 on the contour again."""
+    rcm = proto.rcm.point_mm
+    good = proto.contour.sample(n_good + 10)
+    far = np.repeat((rcm + [0.0, 700.0, -900.0])[None], 10, axis=0)
+    gap = np.repeat(good[:1], 5, axis=0)
+    tips = np.concatenate([good[:n_good], far, gap, good[n_good:]])
+    dirs = (rcm - tips) / np.linalg.norm(rcm - tips, axis=1, keepdims=True)
+    missing = np.zeros(len(tips), dtype=bool)
+    missing[n_good + 10 : n_good + 15] = True
+    expect = np.array([1] * n_good + [0] * 10 + [0] * 5 + [1] * 10)
+    frames = frames_from_motion(tips, dirs, lambda p, d: stylus_pose_from_tip(p, d, rig), first_frame=100, missing=missing)
+    return frames, tips, missing, expect
+
+
+def test_recorded_m2_demo_carries_joints_and_feasibility(tmp_path, proto, rig, evaluator, headset_frames):
+    frames, tips, missing, expect = scripted_stream(proto, rig)
+    server = HeadsetServer(port=0).start()
+    client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
+    try:
+        loop = LiveLoop(ReplaySource(frames, 60.0), evaluator, headset_frames, server, keep_latency=True)
+        path = tmp_path / "sub-01" / "M2" / "demo-1.tsv"
+        side = run_live_demo(loop, path, {"modality": "M2", "source_device": "replay", "rate_hz": 60.0, "synthetic": True})
+        state = client.wait_for_message("ArState", timeout=2.0)
+        loop.stop()
+    finally:
+        client.stop()
+        server.stop()
+    assert side["clean_stop"] is True
+    assert side["n_rows"] == len(frames)
+    table = read_demo(path, strict=True)
+    assert table.columns[:4] == ("t_s", "x_mm", "y_mm", "z_mm")
+    np.testing.assert_array_equal(table.column("frame"), np.arange(100, 100 + len(frames)))
+    valid = table.column("valid") > 0.5
+    np.testing.assert_array_equal(valid, ~missing)
+    np.testing.assert_allclose(table.points_mm[valid], tips[valid], atol=1e-5)  # eq. (1) vs ground truth
+    feasible = table.column("feasible")
+    solved = np.isfinite(feasible)
+    assert solved.sum() >= len(frames) - 3  # at 60 Hz the solver keeps up (skips only under heavy load)
+    np.testing.assert_array_equal(feasible[solved], expect[solved])
+    # the recorded joints put the instrument tip on the recorded probe tip, for every feasible row
+    robot = LWR4(tool_length_m=proto.tool.shaft_length_mm / 1000.0)
+    q = np.column_stack([table.column(f"q{i}_rad") for i in range(1, 8)])
+    for row in np.flatnonzero(feasible == 1):
+        np.testing.assert_allclose(robot.tool_tip(q[row]) * 1000.0, table.points_mm[row], atol=0.01)
+    assert np.all(np.isnan(q[missing]))
+    assert side["feasibility"]["n_feasible"] == int(np.sum(feasible == 1))
+    assert side["feasibility"]["fraction_feasible"] == pytest.approx(np.sum(feasible == 1) / np.sum(solved & valid))
+    assert loop.stats.frames_received == len(frames)
+    assert state is not None and state.string.split()[0] == "feasible"  # the last frames are on the contour
+
+
+class DroppingSource:
+    """A source whose cable is pulled after ``n`` frames."""
+
+    def __init__(self, frames, n):
+        self.inner = ReplaySource(frames, 200.0)
+        self.n = n
+
+    def connect(self):
+        self.inner.connect()
+
+    def read(self, timeout_s=1.0):
+        if self.n == 0:
+            raise DeviceError("Polaris stopped answering (simulated cable pull)")
+        self.n -= 1
+        return self.inner.read(timeout_s)
+
+    def close(self):
+        self.inner.close()
+
+
+def test_tracker_drop_out_keeps_the_rows(tmp_path, proto, rig, evaluator, headset_frames):
+    frames, *_ = scripted_stream(proto, rig)
+    loop = LiveLoop(DroppingSource(frames, 12), evaluator, headset_frames)
+    path = tmp_path / "demo-1.tsv"
+    side = run_live_demo(loop, path, {"modality": "M2"}, duration_s=5.0)
+    loop.stop()
+    assert side["clean_stop"] is False
+    assert "device lost" in side["stop_reason"] and "cable pull" in side["stop_reason"]
+    table = read_demo(path, strict=True)
+    assert len(table.data) == 12
+    assert isinstance(loop.error, DeviceError)
+
+
+def test_only_one_recording_at_a_time(tmp_path, proto, rig, evaluator, headset_frames):
+    frames, *_ = scripted_stream(proto, rig)
+    loop = LiveLoop(ReplaySource(frames, 60.0), evaluator, headset_frames)
+    loop.start_recording(tmp_path / "demo-1.tsv")
+    with pytest.raises(StudyError, match="already recording to .*demo-1.tsv"):
+        loop.start_recording(tmp_path / "demo-2.tsv")
+    side = loop.stop_recording()
+    assert side["n_rows"] == 0 and side["clean_stop"] is True
+    assert loop.stop_recording() is None
+
+
+def test_replay_source_stamps_and_ends():
+    f = PoseFrame(1, 0.0, "probe", np.eye(4), 0.1, FrameStatus.OK)
+    src = ReplaySource([[f], [f]], 100.0)
+    with pytest.raises(DeviceError, match="not connected"):
+        src.read()
+    src.connect()
+    a, b = src.read()[0], src.read()[0]
+    assert b.host_time_s - a.host_time_s == pytest.approx(0.01, abs=0.008)
+    with pytest.raises(DeviceError, match="all 2 frames played"):
+        src.read()
