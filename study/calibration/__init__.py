@@ -13,6 +13,7 @@ Frames follow ``docs/conventions.md``; everything is in millimetres.  See ``docs
 """
 
 from study.calibration.chain import tip2base, tip_in_base, tip_transform
+from study.calibration.errors import CalibrationError
 from study.calibration.hand_eye import HAND_EYE_METHODS, HandEyeResult, eye_to_hand, hand_eye_residuals_mm
 from study.calibration.pivot import PivotResult, pivot_calibration
 from study.calibration.registration import RegistrationResult, expected_tre_mm, register_points
@@ -20,6 +21,7 @@ from study.calibration.validation import ErrorSummary, summarize_errors, validat
 
 __all__ = [
     "HAND_EYE_METHODS",
+    "CalibrationError",
     "ErrorSummary",
     "HandEyeResult",
     "PivotResult",

@@ -36,6 +36,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from study.calibration.errors import CalibrationError
 from study.geometry import check_transforms, invert, rotation_angle_deg
 
 __all__ = [
@@ -116,7 +117,7 @@ def _check_inputs(tcp2base: np.ndarray, ref2tracker: np.ndarray) -> tuple[np.nda
         try:
             T = check_transforms(value, name=name, tol=_INPUT_TOL)
         except ValueError as exc:
-            raise ValueError(
+            raise CalibrationError(
                 f"eye_to_hand: {exc}; pass rigid poses of shape (n, 4, 4) in mm (orthonormal rotation, bottom row 0 0 0 1)"
             ) from None
         T = T.copy()
@@ -126,11 +127,11 @@ def _check_inputs(tcp2base: np.ndarray, ref2tracker: np.ndarray) -> tuple[np.nda
         out.append(T)
     tcp, ref = out
     if len(tcp) != len(ref):
-        raise ValueError(
+        raise CalibrationError(
             f"eye_to_hand: got {len(tcp)} robot poses but {len(ref)} tracker poses; pass one tracker pose per robot configuration"
         )
     if len(tcp) < MIN_HAND_EYE_POSES:
-        raise ValueError(
+        raise CalibrationError(
             f"eye_to_hand: got {len(tcp)} poses, need at least {MIN_HAND_EYE_POSES} (the protocol uses 50); "
             "move the robot to more configurations"
         )
@@ -147,7 +148,7 @@ def _axis_spread_deg(R: np.ndarray) -> tuple[float, float]:
 def _check_motion(tcp2base: np.ndarray) -> None:
     s0, s1 = _axis_spread_deg(tcp2base[:, :3, :3])
     if s1 < MIN_AXIS_SPREAD_DEG:
-        raise ValueError(
+        raise CalibrationError(
             f"eye_to_hand: degenerate motion: the flange rotations are all about one axis (RMS {s0:.1f} deg about "
             f"it, {s1:.2f} deg about any other; need >= {MIN_AXIS_SPREAD_DEG} deg); move the robot through "
             "configurations that rotate the flange about at least two different axes (vary A4-A7, not one joint)"
@@ -390,7 +391,7 @@ def eye_to_hand(
         one axis), or an unknown method.
     """
     if method not in HAND_EYE_METHODS:
-        raise ValueError(f"eye_to_hand: unknown method {method!r}; choose one of {', '.join(HAND_EYE_METHODS)}")
+        raise CalibrationError(f"eye_to_hand: unknown method {method!r}; choose one of {', '.join(HAND_EYE_METHODS)}")
     tcp, ref = _check_inputs(tcp2base, ref2tracker)
     _check_motion(tcp)
     if reject_outliers is None:
@@ -399,7 +400,7 @@ def eye_to_hand(
     inliers = np.ones(n, dtype=bool)
     if reject_outliers:
         if inlier_threshold_mm <= 0:
-            raise ValueError(f"eye_to_hand: inlier_threshold_mm must be > 0, got {inlier_threshold_mm}")
+            raise CalibrationError(f"eye_to_hand: inlier_threshold_mm must be > 0, got {inlier_threshold_mm}")
         rng = rng if rng is not None else np.random.default_rng(0)
         sample = min(max(MIN_HAND_EYE_POSES + 3, n // 6), 10)
         inliers = _ransac(
@@ -407,7 +408,7 @@ def eye_to_hand(
             sample_size=sample, min_angle_deg=min_pair_angle_deg, rng=rng,
         )
         if inliers.sum() < MIN_HAND_EYE_POSES:
-            raise ValueError(
+            raise CalibrationError(
                 f"eye_to_hand: outlier rejection kept {inliers.sum()} poses within {inlier_threshold_mm} mm; "
                 "check the tracker saw the whole reference tool, or raise inlier_threshold_mm"
             )

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from study.calibration.errors import CalibrationError
 from study.geometry import check_transforms
 
 __all__ = ["MIN_PIVOT_POSES", "MIN_ROTATION_SPREAD_DEG", "PivotResult", "pivot_calibration", "rotation_spread_deg"]
@@ -141,17 +142,17 @@ def pivot_calibration(
     try:
         T = check_transforms(tool2tracker, name="tool2tracker", tol=_INPUT_TOL)
     except ValueError as exc:
-        raise ValueError(f"pivot calibration: {exc}; pass rigid marker poses (n, 4, 4) in mm") from None
+        raise CalibrationError(f"pivot calibration: {exc}; pass rigid marker poses (n, 4, 4) in mm") from None
     n = len(T)
     if n < MIN_PIVOT_POSES:
-        raise ValueError(
+        raise CalibrationError(
             f"pivot calibration: got {n} poses, need at least {MIN_PIVOT_POSES}; "
             "record more poses while you rotate the probe about its tip (a few hundred is usual)"
         )
     R, t = T[:, :3, :3], T[:, :3, 3]
     spread = rotation_spread_deg(R)
     if spread < MIN_ROTATION_SPREAD_DEG:
-        raise ValueError(
+        raise CalibrationError(
             f"pivot calibration: the poses are rank-deficient, the probe rotated only {spread:.2f} deg "
             f"about its least-rotated axis (need >= {MIN_ROTATION_SPREAD_DEG} deg): rotate the probe about its "
             "tip, with the tip in the divot, tilting it 20-40 deg in two directions (a cone), not about one axis"
@@ -159,7 +160,7 @@ def pivot_calibration(
     inliers = np.ones(n, dtype=bool)
     if ransac:
         if inlier_threshold_mm <= 0:
-            raise ValueError(f"pivot calibration: inlier_threshold_mm must be > 0, got {inlier_threshold_mm}")
+            raise CalibrationError(f"pivot calibration: inlier_threshold_mm must be > 0, got {inlier_threshold_mm}")
         rng = rng if rng is not None else np.random.default_rng(0)
         best_count, best_err = -1, np.inf
         for _ in range(int(iterations)):
@@ -174,7 +175,7 @@ def pivot_calibration(
             if count > best_count or (count == best_count and err < best_err):
                 best_count, best_err, inliers = count, err, mask
         if best_count < MIN_PIVOT_POSES:
-            raise ValueError(
+            raise CalibrationError(
                 f"pivot calibration: RANSAC found no consensus of {MIN_PIVOT_POSES} poses within "
                 f"{inlier_threshold_mm} mm; check that the tip stayed in the divot, or raise inlier_threshold_mm"
             )

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from study.calibration.errors import CalibrationError
+
 __all__ = ["MIN_POINTS", "RegistrationResult", "expected_tre_mm", "register_points"]
 
 MIN_POINTS = 3
@@ -67,9 +69,9 @@ class RegistrationResult:
 def _check_points(p: np.ndarray, name: str) -> np.ndarray:
     p = np.asarray(p, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"register_points: {name}: expected points of shape (n, 3) in mm, got shape {p.shape}")
+        raise CalibrationError(f"register_points: {name}: expected points of shape (n, 3) in mm, got shape {p.shape}")
     if not np.all(np.isfinite(p)):
-        raise ValueError(f"register_points: {name}: expected finite coordinates, got NaN or inf; drop unmeasured points")
+        raise CalibrationError(f"register_points: {name}: expected finite coordinates, got NaN or inf; drop unmeasured points")
     return p
 
 
@@ -100,16 +102,16 @@ def register_points(p_in_a: np.ndarray, p_in_b: np.ndarray) -> RegistrationResul
     a = _check_points(p_in_a, "p_in_a")
     b = _check_points(p_in_b, "p_in_b")
     if a.shape != b.shape:
-        raise ValueError(f"register_points: p_in_a has shape {a.shape} but p_in_b has shape {b.shape}; pass paired rows")
+        raise CalibrationError(f"register_points: p_in_a has shape {a.shape} but p_in_b has shape {b.shape}; pass paired rows")
     n = len(a)
     if n < MIN_POINTS:
-        raise ValueError(
+        raise CalibrationError(
             f"register_points: got {n} point pairs, need at least {MIN_POINTS} non-collinear points; collect more points"
         )
     for p, name in ((a, "p_in_a"), (b, "p_in_b")):
         s = _principal_extents(p)
         if s[0] <= 0 or s[1] / s[0] < _COLLINEAR_RATIO:
-            raise ValueError(
+            raise CalibrationError(
                 f"register_points: {name}: the {n} points are collinear (or coincide); need at least "
                 f"{MIN_POINTS} non-collinear points: collect points spread in two directions"
             )

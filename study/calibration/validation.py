@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from study.calibration.errors import CalibrationError
 from study.geometry import check_transform, check_transforms, transform_points
 
 __all__ = ["ErrorSummary", "summarize_errors", "validate_hand_eye"]
@@ -54,7 +55,7 @@ def summarize_errors(errors_mm: np.ndarray) -> ErrorSummary:
     """Median, sd (ddof 1) and max of position errors (n,) in mm; an empty or non-finite set is a ValueError."""
     e = np.asarray(errors_mm, dtype=float).ravel()
     if len(e) == 0 or not np.all(np.isfinite(e)):
-        raise ValueError("summarize_errors: expected at least one finite error (mm)")
+        raise CalibrationError("summarize_errors: expected at least one finite error (mm)")
     return ErrorSummary(
         errors_mm=e,
         median_mm=float(np.median(e)),
@@ -93,7 +94,7 @@ def validate_hand_eye(
     tcp = check_transforms(tcp2base, name="validation tcp2base", tol=1e-4)
     ref = check_transforms(ref2tracker, name="validation ref2tracker", tol=1e-4)
     if len(tcp) != len(ref):
-        raise ValueError(f"validate_hand_eye: {len(tcp)} robot poses but {len(ref)} tracker poses; pass one of each per configuration")
+        raise CalibrationError(f"validate_hand_eye: {len(tcp)} robot poses but {len(ref)} tracker poses; pass one of each per configuration")
     p = np.zeros(3) if point_in_ref_mm is None else np.asarray(point_in_ref_mm, dtype=float)
     predicted = transform_points(tcp @ Y, p)
     measured = transform_points(X @ ref, p)
