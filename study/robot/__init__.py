@@ -3,12 +3,21 @@
 Pure numpy; no I/O except the reproduction run files (:mod:`study.robot.runfile`).
 """
 
+from study.robot.control import ControllerSettings, ReproductionRun, StepResult, control_step, damped_pinv, reproduce
+from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_state
 from study.robot.rcm import RcmIkResult, RcmStatus, insertion_depth, rcm_distance, reach_shell_m, solve_rcm_ik
 
 __all__ = [
     "LWR4",
     "ChainState",
+    "ControllerSettings",
+    "ReproductionError",
+    "ReproductionRun",
+    "StepResult",
+    "control_step",
+    "damped_pinv",
+    "reproduce",
     "RcmIkResult",
     "RcmStatus",
     "chain_state",

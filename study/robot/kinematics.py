@@ -221,6 +221,19 @@ class ChainState:
         J[2, :n_active] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
         return J
 
+    def tip_and_wrist_jacobians(self, wrist_to_tip_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(J, J_w)``, both (3, 7): tip and wrist position Jacobians (the controller's pair).
+
+        The tip lies ``D = wrist_to_tip_m`` along the shaft from the wrist, so
+        ``z_i x (X - p_i) = z_i x (w - p_i) + D z_i x a``: one Jacobian gives the other.  The wrist
+        columns of A5-A7 vanish by geometry (their axes pass through the wrist point).
+        """
+        Jw = self.position_jacobian(self.wrist_m, 5)
+        ax, ay, az = (float(v) for v in self.axis)
+        S = np.array([[0.0, -az, ay], [az, 0.0, -ax], [-ay, ax, 0.0]])  # S @ v = a x v
+        J = Jw + wrist_to_tip_m * (self.joint_axes @ S).T  # rows of Z @ S are z_i x a
+        return J, Jw
+
     def tip_jacobian(self) -> np.ndarray:
         """The 3x7 position Jacobian J of the tool tip (eq. 13)."""
         return self.position_jacobian(self.tip_m, 7)

@@ -7,18 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from study.protocol import load_protocol
 from study.robot import LWR4, RcmStatus, rcm_distance, solve_rcm_ik
-
-
-@pytest.fixture(scope="module")
-def proto():
-    return load_protocol()
-
-
-@pytest.fixture(scope="module")
-def robot(proto) -> LWR4:
-    return LWR4(proto.tool.shaft_length_mm / 1000.0)
 
 
 def _point_line_distance(p, a, d):

@@ -1,0 +1,469 @@
+"""Reproduction of a learned trajectory under the RCM: the null-space controller of eqs. (13)-(15).
+
+Two tasks with strict priority, at a fixed control period (FRI's 1 ms cycle by default):
+
+1. **tip tracking** (primary): ``Xdot = Xdot_d + K_p (X_d - X)`` through the damped pseudo-inverse
+   of the 3x7 tip Jacobian, ``qdot_1 = J^+ Xdot`` (eq. 13, first term);
+2. **RCM** (secondary): the wrist point q_w must lie on the line from the tip through the RCM, at
+   its fixed distance ``D = L + 0.078 m`` behind the tip.  Its target is
+   ``w* = X + D u`` with ``u = (P_rcm - X) / ||P_rcm - X||``, and the wrist velocity is
+   ``Xdot_w = dw*/dt + K_w (w* - w)`` (the method of the paper's ref. [32]; derivation in
+   ``docs/robot.md``).  It acts in the null space ``N = I - J^+ J`` of eq. (14).
+
+Two forms of the secondary term are offered:
+
+``"priority"`` (default)
+    ``qdot_w = (B J_w N)^+ B (Xdot_w - J_w J^+ Xdot)`` with ``B`` the 2x3 basis orthogonal to the
+    shaft: the null-space motion produces exactly the wrist velocity still missing after the
+    primary task (Siciliano-Slotine task priority).  ``N qdot_w = qdot_w`` since the solution lies in
+    the range of ``N``.
+``"paper"``
+    eq. (15) as printed, ``qdot_w = J_w^+ Xdot_w``, projected by ``N``.  The primary task's own wrist
+    motion is not compensated, so the RCM error is larger; kept for comparison (benchmark).
+
+Damped least squares near singularities (Nakamura / Chiaverini: the damping grows as the
+smallest singular value falls below a threshold), uniform scaling of ``qdot`` to the joint-velocity
+limits, and position limits enforced (and reported) at every step.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import make_interp_spline
+
+from study.robot.errors import ReproductionError
+from study.robot.kinematics import LWR4, ChainState, chain_state
+from study.robot.rcm import RcmIkResult, rcm_distance, solve_rcm_ik
+
+__all__ = [
+    "ControllerSettings",
+    "ReproductionRun",
+    "StepResult",
+    "control_step",
+    "damped_pinv",
+    "reproduce",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TOOL_LENGTH_M = 0.300  # the protocol's shaft (tool.shaft_length_mm = 300)
+SECONDARY_FORMS = ("priority", "paper")
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Gains and limits of the reproduction controller.
+
+    Attributes
+    ----------
+    period_s : float
+        Control period (s); FRI's cycle, 1 ms in the protocol.
+    tip_gain_per_s : float
+        K_p of the primary task (1/s).
+    rcm_gain_per_s : float
+        K_w of the wrist / RCM task (1/s).
+    singular_threshold_m : float
+        Below this smallest singular value of a Jacobian (m/rad) damping starts.
+    max_damping_m : float
+        Damping factor at a singular configuration (m/rad).
+    secondary : {"priority", "paper"}
+        Form of the null-space term (module docstring).
+    velocity_scale : float
+        Fraction of the joint-velocity limits the command may use (1.0 = the datasheet limits).
+    stop_rcm_error_m : float or None
+        Stop the run when e_rcm exceeds this (the protocol's ``rcm.max_error_mm``); None = never.
+    depth_range_m : (float, float)
+        Insertion depth range for the manual-insertion start (passed to :func:`solve_rcm_ik`).
+    """
+
+    period_s: float = 0.001
+    tip_gain_per_s: float = 60.0
+    rcm_gain_per_s: float = 60.0
+    singular_threshold_m: float = 0.04
+    max_damping_m: float = 0.04
+    secondary: str = "priority"
+    velocity_scale: float = 1.0
+    stop_rcm_error_m: float | None = None
+    depth_range_m: tuple[float, float] = (0.02, 0.22)
+
+    def __post_init__(self) -> None:
+        if not 1e-5 <= self.period_s <= 0.1:
+            raise ValueError(f"period_s must be between 1e-5 and 0.1 s, got {self.period_s}")
+        for name in ("tip_gain_per_s", "rcm_gain_per_s", "singular_threshold_m", "max_damping_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.tip_gain_per_s * self.period_s >= 1.0 or self.rcm_gain_per_s * self.period_s >= 1.0:
+            raise ValueError("gain x period must stay below 1 for a stable discrete loop; lower the gains or the period")
+        if self.secondary not in SECONDARY_FORMS:
+            raise ValueError(f"secondary must be one of {', '.join(SECONDARY_FORMS)}, got {self.secondary!r}")
+        if not 0 < self.velocity_scale <= 1.0:
+            raise ValueError(f"velocity_scale must be in (0, 1], got {self.velocity_scale}")
+
+
+def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
+    """:func:`damped_pinv` for a (2, n) matrix, with the 2x2 eigenvalue and inverse in closed form."""
+    G = T @ T.T
+    a, b, c = float(G[0, 0]), float(G[0, 1]), float(G[1, 1])
+    h = 0.5 * (a - c)
+    sigma2_min = max(0.5 * (a + c) - (h * h + b * b) ** 0.5, 0.0)
+    t2 = threshold * threshold
+    lam2 = 0.0 if sigma2_min >= t2 else (1.0 - sigma2_min / t2) * max_damping * max_damping
+    a += lam2
+    c += lam2
+    det = a * c - b * b
+    inv = np.array([[c / det, -b / det], [-b / det, a / det]])
+    return T.T @ inv, lam2**0.5
+
+
+def damped_pinv(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
+    """Damped least-squares inverse ``J^T (J J^T + lambda^2 I)^-1`` with singularity-adaptive damping.
+
+    ``lambda^2 = (1 - (sigma_min / threshold)^2) max_damping^2`` when the smallest singular value
+    ``sigma_min`` is below ``threshold``, else 0 (the exact pseudo-inverse ``J^T (J J^T)^-1`` of
+    eq. 13).
+
+    Parameters
+    ----------
+    J : ndarray, shape (m, n), m <= n, full row rank unless singular
+    threshold, max_damping : float
+
+    Returns
+    -------
+    J_pinv : ndarray, shape (n, m)
+    damping : float
+        The lambda used.
+    """
+    JJt = J @ J.T
+    sigma2_min = max(float(np.linalg.eigvalsh(JJt)[0]), 0.0)
+    t2 = threshold * threshold
+    lam2 = 0.0 if sigma2_min >= t2 else (1.0 - sigma2_min / t2) * max_damping * max_damping
+    if lam2 > 0.0:
+        JJt = JJt + lam2 * np.eye(JJt.shape[0])
+    return J.T @ np.linalg.inv(JJt), lam2**0.5
+
+
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """One control step: the joint velocity command and what it was computed from."""
+
+    qd: np.ndarray  # (7,) rad/s, after velocity scaling
+    state: ChainState
+    damping: float  # lambda of the primary task
+    saturated: bool  # the command was scaled down to the velocity limits
+    scale: float  # that scale factor (1.0 = none)
+
+
+def _perp_basis(a: np.ndarray) -> np.ndarray:
+    x, y, z = float(a[0]), float(a[1]), float(a[2])
+    u = (0.0, z, -y) if abs(x) < 0.9 else (-z, 0.0, x)
+    n = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) ** 0.5
+    u = (u[0] / n, u[1] / n, u[2] / n)
+    return np.array([u, (y * u[2] - z * u[1], z * u[0] - x * u[2], x * u[1] - y * u[0])])
+
+
+_EYE7 = np.eye(7)
+
+
+def control_step(
+    q: np.ndarray,
+    xd_m: np.ndarray,
+    vd_m_s: np.ndarray,
+    rcm_m: np.ndarray,
+    robot: LWR4,
+    settings: ControllerSettings,
+    state: ChainState | None = None,
+) -> StepResult:
+    """The joint velocity of eqs. (13)-(15) for one control period.
+
+    Parameters
+    ----------
+    q : ndarray, shape (7,)
+        Current joint angles (rad).
+    xd_m, vd_m_s : ndarray, shape (3,)
+        Desired tip position (m) and velocity (m/s) in {B} at this instant.
+    rcm_m : ndarray, shape (3,)
+    robot : LWR4
+    settings : ControllerSettings
+    state : ChainState, optional
+        Forward kinematics of ``q`` if already computed.
+    """
+    st = state if state is not None else chain_state(q, robot.tool_length_m)
+    x = st.tip_m
+    v = vd_m_s + settings.tip_gain_per_s * (xd_m - x)
+    D = robot.wrist_to_tip_m
+    J, Jw = st.tip_and_wrist_jacobians(D)
+    J_pinv, lam = damped_pinv(J, settings.singular_threshold_m, settings.max_damping_m)
+    qd1 = J_pinv @ v
+    N = _EYE7 - J_pinv @ J  # eq. (14)
+
+    # wrist target on the line tip -> RCM, at the rigid distance D behind the tip
+    u = rcm_m - x
+    r = float(np.sqrt(u @ u))
+    u = u / r
+    w_star = x + D * u
+    # d(w*)/dt for the commanded tip velocity v: v + D/r * (-(I - u u^T) v)
+    v_perp = v - u * float(u @ v)
+    vw = v - (D / r) * v_perp + settings.rcm_gain_per_s * (w_star - st.wrist_m)
+    if settings.secondary == "priority":
+        B = _perp_basis(st.axis)
+        T = B @ (Jw @ N)  # (2, 7): the wrist motions the null space can make
+        T_pinv, _ = _damped_pinv_2(T, settings.singular_threshold_m, settings.max_damping_m)
+        qd = qd1 + T_pinv @ (B @ (vw - Jw @ qd1))
+    else:  # eq. (15) as printed: qdot_w = J_w^+ Xdot_w, projected by N
+        Jw5 = Jw[:, :5]
+        Jw_pinv = np.zeros((7, 3))
+        Jw_pinv[:5], _ = damped_pinv(Jw5, settings.singular_threshold_m, settings.max_damping_m)
+        qd = qd1 + N @ (Jw_pinv @ vw)
+
+    limit = robot.velocity_limits_rad_s * settings.velocity_scale
+    ratio = float(np.max(np.abs(qd) / limit))
+    scale = 1.0
+    if ratio > 1.0:
+        scale = 1.0 / ratio
+        qd = qd * scale
+    return StepResult(qd=qd, state=st, damping=lam, saturated=ratio > 1.0, scale=scale)
+
+
+@dataclass(frozen=True, eq=False)
+class ReproductionRun:
+    """A reproduction as executed, sampled every control period.
+
+    Attributes
+    ----------
+    t_s : ndarray, shape (k,)
+    q : ndarray, shape (k, 7)
+        Joint angles (rad) at each instant.
+    qd : ndarray, shape (k, 7)
+        Joint velocity commanded over the following period (rad/s).
+    tip_mm : ndarray, shape (k, 3)
+        Tool tip from forward kinematics of ``q``, in {B}.
+    axis : ndarray, shape (k, 3)
+        Unit shaft direction from forward kinematics.
+    desired_mm : ndarray, shape (k, 3)
+        X_d resampled at ``t_s``.
+    e_tra_mm, e_rcm_mm : ndarray, shape (k,)
+        Eq. (17).
+    rcm_mm : ndarray, shape (3,)
+    start : RcmIkResult
+        The manual-insertion configuration.
+    saturated : ndarray of bool, shape (k,)
+        Steps whose command was scaled to the velocity limits.
+    limit_events : list of str
+        Joint position limits reached (the command was clamped there), one line each.
+    stopped_reason : str or None
+        Why the run ended early (e.g. e_rcm above the protocol's maximum), None if it completed.
+    settings : ControllerSettings
+    tool_length_m : float
+    """
+
+    t_s: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    tip_mm: np.ndarray
+    axis: np.ndarray
+    desired_mm: np.ndarray
+    e_tra_mm: np.ndarray
+    e_rcm_mm: np.ndarray
+    rcm_mm: np.ndarray
+    start: RcmIkResult | None
+    saturated: np.ndarray
+    limit_events: list[str] = field(default_factory=list)
+    stopped_reason: str | None = None
+    settings: ControllerSettings = field(default_factory=ControllerSettings)
+    tool_length_m: float = DEFAULT_TOOL_LENGTH_M
+
+    @property
+    def e_tra_max_mm(self) -> float:
+        return float(np.max(self.e_tra_mm)) if len(self.e_tra_mm) else float("nan")
+
+    @property
+    def e_rcm_max_mm(self) -> float:
+        return float(np.max(self.e_rcm_mm)) if len(self.e_rcm_mm) else float("nan")
+
+    @property
+    def completed(self) -> bool:
+        return self.stopped_reason is None
+
+    def max_velocity_ratio(self, robot: LWR4 | None = None) -> float:
+        """Largest |qd_i| / qd_max_i over the run (<= 1 means no velocity limit exceeded)."""
+        limits = (robot or LWR4(self.tool_length_m)).velocity_limits_rad_s
+        return float(np.max(np.abs(self.qd) / limits)) if len(self.qd) else 0.0
+
+    def summary(self) -> dict[str, Any]:
+        """Plain-JSON numbers for sidecars, logs and the console."""
+        return {
+            "n_steps": int(len(self.t_s)),
+            "duration_s": float(self.t_s[-1] - self.t_s[0]) if len(self.t_s) else 0.0,
+            "e_tra_max_mm": self.e_tra_max_mm,
+            "e_tra_rms_mm": float(np.sqrt(np.mean(self.e_tra_mm**2))) if len(self.t_s) else float("nan"),
+            "e_rcm_max_mm": self.e_rcm_max_mm,
+            "e_rcm_rms_mm": float(np.sqrt(np.mean(self.e_rcm_mm**2))) if len(self.t_s) else float("nan"),
+            "velocity_saturated_steps": int(np.count_nonzero(self.saturated)),
+            "max_velocity_ratio": self.max_velocity_ratio(),
+            "joint_limit_events": list(self.limit_events),
+            "completed": self.completed,
+            "stopped_reason": self.stopped_reason,
+        }
+
+
+def _check_inputs(t_s, desired_mm, rcm_mm, q0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    t = np.asarray(t_s, dtype=float)
+    X = np.asarray(desired_mm, dtype=float)
+    rcm = np.asarray(rcm_mm, dtype=float)
+    q0 = np.asarray(q0, dtype=float)
+    if t.ndim != 1 or len(t) < 2:
+        raise ReproductionError(f"t_s: expected shape (m,) with m >= 2 samples, got shape {t.shape}")
+    if X.shape != (len(t), 3):
+        raise ReproductionError(f"desired_mm: expected shape ({len(t)}, 3) to match t_s, got shape {X.shape}")
+    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(X)):
+        raise ReproductionError("t_s / desired_mm contain NaN or inf; drop invalid samples before reproducing")
+    if np.any(np.diff(t) <= 0):
+        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ReproductionError(f"t_s must increase strictly; sample {i + 1} ({t[i + 1]:.6f} s) does not come after {t[i]:.6f} s")
+    if rcm.shape != (3,) or not np.all(np.isfinite(rcm)):
+        raise ReproductionError(f"rcm_mm: expected 3 finite numbers, got {rcm.tolist()}")
+    if q0.shape != (7,) or not np.all(np.isfinite(q0)):
+        raise ReproductionError(f"q0: expected 7 finite joint angles (rad), got shape {q0.shape}")
+    return t, X, rcm, q0
+
+
+def resample_desired(t_s: np.ndarray, desired_mm: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """X_d and its velocity on the control grid: a cubic interpolating spline through the samples.
+
+    Returns
+    -------
+    t : ndarray, shape (k,)
+        ``t_s[0] + i * period_s``, the last one at or just after ``t_s[-1]`` (the target holds
+        still at X_d(t_end) from there).
+    xd_m : ndarray, shape (k, 3)
+    vd_m_s : ndarray, shape (k, 3)
+    """
+    k = min(3, len(t_s) - 1)
+    spline = make_interp_spline(t_s, desired_mm / 1000.0, k=k)
+    n = int(np.ceil((t_s[-1] - t_s[0]) / period_s - 1e-9)) + 1
+    t = t_s[0] + np.arange(n) * period_s
+    inside = np.minimum(t, t_s[-1])
+    vd = spline.derivative()(inside)
+    vd[t > t_s[-1]] = 0.0
+    return t, spline(inside), vd
+
+
+def reproduce(
+    t_s: np.ndarray,
+    desired_mm: np.ndarray,
+    rcm_mm: np.ndarray,
+    q0: np.ndarray,
+    *,
+    robot: LWR4 | None = None,
+    period_s: float = 0.001,
+    settings: ControllerSettings | None = None,
+) -> ReproductionRun:
+    """Reproduce a learned trajectory X_d under the RCM constraint (Sec. II-E, eqs. 13-15).
+
+    The run starts with the paper's manual insertion: the configuration with the tip at X_d(0) and
+    the shaft through the RCM, solved by :func:`solve_rcm_ik` warm-started from ``q0``.  The
+    controller then integrates ``q += qdot * period`` at every control period (the simulated robot
+    executes the command exactly; on the real arm FRI does).
+
+    Parameters
+    ----------
+    t_s : array-like, shape (m,)
+        Sample times of X_d (s), strictly increasing.
+    desired_mm : array-like, shape (m, 3)
+        X_d in {B} (mm).
+    rcm_mm : array-like, shape (3,)
+        The RCM point in {B} (mm).
+    q0 : array-like, shape (7,)
+        Warm start for the manual insertion (rad), e.g. the protocol's ``home_deg``.
+    robot : LWR4, optional
+        Default ``LWR4(0.300)``, the protocol's 300 mm shaft.
+    period_s : float
+        Control period (s); overrides ``settings.period_s``.
+    settings : ControllerSettings, optional
+
+    Returns
+    -------
+    ReproductionRun
+
+    Raises
+    ------
+    ReproductionError
+        Malformed input, or no feasible manual-insertion configuration at X_d(0) (the message gives
+        the solver's reason).
+    """
+    t_in, X, rcm, q0 = _check_inputs(t_s, desired_mm, rcm_mm, q0)
+    robot = robot or LWR4(DEFAULT_TOOL_LENGTH_M)
+    settings = replace(settings or ControllerSettings(), period_s=period_s)
+    rcm_m = rcm / 1000.0
+    t, xd, vd = resample_desired(t_in, X, settings.period_s)
+
+    start = solve_rcm_ik(xd[0], rcm_m, q0, robot, depth_range_m=settings.depth_range_m)
+    if not start.feasible:
+        raise ReproductionError(
+            f"manual insertion impossible: no configuration puts the tip at X_d(0) = {np.round(X[0], 1).tolist()} mm "
+            f"with the shaft through the RCM {np.round(rcm, 1).tolist()} mm ({start.status.value}: {start.message})"
+        )
+    n = len(t)
+    T = settings.period_s
+    L = robot.tool_length_m
+    limits = robot.position_limits_rad
+    Q = np.empty((n, 7))
+    QD = np.empty((n, 7))
+    tip = np.empty((n, 3))
+    axis = np.empty((n, 3))
+    saturated = np.zeros(n, dtype=bool)
+    events: list[str] = []
+    at_limit = np.zeros(7, dtype=bool)
+    stopped = None
+    stop_rcm = settings.stop_rcm_error_m
+    q = start.q.copy()
+    k_end = n
+    for k in range(n):
+        st = chain_state(q, L)
+        Q[k] = q
+        tip[k] = st.tip_m
+        axis[k] = st.axis
+        if stop_rcm is not None:
+            e_rcm = float(rcm_distance(rcm_m, st.tip_m, st.axis))
+            if e_rcm > stop_rcm:
+                stopped = f"e_rcm {e_rcm * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
+                QD[k] = 0.0
+                k_end = k + 1
+                break
+        step = control_step(q, xd[k], vd[k], rcm_m, robot, settings, state=st)
+        QD[k] = step.qd
+        saturated[k] = step.saturated
+        q = q + step.qd * T
+        over = np.abs(q) > limits
+        if over.any():
+            new = over & ~at_limit
+            for i in np.flatnonzero(new):
+                events.append(f"A{i + 1} reached its limit {np.degrees(limits[i]):.0f} deg at t = {t[k] + T:.3f} s")
+            q = np.clip(q, -limits, limits)
+        at_limit = over
+    if stopped:
+        log.warning("reproduction stopped: %s", stopped)
+    t, Q, QD, tip, axis, xd, saturated = (a[:k_end] for a in (t, Q, QD, tip, axis, xd, saturated))
+    e_tra = np.linalg.norm(tip - xd, axis=1) * 1000.0
+    e_rcm = np.asarray(rcm_distance(rcm_m, tip, axis)) * 1000.0
+    return ReproductionRun(
+        t_s=t,
+        q=Q,
+        qd=QD,
+        tip_mm=tip * 1000.0,
+        axis=axis,
+        desired_mm=xd * 1000.0,
+        e_tra_mm=e_tra,
+        e_rcm_mm=e_rcm,
+        rcm_mm=rcm,
+        start=start,
+        saturated=saturated,
+        limit_events=events,
+        stopped_reason=stopped,
+        settings=settings,
+        tool_length_m=L,
+    )

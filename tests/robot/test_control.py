@@ -1,0 +1,155 @@
+"""The reproduction controller (eqs. 13-15): errors recomputed from q, limits, singularities."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.interpolate import CubicSpline
+
+from study.robot import LWR4, ControllerSettings, ReproductionError, chain_state, control_step, damped_pinv, reproduce
+from study.robot.control import resample_desired
+
+
+def _line_distance(p, a, d):
+    v = p - a
+    return np.linalg.norm(v - np.outer(np.einsum("ij,ij->i", v, d), np.ones(3)) * d, axis=1)
+
+
+@pytest.fixture(scope="module")
+def contour_run(proto, robot, trajectory):
+    t, X = trajectory(proto, speed_mm_s=10.0)
+    return t, X, reproduce(t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot)
+
+
+def test_contour_meets_the_targets(contour_run, robot):
+    t, X, run = contour_run
+    k = len(run.t_s)
+    assert k == int(np.ceil((t[-1] - t[0]) / 0.001)) + 1 and run.t_s[-1] >= t[-1]
+    assert run.q.shape == (k, 7) and run.qd.shape == (k, 7) and run.tip_mm.shape == (k, 3)
+    assert run.completed and not run.limit_events
+    assert run.e_tra_max_mm <= 0.1
+    assert run.e_rcm_max_mm <= 0.5
+    assert run.max_velocity_ratio(robot) < 1.0 and not run.saturated.any()
+    assert np.all(np.abs(run.q) <= robot.position_limits_rad)
+
+
+def test_errors_recomputed_from_q_by_forward_kinematics(contour_run, proto, robot):
+    t, X, run = contour_run
+    idx = np.linspace(0, len(run.t_s) - 1, 60).astype(int)
+    tips = np.array([robot.tool_tip(q) for q in run.q[idx]]) * 1000.0
+    axes = np.array([robot.tool_axis(q) for q in run.q[idx]])
+    np.testing.assert_allclose(tips, run.tip_mm[idx], atol=1e-9)
+    e_rcm = _line_distance(np.broadcast_to(proto.rcm.point_mm, tips.shape), tips, axes)
+    np.testing.assert_allclose(e_rcm, run.e_rcm_mm[idx], atol=1e-9)
+    # the desired path is the input's not-a-knot cubic interpolant (peer: scipy's CubicSpline)
+    inside = run.t_s <= t[-1]
+    np.testing.assert_allclose(run.desired_mm[inside], CubicSpline(t, X)(run.t_s[inside]), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(run.tip_mm - run.desired_mm, axis=1), run.e_tra_mm, atol=1e-12)
+
+
+def test_integration_is_consistent(contour_run):
+    _, _, run = contour_run
+    np.testing.assert_allclose(np.diff(run.q, axis=0), run.qd[:-1] * 0.001, atol=1e-12)
+
+
+def test_start_is_the_manual_insertion(contour_run, proto):
+    t, X, run = contour_run
+    assert run.start.feasible
+    np.testing.assert_allclose(run.q[0], run.start.q)
+    assert np.linalg.norm(run.tip_mm[0] - X[0]) < 1e-4
+
+
+def test_paper_form_keeps_the_rcm_less_well(proto, robot, trajectory):
+    t, X = trajectory(proto, speed_mm_s=10.0, n=60)
+    t, X = t[:25], X[:25]  # the first part of the contour is enough to see it
+    q0 = np.radians(proto.robot.home_deg)
+    prio = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot)
+    paper = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot, settings=ControllerSettings(secondary="paper"))
+    assert paper.e_tra_max_mm <= 0.1  # the primary task does not care
+    assert paper.e_rcm_max_mm > 5 * prio.e_rcm_max_mm
+    assert paper.e_rcm_max_mm < 5.0
+
+
+def test_velocity_limits_hold_on_a_fast_trajectory(proto, robot, trajectory):
+    t, X = trajectory(proto, speed_mm_s=600.0, n=80)
+    run = reproduce(t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot)
+    assert run.saturated.any()
+    assert run.max_velocity_ratio(robot) <= 1.0 + 1e-12
+    assert run.summary()["velocity_saturated_steps"] == int(run.saturated.sum())
+    assert run.e_tra_max_mm > 0.5  # the arm cannot keep up, and says so through e_tra
+
+
+def test_joint_limit_is_clamped_and_reported(proto, trajectory):
+    start = reproduce(*trajectory(proto, n=20), proto.rcm.point_mm, np.radians(proto.robot.home_deg)).q[0]
+    tight = LWR4(0.3)
+    tight.position_limits_rad = LWR4.position_limits_rad.copy()
+    tight.position_limits_rad[0] = abs(start[0]) + np.radians(1.0)  # A1 may turn 1 deg further
+    # move the tip 40 mm sideways: A1 must turn more than 1 degree
+    t = np.linspace(0.0, 4.0, 40)
+    X = proto.contour.points_mm[0] + np.outer(np.sin(np.pi * t / 8.0), [0.0, -40.0, 0.0])
+    run = reproduce(t, X, proto.rcm.point_mm, start, robot=tight)
+    assert run.limit_events and run.limit_events[0].startswith("A1 reached its limit")
+    assert np.all(np.abs(run.q) <= tight.position_limits_rad + 1e-12)
+    assert run.summary()["joint_limit_events"] == run.limit_events
+
+
+def test_singular_configuration_gives_bounded_commands(robot):
+    q = np.zeros(7)  # stretched arm: the tip cannot move along the arm
+    st = chain_state(q, robot.tool_length_m)
+    J = st.tip_jacobian()
+    assert np.linalg.svd(J, compute_uv=False)[-1] < 1e-12
+    _, lam = damped_pinv(J, 0.04, 0.04)
+    assert lam == pytest.approx(0.04)
+    step = control_step(q, st.tip_m + [0.0, 0.0, 0.05], np.zeros(3), st.tip_m + [0.0, 0.0, 0.1], robot, ControllerSettings())
+    assert np.all(np.isfinite(step.qd))
+    assert np.all(np.abs(step.qd) <= robot.velocity_limits_rad_s + 1e-12)
+
+
+def test_out_of_reach_trajectory_stops_on_the_rcm_limit(proto, robot):
+    """Drag the tip 420 mm sideways at 120 mm depth: A6 ends at its limit, e_rcm passes the maximum."""
+    t = np.linspace(0.0, 3.0, 30)
+    X = proto.contour.points_mm[0] + np.outer(t / 3.0, [300.0, -300.0, 0.0])
+    settings = ControllerSettings(stop_rcm_error_m=proto.rcm.max_error_mm / 1000.0)
+    run = reproduce(t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot, settings=settings)
+    assert not run.completed
+    assert "exceeded the maximum 5.00 mm" in run.stopped_reason
+    assert any(e.startswith("A6 reached its limit 120 deg") for e in run.limit_events)
+    assert run.e_rcm_mm[-1] > 5.0 and np.all(run.e_rcm_mm[:-1] <= 5.0)
+    assert np.all(np.isfinite(run.q)) and run.max_velocity_ratio(robot) <= 1.0 + 1e-12
+
+
+def test_infeasible_start_raises(proto, robot):
+    t = np.array([0.0, 1.0])
+    X = np.array([[1500.0, 0.0, 100.0], [1500.0, 1.0, 100.0]])
+    with pytest.raises(ReproductionError, match="manual insertion impossible.*out_of_reach"):
+        reproduce(t, X, proto.rcm.point_mm, np.zeros(7), robot=robot)
+
+
+@pytest.mark.parametrize(
+    ("t", "X", "match"),
+    [
+        ([0.0], [[0, 0, 0]], r"m >= 2"),
+        ([0.0, 1.0], [[0, 0, 0]], r"expected shape \(2, 3\)"),
+        ([0.0, 0.0], [[0, 0, 0], [1, 1, 1]], "increase strictly"),
+        ([0.0, 1.0], [[0, 0, np.nan], [1, 1, 1]], "NaN"),
+    ],
+)
+def test_bad_input(t, X, match):
+    with pytest.raises(ReproductionError, match=match):
+        reproduce(np.array(t), np.array(X, dtype=float), np.zeros(3), np.zeros(7))
+
+
+def test_resampling_grid_and_velocity():
+    t = np.linspace(0.0, 2.0, 21)
+    X = np.column_stack([3.0 * t, t**2, np.zeros_like(t)]) * 1000.0
+    tg, x, v = resample_desired(t, X, 0.001)
+    assert len(tg) == 2001 and tg[-1] == pytest.approx(2.0)
+    np.testing.assert_allclose(v[:, 0], 3.0, atol=1e-9)
+    np.testing.assert_allclose(v[:, 1], 2 * tg, atol=1e-9)
+
+
+def test_settings_validation():
+    with pytest.raises(ValueError, match="secondary"):
+        ControllerSettings(secondary="other")
+    with pytest.raises(ValueError, match="stable discrete loop"):
+        ControllerSettings(tip_gain_per_s=2000.0)
