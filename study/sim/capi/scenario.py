@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -38,7 +38,7 @@ from study.robot.kinematics import LWR4
 from study.sim.participant import ParticipantTraits, demonstrate
 from study.sim.rig import SimulatedRig, stylus_pose_from_tip
 
-__all__ = ["MODELS", "ToolSample", "TrackerModel", "TrackerScenario", "ScenarioConfig", "in_volume"]
+__all__ = ["MODELS", "ScenarioConfig", "ToolSample", "TrackerModel", "TrackerScenario", "in_volume", "rig_for_model"]
 
 
 @dataclass(frozen=True)
@@ -173,6 +173,21 @@ class ScenarioConfig:
             raise ValueError(f"{path}: not a valid scenario: {exc}") from None
 
 
+def rig_for_model(model: str) -> SimulatedRig:
+    """The simulated rig with the camera where the model can see the phantom.
+
+    The default rig's camera stands about 1 m from the phantom, inside a Vicra's pyramid (557-1336 mm);
+    a Spectra/Vega measures from 950 mm, so for ``"vega"`` the camera is moved 600 mm further back
+    along its optical axis (a calibration on that rig must use this rig's ground truth).
+    """
+    rig = SimulatedRig.default()
+    if model != "vega":
+        return rig
+    tracker2base = rig.tracker2base.copy()
+    tracker2base[:3, 3] += tracker2base[:3, 2] * 600.0  # +z of the tracker frame points back at the camera
+    return replace(rig, tracker2base=tracker2base)
+
+
 @dataclass(frozen=True, eq=False)
 class ToolSample:
     """The truth of one tool in one frame, as the simulated tracker reports it.
@@ -192,8 +207,12 @@ class TrackerScenario:
     """A deterministic scripted scene: :meth:`frame` gives the tools' samples for a frame number."""
 
     config: ScenarioConfig = field(default_factory=ScenarioConfig)
-    rig: SimulatedRig = field(default_factory=SimulatedRig.default)
+    rig: SimulatedRig | None = None
     tools: tuple[str, ...] = ("probe", "reference")
+
+    def __post_init__(self) -> None:
+        if self.rig is None:
+            self.rig = rig_for_model(self.config.model)
 
     @cached_property
     def protocol(self) -> Protocol:

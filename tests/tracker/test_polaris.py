@@ -1,0 +1,121 @@
+"""The Polaris driver on the real client: frames, statuses, dropped frames, errors with a checklist."""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from study.devices.base import FrameStatus, PoseSource
+from study.devices.polaris import PolarisConfig, PolarisTracker, TrackerLostError
+from study.errors import DeviceError
+from study.protocol import load_protocol
+from study.sim.capi import ScenarioConfig, TrackerScenario
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def _config(sim, roms, rate_hz):
+    if sim.transport == "tcp":
+        return PolarisConfig(kind="vega", rom_files=roms, host="127.0.0.1", port=sim.port, rate_hz=rate_hz)
+    return PolarisConfig(kind="polaris", rom_files=roms, serial_port=sim.pty_name, rate_hz=rate_hz)
+
+
+@pytest.mark.parametrize("transport", ["tcp", "pty"])
+def test_driver_frames_follow_the_scenario_with_statuses(simulator, roms, transport):
+    # out of volume and occluded episodes scripted on the simulator's clock, then normal tracking
+    config = ScenarioConfig(model="vicra", rate_hz=40.0, seed=11, out_of_volume_s=((0.0, 1.0),),
+                            occlusions_s=((1.0, 1.5),))
+    sim = simulator(config, transport)
+    truth = TrackerScenario(config)
+    tracker = PolarisTracker(_config(sim, roms, 40.0))
+    assert isinstance(tracker, PoseSource)
+    tracker.connect()
+    statuses = set()
+    try:
+        last = None
+        while time.monotonic() < sim.epoch_s + 2.0:
+            frames = tracker.read()
+            assert [f.tool_id for f in frames] == ["probe", "reference"]
+            k = frames[0].frame_number
+            assert last is None or k > last
+            last = k
+            for f, s in zip(frames, truth.frame(k)):
+                assert f.status is s.status
+                statuses.add(f.status)
+                if f.status is FrameStatus.OK:
+                    np.testing.assert_allclose(f.pose_mm[:3, 3], s.pose_mm[:3, 3], atol=0.01)
+                    np.testing.assert_allclose(f.pose_mm[:3, :3], s.pose_mm[:3, :3], atol=2e-4)
+                else:
+                    assert f.pose_mm is None and not f.ok
+    finally:
+        tracker.close()
+        tracker.close()  # safe twice
+    assert statuses == {FrameStatus.OK, FrameStatus.MISSING, FrameStatus.OUT_OF_VOLUME}
+
+
+def test_dropped_frames_are_counted_from_the_frame_number(simulator, roms):
+    config = ScenarioConfig(model="vega", seed=2)
+    sim = simulator(config)
+    tracker = PolarisTracker(_config(sim, roms, 60.0))
+    tracker.connect()
+    try:
+        first = tracker.read()[0].frame_number
+        time.sleep(0.2)  # the host looks away for 12 frame periods
+        second = tracker.read()[0].frame_number
+    finally:
+        tracker.close()
+    assert second - first > 5
+    assert tracker.frames_dropped == second - first - 1
+
+
+def test_killed_simulator_is_a_lost_device(simulator, roms):
+    sim = simulator(ScenarioConfig(model="vega"))
+    tracker = PolarisTracker(_config(sim, roms, 60.0))
+    tracker.connect()
+    tracker.read()
+    sim.kill()
+    with pytest.raises(TrackerLostError, match="connection to the tracker is lost"):
+        for _ in range(5):
+            tracker.read()
+    tracker.close()
+    tracker.close()
+
+
+def test_refused_tcp_connection_gives_a_checklist(roms):
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=port))
+    with pytest.raises(DeviceError, match=r"(?s)cannot open a TCP connection.*switched on.*IP address.*port"):
+        tracker.connect()
+
+
+def test_missing_serial_port_gives_a_checklist(roms):
+    tracker = PolarisTracker(PolarisConfig(kind="polaris", rom_files=roms, serial_port="/dev/ttyUSB-nothing-here"))
+    with pytest.raises(DeviceError, match=r"(?s)does not exist.*cable.*switched on.*port name.*dialout"):
+        tracker.connect()
+
+
+def test_missing_rom_file_names_the_file(tmp_path, roms):
+    missing = tmp_path / "probe.rom"
+    tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=(missing, roms[1])))
+    with pytest.raises(DeviceError, match="probe.rom"):
+        tracker.connect()
+
+
+def test_config_from_protocol_and_validation(roms):
+    protocol = load_protocol()
+    cfg = PolarisConfig.from_protocol(protocol, host="127.0.0.1", port=9000)
+    assert cfg.kind == "vega" and cfg.port == 9000 and cfg.rate_hz == 20.0
+    assert cfg.describe() == "polaris_vicra (CAPI over TCP 127.0.0.1:9000)"
+    cfg = PolarisConfig.from_protocol(protocol, serial_port="/dev/ttyUSB0")
+    assert cfg.client_configuration()["tracker type"] == "polaris"
+    assert Path(cfg.client_configuration()["romfiles"][0]).name == "probe.rom"
+    with pytest.raises(ValueError, match="serial_port"):
+        PolarisConfig(kind="polaris", rom_files=roms)
+    with pytest.raises(ValueError, match="'polaris' .serial. or 'vega'"):
+        PolarisConfig(kind="aurora", rom_files=roms)
