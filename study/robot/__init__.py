@@ -1,11 +1,12 @@
 """The robot layer: LWR 4+ model, RCM geometry and solver, reproduction controller (metres, radians).
 
-Pure numpy; no I/O except the reproduction run files (:mod:`study.robot.runfile`).
+Pure numpy; the only I/O is the reproduction run files (:mod:`study.robot.runfile`).
 """
 
 from study.robot.control import ControllerSettings, ReproductionRun, StepResult, control_step, damped_pinv, reproduce
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_state
+from study.robot.runfile import RUN_COLUMNS, read_run, run_path, write_run
 from study.robot.rcm import RcmIkResult, RcmStatus, insertion_depth, rcm_distance, reach_shell_m, solve_rcm_ik
 
 __all__ = [
@@ -17,9 +18,13 @@ __all__ = [
     "StepResult",
     "control_step",
     "damped_pinv",
+    "read_run",
     "reproduce",
+    "run_path",
+    "write_run",
     "RcmIkResult",
     "RcmStatus",
+    "RUN_COLUMNS",
     "chain_state",
     "insertion_depth",
     "rcm_distance",

@@ -248,8 +248,8 @@ class ReproductionRun:
     e_tra_mm, e_rcm_mm : ndarray, shape (k,)
         Eq. (17).
     rcm_mm : ndarray, shape (3,)
-    start : RcmIkResult
-        The manual-insertion configuration.
+    start : RcmIkResult or None
+        The manual-insertion configuration (None for a run read back from disk).
     saturated : ndarray of bool, shape (k,)
         Steps whose command was scaled to the velocity limits.
     limit_events : list of str
@@ -258,6 +258,8 @@ class ReproductionRun:
         Why the run ended early (e.g. e_rcm above the protocol's maximum), None if it completed.
     settings : ControllerSettings
     tool_length_m : float
+    meta : dict or None
+        The sidecar, for a run read back from disk (:func:`study.robot.runfile.read_run`).
     """
 
     t_s: np.ndarray
@@ -275,6 +277,7 @@ class ReproductionRun:
     stopped_reason: str | None = None
     settings: ControllerSettings = field(default_factory=ControllerSettings)
     tool_length_m: float = DEFAULT_TOOL_LENGTH_M
+    meta: dict[str, Any] | None = None
 
     @property
     def e_tra_max_mm(self) -> float:

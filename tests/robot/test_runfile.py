@@ -1,0 +1,60 @@
+"""Reproduction run files: round trip, decimation, never overwritten, readable errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from study.errors import DataFormatError
+from study.robot import RUN_COLUMNS, read_run, reproduce, run_path, write_run
+
+
+@pytest.fixture(scope="module")
+def short_run(proto, robot, trajectory):
+    t, X = trajectory(proto, n=30)
+    return reproduce(t[:10], X[:10], proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot)
+
+
+def test_round_trip(tmp_path, short_run):
+    path = write_run(short_run, run_path(tmp_path / "reproduction", 1), {"source": "sub-01/M2/gmr.tsv"})
+    assert path.name == "run-1.tsv" and path.with_suffix(".json").exists()
+    back = read_run(path)
+    header = path.read_text(encoding="utf-8").split("\n", 1)[0].split("\t")
+    assert tuple(header) == RUN_COLUMNS
+    np.testing.assert_allclose(back.t_s, short_run.t_s, atol=1e-6)
+    np.testing.assert_allclose(back.q, short_run.q, atol=1e-6)
+    np.testing.assert_allclose(back.qd, short_run.qd, atol=1e-6)
+    np.testing.assert_allclose(back.tip_mm, short_run.tip_mm, atol=1e-6)
+    np.testing.assert_allclose(back.desired_mm, short_run.desired_mm, atol=1e-6)
+    np.testing.assert_allclose(back.e_rcm_mm, short_run.e_rcm_mm, atol=1e-6)
+    np.testing.assert_allclose(back.rcm_mm, short_run.rcm_mm)
+    assert back.meta["source"] == "sub-01/M2/gmr.tsv"
+    assert back.meta["target"] == "simulation" and back.meta["clean_stop"] is True
+    assert back.meta["e_rcm_max_mm"] == pytest.approx(short_run.e_rcm_max_mm)
+    assert back.settings == short_run.settings
+    assert back.tool_length_m == pytest.approx(short_run.tool_length_m)
+
+
+def test_decimation_keeps_full_rate_maxima(tmp_path, short_run):
+    path = write_run(short_run, tmp_path / "run-2.tsv", decimate=10)
+    back = read_run(path)
+    n = len(short_run.t_s)
+    assert len(back.t_s) == len(range(0, n, 10)) + (0 if (n - 1) % 10 == 0 else 1)
+    assert back.t_s[-1] == pytest.approx(short_run.t_s[-1])
+    assert back.meta["e_tra_max_mm"] == pytest.approx(short_run.e_tra_max_mm)
+    assert back.meta["record_period_s"] == pytest.approx(0.01)
+
+
+def test_never_overwrites(tmp_path, short_run):
+    path = write_run(short_run, tmp_path / "run-1.tsv")
+    before = path.read_bytes()
+    with pytest.raises(DataFormatError, match="already exists"):
+        write_run(short_run, path)
+    assert path.read_bytes() == before
+
+
+def test_reading_a_demo_is_a_clear_error(tmp_path):
+    demo = tmp_path / "demo-1.tsv"
+    demo.write_text("t_s\tx_mm\ty_mm\tz_mm\n0\t1\t2\t3\n", encoding="utf-8")
+    with pytest.raises(DataFormatError, match="not a reproduction run: missing column"):
+        read_run(demo)
