@@ -1,0 +1,345 @@
+"""The remote-PC side of FRI 1.x: answer every measurement within the cycle, drive the handshake.
+
+:class:`FriRemote` binds a UDP port (default 49938), receives the KRC's ``tFriMsrData`` and answers
+each with a ``tFriCmdData`` that echoes its ``sendSeqCount`` in ``reflSeqCount``.  What the answer
+commands depends on :attr:`FriRemote.intent`:
+
+* ``MONITOR``: mirror ``cmdJntPos + cmdJntPosFriOffset`` and ask the KRL program to stay in (or go
+  back to) MON (``$FRI_FRM_INT[16] = 20``);
+* ``JOINT_POSITION``: ask for CMD in joint position control (scheme 10, request 10); once in CMD with
+  quality >= OK, command the joint positions returned by :attr:`FriRemote.joint_target`;
+* ``GRAVITY_COMPENSATION``: ask for CMD in joint impedance (scheme 30) with zero stiffness and mirror
+  the measured position (modality M1, hand guiding);
+* ``CLOSE``: ask the KRL program to end (``friClose``, request 30).
+
+Whatever the intent, the remote commands motion only while the KRC is in CMD with quality >= OK;
+otherwise it mirrors.  It answers only the newest measurement: a packet older than one already
+seen (reordered, duplicated) is dropped unanswered, and a backlog of packets (the remote was late)
+is recorded in full but answered once, for the newest.  It never sends without a fresh measurement.
+
+:class:`FriRobot` wraps it as a :class:`~study.devices.base.PoseSource` that returns the flange pose
+and the joints as :class:`~study.devices.base.PoseFrame` records, like the tracker driver.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from study.devices.base import FrameStatus, PoseFrame
+from study.devices.fri.codec import (
+    DEFAULT_REMOTE_PORT,
+    CmdData,
+    CmdFlags,
+    FriQuality,
+    FriState,
+    MsrData,
+    pack_cmd,
+    seq_newer,
+    unpack_msr,
+)
+from study.devices.fri.errors import FriError, FriPacketError, FriTimeoutError
+from study.robot.kinematics import LWR4
+
+__all__ = ["FriIntent", "FriRemote", "FriRobot", "Measurement", "RemoteCounters"]
+
+log = logging.getLogger(__name__)
+
+SCHEME_JOINT_POSITION = 10
+SCHEME_CART_IMPEDANCE = 20
+SCHEME_JOINT_IMPEDANCE = 30
+REQUEST_COMMAND, REQUEST_STOP, REQUEST_CLOSE = 10, 20, 30
+GRAVITY_COMP_DAMPING = 0.7  # joint damping ratio while hand guiding
+
+
+class FriIntent(str, Enum):
+    """What the remote asks of the KRC."""
+
+    MONITOR = "monitor"
+    JOINT_POSITION = "joint_position"
+    GRAVITY_COMPENSATION = "gravity_compensation"
+    CLOSE = "close"
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """One fresh measurement as received.
+
+    Attributes
+    ----------
+    msr : MsrData
+    frame_number : int
+        ``sendSeqCount`` unwrapped past 65535 (a gap means lost packets).
+    host_time_s : float
+        ``time.monotonic()`` at reception.
+    """
+
+    msr: MsrData
+    frame_number: int
+    host_time_s: float
+
+
+@dataclass
+class RemoteCounters:
+    """What the remote saw of the link."""
+
+    n_received: int = 0
+    n_fresh: int = 0
+    n_answered: int = 0
+    n_commanded: int = 0  # answers that commanded motion (CMD, quality >= OK)
+    n_stale_dropped: int = 0  # reordered or duplicated measurements, not answered
+    n_bad_packets: int = 0
+    n_missing: int = 0  # sequence gaps: measurements that never arrived
+    n_backlog: int = 0  # fresh measurements recorded but not answered (a newer one was queued)
+
+
+class FriRemote:
+    """The FRI 1.x remote PC on a UDP port.
+
+    Parameters
+    ----------
+    port : int
+        UDP port to bind (FRI default 49938).
+    host : str
+        Address to bind; loopback (``127.0.0.1``) unless a real KRC is wired to another interface.
+    """
+
+    def __init__(self, port: int = DEFAULT_REMOTE_PORT, host: str = "127.0.0.1") -> None:
+        if not 0 <= int(port) <= 65535:
+            raise ValueError(f"port: expected a UDP port 0-65535, got {port}")
+        self.port = int(port)
+        self.host = host
+        self.sock: socket.socket | None = None
+        self.intent = FriIntent.MONITOR
+        #: called with the newest measurement when commanding joint positions; returns (7,) rad or None (mirror)
+        self.joint_target: Callable[[MsrData], np.ndarray | None] | None = None
+        self.counters = RemoteCounters()
+        self.last: Measurement | None = None
+        self.krc_address: tuple[str, int] | None = None
+        self._send_seq = 0
+        self._last_seq: int | None = None
+        self._frame = 0
+        self.min_quality_seen: int | None = None
+        #: ask for CMD only once the link is this good (friStart itself needs OK; PERFECT leaves headroom)
+        self.min_start_quality = FriQuality.PERFECT
+
+    # --- socket -------------------------------------------------------------------------------------
+    def open(self) -> FriRemote:
+        """Bind the UDP port; raise :class:`FriError` with a checklist if it is taken."""
+        if self.sock is not None:
+            return self
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            s.bind((self.host, self.port))
+        except OSError as exc:
+            s.close()
+            raise FriError(
+                f"cannot bind UDP {self.host}:{self.port} for FRI ({exc.strerror or exc}); check that no other "
+                "FRI client or recorder is running and that the port in the protocol/KRL matches"
+            ) from None
+        s.setblocking(False)
+        self.sock = s
+        self.port = s.getsockname()[1]
+        return self
+
+    def close(self) -> None:
+        """Release the port (safe to call twice).  The KRC notices the missing answers by itself."""
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def __enter__(self) -> FriRemote:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- one exchange -------------------------------------------------------------------------------
+    def exchange(self, timeout_s: float = 0.1) -> list[Measurement]:
+        """Wait up to ``timeout_s`` for measurements, answer the newest, return every fresh one in order.
+
+        Returns an empty list on timeout (nothing is sent then).
+        """
+        if self.sock is None:
+            raise FriError("the FRI remote is not open; call open() first")
+        sock = self.sock
+        r, _, _ = select.select([sock], [], [], max(0.0, timeout_s))
+        if not r:
+            return []
+        now = time.monotonic()
+        fresh: list[Measurement] = []
+        address = None
+        c = self.counters
+        while True:
+            try:
+                data, addr = sock.recvfrom(2048)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # e.g. ICMP errors surfacing on the socket
+                log.debug("FRI socket error ignored: %s", exc)
+                break
+            c.n_received += 1
+            try:
+                msr = unpack_msr(data)
+            except FriPacketError as exc:
+                c.n_bad_packets += 1
+                log.warning("ignored a datagram from %s:%d: %s", addr[0], addr[1], exc)
+                continue
+            if self._last_seq is not None:
+                if not seq_newer(msr.send_seq, self._last_seq):
+                    c.n_stale_dropped += 1
+                    continue
+                gap = ((msr.send_seq - self._last_seq) & 0xFFFF) - 1
+                c.n_missing += gap
+                self._frame += gap + 1
+            else:
+                self._frame = msr.send_seq
+            self._last_seq = msr.send_seq
+            address = addr
+            fresh.append(Measurement(msr, self._frame, now))
+        if not fresh:
+            return []
+        c.n_fresh += len(fresh)
+        c.n_backlog += len(fresh) - 1
+        newest = fresh[-1]
+        cmd = self._command_for(newest.msr)
+        try:
+            sock.sendto(pack_cmd(cmd), address)
+            c.n_answered += 1
+        except OSError as exc:
+            log.warning("could not answer the KRC at %s:%d: %s", address[0], address[1], exc)
+        self.krc_address = address
+        self.last = newest
+        q = int(newest.msr.quality)
+        self.min_quality_seen = q if self.min_quality_seen is None else min(self.min_quality_seen, q)
+        return fresh
+
+    def _command_for(self, msr: MsrData) -> CmdData:
+        self._send_seq = (self._send_seq + 1) & 0xFFFF
+        cmd = CmdData(send_seq=self._send_seq, refl_seq=msr.send_seq)
+        cmd.krl_real = np.asarray(msr.krl_real, dtype=float).copy()
+        cmd.krl_int = np.asarray(msr.krl_int).copy()
+        cmd.krl_bool = msr.krl_bool
+        intent = self.intent
+        commanding = msr.state == FriState.CMD and msr.quality >= FriQuality.OK
+        request = REQUEST_COMMAND
+        if msr.state != FriState.CMD and msr.quality < self.min_start_quality:
+            request = REQUEST_STOP  # wait in MON until the link is good enough to start
+        cmd.jnt_pos = msr.commanded_jnt_pos()
+        cmd.cmd_flags = CmdFlags.JNTPOS
+        if intent is FriIntent.JOINT_POSITION:
+            cmd.krl_int[14] = SCHEME_JOINT_POSITION
+            cmd.krl_int[15] = request
+            if commanding and self.joint_target is not None:
+                target = self.joint_target(msr)
+                if target is not None:
+                    cmd.jnt_pos = np.asarray(target, dtype=float)
+                    self.counters.n_commanded += 1
+        elif intent is FriIntent.GRAVITY_COMPENSATION:
+            cmd.krl_int[14] = SCHEME_JOINT_IMPEDANCE
+            cmd.krl_int[15] = request
+            cmd.cmd_flags = CmdFlags.JNTPOS | CmdFlags.JNTSTIFF | CmdFlags.JNTDAMP
+            cmd.jnt_stiffness = np.zeros(7)
+            cmd.jnt_damping = np.full(7, GRAVITY_COMP_DAMPING)
+            if msr.state == FriState.CMD:
+                cmd.jnt_pos = np.asarray(msr.msr_jnt_pos, dtype=float).copy()  # zero stiffness: follow the hand
+                if commanding:
+                    self.counters.n_commanded += 1
+        elif intent is FriIntent.CLOSE:
+            cmd.krl_int[15] = REQUEST_CLOSE
+        else:
+            cmd.krl_int[15] = REQUEST_STOP
+        return cmd
+
+    # --- helpers built on exchange ------------------------------------------------------------------
+    def wait_first(self, timeout_s: float = 5.0) -> Measurement:
+        """Block until the first measurement arrives; :class:`FriTimeoutError` with a checklist if none."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            got = self.exchange(min(0.05, max(0.0, deadline - time.monotonic())))
+            if got:
+                return got[-1]
+        raise FriTimeoutError(
+            f"no FRI measurement packet on UDP {self.host}:{self.port} within {timeout_s:g} s. Check: the KRC (or "
+            "`study sim robot`) is running and sends to this address and port; the KRL program called friOpen; "
+            "no firewall drops UDP; no other program holds the port"
+        )
+
+    def pump_until(self, predicate: Callable[[MsrData], bool], timeout_s: float, packet_timeout_s: float = 0.5) -> Measurement:
+        """Keep answering until ``predicate(newest msr)`` holds; raise FriTimeoutError after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        last_rx = time.monotonic()
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                state = FriState(self.last.msr.state).name if self.last else "nothing received"
+                raise FriTimeoutError(f"the KRC did not reach the expected state within {timeout_s:g} s (last state {state})")
+            got = self.exchange(min(0.05, deadline - now))
+            if got:
+                last_rx = time.monotonic()
+                if predicate(got[-1].msr):
+                    return got[-1]
+            elif time.monotonic() - last_rx > packet_timeout_s:
+                raise FriTimeoutError(f"the KRC stopped sending (no measurement for {packet_timeout_s:g} s)")
+
+
+class FriRobot:
+    """The LWR 4+ over FRI as a :class:`~study.devices.base.PoseSource` (tool id ``"flange"``).
+
+    Parameters
+    ----------
+    port : int
+    tool_length_m : float
+        Only for :meth:`tool_tip_mm`; the frame's pose is the flange.
+    connect_timeout_s : float
+    intent : FriIntent
+        What the remote asks of the KRC while reading (monitor by default).
+    """
+
+    def __init__(self, port: int = DEFAULT_REMOTE_PORT, *, host: str = "127.0.0.1", tool_length_m: float = 0.0, connect_timeout_s: float = 5.0, intent: FriIntent = FriIntent.MONITOR) -> None:
+        self.remote = FriRemote(port, host)
+        self.remote.intent = intent
+        self.model = LWR4(tool_length_m)
+        self.connect_timeout_s = connect_timeout_s
+        self._pending: list[Measurement] = []
+
+    def connect(self) -> None:
+        self.remote.open()
+        try:
+            self._pending.append(self.remote.wait_first(self.connect_timeout_s))
+        except FriTimeoutError:
+            self.remote.close()
+            raise
+
+    def frame_of(self, m: Measurement) -> PoseFrame:
+        q = np.asarray(m.msr.msr_jnt_pos, dtype=float)
+        flange = self.model.flange_pose(q)
+        flange[:3, 3] *= 1000.0
+        return PoseFrame(
+            frame_number=m.frame_number, host_time_s=m.host_time_s, tool_id="flange", pose_mm=flange,
+            quality=float(m.msr.quality), status=FrameStatus.OK, device_time_s=float(m.msr.timestamp_s), joints_rad=q,
+        )
+
+    def read(self, timeout_s: float = 1.0) -> list[PoseFrame]:
+        """Frames of every measurement received since the last call (usually one), answering each cycle."""
+        if self._pending:
+            got, self._pending = self._pending, []
+            return [self.frame_of(m) for m in got]
+        deadline = time.monotonic() + timeout_s
+        while True:
+            got = self.remote.exchange(max(0.0, min(0.05, deadline - time.monotonic())))
+            if got:
+                return [self.frame_of(m) for m in got]
+            if time.monotonic() >= deadline:
+                raise FriTimeoutError(f"no FRI measurement for {timeout_s:g} s: the KRC stopped sending")
+
+    def close(self) -> None:
+        self.remote.close()

@@ -1,0 +1,202 @@
+"""The simulated LWR 4+ behind the virtual KRC: position control and hand guiding (numpy model).
+
+Two behaviours, chosen by the KRC's control scheme:
+
+* **joint position** (``FRI_CTRL_POSITION``, or joint impedance with non-zero stiffness): the arm
+  follows the commanded joint positions, each joint limited to its maximum velocity (``docs/robot.md``)
+  and clipped to its position limits;
+* **gravity compensation** (joint impedance with zero stiffness, modality M1): the arm is an
+  admittance driven by the hand.  The simulated hand pulls the tool tip with a spring-damper towards
+  where the participant wants it; the tip responds as an effective mass ``m`` with viscous damping
+  ``b`` (the gravity-compensated arm's inertia and joint friction)::
+
+      m dv/dt = F_hand - b v,     F_hand = k_h (x_hand - x_tip) + d_h (v_hand - v)
+
+  The instrument passes through the port at the RCM, which pushes the shaft back towards it: the
+  shaft point nearest the RCM moves laterally with ``k_rcm * e`` (a stiff trocar).  Both are solved
+  as one 5-row task (3 tip rows, 2 lateral RCM rows) by least squares; the remaining two degrees of
+  freedom (elbow, shaft roll) stay still, as a passive redundant arm in gravity compensation does.
+
+The hand's target comes from :func:`study.sim.participant.demonstrate` with the modality
+``"kinesthetic"`` (its low-frequency deviation and 8--12 Hz tremor); the arm's inertia filters the
+tremor, as on the real robot.  Units: metres, radians, seconds, newtons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S
+
+__all__ = ["AdmittanceParams", "SimulatedArm", "initial_configuration", "shaft_rcm_error_m"]
+
+
+@dataclass(frozen=True)
+class AdmittanceParams:
+    """Hand-guiding dynamics (SI units)."""
+
+    effective_mass_kg: float = 3.0
+    damping_ns_m: float = 30.0
+    hand_stiffness_n_m: float = 400.0
+    hand_damping_ns_m: float = 10.0
+    rcm_gain_1_s: float = 40.0
+    max_hand_force_n: float = 40.0
+
+
+def _orthonormal_pair(a: np.ndarray) -> np.ndarray:
+    """(2, 3) two unit vectors perpendicular to unit ``a`` and to each other."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(a, helper)
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(a, u)])
+
+
+def shaft_rcm_error_m(flange2base: np.ndarray, rcm_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral error of the shaft at the RCM (eq. 17, e_rcm as a vector).
+
+    Returns
+    -------
+    e : ndarray, shape (3,)
+        From the shaft point nearest the RCM to the RCM (m), perpendicular to the shaft.
+    p_c : ndarray, shape (3,)
+        That shaft point in {B} (m).
+    """
+    p_f = flange2base[:3, 3]
+    a = flange2base[:3, 2]
+    p_c = p_f + a * float(np.dot(rcm_m - p_f, a))
+    return rcm_m - p_c, p_c
+
+
+def _task(model: LWR4, q: np.ndarray, rcm_m: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Tip position, tip Jacobian (3, 7), flange frame and the 2-row RCM task (rows, error)."""
+    lf = model.link_frames(q)
+    F = lf.flange2base
+    p_joint = lf.joint_positions_m
+    z = lf.joint_axes_in_base
+    tip = F[:3, 3] + F[:3, 2] * model.tool_length_m
+    J_tip = np.cross(z, tip - p_joint).T
+    if rcm_m is None:
+        return tip, J_tip, F, np.zeros((0, 7)), np.zeros(0)
+    e, p_c = shaft_rcm_error_m(F, rcm_m)
+    basis = _orthonormal_pair(F[:3, 2])
+    J_c = np.cross(z, p_c - p_joint).T
+    return tip, J_tip, F, basis @ J_c, basis @ e
+
+
+def _solve(A: np.ndarray, b: np.ndarray, damping: float = 1e-4) -> np.ndarray:
+    """Damped least squares ``A qd = b`` (minimum-norm, robust near singularities)."""
+    return A.T @ np.linalg.solve(A @ A.T + damping**2 * np.eye(A.shape[0]), b)
+
+
+def initial_configuration(
+    model: LWR4, q_home: np.ndarray, tip_m: np.ndarray, rcm_m: np.ndarray | None, *, iterations: int = 300, tol_m: float = 1e-6
+) -> np.ndarray:
+    """The joint configuration nearest ``q_home`` with the tool tip at ``tip_m`` and the shaft through the RCM.
+
+    Parameters
+    ----------
+    model : LWR4
+    q_home : ndarray, shape (7,), rad
+    tip_m : ndarray, shape (3,)
+    rcm_m : ndarray, shape (3,) or None
+
+    Returns
+    -------
+    q : ndarray, shape (7,), rad
+
+    Raises
+    ------
+    ValueError
+        If the tip cannot be placed within 0.1 mm (the start point is out of reach under the RCM).
+    """
+    q = model.check_q(q_home).copy()
+    tip_m = np.asarray(tip_m, dtype=float)
+    err = np.inf
+    for _ in range(iterations):
+        tip, J_tip, _, J_rcm, e_rcm = _task(model, q, rcm_m)
+        e_tip = tip_m - tip
+        err = max(float(np.linalg.norm(e_tip)), float(np.linalg.norm(e_rcm)) if e_rcm.size else 0.0)
+        if err < tol_m:
+            break
+        A = np.vstack([J_tip, J_rcm])
+        b = np.concatenate([e_tip, e_rcm])
+        q = np.clip(q + _solve(A, b, 1e-3), -POSITION_LIMITS_RAD, POSITION_LIMITS_RAD)
+    if err > 1e-4:
+        raise ValueError(f"cannot place the tool tip at {np.round(tip_m * 1000, 1).tolist()} mm under the RCM (residual {err * 1000:.2f} mm)")
+    return q
+
+
+class SimulatedArm:
+    """Joint state of the simulated arm and its two behaviours.
+
+    Parameters
+    ----------
+    model : LWR4
+        Kinematics with the protocol's tool length.
+    q0 : ndarray, shape (7,), rad
+    rcm_m : ndarray, shape (3,) or None
+        The port the instrument passes through (gravity compensation keeps the shaft near it).
+    params : AdmittanceParams
+    """
+
+    def __init__(self, model: LWR4, q0: np.ndarray, rcm_m: np.ndarray | None = None, params: AdmittanceParams | None = None) -> None:
+        self.model = model
+        self.q = model.check_q(q0).copy()
+        self.qd = np.zeros(7)
+        self.rcm_m = None if rcm_m is None else np.asarray(rcm_m, dtype=float)
+        self.params = params or AdmittanceParams()
+        self.tip_velocity = np.zeros(3)
+        self.hand_force = np.zeros(3)
+        self.n_velocity_limited = 0
+        self.n_position_limited = 0
+
+    def tip_m(self) -> np.ndarray:
+        return self.model.tool_tip(self.q)
+
+    def _limit(self, qd: np.ndarray) -> np.ndarray:
+        ratio = float(np.max(np.abs(qd) / VELOCITY_LIMITS_RAD_S))
+        if ratio > 1.0:
+            self.n_velocity_limited += 1
+            qd = qd / ratio
+        return qd
+
+    def _integrate(self, qd: np.ndarray, dt: float) -> None:
+        q = self.q + qd * dt
+        clipped = np.clip(q, -POSITION_LIMITS_RAD, POSITION_LIMITS_RAD)
+        if np.any(clipped != q):
+            self.n_position_limited += 1
+        self.qd = (clipped - self.q) / dt
+        self.q = clipped
+
+    def hold(self, dt: float) -> None:
+        """Brakes / KRL position hold: the arm stays where it is."""
+        self.qd[:] = 0.0
+        self.tip_velocity[:] = 0.0
+        self.hand_force[:] = 0.0
+
+    def follow(self, q_cmd: np.ndarray, dt: float) -> None:
+        """One cycle of joint position control towards ``q_cmd`` (7,) rad within the velocity limits."""
+        qd = self._limit((np.asarray(q_cmd, dtype=float) - self.q) / dt)
+        self._integrate(qd, dt)
+        self.tip_velocity[:] = 0.0
+        self.hand_force[:] = 0.0
+
+    def guide(self, hand_tip_m: np.ndarray, hand_velocity_m_s: np.ndarray, dt: float) -> None:
+        """One cycle of gravity compensation with the hand pulling the tip towards ``hand_tip_m`` (3,)."""
+        p = self.params
+        tip, J_tip, _, J_rcm, e_rcm = _task(self.model, self.q, self.rcm_m)
+        v = self.tip_velocity
+        force = p.hand_stiffness_n_m * (hand_tip_m - tip) + p.hand_damping_ns_m * (hand_velocity_m_s - v)
+        norm = float(np.linalg.norm(force))
+        if norm > p.max_hand_force_n:
+            force *= p.max_hand_force_n / norm
+        self.hand_force = force
+        # semi-implicit Euler of m dv/dt = F - b v (stable for any dt with the implicit damping term)
+        v_new = (v + dt * force / p.effective_mass_kg) / (1.0 + dt * p.damping_ns_m / p.effective_mass_kg)
+        A = np.vstack([J_tip, J_rcm])
+        b = np.concatenate([v_new, p.rcm_gain_1_s * e_rcm])
+        qd = self._limit(_solve(A, b))
+        self._integrate(qd, dt)
+        self.tip_velocity = J_tip @ self.qd

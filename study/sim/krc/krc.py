@@ -1,0 +1,434 @@
+"""The virtual KRC: a KRC2lr with FRI 1.x running the Stanford ``FRIControl`` KRL program.
+
+It sends one ``tFriMsrData`` per cycle (1--10 ms, ``friOpen``) from its own fixed port to the remote
+PC, reads the answers and plays the KRL side of the monitor -> command handshake
+(``docs/fri.md``):
+
+1. after ``friOpen`` it streams in MON with ``$FRI_TO_INT[16] = 10``;
+2. when the remote writes ``$FRI_FRM_INT[16] = 10`` (with the control scheme in ``$FRI_FRM_INT[15]``:
+   10 joint position, 30 joint impedance) and the quality is at least OK, ``friStart`` switches to
+   CMD and ``$FRI_TO_INT[16] = 20``;
+3. ``$FRI_FRM_INT[16] = 20`` calls ``friStop`` (back to MON, 10); 30 or 40 calls ``friClose``
+   (``$FRI_TO_INT[16] = 30``, a few last packets, then silence);
+4. whenever the quality falls below OK while in CMD the KRC drops to MON by itself.
+
+A command moves the arm only if it echoes (``reflSeqCount``) the measurement of the cycle it
+arrived in, before the next measurement left; late, duplicated and stale commands are counted and
+ignored.  The statistics block and the quality follow :mod:`study.sim.krc.stats`.
+
+Simulator annotations in the KRL user block (a real KRL program is free to use these variables):
+``$FRI_TO_INT[1]`` is the scripted participant's phase (0 waiting for gravity compensation,
+1 guiding, 2 finished) and ``$FRI_TO_REA[1]`` the script time (s).
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import signal
+import socket
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from study.data.jsonio import write_json_atomic
+from study.devices.fri.codec import (
+    CmdData,
+    FriControl,
+    FriPacketError,
+    FriQuality,
+    FriState,
+    MsrData,
+    pack_msr,
+    unpack_cmd,
+)
+from study.robot.kinematics import LWR4
+from study.sim.krc.arm import AdmittanceParams, SimulatedArm, initial_configuration
+from study.sim.krc.faults import FaultConfig, FaultyLink
+from study.sim.krc.stats import CommStats
+from study.sim.participant import DemoMotion
+
+__all__ = ["HandScript", "KrcConfig", "VirtualKrc"]
+
+log = logging.getLogger(__name__)
+
+HS_MON, HS_CMD, HS_CLOSED = 10, 20, 30  # $FRI_TO_INT[16]
+REQ_START, REQ_STOP = 10, 20  # $FRI_FRM_INT[16]
+REQ_CLOSE = (30, 40)
+SCHEME_TO_CTRL = {10: FriControl.POSITION, 20: FriControl.CART_IMP, 30: FriControl.JNT_IMP}
+PHASE_WAITING, PHASE_GUIDING, PHASE_FINISHED = 0, 1, 2
+CLOSING_PACKETS = 10
+ZERO_STIFFNESS_NM_RAD = 1e-3
+
+
+@dataclass(frozen=True)
+class KrcConfig:
+    """Settings of one virtual KRC run.
+
+    Attributes
+    ----------
+    remote_host, remote_port : where the measurement packets go (the remote PC).
+    krc_port : the fixed port the KRC sends from (0: one the OS picks, fixed for the run).
+    cycle_s : the FRI cycle, 1--10 ms (``friOpen``).
+    tool_length_m : the instrument length along the flange z axis.
+    q_home_rad : (7,) where the arm starts if there is no script.
+    rcm_m : (3,) or None: the port the shaft passes through.
+    max_seconds : stop after this long (None: until ``friClose`` or SIGTERM).
+    linger_s : after ``friClose`` or silence, how long the process stays before it exits.
+    report_path : JSON report written at exit.
+    log_path : TSV of every measurement sent (seq, time, state, quality, joints), written at exit.
+    """
+
+    remote_host: str = "127.0.0.1"
+    remote_port: int = 49938
+    krc_port: int = 49939
+    cycle_s: float = 0.001
+    tool_length_m: float = 0.3
+    q_home_rad: tuple[float, ...] = (0.0,) * 7
+    rcm_m: tuple[float, float, float] | None = None
+    max_seconds: float | None = None
+    linger_s: float = 0.2
+    report_path: Path | None = None
+    log_path: Path | None = None
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    admittance: AdmittanceParams = field(default_factory=AdmittanceParams)
+
+    def __post_init__(self) -> None:
+        if not 0.001 <= self.cycle_s <= 0.010 + 1e-12:
+            raise ValueError(f"cycle_s: the virtual KRC runs a 1-10 ms cycle, got {self.cycle_s * 1000:g} ms")
+        if self.remote_host not in ("127.0.0.1", "localhost"):
+            raise ValueError(f"remote_host: the virtual KRC talks over loopback only (127.0.0.1), got {self.remote_host!r}")
+
+
+class HandScript:
+    """The simulated participant's hand during gravity compensation.
+
+    Parameters
+    ----------
+    motion : DemoMotion
+        Where the person wants the tool tip (mm, {B}), from :func:`study.sim.participant.demonstrate`.
+    settle_s : float
+        After the motion ends the hand holds the last point this long, then the script is finished.
+    """
+
+    def __init__(self, motion: DemoMotion, settle_s: float = 0.3) -> None:
+        self.motion = motion
+        self.settle_s = float(settle_s)
+        self._t = motion.t_s - motion.t_s[0]
+        self._tip_m = motion.tip_mm / 1000.0
+        self._vel_m_s = np.gradient(self._tip_m, self._t, axis=0) if len(self._t) > 1 else np.zeros_like(self._tip_m)
+
+    @property
+    def start_m(self) -> np.ndarray:
+        return self._tip_m[0].copy()
+
+    @property
+    def duration_s(self) -> float:
+        return float(self._t[-1])
+
+    def target(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Hand target position (3,) m and velocity (3,) m/s at script time ``t_s``."""
+        t = min(max(t_s, 0.0), self._t[-1])
+        i = int(np.searchsorted(self._t, t))
+        if i <= 0:
+            return self._tip_m[0].copy(), self._vel_m_s[0].copy()
+        if i >= len(self._t):
+            return self._tip_m[-1].copy(), np.zeros(3)
+        w = (t - self._t[i - 1]) / (self._t[i] - self._t[i - 1])
+        p = (1 - w) * self._tip_m[i - 1] + w * self._tip_m[i]
+        v = (1 - w) * self._vel_m_s[i - 1] + w * self._vel_m_s[i] if t_s < self._t[-1] else np.zeros(3)
+        return p, v
+
+    def phase(self, t_s: float) -> int:
+        return PHASE_FINISHED if t_s >= self.duration_s + self.settle_s else PHASE_GUIDING
+
+
+class VirtualKrc:
+    """One virtual KRC: socket, state machine, arm and statistics.
+
+    Parameters
+    ----------
+    config : KrcConfig
+    script : HandScript or None
+        The hand that guides the arm in gravity compensation; the arm starts with the tip on the
+        script's first point and the shaft through the RCM.
+    """
+
+    def __init__(self, config: KrcConfig, script: HandScript | None = None) -> None:
+        self.config = config
+        self.script = script
+        self.model = LWR4(config.tool_length_m)
+        rcm = None if config.rcm_m is None else np.asarray(config.rcm_m, dtype=float)
+        q0 = np.asarray(config.q_home_rad, dtype=float)
+        if script is not None:
+            q0 = initial_configuration(self.model, q0, script.start_m, rcm)
+        self.arm = SimulatedArm(self.model, q0, rcm, config.admittance)
+        self.stats = CommStats(config.cycle_s)
+        self.state = FriState.MON
+        self.handshake = HS_MON
+        self.control = FriControl.POSITION
+        self.q_krl = self.arm.q.copy()  # the KRL-commanded position (cmdJntPos)
+        self.q_cmd = self.arm.q.copy()  # cmdJntPos + cmdJntPosFriOffset
+        self.script_t = 0.0
+        self.phase = PHASE_WAITING
+        self.transitions: list[dict[str, Any]] = []
+        self.counters = dict(
+            n_sent=0, n_cmd_received=0, n_cmd_in_time=0, n_cmd_late_or_stale=0, n_cmd_duplicate=0,
+            n_cmd_bad=0, n_cmd_applied=0, n_cmd_for_reordered=0, n_cycles_cmd=0, n_overruns=0,
+        )
+        self.min_quality_in_cmd: int | None = None
+        self._stop = False
+        self._closing = 0
+        self._log: list[tuple] = []
+        self.sock: socket.socket | None = None
+        self.link: FaultyLink | None = None
+
+    # --- the KRL program ---------------------------------------------------------------------------
+    def _transition(self, t: float, new: FriState, reason: str) -> None:
+        self.transitions.append({"t_s": round(t, 6), "from": self.state.name, "to": new.name, "reason": reason})
+        log.info("KRC %s -> %s at %.3f s (%s)", self.state.name, new.name, t, reason)
+        self.state = new
+
+    def _krl_step(self, t: float, cmd: CmdData | None) -> None:
+        quality = self.stats.quality
+        request = cmd.handshake if cmd is not None else 0
+        if self._closing:
+            return
+        if request in REQ_CLOSE:
+            if self.state is FriState.CMD:
+                self._transition(t, FriState.MON, "friClose requested by the remote")
+            self.handshake = HS_CLOSED
+            self._closing = 1
+            return
+        if self.state is FriState.CMD:
+            if quality < FriQuality.OK:
+                self._transition(t, FriState.MON, f"quality {quality.name} below OK")
+                self.handshake = HS_MON
+            elif request == REQ_STOP:
+                self._transition(t, FriState.MON, "friStop requested by the remote")
+                self.handshake = HS_MON
+        elif self.state is FriState.MON and request == REQ_START and quality >= FriQuality.OK:
+            ctrl = SCHEME_TO_CTRL.get(cmd.control_scheme)
+            if ctrl is None or ctrl is FriControl.CART_IMP:
+                return  # the virtual KRC implements joint position and joint impedance only
+            self.control = ctrl
+            self.q_krl = self.arm.q.copy()
+            self.q_cmd = self.arm.q.copy()
+            self._transition(t, FriState.CMD, f"friStart ({ctrl.name})")
+            self.handshake = HS_CMD
+
+    def _arm_step(self, cmd: CmdData | None) -> None:
+        dt = self.config.cycle_s
+        if self.state is not FriState.CMD:
+            self.arm.hold(dt)
+            self.q_krl = self.arm.q.copy()
+            self.q_cmd = self.arm.q.copy()
+            return
+        self.counters["n_cycles_cmd"] += 1
+        q = self.stats.quality
+        self.min_quality_in_cmd = int(q) if self.min_quality_in_cmd is None else min(self.min_quality_in_cmd, int(q))
+        if cmd is None:
+            self.arm.hold(dt)  # no fresh command this cycle: never move on stale data
+            return
+        self.counters["n_cmd_applied"] += 1
+        self.q_cmd = np.asarray(cmd.jnt_pos, dtype=float).copy()
+        gravity_comp = self.control is FriControl.JNT_IMP and np.all(np.abs(cmd.jnt_stiffness) < ZERO_STIFFNESS_NM_RAD)
+        if gravity_comp:
+            if self.script is None:
+                self.arm.hold(dt)
+                return
+            self.phase = self.script.phase(self.script_t)
+            p, v = self.script.target(self.script_t)
+            self.arm.guide(p, v, dt)
+            self.script_t += dt
+        elif np.all(np.isfinite(self.q_cmd)):
+            self.arm.follow(self.q_cmd, dt)
+
+    # --- packets ------------------------------------------------------------------------------------
+    def _measurement(self, seq: int, refl: int, t: float) -> MsrData:
+        lf = self.model.link_frames(self.arm.q)
+        F = lf.flange2base
+        J = self.model.jacobian(self.arm.q, point="flange")
+        krl_int = np.zeros(16, dtype=np.int64)
+        krl_int[0] = self.phase
+        krl_int[15] = self.handshake
+        krl_real = np.zeros(16)
+        krl_real[0] = self.script_t
+        ft = np.zeros(6)
+        ft[:3] = self.arm.hand_force
+        s = self.stats
+        return MsrData(
+            send_seq=seq, refl_seq=refl, krl_real=krl_real, krl_int=krl_int, timestamp_s=t,
+            state=int(self.state), quality=int(s.quality),
+            desired_msr_sample_time_s=self.config.cycle_s, desired_cmd_sample_time_s=self.config.cycle_s,
+            answer_rate=s.answer_rate, latency_s=s.latency_s, jitter_s=s.jitter_s, miss_rate=s.miss_rate,
+            miss_counter=s.miss_counter, power=0x7F, control=int(self.control),
+            temperature=np.full(7, 30.0),
+            msr_jnt_pos=self.arm.q, msr_cart_pos=F[:3, :].ravel(),
+            cmd_jnt_pos=self.q_krl, cmd_jnt_pos_fri_offset=self.q_cmd - self.q_krl,
+            cmd_cart_pos=F[:3, :].ravel(), cmd_cart_pos_fri_offset=np.zeros(12),
+            est_ext_tcp_ft=ft, jacobian=J[[0, 1, 2, 5, 4, 3]],
+        )
+
+    # --- the loop -----------------------------------------------------------------------------------
+    def open(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", self.config.krc_port))
+        self.sock.setblocking(False)
+        self.link = FaultyLink(self.sock, ("127.0.0.1", self.config.remote_port), self.config.faults)
+
+    @property
+    def port(self) -> int:
+        assert self.sock is not None
+        return self.sock.getsockname()[1]
+
+    def request_stop(self, *_: Any) -> None:
+        self._stop = True
+
+    def run(self) -> dict[str, Any]:
+        """Run until ``friClose``, ``max_seconds`` or :meth:`request_stop`; returns the report."""
+        if self.sock is None:
+            self.open()
+        cfg = self.config
+        link = self.link
+        sock = self.sock
+        assert link is not None and sock is not None
+        cycle = cfg.cycle_s
+        t0 = time.monotonic()
+        next_send = t0
+        seq = 0
+        sent_at = 0.0
+        last_seq = None  # seq of the measurement of the running cycle
+        answered = False
+        latency = None
+        fresh_cmd: CmdData | None = None  # the in-time answer of the running cycle
+        last_request_cmd: CmdData | None = None
+        ended_at = None
+        while not self._stop:
+            now = time.monotonic()
+            if now < next_send:
+                due = link.next_due()
+                wake = next_send if due is None else min(next_send, due)
+                r, _, _ = select.select([sock], [], [], max(0.0, wake - now))
+                now = time.monotonic()
+                if r:
+                    while True:
+                        try:
+                            data = sock.recv(2048)
+                        except BlockingIOError:
+                            break
+                        except OSError:
+                            break  # ICMP errors from a remote that went away
+                        link.receive(data, now)
+                for t_arr, data in link.due(now):
+                    self.counters["n_cmd_received"] += 1
+                    try:
+                        cmd = unpack_cmd(data)
+                    except FriPacketError as exc:
+                        self.counters["n_cmd_bad"] += 1
+                        log.debug("ignored a bad command packet: %s", exc)
+                        continue
+                    if cmd.refl_seq in link.reordered_seqs:
+                        self.counters["n_cmd_for_reordered"] += 1
+                    if last_seq is not None and cmd.refl_seq == last_seq:
+                        if answered:
+                            self.counters["n_cmd_duplicate"] += 1
+                            continue
+                        answered = True
+                        latency = t_arr - sent_at
+                        fresh_cmd = cmd
+                        last_request_cmd = cmd
+                        self.counters["n_cmd_in_time"] += 1
+                    else:
+                        self.counters["n_cmd_late_or_stale"] += 1
+                continue
+            t = now - t0
+            if last_seq is not None:
+                self.stats.close_cycle(answered, latency)
+            self._krl_step(t, last_request_cmd if fresh_cmd is None else fresh_cmd)
+            self._arm_step(fresh_cmd)
+            if self._closing:
+                self._closing += 1
+            seq = (seq + 1) & 0xFFFF
+            refl = fresh_cmd.send_seq if fresh_cmd is not None else (last_request_cmd.send_seq if last_request_cmd else 0)
+            msr = self._measurement(seq, refl, t)
+            sent = link.send_msr(pack_msr(msr), seq, t)
+            sent_at = time.monotonic()
+            last_seq = seq
+            answered, latency, fresh_cmd = False, None, None
+            if sent:
+                self.counters["n_sent"] += 1
+            if cfg.log_path is not None:
+                self._log.append((seq, t, int(sent), int(self.state), int(msr.quality), *self.arm.q.tolist()))
+            next_send += cycle
+            if time.monotonic() - next_send > cycle:
+                self.counters["n_overruns"] += 1
+                next_send = time.monotonic() + cycle
+            if ended_at is None and (self._closing > CLOSING_PACKETS or link.silent):
+                ended_at = now
+            if ended_at is not None and now - ended_at >= cfg.linger_s:
+                break
+            if cfg.max_seconds is not None and t >= cfg.max_seconds:
+                break
+        return self.finish(time.monotonic() - t0)
+
+    def finish(self, run_s: float) -> dict[str, Any]:
+        """Close the socket, write the report and the log; returns the report."""
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+        lat = np.array(self.stats.latencies_s) * 1000.0
+        s = self.stats
+        link = self.link
+        report = {
+            "cycle_ms": self.config.cycle_s * 1000.0,
+            "run_s": run_s,
+            "n_cycles": s.n_cycles,
+            "n_answered_in_time": s.n_answered,
+            "answer_rate": s.n_answered / s.n_cycles if s.n_cycles else 0.0,
+            "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
+            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+            "latency_ms_max": float(lat.max()) if lat.size else None,
+            "jitter_ms_window_last": s.jitter_s * 1000.0,
+            "miss_counter": s.miss_counter,
+            "quality_last": FriQuality(s.quality).name,
+            "min_quality_in_cmd": None if self.min_quality_in_cmd is None else FriQuality(self.min_quality_in_cmd).name,
+            "transitions": self.transitions,
+            "closed": self._closing > 0,
+            "q_final_rad": self.arm.q.tolist(),
+            "n_velocity_limited": self.arm.n_velocity_limited,
+            "n_position_limited": self.arm.n_position_limited,
+            "script_t_s": self.script_t,
+            "phase": self.phase,
+            **self.counters,
+            "faults": {
+                **asdict(self.config.faults),
+                "n_msr_dropped": link.n_msr_dropped if link else 0,
+                "n_cmd_dropped": link.n_cmd_dropped if link else 0,
+                "n_cmd_delayed": link.n_cmd_delayed if link else 0,
+                "n_msr_reordered": len(link.reordered_seqs) if link else 0,
+                "n_msr_suppressed": link.n_msr_suppressed if link else 0,
+            },
+        }
+        # jitter over the whole run, as the KRC's window computes it, summarised by its maximum
+        if lat.size >= 2:
+            w = self.stats.window
+            spans = [lat[i : i + w].max() - lat[i : i + w].min() for i in range(0, max(1, lat.size - w + 1), w)]
+            report["jitter_ms_window_max"] = float(max(spans))
+            report["jitter_ms_window_median"] = float(np.median(spans))
+        if self.config.log_path is not None:
+            header = "seq\tt_s\tsent\tstate\tquality\t" + "\t".join(f"q{i}_rad" for i in range(1, 8))
+            arr = np.array(self._log, dtype=float).reshape(-1, 12)
+            np.savetxt(self.config.log_path, arr, delimiter="\t", header=header, comments="", fmt="%.9g")
+        if self.config.report_path is not None:
+            write_json_atomic(self.config.report_path, report)
+        return report
+
+
+def install_signal_handlers(krc: VirtualKrc) -> None:
+    """SIGTERM and SIGINT end the loop cleanly (the report is still written)."""
+    signal.signal(signal.SIGTERM, krc.request_stop)
+    signal.signal(signal.SIGINT, krc.request_stop)

@@ -1,0 +1,172 @@
+"""Start and stop the virtual KRC as its own process (tests, benchmarks, ``study demo``).
+
+Example::
+
+    with KrcProcess(remote_port=port, cycle_ms=2.0, seed=3, repetition=2, traits=traits) as krc:
+        summary = record_robot_demo(path, port=port, seconds=60, until_finished=True, close_krc=True)
+    print(krc.report["answer_rate"])
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from study.errors import DeviceError
+from study.protocol import default_protocol_path
+from study.sim.krc.faults import FaultConfig
+from study.sim.participant import ParticipantTraits
+
+__all__ = ["KrcProcess", "free_udp_port"]
+
+log = logging.getLogger(__name__)
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that is free right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class KrcProcess:
+    """A virtual KRC child process sending to ``127.0.0.1:remote_port``.
+
+    Parameters
+    ----------
+    remote_port : int
+        The port the remote client binds.
+    cycle_ms : float
+        FRI cycle, 1--10 ms.
+    traits : ParticipantTraits, optional
+        The scripted participant; ``None`` with ``participant=False`` gives an arm without a hand.
+    seed, repetition : int
+        The demonstration's seed and repetition number.
+    contour_fraction : float
+        Trace only this leading fraction of the contour (short runs).
+    faults : FaultConfig, optional
+    max_seconds : float, optional
+        The process ends by itself after this long (a safety net; default 600 s).
+    protocol : path-like, optional
+    krc_port : int, optional
+        The KRC's own port (default: a free one).
+    log_packets : bool
+        Keep the per-packet log (``packet_log`` after :meth:`stop`).
+    """
+
+    def __init__(
+        self,
+        remote_port: int,
+        *,
+        cycle_ms: float = 1.0,
+        traits: ParticipantTraits | None = None,
+        participant: bool = True,
+        seed: int = 0,
+        repetition: int = 1,
+        contour_fraction: float = 1.0,
+        faults: FaultConfig | None = None,
+        max_seconds: float | None = 600.0,
+        protocol: str | Path | None = None,
+        krc_port: int | None = None,
+        log_packets: bool = False,
+    ) -> None:
+        self.remote_port = int(remote_port)
+        self.krc_port = int(krc_port) if krc_port is not None else free_udp_port()
+        self._tmp = tempfile.TemporaryDirectory(prefix="virtual-krc-")
+        self.report_path = Path(self._tmp.name) / "report.json"
+        self.log_path = Path(self._tmp.name) / "packets.tsv" if log_packets else None
+        traits = traits or ParticipantTraits()
+        faults = faults or FaultConfig()
+        args = [
+            sys.executable, "-m", "study.sim.krc",
+            "--port", str(self.remote_port), "--krc-port", str(self.krc_port), "--cycle-ms", repr(float(cycle_ms)),
+            "--protocol", str(protocol or default_protocol_path()), "--report", str(self.report_path),
+            "--seed", str(seed), "--repetition", str(repetition), "--contour-fraction", repr(float(contour_fraction)),
+            "--speed-factor", repr(traits.speed_factor), "--precision-factor", repr(traits.precision_factor),
+            "--tremor-factor", repr(traits.tremor_factor),
+            "--drop-msr", repr(faults.drop_msr), "--drop-cmd", repr(faults.drop_cmd), "--reorder-msr", repr(faults.reorder_msr),
+            "--late-cmd-fraction", repr(faults.late_cmd_fraction), "--late-cmd-ms", repr(faults.late_cmd_s * 1000.0),
+            "--fault-seed", str(faults.seed),
+        ]
+        if faults.silent_after_s is not None:
+            args += ["--silent-after-s", repr(faults.silent_after_s)]
+        if not participant:
+            args.append("--no-participant")
+        if max_seconds is not None:
+            args += ["--seconds", repr(float(max_seconds))]
+        if self.log_path is not None:
+            args += ["--log", str(self.log_path)]
+        self.args = args
+        self.proc: subprocess.Popen | None = None
+        self.report: dict[str, Any] | None = None
+        self.packet_log = None
+        self._stderr_path = Path(self._tmp.name) / "stderr.txt"
+
+    def start(self) -> KrcProcess:
+        env = dict(os.environ)
+        self._stderr = open(self._stderr_path, "w")
+        self.proc = subprocess.Popen(self.args, stdout=subprocess.DEVNULL, stderr=self._stderr, env=env)
+        log.info("virtual KRC started (pid %d) sending to 127.0.0.1:%d", self.proc.pid, self.remote_port)
+        return self
+
+    def wait(self, timeout_s: float = 10.0) -> dict[str, Any]:
+        """Wait for the process to end by itself (after friClose or silence) and read its report."""
+        assert self.proc is not None
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return self.stop()
+        return self._collect()
+
+    def stop(self, timeout_s: float = 5.0) -> dict[str, Any]:
+        """Ask the process to end (SIGTERM: it still writes its report), kill it if it does not."""
+        if self.proc is None:
+            raise DeviceError("the virtual KRC was never started")
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=timeout_s)
+        return self._collect()
+
+    def _collect(self) -> dict[str, Any]:
+        if self.report is not None:
+            return self.report
+        if hasattr(self, "_stderr"):
+            self._stderr.close()
+        if not self.report_path.exists():
+            err = self._stderr_path.read_text() if self._stderr_path.exists() else ""
+            raise DeviceError(f"the virtual KRC ended (exit code {self.proc.returncode if self.proc else '?'}) without a report: {err.strip()[-500:]}")
+        self.report = json.loads(self.report_path.read_text())
+        if self.log_path is not None and self.log_path.exists():
+            import numpy as np
+
+            self.packet_log = np.loadtxt(self.log_path, delimiter="\t", skiprows=1, ndmin=2)
+        return self.report
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def __enter__(self) -> KrcProcess:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.proc is None:
+            return
+        try:
+            if self.proc.poll() is None:
+                self.stop()
+            else:
+                self._collect()
+        except DeviceError as err:
+            log.warning("%s", err)

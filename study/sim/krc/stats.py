@@ -1,0 +1,104 @@
+"""The KRC's view of the link: the ``intf.stat`` block and the ``intf.quality`` it implies.
+
+KUKA does not publish the KRC's exact algorithm; the virtual KRC uses this documented model
+(``docs/fri.md``).  Over the last ``window`` cycles a cycle counts as *answered* if a command
+packet echoing that cycle's measurement (``reflSeqCount``) arrived before the next measurement was
+sent:
+
+* ``answerRate`` = answered cycles / window (a window not yet full counts its empty slots as
+  unanswered, so a fresh link starts UNACCEPTABLE and climbs);
+* ``latency`` = mean answer latency of the answered cycles (s);
+* ``jitter`` = max - min answer latency of the answered cycles (s);
+* ``missRate`` = 1 - answerRate; ``missCounter`` counts every unanswered cycle since ``friOpen``.
+
+Quality: UNACCEPTABLE if the answer rate is below 0.80 or 10 cycles in a row went unanswered; BAD
+below 0.95; OK below 0.99 or with a mean latency above half a cycle; PERFECT otherwise.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from study.devices.fri.codec import FriQuality
+
+__all__ = ["CommStats"]
+
+PERFECT_ANSWER_RATE = 0.99
+OK_ANSWER_RATE = 0.95
+BAD_ANSWER_RATE = 0.80
+MAX_CONSECUTIVE_MISSES = 10
+
+
+class CommStats:
+    """Sliding-window statistics of the remote's answers.
+
+    Parameters
+    ----------
+    cycle_s : float
+        The FRI cycle (s).
+    window : int
+        Number of cycles the rates are computed over.
+    """
+
+    def __init__(self, cycle_s: float, window: int = 100) -> None:
+        if window < 10:
+            raise ValueError(f"window must be at least 10 cycles, got {window}")
+        self.cycle_s = float(cycle_s)
+        self.window = int(window)
+        self._answered: deque[bool] = deque(maxlen=self.window)
+        self._latency: deque[float] = deque(maxlen=self.window)  # NaN for an unanswered cycle
+        self.miss_counter = 0
+        self.consecutive_misses = 0
+        self.n_cycles = 0
+        self.n_answered = 0
+        self.latencies_s: list[float] = []  # every in-time answer of the run, for the report
+
+    def close_cycle(self, answered: bool, latency_s: float | None) -> None:
+        """Account for one finished cycle."""
+        self.n_cycles += 1
+        self._answered.append(bool(answered))
+        if answered:
+            lat = float(latency_s if latency_s is not None else 0.0)
+            self._latency.append(lat)
+            self.latencies_s.append(lat)
+            self.n_answered += 1
+            self.consecutive_misses = 0
+        else:
+            self._latency.append(float("nan"))
+            self.miss_counter += 1
+            self.consecutive_misses += 1
+
+    @property
+    def answer_rate(self) -> float:
+        return sum(self._answered) / self.window
+
+    @property
+    def miss_rate(self) -> float:
+        return 1.0 - self.answer_rate
+
+    def _answered_latencies(self) -> np.ndarray:
+        lat = np.fromiter(self._latency, dtype=float, count=len(self._latency))
+        return lat[np.isfinite(lat)]
+
+    @property
+    def latency_s(self) -> float:
+        lat = self._answered_latencies()
+        return float(lat.mean()) if lat.size else 0.0
+
+    @property
+    def jitter_s(self) -> float:
+        lat = self._answered_latencies()
+        return float(lat.max() - lat.min()) if lat.size else 0.0
+
+    @property
+    def quality(self) -> FriQuality:
+        rate = self.answer_rate
+        if rate < BAD_ANSWER_RATE or self.consecutive_misses >= MAX_CONSECUTIVE_MISSES:
+            return FriQuality.UNACCEPTABLE
+        if rate < OK_ANSWER_RATE:
+            return FriQuality.BAD
+        if rate < PERFECT_ANSWER_RATE or self.latency_s > 0.5 * self.cycle_s:
+            return FriQuality.OK
+        return FriQuality.PERFECT
