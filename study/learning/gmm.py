@@ -12,8 +12,8 @@ matrix product over all components at once:
 
 The data are standardised (zero mean, unit variance per feature) before fitting so that these
 moment sums stay well conditioned; the returned parameters are in the data's own units.  Why not
-scikit-learn's ``GaussianMixture``: it loops over components in Python in both steps and is about
-twice as slow on this problem; it (and gmr) remain the references the tests and
+scikit-learn's ``GaussianMixture``: it loops over components in Python in both steps and is several
+times slower on this problem (``benchmarks/bench_learning.py``); it (and gmr) remain the references the tests and
 ``benchmarks/bench_learning.py`` check this implementation against.
 
 Initialisation is k-means++ (greedy, as in scikit-learn) followed by Lloyd iterations; EM stops
@@ -328,8 +328,8 @@ def fit_gmm(
     reg_covar : float
         Covariance floor: ``reg_covar`` times each feature's variance is added to the diagonal of every
         component covariance after each M-step, so no component collapses onto a line or a point.
-        Relative to the data's spread, so it does not depend on units (1e-6 of a 30 mm spread is
-        0.03 mm standard deviation; of a 25 s demo, 0.025 s).
+        Relative to the data's spread, so it does not depend on units: 1e-6 of a variance is a
+        standard deviation of 1/1000 of the feature's (0.02 mm for a 20 mm spread of positions).
     n_init : int
         Independent initialisations; the fit with the highest log-likelihood is kept.
     kmeans_iter : int

@@ -253,7 +253,7 @@ def learn_for_participant(
     numbers = demo_numbers(root, participant_id, modality)
     if not numbers:
         raise LearningError(f"{folder}: no demo-<k>.tsv files; record demonstrations of {modality} first")
-    demos, valid, names, skipped = [], [], [], []
+    demos, valid, names, skipped, frames = [], [], [], [], set()
     for k in numbers:
         path = demo_path(root, participant_id, modality, k)
         rel = path.relative_to(root).as_posix()
@@ -263,13 +263,21 @@ def learn_for_participant(
             continue
         if table.fault:
             logger.warning("%s", table.fault)
+        frames.add(str((table.meta or {}).get("frame", "base")))
         demos.append(table.data[:, [table.columns.index(c) for c in ("t_s", "x_mm", "y_mm", "z_mm")]])
         valid.append(table.valid & np.isfinite(table.t_s))
         names.append(rel)
+    if len(frames) > 1:
+        raise LearningError(
+            f"{participant_id} {modality}: the demos are in different frames ({', '.join(sorted(frames))}); "
+            "re-express them in one frame (the robot base after calibration) before learning"
+        )
     try:
         model = learn_trajectory(demos, n_components, valid=valid, names=names, **learn_kwargs)
     except ValueError as exc:
         raise LearningError(f"{participant_id} {modality}: {exc}") from None
+    if frames:
+        model.settings["frame"] = frames.pop()
     out = Path(out_dir) if out_dir is not None else folder
     files = {
         "trajectory": write_trajectory_tsv(out / "gmr.tsv", model),
@@ -290,6 +298,7 @@ def learn_for_participant(
         "bic": model.bic,
         "bic_at_upper_bound": bool(model.bic) and model.n_components == max(model.bic),
         "align": model.align,
+        "frame": model.settings.get("frame", "base"),
         "demos": list(model.demo_names),
         "skipped": skipped,
         "mean_duration_s": model.mean_duration_s,

@@ -111,6 +111,7 @@ def test_learn_for_participant(tmp_path: Path) -> None:
     t, mean, _ = read_trajectory_tsv(root / "sub-01" / "M2" / "gmr.tsv")
     assert np.max(np.linalg.norm(mean - curve(t / t[-1]), axis=1)) < 1.5
     assert not (root / "sub-01" / "M2" / "gmr.png").exists()
+    assert summary["frame"] == "base" and model.settings["frame"] == "base"
 
 
 def test_learn_for_participant_errors(tmp_path: Path) -> None:
@@ -119,6 +120,11 @@ def test_learn_for_participant_errors(tmp_path: Path) -> None:
         learn_for_participant(root, "sub-01", "M2")
     write_participant(root, np.random.default_rng(2), n=1)
     with pytest.raises(LearningError, match="sub-01 M2: need at least 2 demonstrations"):
+        learn_for_participant(root, "sub-01", "M2")
+    t = np.linspace(0.0, 10.0, 100)
+    rows = np.column_stack([t, curve(t / 10.0), np.ones_like(t)])
+    write_demo(demo_path(root, "sub-01", "M2", 2), ("t_s", "x_mm", "y_mm", "z_mm", "valid"), rows, {"frame": "tracker"})
+    with pytest.raises(LearningError, match="different frames \\(base, tracker\\)"):
         learn_for_participant(root, "sub-01", "M2")
 
 
