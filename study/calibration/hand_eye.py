@@ -14,8 +14,9 @@ written for a camera on the gripper; this module wraps the eye-to-hand conversio
 "gripper2base" input is our ``base2tcp``) so that callers never invert a pose.  What OpenCV does
 not do is added here:
 
-* **pose-pair selection**: OpenCV forms every pair of the poses it is given; the refined method's
-  Tsai-Lenz start uses only pairs whose relative rotation is away from 0 deg (no information about
+* **pose-pair selection**: OpenCV's Tsai keeps a fixed window of pairs (about 17-116 deg of relative
+  rotation) and its other solvers every pair; the refined method's Tsai-Lenz start uses the pairs
+  whose relative rotation is at least ``min_pair_angle_deg`` away from 0 deg (no information about
   the rotation axis) and 180 deg (the axis sign is ill-defined in Tsai's rotation vector);
 * **refinement** (``method="refined"``, the default): a joint nonlinear least-squares fit of both
   unknowns (scipy ``least_squares`` from the Tsai start) that minimises position residuals of
@@ -194,9 +195,12 @@ def _skew(v: np.ndarray) -> np.ndarray:
 def _tsai_on_pairs(tcp2base: np.ndarray, ref2tracker: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """Tsai-Lenz (1989) on the given pose pairs only; returns ``tracker2base``.
 
-    The same equations as OpenCV's ``CALIB_HAND_EYE_TSAI`` (checked against it in the tests), written
-    out because OpenCV offers no way to choose the pairs.  Eye-to-hand: Tsai's gripper motion is
-    ``G_ij = base2tcp_j^-1 base2tcp_i`` and the camera motion ``C_ij = ref2tracker_j ref2tracker_i^-1``.
+    The same equations as OpenCV's ``CALIB_HAND_EYE_TSAI`` (identical results in the tests when given
+    the pairs OpenCV keeps), written out because OpenCV offers no way to choose the pairs: its Tsai
+    (4.x/5.x) always keeps exactly the pairs with rotation vectors ``2 sin(theta/2)`` between 0.3 and
+    1.7 (about 17-116 deg) and its other methods keep every pair.  Eye-to-hand: Tsai's gripper motion
+    is ``G_ij = base2tcp_j^-1 base2tcp_i`` and the camera motion ``C_ij = ref2tracker_j ref2tracker_i^-1``.
+    Both rotation vectors of a pair come from the w >= 0 quaternion, so their signs agree.
     """
     base2tcp = invert(tcp2base)
     G = invert(base2tcp[j]) @ base2tcp[i]
@@ -369,7 +373,8 @@ def eye_to_hand(
         RANSAC over poses before solving (and a robust loss in the refinement).  Default: True for
         ``"refined"``, False for the OpenCV methods (their plain behaviour, for comparisons).
     inlier_threshold_mm : float
-        A pose whose position residual exceeds this is an outlier (about 8x the Vicra noise).
+        RANSAC: a pose whose position residual exceeds this is an outlier.  After the robust
+        refinement the threshold tightens to 3.5x the median inlier residual (at least 0.3 mm).
     min_pair_angle_deg : float
         Pose-pair selection of the refined method's start and of RANSAC: pairs whose relative
         rotation is closer than this to 0 or 180 deg are left out.
@@ -421,11 +426,19 @@ def eye_to_hand(
             log.info("pose-pair selection left out %d pairs (relative rotation near 0 or 180 deg)", n_pairs_dropped)
         if reject_outliers:
             X, Y = _refine(X, Y, tcp[inliers], ref[inliers], lever_mm=lever_mm, robust_scale_mm=0.5)
-            # re-classify with the refined model, then a plain least-squares fit on the inliers
-            final = hand_eye_residuals_mm(X, Y, tcp, ref) < inlier_threshold_mm
-            if final.sum() >= MIN_HAND_EYE_POSES:
+            # re-classify with the refined model: now that the noise level is known, the threshold
+            # tightens to 3.5x the median residual (about 5 sigma of a 3D Gaussian residual), never
+            # below 0.3 mm nor above inlier_threshold_mm; then a plain least-squares fit on the inliers
+            for _ in range(2):
+                res = hand_eye_residuals_mm(X, Y, tcp, ref)
+                threshold = float(np.clip(3.5 * np.median(res[inliers]), 0.3, inlier_threshold_mm))
+                final = res < threshold
+                if final.sum() < MIN_HAND_EYE_POSES:
+                    break
                 inliers = final
-        X, Y = _refine(X, Y, tcp[inliers], ref[inliers], lever_mm=lever_mm, robust_scale_mm=None)
+                X, Y = _refine(X, Y, tcp[inliers], ref[inliers], lever_mm=lever_mm, robust_scale_mm=None)
+        else:
+            X, Y = _refine(X, Y, tcp[inliers], ref[inliers], lever_mm=lever_mm, robust_scale_mm=None)
     else:
         X, Y = _opencv_solve(method, tcp[inliers], ref[inliers])
     res = hand_eye_residuals_mm(X, Y, tcp, ref)
