@@ -1,0 +1,67 @@
+"""Recorded-pose files (round trips, malformed files) and the ``study calibrate`` command."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from study.calibration.posefile import read_pose_file, write_pose_file
+from study.calibration.store import load_calibration
+from study.cli import main
+from study.errors import DataFormatError
+from study.geometry import random_transforms
+
+
+def _data(kind: str) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    if kind == "pivot":
+        return {"tool2tracker": random_transforms(5, rng)}
+    if kind == "headset":
+        return {"p_in_tracker": rng.normal(size=(4, 3)) * 100, "p_in_headset": rng.normal(size=(4, 3)) * 100}
+    return {
+        "tcp2base": random_transforms(6, rng), "ref2tracker": random_transforms(6, rng),
+        "validation_tcp2base": random_transforms(2, rng), "validation_ref2tracker": random_transforms(2, rng),
+    }
+
+
+@pytest.mark.parametrize("kind", ["pivot", "hand-eye", "headset"])
+@pytest.mark.parametrize("suffix", [".tsv", ".npz"])
+def test_pose_file_round_trip(tmp_path, kind, suffix):
+    data = _data(kind)
+    back = read_pose_file(write_pose_file(tmp_path / f"poses{suffix}", kind, data), kind)
+    assert set(back) == set(data)
+    for k in data:
+        np.testing.assert_allclose(back[k], data[k], atol=1e-5 if suffix == ".tsv" else 0)
+
+
+def test_malformed_pose_files(tmp_path):
+    p = tmp_path / "bad.tsv"
+    p.write_text("tx_mm\tty_mm\n1\t2\n")
+    with pytest.raises(DataFormatError, match="missing column.*tz_mm"):
+        read_pose_file(p, "pivot")
+    p.write_text("tx_mm\tty_mm\ttz_mm\tqw\tqx\tqy\tqz\n1\t2\t3\t1\t0\tzero\t0\n")
+    with pytest.raises(DataFormatError, match="line 2: column qy: expected a number, got 'zero'"):
+        read_pose_file(p, "pivot")
+    with pytest.raises(DataFormatError, match="pose file not found"):
+        read_pose_file(tmp_path / "none.tsv", "pivot")
+
+
+def test_cli_simulated_then_recorded_poses(tmp_path, capsys):
+    out, poses = tmp_path / "calibration.json", tmp_path / "he.tsv"
+    assert main(["calibrate", "hand-eye", "--out", str(out), "--save-poses", str(poses), "--seed", "3"]) == 0
+    text = capsys.readouterr().out
+    assert "validation at 8 held-out configurations: median" in text and "ACCEPTED" in text
+    assert main(["calibrate", "hand-eye", "--poses", str(poses), "--method", "tsai", "--out", str(out)]) == 0
+    cal = load_calibration(out)
+    assert cal.sections["hand_eye"]["method"] == "tsai" and cal.sections["hand_eye"]["synthetic"] is False
+    assert main(["calibrate", "pivot", "--participant", "sub-07", "--data", str(tmp_path / "p")]) == 0
+    assert load_calibration(tmp_path / "p" / "sub-07" / "calibration.json").tip_in_stylus_mm is not None
+
+
+def test_cli_bad_poses_give_a_clear_error(tmp_path, capsys):
+    p = tmp_path / "flat.tsv"
+    rows = ["tx_mm\tty_mm\ttz_mm\tqw\tqx\tqy\tqz"] + [f"{i}\t0\t-900\t1\t0\t0\t0" for i in range(10)]
+    p.write_text("\n".join(rows) + "\n")
+    assert main(["calibrate", "pivot", "--poses", str(p), "--out", str(tmp_path / "c.json")]) == 2
+    assert "rotate the probe about its tip" in capsys.readouterr().err
+    assert not (tmp_path / "c.json").exists()
