@@ -98,6 +98,17 @@ def _set_equal_3d(ax, pts: np.ndarray) -> None:
     ax.set_zlim(mid[2] - half, mid[2] + half)
 
 
+def _normalised(t: np.ndarray) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    span = np.nanmax(t) - np.nanmin(t) if t.size else 0.0
+    return (t - np.nanmin(t)) / span if span > 0 else np.zeros_like(t)
+
+
+def _legend(ax, **kwargs) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
+
+
 def figure_fig8ab(res: Results):
     """Fig. 8a-b: the demonstrations of one participant and modality, the GMR mean with its
     +-2 sigma tube, and the reproduced trajectory.  Returns None if there is nothing to show."""
@@ -110,11 +121,13 @@ def figure_fig8ab(res: Results):
     tables = [t for t in (_read(d.path) for d in demos) if t is not None]
     gmr = _read(data.gmr_paths[(pid, mod)]) if (pid, mod) in data.gmr_paths else None
     run_t = _read(run.path) if run is not None else None
-    fig = _new_figure(12, 8)
-    ax_a = fig.add_subplot(2, 2, 1, projection="3d")
-    ax_b = fig.add_subplot(2, 2, 2, projection="3d")
-    axes_t = [fig.add_subplot(6, 2, 2 * i + 8) for i in range(3)]
-    ax_top = fig.add_subplot(2, 2, 3)
+    fig = _new_figure(12, 9)
+    grid = fig.add_gridspec(2, 2)
+    ax_a = fig.add_subplot(grid[0, 0], projection="3d")
+    ax_b = fig.add_subplot(grid[0, 1], projection="3d")
+    ax_top = fig.add_subplot(grid[1, 0])
+    right = grid[1, 1].subgridspec(3, 1)
+    axes_t = [fig.add_subplot(right[i, 0]) for i in range(3)]
     every = []
     for i, t in enumerate(tables):
         p = t.points_mm
@@ -131,10 +144,11 @@ def figure_fig8ab(res: Results):
         ax_top.plot(gp[:, 0], gp[:, 1], color="k", lw=2, label="GMR mean X_d")
         cov_cols = ("cov_xx_mm2", "cov_yy_mm2", "cov_zz_mm2")
         sd = np.sqrt(np.column_stack([gmr.column(c) for c in cov_cols])) if all(gmr.has(c) for c in cov_cols) else None
+        tn = _normalised(gmr.t_s)
         for k, axk in enumerate(axes_t):
-            axk.plot(gmr.t_s, gp[:, k], color="k", lw=1.5)
+            axk.plot(tn, gp[:, k], color="k", lw=1.5)
             if sd is not None:
-                axk.fill_between(gmr.t_s, gp[:, k] - 2 * sd[:, k], gp[:, k] + 2 * sd[:, k], color="k", alpha=0.15, lw=0)
+                axk.fill_between(tn, gp[:, k] - 2 * sd[:, k], gp[:, k] + 2 * sd[:, k], color="k", alpha=0.15, lw=0)
         if sd is not None:  # the tube's outline in the top view: +-2 sigma across the path in x-y
             tang = np.gradient(gp[:, :2], axis=0)
             tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
@@ -155,21 +169,21 @@ def figure_fig8ab(res: Results):
         p = t.points_mm
         step = max(1, len(p) // 2000)
         for k, axk in enumerate(axes_t):
-            axk.plot(t.t_s[::step], p[::step, k], lw=0.5, color="0.7")
+            axk.plot(_normalised(t.t_s)[::step], p[::step, k], lw=0.5, color="0.7")
     if run_t is not None:
         for k, axk in enumerate(axes_t):
-            axk.plot(run_t.t_s, run_t.points_mm[:, k], lw=1.0, ls="--", color="#e41a1c")
+            axk.plot(_normalised(run_t.t_s), run_t.points_mm[:, k], lw=1.0, ls="--", color="#e41a1c")
     for k, axk in enumerate(axes_t):
         axk.set_ylabel(f"{'xyz'[k]} (mm)")
-    axes_t[-1].set_xlabel("t (s)")
+    axes_t[-1].set_xlabel("normalised time (0 = start, 1 = end)")
     axes_t[0].set_title("GMR mean +-2 sigma (grey: demos, red: reproduced)", fontsize=9)
     ax_b.set_title("(b) GMR result and reproduction")
-    ax_b.legend(fontsize=7, loc="upper left")
+    _legend(ax_b, fontsize=7, loc="upper left")
     ax_top.set_title("(b) top view, robot base frame")
     ax_top.set_xlabel("x (mm)")
     ax_top.set_ylabel("y (mm)")
     ax_top.set_aspect("equal", adjustable="datalim")
-    ax_top.legend(fontsize=7)
+    _legend(ax_top, fontsize=7)
     if every:
         allp = np.concatenate(every)
         for ax in (ax_a, ax_b):
@@ -214,6 +228,10 @@ def figure_fig8c(res: Results):
         ax2.text(0.05, 0.5, "no RCM point or shaft axis in this run", transform=ax2.transAxes)
     ax2.set_ylabel("e_rcm (mm)")
     ax2.set_xlabel("t (s)")
+    for ax, e in ((ax1, e_tra), (ax2, e_rcm)):  # errors are distances: axes from 0, no offset
+        top = float(np.nanmax(e)) if e is not None and np.isfinite(e).any() else 1.0
+        ax.set_ylim(0.0, max(top, 1e-6) * 1.15)
+        ax.ticklabel_format(axis="y", useOffset=False, style="plain")
     return fig
 
 

@@ -1,0 +1,162 @@
+"""Statistics against scipy and statsmodels directly, on fixed data with ties and zero differences."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import scipy.stats as sps
+from statsmodels.stats.multitest import multipletests
+from statsmodels.stats.power import TTestPower
+
+from analysis.stats import (
+    bootstrap_ci_rank_biserial_paired,
+    bootstrap_ci_rank_biserial_unpaired,
+    holm,
+    mixed_model,
+    power_analysis,
+    rank_biserial_paired,
+    rank_biserial_unpaired,
+    rank_sum,
+    signed_rank,
+    significance_stars,
+)
+
+# TLX-like totals of 10 participants, with ties inside and across groups (steps of 5 / 3 decimals)
+M1 = np.array([35.0, 30.0, 30.0, 40.0, 25.0, 35.0, 30.0, 45.0, 35.0, 28.333])
+M2 = np.array([30.0, 30.0, 25.0, 30.0, 25.0, 20.0, 35.0, 30.0, 25.0, 28.333])  # three zero differences
+
+
+def test_rank_sum_p_equals_scipy_mannwhitneyu_with_ties():
+    res = rank_sum(M1, M2)
+    ref = sps.mannwhitneyu(M1, M2, alternative="two-sided", method="auto")
+    assert res.p_value == ref.pvalue
+    assert res.statistic == ref.statistic
+    assert res.n == 20
+    assert "tied" in res.note
+
+
+def test_rank_sum_small_samples_without_ties_use_the_exact_distribution():
+    x = np.array([1.1, 2.3, 3.7, 4.2])
+    y = np.array([5.0, 6.1, 7.2, 0.5, 8.8])
+    assert rank_sum(x, y).p_value == sps.mannwhitneyu(x, y, alternative="two-sided", method="auto").pvalue
+
+
+def test_signed_rank_p_equals_scipy_wilcoxon_default_with_ties_and_zeros():
+    res = signed_rank(M1, M2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = sps.wilcoxon(M1, M2)
+    assert res.p_value == ref.pvalue
+    assert res.statistic == ref.statistic
+    assert res.n == 10
+    assert "3 zero differences dropped" in res.note
+
+
+def test_rank_biserial_unpaired_equals_probability_of_superiority_by_brute_force():
+    # P(X > Y) - P(X < Y) over all pairs, ties count as neither
+    gt = sum(a > b for a in M1 for b in M2)
+    lt = sum(a < b for a in M1 for b in M2)
+    assert rank_biserial_unpaired(M1, M2) == pytest.approx((gt - lt) / (len(M1) * len(M2)))
+    assert rank_sum(M1, M2).effect_size == pytest.approx((gt - lt) / 100)
+
+
+def test_rank_biserial_paired_by_hand():
+    # d = [3, -1, 0, 2, 2]: zero dropped; |d| = 3, 1, 2, 2 -> ranks 4, 1, 2.5, 2.5
+    x = np.array([5.0, 1.0, 4.0, 6.0, 3.0])
+    y = np.array([2.0, 2.0, 4.0, 4.0, 1.0])
+    w_plus, w_minus = 4 + 2.5 + 2.5, 1.0
+    assert rank_biserial_paired(x, y) == pytest.approx((w_plus - w_minus) / (w_plus + w_minus))
+    assert math.isnan(rank_biserial_paired(x, x))
+
+
+def test_bootstrap_cis_are_seeded_and_match_a_loop_reference():
+    lo1, hi1 = bootstrap_ci_rank_biserial_paired(M1, M2, n_boot=500, seed=7)
+    assert (lo1, hi1) == bootstrap_ci_rank_biserial_paired(M1, M2, n_boot=500, seed=7)
+    # independent loop: same resampling indices, effect size per resample with the scalar function
+    rng = np.random.default_rng(7)
+    idx = rng.integers(0, len(M1), size=(500, len(M1)))
+    r = np.array([rank_biserial_paired(M1[i], M2[i]) for i in idx])
+    r = r[np.isfinite(r)]
+    assert (lo1, hi1) == pytest.approx(tuple(np.quantile(r, [0.025, 0.975])))
+    rng = np.random.default_rng(3)
+    ix = rng.integers(0, 10, size=(400, 10))
+    iy = rng.integers(0, 10, size=(400, 10))
+    ru = np.array([rank_biserial_unpaired(M1[a], M2[b]) for a, b in zip(ix, iy)])
+    assert bootstrap_ci_rank_biserial_unpaired(M1, M2, n_boot=400, seed=3) == pytest.approx(tuple(np.quantile(ru, [0.025, 0.975])))
+    res = signed_rank(M1, M2, n_boot=500, seed=7)
+    assert res.ci_low <= res.effect_size <= res.ci_high
+
+
+def test_signed_rank_needs_pairs_and_reports_degenerate_cases():
+    with pytest.raises(ValueError, match="paired"):
+        signed_rank(M1, M2[:5])
+    res = signed_rank(M1, M1)
+    assert math.isnan(res.p_value) and "zero" in res.note
+    # NaN pairs are dropped before the test (a participant without one modality)
+    x = np.append(M1, np.nan)
+    y = np.append(M2, 3.0)
+    assert signed_rank(x, y).p_value == signed_rank(M1, M2).p_value
+    assert math.isnan(rank_sum([], M2).p_value)
+
+
+def test_holm_equals_statsmodels_and_keeps_nan_out_of_the_family():
+    p = np.array([0.01, 0.04, 0.03, 0.5, 0.002, 0.2])
+    np.testing.assert_allclose(holm(p), multipletests(p, method="holm")[1])
+    p_nan = np.array([0.01, np.nan, 0.03])
+    out = holm(p_nan)
+    assert math.isnan(out[1])
+    np.testing.assert_allclose(out[[0, 2]], multipletests([0.01, 0.03], method="holm")[1])
+
+
+def test_significance_stars():
+    assert [significance_stars(p) for p in (0.0005, 0.005, 0.03, 0.2, math.nan)] == ["***", "**", "*", "n.s.", ""]
+
+
+def test_mixed_model_recovers_seeded_effects():
+    rng = np.random.default_rng(42)
+    rows = []
+    for i in range(12):
+        intercept = 100 + rng.normal(0, 8)
+        for mod, effect in (("M1", 0.0), ("M2", -20.0)):
+            for k in range(1, 7):
+                rows.append((f"sub-{i:02d}", mod, k, intercept + effect - 1.5 * k + rng.normal(0, 2)))
+    pid, mod, rep, val = zip(*rows)
+    res = mixed_model("L_tra_mm", np.array(val), list(mod), np.array(rep), list(pid), reference="M1")
+    terms = {t.term: t for t in res.terms}
+    assert res.converged and res.n_obs == 144 and res.n_groups == 12
+    assert terms["modality[T.M2]"].estimate == pytest.approx(-20.0, abs=1.5)
+    assert terms["repetition"].estimate == pytest.approx(-1.5, abs=0.3)
+    assert terms["modality[T.M2]"].ci_low < -20.0 < terms["modality[T.M2]"].ci_high
+    assert res.group_var == pytest.approx(64, rel=0.8)
+
+
+def test_mixed_model_failure_is_reported_not_raised():
+    # too little data, and a degenerate one (constant values): no exception either way
+    small = mixed_model("T_tot_s", np.array([1.0, 2.0]), ["M1", "M2"], np.array([1, 1]), ["sub-01", "sub-01"])
+    assert not small.converged and "too little data" in small.note
+    n = 24
+    const = mixed_model("T_tot_s", np.ones(n), ["M1", "M2"] * 12, np.tile([1, 2, 3], 8), [f"sub-{i % 4}" for i in range(n)])
+    assert isinstance(const.note, str)
+    if not const.terms:
+        assert not const.converged
+
+
+def test_power_analysis_against_statsmodels_and_a_textbook_value():
+    # paired t-test, d_z = 0.5, alpha 0.05 two-sided, power 0.8: 33.4 pairs (Cohen 1988; G*Power: 34)
+    assert TTestPower().solve_power(effect_size=0.5, alpha=0.05, power=0.8) == pytest.approx(33.37, abs=0.05)
+    rng = np.random.default_rng(0)
+    x = rng.normal(10, 2, 15)
+    y = x - 1.0 + rng.normal(0, 2, 15)
+    d = x - y
+    dz = d.mean() / d.std(ddof=1)
+    res = power_analysis("tlx_raw", x, y)
+    assert res.effect_dz == pytest.approx(dz)
+    assert res.power_observed == pytest.approx(TTestPower().power(effect_size=abs(dz), nobs=15, alpha=0.05))
+    assert res.n_t_test == pytest.approx(TTestPower().solve_power(effect_size=abs(dz), alpha=0.05, power=0.8))
+    assert res.n_signed_rank == pytest.approx(res.n_t_test * math.pi / 3)
+    huge = power_analysis("V_avg_mm_s", np.arange(10.0) + 100, np.arange(10.0) + 0.01 * np.sin(np.arange(10)))
+    assert huge.power_observed == pytest.approx(1.0) and huge.n_t_test == 2.0
+    assert "3 pairs" in power_analysis("x", [1.0, 2.0], [0.0, 1.0]).note
