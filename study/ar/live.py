@@ -27,14 +27,24 @@ from typing import Any
 
 import numpy as np
 
-from study.ar.feasibility import ArFrame, RcmEvaluator
+from study.ar.feasibility import ArFrame, FeasibilityLimits, RcmEvaluator
 from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scene_transforms_mm
 from study.ar.recorder import M2Recorder
 from study.ar.server import HeadsetServer
 from study.devices.base import FrameStatus, PoseFrame, PoseSource
 from study.errors import DeviceError, StudyError
+from study.protocol import Protocol
 
-__all__ = ["LiveLoop", "LiveStats", "ReplaySource", "SourceExhausted", "frames_from_motion", "run_live_demo"]
+__all__ = [
+    "ArCalibration",
+    "LiveLoop",
+    "LiveStats",
+    "ReplaySource",
+    "SourceExhausted",
+    "frames_from_motion",
+    "live_loop_for",
+    "run_live_demo",
+]
 
 log = logging.getLogger(__name__)
 
@@ -403,3 +413,58 @@ def run_live_demo(
     side = loop.stop_recording(reason="stopped" if not ended else "stopped: end of the tracker stream")
     assert side is not None
     return side
+
+
+@dataclass(frozen=True, eq=False)
+class ArCalibration:
+    """The three calibrated transforms the live loop needs (mm).
+
+    Attributes
+    ----------
+    tracker2base : ndarray, shape (4, 4)
+        ^B_N T, eye-to-hand (eqs. 2-4).
+    tip_in_stylus_mm : ndarray, shape (3,)
+        ^S_P T, pivot calibration.
+    tracker2headset : ndarray, shape (4, 4)
+        Headset registration (eq. 5).
+    source : str
+        Where they came from, for the recording's sidecar (``calibration`` key).
+    """
+
+    tracker2base: np.ndarray
+    tip_in_stylus_mm: np.ndarray
+    tracker2headset: np.ndarray
+    source: str
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> ArCalibration:
+        """From ``calibration.json``; a missing section raises StudyError naming the step to run."""
+        from study.calibration.store import load_calibration
+
+        cal = load_calibration(path)
+        steps = {"pivot": cal.tip_in_stylus_mm, "hand-eye": cal.tracker2base, "headset": cal.tracker2headset}
+        missing = [name for name, value in steps.items() if value is None]
+        if missing:
+            todo = ", ".join(f"`study calibrate {m}`" for m in missing)
+            raise StudyError(f"{path}: the live AR stream needs the pivot, hand-eye and headset calibrations; run {todo} first")
+        return cls(cal.tracker2base, cal.tip_in_stylus_mm, cal.tracker2headset, str(path))  # type: ignore[arg-type]
+
+    @classmethod
+    def from_rig(cls, rig: Any) -> ArCalibration:
+        """The ground truth of a simulated rig (:class:`study.sim.rig.SimulatedRig`)."""
+        return cls(rig.tracker2base, rig.tip_in_stylus_mm, rig.tracker2headset, "ground truth (simulated)")
+
+
+def live_loop_for(
+    source: PoseSource,
+    proto: Protocol,
+    calibration: ArCalibration,
+    server: HeadsetServer | None = None,
+    *,
+    units: str | None = None,
+    **kwargs: Any,
+) -> LiveLoop:
+    """A :class:`LiveLoop` with the protocol's RCM, limits and headset units and the given calibration."""
+    evaluator = RcmEvaluator(FeasibilityLimits.from_protocol(proto), calibration.tracker2base, calibration.tip_in_stylus_mm)
+    frames = HeadsetFrames(calibration.tracker2base, calibration.tracker2headset, proto.rcm.point_mm)
+    return LiveLoop(source, evaluator, frames, server, units=units or proto.headset.units, **kwargs)

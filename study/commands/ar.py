@@ -1,9 +1,153 @@
-"""`study` sub-commands for this topic (not built yet: see the open issues)."""
+"""``study ar-stream`` (the live M2 loop and the headset's OpenIGTLink server) and ``study hologram``."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import time
+from pathlib import Path
+
+from study.errors import StudyError
+from study.protocol import default_protocol_path, load_protocol
+
+log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
-    """Add this topic's sub-commands to ``sub`` (or to a shared group such as ``groups["sim"]``)."""
+    """Add ``ar-stream`` and ``hologram``."""
+    p = sub.add_parser(
+        "ar-stream",
+        help="stream the robot's RCM configuration for the probe to the headset (OpenIGTLink), headless",
+        description=(
+            "Read the tracked probe, solve the RCM-constrained robot configuration for every frame and "
+            "serve it to the headset as OpenIGTLink TRANSFORM messages in the headset frame "
+            "(device names and units: docs/ar-stream.md). Runs until Ctrl-C or --duration."
+        ),
+    )
+    p.add_argument(
+        "--tracker",
+        required=True,
+        metavar="HOST:PORT|SERIAL|sim",
+        help="a Polaris Vega (or the CAPI simulator) at HOST:PORT, a serial Polaris (e.g. /dev/ttyUSB0), "
+        "or 'sim' to start the tracker simulator here",
+    )
+    p.add_argument("--port", type=int, default=None, help="OpenIGTLink port (default: the protocol's, 18944)")
+    p.add_argument("--bind", default=None, help="address to listen on (default: the protocol's, 127.0.0.1)")
+    p.add_argument("--units", choices=("m", "mm"), default=None, help="translation unit on the wire (default: the protocol's, m)")
+    p.add_argument("--calibration", type=Path, default=None, help="calibration.json (default: the simulated rig's ground truth)")
+    p.add_argument("--rate-hz", type=float, default=None, help="tracker frame rate (default: the protocol's; 60 for 'sim')")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+    p.add_argument("--record", type=Path, default=None, help="also record an M2 demo TSV (a new demo-<k>.tsv)")
+    p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+    p.set_defaults(func=_run_stream)
+
+    h = sub.add_parser(
+        "hologram",
+        help="desktop hologram: an OpenIGTLink client drawing the robot, RCM and probe in 3D",
+        description="Connect to an ar-stream server and draw what the headset shows (needs a display or Xvfb).",
+    )
+    h.add_argument("--host", default="127.0.0.1", help="the ar-stream server (default 127.0.0.1)")
+    h.add_argument("--port", type=int, default=18944, help="its OpenIGTLink port (default 18944)")
+    h.add_argument("--gmr", type=Path, default=None, help="a learned gmr.tsv to draw with its +-2 sigma tube")
+    h.add_argument("--screenshot", type=Path, default=None, help="save a PNG after --after seconds and quit")
+    h.add_argument("--after", type=float, default=3.0, help="seconds before the screenshot (default 3)")
+    h.set_defaults(func=_run_hologram)
+
+
+def _parse_tracker(text: str) -> tuple[str, str | None, int | None]:
+    """``sim`` | ``HOST:PORT`` | a serial device -> (kind, host or serial port, tcp port)."""
+    if text == "sim":
+        return "sim", None, None
+    host, sep, port = text.rpartition(":")
+    if sep and host and port.isdigit():
+        if not 1 <= int(port) <= 65535:
+            raise StudyError(f"--tracker {text}: the port must be 1..65535")
+        return "tcp", host, int(port)
+    if text.startswith(("/dev/", "COM")):
+        return "serial", text, None
+    raise StudyError(f"--tracker {text!r}: expected HOST:PORT (a Vega or the simulator), a serial device (/dev/ttyUSB0, COM3) or 'sim'")
+
+
+def _run_stream(args: argparse.Namespace) -> int:
+    from study.ar import ArCalibration, HeadsetServer, live_loop_for
+    from study.devices.polaris import PolarisConfig, PolarisTracker
+    from study.sim.capi.scenario import rig_for_model
+
+    proto = load_protocol(args.protocol)
+    kind, where, tcp_port = _parse_tracker(args.tracker)
+    sim = None
+    if kind == "sim":
+        from study.sim.capi import ScenarioConfig, start_simulator
+
+        sim = start_simulator(ScenarioConfig(model="vega", protocol=str(proto.path)), port=0)
+        kind, where, tcp_port = "tcp", "127.0.0.1", sim.port
+        rate = args.rate_hz or sim.scenario.frame_rate_hz
+        print(f"tracker simulator (Polaris Vega, CAPI over TCP) started on 127.0.0.1:{sim.port}")
+    else:
+        rate = args.rate_hz or proto.tracker.rate_hz
+    try:
+        if kind == "tcp":
+            config = PolarisConfig.from_protocol(proto, host=where, port=tcp_port, rate_hz=rate)
+            model = "vega"
+        else:
+            config = PolarisConfig.from_protocol(proto, serial_port=where, rate_hz=rate)
+            model = "vicra"
+        if args.calibration is not None:
+            calibration = ArCalibration.from_file(args.calibration)
+        else:
+            calibration = ArCalibration.from_rig(rig_for_model(model))
+            print("no --calibration: using the simulated rig's ground truth (for the real rig pass calibration.json)")
+        server = HeadsetServer(
+            args.port if args.port is not None else proto.headset.igtl_port, args.bind or proto.headset.bind_address
+        )
+        server.start()
+        units = args.units or proto.headset.units
+        loop = live_loop_for(PolarisTracker(config), proto, calibration, server, units=units)
+        try:
+            loop.start()
+            print(f"streaming {config.describe()} to OpenIGTLink {server.bind_address}:{server.port} (units {units}); Ctrl-C stops")
+            if args.record is not None:
+                loop.start_recording(
+                    args.record,
+                    {"modality": "M2", "source_device": config.describe(), "rate_hz": rate,
+                     "calibration": calibration.source, "synthetic": sim is not None},
+                )
+                print(f"recording to {args.record}")
+            _report_until_done(loop, server, args.duration)
+        except KeyboardInterrupt:
+            print("stopping")
+        finally:
+            side = loop.stop_recording() if args.record is not None else None
+            loop.stop()
+            server.stop()
+        if side is not None:
+            f = side.get("feasibility", {})
+            print(f"recorded {side['n_rows']} rows to {args.record}; feasible {f.get('n_feasible')} of {f.get('n_evaluated')} solved")
+        if loop.error is not None:
+            raise StudyError(f"the tracker stopped: {loop.error}")
+    finally:
+        if sim is not None:
+            sim.stop()
+    return 0
+
+
+def _report_until_done(loop, server, duration_s: float | None) -> None:
+    start = time.monotonic()
+    last = 0
+    while loop.running:
+        if duration_s is not None and time.monotonic() - start >= duration_s:
+            return
+        time.sleep(0.2)
+        now = int(time.monotonic() - start)
+        if now != last:
+            last = now
+            st = loop.stats
+            latest = loop.latest.status if loop.latest is not None else "-"
+            pct = 100.0 * st.frames_feasible / st.frames_solved if st.frames_solved else 0.0
+            print(f"t={now:4d} s  frames {st.frames_received}  feasible {pct:5.1f} %  clients {server.n_clients}  now: {latest}", flush=True)
+
+
+def _run_hologram(args: argparse.Namespace) -> int:
+    from study.console.hologram import main
+
+    return main(args.host, args.port, gmr=args.gmr, screenshot=args.screenshot, after_s=args.after)
