@@ -16,6 +16,12 @@ from study.learning.trajectory import LearnedTrajectory
 __all__ = ["plot_demos_xy", "plot_time_series", "save_learning_figure", "tube_xy"]
 
 _AXES = ("x", "y", "z")
+_MAX_DRAWN = 2000  # points drawn per demo: a 1 kHz demo is thinned by a stride, which a plot cannot show anyway
+
+
+def _thin(demo: np.ndarray) -> np.ndarray:
+    step = max(1, -(-len(demo) // _MAX_DRAWN))
+    return demo[::step] if step > 1 else demo
 
 
 def tube_xy(model: LearnedTrajectory, factor: float = 2.0) -> np.ndarray:
@@ -45,7 +51,7 @@ def plot_demos_xy(ax: Any, model: LearnedTrajectory, demos: Sequence[np.ndarray]
     demos : sequence of ndarray, each shape (T_i, 4)
         ``t_s x_mm y_mm z_mm`` rows (valid samples).
     """
-    for i, d in enumerate(demos):
+    for i, d in enumerate(map(_thin, demos)):
         ax.plot(d[:, 1], d[:, 2], color="0.6", lw=0.8, label="demonstrations" if i == 0 else None)
     ax.fill(*tube_xy(model, factor).T, color="tab:blue", alpha=0.25, lw=0, label=f"±{factor:g}σ")
     ax.plot(model.mean_mm[:, 0], model.mean_mm[:, 1], color="tab:red", lw=1.8, label="GMR $X_d$")
@@ -62,7 +68,7 @@ def plot_time_series(axes: Sequence[Any], model: LearnedTrajectory, demos: Seque
     """x, y, z against normalised time on three axes: demos, mean and the ``factor``-sigma band."""
     std = model.std_mm
     for k, ax in enumerate(axes):
-        for d in demos:
+        for d in map(_thin, demos):
             t = d[:, 0] - d[0, 0]
             span = t[-1] if t[-1] > 0 else 1.0
             ax.plot(t / span * model.mean_duration_s, d[:, k + 1], color="0.6", lw=0.6)
