@@ -262,7 +262,13 @@ class _Lifted:
     def weights(self, priors: np.ndarray, means: np.ndarray, covariances: np.ndarray) -> np.ndarray:
         """``W`` (K, q) with ``W @ Z.T = log omega_k + log N(x | mu_k, Sigma_k)`` (eqs. 6--7)."""
         d = self.d
-        L = np.linalg.cholesky(covariances)
+        try:
+            L = np.linalg.cholesky(covariances)
+        except np.linalg.LinAlgError:
+            raise ValueError(
+                "a component covariance became singular during EM (components on repeated or collinear samples); "
+                "use a positive reg_covar (default 1e-6) or fewer components"
+            ) from None
         eye = np.broadcast_to(np.eye(d), covariances.shape)
         Linv = np.linalg.solve(L, eye)  # (K, d, d)
         P = np.swapaxes(Linv, 1, 2) @ Linv  # precision

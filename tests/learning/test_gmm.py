@@ -97,3 +97,9 @@ def test_bad_input() -> None:
         fit_gmm(X, 0)
     with pytest.raises(ValueError, match="features"):
         fit_gmm(X, 2).score_samples(X[:, :2])
+
+
+def test_singular_without_floor_is_a_clear_error() -> None:
+    X = np.repeat(np.array([[0.0, 0.0], [1.0, 1.0], [5.0, -2.0]]), 40, axis=0)
+    with pytest.raises(ValueError, match="singular during EM.*positive reg_covar"):
+        fit_gmm(X, 3, random_state=0, reg_covar=0.0)
