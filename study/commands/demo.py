@@ -1,21 +1,31 @@
-"""``study demo``: a whole simulated study, end to end, into a participants/ tree.
+"""``study demo``: a whole simulated study, end to end, into ``<out>/participants/``.
 
-Stages wired so far: enrolment with counterbalanced modality order, and demonstrations of both
-modalities from the simulated-participant model sampled at each device's rate.  Later stages
-(calibration, device protocols, TLX, learning, reproduction, report) are added as they are built.
+Enrols N simulated participants (pseudonyms, demographics like the paper's, counterbalanced modality
+order) and runs every stage of each one's session with the session runner and the simulated
+providers (``study.session.SimulatedStudy``), showing progress on stderr.  Everything it writes is
+marked synthetic.  Stages without a provider in this setup are logged as skipped.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
-from study.data import DemoWriter, Participant, demo_path, write_participants
-from study.data.demo import utc_now_iso
+from study.errors import StudyError
 from study.protocol import Protocol, default_protocol_path, load_protocol
-from study.sim.participant import ParticipantTraits, demonstrate
+from study.session import (
+    ParticipantRegistry,
+    SessionEvent,
+    SessionRunner,
+    SessionState,
+    SimulatedStudy,
+    StageProviders,
+    review_by_occlusion,
+    run_headless,
+)
 
 DEFAULT_OUT = Path("study-output")
 
@@ -29,65 +39,91 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.set_defaults(func=_run)
 
 
-def _rate_hz(proto: Protocol, modality_devices: tuple[str, ...]) -> float:
-    if "robot" in modality_devices:
-        return 1000.0 / proto.robot.fri_cycle_ms
-    return proto.tracker.rate_hz
+def run_demo(
+    out: Path,
+    n_participants: int,
+    seed: int,
+    proto: Protocol,
+    *,
+    progress: Callable[[str], None] | None = None,
+    providers: Callable[[SimulatedStudy], StageProviders] | None = None,
+) -> Path:
+    """Run a simulated study into ``out/participants``; returns that data root.
 
+    Parameters
+    ----------
+    out : Path
+        Output folder; ``out/participants`` must not hold data yet (nothing is overwritten).
+    n_participants : int
+        How many simulated participants to enrol and run (>= 1).
+    seed : int
+        Seeds the whole simulated study.
+    proto : Protocol
+    progress : callable, optional
+        Called with a one-line progress text after each step and demonstration.
+    providers : callable, optional
+        Builds the stage providers from the :class:`SimulatedStudy` (default: its own
+        demonstration and TLX providers); the place to add calibration, learning and reproduction.
 
-def run_demo(out: Path, n_participants: int, seed: int, proto: Protocol) -> Path:
-    """Write a simulated study into ``out/participants``; returns that data root."""
-    root = out / "participants"
+    Raises
+    ------
+    StudyError
+        If ``out/participants`` already holds data, or a session does not complete.
+    """
+    if n_participants < 1:
+        raise StudyError(f"--participants must be at least 1, got {n_participants}")
+    root = Path(out) / "participants"
     if root.exists() and any(root.iterdir()):
-        from study.errors import StudyError
-
         raise StudyError(f"{root} already holds data; choose another --out folder (data is never overwritten)")
-    rng = np.random.default_rng(seed)
-    contour = proto.contour.sample(600)
-    ids = proto.modality_ids
-    participants = []
-    for i in range(n_participants):
-        order = ids if i % 2 == 0 else tuple(reversed(ids))
-        participants.append(
-            Participant(
-                participant_id=f"sub-{i + 1:02d}",
-                age=int(rng.integers(24, 32)),
-                sex="f" if rng.random() < 0.2 else "m",
-                handedness="right",
-                consent=True,
-                modality_order=order,
-                synthetic=True,
-                enrolled_utc=utc_now_iso(),
-            )
-        )
-    write_participants(root, participants)
-    for p in participants:
-        traits = ParticipantTraits.sample(rng)
-        for mid in p.modality_order:
-            modality = proto.modality(mid)
-            rate = _rate_hz(proto, modality.devices)
-            noise = proto.tracker.noise_rms_mm / np.sqrt(3) if "tracker" in modality.devices else 0.02
-            for k in range(1, modality.repetitions + 1):
-                motion = demonstrate(contour, proto.rcm.point_mm, traits, modality.name, rng, repetition=k)
-                t = np.arange(0.0, motion.duration_s, 1.0 / rate)
-                tip, _ = motion.at(t)
-                tip = tip + rng.normal(scale=noise, size=tip.shape)
-                meta = {
-                    "modality": mid,
-                    "source_device": "simulated participant model (no device protocol yet)",
-                    "rate_hz": rate,
-                    "frame": "base",
-                    "calibration": "ground truth (simulated)",
-                    "synthetic": True,
-                }
-                with DemoWriter(demo_path(root, p.participant_id, mid, k), ("t_s", "x_mm", "y_mm", "z_mm", "valid"), meta) as w:
-                    for ti, pi in zip(t, tip):
-                        w.write_row((ti, pi[0], pi[1], pi[2], 1))
+    sim = SimulatedStudy(proto, seed=seed)
+    build = providers or (lambda s: s.providers())
+    reg = ParticipantRegistry(root, proto)
+    people = [reg.enrol(consent=True, synthetic=True, **sim.demographics(i)) for i in range(n_participants)]
+    total_steps = 0
+    done_steps = 0
+    for i, person in enumerate(people, start=1):
+        runner = SessionRunner(root, proto, person.participant_id, build(sim), rng=sim.rng("tlx-form", person.participant_id))
+        total_steps = len(runner.steps) * n_participants
+        if progress is not None:
+
+            def report(event: SessionEvent, i: int = i, pid: str = person.participant_id) -> None:
+                nonlocal done_steps
+                r = event.record
+                if event.kind in ("step_completed", "step_skipped"):
+                    done_steps += 1
+                    progress(_bar(done_steps, total_steps, f"{i}/{n_participants} {pid} {r['step']} {event.kind[5:]}"))
+                elif event.kind in ("demo_completed", "demo_discarded"):
+                    progress(_bar(done_steps, total_steps, f"{i}/{n_participants} {pid} {r['modality']} demo {r['demo']} {event.kind[5:]}"))
+
+            runner.subscribe(report)
+        runner.start()
+        state = run_headless(runner, review=review_by_occlusion())
+        if state is not SessionState.COMPLETED:
+            raise StudyError(f"{person.participant_id}: the simulated session ended {state.value}; see {runner.log.path}")
     return root
+
+
+def _bar(done: int, total: int, text: str, width: int = 30) -> str:
+    filled = int(width * done / max(total, 1))
+    return f"[{'#' * filled}{'.' * (width - filled)}] {100 * done / max(total, 1):3.0f}% {text}"
 
 
 def _run(args: argparse.Namespace) -> int:
     proto = load_protocol(args.protocol)
-    root = run_demo(args.out, args.participants, args.seed, proto)
-    print(f"simulated study written to {root} ({args.participants} participants, synthetic data)")
+    tty = sys.stderr.isatty()
+    last = [0.0]
+
+    def progress(line: str) -> None:
+        now = time.monotonic()
+        if tty:
+            print(f"\r{line[:100]:<100}", end="", file=sys.stderr, flush=True)
+        elif "step" in line or now - last[0] > 2.0:
+            print(line, file=sys.stderr, flush=True)
+            last[0] = now
+
+    t0 = time.monotonic()
+    root = run_demo(args.out, args.participants, args.seed, proto, progress=progress)
+    if tty:
+        print(file=sys.stderr)
+    print(f"simulated study written to {root} ({args.participants} participants, synthetic data, {time.monotonic() - t0:.1f} s)")
     return 0

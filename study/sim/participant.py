@@ -12,7 +12,16 @@ the synthetic study can and cannot show:
 * **tremor**: physiological tremor, band 8--12 Hz, about 0.1--0.2 mm RMS with the probe; the robot's
   inertia filters most of it in M1;
 * **probe orientation** (M2): the probe's shaft points from the tip towards the RCM with a few degrees
-  of wobble, like an instrument held through a port.
+  of wobble, like an instrument held through a port;
+* **robot inertia** (M1): the tip is the hand's intended path passed through a second-order
+  mass-damper (natural frequency ``inertia_natural_hz``, damping ratio ``inertia_damping``), the
+  apparent dynamics of the arm in gravity compensation: it lags and rounds the quick corrections;
+  on top of it, **corrective motion** (M1): band-limited 0.5--2 Hz back-and-forth of
+  ``correction_rms_mm``, the over- and undershoot of steering a heavy arm with joint friction
+  (stick-slip), which lengthens the path without moving its mean;
+* **occlusion** (M2): now and then the hand or the shaft hides the probe's markers from the camera
+  (Poisson events, ``occlusion_rate_per_s``, each about ``occlusion_s`` long); the motion carries an
+  ``occluded`` mask that a tracker simulator or recorder turns into missing frames.
 
 Defaults follow the direction and rough size of the paper's results (M2 faster and shorter, Fig. 9),
 not its exact numbers, which are for the analysis to reproduce.  Everything produced from this model
@@ -24,7 +33,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
+from scipy.signal import bilinear, butter, lfilter, sosfiltfilt
 
 __all__ = ["DemoMotion", "ModalityStyle", "ParticipantTraits", "demonstrate", "DEFAULT_STYLES"]
 
@@ -40,6 +49,11 @@ class ModalityStyle:
     pause_rate_per_s: float
     pause_s: float
     orientation_wobble_deg: float
+    inertia_natural_hz: float = 0.0  # 0: no arm dynamics between hand and tip
+    inertia_damping: float = 0.7
+    occlusion_rate_per_s: float = 0.0  # marker occlusions per second of tracing
+    occlusion_s: float = 0.0  # mean length of one occlusion
+    correction_rms_mm: float = 0.0  # 0.5-2 Hz corrective motion (hand-guiding a heavy arm)
 
 
 DEFAULT_STYLES: dict[str, ModalityStyle] = {
@@ -47,11 +61,13 @@ DEFAULT_STYLES: dict[str, ModalityStyle] = {
     "kinesthetic": ModalityStyle(
         speed_mm_s=6.5, speed_sd_between=0.20, deviation_rms_mm=1.6, tremor_rms_mm=0.03,
         pause_rate_per_s=0.06, pause_s=0.8, orientation_wobble_deg=0.0,
+        inertia_natural_hz=2.0, inertia_damping=0.7, correction_rms_mm=0.8,
     ),
     # M2: the light tracked probe with the AR hologram
     "ar_assisted": ModalityStyle(
         speed_mm_s=10.5, speed_sd_between=0.20, deviation_rms_mm=0.8, tremor_rms_mm=0.06,
         pause_rate_per_s=0.04, pause_s=0.6, orientation_wobble_deg=3.0,
+        occlusion_rate_per_s=0.03, occlusion_s=0.4,
     ),
 }
 
@@ -89,11 +105,14 @@ class DemoMotion:
     shaft_dir : ndarray, shape (m, 3)
         Unit vectors from the tip along the probe's shaft towards its handle (M2; in M1 the robot's
         tool axis reversed).
+    occluded : ndarray of bool, shape (m,), or None
+        True where the probe's markers are hidden from the tracker (M2); None if never.
     """
 
     t_s: np.ndarray
     tip_mm: np.ndarray
     shaft_dir: np.ndarray
+    occluded: np.ndarray | None = None
 
     @property
     def duration_s(self) -> float:
@@ -106,6 +125,22 @@ class DemoMotion:
         d = np.stack([np.interp(t, self.t_s, self.shaft_dir[:, k]) for k in range(3)], axis=-1)
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         return tip, d
+
+    def occluded_at(self, t: float | np.ndarray) -> np.ndarray:
+        """Whether the markers are hidden at time(s) ``t`` (the nearest motion sample), bool."""
+        t = np.asarray(t, dtype=float)
+        if self.occluded is None:
+            return np.zeros(t.shape, dtype=bool)
+        i = np.clip(np.searchsorted(self.t_s, t), 0, len(self.t_s) - 1)
+        return self.occluded[i]
+
+
+def _arm_dynamics(hand: np.ndarray, rate_hz: float, natural_hz: float, damping: float) -> np.ndarray:
+    """The tip of an arm following ``hand`` (m, 3) through a 2nd-order mass-damper, starting at rest."""
+    wn = 2.0 * np.pi * natural_hz
+    b, a = bilinear([wn**2], [1.0, 2.0 * damping * wn, wn**2], fs=rate_hz)
+    start = hand[0]
+    return start + lfilter(b, a, hand - start, axis=0)
 
 
 def _band_noise(n: int, rate_hz: float, band: tuple[float | None, float], rms: float, rng: np.random.Generator, dims: int) -> np.ndarray:
@@ -197,6 +232,11 @@ def demonstrate(
     envelope = np.clip(np.minimum(t_s, t_s[-1] - t_s) / 1.0, 0.0, 1.0)[:, None]
     dev *= envelope
     tip = path + lateral * dev[:, :1] + up * (0.3 * dev[:, 1:2])
+    if style.correction_rms_mm > 0:
+        corr = _band_noise(m, rate_hz, (0.5, 2.0), style.correction_rms_mm * traits.precision_factor, rng, 3)
+        tip = tip + corr * envelope
+    if style.inertia_natural_hz > 0:
+        tip = _arm_dynamics(tip, rate_hz, style.inertia_natural_hz, style.inertia_damping)
     tip += _band_noise(m, rate_hz, (8.0, 12.0), style.tremor_rms_mm * traits.tremor_factor, rng, 3)
 
     to_rcm = np.asarray(rcm_mm, dtype=float) - tip
@@ -205,4 +245,10 @@ def demonstrate(
         wobble = _band_noise(m, rate_hz, (None, 1.0), np.radians(style.orientation_wobble_deg), rng, 3)
         shaft = shaft + np.cross(wobble, shaft)
         shaft /= np.linalg.norm(shaft, axis=1, keepdims=True)
-    return DemoMotion(t_s=t_s, tip_mm=tip, shaft_dir=shaft)
+    occluded = None
+    if style.occlusion_rate_per_s > 0 and style.occlusion_s > 0:
+        occluded = np.zeros(m, dtype=bool)
+        for _ in range(rng.poisson(style.occlusion_rate_per_s * t_s[-1])):
+            start = int(rng.integers(0, m))
+            occluded[start : start + max(1, int(style.occlusion_s * rng.uniform(0.5, 1.5) * rate_hz))] = True
+    return DemoMotion(t_s=t_s, tip_mm=tip, shaft_dir=shaft, occluded=occluded)

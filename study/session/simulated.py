@@ -1,0 +1,193 @@
+"""Stage providers for simulated participants (``study demo``, tests, trying the console without a lab).
+
+:class:`SimulatedStudy` derives each participant's traits (:mod:`study.sim.participant`) and TLX
+answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudonym, so a resumed
+session continues with the same simulated person.  Its demonstration provider samples the model's
+motion at the modality's device rate (FRI cycle for M1, tracker rate for M2) and writes it through
+:class:`study.data.DemoWriter`, with each device's measurement noise and, for the tracker, missing
+frames while the markers are occluded.  It does not go through the device wire protocols: it stands
+in until the CAPI/FRI recorders are wired as providers (``docs/session.md``), and its sidecars say so.
+
+Everything written is marked synthetic.  With ``time_scale`` the samples are written at the pace of a
+real recording (``1.0``) or that many times faster, and the stop event is honoured mid-demo, like a
+device recorder; without it, a demonstration is written as fast as the disk allows.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from study.data import DemoWriter
+from study.protocol import Modality, Protocol
+from study.session.providers import DemoRequest, StageProviders, TlxRequest
+from study.sim.participant import ParticipantTraits, demonstrate
+from study.sim.tlx_model import TlxPerson, answer_tlx
+
+__all__ = ["FRI_POSITION_NOISE_RMS_MM", "SimulatedStudy", "review_by_occlusion"]
+
+log = logging.getLogger(__name__)
+
+#: RMS (3D) of the robot's measured tip position (joint-encoder resolution through the kinematic
+#: model, about a micrometre).  L_tra at 1 kHz is very sensitive to it: see docs/session.md.
+FRI_POSITION_NOISE_RMS_MM = 0.001
+MOTION_RATE_HZ = 200.0
+DEMO_COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "valid", "frame")
+
+
+def _key(text: str) -> int:
+    return zlib.crc32(text.encode("utf-8"))
+
+
+@dataclass
+class SimulatedStudy:
+    """The simulated population of one study run.
+
+    Parameters
+    ----------
+    protocol : Protocol
+    seed : int
+        Seeds every person and every demonstration (with the pseudonym, modality and demo number).
+    time_scale : float, optional
+        None: write demos as fast as possible; 1.0: at the pace of a real recording; 10: ten times
+        faster than real time.
+    fri_noise_rms_mm : float
+        Measurement noise of the robot tip (M1).
+    """
+
+    protocol: Protocol
+    seed: int = 0
+    time_scale: float | None = None
+    fri_noise_rms_mm: float = FRI_POSITION_NOISE_RMS_MM
+    _contour: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    # -- people ---------------------------------------------------------------------------
+    def rng(self, *parts: str | int) -> np.random.Generator:
+        """A generator for one purpose, reproducible from the seed and ``parts``."""
+        return np.random.default_rng([self.seed, *(_key(p) if isinstance(p, str) else int(p) for p in parts)])
+
+    def traits(self, participant_id: str) -> ParticipantTraits:
+        return ParticipantTraits.sample(self.rng("traits", participant_id))
+
+    def tlx_person(self, participant_id: str) -> TlxPerson:
+        return TlxPerson.sample(self.rng("tlx-person", participant_id))
+
+    def demographics(self, index: int) -> dict[str, Any]:
+        """Age, sex and handedness of the ``index``-th simulated participant (a population like the paper's)."""
+        rng = self.rng("demographics", index)
+        return {
+            "age": int(rng.integers(24, 32)),
+            "sex": "f" if rng.random() < 0.2 else "m",
+            "handedness": "left" if rng.random() < 0.1 else "right",
+        }
+
+    @property
+    def contour_mm(self) -> np.ndarray:
+        if self._contour is None:
+            self._contour = self.protocol.contour.sample(600)
+        return self._contour
+
+    # -- devices --------------------------------------------------------------------------
+    def device(self, modality: Modality) -> tuple[float, float, str]:
+        """(rate Hz, 3D RMS noise mm, source description) of the device that records ``modality``."""
+        if "robot" in modality.devices:
+            rate = 1000.0 / self.protocol.robot.fri_cycle_ms
+            return rate, self.fri_noise_rms_mm, f"{self.protocol.robot.model} measured tip (simulated participant model, no FRI link)"
+        if "tracker" in modality.devices:
+            t = self.protocol.tracker
+            return t.rate_hz, t.noise_rms_mm, f"{t.type} probe tip (simulated participant model, no CAPI link)"
+        raise ValueError(f"modality {modality.id} records from neither the robot nor the tracker ({modality.devices})")
+
+    # -- providers ------------------------------------------------------------------------
+    def providers(self) -> StageProviders:
+        """The simulated setup: demonstrations and NASA-TLX answers (calibration, learning and
+        reproduction are added by whoever wires those stages)."""
+        return StageProviders(record_demo=self.record_demo, answer_tlx=self.answer_tlx, name="simulated")
+
+    def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
+        """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider)."""
+        pid = request.participant.participant_id
+        modality = request.modality
+        rate, noise_rms, source = self.device(modality)
+        rng = self.rng("demo", pid, modality.id, request.demo_number)
+        traits = self.traits(pid)
+        motion = demonstrate(
+            self.contour_mm, self.protocol.rcm.point_mm, traits, modality.name, rng,
+            repetition=request.repetition, rate_hz=MOTION_RATE_HZ,
+        )
+        t = np.arange(0.0, motion.duration_s, 1.0 / rate)
+        tip, _ = motion.at(t)
+        tip = tip + rng.normal(scale=noise_rms / np.sqrt(3.0), size=tip.shape)
+        valid = np.ones(len(t), dtype=bool)
+        if "tracker" in modality.devices:
+            valid = ~motion.occluded_at(t)
+        meta = {
+            **request.sidecar,
+            "source_device": source,
+            "rate_hz": rate,
+            "frame": "base",
+            "calibration": "none",
+            "synthetic": True,
+            "simulation": {
+                "model": "study.sim.participant",
+                "measurement_noise_rms_mm": noise_rms,
+                "seed": self.seed,
+                "traits": {
+                    "speed_factor": traits.speed_factor,
+                    "precision_factor": traits.precision_factor,
+                    "tremor_factor": traits.tremor_factor,
+                    "learning_rate": traits.learning_rate,
+                },
+                "positions": "true tip in {B} plus measurement noise (no calibration chain)",
+            },
+        }
+        frame0 = int(rng.integers(1000, 100000))
+        stopped = False
+        start = time.monotonic()
+        with DemoWriter(request.path, DEMO_COLUMNS, meta) as writer:
+            for i in range(len(t)):
+                if request.stop_event.is_set():
+                    stopped = True
+                    break
+                if self.time_scale:
+                    lag = t[i] / self.time_scale - (time.monotonic() - start)
+                    if lag > 0:
+                        if request.stop_event.wait(lag):
+                            stopped = True
+                            break
+                p = tip[i] if valid[i] else (np.nan, np.nan, np.nan)
+                writer.write_row((t[i], p[0], p[1], p[2], bool(valid[i]), frame0 + i))
+        return {
+            "duration_s": float(t[writer.n_rows - 1]) if writer.n_rows else 0.0,
+            "stopped_early": stopped,
+            "invalid_fraction": writer.n_invalid / max(writer.n_rows, 1),
+        }
+
+    def answer_tlx(self, request: TlxRequest) -> None:
+        """Fill in the NASA-TLX as the simulated person would (an ``answer_tlx`` provider)."""
+        pid = request.participant.participant_id
+        person = self.tlx_person(pid)
+        answer_tlx(request.form, person, request.modality.name, self.rng("tlx", pid, request.modality.id))
+
+
+def review_by_occlusion(max_invalid_fraction: float = 0.15):
+    """A simulated operator's review: discard a demo whose markers were hidden too long.
+
+    Returns a callable ``review(request, meta) -> reason or None`` for
+    :func:`study.session.autopilot.run_headless`.
+    """
+
+    def review(request: DemoRequest, meta: Mapping[str, Any]) -> str | None:
+        n, bad = meta.get("n_rows") or 0, meta.get("n_invalid") or 0
+        if n and bad / n > max_invalid_fraction:
+            return f"probe markers occluded for {100.0 * bad / n:.0f} % of the samples"
+        return None
+
+    return review
+

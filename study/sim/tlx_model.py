@@ -1,0 +1,118 @@
+"""A model of how a simulated participant answers the NASA-TLX after a modality.
+
+**Ratings.**  For subscale i after modality m a person puts a mark at
+
+    mark_i = mu[m][i] + b + d_i + e_i,   clipped to [0, 100],
+
+where ``mu`` is the population mean of the modality (:data:`DEFAULT_RATING_MEANS`), ``b`` the
+person's overall level (some people rate everything higher, sd ``level_sd``), ``d_i`` their own
+view of subscale i (sd ``subscale_sd``, fixed per person, shared by both modalities) and ``e_i`` the
+noise of one answer (sd ``answer_sd``).  The mark is scored like a pencil mark (the next tick up,
+:func:`study.questionnaires.round_to_tick`).
+
+**Weights.**  Each person has an importance per subscale, the modality's population importance
+(:data:`DEFAULT_IMPORTANCE`) plus a personal offset (sd ``importance_sd``) plus the rating they
+just gave (on a 0-1 scale: what felt heavy also feels important).  A pair (a, b) is answered with a
+Bradley-Terry choice, P(a) = 1 / (1 + exp(-(I_a - I_b) / ``choice_temperature``)).
+
+The means go in the direction of the paper's findings (Fu et al., Sec. IV-C: M2 lower total and
+physical demand than M1, mental demand a little higher), at roughly its size; they are not tuned to
+reproduce its p-values.  The answers do not depend on how the simulated demonstrations went.
+Everything this model answers is synthetic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from study.questionnaires.tlx import SUBSCALE_IDS, TlxForm
+
+__all__ = ["DEFAULT_IMPORTANCE", "DEFAULT_RATING_MEANS", "TlxPerson", "answer_tlx"]
+
+#: population mean mark (0-100) per modality *name* and subscale
+DEFAULT_RATING_MEANS: dict[str, dict[str, float]] = {
+    "kinesthetic": {"MD": 30.0, "PD": 35.0, "TD": 25.0, "PE": 25.0, "EF": 40.0, "FR": 20.0},
+    "ar_assisted": {"MD": 35.0, "PD": 20.0, "TD": 20.0, "PE": 20.0, "EF": 30.0, "FR": 15.0},
+}
+#: population importance (log-odds scale) per modality name and subscale
+DEFAULT_IMPORTANCE: dict[str, dict[str, float]] = {
+    "kinesthetic": {"MD": 0.6, "PD": 0.6, "TD": -0.4, "PE": 0.2, "EF": 0.6, "FR": -0.6},
+    "ar_assisted": {"MD": 0.7, "PD": -0.3, "TD": -0.3, "PE": 0.3, "EF": 0.5, "FR": -0.6},
+}
+
+
+@dataclass(frozen=True)
+class TlxPerson:
+    """One simulated person's way of answering the NASA-TLX.
+
+    Attributes
+    ----------
+    level : float
+        Overall offset of every mark (0-100 scale).
+    subscale_offsets : dict
+        Personal offset per subscale (0-100 scale).
+    importance_offsets : dict
+        Personal offset of each subscale's importance (log-odds scale).
+    answer_sd : float
+        Noise of one mark (0-100 scale).
+    choice_temperature : float
+        Bradley-Terry temperature of the pairwise choices (smaller: more consistent).
+    """
+
+    level: float = 0.0
+    subscale_offsets: dict[str, float] = field(default_factory=lambda: {i: 0.0 for i in SUBSCALE_IDS})
+    importance_offsets: dict[str, float] = field(default_factory=lambda: {i: 0.0 for i in SUBSCALE_IDS})
+    answer_sd: float = 6.0
+    choice_temperature: float = 0.5
+    rating_means: Mapping[str, Mapping[str, float]] = field(default_factory=lambda: DEFAULT_RATING_MEANS)
+    importance: Mapping[str, Mapping[str, float]] = field(default_factory=lambda: DEFAULT_IMPORTANCE)
+
+    @classmethod
+    def sample(
+        cls,
+        rng: np.random.Generator,
+        *,
+        level_sd: float = 7.0,
+        subscale_sd: float = 6.0,
+        importance_sd: float = 0.5,
+    ) -> TlxPerson:
+        """Draw a person (individual differences around the population)."""
+        return cls(
+            level=float(rng.normal(0.0, level_sd)),
+            subscale_offsets={i: float(rng.normal(0.0, subscale_sd)) for i in SUBSCALE_IDS},
+            importance_offsets={i: float(rng.normal(0.0, importance_sd)) for i in SUBSCALE_IDS},
+        )
+
+    def marks(self, modality_name: str, rng: np.random.Generator) -> dict[str, float]:
+        """Raw mark positions (0-100) for one questionnaire after ``modality_name``."""
+        means = self._table(self.rating_means, modality_name)
+        return {
+            i: float(np.clip(means[i] + self.level + self.subscale_offsets[i] + rng.normal(0.0, self.answer_sd), 0.0, 100.0))
+            for i in SUBSCALE_IDS
+        }
+
+    def importances(self, modality_name: str, ratings: Mapping[str, float]) -> dict[str, float]:
+        base = self._table(self.importance, modality_name)
+        return {i: base[i] + self.importance_offsets[i] + float(ratings[i]) / 100.0 for i in SUBSCALE_IDS}
+
+    @staticmethod
+    def _table(table: Mapping[str, Mapping[str, float]], modality_name: str) -> Mapping[str, float]:
+        if modality_name not in table:
+            raise ValueError(f"no simulated NASA-TLX answers for modality {modality_name!r}; known: {', '.join(table)}")
+        return table[modality_name]
+
+
+def answer_tlx(form: TlxForm, person: TlxPerson, modality_name: str, rng: np.random.Generator) -> None:
+    """Fill in ``form`` as ``person`` would after ``modality_name`` (ratings, then the comparisons
+    in the order presented)."""
+    for item, mark in person.marks(modality_name, rng).items():
+        form.set_rating(item, mark, snap=True)
+    if form.variant == "weighted":
+        ratings = {k: float(v) for k, v in form.ratings.items() if v is not None}
+        imp = person.importances(modality_name, ratings)
+        for c in form.comparisons:
+            p_left = 1.0 / (1.0 + np.exp(-(imp[c.left] - imp[c.right]) / person.choice_temperature))
+            form.choose(c.index, c.left if rng.random() < p_left else c.right)
