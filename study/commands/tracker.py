@@ -1,9 +1,153 @@
-"""`study` sub-commands for this topic (not built yet: see the open issues)."""
+"""``study sim tracker`` (the CAPI simulator) and ``study record tracker`` (a demonstration to TSV)."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from study.errors import StudyError
 
 
 def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
-    """Add this topic's sub-commands to ``sub`` (or to a shared group such as ``groups["sim"]``)."""
+    """Add ``sim tracker`` and ``record tracker``."""
+    sim = groups["sim"].add_parser(
+        "tracker",
+        help="simulate an NDI Polaris speaking the Combined API over TCP or a pseudo-terminal",
+        description="Start a simulated NDI Polaris. The real client (scikit-surgerynditracker) connects to it "
+        "as to a Vega over TCP (tracker type 'vega') or as to a Vicra on a serial port (type 'polaris', "
+        "the printed pty as serial port). Stop with Ctrl-C.",
+    )
+    where = sim.add_mutually_exclusive_group()
+    where.add_argument("--port", type=int, default=8765, help="TCP port (default 8765, the Vega's; 0 = any free port)")
+    where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (the serial path) instead of TCP")
+    sim.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
+    sim.add_argument("--scenario", default="trace",
+                     help="'trace' (a simulated participant traces the contour), 'static', or a scenario JSON file")
+    sim.add_argument("--model", choices=("vicra", "vega"), default=None, help="tracker model (default: the scenario's, vicra)")
+    sim.add_argument("--rate", type=float, default=None, help="frame rate in Hz (default: the model's, 20 or 60)")
+    sim.add_argument("--seed", type=int, default=None)
+    sim.add_argument("--noise-mm", type=float, default=None, help="3-D RMS position noise (mm)")
+    sim.add_argument("--occlusion-rate", type=float, default=None, help="random occlusions per second (MISSING)")
+    sim.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    sim.set_defaults(func=_sim_tracker)
+
+    rec = groups["record"].add_parser(
+        "tracker",
+        help="record the probe from a Polaris (or its simulator, or an LSL stream) to a demo TSV",
+        description="Record one demonstration: the probe tip through the calibration chain (eq. 1) into the "
+        "data layout's demo TSV and its sidecar, row by row (crash-safe).",
+    )
+    src = rec.add_mutually_exclusive_group()
+    src.add_argument("--host", default=None, help="network tracker (Vega) or simulator address")
+    src.add_argument("--serial", default=None, help="serial port of a Vicra/Spectra (or the simulator's pty)")
+    src.add_argument("--lsl", default=None, metavar="NAME", help="record from the LSL stream NAME (a tracker on another PC)")
+    rec.add_argument("--port", type=int, default=None, help="TCP port (default: the protocol's, 8765)")
+    rec.add_argument("--seconds", type=float, default=None, help="duration (default: until Ctrl-C)")
+    rec.add_argument("--out", required=True, type=Path, help="the demo TSV to create (e.g. .../M2/demo-1.tsv)")
+    cal = rec.add_mutually_exclusive_group()
+    cal.add_argument("--calibration", type=Path, default=None, help="calibration.json (tip in {B}); default: none")
+    cal.add_argument("--no-calibration", action="store_true", help="record in the tracker frame")
+    rec.add_argument("--protocol", type=Path, default=None, help="protocol file (ROM files, rate); default: the paper's")
+    rec.add_argument("--rate", type=float, default=None, help="tracker frame rate in Hz (default: the protocol's)")
+    rec.add_argument("--modality", default="M2", help="modality id for the sidecar (default M2)")
+    rec.add_argument("--synthetic", action="store_true", help="mark the recording as synthetic (simulated device)")
+    rec.add_argument("--publish-lsl", default=None, metavar="NAME", help="also publish every frame as LSL stream NAME")
+    rec.set_defaults(func=_record_tracker)
+
+
+def _sim_tracker(args: argparse.Namespace) -> int:
+    from study.sim.capi.scenario import ScenarioConfig, TrackerScenario
+    from study.sim.capi.server import CapiServer
+
+    if args.scenario in ("trace", "static"):
+        config = ScenarioConfig(motion=args.scenario)
+    else:
+        try:
+            config = ScenarioConfig.load(args.scenario)
+        except ValueError as exc:
+            raise StudyError(str(exc)) from None
+    overrides = {k: v for k, v in (("model", args.model), ("rate_hz", args.rate), ("seed", args.seed),
+                                   ("noise_rms_mm", args.noise_mm), ("occlusion_rate_per_s", args.occlusion_rate)) if v is not None}
+    try:
+        config = ScenarioConfig.from_dict({**json.loads(config.to_json()), **overrides})
+    except (TypeError, ValueError) as exc:
+        raise StudyError(f"sim tracker: {exc}") from None
+    scenario = TrackerScenario(config)
+    server = CapiServer(scenario, transport="pty" if args.pty else "tcp", host=args.host, port=args.port)
+    try:
+        server.open()
+    except OSError as exc:
+        raise StudyError(f"sim tracker: cannot listen on {args.host}:{args.port} ({exc.strerror or exc}); "
+                         "is another simulator running? choose another --port") from None
+    model = config.tracker_model
+    print(f"simulated {model.name} at {scenario.rate_hz:g} Hz ({config.motion}, seed {config.seed}, "
+          f"noise {config.noise_rms_mm:g} mm RMS)")
+    if args.pty:
+        print(f"serial port: {server.pty_name}   (record with: study record tracker --serial {server.pty_name} --out FILE)")
+    else:
+        print(f"listening on {args.host}:{server.port}   (record with: study record tracker --host {args.host} "
+              f"--port {server.port} --out FILE)")
+    print("stop with Ctrl-C")
+    sys.stdout.flush()
+    signal.signal(signal.SIGTERM, lambda *a: server.shutdown())
+    try:
+        server.serve_forever(stop_after_s=args.seconds)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    print("simulator stopped")
+    return 0
+
+
+def _record_tracker(args: argparse.Namespace) -> int:
+    from study.devices.polaris import PolarisConfig, PolarisTracker
+    from study.devices.tracker_recorder import record_tracker_demo
+    from study.protocol import load_protocol
+
+    protocol = load_protocol(args.protocol)
+    if args.lsl:
+        from study.devices.lsl import LslPoseSource
+
+        source = LslPoseSource(args.lsl, rate_hz=args.rate)
+    else:
+        # --serial: serial; --host: TCP; neither: the protocol's serial port if it names one, else its host
+        serial_port = args.serial if args.serial else ("" if args.host else None)
+        config = PolarisConfig.from_protocol(protocol, serial_port=serial_port, host=args.host, port=args.port, rate_hz=args.rate)
+        source = PolarisTracker(config)
+    calibration = None if args.no_calibration else args.calibration
+    outlet = None
+    if args.publish_lsl:
+        from study.devices.lsl import LslPoseOutlet
+
+        outlet = LslPoseOutlet(args.publish_lsl, tool_ids=("probe", "reference"), rate_hz=args.rate or protocol.tracker.rate_hz,
+                               source_id=f"study-tracker-{args.publish_lsl}")
+    stop = threading.Event()
+    print(f"connecting to {getattr(source, 'description', 'the tracker')} ...")
+    sys.stdout.flush()
+    source.connect()
+    if calibration is None:
+        print("no calibration: positions are written in the tracker frame {N} (the sidecar says \"frame\": \"tracker\")")
+    print(f"recording to {args.out}" + (f" for {args.seconds:g} s" if args.seconds else " until Ctrl-C"))
+    sys.stdout.flush()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    summary = record_tracker_demo(
+        source,
+        args.out,
+        seconds=args.seconds,
+        stop_event=stop,
+        calibration=calibration,
+        meta={"modality": args.modality, "synthetic": bool(args.synthetic)},
+        on_frames=outlet.push if outlet is not None else None,
+    )
+    p50, p99 = summary.latency_percentiles_ms()
+    print(f"{summary.n_rows} rows ({summary.n_invalid} invalid), {summary.frames_dropped} frames dropped, "
+          f"{summary.duration_s:.2f} s, frame {summary.frame}; reception to disk p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+    if not summary.clean_stop:
+        print(f"the recording was cut: {summary.stop_reason}; the rows up to the cut are kept in {summary.path}", file=sys.stderr)
+        return 3
+    return 0

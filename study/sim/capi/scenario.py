@@ -102,6 +102,9 @@ class ScenarioConfig:
         The frame number of the first frame.
     protocol : str or None
         Protocol file for the contour and RCM; None uses the paper's protocol.
+    faults : list of [kind, n]
+        Fault injection for tests: the n-th TX/BX reply of a connection (1-based) is sent with a
+        corrupted CRC (``"bad_crc"``) or cut to half its length (``"truncate"``).
     """
 
     model: str = "vicra"
@@ -117,6 +120,7 @@ class ScenarioConfig:
     out_of_volume_s: tuple[tuple[float, float], ...] = ()
     first_frame: int = 1
     protocol: str | None = None
+    faults: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -131,6 +135,9 @@ class ScenarioConfig:
             for iv in getattr(self, name):
                 if len(iv) != 2 or not iv[0] < iv[1]:
                     raise ValueError(f"scenario {name}: expected [start, end] intervals with start < end, got {iv!r}")
+        for fault in self.faults:
+            if len(fault) != 2 or fault[0] not in ("bad_crc", "truncate") or int(fault[1]) < 1:
+                raise ValueError(f"scenario faults: expected [\"bad_crc\" | \"truncate\", n >= 1], got {fault!r}")
         if self.first_frame < 0:
             raise ValueError(f"scenario first_frame must be >= 0, got {self.first_frame}")
 
@@ -155,6 +162,8 @@ class ScenarioConfig:
         for name in ("occlusions_s", "out_of_volume_s"):
             if name in data:
                 data[name] = tuple(tuple(float(v) for v in iv) for iv in data[name])
+        if "faults" in data:
+            data["faults"] = tuple((str(kind), int(n)) for kind, n in data["faults"])
         return cls(**data)
 
     @classmethod

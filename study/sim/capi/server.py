@@ -84,6 +84,8 @@ class CapiDevice:
         self.tracking = False
         self.handles: dict[int, _Handle] = {}
         self.commands: list[str] = []  # names, in order (for logs and tests)
+        self.tracking_replies = 0
+        self._faults = {int(n): kind for kind, n in scenario.config.faults}
 
     # ------------------------------------------------------------------ clock
     def current_frame(self, now_s: float | None = None) -> int:
@@ -256,10 +258,25 @@ class CapiDevice:
         return self._okay()
 
     def _cmd_tx(self, params: str) -> bytes:
-        return build_tx_reply(self._reports(params), 0)
+        return self._inject(build_tx_reply(self._reports(params), 0))
 
     def _cmd_bx(self, params: str) -> bytes:
-        return build_bx_reply(self._reports(params), 0)
+        return self._inject(build_bx_reply(self._reports(params), 0))
+
+    def _inject(self, reply: bytes) -> bytes:
+        """Apply a scripted fault to the n-th tracking reply (scenario ``faults``)."""
+        self.tracking_replies += 1
+        kind = self._faults.get(self.tracking_replies)
+        if kind == "bad_crc":
+            log.info("CAPI: corrupting the CRC of tracking reply %d", self.tracking_replies)
+            if reply.endswith(b"\r"):  # text: flip a CRC digit
+                digit = reply[-2:-1]
+                return reply[:-2] + (b"0" if digit != b"0" else b"1") + b"\r"
+            return reply[:-1] + bytes([reply[-1] ^ 0xFF])
+        if kind == "truncate":
+            log.info("CAPI: truncating tracking reply %d", self.tracking_replies)
+            return reply[: len(reply) // 2]
+        return reply
 
     # ------------------------------------------------------------------ tracking data
     @staticmethod
