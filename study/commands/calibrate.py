@@ -53,6 +53,11 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
             c.add_argument("--ransac", action="store_true", help="reject outlier poses (tip slipped) by RANSAC")
         if name == "hand-eye":
             c.add_argument("--method", choices=HAND_EYE_METHODS, default="refined", help="solver (default refined)")
+        if name in ("hand-eye", "all"):
+            c.add_argument(
+                "--kinematic-error-deg", type=float, default=0.0, metavar="SD",
+                help="simulated arm: joint zero-offset errors, sd in degrees (default 0: exact model; ~0.15 gives the paper's 1.9 mm)",
+            )
         c.set_defaults(func=_run, procedure=name)
 
 
@@ -109,6 +114,7 @@ def _hand_eye(args: argparse.Namespace, proto: Protocol, rng: np.random.Generato
         d = simulate_hand_eye(
             rng, rig, n_poses=cal.hand_eye_poses, n_validation=cal.validation_positions,
             workspace_mm=cal.workspace_mm, noise_rms_mm=proto.tracker.noise_rms_mm,
+            kinematic_error_deg=args.kinematic_error_deg,
         )
         return {
             "tcp2base": d.tcp2base, "ref2tracker": d.ref2tracker,
@@ -179,7 +185,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.procedure == "all":
         from study.sim.calibration_procedures import run_simulated_calibration
 
-        summary = run_simulated_calibration(out, proto, rng)
+        summary = run_simulated_calibration(out, proto, rng, kinematic_error_deg=args.kinematic_error_deg)
         for name, s in summary.items():
             print(f"{name}: {_verdict(s)}")
         print(f"calibration written to {out} (simulated rig, synthetic)")

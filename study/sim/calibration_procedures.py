@@ -185,6 +185,7 @@ def simulate_hand_eye(
     workspace_center_mm: np.ndarray = DEFAULT_WORKSPACE_CENTER_MM,
     noise_rms_mm: float = 0.25,
     robot_error_mm: float = 0.05,
+    kinematic_error_deg: float = 0.0,
     occluded_fraction: float = 0.0,
     max_facing_deg: float = 60.0,
 ) -> HandEyeData:
@@ -194,6 +195,11 @@ def simulate_hand_eye(
     workspace box, the reference tool is inside the Vicra volume and faces the camera within
     ``max_facing_deg``, and then thinned by farthest-point sampling so that they spread over the box.
     ``n_validation`` of them, chosen at random, are held out for validation.
+
+    ``robot_error_mm`` is random per pose (repeatability); ``kinematic_error_deg`` draws one set of
+    joint zero-offset errors (sd, degrees) for this robot, so that the true flange is
+    ``FK(q + dq)`` while the robot reports ``FK(q)``: a configuration-dependent absolute error that
+    no hand-eye calibration can absorb, as on a real, not kinematically calibrated arm.
     """
     rig = rig or SimulatedRig.default()
     if n_poses < 1 or n_validation < 0:
@@ -225,6 +231,9 @@ def simulate_hand_eye(
     rng.shuffle(idx)
     q_sel, tcp = q_pool[idx], T_pool[idx]
     true_tcp = tcp.copy()
+    if kinematic_error_deg > 0:
+        dq = rng.normal(scale=np.radians(kinematic_error_deg), size=7)
+        true_tcp = flange_poses_mm(q_sel + dq)
     true_tcp[:, :3, 3] += rng.normal(scale=robot_error_mm / np.sqrt(3.0), size=(total, 3))
     ref_true = rig.base2tracker @ true_tcp @ rig.ref2tcp
     n_occ = int(round(occluded_fraction * n_poses))
@@ -327,7 +336,12 @@ def simulate_headset(
 
 
 def run_simulated_calibration(
-    path: str | Path, protocol: Protocol, rng: np.random.Generator, rig: SimulatedRig | None = None
+    path: str | Path,
+    protocol: Protocol,
+    rng: np.random.Generator,
+    rig: SimulatedRig | None = None,
+    *,
+    kinematic_error_deg: float = 0.0,
 ) -> dict[str, Any]:
     """Run the three simulated procedures for one participant and write ``calibration.json``.
 
@@ -340,6 +354,9 @@ def run_simulated_calibration(
     rng : numpy.random.Generator
     rig : SimulatedRig, optional
         Ground truth (default :meth:`SimulatedRig.default`).
+    kinematic_error_deg : float
+        Joint zero-offset errors of the simulated arm (see :func:`simulate_hand_eye`); 0 = the robot
+        model is exact, about 0.15 gives validation errors of the paper's size (1.9 mm).
 
     Returns
     -------
@@ -357,7 +374,7 @@ def run_simulated_calibration(
 
     he_data = simulate_hand_eye(
         rng, rig, n_poses=cal.hand_eye_poses, n_validation=cal.validation_positions,
-        workspace_mm=cal.workspace_mm, noise_rms_mm=noise,
+        workspace_mm=cal.workspace_mm, noise_rms_mm=noise, kinematic_error_deg=kinematic_error_deg,
     )
     he = eye_to_hand(he_data.tcp2base, he_data.ref2tracker, rng=rng)
     validation = validate_hand_eye(he.tracker2base, he.ref2tcp, he_data.validation_tcp2base, he_data.validation_ref2tracker)

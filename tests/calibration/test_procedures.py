@@ -76,3 +76,15 @@ def test_run_simulated_calibration_writes_a_loadable_accepted_calibration(tmp_pa
     tip = tip_in_base(cal.tracker2base, stylus2tracker, cal.tip_in_stylus_mm)
     assert np.linalg.norm(tip - true_tip) < 1.0
     np.testing.assert_allclose(tip2base(cal.tracker2base, stylus2tracker, cal.tip_in_stylus_mm)[:3, 3], tip, atol=1e-9)
+
+
+def test_joint_offset_errors_raise_the_validation_error_to_the_papers_size():
+    from study.calibration import eye_to_hand, validate_hand_eye
+
+    medians = []
+    for k in (0.0, 0.15):
+        d = simulate_hand_eye(np.random.default_rng(7), RIG, kinematic_error_deg=k)
+        r = eye_to_hand(d.tcp2base, d.ref2tracker)
+        medians.append(validate_hand_eye(r.tracker2base, r.ref2tcp, d.validation_tcp2base, d.validation_ref2tracker).median_mm)
+    assert medians[0] < 0.4
+    assert 0.7 < medians[1] < 4.0
