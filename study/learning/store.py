@@ -16,7 +16,7 @@ import logging
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -32,6 +32,7 @@ __all__ = [
     "TRAJECTORY_COLUMNS",
     "LearningError",
     "learn_for_participant",
+    "learn_from_demo_files",
     "load_model",
     "read_trajectory_tsv",
     "save_model",
@@ -221,7 +222,7 @@ def learn_for_participant(
     Reads ``<root>/sub-<id>/<modality>/demo-<k>.tsv``, skipping demos whose sidecar says
     ``"discarded": true``; a cut recording contributes the rows before the cut.  Writes ``gmr.tsv`` and
     ``gmr-model.json`` to ``out_dir`` (default: the modality folder) and, if ``plot``, ``gmr.png``
-    (or ``plot_path``).
+    (or ``plot_path``).  See :func:`learn_from_demo_files` for the summary returned.
 
     Parameters
     ----------
@@ -237,12 +238,6 @@ def learn_for_participant(
     **learn_kwargs
         Passed to :func:`study.learning.learn_trajectory` (``align``, ``max_samples_per_demo``, ...).
 
-    Returns
-    -------
-    summary : dict
-        ``participant_id, modality, n_components, bic, demos, skipped, mean_duration_s,
-        max_std_mm, files``.
-
     Raises
     ------
     LearningError
@@ -253,10 +248,54 @@ def learn_for_participant(
     numbers = demo_numbers(root, participant_id, modality)
     if not numbers:
         raise LearningError(f"{folder}: no demo-<k>.tsv files; record demonstrations of {modality} first")
+    summary = learn_from_demo_files(
+        [demo_path(root, participant_id, modality, k) for k in numbers],
+        folder if out_dir is None else out_dir,
+        data_root=root, label=f"{participant_id} {modality}", n_components=n_components, plot=plot,
+        plot_path=plot_path, **learn_kwargs,
+    )
+    summary.update(participant_id=participant_id, modality=modality)
+    return summary
+
+
+def learn_from_demo_files(
+    demo_paths: Sequence[str | Path],
+    out_dir: str | Path,
+    *,
+    data_root: str | Path | None = None,
+    label: str = "",
+    n_components: int | None = None,
+    plot: bool = True,
+    plot_path: str | Path | None = None,
+    **learn_kwargs: Any,
+) -> dict[str, Any]:
+    """Learn X_d from the given demo files and write ``gmr.tsv``, ``gmr-model.json`` (and ``gmr.png``).
+
+    Demos whose sidecar says ``"discarded": true`` are skipped; samples flagged invalid are excluded.
+
+    Parameters
+    ----------
+    demo_paths : sequence of path-like
+        ``demo-<k>.tsv`` files, in recording order.
+    out_dir : path-like
+        Where the three files go (the modality folder in the data layout).
+    data_root : path-like, optional
+        Demo names in the model file are relative to it (absolute paths otherwise).
+    label : str
+        Prefix of error messages and the plot title (e.g. ``"sub-01 M2"``).
+    n_components, plot, plot_path, **learn_kwargs
+        As for :func:`learn_for_participant`.
+
+    Returns
+    -------
+    summary : dict
+        ``n_components, bic, bic_at_upper_bound, align, frame, demos, skipped, mean_duration_s,
+        max_std_mm, mean_std_mm, files``.
+    """
+    prefix = f"{label}: " if label else ""
     demos, valid, names, skipped, frames = [], [], [], [], set()
-    for k in numbers:
-        path = demo_path(root, participant_id, modality, k)
-        rel = path.relative_to(root).as_posix()
+    for path in map(Path, demo_paths):
+        rel = path.relative_to(data_root).as_posix() if data_root is not None and path.is_relative_to(data_root) else str(path)
         table = read_demo(path)
         if table.meta and table.meta.get("discarded"):
             skipped.append({"demo": rel, "reason": "discarded by the operator"})
@@ -269,16 +308,16 @@ def learn_for_participant(
         names.append(rel)
     if len(frames) > 1:
         raise LearningError(
-            f"{participant_id} {modality}: the demos are in different frames ({', '.join(sorted(frames))}); "
+            f"{prefix}the demos are in different frames ({', '.join(sorted(frames))}); "
             "re-express them in one frame (the robot base after calibration) before learning"
         )
     try:
         model = learn_trajectory(demos, n_components, valid=valid, names=names, **learn_kwargs)
     except ValueError as exc:
-        raise LearningError(f"{participant_id} {modality}: {exc}") from None
+        raise LearningError(f"{prefix}{exc}") from None
     if frames:
         model.settings["frame"] = frames.pop()
-    out = Path(out_dir) if out_dir is not None else folder
+    out = Path(out_dir)
     files = {
         "trajectory": write_trajectory_tsv(out / "gmr.tsv", model),
         "model": save_model(out / "gmr-model.json", model),
@@ -289,11 +328,9 @@ def learn_for_participant(
         files["plot"] = save_learning_figure(
             Path(plot_path) if plot_path is not None else out / "gmr.png",
             model, [d[v] for d, v in zip(demos, valid)],
-            title=f"{participant_id} {modality}: {len(demos)} demos, K={model.n_components}",
+            title=f"{prefix}{len(demos)} demos, K={model.n_components}",
         )
     summary = {
-        "participant_id": participant_id,
-        "modality": modality,
         "n_components": model.n_components,
         "bic": model.bic,
         "bic_at_upper_bound": bool(model.bic) and model.n_components == max(model.bic),
@@ -306,5 +343,5 @@ def learn_for_participant(
         "mean_std_mm": float(model.std_mm.mean()),
         "files": {k: str(v) for k, v in files.items()},
     }
-    logger.info("%s %s: K=%d from %d demos -> %s", participant_id, modality, model.n_components, len(demos), files["trajectory"])
+    logger.info("%sK=%d from %d demos -> %s", prefix, model.n_components, len(demos), files["trajectory"])
     return summary

@@ -139,3 +139,18 @@ def test_cli_learn(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert (out / "gmr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["learn", "sub-01", "--data", str(root), "--modality", "M2", "--components", "500"]) == 2
     assert "n_components=500 is more than" in capsys.readouterr().err
+
+
+def test_learn_from_demo_files(tmp_path: Path) -> None:
+    """The session runner's path: an explicit list of accepted demos and an output folder."""
+    from study.learning.store import learn_from_demo_files
+
+    root = tmp_path / "participants"
+    write_participant(root, np.random.default_rng(4), n=4)
+    paths = [demo_path(root, "sub-01", "M2", k) for k in (1, 3, 4)]
+    out = root / "sub-01" / "M2"
+    summary = learn_from_demo_files(paths, out, data_root=root, label="sub-01 M2", n_components=4, plot=False)
+    assert summary["demos"] == ["sub-01/M2/demo-1.tsv", "sub-01/M2/demo-3.tsv", "sub-01/M2/demo-4.tsv"]
+    assert summary["files"]["trajectory"] == str(out / "gmr.tsv") and summary["bic"] == {}
+    with pytest.raises(LearningError, match="sub-01 M2: need at least 2 demonstrations"):
+        learn_from_demo_files(paths[:1], out, data_root=root, label="sub-01 M2", plot=False)
