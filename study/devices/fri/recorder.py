@@ -60,7 +60,7 @@ class RobotDemoSummary:
     clean_stop : bool
     stop_reason : str
     n_missing : int
-        Cycles whose measurement never arrived (sequence gaps).
+        Cycles between the first and the last row whose measurement never arrived (sequence gaps).
     n_stale_dropped : int
         Reordered or duplicated measurements dropped unanswered.
     min_quality : str
@@ -263,13 +263,13 @@ class _BackgroundWriter:
 def _record(remote: FriRemote, out: str | Path, meta: dict[str, Any], model: LWR4, seconds: float, mode: str, until_finished: bool, packet_timeout_s: float) -> RobotDemoSummary:
     summary = RobotDemoSummary(path=Path(out))
     maker = _RowMaker(model)
-    start_missing = remote.counters.n_missing
     start_stale = remote.counters.n_stale_dropped
     min_q = None
     last_msr: MsrData | None = None
     reason, clean = "stopped", True
     writer = _BackgroundWriter(out, meta)
-    n_queued = 0
+    n_missing = 0
+    last_frame: int | None = None
     switch = sys.getswitchinterval()
     sys.setswitchinterval(_SWITCH_INTERVAL_S)  # bound how long the writer thread can hold the GIL
     try:
@@ -294,7 +294,9 @@ def _record(remote: FriRemote, out: str | Path, meta: dict[str, Any], model: LWR
                     done = True
                     break
                 writer.put(maker.row(m))
-                n_queued += 1
+                if last_frame is not None:
+                    n_missing += m.frame_number - last_frame - 1
+                last_frame = m.frame_number
                 last_msr = msr
                 min_q = int(msr.quality) if min_q is None else min(min_q, int(msr.quality))
                 if maker.t0 is not None and msr.timestamp_s - maker.t0 >= seconds:
@@ -315,7 +317,7 @@ def _record(remote: FriRemote, out: str | Path, meta: dict[str, Any], model: LWR
         raise
     finally:
         sys.setswitchinterval(switch)
-    summary.n_missing = remote.counters.n_missing - start_missing
+    summary.n_missing = n_missing
     summary.n_stale_dropped = remote.counters.n_stale_dropped - start_stale
     summary.min_quality = FriQuality(min_q).name if min_q is not None else ""
     summary.krc_stat = _stat_block(last_msr) if last_msr is not None else {}

@@ -10,7 +10,9 @@ exactly what a bad network would give it:
 * ``late_cmd_fraction`` / ``late_cmd_s``: that fraction of the command packets reaches the KRC
   ``late_cmd_s`` late (a slow remote, a congested switch);
 * ``silent_after_s``: the KRC stops sending altogether after that many seconds (a crashed KRC, a
-  pulled cable).
+  pulled cable);
+* ``start_after_s``: loss, reordering and late answers begin only after that many seconds (so a
+  test can let the handshake complete first).
 
 Every decision comes from one seeded generator, so a fault run is reproducible.
 """
@@ -36,6 +38,7 @@ class FaultConfig:
     late_cmd_fraction: float = 0.0
     late_cmd_s: float = 0.0
     silent_after_s: float | None = None
+    start_after_s: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -81,6 +84,7 @@ class FaultyLink:
         self.n_cmd_delayed = 0
         self.n_msr_suppressed = 0
         self.silent = False
+        self.now_s = 0.0  # KRC time of the last measurement sent
 
     def send_msr(self, datagram: bytes, seq: int, t_s: float) -> bool:
         """Send one measurement packet (``t_s`` since friOpen); returns False if a fault swallowed it."""
@@ -89,6 +93,10 @@ class FaultyLink:
             self.silent = True
             self.n_msr_suppressed += 1
             return False
+        self.now_s = t_s
+        if t_s < cfg.start_after_s:
+            self._send(datagram)
+            return True
         if cfg.drop_msr and self._rng.random() < cfg.drop_msr:
             self.n_msr_dropped += 1
             return False
@@ -114,6 +122,10 @@ class FaultyLink:
     def receive(self, datagram: bytes, now: float) -> None:
         """Hand a received command datagram to the fault layer."""
         cfg = self.config
+        if self.now_s < cfg.start_after_s:
+            self._order += 1
+            heapq.heappush(self._pending, (now, self._order, datagram))
+            return
         if cfg.drop_cmd and self._rng.random() < cfg.drop_cmd:
             self.n_cmd_dropped += 1
             return

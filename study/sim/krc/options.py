@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT
+from study.errors import DeviceError, StudyError
 from study.protocol import Protocol, default_protocol_path, load_protocol
 from study.sim.krc.faults import FaultConfig
 from study.sim.krc.krc import HandScript, KrcConfig, VirtualKrc, install_signal_handlers
@@ -43,6 +44,7 @@ def add_krc_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--late-cmd-fraction", type=float, default=0.0, help="fraction of command packets that arrive late")
     f.add_argument("--late-cmd-ms", type=float, default=0.0, help="how late those command packets arrive (ms)")
     f.add_argument("--silent-after-s", type=float, default=None, help="stop sending after this many seconds (a KRC that dies)")
+    f.add_argument("--faults-after-s", type=float, default=0.0, help="loss, reordering and late answers start after this many seconds")
     f.add_argument("--fault-seed", type=int, default=0, help="seed of the fault decisions")
     o = p.add_argument_group("outputs")
     o.add_argument("--report", type=Path, default=None, help="write a JSON report (statistics, transitions, counters) at exit")
@@ -81,7 +83,16 @@ def build_script(
 
 
 def krc_from_args(args: argparse.Namespace) -> VirtualKrc:
-    """Build a :class:`VirtualKrc` from parsed options."""
+    """Build a :class:`VirtualKrc` from parsed options (bad options raise :class:`DeviceError`)."""
+    try:
+        return _krc_from_args(args)
+    except ValueError as exc:
+        if isinstance(exc, StudyError):
+            raise
+        raise DeviceError(f"virtual KRC: {exc}") from None
+
+
+def _krc_from_args(args: argparse.Namespace) -> VirtualKrc:
     proto = load_protocol(args.protocol)
     faults = FaultConfig(
         drop_msr=args.drop_msr,
@@ -90,6 +101,7 @@ def krc_from_args(args: argparse.Namespace) -> VirtualKrc:
         late_cmd_fraction=args.late_cmd_fraction,
         late_cmd_s=args.late_cmd_ms / 1000.0,
         silent_after_s=args.silent_after_s,
+        start_after_s=args.faults_after_s,
         seed=args.fault_seed,
     )
     config = KrcConfig(

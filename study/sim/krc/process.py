@@ -24,7 +24,7 @@ from study.protocol import default_protocol_path
 from study.sim.krc.faults import FaultConfig
 from study.sim.participant import ParticipantTraits
 
-__all__ = ["KrcProcess", "free_udp_port"]
+__all__ = ["KrcProcess", "free_udp_port", "simulated_robot_demo"]
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +93,7 @@ class KrcProcess:
             "--tremor-factor", repr(traits.tremor_factor),
             "--drop-msr", repr(faults.drop_msr), "--drop-cmd", repr(faults.drop_cmd), "--reorder-msr", repr(faults.reorder_msr),
             "--late-cmd-fraction", repr(faults.late_cmd_fraction), "--late-cmd-ms", repr(faults.late_cmd_s * 1000.0),
-            "--fault-seed", str(faults.seed),
+            "--fault-seed", str(faults.seed), "--faults-after-s", repr(faults.start_after_s),
         ]
         if faults.silent_after_s is not None:
             args += ["--silent-after-s", repr(faults.silent_after_s)]
@@ -170,3 +170,60 @@ class KrcProcess:
                 self._collect()
         except DeviceError as err:
             log.warning("%s", err)
+
+
+def simulated_robot_demo(
+    out: str | Path,
+    traits: ParticipantTraits,
+    *,
+    seed: int,
+    repetition: int = 1,
+    cycle_ms: float = 2.0,
+    contour_fraction: float = 1.0,
+    protocol: str | Path | None = None,
+    modality: str = "M1",
+    max_seconds: float = 120.0,
+    extra_meta: dict[str, Any] | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """Record one M1 demonstration of a simulated participant over real FRI on loopback.
+
+    Starts a virtual KRC process on a free port with the participant's scripted hand, records with
+    :func:`study.devices.fri.recorder.record_robot_demo` in gravity compensation until the
+    participant finishes, closes FRI and stops the process.  Runs in real time (about the length of
+    the demonstration).
+
+    Parameters
+    ----------
+    out : path-like
+        The ``demo-<k>.tsv`` to write.
+    traits : ParticipantTraits
+    seed : int
+        Seed of this demonstration's motion.
+    repetition : int
+    cycle_ms : float
+        FRI cycle; 2 ms records a 25 s demo in 25 s with a 12 500-row file, 1 ms doubles the rows.
+    contour_fraction : float
+        Trace only the leading fraction of the contour (short runs).
+
+    Returns
+    -------
+    summary : RobotDemoSummary
+    krc_report : dict
+        The virtual KRC's report (statistics, transitions, counters).
+    """
+    from study.devices.fri.recorder import record_robot_demo
+    from study.devices.fri.remote import FriRemote
+
+    meta = {"participant_seed": seed, "repetition": repetition}
+    meta.update(extra_meta or {})
+    with FriRemote(0) as remote:
+        with KrcProcess(
+            remote.port, cycle_ms=cycle_ms, traits=traits, seed=seed, repetition=repetition,
+            contour_fraction=contour_fraction, max_seconds=max_seconds, protocol=protocol,
+        ) as krc:
+            summary = record_robot_demo(
+                out, seconds=max_seconds, protocol=protocol, modality=modality, until_finished=True,
+                close_krc=True, synthetic=True, remote=remote, extra_meta=meta,
+            )
+            report = krc.wait(5.0)
+    return summary, report

@@ -1,0 +1,152 @@
+"""End to end over UDP on 127.0.0.1: the virtual KRC process and the remote client.
+
+MON -> CMD (gravity compensation) -> MON while a scripted participant guides the arm, then a replay
+of the recorded joints in joint position control, then friClose.  Then each link fault: packet
+loss, reordering, late answers and a KRC that stops sending.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from study.data import read_demo
+from study.devices.fri import FriRemote, FriTimeoutError, rcm_error_function, record_robot_demo, stream_joint_trajectory
+from study.devices.fri.recorder import ROBOT_DEMO_COLUMNS
+from study.protocol import load_protocol
+from study.robot.kinematics import LWR4
+from study.sim.krc import FaultConfig, KrcProcess
+from study.sim.krc.options import build_script
+from study.sim.participant import ParticipantTraits
+
+pytestmark = pytest.mark.timeout(60)
+
+CYCLE_MS = 4.0  # loaded CI machines: a 4 ms cycle keeps scheduler stalls inside a cycle
+TRAITS = ParticipantTraits(speed_factor=3.0)
+FRACTION = 0.06
+
+
+@pytest.fixture(scope="module")
+def proto():
+    return load_protocol()
+
+
+def _joints(tab):
+    return tab.data[:, [tab.columns.index(f"q{i}_rad") for i in range(1, 8)]]
+
+
+def _sent_joints_by_seq(packet_log):
+    return {int(r[0]): r[5:12] for r in packet_log if r[2] == 1}
+
+
+def _check_rows_match_krc(tab, packet_log):
+    frames = tab.column("frame").astype(int)
+    assert np.all(np.diff(frames) > 0), "frames must increase strictly (no stale or duplicated rows)"
+    sent = _sent_joints_by_seq(packet_log)
+    q = _joints(tab)
+    ref = np.array([sent[f] for f in frames])  # every recorded frame is a packet the KRC really sent
+    np.testing.assert_allclose(q, ref, atol=2e-6)  # float32 on the wire, 6 decimals in the file
+    return frames
+
+
+def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
+    model = LWR4(proto.tool.shaft_length_mm / 1000)
+    e_rcm = rcm_error_function(proto.rcm.point_mm, model.tool_length_m)
+    with FriRemote(0) as remote:
+        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=5, contour_fraction=FRACTION, log_packets=True, max_seconds=40) as krc:
+            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=30, until_finished=True, synthetic=True, remote=remote)
+            assert summary.clean_stop, summary.stop_reason
+            tab = read_demo(summary.path, strict=True)
+            q = _joints(tab)
+            replay = stream_joint_trajectory(q[::2], 2 * CYCLE_MS / 1000, rcm_error_mm=e_rcm, max_rcm_error_mm=proto.rcm.max_error_mm,
+                                             close_krc=True, remote=remote)
+            report = krc.wait(10)
+    # the demo file: layout, sidecar, and values that match the KRC's own log
+    assert tab.columns == ROBOT_DEMO_COLUMNS and tab.meta["clean_stop"] and tab.meta["synthetic"]
+    assert tab.meta["stop_reason"] == "stopped: the participant finished"
+    assert tab.meta["fri"]["n_missing"] == summary.n_missing
+    assert summary.n_rows == len(tab.data) > 100
+    _check_rows_match_krc(tab, krc.packet_log)
+    # tip = FK of the recorded joints with the protocol's tool (eq. 12), computed independently here
+    tips = np.array([model.tool_tip(qi) for qi in q]) * 1000
+    np.testing.assert_allclose(tab.points_mm, tips, atol=5e-3)
+    # the arm went where the participant's hand wanted, through the port
+    script = build_script(proto, TRAITS, seed=5, contour_fraction=FRACTION)
+    assert np.linalg.norm(tab.points_mm[-1] - script.motion.tip_mm[-1]) < 1.0
+    assert np.linalg.norm(tab.points_mm[0] - script.motion.tip_mm[0]) < 0.1
+    assert summary.length_mm > 5.0
+    assert max(e_rcm(qi) for qi in q[::10]) < 1.0
+    # time stamps: the KRC's clock, one cycle apart
+    dt = np.diff(tab.column("device_time_s"))
+    assert np.median(dt) == pytest.approx(CYCLE_MS / 1000, rel=0.05)
+    # the replay: every commanded sample was reached one cycle later, exactly (joint position control)
+    assert replay.completed, replay.stop_reason
+    assert replay.n_commanded > len(q) // 2
+    np.testing.assert_allclose(replay.q_measured_rad[1:], replay.q_commanded_rad[:-1], atol=1e-6)
+    np.testing.assert_allclose(replay.q_commanded_rad[-1], q[::2][-1], atol=1e-7)
+    assert replay.max_rcm_error_mm < 1.0
+    # the KRC: MON -> CMD (JNT_IMP) -> MON -> CMD (POSITION) -> MON -> friClose
+    steps = [(t["from"], t["to"], t["reason"].split(" ")[0]) for t in report["transitions"]]
+    assert steps == [("MON", "CMD", "friStart"), ("CMD", "MON", "friStop"), ("MON", "CMD", "friStart"), ("CMD", "MON", "friStop")]
+    assert "JNT_IMP" in report["transitions"][0]["reason"] and "POSITION" in report["transitions"][2]["reason"]
+    assert report["closed"] and report["n_cmd_bad"] == 0 and report["n_cmd_for_reordered"] == 0
+    assert report["n_cmd_applied"] <= report["n_cmd_in_time"]
+
+
+def _faulty_record(tmp_path, faults, seconds=20.0):
+    with FriRemote(0) as remote:
+        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=6, contour_fraction=0.15, faults=faults, log_packets=True, max_seconds=30) as krc:
+            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=seconds, until_finished=True, synthetic=True, remote=remote, close_krc=True)
+            report = krc.wait(10)
+    tab = read_demo(summary.path, strict=True)
+    return summary, tab, report, krc.packet_log
+
+
+def test_packet_loss_ends_the_recording_flagged_with_every_row_intact(tmp_path):
+    summary, tab, report, log = _faulty_record(tmp_path, FaultConfig(drop_msr=0.10, start_after_s=0.9, seed=1))
+    assert not summary.clean_stop and not tab.meta["clean_stop"]
+    assert tab.meta["stop_reason"].startswith("device degraded: the KRC left gravity compensation")
+    frames = _check_rows_match_krc(tab, log)
+    # the gaps in the file are exactly the packets the KRC lost on the way
+    lost = {int(r[0]) for r in log if r[2] == 0}
+    missing = set(range(frames[0], frames[-1] + 1)) - set(frames)
+    assert missing and missing <= lost
+    assert tab.meta["fri"]["n_missing"] == len(missing) == summary.n_missing
+    assert report["faults"]["n_msr_dropped"] > 0
+    # the KRC dropped to MON because of the quality, and never applied a command below OK
+    assert any("below OK" in t["reason"] for t in report["transitions"])
+    assert FaultConfig and report["min_quality_in_cmd"] in ("OK", "PERFECT")
+
+
+def test_reordered_measurements_are_recorded_in_order_and_never_answered(tmp_path):
+    summary, tab, report, log = _faulty_record(tmp_path, FaultConfig(reorder_msr=0.02, start_after_s=0.9, seed=2), seconds=2.0)
+    _check_rows_match_krc(tab, log)
+    assert report["faults"]["n_msr_reordered"] > 0
+    assert summary.n_stale_dropped > 0 and tab.meta["fri"]["n_stale_dropped"] == summary.n_stale_dropped
+    assert report["n_cmd_for_reordered"] == 0  # no command ever echoed a measurement that arrived out of order
+
+
+def test_late_answers_are_ignored_by_the_krc_and_end_the_recording(tmp_path):
+    faults = FaultConfig(late_cmd_fraction=0.3, late_cmd_s=1.5 * CYCLE_MS / 1000, start_after_s=0.9, seed=3)
+    summary, tab, report, log = _faulty_record(tmp_path, faults)
+    assert report["faults"]["n_cmd_delayed"] > 0 and report["n_cmd_late_or_stale"] > 0
+    assert report["n_cmd_applied"] <= report["n_cmd_in_time"]  # late commands never moved the arm
+    assert any("below OK" in t["reason"] for t in report["transitions"])
+    assert not summary.clean_stop and tab.meta["stop_reason"].startswith("device degraded")
+    _check_rows_match_krc(tab, log)
+
+
+def test_krc_that_stops_sending_ends_the_recording_as_device_lost(tmp_path):
+    summary, tab, report, log = _faulty_record(tmp_path, FaultConfig(silent_after_s=1.2))
+    assert not summary.clean_stop
+    assert tab.meta["stop_reason"].startswith("device lost: no FRI measurement")
+    frames = _check_rows_match_krc(tab, log)
+    last_sent = max(int(r[0]) for r in log if r[2] == 1)
+    assert frames[-1] == last_sent  # intact up to the last packet the KRC sent
+    assert report["faults"]["n_msr_suppressed"] > 0
+
+
+def test_no_krc_is_a_timeout_with_a_checklist(tmp_path):
+    with pytest.raises(FriTimeoutError, match="no FRI measurement packet .* Check: the KRC"):
+        record_robot_demo(tmp_path / "demo-1.tsv", port=0, connect_timeout_s=0.3)
+    assert not (tmp_path / "demo-1.tsv").exists()
