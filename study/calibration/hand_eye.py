@@ -161,7 +161,8 @@ def select_pose_pairs(tcp2base: np.ndarray, min_angle_deg: float = 5.0) -> tuple
 
     A pair with almost no relative rotation says nothing about the rotation axis, and near 180 deg
     the sign of Tsai's rotation vector ``2 sin(theta/2) u`` flips with the noise, so such pairs are
-    left out of the pairwise solve (OpenCV's solvers always use every pair).
+    left out of the pairwise solve (OpenCV's Tsai keeps a fixed 17-116 deg window, its other solvers
+    every pair).
 
     Parameters
     ----------
@@ -229,6 +230,23 @@ def _average_ref2tcp(tracker2base: np.ndarray, tcp2base: np.ndarray, ref2tracker
     return out
 
 
+def _transform_from_opencv(R: np.ndarray | None, t: np.ndarray | None, method: str) -> np.ndarray:
+    """(4, 4) from an OpenCV (R, t) result, projected onto SO(3) (some solvers are orthonormal only
+    to ~1e-9, and calibration.json readers check 1e-6); an empty or non-finite result is an error."""
+    R = np.asarray(R if R is not None else [], dtype=float)
+    t = np.asarray(t if t is not None else [], dtype=float).ravel()
+    if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise CalibrationError(
+            f"eye_to_hand: OpenCV's {method} method found no solution (too few informative motions); "
+            "record configurations with larger rotations between them (20-110 deg)"
+        )
+    u, _, vt = np.linalg.svd(R)
+    X = np.eye(4)
+    X[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    X[:3, 3] = t
+    return X
+
+
 def _opencv_solve(method: str, tcp2base: np.ndarray, ref2tracker: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One OpenCV solver in the eye-to-hand set-up; returns (tracker2base, ref2tcp)."""
     import cv2  # lazily: OpenCV is heavy and only the solvers need it
@@ -238,6 +256,16 @@ def _opencv_solve(method: str, tcp2base: np.ndarray, ref2tracker: np.ndarray) ->
     def split(T: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
         return [np.ascontiguousarray(m[:3, :3]) for m in T], [np.ascontiguousarray(m[:3, 3:4]) for m in T]
 
+    if method == "tsai":
+        # OpenCV's Tsai silently returns the identity when fewer than 2 pairs fall in its window
+        i, j = np.triu_indices(len(tcp2base), k=1)
+        ng = np.linalg.norm(_quat_vector((invert(base2tcp[j]) @ base2tcp[i])[:, :3, :3]), axis=1)
+        nc = np.linalg.norm(_quat_vector((ref2tracker[j] @ invert(ref2tracker[i]))[:, :3, :3]), axis=1)
+        if np.count_nonzero((ng >= 0.3) & (ng <= 1.7) & (nc >= 0.3) & (nc <= 1.7)) < 2:
+            raise CalibrationError(
+                "eye_to_hand: OpenCV's tsai method needs at least 2 pose pairs with 17-116 deg of relative "
+                "rotation; record configurations with larger rotations between them, or use method='refined'"
+            )
     if method in _OPENCV_HAND_EYE:
         flag = getattr(cv2, f"CALIB_HAND_EYE_{method.upper()}")
         # eye-to-hand: OpenCV's gripper2base is our base2tcp and its target2cam our ref2tracker, so its
@@ -245,9 +273,7 @@ def _opencv_solve(method: str, tcp2base: np.ndarray, ref2tracker: np.ndarray) ->
         R_g, t_g = split(base2tcp)
         R_t, t_t = split(ref2tracker)
         R, t = cv2.calibrateHandEye(R_g, t_g, R_t, t_t, method=flag)
-        X = np.eye(4)
-        X[:3, :3] = R
-        X[:3, 3] = np.ravel(t)
+        X = _transform_from_opencv(R, t, method)
         return X, _average_ref2tcp(X, tcp2base, ref2tracker)
     flag = getattr(cv2, f"CALIB_ROBOT_WORLD_HAND_EYE_{method.upper()}")
     # robot-world: OpenCV's world2cam_i = gripper2cam @ base2gripper_i @ world2base maps to our
@@ -255,13 +281,7 @@ def _opencv_solve(method: str, tcp2base: np.ndarray, ref2tracker: np.ndarray) ->
     R_w, t_w = split(invert(ref2tracker))
     R_b, t_b = split(base2tcp)
     R_bw, t_bw, R_gc, t_gc = cv2.calibrateRobotWorldHandEye(R_w, t_w, R_b, t_b, method=flag)
-    base2tracker = np.eye(4)
-    base2tracker[:3, :3] = R_bw
-    base2tracker[:3, 3] = np.ravel(t_bw)
-    tcp2ref = np.eye(4)
-    tcp2ref[:3, :3] = R_gc
-    tcp2ref[:3, 3] = np.ravel(t_gc)
-    return invert(base2tracker), invert(tcp2ref)
+    return invert(_transform_from_opencv(R_bw, t_bw, method)), invert(_transform_from_opencv(R_gc, t_gc, method))
 
 
 def _marker_points(lever_mm: float) -> np.ndarray:

@@ -148,3 +148,14 @@ def test_unequal_counts_and_unknown_method():
         eye_to_hand(tcp, ref[:5])
     with pytest.raises(ValueError, match="unknown method 'bogus'"):
         eye_to_hand(tcp, ref, method="bogus")
+
+
+def test_opencv_tsai_without_informative_pairs_is_an_error_not_the_identity():
+    rng = np.random.default_rng(0)
+    tcp = random_transforms(10, rng, translation_scale=100.0)
+    tcp[:, :3, :3] = Rotation.from_rotvec(rng.normal(scale=0.05, size=(10, 3))).as_matrix()
+    ref = RIG.base2tracker @ tcp @ RIG.ref2tcp
+    with pytest.raises(ValueError, match="needs at least 2 pose pairs with 17-116 deg"):
+        eye_to_hand(tcp, ref, method="tsai")
+    # our pair selection has no such fixed window: small rotations still solve (noise-free here)
+    assert _errors(eye_to_hand(tcp, ref).tracker2base)[0] < 1e-6
