@@ -140,12 +140,20 @@ def rank_biserial_paired(x: np.ndarray, y: np.ndarray) -> float:
     return float((w_plus - w_minus) / (w_plus + w_minus))
 
 
+def _counts(index: np.ndarray, n_values: int) -> np.ndarray:
+    """Per resample (row of ``index``), how often each of ``n_values`` values was drawn: (B, n_values)."""
+    n_boot = index.shape[0]
+    flat = (index + n_values * np.arange(n_boot)[:, None]).ravel()
+    return np.bincount(flat, minlength=n_boot * n_values).reshape(n_boot, n_values).astype(float)
+
+
 def bootstrap_ci_rank_biserial_unpaired(
     x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED, level: float = 0.95
 ) -> tuple[float, float]:
     """Percentile-bootstrap CI of :func:`rank_biserial_unpaired`, resampling x and y independently.
 
-    Vectorised: one ``rankdata`` call over an (n_boot, n_x + n_y) array.
+    Each resample is summarised by how often it drew each distinct value, so U is a cumulative sum
+    over the sorted distinct values: O(n_boot * n) instead of a sort per resample.
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -153,10 +161,14 @@ def bootstrap_ci_rank_biserial_unpaired(
     if nx < 2 or ny < 2:
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
-    bx = x[rng.integers(0, nx, size=(n_boot, nx))]
-    by = y[rng.integers(0, ny, size=(n_boot, ny))]
-    ranks = sps.rankdata(np.concatenate([bx, by], axis=1), axis=1)
-    u_x = ranks[:, :nx].sum(axis=1) - nx * (nx + 1) / 2.0
+    idx_x = rng.integers(0, nx, size=(n_boot, nx))
+    idx_y = rng.integers(0, ny, size=(n_boot, ny))
+    values = np.unique(np.concatenate([x, y]))
+    m = len(values)
+    cx = _counts(np.searchsorted(values, x)[idx_x], m)
+    cy = _counts(np.searchsorted(values, y)[idx_y], m)
+    y_below = np.cumsum(cy, axis=1) - cy  # drawn y strictly below each distinct value
+    u_x = np.sum(cx * (y_below + 0.5 * cy), axis=1)  # ties count half
     r = 2.0 * u_x / (nx * ny) - 1.0
     alpha = (1.0 - level) / 2.0
     lo, hi = np.quantile(r, [alpha, 1.0 - alpha])
@@ -168,19 +180,28 @@ def bootstrap_ci_rank_biserial_paired(
 ) -> tuple[float, float]:
     """Percentile-bootstrap CI of :func:`rank_biserial_paired`, resampling participants (pairs).
 
-    Resamples in which every difference is zero have no effect size and are left out.
+    Zero differences are dropped within each resample (as the test does); resamples in which every
+    difference is zero have no effect size and are left out.  Midranks come from counts per distinct
+    |d| (cumulative sums), O(n_boot * n).
     """
     d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
     n = len(d)
     if n < 2 or np.all(d == 0):
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
-    bd = d[rng.integers(0, n, size=(n_boot, n))]
-    ranks = sps.rankdata(np.abs(bd), axis=1)
-    zeros = (bd == 0).sum(axis=1, keepdims=True)
-    ranks = ranks - zeros  # the zeros tie at the bottom; the others' ranks among non-zeros
-    w_plus = np.where(bd > 0, ranks, 0.0).sum(axis=1)
-    w_minus = np.where(bd < 0, ranks, 0.0).sum(axis=1)
+    idx = rng.integers(0, n, size=(n_boot, n))
+    values = np.unique(np.abs(d[d != 0]))
+    m = len(values)
+    where = np.searchsorted(values, np.abs(d))
+    where[d == 0] = m  # zeros go to an extra slot that is ignored
+    code_pos = np.where(d > 0, where, m)
+    code_neg = np.where(d < 0, where, m)
+    pos = _counts(code_pos[idx], m + 1)[:, :m]
+    neg = _counts(code_neg[idx], m + 1)[:, :m]
+    c = pos + neg
+    midrank = np.cumsum(c, axis=1) - c + (c + 1.0) / 2.0
+    w_plus = np.sum(pos * midrank, axis=1)
+    w_minus = np.sum(neg * midrank, axis=1)
     total = w_plus + w_minus
     with np.errstate(invalid="ignore", divide="ignore"):
         r = (w_plus - w_minus) / total
