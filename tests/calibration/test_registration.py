@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from study.calibration import expected_tre_mm, register_points
@@ -72,3 +74,24 @@ def test_shape_mismatch_and_nan():
         register_points(p, q)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         register_points(p[:, :2], p[:, :2])
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(3, 12))
+def test_registration_properties(seed, n):
+    rng = np.random.default_rng(seed)
+    a2b = random_transforms(1, rng, translation_scale=500.0)[0]
+    p = rng.uniform(-200, 200, size=(n, 3))
+    q = transform_points(a2b, p) + rng.normal(scale=1.0, size=p.shape)
+    forward, backward = register_points(p, q), register_points(q, p)
+    # swapping the point sets inverts the transform; the FRE is the same both ways
+    np.testing.assert_allclose(forward.a2b @ backward.a2b, np.eye(4), atol=1e-6)
+    assert forward.fre_mm == pytest.approx(backward.fre_mm, rel=1e-6)
+    assert np.linalg.det(forward.a2b[:3, :3]) == pytest.approx(1.0)
+    # the least-squares optimum: no small rotation or shift lowers the cost
+    cost = np.sum((q - transform_points(forward.a2b, p)) ** 2)
+    for _ in range(5):
+        d = np.eye(4)
+        d[:3, :3] = Rotation.from_rotvec(rng.normal(scale=1e-3, size=3)).as_matrix()
+        d[:3, 3] = rng.normal(scale=1e-2, size=3)
+        assert np.sum((q - transform_points(d @ forward.a2b, p)) ** 2) >= cost - 1e-9
