@@ -1,9 +1,99 @@
-"""`study` sub-commands for this topic (not built yet: see the open issues)."""
+"""``study reproduce`` (a learned trajectory on the simulated LWR 4+ under the RCM, with the PyBullet
+replay check and video) and ``study robot urdf`` (write the generated URDF)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from study.protocol import default_protocol_path, load_protocol
 
 
 def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
-    """Add this topic's sub-commands to ``sub`` (or to a shared group such as ``groups["sim"]``)."""
+    p = sub.add_parser(
+        "reproduce",
+        help="reproduce a learned trajectory on the simulated robot under the RCM and replay it in PyBullet",
+        description="Run the null-space RCM controller (paper eqs. 13-15) at the protocol's control period on a "
+        "learned (gmr.tsv) or given trajectory, check the replay in PyBullet (joint and velocity limits, "
+        "self-collision, phantom, abdominal wall) and write reproduction/run-<k>.tsv/.json and replay-<k>.gif.",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--gmr", type=Path, help="a gmr.tsv from the learning stage (t_s x_mm y_mm z_mm ...)")
+    src.add_argument("--trajectory", type=Path, help="any TSV with t_s x_mm y_mm z_mm in the robot base frame")
+    p.add_argument("--out", type=Path, help="the reproduction folder (default: <participant>/reproduction next to a --gmr file)")
+    p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+    p.add_argument("-k", "--run", type=int, default=None, help="run number k (default: the next free one)")
+    video = p.add_mutually_exclusive_group()
+    video.add_argument("--replay", type=Path, help="where to write the replay GIF (default <out>/replay-<k>.gif)")
+    video.add_argument("--no-replay", action="store_true", help="skip the video (the replay check still runs)")
+    p.add_argument("--record-every", type=int, default=10, help="keep every n-th 1 ms control sample in the TSV (default 10)")
+    p.add_argument("--secondary", choices=("priority", "paper"), default="priority",
+                   help="null-space RCM term: task-priority (default) or eq. (15) as printed")
+    p.set_defaults(func=_reproduce)
+
+    r = sub.add_parser("robot", help="the robot model (LWR 4+ URDF)")
+    rsub = r.add_subparsers(dest="robot_command", metavar="ACTION", required=True)
+    u = rsub.add_parser("urdf", help="write the LWR 4+ URDF generated from the kinematics (with the protocol's tool)")
+    u.add_argument("--out", type=Path, required=True, help="URDF file to write")
+    u.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (tool shaft length)")
+    u.add_argument("--tool-length-mm", type=float, help="shaft length instead of the protocol's")
+    u.set_defaults(func=_urdf)
+
+
+def _next_run(out: Path) -> int:
+    k = 1
+    while (out / f"run-{k}.tsv").exists():
+        k += 1
+    return k
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from study.errors import StudyError
+    from study.sim.scene_reproduce import reproduce_trajectory_file, settings_from_protocol
+
+    proto = load_protocol(args.protocol)
+    source = args.gmr or args.trajectory
+    if not source.is_file():
+        raise StudyError(f"{source}: file not found; pass a gmr.tsv (--gmr) or a trajectory TSV (--trajectory)")
+    out = args.out
+    if out is None:
+        if args.gmr is None:
+            raise StudyError("--out is required with --trajectory (the reproduction folder to write into)")
+        out = args.gmr.resolve().parent.parent / "reproduction"  # <root>/sub-<id>/<modality>/gmr.tsv
+    k = args.run or _next_run(out)
+    if args.record_every < 1:
+        raise StudyError(f"--record-every must be >= 1, got {args.record_every}")
+    replay: bool | Path = False if args.no_replay else (args.replay or True)
+    settings = settings_from_protocol(proto, secondary=args.secondary)
+    meta = {}
+    if args.gmr is not None:
+        meta = {"modality": args.gmr.resolve().parent.name, "participant_id": args.gmr.resolve().parent.parent.name}
+    summary = reproduce_trajectory_file(source, out, proto, k=k, replay=replay, record_every=args.record_every,
+                                        settings=settings, meta=meta)
+    check = summary["check"]
+    print(f"reproduced {source} -> {summary['run_tsv']} ({summary['n_steps']} steps of {settings.period_s * 1000:g} ms, simulation)")
+    print(f"  e_tra max {summary['e_tra_max_mm']:.3g} mm (rms {summary['e_tra_rms_mm']:.3g} mm)")
+    print(f"  e_rcm max {summary['e_rcm_max_mm']:.3g} mm (rms {summary['e_rcm_rms_mm']:.3g} mm)")
+    print(f"  joint velocity: peak {100 * summary['max_velocity_ratio']:.1f} % of the limit, "
+          f"{summary['velocity_saturated_steps']} saturated steps")
+    for line in summary["joint_limit_events"]:
+        print(f"  joint limit: {line}")
+    if not summary["completed"]:
+        print(f"  STOPPED: {summary['stopped_reason']}")
+    print(f"  replay check ({check['n_checked']} samples, {check['realtime_factor']:.0f}x real time): "
+          f"{'ok' if check['ok'] else 'PROBLEMS'}; self-collision {'yes' if check['self_collision'] else 'no'}, "
+          f"phantom {'yes' if check['phantom_collision'] else 'no'}, wall {'yes' if check['wall_collision'] else 'no'}")
+    for line in check["joint_limit_violations"] + check["velocity_limit_violations"] + check["contacts"]:
+        print(f"    {line}")
+    if summary["replay"]:
+        print(f"  replay video: {summary['replay']}")
+    return 0 if summary["completed"] and check["ok"] else 1
+
+
+def _urdf(args: argparse.Namespace) -> int:
+    from study.robot.urdf import write_urdf
+
+    length_mm = args.tool_length_mm if args.tool_length_mm is not None else load_protocol(args.protocol).tool.shaft_length_mm
+    path = write_urdf(args.out, length_mm / 1000.0)
+    print(f"wrote {path} (KUKA LWR 4+ with a {length_mm:g} mm shaft; generated from study.robot.kinematics)")
+    return 0

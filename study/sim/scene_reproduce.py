@@ -1,0 +1,172 @@
+"""Reproduce a learned trajectory in simulation and replay it in the PyBullet scene, into the data layout.
+
+``reproduce_for_participant`` is what the session runner and ``study demo`` call after learning;
+``study reproduce`` is the same for a person at the command line.  Files written
+(``docs/data-format.md``): ``reproduction/run-<k>.tsv`` + ``run-<k>.json`` and, unless disabled,
+``reproduction/replay-<k>.gif``.  The run is written before the replay check and the video, and the
+check's result is added to the sidecar afterwards, so a failure there never loses the run.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from study.data import read_demo, read_json, write_json_atomic
+from study.data.demo import sidecar_path
+from study.protocol import Protocol, load_protocol
+from study.robot import LWR4, ControllerSettings, ReproductionError, ReproductionRun, reproduce, run_path, write_run
+from study.sim.scene import SceneGeometry, check_run, render_replay
+
+__all__ = ["load_trajectory", "reproduce_for_participant", "reproduce_trajectory_file", "settings_from_protocol"]
+
+log = logging.getLogger(__name__)
+
+
+def settings_from_protocol(proto: Protocol, **overrides: Any) -> ControllerSettings:
+    """Controller settings from the protocol: control period, e_rcm stop level, insertion depth range."""
+    base = dict(
+        period_s=proto.robot.control_period_ms / 1000.0,
+        stop_rcm_error_m=proto.rcm.max_error_mm / 1000.0,
+        depth_range_m=(proto.rcm.insertion_depth_mm[0] / 1000.0, proto.rcm.insertion_depth_mm[1] / 1000.0),
+    )
+    base.update(overrides)
+    return ControllerSettings(**base)
+
+
+def load_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """``t_s`` (m,) and X_d (m, 3) mm from a gmr.tsv or any TSV with ``t_s x_mm y_mm z_mm`` in {B}.
+
+    Invalid rows (``valid`` = 0 or NaN positions) are dropped, never interpolated here: the cubic
+    spline of the controller bridges them.  A recording in the tracker frame is refused.
+
+    Raises
+    ------
+    DataFormatError
+        Unreadable file or missing columns (from :func:`study.data.read_demo`).
+    ReproductionError
+        Tracker-frame data, or fewer than 2 valid samples.
+    """
+    table = read_demo(path)
+    meta = table.meta or {}
+    if meta.get("frame") == "tracker":
+        raise ReproductionError(
+            f"{table.path}: positions are in the tracker frame {{N}}; reproduce a trajectory in the robot base frame "
+            "(record with a calibration, or learn from calibrated demos)"
+        )
+    ok = table.valid
+    t = table.t_s[ok]
+    X = table.points_mm[ok]
+    if len(t) < 2:
+        raise ReproductionError(f"{table.path}: fewer than 2 valid samples ({len(t)}); nothing to reproduce")
+    if table.fault:
+        log.warning("%s", table.fault)
+    return t, X, meta
+
+
+def _relative(path: Path, start: Path) -> str:
+    try:
+        return os.path.relpath(path.resolve(), start.resolve())
+    except ValueError:  # another drive
+        return str(path)
+
+
+def reproduce_trajectory_file(
+    trajectory_tsv: str | Path,
+    out_dir: str | Path,
+    protocol: Protocol | str | Path | None = None,
+    *,
+    k: int = 1,
+    replay: bool | str | Path = True,
+    record_every: int = 10,
+    settings: ControllerSettings | None = None,
+    gif_width: int = 320,
+    gif_height: int = 240,
+    gif_fps: float = 8.0,
+    gif_max_frames: int | None = 160,
+    meta: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Reproduce one trajectory file, check the replay in PyBullet and write the run (and the GIF).
+
+    Parameters
+    ----------
+    trajectory_tsv : path-like
+        gmr.tsv or any ``t_s x_mm y_mm z_mm`` TSV in {B}.
+    out_dir : path-like
+        The ``reproduction/`` folder.
+    protocol : Protocol or path, optional
+        Default: the paper's protocol.
+    k : int
+        Run number: writes ``run-<k>.tsv``, ``run-<k>.json``, ``replay-<k>.gif``.
+    replay : bool or path
+        True: ``out_dir/replay-<k>.gif``; a path: write the video there; False: no video (the
+        replay check always runs).
+    record_every : int
+        Keep every n-th 1 kHz control sample in the TSV (10 = 100 Hz); maxima use all samples.
+    settings : ControllerSettings, optional
+        Default :func:`settings_from_protocol`.
+
+    Returns
+    -------
+    dict
+        The run summary (e_tra/e_rcm maxima, limits, completion), ``check`` (the replay check),
+        and ``run_tsv`` / ``replay`` paths.
+    """
+    proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
+    trajectory_tsv = Path(trajectory_tsv)
+    out_dir = Path(out_dir)
+    t, X, src_meta = load_trajectory(trajectory_tsv)
+    robot = LWR4(proto.tool.shaft_length_mm / 1000.0)
+    settings = settings or settings_from_protocol(proto)
+    run: ReproductionRun = reproduce(
+        t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot, period_s=settings.period_s, settings=settings
+    )
+    tsv = run_path(out_dir, k)
+    side = {
+        "source": _relative(trajectory_tsv, out_dir.parent.parent),  # relative to the data root
+        "source_synthetic": bool(src_meta.get("synthetic", False)),
+        "synthetic": True,
+        "protocol": proto.name,
+        "home_deg": proto.robot.home_deg,
+        **(meta or {}),
+    }
+    write_run(run, tsv, side, decimate=record_every)
+    geometry = SceneGeometry.from_protocol(proto)
+    check = check_run(run, geometry)
+    summary: dict[str, Any] = {**run.summary(), "check": check.summary(), "run_tsv": str(tsv), "replay": None}
+    sidecar = read_json(sidecar_path(tsv))
+    sidecar["replay_check"] = check.summary()
+    if replay:
+        gif = Path(replay) if not isinstance(replay, bool) else out_dir / f"replay-{k}.gif"
+        render_replay(run, geometry, gif, fps=gif_fps, width=gif_width, height=gif_height, max_frames=gif_max_frames)
+        sidecar["replay"] = _relative(gif, tsv.parent)
+        summary["replay"] = str(gif)
+    write_json_atomic(sidecar_path(tsv), sidecar)
+    log.info(
+        "reproduction %s: e_tra max %.4f mm, e_rcm max %.4f mm, replay check %s",
+        tsv, run.e_tra_max_mm, run.e_rcm_max_mm, "ok" if check.ok else "found problems",
+    )
+    return summary
+
+
+def reproduce_for_participant(
+    gmr_tsv: str | Path,
+    out_dir: str | Path,
+    protocol: Protocol | str | Path | None = None,
+    k: int = 1,
+    replay: bool = True,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """The session runner's entry point: reproduce a participant's learned trajectory (gmr.tsv).
+
+    ``out_dir`` is the participant's ``reproduction/`` folder (``study.data.reproduction_dir``).
+    Keyword arguments go to :func:`reproduce_trajectory_file`.  Returns its summary dict.
+    """
+    gmr_tsv = Path(gmr_tsv)
+    extra = {"modality": gmr_tsv.parent.name, "participant_id": gmr_tsv.parent.parent.name}
+    extra.update(kwargs.pop("meta", None) or {})
+    return reproduce_trajectory_file(gmr_tsv, out_dir, protocol, k=k, replay=replay, meta=extra, **kwargs)
