@@ -259,6 +259,8 @@ def record_tracker_demo(
             latency.append((done - probe.host_time_s) * 1e3)
             if on_frames is not None:
                 on_frames(frames)
+            if seconds is not None and (probe.frame_number - first_frame + 1) / rate_hz >= seconds - 1e-9:
+                break  # the next frame would start after the requested duration
     except KeyboardInterrupt:
         reason = "stopped (interrupted by the operator)"
     except BaseException as exc:
