@@ -13,11 +13,13 @@ from study.ar.live import (
     SourceExhausted,
     frames_from_motion,
     live_loop_for,
+    replay_demo,
     run_live_demo,
 )
 from study.ar.messages import DEVICE_NAMES, HeadsetFrames, build_messages, pack_messages, parse_state, scene_transforms_mm
 from study.ar.recorder import M2_COLUMNS, M2Recorder
 from study.ar.server import HeadsetServer
+from study.ar.simulated import simulated_probe_frames
 
 __all__ = [
     "DEVICE_NAMES",
@@ -39,6 +41,8 @@ __all__ = [
     "pack_messages",
     "parse_state",
     "probe_shaft_rcm_distance_mm",
+    "replay_demo",
     "run_live_demo",
     "scene_transforms_mm",
+    "simulated_probe_frames",
 ]

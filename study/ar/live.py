@@ -43,6 +43,7 @@ __all__ = [
     "SourceExhausted",
     "frames_from_motion",
     "live_loop_for",
+    "replay_demo",
     "run_live_demo",
 ]
 
@@ -386,12 +387,14 @@ def run_live_demo(
     meta: dict[str, Any] | None = None,
     *,
     duration_s: float | None = None,
+    stop_event: threading.Event | None = None,
 ) -> dict[str, Any]:
     """Record one M2 demonstration while streaming, and return its sidecar.
 
-    Starts ``loop`` if needed, records until ``duration_s`` has passed or the source ends (a replay
-    of a simulated participant), then closes the recording; the loop keeps streaming if it is still
-    running.  A tracker that dropped out leaves the recording with ``clean_stop: false``.
+    Starts ``loop`` if needed, records until ``duration_s`` has passed, ``stop_event`` is set (the
+    operator pressed stop: the session runner's ``DemoRequest.stop_event``) or the source ends (a
+    replay of a simulated participant), then closes the recording; the loop keeps streaming if it is
+    still running.  A tracker that dropped out leaves the recording with ``clean_stop: false``.
     """
     if loop.running:
         loop.start_recording(path, meta)
@@ -402,7 +405,17 @@ def run_live_demo(
         except BaseException as exc:
             loop.stop_recording(clean=False, reason=f"device lost: {exc}")
             raise
-    ended = loop.wait(duration_s)
+    if stop_event is None:
+        ended = loop.wait(duration_s)
+    else:
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        ended = False
+        while not stop_event.is_set():
+            if loop.wait(0.05):
+                ended = True
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                break
     if loop.error is not None:
         side = loop.stop_recording(clean=False, reason=f"device lost: {loop.error}")
         if side is None:  # the solver thread already closed it
@@ -411,6 +424,39 @@ def run_live_demo(
             side = read_json(sidecar_path(path))
         return side
     side = loop.stop_recording(reason="stopped" if not ended else "stopped: end of the tracker stream")
+    assert side is not None
+    return side
+
+
+def replay_demo(
+    loop: LiveLoop,
+    frames: Sequence[list[PoseFrame]],
+    path: str | Path,
+    meta: dict[str, Any] | None = None,
+    *,
+    rate_hz: float,
+) -> dict[str, Any]:
+    """Record a demonstration from pre-sampled tracker frames, every frame solved, as fast as it goes.
+
+    The same per-frame path as the live loop (solve, verdict, stream if the loop has a server,
+    record) run in the calling thread without pacing: for the simulated study, where waiting in real
+    time for every demonstration would take hours.  ``t_s`` follows the nominal ``rate_hz``.
+    Returns the sidecar.
+    """
+    if rate_hz <= 0:
+        raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
+    if loop.running:
+        raise StudyError("replay_demo: the loop is running live; stop it first (a replay drives it frame by frame)")
+    loop.start_recording(path, meta)
+    try:
+        for i, tools in enumerate(frames):
+            probe = loop._probe_of(tools)
+            number = probe.frame_number if probe is not None else (tools[0].frame_number if tools else i)
+            loop._handle([(number, i / rate_hz, probe)])
+    except BaseException as exc:
+        loop.stop_recording(clean=False, reason=f"failed: {exc}")
+        raise
+    side = loop.stop_recording(reason="stopped: end of the simulated demonstration")
     assert side is not None
     return side
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pyigtl
 import pytest
@@ -121,3 +123,39 @@ def test_replay_source_stamps_and_ends():
     assert b.host_time_s - a.host_time_s == pytest.approx(0.01, abs=0.008)
     with pytest.raises(DeviceError, match="all 2 frames played"):
         src.read()
+
+
+def test_replayed_simulated_participant_demo(tmp_path, proto, rig, evaluator, headset_frames):
+    """The path `study demo` takes for M2: a simulated participant, every frame solved, streamed and recorded."""
+    from study.ar.live import replay_demo
+    from study.ar.simulated import simulated_probe_frames
+    from study.sim.participant import ParticipantTraits, demonstrate
+
+    rng = np.random.default_rng(5)
+    motion = demonstrate(proto.contour.sample(300), proto.rcm.point_mm, ParticipantTraits(), "ar_assisted", rng)
+    frames = simulated_probe_frames(motion, rig, proto.tracker.rate_hz, rng, noise_rms_mm=proto.tracker.noise_rms_mm)
+    with HeadsetServer(port=0) as server:
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
+        try:
+            for _ in range(200):  # the client connects in its own thread
+                if server.n_clients == 1:
+                    break
+                time.sleep(0.01)
+            assert server.n_clients == 1
+            loop = LiveLoop(ReplaySource([], 1.0), evaluator, headset_frames, server)
+            side = replay_demo(loop, frames, tmp_path / "demo-1.tsv", {"modality": "M2", "synthetic": True}, rate_hz=proto.tracker.rate_hz)
+            state = client.wait_for_message("ArState", timeout=2.0)
+        finally:
+            client.stop()
+    table = read_demo(tmp_path / "demo-1.tsv", strict=True)
+    assert len(table.data) == len(frames) == side["n_rows"]
+    np.testing.assert_allclose(np.diff(table.t_s), 1.0 / proto.tracker.rate_hz, atol=1e-6)
+    feasible = table.column("feasible")
+    assert np.all(np.isfinite(feasible))  # every frame solved
+    # the probe's wobble sometimes carries its shaft more than 10 mm off the port; most samples are feasible
+    assert side["feasibility"]["fraction_feasible"] > 0.5
+    t_true = np.arange(len(frames)) / proto.tracker.rate_hz
+    tip_true, _ = motion.at(t_true)
+    err = np.linalg.norm(table.points_mm - tip_true, axis=1)
+    assert np.sqrt(np.mean(err**2)) == pytest.approx(proto.tracker.noise_rms_mm, rel=0.25)  # only the tracker noise
+    assert state is not None and int(state.string.split("frame=")[1].split()[0]) == frames[-1][0].frame_number
