@@ -39,6 +39,7 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     r.add_argument("--modality", default="M1", help="protocol modality id for the sidecar (default M1)")
     r.add_argument("--synthetic", action="store_true", help="mark the demo as synthetic (virtual KRC)")
     r.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (tool length)")
+    r.add_argument("--realtime", action="store_true", help="run the FRI loop under SCHED_FIFO (recommended at 1 ms; needs CAP_SYS_NICE)")
     r.add_argument("--connect-timeout", type=float, default=5.0, help="seconds to wait for the first FRI packet (default 5)")
     r.set_defaults(func=_record_robot)
 
@@ -73,6 +74,7 @@ def _record_robot(args: argparse.Namespace) -> int:
         close_krc=args.close_krc,
         synthetic=args.synthetic,
         connect_timeout_s=args.connect_timeout,
+        realtime=args.realtime,
     )
     print(
         f"{summary.path}: {summary.n_rows} rows over {summary.duration_s:.2f} s, path {summary.length_mm:.1f} mm, "

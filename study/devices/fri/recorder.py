@@ -30,7 +30,7 @@ import numpy as np
 from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS, DemoWriter
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError, FriTimeoutError
-from study.devices.fri.remote import FriIntent, FriRemote, Measurement
+from study.devices.fri.remote import FriIntent, FriRemote, Measurement, realtime_scheduling
 from study.geometry import quaternion_from_matrix
 from study.protocol import Protocol, load_protocol
 from study.robot.kinematics import LWR4
@@ -130,6 +130,7 @@ def record_robot_demo(
     handshake_timeout_s: float = 5.0,
     extra_meta: dict[str, Any] | None = None,
     remote: FriRemote | None = None,
+    realtime: bool = False,
 ) -> RobotDemoSummary:
     """Record one kinesthetic demonstration from the robot over FRI.
 
@@ -161,6 +162,9 @@ def record_robot_demo(
         More sidecar keys.
     remote : FriRemote, optional
         An already open remote to use (it is left open); by default one is opened on ``port`` and closed.
+    realtime : bool
+        Run the FRI loop (and the file writer thread) under ``SCHED_FIFO`` while recording
+        (:func:`~study.devices.fri.remote.realtime_scheduling`); recommended at a 1 ms cycle.
 
     Returns
     -------
@@ -180,6 +184,9 @@ def record_robot_demo(
     own = remote is None
     remote = remote or FriRemote(port)
     remote.open()
+    # the writer thread inherits the policy: under SCHED_FIFO a normal-priority thread holding the
+    # GIL could be preempted by other programs and stall the FRI loop (priority inversion)
+    rt = realtime and realtime_scheduling(True)
     try:
         first = remote.wait_first(connect_timeout_s)
         if mode == "gravity_compensation":
@@ -203,6 +210,8 @@ def record_robot_demo(
         _leave_command_mode(remote, close_krc, packet_timeout_s)
         return summary
     finally:
+        if rt:
+            realtime_scheduling(False)
         if own:
             remote.close()
 
@@ -260,7 +269,10 @@ class _BackgroundWriter:
         return self.meta_out
 
 
-def _record(remote: FriRemote, out: str | Path, meta: dict[str, Any], model: LWR4, seconds: float, mode: str, until_finished: bool, packet_timeout_s: float) -> RobotDemoSummary:
+def _record(
+    remote: FriRemote, out: str | Path, meta: dict[str, Any], model: LWR4, seconds: float, mode: str, until_finished: bool,
+    packet_timeout_s: float,
+) -> RobotDemoSummary:
     summary = RobotDemoSummary(path=Path(out))
     maker = _RowMaker(model)
     start_stale = remote.counters.n_stale_dropped

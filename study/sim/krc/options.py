@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT
+from study.devices.fri.remote import realtime_scheduling
 from study.errors import DeviceError, StudyError
 from study.protocol import Protocol, default_protocol_path, load_protocol
 from study.sim.krc.faults import FaultConfig
@@ -28,6 +29,7 @@ def add_krc_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--krc-port", type=int, default=DEFAULT_KRC_PORT, help=f"the fixed port the KRC sends from (default {DEFAULT_KRC_PORT}; 0 = any)")
     p.add_argument("--cycle-ms", type=float, default=1.0, help="FRI cycle in ms, 1-10 (default 1)")
     p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: until the remote closes FRI or Ctrl-C)")
+    p.add_argument("--realtime", action="store_true", help="run the KRC loop under SCHED_FIFO (needs CAP_SYS_NICE; keeps the cycle under load)")
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (contour, RCM, tool, home position)")
     g = p.add_argument_group("scripted participant (hand guiding in gravity compensation)")
     g.add_argument("--no-participant", action="store_true", help="no hand: the arm only moves by joint commands")
@@ -129,5 +131,7 @@ def run_from_args(args: argparse.Namespace) -> dict:
     krc = krc_from_args(args)
     krc.open()
     install_signal_handlers(krc)
+    if getattr(args, "realtime", False):
+        realtime_scheduling(True)
     log.info("virtual KRC sending from 127.0.0.1:%d to %s:%d every %g ms", krc.port, args.remote, args.port, args.cycle_ms)
     return krc.run()

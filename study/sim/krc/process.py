@@ -59,6 +59,8 @@ class KrcProcess:
         The KRC's own port (default: a free one).
     log_packets : bool
         Keep the per-packet log (``packet_log`` after :meth:`stop`).
+    realtime : bool
+        Run the KRC's loop under ``SCHED_FIFO`` (where the OS allows it).
     """
 
     def __init__(
@@ -76,6 +78,7 @@ class KrcProcess:
         protocol: str | Path | None = None,
         krc_port: int | None = None,
         log_packets: bool = False,
+        realtime: bool = False,
     ) -> None:
         self.remote_port = int(remote_port)
         self.krc_port = int(krc_port) if krc_port is not None else free_udp_port()
@@ -99,6 +102,8 @@ class KrcProcess:
             args += ["--silent-after-s", repr(faults.silent_after_s)]
         if not participant:
             args.append("--no-participant")
+        if realtime:
+            args.append("--realtime")
         if max_seconds is not None:
             args += ["--seconds", repr(float(max_seconds))]
         if self.log_path is not None:
@@ -184,6 +189,7 @@ def simulated_robot_demo(
     modality: str = "M1",
     max_seconds: float = 120.0,
     extra_meta: dict[str, Any] | None = None,
+    realtime: bool = True,
 ) -> tuple[Any, dict[str, Any]]:
     """Record one M1 demonstration of a simulated participant over real FRI on loopback.
 
@@ -204,6 +210,10 @@ def simulated_robot_demo(
         FRI cycle; 2 ms records a 25 s demo in 25 s with a 12 500-row file, 1 ms doubles the rows.
     contour_fraction : float
         Trace only the leading fraction of the contour (short runs).
+    realtime : bool
+        Run both FRI loops under ``SCHED_FIFO`` where the OS allows it (a warning is logged where it
+        does not).  Without it a loaded machine stalls the loops for several ms now and then, the
+        KRC's quality drops below OK and the demo ends early, flagged ``device degraded``.
 
     Returns
     -------
@@ -219,11 +229,11 @@ def simulated_robot_demo(
     with FriRemote(0) as remote:
         with KrcProcess(
             remote.port, cycle_ms=cycle_ms, traits=traits, seed=seed, repetition=repetition,
-            contour_fraction=contour_fraction, max_seconds=max_seconds, protocol=protocol,
+            contour_fraction=contour_fraction, max_seconds=max_seconds, protocol=protocol, realtime=realtime,
         ) as krc:
             summary = record_robot_demo(
                 out, seconds=max_seconds, protocol=protocol, modality=modality, until_finished=True,
-                close_krc=True, synthetic=True, remote=remote, extra_meta=meta,
+                close_krc=True, synthetic=True, remote=remote, extra_meta=meta, realtime=realtime,
             )
             report = krc.wait(5.0)
     return summary, report

@@ -1,0 +1,213 @@
+"""FRI 1.x on loopback: does the remote answer every cycle in time while it records?
+
+Targets (issue 7): at a 1 ms cycle the remote answers >= 99.5 % of the cycles in time while
+recording a kinesthetic demonstration, over 60 s; the same at 2 ms with the AR stream (OpenIGTLink
+to the headset, 60 Hz) running in the recording process.  The figures are the virtual KRC's own
+(``study.sim.krc.stats``): a cycle is answered in time if the command echoing its measurement arrived
+before the next measurement left; latency is measurement sent -> command received; jitter is the
+max - min latency over the KRC's 100-cycle window (median and worst window reported).
+
+There is no other FRI 1.x implementation in Python to race, so the peer comparison is for the codec:
+our ``struct`` pack/unpack against numpy structured dtypes laid out from the same offset table.
+A second comparison shows why the recorder writes on a background thread: the same 1 ms run with
+``DemoWriter`` called inline in the FRI loop.
+
+Run: ``python benchmarks/bench_fri.py`` (60 s per run) or ``main(quick=True)`` (10 s per run).
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from study.devices.fri import codec
+from study.devices.fri.recorder import record_robot_demo
+from study.devices.fri.remote import FriRemote
+from study.sim.krc import KrcProcess
+from study.sim.participant import ParticipantTraits
+
+TARGET_ANSWER_RATE = 0.995
+
+
+def _numpy_msr_dtype() -> np.dtype:
+    names = ["head", "realData", "intData", "boolFill", "timestamp", "stateQuality", "times", "stat", "missCounter", "robot", "temperature", "data"]
+    formats = [("<u2", 4), ("<f4", 16), ("<i4", 16), ("<u2", 2), "<f4", ("<u2", 2), ("<f4", 3), ("<f4", 4), "<u4", ("<u2", 4), ("<f4", 7), ("<f4", 175)]
+    offsets = [0, 8, 72, 136, 140, 144, 148, 160, 176, 180, 188, 216]
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": 916})
+
+
+def bench_codec(n: int) -> list[tuple[str, float]]:
+    m = codec.MsrData(msr_jnt_pos=np.linspace(-1, 1, 7))
+    data = codec.pack_msr(m)
+    c = codec.CmdData(jnt_pos=np.linspace(-1, 1, 7))
+    dt = _numpy_msr_dtype()
+    rows = []
+    t = time.perf_counter()
+    for _ in range(n):
+        codec.unpack_msr(data)
+    rows.append(("struct: unpack tFriMsrData (to MsrData)", (time.perf_counter() - t) / n * 1e6))
+    t = time.perf_counter()
+    for _ in range(n):
+        codec.pack_cmd(c)
+    rows.append(("struct: pack tFriCmdData", (time.perf_counter() - t) / n * 1e6))
+    t = time.perf_counter()
+    for _ in range(n):
+        r = np.frombuffer(data, dtype=dt)[0]
+        r["data"][:7].astype(float)
+    rows.append(("numpy dtype: view tFriMsrData + joints", (time.perf_counter() - t) / n * 1e6))
+    buf = np.zeros(1, dtype=dt)
+    t = time.perf_counter()
+    for _ in range(n):
+        buf["data"][0, :7] = m.msr_jnt_pos
+        buf.tobytes()
+    rows.append(("numpy dtype: fill joints + tobytes", (time.perf_counter() - t) / n * 1e6))
+    return rows
+
+
+class _ArStream:
+    """The AR stream of the live loop: OpenIGTLink TRANSFORM + STRING frames at 60 Hz to a connected client."""
+
+    def __init__(self) -> None:
+        import socket
+
+        import pyigtl
+
+        from study.ar.server import HeadsetServer
+
+        self._pyigtl = pyigtl
+        self.server = HeadsetServer(0).start()
+        self.client = socket.create_connection(("127.0.0.1", self.server.port))
+        self._stop = threading.Event()
+        self.n_frames = 0
+        self.n_bytes = 0
+        self._threads = [threading.Thread(target=self._publish, daemon=True), threading.Thread(target=self._drain, daemon=True)]
+        for th in self._threads:
+            th.start()
+
+    def _publish(self) -> None:
+        period = 1.0 / 60.0
+        next_t = time.monotonic()
+        rng = np.random.default_rng(0)
+        while not self._stop.is_set():
+            msgs = []
+            for name in ("Probe", "RobotBase", "RCM", "Link1", "Link2", "Link3", "Link4", "Link5", "Link6", "Link7"):
+                T = np.eye(4)
+                T[:3, 3] = rng.normal(size=3)
+                msgs.append(self._pyigtl.TransformMessage(T, device_name=name))
+            msgs.append(self._pyigtl.StringMessage("feasible=1 e_rcm_mm=0.4", device_name="ArState"))
+            self.server.publish(b"".join(m.pack() for m in msgs))
+            self.n_frames += 1
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _drain(self) -> None:
+        self.client.settimeout(0.2)
+        while not self._stop.is_set():
+            try:
+                chunk = self.client.recv(1 << 16)
+            except OSError:
+                continue
+            if not chunk:
+                break
+            self.n_bytes += len(chunk)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout=2.0)
+        self.client.close()
+        self.server.stop()
+
+
+def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime: bool) -> None:
+    """The ablation: the same recording with DemoWriter in the FRI loop (no background thread)."""
+    from study.data import DemoWriter
+    from study.devices.fri.recorder import ROBOT_DEMO_COLUMNS, _RowMaker
+    from study.devices.fri.remote import FriIntent
+    from study.devices.fri.codec import FriState
+    from study.robot.kinematics import LWR4
+
+    from study.devices.fri.remote import realtime_scheduling
+
+    maker = _RowMaker(LWR4(0.3))
+    if realtime:
+        realtime_scheduling(True)
+    remote.wait_first(5.0)
+    remote.intent = FriIntent.GRAVITY_COMPENSATION
+    remote.pump_until(lambda m: m.state == FriState.CMD, 5.0)
+    with DemoWriter(out, ROBOT_DEMO_COLUMNS, {"modality": "M1"}) as w:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            for m in remote.exchange(0.5):
+                w.write_row(maker.row(m))
+    remote.intent = FriIntent.CLOSE
+    t_end = time.monotonic() + 1.0
+    while time.monotonic() < t_end and remote.exchange(0.1):
+        pass
+    if realtime:
+        realtime_scheduling(False)
+
+
+def run_link(cycle_ms: float, seconds: float, *, ar_stream: bool = False, inline_writer: bool = False, realtime: bool = False) -> dict:
+    with tempfile.TemporaryDirectory() as tmp, FriRemote(0) as remote:
+        ar = _ArStream() if ar_stream else None
+        try:
+            with KrcProcess(remote.port, cycle_ms=cycle_ms, traits=ParticipantTraits(), seed=0, max_seconds=seconds + 30, realtime=realtime) as krc:
+                out = Path(tmp) / "demo-1.tsv"
+                if inline_writer:
+                    _inline_writer_record(out, remote, seconds, realtime)
+                    rows = None
+                    report_reason = "n/a (ablation)"
+                else:
+                    summary = record_robot_demo(out, seconds=seconds, remote=remote, close_krc=True, synthetic=True, realtime=realtime)
+                    rows = summary.n_rows
+                    report_reason = summary.stop_reason
+                report = krc.wait(10.0)
+        finally:
+            if ar is not None:
+                ar.stop()
+    # the answer rate while recording: the cycles in CMD (the handshake's first window is excluded)
+    report["rows"] = rows
+    report["stop_reason"] = report_reason
+    report["ar_frames"] = ar.n_frames if ar is not None else 0
+    return report
+
+
+def main(quick: bool = False) -> None:
+    seconds = 10.0 if quick else 60.0
+    print("FRI 1.x codec (per packet, microseconds)")
+    print(f"{'operation':<44} {'us':>8}")
+    for name, us in bench_codec(2000 if quick else 20000):
+        print(f"{name:<44} {us:8.2f}")
+    print()
+    runs = [
+        ("1 ms, recording", dict(cycle_ms=1.0)),
+        ("1 ms, recording, SCHED_FIFO", dict(cycle_ms=1.0, realtime=True)),
+        ("2 ms, recording + AR stream 60 Hz", dict(cycle_ms=2.0, ar_stream=True)),
+        ("2 ms, recording + AR stream 60 Hz, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream=True, realtime=True)),
+        ("1 ms, DemoWriter inline (ablation), SCHED_FIFO", dict(cycle_ms=1.0, inline_writer=True, realtime=True)),
+    ]
+    print(f"FRI link on loopback, {seconds:g} s per run, figures from the virtual KRC's statistics")
+    head = f"{'run':<49} {'rec s':>6} {'cycles':>7} {'answered':>9} {'miss':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} {'minQ CMD':>9} {'target':>7}"
+    print(head)
+    for name, kw in runs:
+        r = run_link(seconds=seconds, **kw)
+        ok = r["answer_rate"] >= TARGET_ANSWER_RATE
+        print(
+            f"{name:<49} {r['n_cycles'] * kw['cycle_ms'] / 1000:6.1f} {r['n_cycles']:7d} {100 * r['answer_rate']:8.3f}% {r['miss_counter']:6d} {r['latency_ms_p50']:7.3f} "
+            f"{r['latency_ms_p99']:7.3f} {r['latency_ms_max']:7.2f} {r.get('jitter_ms_window_median', float('nan')):8.3f} "
+            f"{r.get('jitter_ms_window_max', float('nan')):8.3f} {str(r['min_quality_in_cmd']):>9} {'met' if ok else 'MISSED':>7}"
+        )
+        if r["stop_reason"] not in ("stopped", "n/a (ablation)"):
+            print(f"    recording ended early: {r['stop_reason']}")
+        sys.stdout.flush()
+    print(f"\ntarget: >= {100 * TARGET_ANSWER_RATE:.1f} % of cycles answered in time (loopback, this machine's load included)")
+
+
+if __name__ == "__main__":
+    main(quick="--quick" in sys.argv)
