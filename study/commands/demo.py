@@ -2,8 +2,9 @@
 
 Enrols N simulated participants (pseudonyms, demographics like the paper's, counterbalanced modality
 order) and runs every stage of each one's session with the session runner and the simulated
-providers (``study.session.SimulatedStudy``), showing progress on stderr.  Everything it writes is
-marked synthetic.  Stages without a provider in this setup are logged as skipped.
+providers (``study.session.SimulatedStudy``), showing progress on stderr, then writes the study
+report (``analysis.report.build_report``) into ``<out>/report/``.  Everything it writes is marked
+synthetic.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated study (default 0)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+    p.add_argument("--no-report", action="store_true", help="write the participants/ tree only, not <out>/report/")
     p.set_defaults(func=_run)
 
 
@@ -117,7 +119,7 @@ def _run(args: argparse.Namespace) -> int:
         now = time.monotonic()
         if tty:
             print(f"\r{line[:100]:<100}", end="", file=sys.stderr, flush=True)
-        elif "step" in line or now - last[0] > 2.0:
+        elif now - last[0] > 2.0 or "report" in line:
             print(line, file=sys.stderr, flush=True)
             last[0] = now
 
@@ -126,4 +128,13 @@ def _run(args: argparse.Namespace) -> int:
     if tty:
         print(file=sys.stderr)
     print(f"simulated study written to {root} ({args.participants} participants, synthetic data, {time.monotonic() - t0:.1f} s)")
+    if args.no_report:
+        return 0
+    from analysis.report import build_report
+
+    progress("writing the study report")
+    summary = build_report(root, Path(args.out) / "report", figures=True)
+    if tty:
+        print(file=sys.stderr)
+    print(f"study report written to {summary.out_dir / 'report.html'} (SYNTHETIC DATA: simulated participants), {time.monotonic() - t0:.1f} s in all")
     return 0

@@ -27,6 +27,10 @@ fsynced before the runner moves on, and tlx.json is written atomically before it
 first incomplete step; a recording cut by a crash keeps its rows and its ``clean_stop: false``
 sidecar (flagged ``interrupted``), and its repetition is recorded again under the next demo number.
 
+Every recording the runner does not count (discarded by the operator, cut by an abort, failed,
+interrupted) gets ``"discarded": true`` in its sidecar with the reason in ``stop_reason``, so a reader
+that skips discarded demos sees exactly the accepted ones.  Nothing is ever deleted or overwritten.
+
 Events are delivered to subscribers on the thread that caused them: a demo that ends by itself is
 finalised on the provider's worker thread.  A Qt view must hop to its own thread (queued signal).
 """
@@ -478,6 +482,7 @@ class SessionRunner:
                 self._update_sidecar(
                     path,
                     clean_stop=False,
+                    discarded=True,
                     interrupted=True,
                     stop_reason="interrupted: the session ended during the recording (found on resume)",
                 )
@@ -601,14 +606,14 @@ class SessionRunner:
             base = {"modality": modality, "demo": req.demo_number, "repetition": req.repetition, "path": self._rel(req.path)}
             self._recording = None
             if rec.intent == "abort":
-                self._update_sidecar(req.path, clean_stop=False, stop_reason=f"aborted: {rec.reason}")
+                self._update_sidecar(req.path, clean_stop=False, discarded=True, stop_reason=f"aborted: {rec.reason}")
                 self._record("demo_aborted", **base, reason=rec.reason)
                 return  # abort() makes the transition
             if error is not None or meta is None or meta.get("clean_stop") is not True:
                 why = f"{type(error).__name__}: {error}" if error is not None else (
                     "the provider wrote no sidecar" if meta is None else "the recording did not stop cleanly"
                 )
-                self._update_sidecar(req.path, clean_stop=False, stop_reason=f"failed: {why}")
+                self._update_sidecar(req.path, clean_stop=False, discarded=True, stop_reason=f"failed: {why}")
                 self._record("demo_failed", **base, error=why)
                 self._transition(SessionState.READY, f"demo {req.demo_number} failed")
                 return

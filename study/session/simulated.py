@@ -1,5 +1,15 @@
 """Stage providers for simulated participants (``study demo``, tests, trying the console without a lab).
 
+The simulated setup (:meth:`SimulatedStudy.providers`) has a provider for every stage:
+
+* calibration: the simulated pivot, eye-to-hand and headset procedures on the simulated rig
+  (:func:`study.sim.calibration_procedures.run_simulated_calibration`), writing ``calibration.json``;
+* demonstrations: the participant model sampled at each device's rate (below);
+* NASA-TLX: the answer model of :mod:`study.sim.tlx_model`;
+* learning: :func:`study.learning.store.learn_for_participant` (GMM/GMR) on the accepted demos;
+* reproduction: the RCM-constrained controller (:func:`study.robot.control.reproduce`) on the learned
+  trajectory, in simulation, written with :func:`study.robot.runfile.write_run`.
+
 :class:`SimulatedStudy` derives each participant's traits (:mod:`study.sim.participant`) and TLX
 answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudonym, so a resumed
 session continues with the same simulated person.  Its demonstration provider samples the model's
@@ -26,8 +36,15 @@ import numpy as np
 
 from study.data import DemoWriter
 from study.protocol import Modality, Protocol
-from study.session.providers import DemoRequest, StageProviders, TlxRequest
-from study.sim.participant import ParticipantTraits, demonstrate
+from study.session.providers import (
+    CalibrationRequest,
+    DemoRequest,
+    LearningRequest,
+    ReproductionRequest,
+    StageProviders,
+    TlxRequest,
+)
+from study.sim.participant import ParticipantTraits, arm_response, demonstrate
 from study.sim.tlx_model import TlxPerson, answer_tlx
 
 __all__ = ["FRI_POSITION_NOISE_RMS_MM", "SimulatedStudy", "review_by_occlusion"]
@@ -105,10 +122,76 @@ class SimulatedStudy:
         raise ValueError(f"modality {modality.id} records from neither the robot nor the tracker ({modality.devices})")
 
     # -- providers ------------------------------------------------------------------------
-    def providers(self) -> StageProviders:
-        """The simulated setup: demonstrations and NASA-TLX answers (calibration, learning and
-        reproduction are added by whoever wires those stages)."""
-        return StageProviders(record_demo=self.record_demo, answer_tlx=self.answer_tlx, name="simulated")
+    def providers(self, *, calibrate: bool = True, learn: bool = True, reproduce: bool = True) -> StageProviders:
+        """The simulated setup; switch off the slower stages for quick runs (they are then skipped)."""
+        return StageProviders(
+            calibrate=self.calibrate if calibrate else None,
+            record_demo=self.record_demo,
+            answer_tlx=self.answer_tlx,
+            learn=self.learn if learn else None,
+            reproduce=self.reproduce if reproduce else None,
+            name="simulated",
+        )
+
+    def calibrate(self, request: CalibrationRequest) -> Mapping[str, Any]:
+        """Run the simulated calibration procedures (a ``calibrate`` provider)."""
+        from study.sim.calibration_procedures import run_simulated_calibration
+
+        sections = run_simulated_calibration(request.path, self.protocol, self.rng("calibration", request.participant.participant_id))
+        keys = ("rms_mm", "max_mm", "residual_rms_mm", "fre_mm", "tre_mm", "accepted")
+        brief = {name: {k: v for k, v in sec.items() if k in keys} for name, sec in sections.items()}
+        if "hand_eye" in sections and "validation" in sections["hand_eye"]:
+            brief["hand_eye"]["validation_median_mm"] = sections["hand_eye"]["validation"].get("median_mm")
+        return {"accepted": all(bool(sec.get("accepted")) for sec in sections.values()), "sections": brief}
+
+    def learn(self, request: LearningRequest) -> Mapping[str, Any]:
+        """Learn X_d by GMM/GMR from the accepted demos (a ``learn`` provider)."""
+        from study.learning.store import learn_for_participant
+
+        summary = learn_for_participant(
+            request.data_root, request.participant.participant_id, request.modality.id, plot=False, out_dir=request.out_dir
+        )
+        used = set(summary.get("demos", []))
+        expected = {p.relative_to(request.data_root).as_posix() for p in request.demo_paths}
+        if used and used != expected:
+            log.warning("learning used %s, the session accepted %s", sorted(used), sorted(expected))
+        return {k: summary.get(k) for k in ("n_components", "demos", "mean_duration_s", "max_std_mm")}
+
+    def reproduce(self, request: ReproductionRequest) -> Mapping[str, Any]:
+        """Reproduce X_d under the RCM in simulation and write ``run-<k>`` (a ``reproduce`` provider).
+
+        A trajectory the controller cannot start (no feasible manual insertion) is a result, not a
+        crash: it is returned as ``{"reproduced": False, "reason": ...}`` and logged.
+        """
+        from study.learning.store import read_trajectory_tsv
+        from study.robot.control import reproduce
+        from study.robot.errors import ReproductionError
+        from study.robot.runfile import run_path, write_run
+
+        t_s, desired_mm, _ = read_trajectory_tsv(request.gmr_path)
+        q0 = np.radians(self.protocol.robot.home_deg)
+        try:
+            run = reproduce(t_s, desired_mm, self.protocol.rcm.point_mm, q0, period_s=self.protocol.robot.control_period_ms / 1000.0)
+        except ReproductionError as exc:
+            log.warning("%s: %s", request.gmr_path, exc)
+            return {"reproduced": False, "reason": str(exc)}
+        request.out_dir.mkdir(parents=True, exist_ok=True)
+        k = 1
+        while run_path(request.out_dir, k).exists():
+            k += 1
+        path = run_path(request.out_dir, k)
+        source = request.gmr_path.relative_to(request.data_root).as_posix()
+        write_run(
+            run, path,
+            {"source": source, "participant_id": request.participant.participant_id, "modality": request.modality.id, "synthetic": True},
+            decimate=10,
+        )
+        summary = run.summary()
+        return {
+            "reproduced": True,
+            "run": path.relative_to(request.data_root).as_posix(),
+            **{k: summary[k] for k in ("e_tra_max_mm", "e_rcm_max_mm", "completed")},
+        }
 
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
         """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider)."""
@@ -121,18 +204,23 @@ class SimulatedStudy:
             self.contour_mm, self.protocol.rcm.point_mm, traits, modality.name, rng,
             repetition=request.repetition, rate_hz=MOTION_RATE_HZ,
         )
+        if "robot" in modality.devices:
+            motion = arm_response(motion)  # the arm's inertia between the hand and the measured tip
         t = np.arange(0.0, motion.duration_s, 1.0 / rate)
-        tip, _ = motion.at(t)
-        tip = tip + rng.normal(scale=noise_rms / np.sqrt(3.0), size=tip.shape)
+        tip, shaft = motion.at(t)
         valid = np.ones(len(t), dtype=bool)
+        calibration = "none"
         if "tracker" in modality.devices:
             valid = ~motion.occluded_at(t)
+            tip, calibration = self._through_calibration(request, tip, shaft, noise_rms, rng)
+        else:
+            tip = tip + rng.normal(scale=noise_rms / np.sqrt(3.0), size=tip.shape)
         meta = {
             **request.sidecar,
             "source_device": source,
             "rate_hz": rate,
             "frame": "base",
-            "calibration": "none",
+            "calibration": calibration,
             "synthetic": True,
             "simulation": {
                 "model": "study.sim.participant",
@@ -144,7 +232,10 @@ class SimulatedStudy:
                     "tremor_factor": traits.tremor_factor,
                     "learning_rate": traits.learning_rate,
                 },
-                "positions": "true tip in {B} plus measurement noise (no calibration chain)",
+                "positions": (
+                    "true tip in {B} plus measurement noise" if calibration == "none"
+                    else "marker pose measured in {N} with noise, mapped by eq. (1) through the session's calibration"
+                ),
             },
         }
         frame0 = int(rng.integers(1000, 100000))
@@ -168,6 +259,33 @@ class SimulatedStudy:
             "stopped_early": stopped,
             "invalid_fraction": writer.n_invalid / max(writer.n_rows, 1),
         }
+
+    def _through_calibration(
+        self, request: DemoRequest, tip_mm: np.ndarray, shaft: np.ndarray, noise_rms: float, rng: np.random.Generator
+    ) -> tuple[np.ndarray, str]:
+        """What a calibrated tracker recording reports for the true tip (eq. 1).
+
+        The probe marker's true pose on the simulated rig is measured with noise in {N}; the tip is
+        then found with the session's pivot result and mapped into {B} with its eye-to-hand result,
+        so the calibration errors end up in the data as they would in the lab.  Without a
+        calibration file the true tip plus noise is returned, marked ``"none"``.
+        """
+        from study.calibration.chain import tip_in_base
+        from study.calibration.store import load_calibration
+        from study.sim.rig import SimulatedRig, stylus_pose_from_tip
+
+        noise = rng.normal(scale=noise_rms / np.sqrt(3.0), size=tip_mm.shape)
+        path = request.calibration_path
+        if not path.exists():
+            return tip_mm + noise, "none"
+        cal = load_calibration(path)
+        if cal.tracker2base is None or cal.tip_in_stylus_mm is None:
+            return tip_mm + noise, "none"
+        rig = SimulatedRig.default()
+        stylus2tracker = stylus_pose_from_tip(tip_mm, shaft, rig)
+        stylus2tracker[:, :3, 3] += noise  # marker position noise in the camera frame
+        measured = tip_in_base(cal.tracker2base, stylus2tracker, cal.tip_in_stylus_mm)
+        return measured, path.relative_to(request.data_root).as_posix()
 
     def answer_tlx(self, request: TlxRequest) -> None:
         """Fill in the NASA-TLX as the simulated person would (an ``answer_tlx`` provider)."""

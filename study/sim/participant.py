@@ -13,12 +13,13 @@ the synthetic study can and cannot show:
   inertia filters most of it in M1;
 * **probe orientation** (M2): the probe's shaft points from the tip towards the RCM with a few degrees
   of wobble, like an instrument held through a port;
-* **robot inertia** (M1): the tip is the hand's intended path passed through a second-order
-  mass-damper (natural frequency ``inertia_natural_hz``, damping ratio ``inertia_damping``), the
-  apparent dynamics of the arm in gravity compensation: it lags and rounds the quick corrections;
-  on top of it, **corrective motion** (M1): band-limited 0.5--2 Hz back-and-forth of
-  ``correction_rms_mm``, the over- and undershoot of steering a heavy arm with joint friction
-  (stick-slip), which lengthens the path without moving its mean;
+* **corrective motion** (M1): band-limited 0.5--2 Hz back-and-forth of ``correction_rms_mm``, the
+  over- and undershoot of steering a heavy arm with joint friction (stick-slip), which lengthens
+  the path without moving its mean;
+* **robot inertia** (M1) is *not* in :func:`demonstrate`, whose motion is where the hand wants the
+  tip: the virtual KRC's arm model (:mod:`study.sim.krc.arm`) responds to it over FRI, and
+  :func:`arm_response` is the same kind of response (a second-order mass-damper, about 2 Hz) for
+  recordings made without the KRC;
 * **occlusion** (M2): now and then the hand or the shaft hides the probe's markers from the camera
   (Poisson events, ``occlusion_rate_per_s``, each about ``occlusion_s`` long); the motion carries an
   ``occluded`` mask that a tracker simulator or recorder turns into missing frames.
@@ -35,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.signal import bilinear, butter, lfilter, sosfiltfilt
 
-__all__ = ["DemoMotion", "ModalityStyle", "ParticipantTraits", "demonstrate", "DEFAULT_STYLES"]
+__all__ = ["DEFAULT_STYLES", "DemoMotion", "ModalityStyle", "ParticipantTraits", "arm_response", "demonstrate"]
 
 
 @dataclass(frozen=True)
@@ -49,8 +50,6 @@ class ModalityStyle:
     pause_rate_per_s: float
     pause_s: float
     orientation_wobble_deg: float
-    inertia_natural_hz: float = 0.0  # 0: no arm dynamics between hand and tip
-    inertia_damping: float = 0.7
     occlusion_rate_per_s: float = 0.0  # marker occlusions per second of tracing
     occlusion_s: float = 0.0  # mean length of one occlusion
     correction_rms_mm: float = 0.0  # 0.5-2 Hz corrective motion (hand-guiding a heavy arm)
@@ -61,7 +60,7 @@ DEFAULT_STYLES: dict[str, ModalityStyle] = {
     "kinesthetic": ModalityStyle(
         speed_mm_s=6.5, speed_sd_between=0.20, deviation_rms_mm=1.6, tremor_rms_mm=0.03,
         pause_rate_per_s=0.06, pause_s=0.8, orientation_wobble_deg=0.0,
-        inertia_natural_hz=2.0, inertia_damping=0.7, correction_rms_mm=0.8,
+        correction_rms_mm=0.8,
     ),
     # M2: the light tracked probe with the AR hologram
     "ar_assisted": ModalityStyle(
@@ -135,12 +134,35 @@ class DemoMotion:
         return self.occluded[i]
 
 
-def _arm_dynamics(hand: np.ndarray, rate_hz: float, natural_hz: float, damping: float) -> np.ndarray:
-    """The tip of an arm following ``hand`` (m, 3) through a 2nd-order mass-damper, starting at rest."""
+def arm_response(motion: DemoMotion, natural_hz: float = 2.0, damping: float = 0.7) -> DemoMotion:
+    """The tip of a gravity-compensated arm guided by a hand that follows ``motion`` (M1).
+
+    The arm is a second-order mass-damper between the hand's target and the tip,
+    ``x'' = wn^2 (x_hand - x) - 2 zeta wn x'`` with ``wn = 2 pi natural_hz``, starting at rest on
+    the first sample: it lags, rounds quick corrections and filters tremor.  The defaults match the
+    virtual KRC's admittance (3 kg effective mass, 400 N/m hand stiffness: about 1.8 Hz).
+
+    Parameters
+    ----------
+    motion : DemoMotion
+        The hand's intended tip motion (from :func:`demonstrate`), uniformly sampled.
+    natural_hz : float
+    damping : float
+        Damping ratio.
+
+    Returns
+    -------
+    DemoMotion
+        The same times, the arm's tip; shaft directions and occlusion unchanged.
+    """
+    if natural_hz <= 0 or damping <= 0:
+        raise ValueError(f"arm_response needs natural_hz > 0 and damping > 0, got {natural_hz}, {damping}")
+    rate_hz = 1.0 / float(np.median(np.diff(motion.t_s)))
     wn = 2.0 * np.pi * natural_hz
     b, a = bilinear([wn**2], [1.0, 2.0 * damping * wn, wn**2], fs=rate_hz)
-    start = hand[0]
-    return start + lfilter(b, a, hand - start, axis=0)
+    start = motion.tip_mm[0]
+    tip = start + lfilter(b, a, motion.tip_mm - start, axis=0)
+    return DemoMotion(t_s=motion.t_s, tip_mm=tip, shaft_dir=motion.shaft_dir, occluded=motion.occluded)
 
 
 def _band_noise(n: int, rate_hz: float, band: tuple[float | None, float], rms: float, rng: np.random.Generator, dims: int) -> np.ndarray:
@@ -235,8 +257,6 @@ def demonstrate(
     if style.correction_rms_mm > 0:
         corr = _band_noise(m, rate_hz, (0.5, 2.0), style.correction_rms_mm * traits.precision_factor, rng, 3)
         tip = tip + corr * envelope
-    if style.inertia_natural_hz > 0:
-        tip = _arm_dynamics(tip, rate_hz, style.inertia_natural_hz, style.inertia_damping)
     tip += _band_noise(m, rate_hz, (8.0, 12.0), style.tremor_rms_mm * traits.tremor_factor, rng, 3)
 
     to_rcm = np.asarray(rcm_mm, dtype=float) - tip

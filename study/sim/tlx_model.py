@@ -35,12 +35,12 @@ __all__ = ["DEFAULT_IMPORTANCE", "DEFAULT_RATING_MEANS", "TlxPerson", "answer_tl
 #: population mean mark (0-100) per modality *name* and subscale
 DEFAULT_RATING_MEANS: dict[str, dict[str, float]] = {
     "kinesthetic": {"MD": 30.0, "PD": 35.0, "TD": 25.0, "PE": 25.0, "EF": 40.0, "FR": 20.0},
-    "ar_assisted": {"MD": 35.0, "PD": 20.0, "TD": 20.0, "PE": 20.0, "EF": 30.0, "FR": 15.0},
+    "ar_assisted": {"MD": 32.0, "PD": 20.0, "TD": 20.0, "PE": 20.0, "EF": 30.0, "FR": 15.0},
 }
 #: population importance (log-odds scale) per modality name and subscale
 DEFAULT_IMPORTANCE: dict[str, dict[str, float]] = {
     "kinesthetic": {"MD": 0.6, "PD": 0.6, "TD": -0.4, "PE": 0.2, "EF": 0.6, "FR": -0.6},
-    "ar_assisted": {"MD": 0.7, "PD": -0.3, "TD": -0.3, "PE": 0.3, "EF": 0.5, "FR": -0.6},
+    "ar_assisted": {"MD": 0.6, "PD": -0.3, "TD": -0.3, "PE": 0.3, "EF": 0.5, "FR": -0.6},
 }
 
 

@@ -61,6 +61,7 @@ def test_kill_9_mid_demo_then_resume(tmp_path, make_protocol, root):
     assert ((m1 / "demo-1.tsv").read_bytes(), (m1 / "demo-1.json").read_bytes()) == demo1
     cut = read_demo(m1 / "demo-2.tsv")
     assert cut.data.shape[0] >= cut_rows and cut.meta["clean_stop"] is False and cut.meta["interrupted"] is True
+    assert cut.meta["discarded"] is True  # repeated, so learning and analysis skip it
     assert cut.meta["stop_reason"].startswith("interrupted")
     assert [p.name for p in runner.accepted_demos("M1")] == ["demo-1.tsv", "demo-3.tsv", "demo-4.tsv"]
     assert [read_json(m1 / f"demo-{k}.json")["repetition"] for k in (1, 3, 4)] == [1, 2, 3]

@@ -128,6 +128,7 @@ def test_abort_during_recording_flags_the_demo(runner_factory, root):
     assert r.state is S.ABORTED and r.step is None
     meta = _sidecar(root, "M1", 1)
     assert meta["clean_stop"] is False and meta["stop_reason"] == "aborted: participant withdrew"
+    assert meta["discarded"] is True  # not counted: readers that skip discarded demos skip it
     for action in (r.start_demo, r.advance, r.pause):
         with pytest.raises(TransitionError, match="aborted"):
             action()
@@ -207,7 +208,7 @@ def test_provider_failure_flags_the_demo_and_allows_a_repeat(runner_factory, roo
     assert r.wait_demo(5.0)
     assert r.state is S.READY and r.status()["accepted"]["M1"] == 0
     meta = _sidecar(root, "M1", 1)
-    assert meta["clean_stop"] is False and "tracker stopped answering" in meta["stop_reason"]
+    assert meta["clean_stop"] is False and "tracker stopped answering" in meta["stop_reason"] and meta["discarded"] is True
     r.start_demo()
     r.stop_demo()
     assert [p.name for p in r.accepted_demos("M1")] == ["demo-2.tsv"]

@@ -1,0 +1,107 @@
+"""The simulated setup: recordings at each device's rate, the arm model, the TLX answer model, the
+whole `study demo` tree against docs/data-format.md."""
+
+import json
+
+import numpy as np
+import pytest
+
+from study.commands.demo import run_demo
+from study.data import read_demo, read_json, read_participants
+from study.errors import StudyError
+from study.questionnaires import TlxForm, read_tlx_record
+from study.session import ParticipantRegistry, SessionRunner, SimulatedStudy, read_session_log, run_headless
+from study.sim.participant import DemoMotion, arm_response
+from study.sim.tlx_model import TlxPerson, answer_tlx
+
+
+def test_arm_response_lags_a_ramp_by_two_zeta_over_omega():
+    rate, v = 1000.0, 10.0  # mm/s
+    t = np.arange(0.0, 5.0, 1.0 / rate)
+    hand = np.column_stack([v * t, np.zeros_like(t), np.zeros_like(t)])
+    out = arm_response(DemoMotion(t, hand, np.tile([0.0, 0.0, 1.0], (len(t), 1))), natural_hz=2.0, damping=0.7)
+    lag = hand[-1, 0] - out.tip_mm[-1, 0]
+    assert lag == pytest.approx(2 * 0.7 * v / (2 * np.pi * 2.0), rel=0.01)  # steady-state ramp error of a 2nd-order system
+    with pytest.raises(ValueError, match="natural_hz > 0"):
+        arm_response(out, natural_hz=0.0)
+
+
+def test_tlx_model_goes_the_papers_way_on_average(protocol):
+    rng = np.random.default_rng(11)
+    scores = {"kinesthetic": [], "ar_assisted": []}
+    for _ in range(150):
+        person = TlxPerson.sample(rng)
+        for name in scores:
+            form = TlxForm("M", rng=rng)
+            answer_tlx(form, person, name, rng)
+            scores[name].append(form.scores())
+    m1, m2 = scores["kinesthetic"], scores["ar_assisted"]
+    assert np.mean([s.weighted for s in m1]) > np.mean([s.weighted for s in m2]) + 3
+    assert np.mean([s.adjusted["PD"] for s in m1]) > 2 * np.mean([s.adjusted["PD"] for s in m2])
+    assert np.mean([s.ratings["MD"] for s in m2]) >= np.mean([s.ratings["MD"] for s in m1])
+    assert all(r % 5 == 0 for s in m1 for r in s.ratings.values())
+    assert np.std([s.weighted for s in m1]) > 4  # people differ
+
+
+def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, root):
+    reg = ParticipantRegistry(root, protocol)
+    sim = SimulatedStudy(protocol, seed=5)
+    p = reg.enrol(consent=True, synthetic=True, participant_id="sub-S1")
+    runner = SessionRunner(root, protocol, p.participant_id, sim.providers(learn=False, reproduce=False), rng=np.random.default_rng(0))
+    runner.start()
+    assert run_headless(runner).value == "completed"
+    m1 = read_demo(root / "sub-S1/M1/demo-1.tsv")
+    m2 = read_demo(root / "sub-S1/M2/demo-1.tsv")
+    assert np.median(np.diff(m1.t_s)) == pytest.approx(0.001) and m1.meta["rate_hz"] == 1000.0
+    assert np.median(np.diff(m2.t_s)) == pytest.approx(0.05) and m2.meta["rate_hz"] == 20.0
+    assert m2.meta["calibration"] == "sub-S1/calibration.json" and m1.meta["calibration"] == "none"
+    assert m1.meta["synthetic"] is True and "simulated participant model" in m2.meta["source_device"]
+    # the tip stays on the contour within the model's deviation plus the calibration error
+    contour = protocol.contour.sample(2000)
+    pts = m2.points_mm[m2.valid]
+    dist = np.min(np.linalg.norm(pts[:, None, :] - contour[None, ::4, :], axis=2), axis=1)
+    assert np.median(dist) < 3.0
+    invalid = ~m2.valid
+    assert np.all(np.isnan(m2.points_mm[invalid])) and m2.meta["n_invalid"] == int(invalid.sum())
+    # the same seed and pseudonym give the same person and the same demo
+    again = SimulatedStudy(protocol, seed=5)
+    assert again.traits("sub-S1") == sim.traits("sub-S1")
+
+
+def test_demo_tree_follows_the_data_format(tmp_path, protocol):
+    root = run_demo(tmp_path / "out", 2, 4, protocol)
+    people = read_participants(root)
+    assert [(p.participant_id, p.modality_order, p.synthetic, p.consent) for p in people] == [
+        ("sub-01", ("M1", "M2"), True, True),
+        ("sub-02", ("M2", "M1"), True, True),
+    ]
+    for p in people:
+        sub = root / p.participant_id
+        records, faults = read_session_log(sub / "session.jsonl")
+        assert not faults and records[-1]["event"] == "session_completed"
+        cal = read_json(sub / "calibration.json")
+        assert {"pivot", "hand_eye", "headset"} <= set(cal)
+        for m in ("M1", "M2"):
+            demos = sorted((sub / m).glob("demo-*.tsv"))
+            accepted = [d for d in demos if not read_json(d.with_suffix(".json")).get("discarded")]
+            assert len(accepted) == protocol.modality(m).repetitions
+            for d in accepted:
+                table = read_demo(d)
+                assert table.columns[:4] == ("t_s", "x_mm", "y_mm", "z_mm") and table.fault is None
+                meta = table.meta
+                for key in ("format_version", "modality", "source_device", "rate_hz", "frame", "calibration", "synthetic",
+                            "columns", "start_time_utc", "end_time_utc", "clean_stop", "stop_reason", "n_rows", "n_invalid"):
+                    assert key in meta, (d, key)
+                assert meta["clean_stop"] is True and meta["synthetic"] is True and meta["modality"] == m
+                assert meta["n_rows"] == table.data.shape[0]
+            tlx = read_json(sub / m / "tlx.json")
+            assert tlx["synthetic"] is True and tlx["modality"] == m
+            assert sum(tlx["adjusted"].values()) == pytest.approx(tlx["weighted"])
+            read_tlx_record(tlx)
+            assert (sub / m / "gmr.tsv").exists() and (sub / m / "gmr-model.json").exists()
+        runs = sorted((sub / "reproduction").glob("run-*.json"))
+        assert len(runs) == 2 and all(json.loads(r.read_text())["synthetic"] for r in runs)
+    with pytest.raises(StudyError, match="already holds data"):
+        run_demo(tmp_path / "out", 2, 4, protocol)
+    with pytest.raises(StudyError, match="at least 1"):
+        run_demo(tmp_path / "other", 0, 4, protocol)
