@@ -43,6 +43,7 @@ __all__ = [
     "ControllerSettings",
     "ReproductionRun",
     "StepResult",
+    "control_command",
     "control_step",
     "damped_pinv",
     "reproduce",
@@ -106,8 +107,7 @@ class ControllerSettings:
 
 def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
     """:func:`damped_pinv` for a (2, n) matrix, with the 2x2 eigenvalue and inverse in closed form."""
-    G = T @ T.T
-    a, b, c = float(G[0, 0]), float(G[0, 1]), float(G[1, 1])
+    (a, b), (_, c) = (T @ T.T).tolist()
     h = 0.5 * (a - c)
     sigma2_min = max(0.5 * (a + c) - (h * h + b * b) ** 0.5, 0.0)
     t2 = threshold * threshold
@@ -115,8 +115,38 @@ def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple
     a += lam2
     c += lam2
     det = a * c - b * b
-    inv = np.array([[c / det, -b / det], [-b / det, a / det]])
-    return T.T @ inv, lam2**0.5
+    return T.T @ np.array([[c / det, -b / det], [-b / det, a / det]]), lam2**0.5
+
+
+def _damped_pinv_3(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
+    """:func:`damped_pinv` for a (3, n) matrix: the 3x3 inverse by cofactors, the eigenvalue only when needed.
+
+    ``lambda_min >= det(G) / (tr(G) / 2)^2`` for a symmetric positive semi-definite 3x3 ``G``
+    (``lambda_1 lambda_2 <= ((lambda_1 + lambda_2) / 2)^2``), so a well-conditioned ``J`` skips
+    the eigenvalue solver.
+    """
+    G = J @ J.T
+    (a, b, c), (_, d, e), (_, _, f) = G.tolist()
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    t2 = threshold * threshold
+    half_tr = 0.5 * (a + d + f)
+    lam2 = 0.0
+    if det < t2 * half_tr * half_tr:  # possibly near a singularity: compute sigma_min exactly
+        sigma2_min = max(float(np.linalg.eigvalsh(G)[0]), 0.0)
+        if sigma2_min < t2:
+            lam2 = (1.0 - sigma2_min / t2) * max_damping * max_damping
+            a += lam2
+            d += lam2
+            f += lam2
+            det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    inv = np.array(
+        [
+            [d * f - e * e, c * e - b * f, b * e - c * d],
+            [c * e - b * f, a * f - c * c, b * c - a * e],
+            [b * e - c * d, b * c - a * e, a * d - b * b],
+        ]
+    )
+    return J.T @ (inv / det), lam2**0.5
 
 
 def damped_pinv(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
@@ -192,40 +222,80 @@ def control_step(
         Forward kinematics of ``q`` if already computed.
     """
     st = state if state is not None else chain_state(q, robot.tool_length_m)
-    x = st.tip_m
-    v = vd_m_s + settings.tip_gain_per_s * (xd_m - x)
     D = robot.wrist_to_tip_m
     J, Jw = st.tip_and_wrist_jacobians(D)
-    J_pinv, lam = damped_pinv(J, settings.singular_threshold_m, settings.max_damping_m)
+    qd, lam, saturated, scale = control_command(
+        J, Jw, st.tip_m, st.wrist_m, st.axis, xd_m, vd_m_s, rcm_m, D, robot.velocity_limits_rad_s, settings
+    )
+    return StepResult(qd=qd, state=st, damping=lam, saturated=saturated, scale=scale)
+
+
+def control_command(
+    J: np.ndarray,
+    Jw: np.ndarray,
+    tip_m: np.ndarray,
+    wrist_m: np.ndarray,
+    axis: np.ndarray,
+    xd_m: np.ndarray,
+    vd_m_s: np.ndarray,
+    rcm_m: np.ndarray,
+    wrist_to_tip_m: float,
+    velocity_limits_rad_s: np.ndarray,
+    settings: ControllerSettings,
+) -> tuple[np.ndarray, float, bool, float]:
+    """Eqs. (13)-(15) from given Jacobians and points (any kinematics library can supply them).
+
+    Parameters
+    ----------
+    J, Jw : ndarray, shape (3, 7)
+        Tip and wrist position Jacobians.
+    tip_m, wrist_m, axis : ndarray, shape (3,)
+        Tip X, wrist point q_w and unit shaft direction in {B}.
+    xd_m, vd_m_s, rcm_m : ndarray, shape (3,)
+    wrist_to_tip_m : float
+    velocity_limits_rad_s : ndarray, shape (7,)
+    settings : ControllerSettings
+
+    Returns
+    -------
+    qd : ndarray, shape (7,)
+        rad/s, scaled to the velocity limits.
+    damping : float
+    saturated : bool
+    scale : float
+    """
+    x = tip_m
+    v = vd_m_s + settings.tip_gain_per_s * (xd_m - x)
+    J_pinv, lam = _damped_pinv_3(J, settings.singular_threshold_m, settings.max_damping_m)
     qd1 = J_pinv @ v
     N = _EYE7 - J_pinv @ J  # eq. (14)
 
     # wrist target on the line tip -> RCM, at the rigid distance D behind the tip
+    D = wrist_to_tip_m
     u = rcm_m - x
     r = float(np.sqrt(u @ u))
     u = u / r
     w_star = x + D * u
     # d(w*)/dt for the commanded tip velocity v: v + D/r * (-(I - u u^T) v)
     v_perp = v - u * float(u @ v)
-    vw = v - (D / r) * v_perp + settings.rcm_gain_per_s * (w_star - st.wrist_m)
+    vw = v - (D / r) * v_perp + settings.rcm_gain_per_s * (w_star - wrist_m)
     if settings.secondary == "priority":
-        B = _perp_basis(st.axis)
+        B = _perp_basis(axis)
         T = B @ (Jw @ N)  # (2, 7): the wrist motions the null space can make
         T_pinv, _ = _damped_pinv_2(T, settings.singular_threshold_m, settings.max_damping_m)
         qd = qd1 + T_pinv @ (B @ (vw - Jw @ qd1))
     else:  # eq. (15) as printed: qdot_w = J_w^+ Xdot_w, projected by N
-        Jw5 = Jw[:, :5]
         Jw_pinv = np.zeros((7, 3))
-        Jw_pinv[:5], _ = damped_pinv(Jw5, settings.singular_threshold_m, settings.max_damping_m)
+        Jw_pinv[:5], _ = damped_pinv(Jw[:, :5], settings.singular_threshold_m, settings.max_damping_m)
         qd = qd1 + N @ (Jw_pinv @ vw)
 
-    limit = robot.velocity_limits_rad_s * settings.velocity_scale
+    limit = velocity_limits_rad_s * settings.velocity_scale
     ratio = float(np.max(np.abs(qd) / limit))
     scale = 1.0
     if ratio > 1.0:
         scale = 1.0 / ratio
         qd = qd * scale
-    return StepResult(qd=qd, state=st, damping=lam, saturated=ratio > 1.0, scale=scale)
+    return qd, lam, ratio > 1.0, scale
 
 
 @dataclass(frozen=True, eq=False)

@@ -153,3 +153,22 @@ def test_settings_validation():
         ControllerSettings(secondary="other")
     with pytest.raises(ValueError, match="stable discrete loop"):
         ControllerSettings(tip_gain_per_s=2000.0)
+
+
+def test_damped_pinv_fast_paths_agree_with_the_general_one():
+    from study.robot.control import _damped_pinv_2, _damped_pinv_3
+
+    rng = np.random.default_rng(11)
+    for scale in (1.0, 1e-2, 1e-5):
+        for rows, fast in ((3, _damped_pinv_3), (2, _damped_pinv_2)):
+            J = rng.normal(size=(rows, 7)) * 0.3
+            U, S, Vt = np.linalg.svd(J, full_matrices=False)
+            S[-1] *= scale
+            J = (U * S) @ Vt
+            a, lam_a = fast(J, 0.04, 0.04)
+            b, lam_b = damped_pinv(J, 0.04, 0.04)
+            np.testing.assert_allclose(a, b, atol=1e-10)
+            assert lam_a == pytest.approx(lam_b, abs=1e-12)
+            if scale == 1.0:  # no damping away from singularities: the exact pseudo-inverse of eq. (13)
+                assert lam_a == 0.0
+                np.testing.assert_allclose(a, np.linalg.pinv(J), atol=1e-10)
