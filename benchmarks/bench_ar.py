@@ -5,7 +5,9 @@ runs through the live loop; a plain-socket OpenIGTLink client on loopback timest
 each frame's last message (``ArState``), and the latency is arrival minus the host time at which
 the tracker frame was received.  The same frames are then sent through pyigtl's own
 ``OpenIGTLinkServer`` (the peer library) with the same solve and the same packed messages.  The
-solve and the message building are timed on their own as well.
+solve and the message building are timed on their own as well, and the CPU time the sending thread
+spends per frame (solve + pack + send) next to its wall time: on a machine whose cores are shared,
+the difference is time spent waiting for a core, not work.
 
 Run: ``python benchmarks/bench_ar.py`` (30 s per path) or ``main(quick=True)`` (5 s per path).
 """
@@ -151,6 +153,31 @@ def run_pyigtl(proto, rig, frames, headset) -> tuple[np.ndarray, int]:
     return _latencies(received, clock.collect()), len(received)
 
 
+def time_cpu(proto, rig, frames, headset, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Solve + pack + send to a connected client process, paced at 60 Hz: (wall ms, thread CPU ms) per frame.
+
+    The CPU time of the sending thread is what the machine has to provide per frame; wall time
+    above it is time the thread waited for a core (a loaded machine) rather than work.
+    """
+    ev = _evaluator(proto, rig)
+    wall, cpu = [], []
+    with HeadsetServer(port=0) as server:
+        clock = ArrivalClock(server.port)
+        while server.n_clients < 1:
+            time.sleep(0.001)
+        next_t = time.monotonic()
+        for fr in frames[:n]:
+            next_t += 1.0 / RATE_HZ
+            time.sleep(max(0.0, next_t - time.monotonic()))
+            t0, c0 = time.perf_counter(), time.thread_time()
+            f = ev.evaluate(fr[0].pose_mm, frame_number=fr[0].frame_number)
+            server.publish(pack_messages(build_messages(f, scene_transforms_mm(f, ev.robot, headset))))
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+    clock.collect()
+    return np.array(wall) * 1000.0, np.array(cpu) * 1000.0
+
+
 def time_parts(proto, rig, frames, headset, n: int) -> tuple[np.ndarray, np.ndarray]:
     ev = _evaluator(proto, rig)
     solve, build = [], []
@@ -179,6 +206,7 @@ def main(quick: bool = False) -> None:
     seconds = 5.0 if quick else 30.0
     frames = _stream(proto, rig, int(seconds * RATE_HZ))
     solve, build = time_parts(proto, rig, frames, headset, min(len(frames), 600))
+    wall, cpu = time_cpu(proto, rig, frames, headset, min(len(frames), 600))
     sent, ours, n_ours = run_ours(proto, rig, frames, headset)
     peer, n_peer = run_pyigtl(proto, rig, frames, headset)
     verdict = "PASS" if len(sent) and np.percentile(sent, 99) <= TARGET_P99_MS else "FAIL"
@@ -186,6 +214,8 @@ def main(quick: bool = False) -> None:
     print(f"{'path':<44} {'frames':>7} {'p50':>8} {'p99':>8} {'max':>8}  target")
     print(_row("RCM solve (warm-started)", solve, len(solve)))
     print(_row("build + pack 12 TRANSFORM + 1 STRING (v2)", build, len(build)))
+    print(_row("solve + pack + send, wall time", wall, len(wall)))
+    print(_row("solve + pack + send, CPU time of the thread", cpu, len(cpu), "the work per frame"))
     print(_row("frame -> on the wire (sent): study.ar", sent, n_ours, f"p99 <= {TARGET_P99_MS} ms: {verdict}"))
     print(_row("frame -> at the client process: study.ar", ours, n_ours, "incl. receiver wake-up"))
     print(_row("frame -> at the client process: pyigtl server", peer, n_peer, "peer library"))
