@@ -8,7 +8,8 @@ infeasible, grey no probe).  Everything is drawn in the headset frame {H} in mil
 plane of the robot is drawn as a grid.  The console embeds the widget as a panel; ``study hologram``
 opens it in its own window (:func:`main`).
 
-pyqtgraph's ``GLViewWidget`` needs OpenGL: on a headless machine run it under Xvfb.
+pyqtgraph's ``GLViewWidget`` needs OpenGL (and the PyOpenGL package): on a headless machine run it
+under Xvfb.  Under Qt's ``offscreen`` platform the widget still builds and updates, but draws nothing.
 """
 
 from __future__ import annotations
@@ -17,8 +18,15 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import pyqtgraph.opengl as gl
 from PySide6 import QtCore, QtGui, QtWidgets
+
+try:
+    import pyqtgraph.opengl as gl
+except ImportError as exc:  # pyqtgraph's 3D items need PyOpenGL
+    raise ImportError(
+        f"the desktop hologram needs pyqtgraph's OpenGL view, which needs the PyOpenGL package ({exc}); "
+        "install it with `pip install PyOpenGL`"
+    ) from exc
 
 from study.ar.receiver import HologramClient, HologramScene, gmr_tube_mesh
 from study.geometry import transform_points
