@@ -29,6 +29,7 @@ TLX_SUBSCALES = ("MD", "PD", "TD", "PE", "EF", "FR")
 _DEMO_RE = re.compile(r"demo-(\d+)\.tsv")
 _RUN_RE = re.compile(r"run-(\d+)\.tsv")
 _SCORE_TOL = 0.01  # tlx.json stores scores rounded to about 3 decimals
+_ERROR_CHECK_MM = 0.01  # stored vs recomputed e_tra/e_rcm: 6-decimal positions and unit axes allow ~1e-4 mm
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,8 @@ class RunRecord:
     participant_id: str
     run: int
     source: str
+    modality: str | None
+    e_tra_source: str
     target: str
     e_tra: ErrorSummary
     e_rcm: ErrorSummary | None
@@ -424,38 +427,46 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
         if ok.sum() == 0:
             data.skip(path, "no finite samples")
             continue
-        e_tra = tracking_error(xd[ok], x[ok])
-        if table.has("e_tra_mm"):
-            stored = table.column("e_tra_mm")[ok]
-            worst = float(np.nanmax(np.abs(stored - e_tra))) if np.isfinite(stored).any() else 0.0
-            if worst > 0.01:
-                data.notes.append(f"{data.rel(path)}: stored e_tra_mm differs from ||X_d - X_r|| by up to {worst:.3f} mm; the recomputed value is used")
+        # e_tra and e_rcm: the run's own columns (computed at full precision by the controller) are
+        # used when present and checked against eq. (17) on the stored 6-decimal values; without
+        # them eq. (17) is evaluated here.
+        e_tra_eq = tracking_error(xd[ok], x[ok])
+        e_tra, e_tra_source = e_tra_eq, "recomputed (eq. 17)"
+        if table.has("e_tra_mm") and np.isfinite(table.column("e_tra_mm")[ok]).all():
+            e_tra, e_tra_source = table.column("e_tra_mm")[ok], "file column e_tra_mm"
+            worst = float(np.max(np.abs(e_tra - e_tra_eq)))
+            if worst > _ERROR_CHECK_MM:
+                data.notes.append(f"{data.rel(path)}: column e_tra_mm differs from ||X_d - X_r|| by up to {worst:.4f} mm")
         rcm = _find_rcm(meta)
-        e_rcm = None
-        e_rcm_source = "none"
+        e_rcm_eq = None
         if rcm is not None and all(table.has(c) for c in ("ax", "ay", "az")):
             axis = table.data[:, [table.columns.index(c) for c in ("ax", "ay", "az")]][ok]
             good = np.all(np.isfinite(axis), axis=1) & (np.linalg.norm(np.nan_to_num(axis), axis=1) > 1e-12)
-            if good.any():
-                e_rcm = rcm_error(rcm, x[ok][good], axis[good])
-                e_rcm_source = "recomputed (eq. 17)"
-                if table.has("e_rcm_mm"):
-                    stored = table.column("e_rcm_mm")[ok][good]
-                    if np.isfinite(stored).any():
-                        worst = float(np.nanmax(np.abs(stored - e_rcm)))
-                        if worst > 0.01:
-                            data.notes.append(f"{data.rel(path)}: stored e_rcm_mm differs from eq. (17) by up to {worst:.3f} mm; the recomputed value is used")
-        if e_rcm is None and table.has("e_rcm_mm"):
-            stored = table.column("e_rcm_mm")[ok]
-            if np.isfinite(stored).any():
-                e_rcm = stored
-                e_rcm_source = "file column e_rcm_mm (no RCM point or shaft axis to recompute)"
+            if good.all():
+                e_rcm_eq = rcm_error(rcm, x[ok], axis)
+        e_rcm, e_rcm_source = None, "none (no RCM point and shaft axis, no e_rcm_mm column)"
+        if table.has("e_rcm_mm") and np.isfinite(table.column("e_rcm_mm")[ok]).all():
+            e_rcm, e_rcm_source = table.column("e_rcm_mm")[ok], "file column e_rcm_mm"
+            if e_rcm_eq is not None:
+                worst = float(np.max(np.abs(e_rcm - e_rcm_eq)))
+                e_rcm_source += f" (eq. (17) on the stored values agrees within {worst:.1e} mm)"
+                if worst > _ERROR_CHECK_MM:
+                    data.notes.append(f"{data.rel(path)}: column e_rcm_mm differs from eq. (17) by up to {worst:.4f} mm")
+        elif e_rcm_eq is not None:
+            e_rcm, e_rcm_source = e_rcm_eq, "recomputed (eq. 17)"
+        modality = meta.get("modality") if isinstance(meta.get("modality"), str) else None
+        source = _run_source(meta)
+        if modality is None and source != "unknown":  # "sub-01/M2/gmr.tsv" -> M2
+            parent = Path(source).parent.name
+            modality = parent if parent and not parent.startswith("sub-") else None
         t = table.t_s[ok]
         data.runs.append(
             RunRecord(
                 participant_id=pid,
                 run=k,
-                source=_run_source(meta),
+                source=source,
+                modality=modality,
+                e_tra_source=e_tra_source,
                 target=str(meta.get("target", "unknown")),
                 e_tra=error_summary(e_tra),
                 e_rcm=error_summary(e_rcm) if e_rcm is not None else None,

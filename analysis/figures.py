@@ -50,6 +50,8 @@ def save_figure(fig, out_dir: Path, name: str) -> dict[str, Path]:
 
 
 def _run_modality(run: RunRecord, modalities: tuple[str, ...]) -> str | None:
+    if run.modality in modalities:
+        return run.modality
     for m in modalities:
         if re.search(rf"(^|[/\\]){re.escape(m)}([/\\]|$)", run.source):
             return m
@@ -61,11 +63,13 @@ def select_example(res: Results) -> tuple[str, str, RunRecord | None] | None:
     trajectory if there is one, else one with a learned trajectory, else the first with demos."""
     data = res.data
     pref = res.pair[1] if res.pair else (data.modalities[0] if data.modalities else None)
-    for run in data.runs:
+    # prefer the second modality (M2, the paper's framework, as in its Fig. 8)
+    runs = sorted(data.runs, key=lambda r: (_run_modality(r, data.modalities) != pref, r.participant_id, r.run))
+    for run in runs:
         mod = _run_modality(run, data.modalities) or pref
         if mod and (run.participant_id, mod) in data.gmr_paths:
             return run.participant_id, mod, run
-    for run in data.runs:
+    for run in runs:
         mod = _run_modality(run, data.modalities) or pref
         if mod:
             return run.participant_id, mod, run
@@ -207,21 +211,24 @@ def figure_fig8c(res: Results):
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     from analysis.metrics import rcm_error, tracking_error
 
-    xd = t.data[:, [t.columns.index(c) for c in ("xd_mm", "yd_mm", "zd_mm")]]
-    e_tra = tracking_error(xd, t.points_mm)
+    # the same sources as reproduction.csv: the run's columns, else eq. (17)
+    if t.has("e_tra_mm"):
+        e_tra = t.column("e_tra_mm")
+    else:
+        xd = t.data[:, [t.columns.index(c) for c in ("xd_mm", "yd_mm", "zd_mm")]]
+        e_tra = tracking_error(xd, t.points_mm)
     ax1.plot(t.t_s, e_tra, color="#377eb8")
     ax1.set_ylabel("e_tra (mm)")
-    ax1.set_title(f"(c) {run.participant_id} run {run.run}: e_tra max {run.e_tra.max_mm:.3f} mm" + (f", e_rcm max {run.e_rcm.max_mm:.3f} mm" if run.e_rcm else ""))
+    ax1.set_title(f"(c) {run.participant_id} run {run.run}: e_tra max {run.e_tra.max_mm:.3g} mm" + (f", e_rcm max {run.e_rcm.max_mm:.3g} mm" if run.e_rcm else ""))
     rcm = np.array(run.rcm_mm) if run.rcm_mm is not None else None
-    if rcm is not None and all(t.has(c) for c in ("ax", "ay", "az")):
+    e_rcm = None
+    if t.has("e_rcm_mm"):
+        e_rcm = t.column("e_rcm_mm")
+    elif rcm is not None and all(t.has(c) for c in ("ax", "ay", "az")):
         axis = t.data[:, [t.columns.index(c) for c in ("ax", "ay", "az")]]
         good = np.linalg.norm(np.nan_to_num(axis), axis=1) > 1e-12
         e_rcm = np.full(len(t.t_s), np.nan)
         e_rcm[good] = rcm_error(rcm, t.points_mm[good], axis[good])
-    elif t.has("e_rcm_mm"):
-        e_rcm = t.column("e_rcm_mm")
-    else:
-        e_rcm = None
     if e_rcm is not None:
         ax2.plot(t.t_s, e_rcm, color="#984ea3")
     else:
@@ -236,15 +243,21 @@ def figure_fig8c(res: Results):
 
 
 def _box_with_points(ax, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator) -> None:
+    """Box plots with every participant's point; with ``pairs`` (n, 2), a grey line joins each
+    participant's two points (drawn at the same jittered positions)."""
     clean = [v[np.isfinite(v)] for v in values]
     ax.boxplot(clean, tick_labels=labels, widths=0.5, showfliers=False, medianprops={"color": "k"})
+    if pairs is not None:
+        jitter = rng.uniform(-0.12, 0.12, size=len(pairs))
+        for j in range(2):
+            ax.scatter(j + 1.0 + jitter, pairs[:, j], s=14, color=_color(labels[j], j), alpha=0.8, zorder=3, edgecolor="none")
+        if len(pairs) <= 60:  # legible up to a few dozen people
+            for (x, y), dj in zip(pairs, jitter):
+                if np.isfinite(x) and np.isfinite(y):
+                    ax.plot([1 + dj, 2 + dj], [x, y], color="0.6", lw=0.5, zorder=2)
+        return
     for i, v in enumerate(clean):
-        jitter = rng.uniform(-0.12, 0.12, size=len(v))
-        ax.scatter(np.full(len(v), i + 1.0) + jitter, v, s=14, color=_color(labels[i], i), alpha=0.8, zorder=3, edgecolor="none")
-    if pairs is not None and len(pairs) <= 60:  # paired lines, legible up to a few dozen people
-        for x, y in pairs:
-            if np.isfinite(x) and np.isfinite(y):
-                ax.plot([1, 2], [x, y], color="0.6", lw=0.5, zorder=2)
+        ax.scatter(np.full(len(v), i + 1.0) + rng.uniform(-0.12, 0.12, size=len(v)), v, s=14, color=_color(labels[i], i), alpha=0.8, zorder=3, edgecolor="none")
 
 
 def _stars(ax, p: float, label: str) -> None:
@@ -346,10 +359,11 @@ def figure_calibration(res: Results):
     if len(cal) == 0:
         return None
     items = [
-        ("pivot_max_mm", "pivot max (mm)", "pivot_threshold_mm"),
-        ("pivot_rms_mm", "pivot RMS (mm)", "pivot_threshold_mm"),
+        ("pivot_rms_mm", "pivot RMS (mm)", "pivot_threshold_mm"),  # the pivot is accepted on its RMS
+        ("pivot_max_mm", "pivot max (mm)", None),
         ("validation_median_mm", "eye-to-hand validation median (mm)", "hand_eye_threshold_mm"),
-        ("headset_fre_mm", "headset FRE (mm)", None),
+        ("headset_fre_mm", "headset FRE (mm)", "headset_threshold_mm"),
+        ("headset_tre_mm", "headset TRE (mm)", None),
     ]
     items = [it for it in items if np.isfinite(cal[it[0]]).any()]
     if not items:
@@ -365,6 +379,7 @@ def figure_calibration(res: Results):
             ax.legend(fontsize=7)
         ax.set_xticks([])
         ax.set_xlim(-0.5, 0.5)
+        ax.set_ylim(bottom=0.0)
         ax.set_title(label, fontsize=9)
     fig.suptitle(f"Calibration quality, {len(cal)} participants", fontsize=9)
     return fig

@@ -46,6 +46,7 @@ STATS_COLUMNS = ("metric", "test", "n", "statistic", "p_value", "p_holm", "effec
 REPRODUCTION_COLUMNS = (
     "participant_id",
     "run",
+    "modality",
     "source",
     "target",
     "n_samples",
@@ -56,6 +57,7 @@ REPRODUCTION_COLUMNS = (
     "e_rcm_max_mm",
     "e_rcm_mean_mm",
     "e_rcm_rms_mm",
+    "e_tra_source",
     "e_rcm_source",
 )
 # Holm families: the tests within one family are corrected together (docs/analysis.md).
@@ -215,7 +217,7 @@ def _reproduction_table(data: StudyData) -> pd.DataFrame:
     for r in data.runs:
         nan3 = (math.nan, math.nan, math.nan)
         rc = (r.e_rcm.max_mm, r.e_rcm.mean_mm, r.e_rcm.rms_mm) if r.e_rcm else nan3
-        rows.append((r.participant_id, r.run, r.source, r.target, r.e_tra.n, r.duration_s, r.e_tra.max_mm, r.e_tra.mean_mm, r.e_tra.rms_mm, *rc, r.e_rcm_source))
+        rows.append((r.participant_id, r.run, r.modality or "", r.source, r.target, r.e_tra.n, r.duration_s, r.e_tra.max_mm, r.e_tra.mean_mm, r.e_tra.rms_mm, *rc, r.e_tra_source, r.e_rcm_source))
     return pd.DataFrame(rows, columns=list(REPRODUCTION_COLUMNS))
 
 
@@ -248,10 +250,11 @@ def _calibration_table(data: StudyData) -> pd.DataFrame:
                 "hand_eye_threshold_mm": _get(s, "hand_eye", "threshold_mm"),
                 "headset_fre_mm": _get(s, "headset", "fre_mm"),
                 "headset_tre_mm": _get(s, "headset", "tre_mm"),
+                "headset_threshold_mm": _get(s, "headset", "threshold_mm"),
                 "method": str(s.get("hand_eye", {}).get("method", "")) if isinstance(s.get("hand_eye"), dict) else "",
             }
         )
-    return pd.DataFrame(rows, columns=["participant_id", "pivot_rms_mm", "pivot_max_mm", "pivot_threshold_mm", "hand_eye_n_poses", "hand_eye_residual_rms_mm", "validation_median_mm", "validation_sd_mm", "validation_max_mm", "validation_n", "hand_eye_threshold_mm", "headset_fre_mm", "headset_tre_mm", "method"])
+    return pd.DataFrame(rows, columns=["participant_id", "pivot_rms_mm", "pivot_max_mm", "pivot_threshold_mm", "hand_eye_n_poses", "hand_eye_residual_rms_mm", "validation_median_mm", "validation_sd_mm", "validation_max_mm", "validation_n", "hand_eye_threshold_mm", "headset_fre_mm", "headset_tre_mm", "headset_threshold_mm", "method"])
 
 
 def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> Results:

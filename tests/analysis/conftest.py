@@ -82,7 +82,7 @@ def demo_rows(i: int, modality: str, k: int) -> np.ndarray:
     return np.column_stack([t, p, np.ones(n)])
 
 
-def write_tree(root: Path, *, n_participants: int = 4, n_demos: int = 3, synthetic: bool = True, runs: bool = True, calibration: bool = True, gmr: bool = True, tlx: bool = True) -> Path:
+def write_tree(root: Path, *, n_participants: int = 4, n_demos: int = 3, synthetic: bool = True, runs: bool = True, calibration: bool = True, gmr: bool = True, tlx: bool = True, run_error_columns: bool = True) -> Path:
     """Write a data root with known values; returns the root."""
     parts = [
         Participant(f"sub-{i:02d}", age=24 + i, sex="f" if i == 2 else "m", handedness="right", consent=True,
@@ -136,7 +136,11 @@ def write_tree(root: Path, *, n_participants: int = 4, n_demos: int = 3, synthet
             e_rcm = np.full(n, E_RCM_MM)
             q = np.zeros((n, 7))
             rcols = ["t_s", "x_mm", "y_mm", "z_mm", "xd_mm", "yd_mm", "zd_mm", "e_tra_mm", "e_rcm_mm", "ax", "ay", "az"] + [f"q{j}_rad" for j in range(1, 8)]
-            _write_tsv(root / pid / "reproduction" / "run-1.tsv", rcols, np.column_stack([t, x, xd, e_tra, e_rcm, axis, q]),
+            table = np.column_stack([t, x, xd, e_tra, e_rcm, axis, q])
+            if not run_error_columns:  # the analysis must then evaluate eq. (17) itself
+                keep = [j for j, c in enumerate(rcols) if c not in ("e_tra_mm", "e_rcm_mm")]
+                rcols, table = [rcols[j] for j in keep], table[:, keep]
+            _write_tsv(root / pid / "reproduction" / "run-1.tsv", rcols, table,
                        {"trajectory": f"{pid}/M2/gmr.tsv", "rcm_mm": RCM_MM.tolist(), "target": "simulation", "synthetic": synthetic,
                         "e_tra_max_mm": E_TRA_MM, "e_rcm_max_mm": E_RCM_MM})
     return root

@@ -126,8 +126,20 @@ def test_reproduction_csv_matches_the_constructed_errors(built):
     for c in ("e_tra_max_mm", "e_tra_mean_mm", "e_tra_rms_mm"):
         assert row[c] == pytest.approx(known.E_TRA_MM, abs=1e-5)
     for c in ("e_rcm_max_mm", "e_rcm_mean_mm", "e_rcm_rms_mm"):
-        assert row[c] == pytest.approx(known.E_RCM_MM, abs=1e-3)  # shaft axis stored with 6 decimals
-    assert row.e_rcm_source.startswith("recomputed")
+        assert row[c] == pytest.approx(known.E_RCM_MM, abs=1e-6)
+    assert row.modality == "M2"
+    assert row.e_tra_source == "file column e_tra_mm" and row.e_rcm_source.startswith("file column e_rcm_mm (eq. (17)")
+
+
+def test_reproduction_errors_recomputed_with_eq17_without_error_columns(make_tree, tmp_path, known):
+    root = make_tree("no_err_cols", n_participants=2, n_demos=2, run_error_columns=False, calibration=False)
+    build_report(root, tmp_path / "out_eq17", n_boot=200, figures=False)
+    row = pd.read_csv(tmp_path / "out_eq17" / "reproduction.csv").iloc[0]
+    assert row.e_tra_source.startswith("recomputed") and row.e_rcm_source.startswith("recomputed")
+    for c in ("e_tra_max_mm", "e_tra_mean_mm", "e_tra_rms_mm"):
+        assert row[c] == pytest.approx(known.E_TRA_MM, abs=1e-5)
+    for c in ("e_rcm_max_mm", "e_rcm_mean_mm", "e_rcm_rms_mm"):
+        assert row[c] == pytest.approx(known.E_RCM_MM, abs=1e-3)  # the shaft axis is stored with 6 decimals
 
 
 def test_html_is_self_contained_with_banner_paper_numbers_and_unit_of_analysis(built):
@@ -206,9 +218,17 @@ def test_cli_report_and_clear_errors(tree, tmp_path, capsys):
     assert "participant folder" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_report_on_study_demo_output(tmp_path, capsys):
+    from study.protocol import default_protocol_path
+
+    # the paper's protocol with 2 repetitions per modality, to keep the run short
+    text = default_protocol_path().read_text(encoding="utf-8")
+    assert text.count("repetitions = 6") == 2
+    proto = tmp_path / "short.toml"
+    proto.write_text(text.replace("repetitions = 6", "repetitions = 2"), encoding="utf-8")
     demo = tmp_path / "demo"
-    assert study_main(["demo", "--participants", "3", "--seed", "4", "--out", str(demo)]) == 0
+    assert study_main(["demo", "--participants", "2", "--seed", "4", "--out", str(demo), "--no-report", "--protocol", str(proto)]) == 0
     capsys.readouterr()
     out = tmp_path / "demo_report"
     summary = build_report(demo, out, n_boot=200)
@@ -220,7 +240,13 @@ def test_report_on_study_demo_output(tmp_path, capsys):
         L, T, inv = recompute_demo(root / r.participant_id / r.modality / f"demo-{r.demo}.tsv")
         assert (r.L_tra_mm, r.T_tot_s, r.invalid_fraction) == pytest.approx((L, T, inv), rel=1e-9, abs=1e-9)
     assert list(pd.read_csv(out / "stats.csv").columns) == STATS_COLUMNS
-    assert (out / "report.html").exists() and (out / "fig9_performance.png").exists()
+    rep = pd.read_csv(out / "reproduction.csv")
+    for r in rep.itertuples():  # the run's error columns, summarised
+        errors = pd.read_csv(root / r.participant_id / "reproduction" / f"run-{r.run}.tsv", sep="\t")
+        assert r.e_tra_max_mm == pytest.approx(errors["e_tra_mm"].max())
+        assert r.e_rcm_rms_mm == pytest.approx(np.sqrt(np.mean(errors["e_rcm_mm"] ** 2)))
+    for name in ("report.html", "fig8ab_demonstrations_gmr.png", "fig9_performance.svg", "calibration_quality.png"):
+        assert (out / name).exists(), name
 
 
 def test_analysis_imports_neither_qt_nor_pybullet():
