@@ -11,7 +11,8 @@ Two threads, so that capture never waits for anything:
   busy with position only (``feasible`` = nan), so nothing measured is ever lost.
 
 A tracker that drops out ends the loop: an open recording is closed with ``clean_stop: false`` and
-the reason, and :attr:`LiveLoop.error` holds the error.
+the reason, and :attr:`LiveLoop.error` holds the error.  A single reply that fails its CRC costs only
+that frame (counted in ``stats.read_errors``); five in a row count as a lost tracker.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scen
 from study.ar.recorder import M2Recorder
 from study.ar.server import HeadsetServer
 from study.devices.base import FrameStatus, PoseFrame, PoseSource
+from study.devices.ndi_capi import CapiCrcError
 from study.errors import DeviceError, StudyError
 from study.protocol import Protocol
 
@@ -48,6 +50,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: corrupted tracker replies in a row after which the tracker counts as lost
+MAX_CONSECUTIVE_BAD_REPLIES = 5
 
 
 class SourceExhausted(DeviceError):
@@ -67,6 +72,7 @@ class LiveStats:
     frames_skipped: int = 0
     frames_feasible: int = 0
     frames_missing: int = 0
+    read_errors: int = 0
     latency_s: list[float] | None = None
 
 
@@ -199,9 +205,19 @@ class LiveLoop:
         return None
 
     def _capture(self) -> None:
+        consecutive_bad = 0
         try:
             while not self._stop.is_set():
-                frames = self.source.read(self.read_timeout_s)
+                try:
+                    frames = self.source.read(self.read_timeout_s)
+                except CapiCrcError as exc:  # one corrupted reply: that frame is lost, the link is not
+                    consecutive_bad += 1
+                    self.stats.read_errors += 1
+                    if consecutive_bad >= MAX_CONSECUTIVE_BAD_REPLIES:
+                        raise DeviceError(f"{consecutive_bad} corrupted tracker replies in a row (last: {exc})") from exc
+                    log.warning("tracker frame lost: %s", exc)
+                    continue
+                consecutive_bad = 0
                 probe = self._probe_of(frames)
                 if probe is None:
                     if not frames:

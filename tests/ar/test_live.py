@@ -159,3 +159,40 @@ def test_replayed_simulated_participant_demo(tmp_path, proto, rig, evaluator, he
     err = np.linalg.norm(table.points_mm - tip_true, axis=1)
     assert np.sqrt(np.mean(err**2)) == pytest.approx(proto.tracker.noise_rms_mm, rel=0.25)  # only the tracker noise
     assert state is not None and int(state.string.split("frame=")[1].split()[0]) == frames[-1][0].frame_number
+
+
+class FlakySource:
+    """Every third read is a corrupted reply (CRC error); ``always_bad`` makes every read one."""
+
+    def __init__(self, frames, always_bad=False):
+        self.inner = ReplaySource(frames, 200.0)
+        self.n = 0
+        self.always_bad = always_bad
+
+    def connect(self):
+        self.inner.connect()
+
+    def read(self, timeout_s=1.0):
+        from study.devices.ndi_capi import CapiCrcError
+
+        self.n += 1
+        if self.always_bad or self.n % 3 == 0:
+            raise CapiCrcError("a reply failed its CRC check")
+        return self.inner.read(timeout_s)
+
+    def close(self):
+        self.inner.close()
+
+
+def test_crc_errors_cost_single_frames_only(tmp_path, proto, rig, evaluator, headset_frames):
+    frames, *_ = scripted_stream(proto, rig)
+    loop = LiveLoop(FlakySource(frames[:30]), evaluator, headset_frames)
+    side = run_live_demo(loop, tmp_path / "demo-1.tsv", duration_s=5.0)
+    loop.stop()
+    assert loop.error is None and side["clean_stop"] is True
+    assert side["n_rows"] == 30 and loop.stats.read_errors == 15  # reads 3, 6, ..., 45 of the 46
+
+    loop = LiveLoop(FlakySource(frames, always_bad=True), evaluator, headset_frames)
+    side = run_live_demo(loop, tmp_path / "demo-2.tsv", duration_s=5.0)
+    loop.stop()
+    assert side["clean_stop"] is False and "5 corrupted tracker replies in a row" in side["stop_reason"]
