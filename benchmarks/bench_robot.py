@@ -68,7 +68,8 @@ class PyBulletStep:
         self.wrist_com = np.array(pb.getDynamicsInfo(self.body, self.wrist_link, physicsClientId=self.client)[3])
         self.zeros = [0.0] * 7
 
-    def step(self, q: np.ndarray, xd: np.ndarray, vd: np.ndarray, rcm: np.ndarray, settings: ControllerSettings) -> np.ndarray:
+    def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Tip, wrist, shaft axis and the two position Jacobians from PyBullet."""
         pb, c, b = self.pb, self.client, self.body
         ql = [float(v) for v in q]
         pb.resetJointStatesMultiDof(b, list(range(7)), [[v] for v in ql], physicsClientId=c)
@@ -80,8 +81,12 @@ class PyBulletStep:
         wrist = np.array(wrist_state[0]) - wR @ self.wrist_com
         J = np.array(pb.calculateJacobian(b, TIP_LINK, [0.0, 0.0, 0.0], ql, self.zeros, self.zeros, physicsClientId=c)[0])
         Jw = np.array(pb.calculateJacobian(b, self.wrist_link, [0.0, 0.0, 0.0], ql, self.zeros, self.zeros, physicsClientId=c)[0])
+        return tip, wrist, R[:, 2], J, Jw
+
+    def step(self, q: np.ndarray, xd: np.ndarray, vd: np.ndarray, rcm: np.ndarray, settings: ControllerSettings) -> np.ndarray:
+        tip, wrist, axis, J, Jw = self.kinematics(q)
         qd, *_ = control_command(
-            J, Jw, tip, wrist, R[:, 2], xd, vd, rcm, self.robot.wrist_to_tip_m, self.robot.velocity_limits_rad_s, settings
+            J, Jw, tip, wrist, axis, xd, vd, rcm, self.robot.wrist_to_tip_m, self.robot.velocity_limits_rad_s, settings
         )
         return qd
 
@@ -107,14 +112,18 @@ def bench_step(proto, robot: LWR4, n: int, tmp: Path) -> list[tuple[str, str, st
             a = control_step(qq, xd, vd, rcm, robot, settings).qd
             b = peer.step(qq, xd, vd, rcm, settings)
             worst = max(worst, float(np.max(np.abs(a - b))))
+        D = robot.wrist_to_tip_m
+        kin_ours = _time_us(lambda: chain_state(q, robot.tool_length_m).tip_and_wrist_jacobians(D), n)
+        kin_theirs = _time_us(lambda: peer.kinematics(q), n)
     finally:
         peer.close()
     fk = _time_us(lambda: chain_state(q, robot.tool_length_m), n)
     return [
         ("controller step, numpy (FK + J, J_w + DLS + null space)", f"{ours:.1f} us", f"<= {STEP_TARGET_US:.0f} us: {'PASS' if ours <= STEP_TARGET_US else 'FAIL'}"),
-        ("same step, pybullet calculateJacobian + getLinkState", f"{theirs:.1f} us", f"numpy {theirs / ours:.1f}x faster"),
+        ("same step, pybullet calculateJacobian + getLinkState", f"{theirs:.1f} us", f"pybullet / numpy = {theirs / ours:.2f}"),
         ("  commands agree (max |qd_numpy - qd_pybullet|)", f"{worst:.1e} rad/s", "50 configurations"),
-        ("  of which one-pass forward kinematics", f"{fk:.1f} us", ""),
+        ("  kinematics only: numpy FK + both Jacobians", f"{kin_ours:.1f} us", f"pybullet: {kin_theirs:.1f} us"),
+        ("  one-pass forward kinematics alone", f"{fk:.1f} us", ""),
     ]
 
 

@@ -264,21 +264,35 @@ def control_command(
     saturated : bool
     scale : float
     """
-    x = tip_m
-    v = vd_m_s + settings.tip_gain_per_s * (xd_m - x)
+    kp = settings.tip_gain_per_s
+    # 3-vector arithmetic in Python floats: cheaper than numpy calls on arrays this small
+    x0, x1, x2 = tip_m.tolist()
+    d0, d1, d2 = xd_m.tolist()
+    f0, f1, f2 = vd_m_s.tolist()
+    v0, v1, v2 = f0 + kp * (d0 - x0), f1 + kp * (d1 - x1), f2 + kp * (d2 - x2)
+    v = np.array((v0, v1, v2))
     J_pinv, lam = _damped_pinv_3(J, settings.singular_threshold_m, settings.max_damping_m)
     qd1 = J_pinv @ v
     N = _EYE7 - J_pinv @ J  # eq. (14)
 
     # wrist target on the line tip -> RCM, at the rigid distance D behind the tip
     D = wrist_to_tip_m
-    u = rcm_m - x
-    r = float(np.sqrt(u @ u))
-    u = u / r
-    w_star = x + D * u
-    # d(w*)/dt for the commanded tip velocity v: v + D/r * (-(I - u u^T) v)
-    v_perp = v - u * float(u @ v)
-    vw = v - (D / r) * v_perp + settings.rcm_gain_per_s * (w_star - wrist_m)
+    c0, c1, c2 = rcm_m.tolist()
+    u0, u1, u2 = c0 - x0, c1 - x1, c2 - x2
+    r = (u0 * u0 + u1 * u1 + u2 * u2) ** 0.5
+    u0, u1, u2 = u0 / r, u1 / r, u2 / r
+    # w* = X + D u and, for the commanded tip velocity v, dw*/dt = v - (D / r) (I - u u^T) v
+    uv = u0 * v0 + u1 * v1 + u2 * v2
+    g = D / r
+    kw = settings.rcm_gain_per_s
+    w0, w1, w2 = wrist_m.tolist()
+    vw = np.array(
+        (
+            v0 - g * (v0 - u0 * uv) + kw * (x0 + D * u0 - w0),
+            v1 - g * (v1 - u1 * uv) + kw * (x1 + D * u1 - w1),
+            v2 - g * (v2 - u2 * uv) + kw * (x2 + D * u2 - w2),
+        )
+    )
     if settings.secondary == "priority":
         B = _perp_basis(axis)
         T = B @ (Jw @ N)  # (2, 7): the wrist motions the null space can make
@@ -289,8 +303,7 @@ def control_command(
         Jw_pinv[:5], _ = damped_pinv(Jw[:, :5], settings.singular_threshold_m, settings.max_damping_m)
         qd = qd1 + N @ (Jw_pinv @ vw)
 
-    limit = velocity_limits_rad_s * settings.velocity_scale
-    ratio = float(np.max(np.abs(qd) / limit))
+    ratio = float(np.max(np.abs(qd) / velocity_limits_rad_s)) / settings.velocity_scale
     scale = 1.0
     if ratio > 1.0:
         scale = 1.0 / ratio
