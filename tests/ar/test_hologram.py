@@ -136,3 +136,37 @@ def test_hologram_window_screenshot_shows_the_robot(tmp_path, proto, evaluator, 
     assert _colour_pixels(status, colour) > 2000  # the status line in the verdict colour
     if os.environ.get("STUDY_KEEP_SCREENSHOTS"):
         shutil.copy(shot, Path(os.environ["STUDY_KEEP_SCREENSHOTS"]) / shot.name)
+
+
+@pytest.mark.timeout(30)
+def test_hologram_client_reconnects_after_a_server_restart(proto, evaluator, headset_frames, aim):
+    import time
+
+    from study.ar.receiver import HologramClient
+
+    _, msgs = frame_messages(evaluator, headset_frames, proto.contour.sample(3)[0], proto.rcm.point_mm, aim)
+    data = pack_messages(msgs)
+    server = HeadsetServer(port=0).start()
+    port = server.port
+    client = HologramClient("127.0.0.1", port, reconnect_after_s=0.5).start()
+    try:
+
+        def receive(srv, timeout_s=5.0):
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                srv.publish(data)
+                if client.poll():
+                    return True
+                time.sleep(0.02)
+            return False
+
+        assert receive(server)
+        server.stop()
+        time.sleep(0.2)
+        server = HeadsetServer(port=port).start()  # the stream comes back on the same port
+        client.scene.state = {}
+        assert receive(server)  # by pyigtl's own reconnect or by HologramClient's (after 0.5 s quiet)
+        assert client.scene.feasible
+    finally:
+        client.stop()
+        server.stop()
