@@ -268,6 +268,9 @@ def load_study(root: str | Path) -> StudyData:
             if sub.name == "reproduction":
                 _load_runs(data, pid, sub)
                 continue
+            if not any(sub.glob("demo-*.tsv")) and not (sub / "tlx.json").exists() and not (sub / "gmr.tsv").exists():
+                data.notes.append(f"{data.rel(sub)}/: no demos, tlx.json or gmr.tsv; not a modality folder, ignored")
+                continue
             modalities.add(sub.name)
             _load_modality(data, pid, sub)
         cal = folder / "calibration.json"

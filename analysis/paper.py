@@ -54,6 +54,11 @@ def _fmt(v: float, digits: int = 2) -> str:
     return "n/a" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
+def _g(v: float) -> str:
+    """Three significant figures: reproduction errors span 1e-5 mm (simulation) to several mm."""
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.3g}"
+
+
 def _p(v: float) -> str:
     if v is None or not np.isfinite(v):
         return "n/a"
@@ -110,7 +115,11 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     ours["rcm"] = "; ".join("[" + ", ".join(f"{v:.1f}" for v in p) + "] mm" for p in rcms) if rcms else "not in the reproduction sidecars"
     rep = res.reproduction
     if len(rep):
-        ours["reproduction"] = f"{_fmt(rep['e_tra_max_mm'].max())} mm, {_fmt(rep['e_rcm_max_mm'].max())} mm (worst of {len(rep)} runs; median of maxima {_fmt(rep['e_tra_max_mm'].median())}, {_fmt(rep['e_rcm_max_mm'].median())} mm)"
+        targets = ", ".join(sorted(set(rep["target"])))
+        ours["reproduction"] = (
+            f"{_g(rep['e_tra_max_mm'].max())} mm, {_g(rep['e_rcm_max_mm'].max())} mm (worst of {len(rep)} run{'s' if len(rep) != 1 else ''}, "
+            f"target {targets}; median of the maxima {_g(rep['e_tra_max_mm'].median())}, {_g(rep['e_rcm_max_mm'].median())} mm)"
+        )
     else:
         ours["reproduction"] = "no reproduction runs in the data"
     total = "tlx_weighted" if np.isfinite(res.per_participant.get("tlx_weighted", np.array([np.nan]))).any() else "tlx_raw"
