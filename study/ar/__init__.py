@@ -13,6 +13,7 @@ from study.ar.live import (
     SourceExhausted,
     frames_from_motion,
     live_loop_for,
+    m2_demo_provider,
     replay_demo,
     run_live_demo,
 )
@@ -38,6 +39,7 @@ __all__ = [
     "build_messages",
     "frames_from_motion",
     "live_loop_for",
+    "m2_demo_provider",
     "pack_messages",
     "parse_state",
     "probe_shaft_rcm_distance_mm",

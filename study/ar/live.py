@@ -45,6 +45,7 @@ __all__ = [
     "SourceExhausted",
     "frames_from_motion",
     "live_loop_for",
+    "m2_demo_provider",
     "replay_demo",
     "run_live_demo",
 ]
@@ -81,9 +82,10 @@ class LiveLoop:
 
     Parameters
     ----------
-    source : PoseSource
+    source : PoseSource or None
         The tracker (Polaris driver, or any source returning probe frames).  The loop calls
-        ``connect`` in :meth:`start` and ``close`` in :meth:`stop`.
+        ``connect`` in :meth:`start` and ``close`` in :meth:`stop`.  None for a loop that is only
+        driven by :func:`replay_demo`.
     evaluator : RcmEvaluator
         Calibration, RCM and solver.
     frames : HeadsetFrames
@@ -102,7 +104,7 @@ class LiveLoop:
 
     def __init__(
         self,
-        source: PoseSource,
+        source: PoseSource | None,
         evaluator: RcmEvaluator,
         frames: HeadsetFrames,
         server: HeadsetServer | None = None,
@@ -139,6 +141,8 @@ class LiveLoop:
         """Connect the source and start both threads (raises DeviceError if the source cannot connect)."""
         if self._threads:
             return self
+        if self.source is None:
+            raise StudyError("this live loop has no tracker source; give it one (or drive it with replay_demo)")
         self.source.connect()
         self._stop.clear()
         self._capture_done.clear()
@@ -157,6 +161,8 @@ class LiveLoop:
             t.join(timeout_s)
         self._threads = []
         self.stop_recording()
+        if self.source is None:
+            return
         try:
             self.source.close()
         except Exception as exc:  # closing must not hide what happened before
@@ -518,7 +524,7 @@ class ArCalibration:
 
 
 def live_loop_for(
-    source: PoseSource,
+    source: PoseSource | None,
     proto: Protocol,
     calibration: ArCalibration,
     server: HeadsetServer | None = None,
@@ -530,3 +536,20 @@ def live_loop_for(
     evaluator = RcmEvaluator(FeasibilityLimits.from_protocol(proto), calibration.tracker2base, calibration.tip_in_stylus_mm)
     frames = HeadsetFrames(calibration.tracker2base, calibration.tracker2headset, proto.rcm.point_mm)
     return LiveLoop(source, evaluator, frames, server, units=units or proto.headset.units, **kwargs)
+
+
+def m2_demo_provider(loop: LiveLoop, extra_meta: dict[str, Any] | None = None) -> Callable[[Any], dict[str, Any]]:
+    """A ``record_demo`` provider for the session runner (``study.session.providers``) on a live loop.
+
+    The returned callable takes a demo request (``path``, ``sidecar``, ``stop_event``), records
+    while the loop streams until the operator stops, and returns notes for the session log.
+    """
+
+    def record(request: Any) -> dict[str, Any]:
+        meta = {"modality": "M2", **(extra_meta or {}), **dict(getattr(request, "sidecar", {}) or {})}
+        side = run_live_demo(loop, request.path, meta, stop_event=request.stop_event)
+        if loop.error is not None:
+            raise DeviceError(f"the tracker stopped during the demo: {loop.error}")
+        return {"feasibility": side.get("feasibility"), "n_rows": side.get("n_rows")}
+
+    return record

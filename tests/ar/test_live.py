@@ -142,7 +142,7 @@ def test_replayed_simulated_participant_demo(tmp_path, proto, rig, evaluator, he
                     break
                 time.sleep(0.01)
             assert server.n_clients == 1
-            loop = LiveLoop(ReplaySource([], 1.0), evaluator, headset_frames, server)
+            loop = LiveLoop(None, evaluator, headset_frames, server)
             side = replay_demo(loop, frames, tmp_path / "demo-1.tsv", {"modality": "M2", "synthetic": True}, rate_hz=proto.tracker.rate_hz)
             state = client.wait_for_message("ArState", timeout=2.0)
         finally:
@@ -196,3 +196,30 @@ def test_crc_errors_cost_single_frames_only(tmp_path, proto, rig, evaluator, hea
     side = run_live_demo(loop, tmp_path / "demo-2.tsv", duration_s=5.0)
     loop.stop()
     assert side["clean_stop"] is False and "5 corrupted tracker replies in a row" in side["stop_reason"]
+
+
+def test_session_provider_records_until_the_operator_stops(tmp_path, proto, rig, evaluator, headset_frames):
+    import threading
+    from types import SimpleNamespace
+
+    from study.ar.live import m2_demo_provider
+
+    frames, *_ = scripted_stream(proto, rig)
+    loop = LiveLoop(ReplaySource(frames * 3, 60.0), evaluator, headset_frames)
+    loop.start()
+    try:
+        stop = threading.Event()
+        request = SimpleNamespace(path=tmp_path / "demo-1.tsv", sidecar={"participant_id": "sub-01", "repetition": 1}, stop_event=stop)
+        timer = threading.Timer(0.5, stop.set)  # the operator presses stop after half a second
+        timer.start()
+        notes = m2_demo_provider(loop)(request)
+        timer.join()
+        assert loop.running  # streaming goes on between demonstrations
+    finally:
+        loop.stop()
+    table = read_demo(tmp_path / "demo-1.tsv", strict=True)
+    assert table.clean_stop and table.meta["participant_id"] == "sub-01" and table.meta["modality"] == "M2"
+    assert 15 <= len(table.data) <= 45  # about 0.5 s at 60 Hz
+    assert notes["n_rows"] == len(table.data)
+    with pytest.raises(StudyError, match="no tracker source"):
+        LiveLoop(None, evaluator, headset_frames).start()
