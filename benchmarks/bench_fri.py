@@ -2,15 +2,19 @@
 
 Targets (issue 7): at a 1 ms cycle the remote answers >= 99.5 % of the cycles in time while
 recording a kinesthetic demonstration, over 60 s; the same at 2 ms with the AR stream (OpenIGTLink
-to the headset, 60 Hz) running in the recording process.  The figures are the virtual KRC's own
-(``study.sim.krc.stats``): a cycle is answered in time if the command echoing its measurement arrived
+to the headset, 60 Hz) running during the recording.  The AR stream runs as its own process (as
+``study ar-stream`` does) and, for comparison, as threads inside the recording process, where it
+shares the GIL with the FRI loop.  Each run is shown with normal scheduling and with both FRI loops
+under ``SCHED_FIFO``.  The figures are the virtual KRC's own (``study.sim.krc.stats``): a cycle is answered in time if the command echoing its measurement arrived
 before the next measurement left; latency is measurement sent -> command received; jitter is the
 max - min latency over the KRC's 100-cycle window (median and worst window reported).
 
 There is no other FRI 1.x implementation in Python to race, so the peer comparison is for the codec:
 our ``struct`` pack/unpack against numpy structured dtypes laid out from the same offset table.
-A second comparison shows why the recorder writes on a background thread: the same 1 ms run with
-``DemoWriter`` called inline in the FRI loop.
+An ablation runs the same 1 ms recording with ``DemoWriter`` called inline in the FRI loop instead
+of on the recorder's background thread (which exists so that an fsync on a slow disk cannot delay
+an answer).  A run whose KRC drops out of command mode ends the recording early (flagged), which
+the table says.
 
 Run: ``python benchmarks/bench_fri.py`` (60 s per run) or ``main(quick=True)`` (10 s per run).
 """
@@ -124,6 +128,40 @@ class _ArStream:
         self.server.stop()
 
 
+class _ArStreamProcess:
+    """The AR stream as its own process (as ``study ar-stream`` runs): same frames, no GIL shared with FRI."""
+
+    def __init__(self) -> None:
+        import subprocess
+
+        self.proc = subprocess.Popen([sys.executable, __file__, "--ar-stream-child"], stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        if not line.startswith("streaming"):
+            raise RuntimeError(f"the AR stream process did not start: {line!r}")
+        self.n_frames = 0
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            out, _ = self.proc.communicate(timeout=5)
+            self.n_frames = int(out.split()[-1]) if out.strip() else 0
+        except Exception:  # noqa: BLE001 - a benchmark helper; kill whatever is left
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _ar_stream_child() -> None:
+    import signal
+
+    ar = _ArStream()
+    print("streaming", flush=True)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done.wait(600)
+    ar.stop()
+    print(ar.n_frames, flush=True)
+
+
 def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime: bool) -> None:
     """The ablation: the same recording with DemoWriter in the FRI loop (no background thread)."""
     from study.data import DemoWriter
@@ -153,9 +191,9 @@ def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime
         realtime_scheduling(False)
 
 
-def run_link(cycle_ms: float, seconds: float, *, ar_stream: bool = False, inline_writer: bool = False, realtime: bool = False) -> dict:
+def run_link(cycle_ms: float, seconds: float, *, ar_stream: str = "", inline_writer: bool = False, realtime: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp, FriRemote(0) as remote:
-        ar = _ArStream() if ar_stream else None
+        ar = {"process": _ArStreamProcess, "thread": _ArStream, "": lambda: None}[ar_stream]()
         try:
             with KrcProcess(remote.port, cycle_ms=cycle_ms, traits=ParticipantTraits(), seed=0, max_seconds=seconds + 30, realtime=realtime) as krc:
                 out = Path(tmp) / "demo-1.tsv"
@@ -188,12 +226,13 @@ def main(quick: bool = False) -> None:
     runs = [
         ("1 ms, recording", dict(cycle_ms=1.0)),
         ("1 ms, recording, SCHED_FIFO", dict(cycle_ms=1.0, realtime=True)),
-        ("2 ms, recording + AR stream 60 Hz", dict(cycle_ms=2.0, ar_stream=True)),
-        ("2 ms, recording + AR stream 60 Hz, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream=True, realtime=True)),
+        ("2 ms, recording + AR stream process", dict(cycle_ms=2.0, ar_stream="process")),
+        ("2 ms, recording + AR stream process, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream="process", realtime=True)),
+        ("2 ms, AR stream threads in-process, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream="thread", realtime=True)),
         ("1 ms, DemoWriter inline (ablation), SCHED_FIFO", dict(cycle_ms=1.0, inline_writer=True, realtime=True)),
     ]
     print(f"FRI link on loopback, {seconds:g} s per run, figures from the virtual KRC's statistics")
-    head = f"{'run':<49} {'rec s':>6} {'cycles':>7} {'answered':>9} {'miss':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} {'minQ CMD':>9} {'target':>7}"
+    head = f"{'run':<49} {'run s':>6} {'cycles':>7} {'answered':>9} {'miss':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} {'minQ CMD':>9} {'target':>7}"
     print(head)
     for name, kw in runs:
         r = run_link(seconds=seconds, **kw)
@@ -210,4 +249,7 @@ def main(quick: bool = False) -> None:
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv)
+    if "--ar-stream-child" in sys.argv:
+        _ar_stream_child()
+    else:
+        main(quick="--quick" in sys.argv)

@@ -193,7 +193,8 @@ def test_fuzz_well_framed_measurements_round_trip(body, send, refl):
     assert m.send_seq == send and m.refl_seq == refl
     ref = np.frombuffer(data, dtype=MSR_DTYPE)[0]
     np.testing.assert_array_equal(m.krl_int, ref["intData"])
-    np.testing.assert_array_equal(m.msr_jnt_pos, ref["msrJntPos"].astype(float))
+    with np.errstate(invalid="ignore"):  # signalling NaNs in random bytes
+        np.testing.assert_array_equal(m.msr_jnt_pos, ref["msrJntPos"].astype(float))
 
 
 finite32 = st.floats(-1e6, 1e6, width=32)

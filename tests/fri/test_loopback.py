@@ -21,7 +21,8 @@ from study.sim.participant import ParticipantTraits
 
 pytestmark = pytest.mark.timeout(60)
 
-CYCLE_MS = 4.0  # loaded CI machines: a 4 ms cycle keeps scheduler stalls inside a cycle
+CYCLE_MS = 4.0  # loaded CI machines: a 4 ms cycle keeps most scheduler stalls inside a cycle
+RT = True  # both FRI loops under SCHED_FIFO where the OS allows it (as on the lab PC)
 TRAITS = ParticipantTraits(speed_factor=3.0)
 FRACTION = 0.06
 
@@ -53,13 +54,13 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
     model = LWR4(proto.tool.shaft_length_mm / 1000)
     e_rcm = rcm_error_function(proto.rcm.point_mm, model.tool_length_m)
     with FriRemote(0) as remote:
-        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=5, contour_fraction=FRACTION, log_packets=True, max_seconds=40) as krc:
-            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=30, until_finished=True, synthetic=True, remote=remote)
+        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=5, contour_fraction=FRACTION, log_packets=True, max_seconds=40, realtime=RT) as krc:
+            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=30, until_finished=True, synthetic=True, remote=remote, realtime=RT)
             assert summary.clean_stop, summary.stop_reason
             tab = read_demo(summary.path, strict=True)
             q = _joints(tab)
             replay = stream_joint_trajectory(q[::2], 2 * CYCLE_MS / 1000, rcm_error_mm=e_rcm, max_rcm_error_mm=proto.rcm.max_error_mm,
-                                             close_krc=True, remote=remote)
+                                             close_krc=True, remote=remote, realtime=RT)
             report = krc.wait(10)
     # the demo file: layout, sidecar, and values that match the KRC's own log
     assert tab.columns == ROBOT_DEMO_COLUMNS and tab.meta["clean_stop"] and tab.meta["synthetic"]
@@ -95,8 +96,9 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
 
 def _faulty_record(tmp_path, faults, seconds=20.0):
     with FriRemote(0) as remote:
-        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=6, contour_fraction=0.15, faults=faults, log_packets=True, max_seconds=30) as krc:
-            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=seconds, until_finished=True, synthetic=True, remote=remote, close_krc=True)
+        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=6, contour_fraction=0.15, faults=faults, log_packets=True, max_seconds=30, realtime=RT) as krc:
+            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=seconds, until_finished=True, synthetic=True, remote=remote,
+                                        close_krc=True, realtime=RT)
             report = krc.wait(10)
     tab = read_demo(summary.path, strict=True)
     return summary, tab, report, krc.packet_log
