@@ -143,3 +143,20 @@ def test_bad_arguments_raise(robot):
         solve_rcm_ik(np.array([np.nan, 0, 0]), np.ones(3), np.zeros(7), robot)
     with pytest.raises(ValueError, match="depth_range_m"):
         solve_rcm_ik(np.zeros(3), np.ones(3), np.zeros(7), robot, depth_range_m=(0.2, 0.1))
+
+
+def test_hand_computed_rcm_configuration(robot):
+    """q = (0, 45, 0, -90, 0, 45, 0) deg: upper arm leaning 45 deg towards -x, forearm 45 deg down
+    beyond it, shaft vertical.  By hand: wrist x = -(0.40 + 0.39)/sqrt(2), z = 0.3105 + 0.01/sqrt(2);
+    the tip 0.378 m below the wrist; put the RCM 120 mm above the tip."""
+    s = np.sqrt(0.5)
+    tip = np.array([-(0.40 + 0.39) * s, 0.0, 0.3105 + 0.01 * s - 0.078 - 0.300])
+    rcm = tip + [0.0, 0.0, 0.120]
+    q_hand = np.radians([0.0, 45.0, 0.0, -90.0, 0.0, 45.0, 0.0])
+    np.testing.assert_allclose(robot.tool_tip(q_hand), tip, atol=1e-12)
+    res = solve_rcm_ik(tip, rcm, q_hand + np.radians([3.0, -4.0, 2.0, 5.0, -3.0, 4.0, 1.0]), robot)
+    assert res.feasible
+    np.testing.assert_allclose(robot.tool_tip(res.q), tip, atol=1e-7)
+    np.testing.assert_allclose(robot.tool_axis(res.q), [0.0, 0.0, -1.0], atol=1e-6)
+    assert res.insertion_depth_m == pytest.approx(0.120, abs=1e-7)
+    np.testing.assert_allclose(solve_rcm_ik(tip, rcm, q_hand, robot).q, q_hand, atol=1e-12)
