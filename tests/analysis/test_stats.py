@@ -8,6 +8,8 @@ import warnings
 import numpy as np
 import pytest
 import scipy.stats as sps
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from statsmodels.stats.multitest import multipletests
 from statsmodels.stats.power import TTestPower
 
@@ -160,3 +162,28 @@ def test_power_analysis_against_statsmodels_and_a_textbook_value():
     huge = power_analysis("V_avg_mm_s", np.arange(10.0) + 100, np.arange(10.0) + 0.01 * np.sin(np.arange(10)))
     assert huge.power_observed == pytest.approx(1.0) and huge.n_t_test == 2.0
     assert "3 pairs" in power_analysis("x", [1.0, 2.0], [0.0, 1.0]).note
+
+small_ints = st.lists(st.integers(0, 6), min_size=3, max_size=14)  # many ties, like 0-100 TLX steps
+
+
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_tests_equal_scipy_on_random_tied_data(data):
+    x = np.array(data.draw(small_ints), dtype=float)
+    y = np.array(data.draw(st.lists(st.integers(0, 6), min_size=len(x), max_size=len(x))), dtype=float)
+    ref_u = sps.mannwhitneyu(x, y, alternative="two-sided", method="auto")
+    got = rank_sum(x, y, n_boot=200)
+    assert got.p_value == pytest.approx(ref_u.pvalue, rel=1e-12, nan_ok=True)
+    d = x - y
+    if np.all(d == 0):
+        assert math.isnan(signed_rank(x, y).p_value)
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref_w = sps.wilcoxon(x, y)
+        w_plus = sps.wilcoxon(x, y, alternative="greater").statistic  # W+ (scipy's one-sided statistic)
+    got = signed_rank(x, y, n_boot=200)
+    assert got.p_value == pytest.approx(ref_w.pvalue, rel=1e-12, nan_ok=True)
+    n_nz = int(np.sum(d != 0))
+    total = n_nz * (n_nz + 1) / 2
+    assert got.effect_size == pytest.approx((2 * w_plus - total) / total)  # (W+ - W-) / (W+ + W-)
