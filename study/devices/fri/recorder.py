@@ -198,7 +198,7 @@ def record_robot_demo(
         meta = {
             "modality": modality,
             "source_device": f"kuka_lwr4plus (FRI 1.x over UDP {remote.host}:{remote.port})",
-            "rate_hz": round(1.0 / cycle_s, 6),
+            "rate_hz": round(1.0 / cycle_s, 3),
             "frame": "base",
             "calibration": "none (tool tip by forward kinematics of the measured joints)",
             "synthetic": bool(synthetic),

@@ -282,6 +282,18 @@ class FriRemote:
             cmd.krl_int[15] = REQUEST_STOP
         return cmd
 
+    @property
+    def stat(self) -> dict[str, float]:
+        """The KRC's latest statistics block and quality (empty before the first measurement)."""
+        if self.last is None:
+            return {}
+        m = self.last.msr
+        return {
+            "quality": int(m.quality), "state": int(m.state), "answer_rate": float(m.answer_rate),
+            "latency_ms": float(m.latency_s) * 1000.0, "jitter_ms": float(m.jitter_s) * 1000.0,
+            "miss_rate": float(m.miss_rate), "miss_counter": int(m.miss_counter),
+        }
+
     # --- helpers built on exchange ------------------------------------------------------------------
     def wait_first(self, timeout_s: float = 5.0) -> Measurement:
         """Block until the first measurement arrives; :class:`FriTimeoutError` with a checklist if none."""
