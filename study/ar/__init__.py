@@ -4,6 +4,7 @@ Tracker frame -> probe tip in {B} (eq. 1) -> RCM-constrained configuration -> fe
 OpenIGTLink TRANSFORMs in the headset frame {H} (``docs/ar-stream.md``), and the M2 recording.
 """
 
+from study.ar.columns import AR_EXTRA_COLUMNS, ArColumns
 from study.ar.feasibility import ArFrame, FeasibilityLimits, RcmEvaluator, probe_shaft_rcm_distance_mm
 from study.ar.live import (
     ArCalibration,
@@ -23,9 +24,11 @@ from study.ar.server import HeadsetServer
 from study.ar.simulated import simulated_probe_frames
 
 __all__ = [
+    "AR_EXTRA_COLUMNS",
     "DEVICE_NAMES",
     "M2_COLUMNS",
     "ArCalibration",
+    "ArColumns",
     "ArFrame",
     "FeasibilityLimits",
     "HeadsetFrames",

@@ -187,12 +187,17 @@ class LiveLoop:
         self.stop()
 
     # -- recording -------------------------------------------------------------------------------
-    def start_recording(self, path: str | Path, meta: dict[str, Any] | None = None) -> M2Recorder:
-        """Record every following frame to a new ``demo-<k>.tsv`` (while streaming goes on)."""
+    def start_recording(self, path: str | Path, meta: dict[str, Any] | None = None, *, rate_hz: float | None = None) -> M2Recorder:
+        """Record every following frame to a new ``demo-<k>.tsv`` (while streaming goes on).
+
+        ``t_s`` follows the device frame numbers at ``rate_hz`` (default: the source's ``rate_hz``,
+        else the sidecar's), see :class:`~study.ar.recorder.M2Recorder`.
+        """
         with self._rec_lock:
             if self._recorder is not None:
                 raise StudyError(f"already recording to {self._recorder.path}; stop that recording first")
-            self._recorder = M2Recorder(path, meta)
+            rate = rate_hz or getattr(self.source, "rate_hz", None) or (meta or {}).get("rate_hz")
+            self._recorder = M2Recorder(path, meta, rate_hz=float(rate) if rate else None)
             return self._recorder
 
     def stop_recording(self, *, clean: bool = True, reason: str = "stopped") -> dict[str, Any] | None:
@@ -342,6 +347,14 @@ class ReplaySource:
         self._next_t: float | None = None
         self._open = False
 
+    @property
+    def connected(self) -> bool:
+        return self._open
+
+    @property
+    def description(self) -> str:
+        return f"{self.name} ({len(self._frames)} frames at {self.rate_hz:g} Hz)"
+
     def connect(self) -> None:
         self._open = True
         self._next_t = time.monotonic()
@@ -469,7 +482,7 @@ def replay_demo(
         raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
     if loop.running:
         raise StudyError("replay_demo: the loop is running live; stop it first (a replay drives it frame by frame)")
-    loop.start_recording(path, meta)
+    loop.start_recording(path, meta, rate_hz=rate_hz)
     try:
         for i, tools in enumerate(frames):
             probe = loop._probe_of(tools)

@@ -39,20 +39,34 @@ class M2Recorder:
     meta : dict
         Sidecar content (modality, source_device, rate_hz, calibration, synthetic, ...);
         ``frame`` defaults to ``base``.
+    rate_hz : float, optional
+        The tracker's frame rate: ``t_s`` then follows the device frame numbers,
+        ``(frame - first) / rate_hz`` (NDI's advice, as the tracker recorder does); without it,
+        ``t_s`` is the host reception time since the first row.
     """
 
-    def __init__(self, path: str | Path, meta: dict[str, Any] | None = None) -> None:
+    def __init__(self, path: str | Path, meta: dict[str, Any] | None = None, *, rate_hz: float | None = None) -> None:
+        if rate_hz is not None and not rate_hz > 0:
+            raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
         meta = {"frame": "base", **(meta or {})}
+        if rate_hz is not None:
+            meta.setdefault("rate_hz", float(rate_hz))
+        self.rate_hz = rate_hz
         self.writer = DemoWriter(path, M2_COLUMNS, meta)
         self.path = self.writer.path
         self._t0: float | None = None
+        self._first_frame: int | None = None
         self.counts: Counter[str] = Counter()
 
     def write(self, frame: ArFrame, *, evaluated: bool = True) -> None:
         """Append one row; ``evaluated=False`` records the position without a verdict."""
         if self._t0 is None:
             self._t0 = frame.host_time_s
-        t = frame.host_time_s - self._t0
+            self._first_frame = frame.frame_number
+        if self.rate_hz is not None:
+            t = (frame.frame_number - self._first_frame) / self.rate_hz
+        else:
+            t = frame.host_time_s - self._t0
         if frame.probe_visible:
             q_wxyz = quaternion_from_matrix(frame.stylus2base_mm[:3, :3])
             tip = frame.tip_in_base_mm

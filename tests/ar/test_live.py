@@ -50,6 +50,7 @@ def test_recorded_m2_demo_carries_joints_and_feasibility(tmp_path, proto, rig, e
     table = read_demo(path, strict=True)
     assert table.columns[:4] == ("t_s", "x_mm", "y_mm", "z_mm")
     np.testing.assert_array_equal(table.column("frame"), np.arange(100, 100 + len(frames)))
+    np.testing.assert_allclose(table.t_s, np.arange(len(frames)) / 60.0, atol=1e-6)  # by the frame numbers
     valid = table.column("valid") > 0.5
     np.testing.assert_array_equal(valid, ~missing)
     np.testing.assert_allclose(table.points_mm[valid], tips[valid], atol=1e-5)  # eq. (1) vs ground truth
@@ -223,3 +224,33 @@ def test_session_provider_records_until_the_operator_stops(tmp_path, proto, rig,
     assert notes["n_rows"] == len(table.data)
     with pytest.raises(StudyError, match="no tracker source"):
         LiveLoop(None, evaluator, headset_frames).start()
+
+
+def test_tracker_recorder_hook_gives_the_same_columns(tmp_path, proto, rig, evaluator, headset_frames):
+    from study.ar.columns import AR_EXTRA_COLUMNS, ArColumns
+    from study.calibration.store import CalibrationSet
+    from study.devices.tracker_recorder import record_tracker_demo
+
+    frames, tips, missing, expect = scripted_stream(proto, rig)
+    cal = CalibrationSet(rig.tip_in_stylus_mm, rig.tracker2base, rig.tracker2headset, {})
+    with HeadsetServer(port=0) as server:
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
+        try:
+            cols = ArColumns(evaluator, headset_frames, server)
+            summary = record_tracker_demo(
+                ReplaySource(frames, 60.0), tmp_path / "demo-1.tsv", seconds=1.0, calibration=cal,
+                meta={"modality": "M2"}, extra_columns=cols.columns, extra=cols,
+            )  # fmt: skip
+            state = client.wait_for_message("ArState", timeout=2.0)
+        finally:
+            client.stop()
+    assert summary.clean_stop and summary.n_rows == 60
+    table = read_demo(tmp_path / "demo-1.tsv", strict=True)
+    assert set(AR_EXTRA_COLUMNS) <= set(table.columns)
+    np.testing.assert_array_equal(table.column("feasible"), expect[:60])
+    robot = LWR4(tool_length_m=proto.tool.shaft_length_mm / 1000.0)
+    q = np.column_stack([table.column(f"q{i}_rad") for i in range(1, 8)])
+    for row in np.flatnonzero(table.column("feasible") == 1):
+        np.testing.assert_allclose(robot.tool_tip(q[row]) * 1000.0, table.points_mm[row], atol=0.01)
+    assert cols.summary()["n_feasible"] == int(expect[:60].sum())
+    assert state is not None
