@@ -32,7 +32,6 @@ from study.ar.messages import (
     UNITS,
     parse_state,
 )
-from study.geometry import transform_points
 
 __all__ = ["HologramClient", "HologramScene", "gmr_tube_mesh"]
 
