@@ -445,7 +445,7 @@ def reproduce(
     q0: np.ndarray,
     *,
     robot: LWR4 | None = None,
-    period_s: float = 0.001,
+    period_s: float | None = None,
     settings: ControllerSettings | None = None,
 ) -> ReproductionRun:
     """Reproduce a learned trajectory X_d under the RCM constraint (Sec. II-E, eqs. 13-15).
@@ -467,8 +467,8 @@ def reproduce(
         Warm start for the manual insertion (rad), e.g. the protocol's ``home_deg``.
     robot : LWR4, optional
         Default ``LWR4(0.300)``, the protocol's 300 mm shaft.
-    period_s : float
-        Control period (s); overrides ``settings.period_s``.
+    period_s : float, optional
+        Control period (s); overrides ``settings.period_s`` (default 0.001 s, FRI's 1 ms cycle).
     settings : ControllerSettings, optional
 
     Returns
@@ -483,7 +483,9 @@ def reproduce(
     """
     t_in, X, rcm, q0 = _check_inputs(t_s, desired_mm, rcm_mm, q0)
     robot = robot or LWR4(DEFAULT_TOOL_LENGTH_M)
-    settings = replace(settings or ControllerSettings(), period_s=period_s)
+    settings = settings or ControllerSettings()
+    if period_s is not None:
+        settings = replace(settings, period_s=float(period_s))
     rcm_m = rcm / 1000.0
     t, xd, vd = resample_desired(t_in, X, settings.period_s)
 

@@ -286,9 +286,12 @@ def solve_rcm_ik(
         it += it2
         if converged2 or err2 < err:
             q, st, converged, cold_start = q2, st2, converged2, True
-    tip_err = float(np.linalg.norm(st.tip_m - target))
-    rcm_err = float(rcm_distance(rcm, st.tip_m, st.axis))
-    depth = float(insertion_depth(rcm, st.tip_m, st.axis))
+    d_tip = st.tip_m - target
+    tip_err = float(np.sqrt(d_tip @ d_tip))
+    u1 = st.tip_m - rcm
+    c = _cross(u1, st.axis)
+    rcm_err = float(np.sqrt(c @ c))  # eq. (17), the axis is unit length
+    depth = float(u1 @ st.axis)
     at_limit = np.abs(q) >= limits - 1e-9
     if not converged:
         if at_limit.any():
@@ -315,6 +318,7 @@ def _iterate(
 ) -> tuple[np.ndarray, ChainState, bool, int, float]:
     """Damped Newton on [tip (3); shaft direction (2)] from ``q``; returns (q, state, converged, iterations, error)."""
     eye5 = damping * damping * np.eye(5)
+    tol2 = tolerance_m * tolerance_m
     clamped = np.zeros(7, dtype=bool)
     best_err, best_q, stalled = np.inf, q, 0
     it = 0
@@ -323,7 +327,7 @@ def _iterate(
         e_p = target - st.tip_m
         a = st.axis
         cross = _cross(a, a_des)
-        sin_t = np.linalg.norm(cross)
+        sin_t = float(np.sqrt(cross @ cross))
         cos_t = float(a @ a_des)
         if sin_t > 1e-12:
             e_o = cross * (np.arctan2(sin_t, cos_t) / sin_t)  # rotation vector taking a to a_des
@@ -331,14 +335,15 @@ def _iterate(
             e_o = _perp_basis(a)[0] * np.pi
         else:
             e_o = np.zeros(3)
-        if np.linalg.norm(e_p) <= tolerance_m and np.linalg.norm(_cross(st.tip_m - rcm, a)) <= tolerance_m:
+        off = _cross(st.tip_m - rcm, a)
+        if e_p @ e_p <= tol2 and off @ off <= tol2:
             return q, st, True, it - 1, 0.0
         B = _perp_basis(a)
         J = np.empty((5, 7))
         J[:3] = st.tip_jacobian()
         J[3:] = B @ st.joint_axes.T
         e = np.concatenate([e_p, B @ e_o])
-        err = float(np.linalg.norm(e))
+        err = float(np.sqrt(e @ e))
         if err < best_err:
             best_q = q
         if err < 0.99 * best_err:
@@ -353,7 +358,10 @@ def _iterate(
         Jc = J
         for _ in range(7):
             dq = Jc.T @ np.linalg.solve(Jc @ Jc.T + eye5, e)
-            over = (~clamped) & (np.abs(q + dq) > limits) & (dq * q > 0)
+            q_new = q + dq
+            if np.all(np.abs(q_new) <= limits):
+                break
+            over = (~clamped) & (np.abs(q_new) > limits)  # q is inside: crossing means moving outwards
             if not over.any():
                 break
             clamped |= over

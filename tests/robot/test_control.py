@@ -172,3 +172,14 @@ def test_damped_pinv_fast_paths_agree_with_the_general_one():
             if scale == 1.0:  # no damping away from singularities: the exact pseudo-inverse of eq. (13)
                 assert lam_a == 0.0
                 np.testing.assert_allclose(a, np.linalg.pinv(J), atol=1e-10)
+
+
+def test_control_period_is_honoured(proto, robot, trajectory):
+    t, X = trajectory(proto, n=30)
+    t, X = t[:4], X[:4]
+    q0 = np.radians(proto.robot.home_deg)
+    run = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot, period_s=0.004)
+    np.testing.assert_allclose(np.diff(run.t_s), 0.004, atol=1e-12)
+    run = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot, settings=ControllerSettings(period_s=0.002))
+    np.testing.assert_allclose(np.diff(run.t_s), 0.002, atol=1e-12)
+    assert run.e_tra_max_mm <= 0.1 and run.e_rcm_max_mm <= 0.5
