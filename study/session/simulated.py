@@ -7,20 +7,29 @@ The simulated setup (:meth:`SimulatedStudy.providers`) has a provider for every 
 * demonstrations: the participant model sampled at each device's rate (below);
 * NASA-TLX: the answer model of :mod:`study.sim.tlx_model`;
 * learning: :func:`study.learning.store.learn_for_participant` (GMM/GMR) on the accepted demos;
-* reproduction: the RCM-constrained controller (:func:`study.robot.control.reproduce`) on the learned
-  trajectory, in simulation, written with :func:`study.robot.runfile.write_run`.
+* reproduction: :func:`study.sim.scene_reproduce.reproduce_for_participant` (the RCM-constrained
+  controller on the learned trajectory, its PyBullet replay check and, optionally, the replay video).
 
 :class:`SimulatedStudy` derives each participant's traits (:mod:`study.sim.participant`) and TLX
 answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudonym, so a resumed
-session continues with the same simulated person.  Its demonstration provider samples the model's
-motion at the modality's device rate (FRI cycle for M1, tracker rate for M2) and writes it through
-:class:`study.data.DemoWriter`, with each device's measurement noise and, for the tracker, missing
-frames while the markers are occluded.  It does not go through the device wire protocols: it stands
-in until the CAPI/FRI recorders are wired as providers (``docs/session.md``), and its sidecars say so.
+session continues with the same simulated person.  The demonstrations:
 
-Everything written is marked synthetic.  With ``time_scale`` the samples are written at the pace of a
-real recording (``1.0``) or that many times faster, and the stop event is honoured mid-demo, like a
-device recorder; without it, a demonstration is written as fast as the disk allows.
+* M2 (tracked probe): the model's probe-marker poses on the simulated rig with the tracker's noise,
+  at its rate, MISSING while the markers are occluded, fed through the AR live loop's per-frame
+  path (:func:`study.ar.live.replay_demo`: tip by eq. (1) through the session's calibration, the
+  RCM-constrained configuration and its feasibility, the M2 recorder);
+* M1 (hand-guided robot): with ``robot_over_fri`` the virtual KRC process over FRI on loopback,
+  recorded by the FRI recorder (:func:`study.sim.krc.process.simulated_robot_demo`, real time);
+  otherwise the model with the arm's response (:func:`study.sim.participant.arm_response`) and the
+  robot's measurement noise at the FRI rate, written through :class:`study.data.DemoWriter`.
+
+The tracker is not reached over CAPI here (the live-loop replay takes the frames the CAPI client
+would deliver); sidecars name the path each recording took in ``source_device``.
+
+Everything written is marked synthetic.  With ``time_scale`` the model's samples are written at the
+pace of a real recording (``1.0``) or that many times faster, and the stop event is honoured
+mid-demo, like a device recorder (M2 then takes the model path too, with the same eq. (1) mapping
+but without the live loop's columns); without it, a demonstration is written as fast as it goes.
 """
 
 from __future__ import annotations
@@ -75,13 +84,19 @@ class SimulatedStudy:
         None: write demos as fast as possible; 1.0: at the pace of a real recording; 10: ten times
         faster than real time.
     fri_noise_rms_mm : float
-        Measurement noise of the robot tip (M1).
+        Measurement noise of the robot tip (M1) when it is not recorded over FRI.
+    robot_over_fri : bool
+        Record M1 from the virtual KRC over FRI on loopback (real time: about 25 s per demo).
+    replay_videos : bool
+        Also render each reproduction's ``replay-<k>.gif`` (about 2 s each).
     """
 
     protocol: Protocol
     seed: int = 0
     time_scale: float | None = None
     fri_noise_rms_mm: float = FRI_POSITION_NOISE_RMS_MM
+    robot_over_fri: bool = False
+    replay_videos: bool = False
     _contour: np.ndarray | None = field(default=None, init=False, repr=False)
 
     # -- people ---------------------------------------------------------------------------
@@ -158,52 +173,129 @@ class SimulatedStudy:
         return {k: summary.get(k) for k in ("n_components", "demos", "mean_duration_s", "max_std_mm")}
 
     def reproduce(self, request: ReproductionRequest) -> Mapping[str, Any]:
-        """Reproduce X_d under the RCM in simulation and write ``run-<k>`` (a ``reproduce`` provider).
+        """Reproduce X_d under the RCM in simulation, check it in the PyBullet scene and write
+        ``run-<k>`` (a ``reproduce`` provider, :func:`study.sim.scene_reproduce.reproduce_for_participant`).
 
         A trajectory the controller cannot start (no feasible manual insertion) is a result, not a
         crash: it is returned as ``{"reproduced": False, "reason": ...}`` and logged.
         """
-        from study.learning.store import read_trajectory_tsv
-        from study.robot.control import reproduce
         from study.robot.errors import ReproductionError
-        from study.robot.runfile import run_path, write_run
+        from study.robot.runfile import run_path
+        from study.sim.scene_reproduce import reproduce_for_participant
 
-        t_s, desired_mm, _ = read_trajectory_tsv(request.gmr_path)
-        q0 = np.radians(self.protocol.robot.home_deg)
-        try:
-            run = reproduce(t_s, desired_mm, self.protocol.rcm.point_mm, q0, period_s=self.protocol.robot.control_period_ms / 1000.0)
-        except ReproductionError as exc:
-            log.warning("%s: %s", request.gmr_path, exc)
-            return {"reproduced": False, "reason": str(exc)}
-        request.out_dir.mkdir(parents=True, exist_ok=True)
         k = 1
         while run_path(request.out_dir, k).exists():
             k += 1
-        path = run_path(request.out_dir, k)
-        source = request.gmr_path.relative_to(request.data_root).as_posix()
-        write_run(
-            run, path,
-            {"source": source, "participant_id": request.participant.participant_id, "modality": request.modality.id, "synthetic": True},
-            decimate=10,
-        )
-        summary = run.summary()
+        try:
+            summary = reproduce_for_participant(
+                request.gmr_path, request.out_dir, self.protocol, k=k, replay=self.replay_videos,
+                meta={"participant_id": request.participant.participant_id, "modality": request.modality.id},
+            )
+        except ReproductionError as exc:
+            log.warning("%s: %s", request.gmr_path, exc)
+            return {"reproduced": False, "reason": str(exc)}
         return {
             "reproduced": True,
-            "run": path.relative_to(request.data_root).as_posix(),
-            **{k: summary[k] for k in ("e_tra_max_mm", "e_rcm_max_mm", "completed")},
+            "run": run_path(request.out_dir, k).relative_to(request.data_root).as_posix(),
+            **{key: summary.get(key) for key in ("e_tra_max_mm", "e_rcm_max_mm", "completed")},
+            "replay_check_ok": (summary.get("check") or {}).get("ok"),
         }
-
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
-        """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider)."""
+        """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider).
+
+        M1: over FRI from the virtual KRC if ``robot_over_fri``, else the model with the arm's
+        response.  M2 (unpaced, with a complete calibration): through the AR live loop
+        (:func:`study.ar.live.replay_demo`), every frame solved under the RCM and recorded with the
+        loop's joint and feasibility columns.  Otherwise the model's samples through eq. (1).
+        """
         pid = request.participant.participant_id
         modality = request.modality
-        rate, noise_rms, source = self.device(modality)
         rng = self.rng("demo", pid, modality.id, request.demo_number)
         traits = self.traits(pid)
+        if "robot" in modality.devices and self.robot_over_fri:
+            return self._record_over_fri(request, traits, rng)
         motion = demonstrate(
             self.contour_mm, self.protocol.rcm.point_mm, traits, modality.name, rng,
             repetition=request.repetition, rate_hz=MOTION_RATE_HZ,
         )
+        if "tracker" in modality.devices and self.time_scale is None and self._ar_calibration(request) is not None:
+            return self._record_through_live_loop(request, motion, traits, rng)
+        return self._record_model(request, motion, traits, rng)
+
+    def _simulation_meta(self, traits: ParticipantTraits, noise_rms: float, positions: str) -> dict[str, Any]:
+        return {
+            "model": "study.sim.participant",
+            "measurement_noise_rms_mm": noise_rms,
+            "seed": self.seed,
+            "traits": {
+                "speed_factor": traits.speed_factor,
+                "precision_factor": traits.precision_factor,
+                "tremor_factor": traits.tremor_factor,
+                "learning_rate": traits.learning_rate,
+            },
+            "positions": positions,
+        }
+
+    def _ar_calibration(self, request: DemoRequest) -> Any:
+        from study.calibration.store import load_calibration
+
+        if not request.calibration_path.exists():
+            return None
+        cal = load_calibration(request.calibration_path)
+        if cal.tracker2base is None or cal.tip_in_stylus_mm is None or cal.tracker2headset is None:
+            return None
+        from study.ar.live import ArCalibration
+
+        return ArCalibration.from_file(request.calibration_path)
+
+    def _record_through_live_loop(self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+        """M2 through the AR live loop's per-frame path (solve, verdict, record), unpaced."""
+        from study.ar.live import ReplaySource, live_loop_for, replay_demo
+        from study.ar.simulated import simulated_probe_frames
+        from study.devices.base import FrameStatus, PoseFrame
+        from study.sim.rig import SimulatedRig
+
+        rate, noise_rms, _ = self.device(request.modality)
+        calibration = self._ar_calibration(request)
+        frames = simulated_probe_frames(motion, SimulatedRig.default(), rate, rng, noise_rms_mm=noise_rms, first_frame=int(rng.integers(1000, 100000)))
+        hidden = motion.occluded_at(np.arange(len(frames)) / rate)
+        for i in np.flatnonzero(hidden):  # markers hidden: the tracker reports the probe MISSING
+            f = frames[i][0]
+            frames[i] = [PoseFrame(f.frame_number, f.host_time_s, f.tool_id, None, float("nan"), FrameStatus.MISSING)]
+        loop = live_loop_for(ReplaySource([], rate), self.protocol, calibration)
+        rel_cal = request.calibration_path.relative_to(request.data_root).as_posix()
+        meta = {
+            **request.sidecar,
+            "source_device": f"{self.protocol.tracker.type} probe (simulated participant model, AR live loop replay, no CAPI link)",
+            "rate_hz": rate,
+            "calibration": rel_cal,
+            "synthetic": True,
+            "simulation": self._simulation_meta(
+                traits, noise_rms, "probe marker pose on the simulated rig with tracker noise, mapped by eq. (1) through the session's calibration"
+            ),
+        }
+        side = replay_demo(loop, frames, request.path, meta, rate_hz=rate)
+        return {
+            "duration_s": (side.get("n_rows", 1) - 1) / rate,
+            "stopped_early": False,
+            "invalid_fraction": (side.get("n_invalid") or 0) / max(side.get("n_rows") or 1, 1),
+            "fraction_feasible": (side.get("feasibility") or {}).get("fraction_feasible"),
+        }
+
+    def _record_over_fri(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+        """M1 from the virtual KRC process over FRI on loopback, in real time."""
+        from study.sim.krc.process import simulated_robot_demo
+
+        summary, report = simulated_robot_demo(
+            request.path, traits, int(rng.integers(0, 2**31 - 1)), repetition=request.repetition,
+            cycle_ms=self.protocol.robot.fri_cycle_ms, protocol=self.protocol.path, modality=request.modality.id,
+            extra_meta={**request.sidecar, "calibration": "none"},
+        )
+        return {"krc_answer_rate": report.get("answer_rate") if isinstance(report, dict) else None}
+
+    def _record_model(self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+        modality = request.modality
+        rate, noise_rms, source = self.device(modality)
         if "robot" in modality.devices:
             motion = arm_response(motion)  # the arm's inertia between the hand and the measured tip
         t = np.arange(0.0, motion.duration_s, 1.0 / rate)
@@ -222,21 +314,11 @@ class SimulatedStudy:
             "frame": "base",
             "calibration": calibration,
             "synthetic": True,
-            "simulation": {
-                "model": "study.sim.participant",
-                "measurement_noise_rms_mm": noise_rms,
-                "seed": self.seed,
-                "traits": {
-                    "speed_factor": traits.speed_factor,
-                    "precision_factor": traits.precision_factor,
-                    "tremor_factor": traits.tremor_factor,
-                    "learning_rate": traits.learning_rate,
-                },
-                "positions": (
-                    "true tip in {B} plus measurement noise" if calibration == "none"
-                    else "marker pose measured in {N} with noise, mapped by eq. (1) through the session's calibration"
-                ),
-            },
+            "simulation": self._simulation_meta(
+                traits, noise_rms,
+                "true tip in {B} plus measurement noise" if calibration == "none"
+                else "marker pose measured in {N} with noise, mapped by eq. (1) through the session's calibration",
+            ),
         }
         frame0 = int(rng.integers(1000, 100000))
         stopped = False

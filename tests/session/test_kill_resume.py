@@ -51,7 +51,7 @@ def test_kill_9_mid_demo_then_resume(tmp_path, make_protocol, root):
     assert cut_rows >= 500
 
     sim = SimulatedStudy(protocol, seed=0)
-    runner = SessionRunner(root, protocol, "sub-01", sim.providers())
+    runner = SessionRunner(root, protocol, "sub-01", sim.providers(learn=False, reproduce=False))  # demos are what matters here
     found = runner.resume()
     assert found["interrupted"] == ["sub-01/M1/demo-2.tsv"] and found["first_step"] == "demos:M1"
     assert runner.state is SessionState.READY and runner.status()["accepted"]["M1"] == 1
