@@ -30,6 +30,7 @@ import shutil
 import socket
 import sys
 import time
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -211,6 +212,7 @@ class _Stats:
     last_frame: int | None = None
     last_new_s: float = 0.0
     gaps: list[tuple[int, int]] = field(default_factory=list)
+    phase: deque = field(default_factory=lambda: deque(maxlen=120))  # t_observed - frame * period
 
 
 class PolarisTracker:
@@ -353,8 +355,9 @@ class PolarisTracker:
             raise DeviceError(f"{self.config.describe()}: read() before connect()")
         period = 1.0 / self.config.rate_hz
         deadline = time.monotonic() + timeout_s
-        # sleep until just before the next frame is due, then poll at a tenth of the period
-        due = self._stats.last_new_s + 0.85 * period - time.monotonic()
+        # sleep until the next frame is due on the device's clock (estimated from the frame numbers),
+        # then poll every millisecond until it is there
+        due = self._next_due_s() - time.monotonic()
         if due > 0:
             time.sleep(min(due, timeout_s))
         while True:
@@ -367,7 +370,19 @@ class PolarisTracker:
                     f"{self.config.describe()}: no new frame for {timeout_s:.1f} s (the frame number stays at "
                     f"{self._stats.last_frame}); is the tracker still tracking?"
                 )
-            time.sleep(min(period / 10.0, deadline - now))
+            time.sleep(min(max(period / 20.0, 0.0005), deadline - now))
+
+    def _next_due_s(self) -> float:
+        """Host time at which the frame after the last one is expected (device clock estimate)."""
+        stats = self._stats
+        if stats.last_frame is None or not stats.phase:
+            return 0.0
+        period = 1.0 / self.config.rate_hz
+        # each observation bounds the device's frame-0 time from above; the minimum over the last
+        # couple of seconds is the estimate (a window, so that a slow device clock is followed).
+        # Polling starts 1.5 ms early: a poll that still finds the old frame is what keeps the
+        # estimate honest (polling only at the estimate would never see a frame earlier than it)
+        return min(stats.phase) + (stats.last_frame + 1) * period - 0.0015
 
     def _poll(self) -> list[PoseFrame] | None:
         import ndicapy
@@ -405,6 +420,7 @@ class PolarisTracker:
             log.warning("%s: %d frame(s) dropped between %d and %d", self.config.describe(), gap, stats.last_frame, frame)
         stats.last_frame = frame
         stats.last_new_s = host_time
+        stats.phase.append(host_time - frame / self.config.rate_hz)
         stats.frames += 1
         get_status = ndicapy.ndiGetBXPortStatus if self._binary else ndicapy.ndiGetTXPortStatus
         out = []

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -219,23 +220,34 @@ def record_tracker_demo(
     crc_errors = consecutive_crc = 0
     first_frame = last_frame = None
     reason, clean = "stopped", True
+    # a reader thread polls the device so that a slow write (the writer's periodic fsync, a busy disk)
+    # never makes the recorder miss a device frame; the queue is normally empty
+    inbox: queue.Queue = queue.Queue()
+    halt = threading.Event()
+    reader = threading.Thread(target=_read_into, args=(source, inbox, halt, read_timeout_s), name="tracker-reader", daemon=True)
+    reader.start()
     try:
         while True:
             if stop_event is not None and stop_event.is_set():
                 break
             try:
-                frames = source.read(read_timeout_s)
-            except CapiCrcError as exc:
+                item = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if isinstance(item, CapiCrcError):
                 crc_errors += 1
                 consecutive_crc += 1
-                log.warning("%s", exc)
+                log.warning("%s", item)
                 if consecutive_crc >= max_consecutive_crc_errors:
-                    reason, clean = f"device lost: {consecutive_crc} replies in a row failed their CRC ({exc})", False
+                    reason, clean = f"device lost: {consecutive_crc} replies in a row failed their CRC ({item})", False
                     break
                 continue
-            except DeviceError as exc:
-                reason, clean = f"device lost: {exc}", False
+            if isinstance(item, DeviceError):
+                reason, clean = f"device lost: {item}", False
                 break
+            if isinstance(item, BaseException):
+                raise item
+            frames = item
             consecutive_crc = 0
             probe = next((f for f in frames if f.tool_id == tool_id), None)
             if probe is None:
@@ -265,9 +277,11 @@ def record_tracker_demo(
         reason = "stopped (interrupted by the operator)"
     except BaseException as exc:
         writer.close(clean=False, reason=f"{type(exc).__name__}: {exc}")
+        _stop_reader(reader, halt, read_timeout_s)
         if close_source:
             _close_quietly(source)
         raise
+    _stop_reader(reader, halt, read_timeout_s)
     dropped = int(getattr(source, "frames_dropped", 0) or 0)
     if frames_seen:
         gaps = np.diff(np.asarray(frames_seen))
@@ -304,6 +318,25 @@ def record_tracker_demo(
         written_s=np.asarray(written),
         receive_to_disk_ms=lat,
     )
+
+
+def _read_into(source: PoseSource, inbox: queue.Queue, halt: threading.Event, timeout_s: float) -> None:
+    """Reader thread: device frames (or the error that ended reading) into ``inbox``."""
+    while not halt.is_set():
+        try:
+            inbox.put(source.read(timeout_s))
+        except CapiCrcError as exc:
+            inbox.put(exc)
+        except BaseException as exc:
+            inbox.put(exc)
+            return
+
+
+def _stop_reader(reader: threading.Thread, halt: threading.Event, timeout_s: float) -> None:
+    halt.set()
+    reader.join(timeout_s + 2.0)  # the source must not be closed while a read is in flight
+    if reader.is_alive():
+        log.warning("the tracker reader thread did not stop within %.1f s", timeout_s + 2.0)
 
 
 def _close_quietly(source: PoseSource) -> None:

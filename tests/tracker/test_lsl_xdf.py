@@ -38,7 +38,7 @@ def test_outlet_to_inlet_to_recorder(tmp_path):
 
     def publish():
         time.sleep(0.2)
-        for k in range(1, 31):
+        for k in range(1, 41):  # ten more than recorded, so the reader is not left waiting
             outlet.push(_frames(k))
             time.sleep(0.02)
 

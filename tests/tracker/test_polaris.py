@@ -24,12 +24,11 @@ def _config(sim, roms, rate_hz):
     return PolarisConfig(kind="polaris", rom_files=roms, serial_port=sim.pty_name, rate_hz=rate_hz)
 
 
-@pytest.mark.parametrize("transport", ["tcp", "pty"])
-def test_driver_frames_follow_the_scenario_with_statuses(simulator, roms, transport):
+def test_driver_frames_follow_the_scenario_with_statuses(simulator, roms):
     # out of volume and occluded episodes scripted on the simulator's clock, then normal tracking
     config = ScenarioConfig(model="vicra", rate_hz=40.0, seed=11, out_of_volume_s=((0.0, 1.0),),
                             occlusions_s=((1.0, 1.5),))
-    sim = simulator(config, transport)
+    sim = simulator(config, "tcp")  # (the pty path is covered with the bare client in test_real_client)
     truth = TrackerScenario(config)
     tracker = PolarisTracker(_config(sim, roms, 40.0))
     assert isinstance(tracker, PoseSource)
