@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--bind", default=None, help="address to listen on (default: the protocol's, 127.0.0.1)")
     p.add_argument("--units", choices=("m", "mm"), default=None, help="translation unit on the wire (default: the protocol's, m)")
     p.add_argument("--calibration", type=Path, default=None, help="calibration.json (default: the simulated rig's ground truth)")
-    p.add_argument("--rate-hz", type=float, default=None, help="tracker frame rate (default: the protocol's; 60 for 'sim')")
+    p.add_argument("--rate-hz", type=float, default=None, help="tracker frame rate (default: the protocol's; for 'sim' the model's)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
     p.add_argument("--record", type=Path, default=None, help="also record an M2 demo TSV (a new demo-<k>.tsv)")
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
@@ -75,28 +75,29 @@ def _run_stream(args: argparse.Namespace) -> int:
 
     proto = load_protocol(args.protocol)
     kind, where, tcp_port = _parse_tracker(args.tracker)
+    # the simulated rig of the protocol's tracker model (the simulators place the camera per model)
+    model = "vega" if proto.tracker.type == "polaris_vega" else "vicra"
     sim = None
     if kind == "sim":
         from study.sim.capi import ScenarioConfig, start_simulator
 
-        sim = start_simulator(ScenarioConfig(model="vega", protocol=str(proto.path)), port=0)
+        sim = start_simulator(ScenarioConfig(model=model, rate_hz=args.rate_hz, protocol=str(proto.path)), port=0)
         kind, where, tcp_port = "tcp", "127.0.0.1", sim.port
-        rate = args.rate_hz or sim.scenario.frame_rate_hz
-        print(f"tracker simulator (Polaris Vega, CAPI over TCP) started on 127.0.0.1:{sim.port}")
+        rate = sim.scenario.frame_rate_hz
+        print(f"tracker simulator ({sim.scenario.tracker_model.name} at {rate:g} Hz, CAPI over TCP) started on 127.0.0.1:{sim.port}")
     else:
         rate = args.rate_hz or proto.tracker.rate_hz
     try:
         if kind == "tcp":
             config = PolarisConfig.from_protocol(proto, host=where, port=tcp_port, rate_hz=rate)
-            model = "vega"
         else:
             config = PolarisConfig.from_protocol(proto, serial_port=where, rate_hz=rate)
-            model = "vicra"
         if args.calibration is not None:
             calibration = ArCalibration.from_file(args.calibration)
         else:
             calibration = ArCalibration.from_rig(rig_for_model(model))
-            print("no --calibration: using the simulated rig's ground truth (for the real rig pass calibration.json)")
+            print(f"no --calibration: using the simulated rig's ground truth (Polaris {model.title()} placement); "
+                  "for the real rig pass calibration.json")
         server = HeadsetServer(
             args.port if args.port is not None else proto.headset.igtl_port, args.bind or proto.headset.bind_address
         )
