@@ -264,3 +264,34 @@ def test_out_dir_in_data_root_is_refused(tree):
 
     with pytest.raises(StudyError, match="data root itself"):
         build_report(tree, tree)
+
+
+def test_cut_discarded_tracker_frame_and_no_consent(make_tree, tmp_path):
+    import json
+
+    from study.data import read_participants, write_participants
+
+    root = make_tree("flags", n_participants=3, n_demos=2, runs=False, calibration=False)
+    side = root / "sub-01" / "M1" / "demo-1.json"
+    meta = json.loads(side.read_text(encoding="utf-8"))
+    side.write_text(json.dumps({**meta, "clean_stop": False, "stop_reason": "device lost: FRI timeout"}), encoding="utf-8")
+    side = root / "sub-01" / "M2" / "demo-2.json"
+    meta = json.loads(side.read_text(encoding="utf-8"))
+    side.write_text(json.dumps({**meta, "discarded": True, "stop_reason": "discarded: probe slipped"}), encoding="utf-8")
+    side = root / "sub-02" / "M2" / "demo-1.json"
+    meta = json.loads(side.read_text(encoding="utf-8"))
+    side.write_text(json.dumps({**meta, "frame": "tracker"}), encoding="utf-8")
+    parts = read_participants(root)
+    parts[2] = type(parts[2])(**{**parts[2].__dict__, "consent": False})
+    write_participants(root, parts)
+    (root / "sub-02" / "scratch").mkdir()
+    summary = build_report(root, tmp_path / "out_flags", n_boot=200, figures=False)
+    why = dict(summary.skipped)
+    assert "clean_stop false" in why["sub-01/M1/demo-1.tsv"] and "FRI timeout" in why["sub-01/M1/demo-1.tsv"]
+    assert "discarded by the operator" in why["sub-01/M2/demo-2.tsv"]
+    assert "consent" in why["sub-03"]
+    m = pd.read_csv(tmp_path / "out_flags" / "metrics.csv")
+    assert set(m.participant_id) == {"sub-01", "sub-02"} and len(m) == 8 - 2
+    notes = " ".join(summary.results.data.notes)
+    assert "tracker frame" in notes and "sub-02/scratch/" in notes
+    assert summary.results.data.modalities == ("M1", "M2")
