@@ -280,12 +280,7 @@ class LiveLoop:
 
     def _handle(self, batch: list[tuple[int, float, PoseFrame | None]]) -> None:
         self.stats.frames_received += len(batch)
-        with self._rec_lock:
-            rec = self._recorder
-        for number, host_time, probe in batch[:-1]:  # older frames that piled up: record, do not solve
-            self.stats.frames_skipped += 1
-            if rec is not None:
-                rec.write(self._unsolved(number, host_time, probe), evaluated=False)
+        self.stats.frames_skipped += len(batch) - 1  # older frames that piled up: recorded, not solved
         number, host_time, probe = batch[-1]
         ok = probe is not None and probe.status is FrameStatus.OK and probe.pose_mm is not None
         frame = self.evaluator.evaluate(
@@ -306,8 +301,13 @@ class LiveLoop:
         if self.stats.latency_s is not None:
             self.stats.latency_s.append(time.monotonic() - host_time)
         self.latest = frame
-        if rec is not None:
-            rec.write(frame)
+        # under the lock, so that an operator's stop never closes the file between two rows of a batch
+        with self._rec_lock:
+            rec = self._recorder
+            if rec is not None:
+                for n, t, p in batch[:-1]:
+                    rec.write(self._unsolved(n, t, p), evaluated=False)
+                rec.write(frame)
         if self.on_frame is not None:
             self.on_frame(frame)
 

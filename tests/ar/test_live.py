@@ -254,3 +254,21 @@ def test_tracker_recorder_hook_gives_the_same_columns(tmp_path, proto, rig, eval
         np.testing.assert_allclose(robot.tool_tip(q[row]) * 1000.0, table.points_mm[row], atol=0.01)
     assert cols.summary()["n_feasible"] == int(expect[:60].sum())
     assert state is not None
+
+
+def test_a_solver_that_falls_behind_skips_solves_but_records_every_frame(tmp_path, proto, rig, evaluator, headset_frames):
+    import time as _time
+
+    frames, tips, missing, _ = scripted_stream(proto, rig)
+    # a slow consumer (20 ms per solved frame) behind a 200 Hz source: frames pile up between solves
+    loop = LiveLoop(ReplaySource(frames, 200.0), evaluator, headset_frames, on_frame=lambda f: _time.sleep(0.02))
+    side = run_live_demo(loop, tmp_path / "demo-1.tsv", {"modality": "M2"})
+    loop.stop()
+    table = read_demo(tmp_path / "demo-1.tsv", strict=True)
+    assert side["clean_stop"] and len(table.data) == len(frames)  # nothing measured was lost
+    np.testing.assert_array_equal(table.column("frame"), np.arange(100, 100 + len(frames)))
+    valid = table.column("valid") > 0.5
+    np.testing.assert_allclose(table.points_mm[valid], tips[valid], atol=1e-5)
+    not_solved = np.isnan(table.column("feasible"))
+    assert loop.stats.frames_skipped == not_solved.sum() > len(frames) // 2
+    assert side["feasibility"]["by_status"]["not_evaluated"] == not_solved.sum()
