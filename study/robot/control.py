@@ -37,7 +37,7 @@ from scipy.interpolate import make_interp_spline
 
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_state
-from study.robot.rcm import RcmIkResult, rcm_distance, solve_rcm_ik
+from study.robot.rcm import RcmIkResult, _perp_basis, rcm_distance, solve_rcm_ik
 
 __all__ = [
     "ControllerSettings",
@@ -185,14 +185,6 @@ class StepResult:
     damping: float  # lambda of the primary task
     saturated: bool  # the command was scaled down to the velocity limits
     scale: float  # that scale factor (1.0 = none)
-
-
-def _perp_basis(a: np.ndarray) -> np.ndarray:
-    x, y, z = float(a[0]), float(a[1]), float(a[2])
-    u = (0.0, z, -y) if abs(x) < 0.9 else (-z, 0.0, x)
-    n = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) ** 0.5
-    u = (u[0] / n, u[1] / n, u[2] / n)
-    return np.array([u, (y * u[2] - z * u[1], z * u[0] - x * u[2], x * u[1] - y * u[0])])
 
 
 _EYE7 = np.eye(7)
@@ -396,7 +388,7 @@ class ReproductionRun:
         }
 
 
-def _check_inputs(t_s, desired_mm, rcm_mm, q0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _check_inputs(t_s: Any, desired_mm: Any, rcm_mm: Any, q0: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     t = np.asarray(t_s, dtype=float)
     X = np.asarray(desired_mm, dtype=float)
     rcm = np.asarray(rcm_mm, dtype=float)

@@ -188,7 +188,8 @@ def solve_rcm_ik(
     is the minimum-norm (damped) solution, so the free elbow swivel and the A7 roll stay as close
     to ``q_prev`` as the task allows.  Joint limits (minus ``q_limit_margin_rad``) are enforced by
     clamping: a joint that reaches its limit is held there and its column removed, and the rest
-    of the arm solves the task without it.
+    of the arm solves the task without it.  If the warm start does not converge (a far or
+    singular previous frame), the solver restarts once from a geometric seed (``cold_start``).
 
     Parameters
     ----------
@@ -249,11 +250,11 @@ def solve_rcm_ik(
             reasons.append(
                 (RcmStatus.INSERTION_DEPTH, f"the tip target is outside the body, {depth_wanted * 1e3:.1f} mm from the RCM on the outer side of the wall")
             )
-    if reasons:
-        pass  # outside the body: already reported
-    elif a_des is None or depth_wanted >= L:
+    if reasons:  # outside the body: already said
+        pass
+    elif depth_wanted >= L:
         reasons.append(
-            (RcmStatus.INSERTION_DEPTH, f"the tip target is {depth_wanted * 1e3:.1f} mm from the RCM; the shaft is {L * 1e3:.0f} mm long")
+            (RcmStatus.INSERTION_DEPTH, f"the tip target is {depth_wanted * 1e3:.1f} mm beyond the RCM; the shaft is {L * 1e3:.0f} mm long")
         )
     elif not lo_d <= depth_wanted <= hi_d:
         reasons.append(

@@ -111,7 +111,7 @@ def test_singular_warm_start_still_solves(proto, robot):
     [
         ((0.0, 0.0, -0.010), RcmStatus.INSERTION_DEPTH, r"insertion depth 10\.0 mm is outside \[20, 220\] mm"),
         ((0.0, 0.0, -0.250), RcmStatus.INSERTION_DEPTH, r"insertion depth 250\.0 mm"),
-        ((0.0, 0.0, -0.320), RcmStatus.INSERTION_DEPTH, r"the shaft is 300 mm long"),
+        ((0.0, 0.0, -0.320), RcmStatus.INSERTION_DEPTH, r"320\.0 mm beyond the RCM; the shaft is 300 mm long"),
         ((0.0, 0.0, 0.050), RcmStatus.INSERTION_DEPTH, "outside the body"),
         ((1.5, -1.0, -0.1), RcmStatus.OUT_OF_REACH, r"the arm reaches 395-790 mm"),
     ],
