@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
     p.add_argument("--no-report", action="store_true", help="write the participants/ tree only, not <out>/report/")
+    p.add_argument("--robot-over-fri", action="store_true", help="record M1 from the virtual KRC over FRI on loopback (real time: about 25 s per demo)")
+    p.add_argument("--replay-videos", action="store_true", help="also render reproduction/replay-<k>.gif (about 2 s each)")
     p.set_defaults(func=_run)
 
 
@@ -49,6 +51,8 @@ def run_demo(
     *,
     progress: Callable[[str], None] | None = None,
     providers: Callable[[SimulatedStudy], StageProviders] | None = None,
+    robot_over_fri: bool = False,
+    replay_videos: bool = False,
 ) -> Path:
     """Run a simulated study into ``out/participants``; returns that data root.
 
@@ -65,7 +69,11 @@ def run_demo(
         Called with a one-line progress text after each step and demonstration.
     providers : callable, optional
         Builds the stage providers from the :class:`SimulatedStudy` (default: its own
-        demonstration and TLX providers); the place to add calibration, learning and reproduction.
+        providers for every stage).
+    robot_over_fri : bool
+        Record M1 over FRI from the virtual KRC (real time) instead of from the model.
+    replay_videos : bool
+        Render each reproduction's replay GIF.
 
     Raises
     ------
@@ -77,7 +85,7 @@ def run_demo(
     root = Path(out) / "participants"
     if root.exists() and any(root.iterdir()):
         raise StudyError(f"{root} already holds data; choose another --out folder (data is never overwritten)")
-    sim = SimulatedStudy(proto, seed=seed)
+    sim = SimulatedStudy(proto, seed=seed, robot_over_fri=robot_over_fri, replay_videos=replay_videos)
     build = providers or (lambda s: s.providers())
     reg = ParticipantRegistry(root, proto)
     people = [reg.enrol(consent=True, synthetic=True, **sim.demographics(i)) for i in range(n_participants)]
@@ -124,7 +132,10 @@ def _run(args: argparse.Namespace) -> int:
             last[0] = now
 
     t0 = time.monotonic()
-    root = run_demo(args.out, args.participants, args.seed, proto, progress=progress)
+    root = run_demo(
+        args.out, args.participants, args.seed, proto, progress=progress,
+        robot_over_fri=args.robot_over_fri, replay_videos=args.replay_videos,
+    )
     if tty:
         print(file=sys.stderr)
     print(f"simulated study written to {root} ({args.participants} participants, synthetic data, {time.monotonic() - t0:.1f} s)")

@@ -287,7 +287,7 @@ class SimulatedStudy:
         from study.sim.krc.process import simulated_robot_demo
 
         summary, report = simulated_robot_demo(
-            request.path, traits, int(rng.integers(0, 2**31 - 1)), repetition=request.repetition,
+            request.path, traits, seed=int(rng.integers(0, 2**31 - 1)), repetition=request.repetition,
             cycle_ms=self.protocol.robot.fri_cycle_ms, protocol=self.protocol.path, modality=request.modality.id,
             extra_meta={**request.sidecar, "calibration": "none"},
         )
