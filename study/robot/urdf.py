@@ -28,7 +28,7 @@ from study.robot.kinematics import (
     VELOCITY_LIMITS_RAD_S,
 )
 
-__all__ = ["JOINT_NAMES", "LINK_NAMES", "LINK_RADII_M", "SHAFT_RADIUS_M", "lwr4_urdf", "write_urdf"]
+__all__ = ["JOINT_NAMES", "LINK_NAMES", "LINK_RADII_M", "SHAFT_RADIUS_M", "joint_limits_from_urdf", "lwr4_urdf", "write_urdf"]
 
 JOINT_NAMES = tuple(f"lwr_a{i}" for i in range(1, 8))
 LINK_NAMES = ("lwr_base",) + tuple(f"lwr_link_{i}" for i in range(1, 8)) + ("tool_shaft", "tool_tip")

@@ -1,0 +1,45 @@
+"""Properties on random input: eq. (17) is rigid-motion invariant; the solver's answers hold under FK."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from study.robot import LWR4, rcm_distance, solve_rcm_ik
+
+ROBOT = LWR4(0.3)
+RCM = np.array([-0.3343, 0.5235, 0.2248])
+HOME = np.radians([-57.4, 40.0, 0.0, -70.0, 0.0, 70.0, 0.0])
+coord = st.floats(-1.0, 1.0, allow_nan=False)
+vec = st.tuples(coord, coord, coord).map(np.array)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rcm=vec, tip=vec, axis=vec.filter(lambda a: np.linalg.norm(a) > 1e-3), rotvec=vec, shift=vec)
+def test_rcm_distance_is_invariant_under_rigid_motion(rcm, tip, axis, rotvec, shift):
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    d = rcm_distance(rcm, tip, axis)
+    moved = rcm_distance(R @ rcm + shift, R @ tip + shift, R @ axis)
+    assert abs(d - moved) < 1e-9
+    # the distance to the line does not depend on which point of the line is the "tip"
+    assert abs(d - rcm_distance(rcm, tip + 0.37 * axis, axis)) < 1e-9
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    dx=st.floats(-0.04, 0.04), dy=st.floats(-0.04, 0.04), depth=st.floats(0.06, 0.20),
+)
+def test_solver_answers_hold_under_forward_kinematics(dx, dy, depth):
+    """Targets in a box below the port: every feasible answer is checked with the foundation FK."""
+    target = RCM + np.array([dx, dy, -depth])
+    res = solve_rcm_ik(target, RCM, HOME, ROBOT)
+    tip = ROBOT.tool_tip(res.q)
+    axis = ROBOT.tool_axis(res.q)
+    assert ROBOT.within_limits(res.q)
+    assert abs(res.tip_error_m - np.linalg.norm(tip - target)) < 1e-12
+    assert abs(res.rcm_error_m - rcm_distance(RCM, tip, axis)) < 1e-12
+    assert res.feasible, res.message  # this box is well inside the workspace
+    assert res.tip_error_m <= 1e-7 and res.rcm_error_m <= 1e-7
+    assert abs(res.insertion_depth_m - np.linalg.norm(target - RCM)) < 1e-6
