@@ -150,16 +150,10 @@ class HologramWidget(QtWidgets.QWidget):
         self.refresh()
 
     def load_gmr(self, path: str | Path) -> None:
-        """Read ``gmr.tsv`` (``docs/data-format.md``) and show it."""
-        from study.data import read_demo
+        """Read ``gmr.tsv`` (``docs/data-format.md``, :func:`study.learning.store.read_trajectory_tsv`) and show it."""
+        from study.learning.store import read_trajectory_tsv
 
-        table = read_demo(path)
-        mean = table.points_mm
-        cov = None
-        names = ("cov_xx_mm2", "cov_xy_mm2", "cov_xz_mm2", "cov_yy_mm2", "cov_yz_mm2", "cov_zz_mm2")
-        if all(table.has(n) for n in names):
-            xx, xy, xz, yy, yz, zz = (table.column(n) for n in names)
-            cov = np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)], -2)
+        _, mean, cov = read_trajectory_tsv(path)
         self.set_gmr(mean, cov)
 
     def _display(self) -> np.ndarray:

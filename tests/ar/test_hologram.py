@@ -21,7 +21,7 @@ import pytest
 from study.ar.messages import build_messages, pack_messages, scene_transforms_mm
 from study.ar.receiver import HologramScene, gmr_tube_mesh
 from study.ar.server import HeadsetServer
-from study.console.hologram import COLOURS, RCM_COLOUR
+from study.console.hologram import COLOURS, GMR_COLOUR, RCM_COLOUR
 
 
 def frame_messages(evaluator, headset_frames, tip, rcm, aim, units="m", number=1):
@@ -133,6 +133,7 @@ def test_hologram_window_screenshot_shows_the_robot(tmp_path, proto, evaluator, 
     assert _colour_pixels(view, colour) > 800  # the robot's links, drawn thick in the verdict colour
     assert _colour_pixels(view, other) < 50
     assert _colour_pixels(view, RCM_COLOUR) > 40  # the RCM marker
+    assert _colour_pixels(view, GMR_COLOUR, tol=0.2) > 20  # the learned mean (its tube is translucent)
     assert _colour_pixels(status, colour) > 2000  # the status line in the verdict colour
     if os.environ.get("STUDY_KEEP_SCREENSHOTS"):
         shutil.copy(shot, Path(os.environ["STUDY_KEEP_SCREENSHOTS"]) / shot.name)
