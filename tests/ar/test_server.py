@@ -176,3 +176,9 @@ def test_publish_validates_and_stop_is_idempotent():
     s.stop()
     with pytest.raises(ValueError, match="port: expected 0..65535"):
         HeadsetServer(port=70000)
+
+
+def test_bind_address_not_on_this_pc():
+    # 192.0.2.1 is TEST-NET-1 (RFC 5737): never an address of this machine, nothing is sent
+    with pytest.raises(DeviceError, match=r"cannot listen on 192.0.2.1:0 .*protocol \[headset\] bind_address"):
+        HeadsetServer(port=0, bind_address="192.0.2.1").start()
