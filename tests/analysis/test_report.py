@@ -231,7 +231,7 @@ def test_report_on_study_demo_output(tmp_path, capsys):
     assert study_main(["demo", "--participants", "2", "--seed", "4", "--out", str(demo), "--no-report", "--protocol", str(proto)]) == 0
     capsys.readouterr()
     out = tmp_path / "demo_report"
-    summary = build_report(demo, out, n_boot=200)
+    summary = build_report(demo, out, n_boot=200, figures=False)  # figures: see the fixture-tree tests
     root = demo / "participants"
     m = pd.read_csv(out / "metrics.csv")
     assert list(m.columns) == METRICS_COLUMNS
@@ -245,8 +245,7 @@ def test_report_on_study_demo_output(tmp_path, capsys):
         errors = pd.read_csv(root / r.participant_id / "reproduction" / f"run-{r.run}.tsv", sep="\t")
         assert r.e_tra_max_mm == pytest.approx(errors["e_tra_mm"].max())
         assert r.e_rcm_rms_mm == pytest.approx(np.sqrt(np.mean(errors["e_rcm_mm"] ** 2)))
-    for name in ("report.html", "fig8ab_demonstrations_gmr.png", "fig9_performance.svg", "calibration_quality.png"):
-        assert (out / name).exists(), name
+    assert (out / "report.html").exists() and len(pd.read_csv(out / "calibration.csv")) == 2
 
 
 def test_analysis_imports_neither_qt_nor_pybullet():

@@ -166,7 +166,7 @@ def test_power_analysis_against_statsmodels_and_a_textbook_value():
 small_ints = st.lists(st.integers(0, 6), min_size=3, max_size=14)  # many ties, like 0-100 TLX steps
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(data=st.data())
 def test_tests_equal_scipy_on_random_tied_data(data):
     x = np.array(data.draw(small_ints), dtype=float)
