@@ -58,6 +58,25 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     rec.add_argument("--publish-lsl", default=None, metavar="NAME", help="also publish every frame as LSL stream NAME")
     rec.set_defaults(func=_record_tracker)
 
+    xdf = sub.add_parser(
+        "export-xdf",
+        help="write a participant's live recordings as one XDF file (for LabRecorder/LSL lab pipelines)",
+        description="Every demo-<k>.tsv with a host_time_s column under a participant folder becomes one XDF stream.",
+    )
+    xdf.add_argument("participant", type=Path, help="the participant folder, e.g. participants/sub-01")
+    xdf.add_argument("--out", type=Path, required=True, help="the .xdf file to write")
+    xdf.set_defaults(func=_export_xdf)
+
+
+def _export_xdf(args: argparse.Namespace) -> int:
+    from study.devices.xdf import export_session_xdf
+
+    if not args.participant.is_dir():
+        raise StudyError(f"{args.participant}: not a folder; give a participant folder such as participants/sub-01")
+    path = export_session_xdf(args.participant, args.out)
+    print(f"wrote {path}")
+    return 0
+
 
 def _sim_tracker(args: argparse.Namespace) -> int:
     from study.sim.capi.scenario import ScenarioConfig, TrackerScenario
@@ -106,10 +125,14 @@ def _sim_tracker(args: argparse.Namespace) -> int:
 
 def _record_tracker(args: argparse.Namespace) -> int:
     from study.devices.polaris import PolarisConfig, PolarisTracker
-    from study.devices.tracker_recorder import record_tracker_demo
+    from study.devices.tracker_recorder import record_tracker_demo, resolve_calibration
     from study.protocol import load_protocol
 
     protocol = load_protocol(args.protocol)
+    if args.out.exists():
+        raise StudyError(f"{args.out} already exists; recordings are never overwritten, choose a new demo number")
+    # read the calibration before touching the tracker, so that a wrong path fails at once
+    calibration, calibration_name = resolve_calibration(None if args.no_calibration else args.calibration)
     if args.lsl:
         from study.devices.lsl import LslPoseSource
 
@@ -119,7 +142,6 @@ def _record_tracker(args: argparse.Namespace) -> int:
         serial_port = args.serial if args.serial else ("" if args.host else None)
         config = PolarisConfig.from_protocol(protocol, serial_port=serial_port, host=args.host, port=args.port, rate_hz=args.rate)
         source = PolarisTracker(config)
-    calibration = None if args.no_calibration else args.calibration
     outlet = None
     if args.publish_lsl:
         from study.devices.lsl import LslPoseOutlet
@@ -132,6 +154,8 @@ def _record_tracker(args: argparse.Namespace) -> int:
     source.connect()
     if calibration is None:
         print("no calibration: positions are written in the tracker frame {N} (the sidecar says \"frame\": \"tracker\")")
+    elif calibration.tracker2base is None or calibration.tip_in_stylus_mm is None:
+        print("the calibration lacks the pivot or the eye-to-hand result: positions are written in the tracker frame {N}")
     print(f"recording to {args.out}" + (f" for {args.seconds:g} s" if args.seconds else " until Ctrl-C"))
     sys.stdout.flush()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
@@ -141,7 +165,7 @@ def _record_tracker(args: argparse.Namespace) -> int:
         seconds=args.seconds,
         stop_event=stop,
         calibration=calibration,
-        meta={"modality": args.modality, "synthetic": bool(args.synthetic)},
+        meta={"modality": args.modality, "synthetic": bool(args.synthetic), "calibration": calibration_name},
         on_frames=outlet.push if outlet is not None else None,
     )
     p50, p99 = summary.latency_percentiles_ms()

@@ -36,10 +36,14 @@ def test_outlet_to_inlet_to_recorder(tmp_path):
     source.connect()
     assert source.tool_ids == ("probe", "reference") and source.rate_hz == 50.0
 
+    stamps = {}
+
     def publish():
         time.sleep(0.2)
         for k in range(1, 41):  # ten more than recorded, so the reader is not left waiting
-            outlet.push(_frames(k))
+            frames = _frames(k)
+            stamps[k] = frames[0].host_time_s
+            outlet.push(frames)
             time.sleep(0.02)
 
     t = threading.Thread(target=publish)
@@ -55,8 +59,8 @@ def test_outlet_to_inlet_to_recorder(tmp_path):
             assert row[8] == 0 and np.isnan(row[1])
         else:
             np.testing.assert_allclose(row[1:4], [k, 2.0 * k, -900.0])
-    # the LSL time stamps come back on this PC's monotonic clock (same host: microseconds apart)
-    assert np.all(np.abs(np.diff(demo.column("host_time_s")) - 0.02) < 0.015)
+    # the frames' host times travel as LSL time stamps and come back on this PC's monotonic clock
+    np.testing.assert_allclose(demo.column("host_time_s"), [stamps[k] for k in frames], atol=1e-3)
 
 
 def test_missing_stream_gives_advice():
@@ -98,3 +102,9 @@ def test_session_export_of_recorded_demos(tmp_path):
     np.testing.assert_allclose(s["time_stamps"], 100.0 + np.arange(10) / 20)
     np.testing.assert_allclose(s["time_series"][:, 1], np.arange(10))
     assert demo_stream(sub / "M2" / "demo-1.tsv").nominal_srate == 20.0
+    # the same through the command line
+    from study.cli import main
+
+    assert main(["export-xdf", str(sub), "--out", str(tmp_path / "cli.xdf")]) == 0
+    assert len(pyxdf.load_xdf(str(tmp_path / "cli.xdf"))[0]) == 2
+    assert main(["export-xdf", str(tmp_path / "nobody"), "--out", str(tmp_path / "x.xdf")]) == 2

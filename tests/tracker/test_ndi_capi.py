@@ -162,3 +162,23 @@ def test_fuzz_mutated_valid_replies(seed, value, cut):
         parse_tx_reply(parse_text_reply(bytes(text)))
     except CapiReplyError:
         pass
+
+
+_DEVICE: dict = {}  # one simulated device for all examples (building its scenario takes a few ms)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_fuzz_the_simulated_device_always_answers(data):
+    # whatever arrives on the line, the device answers with a framed reply and never raises
+    from study.sim.capi import ScenarioConfig, TrackerScenario
+    from study.sim.capi.server import CapiDevice
+
+    dev = _DEVICE.setdefault("dev", CapiDevice(TrackerScenario(ScenarioConfig(motion="static")), epoch_s=0.0))
+    reply = dev.handle_line(data + b"\r")
+    assert reply.endswith(b"\r") or reply[:2] == b"\xc4\xa5"
+    try:
+        parse_command(data)
+    except CapiDeviceErrorReply:
+        pass
+

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import socket
 import time
 from pathlib import Path
@@ -118,3 +119,20 @@ def test_config_from_protocol_and_validation(roms):
         PolarisConfig(kind="polaris", rom_files=roms)
     with pytest.raises(ValueError, match="'polaris' .serial. or 'vega'"):
         PolarisConfig(kind="aurora", rom_files=roms)
+
+
+def test_a_tracker_that_stops_answering_times_out_instead_of_freezing(simulator, roms):
+    # SIGSTOP: the connection stays open but no reply comes; the socket time-out turns it into an error
+    sim = simulator(ScenarioConfig(model="vega"))
+    tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=60.0, read_timeout_s=0.5))
+    tracker.connect()
+    tracker.read()
+    sim.process.send_signal(signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(TrackerLostError):
+            tracker.read(timeout_s=2.0)
+        assert time.monotonic() - t0 < 2.5
+    finally:
+        sim.process.send_signal(signal.SIGCONT)
+        tracker.close()
