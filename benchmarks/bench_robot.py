@@ -185,6 +185,17 @@ def bench_reproduction(proto, robot: LWR4, quick: bool) -> tuple[list[tuple[str,
             )
             if speed == 10.0 and secondary == "priority":
                 run_keep = run
+    # sensitivity: an arm that follows the command 1 cycle late through a 5 ms servo lag (assumed values)
+    t, X = contour_trajectory(proto, 10.0)
+    lag = reproduce(t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot,
+                    settings=ControllerSettings(execution_delay_cycles=1, servo_time_constant_s=0.005))
+    rows.append(
+        (
+            "contour at 10 mm/s, arm 1 cycle late + 5 ms servo lag (assumed)",
+            f"e_tra max {lag.e_tra_max_mm:.2e} mm, e_rcm max {lag.e_rcm_max_mm:.2e} mm",
+            "the command is integrated open loop (FRI joint-position mode)",
+        )
+    )
     rows.append(("paper's real robot (Fig. 8c)", "e_tra max 0.4 mm, e_rcm max 4.5 mm", "targets in simulation: 0.1 / 0.5 mm"))
     return rows, run_keep
 

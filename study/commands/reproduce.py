@@ -29,6 +29,10 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--record-every", type=int, default=10, help="keep every n-th 1 ms control sample in the TSV (default 10)")
     p.add_argument("--secondary", choices=("priority", "paper"), default="priority",
                    help="null-space RCM term: task-priority (default) or eq. (15) as printed")
+    p.add_argument("--delay-cycles", type=int, default=0,
+                   help="execution model: the simulated joints follow the command this many periods late (default 0)")
+    p.add_argument("--servo-ms", type=float, default=0.0,
+                   help="execution model: first-order joint servo time constant in ms (default 0 = exact)")
     p.set_defaults(func=_reproduce)
 
     r = sub.add_parser("robot", help="the robot model (LWR 4+ URDF)")
@@ -64,7 +68,11 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.record_every < 1:
         raise StudyError(f"--record-every must be >= 1, got {args.record_every}")
     replay: bool | Path = False if args.no_replay else (args.replay or True)
-    settings = settings_from_protocol(proto, secondary=args.secondary)
+    try:
+        settings = settings_from_protocol(proto, secondary=args.secondary, execution_delay_cycles=args.delay_cycles,
+                                          servo_time_constant_s=args.servo_ms / 1000.0)
+    except ValueError as exc:
+        raise StudyError(f"controller settings: {exc}") from None
     meta = {}
     if args.gmr is not None:
         meta = {"modality": args.gmr.resolve().parent.name, "participant_id": args.gmr.resolve().parent.parent.name}

@@ -79,6 +79,14 @@ class ControllerSettings:
         Stop the run when e_rcm exceeds this (the protocol's ``rcm.max_error_mm``); None = never.
     depth_range_m : (float, float)
         Insertion depth range for the manual-insertion start (passed to :func:`solve_rcm_ik`).
+    execution_delay_cycles : int
+        Execution model of the simulated arm: the joints follow the command this many control
+        periods late (0 = at once).
+    servo_time_constant_s : float
+        Execution model: first-order lag of the joint servo following the (delayed) command
+        (0 = exact).  The controller integrates its own command (FRI joint-position mode) and never
+        sees these; the run records what the joints actually did.  Both are assumptions for
+        sensitivity studies, not LWR 4+ data.
     """
 
     period_s: float = 0.001
@@ -90,8 +98,14 @@ class ControllerSettings:
     velocity_scale: float = 1.0
     stop_rcm_error_m: float | None = None
     depth_range_m: tuple[float, float] = (0.02, 0.22)
+    execution_delay_cycles: int = 0
+    servo_time_constant_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.execution_delay_cycles, int) and 0 <= self.execution_delay_cycles <= 1000):
+            raise ValueError(f"execution_delay_cycles must be an integer in [0, 1000], got {self.execution_delay_cycles!r}")
+        if not self.servo_time_constant_s >= 0:
+            raise ValueError(f"servo_time_constant_s must be >= 0, got {self.servo_time_constant_s}")
         if not 1e-5 <= self.period_s <= 0.1:
             raise ValueError(f"period_s must be between 1e-5 and 0.1 s, got {self.period_s}")
         for name in ("tip_gain_per_s", "rcm_gain_per_s", "singular_threshold_m", "max_damping_m"):
@@ -311,7 +325,7 @@ class ReproductionRun:
     ----------
     t_s : ndarray, shape (k,)
     q : ndarray, shape (k, 7)
-        Joint angles (rad) at each instant.
+        Joint angles (rad) at each instant, as the (simulated) arm executed them.
     qd : ndarray, shape (k, 7)
         Joint velocity commanded over the following period (rad/s).
     tip_mm : ndarray, shape (k, 3)
@@ -335,6 +349,9 @@ class ReproductionRun:
     tool_length_m : float
     meta : dict or None
         The sidecar, for a run read back from disk (:func:`study.robot.runfile.read_run`).
+    q_cmd : ndarray, shape (k, 7), or None
+        The joint command the controller integrated (equal to ``q`` unless the settings model a
+        delayed or lagging arm; None for a run read from disk).
     """
 
     t_s: np.ndarray
@@ -353,6 +370,7 @@ class ReproductionRun:
     settings: ControllerSettings = field(default_factory=ControllerSettings)
     tool_length_m: float = DEFAULT_TOOL_LENGTH_M
     meta: dict[str, Any] | None = None
+    q_cmd: np.ndarray | None = None
 
     @property
     def e_tra_max_mm(self) -> float:
@@ -501,14 +519,28 @@ def reproduce(
     stopped = None
     stop_rcm = settings.stop_rcm_error_m
     q = start.q.copy()
+    # execution model: the joints follow the command `delay` periods late through a first-order lag
+    delay = settings.execution_delay_cycles
+    tau = settings.servo_time_constant_s
+    ideal = delay == 0 and tau == 0.0
+    alpha = 1.0 if tau == 0.0 else 1.0 - float(np.exp(-T / tau))
+    Q_cmd = np.empty((n, 7))
+    q_act = q.copy()
     k_end = n
     for k in range(n):
         st = chain_state(q, L)
-        Q[k] = q
-        tip[k] = st.tip_m
-        axis[k] = st.axis
+        Q_cmd[k] = q
+        if ideal:
+            st_act = st
+            q_act = q
+        else:
+            q_act = q_act + alpha * (Q_cmd[max(k - delay, 0)] - q_act)
+            st_act = chain_state(q_act, L)
+        Q[k] = q_act
+        tip[k] = st_act.tip_m
+        axis[k] = st_act.axis
         if stop_rcm is not None:
-            e_rcm = float(rcm_distance(rcm_m, st.tip_m, st.axis))
+            e_rcm = float(rcm_distance(rcm_m, st_act.tip_m, st_act.axis))
             if e_rcm > stop_rcm:
                 stopped = f"e_rcm {e_rcm * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
                 QD[k] = 0.0
@@ -527,7 +559,7 @@ def reproduce(
         at_limit = over
     if stopped:
         log.warning("reproduction stopped: %s", stopped)
-    t, Q, QD, tip, axis, xd, saturated = (a[:k_end] for a in (t, Q, QD, tip, axis, xd, saturated))
+    t, Q, Q_cmd, QD, tip, axis, xd, saturated = (a[:k_end] for a in (t, Q, Q_cmd, QD, tip, axis, xd, saturated))
     e_tra = np.linalg.norm(tip - xd, axis=1) * 1000.0
     e_rcm = np.asarray(rcm_distance(rcm_m, tip, axis)) * 1000.0
     return ReproductionRun(
@@ -546,4 +578,5 @@ def reproduce(
         stopped_reason=stopped,
         settings=settings,
         tool_length_m=L,
+        q_cmd=Q_cmd,
     )

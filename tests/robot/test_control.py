@@ -183,3 +183,23 @@ def test_control_period_is_honoured(proto, robot, trajectory):
     run = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot, settings=ControllerSettings(period_s=0.002))
     np.testing.assert_allclose(np.diff(run.t_s), 0.002, atol=1e-12)
     assert run.e_tra_max_mm <= 0.1 and run.e_rcm_max_mm <= 0.5
+
+
+def test_execution_model_lags_and_the_run_records_the_joints(proto, robot, trajectory):
+    t, X = trajectory(proto, n=60)
+    t, X = t[:20], X[:20]
+    q0 = np.radians(proto.robot.home_deg)
+    ideal = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot)
+    np.testing.assert_array_equal(ideal.q, ideal.q_cmd)
+    lag = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot,
+                    settings=ControllerSettings(execution_delay_cycles=2, servo_time_constant_s=0.005))
+    # the command is the same (the controller does not see the arm), the joints follow it late
+    np.testing.assert_allclose(lag.q_cmd, ideal.q_cmd, atol=1e-12)
+    assert np.max(np.abs(lag.q - lag.q_cmd)) > 1e-5
+    # a pure delay of d cycles reproduces the command exactly d samples later
+    delayed = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot, settings=ControllerSettings(execution_delay_cycles=3))
+    np.testing.assert_allclose(delayed.q[3:], delayed.q_cmd[:-3], atol=1e-12)
+    # errors are those of the executed joints: roughly speed x (delay + lag)
+    assert ideal.e_tra_max_mm < lag.e_tra_max_mm < 0.5
+    tips = np.array([robot.tool_tip(q) for q in lag.q[::50]]) * 1000.0
+    np.testing.assert_allclose(tips, lag.tip_mm[::50], atol=1e-9)
