@@ -1,0 +1,252 @@
+"""The console's link to the session model: runner events as Qt signals, long work off the GUI thread.
+
+:class:`SessionBridge` holds one :class:`~study.session.SessionRunner` at a time.  The runner calls
+its subscribers on whatever thread caused an event (a demonstration that ends by itself is finalised
+on the provider's worker thread); the bridge re-emits each :class:`~study.session.SessionEvent`
+through a Qt signal, which Qt queues to the GUI thread.  Operator actions that can take long
+(calibration, learning, reproduction, stopping a recording) run on a :class:`QThreadPool` worker and
+report back through :attr:`SessionBridge.job_finished` / :attr:`SessionBridge.job_failed`.  The bridge
+holds no study logic: every decision is the runner's.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from PySide6 import QtCore
+
+from study.protocol import Protocol
+from study.questionnaires import TlxForm
+from study.session import SessionEvent, SessionRunner, SessionState, StageProviders
+
+__all__ = ["SessionBridge"]
+
+log = logging.getLogger(__name__)
+
+
+class _JobSignals(QtCore.QObject):
+    finished = QtCore.Signal(str, object)
+    failed = QtCore.Signal(str, str)
+
+
+class _Job(QtCore.QRunnable):
+    def __init__(self, name: str, fn: Callable[[], Any], signals: _JobSignals, done: threading.Event) -> None:
+        super().__init__()
+        self.name, self.fn, self.signals, self.done = name, fn, signals, done
+        self.setAutoDelete(True)
+
+    def run(self) -> None:  # noqa: D401 (Qt's name)
+        try:
+            out = self.fn()
+        except Exception as exc:  # reported to the operator; the runner has logged what it must
+            log.warning("%s failed: %s", self.name, exc)
+            self.done.set()
+            self.signals.failed.emit(self.name, f"{exc}")
+            return
+        self.done.set()
+        self.signals.finished.emit(self.name, out)
+
+
+class SessionBridge(QtCore.QObject):
+    """Qt-side holder of the current session.
+
+    Parameters
+    ----------
+    data_root : path-like
+        The study's data root.
+    protocol : Protocol
+    providers_for : callable
+        ``providers_for(participant) -> StageProviders``: the setup's stage providers (simulated
+        rig or lab devices) for that participant.
+    rng_for : callable, optional
+        ``rng_for(participant_id) -> numpy.random.Generator`` for the NASA-TLX presentation order.
+
+    Signals
+    -------
+    event(SessionEvent)
+        Every record the runner logs, on the GUI thread.
+    busy_changed(str)
+        The name of the job that started, or ``""`` when none runs.
+    job_finished(str, object), job_failed(str, str)
+        A worker job's result or its error message.
+    runner_changed()
+        A session was opened or closed.
+    """
+
+    event = QtCore.Signal(object)
+    busy_changed = QtCore.Signal(str)
+    job_finished = QtCore.Signal(str, object)
+    job_failed = QtCore.Signal(str, str)
+    runner_changed = QtCore.Signal()
+
+    def __init__(
+        self,
+        data_root: str | Path,
+        protocol: Protocol,
+        providers_for: Callable[[Any], StageProviders],
+        rng_for: Callable[[str], Any] | None = None,
+        parent: QtCore.QObject | None = None,
+    ) -> None:
+        super().__init__(parent)
+        self.data_root = Path(data_root)
+        self.protocol = protocol
+        self.providers_for = providers_for
+        self.rng_for = rng_for
+        self.runner: SessionRunner | None = None
+        self._unsubscribe: Callable[[], None] | None = None
+        self._pool = QtCore.QThreadPool(self)
+        self._pool.setMaxThreadCount(1)  # one operator action at a time, in order
+        self._signals = _JobSignals(self)
+        self._signals.finished.connect(self._on_finished)
+        self._signals.failed.connect(self._on_failed)
+        self._busy = ""
+        self._job_done = threading.Event()
+        self._job_done.set()
+        self._relay = _Relay(self)
+        self._relay.event.connect(self.event)
+
+    # -- session -----------------------------------------------------------------------------
+    @property
+    def busy(self) -> str:
+        """The running job's name, ``""`` if none."""
+        return self._busy
+
+    @property
+    def state(self) -> SessionState | None:
+        return self.runner.state if self.runner is not None else None
+
+    def open(self, participant_id: str, *, resume: bool = False, after_abort: bool = False) -> dict[str, Any] | None:
+        """Open ``participant_id``'s session and start it (or resume it); returns what resume found.
+
+        Raises whatever the runner raises (ConsentError, SessionError, ResumeError) for the view to show.
+        """
+        self.close_session()
+        person = self._registry_get(participant_id)
+        rng = self.rng_for(participant_id) if self.rng_for is not None else None
+        runner = SessionRunner(self.data_root, self.protocol, person.participant_id, self.providers_for(person), rng=rng)
+        self._unsubscribe = runner.subscribe(self._relay.event.emit)
+        self.runner = runner
+        try:
+            found = runner.resume(after_abort=after_abort) if resume else runner.start()
+        except Exception:
+            self.close_session()
+            raise
+        self.runner_changed.emit()
+        return found
+
+    def _registry_get(self, participant_id: str) -> Any:
+        from study.session import ParticipantRegistry
+
+        return ParticipantRegistry(self.data_root, self.protocol).get(participant_id)
+
+    def close_session(self) -> None:
+        """Forget the current runner (its log stays; nothing is stopped here, see :meth:`shutdown`)."""
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+        self._unsubscribe = None
+        if self.runner is not None:
+            self.runner = None
+            self.runner_changed.emit()
+
+    def _need(self) -> SessionRunner:
+        if self.runner is None:
+            raise RuntimeError("no session is open: enrol or pick a participant on the Start page")
+        return self.runner
+
+    # -- jobs --------------------------------------------------------------------------------
+    def run_job(self, name: str, fn: Callable[[], Any]) -> bool:
+        """Run ``fn`` on the worker thread; False (and nothing runs) if another job is running."""
+        if self._busy:
+            self.job_failed.emit(name, f"wait until '{self._busy}' has finished")
+            return False
+        self._busy = name
+        self._job_done.clear()
+        self.busy_changed.emit(name)
+        self._pool.start(_Job(name, fn, self._signals, self._job_done))
+        return True
+
+    def wait_idle(self, timeout_s: float = 60.0) -> bool:
+        """Block until the running job has returned (used on close and in tests)."""
+        return self._job_done.wait(timeout_s)
+
+    def _on_finished(self, name: str, out: object) -> None:
+        self._busy = ""
+        self.busy_changed.emit("")
+        self.job_finished.emit(name, out)
+
+    def _on_failed(self, name: str, message: str) -> None:
+        self._busy = ""
+        self.busy_changed.emit("")
+        self.job_failed.emit(name, message)
+
+    # -- operator actions (each is one runner call) --------------------------------------------
+    def advance(self) -> bool:
+        """Do the current step's work (calibration, learning, reproduction, finish demos) off the GUI thread."""
+        runner = self._need()
+        step = runner.step
+        return self.run_job(f"advance {step.id if step else ''}".strip(), runner.advance)
+
+    def start_demo(self) -> Any:
+        """Start the next repetition (returns the DemoRequest); the recorder runs on its own thread."""
+        return self._need().start_demo()
+
+    def stop_demo(self) -> bool:
+        return self.run_job("stop demo", self._need().stop_demo)
+
+    def discard_demo(self, reason: str) -> bool:
+        runner = self._need()
+        return self.run_job("discard demo", lambda: runner.discard_demo(reason))
+
+    def toggle_recording(self) -> None:
+        """Space bar: start in READY, stop in RECORDING, nothing otherwise."""
+        if self.runner is None or self._busy:
+            return
+        if self.runner.state is SessionState.READY:
+            status = self.runner.status()
+            step = self.runner.step
+            if step is not None and step.modality and status["accepted"][step.modality] < status["repetitions"][step.modality]:
+                self.start_demo()
+        elif self.runner.state is SessionState.RECORDING:
+            self.stop_demo()
+
+    def tlx_form(self) -> TlxForm:
+        return self._need().tlx_form()
+
+    def submit_tlx(self, form: TlxForm) -> dict[str, Any]:
+        return self._need().submit_tlx(form)
+
+    def pause(self, reason: str = "") -> None:
+        self._need().pause(reason)
+
+    def unpause(self) -> None:
+        self._need().unpause()
+
+    def abort(self, reason: str) -> bool:
+        runner = self._need()
+        return self.run_job("abort", lambda: runner.abort(reason))
+
+    def shutdown(self, reason: str = "the console was closed during the recording") -> str | None:
+        """End a running recording before the window closes: it is kept on disk and flagged discarded.
+
+        The session itself is left as it is (its log says where it stood), so it can be resumed.
+        Returns what was done, for the log view, or None if nothing was running.
+        """
+        self.wait_idle(60.0)
+        runner = self.runner
+        done = None
+        if runner is not None and runner.state is SessionState.RECORDING:
+            k = runner.discard_demo(reason)
+            done = f"demo {k} stopped and flagged: {reason}"
+            log.warning("%s: %s", runner.participant_id, done)
+        self.close_session()
+        return done
+
+
+class _Relay(QtCore.QObject):
+    """Carries runner events from any thread to the GUI thread (a queued signal)."""
+
+    event = QtCore.Signal(object)

@@ -1,0 +1,276 @@
+"""The setups the console runs: the simulated rig (simulators started for you) or the lab's devices.
+
+No Qt here.  :class:`ConsoleRig` owns what the console starts and stops:
+
+* the **headset stream**: an OpenIGTLink :class:`~study.ar.server.HeadsetServer` on loopback, which
+  the embedded hologram (and a HoloLens on the lab network) connects to;
+* with the simulated rig, the **device simulators**, each its own process speaking the real wire
+  protocol: the Polaris CAPI simulator over TCP and the virtual KRC over FRI 1.x/UDP, so the Devices
+  panel checks them with the real drivers (:mod:`study.console.devcheck`).
+
+The session's stage providers come from :meth:`ConsoleRig.providers`.  With the simulated rig they
+are :class:`~study.session.SimulatedStudy`'s (calibration procedures, simulated participant, TLX
+answers, GMM/GMR, reproduction controller), except that M2 demonstrations are recorded through the
+live AR loop (:class:`LiveArDemos`): the simulated participant's probe poses are played into
+:class:`~study.ar.live.LiveLoop`, which solves the RCM-constrained configuration for every frame,
+streams it to the headset server and writes the ``feasible`` and joint columns, as in the lab.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from study.ar.feasibility import ArFrame
+from study.ar.live import ArCalibration, ReplaySource, frames_from_motion, live_loop_for
+from study.ar.server import HeadsetServer
+from study.devices.base import PoseSource
+from study.errors import DeviceError
+from study.protocol import Protocol
+from study.session import DemoRequest, SimulatedStudy, StageProviders
+from study.sim.participant import demonstrate
+from study.sim.rig import SimulatedRig, stylus_pose_from_tip
+
+__all__ = ["ConsoleRig", "LiveArDemos"]
+
+log = logging.getLogger(__name__)
+
+_MOTION_RATE_HZ = 200.0
+
+
+class LiveArDemos:
+    """An M2 ``record_demo`` provider that records through the live AR loop.
+
+    For each demonstration the simulated participant's motion (the same person model and seeds as
+    :class:`~study.session.SimulatedStudy`) is turned into probe-marker poses on the simulated rig,
+    with the tracker's noise and the marker occlusions, and played into a
+    :class:`~study.ar.live.LiveLoop` at the tracker's rate, in real time.  The loop maps each pose
+    through the participant's ``calibration.json`` (eq. 1; the rig's ground truth if the calibration
+    was skipped), solves the RCM configuration, streams it to ``server`` and records every frame.
+    The recording ends when the person reaches the end dot or the operator stops it.
+
+    Parameters
+    ----------
+    study : SimulatedStudy
+    server : HeadsetServer, optional
+        Where the loop streams (the console's headset server).
+    rig : SimulatedRig, optional
+        Ground truth the simulated tracker sees (default :meth:`SimulatedRig.default`).
+    """
+
+    def __init__(self, study: SimulatedStudy, server: HeadsetServer | None = None, rig: SimulatedRig | None = None) -> None:
+        self.study = study
+        self.server = server
+        self.rig = rig or SimulatedRig.default()
+        self.latest: ArFrame | None = None
+        self._lock = threading.Lock()
+
+    def source_for(self, request: DemoRequest) -> tuple[PoseSource, float]:
+        """The replayed tracker for ``request`` and its rate (Hz)."""
+        proto = self.study.protocol
+        pid = request.participant.participant_id
+        rng = self.study.rng("demo", pid, request.modality.id, request.demo_number)
+        motion = demonstrate(
+            self.study.contour_mm, proto.rcm.point_mm, self.study.traits(pid), request.modality.name, rng,
+            repetition=request.repetition, rate_hz=_MOTION_RATE_HZ,
+        )
+        rate = proto.tracker.rate_hz
+        t = np.arange(0.0, motion.duration_s, 1.0 / rate)
+        tip, shaft = motion.at(t)
+        tip = tip + rng.normal(scale=proto.tracker.noise_rms_mm / np.sqrt(3.0), size=tip.shape)
+        frames = frames_from_motion(
+            tip, shaft, lambda p, d: stylus_pose_from_tip(p, d, self.rig),
+            first_frame=int(rng.integers(1000, 100000)), quality_mm=proto.tracker.noise_rms_mm, missing=motion.occluded_at(t),
+        )
+        return ReplaySource(frames, rate, name="simulated probe"), rate
+
+    def _on_frame(self, frame: ArFrame) -> None:
+        self.latest = frame
+
+    def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
+        proto = self.study.protocol
+        if request.calibration_path.exists():
+            calibration = ArCalibration.from_file(request.calibration_path)
+            cal_name = request.calibration_path.relative_to(request.data_root).as_posix()
+        else:
+            calibration = ArCalibration.from_rig(self.rig)
+            cal_name = "none (simulated rig ground truth)"
+        source, rate = self.source_for(request)
+        with self._lock:  # one loop at a time streams to the server
+            loop = live_loop_for(source, proto, calibration, self.server, on_frame=self._on_frame)
+            meta = {
+                **request.sidecar,
+                "source_device": f"{proto.tracker.type} probe (simulated participant replayed into the live AR loop, no CAPI link)",
+                "rate_hz": rate,
+                "frame": "base",
+                "calibration": cal_name,
+                "synthetic": True,
+            }
+            loop.start_recording(request.path, meta)
+            try:
+                loop.start()
+            except BaseException as exc:
+                loop.stop_recording(clean=False, reason=f"device lost: {exc}")
+                raise
+            try:
+                while not loop.wait(0.05):
+                    if request.stop_event.is_set():
+                        break
+                if loop.error is not None:
+                    loop.stop_recording(clean=False, reason=f"device lost: {loop.error}")
+                    raise DeviceError(f"the tracker stopped during the demonstration: {loop.error}")
+                ended = not request.stop_event.is_set()
+                side = loop.stop_recording(reason="stopped: the participant reached the end dot" if ended else "stopped")
+            finally:
+                loop.stop()
+        stats = loop.stats
+        return {
+            "frames": stats.frames_received,
+            "solved": stats.frames_solved,
+            "feasible_fraction": stats.frames_feasible / max(stats.frames_solved, 1),
+            "clean_stop": bool(side and side.get("clean_stop")),
+        }
+
+
+@dataclass
+class ConsoleRig:
+    """What the console starts: the headset server and, for the simulated rig, the simulators.
+
+    Parameters
+    ----------
+    protocol : Protocol
+    kind : {"simulated", "real"}
+    seed : int
+        Seed of the simulated participants.
+    time_scale : float or None
+        Pace of the simulated M1 demos (1.0 = real time, None = as fast as possible).
+    live_ar : bool
+        Record simulated M2 demos through the live AR loop (real time) rather than directly.
+    headset_port : int or None
+        OpenIGTLink port; None = the protocol's (0 picks a free one).
+    """
+
+    protocol: Protocol
+    kind: str = "simulated"
+    seed: int = 0
+    time_scale: float | None = 1.0
+    live_ar: bool = True
+    headset_port: int | None = None
+    server: HeadsetServer | None = field(default=None, init=False)
+    tracker_sim: Any = field(default=None, init=False)
+    krc: Any = field(default=None, init=False)
+    robot_port: int | None = field(default=None, init=False)
+    live: LiveArDemos | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("simulated", "real"):
+            raise ValueError(f"rig: expected 'simulated' or 'real', got {self.kind!r}")
+        self.study = SimulatedStudy(self.protocol, seed=self.seed, time_scale=self.time_scale)
+
+    # -- headset stream ------------------------------------------------------------------------
+    def start_headset(self) -> HeadsetServer:
+        """Start the OpenIGTLink server (idempotent); DeviceError if the port is taken."""
+        if self.server is None:
+            port = self.protocol.headset.igtl_port if self.headset_port is None else self.headset_port
+            try:
+                self.server = HeadsetServer(port, self.protocol.headset.bind_address).start()
+            except OSError as exc:
+                raise DeviceError(
+                    f"cannot open the headset stream on {self.protocol.headset.bind_address}:{port}: {exc}; "
+                    "is another console or `study ar-stream` running?"
+                ) from None
+        return self.server
+
+    # -- simulators ----------------------------------------------------------------------------
+    def start_simulators(self) -> dict[str, str]:
+        """Start the CAPI tracker simulator and the virtual KRC (each its own process); returns addresses."""
+        from study.sim.capi import ScenarioConfig, start_simulator
+        from study.sim.krc.process import KrcProcess, free_udp_port
+
+        if self.tracker_sim is None or not self.tracker_sim.alive:
+            self.tracker_sim = start_simulator(ScenarioConfig(model="vega", protocol=str(self.protocol.path)), port=0)
+        if self.krc is None or not self.krc.running:
+            self.robot_port = free_udp_port()
+            self.krc = KrcProcess(
+                remote_port=self.robot_port, participant=False, cycle_ms=self.protocol.robot.fri_cycle_ms,
+                max_seconds=8 * 3600.0, protocol=self.protocol.path,
+            ).start()
+        return {"tracker": f"127.0.0.1:{self.tracker_sim.port}", "robot": f"udp 127.0.0.1:{self.robot_port}"}
+
+    @property
+    def tracker_address(self) -> tuple[str, int] | None:
+        if self.kind == "simulated":
+            return ("127.0.0.1", int(self.tracker_sim.port)) if self.tracker_sim is not None and self.tracker_sim.alive else None
+        return (self.protocol.tracker.host, self.protocol.tracker.port)
+
+    @property
+    def tracker_rate_hz(self) -> float | None:
+        if self.kind == "simulated" and self.tracker_sim is not None:
+            return float(self.tracker_sim.scenario.frame_rate_hz)
+        return None
+
+    @property
+    def fri_port(self) -> int | None:
+        if self.kind == "simulated":
+            return self.robot_port if self.krc is not None and self.krc.running else None
+        return self.protocol.robot.fri_port
+
+    def stop(self) -> None:
+        """Stop everything this rig started (safe to call twice)."""
+        if self.tracker_sim is not None:
+            try:
+                self.tracker_sim.stop()
+            except Exception as exc:
+                log.warning("stopping the tracker simulator: %s", exc)
+            self.tracker_sim = None
+        if self.krc is not None:
+            try:
+                self.krc.stop()
+            except Exception as exc:
+                log.warning("stopping the virtual KRC: %s", exc)
+            self.krc = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    # -- providers -----------------------------------------------------------------------------
+    def providers(self, participant: Any) -> StageProviders:
+        """The stage providers for ``participant``.
+
+        Raises
+        ------
+        DeviceError
+            With the real rig: the lab's device providers are not wired into the console yet.
+        """
+        if self.kind == "real":
+            raise DeviceError(
+                "the console's real-rig providers are not wired yet: record with `study record tracker|robot` and "
+                "calibrate with `study calibrate`, or run the console with --rig simulated"
+            )
+        if not participant.synthetic:
+            raise DeviceError(
+                f"{participant.participant_id} is a real participant: the simulated rig writes synthetic data and only "
+                "runs sessions of synthetic participants (tick 'simulated participant' when enrolling)"
+            )
+        base = self.study.providers()
+        if not self.live_ar:
+            return base
+        self.live = LiveArDemos(self.study, self.start_headset())
+        fast = base.record_demo
+        live = self.live
+
+        def record_demo(request: DemoRequest) -> Mapping[str, Any] | None:
+            if "tracker" in request.modality.devices:
+                return live(request)
+            assert fast is not None
+            return fast(request)
+
+        return StageProviders(
+            calibrate=base.calibrate, record_demo=record_demo, answer_tlx=base.answer_tlx,
+            learn=base.learn, reproduce=base.reproduce, name="simulated (M2 through the live AR loop)",
+        )

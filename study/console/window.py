@@ -1,0 +1,164 @@
+"""The console's main window: a page list (Start, Devices, Calibration, Demonstration, NASA-TLX,
+Learning & reproduction, Session log) over one :class:`~study.console.bridge.SessionBridge`."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from study.console.bridge import SessionBridge
+from study.console.pages import CalibrationPage, DemoPage, DevicesPage, LearningPage, LogPage, StartPage, TlxPage
+from study.console.rig import ConsoleRig
+from study.session import SessionState
+
+__all__ = ["MainWindow", "PAGES"]
+
+log = logging.getLogger(__name__)
+
+PAGES = ("Start", "Devices", "Calibration", "Demonstration", "NASA-TLX", "Learning & reproduction", "Session log")
+_STEP_PAGE = {"calibration": "Calibration", "demos": "Demonstration", "tlx": "NASA-TLX", "learning": "Learning & reproduction",
+              "reproduction": "Learning & reproduction"}
+
+
+class MainWindow(QtWidgets.QMainWindow):
+    """The operator's window.
+
+    Parameters
+    ----------
+    bridge : SessionBridge
+    rig : ConsoleRig
+    with_hologram : bool
+        Embed the 3D hologram view on the demonstration page (needs OpenGL).
+    full_screen_tlx : bool
+        Show the participant's NASA-TLX full-screen (False in tests).
+    follow_steps : bool
+        Switch to the page of each new step of the session.
+    """
+
+    def __init__(self, bridge: SessionBridge, rig: ConsoleRig, *, with_hologram: bool = True, full_screen_tlx: bool = True, follow_steps: bool = True) -> None:
+        super().__init__()
+        self.bridge = bridge
+        self.rig = rig
+        self.follow_steps = follow_steps
+        self.setWindowTitle(f"Study console - {bridge.protocol.name}")
+        self.start = StartPage(bridge)
+        self.devices = DevicesPage(bridge, rig)
+        self.calibration = CalibrationPage(bridge)
+        self.demo = DemoPage(bridge, rig, with_hologram=with_hologram)
+        self.tlx = TlxPage(bridge, full_screen=full_screen_tlx)
+        self.learning = LearningPage(bridge, rig)
+        self.log_page = LogPage(bridge)
+        self.pages: dict[str, QtWidgets.QWidget] = dict(zip(PAGES, (self.start, self.devices, self.calibration, self.demo, self.tlx, self.learning, self.log_page)))
+        self.nav = QtWidgets.QListWidget()
+        self.nav.addItems(list(PAGES))
+        self.nav.setFixedWidth(190)
+        self.nav.setFocusPolicy(QtCore.Qt.FocusPolicy.NoFocus)
+        self.nav.setStyleSheet("QListWidget { font-size: 14px; } QListWidget::item { padding: 8px; }")
+        self.stack = QtWidgets.QStackedWidget()
+        for page in self.pages.values():
+            self.stack.addWidget(page)
+        self.nav.currentRowChanged.connect(self.stack.setCurrentIndex)
+        central = QtWidgets.QWidget()
+        layout = QtWidgets.QHBoxLayout(central)
+        layout.addWidget(self.nav)
+        layout.addWidget(self.stack, 1)
+        self.setCentralWidget(central)
+        self.state_label = QtWidgets.QLabel()
+        self.statusBar().addPermanentWidget(self.state_label)
+        self.abort_action = QtGui.QAction("Abort session...", self)
+        self.abort_action.triggered.connect(self._abort)
+        self.pause_action = QtGui.QAction("Pause / continue", self)
+        self.pause_action.triggered.connect(self._pause)
+        bar = self.addToolBar("Session")
+        bar.setMovable(False)
+        bar.addAction(self.pause_action)
+        bar.addAction(self.abort_action)
+        bridge.event.connect(self._on_event)
+        bridge.runner_changed.connect(self._update_state)
+        bridge.busy_changed.connect(lambda _n: self._update_state())
+        bridge.job_failed.connect(self._on_failed)
+        self.nav.setCurrentRow(0)
+        self.resize(1400, 860)
+        self._update_state()
+
+    def show_page(self, name: str) -> None:
+        self.nav.setCurrentRow(PAGES.index(name))
+
+    @property
+    def current_page(self) -> str:
+        return PAGES[self.stack.currentIndex()]
+
+    def prompt_resume(self) -> bool:
+        """Offer to resume an interrupted session (at launch); True if one was resumed."""
+        waiting = self.start.interrupted()
+        if not waiting:
+            return False
+        pid = waiting[0]
+        q = QtWidgets.QMessageBox.question(
+            self, "Interrupted session",
+            f"{pid} has an interrupted session{' (and ' + str(len(waiting) - 1) + ' more)' if len(waiting) > 1 else ''}. "
+            "Resume it now at its first incomplete step? Recordings cut by the interruption are kept and flagged.",
+        )
+        if q != QtWidgets.QMessageBox.StandardButton.Yes:
+            return False
+        self.start.select(pid)
+        self.start._resume(ask=False)
+        return self.bridge.runner is not None
+
+    def _on_event(self, ev: Any) -> None:
+        if ev.kind == "step_started" and self.follow_steps:
+            page = _STEP_PAGE.get(str(ev.record.get("step", "")).split(":")[0])
+            if page:
+                self.show_page(page)
+        self._update_state()
+
+    def _on_failed(self, name: str, message: str) -> None:
+        self.statusBar().showMessage(f"{name}: {message}", 15000)
+
+    def _update_state(self) -> None:
+        runner = self.bridge.runner
+        if runner is None:
+            self.state_label.setText("no session")
+        else:
+            st = runner.status()
+            busy = f" | working: {self.bridge.busy}" if self.bridge.busy else ""
+            self.state_label.setText(f"{runner.participant_id} | {st['state']} | {st['step'] or '-'}{busy}")
+        self.abort_action.setEnabled(runner is not None and runner.state not in (SessionState.COMPLETED, SessionState.ABORTED))
+
+    def _pause(self) -> None:
+        runner = self.bridge.runner
+        if runner is None:
+            return
+        try:
+            if runner.state is SessionState.PAUSED:
+                self.bridge.unpause()
+            else:
+                self.bridge.pause("operator")
+        except Exception as exc:
+            self.statusBar().showMessage(str(exc), 10000)
+
+    def _abort(self) -> None:
+        reason, ok = QtWidgets.QInputDialog.getText(self, "Abort session", "Why is the session aborted? (written to the log)")
+        if ok and reason.strip():
+            self.bridge.abort(reason.strip())
+
+    def closeEvent(self, event: QtGui.QCloseEvent) -> None:  # noqa: N802
+        runner = self.bridge.runner
+        if runner is not None and runner.state is SessionState.RECORDING and self.isVisible() and not getattr(self, "_close_confirmed", False):
+            q = QtWidgets.QMessageBox.question(
+                self, "Close during a recording",
+                "A demonstration is being recorded. Close anyway? The partial recording stays on disk, flagged, every "
+                "completed demonstration is kept, and the session can be resumed later.",
+            )
+            if q != QtWidgets.QMessageBox.StandardButton.Yes:
+                event.ignore()
+                return
+        done = self.bridge.shutdown()
+        if done:
+            log.warning("%s", done)
+        if self.demo.hologram is not None:
+            self.demo.hologram.disconnect_stream()
+        self.rig.stop()
+        super().closeEvent(event)
