@@ -234,3 +234,24 @@ def test_learning_gets_the_accepted_demos_and_reproduction_its_output(runner_fac
     assert all(v == "completed" for k, v in r.status()["steps"].items() if k != "calibration")
     with pytest.raises(ResumeError, match="already complete"):
         runner_factory(providers=providers).resume()
+
+
+def test_resume_after_a_cut_log_record(runner_factory, root):
+    r = runner_factory()
+    r.start()
+    r.advance()
+    r.start_demo()
+    r.stop_demo()
+    log_path = session_log_path(root, "sub-01")
+    n_before = len(read_session_log(log_path)[0])
+    with open(log_path, "a", encoding="utf-8") as f:
+        f.write('{"format_version": 1, "seq": 99, "ev')  # a crash in the middle of a write
+    again = runner_factory()
+    found = again.resume()
+    assert len(found["faults"]) == 1 and "cut record" in found["faults"][0]
+    assert again.state is S.READY and again.status()["accepted"]["M1"] == 1
+    records, faults = read_session_log(log_path)
+    assert len(faults) == 1 and len(records) > n_before  # later records start on their own line
+    seqs = [rec["seq"] for rec in records]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert records[n_before]["event"] == "session_resumed"
