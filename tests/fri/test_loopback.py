@@ -117,7 +117,7 @@ def test_packet_loss_ends_the_recording_flagged_with_every_row_intact(tmp_path):
     assert report["faults"]["n_msr_dropped"] > 0
     # the KRC dropped to MON because of the quality, and never applied a command below OK
     assert any("below OK" in t["reason"] for t in report["transitions"])
-    assert FaultConfig and report["min_quality_in_cmd"] in ("OK", "PERFECT")
+    assert report["min_quality_in_cmd"] in ("OK", "PERFECT")
 
 
 def test_reordered_measurements_are_recorded_in_order_and_never_answered(tmp_path):

@@ -7,7 +7,7 @@ it from Python (tests, ``study demo``).  See ``docs/fri.md``.
 from study.sim.krc.arm import AdmittanceParams, SimulatedArm, initial_configuration
 from study.sim.krc.faults import FaultConfig, FaultyLink
 from study.sim.krc.krc import HandScript, KrcConfig, VirtualKrc
-from study.sim.krc.process import KrcProcess, free_udp_port
+from study.sim.krc.process import KrcProcess, free_udp_port, simulated_robot_demo
 from study.sim.krc.stats import CommStats
 
 __all__ = [
@@ -22,4 +22,5 @@ __all__ = [
     "VirtualKrc",
     "free_udp_port",
     "initial_configuration",
+    "simulated_robot_demo",
 ]

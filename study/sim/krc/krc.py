@@ -80,6 +80,8 @@ class KrcConfig:
     linger_s : after ``friClose`` or silence, how long the process stays before it exits.
     report_path : JSON report written at exit.
     log_path : TSV of every measurement sent (seq, time, state, quality, joints), written at exit.
+    exit_if_unanswered_s : end the run once no command has arrived for this long after the first one
+        (a remote that went away; None: keep sending).
     """
 
     remote_host: str = "127.0.0.1"
@@ -93,6 +95,7 @@ class KrcConfig:
     linger_s: float = 0.2
     report_path: Path | None = None
     log_path: Path | None = None
+    exit_if_unanswered_s: float | None = None
     faults: FaultConfig = field(default_factory=FaultConfig)
     admittance: AdmittanceParams = field(default_factory=AdmittanceParams)
 
@@ -307,6 +310,7 @@ class VirtualKrc:
         fresh_cmd: CmdData | None = None  # the in-time answer of the running cycle
         last_request_cmd: CmdData | None = None
         ended_at = None
+        last_answer_at: float | None = None
         while not self._stop:
             now = time.monotonic()
             if now < next_send:
@@ -339,6 +343,7 @@ class VirtualKrc:
                             continue
                         answered = True
                         latency = t_arr - sent_at
+                        last_answer_at = t_arr
                         fresh_cmd = cmd
                         last_request_cmd = cmd
                         self.counters["n_cmd_in_time"] += 1
@@ -372,6 +377,9 @@ class VirtualKrc:
             if ended_at is not None and now - ended_at >= cfg.linger_s:
                 break
             if cfg.max_seconds is not None and t >= cfg.max_seconds:
+                break
+            if cfg.exit_if_unanswered_s is not None and last_answer_at is not None and now - last_answer_at > cfg.exit_if_unanswered_s:
+                log.info("no command for %.1f s: the remote is gone, ending", cfg.exit_if_unanswered_s)
                 break
         return self.finish(time.monotonic() - t0)
 

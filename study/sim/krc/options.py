@@ -48,6 +48,7 @@ def add_krc_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--silent-after-s", type=float, default=None, help="stop sending after this many seconds (a KRC that dies)")
     f.add_argument("--faults-after-s", type=float, default=0.0, help="loss, reordering and late answers start after this many seconds")
     f.add_argument("--fault-seed", type=int, default=0, help="seed of the fault decisions")
+    p.add_argument("--exit-if-unanswered-s", type=float, default=None, help="end once the remote has not answered for this long (default: keep sending)")
     o = p.add_argument_group("outputs")
     o.add_argument("--report", type=Path, default=None, help="write a JSON report (statistics, transitions, counters) at exit")
     o.add_argument("--log", type=Path, default=None, help="write a TSV of every measurement sent (seq, time, state, quality, joints) at exit")
@@ -117,6 +118,7 @@ def _krc_from_args(args: argparse.Namespace) -> VirtualKrc:
         max_seconds=args.seconds,
         report_path=args.report,
         log_path=args.log,
+        exit_if_unanswered_s=args.exit_if_unanswered_s,
         faults=faults,
     )
     script = None

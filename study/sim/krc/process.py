@@ -61,6 +61,8 @@ class KrcProcess:
         Keep the per-packet log (``packet_log`` after :meth:`stop`).
     realtime : bool
         Run the KRC's loop under ``SCHED_FIFO`` (where the OS allows it).
+    exit_if_unanswered_s : float or None
+        The process ends by itself once its remote has been silent this long (an orphan never lingers).
     """
 
     def __init__(
@@ -79,6 +81,7 @@ class KrcProcess:
         krc_port: int | None = None,
         log_packets: bool = False,
         realtime: bool = False,
+        exit_if_unanswered_s: float | None = 15.0,
     ) -> None:
         self.remote_port = int(remote_port)
         self.krc_port = int(krc_port) if krc_port is not None else free_udp_port()
@@ -104,6 +107,8 @@ class KrcProcess:
             args.append("--no-participant")
         if realtime:
             args.append("--realtime")
+        if exit_if_unanswered_s is not None:
+            args += ["--exit-if-unanswered-s", repr(float(exit_if_unanswered_s))]
         if max_seconds is not None:
             args += ["--seconds", repr(float(max_seconds))]
         if self.log_path is not None:
