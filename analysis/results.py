@@ -62,6 +62,7 @@ REPRODUCTION_COLUMNS = (
 )
 # Holm families: the tests within one family are corrected together (docs/analysis.md).
 FAMILIES = {m: "demonstration" for m in DEMO_METRICS} | {"tlx_raw": "tlx_total", "tlx_weighted": "tlx_total"} | {s: "tlx_subscale" for s in TLX_SUBSCALES}
+POWER_COLUMNS = ["metric", "n_pairs", "effect_dz", "power_observed", "n_pairs_t_test_80", "n_pairs_signed_rank_80", "effect_d_between", "n_per_group_independent_80", "note"]
 UNIT_DEMO = "participant (median of that participant's demonstrations per modality)"
 UNIT_TLX = "participant (one questionnaire per modality)"
 
@@ -208,8 +209,9 @@ def _power_table(per: pd.DataFrame, pair: tuple[str, str]) -> pd.DataFrame:
         if (metric, a) not in wide.columns or (metric, b) not in wide.columns:
             continue
         r = power_analysis(metric, wide[(metric, a)].to_numpy(float), wide[(metric, b)].to_numpy(float))
-        rows.append({"metric": metric, "n_pairs": r.n_pairs, "effect_dz": r.effect_dz, "power_observed": r.power_observed, "n_pairs_t_test_80": r.n_t_test, "n_pairs_signed_rank_80": r.n_signed_rank, "note": r.note})
-    return pd.DataFrame(rows, columns=["metric", "n_pairs", "effect_dz", "power_observed", "n_pairs_t_test_80", "n_pairs_signed_rank_80", "note"])
+        rows.append({"metric": metric, "n_pairs": r.n_pairs, "effect_dz": r.effect_dz, "power_observed": r.power_observed, "n_pairs_t_test_80": r.n_t_test, "n_pairs_signed_rank_80": r.n_signed_rank,
+                     "effect_d_between": r.effect_d, "n_per_group_independent_80": r.n_per_group_independent, "note": r.note})
+    return pd.DataFrame(rows, columns=POWER_COLUMNS)
 
 
 def _reproduction_table(data: StudyData) -> pd.DataFrame:
@@ -286,7 +288,7 @@ def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: i
         stats = pd.DataFrame(columns=list(STATS_COLUMNS))
         detail = pd.DataFrame(columns=list(STATS_COLUMNS))
         mixed = pd.DataFrame(columns=["metric", "term", "estimate", "se", "ci_low", "ci_high", "p_value", "n_obs", "n_participants", "group_var", "converged", "note"])
-        power = pd.DataFrame(columns=["metric", "n_pairs", "effect_dz", "power_observed", "n_pairs_t_test_80", "n_pairs_signed_rank_80", "note"])
+        power = pd.DataFrame(columns=POWER_COLUMNS)
     return Results(
         data=data,
         pair=pair,

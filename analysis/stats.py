@@ -437,6 +437,11 @@ class PowerResult:
     n_signed_rank : float
         The same divided by the Wilcoxon signed-rank test's asymptotic relative efficiency, 3/pi
         (Lehmann 1975): a planning figure for the nonparametric test.
+    effect_d : float
+        Cohen's d between the modalities (pooled sd), for a between-subject follow-up.
+    n_per_group_independent : float
+        Participants per group for ``target_power`` with an independent-samples t-test
+        (statsmodels ``TTestIndPower``): what dropping the within-subject design would cost.
     note : str
     """
 
@@ -446,6 +451,8 @@ class PowerResult:
     power_observed: float
     n_t_test: float
     n_signed_rank: float
+    effect_d: float = math.nan
+    n_per_group_independent: float = math.nan
     note: str = ""
 
 
@@ -466,10 +473,10 @@ def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 
     d = x[ok] - y[ok]
     n = len(d)
     if n < 3:
-        return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, "needs at least 3 pairs")
+        return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, note="needs at least 3 pairs")
     sd = float(np.std(d, ddof=1))
     if sd == 0:
-        return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, "paired differences have zero spread")
+        return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, note="paired differences have zero spread")
     dz = float(np.mean(d) / sd)
     analysis = TTestPower()
     notes = []
@@ -498,4 +505,19 @@ def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 
         except Exception as exc:  # vanishing effects have no finite solution
             n_t = math.nan
             notes.append(f"no sample size found for power {target_power} ({exc})")
-    return PowerResult(metric, n, dz, power, n_t, n_t / (3.0 / math.pi), "; ".join(notes))
+    # between-subject alternative: Cohen's d with the pooled sd of the two modalities
+    from statsmodels.stats.power import TTestIndPower
+
+    pooled = math.sqrt((np.var(x[ok], ddof=1) + np.var(y[ok], ddof=1)) / 2.0)
+    d_ind = float((np.mean(x[ok]) - np.mean(y[ok])) / pooled) if pooled > 0 else math.nan
+    n_ind = math.nan
+    if np.isfinite(d_ind) and d_ind != 0:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                n_ind = float(TTestIndPower().solve_power(effect_size=abs(d_ind), alpha=alpha, power=target_power, alternative="two-sided"))
+        except Exception:  # no finite solution for vanishing or enormous effects
+            n_ind = math.nan
+        if not np.isfinite(n_ind):
+            n_ind = math.nan
+    return PowerResult(metric, n, dz, power, n_t, n_t / (3.0 / math.pi), d_ind, n_ind, "; ".join(notes))

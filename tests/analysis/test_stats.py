@@ -187,3 +187,15 @@ def test_tests_equal_scipy_on_random_tied_data(data):
     n_nz = int(np.sum(d != 0))
     total = n_nz * (n_nz + 1) / 2
     assert got.effect_size == pytest.approx((2 * w_plus - total) / total)  # (W+ - W-) / (W+ + W-)
+
+
+def test_power_between_subject_alternative_against_statsmodels():
+    from statsmodels.stats.power import TTestIndPower
+
+    x = np.array([32.0, 35.0, 28.0, 40.0, 30.0, 33.0, 36.0, 29.0])
+    y = np.array([27.0, 30.0, 26.0, 33.0, 28.0, 25.0, 31.0, 27.0])
+    d = (x.mean() - y.mean()) / math.sqrt((x.var(ddof=1) + y.var(ddof=1)) / 2)
+    res = power_analysis("tlx_weighted", x, y)
+    assert res.effect_d == pytest.approx(d)
+    assert res.n_per_group_independent == pytest.approx(TTestIndPower().solve_power(effect_size=d, alpha=0.05, power=0.8))
+    assert res.n_per_group_independent > res.n_t_test  # the paired design needs fewer people here
