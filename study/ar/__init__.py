@@ -8,6 +8,7 @@ from study.ar.columns import AR_EXTRA_COLUMNS, ArColumns
 from study.ar.feasibility import ArFrame, FeasibilityLimits, RcmEvaluator, probe_shaft_rcm_distance_mm
 from study.ar.live import (
     ArCalibration,
+    ArStream,
     LiveLoop,
     LiveStats,
     ReplaySource,
@@ -29,6 +30,7 @@ __all__ = [
     "M2_COLUMNS",
     "ArCalibration",
     "ArColumns",
+    "ArStream",
     "ArFrame",
     "FeasibilityLimits",
     "HeadsetFrames",

@@ -39,6 +39,7 @@ from study.protocol import Protocol
 
 __all__ = [
     "ArCalibration",
+    "ArStream",
     "LiveLoop",
     "LiveStats",
     "ReplaySource",
@@ -566,3 +567,80 @@ def m2_demo_provider(loop: LiveLoop, extra_meta: dict[str, Any] | None = None) -
         return {"feasibility": side.get("feasibility"), "n_rows": side.get("n_rows")}
 
     return record
+
+
+class ArStream:
+    """The whole M2 path as one service: tracker, live loop and headset server (``study ar-stream``, the console).
+
+    Parameters
+    ----------
+    source : PoseSource
+        The tracker.
+    proto : Protocol
+        RCM, limits, tool, and the ``[headset]`` defaults (port, bind address, units).
+    calibration : ArCalibration
+    port, bind_address, units : optional
+        Override the protocol's ``[headset]`` settings (port 0 picks a free port).
+
+    Examples
+    --------
+    >>> stream = ArStream(tracker, proto, ArCalibration.from_file("sub-01/calibration.json")).start()
+    >>> side = stream.record("sub-01/M2/demo-1.tsv", {"modality": "M2"}, stop_event=stop)
+    >>> stream.stop()
+    """
+
+    def __init__(
+        self,
+        source: PoseSource,
+        proto: Protocol,
+        calibration: ArCalibration,
+        *,
+        port: int | None = None,
+        bind_address: str | None = None,
+        units: str | None = None,
+        **loop_kwargs: Any,
+    ) -> None:
+        self.server = HeadsetServer(
+            proto.headset.igtl_port if port is None else port, bind_address or proto.headset.bind_address
+        )
+        self.loop = live_loop_for(source, proto, calibration, self.server, units=units, **loop_kwargs)
+        self.calibration = calibration
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    def start(self) -> ArStream:
+        """Listen, connect the tracker and start streaming (raises DeviceError with what to check)."""
+        self.server.start()
+        try:
+            self.loop.start()
+        except BaseException:
+            self.server.stop()
+            raise
+        return self
+
+    def record(
+        self,
+        path: str | Path,
+        meta: dict[str, Any] | None = None,
+        *,
+        stop_event: threading.Event | None = None,
+        duration_s: float | None = None,
+    ) -> dict[str, Any]:
+        """Record one M2 demo while streaming (:func:`run_live_demo`); returns its sidecar."""
+        meta = {"calibration": self.calibration.source, **(meta or {})}
+        return run_live_demo(self.loop, path, meta, stop_event=stop_event, duration_s=duration_s)
+
+    def stop(self) -> None:
+        """Close an open recording, the tracker and the server; safe to call twice."""
+        try:
+            self.loop.stop()
+        finally:
+            self.server.stop()
+
+    def __enter__(self) -> ArStream:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

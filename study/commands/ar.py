@@ -69,7 +69,7 @@ def _parse_tracker(text: str) -> tuple[str, str | None, int | None]:
 
 
 def _run_stream(args: argparse.Namespace) -> int:
-    from study.ar import ArCalibration, HeadsetServer, live_loop_for
+    from study.ar import ArCalibration, ArStream
     from study.devices.polaris import PolarisConfig, PolarisTracker
     from study.sim.capi.scenario import rig_for_model
 
@@ -98,34 +98,31 @@ def _run_stream(args: argparse.Namespace) -> int:
             calibration = ArCalibration.from_rig(rig_for_model(model))
             print(f"no --calibration: using the simulated rig's ground truth (Polaris {model.title()} placement); "
                   "for the real rig pass calibration.json")
-        server = HeadsetServer(
-            args.port if args.port is not None else proto.headset.igtl_port, args.bind or proto.headset.bind_address
-        )
-        server.start()
         units = args.units or proto.headset.units
-        loop = live_loop_for(PolarisTracker(config), proto, calibration, server, units=units)
+        stream = ArStream(PolarisTracker(config), proto, calibration, port=args.port, bind_address=args.bind, units=units)
+        stream.start()
+        side = None
         try:
-            loop.start()
-            print(f"streaming {config.describe()} to OpenIGTLink {server.bind_address}:{server.port} (units {units}); Ctrl-C stops")
+            print(f"streaming {config.describe()} to OpenIGTLink {stream.server.bind_address}:{stream.port} (units {units}); Ctrl-C stops")
             if args.record is not None:
-                loop.start_recording(
+                stream.loop.start_recording(
                     args.record,
                     {"modality": "M2", "source_device": config.describe(), "rate_hz": rate,
                      "calibration": calibration.source, "synthetic": sim is not None},
-                )
+                )  # fmt: skip
                 print(f"recording to {args.record}")
-            _report_until_done(loop, server, args.duration)
+            _report_until_done(stream.loop, stream.server, args.duration)
         except KeyboardInterrupt:
             print("stopping")
         finally:
-            side = loop.stop_recording() if args.record is not None else None
-            loop.stop()
-            server.stop()
+            if args.record is not None:
+                side = stream.loop.stop_recording()
+            stream.stop()
         if side is not None:
             f = side.get("feasibility", {})
             print(f"recorded {side['n_rows']} rows to {args.record}; feasible {f.get('n_feasible')} of {f.get('n_evaluated')} solved")
-        if loop.error is not None:
-            raise StudyError(f"the tracker stopped: {loop.error}")
+        if stream.loop.error is not None:
+            raise StudyError(f"the tracker stopped: {stream.loop.error}")
     finally:
         if sim is not None:
             sim.stop()

@@ -272,3 +272,21 @@ def test_a_solver_that_falls_behind_skips_solves_but_records_every_frame(tmp_pat
     not_solved = np.isnan(table.column("feasible"))
     assert loop.stats.frames_skipped == not_solved.sum() > len(frames) // 2
     assert side["feasibility"]["by_status"]["not_evaluated"] == not_solved.sum()
+
+
+def test_ar_stream_service_streams_and_records(tmp_path, proto, rig):
+    from study.ar.live import ArCalibration, ArStream
+
+    frames, *_ = scripted_stream(proto, rig)
+    with ArStream(ReplaySource(frames * 4, 60.0), proto, ArCalibration.from_rig(rig), port=0) as stream:
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", stream.port)
+        try:
+            side = stream.record(tmp_path / "demo-1.tsv", {"modality": "M2"}, duration_s=0.5)
+            msg = client.wait_for_message("RobotBase", timeout=2.0)
+        finally:
+            client.stop()
+    assert side["clean_stop"] and side["calibration"] == "ground truth (simulated)"
+    assert msg is not None
+    base2headset = rig.tracker2headset @ np.linalg.inv(rig.tracker2base)
+    np.testing.assert_allclose(np.array(msg.matrix)[:3, 3] * 1000.0, base2headset[:3, 3], atol=0.05)  # metres on the wire
+    assert not stream.loop.running and stream.server.n_clients == 0
