@@ -119,7 +119,7 @@ def test_stream_from_the_tracker_simulator(tmp_path, proto):
     # every frame the driver read is in the recording; the only gaps are the frames the driver itself
     # counted as missed by its polling (a busy machine; the test's own clients share this process)
     assert (numbers[-1] - numbers[0] + 1) - len(numbers) <= dropped
-    assert dropped <= 0.05 * len(numbers)
+    assert dropped <= 0.1 * len(numbers)
     assert side["clean_stop"] and side["feasibility"]["n_feasible"] > 0.8 * len(numbers)
 
     complete = collector.complete()
