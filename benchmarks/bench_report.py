@@ -81,23 +81,29 @@ def main(quick: bool = False) -> None:
     from analysis.results import compute_results
 
     sizes = (10, 30, 100) if quick else (10, 100, 1000)
-    print(f"study report: {N_DEMOS} demos x 2 modalities x {N_SAMPLES} samples per participant, bootstrap 2000")
+    print(f"study report: {N_DEMOS} demos x 2 modalities x {N_SAMPLES} samples per participant, bootstrap 2000; seconds (best of 3 up to 100 participants)")
     print(f"{'participants':>12} {'demos':>6} {'read+metrics':>13} {'pandas peer':>12} {'statistics':>11} {'full report':>12} {'ms/participant':>15}")
     per = []
     with tempfile.TemporaryDirectory(prefix="bench-report-") as tmp:
+        warm = Path(tmp) / "warm-up" / "participants"  # imports, font cache: not part of any row
+        write_tree(warm, 5)
+        build_report(warm, warm.parent / "report", n_boot=200)
         for n in sizes:
             root = Path(tmp) / f"n{n}" / "participants"
             n_demos = write_tree(root, n)
-            t0 = time.perf_counter()
-            data = load_study(root)
-            t_load = time.perf_counter() - t0
-            t_peer = pandas_baseline(root)
-            t0 = time.perf_counter()
-            compute_results(data)
-            t_stats = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            build_report(root, root.parent / "report", figures=True)
-            t_full = time.perf_counter() - t0
+            repeats = 3 if n <= 100 else 1  # best of 3 for the small, noisy sizes
+            t_load = t_peer = t_stats = t_full = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                data = load_study(root)
+                t_load = min(t_load, time.perf_counter() - t0)
+                t_peer = min(t_peer, pandas_baseline(root))
+                t0 = time.perf_counter()
+                compute_results(data)
+                t_stats = min(t_stats, time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                build_report(root, root.parent / "report", figures=True)
+                t_full = min(t_full, time.perf_counter() - t0)
             per.append(t_full / n)
             print(f"{n:>12d} {n_demos:>6d} {t_load:>13.2f} {t_peer:>12.2f} {t_stats:>11.2f} {t_full:>12.2f} {1000 * t_full / n:>15.1f}")
     totals = [p * s for p, s in zip(per, sizes)]
