@@ -49,7 +49,6 @@ __all__ = ["PolarisConfig", "PolarisTracker", "TrackerLostError"]
 log = logging.getLogger(__name__)
 
 _NDI_BAD_CRC = 0x100
-_NDI_TIMEOUT = 0x103
 _KIND_NAMES = {"polaris": "polaris_vicra", "vega": "polaris_vega"}
 
 

@@ -40,7 +40,7 @@ from study.devices.ndi_capi import CapiCrcError
 from study.errors import DataFormatError, DeviceError
 from study.geometry import quaternion_from_matrix
 
-__all__ = ["TRACKER_COLUMNS", "RecordingSummary", "TrackerRecorder", "record_tracker_demo", "resolve_calibration"]
+__all__ = ["TRACKER_COLUMNS", "RecordingSummary", "TrackerRecorder", "TrackerRowMaker", "record_tracker_demo", "resolve_calibration"]
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,16 @@ def resolve_calibration(calibration: CalibrationSet | str | Path | None) -> tupl
     return load_calibration(calibration), str(calibration)
 
 
-class _RowMaker:
+class TrackerRowMaker:
+    """Turns probe frames into demo rows (eq. 1 when calibrated); shared by the live and offline recorders.
+
+    Parameters
+    ----------
+    calibration : CalibrationSet or None
+    rate_hz : float
+        The device rate: ``t_s = (frame - first_frame) / rate_hz``.
+    """
+
     def __init__(self, calibration: CalibrationSet | None, rate_hz: float) -> None:
         self.rate_hz = rate_hz
         cal = calibration
@@ -114,6 +123,7 @@ class _RowMaker:
         self.first_frame: int | None = None
 
     def row(self, f: PoseFrame) -> dict[str, Any]:
+        """The row (by column name) for one probe frame; invalid frames give ``nan`` positions."""
         if self.first_frame is None:
             self.first_frame = f.frame_number
         t_s = (f.frame_number - self.first_frame) / self.rate_hz
@@ -194,7 +204,7 @@ def record_tracker_demo(
     rate_hz = float(getattr(source, "rate_hz", math.nan))
     if not rate_hz > 0:
         raise ValueError("record_tracker_demo: the source has no rate_hz; it is needed for t_s")
-    maker = _RowMaker(cal, rate_hz)
+    maker = TrackerRowMaker(cal, rate_hz)
     if getattr(source, "connected", True) is False:
         source.connect()
     sidecar: dict[str, Any] = {
@@ -282,10 +292,10 @@ def record_tracker_demo(
             _close_quietly(source)
         raise
     _stop_reader(reader, halt, read_timeout_s)
-    dropped = int(getattr(source, "frames_dropped", 0) or 0)
+    dropped = 0  # device frames missing between the first and the last row
     if frames_seen:
         gaps = np.diff(np.asarray(frames_seen))
-        dropped = max(dropped, int(np.sum(gaps[gaps > 1] - 1)))
+        dropped = int(np.sum(gaps[gaps > 1] - 1))
     lat = np.asarray(latency)
     p50, p99 = (float(np.percentile(lat, 50)), float(np.percentile(lat, 99))) if len(lat) else (None, None)
     meta_out = writer.close(

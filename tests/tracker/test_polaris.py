@@ -27,8 +27,10 @@ def _config(sim, roms, rate_hz):
 
 def test_driver_frames_follow_the_scenario_with_statuses(simulator, roms):
     # out of volume and occluded episodes scripted on the simulator's clock, then normal tracking
-    config = ScenarioConfig(model="vicra", rate_hz=40.0, seed=11, out_of_volume_s=((0.0, 1.0),),
-                            occlusions_s=((1.0, 1.5),))
+    # every 0.6 s on the simulator's clock: 0.15 s out of volume, then 0.15 s occluded
+    starts = np.arange(0.0, 60.0, 0.6)
+    config = ScenarioConfig(model="vicra", rate_hz=40.0, seed=11, out_of_volume_s=tuple((t, t + 0.15) for t in starts),
+                            occlusions_s=tuple((t + 0.3, t + 0.45) for t in starts))
     sim = simulator(config, "tcp")  # (the pty path is covered with the bare client in test_real_client)
     truth = TrackerScenario(config)
     tracker = PolarisTracker(_config(sim, roms, 40.0))
@@ -37,7 +39,8 @@ def test_driver_frames_follow_the_scenario_with_statuses(simulator, roms):
     statuses = set()
     try:
         last = None
-        while time.monotonic() < sim.epoch_s + 2.0:
+        t_end = time.monotonic() + 1.3
+        while time.monotonic() < t_end:
             frames = tracker.read()
             assert [f.tool_id for f in frames] == ["probe", "reference"]
             k = frames[0].frame_number

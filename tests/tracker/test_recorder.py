@@ -39,7 +39,8 @@ def _calibration(tmp_path: Path, truth: TrackerScenario) -> Path:
 
 
 def test_calibrated_recording_is_the_tip_in_base_with_occlusion_invalid(simulator, roms, tmp_path):
-    config = ScenarioConfig(model="vicra", rate_hz=RATE, seed=21, occlusions_s=((0.0, 0.8),))
+    # occluded 0.2 s of every 0.5 s, wherever the recording falls on the simulator's clock
+    config = ScenarioConfig(model="vicra", rate_hz=RATE, seed=21, occlusions_s=tuple((t, t + 0.2) for t in np.arange(0.0, 60.0, 0.5)))
     truth = TrackerScenario(config)
     sim = simulator(config)
     summary = record_tracker_demo(_tracker(sim, roms), tmp_path / "demo-1.tsv", seconds=1.0,
@@ -49,7 +50,8 @@ def test_calibrated_recording_is_the_tip_in_base_with_occlusion_invalid(simulato
     assert demo.meta["clean_stop"] is True and demo.meta["frame"] == "base" and demo.meta["modality"] == "M2"
     frames = demo.column("frame").astype(int)
     # 1 s at 40 Hz: 40 device frames (fewer rows only if the host missed frames, which are counted)
-    assert summary.n_rows == len(demo.data) == 40 - summary.frames_dropped and frames[-1] - frames[0] <= 39
+    assert summary.n_rows == len(demo.data) == frames[-1] - frames[0] + 1 - summary.frames_dropped
+    assert 30 <= frames[-1] - frames[0] <= 39
     np.testing.assert_allclose(demo.column("t_s"), (frames - frames[0]) / RATE)
     rig = truth.rig
     n_missing = 0
@@ -168,3 +170,22 @@ def test_recorder_argument_validation(roms):
     with pytest.raises(ValueError, match="repeat the tracker's own columns"):
         record_tracker_demo(tracker, "x.tsv", seconds=1.0, extra_columns=("x_mm",))
     assert not math.isnan(tracker.rate_hz)
+
+
+def test_offline_synthesis_matches_the_live_rows(simulator, roms, tmp_path):
+    from study.sim.capi.offline import synthesize_tracker_demo
+
+    config = ScenarioConfig(model="vicra", rate_hz=RATE, seed=23)
+    truth = TrackerScenario(config)
+    calibration = _calibration(tmp_path, truth)
+    sim = simulator(config)
+    record_tracker_demo(_tracker(sim, roms), tmp_path / "live.tsv", seconds=0.5, calibration=calibration)
+    live = read_demo(tmp_path / "live.tsv", strict=True)
+    frames = live.column("frame").astype(int)
+    synthesize_tracker_demo(truth, tmp_path / "offline.tsv", frames, calibration=calibration, meta={"modality": "M2"})
+    offline = read_demo(tmp_path / "offline.tsv", strict=True)
+    assert offline.meta["synthetic"] is True and offline.meta["frame"] == "base"
+    cols = [TRACKER_COLUMNS.index(c) for c in ("t_s", "x_mm", "y_mm", "z_mm", "valid", "frame")]
+    np.testing.assert_allclose(offline.data[:, cols], live.data[:, cols], atol=0.01)
+    demo = truth.demo_frames(1)
+    assert len(demo) > 5 * RATE and demo.start == config.first_frame + round(config.rest_s * RATE)

@@ -222,6 +222,20 @@ class TrackerScenario:
     def __post_init__(self) -> None:
         if self.rig is None:
             self.rig = rig_for_model(self.config.model)
+        self._segments: list[tuple[int, int]] = []  # cycle indices of each demonstration's motion
+
+    def demo_frames(self, k: int, *, cycle: int = 0) -> range:
+        """Frame numbers of the k-th demonstration (1-based) of a cycle, from leaving the start dot to the end dot.
+
+        A session that starts the simulator and wants to record one whole demonstration waits for
+        ``demo_frames(k).start`` on the simulator's clock (``SimulatorHandle.frame_time_s``).
+        """
+        _ = self._cycle
+        if not 1 <= k <= len(self._segments):
+            raise ValueError(f"demo_frames: k must be 1..{len(self._segments)} for this scenario (motion {self.config.motion!r})")
+        a, b = self._segments[k - 1]
+        offset = self.config.first_frame + cycle * self.cycle_frames
+        return range(offset + a, offset + b)
 
     @cached_property
     def protocol(self) -> Protocol:
@@ -247,12 +261,15 @@ class TrackerScenario:
             dirs.append(np.repeat(start_dir[None], len(tips[-1]), axis=0))
         else:
             traits = ParticipantTraits.sample(rng)
+            start = 0
             for k in range(cfg.n_demos):
                 motion = demonstrate(contour, rcm, traits, "ar_assisted", rng, repetition=k + 1, rate_hz=rate)
                 tips.append(np.repeat(motion.tip_mm[:1], rest_n, axis=0))
                 dirs.append(np.repeat(motion.shaft_dir[:1], rest_n, axis=0))
                 tips.append(motion.tip_mm)
                 dirs.append(motion.shaft_dir)
+                self._segments.append((start + rest_n, start + rest_n + len(motion.tip_mm)))
+                start += rest_n + len(motion.tip_mm)
         tip = np.concatenate(tips)
         shaft = np.concatenate(dirs)
         roll = np.radians(20.0) * np.sin(np.arange(len(tip)) / rate * 0.3)
