@@ -299,6 +299,8 @@ def build_report(data_dir: str | Path, out_dir: str | Path, *, pdf: bool = False
                 continue
             if fig is None:
                 missing.append(f"{caption}: not drawn, the data lack what it shows")
+                for ext in ("png", "svg"):  # no stale figure from an earlier report of other data
+                    (out / f"{name}.{ext}").unlink(missing_ok=True)
                 continue
             paths = save_figure(fig, out, name)
             written.extend(paths.values())
