@@ -161,7 +161,8 @@ def drive_simulated_participant(window: MainWindow, out: Path | None = None, *, 
                 _click(w.demo.start_button, 'start a demonstration')
                 wait_until(lambda: bridge.state is SessionState.RECORDING, 10, "the recording to start")
                 if step.modality not in shot_modalities and "tracker" in bridge.protocol.modality(step.modality).devices:
-                    _settle(4.0)  # let the live view and the hologram fill
+                    if out is not None:
+                        _settle(4.0)  # let the live view and the hologram fill
                     _shot(w, out, f"demonstration-{step.modality}-live", shots)
                     shot_modalities.add(step.modality)
                 wait_until(lambda: bridge.state is not SessionState.RECORDING and not bridge.busy, timeout_s, "the demonstration to end")

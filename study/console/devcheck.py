@@ -14,6 +14,7 @@ window if the check ran on one of its threads.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -63,13 +64,20 @@ class DeviceStatus:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def check_tracker(host: str, port: int, *, protocol: str | None = None, rate_hz: float | None = None, seconds: float = 1.0) -> DeviceStatus:
-    """Connect to a Polaris over CAPI/TCP (or the simulator), read for ``seconds`` and report."""
+def check_tracker(
+    host: str, port: int, *, protocol: str | None = None, rate_hz: float | None = None, model: str | None = None, seconds: float = 1.0
+) -> DeviceStatus:
+    """Connect to a Polaris over CAPI/TCP (or the simulator), read for ``seconds`` and report.
+
+    ``rate_hz`` and ``model`` override the protocol's tracker (the simulator runs as a Vega at 60 Hz).
+    """
     from study.devices.polaris import PolarisConfig, PolarisTracker
     from study.protocol import load_protocol
 
     proto = load_protocol(protocol)
     config = PolarisConfig.from_protocol(proto, host=host, port=port, rate_hz=rate_hz)
+    if model:
+        config = dataclasses.replace(config, model=model)
     status = DeviceStatus("tracker", False, config.describe())
     tracker = PolarisTracker(config)
     try:
@@ -146,11 +154,23 @@ def check_robot(port: int, *, seconds: float = 0.5, connect_timeout_s: float = 2
     return status
 
 
-def run_checks(tracker: tuple[str, int] | None, robot_port: int | None, *, protocol: str | None = None, timeout_s: float = 20.0) -> list[DeviceStatus]:
+def run_checks(
+    tracker: tuple[str, int] | None,
+    robot_port: int | None,
+    *,
+    protocol: str | None = None,
+    tracker_rate_hz: float | None = None,
+    tracker_model: str | None = None,
+    timeout_s: float = 20.0,
+) -> list[DeviceStatus]:
     """Run the tracker and robot checks in a child process; returns one status per device asked for."""
     cmd = [sys.executable, "-m", "study.console.devcheck"]
     if tracker is not None:
         cmd += ["--tracker", f"{tracker[0]}:{tracker[1]}"]
+        if tracker_rate_hz:
+            cmd += ["--tracker-rate", repr(float(tracker_rate_hz))]
+        if tracker_model:
+            cmd += ["--tracker-model", tracker_model]
     if robot_port is not None:
         cmd += ["--robot-port", str(robot_port)]
     if protocol:
@@ -175,6 +195,8 @@ def _asked(tracker: Any, robot_port: Any) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m study.console.devcheck", description="check the tracker and the robot link")
     parser.add_argument("--tracker", default=None, metavar="HOST:PORT")
+    parser.add_argument("--tracker-rate", type=float, default=None)
+    parser.add_argument("--tracker-model", default=None)
     parser.add_argument("--robot-port", type=int, default=None)
     parser.add_argument("--protocol", default=None)
     args = parser.parse_args(argv)
@@ -182,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     out = []
     if args.tracker:
         host, _, port = args.tracker.rpartition(":")
-        out.append(check_tracker(host, int(port), protocol=args.protocol))
+        out.append(check_tracker(host, int(port), protocol=args.protocol, rate_hz=args.tracker_rate, model=args.tracker_model))
     if args.robot_port is not None:
         out.append(check_robot(args.robot_port))
     sys.stdout.write(json.dumps([asdict(s) for s in out], default=str) + "\n")  # machine-readable, for the console

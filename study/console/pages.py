@@ -365,6 +365,7 @@ class DevicesPage(_Page):
         row.addWidget(self.sim_button)
         row.addWidget(self.check_button)
         row.addWidget(self.progress, 1)
+        row.addStretch(1)
         layout.addLayout(row)
         layout.addWidget(self.table, 1)
         self._timer = QtCore.QTimer(self)
@@ -392,6 +393,10 @@ class DevicesPage(_Page):
                 f"robot FRI on UDP port {self.bridge.protocol.robot.fri_port}."
             )
         self.sim_button.setVisible(self.rig.kind == "simulated")
+        running = self.rig.tracker_address is not None and self.rig.fri_port is not None
+        self.sim_button.setText("Simulators running" if running else "Start the simulators")
+        if running:
+            self.sim_button.setEnabled(False)
         self._headset_row()
         for dev in ("tracker", "robot"):
             if dev not in self.results:
@@ -414,8 +419,13 @@ class DevicesPage(_Page):
         tracker, port = self.rig.tracker_address, self.rig.fri_port
         proto = str(self.bridge.protocol.path)
 
+        rate = self.rig.tracker_rate_hz
+        model = "polaris_vega" if self.rig.kind == "simulated" else None
+
         def work() -> list[DeviceStatus]:
-            out = run_checks(tracker, port, protocol=proto)
+            if self.rig.kind == "simulated" and self.rig.tracker_sim is not None:
+                self.rig.start_simulators()  # restarts a simulator that ended (the virtual KRC ends when nobody answers it)
+            out = run_checks(tracker, port, protocol=proto, tracker_rate_hz=rate, tracker_model=model)
             if tracker is None:
                 out.append(DeviceStatus("tracker", False, message="no tracker: the simulator is not running (start the simulators) or none is configured"))
             if port is None:
@@ -461,8 +471,8 @@ class DevicesPage(_Page):
             if c == 1:
                 item.setBackground(QtGui.QColor(190, 235, 190) if s.connected else QtGui.QColor(245, 190, 180))
             self.table.setItem(r, c, item)
+        self.table.resizeColumnsToContents()
         self.table.resizeRowsToContents()
-        self.table.resizeColumnToContents(0)
 
     def _headset_row(self) -> None:
         server = self.rig.server
@@ -789,10 +799,12 @@ class DemoPage(_Page):
             frac = np.clip(s.joints_rad / POSITION_LIMITS_RAD, -1.2, 1.2)
             brushes = [pg.mkBrush(220, 60, 40) if abs(f) > 0.9 else pg.mkBrush(90, 150, 90) for f in frac]
             self.joint_bars.setOpts(x0=np.minimum(frac, 0), width=np.abs(frac), brushes=brushes)
-            self.joints_note.setText("Bars: measured joint position over its limit (red beyond 90 %).")
+            self.joints.setVisible(True)
+            self.joints_note.setText("Bars: joint position over its limit (red beyond 90 %).")
         elif modality is not None and "robot" in modality.devices:
-            self.joints_note.setText("This recorder writes no joint columns (simulated participant without the FRI link); "
-                                     "the FRI recorder does.")
+            self.joints.setVisible(False)
+            self.joints_note.setText("Joint positions against their limits appear here when the recorder writes joint columns "
+                                     "(the FRI recorder does); this simulated participant's M1 recorder writes the tip only.")
 
     def refresh(self) -> None:
         st = self.status()
@@ -809,11 +821,13 @@ class DemoPage(_Page):
             return
         n, reps = st["accepted"][modality.id], st["repetitions"][modality.id]
         recording = state == SessionState.RECORDING.value
-        rep = n + 1 if recording or n < reps else n
-        self.header.setText(
-            f"<span style='font-size:16px'><b>{modality.id}</b> ({modality.name}): repetition <b>{min(rep, reps)} of {reps}</b> - "
-            f"{'<font color=#b00><b>RECORDING</b></font>' if recording else state}</span><br>{modality.description}"
-        )
+        if recording:
+            now = f"repetition <b>{n + 1} of {reps}</b> - <font color=#b00><b>RECORDING</b></font>"
+        elif n < reps:
+            now = f"{n} of {reps} accepted - next: repetition <b>{n + 1}</b> (press Start or space)"
+        else:
+            now = f"all <b>{reps}</b> repetitions accepted - continue to the questionnaire"
+        self.header.setText(f"<span style='font-size:16px'><b>{modality.id}</b> ({modality.name}): {now}</span><br>{modality.description}")
         self.start_button.setEnabled(state == SessionState.READY.value and n < reps and not busy)
         self.stop_button.setEnabled(recording and not busy)
         self.discard_button.setEnabled((recording or (state == SessionState.READY.value and n > 0)) and not busy)
@@ -936,9 +950,12 @@ class LearningPage(_Page):
         self.gmr_plot = _plot("Demos and GMR mean with its 2-sigma tube (x-y)", "x (mm)", "y (mm)")
         self.gmr_plot.setAspectLocked(True)
         self.gmr_plot.addLegend(offset=(5, 5))
-        self.err_plot = _plot("Reproduction errors (eq. 17)", "t (s)", "error (mm)")
+        self.err_plot = _plot("Reproduction errors e_tra, e_rcm (eq. 17), log scale", "t (s)", "error (mm)")
+        self.err_plot.setLogMode(y=True)
         self.err_plot.addLegend(offset=(5, 5))
-        self.rcm_line = self.err_plot.addLine(y=bridge.protocol.rcm.max_error_mm, pen=pg.mkPen((200, 30, 30), width=1, style=QtCore.Qt.PenStyle.DotLine))
+        self.rcm_line = pg.InfiniteLine(pos=np.log10(bridge.protocol.rcm.max_error_mm), angle=0,
+                                        pen=pg.mkPen((200, 30, 30), width=1, style=QtCore.Qt.PenStyle.DashLine),
+                                        label=f"e_rcm limit {bridge.protocol.rcm.max_error_mm:g} mm", labelOpts={"position": 0.8, "color": (200, 30, 30)})
         self.slider = QtWidgets.QSlider(QtCore.Qt.Orientation.Horizontal)
         self.slider.valueChanged.connect(self._replay_at)
         self.play_button = QtWidgets.QPushButton("Play replay")
@@ -998,8 +1015,10 @@ class LearningPage(_Page):
             if self.which.currentText() != step.modality:
                 self.which.setCurrentText(step.modality)
         elif st is not None and st["state"] == SessionState.COMPLETED.value:
+            self.run_button.setText("Run this step")
             self.info.setText("The session is complete. Choose a modality to look at its result.")
         else:
+            self.run_button.setText("Run this step")
             self.info.setText("Learning and reproduction follow the questionnaires.")
         if not busy:
             self.load()
@@ -1054,9 +1073,11 @@ class LearningPage(_Page):
         if self._run is not None:
             r = self._run
             self.gmr_plot.plot(r.tip_mm[:, 0], r.tip_mm[:, 1], pen=RUN_PEN, name="simulated reproduction X_r")
-            self.err_plot.plot(r.t_s, r.e_tra_mm, pen=pg.mkPen((20, 90, 200), width=2), name="e_tra")
-            self.err_plot.plot(r.t_s, r.e_rcm_mm, pen=pg.mkPen((230, 120, 20), width=2), name="e_rcm")
-            self.rcm_line.setToolTip("rcm.max_error_mm")
+            floor = 1e-6  # log scale: exact zeros are drawn at 1 nm
+            self.err_plot.plot(r.t_s, np.maximum(r.e_tra_mm, floor), pen=pg.mkPen((20, 90, 200), width=2),
+                               name=f"e_tra (max {np.nanmax(r.e_tra_mm):.3g} mm)")
+            self.err_plot.plot(r.t_s, np.maximum(r.e_rcm_mm, floor), pen=pg.mkPen((230, 120, 20), width=2),
+                               name=f"e_rcm (max {np.nanmax(r.e_rcm_mm):.3g} mm)")
             self.replay_tip = self.gmr_plot.plot([], [], pen=None, symbol="o", symbolBrush=(230, 120, 20), symbolSize=12)
             self.replay_shaft = self.gmr_plot.plot([], [], pen=pg.mkPen((60, 60, 60), width=3))
             self.slider.setRange(0, len(r.t_s) - 1)
@@ -1123,8 +1144,8 @@ class LearningPage(_Page):
         e_rcm = float(np.nanmax(r.e_rcm_mm))
         if not e_rcm <= proto.rcm.max_error_mm:
             return f"the simulated e_rcm reached {e_rcm:.2f} mm, above the protocol's {proto.rcm.max_error_mm} mm"
-        if self.rig.fri_port is None:
-            return "no robot connection (start the simulators on the Devices page, or connect the robot)"
+        if self.rig.kind == "real" and self.rig.fri_port is None:
+            return "no robot configured (the protocol's robot.fri_port)"
         if self.bridge.busy:
             return f"wait until '{self.bridge.busy}' has finished"
         if not self.clear_box.isChecked():
@@ -1144,8 +1165,9 @@ class LearningPage(_Page):
         r = self._run
         q = QtWidgets.QMessageBox.question(
             self, "Send to robot",
-            f"Stream the reproduction {self._run_path.name if self._run_path else ''} ({r.t_s[-1]:.1f} s) to the robot on UDP port "
-            f"{self.rig.fri_port} in joint position control? It stops if e_rcm exceeds {self.bridge.protocol.rcm.max_error_mm} mm.",
+            f"Stream the reproduction {self._run_path.name if self._run_path else ''} ({r.t_s[-1]:.1f} s) to the robot "
+            f"({'the virtual KRC' if self.rig.kind == 'simulated' else 'FRI UDP port ' + str(self.rig.fri_port)}) in joint position "
+            f"control? It stops if e_rcm exceeds {self.bridge.protocol.rcm.max_error_mm} mm.",
         )
         if q != QtWidgets.QMessageBox.StandardButton.Yes:
             return
@@ -1154,10 +1176,11 @@ class LearningPage(_Page):
         proto = self.bridge.protocol
         q_rad = np.asarray(r.q, dtype=float)
         period = float(np.median(np.diff(r.t_s))) if len(r.t_s) > 1 else proto.robot.control_period_ms / 1000.0
-        port = int(self.rig.fri_port)
         err = rcm_error_function(proto.rcm.point_mm, proto.tool.shaft_length_mm / 1000.0)
+        rig = self.rig
 
         def work() -> Any:
+            port = rig.robot_port_for_use()
             return stream_joint_trajectory(q_rad, period, port, rcm_error_mm=err, max_rcm_error_mm=proto.rcm.max_error_mm)
 
         self.send_label.setText("Streaming to the robot...")
@@ -1202,6 +1225,7 @@ class LogPage(_Page):
         layout.addWidget(self.text, 1)
         bridge.event.connect(self._append)
         self._shown = -1
+        self._last_seq = 0
         self.refresh()
 
     @staticmethod
@@ -1220,7 +1244,10 @@ class LogPage(_Page):
         if self._shown != id(runner):
             self.text.setPlainText("\n".join(self.line(r) for r in records))
             self._shown = id(runner)
+            self._last_seq = max((int(r.get("seq", 0)) for r in records), default=0)
 
     def _append(self, ev: Any) -> None:
-        if self._shown == id(self.bridge.runner):
+        seq = int(ev.record.get("seq", 0))
+        if self._shown == id(self.bridge.runner) and seq > self._last_seq:  # events queued before the page read the log
             self.text.appendPlainText(self.line(ev.record))
+            self._last_seq = seq

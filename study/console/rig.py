@@ -214,6 +214,14 @@ class ConsoleRig:
             return float(self.tracker_sim.scenario.frame_rate_hz)
         return None
 
+    def robot_port_for_use(self) -> int:
+        """The FRI port to talk to the robot on; with the simulated rig (re)starts the virtual KRC first."""
+        if self.kind == "simulated":
+            self.start_simulators()
+            assert self.robot_port is not None
+            return self.robot_port
+        return self.protocol.robot.fri_port
+
     @property
     def fri_port(self) -> int | None:
         if self.kind == "simulated":
