@@ -1,0 +1,45 @@
+"""Reading the data layout: NASA-TLX scoring from the answers and the data-root lookup."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from analysis.dataset import find_data_root, score_tlx
+from study.errors import DataFormatError, StudyError
+
+WORKED = {"ratings": {"MD": 70, "PD": 20, "TD": 50, "PE": 30, "EF": 60, "FR": 40}, "weights": {"MD": 5, "PD": 0, "TD": 3, "PE": 2, "EF": 4, "FR": 1}}
+
+
+def test_tlx_scores_match_the_manual_worked_example():
+    # NASA TLX manual: raw (70+20+50+30+60+40)/6 = 45.0, weighted (350+0+150+60+240+40)/15 = 56.0
+    ratings, weights, raw, weighted, adjusted = score_tlx(WORKED, "tlx.json")
+    assert raw == pytest.approx(45.0) and weighted == pytest.approx(56.0)
+    assert adjusted["MD"] == pytest.approx(23.333, abs=1e-3)
+    assert sum(adjusted.values()) == pytest.approx(weighted)
+    _, w, raw_only, weighted_nan, adj = score_tlx({"ratings": WORKED["ratings"]}, "tlx.json")
+    assert w is None and adj is None and raw_only == pytest.approx(45.0) and math.isnan(weighted_nan)
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"ratings": {"MD": 70}}, "ratings lack PD, TD, PE, EF, FR"),
+        ({"ratings": {**WORKED["ratings"], "PD": "high"}}, r"ratings.PD is 'high', not a number"),
+        ({"ratings": {**WORKED["ratings"], "EF": 120}}, "EF=120.0 outside 0-100"),
+        ({**WORKED, "weights": {**WORKED["weights"], "MD": 4}}, "weights sum to 14"),
+        ([1, 2], "no 'ratings' object"),
+    ],
+)
+def test_bad_tlx_answers_raise_clear_errors(data, match):
+    with pytest.raises(DataFormatError, match=match):
+        score_tlx(data, "sub-01/M1/tlx.json")
+
+
+def test_find_data_root(tmp_path):
+    (tmp_path / "out" / "participants" / "sub-01").mkdir(parents=True)
+    assert find_data_root(tmp_path / "out") == tmp_path / "out" / "participants"
+    assert find_data_root(tmp_path / "out" / "participants") == tmp_path / "out" / "participants"
+    with pytest.raises(StudyError, match="is this a study data root"):
+        find_data_root(tmp_path)
