@@ -210,7 +210,7 @@ class _Stats:
     polls: int = 0
     last_frame: int | None = None
     last_new_s: float = 0.0
-    gaps: list[tuple[int, int]] = field(default_factory=list)
+    gaps: deque = field(default_factory=lambda: deque(maxlen=1000))  # (last seen, next seen) around each gap
     phase: deque = field(default_factory=lambda: deque(maxlen=120))  # t_observed - frame * period
 
 

@@ -72,3 +72,26 @@ def test_cli_sim_tracker_starts_and_stops():
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     assert "simulated Polaris Vega at 60 Hz" in out.stdout and "listening on 127.0.0.1:" in out.stdout
+
+
+def test_simulator_exits_when_its_parent_is_gone():
+    # a parent that starts a simulator and dies (kill -9) without stopping it leaves nothing running
+    code = (
+        "import os, signal, sys; from study.sim.capi import start_simulator, ScenarioConfig; "
+        "h = start_simulator(ScenarioConfig(motion='static')); print(h.pid, flush=True); os.kill(os.getpid(), signal.SIGKILL)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    pid = int(out.stdout.split()[0])
+    import os
+    import time
+
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, 9)
+        raise AssertionError("the orphaned simulator kept running")

@@ -93,8 +93,9 @@ class SimulatorHandle:
         self._close_pipes()
 
     def _close_pipes(self) -> None:
-        if self.process.stdout is not None and not self.process.stdout.closed:
-            self.process.stdout.close()
+        for pipe in (self.process.stdout, self.process.stdin):
+            if pipe is not None and not pipe.closed:
+                pipe.close()
 
     def __enter__(self) -> SimulatorHandle:
         return self
@@ -153,9 +154,10 @@ def start_simulator(
     scenario = scenario or ScenarioConfig()
     if transport not in ("tcp", "pty"):
         raise ValueError(f"transport must be 'tcp' or 'pty', got {transport!r}")
-    cmd = [sys.executable, "-m", "study.sim.capi", "--scenario-json", scenario.to_json(), "--log-level", log_level]
+    cmd = [sys.executable, "-m", "study.sim.capi", "--scenario-json", scenario.to_json(), "--log-level", log_level, "--watch-stdin"]
     cmd += ["--pty"] if transport == "pty" else ["--host", host, "--port", str(port)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    # stdin is a pipe the child watches: if this process dies, the simulator exits too
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.PIPE)
     assert proc.stdout is not None
     line = _read_ready_line(proc.stdout, timeout_s)
     try:
@@ -164,6 +166,8 @@ def start_simulator(
         proc.kill()
         proc.wait(timeout=5)
         proc.stdout.close()
+        if proc.stdin is not None:
+            proc.stdin.close()
         raise DeviceError(
             f"the CAPI simulator did not start (exit code {proc.returncode}, said {line[:200]!r}); "
             "run `study -v sim tracker` to see its log"

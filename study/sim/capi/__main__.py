@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal instead of TCP")
     parser.add_argument("--log-level", default="WARNING")
+    parser.add_argument("--watch-stdin", action="store_true", help="exit when stdin closes (the parent process is gone)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     config = ScenarioConfig.from_json(args.scenario_json) if args.scenario_json else ScenarioConfig()
@@ -31,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     _ = scenario.cycle_frames  # build the scripted motion before announcing readiness
     server = CapiServer(scenario, transport="pty" if args.pty else "tcp", host=args.host, port=args.port)
     server.open()
+    if args.watch_stdin:
+        server.watch_parent(sys.stdin.fileno())
 
     def stop(signum: int, frame: object) -> None:
         server.shutdown()

@@ -372,6 +372,15 @@ class CapiServer:
             self._devices[master] = CapiDevice(self.scenario, self.epoch_s)
             self._sel.register(master, selectors.EVENT_READ, "pty")
 
+    def watch_parent(self, fd: int) -> None:
+        """Shut down when ``fd`` (the read end of a pipe from the parent process) reaches end of file.
+
+        :func:`study.sim.capi.start_simulator` passes the child's stdin: if the parent dies without
+        stopping the simulator, the pipe closes and the simulator exits instead of lingering.
+        """
+        os.set_blocking(fd, False)
+        self._sel.register(fd, selectors.EVENT_READ, "parent")
+
     def serve_forever(self, stop_after_s: float | None = None) -> None:
         """Answer commands until :meth:`shutdown` (or ``stop_after_s``, for tests)."""
         self._running = True
@@ -381,6 +390,16 @@ class CapiServer:
             for key, _ in self._sel.select(timeout):
                 if key.data == "accept":
                     self._accept()
+                elif key.data == "parent":
+                    try:
+                        gone = os.read(key.fd, 4096) == b""
+                    except BlockingIOError:
+                        gone = False
+                    except OSError:
+                        gone = True
+                    if gone:
+                        log.info("CAPI: the parent process is gone; stopping")
+                        self._running = False
                 else:
                     self._read(key.fd if isinstance(key.fileobj, int) else key.fileobj.fileno())
             self._expire_partial()
