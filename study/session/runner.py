@@ -736,7 +736,7 @@ class SessionRunner:
                 self._complete_step(demos=[self._rel(p) for p in self.accepted_demos(modality.id)])
             elif step.kind is StepKind.TLX:
                 if self.providers.answer_tlx is None:
-                    raise SessionError("the NASA-TLX is answered on the form: take tlx_form(), fill it in and submit_tlx(form)")
+                    raise TransitionError("the NASA-TLX is answered on the form in this setup: take tlx_form(), fill it in and submit_tlx(form)")
                 form = self.tlx_form()
                 self.providers.answer_tlx(TlxRequest(self.participant, self.protocol, self._modality(), form))
                 self.submit_tlx(form)
