@@ -215,7 +215,7 @@ def render_html(res: Results, fig_files: list[tuple[str, str, dict[str, Path]]],
         calibration_table=_table(res.calibration, "No calibration.json in the data.", max_rows=100),
         quality=_quality(res),
         skipped=_table(pd.DataFrame([(s.what, s.reason) for s in data.skipped], columns=["what", "why skipped"]), "Nothing was skipped.", max_rows=200),
-        notes=_list(notes, "No further notes."),
+        notes=_list(notes[:200] + ([f"... and {len(notes) - 200} more notes of the same kinds"] if len(notes) > 200 else []), "No further notes."),
         files=_list(files, ""),
     )
 
