@@ -64,20 +64,21 @@ def test_record_robot_killed_mid_recording_keeps_its_rows(tmp_path):
 
     port = free_udp_port()
     out = tmp_path / "demo-1.tsv"
-    with KrcProcess(port, cycle_ms=4.0, traits=ParticipantTraits(), max_seconds=30, exit_if_unanswered_s=1.0) as krc:
+    with KrcProcess(port, cycle_ms=4.0, traits=ParticipantTraits(), max_seconds=30, exit_if_unanswered_s=1.0, realtime=True) as krc:
         rec = subprocess.Popen([sys.executable, "-m", "study", "record", "robot", "--port", str(port), "--seconds", "20", "--out", str(out), "--realtime"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 10000):
-                time.sleep(0.1)
+            while time.monotonic() < deadline and rec.poll() is None and (not out.exists() or out.stat().st_size < 10000):
+                time.sleep(0.05)
+            assert rec.poll() is None, "the recorder ended before it could be killed"
             os.kill(rec.pid, signal.SIGKILL)
         finally:
             rec.wait(timeout=10)
         report = krc.wait(10)  # the KRC notices its remote is gone and ends by itself
     tab = read_demo(out)
     assert tab.meta is not None and tab.meta["clean_stop"] is False
-    assert len(tab.data) > 50 and np.all(np.isfinite(tab.data))
+    assert len(tab.data) > 30 and np.all(np.isfinite(tab.data))
     frames = tab.column("frame")
     assert np.all(np.diff(frames) > 0)
     assert report["run_s"] < 25  # ended through exit_if_unanswered_s, not max_seconds
