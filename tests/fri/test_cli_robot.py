@@ -82,3 +82,14 @@ def test_record_robot_killed_mid_recording_keeps_its_rows(tmp_path):
     frames = tab.column("frame")
     assert np.all(np.diff(frames) > 0)
     assert report["run_s"] < 25  # ended through exit_if_unanswered_s, not max_seconds
+
+
+def test_simulated_robot_demo_for_the_session_runner(tmp_path):
+    from study.sim.krc import simulated_robot_demo
+
+    summary, report = simulated_robot_demo(tmp_path / "demo-3.tsv", ParticipantTraits(speed_factor=3.0), seed=11, repetition=3,
+                                           cycle_ms=4.0, contour_fraction=0.04)
+    assert summary.clean_stop and summary.stop_reason == "stopped: the participant finished"
+    tab = read_demo(summary.path, strict=True)
+    assert tab.meta["participant_seed"] == 11 and tab.meta["repetition"] == 3 and tab.meta["modality"] == "M1"
+    assert report["closed"] and [t["to"] for t in report["transitions"]] == ["CMD", "MON"]

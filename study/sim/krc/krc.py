@@ -37,6 +37,7 @@ import numpy as np
 from study.data.jsonio import write_json_atomic
 from study.devices.fri.codec import (
     CmdData,
+    CmdFlags,
     FriControl,
     FriPacketError,
     FriQuality,
@@ -62,6 +63,7 @@ SCHEME_TO_CTRL = {10: FriControl.POSITION, 20: FriControl.CART_IMP, 30: FriContr
 PHASE_WAITING, PHASE_GUIDING, PHASE_FINISHED = 0, 1, 2
 CLOSING_PACKETS = 10
 ZERO_STIFFNESS_NM_RAD = 1e-3
+KRL_JOINT_STIFFNESS_NM_RAD = 1000.0  # what FRIControl.src sets before friStart in joint impedance
 
 
 @dataclass(frozen=True)
@@ -237,8 +239,12 @@ class VirtualKrc:
             self.arm.hold(dt)  # no fresh command this cycle: never move on stale data
             return
         self.counters["n_cmd_applied"] += 1
-        self.q_cmd = np.asarray(cmd.jnt_pos, dtype=float).copy()
-        gravity_comp = self.control is FriControl.JNT_IMP and np.all(np.abs(cmd.jnt_stiffness) < ZERO_STIFFNESS_NM_RAD)
+        flags = int(cmd.cmd_flags)
+        if flags & CmdFlags.JNTPOS:
+            self.q_cmd = np.asarray(cmd.jnt_pos, dtype=float).copy()
+        # without JNTSTIFF the KRL program's joint stiffness stays in force (it is not zero)
+        stiffness = np.asarray(cmd.jnt_stiffness, dtype=float) if flags & CmdFlags.JNTSTIFF else np.full(7, KRL_JOINT_STIFFNESS_NM_RAD)
+        gravity_comp = self.control is FriControl.JNT_IMP and np.all(np.abs(stiffness) < ZERO_STIFFNESS_NM_RAD)
         if gravity_comp:
             if self.script is None:
                 self.arm.hold(dt)
