@@ -79,7 +79,7 @@ class KrcConfig:
     q_home_rad : (7,) where the arm starts if there is no script.
     rcm_m : (3,) or None: the port the shaft passes through.
     max_seconds : stop after this long (None: until ``friClose`` or SIGTERM).
-    linger_s : after ``friClose`` or silence, how long the process stays before it exits.
+    linger_s : after falling silent (fault injection), how long the process stays before it exits.
     report_path : JSON report written at exit.
     log_path : TSV of every measurement sent (seq, time, state, quality, joints), written at exit.
     exit_if_unanswered_s : end the run once no command has arrived for this long after the first one
@@ -378,10 +378,12 @@ class VirtualKrc:
             if time.monotonic() - next_send > cycle:
                 self.counters["n_overruns"] += 1
                 next_send = time.monotonic() + cycle
-            if ended_at is None and (self._closing > CLOSING_PACKETS or link.silent):
-                ended_at = now
-            if ended_at is not None and now - ended_at >= cfg.linger_s:
-                break
+            if self._closing > CLOSING_PACKETS:
+                break  # friClose: the last packets said 30, the KRC falls silent
+            if link.silent:
+                ended_at = now if ended_at is None else ended_at
+                if now - ended_at >= cfg.linger_s:
+                    break
             if cfg.max_seconds is not None and t >= cfg.max_seconds:
                 break
             if cfg.exit_if_unanswered_s is not None and last_answer_at is not None and now - last_answer_at > cfg.exit_if_unanswered_s:
