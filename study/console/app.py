@@ -219,7 +219,7 @@ def _fill_ratings(form_window: Any) -> None:
     from PySide6.QtTest import QTest
 
     for i, scale in enumerate(form_window.scales.values()):
-        x = int(scale.mark_to_position([35, 60, 20, 45, 70, 15][i % 6]) + 2)
+        x = round(scale.mark_to_position([35, 60, 20, 45, 70, 15][i % 6] + 2.5))  # between two ticks: scored as the higher
         QTest.mouseClick(scale, QtCore.Qt.MouseButton.LeftButton, QtCore.Qt.KeyboardModifier.NoModifier, QtCore.QPoint(x, 26))
     del QtGui
 

@@ -24,6 +24,8 @@ __all__ = ["TickScale", "TlxFormWidget"]
 log = logging.getLogger(__name__)
 
 _N_TICKS = 100 // TICK + 1  # 21
+#: a click this close (pixels) to a tick scores that tick
+TICK_SNAP_PX = 2.0
 
 
 class TickScale(QtWidgets.QWidget):
@@ -55,8 +57,17 @@ class TickScale(QtWidgets.QWidget):
         self.update()
 
     def position_to_mark(self, x: float) -> float:
+        """The mark (0-100) at pixel ``x``; within ``TICK_SNAP_PX`` of a tick it is that tick exactly.
+
+        A click can only land on whole pixels, so a click meant for a tick is rarely exactly on it;
+        only a mark clearly between two ticks is left for the form to round up (the manual's rule).
+        """
         x0, x1, _ = self._geometry()
-        return min(max((x - x0) / (x1 - x0) * 100.0, 0.0), 100.0)
+        mark = min(max((x - x0) / (x1 - x0) * 100.0, 0.0), 100.0)
+        nearest = round(mark / TICK) * TICK
+        if abs(self.mark_to_position(nearest) - x) <= TICK_SNAP_PX:
+            return float(nearest)
+        return mark
 
     def mark_to_position(self, mark: float) -> float:
         x0, x1, _ = self._geometry()
@@ -272,6 +283,11 @@ class TlxFormWidget(QtWidgets.QWidget):
     def _back(self) -> None:
         self.show_comparison(self.comparison_index - 1)
 
+    def _say(self, text: str) -> None:
+        """Show a message in the window (no modal dialog in front of the participant)."""
+        label = self.ratings_status if self.stack.currentIndex() == 0 else self.comparison_status
+        label.setText(f"<font color='#b00'>{text}</font>")
+
     def keyPressEvent(self, event: QtGui.QKeyEvent) -> None:  # noqa: N802
         if self.stack.currentIndex() == 1 and event.key() in (QtCore.Qt.Key.Key_Left, QtCore.Qt.Key.Key_Right):
             self._choose("left" if event.key() == QtCore.Qt.Key.Key_Left else "right")
@@ -286,11 +302,11 @@ class TlxFormWidget(QtWidgets.QWidget):
         try:
             self._submit(self.form)
         except QuestionnaireError as exc:
-            QtWidgets.QMessageBox.warning(self, "NASA-TLX incomplete", str(exc))
+            self._say(f"Not finished yet: {exc}")
             return
         except Exception as exc:  # the session refused it (wrong state); keep the answers on screen
             log.error("NASA-TLX could not be stored: %s", exc)
-            QtWidgets.QMessageBox.critical(self, "NASA-TLX not stored", f"{exc}\n\nThe answers are still on the form.")
+            self._say(f"The answers could not be stored ({exc}); they are still on the form - please call the experimenter.")
             return
         self.submitted.emit()
         self.close()

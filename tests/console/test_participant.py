@@ -68,7 +68,7 @@ def test_whole_participant_through_the_console(console, short_protocol, tmp_path
     first, second = p.modality_order
     rec = read_json(sub / first / "tlx.json")
     scores = read_tlx_record(rec)
-    # the form was clicked just past the 35, 60, 20, 45, 70 and 15 ticks: the manual rounds up
+    # the form was clicked half-way after the 35, 60, 20, 45, 70 and 15 ticks: the manual rounds up
     assert rec["ratings"] == {"MD": 40, "PD": 65, "TD": 25, "PE": 50, "EF": 75, "FR": 20}
     assert sum(rec["weights"].values()) == 15 and len(rec["comparisons"]) == 15
     assert scores.raw == pytest.approx(sum(rec["ratings"].values()) / 6)

@@ -1,0 +1,80 @@
+"""M2 through the live AR loop: the console's recorder solves every frame, streams it to the headset
+server (read back with pyigtl, an independent client) and the demonstration page shows the verdict.
+
+References: the recorded joints put the instrument tip on the recorded probe tip through the robot's
+own forward kinematics; the wire messages are parsed by pyigtl.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pyigtl
+import pytest
+
+from study.console.app import build_console, wait_until
+from study.console.rig import ConsoleRig
+from study.data import read_demo
+from study.robot.kinematics import LWR4
+from study.session import ParticipantRegistry, SessionState
+
+
+@pytest.mark.timeout(60)
+def test_m2_demo_through_the_live_loop(qtbot, tmp_path, short_protocol):
+    root = tmp_path / "participants"
+    rig = ConsoleRig(short_protocol, kind="simulated", time_scale=None, live_ar=True, headset_port=0)
+    window = build_console(root, short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False)
+    qtbot.addWidget(window)
+    window.show()
+    client = None
+    try:
+        reg = ParticipantRegistry(root, short_protocol)
+        reg.enrol(consent=True, synthetic=True)
+        second = reg.enrol(consent=True, synthetic=True)
+        assert second.modality_order[0] == "M2"
+        window.start.refresh()
+        window.start.select(second.participant_id)
+        window.start.start_button.click()
+        bridge = window.bridge
+        bridge.runner.providers.calibrate = None  # ground truth of the simulated rig instead (logged as skipped)
+        window.calibration.run_button.click()
+        wait_until(lambda: bridge.state is SessionState.READY and not bridge.busy, 20, "the M2 demonstrations")
+        page = window.demo
+        assert page.m2_box.isVisibleTo(window) and not page.m1_box.isVisibleTo(window)
+        server = rig.start_headset()
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
+        wait_until(page.start_button.isEnabled, 5, "the start button")
+        page.start_button.click()
+        wait_until(lambda: bridge.state is SessionState.RECORDING, 5, "the recording")
+        state = client.wait_for_message("ArState", timeout=5.0)
+        assert state is not None
+        wait_until(lambda: "feasible" in page.feasible_label.text(), 5, "the verdict on the page")
+        time.sleep(1.0)
+        page.stop_button.click()
+        wait_until(lambda: bridge.state is SessionState.READY and not bridge.busy, 10, "the stop")
+        assert bridge.runner.status()["accepted"]["M2"] == 1
+    finally:
+        if client is not None:
+            client.stop()
+        window._close_confirmed = True
+        window.close()
+        rig.stop()
+    path = root / second.participant_id / "M2" / "demo-1.tsv"
+    table = read_demo(path, strict=True)
+    assert table.clean_stop and "live AR loop" in table.meta["source_device"]
+    assert table.meta["rate_hz"] == short_protocol.tracker.rate_hz
+    n = len(table.data)
+    assert 20 <= n <= 80  # about 2 s at 20 Hz
+    feasible = table.column("feasible")
+    solved = np.isfinite(feasible)
+    assert solved.sum() >= n - 3
+    # the simulated person holds the probe through the port: once the solver has converged from the
+    # robot's home configuration (a few frames), every frame is feasible
+    assert np.mean(feasible[solved]) > 0.7 and np.all(feasible[solved][-10:] == 1.0)
+    robot = LWR4(tool_length_m=short_protocol.tool.shaft_length_mm / 1000.0)
+    q = np.column_stack([table.column(f"q{i}_rad") for i in range(1, 8)])
+    ok = solved & (feasible > 0.5)
+    for i in np.flatnonzero(ok)[:: max(1, ok.sum() // 5)]:
+        tip_m = robot.flange_pose(q[i])[:3, 3] + robot.flange_pose(q[i])[:3, 2] * robot.tool_length_m
+        np.testing.assert_allclose(tip_m * 1000.0, table.points_mm[i], atol=0.5)
