@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--screenshot", type=Path, default=None, metavar="DIR", help="drive a simulated participant and save a PNG of every page into DIR")
     p.add_argument("--rig", choices=("simulated", "real"), default="simulated", help="simulated rig (default) or the lab's devices")
     p.add_argument("--no-hologram", action="store_true", help="leave out the 3D hologram view (no OpenGL available)")
+    p.add_argument("--robot-over-fri", action="store_true", help="simulated M1 demos from the virtual KRC over FRI (real time, with joints)")
+    p.add_argument("--replay-videos", action="store_true", help="render each reproduction's PyBullet replay (shown on the learning page)")
     p.set_defaults(func=_run)
 
 
@@ -34,9 +36,15 @@ def _run(args: argparse.Namespace) -> int:
     from study.console.app import run_console, run_screenshots
 
     if args.screenshot is not None:
-        shots = run_screenshots(args.screenshot, args.protocol, data=args.data, with_hologram=not args.no_hologram)
+        shots = run_screenshots(
+            args.screenshot, args.protocol, data=args.data, with_hologram=not args.no_hologram,
+            robot_over_fri=args.robot_over_fri, replay_videos=args.replay_videos,
+        )
         for path in shots:
             print(path)
         print(f"{len(shots)} screenshots written to {args.screenshot}")
         return 0
-    return run_console(args.data or DEFAULT_DATA, args.protocol, rig_kind=args.rig)
+    return run_console(
+        args.data or DEFAULT_DATA, args.protocol, rig_kind=args.rig, with_hologram=not args.no_hologram,
+        robot_over_fri=args.robot_over_fri, replay_videos=args.replay_videos,
+    )

@@ -191,6 +191,7 @@ def drive_simulated_participant(window: MainWindow, out: Path | None = None, *, 
                 _click(form_window.finish_button, 'finish the questionnaire')
                 answered_by_hand = True
                 _settle(0.2)
+                w.show_page("NASA-TLX")
                 _shot(w, out, "tlx-stored", shots)
             else:
                 _click(w.tlx.sim_button, 'simulated questionnaire')
@@ -224,7 +225,15 @@ def _fill_ratings(form_window: Any) -> None:
     del QtGui
 
 
-def run_screenshots(out: str | Path, protocol_path: str | Path | None = None, *, data: str | Path | None = None, with_hologram: bool = True) -> list[Path]:
+def run_screenshots(
+    out: str | Path,
+    protocol_path: str | Path | None = None,
+    *,
+    data: str | Path | None = None,
+    with_hologram: bool = True,
+    robot_over_fri: bool = False,
+    replay_videos: bool = False,
+) -> list[Path]:
     """Drive one simulated participant through every page (2 repetitions per modality) and save PNGs.
 
     The data go to ``data`` (default ``<out>/participants``); the simulators run on free loopback
@@ -234,7 +243,7 @@ def run_screenshots(out: str | Path, protocol_path: str | Path | None = None, *,
     out = Path(out)
     data_root = Path(data) if data is not None else out / "participants"
     protocol = shortened_protocol(load_protocol(protocol_path), 2)
-    rig = ConsoleRig(protocol, kind="simulated", time_scale=None, headset_port=0)
+    rig = ConsoleRig(protocol, kind="simulated", time_scale=None, headset_port=0, robot_over_fri=robot_over_fri, replay_videos=replay_videos)
     window = build_console(data_root, protocol, rig=rig, full_screen_tlx=False, with_hologram=with_hologram)
     window.resize(1440, 900)
     window.show()
@@ -247,12 +256,20 @@ def run_screenshots(out: str | Path, protocol_path: str | Path | None = None, *,
         app.processEvents()
 
 
-def run_console(data: str | Path, protocol_path: str | Path | None = None, *, rig_kind: str = "simulated") -> int:
+def run_console(
+    data: str | Path,
+    protocol_path: str | Path | None = None,
+    *,
+    rig_kind: str = "simulated",
+    with_hologram: bool = True,
+    robot_over_fri: bool = False,
+    replay_videos: bool = False,
+) -> int:
     """Run the console until the operator closes it (``study console``)."""
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(["study console"])
     protocol = load_protocol(protocol_path)
-    rig = ConsoleRig(protocol, kind=rig_kind)
-    window = build_console(data, protocol, rig=rig)
+    rig = ConsoleRig(protocol, kind=rig_kind, robot_over_fri=robot_over_fri, replay_videos=replay_videos)
+    window = build_console(data, protocol, rig=rig, with_hologram=with_hologram)
     window.show()
     if rig_kind == "simulated":
         QtCore.QTimer.singleShot(200, window.devices.start_simulators)

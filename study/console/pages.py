@@ -647,6 +647,9 @@ class DemoPage(_Page):
         self.top.plot([contour[0, 0]], [contour[0, 1]], pen=None, symbol="o", symbolBrush=(220, 30, 30), symbolSize=11, name="start")
         self.top.plot([contour[-1, 0]], [contour[-1, 1]], pen=None, symbol="o", symbolBrush=(255, 255, 255), symbolPen="k", symbolSize=11, name="end")
         self.side.plot([rcm[0]], [rcm[2]], pen=None, symbol="t", symbolBrush=(240, 190, 20), symbolSize=13)
+        label = pg.TextItem("RCM port", color=(150, 110, 0), anchor=(0, 0.5))
+        label.setPos(rcm[0] + 4, rcm[2])
+        self.side.addItem(label)
         self.top_curve = self.top.plot([], [], pen=TIP_PEN, name="tool tip", connect="finite")
         self.side_curve = self.side.plot([], [], pen=TIP_PEN, connect="finite")
         self.top_dot = self.top.plot([], [], pen=None, symbol="o", symbolBrush=(20, 90, 200), symbolSize=9)
@@ -668,6 +671,8 @@ class DemoPage(_Page):
             self.joints.addLine(x=x, pen=pg.mkPen((200, 30, 30), width=2))
         self.joints_note = QtWidgets.QLabel()
         self.joints_note.setWordWrap(True)
+        self.joints_note.setAlignment(QtCore.Qt.AlignmentFlag.AlignTop | QtCore.Qt.AlignmentFlag.AlignLeft)
+        self.joints_note.setStyleSheet("QLabel { color: #404040; padding: 6px; }")
 
         # M2: the hologram
         self.hologram = None
@@ -754,9 +759,21 @@ class DemoPage(_Page):
         elif ok:
             self.message.setText("<font color='#b00'>A discard needs a reason; nothing was discarded.</font>")
 
+    def clear_live(self) -> None:
+        """Empty the live view (a new demonstration step starts with a clean plot)."""
+        self.tail = None
+        for item in (self.top_curve, self.side_curve, self.top_dot, self.side_dot):
+            item.setData([], [])
+        self.live_label.setText("")
+        self.message.setText("")
+        self.feasible_label.setText("RCM configuration: no frame yet")
+        self.feasible_label.setStyleSheet("QLabel { font-size: 14px; font-weight: bold; padding: 4px; background: #dddddd; }")
+
     def _on_event(self, ev: Any) -> None:
         kind, r = ev.kind, ev.record
-        if kind == "demo_started":
+        if kind == "step_started" and str(r.get("step", "")).startswith("demos:"):
+            self.clear_live()
+        elif kind == "demo_started":
             self.tail = DemoTail(self.bridge.data_root / r["path"])
             self.message.setText(f"Recording demo {r['demo']} (repetition {r['repetition']}) to {r['path']}")
             if self.hologram is not None and self.rig.server is not None and "tracker" in self.bridge.protocol.modality(r["modality"]).devices:
@@ -947,10 +964,10 @@ class LearningPage(_Page):
         self.which = QtWidgets.QComboBox()
         self.which.addItems(list(bridge.protocol.modality_ids))
         self.which.currentTextChanged.connect(lambda _t: self.load())
-        self.gmr_plot = _plot("Demos and GMR mean with its 2-sigma tube (x-y)", "x (mm)", "y (mm)")
+        self.gmr_plot = _plot("GMR: demos, X_d, 2-sigma tube (x-y)", "x (mm)", "y (mm)")
         self.gmr_plot.setAspectLocked(True)
         self.gmr_plot.addLegend(offset=(5, 5))
-        self.err_plot = _plot("Reproduction errors e_tra, e_rcm (eq. 17), log scale", "t (s)", "error (mm)")
+        self.err_plot = _plot("Reproduction errors (eq. 17)", "t (s)", "error (mm, log scale)")
         self.err_plot.setLogMode(y=True)
         self.err_plot.addLegend(offset=(5, 5))
         self.rcm_line = pg.InfiniteLine(pos=np.log10(bridge.protocol.rcm.max_error_mm), angle=0,
@@ -982,9 +999,14 @@ class LearningPage(_Page):
         row.addWidget(QtWidgets.QLabel("show modality:"))
         row.addWidget(self.which)
         layout.addLayout(row)
+        self.video = QtWidgets.QLabel()
+        self.video.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
+        self.video.setVisible(False)
+        self._movie: QtGui.QMovie | None = None
         plots = QtWidgets.QHBoxLayout()
         plots.addWidget(self.gmr_plot, 1)
         plots.addWidget(self.err_plot, 1)
+        plots.addWidget(self.video)
         layout.addLayout(plots, 1)
         rep = QtWidgets.QHBoxLayout()
         rep.addWidget(self.play_button)
@@ -1070,6 +1092,7 @@ class LearningPage(_Page):
                 self._run_path = run_path
             except StudyError as exc:
                 self.info.setText(str(exc))
+        self._show_video()
         if self._run is not None:
             r = self._run
             self.gmr_plot.plot(r.tip_mm[:, 0], r.tip_mm[:, 1], pen=RUN_PEN, name="simulated reproduction X_r")
@@ -1080,6 +1103,8 @@ class LearningPage(_Page):
                                name=f"e_rcm (max {np.nanmax(r.e_rcm_mm):.3g} mm)")
             self.replay_tip = self.gmr_plot.plot([], [], pen=None, symbol="o", symbolBrush=(230, 120, 20), symbolSize=12)
             self.replay_shaft = self.gmr_plot.plot([], [], pen=pg.mkPen((60, 60, 60), width=3))
+            self.err_plot.enableAutoRange()
+            self.gmr_plot.enableAutoRange()
             self.slider.setRange(0, len(r.t_s) - 1)
             self.slider.setEnabled(True)
             self.play_button.setEnabled(True)
@@ -1089,6 +1114,22 @@ class LearningPage(_Page):
             self.play_button.setEnabled(False)
             self.replay_label.setText("no reproduction yet")
         self._update_send()
+
+    def _show_video(self) -> None:
+        """The run's offscreen PyBullet replay (``replay-<k>.gif``), if the reproduction rendered one."""
+        replay = (self._run.meta or {}).get("replay") if self._run is not None else None
+        path = self._run_path.parent / replay if replay and self._run_path is not None else None
+        if self._movie is not None:
+            self._movie.stop()
+            self._movie = None
+        if path is None or not path.exists():
+            self.video.setVisible(False)
+            return
+        self._movie = QtGui.QMovie(str(path))
+        self.video.setMovie(self._movie)
+        self.video.setToolTip(f"{path.name}: the reproduction replayed in the simulated scene")
+        self.video.setVisible(True)
+        self._movie.start()
 
     def _run_for(self, modality: str) -> Path | None:
         """The newest reproduction run of ``modality`` (from the runs' sidecars)."""
@@ -1112,7 +1153,7 @@ class LearningPage(_Page):
         back = tip + r.axis[i] * -80.0 if np.all(np.isfinite(r.axis[i])) else tip
         self.replay_tip.setData([tip[0]], [tip[1]])
         self.replay_shaft.setData([tip[0], back[0]], [tip[1], back[1]])
-        self.replay_label.setText(f"t {r.t_s[i]:.2f} s  e_tra {_fmt(r.e_tra_mm[i], 'mm')}  e_rcm {_fmt(r.e_rcm_mm[i], 'mm')}")
+        self.replay_label.setText(f"t {r.t_s[i]:.2f} s  e_tra {r.e_tra_mm[i]:.2g} mm  e_rcm {r.e_rcm_mm[i]:.2g} mm")
 
     def _toggle_play(self) -> None:
         if self._play.isActive():
@@ -1229,9 +1270,26 @@ class LogPage(_Page):
         self.refresh()
 
     @staticmethod
+    def value(v: Any, width: int = 110) -> str:
+        """A log value, short: numbers to 4 significant digits, long lists counted, nested records cut."""
+        if isinstance(v, bool) or v is None:
+            return str(v)
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        if isinstance(v, list):
+            if len(v) > 4 and all(isinstance(x, dict) for x in v):
+                return f"[{len(v)} items]"
+            text = "[" + ", ".join(LogPage.value(x, 40) for x in v) + "]"
+        elif isinstance(v, dict):
+            text = "{" + ", ".join(f"{k}: {LogPage.value(x, 60)}" for k, x in v.items()) + "}"
+        else:
+            text = str(v)
+        return text if len(text) <= width else text[: width - 3] + "..."
+
+    @staticmethod
     def line(r: dict[str, Any]) -> str:
         skip = {"format_version", "seq", "time_utc", "monotonic_s", "event"}
-        rest = ", ".join(f"{k}={v}" for k, v in r.items() if k not in skip and v not in (None, "", [], {}))
+        rest = ", ".join(f"{k}={LogPage.value(v)}" for k, v in r.items() if k not in skip and v not in (None, "", [], {}))
         return f"{r.get('seq', ''):>4} {str(r.get('time_utc', ''))[11:19]} {r.get('event', ''):<18} {rest}"
 
     def refresh(self) -> None:
@@ -1243,11 +1301,12 @@ class LogPage(_Page):
         records = runner.log.records()
         if self._shown != id(runner):
             self.text.setPlainText("\n".join(self.line(r) for r in records))
+            self.text.moveCursor(QtGui.QTextCursor.MoveOperation.End)
             self._shown = id(runner)
             self._last_seq = max((int(r.get("seq", 0)) for r in records), default=0)
 
     def _append(self, ev: Any) -> None:
         seq = int(ev.record.get("seq", 0))
         if self._shown == id(self.bridge.runner) and seq > self._last_seq:  # events queued before the page read the log
-            self.text.appendPlainText(self.line(ev.record))
+            self.text.appendPlainText(self.line(ev.record))  # appending keeps the view at the newest line
             self._last_seq = seq

@@ -27,14 +27,14 @@ from typing import Any
 import numpy as np
 
 from study.ar.feasibility import ArFrame
-from study.ar.live import ArCalibration, ReplaySource, frames_from_motion, live_loop_for
+from study.ar.live import ArCalibration, ReplaySource, live_loop_for
 from study.ar.server import HeadsetServer
 from study.devices.base import PoseSource
 from study.errors import DeviceError
 from study.protocol import Protocol
 from study.session import DemoRequest, SimulatedStudy, StageProviders
 from study.sim.participant import demonstrate
-from study.sim.rig import SimulatedRig, stylus_pose_from_tip
+from study.sim.rig import SimulatedRig
 
 __all__ = ["ConsoleRig", "LiveArDemos"]
 
@@ -71,7 +71,14 @@ class LiveArDemos:
         self._lock = threading.Lock()
 
     def source_for(self, request: DemoRequest) -> tuple[PoseSource, float]:
-        """The replayed tracker for ``request`` and its rate (Hz)."""
+        """The replayed tracker for ``request`` and its rate (Hz).
+
+        The same person, motion and noise model as :class:`~study.session.SimulatedStudy` (its seeds,
+        :func:`study.ar.simulated.simulated_probe_frames`), MISSING while the markers are occluded.
+        """
+        from study.ar.simulated import simulated_probe_frames
+        from study.devices.base import FrameStatus, PoseFrame
+
         proto = self.study.protocol
         pid = request.participant.participant_id
         rng = self.study.rng("demo", pid, request.modality.id, request.demo_number)
@@ -80,19 +87,21 @@ class LiveArDemos:
             repetition=request.repetition, rate_hz=_MOTION_RATE_HZ,
         )
         rate = proto.tracker.rate_hz
-        t = np.arange(0.0, motion.duration_s, 1.0 / rate)
-        tip, shaft = motion.at(t)
-        tip = tip + rng.normal(scale=proto.tracker.noise_rms_mm / np.sqrt(3.0), size=tip.shape)
-        frames = frames_from_motion(
-            tip, shaft, lambda p, d: stylus_pose_from_tip(p, d, self.rig),
-            first_frame=int(rng.integers(1000, 100000)), quality_mm=proto.tracker.noise_rms_mm, missing=motion.occluded_at(t),
+        frames = simulated_probe_frames(
+            motion, self.rig, rate, rng, noise_rms_mm=proto.tracker.noise_rms_mm, first_frame=int(rng.integers(1000, 100000))
         )
+        hidden = motion.occluded_at(np.arange(len(frames)) / rate)
+        for i in np.flatnonzero(hidden):
+            f = frames[i][0]
+            frames[i] = [PoseFrame(f.frame_number, f.host_time_s, f.tool_id, None, float("nan"), FrameStatus.MISSING)]
         return ReplaySource(frames, rate, name="simulated probe"), rate
 
     def _on_frame(self, frame: ArFrame) -> None:
         self.latest = frame
 
     def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
+        from study.ar.live import run_live_demo
+
         proto = self.study.protocol
         if request.calibration_path.exists():
             calibration = ArCalibration.from_file(request.calibration_path)
@@ -101,39 +110,29 @@ class LiveArDemos:
             calibration = ArCalibration.from_rig(self.rig)
             cal_name = "none (simulated rig ground truth)"
         source, rate = self.source_for(request)
+        meta = {
+            **request.sidecar,
+            "source_device": f"{proto.tracker.type} probe (simulated participant, paced replay into the AR live loop "
+            "streaming to the headset server, no CAPI link)",
+            "rate_hz": rate,
+            "frame": "base",
+            "calibration": cal_name,
+            "synthetic": True,
+        }
         with self._lock:  # one loop at a time streams to the server
             loop = live_loop_for(source, proto, calibration, self.server, on_frame=self._on_frame)
-            meta = {
-                **request.sidecar,
-                "source_device": f"{proto.tracker.type} probe (simulated participant replayed into the live AR loop, no CAPI link)",
-                "rate_hz": rate,
-                "frame": "base",
-                "calibration": cal_name,
-                "synthetic": True,
-            }
-            loop.start_recording(request.path, meta)
             try:
-                loop.start()
-            except BaseException as exc:
-                loop.stop_recording(clean=False, reason=f"device lost: {exc}")
-                raise
-            try:
-                while not loop.wait(0.05):
-                    if request.stop_event.is_set():
-                        break
-                if loop.error is not None:
-                    loop.stop_recording(clean=False, reason=f"device lost: {loop.error}")
-                    raise DeviceError(f"the tracker stopped during the demonstration: {loop.error}")
-                ended = not request.stop_event.is_set()
-                side = loop.stop_recording(reason="stopped: the participant reached the end dot" if ended else "stopped")
+                side = run_live_demo(loop, request.path, meta, stop_event=request.stop_event)
             finally:
                 loop.stop()
+        if loop.error is not None:
+            raise DeviceError(f"the tracker stopped during the demonstration: {loop.error}")
         stats = loop.stats
         return {
             "frames": stats.frames_received,
             "solved": stats.frames_solved,
             "feasible_fraction": stats.frames_feasible / max(stats.frames_solved, 1),
-            "clean_stop": bool(side and side.get("clean_stop")),
+            "clean_stop": bool(side.get("clean_stop")),
         }
 
 
@@ -153,6 +152,10 @@ class ConsoleRig:
         Record simulated M2 demos through the live AR loop (real time) rather than directly.
     headset_port : int or None
         OpenIGTLink port; None = the protocol's (0 picks a free one).
+    robot_over_fri : bool
+        Record simulated M1 demos from the virtual KRC over FRI (real time, with the joints).
+    replay_videos : bool
+        Render each reproduction's PyBullet replay (``replay-<k>.gif``, shown on the learning page).
     """
 
     protocol: Protocol
@@ -161,6 +164,8 @@ class ConsoleRig:
     time_scale: float | None = 1.0
     live_ar: bool = True
     headset_port: int | None = None
+    robot_over_fri: bool = False
+    replay_videos: bool = False
     server: HeadsetServer | None = field(default=None, init=False)
     tracker_sim: Any = field(default=None, init=False)
     krc: Any = field(default=None, init=False)
@@ -170,7 +175,10 @@ class ConsoleRig:
     def __post_init__(self) -> None:
         if self.kind not in ("simulated", "real"):
             raise ValueError(f"rig: expected 'simulated' or 'real', got {self.kind!r}")
-        self.study = SimulatedStudy(self.protocol, seed=self.seed, time_scale=self.time_scale)
+        self.study = SimulatedStudy(
+            self.protocol, seed=self.seed, time_scale=self.time_scale,
+            robot_over_fri=self.robot_over_fri, replay_videos=self.replay_videos,
+        )
 
     # -- headset stream ------------------------------------------------------------------------
     def start_headset(self) -> HeadsetServer:

@@ -191,6 +191,7 @@ class TlxFormWidget(QtWidgets.QWidget):
         comp = QtWidgets.QWidget()
         cl = QtWidgets.QVBoxLayout(comp)
         self.comparison_title = QtWidgets.QLabel()
+        self.comparison_title.setStyleSheet("QLabel { font-size: 18px; }")
         self.comparison_title.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         cl.addWidget(self.comparison_title)
         question = QtWidgets.QLabel("Which of the two contributed <b>more</b> to the workload of the task you just did?")
@@ -216,7 +217,7 @@ class TlxFormWidget(QtWidgets.QWidget):
         for lab in (self.left_definition, self.right_definition):
             lab.setWordWrap(True)
             lab.setAlignment(QtCore.Qt.AlignmentFlag.AlignTop)
-            lab.setStyleSheet("QLabel { font-size: 13px; }")
+            lab.setStyleSheet("QLabel { font-size: 15px; }")
             defs.addWidget(lab)
         cl.addLayout(defs)
         cl.addStretch(1)

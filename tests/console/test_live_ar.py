@@ -62,15 +62,16 @@ def test_m2_demo_through_the_live_loop(qtbot, tmp_path, short_protocol):
         rig.stop()
     path = root / second.participant_id / "M2" / "demo-1.tsv"
     table = read_demo(path, strict=True)
-    assert table.clean_stop and "live AR loop" in table.meta["source_device"]
+    assert table.clean_stop and "AR live loop" in table.meta["source_device"]
     assert table.meta["rate_hz"] == short_protocol.tracker.rate_hz
     n = len(table.data)
     assert 20 <= n <= 80  # about 2 s at 20 Hz
     feasible = table.column("feasible")
     solved = np.isfinite(feasible)
     assert solved.sum() >= n - 3
-    # the simulated person holds the probe through the port: once the solver has converged from the
-    # robot's home configuration (a few frames), every frame is feasible
+    # the simulated person starts with the probe a little off the port's axis (probe_off_rcm for the
+    # first frames), then holds it through the port: every later frame is feasible
+    assert table.meta["feasibility"]["by_status"].get("feasible", 0) == int(np.sum(feasible[solved] == 1.0))
     assert np.mean(feasible[solved]) > 0.7 and np.all(feasible[solved][-10:] == 1.0)
     robot = LWR4(tool_length_m=short_protocol.tool.shaft_length_mm / 1000.0)
     q = np.column_stack([table.column(f"q{i}_rad") for i in range(1, 8)])
