@@ -84,6 +84,11 @@ class KrcConfig:
     log_path : TSV of every measurement sent (seq, time, state, quality, joints), written at exit.
     exit_if_unanswered_s : end the run once no command has arrived for this long after the first one
         (a remote that went away; None: keep sending).
+    lockstep : run on a simulated clock: each cycle starts as soon as the remote has answered the last
+        measurement (or after ``lockstep_timeout_s`` without an answer), and the time stamps, the
+        hand script and the arm advance by ``cycle_s`` per cycle.  The packets and the handshake are
+        the same; a simulated study runs faster than real time this way.
+    lockstep_timeout_s : in lock-step, how long a cycle waits for its answer before it counts as missed.
     """
 
     remote_host: str = "127.0.0.1"
@@ -100,6 +105,8 @@ class KrcConfig:
     exit_if_unanswered_s: float | None = None
     faults: FaultConfig = field(default_factory=FaultConfig)
     admittance: AdmittanceParams = field(default_factory=AdmittanceParams)
+    lockstep: bool = False
+    lockstep_timeout_s: float = 0.25
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.cycle_s <= 0.010 + 1e-12:
@@ -317,8 +324,11 @@ class VirtualKrc:
         last_request_cmd: CmdData | None = None
         ended_at = None
         last_answer_at: float | None = None
+        n_cycle = 0
         while not self._stop:
             now = time.monotonic()
+            if cfg.lockstep and answered:
+                next_send = now  # simulated clock: the answer is in, the next cycle starts now
             if now < next_send:
                 due = link.next_due()
                 wake = next_send if due is None else min(next_send, due)
@@ -356,8 +366,12 @@ class VirtualKrc:
                     else:
                         self.counters["n_cmd_late_or_stale"] += 1
                 continue
-            t = now - t0
+            t = n_cycle * cycle if cfg.lockstep else now - t0
+            n_cycle += 1
             if last_seq is not None:
+                if cfg.lockstep and latency is not None:
+                    # the simulated cycle waited for this answer, so it arrived within the cycle
+                    latency = min(latency, 0.5 * cycle)
                 self.stats.close_cycle(answered, latency)
             self._krl_step(t, last_request_cmd if fresh_cmd is None else fresh_cmd)
             self._arm_step(fresh_cmd)
@@ -374,8 +388,11 @@ class VirtualKrc:
                 self.counters["n_sent"] += 1
             if cfg.log_path is not None:
                 self._log.append((seq, t, int(sent), int(self.state), int(msr.quality), *self.arm.q.tolist()))
-            next_send += cycle
-            if time.monotonic() - next_send > cycle:
+            if cfg.lockstep:
+                next_send = time.monotonic() + cfg.lockstep_timeout_s
+            else:
+                next_send += cycle
+            if not cfg.lockstep and time.monotonic() - next_send > cycle:
                 self.counters["n_overruns"] += 1
                 next_send = time.monotonic() + cycle
             if self._closing > CLOSING_PACKETS:

@@ -29,6 +29,7 @@ def add_krc_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--krc-port", type=int, default=DEFAULT_KRC_PORT, help=f"the fixed port the KRC sends from (default {DEFAULT_KRC_PORT}; 0 = any)")
     p.add_argument("--cycle-ms", type=float, default=1.0, help="FRI cycle in ms, 1-10 (default 1)")
     p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: until the remote closes FRI or Ctrl-C)")
+    p.add_argument("--lockstep", action="store_true", help="simulated clock: each cycle starts once the remote answered the last (faster than real time, same packets)")
     p.add_argument("--realtime", action="store_true", help="run the KRC loop under SCHED_FIFO (needs CAP_SYS_NICE; keeps the cycle under load)")
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (contour, RCM, tool, home position)")
     g = p.add_argument_group("scripted participant (hand guiding in gravity compensation)")
@@ -120,6 +121,7 @@ def _krc_from_args(args: argparse.Namespace) -> VirtualKrc:
         log_path=args.log,
         exit_if_unanswered_s=args.exit_if_unanswered_s,
         faults=faults,
+        lockstep=getattr(args, "lockstep", False),
     )
     script = None
     if not args.no_participant:

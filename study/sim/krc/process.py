@@ -82,6 +82,7 @@ class KrcProcess:
         log_packets: bool = False,
         realtime: bool = False,
         exit_if_unanswered_s: float | None = 15.0,
+        lockstep: bool = False,
     ) -> None:
         self.remote_port = int(remote_port)
         self.krc_port = int(krc_port) if krc_port is not None else free_udp_port()
@@ -107,6 +108,8 @@ class KrcProcess:
             args.append("--no-participant")
         if realtime:
             args.append("--realtime")
+        if lockstep:
+            args.append("--lockstep")
         if exit_if_unanswered_s is not None:
             args += ["--exit-if-unanswered-s", repr(float(exit_if_unanswered_s))]
         if max_seconds is not None:
@@ -195,6 +198,7 @@ def simulated_robot_demo(
     max_seconds: float = 120.0,
     extra_meta: dict[str, Any] | None = None,
     realtime: bool = True,
+    lockstep: bool = False,
 ) -> tuple[Any, dict[str, Any]]:
     """Record one M1 demonstration of a simulated participant over real FRI on loopback.
 
@@ -219,6 +223,10 @@ def simulated_robot_demo(
         Run both FRI loops under ``SCHED_FIFO`` where the OS allows it (a warning is logged where it
         does not).  Without it a loaded machine stalls the loops for several ms now and then, the
         KRC's quality drops below OK and the demo ends early, flagged ``device degraded``.
+    lockstep : bool
+        Run the KRC on its simulated clock (:class:`~study.sim.krc.krc.KrcConfig`): the same packets and
+        handshake, each cycle as soon as the last one was answered, so a demo records faster than real
+        time and the recording's ``t_s`` (the KRC's time stamps) is still the demonstration's time.
 
     Returns
     -------
@@ -235,6 +243,7 @@ def simulated_robot_demo(
         with KrcProcess(
             remote.port, cycle_ms=cycle_ms, traits=traits, seed=seed, repetition=repetition,
             contour_fraction=contour_fraction, max_seconds=max_seconds, protocol=protocol, realtime=realtime,
+            lockstep=lockstep,
         ) as krc:
             summary = record_robot_demo(
                 out, seconds=max_seconds, protocol=protocol, modality=modality, until_finished=True,
