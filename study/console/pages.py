@@ -23,6 +23,7 @@ from study.data import calibration_path, demo_numbers, demo_path, modality_dir, 
 from study.data.jsonio import read_json
 from study.errors import StudyError
 from study.robot.kinematics import POSITION_LIMITS_RAD
+from study.questionnaires import SUBSCALES
 from study.session import ParticipantRegistry, SessionState, read_session_log
 
 __all__ = ["CalibrationPage", "DemoPage", "DevicesPage", "LearningPage", "LogPage", "StartPage", "TlxPage"]
@@ -943,8 +944,10 @@ class TlxPage(_Page):
         items = list(rec["ratings"])
         self.result.setRowCount(len(items))
         for r, k in enumerate(items):
-            for c, v in enumerate((k, rec["ratings"][k], (rec.get("weights") or {}).get(k, "-"), _fmt((rec.get("adjusted") or {}).get(k)))):
+            title = next((x.title for x in SUBSCALES if x.id == k), k)
+            for c, v in enumerate((f"{k} ({title})", rec["ratings"][k], (rec.get("weights") or {}).get(k, "-"), _fmt((rec.get("adjusted") or {}).get(k)))):
                 self.result.setItem(r, c, QtWidgets.QTableWidgetItem(str(v)))
+        self.result.resizeColumnsToContents()
 
 
 # ----------------------------------------------------------------------------- Learning & reproduction
