@@ -49,6 +49,7 @@ __all__ = ["PolarisConfig", "PolarisTracker", "TrackerLostError"]
 log = logging.getLogger(__name__)
 
 _NDI_BAD_CRC = 0x100
+_PROBE_EVERY = 8
 _KIND_NAMES = {"polaris": "polaris_vicra", "vega": "polaris_vega"}
 
 
@@ -379,9 +380,12 @@ class PolarisTracker:
         period = 1.0 / self.config.rate_hz
         # each observation bounds the device's frame-0 time from above; the minimum over the last
         # couple of seconds is the estimate (a window, so that a slow device clock is followed).
-        # Polling starts 1.5 ms early: a poll that still finds the old frame is what keeps the
-        # estimate honest (polling only at the estimate would never see a frame earlier than it)
-        return min(stats.phase) + (stats.last_frame + 1) * period - 0.0015
+        # Every PROBE_EVERY-th frame polling starts 1.5 ms early: a poll that still finds the old
+        # frame is what keeps the estimate honest (polling only at the estimate would never see a
+        # frame earlier than it); the other frames are polled just after they are due, so that a
+        # frame costs one poll (each wake-up has to win the GIL back from the rest of the program)
+        early = (stats.last_frame + 1) % _PROBE_EVERY == 0
+        return min(stats.phase) + (stats.last_frame + 1) * period + (-0.0015 if early else 0.0003)
 
     def _poll(self) -> list[PoseFrame] | None:
         import ndicapy
