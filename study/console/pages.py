@@ -726,6 +726,7 @@ class DemoPage(_Page):
         plots.setColumnStretch(2, 3)
         layout.addLayout(plots, 1)
 
+        self.setFocusPolicy(QtCore.Qt.FocusPolicy.StrongFocus)
         self.shortcut = QtGui.QShortcut(QtGui.QKeySequence(QtCore.Qt.Key.Key_Space), self)
         self.shortcut.setContext(QtCore.Qt.ShortcutContext.WidgetWithChildrenShortcut)
         self.shortcut.activated.connect(self.bridge.toggle_recording)
@@ -1045,11 +1046,15 @@ class LearningPage(_Page):
         else:
             self.run_button.setText("Run this step")
             self.info.setText("Learning and reproduction follow the questionnaires.")
-        if not busy:
+        if not busy and self.isVisible():  # reading the demos is not free: only for the page on screen
             self.load()
 
+    def showEvent(self, event: QtGui.QShowEvent) -> None:  # noqa: N802
+        super().showEvent(event)
+        self.load()
+
     def _job_done(self, name: str, _out: object) -> None:
-        if name.startswith(("advance learning", "advance reproduction")):
+        if name.startswith(("advance learning", "advance reproduction")) and self.isVisible():
             self.load()
 
     def _job_failed(self, name: str, message: str) -> None:

@@ -60,7 +60,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.stack = QtWidgets.QStackedWidget()
         for page in self.pages.values():
             self.stack.addWidget(page)
-        self.nav.currentRowChanged.connect(self.stack.setCurrentIndex)
+        self.nav.currentRowChanged.connect(self._page_changed)
         central = QtWidgets.QWidget()
         layout = QtWidgets.QHBoxLayout(central)
         layout.addWidget(self.nav)
@@ -83,6 +83,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.nav.setCurrentRow(0)
         self.resize(1400, 860)
         self._update_state()
+
+    def _page_changed(self, row: int) -> None:
+        self.stack.setCurrentIndex(row)
+        self.stack.currentWidget().setFocus()  # the demonstration page's space bar needs the focus inside it
 
     def show_page(self, name: str) -> None:
         self.nav.setCurrentRow(PAGES.index(name))
