@@ -8,7 +8,9 @@ No Qt here.  :class:`ConsoleRig` owns what the console starts and stops:
   protocol: the Polaris CAPI simulator over TCP and the virtual KRC over FRI 1.x/UDP, so the Devices
   panel checks them with the real drivers (:mod:`study.console.devcheck`).
 
-The session's stage providers come from :meth:`ConsoleRig.providers`.  With the simulated rig they
+The session's stage providers come from :meth:`ConsoleRig.providers`.  With the lab rig: the
+calibration file checked against the protocol (:func:`check_calibration_file`), M2 through the live
+AR loop on the Polaris driver (:class:`TrackerLiveDemos`).  With the simulated rig they
 are :class:`~study.session.SimulatedStudy`'s (calibration procedures, simulated participant, TLX
 answers, GMM/GMR, reproduction controller), except that M2 demonstrations are recorded through the
 live AR loop (:class:`LiveArDemos`): the simulated participant's probe poses are played into
@@ -36,7 +38,7 @@ from study.session import DemoRequest, SimulatedStudy, StageProviders
 from study.sim.participant import demonstrate
 from study.sim.rig import SimulatedRig
 
-__all__ = ["ConsoleRig", "LiveArDemos"]
+__all__ = ["ConsoleRig", "LiveArDemos", "TrackerLiveDemos", "check_calibration_file"]
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +138,93 @@ class LiveArDemos:
         }
 
 
+class TrackerLiveDemos:
+    """An M2 ``record_demo`` provider for a real Polaris (or the CAPI simulator): the AR live loop on the driver.
+
+    The loop reads the tracker through :class:`~study.devices.polaris.PolarisTracker`, maps the probe
+    through the participant's ``calibration.json`` (eq. 1), solves the RCM configuration for every
+    frame, streams it to ``server`` and records until the operator stops
+    (:func:`study.ar.live.run_live_demo` with the request's stop event).  A tracker that drops out
+    ends the recording with ``clean_stop: false`` and raises :class:`~study.errors.DeviceError`, so the
+    runner flags the demo and the repetition can be recorded again.
+
+    Parameters
+    ----------
+    config : PolarisConfig
+        The tracker (``PolarisConfig.from_protocol`` for the lab).
+    server : HeadsetServer, optional
+    calibration : ArCalibration, optional
+        Use these transforms instead of the participant's ``calibration.json`` (the simulator's
+        ground truth in tests).
+    """
+
+    def __init__(self, config: Any, server: HeadsetServer | None = None, calibration: ArCalibration | None = None) -> None:
+        self.config = config
+        self.server = server
+        self.calibration = calibration
+        self.latest: ArFrame | None = None
+
+    def _on_frame(self, frame: ArFrame) -> None:
+        self.latest = frame
+
+    def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
+        from study.ar.live import run_live_demo
+        from study.devices.polaris import PolarisTracker
+
+        if self.calibration is not None:
+            calibration, cal_name = self.calibration, self.calibration.source
+        else:
+            calibration = ArCalibration.from_file(request.calibration_path)  # StudyError naming the missing steps
+            cal_name = request.calibration_path.relative_to(request.data_root).as_posix()
+        loop = live_loop_for(PolarisTracker(self.config), request.protocol, calibration, self.server, on_frame=self._on_frame)
+        meta = {**request.sidecar, "source_device": self.config.describe(), "rate_hz": self.config.rate_hz, "frame": "base", "calibration": cal_name}
+        try:
+            side = run_live_demo(loop, request.path, meta, stop_event=request.stop_event)
+        finally:
+            loop.stop()
+        if loop.error is not None:
+            raise DeviceError(f"the tracker stopped during the demonstration: {loop.error}")
+        return {"frames": loop.stats.frames_received, "feasible_fraction": loop.stats.frames_feasible / max(loop.stats.frames_solved, 1),
+                "clean_stop": bool(side.get("clean_stop"))}
+
+
+def check_calibration_file(request: Any) -> Mapping[str, Any]:
+    """A ``calibrate`` provider for the lab: check the participant's ``calibration.json`` against the protocol.
+
+    The lab runs the procedures with ``study calibrate pivot|hand-eye|headset --poses FILE
+    --participant sub-XX`` (recorded poses); this step reads the file and accepts it only if every
+    section is there and within the protocol's thresholds (pivot RMS, eye-to-hand validation median,
+    headset FRE).  A missing file raises StudyError saying which commands to run.
+    """
+    from study.calibration.store import load_calibration
+    from study.errors import StudyError
+
+    path = request.path
+    if not path.exists():
+        pid = request.participant.participant_id
+        raise StudyError(
+            f"{path} does not exist: run `study calibrate pivot|hand-eye|headset --poses FILE --participant {pid} "
+            f"--data {request.data_root}` with the recorded poses, then run this step again"
+        )
+    cal = load_calibration(path).sections
+    acc = request.protocol.calibration
+    checks = {
+        "pivot": ("rms_mm", lambda s: s.get("rms_mm"), acc.accept_pivot_rms_mm),
+        "hand_eye": ("validation median", lambda s: (s.get("validation") or {}).get("median_mm"), acc.accept_hand_eye_median_mm),
+        "headset": ("fre_mm", lambda s: s.get("fre_mm"), acc.accept_headset_fre_mm),
+    }
+    sections: dict[str, Any] = {}
+    for name, (what, get, limit) in checks.items():
+        sec = cal.get(name)
+        if not isinstance(sec, dict):
+            sections[name] = {"accepted": False, "reason": "missing: run that calibration step"}
+            continue
+        value = get(sec)
+        ok = isinstance(value, (int, float)) and float(value) <= limit
+        sections[name] = {"accepted": bool(ok), what: value, "threshold_mm": limit}
+    return {"accepted": all(v["accepted"] for v in sections.values()), "sections": sections}
+
+
 @dataclass
 class ConsoleRig:
     """What the console starts: the headset server and, for the simulated rig, the simulators.
@@ -170,7 +259,7 @@ class ConsoleRig:
     tracker_sim: Any = field(default=None, init=False)
     krc: Any = field(default=None, init=False)
     robot_port: int | None = field(default=None, init=False)
-    live: LiveArDemos | None = field(default=None, init=False)
+    live: Any = field(default=None, init=False)  # the M2 recorder of the open session (LiveArDemos or TrackerLiveDemos)
 
     def __post_init__(self) -> None:
         if self.kind not in ("simulated", "real"):
@@ -255,19 +344,41 @@ class ConsoleRig:
             self.server = None
 
     # -- providers -----------------------------------------------------------------------------
+    def _lab_providers(self) -> StageProviders:
+        """The lab's devices: calibration checked from file, M2 through the live loop on the Polaris.
+
+        M1 is not available from the console yet: the FRI recorder has no operator stop.  Learning and
+        reproduction are the same computations as for simulated participants (on the recorded demos;
+        the reproduction runs in simulation, the robot is only moved by "send to robot").
+        """
+        from study.devices.polaris import PolarisConfig
+
+        m2 = TrackerLiveDemos(PolarisConfig.from_protocol(self.protocol), self.start_headset())
+        self.live = m2  # type: ignore[assignment]
+
+        def record_demo(request: DemoRequest) -> Mapping[str, Any] | None:
+            if "tracker" in request.modality.devices:
+                return m2(request)
+            raise DeviceError(
+                f"{request.modality.id} (hand-guided robot) cannot be recorded from the console yet: the FRI recorder "
+                f"has no operator stop. Record it with `study record robot --out {request.path} --modality {request.modality.id}`"
+            )
+
+        return StageProviders(
+            calibrate=check_calibration_file, record_demo=record_demo, answer_tlx=None,
+            learn=self.study.learn, reproduce=self.study.reproduce, name="lab (console)",
+        )
+
     def providers(self, participant: Any) -> StageProviders:
-        """The stage providers for ``participant``.
+        """The stage providers for ``participant``: the lab's (``kind="real"``) or the simulated rig's.
 
         Raises
         ------
         DeviceError
-            With the real rig: the lab's device providers are not wired into the console yet.
+            With the simulated rig, for a real (non-synthetic) participant.
         """
         if self.kind == "real":
-            raise DeviceError(
-                "the console's real-rig providers are not wired yet: record with `study record tracker|robot` and "
-                "calibrate with `study calibrate`, or run the console with --rig simulated"
-            )
+            return self._lab_providers()
         if not participant.synthetic:
             raise DeviceError(
                 f"{participant.participant_id} is a real participant: the simulated rig writes synthetic data and only "

@@ -27,7 +27,7 @@ def test_missing_tracker_and_robot_are_reported_with_what_to_check():
     assert "friOpen" in robot.message
 
 
-def test_pages_say_what_is_missing(qtbot, tmp_path, short_protocol, monkeypatch):
+def test_pages_say_what_is_missing(qtbot, tmp_path, short_protocol):
     rig = ConsoleRig(short_protocol, kind="real", headset_port=0)
     window = build_console(tmp_path / "participants", short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False)
     qtbot.addWidget(window)
@@ -35,16 +35,19 @@ def test_pages_say_what_is_missing(qtbot, tmp_path, short_protocol, monkeypatch)
         page = window.devices
         assert "Lab devices" in page.rig_label.text() and not page.sim_button.isVisibleTo(window)
         assert page.table.item(2, 1).text() == "NO" and "not running" in page.table.item(2, 6).text()
-        # a participant on the lab rig: the console says the lab providers are not wired, nothing starts
+        # a participant on the lab rig without a calibration file: the calibration step says what to run
         p = ParticipantRegistry(tmp_path / "participants", short_protocol).enrol(consent=True, synthetic=False)
-        shown = []
-        monkeypatch.setattr(type(window.start), "_error", lambda self, title, msg: shown.append(msg))
         window.start.refresh()
         window.start.select(p.participant_id)
         window.start.start_button.click()
-        assert window.bridge.runner is None
-        assert shown and "--rig simulated" in shown[0]
-        assert not (tmp_path / "participants" / p.participant_id / "session.jsonl").exists()
+        bridge = window.bridge
+        assert bridge.runner is not None and bridge.runner.providers.name == "lab (console)"
+        window.calibration.run_button.click()
+        wait_until(lambda: not bridge.busy, 10, "the calibration check")
+        wait_until(lambda: "study calibrate" in window.calibration.state_label.text(), 5, "the message")
+        assert "Not accepted" in window.calibration.state_label.text()
+        assert bridge.state.value == "calibration"  # the step stays open for a repeat
+        assert not (tmp_path / "participants" / p.participant_id / "calibration.json").exists()
     finally:
         window._close_confirmed = True
         window.close()
