@@ -840,7 +840,9 @@ class DemoPage(_Page):
             return
         n, reps = st["accepted"][modality.id], st["repetitions"][modality.id]
         recording = state == SessionState.RECORDING.value
-        if recording:
+        if state == SessionState.PAUSED.value:
+            now = f"{n} of {reps} accepted - <b>paused</b> (continue with Pause / continue in the toolbar)"
+        elif recording:
             now = f"repetition <b>{n + 1} of {reps}</b> - <font color=#b00><b>RECORDING</b></font>"
         elif n < reps:
             now = f"{n} of {reps} accepted - next: repetition <b>{n + 1}</b> (press Start or space)"
