@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from math import sqrt
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +31,10 @@ import numpy as np
 from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS, DemoWriter
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError
+from study.devices.fri.quaternion import quaternion_from_rotation
 from study.devices.fri.remote import FriIntent, FriRemote, Measurement, realtime_scheduling
-from study.geometry import quaternion_from_matrix
 from study.protocol import Protocol, load_protocol
-from study.robot.kinematics import LWR4
+from study.robot.kinematics import LWR4, chain_state
 
 __all__ = ["ROBOT_DEMO_COLUMNS", "RobotDemoSummary", "record_robot_demo"]
 
@@ -94,24 +95,30 @@ def _stat_block(msr: MsrData) -> dict[str, float]:
 
 
 class _RowMaker:
+    """One TSV row per measurement: tool tip and flange orientation by forward kinematics of the
+    measured joints (eq. 12), in one pass of :func:`~study.robot.kinematics.chain_state` and the
+    closed-form quaternion (this runs once per FRI cycle)."""
+
     def __init__(self, model: LWR4) -> None:
         self.model = model
         self.t0: float | None = None
-        self.last_tip: np.ndarray | None = None
+        self.last_tip: tuple[float, float, float] | None = None
         self.length_mm = 0.0
 
     def row(self, m: Measurement) -> list[Any]:
         msr = m.msr
-        q = np.asarray(msr.msr_jnt_pos, dtype=float)
-        F = self.model.flange_pose(q)
-        tip_mm = (F[:3, 3] + F[:3, 2] * self.model.tool_length_m) * 1000.0
-        quat = quaternion_from_matrix(F[:3, :3])
+        q = msr.msr_jnt_pos
+        st = chain_state(q, self.model.tool_length_m)
+        x, y, z = (1000.0 * v for v in st.tip_m.tolist())
+        quat = quaternion_from_rotation(st.flange_rotation.tolist())
+        t = float(msr.timestamp_s)
         if self.t0 is None:
-            self.t0 = float(msr.timestamp_s)
+            self.t0 = t
         if self.last_tip is not None:
-            self.length_mm += float(np.linalg.norm(tip_mm - self.last_tip))
-        self.last_tip = tip_mm
-        return [float(msr.timestamp_s) - self.t0, *tip_mm, *quat, 1, m.frame_number, *q, float(msr.timestamp_s), int(msr.quality), m.host_time_s]
+            lx, ly, lz = self.last_tip
+            self.length_mm += sqrt((x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2)
+        self.last_tip = (x, y, z)
+        return [t - self.t0, x, y, z, *quat, 1, m.frame_number, *q.tolist(), t, int(msr.quality), m.host_time_s]
 
 
 def record_robot_demo(
@@ -218,15 +225,26 @@ def record_robot_demo(
 
 class _BackgroundWriter:
     """Owns the :class:`DemoWriter` on its own thread, so that file creation, flushes and the periodic
-    fsync never delay an FRI answer.  Rows are queued in order; an I/O error stops the recording."""
+    fsync never delay an FRI answer.  Rows are queued in order; an I/O error stops the recording.
+
+    Rows are handed to the thread in small batches (``batch_rows`` rows, or whatever is pending after
+    ``max_delay_s``): waking a thread for every 1 ms row costs more than writing the row, and on a
+    busy machine each wake-up is a chance for the writer to hold the interpreter lock while an FRI
+    answer is due.  A kill loses the rows not yet handed over (at most ``max_delay_s`` of them) and
+    those still queued.
+    """
 
     _CLOSE = object()
 
-    def __init__(self, out: str | Path, meta: dict[str, Any]) -> None:
+    def __init__(self, out: str | Path, meta: dict[str, Any], *, batch_rows: int = 32, max_delay_s: float = 0.02) -> None:
         self.error: BaseException | None = None
         self.meta_out: dict[str, Any] | None = None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._out, self._meta = out, meta
+        self._pending: list[list[Any]] = []
+        self._batch_rows = int(batch_rows)
+        self._max_delay_s = float(max_delay_s)
+        self._handed_at = time.monotonic()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fri-demo-writer", daemon=True)
         self._thread.start()
@@ -241,7 +259,7 @@ class _BackgroundWriter:
             self._ready.set()
         while True:
             item = self._queue.get()
-            if item is self._CLOSE or (isinstance(item, tuple) and item and item[0] is self._CLOSE):
+            if isinstance(item, tuple) and item and item[0] is self._CLOSE:
                 if writer is not None:
                     _, clean, reason, extra = item
                     self.meta_out = writer.close(clean=clean, reason=reason, extra=extra)
@@ -249,7 +267,8 @@ class _BackgroundWriter:
             if writer is None or self.error is not None:
                 continue
             try:
-                writer.write_row(item)
+                for row in item:
+                    writer.write_row(row)
             except BaseException as exc:  # noqa: BLE001
                 self.error = exc
 
@@ -259,9 +278,25 @@ class _BackgroundWriter:
             raise self.error
 
     def put(self, row: list[Any]) -> None:
-        self._queue.put(row)
+        """Queue one row (handed to the thread with the next batch)."""
+        self._pending.append(row)
+        if len(self._pending) >= self._batch_rows:
+            self.hand_over()
+
+    def hand_over(self, now: float | None = None) -> None:
+        """Give the pending rows to the thread now (the recording loop calls it once per exchange)."""
+        if self._pending:
+            self._queue.put(self._pending)
+            self._pending = []
+        self._handed_at = time.monotonic() if now is None else now
+
+    def tick(self, now: float) -> None:
+        """Hand the pending rows over if the oldest has waited ``max_delay_s``."""
+        if self._pending and now - self._handed_at >= self._max_delay_s:
+            self.hand_over(now)
 
     def close(self, *, clean: bool, reason: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        self.hand_over()
         self._queue.put((self._CLOSE, clean, reason, extra))
         self._thread.join(timeout=30.0)
         if self.meta_out is None:
@@ -292,6 +327,7 @@ def _record(
             now = time.monotonic()
             if writer.error is not None:
                 raise writer.error
+            writer.tick(now)
             if not got:
                 if now - last_rx > packet_timeout_s:
                     reason, clean = f"device lost: no FRI measurement for {packet_timeout_s:g} s (the KRC stopped sending)", False

@@ -25,10 +25,11 @@ tremor, as on the real robot.  Units: metres, radians, seconds, newtons.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import sqrt
 
 import numpy as np
 
-from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S
+from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S, ChainState, chain_state
 
 __all__ = ["AdmittanceParams", "SimulatedArm", "initial_configuration", "shaft_rcm_error_m"]
 
@@ -46,11 +47,19 @@ class AdmittanceParams:
 
 
 def _orthonormal_pair(a: np.ndarray) -> np.ndarray:
-    """(2, 3) two unit vectors perpendicular to unit ``a`` and to each other."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(a, helper)
-    u /= np.linalg.norm(u)
-    return np.stack([u, np.cross(a, u)])
+    """(2, 3) two unit vectors perpendicular to unit ``a`` and to each other.
+
+    The same pair as ``u = a x h / |a x h|``, ``a x u`` with the helper ``h`` = x (or y when ``a`` is
+    near x), written out in floats: this runs every cycle of the virtual KRC.
+    """
+    ax, ay, az = float(a[0]), float(a[1]), float(a[2])
+    if abs(ax) < 0.9:  # h = x: a x h = (0, az, -ay)
+        ux, uy, uz = 0.0, az, -ay
+    else:  # h = y: a x h = (-az, 0, ax)
+        ux, uy, uz = -az, 0.0, ax
+    n = sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / n, uy / n, uz / n
+    return np.array([[ux, uy, uz], [ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux]])
 
 
 def shaft_rcm_error_m(flange2base: np.ndarray, rcm_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,31 +72,46 @@ def shaft_rcm_error_m(flange2base: np.ndarray, rcm_m: np.ndarray) -> tuple[np.nd
     p_c : ndarray, shape (3,)
         That shaft point in {B} (m).
     """
-    p_f = flange2base[:3, 3]
-    a = flange2base[:3, 2]
+    return _shaft_rcm_error(flange2base[:3, 3], flange2base[:3, 2], rcm_m)
+
+
+def _shaft_rcm_error(p_f: np.ndarray, a: np.ndarray, rcm_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p_c = p_f + a * float(np.dot(rcm_m - p_f, a))
     return rcm_m - p_c, p_c
 
 
-def _task(model: LWR4, q: np.ndarray, rcm_m: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Tip position, tip Jacobian (3, 7), flange frame and the 2-row RCM task (rows, error)."""
-    lf = model.link_frames(q)
-    F = lf.flange2base
-    p_joint = lf.joint_positions_m
-    z = lf.joint_axes_in_base
-    tip = F[:3, 3] + F[:3, 2] * model.tool_length_m
-    J_tip = np.cross(z, tip - p_joint).T
+_NO_ROWS = np.zeros((0, 7))
+_NO_ROWS.flags.writeable = False
+_NO_ERROR = np.zeros(0)
+_NO_ERROR.flags.writeable = False
+
+
+def _task(
+    model: LWR4, q: np.ndarray, rcm_m: np.ndarray | None, state: ChainState | None = None
+) -> tuple[np.ndarray, np.ndarray, ChainState, np.ndarray, np.ndarray]:
+    """Tip position (3,), tip Jacobian (3, 7), the chain state and the 2-row RCM task (rows (2, 7), error (2,)).
+
+    One pass of :func:`~study.robot.kinematics.chain_state` (pass ``state`` if it is already known
+    for ``q``); the Jacobian columns are ``z_i x (p - p_i)`` for the tip and for the shaft point
+    nearest the RCM.
+    """
+    s = state if state is not None else chain_state(q, model.tool_length_m)
+    tip = s.tip_m
+    J_tip = s.position_jacobian(tip)
     if rcm_m is None:
-        return tip, J_tip, F, np.zeros((0, 7)), np.zeros(0)
-    e, p_c = shaft_rcm_error_m(F, rcm_m)
-    basis = _orthonormal_pair(F[:3, 2])
-    J_c = np.cross(z, p_c - p_joint).T
-    return tip, J_tip, F, basis @ J_c, basis @ e
+        return tip, J_tip, s, _NO_ROWS, _NO_ERROR
+    a = s.axis
+    e, p_c = _shaft_rcm_error(tip - a * model.tool_length_m, a, rcm_m)
+    basis = _orthonormal_pair(a)
+    J_c = s.position_jacobian(p_c)
+    return tip, J_tip, s, basis @ J_c, basis @ e
 
 
 def _solve(A: np.ndarray, b: np.ndarray, damping: float = 1e-4) -> np.ndarray:
     """Damped least squares ``A qd = b`` (minimum-norm, robust near singularities)."""
-    return A.T @ np.linalg.solve(A @ A.T + damping**2 * np.eye(A.shape[0]), b)
+    AAt = A @ A.T
+    AAt.flat[:: AAt.shape[0] + 1] += damping**2
+    return A.T @ np.linalg.solve(AAt, b)
 
 
 def initial_configuration(
@@ -143,6 +167,7 @@ class SimulatedArm:
 
     def __init__(self, model: LWR4, q0: np.ndarray, rcm_m: np.ndarray | None = None, params: AdmittanceParams | None = None) -> None:
         self.model = model
+        self._state: ChainState | None = None
         self.q = model.check_q(q0).copy()
         self.qd = np.zeros(7)
         self.rcm_m = None if rcm_m is None else np.asarray(rcm_m, dtype=float)
@@ -152,8 +177,24 @@ class SimulatedArm:
         self.n_velocity_limited = 0
         self.n_position_limited = 0
 
+    @property
+    def q(self) -> np.ndarray:
+        """(7,) joint positions (rad)."""
+        return self._q
+
+    @q.setter
+    def q(self, value: np.ndarray) -> None:
+        self._q = value
+        self._state = None
+
+    def state(self) -> ChainState:
+        """Forward kinematics of the current ``q`` (one pass, kept until ``q`` changes)."""
+        if self._state is None:
+            self._state = chain_state(self._q, self.model.tool_length_m)
+        return self._state
+
     def tip_m(self) -> np.ndarray:
-        return self.model.tool_tip(self.q)
+        return self.state().tip_m.copy()
 
     def _limit(self, qd: np.ndarray) -> np.ndarray:
         ratio = float(np.max(np.abs(qd) / VELOCITY_LIMITS_RAD_S))
@@ -186,7 +227,7 @@ class SimulatedArm:
     def guide(self, hand_tip_m: np.ndarray, hand_velocity_m_s: np.ndarray, dt: float) -> None:
         """One cycle of gravity compensation with the hand pulling the tip towards ``hand_tip_m`` (3,)."""
         p = self.params
-        tip, J_tip, _, J_rcm, e_rcm = _task(self.model, self.q, self.rcm_m)
+        tip, J_tip, _, J_rcm, e_rcm = _task(self.model, self.q, self.rcm_m, self.state())
         v = self.tip_velocity
         force = p.hand_stiffness_n_m * (hand_tip_m - tip) + p.hand_damping_ns_m * (hand_velocity_m_s - v)
         norm = float(np.linalg.norm(force))

@@ -64,6 +64,13 @@ PHASE_WAITING, PHASE_GUIDING, PHASE_FINISHED = 0, 1, 2
 CLOSING_PACKETS = 10
 ZERO_STIFFNESS_NM_RAD = 1e-3
 KRL_JOINT_STIFFNESS_NM_RAD = 1000.0  # what FRIControl.src sets before friStart in joint impedance
+# constant blocks of every measurement (read-only: shared by every packet)
+_TEMPERATURE = np.full(7, 30.0)
+_ZEROS_7 = np.zeros(7)
+_ZEROS_12 = np.zeros(12)
+_ZEROS_7x7 = np.zeros((7, 7))
+for _a in (_TEMPERATURE, _ZEROS_7, _ZEROS_12, _ZEROS_7x7):
+    _a.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -265,9 +272,16 @@ class VirtualKrc:
 
     # --- packets ------------------------------------------------------------------------------------
     def _measurement(self, seq: int, refl: int, t: float) -> MsrData:
-        lf = self.model.link_frames(self.arm.q)
-        F = lf.flange2base
-        J = self.model.jacobian(self.arm.q, point="flange")
+        st = self.arm.state()  # one forward-kinematics pass, reused by the next cycle's arm step
+        R = st.flange_rotation
+        flange_m = st.tip_m - st.axis * self.model.tool_length_m
+        frame = np.empty((3, 4))
+        frame[:, :3] = R
+        frame[:, 3] = flange_m
+        # the flange Jacobian, rows X Y Z RZ RY RX (friComm.h order)
+        J = np.empty((6, 7))
+        J[:3] = st.position_jacobian(flange_m)
+        J[3:] = st.joint_axes.T[::-1]
         krl_int = np.zeros(16, dtype=np.int64)
         krl_int[0] = self.phase
         krl_int[15] = self.handshake
@@ -282,11 +296,12 @@ class VirtualKrc:
             desired_msr_sample_time_s=self.config.cycle_s, desired_cmd_sample_time_s=self.config.cycle_s,
             answer_rate=s.answer_rate, latency_s=s.latency_s, jitter_s=s.jitter_s, miss_rate=s.miss_rate,
             miss_counter=s.miss_counter, power=0x7F, control=int(self.control),
-            temperature=np.full(7, 30.0),
-            msr_jnt_pos=self.arm.q, msr_cart_pos=F[:3, :].ravel(),
+            temperature=_TEMPERATURE,
+            msr_jnt_pos=self.arm.q, msr_cart_pos=frame.ravel(),
             cmd_jnt_pos=self.q_krl, cmd_jnt_pos_fri_offset=self.q_cmd - self.q_krl,
-            cmd_cart_pos=F[:3, :].ravel(), cmd_cart_pos_fri_offset=np.zeros(12),
-            est_ext_tcp_ft=ft, jacobian=J[[0, 1, 2, 5, 4, 3]],
+            cmd_cart_pos=frame.ravel(), cmd_cart_pos_fri_offset=_ZEROS_12,
+            msr_jnt_trq=_ZEROS_7, est_ext_jnt_trq=_ZEROS_7,
+            est_ext_tcp_ft=ft, jacobian=J, mass_matrix=_ZEROS_7x7, gravity=_ZEROS_7,
         )
 
     # --- the loop -----------------------------------------------------------------------------------

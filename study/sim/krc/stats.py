@@ -17,9 +17,8 @@ below 0.95; OK below 0.99 or with a mean latency above half a cycle; PERFECT oth
 
 from __future__ import annotations
 
+import math
 from collections import deque
-
-import numpy as np
 
 from study.devices.fri.codec import FriQuality
 
@@ -33,6 +32,10 @@ MAX_CONSECUTIVE_MISSES = 10
 
 class CommStats:
     """Sliding-window statistics of the remote's answers.
+
+    The KRC reads the rates, the latency, the jitter and the quality several times per cycle; they
+    are computed once after each :meth:`close_cycle` (a running count for the answer rate, one pass
+    over the window's latencies for the rest) and kept until the next one.
 
     Parameters
     ----------
@@ -49,6 +52,8 @@ class CommStats:
         self.window = int(window)
         self._answered: deque[bool] = deque(maxlen=self.window)
         self._latency: deque[float] = deque(maxlen=self.window)  # NaN for an unanswered cycle
+        self._n_answered_in_window = 0
+        self._summary: tuple[float, float, FriQuality] | None = None  # latency, jitter, quality
         self.miss_counter = 0
         self.consecutive_misses = 0
         self.n_cycles = 0
@@ -58,8 +63,12 @@ class CommStats:
     def close_cycle(self, answered: bool, latency_s: float | None) -> None:
         """Account for one finished cycle."""
         self.n_cycles += 1
-        self._answered.append(bool(answered))
+        answered = bool(answered)
+        if len(self._answered) == self.window and self._answered[0]:
+            self._n_answered_in_window -= 1  # the oldest cycle leaves the window
+        self._answered.append(answered)
         if answered:
+            self._n_answered_in_window += 1
             lat = float(latency_s if latency_s is not None else 0.0)
             self._latency.append(lat)
             self.latencies_s.append(lat)
@@ -69,36 +78,42 @@ class CommStats:
             self._latency.append(float("nan"))
             self.miss_counter += 1
             self.consecutive_misses += 1
+        self._summary = None
 
     @property
     def answer_rate(self) -> float:
-        return sum(self._answered) / self.window
+        return self._n_answered_in_window / self.window
 
     @property
     def miss_rate(self) -> float:
         return 1.0 - self.answer_rate
 
-    def _answered_latencies(self) -> np.ndarray:
-        lat = np.fromiter(self._latency, dtype=float, count=len(self._latency))
-        return lat[np.isfinite(lat)]
+    def _summarise(self) -> tuple[float, float, FriQuality]:
+        if self._summary is None:
+            lat = [v for v in self._latency if v == v]  # the answered cycles (NaN != NaN)
+            latency = math.fsum(lat) / len(lat) if lat else 0.0
+            jitter = max(lat) - min(lat) if lat else 0.0
+            self._summary = (latency, jitter, self._quality(latency))
+        return self._summary
 
     @property
     def latency_s(self) -> float:
-        lat = self._answered_latencies()
-        return float(lat.mean()) if lat.size else 0.0
+        return self._summarise()[0]
 
     @property
     def jitter_s(self) -> float:
-        lat = self._answered_latencies()
-        return float(lat.max() - lat.min()) if lat.size else 0.0
+        return self._summarise()[1]
 
     @property
     def quality(self) -> FriQuality:
+        return self._summarise()[2]
+
+    def _quality(self, latency_s: float) -> FriQuality:
         rate = self.answer_rate
         if rate < BAD_ANSWER_RATE or self.consecutive_misses >= MAX_CONSECUTIVE_MISSES:
             return FriQuality.UNACCEPTABLE
         if rate < OK_ANSWER_RATE:
             return FriQuality.BAD
-        if rate < PERFECT_ANSWER_RATE or self.latency_s > 0.5 * self.cycle_s:
+        if rate < PERFECT_ANSWER_RATE or latency_s > 0.5 * self.cycle_s:
             return FriQuality.OK
         return FriQuality.PERFECT
