@@ -27,6 +27,7 @@ from study.session import (
     review_by_occlusion,
     run_headless,
 )
+from study.session.simulated import DEMO_FRI_CYCLE_MS, RIGS
 
 DEFAULT_OUT = Path("study-output")
 
@@ -38,7 +39,18 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
     p.add_argument("--no-report", action="store_true", help="write the participants/ tree only, not <out>/report/")
-    p.add_argument("--robot-over-fri", action="store_true", help="record M1 from the virtual KRC over FRI on loopback (real time: about 25 s per demo)")
+    p.add_argument(
+        "--rig", choices=RIGS, default="devices",
+        help="devices (default): M1 hand-guided over FRI from the virtual KRC in lock-step; model: M1 from the participant model, no device protocol (quick looks)",
+    )
+    p.add_argument(
+        "--fri-cycle-ms", type=_cycle_ms, default=DEMO_FRI_CYCLE_MS, metavar="MS",
+        help=f"FRI cycle of the lock-step M1 recordings, 1-10 ms (default {DEMO_FRI_CYCLE_MS:g}; the protocol's cycle takes too long for a whole study)",
+    )
+    p.add_argument(
+        "--realtime-devices", action="store_true",
+        help="record M1 over FRI in real time at the protocol's cycle (about 25 s per demo; needs SCHED_FIFO on a busy machine)",
+    )
     p.add_argument("--replay-videos", action="store_true", help="also render reproduction/replay-<k>.gif (about 2 s each)")
     p.set_defaults(func=_run)
 
@@ -53,6 +65,9 @@ def run_demo(
     providers: Callable[[SimulatedStudy], StageProviders] | None = None,
     robot_over_fri: bool = False,
     replay_videos: bool = False,
+    rig: str = "devices",
+    fri_cycle_ms: float | None = None,
+    realtime_devices: bool = False,
 ) -> Path:
     """Run a simulated study into ``out/participants``; returns that data root.
 
@@ -71,9 +86,17 @@ def run_demo(
         Builds the stage providers from the :class:`SimulatedStudy` (default: its own
         providers for every stage).
     robot_over_fri : bool
-        Record M1 over FRI from the virtual KRC (real time) instead of from the model.
+        Deprecated spelling of ``realtime_devices=True``.
     replay_videos : bool
         Render each reproduction's replay GIF.
+    rig : {"devices", "model"}
+        ``devices``: M1 over FRI from the virtual KRC in lock-step (one KRC process per participant);
+        ``model``: M1 from the participant model (no device protocol).
+    fri_cycle_ms : float, optional
+        FRI cycle of the lock-step M1 recordings (default
+        :data:`~study.session.simulated.DEMO_FRI_CYCLE_MS`).
+    realtime_devices : bool
+        Record M1 over FRI in real time at the protocol's cycle.
 
     Raises
     ------
@@ -85,7 +108,19 @@ def run_demo(
     root = Path(out) / "participants"
     if root.exists() and any(root.iterdir()):
         raise StudyError(f"{root} already holds data; choose another --out folder (data is never overwritten)")
-    sim = SimulatedStudy(proto, seed=seed, robot_over_fri=robot_over_fri, replay_videos=replay_videos)
+    sim = SimulatedStudy(
+        proto, seed=seed, replay_videos=replay_videos, rig=rig, fri_cycle_ms=fri_cycle_ms,
+        realtime_devices=realtime_devices or robot_over_fri,
+    )
+    with sim:
+        _run_participants(root, proto, sim, n_participants, providers, progress)
+    return root
+
+
+def _run_participants(
+    root: Path, proto: Protocol, sim: SimulatedStudy, n_participants: int,
+    providers: Callable[[SimulatedStudy], StageProviders] | None, progress: Callable[[str], None] | None,
+) -> None:
     build = providers or (lambda s: s.providers())
     reg = ParticipantRegistry(root, proto)
     people = [reg.enrol(consent=True, synthetic=True, **sim.demographics(i)) for i in range(n_participants)]
@@ -110,7 +145,16 @@ def run_demo(
         state = run_headless(runner, review=review_by_occlusion())
         if state is not SessionState.COMPLETED:
             raise StudyError(f"{person.participant_id}: the simulated session ended {state.value}; see {runner.log.path}")
-    return root
+
+
+def _cycle_ms(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a cycle in ms (1-10), got {text!r}") from None
+    if not 1.0 <= value <= 10.0:
+        raise argparse.ArgumentTypeError(f"the FRI cycle is 1-10 ms, got {value:g}")
+    return value
 
 
 def _bar(done: int, total: int, text: str, width: int = 30) -> str:
@@ -134,7 +178,8 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     root = run_demo(
         args.out, args.participants, args.seed, proto, progress=progress,
-        robot_over_fri=args.robot_over_fri, replay_videos=args.replay_videos,
+        replay_videos=args.replay_videos, rig=args.rig, fri_cycle_ms=args.fri_cycle_ms,
+        realtime_devices=args.realtime_devices,
     )
     if tty:
         print(file=sys.stderr)

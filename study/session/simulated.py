@@ -18,10 +18,18 @@ session continues with the same simulated person.  The demonstrations:
   at its rate, MISSING while the markers are occluded, fed through the AR live loop's per-frame
   path (:func:`study.ar.live.replay_demo`: tip by eq. (1) through the session's calibration, the
   RCM-constrained configuration and its feasibility, the M2 recorder);
-* M1 (hand-guided robot): with ``robot_over_fri`` the virtual KRC process over FRI on loopback,
-  recorded by the FRI recorder (:func:`study.sim.krc.process.simulated_robot_demo`, real time);
-  otherwise the model with the arm's response (:func:`study.sim.participant.arm_response`) and the
-  robot's measurement noise at the FRI rate, written through :class:`study.data.DemoWriter`.
+* M1 (hand-guided robot), by default (``rig="devices"``): the virtual KRC over FRI on loopback in
+  lock-step (its simulated clock: the same packets and handshake as a lab session, faster than real
+  time), recorded by the FRI recorder (:func:`study.sim.krc.process.simulated_robot_demo`): each
+  demonstration is one KRL session MON -> CMD (gravity compensation) -> friClose of a virtual KRC
+  process that serves the participant's demonstrations one after another
+  (:class:`study.sim.krc.process.KrcServer`), at the demo FRI cycle ``fri_cycle_ms``
+  (:data:`DEMO_FRI_CYCLE_MS` by default; the protocol's 1 ms cycle does not fit a whole study in the
+  time budget, ``docs/session.md``).  With ``realtime_devices`` a KRC process per demonstration in
+  real time at the protocol's cycle instead.  With ``rig="model"`` (quick looks, or when the demos
+  are paced by ``time_scale``) the model with the arm's response
+  (:func:`study.sim.participant.arm_response`) and the robot's measurement noise at the protocol's
+  FRI rate, written through :class:`study.data.DemoWriter`.
 
 The tracker is not reached over CAPI here (the live-loop replay takes the frames the CAPI client
 would deliver); sidecars name the path each recording took in ``source_device``.
@@ -35,6 +43,7 @@ but without the live loop's columns); without it, a demonstration is written as 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 import zlib
 from collections.abc import Mapping
@@ -56,7 +65,7 @@ from study.session.providers import (
 from study.sim.participant import ParticipantTraits, arm_response, demonstrate
 from study.sim.tlx_model import TlxPerson, answer_tlx
 
-__all__ = ["FRI_POSITION_NOISE_RMS_MM", "SimulatedStudy", "review_by_occlusion"]
+__all__ = ["DEMO_FRI_CYCLE_MS", "FRI_POSITION_NOISE_RMS_MM", "RIGS", "SimulatedStudy", "review_by_occlusion"]
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +73,10 @@ log = logging.getLogger(__name__)
 #: model, about a micrometre).  L_tra at 1 kHz is very sensitive to it: see docs/session.md.
 FRI_POSITION_NOISE_RMS_MM = 0.001
 MOTION_RATE_HZ = 200.0
+#: FRI cycle (ms) of the lock-step M1 recordings of a simulated study (docs/session.md: measured so
+#: that ``study demo --participants 10`` stays within its time budget; the protocol's cycle is 1 ms)
+DEMO_FRI_CYCLE_MS = 5.0
+RIGS = ("devices", "model")
 DEMO_COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "valid", "frame")
 
 
@@ -83,12 +96,23 @@ class SimulatedStudy:
     time_scale : float, optional
         None: write demos as fast as possible; 1.0: at the pace of a real recording; 10: ten times
         faster than real time.
+        With a ``time_scale`` M1 takes the model path (paced) unless ``realtime_devices``.
     fri_noise_rms_mm : float
         Measurement noise of the robot tip (M1) when it is not recorded over FRI.
     robot_over_fri : bool
-        Record M1 from the virtual KRC over FRI on loopback (real time: about 25 s per demo).
+        Deprecated spelling of ``realtime_devices=True``.
     replay_videos : bool
         Also render each reproduction's ``replay-<k>.gif`` (about 2 s each).
+    rig : {"devices", "model"}
+        ``devices``: M1 over FRI from the virtual KRC (lock-step unless ``realtime_devices``);
+        ``model``: M1 from the participant model directly, no device protocol.  M2 is the same in both.
+    realtime_devices : bool
+        Record M1 over FRI in real time at the protocol's cycle (about 25 s per demo), one KRC process each.
+    fri_cycle_ms : float, optional
+        The FRI cycle of lock-step M1 recordings, 1--10 ms (default :data:`DEMO_FRI_CYCLE_MS`).
+
+    Call :meth:`close` (or use it as a context manager) to stop the virtual KRC it started; a KRC
+    left running ends by itself when this process exits.
     """
 
     protocol: Protocol
@@ -97,7 +121,46 @@ class SimulatedStudy:
     fri_noise_rms_mm: float = FRI_POSITION_NOISE_RMS_MM
     robot_over_fri: bool = False
     replay_videos: bool = False
+    rig: str = "devices"
+    realtime_devices: bool = False
+    fri_cycle_ms: float | None = None
     _contour: np.ndarray | None = field(default=None, init=False, repr=False)
+    _krc: Any = field(default=None, init=False, repr=False)
+    _krc_owner: str | None = field(default=None, init=False, repr=False)
+    _krc_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.rig not in RIGS:
+            raise ValueError(f"rig: expected one of {', '.join(RIGS)}, got {self.rig!r}")
+        if self.robot_over_fri:
+            self.realtime_devices = True
+        if self.fri_cycle_ms is not None and not 1.0 <= float(self.fri_cycle_ms) <= 10.0:
+            raise ValueError(f"fri_cycle_ms: the FRI cycle is 1-10 ms, got {self.fri_cycle_ms:g}")
+
+    @property
+    def demo_fri_cycle_ms(self) -> float:
+        """The FRI cycle (ms) M1 is recorded at: the protocol's in real time, else the demo cycle."""
+        if self.realtime_devices:
+            return float(self.protocol.robot.fri_cycle_ms)
+        return float(self.fri_cycle_ms if self.fri_cycle_ms is not None else DEMO_FRI_CYCLE_MS)
+
+    def m1_over_fri(self) -> bool:
+        """True if M1 demos are recorded over FRI (the devices rig, unpaced or in real time)."""
+        return self.rig == "devices" and (self.realtime_devices or self.time_scale is None)
+
+    def close(self) -> None:
+        """Stop the virtual KRC server (safe to call twice)."""
+        with self._krc_lock:
+            if self._krc is not None:
+                self._krc.stop()
+                self._krc = None
+                self._krc_owner = None
+
+    def __enter__(self) -> SimulatedStudy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     # -- people ---------------------------------------------------------------------------
     def rng(self, *parts: str | int) -> np.random.Generator:
@@ -203,8 +266,8 @@ class SimulatedStudy:
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
         """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider).
 
-        M1: over FRI from the virtual KRC if ``robot_over_fri``, else the model with the arm's
-        response.  M2 (unpaced, with a complete calibration): through the AR live loop
+        M1: over FRI from the virtual KRC (lock-step, or real time with ``realtime_devices``), or
+        with ``rig="model"`` or a ``time_scale`` the model with the arm's response.  M2 (unpaced, with a complete calibration): through the AR live loop
         (:func:`study.ar.live.replay_demo`), every frame solved under the RCM and recorded with the
         loop's joint and feasibility columns.  Otherwise the model's samples through eq. (1).
         """
@@ -212,7 +275,7 @@ class SimulatedStudy:
         modality = request.modality
         rng = self.rng("demo", pid, modality.id, request.demo_number)
         traits = self.traits(pid)
-        if "robot" in modality.devices and self.robot_over_fri:
+        if "robot" in modality.devices and self.m1_over_fri():
             return self._record_over_fri(request, traits, rng)
         motion = demonstrate(
             self.contour_mm, self.protocol.rcm.point_mm, traits, modality.name, rng,
@@ -283,15 +346,63 @@ class SimulatedStudy:
         }
 
     def _record_over_fri(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
-        """M1 from the virtual KRC process over FRI on loopback, in real time."""
+        """M1 from the virtual KRC over FRI on loopback: lock-step from the participant's KRC server,
+        or (``realtime_devices``) a KRC process of its own in real time."""
         from study.sim.krc.process import simulated_robot_demo
 
-        summary, report = simulated_robot_demo(
-            request.path, traits, seed=int(rng.integers(0, 2**31 - 1)), repetition=request.repetition,
-            cycle_ms=self.protocol.robot.fri_cycle_ms, protocol=self.protocol.path, modality=request.modality.id,
-            extra_meta={**request.sidecar, "calibration": "none"},
-        )
-        return {"krc_answer_rate": report.get("answer_rate") if isinstance(report, dict) else None}
+        pid = request.participant.participant_id
+        cycle_ms = self.demo_fri_cycle_ms
+        lockstep = not self.realtime_devices
+        clock = "lock-step (simulated clock)" if lockstep else "real time"
+        meta = {
+            **request.sidecar,
+            "source_device": f"{self.protocol.robot.model} (FRI 1.x over UDP 127.0.0.1, virtual KRC, {clock}, {cycle_ms:g} ms cycle)",
+            "calibration": "none",
+            "simulation": {
+                **self._simulation_meta(traits, 0.0, "tool tip by forward kinematics of the joints the virtual KRC measured"),
+                "model": "study.sim.krc (virtual KRC, admittance arm guided by study.sim.participant)",
+                "fri_clock": "lockstep" if lockstep else "realtime",
+                "fri_cycle_ms": cycle_ms,
+                "protocol_fri_cycle_ms": float(self.protocol.robot.fri_cycle_ms),
+            },
+        }
+        seed = int(rng.integers(0, 2**31 - 1))
+        if lockstep:
+            server = self._krc_server(pid, cycle_ms)
+            summary, report = simulated_robot_demo(
+                request.path, traits, seed=seed, repetition=request.repetition, cycle_ms=cycle_ms,
+                protocol=self.protocol.path, modality=request.modality.id, extra_meta=meta, realtime=False,
+                server=server, stop_event=request.stop_event, max_seconds=600.0,
+            )
+        else:
+            summary, report = simulated_robot_demo(
+                request.path, traits, seed=seed, repetition=request.repetition, cycle_ms=cycle_ms,
+                protocol=self.protocol.path, modality=request.modality.id, extra_meta=meta, realtime=True,
+                stop_event=request.stop_event,
+            )
+        log.info("%s %s demo %d over FRI (%s, %g ms): %d rows, %s", pid, request.modality.id, request.demo_number, clock, cycle_ms,
+                 summary.n_rows, summary.stop_reason)
+        return {
+            "fri_cycle_ms": cycle_ms,
+            "fri_clock": "lockstep" if lockstep else "realtime",
+            "duration_s": summary.duration_s,
+            "stopped_early": not summary.clean_stop or summary.stop_reason == "stopped by the operator",
+            "krc_answer_rate": report.get("answer_rate") if isinstance(report, dict) else None,
+        }
+
+    def _krc_server(self, participant_id: str, cycle_ms: float) -> Any:
+        """The running KRC server of this participant (a new participant gets a fresh one)."""
+        from study.sim.krc.process import KrcServer
+
+        with self._krc_lock:
+            srv = self._krc
+            if srv is not None and (self._krc_owner != participant_id or srv.cycle_ms != cycle_ms or not srv.running):
+                srv.stop()
+                srv = None
+            if srv is None:
+                srv = KrcServer(cycle_ms=cycle_ms, protocol=self.protocol.path, lockstep=True).start()
+                self._krc, self._krc_owner = srv, participant_id
+            return srv
 
     def _record_model(self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
         modality = request.modality

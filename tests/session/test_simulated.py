@@ -11,6 +11,7 @@ from study.data import read_demo, read_json, read_participants
 from study.errors import StudyError
 from study.questionnaires import TlxForm, read_tlx_record
 from study.session import ParticipantRegistry, SessionRunner, SimulatedStudy, read_session_log, run_headless
+from study.session.simulated import DEMO_FRI_CYCLE_MS
 from study.sim.participant import DemoMotion, arm_response
 from study.sim.tlx_model import TlxPerson, answer_tlx
 
@@ -52,10 +53,14 @@ def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, 
     assert run_headless(runner).value == "completed"
     m1 = read_demo(root / "sub-S1/M1/demo-1.tsv")
     m2 = read_demo(root / "sub-S1/M2/demo-1.tsv")
-    assert np.median(np.diff(m1.t_s)) == pytest.approx(0.001) and m1.meta["rate_hz"] == 1000.0
+    # M1 over FRI from the virtual KRC in lock-step at the demo cycle, M2 at the tracker's rate
+    cycle_s = DEMO_FRI_CYCLE_MS / 1000.0
+    assert np.median(np.diff(m1.t_s)) == pytest.approx(cycle_s, abs=2e-6) and m1.meta["rate_hz"] == pytest.approx(1.0 / cycle_s)
+    assert "FRI 1.x" in m1.meta["source_device"] and m1.meta["fri"]["n_missing"] == 0
     assert np.median(np.diff(m2.t_s)) == pytest.approx(0.05) and m2.meta["rate_hz"] == 20.0
     assert m2.meta["calibration"] == "sub-S1/calibration.json" and m1.meta["calibration"] == "none"
     assert m1.meta["synthetic"] is True and "simulated participant model" in m2.meta["source_device"]
+    sim.close()
     # the tip stays on the contour within the model's deviation plus the calibration error
     contour = protocol.contour.sample(2000)
     pts = m2.points_mm[m2.valid]
@@ -64,7 +69,7 @@ def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, 
     invalid = ~m2.valid
     assert np.all(np.isnan(m2.points_mm[invalid])) and m2.meta["n_invalid"] == int(invalid.sum())
     # the same seed and pseudonym give the same person and the same demo
-    again = SimulatedStudy(protocol, seed=5)
+    again = SimulatedStudy(protocol, seed=5, rig="model")
     assert again.traits("sub-S1") == sim.traits("sub-S1")
 
 

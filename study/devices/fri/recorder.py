@@ -138,6 +138,7 @@ def record_robot_demo(
     extra_meta: dict[str, Any] | None = None,
     remote: FriRemote | None = None,
     realtime: bool = False,
+    stop_event: threading.Event | None = None,
 ) -> RobotDemoSummary:
     """Record one kinesthetic demonstration from the robot over FRI.
 
@@ -172,6 +173,11 @@ def record_robot_demo(
     realtime : bool
         Run the FRI loop (and the file writer thread) under ``SCHED_FIFO`` while recording
         (:func:`~study.devices.fri.remote.realtime_scheduling`); recommended at a 1 ms cycle.
+    stop_event : threading.Event, optional
+        The operator's stop: once it is set the recording ends cleanly (``stop_reason``
+        ``"stopped by the operator"``) after the current cycle, and the KRC is taken out of command
+        mode as after any other stop.  Set before the first CMD cycle, nothing is recorded but the
+        sidecar (zero rows, clean stop).
 
     Returns
     -------
@@ -213,7 +219,7 @@ def record_robot_demo(
             "fri_mode": mode,
         }
         meta.update(extra_meta or {})
-        summary = _record(remote, out, meta, model, seconds, mode, until_finished, packet_timeout_s)
+        summary = _record(remote, out, meta, model, seconds, mode, until_finished, packet_timeout_s, stop_event)
         _leave_command_mode(remote, close_krc, packet_timeout_s)
         return summary
     finally:
@@ -306,7 +312,7 @@ class _BackgroundWriter:
 
 def _record(
     remote: FriRemote, out: str | Path, meta: dict[str, Any], model: LWR4, seconds: float, mode: str, until_finished: bool,
-    packet_timeout_s: float,
+    packet_timeout_s: float, stop_event: threading.Event | None = None,
 ) -> RobotDemoSummary:
     summary = RobotDemoSummary(path=Path(out))
     maker = _RowMaker(model)
@@ -323,6 +329,9 @@ def _record(
         last_rx = time.monotonic()
         done = False
         while not done:
+            if stop_event is not None and stop_event.is_set():
+                reason = "stopped by the operator"
+                break
             got = remote.exchange(min(0.05, packet_timeout_s))
             now = time.monotonic()
             if writer.error is not None:

@@ -90,7 +90,7 @@ class KrcConfig:
     report_path : JSON report written at exit.
     log_path : TSV of every measurement sent (seq, time, state, quality, joints), written at exit.
     exit_if_unanswered_s : end the run once no command has arrived for this long after the first one
-        (a remote that went away; None: keep sending).
+        (a remote that went away; in lock-step also if none came since the start; None: keep sending).
     lockstep : run on a simulated clock: each cycle starts as soon as the remote has answered the last
         measurement (or after ``lockstep_timeout_s`` without an answer), and the time stamps, the
         hand script and the arm advance by ``cycle_s`` per cycle.  The packets and the handshake are
@@ -418,9 +418,12 @@ class VirtualKrc:
                     break
             if cfg.max_seconds is not None and t >= cfg.max_seconds:
                 break
-            if cfg.exit_if_unanswered_s is not None and last_answer_at is not None and now - last_answer_at > cfg.exit_if_unanswered_s:
-                log.info("no command for %.1f s: the remote is gone, ending", cfg.exit_if_unanswered_s)
-                break
+            if cfg.exit_if_unanswered_s is not None:
+                # in lock-step a KRC whose remote never answered has nothing to wait for either
+                since = last_answer_at if last_answer_at is not None else (t0 if cfg.lockstep else None)
+                if since is not None and now - since > cfg.exit_if_unanswered_s:
+                    log.info("no command for %.1f s: the remote is gone, ending", cfg.exit_if_unanswered_s)
+                    break
         return self.finish(time.monotonic() - t0)
 
     def finish(self, run_s: float) -> dict[str, Any]:

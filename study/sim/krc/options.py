@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -16,7 +17,7 @@ from study.sim.krc.faults import FaultConfig
 from study.sim.krc.krc import HandScript, KrcConfig, VirtualKrc, install_signal_handlers
 from study.sim.participant import ParticipantTraits, demonstrate
 
-__all__ = ["DEFAULT_KRC_PORT", "add_krc_arguments", "build_script", "krc_from_args", "run_from_args"]
+__all__ = ["DEFAULT_KRC_PORT", "SERVE_REQUEST_KEYS", "add_krc_arguments", "build_script", "krc_from_args", "run_from_args", "serve_demos"]
 
 DEFAULT_KRC_PORT = 49939
 log = logging.getLogger(__name__)
@@ -86,18 +87,21 @@ def build_script(
     return HandScript(motion)
 
 
-def krc_from_args(args: argparse.Namespace) -> VirtualKrc:
-    """Build a :class:`VirtualKrc` from parsed options (bad options raise :class:`DeviceError`)."""
+def krc_from_args(args: argparse.Namespace, protocol: Protocol | None = None) -> VirtualKrc:
+    """Build a :class:`VirtualKrc` from parsed options (bad options raise :class:`DeviceError`).
+
+    ``protocol`` is the already loaded ``args.protocol`` (the serving loop loads it once).
+    """
     try:
-        return _krc_from_args(args)
+        return _krc_from_args(args, protocol)
     except ValueError as exc:
         if isinstance(exc, StudyError):
             raise
         raise DeviceError(f"virtual KRC: {exc}") from None
 
 
-def _krc_from_args(args: argparse.Namespace) -> VirtualKrc:
-    proto = load_protocol(args.protocol)
+def _krc_from_args(args: argparse.Namespace, protocol: Protocol | None) -> VirtualKrc:
+    proto = protocol if protocol is not None else load_protocol(args.protocol)
     faults = FaultConfig(
         drop_msr=args.drop_msr,
         drop_cmd=args.drop_cmd,
@@ -139,3 +143,68 @@ def run_from_args(args: argparse.Namespace) -> dict:
         realtime_scheduling(True)
     log.info("virtual KRC sending from 127.0.0.1:%d to %s:%d every %g ms", krc.port, args.remote, args.port, args.cycle_ms)
     return krc.run()
+
+
+#: what one serving request may set (JSON keys = the options' destinations); the rest stays as started
+SERVE_REQUEST_KEYS = ("port", "seed", "repetition", "contour_fraction", "speed_factor", "precision_factor", "tremor_factor")
+
+
+def serve_demos(args: argparse.Namespace, requests: IO[str], replies: IO[str]) -> int:
+    """Run one KRL program session per request line, one after another, in this process.
+
+    The lab's controller stays on between demonstrations and the KRL program is run again for each:
+    every request builds a fresh :class:`VirtualKrc` (``friOpen``: MON, the statistics and the quality
+    start from an empty window, the arm at the demonstration's start) that runs until the remote
+    closes FRI, exactly as a process of its own would.  A request is one JSON object per line with
+    keys from :data:`SERVE_REQUEST_KEYS` (``port``: the remote's UDP port; the participant's seed,
+    repetition, traits and contour fraction); the reply is the run's report as one JSON line (or
+    ``{"error": "..."}``).  The loop ends at end of input (the parent process closed the pipe or is
+    gone) or on SIGTERM/SIGINT.
+
+    Returns
+    -------
+    int
+        The number of sessions run.
+    """
+    import json
+    import signal
+
+    proto = load_protocol(args.protocol)
+    current: list[VirtualKrc] = []
+    stopping = [False]
+
+    def on_signal(*_: object) -> None:
+        stopping[0] = True
+        for krc in current:
+            krc.request_stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    if getattr(args, "realtime", False):
+        realtime_scheduling(True)
+    n = 0
+    for line in requests:
+        if stopping[0]:
+            break
+        if not line.strip():
+            continue
+        try:
+            request = json.loads(line)
+            unknown = set(request) - set(SERVE_REQUEST_KEYS)
+            if not isinstance(request, dict) or unknown:
+                raise DeviceError(f"virtual KRC: unknown request keys {sorted(unknown)}; expected some of {list(SERVE_REQUEST_KEYS)}")
+            demo_args = argparse.Namespace(**{**vars(args), **request, "report": None})
+            krc = krc_from_args(demo_args, proto)
+            krc.open()
+        except (StudyError, ValueError, OSError) as exc:
+            replies.write(json.dumps({"error": str(exc)}) + "\n")
+            replies.flush()
+            continue
+        current[:] = [krc]
+        log.info("virtual KRC session %d sending from 127.0.0.1:%d to %s:%d every %g ms", n + 1, krc.port, args.remote, demo_args.port, args.cycle_ms)
+        report = krc.run()
+        current.clear()
+        n += 1
+        replies.write(json.dumps(report) + "\n")
+        replies.flush()
+    return n

@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ from study.protocol import default_protocol_path
 from study.sim.krc.faults import FaultConfig
 from study.sim.participant import ParticipantTraits
 
-__all__ = ["KrcProcess", "free_udp_port", "simulated_robot_demo"]
+__all__ = ["KrcProcess", "KrcServer", "free_udp_port", "simulated_robot_demo"]
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +186,161 @@ class KrcProcess:
             log.warning("%s", err)
 
 
+class KrcServer:
+    """One virtual KRC process that serves demonstrations one after another (``--serve``).
+
+    Starting a process costs about half a second of imports; a simulated study records 60 M1
+    demonstrations.  The server is the lab's controller left on between demonstrations: for each
+    :meth:`run_demo` the KRL program runs again from ``friOpen`` (a fresh :class:`VirtualKrc`: MON,
+    the quality climbing from an empty window, the arm at the demonstration's start) until the
+    remote's ``friClose``, over the same packets and handshake as a process of its own.  Requests and
+    reports travel as JSON lines over the child's stdin and stdout; closing stdin (or this process
+    dying) ends the child.
+
+    Parameters
+    ----------
+    cycle_ms : float
+        FRI cycle, 1--10 ms.
+    protocol : path-like, optional
+    lockstep : bool
+        Run every session on the simulated clock (the default here: the server is for simulated studies).
+    realtime : bool
+        Run the KRC's loop under ``SCHED_FIFO``.
+    max_seconds : float
+        Longest session (KRC time).
+    exit_if_unanswered_s : float
+        A session ends once its remote has been silent this long.
+    """
+
+    def __init__(
+        self,
+        *,
+        cycle_ms: float = 1.0,
+        protocol: str | Path | None = None,
+        lockstep: bool = True,
+        realtime: bool = False,
+        max_seconds: float = 600.0,
+        exit_if_unanswered_s: float = 15.0,
+    ) -> None:
+        self.cycle_ms = float(cycle_ms)
+        self.lockstep = bool(lockstep)
+        self.krc_port = free_udp_port()
+        self.args = [
+            sys.executable, "-m", "study.sim.krc", "--serve",
+            "--port", "0", "--krc-port", str(self.krc_port), "--cycle-ms", repr(self.cycle_ms),
+            "--protocol", str(protocol or default_protocol_path()), "--seconds", repr(float(max_seconds)),
+            "--exit-if-unanswered-s", repr(float(exit_if_unanswered_s)),
+        ]
+        if lockstep:
+            self.args.append("--lockstep")
+        if realtime:
+            self.args.append("--realtime")
+        self.proc: subprocess.Popen | None = None
+        self.n_sessions = 0
+        self._tmp = tempfile.TemporaryDirectory(prefix="virtual-krc-server-")
+        self._stderr_path = Path(self._tmp.name) / "stderr.txt"
+        self._stderr: Any = None
+        self._buffer = b""
+
+    def start(self) -> KrcServer:
+        if self.running:
+            return self
+        self._stderr = open(self._stderr_path, "w")
+        self.proc = subprocess.Popen(self.args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr)
+        self._buffer = b""
+        log.info("virtual KRC server started (pid %d, cycle %g ms%s)", self.proc.pid, self.cycle_ms, ", lock-step" if self.lockstep else "")
+        return self
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def request(
+        self, remote_port: int, traits: ParticipantTraits, *, seed: int, repetition: int = 1, contour_fraction: float = 1.0
+    ) -> None:
+        """Start the next KRL session, sending to ``127.0.0.1:remote_port`` (open the remote first)."""
+        if not self.running:
+            raise DeviceError(f"the virtual KRC server is not running{self._exit_note()}; start() it first")
+        assert self.proc is not None and self.proc.stdin is not None
+        line = {
+            "port": int(remote_port), "seed": int(seed), "repetition": int(repetition), "contour_fraction": float(contour_fraction),
+            "speed_factor": traits.speed_factor, "precision_factor": traits.precision_factor, "tremor_factor": traits.tremor_factor,
+        }
+        try:
+            self.proc.stdin.write((json.dumps(line) + "\n").encode("utf-8"))
+            self.proc.stdin.flush()
+        except OSError as exc:
+            raise DeviceError(f"cannot reach the virtual KRC server ({exc}){self._exit_note()}") from None
+
+    def wait_report(self, timeout_s: float = 10.0) -> dict[str, Any]:
+        """The report of the session started by the last :meth:`request` (DeviceError if none comes)."""
+        import select
+        import time
+
+        assert self.proc is not None and self.proc.stdout is not None
+        fd = self.proc.stdout.fileno()
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in self._buffer:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DeviceError(f"the virtual KRC server sent no report within {timeout_s:g} s{self._exit_note()}")
+            r, _, _ = select.select([fd], [], [], left)
+            if r:
+                chunk = os.read(fd, 65536)
+                if not chunk:
+                    raise DeviceError(f"the virtual KRC server ended without a report{self._exit_note()}")
+                self._buffer += chunk
+        line, self._buffer = self._buffer.split(b"\n", 1)
+        report = json.loads(line)
+        if "error" in report:
+            raise DeviceError(str(report["error"]))
+        self.n_sessions += 1
+        return report
+
+    def _exit_note(self) -> str:
+        if self.proc is None or self.proc.poll() is None:
+            return ""
+        err = self._stderr_path.read_text() if self._stderr_path.exists() else ""
+        return f" (it exited with code {self.proc.returncode}: {err.strip()[-300:]})"
+
+    def stop(self, timeout_s: float = 5.0, *, terminate: bool = False) -> None:
+        """Close its stdin (it ends after the running session), terminate it if it does not (safe twice).
+
+        ``terminate`` ends a running session at once (SIGTERM; the session's report is discarded).
+        """
+        if self.proc is None:
+            return
+        if self.proc.stdin is not None:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
+        if terminate and self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=timeout_s)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        if self._stderr is not None:
+            self._stderr.close()
+            self._stderr = None
+        log.info("virtual KRC server stopped after %d sessions", self.n_sessions)
+        self.proc = None
+
+    def __enter__(self) -> KrcServer:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
 def simulated_robot_demo(
     out: str | Path,
     traits: ParticipantTraits,
@@ -199,13 +355,16 @@ def simulated_robot_demo(
     extra_meta: dict[str, Any] | None = None,
     realtime: bool = True,
     lockstep: bool = False,
+    server: KrcServer | None = None,
+    stop_event: threading.Event | None = None,
 ) -> tuple[Any, dict[str, Any]]:
     """Record one M1 demonstration of a simulated participant over real FRI on loopback.
 
-    Starts a virtual KRC process on a free port with the participant's scripted hand, records with
+    Starts a virtual KRC process on a free port with the participant's scripted hand (or asks
+    ``server`` for the next KRL session), records with
     :func:`study.devices.fri.recorder.record_robot_demo` in gravity compensation until the
-    participant finishes, closes FRI and stops the process.  Runs in real time (about the length of
-    the demonstration).
+    participant finishes, closes FRI and stops the process.  In real time this takes about the
+    length of the demonstration; in lock-step it takes as long as the two loops need.
 
     Parameters
     ----------
@@ -217,6 +376,7 @@ def simulated_robot_demo(
     repetition : int
     cycle_ms : float
         FRI cycle; 2 ms records a 25 s demo in 25 s with a 12 500-row file, 1 ms doubles the rows.
+        With ``server`` the server's cycle is used.
     contour_fraction : float
         Trace only the leading fraction of the contour (short runs).
     realtime : bool
@@ -227,6 +387,11 @@ def simulated_robot_demo(
         Run the KRC on its simulated clock (:class:`~study.sim.krc.krc.KrcConfig`): the same packets and
         handshake, each cycle as soon as the last one was answered, so a demo records faster than real
         time and the recording's ``t_s`` (the KRC's time stamps) is still the demonstration's time.
+    server : KrcServer, optional
+        A running server to take the KRL session from (no process start per demonstration).
+    stop_event : threading.Event, optional
+        Set it to stop the recording early (the operator's stop): the recording ends cleanly and FRI
+        is closed as usual.
 
     Returns
     -------
@@ -239,15 +404,28 @@ def simulated_robot_demo(
 
     meta = {"participant_seed": seed, "repetition": repetition}
     meta.update(extra_meta or {})
+
+    def record(remote: FriRemote) -> Any:
+        return record_robot_demo(
+            out, seconds=max_seconds, protocol=protocol, modality=modality, until_finished=True,
+            close_krc=True, synthetic=True, remote=remote, extra_meta=meta, realtime=realtime, stop_event=stop_event,
+        )
+
     with FriRemote(0) as remote:
+        if server is not None:
+            server.start()
+            server.request(remote.port, traits, seed=seed, repetition=repetition, contour_fraction=contour_fraction)
+            try:
+                summary = record(remote)
+            except BaseException:
+                server.stop(terminate=True)  # end the session now; the next demonstration starts a new server
+                raise
+            return summary, server.wait_report(20.0)  # the session ended with friClose
         with KrcProcess(
             remote.port, cycle_ms=cycle_ms, traits=traits, seed=seed, repetition=repetition,
             contour_fraction=contour_fraction, max_seconds=max_seconds, protocol=protocol, realtime=realtime,
             lockstep=lockstep,
         ) as krc:
-            summary = record_robot_demo(
-                out, seconds=max_seconds, protocol=protocol, modality=modality, until_finished=True,
-                close_krc=True, synthetic=True, remote=remote, extra_meta=meta, realtime=realtime,
-            )
+            summary = record(remote)
             report = krc.wait(5.0)
     return summary, report

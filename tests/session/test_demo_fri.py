@@ -1,0 +1,136 @@
+"""`study demo`'s M1 demonstrations over the real FRI wire: the virtual KRC in lock-step, one KRL
+session per demo, each row checked against forward kinematics of the joints it recorded."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from study.cli import build_parser
+from study.commands.demo import run_demo
+from study.data import read_demo, read_json
+from study.geometry import quaternion_from_matrix
+from study.protocol import default_protocol_path, load_protocol
+from study.robot.kinematics import LWR4
+from study.session import SessionRunner, SimulatedStudy, run_headless
+from study.session.providers import DemoRequest
+from study.session.participants import ParticipantRegistry
+from study.sim.krc.process import KrcServer, simulated_robot_demo
+from study.sim.participant import ParticipantTraits
+
+JOINTS = [f"q{i}_rad" for i in range(1, 8)]
+
+
+def _short_protocol(folder, repetitions=1):
+    """The paper's protocol with one repetition per modality and the first third of the contour."""
+    text = default_protocol_path().read_text(encoding="utf-8").replace("repetitions = 6", f"repetitions = {repetitions}")
+    start = text.index("points_mm = [")
+    end = text.index("\n]\n", start) + 2
+    short = "points_mm = [[-334.3, 544.8, 103.0], [-349.2, 545.0, 102.1], [-357.6, 534.7, 102.1], [-356.5, 523.5, 102.8]]"
+    path = folder / "short.toml"
+    path.write_text(text[:start] + short + text[end:], encoding="utf-8")
+    return load_protocol(path)
+
+
+def _check_rows_are_forward_kinematics(table, tool_length_m):
+    model = LWR4(tool_length_m)
+    q = table.data[:, [table.columns.index(c) for c in JOINTS]]
+    tips = np.array([model.tool_tip(qi) for qi in q]) * 1000.0
+    # 6 decimals of rad in the file: up to ~1 um of tip position
+    np.testing.assert_allclose(table.points_mm, tips, atol=5e-3)
+    quat = table.data[:, [table.columns.index(c) for c in ("qw", "qx", "qy", "qz")]]
+    ref = quaternion_from_matrix(np.array([model.flange_pose(qi)[:3, :3] for qi in q]))
+    np.testing.assert_allclose(quat, ref, atol=1e-5)
+
+
+@pytest.mark.timeout(120)
+def test_demo_records_m1_over_fri_in_lockstep(tmp_path):
+    proto = _short_protocol(tmp_path)
+    root = run_demo(tmp_path / "out", 1, 7, proto, fri_cycle_ms=4.0, providers=lambda s: s.providers(learn=False, reproduce=False))
+    demos = sorted((root / "sub-01" / "M1").glob("demo-*.tsv"))
+    assert len(demos) == 1
+    table = read_demo(demos[0])
+    meta = table.meta
+    assert meta["clean_stop"] is True and meta["stop_reason"] == "stopped: the participant finished"
+    assert "FRI 1.x" in meta["source_device"] and "lock-step" in meta["source_device"] and "4 ms cycle" in meta["source_device"]
+    assert meta["rate_hz"] == pytest.approx(250.0) and meta["simulation"]["fri_cycle_ms"] == 4.0
+    assert meta["simulation"]["protocol_fri_cycle_ms"] == proto.robot.fri_cycle_ms
+    assert meta["synthetic"] is True and meta["participant_id"] == "sub-01" and meta["repetition"] == 1
+    # t_s is the KRC's clock: one cycle per row (float32 time stamps on the wire)
+    np.testing.assert_allclose(np.diff(table.t_s), 0.004, atol=2e-6)
+    frames = table.data[:, table.columns.index("frame")]
+    assert np.all(np.diff(frames) == 1)  # lock-step: no cycle lost
+    assert table.t_s[-1] > 2.0 and meta["n_rows"] == len(table.t_s)
+    _check_rows_are_forward_kinematics(table, proto.tool.shaft_length_mm / 1000.0)
+    # the hand guided the tip along the short contour: it ends near the contour's last point
+    assert np.linalg.norm(table.points_mm[-1] - proto.contour.points_mm[-1]) < 5.0
+    # M2 is unchanged: the tracker path
+    m2 = read_json(root / "sub-01" / "M2" / "demo-1.json")
+    assert "FRI" not in m2["source_device"] and m2["clean_stop"] is True
+
+
+@pytest.mark.timeout(60)
+def test_model_rig_skips_the_device_protocol(tmp_path):
+    proto = _short_protocol(tmp_path)
+    root = run_demo(tmp_path / "out", 1, 7, proto, rig="model", providers=lambda s: s.providers(learn=False, reproduce=False))
+    meta = read_json(root / "sub-01" / "M1" / "demo-1.json")
+    assert "no FRI link" in meta["source_device"] and meta["rate_hz"] == 1000.0 / proto.robot.fri_cycle_ms
+    with pytest.raises(ValueError, match="rig: expected one of devices, model"):
+        SimulatedStudy(proto, rig="bench")
+    with pytest.raises(ValueError, match="1-10 ms"):
+        SimulatedStudy(proto, fri_cycle_ms=0.5)
+
+
+def test_demo_cli_flags():
+    args = build_parser().parse_args(["demo", "--rig", "model", "--fri-cycle-ms", "2.5", "--realtime-devices"])
+    assert (args.rig, args.fri_cycle_ms, args.realtime_devices) == ("model", 2.5, True)
+    assert build_parser().parse_args(["demo"]).rig == "devices"
+    for bad in (["--fri-cycle-ms", "0.5"], ["--fri-cycle-ms", "fast"], ["--rig", "bench"]):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["demo", *bad])
+
+
+@pytest.mark.timeout(60)
+def test_one_server_serves_sessions_each_with_its_own_handshake(tmp_path):
+    traits = ParticipantTraits()
+    with KrcServer(cycle_ms=5.0) as server:
+        reports = []
+        for k in (1, 2):
+            summary, report = simulated_robot_demo(
+                tmp_path / f"demo-{k}.tsv", traits, seed=k, repetition=k, contour_fraction=0.1, realtime=False, server=server
+            )
+            assert summary.clean_stop, summary.stop_reason
+            reports.append(report)
+        assert server.running and server.n_sessions == 2
+    assert not server.running
+    for report in reports:
+        # every session: friOpen in MON, friStart into joint impedance, friStop, friClose
+        assert [(t["from"], t["to"]) for t in report["transitions"]] == [("MON", "CMD"), ("CMD", "MON")]
+        assert "JNT_IMP" in report["transitions"][0]["reason"] and report["closed"] and report["answer_rate"] == 1.0
+    a, b = (read_demo(tmp_path / f"demo-{k}.tsv") for k in (1, 2))
+    assert not np.allclose(a.points_mm[:50], b.points_mm[:50])  # different seeds, different people's motion
+
+
+@pytest.mark.timeout(60)
+def test_stop_event_ends_the_fri_recording_cleanly(tmp_path):
+    proto = _short_protocol(tmp_path)
+    root = tmp_path / "participants"
+    p = ParticipantRegistry(root, proto).enrol(consent=True, synthetic=True)
+    stop = threading.Event()
+    with SimulatedStudy(proto, seed=2, fri_cycle_ms=5.0) as sim:
+        request = DemoRequest(
+            data_root=root, participant=p, protocol=proto, modality=proto.modality("M1"), repetition=1, demo_number=1,
+            path=root / p.participant_id / "M1" / "demo-1.tsv", stop_event=stop, calibration_path=root / "none.json",
+            sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
+        )
+        stop.set()  # the operator stops before the first CMD cycle
+        notes = sim.record_demo(request)
+        table = read_demo(request.path)
+        assert table.meta["clean_stop"] is True and table.meta["stop_reason"] == "stopped by the operator"
+        assert notes["stopped_early"] is True and len(table.t_s) == 0
+        # the KRC was taken back out of command mode and closed: the next session starts from MON
+        stop.clear()
+        request2 = DemoRequest(**{**request.__dict__, "demo_number": 2, "path": request.path.with_name("demo-2.tsv")})
+        sim.record_demo(request2)
+        assert read_demo(request2.path).meta["clean_stop"] is True
+    assert sim._krc is None  # close() stopped the participant's KRC server
