@@ -201,12 +201,12 @@ def record_tracker_demo(
     if clash:
         raise ValueError(f"record_tracker_demo: extra columns {sorted(clash)} repeat the tracker's own columns")
     cal, cal_name = resolve_calibration(calibration)
+    if getattr(source, "connected", True) is False:
+        source.connect()  # an LSL source learns its rate from the stream here
     rate_hz = float(getattr(source, "rate_hz", math.nan))
     if not rate_hz > 0:
         raise ValueError("record_tracker_demo: the source has no rate_hz; it is needed for t_s")
     maker = TrackerRowMaker(cal, rate_hz)
-    if getattr(source, "connected", True) is False:
-        source.connect()
     sidecar: dict[str, Any] = {
         "source_device": getattr(source, "description", type(source).__name__),
         "rate_hz": rate_hz,
@@ -219,7 +219,7 @@ def record_tracker_demo(
     if maker.frame == "tracker":
         sidecar["frame_note"] = (
             "positions are in the tracker frame {N}: "
-            + ("no calibration was used" if cal is None else "the calibration has no eye-to-hand (tracker2base) result")
+            + ("no calibration was used" if cal is None else "the calibration lacks the pivot (tip) or the eye-to-hand (tracker2base) result")
         )
     sidecar.update(meta or {})
     columns = TRACKER_COLUMNS + tuple(extra_columns)
