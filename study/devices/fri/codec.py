@@ -120,10 +120,32 @@ def _zeros(n: int) -> np.ndarray:
 
 
 def _vec(name: str, value: np.ndarray, shape: tuple[int, ...]) -> list[float]:
+    return _array(name, value, shape).ravel().tolist()
+
+
+def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got shape {arr.shape}")
-    return arr.ravel().tolist()
+    return arr
+
+
+def _floats(obj: object, fields: tuple[tuple[str, tuple[int, ...]], ...]) -> list[float]:
+    """The named array fields of ``obj``, each checked for its shape, as one flat list (one
+    concatenation and one conversion instead of one per field: this runs every FRI cycle)."""
+    return np.concatenate([_array(name, getattr(obj, name), shape).ravel() for name, shape in fields]).tolist()
+
+
+_MSR_FLOAT_FIELDS = (
+    ("temperature", (7,)), ("msr_jnt_pos", (7,)), ("msr_cart_pos", (12,)), ("cmd_jnt_pos", (7,)),
+    ("cmd_jnt_pos_fri_offset", (7,)), ("cmd_cart_pos", (12,)), ("cmd_cart_pos_fri_offset", (12,)),
+    ("msr_jnt_trq", (7,)), ("est_ext_jnt_trq", (7,)), ("est_ext_tcp_ft", (6,)), ("jacobian", (6, 7)),
+    ("mass_matrix", (7, 7)), ("gravity", (7,)),
+)
+_CMD_FLOAT_FIELDS = (
+    ("jnt_pos", (7,)), ("cart_pos", (12,)), ("add_jnt_trq", (7,)), ("add_tcp_ft", (6,)), ("jnt_stiffness", (7,)),
+    ("jnt_damping", (7,)), ("cart_stiffness", (6,)), ("cart_damping", (6,)),
+)
 
 
 @dataclass(eq=False)
@@ -353,19 +375,7 @@ def pack_msr(m: MsrData) -> bytes:
             + [float(m.desired_msr_sample_time_s), float(m.desired_cmd_sample_time_s), float(m.safety_limits)]
             + [float(m.answer_rate), float(m.latency_s), float(m.jitter_s), float(m.miss_rate), int(m.miss_counter)]
             + [int(m.power) & 0xFFFF, int(m.control) & 0xFFFF, int(m.error) & 0xFFFF, int(m.warning) & 0xFFFF]
-            + _vec("temperature", m.temperature, (7,))
-            + _vec("msr_jnt_pos", m.msr_jnt_pos, (7,))
-            + _vec("msr_cart_pos", m.msr_cart_pos, (12,))
-            + _vec("cmd_jnt_pos", m.cmd_jnt_pos, (7,))
-            + _vec("cmd_jnt_pos_fri_offset", m.cmd_jnt_pos_fri_offset, (7,))
-            + _vec("cmd_cart_pos", m.cmd_cart_pos, (12,))
-            + _vec("cmd_cart_pos_fri_offset", m.cmd_cart_pos_fri_offset, (12,))
-            + _vec("msr_jnt_trq", m.msr_jnt_trq, (7,))
-            + _vec("est_ext_jnt_trq", m.est_ext_jnt_trq, (7,))
-            + _vec("est_ext_tcp_ft", m.est_ext_tcp_ft, (6,))
-            + _vec("jacobian", m.jacobian, (6, 7))
-            + _vec("mass_matrix", m.mass_matrix, (7, 7))
-            + _vec("gravity", m.gravity, (7,))
+            + _floats(m, _MSR_FLOAT_FIELDS)
         )
         if len(np.asarray(m.krl_int).ravel()) != 16:
             raise ValueError(f"krl_int: expected 16 integers, got {len(np.asarray(m.krl_int).ravel())}")
@@ -414,14 +424,7 @@ def pack_cmd(c: CmdData) -> bytes:
             + _vec("krl_real", c.krl_real, (16,))
             + krl_int
             + [int(c.krl_bool) & 0xFFFF, 0, int(c.cmd_flags)]
-            + _vec("jnt_pos", c.jnt_pos, (7,))
-            + _vec("cart_pos", c.cart_pos, (12,))
-            + _vec("add_jnt_trq", c.add_jnt_trq, (7,))
-            + _vec("add_tcp_ft", c.add_tcp_ft, (6,))
-            + _vec("jnt_stiffness", c.jnt_stiffness, (7,))
-            + _vec("jnt_damping", c.jnt_damping, (7,))
-            + _vec("cart_stiffness", c.cart_stiffness, (6,))
-            + _vec("cart_damping", c.cart_damping, (6,))
+            + _floats(c, _CMD_FLOAT_FIELDS)
         )
         return _CMD.pack(*values)
     except struct.error as exc:

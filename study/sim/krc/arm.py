@@ -87,24 +87,34 @@ _NO_ERROR.flags.writeable = False
 
 
 def _task(
-    model: LWR4, q: np.ndarray, rcm_m: np.ndarray | None, state: ChainState | None = None
+    model: LWR4, q: np.ndarray, rcm_m: np.ndarray | None, state: ChainState | None = None, J_tip: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, ChainState, np.ndarray, np.ndarray]:
     """Tip position (3,), tip Jacobian (3, 7), the chain state and the 2-row RCM task (rows (2, 7), error (2,)).
 
-    One pass of :func:`~study.robot.kinematics.chain_state` (pass ``state`` if it is already known
-    for ``q``); the Jacobian columns are ``z_i x (p - p_i)`` for the tip and for the shaft point
-    nearest the RCM.
+    One pass of :func:`~study.robot.kinematics.chain_state` (pass ``state``, and ``J_tip``, if they
+    are already known for ``q``).  The tip Jacobian's columns are ``z_i x (X - p_i)``.  The RCM rows are the lateral
+    velocity, in the basis ``(u, w)`` perpendicular to the shaft axis ``a``, of the shaft point
+    ``p_c = X + d a`` nearest the RCM: its Jacobian is ``J_tip + d (z_i x a)``, and with
+    ``w = a x u`` the rows ``(u, w) (z_i x a)`` are ``(z_i . w, -z_i . u)``, so no second set of
+    cross products is needed (this runs every cycle of the virtual KRC).
     """
     s = state if state is not None else chain_state(q, model.tool_length_m)
     tip = s.tip_m
-    J_tip = s.position_jacobian(tip)
+    if J_tip is None:
+        J_tip = s.position_jacobian(tip)
     if rcm_m is None:
         return tip, J_tip, s, _NO_ROWS, _NO_ERROR
     a = s.axis
-    e, p_c = _shaft_rcm_error(tip - a * model.tool_length_m, a, rcm_m)
+    ax, ay, az = a.tolist()
+    tx, ty, tz = tip.tolist()
+    rx, ry, rz = rcm_m.tolist()
+    d = (rx - tx) * ax + (ry - ty) * ay + (rz - tz) * az  # p_c = tip + d a
+    ex, ey, ez = rx - (tx + d * ax), ry - (ty + d * ay), rz - (tz + d * az)
     basis = _orthonormal_pair(a)
-    J_c = s.position_jacobian(p_c)
-    return tip, J_tip, s, basis @ J_c, basis @ e
+    (ux, uy, uz), (wx, wy, wz) = basis.tolist()
+    e_rcm = np.array([ux * ex + uy * ey + uz * ez, wx * ex + wy * ey + wz * ez])
+    J_rcm = basis @ J_tip + d * (np.array([[wx, wy, wz], [-ux, -uy, -uz]]) @ s.joint_axes.T)
+    return tip, J_tip, s, J_rcm, e_rcm
 
 
 def _solve(A: np.ndarray, b: np.ndarray, damping: float = 1e-4) -> np.ndarray:
@@ -168,6 +178,7 @@ class SimulatedArm:
     def __init__(self, model: LWR4, q0: np.ndarray, rcm_m: np.ndarray | None = None, params: AdmittanceParams | None = None) -> None:
         self.model = model
         self._state: ChainState | None = None
+        self._tip_jacobian: np.ndarray | None = None
         self.q = model.check_q(q0).copy()
         self.qd = np.zeros(7)
         self.rcm_m = None if rcm_m is None else np.asarray(rcm_m, dtype=float)
@@ -191,7 +202,15 @@ class SimulatedArm:
         """Forward kinematics of the current ``q`` (one pass, kept until ``q`` changes)."""
         if self._state is None:
             self._state = chain_state(self._q, self.model.tool_length_m)
+            self._tip_jacobian = None
         return self._state
+
+    def tip_jacobian(self) -> np.ndarray:
+        """(3, 7) position Jacobian of the tool tip at the current ``q`` (kept with :meth:`state`)."""
+        st = self.state()
+        if self._tip_jacobian is None:
+            self._tip_jacobian = st.position_jacobian(st.tip_m)
+        return self._tip_jacobian
 
     def tip_m(self) -> np.ndarray:
         return self.state().tip_m.copy()
@@ -227,7 +246,7 @@ class SimulatedArm:
     def guide(self, hand_tip_m: np.ndarray, hand_velocity_m_s: np.ndarray, dt: float) -> None:
         """One cycle of gravity compensation with the hand pulling the tip towards ``hand_tip_m`` (3,)."""
         p = self.params
-        tip, J_tip, _, J_rcm, e_rcm = _task(self.model, self.q, self.rcm_m, self.state())
+        tip, J_tip, _, J_rcm, e_rcm = _task(self.model, self.q, self.rcm_m, self.state(), self.tip_jacobian())
         v = self.tip_velocity
         force = p.hand_stiffness_n_m * (hand_tip_m - tip) + p.hand_damping_ns_m * (hand_velocity_m_s - v)
         norm = float(np.linalg.norm(force))

@@ -28,6 +28,7 @@ import select
 import signal
 import socket
 import time
+from bisect import bisect_left
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,7 +64,7 @@ SCHEME_TO_CTRL = {10: FriControl.POSITION, 20: FriControl.CART_IMP, 30: FriContr
 PHASE_WAITING, PHASE_GUIDING, PHASE_FINISHED = 0, 1, 2
 CLOSING_PACKETS = 10
 ZERO_STIFFNESS_NM_RAD = 1e-3
-KRL_JOINT_STIFFNESS_NM_RAD = 1000.0  # what FRIControl.src sets before friStart in joint impedance
+KRL_JOINT_STIFFNESS_NM_RAD = 1000.0  # what FRIControl.src sets before friStart in joint impedance (not zero: no JNTSTIFF, no hand guiding)
 # constant blocks of every measurement (read-only: shared by every packet)
 _TEMPERATURE = np.full(7, 30.0)
 _ZEROS_7 = np.zeros(7)
@@ -137,6 +138,7 @@ class HandScript:
         self.motion = motion
         self.settle_s = float(settle_s)
         self._t = motion.t_s - motion.t_s[0]
+        self._t_list = self._t.tolist()  # bisect on a list: the lookup runs every cycle
         self._tip_m = motion.tip_mm / 1000.0
         self._vel_m_s = np.gradient(self._tip_m, self._t, axis=0) if len(self._t) > 1 else np.zeros_like(self._tip_m)
 
@@ -151,7 +153,7 @@ class HandScript:
     def target(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Hand target position (3,) m and velocity (3,) m/s at script time ``t_s``."""
         t = min(max(t_s, 0.0), self._t[-1])
-        i = int(np.searchsorted(self._t, t))
+        i = bisect_left(self._t_list, t)  # == np.searchsorted(self._t, t)
         if i <= 0:
             return self._tip_m[0].copy(), self._vel_m_s[0].copy()
         if i >= len(self._t):
@@ -255,10 +257,13 @@ class VirtualKrc:
         self.counters["n_cmd_applied"] += 1
         flags = int(cmd.cmd_flags)
         if flags & CmdFlags.JNTPOS:
-            self.q_cmd = np.asarray(cmd.jnt_pos, dtype=float).copy()
+            self.q_cmd = np.array(cmd.jnt_pos, dtype=float)
         # without JNTSTIFF the KRL program's joint stiffness stays in force (it is not zero)
-        stiffness = np.asarray(cmd.jnt_stiffness, dtype=float) if flags & CmdFlags.JNTSTIFF else np.full(7, KRL_JOINT_STIFFNESS_NM_RAD)
-        gravity_comp = self.control is FriControl.JNT_IMP and np.all(np.abs(stiffness) < ZERO_STIFFNESS_NM_RAD)
+        gravity_comp = (
+            self.control is FriControl.JNT_IMP
+            and bool(flags & CmdFlags.JNTSTIFF)
+            and all(abs(k) < ZERO_STIFFNESS_NM_RAD for k in np.asarray(cmd.jnt_stiffness, dtype=float).tolist())
+        )
         if gravity_comp:
             if self.script is None:
                 self.arm.hold(dt)
@@ -279,9 +284,12 @@ class VirtualKrc:
         frame[:, :3] = R
         frame[:, 3] = flange_m
         # the flange Jacobian, rows X Y Z RZ RY RX (friComm.h order)
+        # z_i x (f - p_i) = z_i x (X - p_i) - L z_i x a: from the tip Jacobian the arm keeps for its next step
+        ax, ay, az = st.axis.tolist()
+        Zt = st.joint_axes.T
         J = np.empty((6, 7))
-        J[:3] = st.position_jacobian(flange_m)
-        J[3:] = st.joint_axes.T[::-1]
+        J[:3] = self.arm.tip_jacobian() - self.model.tool_length_m * (np.array([[0.0, az, -ay], [-az, 0.0, ax], [ay, -ax, 0.0]]) @ Zt)
+        J[3:] = Zt[::-1]
         krl_int = np.zeros(16, dtype=np.int64)
         krl_int[0] = self.phase
         krl_int[15] = self.handshake

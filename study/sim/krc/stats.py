@@ -91,8 +91,11 @@ class CommStats:
     def _summarise(self) -> tuple[float, float, FriQuality]:
         if self._summary is None:
             lat = [v for v in self._latency if v == v]  # the answered cycles (NaN != NaN)
-            latency = math.fsum(lat) / len(lat) if lat else 0.0
-            jitter = max(lat) - min(lat) if lat else 0.0
+            if lat:
+                latency = math.fsum(lat) / len(lat)
+                jitter = max(lat) - min(lat)
+            else:
+                latency = jitter = 0.0
             self._summary = (latency, jitter, self._quality(latency))
         return self._summary
 
