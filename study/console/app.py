@@ -147,15 +147,17 @@ def drive_simulated_participant(window: MainWindow, out: Path | None = None, *, 
         raise StudyError("console: the session did not start")
     wait_until(lambda: bridge.state is SessionState.CALIBRATION, 10, "the calibration step")
     _click(w.calibration.run_button, 'calibration')
-    wait_until(lambda: not bridge.busy and bridge.state is not SessionState.CALIBRATION, timeout_s, "the calibration")
+    wait_until(w.calibration.accept_button.isEnabled, timeout_s, "the calibration results")
     w.show_page("Calibration")
     _shot(w, out, "calibration", shots)
+    w.calibration.accept_button.click()
+    wait_until(lambda: not bridge.busy and bridge.state is not SessionState.CALIBRATION, timeout_s, "the calibration")
     answered_by_hand = False
     shot_modalities: set[str] = set()
     while bridge.state in (SessionState.READY, SessionState.QUESTIONNAIRE):
         step = bridge.runner.step
         if bridge.state is SessionState.READY:
-            st = bridge.runner.status()
+            st = bridge.runner.status()  # the operator looks at the runner itself (no job holds its lock here)
             if st["accepted"][step.modality] < st["repetitions"][step.modality]:
                 w.show_page("Demonstration")
                 _click(w.demo.start_button, 'start a demonstration')

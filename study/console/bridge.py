@@ -23,7 +23,7 @@ from study.protocol import Protocol
 from study.questionnaires import TlxForm
 from study.session import SessionEvent, SessionRunner, SessionState, StageProviders
 
-__all__ = ["SessionBridge"]
+__all__ = ["CalibrationReview", "SessionBridge"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,52 @@ class _Job(QtCore.QRunnable):
             return
         self.done.set()
         self.signals.finished.emit(self.name, out)
+
+
+class CalibrationReview(QtCore.QObject):
+    """The operator's accept-or-redo of a calibration that passed the protocol's thresholds.
+
+    :meth:`wrap` turns a ``calibrate`` provider into one that, once its results are within the
+    thresholds, waits (on the worker thread) until the operator accepts or asks for a redo.  A redo
+    is returned to the runner as ``accepted: False`` (the runner logs ``calibration_rejected`` and the
+    step stays open); the decision is in the summary as ``operator``.  Results outside the thresholds
+    go straight back to the runner (nothing to accept).
+
+    Signals
+    -------
+    pending(dict)
+        A summary waits for the operator's decision (delivered on the GUI thread).
+    """
+
+    pending = QtCore.Signal(object)
+
+    def __init__(self, parent: QtCore.QObject | None = None) -> None:
+        super().__init__(parent)
+        self._decided = threading.Event()
+        self._accept = False
+        self.waiting: dict[str, Any] | None = None
+
+    def wrap(self, calibrate: Callable[[Any], Any]) -> Callable[[Any], Any]:
+        def reviewed(request: Any) -> dict[str, Any]:
+            summary = dict(calibrate(request) or {})
+            if summary.get("accepted", True) is False:
+                return summary
+            self._decided.clear()
+            self.waiting = summary
+            self.pending.emit(summary)
+            self._decided.wait()
+            self.waiting = None
+            summary["operator"] = "accepted" if self._accept else "redo"
+            if not self._accept:
+                summary["accepted"] = False
+            return summary
+
+        return reviewed
+
+    def decide(self, accept: bool) -> None:
+        """The operator's decision (from the GUI thread)."""
+        self._accept = bool(accept)
+        self._decided.set()
 
 
 class SessionBridge(QtCore.QObject):
@@ -106,8 +152,10 @@ class SessionBridge(QtCore.QObject):
         self._busy = ""
         self._job_done = threading.Event()
         self._job_done.set()
+        self._status: dict[str, Any] | None = None
         self._relay = _Relay(self)
-        self._relay.event.connect(self.event)
+        self._relay.event.connect(self._on_relay)
+        self.review = CalibrationReview(self)
 
     # -- session -----------------------------------------------------------------------------
     @property
@@ -127,16 +175,36 @@ class SessionBridge(QtCore.QObject):
         self.close_session()
         person = self._registry_get(participant_id)
         rng = self.rng_for(participant_id) if self.rng_for is not None else None
-        runner = SessionRunner(self.data_root, self.protocol, person.participant_id, self.providers_for(person), rng=rng)
-        self._unsubscribe = runner.subscribe(self._relay.event.emit)
+        providers = self.providers_for(person)
+        if providers.calibrate is not None:
+            providers.calibrate = self.review.wrap(providers.calibrate)
+        runner = SessionRunner(self.data_root, self.protocol, person.participant_id, providers, rng=rng)
+        # the runner calls this on the thread of the event, holding its lock: take the snapshot there
+        self._unsubscribe = runner.subscribe(lambda ev: self._relay.event.emit((ev, runner.status())))
         self.runner = runner
+        self._status = runner.status()
         try:
             found = runner.resume(after_abort=after_abort) if resume else runner.start()
         except Exception:
             self.close_session()
             raise
+        self._status = runner.status()
         self.runner_changed.emit()
         return found
+
+    def status(self) -> dict[str, Any] | None:
+        """The runner's status as of its last event (never waits for the runner's lock).
+
+        The runner holds its lock while a step's provider works (calibration, learning, ...), so the
+        GUI thread reads this snapshot, taken by the runner's own thread with every event.
+        """
+        return self._status if self.runner is not None else None
+
+    def _on_relay(self, payload: tuple[Any, dict[str, Any]]) -> None:
+        ev, snapshot = payload
+        if self.runner is not None:
+            self._status = snapshot
+        self.event.emit(ev)
 
     def _registry_get(self, participant_id: str) -> Any:
         from study.session import ParticipantRegistry
@@ -150,6 +218,7 @@ class SessionBridge(QtCore.QObject):
         self._unsubscribe = None
         if self.runner is not None:
             self.runner = None
+            self._status = None
             self.runner_changed.emit()
 
     def _need(self) -> SessionRunner:
@@ -206,7 +275,7 @@ class SessionBridge(QtCore.QObject):
         if self.runner is None or self._busy:
             return
         if self.runner.state is SessionState.READY:
-            status = self.runner.status()
+            status = self.status()
             step = self.runner.step
             if step is not None and step.modality and status["accepted"][step.modality] < status["repetitions"][step.modality]:
                 self.start_demo()
@@ -235,6 +304,8 @@ class SessionBridge(QtCore.QObject):
         The session itself is left as it is (its log says where it stood), so it can be resumed.
         Returns what was done, for the log view, or None if nothing was running.
         """
+        if self.review.waiting is not None:
+            self.review.decide(False)  # a calibration waiting for the operator is not accepted
         self.wait_idle(60.0)
         runner = self.runner
         done = None
@@ -247,6 +318,6 @@ class SessionBridge(QtCore.QObject):
 
 
 class _Relay(QtCore.QObject):
-    """Carries runner events from any thread to the GUI thread (a queued signal)."""
+    """Carries runner events (with the status snapshot) from any thread to the GUI thread (a queued signal)."""
 
     event = QtCore.Signal(object)

@@ -1,6 +1,6 @@
 """The console's pages: thin views over the session bridge, the rig and the files in the data layout.
 
-Each page reads the runner's state (``runner.status()``) and the files the steps wrote, and turns
+Each page reads the runner's state (the bridge's snapshot of ``runner.status()``) and the files the steps wrote, and turns
 button presses into one bridge call; none decides anything about the study.
 """
 
@@ -79,7 +79,7 @@ class _Page(QtWidgets.QWidget):
         pass
 
     def status(self) -> dict[str, Any] | None:
-        return self.bridge.runner.status() if self.bridge.runner is not None else None
+        return self.bridge.status()
 
     def _error(self, title: str, message: str) -> None:
         log.warning("%s: %s", title, message)
@@ -243,7 +243,7 @@ class StartPage(_Page):
         self._selection_changed()
         runner = self.bridge.runner
         if runner is not None:
-            st = runner.status()
+            st = self.bridge.status() or {}
             self.session_label.setText(f"Open session: <b>{runner.participant_id}</b>, state <b>{st['state']}</b>, step {st['step'] or '-'}")
         else:
             self.session_label.setText("No session open.")
@@ -509,6 +509,11 @@ class CalibrationPage(_Page):
         )
         self.run_button = QtWidgets.QPushButton("Run calibration")
         self.run_button.clicked.connect(self._run)
+        self.accept_button = QtWidgets.QPushButton("Accept")
+        self.redo_button = QtWidgets.QPushButton("Redo")
+        self.accept_button.clicked.connect(lambda: self._decide(True))
+        self.redo_button.clicked.connect(lambda: self._decide(False))
+        bridge.review.pending.connect(lambda _summary: self.refresh())
         self.progress = QtWidgets.QProgressBar()
         self.progress.setRange(0, 0)
         self.progress.setVisible(False)
@@ -524,6 +529,8 @@ class CalibrationPage(_Page):
         layout.addWidget(self.steps_label)
         row = QtWidgets.QHBoxLayout()
         row.addWidget(self.run_button)
+        row.addWidget(self.accept_button)
+        row.addWidget(self.redo_button)
         row.addWidget(self.progress, 1)
         layout.addLayout(row)
         layout.addWidget(self.state_label)
@@ -533,10 +540,18 @@ class CalibrationPage(_Page):
     def _run(self) -> None:
         self.bridge.advance()
 
+    def _decide(self, accept: bool) -> None:
+        if self.bridge.review.waiting is not None:
+            self.bridge.review.decide(accept)
+        self.refresh()
+
     def refresh(self) -> None:
         st = self.status()
-        busy = self.bridge.busy.startswith("advance calibration")
+        waiting = self.bridge.review.waiting is not None
+        busy = self.bridge.busy.startswith("advance calibration") and not waiting
         self.progress.setVisible(busy)
+        self.accept_button.setEnabled(waiting)
+        self.redo_button.setEnabled(waiting)
         in_cal = st is not None and st["state"] == SessionState.CALIBRATION.value
         self.run_button.setEnabled(in_cal and not self.bridge.busy)
         if st is None:
@@ -545,7 +560,9 @@ class CalibrationPage(_Page):
             return
         done = st["steps"].get("calibration")
         rejected = self._last_rejection()
-        if busy:
+        if waiting:
+            self.state_label.setText("<b>Within the protocol's thresholds.</b> Look at the results below: <b>Accept</b> them, or <b>Redo</b> the calibration.")
+        elif busy:
             self.state_label.setText("Running the calibration procedures...")
         elif done == "completed":
             self.state_label.setText("<font color='#070'><b>Accepted</b></font>: every step is within the protocol's thresholds; the session moved on.")
@@ -567,8 +584,11 @@ class CalibrationPage(_Page):
             return ""
         last = recs[-1]
         if last["event"] == "calibration_rejected":
-            bad = [k for k, v in (last.get("summary", {}).get("sections") or {}).items() if not v.get("accepted")]
-            return "failed: " + ", ".join(bad) if bad else "rejected"
+            summary = last.get("summary", {})
+            if summary.get("operator") == "redo":
+                return "the operator asked for a redo"
+            bad = [k for k, v in (summary.get("sections") or {}).items() if not v.get("accepted")]
+            return "outside the thresholds: " + ", ".join(bad) if bad else "rejected"
         if last["event"] == "step_failed" and last.get("step") == "calibration":
             return last.get("error", "failed")
         return ""

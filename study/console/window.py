@@ -127,7 +127,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if runner is None:
             self.state_label.setText("no session")
         else:
-            st = runner.status()
+            st = self.bridge.status() or {}
             busy = f" | working: {self.bridge.busy}" if self.bridge.busy else ""
             self.state_label.setText(f"{runner.participant_id} | {st['state']} | {st['step'] or '-'}{busy}")
         self.abort_action.setEnabled(runner is not None and runner.state not in (SessionState.COMPLETED, SessionState.ABORTED))
@@ -135,6 +135,9 @@ class MainWindow(QtWidgets.QMainWindow):
     def _pause(self) -> None:
         runner = self.bridge.runner
         if runner is None:
+            return
+        if self.bridge.busy:
+            self.statusBar().showMessage(f"wait until '{self.bridge.busy}' has finished before pausing", 10000)
             return
         try:
             if runner.state is SessionState.PAUSED:

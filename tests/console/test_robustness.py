@@ -152,3 +152,28 @@ def test_closing_mid_demo_keeps_completed_demos_and_flags_the_partial_one(flaky,
         w2._close_confirmed = True
         w2.close()
         rig2.stop()
+
+
+def test_calibration_within_thresholds_waits_for_accept_or_redo(console, tmp_path):
+    window = console
+    root = tmp_path / "participants"
+    pid = _open_session(window, root, window.bridge.protocol)
+    bridge, page = window.bridge, window.calibration
+    assert not page.accept_button.isEnabled() and not page.redo_button.isEnabled()
+    page.run_button.click()
+    wait_until(page.redo_button.isEnabled, 30, "the results to review")
+    assert bridge.busy and bridge.state is SessionState.CALIBRATION
+    assert page.table.rowCount() == 3 and "Accept" in page.state_label.text()
+    page.redo_button.click()
+    wait_until(lambda: not bridge.busy, 10, "the redo")
+    assert bridge.state is SessionState.CALIBRATION
+    wait_until(lambda: "redo" in page.state_label.text(), 5, "the redo message")
+    page.run_button.click()
+    wait_until(page.accept_button.isEnabled, 30, "the second results")
+    page.accept_button.click()
+    wait_until(lambda: bridge.state is SessionState.READY and not bridge.busy, 10, "the demonstrations")
+    records, _ = read_session_log(root / pid / "session.jsonl")
+    rejected = [r for r in records if r["event"] == "calibration_rejected"]
+    assert len(rejected) == 1 and rejected[0]["summary"]["operator"] == "redo"
+    done = [r for r in records if r["event"] == "step_completed" and r["step"] == "calibration"]
+    assert len(done) == 1 and done[0]["summary"]["operator"] == "accepted"
