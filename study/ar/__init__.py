@@ -16,6 +16,7 @@ from study.ar.live import (
     frames_from_motion,
     live_loop_for,
     m2_demo_provider,
+    record_stepped,
     replay_demo,
     run_live_demo,
 )
@@ -48,6 +49,7 @@ __all__ = [
     "pack_messages",
     "parse_state",
     "probe_shaft_rcm_distance_mm",
+    "record_stepped",
     "replay_demo",
     "run_live_demo",
     "scene_transforms_mm",

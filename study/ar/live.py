@@ -47,6 +47,7 @@ __all__ = [
     "frames_from_motion",
     "live_loop_for",
     "m2_demo_provider",
+    "record_stepped",
     "replay_demo",
     "run_live_demo",
 ]
@@ -494,6 +495,98 @@ def replay_demo(
         raise
     side = loop.stop_recording(reason="stopped: end of the simulated demonstration")
     assert side is not None
+    return side
+
+
+def record_stepped(
+    loop: LiveLoop,
+    path: str | Path,
+    meta: dict[str, Any] | None = None,
+    *,
+    n_frames: int | None = None,
+    stop_event: threading.Event | None = None,
+    rate_hz: float | None = None,
+) -> dict[str, Any]:
+    """Record one demonstration from the loop's own source, frame by frame in the calling thread.
+
+    For a source on a **simulated clock** (the CAPI simulator's lock-step clock with the unpaced
+    driver): each device frame is read, then solved, streamed (if the loop has a server) and
+    recorded before the next is requested, so every frame is solved and the demonstration records
+    as fast as the two processes go.  The per-frame path is the live loop's own (the capture and
+    solver threads of :meth:`LiveLoop.start` are for a tracker on real time, where capture must never
+    wait).  The source is connected here if it is not.
+
+    Parameters
+    ----------
+    loop : LiveLoop
+        Not started (``loop.running`` False), with a source.
+    path : path-like
+        The new ``demo-<k>.tsv``.
+    meta : dict, optional
+        Sidecar entries.
+    n_frames : int, optional
+        Stop once the rows span this many device frames (by frame number); None: until ``stop_event``.
+    stop_event : threading.Event, optional
+        The operator's stop.
+    rate_hz : float, optional
+        For ``t_s`` (default: the source's rate).
+
+    Returns
+    -------
+    dict
+        The sidecar.  A source that is lost mid-demo leaves the rows up to the loss with
+        ``clean_stop: false`` and ``stop_reason: "device lost: ..."``; the error is then in
+        ``loop.error`` (the caller decides whether to raise).
+    """
+    if n_frames is None and stop_event is None:
+        raise ValueError("record_stepped: give n_frames or a stop_event (or both)")
+    if n_frames is not None and n_frames < 1:
+        raise ValueError(f"record_stepped: n_frames must be >= 1, got {n_frames}")
+    if loop.running:
+        raise StudyError("record_stepped: the loop is running live in its threads; stop it first")
+    source = loop.source
+    if source is None:
+        raise StudyError("record_stepped: the loop has no tracker source")
+    loop.error = None
+    rec = loop.start_recording(path, meta, rate_hz=rate_hz)
+    try:
+        if getattr(source, "connected", True) is False:
+            source.connect()
+        first: int | None = None
+        bad = 0
+        while stop_event is None or not stop_event.is_set():
+            try:
+                frames = source.read(loop.read_timeout_s)
+            except CapiCrcError as exc:  # that frame is lost, the link is not
+                bad += 1
+                loop.stats.read_errors += 1
+                if bad >= MAX_CONSECUTIVE_BAD_REPLIES:
+                    raise DeviceError(f"{bad} corrupted tracker replies in a row (last: {exc})") from exc
+                log.warning("tracker frame lost: %s", exc)
+                continue
+            bad = 0
+            if not frames:
+                continue
+            probe = loop._probe_of(frames)
+            number = frames[0].frame_number if probe is None else probe.frame_number
+            if first is None:
+                first = number
+            if n_frames is not None and number - first >= n_frames:
+                break  # (a frame after a lost one may already lie beyond the end)
+            loop._handle([(number, frames[0].host_time_s if probe is None else probe.host_time_s, probe)])
+            if n_frames is not None and number - first + 1 >= n_frames:
+                break
+    except (DeviceError, OSError) as exc:
+        loop.error = exc
+        log.error("tracker lost during the recording: %s", exc)
+        side = loop.stop_recording(clean=False, reason=f"device lost: {exc}")
+        return side if side is not None else {}
+    except BaseException as exc:
+        loop.stop_recording(clean=False, reason=f"{type(exc).__name__}: {exc}")
+        raise
+    stopped = stop_event is not None and stop_event.is_set()
+    side = loop.stop_recording(reason="stopped by the operator" if stopped else "stopped: end of the demonstration")
+    assert side is not None and rec.closed
     return side
 
 

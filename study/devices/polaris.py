@@ -79,6 +79,11 @@ class PolarisConfig:
         Socket receive time-out (TCP): a silent device raises :class:`TrackerLostError` after it.
     model : str
         For the record: ``polaris_vicra`` or ``polaris_vega``.
+    paced : bool
+        True (a real tracker): poll on the device's clock, just after each frame is due.  False:
+        poll again as soon as a frame has been read, **for simulated devices on a simulated clock**
+        (the CAPI simulator's ``clock="lockstep"``, which measures one frame per request); against a
+        real tracker it would only poll in a busy loop.
     """
 
     kind: str
@@ -90,6 +95,7 @@ class PolarisConfig:
     rate_hz: float = 20.0
     read_timeout_s: float = 2.0
     model: str = ""
+    paced: bool = True
 
     def __post_init__(self) -> None:
         if self.kind not in _KIND_NAMES:
@@ -322,6 +328,28 @@ class PolarisTracker:
         self._lost = False
         log.info("%s: tracking %s with %s replies", cfg.describe(), ", ".join(cfg.tool_ids), "BX" if self._binary else "TX")
 
+    def restart_tracking(self) -> None:
+        """Stop and start tracking again (``TSTOP:``, ``TSTART:``) on the open connection.
+
+        Cheaper than :meth:`close` and :meth:`connect` (no INIT, no ROM upload).  The frame
+        statistics start afresh.  The CAPI simulator's ``demo_mode="per_tstart"`` begins its next
+        demonstration at the TSTART.
+
+        Raises
+        ------
+        DeviceError
+            Not connected, or the tracker did not accept the commands (the connection is then closed).
+        """
+        if self._tracker is None:
+            raise DeviceError(f"{self.config.describe()}: restart_tracking() before connect()")
+        try:
+            self._tracker.stop_tracking()
+            self._tracker.start_tracking()
+        except (OSError, ValueError) as exc:  # the client closed its ndicapi handle on the error
+            self._tracker = self._device = None
+            raise DeviceError(f"{self.config.describe()}: the tracker did not restart tracking ({exc}); connect again") from None
+        self._stats = _Stats(last_new_s=time.monotonic())
+
     def _set_receive_timeout(self, fds: set[int]) -> None:
         for fd in fds:
             try:
@@ -356,8 +384,8 @@ class PolarisTracker:
         period = 1.0 / self.config.rate_hz
         deadline = time.monotonic() + timeout_s
         # sleep until the next frame is due on the device's clock (estimated from the frame numbers),
-        # then poll every millisecond until it is there
-        due = self._next_due_s() - time.monotonic()
+        # then poll every millisecond until it is there (unpaced: poll at once, a simulated clock)
+        due = self._next_due_s() - time.monotonic() if self.config.paced else 0.0
         if due > 0:
             time.sleep(min(due, timeout_s))
         while True:

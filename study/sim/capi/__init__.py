@@ -25,9 +25,9 @@ from dataclasses import dataclass, field
 from typing import IO, Any
 
 from study.errors import DeviceError
-from study.sim.capi.scenario import MODELS, ScenarioConfig, ToolSample, TrackerScenario
+from study.sim.capi.scenario import MODELS, DemoTrack, ScenarioConfig, SessionDemo, ToolSample, TrackerScenario
 
-__all__ = ["MODELS", "ScenarioConfig", "SimulatorHandle", "ToolSample", "TrackerScenario", "start_simulator"]
+__all__ = ["MODELS", "DemoTrack", "ScenarioConfig", "SessionDemo", "SimulatorHandle", "ToolSample", "TrackerScenario", "start_simulator"]
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +73,31 @@ class SimulatorHandle:
 
     def alive(self) -> bool:
         return self.process.poll() is None
+
+    def queue_demo(self, demo: SessionDemo, timeout_s: float = 10.0) -> int:
+        """Queue a ``per_tstart`` demonstration (the next TSTART that finds it begins it); returns its frames.
+
+        Raises
+        ------
+        DeviceError
+            If the simulator does not acknowledge it (it exited, or rejected the request).
+        """
+        if self.process.stdin is None or not self.alive():
+            raise DeviceError(f"the CAPI simulator (pid {self.pid}) is not running; start a new one")
+        try:
+            self.process.stdin.write((json.dumps({"demo": demo.to_dict()}) + "\n").encode("utf-8"))
+            self.process.stdin.flush()
+        except OSError as exc:
+            raise DeviceError(f"cannot reach the CAPI simulator (pid {self.pid}): {exc}") from None
+        assert self.process.stdout is not None
+        line = _read_ready_line(self.process.stdout, timeout_s)
+        try:
+            reply = json.loads(line.decode("utf-8").splitlines()[0])
+        except (ValueError, IndexError):
+            raise DeviceError(f"the CAPI simulator (pid {self.pid}) did not acknowledge the demonstration (said {line[:200]!r})") from None
+        if "error" in reply:
+            raise DeviceError(f"the CAPI simulator rejected the demonstration: {reply['error']}")
+        return int(reply["n_frames"])
 
     def kill(self) -> None:
         """SIGKILL the simulator (a device that vanishes, for disconnect tests) and reap it."""

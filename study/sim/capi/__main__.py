@@ -29,11 +29,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     config = ScenarioConfig.from_json(args.scenario_json) if args.scenario_json else ScenarioConfig()
     scenario = TrackerScenario(config)
-    _ = scenario.cycle_frames  # build the scripted motion before announcing readiness
+    if config.demo_mode == "per_tstart":
+        for demo in config.queued_demos():
+            scenario.demo_track(demo)  # build the demonstrations given up front before announcing readiness
+    else:
+        _ = scenario.cycle_frames  # build the scripted motion before announcing readiness
     server = CapiServer(scenario, transport="pty" if args.pty else "tcp", host=args.host, port=args.port)
     server.open()
     if args.watch_stdin:
-        server.watch_parent(sys.stdin.fileno())
+        server.watch_parent(sys.stdin.fileno(), reply_fd=sys.stdout.fileno())
 
     def stop(signum: int, frame: object) -> None:
         server.shutdown()

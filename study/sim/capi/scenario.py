@@ -38,7 +38,7 @@ from study.robot.kinematics import LWR4
 from study.sim.participant import ParticipantTraits, demonstrate
 from study.sim.rig import SimulatedRig, stylus_pose_from_tip
 
-__all__ = ["MODELS", "ScenarioConfig", "ToolSample", "TrackerModel", "TrackerScenario", "in_volume", "rig_for_model"]
+__all__ = ["MODELS", "DemoTrack", "ScenarioConfig", "SessionDemo", "ToolSample", "TrackerModel", "TrackerScenario", "in_volume", "rig_for_model"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,84 @@ def in_volume(p_in_tracker_mm: np.ndarray, model: TrackerModel) -> bool:
         return False
     half = depth * math.tan(math.radians(model.half_angle_deg))
     return abs(x) <= half and abs(y) <= half
+
+
+_TRAIT_FIELDS = ("speed_factor", "precision_factor", "tremor_factor", "learning_rate")
+
+
+def _normalise_traits(traits: Any) -> tuple[tuple[str, float], ...]:
+    """``ParticipantTraits``, a mapping or ``[[name, value], ...]`` -> sorted ``((name, value), ...)``."""
+    if isinstance(traits, ParticipantTraits):
+        items = {name: getattr(traits, name) for name in _TRAIT_FIELDS}
+    elif isinstance(traits, dict):
+        items = dict(traits)
+    else:
+        try:
+            items = {str(k): v for k, v in traits}
+        except (TypeError, ValueError):
+            raise ValueError(f"scenario traits: expected a mapping of {', '.join(_TRAIT_FIELDS)}, got {traits!r}") from None
+    unknown = set(items) - set(_TRAIT_FIELDS)
+    if unknown:
+        raise ValueError(f"scenario traits: unknown field(s) {', '.join(sorted(unknown))}; known: {', '.join(_TRAIT_FIELDS)}")
+    out = []
+    for name in sorted(items):
+        value = float(items[name])
+        if not math.isfinite(value) or value < 0 or (name != "learning_rate" and value == 0):
+            raise ValueError(f"scenario traits: {name} must be a finite positive number, got {items[name]!r}")
+        out.append((name, value))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class SessionDemo:
+    """One ``per_tstart`` demonstration: its motion's seed, repetition and (optionally) the person.
+
+    ``traits`` as in :attr:`ScenarioConfig.traits`; None uses the scenario's participant.
+    """
+
+    seed: int
+    repetition: int = 1
+    traits: tuple[tuple[str, float], ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "seed", int(self.seed))
+        object.__setattr__(self, "repetition", int(self.repetition))
+        if self.repetition < 1:
+            raise ValueError(f"demonstration repetition must be >= 1, got {self.repetition}")
+        if self.traits is not None:
+            object.__setattr__(self, "traits", _normalise_traits(self.traits))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"seed": self.seed, "repetition": self.repetition, "traits": None if self.traits is None else dict(self.traits)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SessionDemo:
+        unknown = set(data) - {"seed", "repetition", "traits"}
+        if unknown or "seed" not in data:
+            raise ValueError(f"demonstration request: expected keys seed, repetition, traits; got {sorted(data)}")
+        return cls(int(data["seed"]), int(data.get("repetition", 1)), data.get("traits"))
+
+
+@dataclass(frozen=True, eq=False)
+class DemoTrack:
+    """The sampled truth of one ``per_tstart`` demonstration, at the tracker's rate.
+
+    Attributes
+    ----------
+    stylus2tracker : ndarray, shape (n, 4, 4)
+        The probe marker's true pose (mm), before measurement noise.
+    tip_in_base_mm : ndarray, shape (n, 3)
+    missing : ndarray of bool, shape (n,)
+        Markers occluded (the participant model's ``DemoMotion.occluded_at``).
+    """
+
+    stylus2tracker: np.ndarray
+    tip_in_base_mm: np.ndarray
+    missing: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.stylus2tracker)
 
 
 @dataclass(frozen=True)
@@ -105,6 +183,26 @@ class ScenarioConfig:
     faults : list of [kind, n]
         Fault injection for tests: the n-th TX/BX reply of a connection (1-based) is sent with a
         corrupted CRC (``"bad_crc"``) or cut to half its length (``"truncate"``).
+    demo_mode : {"cycle", "per_tstart"}
+        ``cycle``: the scripted motion runs on the frame clock from the epoch (``motion``, ``n_demos``,
+        ``rest_s``); ``per_tstart``: each ``TSTART:`` begins the next queued demonstration from its
+        start (the probe rests on the start dot before it and on its last sample after it), so one
+        recording is one demonstration aligned with its first frame.  The queue is ``demo_seeds``
+        followed by the demonstrations queued at run time (:meth:`SimulatorHandle.queue_demo`).
+    traits : mapping of str to float, or None
+        The simulated participant (:class:`~study.sim.participant.ParticipantTraits` fields
+        ``speed_factor``, ``precision_factor``, ``tremor_factor``, ``learning_rate``); None draws one
+        from ``seed``.  Used by ``per_tstart`` demonstrations that do not bring their own.
+    demo_seeds : list of int
+        ``per_tstart``: the seed of each demonstration's motion, in order.
+    demo_repetitions : list of int
+        ``per_tstart``: the repetition number of each (practice effect); default 1, 2, ...
+    contour_fraction : float
+        ``per_tstart``: trace only this leading fraction of the contour (short tests).
+    clock : {"wall", "lockstep"}
+        ``wall``: the frame counter runs at ``rate_hz`` on the simulator's clock (a real tracker);
+        ``lockstep``: it advances by one frame per TX/BX reply, so a client polling as fast as it can
+        records faster than real time with correct frame numbers (simulated studies).
     """
 
     model: str = "vicra"
@@ -121,8 +219,30 @@ class ScenarioConfig:
     first_frame: int = 1
     protocol: str | None = None
     faults: tuple[tuple[str, int], ...] = ()
+    demo_mode: str = "cycle"
+    traits: tuple[tuple[str, float], ...] | None = None
+    demo_seeds: tuple[int, ...] = ()
+    demo_repetitions: tuple[int, ...] = ()
+    contour_fraction: float = 1.0
+    clock: str = "wall"
 
     def __post_init__(self) -> None:
+        if self.traits is not None:
+            object.__setattr__(self, "traits", _normalise_traits(self.traits))
+        object.__setattr__(self, "demo_seeds", tuple(int(v) for v in self.demo_seeds))
+        object.__setattr__(self, "demo_repetitions", tuple(int(v) for v in self.demo_repetitions))
+        if self.demo_mode not in ("cycle", "per_tstart"):
+            raise ValueError(f"scenario demo_mode must be 'cycle' or 'per_tstart', got {self.demo_mode!r}")
+        if self.clock not in ("wall", "lockstep"):
+            raise ValueError(f"scenario clock must be 'wall' or 'lockstep', got {self.clock!r}")
+        if self.demo_repetitions and len(self.demo_repetitions) != len(self.demo_seeds):
+            raise ValueError(
+                f"scenario demo_repetitions: {len(self.demo_repetitions)} values for {len(self.demo_seeds)} demo_seeds; give one per seed or none"
+            )
+        if any(r < 1 for r in self.demo_repetitions):
+            raise ValueError(f"scenario demo_repetitions must be >= 1, got {list(self.demo_repetitions)}")
+        if not 0.05 <= self.contour_fraction <= 1.0:
+            raise ValueError(f"scenario contour_fraction must be between 0.05 and 1, got {self.contour_fraction}")
         if self.model not in MODELS:
             raise ValueError(f"scenario model must be one of {', '.join(MODELS)}, got {self.model!r}")
         if self.motion not in ("trace", "static"):
@@ -149,6 +269,16 @@ class ScenarioConfig:
     def frame_rate_hz(self) -> float:
         return float(self.rate_hz or self.tracker_model.rate_hz)
 
+    @property
+    def participant_traits(self) -> ParticipantTraits | None:
+        """``traits`` as a :class:`~study.sim.participant.ParticipantTraits` (None if not given)."""
+        return None if self.traits is None else ParticipantTraits(**dict(self.traits))
+
+    def queued_demos(self) -> list[SessionDemo]:
+        """The ``per_tstart`` demonstrations given in the configuration, in order."""
+        reps = self.demo_repetitions or tuple(range(1, len(self.demo_seeds) + 1))
+        return [SessionDemo(seed, rep) for seed, rep in zip(self.demo_seeds, reps)]
+
     def to_json(self) -> str:
         return json.dumps(asdict(self))
 
@@ -164,6 +294,9 @@ class ScenarioConfig:
                 data[name] = tuple(tuple(float(v) for v in iv) for iv in data[name])
         if "faults" in data:
             data["faults"] = tuple((str(kind), int(n)) for kind, n in data["faults"])
+        for name in ("demo_seeds", "demo_repetitions"):
+            if name in data:
+                data[name] = tuple(int(v) for v in data[name])
         return cls(**data)
 
     @classmethod
@@ -309,20 +442,80 @@ class TrackerScenario:
         return tip[(frame_number - self.config.first_frame) % len(tip)].copy()
 
     def frame(self, frame_number: int) -> list[ToolSample]:
-        """The samples of every tool (in :attr:`tools` order) for one frame."""
-        cfg = self.config
+        """The samples of every tool (in :attr:`tools` order) for one frame (``cycle`` mode)."""
         stylus2tracker, _, random_missing = self._cycle
-        i = (frame_number - cfg.first_frame) % len(stylus2tracker)
+        i = (frame_number - self.config.first_frame) % len(stylus2tracker)
+        return self._measure(frame_number, stylus2tracker[i], bool(random_missing[i]))
+
+    # ------------------------------------------------------------------ per-TSTART demonstrations
+    def participant(self) -> ParticipantTraits:
+        """The scenario's simulated person: ``config.traits``, else drawn from ``config.seed``."""
+        traits = self.config.participant_traits
+        return traits if traits is not None else ParticipantTraits.sample(np.random.default_rng([self.config.seed, 1]))
+
+    def demo_track(self, demo: SessionDemo) -> DemoTrack:
+        """The true probe track of a ``per_tstart`` demonstration (cached per demonstration).
+
+        The motion is :func:`study.sim.participant.demonstrate` on the protocol's contour (600
+        samples, the leading ``contour_fraction``) for modality M2 (``ar_assisted``) with
+        ``np.random.default_rng(demo.seed)`` at 200 Hz, as the simulated study draws it, sampled at
+        the tracker's rate from its start to its end; the markers are MISSING where
+        ``DemoMotion.occluded_at`` says so.
+        """
+        cache = self.__dict__.setdefault("_tracks", {})
+        if demo in cache:
+            return cache[demo]
+        traits = ParticipantTraits(**dict(demo.traits)) if demo.traits is not None else self.participant()
+        contour = self.protocol.contour.sample(600)
+        contour = contour[: max(2, int(round(len(contour) * self.config.contour_fraction)))]
+        motion = demonstrate(
+            contour, self.protocol.rcm.point_mm, traits, "ar_assisted", np.random.default_rng(demo.seed),
+            repetition=demo.repetition, rate_hz=200.0,
+        )
+        rate = self.rate_hz
+        t = np.arange(0.0, motion.duration_s + 0.5 / rate, 1.0 / rate)
+        t = t[t <= motion.duration_s + 1e-9]
+        tip, shaft = motion.at(t)
+        roll = np.radians(20.0) * np.sin(t * 0.3)
+        track = DemoTrack(stylus_pose_from_tip(tip, shaft, self.rig, roll), tip, np.asarray(motion.occluded_at(t), dtype=bool))
+        if len(cache) > 64:
+            cache.clear()
+        cache[demo] = track
+        return track
+
+    def demo_frame(self, frame_number: int, start_frame: int, demo: SessionDemo | None) -> list[ToolSample]:
+        """The samples of every tool for one frame of a ``per_tstart`` demonstration begun at ``start_frame``.
+
+        Before ``start_frame`` the probe rests on the track's first sample, after its end on its
+        last; with no demonstration (``demo`` None) it rests on the contour's start dot.
+        """
+        if demo is None:
+            stylus2tracker, _, _ = self._static
+            return self._measure(frame_number, stylus2tracker, False)
+        track = self.demo_track(demo)
+        i = min(max(frame_number - start_frame, 0), track.n_frames - 1)
+        return self._measure(frame_number, track.stylus2tracker[i], bool(track.missing[i]))
+
+    @cached_property
+    def _static(self) -> tuple[np.ndarray, np.ndarray, None]:
+        contour = self.protocol.contour.sample(500)
+        rcm = self.protocol.rcm.point_mm
+        d = (rcm - contour[0]) / np.linalg.norm(rcm - contour[0])
+        return stylus_pose_from_tip(contour[0], d, self.rig), contour[0], None
+
+    def _measure(self, frame_number: int, probe_pose: np.ndarray, probe_missing: bool) -> list[ToolSample]:
+        """What the camera reports for the probe's true pose in one frame (noise, volume, occlusions)."""
+        cfg = self.config
         t = self.time_s(frame_number)
         rng = np.random.default_rng([cfg.seed, 2, frame_number & 0xFFFFFFFF])
         out = []
         for tool in self.tools:
             if tool == "probe":
-                pose = stylus2tracker[i].copy()
+                pose = probe_pose.copy()
                 if any(a <= t < b for a, b in cfg.out_of_volume_s):
                     # lifted away from the camera, beyond the far end of the pyramid
                     pose[:3, 3] += np.array([0.0, 0.0, -1.0]) * (self.config.tracker_model.volume_far_mm + 150.0 + pose[2, 3])
-                missing = bool(random_missing[i]) or any(a <= t < b for a, b in cfg.occlusions_s)
+                missing = probe_missing or any(a <= t < b for a, b in cfg.occlusions_s)
             else:
                 pose = self.ref2tracker.copy()
                 missing = False

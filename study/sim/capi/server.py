@@ -39,9 +39,9 @@ from study.devices.ndi_capi import (
     parse_command,
 )
 from study.geometry import quaternion_from_matrix
-from study.sim.capi.scenario import TrackerScenario
+from study.sim.capi.scenario import SessionDemo, ToolSample, TrackerScenario
 
-__all__ = ["CapiDevice", "CapiServer"]
+__all__ = ["CapiDevice", "CapiServer", "SimulatorState"]
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,69 @@ _ROM_BYTES = 1024
 #: how long a command without its carriage return may wait before it is taken as complete (the
 #: serial probe of ndicapi writes only the first 10 bytes of its GETINFO command)
 _PARTIAL_COMMAND_S = 0.03
+
+
+class SimulatorState:
+    """What every connection of one simulator shares: the frame clock and the per-TSTART demonstrations.
+
+    ``clock="wall"``: frame k is measured at ``epoch_s + (k - first_frame) / rate_hz``;
+    ``clock="lockstep"``: every TX/BX reply reports the next frame number (one frame per request), so
+    the frame numbers stay consecutive however fast or slow the client polls.  With
+    ``demo_mode="per_tstart"`` each ``TSTART:`` begins the next queued demonstration at the next frame.
+    """
+
+    def __init__(self, scenario: TrackerScenario, epoch_s: float | None = None) -> None:
+        self.scenario = scenario
+        self.epoch_s = time.monotonic() if epoch_s is None else epoch_s
+        cfg = scenario.config
+        self.lockstep = cfg.clock == "lockstep"
+        self.per_tstart = cfg.demo_mode == "per_tstart"
+        self.last_frame = cfg.first_frame - 1  # lock-step: the last frame number reported
+        self.queue: list[SessionDemo] = cfg.queued_demos()
+        self.n_started = 0
+        self.current: tuple[int, SessionDemo | None] | None = None  # (start frame, demonstration)
+
+    def current_frame(self, now_s: float | None = None) -> int:
+        """The frame number of the latest frame the camera has measured."""
+        cfg = self.scenario.config
+        if self.lockstep:
+            return max(self.last_frame, cfg.first_frame)
+        now_s = time.monotonic() if now_s is None else now_s
+        elapsed = max(0.0, now_s - self.epoch_s)
+        return cfg.first_frame + int(elapsed * self.scenario.rate_hz)
+
+    def next_frame(self) -> int:
+        """The frame a TX/BX reply reports now (lock-step: advances the clock by one frame)."""
+        if self.lockstep:
+            self.last_frame += 1
+            return self.last_frame
+        return self.current_frame()
+
+    def begin_demo(self) -> None:
+        """At ``TSTART:`` (``per_tstart``): the next queued demonstration starts with the next frame."""
+        if not self.per_tstart:
+            return
+        start = (self.last_frame + 1) if self.lockstep else self.current_frame() + 1
+        demo = self.queue[self.n_started] if self.n_started < len(self.queue) else None
+        if demo is None:
+            log.info("CAPI: TSTART with no demonstration queued; the probe rests on the start dot")
+        else:
+            log.info("CAPI: demonstration %d (seed %d, repetition %d) starts at frame %d", self.n_started + 1, demo.seed, demo.repetition, start)
+        self.n_started += 1
+        self.current = (start, demo)
+
+    def queue_demo(self, demo: SessionDemo) -> tuple[int, int]:
+        """Append a demonstration; returns (its 1-based place in the queue, its number of frames)."""
+        n = self.scenario.demo_track(demo).n_frames
+        self.queue.append(demo)
+        return len(self.queue), n
+
+    def samples(self, frame_number: int) -> list[ToolSample]:
+        """Every tool's sample for a frame."""
+        if not self.per_tstart:
+            return self.scenario.frame(frame_number)
+        start, demo = self.current if self.current is not None else (self.scenario.config.first_frame, None)
+        return self.scenario.demo_frame(frame_number, start, demo)
 
 
 @dataclass
@@ -74,11 +137,15 @@ class CapiDevice:
         requests them (the first ROM is the probe, the second the reference, as the driver sends them).
     epoch_s : float
         ``time.monotonic()`` of the frame ``scenario.config.first_frame``.
+    state : SimulatorState, optional
+        The clock and demonstration queue shared with the simulator's other connections (a new
+        one by default).
     """
 
-    def __init__(self, scenario: TrackerScenario, epoch_s: float | None = None) -> None:
+    def __init__(self, scenario: TrackerScenario, epoch_s: float | None = None, state: SimulatorState | None = None) -> None:
         self.scenario = scenario
-        self.epoch_s = time.monotonic() if epoch_s is None else epoch_s
+        self.state = state if state is not None else SimulatorState(scenario, epoch_s)
+        self.epoch_s = self.state.epoch_s
         self.model = scenario.config.tracker_model
         self.initialised = False
         self.tracking = False
@@ -90,9 +157,7 @@ class CapiDevice:
     # ------------------------------------------------------------------ clock
     def current_frame(self, now_s: float | None = None) -> int:
         """The frame number of the latest frame the camera has measured."""
-        now_s = time.monotonic() if now_s is None else now_s
-        elapsed = max(0.0, now_s - self.epoch_s)
-        return self.scenario.config.first_frame + int(elapsed * self.scenario.rate_hz)
+        return self.state.current_frame(now_s)
 
     # ------------------------------------------------------------------ dispatch
     def handle_line(self, line: bytes) -> bytes:
@@ -250,6 +315,7 @@ class CapiDevice:
     def _cmd_tstart(self, params: str) -> bytes:
         self._require_init()
         self.tracking = True
+        self.state.begin_demo()
         return self._okay()
 
     def _cmd_tstop(self, params: str) -> bytes:
@@ -295,8 +361,8 @@ class CapiDevice:
             mode = int(params or "0001", 16)
         except ValueError:
             raise self._fail(CapiError.INCORRECT_PARAMETERS, f"reply option {params!r}") from None
-        frame = self.current_frame()
-        samples = self.scenario.frame(frame)
+        frame = self.state.next_frame()
+        samples = self.state.samples(frame)
         not_normally_reported = bool(mode & 0x0800)
         out = []
         for n, h in sorted(self.handles.items()):
@@ -341,6 +407,8 @@ class CapiServer:
         self.port = port
         self.pty_name: str | None = None
         self.epoch_s = time.monotonic()
+        self.state = SimulatorState(scenario, self.epoch_s)
+        self._parent_buffer = b""
         self._sel = selectors.DefaultSelector()
         self._listener: socket.socket | None = None
         self._master: int | None = None
@@ -369,15 +437,19 @@ class CapiServer:
             self.pty_name = os.ttyname(slave)
             os.set_blocking(master, False)
             self._buffers[master] = bytearray()
-            self._devices[master] = CapiDevice(self.scenario, self.epoch_s)
+            self._devices[master] = CapiDevice(self.scenario, state=self.state)
             self._sel.register(master, selectors.EVENT_READ, "pty")
 
-    def watch_parent(self, fd: int) -> None:
+    def watch_parent(self, fd: int, reply_fd: int | None = None) -> None:
         """Shut down when ``fd`` (the read end of a pipe from the parent process) reaches end of file.
 
         :func:`study.sim.capi.start_simulator` passes the child's stdin: if the parent dies without
-        stopping the simulator, the pipe closes and the simulator exits instead of lingering.
+        stopping the simulator, the pipe closes and the simulator exits instead of lingering.  Lines
+        ``{"demo": {"seed": s, "repetition": r, "traits": {...}}}`` on it queue a ``per_tstart``
+        demonstration; each is answered on ``reply_fd`` with ``{"queued": n, "n_frames": m}`` (or
+        ``{"error": ...}``).
         """
+        self._reply_fd = reply_fd
         os.set_blocking(fd, False)
         self._sel.register(fd, selectors.EVENT_READ, "parent")
 
@@ -387,16 +459,20 @@ class CapiServer:
         deadline = None if stop_after_s is None else time.monotonic() + stop_after_s
         while self._running:
             timeout = 0.01 if self._partial_since else 0.5
-            for key, _ in self._sel.select(timeout):
+            # the parent's demonstration requests first: a TSTART that follows one must find it queued
+            for key, _ in sorted(self._sel.select(timeout), key=lambda ev: ev[0].data != "parent"):
                 if key.data == "accept":
                     self._accept()
                 elif key.data == "parent":
                     try:
-                        gone = os.read(key.fd, 4096) == b""
+                        data = os.read(key.fd, 4096)
+                        gone = data == b""
                     except BlockingIOError:
-                        gone = False
+                        data, gone = b"", False
                     except OSError:
-                        gone = True
+                        data, gone = b"", True
+                    if data:
+                        self._parent_lines(data)
                     if gone:
                         log.info("CAPI: the parent process is gone; stopping")
                         self._running = False
@@ -408,6 +484,25 @@ class CapiServer:
 
     def shutdown(self) -> None:
         self._running = False
+
+    def _parent_lines(self, data: bytes) -> None:
+        """Queue the demonstrations the parent asked for (one JSON line each) and acknowledge them."""
+        import json
+
+        self._parent_buffer += data
+        while b"\n" in self._parent_buffer:
+            line, self._parent_buffer = self._parent_buffer.split(b"\n", 1)
+            if not line.strip():
+                continue
+            try:
+                request = json.loads(line)
+                place, n_frames = self.state.queue_demo(SessionDemo.from_dict(request["demo"]))
+                reply = {"queued": place, "n_frames": n_frames}
+            except (ValueError, KeyError, TypeError) as exc:
+                log.warning("CAPI: bad request from the parent process: %s", exc)
+                reply = {"error": f"bad demonstration request {line[:120]!r}: {exc}"}
+            if getattr(self, "_reply_fd", None) is not None:
+                os.write(self._reply_fd, (json.dumps(reply) + "\n").encode("utf-8"))
 
     def close(self) -> None:
         for conn in list(self._conns.values()):
@@ -437,7 +532,7 @@ class CapiServer:
         fd = conn.fileno()
         self._conns[fd] = conn
         self._buffers[fd] = bytearray()
-        self._devices[fd] = CapiDevice(self.scenario, self.epoch_s)
+        self._devices[fd] = CapiDevice(self.scenario, state=self.state)
         self._sel.register(conn, selectors.EVENT_READ, "conn")
         log.info("CAPI: client connected from %s:%d", *addr)
 
@@ -473,7 +568,7 @@ class CapiServer:
         while True:
             if buf[:1] == b"\x00":  # a serial BREAK arrives as a NUL byte: reset
                 del buf[:1]
-                self._devices[fd] = CapiDevice(self.scenario, self.epoch_s)
+                self._devices[fd] = CapiDevice(self.scenario, state=self.state)
                 self._write(fd, build_text_reply("RESET"))
                 continue
             end = buf.find(b"\r")
