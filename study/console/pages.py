@@ -514,6 +514,7 @@ class CalibrationPage(_Page):
         self.accept_button.clicked.connect(lambda: self._decide(True))
         self.redo_button.clicked.connect(lambda: self._decide(False))
         bridge.review.pending.connect(lambda _summary: self.refresh())
+        bridge.review.pending.connect(lambda _summary: bridge.busy_changed.emit(bridge.busy))  # the status bar too
         self.progress = QtWidgets.QProgressBar()
         self.progress.setRange(0, 0)
         self.progress.setVisible(False)

@@ -129,6 +129,8 @@ class MainWindow(QtWidgets.QMainWindow):
         else:
             st = self.bridge.status() or {}
             busy = f" | working: {self.bridge.busy}" if self.bridge.busy else ""
+            if self.bridge.review.waiting is not None:
+                busy = " | calibration results wait for Accept or Redo"
             self.state_label.setText(f"{runner.participant_id} | {st['state']} | {st['step'] or '-'}{busy}")
         self.abort_action.setEnabled(runner is not None and runner.state not in (SessionState.COMPLETED, SessionState.ABORTED))
 
