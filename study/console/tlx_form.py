@@ -174,6 +174,8 @@ class TlxFormWidget(QtWidgets.QWidget):
             left.addWidget(definition)
             grid.addLayout(left, row, 0)
             grid.addWidget(scale, row, 1)
+        grid.setVerticalSpacing(22)
+        grid.setHorizontalSpacing(24)
         grid.setColumnStretch(0, 2)
         grid.setColumnStretch(1, 3)
         rl.addLayout(grid)
