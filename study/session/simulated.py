@@ -112,7 +112,9 @@ class SimulatedStudy:
         The FRI cycle of lock-step M1 recordings, 1--10 ms (default :data:`DEMO_FRI_CYCLE_MS`).
 
     Call :meth:`close` (or use it as a context manager) to stop the virtual KRC it started; a KRC
-    left running ends by itself when this process exits.
+    left running ends by itself when this process exits.  It records one demonstration at a time
+    (a session runner's demos are sequential): the KRC server belongs to the participant of the
+    last M1 demonstration.
     """
 
     protocol: Protocol

@@ -134,3 +134,51 @@ def test_stop_event_ends_the_fri_recording_cleanly(tmp_path):
         sim.record_demo(request2)
         assert read_demo(request2.path).meta["clean_stop"] is True
     assert sim._krc is None  # close() stopped the participant's KRC server
+
+
+@pytest.mark.timeout(60)
+def test_a_krc_that_dies_mid_demo_leaves_a_cut_recording_and_the_next_demo_a_fresh_krc(tmp_path):
+    import os
+    import signal
+    import time
+
+    proto = _short_protocol(tmp_path)
+    root = tmp_path / "participants"
+    p = ParticipantRegistry(root, proto).enrol(consent=True, synthetic=True)
+
+    def request(k):
+        return DemoRequest(
+            data_root=root, participant=p, protocol=proto, modality=proto.modality("M1"), repetition=1, demo_number=k,
+            path=root / p.participant_id / "M1" / f"demo-{k}.tsv", stop_event=threading.Event(),
+            calibration_path=root / "none.json", sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
+        )
+
+    with SimulatedStudy(proto, seed=3, fri_cycle_ms=1.0) as sim:
+        first = request(1)
+        outcome = {}
+        worker = threading.Thread(target=lambda: outcome.setdefault("result", _record_or_error(sim, first)))
+        worker.start()
+        deadline = time.monotonic() + 20
+        while not (first.path.exists() and first.path.read_bytes().count(b"\n") > 300):
+            assert time.monotonic() < deadline, "the recording never got going"
+            time.sleep(0.01)
+        server = sim._krc
+        os.kill(server.proc.pid, signal.SIGKILL)  # the KRC dies mid-demonstration
+        worker.join(30)
+        assert not worker.is_alive()
+        # the provider raises (no session report came), so the runner flags the demo and records it again
+        assert "virtual KRC server ended without a report" in str(outcome["result"])
+        cut = read_demo(first.path)
+        assert cut.meta["clean_stop"] is False and cut.meta["stop_reason"].startswith("device lost")
+        assert len(cut.t_s) > 300 and np.all(np.diff(cut.data[:, cut.columns.index("frame")]) == 1)  # the rows before the cut kept
+        _check_rows_are_forward_kinematics(cut, proto.tool.shaft_length_mm / 1000.0)
+        second = request(2)
+        sim.record_demo(second)  # a fresh KRC server for the next demonstration
+        assert sim._krc is not server and read_demo(second.path).meta["clean_stop"] is True
+
+
+def _record_or_error(sim, request):
+    try:
+        return sim.record_demo(request)
+    except Exception as exc:  # the runner flags a demo whose provider raised
+        return exc
