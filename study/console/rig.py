@@ -10,7 +10,7 @@ No Qt here.  :class:`ConsoleRig` owns what the console starts and stops:
 
 The session's stage providers come from :meth:`ConsoleRig.providers`.  With the lab rig: the
 calibration file checked against the protocol (:func:`check_calibration_file`), M2 through the live
-AR loop on the Polaris driver (:class:`TrackerLiveDemos`).  With the simulated rig they
+AR loop on the Polaris driver (:class:`TrackerLiveDemos`), M1 over FRI (:class:`FriDemos`).  With the simulated rig they
 are :class:`~study.session.SimulatedStudy`'s (calibration procedures, simulated participant, TLX
 answers, GMM/GMR, reproduction controller), except that M2 demonstrations are recorded through the
 live AR loop (:class:`LiveArDemos`): the simulated participant's probe poses are played into
@@ -38,7 +38,7 @@ from study.session import DemoRequest, SimulatedStudy, StageProviders
 from study.sim.participant import demonstrate
 from study.sim.rig import SimulatedRig
 
-__all__ = ["ConsoleRig", "LiveArDemos", "TrackerLiveDemos", "check_calibration_file"]
+__all__ = ["ConsoleRig", "FriDemos", "LiveArDemos", "TrackerLiveDemos", "check_calibration_file"]
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +186,34 @@ class TrackerLiveDemos:
             raise DeviceError(f"the tracker stopped during the demonstration: {loop.error}")
         return {"frames": loop.stats.frames_received, "feasible_fraction": loop.stats.frames_feasible / max(loop.stats.frames_solved, 1),
                 "clean_stop": bool(side.get("clean_stop"))}
+
+
+class FriDemos:
+    """An M1 ``record_demo`` provider for the robot: kinesthetic recording over FRI until the operator stops.
+
+    :func:`study.devices.fri.recorder.record_robot_demo` in gravity compensation on the remote port,
+    with the request's stop event; ``max_seconds`` is a safety limit.  A recording that does not end
+    cleanly (the KRC's quality dropped, the link was lost) raises :class:`~study.errors.DeviceError`
+    with the recorder's reason, so the runner flags it and the repetition can be recorded again.
+    """
+
+    def __init__(self, port: int, *, max_seconds: float = 300.0, realtime: bool = False) -> None:
+        self.port = int(port)
+        self.max_seconds = float(max_seconds)
+        self.realtime = realtime
+        self.latest = None
+
+    def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
+        from study.devices.fri.recorder import record_robot_demo
+
+        summary = record_robot_demo(
+            request.path, port=self.port, seconds=self.max_seconds, protocol=request.protocol, modality=request.modality.id,
+            mode="gravity_compensation", synthetic=bool(request.participant.synthetic),
+            extra_meta={**request.sidecar, "calibration": "none"}, stop_event=request.stop_event, realtime=self.realtime,
+        )
+        if not summary.clean_stop:
+            raise DeviceError(f"the robot recording ended early: {summary.stop_reason} ({summary.n_rows} rows kept)")
+        return {"duration_s": summary.duration_s, "lost_packets": summary.n_missing, "length_mm": summary.length_mm}
 
 
 def check_calibration_file(request: Any) -> Mapping[str, Any]:
@@ -345,24 +373,21 @@ class ConsoleRig:
 
     # -- providers -----------------------------------------------------------------------------
     def _lab_providers(self) -> StageProviders:
-        """The lab's devices: calibration checked from file, M2 through the live loop on the Polaris.
+        """The lab's devices: calibration checked from file, M2 through the live loop on the Polaris, M1 over FRI.
 
-        M1 is not available from the console yet: the FRI recorder has no operator stop.  Learning and
-        reproduction are the same computations as for simulated participants (on the recorded demos;
-        the reproduction runs in simulation, the robot is only moved by "send to robot").
+        Learning and reproduction are the same computations as for simulated participants (on the
+        recorded demos; the reproduction runs in simulation, the robot is only moved by "send to robot").
         """
         from study.devices.polaris import PolarisConfig
 
         m2 = TrackerLiveDemos(PolarisConfig.from_protocol(self.protocol), self.start_headset())
-        self.live = m2  # type: ignore[assignment]
+        m1 = FriDemos(self.protocol.robot.fri_port)
+        self.live = m2
 
         def record_demo(request: DemoRequest) -> Mapping[str, Any] | None:
             if "tracker" in request.modality.devices:
                 return m2(request)
-            raise DeviceError(
-                f"{request.modality.id} (hand-guided robot) cannot be recorded from the console yet: the FRI recorder "
-                f"has no operator stop. Record it with `study record robot --out {request.path} --modality {request.modality.id}`"
-            )
+            return m1(request)
 
         return StageProviders(
             calibrate=check_calibration_file, record_demo=record_demo, answer_tlx=None,

@@ -84,3 +84,28 @@ def test_lab_calibration_check_against_the_thresholds(tmp_path, short_protocol):
     out = check_calibration_file(req)
     assert not out["sections"]["hand_eye"]["accepted"]  # 2.6 mm > the protocol's 2.5 mm
     assert out["sections"]["headset"]["accepted"] and not out["accepted"]
+
+
+@pytest.mark.timeout(60)
+def test_m1_over_fri_stops_on_request(tmp_path, short_protocol):
+    from study.console.rig import FriDemos
+    from study.sim.krc.process import KrcProcess, free_udp_port
+    from study.sim.participant import ParticipantTraits
+
+    proto = short_protocol
+    port = free_udp_port()
+    person = Participant("sub-01", 30, "f", "right", True, ("M1", "M2"), True)
+    path = tmp_path / "sub-01" / "M1" / "demo-1.tsv"
+    stop = threading.Event()
+    req = DemoRequest(tmp_path, person, proto, proto.modality("M1"), 1, 1, path, stop, tmp_path / "sub-01" / "calibration.json",
+                      {"participant_id": "sub-01", "modality": "M1", "repetition": 1, "synthetic": True})
+    traits = ParticipantTraits.sample(np.random.default_rng(2))
+    with KrcProcess(port, cycle_ms=2.0, traits=traits, seed=2, max_seconds=30.0):
+        threading.Timer(1.5, stop.set).start()
+        FriDemos(port)(req)
+    table = read_demo(path, strict=True)
+    assert table.clean_stop and table.meta["stop_reason"] == "stopped by the operator"
+    assert "FRI" in table.meta["source_device"]
+    assert 200 <= len(table.data) <= 1000  # about 1.5 s at a 2 ms cycle, from the first CMD cycle
+    q = np.column_stack([table.column(f"q{i}_rad") for i in range(1, 8)])
+    assert np.all(np.isfinite(q))
