@@ -128,11 +128,26 @@ def test_stop_event_ends_the_fri_recording_cleanly(tmp_path):
         table = read_demo(request.path)
         assert table.meta["clean_stop"] is True and table.meta["stop_reason"] == "stopped by the operator"
         assert notes["stopped_early"] is True and len(table.t_s) == 0
-        # the KRC was taken back out of command mode and closed: the next session starts from MON
-        stop.clear()
-        request2 = DemoRequest(**{**request.__dict__, "demo_number": 2, "path": request.path.with_name("demo-2.tsv")})
-        sim.record_demo(request2)
-        assert read_demo(request2.path).meta["clean_stop"] is True
+        # the KRC was taken back out of command mode and closed: the next session starts from MON;
+        # this time the operator stops mid-demonstration
+        stop2 = threading.Event()
+        request2 = DemoRequest(**{**request.__dict__, "demo_number": 2, "path": request.path.with_name("demo-2.tsv"), "stop_event": stop2})
+        worker = threading.Thread(target=sim.record_demo, args=(request2,))
+        worker.start()
+        import time
+
+        deadline = time.monotonic() + 20
+        while not (request2.path.exists() and request2.path.read_bytes().count(b"\n") > 200):
+            assert time.monotonic() < deadline, "the recording never got going"
+            time.sleep(0.01)
+        stop2.set()
+        worker.join(20)
+        assert not worker.is_alive()
+        stopped = read_demo(request2.path)
+        assert stopped.meta["clean_stop"] is True and stopped.meta["stop_reason"] == "stopped by the operator"
+        # it ends promptly after the stop (lock-step runs ahead only while the set is noticed), long before the end dot
+        assert 200 < len(stopped.t_s) < 400 and stopped.t_s[-1] < 2.0
+        _check_rows_are_forward_kinematics(stopped, proto.tool.shaft_length_mm / 1000.0)
     assert sim._krc is None  # close() stopped the participant's KRC server
 
 
