@@ -8,9 +8,11 @@ flushed).  The tool tip is computed in {B} by forward kinematics of the measured
 first recorded packet.
 
 A fault ends the recording and is flagged in the sidecar (``clean_stop: false``, ``stop_reason``),
-with every row before it kept.  The file is written on a background thread (the FRI answer never
-waits for a flush or an fsync); a kill loses at most the rows still queued (a few cycles): the KRC stopped sending (``device lost``), the quality fell below OK
-or the KRC left command mode (``device degraded``).  Sequence gaps (lost packets) are counted in
+with every row before it kept: the KRC stopped sending (``device lost``), the quality fell below OK
+or the KRC left command mode (``device degraded``).  The file is written on a background thread (the
+FRI answer never waits for a flush or an fsync), rows handed over in small batches; a kill loses at
+most the rows not yet written (about 20 ms of them).  The operator's stop (``stop_event``) ends the
+recording cleanly.  Sequence gaps (lost packets) are counted in
 the sidecar (``fri.n_missing``); missing cycles are never interpolated.
 """
 
