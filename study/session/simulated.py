@@ -269,9 +269,10 @@ class SimulatedStudy:
         """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider).
 
         M1: over FRI from the virtual KRC (lock-step, or real time with ``realtime_devices``), or
-        with ``rig="model"`` or a ``time_scale`` the model with the arm's response.  M2 (unpaced, with a complete calibration): through the AR live loop
-        (:func:`study.ar.live.replay_demo`), every frame solved under the RCM and recorded with the
-        loop's joint and feasibility columns.  Otherwise the model's samples through eq. (1).
+        with ``rig="model"`` or a ``time_scale`` the model with the arm's response.  M2 (unpaced,
+        with a complete calibration): through the AR live loop (:func:`study.ar.live.replay_demo`),
+        every frame solved under the RCM and recorded with the loop's joint and feasibility
+        columns.  Otherwise the model's samples through eq. (1).
         """
         pid = request.participant.participant_id
         modality = request.modality
