@@ -33,6 +33,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from study.devices.base import FrameStatus
+from study.geometry import quaternion_from_matrix
 from study.protocol import Protocol, load_protocol
 from study.robot.kinematics import LWR4
 from study.sim.participant import ParticipantTraits, demonstrate
@@ -342,6 +343,7 @@ class ToolSample:
     status: FrameStatus
     pose_mm: np.ndarray | None
     rms_mm: float
+    quaternion: np.ndarray | None = None  # (w, x, y, z) of pose_mm's rotation, when computed already
 
 
 @dataclass(eq=False)
@@ -493,8 +495,65 @@ class TrackerScenario:
             stylus2tracker, _, _ = self._static
             return self._measure(frame_number, stylus2tracker, False)
         track = self.demo_track(demo)
-        i = min(max(frame_number - start_frame, 0), track.n_frames - 1)
+        i = frame_number - start_frame
+        if 0 <= i < track.n_frames:
+            return self._demo_block(demo, start_frame)[i]
+        i = min(max(i, 0), track.n_frames - 1)
         return self._measure(frame_number, track.stylus2tracker[i], bool(track.missing[i]))
+
+    def _demo_block(self, demo: SessionDemo, start_frame: int) -> list[list[ToolSample]]:
+        """Every frame of a demonstration begun at ``start_frame``, measured at once (vectorised).
+
+        The noise of the whole demonstration is drawn from one generator seeded with
+        ``(seed, 3, start_frame)``: frame ``start_frame + i`` gets row ``i`` (for each tool: 3
+        position and 3 rotation-jitter normals, then one for the reported RMS), so the block is a
+        pure function of the demonstration and its start frame, like :meth:`frame`.
+        """
+        key = (demo, start_frame)
+        cached = self.__dict__.get("_block")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        cfg = self.config
+        track = self.demo_track(demo)
+        n, n_tools = track.n_frames, len(self.tools)
+        rng = np.random.default_rng([cfg.seed, 3, start_frame & 0xFFFFFFFF])
+        noise = rng.normal(size=(n, n_tools, 7))
+        t = (start_frame + np.arange(n) - cfg.first_frame) / self.rate_hz
+        scripted_missing = np.zeros(n, dtype=bool)
+        for a, b in cfg.occlusions_s:
+            scripted_missing |= (t >= a) & (t < b)
+        lifted = np.zeros(n, dtype=bool)
+        for a, b in cfg.out_of_volume_s:
+            lifted |= (t >= a) & (t < b)
+        per_tool = []
+        for j, tool in enumerate(self.tools):
+            if tool == "probe":
+                poses = track.stylus2tracker.copy()
+                far = self.config.tracker_model.volume_far_mm + 150.0
+                poses[lifted, 2, 3] -= far + poses[lifted, 2, 3]
+                missing = track.missing | scripted_missing
+            else:
+                poses = np.repeat(self.ref2tracker[None], n, axis=0)
+                missing = np.zeros(n, dtype=bool)
+            rms = np.abs(0.6 * cfg.noise_rms_mm * (1.0 + 0.2 * noise[:, j, 6]))
+            if cfg.noise_rms_mm > 0:
+                poses[:, :3, 3] += noise[:, j, :3] * cfg.noise_rms_mm / math.sqrt(3.0)
+                jitter = Rotation.from_rotvec(noise[:, j, 3:6] * math.radians(0.02)).as_matrix()
+                poses[:, :3, :3] = poses[:, :3, :3] @ jitter
+            quats = quaternion_from_matrix(poses[:, :3, :3])
+            per_tool.append((tool, poses, quats, rms, missing))
+        block = []
+        for i in range(n):
+            row = []
+            for tool, poses, quats, rms, missing in per_tool:
+                if missing[i]:
+                    row.append(ToolSample(tool, FrameStatus.MISSING, None, math.nan))
+                    continue
+                status = FrameStatus.OK if in_volume(poses[i, :3, 3], cfg.tracker_model) else FrameStatus.OUT_OF_VOLUME
+                row.append(ToolSample(tool, status, poses[i], float(rms[i]), quats[i]))
+            block.append(row)
+        self.__dict__["_block"] = (key, block)
+        return block
 
     @cached_property
     def _static(self) -> tuple[np.ndarray, np.ndarray, None]:

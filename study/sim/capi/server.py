@@ -379,7 +379,8 @@ class CapiDevice:
                 if not not_normally_reported:
                     out.append(HandleReport(n, HandleStatus.MISSING, port_status=bits, frame_number=frame))
                     continue
-            q = tuple(float(v) for v in quaternion_from_matrix(sample.pose_mm[:3, :3]))
+            quat = sample.quaternion if sample.quaternion is not None else quaternion_from_matrix(sample.pose_mm[:3, :3])
+            q = tuple(float(v) for v in quat)
             t = tuple(float(v) for v in sample.pose_mm[:3, 3])
             out.append(HandleReport(n, HandleStatus.VALID, q, t, float(sample.rms_mm), bits, frame))  # type: ignore[arg-type]
         return out
