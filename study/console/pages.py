@@ -844,7 +844,7 @@ class DemoPage(_Page):
         elif modality is not None and "robot" in modality.devices:
             self.joints.setVisible(False)
             self.joints_note.setText("Joint positions against their limits appear here when the recorder writes joint columns "
-                                     "(the FRI recorder does); this simulated participant's M1 recorder writes the tip only.")
+                                     "(the FRI recorder does); this recorder writes the tip only.")
 
     def refresh(self) -> None:
         st = self.status()

@@ -270,7 +270,9 @@ class ConsoleRig:
     headset_port : int or None
         OpenIGTLink port; None = the protocol's (0 picks a free one).
     robot_over_fri : bool
-        Record simulated M1 demos from the virtual KRC over FRI (real time, with the joints).
+        Record simulated M1 demos from the virtual KRC over FRI in real time (``SimulatedStudy``'s
+        ``realtime_devices``).  Without it, unpaced sessions (``time_scale=None``) record M1 over FRI
+        in lock-step with the virtual KRC, paced ones from the participant model.
     replay_videos : bool
         Render each reproduction's PyBullet replay (``replay-<k>.gif``, shown on the learning page).
     """
@@ -294,7 +296,7 @@ class ConsoleRig:
             raise ValueError(f"rig: expected 'simulated' or 'real', got {self.kind!r}")
         self.study = SimulatedStudy(
             self.protocol, seed=self.seed, time_scale=self.time_scale,
-            robot_over_fri=self.robot_over_fri, replay_videos=self.replay_videos,
+            realtime_devices=self.robot_over_fri, replay_videos=self.replay_videos,
         )
 
     # -- headset stream ------------------------------------------------------------------------
@@ -354,7 +356,13 @@ class ConsoleRig:
         return self.protocol.robot.fri_port
 
     def stop(self) -> None:
-        """Stop everything this rig started (safe to call twice)."""
+        """Stop everything this rig started (safe to call twice), the simulated study's virtual KRC too."""
+        close = getattr(self.study, "close", None)
+        if close is not None:
+            try:
+                close()
+            except Exception as exc:
+                log.warning("stopping the simulated study's devices: %s", exc)
         if self.tracker_sim is not None:
             try:
                 self.tracker_sim.stop()
