@@ -406,9 +406,12 @@ def _leave_command_mode(remote: FriRemote, close_krc: bool, packet_timeout_s: fl
         if close_krc:
             remote.intent = FriIntent.CLOSE
             remote.pump_until(lambda m: m.handshake == 30, 2.0, packet_timeout_s)
-            # keep answering while the KRL program runs its last cycles, until it falls silent
+            # keep answering while the KRL program runs its last cycles, until it falls silent (no
+            # packet for 4 cycles, at least 20 ms): the answers no longer matter to a closing KRC
+            cycle_s = float(remote.last.msr.desired_msr_sample_time_s) if remote.last is not None else 0.01
+            silence_s = max(0.02, 4.0 * cycle_s)
             deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline and remote.exchange(0.1):
+            while time.monotonic() < deadline and remote.exchange(silence_s):
                 pass
     except FriError as exc:
         log.info("leaving command mode: %s", exc)
