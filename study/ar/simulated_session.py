@@ -125,7 +125,8 @@ class M2CapiSession:
         t = self.protocol.tracker
         roms = (Path(t.probe_rom), Path(t.reference_rom))
         if self.transport == "pty":
-            config = PolarisConfig(kind="polaris", rom_files=roms, serial_port=self.sim.pty_name, rate_hz=float(t.rate_hz), model=t.type, paced=False)
+            config = PolarisConfig(kind="polaris", rom_files=roms, serial_port=self.sim.pty_name, rate_hz=float(t.rate_hz),
+                                   model=t.type, paced=False)
         else:
             config = PolarisConfig(kind="vega", rom_files=roms, host=self.sim.host, port=int(self.sim.port or 0), rate_hz=float(t.rate_hz),
                                    model=t.type, paced=False)
@@ -133,7 +134,8 @@ class M2CapiSession:
         if self.stream and self.server is None:
             self.server = HeadsetServer(0, "127.0.0.1")
             self.server.start()
-        log.info("M2 CAPI session: simulator pid %d on %s (%s), started in %.2f s", self.sim.pid, self.sim.address, self.model, self.start_s)
+        log.info("M2 CAPI session: simulator pid %d on %s (%s), started in %.2f s",
+                 self.sim.pid, self.sim.address, self.model, self.start_s)
         return self
 
     def _drop_devices(self) -> None:

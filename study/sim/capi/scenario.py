@@ -7,7 +7,9 @@ the real client read, so every comparison is against an independent recomputatio
 The probe is traced by a simulated participant (:func:`study.sim.participant.demonstrate`, modality
 M2) along the protocol's contour; ``stylus_pose_from_tip`` turns the true tip and shaft direction
 into the marker pose ``stylus2tracker`` through the rig's ground truth.  Demonstrations follow each
-other with rests at the start dot and the cycle repeats, so the simulator can run for hours.  The
+other with rests at the start dot and the cycle repeats, so the simulator can run for hours; or
+(``demo_mode="per_tstart"``, for simulated sessions) each ``TSTART:`` begins the next queued
+demonstration of a given participant (:class:`SessionDemo`, :meth:`TrackerScenario.demo_frame`).  The
 reference tool ``ref2tracker = base2tracker @ tcp2base(home) @ ref2tcp`` stays still.
 
 Measurement effects, each configurable and seeded per frame:

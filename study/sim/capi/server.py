@@ -4,7 +4,9 @@
 sequence scikit-surgerynditracker sends (INIT, COMM, GETINFO, PHSR, PHF, PHRQ, PVWR, PINIT, PENA,
 VER, TSTART, TX, BX, TSTOP, BEEP) and ``ERRORxx`` for anything else, a bad CRC or a command that is
 invalid in the current state.  Its frame counter runs on its own clock at the tracker's rate from
-the simulator's epoch; TX/BX report the latest frame of the :class:`TrackerScenario`.
+the simulator's epoch, or (``clock="lockstep"``) advances by one frame per TX/BX request; TX/BX
+report the latest frame of the :class:`TrackerScenario` (:class:`SimulatorState` holds the clock
+and the per-TSTART demonstration queue that all connections share).
 
 :class:`CapiServer` runs one device per connection over TCP (the Vega path) or one device on a
 pseudo-terminal (the serial path, a Vicra on USB).  It must run in its **own process**: ndicapi
