@@ -150,3 +150,23 @@ def test_real_client_records_queued_demos_faster_than_real_time(simulator, roms,
     sim.stop()
     with pytest.raises(DeviceError, match="not running"):
         sim.queue_demo(SessionDemo(1))
+
+
+def test_tracker_recorder_on_the_lockstep_clock_writes_t_s_from_frame_numbers(simulator, roms, tmp_path):
+    from study.data import read_demo
+    from study.devices.tracker_recorder import record_tracker_demo
+
+    config = ScenarioConfig(model="vicra", demo_mode="per_tstart", clock="lockstep", traits=TRAITS, contour_fraction=0.2, seed=4,
+                            demo_seeds=(31,))
+    sim = simulator(config, "tcp")
+    n = TrackerScenario(config).demo_track(SessionDemo(31, 1)).n_frames
+    tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=20.0, paced=False))
+    t0 = time.monotonic()
+    summary = record_tracker_demo(tracker, tmp_path / "demo-1.tsv", seconds=n / 20.0)
+    assert time.monotonic() - t0 < n / 20.0 / 4
+    table = read_demo(tmp_path / "demo-1.tsv", strict=True)
+    frames = table.column("frame")
+    assert summary.n_rows == n and summary.frames_dropped == 0 and summary.clean_stop
+    np.testing.assert_array_equal(np.diff(frames), 1)
+    np.testing.assert_allclose(table.column("t_s"), (frames - frames[0]) / 20.0)
+    assert summary.duration_s == pytest.approx((n - 1) / 20.0)
