@@ -90,7 +90,7 @@ def run_demo(
     replay_videos : bool
         Render each reproduction's replay GIF.
     rig : {"devices", "model"}
-        ``devices``: M1 over FRI from the virtual KRC in lock-step (one KRC process per participant);
+        ``devices``: M1 over FRI from the virtual KRC in lock-step (one KRC process for the study);
         ``model``: M1 from the participant model (no device protocol).
     fri_cycle_ms : float, optional
         FRI cycle of the lock-step M1 recordings (default

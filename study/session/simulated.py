@@ -22,7 +22,7 @@ session continues with the same simulated person.  The demonstrations:
   lock-step (its simulated clock: the same packets and handshake as a lab session, faster than real
   time), recorded by the FRI recorder (:func:`study.sim.krc.process.simulated_robot_demo`): each
   demonstration is one KRL session MON -> CMD (gravity compensation) -> friClose of a virtual KRC
-  process that serves the participant's demonstrations one after another
+  process that serves the study's demonstrations one after another
   (:class:`study.sim.krc.process.KrcServer`), at the demo FRI cycle ``fri_cycle_ms``
   (:data:`DEMO_FRI_CYCLE_MS` by default; the protocol's 1 ms cycle does not fit a whole study in the
   time budget, ``docs/session.md``).  With ``realtime_devices`` a KRC process per demonstration in
@@ -113,8 +113,7 @@ class SimulatedStudy:
 
     Call :meth:`close` (or use it as a context manager) to stop the virtual KRC it started; a KRC
     left running ends by itself when this process exits.  It records one demonstration at a time
-    (a session runner's demos are sequential): the KRC server belongs to the participant of the
-    last M1 demonstration.
+    (a session runner's demos are sequential; one KRC server serves them all).
     """
 
     protocol: Protocol
@@ -128,7 +127,6 @@ class SimulatedStudy:
     fri_cycle_ms: float | None = None
     _contour: np.ndarray | None = field(default=None, init=False, repr=False)
     _krc: Any = field(default=None, init=False, repr=False)
-    _krc_owner: str | None = field(default=None, init=False, repr=False)
     _krc_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -156,7 +154,6 @@ class SimulatedStudy:
             if self._krc is not None:
                 self._krc.stop()
                 self._krc = None
-                self._krc_owner = None
 
     def __enter__(self) -> SimulatedStudy:
         return self
@@ -349,7 +346,7 @@ class SimulatedStudy:
         }
 
     def _record_over_fri(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
-        """M1 from the virtual KRC over FRI on loopback: lock-step from the participant's KRC server,
+        """M1 from the virtual KRC over FRI on loopback: lock-step from the study's KRC server,
         or (``realtime_devices``) a KRC process of its own in real time."""
         from study.sim.krc.process import simulated_robot_demo
 
@@ -371,7 +368,7 @@ class SimulatedStudy:
         }
         seed = int(rng.integers(0, 2**31 - 1))
         if lockstep:
-            server = self._krc_server(pid, cycle_ms)
+            server = self._krc_server(cycle_ms)
             summary, report = simulated_robot_demo(
                 request.path, traits, seed=seed, repetition=request.repetition, cycle_ms=cycle_ms,
                 protocol=self.protocol.path, modality=request.modality.id, extra_meta=meta, realtime=False,
@@ -393,18 +390,22 @@ class SimulatedStudy:
             "krc_answer_rate": report.get("answer_rate") if isinstance(report, dict) else None,
         }
 
-    def _krc_server(self, participant_id: str, cycle_ms: float) -> Any:
-        """The running KRC server of this participant (a new participant gets a fresh one)."""
+    def _krc_server(self, cycle_ms: float) -> Any:
+        """The running KRC server of this study (started at the first M1 demo, restarted if it died).
+
+        One process for the whole study, as the lab's controller stays on between participants;
+        every demonstration is a KRL session of its own (:class:`~study.sim.krc.process.KrcServer`).
+        """
         from study.sim.krc.process import KrcServer
 
         with self._krc_lock:
             srv = self._krc
-            if srv is not None and (self._krc_owner != participant_id or srv.cycle_ms != cycle_ms or not srv.running):
+            if srv is not None and (srv.cycle_ms != cycle_ms or not srv.running):
                 srv.stop()
                 srv = None
             if srv is None:
                 srv = KrcServer(cycle_ms=cycle_ms, protocol=self.protocol.path, lockstep=True).start()
-                self._krc, self._krc_owner = srv, participant_id
+                self._krc = srv
             return srv
 
     def _record_model(self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:

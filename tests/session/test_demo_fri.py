@@ -148,7 +148,7 @@ def test_stop_event_ends_the_fri_recording_cleanly(tmp_path):
         # it ends promptly after the stop (lock-step runs ahead only while the set is noticed), long before the end dot
         assert 200 < len(stopped.t_s) < 1000
         _check_rows_are_forward_kinematics(stopped, proto.tool.shaft_length_mm / 1000.0)
-    assert sim._krc is None  # close() stopped the participant's KRC server
+    assert sim._krc is None  # close() stopped the study's KRC server
 
 
 @pytest.mark.timeout(60)
