@@ -83,7 +83,7 @@ def test_a_session_records_demos_that_equal_the_scenario_through_eq1(tmp_path, c
         assert meta["feasibility"]["n_evaluated"] == len(table.data) - n_missing
 
 
-def test_repetition_and_seed_change_the_motion_and_a_standalone_call_works(tmp_path, calibration, rig):
+def test_a_standalone_call_records_the_whole_contour_on_a_session_of_its_own(tmp_path, calibration, rig):
     out = tmp_path / "demo-1.tsv"
     summary = record_m2_over_capi(out, calibration_path=calibration, traits=TRAITS, demo_seed=101, repetition=1, meta={"modality": "M2"})
     with M2CapiSession(traits=TRAITS, seed=3, contour_fraction=0.3) as session:

@@ -125,7 +125,10 @@ def test_real_client_records_queued_demos_faster_than_real_time(simulator, roms,
         for k, demo in enumerate((SessionDemo(21, 1), SessionDemo(22, 2))):
             n = sim.queue_demo(demo)
             assert n == truth.demo_track(demo).n_frames
-            tracker.connect() if k == 0 else tracker.restart_tracking()
+            if k == 0:
+                tracker.connect()  # its TSTART begins the first demonstration
+            else:
+                tracker.restart_tracking()  # TSTOP, TSTART: the second
             t0 = time.monotonic()
             frames = [tracker.read() for _ in range(n)]
             elapsed = time.monotonic() - t0
