@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--no-report", action="store_true", help="write the participants/ tree only, not <out>/report/")
     p.add_argument(
         "--rig", choices=RIGS, default="devices",
-        help="devices (default): M1 hand-guided over FRI from the virtual KRC in lock-step; model: M1 from the participant model, no device protocol (quick looks)",
+        help="devices (default): M1 hand-guided over FRI from the virtual KRC and M2 over CAPI from the tracker simulator, both in lock-step; model: both from the participant model, no device protocol (quick looks)",
     )
     p.add_argument(
         "--fri-cycle-ms", type=_cycle_ms, default=DEMO_FRI_CYCLE_MS, metavar="MS",

@@ -14,10 +14,14 @@ The simulated setup (:meth:`SimulatedStudy.providers`) has a provider for every 
 answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudonym, so a resumed
 session continues with the same simulated person.  The demonstrations:
 
-* M2 (tracked probe): the model's probe-marker poses on the simulated rig with the tracker's noise,
-  at its rate, MISSING while the markers are occluded, fed through the AR live loop's per-frame
-  path (:func:`study.ar.live.replay_demo`: tip by eq. (1) through the session's calibration, the
-  RCM-constrained configuration and its feasibility, the M2 recorder);
+* M2 (tracked probe), by default (``rig="devices"``): over the real tracker path
+  (:class:`study.ar.simulated_session.M2CapiSession`): the CAPI simulator process on its lock-step
+  clock tracing the participant's demonstration from the recording's ``TSTART``, read by the Polaris
+  driver on the unmodified NDI client, through the AR live loop (tip by eq. (1) through the session's
+  calibration, the RCM-constrained configuration and its feasibility, the OpenIGTLink stream) into
+  the M2 recorder; one simulator process and connection serve the whole study.  With
+  ``rig="model"`` the same model poses fed straight into the live loop's per-frame path
+  (:func:`study.ar.live.replay_demo`), without the CAPI link;
 * M1 (hand-guided robot), by default (``rig="devices"``): the virtual KRC over FRI on loopback in
   lock-step (its simulated clock: the same packets and handshake as a lab session, faster than real
   time), recorded by the FRI recorder (:func:`study.sim.krc.process.simulated_robot_demo`): each
@@ -31,8 +35,7 @@ session continues with the same simulated person.  The demonstrations:
   (:func:`study.sim.participant.arm_response`) and the robot's measurement noise at the protocol's
   FRI rate, written through :class:`study.data.DemoWriter`.
 
-The tracker is not reached over CAPI here (the live-loop replay takes the frames the CAPI client
-would deliver); sidecars name the path each recording took in ``source_device``.
+Sidecars name the path each recording took in ``source_device``.
 
 Everything written is marked synthetic.  With ``time_scale`` the model's samples are written at the
 pace of a real recording (``1.0``) or that many times faster, and the stop event is honoured
@@ -104,8 +107,9 @@ class SimulatedStudy:
     replay_videos : bool
         Also render each reproduction's ``replay-<k>.gif`` (about 2 s each).
     rig : {"devices", "model"}
-        ``devices``: M1 over FRI from the virtual KRC (lock-step unless ``realtime_devices``);
-        ``model``: M1 from the participant model directly, no device protocol.  M2 is the same in both.
+        ``devices``: M1 over FRI from the virtual KRC (lock-step unless ``realtime_devices``) and M2
+        over CAPI from the tracker simulator (lock-step); ``model``: both from the participant model
+        directly, no device protocol (M2 still through the AR live loop's per-frame path).
     realtime_devices : bool
         Record M1 over FRI in real time at the protocol's cycle (about 25 s per demo), one KRC process each.
     fri_cycle_ms : float, optional
@@ -128,6 +132,7 @@ class SimulatedStudy:
     _contour: np.ndarray | None = field(default=None, init=False, repr=False)
     _krc: Any = field(default=None, init=False, repr=False)
     _krc_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+    _m2: Any = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.rig not in RIGS:
@@ -148,12 +153,19 @@ class SimulatedStudy:
         """True if M1 demos are recorded over FRI (the devices rig, unpaced or in real time)."""
         return self.rig == "devices" and (self.realtime_devices or self.time_scale is None)
 
+    def m2_over_capi(self) -> bool:
+        """True if M2 demos are recorded over the CAPI wire (the devices rig, unpaced)."""
+        return self.rig == "devices" and self.time_scale is None
+
     def close(self) -> None:
-        """Stop the virtual KRC server (safe to call twice)."""
+        """Stop the virtual KRC server and the tracker simulator (safe to call twice)."""
         with self._krc_lock:
             if self._krc is not None:
                 self._krc.stop()
                 self._krc = None
+            if self._m2 is not None:
+                self._m2.close()
+                self._m2 = None
 
     def __enter__(self) -> SimulatedStudy:
         return self
@@ -277,6 +289,8 @@ class SimulatedStudy:
         traits = self.traits(pid)
         if "robot" in modality.devices and self.m1_over_fri():
             return self._record_over_fri(request, traits, rng)
+        if "tracker" in modality.devices and self.m2_over_capi() and self._ar_calibration(request) is not None:
+            return self._record_over_capi(request, traits, rng)
         motion = demonstrate(
             self.contour_mm, self.protocol.rcm.point_mm, traits, modality.name, rng,
             repetition=request.repetition, rate_hz=MOTION_RATE_HZ,
@@ -284,6 +298,37 @@ class SimulatedStudy:
         if "tracker" in modality.devices and self.time_scale is None and self._ar_calibration(request) is not None:
             return self._record_through_live_loop(request, motion, traits, rng)
         return self._record_model(request, motion, traits, rng)
+
+    def _record_over_capi(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+        """M2 over the real tracker path: CAPI simulator process (lock-step clock) -> the Polaris
+        driver on the unmodified NDI client -> the AR live loop (eq. (1), RCM solve, OpenIGTLink)
+        -> the M2 recorder.  One simulator process and tracker connection serve the whole study."""
+        from study.ar.simulated_session import M2CapiSession
+
+        with self._krc_lock:
+            if self._m2 is None:
+                self._m2 = M2CapiSession(self.protocol, seed=self.seed).start()
+            session = self._m2
+        meta = {
+            **request.sidecar,
+            "calibration": request.calibration_path.relative_to(request.data_root).as_posix(),
+            "simulation": self._simulation_meta(
+                traits, self.protocol.tracker.noise_rms_mm,
+                "probe marker pose from the CAPI simulator (lock-step clock), eq. (1) through the session's calibration",
+            ),
+        }
+        try:
+            summary = session.record(
+                request.path, calibration_path=request.calibration_path, demo_seed=int(rng.integers(0, 2**31 - 1)),
+                repetition=request.repetition, traits=traits, meta=meta, stop_event=request.stop_event,
+            )
+        except Exception:
+            with self._krc_lock:  # a lost link: the next demo starts a fresh simulator
+                if self._m2 is session:
+                    self._m2 = None
+            session.close()
+            raise
+        return {key: summary[key] for key in ("duration_s", "stopped_early", "invalid_fraction", "fraction_feasible")}
 
     def _simulation_meta(self, traits: ParticipantTraits, noise_rms: float, positions: str) -> dict[str, Any]:
         return {

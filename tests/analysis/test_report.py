@@ -224,6 +224,7 @@ def test_report_on_study_demo_output(tmp_path, capsys):
 
     # the paper's protocol with 2 repetitions per modality, to keep the run short
     text = default_protocol_path().read_text(encoding="utf-8")
+    text = text.replace('"roms/', f'"{default_protocol_path().parent.as_posix()}/roms/')  # the copy lives elsewhere
     assert text.count("repetitions = 6") == 2
     proto = tmp_path / "short.toml"
     proto.write_text(text.replace("repetitions = 6", "repetitions = 2"), encoding="utf-8")

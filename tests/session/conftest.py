@@ -10,6 +10,7 @@ from study.protocol import default_protocol_path, load_protocol
 
 def write_protocol(folder, *, repetitions=2, counterbalancing="latin_square", tlx="weighted"):
     text = default_protocol_path().read_text(encoding="utf-8")
+    text = text.replace('"roms/', f'"{default_protocol_path().parent.as_posix()}/roms/')  # the copy lives elsewhere
     text = text.replace("repetitions = 6", f"repetitions = {repetitions}")
     text = text.replace('counterbalancing = "latin_square"', f'counterbalancing = "{counterbalancing}"')
     text = text.replace('tlx = "weighted"', f'tlx = "{tlx}"')

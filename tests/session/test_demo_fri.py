@@ -24,6 +24,7 @@ JOINTS = [f"q{i}_rad" for i in range(1, 8)]
 def _short_protocol(folder, repetitions=1):
     """The paper's protocol with one repetition per modality and the first third of the contour."""
     text = default_protocol_path().read_text(encoding="utf-8").replace("repetitions = 6", f"repetitions = {repetitions}")
+    text = text.replace('"roms/', f'"{default_protocol_path().parent.as_posix()}/roms/')  # the copy lives elsewhere
     start = text.index("points_mm = [")
     end = text.index("\n]\n", start) + 2
     short = "points_mm = [[-334.3, 544.8, 103.0], [-349.2, 545.0, 102.1], [-357.6, 534.7, 102.1], [-356.5, 523.5, 102.8]]"

@@ -53,13 +53,16 @@ def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, 
     assert run_headless(runner).value == "completed"
     m1 = read_demo(root / "sub-S1/M1/demo-1.tsv")
     m2 = read_demo(root / "sub-S1/M2/demo-1.tsv")
-    # M1 over FRI from the virtual KRC in lock-step at the demo cycle, M2 at the tracker's rate
+    # M1 over FRI from the virtual KRC in lock-step at the demo cycle, M2 over CAPI at the tracker's rate
     cycle_s = DEMO_FRI_CYCLE_MS / 1000.0
     assert np.median(np.diff(m1.t_s)) == pytest.approx(cycle_s, abs=2e-6) and m1.meta["rate_hz"] == pytest.approx(1.0 / cycle_s)
     assert "FRI 1.x" in m1.meta["source_device"] and m1.meta["fri"]["n_missing"] == 0
     assert np.median(np.diff(m2.t_s)) == pytest.approx(0.05) and m2.meta["rate_hz"] == 20.0
     assert m2.meta["calibration"] == "sub-S1/calibration.json" and m1.meta["calibration"] == "none"
-    assert m1.meta["synthetic"] is True and "simulated participant model" in m2.meta["source_device"]
+    # both over the real device protocols: M2 from the CAPI simulator through the Polaris driver
+    assert m1.meta["synthetic"] is True and m2.meta["synthetic"] is True
+    assert "CAPI" in m2.meta["source_device"] and "lock-step" in m2.meta["source_device"]
+    assert {"q1_rad", "feasible"} <= set(m2.columns)
     sim.close()
     # the tip stays on the contour within the model's deviation plus the calibration error
     contour = protocol.contour.sample(2000)
