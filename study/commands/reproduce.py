@@ -33,6 +33,11 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
                    help="execution model: the simulated joints follow the command this many periods late (default 0)")
     p.add_argument("--servo-ms", type=float, default=0.0,
                    help="execution model: first-order joint servo time constant in ms (default 0 = exact)")
+    p.add_argument("--robot", choices=("sim", "fri"), default="sim",
+                   help="sim (default): simulation and replay check only; fri: then, if the check passed, stream the joint "
+                   "commands to the robot over FRI (on the simulated rig, a virtual KRC: study sim robot --no-participant)")
+    p.add_argument("--fri-port", type=int, default=None, help="UDP port this PC binds for FRI (default: the protocol's fri_port)")
+    p.add_argument("--realtime", action="store_true", help="stream under SCHED_FIFO where the OS allows it (keeps the 1 ms cycle under load)")
     p.set_defaults(func=_reproduce)
 
     r = sub.add_parser("robot", help="the robot model (LWR 4+ URDF)")
@@ -67,6 +72,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     k = args.run or _next_run(out)
     if args.record_every < 1:
         raise StudyError(f"--record-every must be >= 1, got {args.record_every}")
+    if args.robot == "fri":
+        args.record_every = 1  # the robot gets every control sample
     replay: bool | Path = False if args.no_replay else (args.replay or True)
     try:
         settings = settings_from_protocol(proto, secondary=args.secondary, execution_delay_cycles=args.delay_cycles,
@@ -95,7 +102,47 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(f"    {line}")
     if summary["replay"]:
         print(f"  replay video: {summary['replay']}")
-    return 0 if summary["completed"] and check["ok"] else 1
+    ok = bool(summary["completed"] and check["ok"])
+    if args.robot == "fri":
+        if not ok:
+            print("  not sent to the robot: the simulated run or its replay check failed (see above)")
+            return 1
+        return _send_over_fri(Path(summary["run_tsv"]), proto, settings.period_s, args)
+    return 0 if ok else 1
+
+
+def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespace) -> int:
+    """Stream a checked run's joints to the robot in joint position control (guarded, ``docs/fri.md``)."""
+    import numpy as np
+
+    from study.data import JOINT_COLUMNS, read_demo, write_json_atomic
+    from study.devices.fri.stream import rcm_error_function, stream_joint_trajectory
+
+    run = read_demo(run_tsv, strict=True)
+    q = np.column_stack([run.column(c) for c in JOINT_COLUMNS])
+    port = args.fri_port if args.fri_port is not None else proto.robot.fri_port
+    print(f"  streaming {len(q)} joint commands every {period_s * 1000:g} ms to the robot (FRI, this PC on UDP {port}) ...")
+    result = stream_joint_trajectory(
+        q, period_s, port,
+        rcm_error_mm=rcm_error_function(proto.rcm.point_mm, proto.tool.shaft_length_mm / 1000.0),
+        max_rcm_error_mm=proto.rcm.max_error_mm, realtime=args.realtime,
+    )
+    record = {
+        "format_version": 1,
+        "run": run_tsv.name,
+        "target": "fri",
+        "completed": result.completed,
+        "stop_reason": result.stop_reason,
+        "n_commanded": result.n_commanded,
+        "max_measured_rcm_error_mm": result.max_rcm_error_mm,
+        "q_measured_end_rad": result.q_measured_rad[-1] if len(result.q_measured_rad) else None,
+        "krc_stat": result.krc_stat,
+    }
+    out = run_tsv.with_name(run_tsv.stem + "-fri.json")
+    write_json_atomic(out, record)
+    state = "completed" if result.completed else f"STOPPED ({result.stop_reason})"
+    print(f"  robot: {state}; {result.n_commanded} samples commanded, measured e_rcm max {result.max_rcm_error_mm:.3g} mm -> {out}")
+    return 0 if result.completed else 1
 
 
 def _urdf(args: argparse.Namespace) -> int:
