@@ -32,7 +32,7 @@ def test_rcm_distance_is_invariant_under_rigid_motion(rcm, tip, axis, rotvec, sh
     dx=st.floats(-0.04, 0.04), dy=st.floats(-0.04, 0.04), depth=st.floats(0.06, 0.20),
 )
 def test_solver_answers_hold_under_forward_kinematics(dx, dy, depth):
-    """Targets in a box below the port: every feasible answer is checked with the foundation FK."""
+    """Targets in a box below the port: answers checked with the foundation FK and an independent reach test."""
     target = RCM + np.array([dx, dy, -depth])
     res = solve_rcm_ik(target, RCM, HOME, ROBOT)
     tip = ROBOT.tool_tip(res.q)
@@ -40,6 +40,16 @@ def test_solver_answers_hold_under_forward_kinematics(dx, dy, depth):
     assert ROBOT.within_limits(res.q)
     assert abs(res.tip_error_m - np.linalg.norm(tip - target)) < 1e-12
     assert abs(res.rcm_error_m - rcm_distance(RCM, tip, axis)) < 1e-12
-    assert res.feasible, res.message  # this box is well inside the workspace
+    # independent reachability: with the shaft through the port, the wrist point (A6) sits on the shaft
+    # line 78 mm + the tool above the tip; the shoulder (A2) can hold it only 395-790 mm away
+    u = (RCM - target) / np.linalg.norm(RCM - target)
+    wrist = target + u * (0.078 + ROBOT.tool_length_m)
+    reach = np.linalg.norm(wrist - np.array([0.0, 0.0, 0.3105]))
+    elbow_min = np.sqrt(0.4**2 + 0.39**2 - 2 * 0.4 * 0.39 * np.cos(np.radians(60.0)))
+    if not elbow_min + 1e-3 < reach < 0.79 - 1e-3:
+        if not res.feasible:
+            assert res.status == "out_of_reach", res.message
+        return
+    assert res.feasible, res.message
     assert res.tip_error_m <= 1e-7 and res.rcm_error_m <= 1e-7
     assert abs(res.insertion_depth_m - np.linalg.norm(target - RCM)) < 1e-6
