@@ -12,6 +12,8 @@ scipy's :class:`~scipy.spatial.transform.Rotation` does the maths.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from math import sqrt
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -25,6 +27,7 @@ __all__ = [
     "make_transform",
     "matrix_from_quaternion",
     "quaternion_from_matrix",
+    "quaternion_from_rotation",
     "random_transforms",
     "rotation_angle_deg",
     "transform_from_pq",
@@ -168,6 +171,46 @@ def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
         raise ValueError(f"quaternion_from_matrix: expected shape (..., 3, 3), got shape {R.shape}")
     q = Rotation.from_matrix(R).as_quat(canonical=True, scalar_first=True)
     return q
+
+
+def quaternion_from_rotation(R: Any) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(w, x, y, z)`` of one rotation matrix, scalar first, canonical (``w >= 0``).
+
+    The same conversion as :func:`quaternion_from_matrix` in plain floats (Shepperd's method: the
+    square root is taken of the largest of ``1 + trace`` and ``1 + 2 R_ii - trace``, so it stays
+    accurate near 180 degrees), for one matrix per device cycle, where scipy's array set-up would
+    cost tens of microseconds.
+
+    Parameters
+    ----------
+    R : array-like, shape (3, 3)
+        A rotation matrix (orthonormal, det +1); not validated (this is the per-cycle path, the
+        matrix comes from forward kinematics).
+
+    Returns
+    -------
+    (w, x, y, z) : tuple of float
+        With ``w >= 0``; for ``w == 0`` (a half turn) the first non-zero of ``x, y, z`` is positive,
+        as :func:`quaternion_from_matrix` gives it.
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (tuple(map(float, row)) for row in R)
+    trace = r00 + r11 + r22
+    if trace >= r00 and trace >= r11 and trace >= r22:
+        s = 2.0 * sqrt(1.0 + trace)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 >= r22:
+        s = 2.0 * sqrt(1.0 + r11 - r00 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * sqrt(1.0 + r22 - r00 - r11)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    n = sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0))))):
+        n = -n
+    return w / n, x / n, y / n, z / n
 
 
 def transform_from_pq(pq: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ import numpy as np
 from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS, DemoWriter
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError
-from study.devices.fri.quaternion import quaternion_from_rotation
+from study.geometry import quaternion_from_rotation
 from study.devices.fri.remote import FriIntent, FriRemote, Measurement, realtime_scheduling
 from study.protocol import Protocol, load_protocol
 from study.robot.kinematics import LWR4, chain_state

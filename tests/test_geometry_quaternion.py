@@ -1,4 +1,4 @@
-"""The recorder's closed-form rotation -> quaternion against the project's scipy-based conversion."""
+"""The closed-form rotation -> quaternion (one matrix per device cycle) against the scipy-based conversion."""
 
 import numpy as np
 import pytest
@@ -6,8 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from study.devices.fri.quaternion import quaternion_from_rotation
-from study.geometry import matrix_from_quaternion, quaternion_from_matrix
+from study.geometry import matrix_from_quaternion, quaternion_from_matrix, quaternion_from_rotation
 
 
 def test_matches_geometry_on_random_rotations():
