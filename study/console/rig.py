@@ -363,18 +363,15 @@ class ConsoleRig:
                 close()
             except Exception as exc:
                 log.warning("stopping the simulated study's devices: %s", exc)
-        if self.tracker_sim is not None:
+        for attr, what in (("tracker_sim", "the tracker simulator"), ("krc", "the virtual KRC")):
+            device = getattr(self, attr)
+            if device is None:
+                continue
             try:
-                self.tracker_sim.stop()
+                device.stop()
             except Exception as exc:
-                log.warning("stopping the tracker simulator: %s", exc)
-            self.tracker_sim = None
-        if self.krc is not None:
-            try:
-                self.krc.stop()
-            except Exception as exc:
-                log.warning("stopping the virtual KRC: %s", exc)
-            self.krc = None
+                log.warning("stopping %s: %s", what, exc)
+            setattr(self, attr, None)
         if self.server is not None:
             self.server.stop()
             self.server = None
