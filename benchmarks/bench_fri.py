@@ -170,7 +170,7 @@ def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime
     from study.devices.fri.codec import FriState
     from study.robot.kinematics import LWR4
 
-    from study.devices.fri.remote import realtime_scheduling
+    from study.devices.scheduling import realtime_scheduling
 
     maker = _RowMaker(LWR4(0.3))
     if realtime:

@@ -44,9 +44,11 @@ __all__ = [
     "LiveStats",
     "ReplaySource",
     "SourceExhausted",
+    "finish_live_recording",
     "frames_from_motion",
     "live_loop_for",
     "m2_demo_provider",
+    "open_live_recording",
     "record_stepped",
     "replay_demo",
     "run_live_demo",
@@ -432,16 +434,37 @@ def run_live_demo(
     operator pressed stop: the session runner's ``DemoRequest.stop_event``) or the source ends (a
     replay of a simulated participant), then closes the recording; the loop keeps streaming if it is
     still running.  A tracker that dropped out leaves the recording with ``clean_stop: false``.
+    The two halves are :func:`open_live_recording` and :func:`finish_live_recording`.
+    """
+    open_live_recording(loop, path, meta)
+    return finish_live_recording(loop, path, duration_s=duration_s, stop_event=stop_event)
+
+
+def open_live_recording(loop: LiveLoop, path: str | Path, meta: dict[str, Any] | None = None) -> M2Recorder:
+    """Open ``path`` for recording and start ``loop`` if it is not running; returns the recorder.
+
+    The file is opened first, so the very first tracker frame is in it; a source that cannot connect
+    leaves the file with ``clean_stop: false`` and the reason, and raises.
     """
     if loop.running:
-        loop.start_recording(path, meta)
-    else:  # open the file first, so the very first tracker frame is in it
-        loop.start_recording(path, meta)
-        try:
-            loop.start()
-        except BaseException as exc:
-            loop.stop_recording(clean=False, reason=f"device lost: {exc}")
-            raise
+        return loop.start_recording(path, meta)
+    rec = loop.start_recording(path, meta)
+    try:
+        loop.start()
+    except BaseException as exc:
+        loop.stop_recording(clean=False, reason=f"device lost: {exc}")
+        raise
+    return rec
+
+
+def finish_live_recording(
+    loop: LiveLoop,
+    path: str | Path,
+    *,
+    duration_s: float | None = None,
+    stop_event: threading.Event | None = None,
+) -> dict[str, Any]:
+    """Record until ``duration_s``, ``stop_event`` or the end of the source, close the recording, return its sidecar."""
     if stop_event is None:
         ended = loop.wait(duration_s)
     else:

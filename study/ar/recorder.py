@@ -10,6 +10,7 @@ sidecar gets a ``feasibility`` summary so the analysis can say how much of the d
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,12 @@ class M2Recorder:
         The tracker's frame rate: ``t_s`` then follows the device frame numbers,
         ``(frame - first) / rate_hz`` (NDI's advice, as the tracker recorder does); without it,
         ``t_s`` is the host reception time since the first row.
+
+    Attributes
+    ----------
+    written_s : list of float or None
+        Set it to a list to collect ``time.monotonic()`` after each row is written and flushed
+        (frame-to-disk latency in benchmarks).
     """
 
     def __init__(self, path: str | Path, meta: dict[str, Any] | None = None, *, rate_hz: float | None = None) -> None:
@@ -57,6 +64,7 @@ class M2Recorder:
         self._t0: float | None = None
         self._first_frame: int | None = None
         self.counts: Counter[str] = Counter()
+        self.written_s: list[float] | None = None
 
     def write(self, frame: ArFrame, *, evaluated: bool = True) -> None:
         """Append one row; ``evaluated=False`` records the position without a verdict."""
@@ -88,6 +96,8 @@ class M2Recorder:
             row += [math.nan, math.nan, frame.probe_rcm_distance_mm if frame.probe_visible else math.nan]
         row += [frame.host_time_s, frame.quality]
         self.writer.write_row(row)
+        if self.written_s is not None:
+            self.written_s.append(time.monotonic())
 
     def summary(self) -> dict[str, Any]:
         """``{"n_feasible", "n_evaluated", "fraction_feasible", "by_status"}`` of the rows so far.

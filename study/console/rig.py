@@ -141,12 +141,14 @@ class LiveArDemos:
 class TrackerLiveDemos:
     """An M2 ``record_demo`` provider for a real Polaris (or the CAPI simulator): the AR live loop on the driver.
 
-    The loop reads the tracker through :class:`~study.devices.polaris.PolarisTracker`, maps the probe
-    through the participant's ``calibration.json`` (eq. 1), solves the RCM configuration for every
-    frame, streams it to ``server`` and records until the operator stops
-    (:func:`study.ar.live.run_live_demo` with the request's stop event).  A tracker that drops out
-    ends the recording with ``clean_stop: false`` and raises :class:`~study.errors.DeviceError`, so the
-    runner flags the demo and the repetition can be recorded again.
+    The loop runs in a process of its own (:class:`~study.ar.process.LiveLoopProcess`), so nothing the
+    console does (painting, plots, the session runner) can make it miss a tracker frame: it reads the
+    tracker through :class:`~study.devices.polaris.PolarisTracker`, maps the probe through the
+    participant's ``calibration.json`` (eq. 1), solves the RCM configuration for every frame and
+    records until the operator stops; each solved frame comes back to be published on ``server`` and
+    shown (:attr:`latest`).  A tracker that drops out (or a capture process that dies) ends the
+    recording with ``clean_stop: false`` and raises :class:`~study.errors.DeviceError`, so the runner
+    flags the demo and the repetition can be recorded again.
 
     Parameters
     ----------
@@ -156,36 +158,41 @@ class TrackerLiveDemos:
     calibration : ArCalibration, optional
         Use these transforms instead of the participant's ``calibration.json`` (the simulator's
         ground truth in tests).
+    realtime : bool
+        Run the capture process under ``SCHED_FIFO`` where the OS allows it.
     """
 
-    def __init__(self, config: Any, server: HeadsetServer | None = None, calibration: ArCalibration | None = None) -> None:
+    def __init__(self, config: Any, server: HeadsetServer | None = None, calibration: ArCalibration | None = None,
+                 *, realtime: bool = False) -> None:
         self.config = config
         self.server = server
         self.calibration = calibration
-        self.latest: ArFrame | None = None
+        self.realtime = realtime
+        self.capture: Any = None  # the LiveLoopProcess of the recording in progress
 
-    def _on_frame(self, frame: ArFrame) -> None:
-        self.latest = frame
+    @property
+    def latest(self) -> ArFrame | None:
+        """The newest frame the capture process solved (None before the first)."""
+        return self.capture.latest if self.capture is not None else None
 
     def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
-        from study.ar.live import run_live_demo
-        from study.devices.polaris import PolarisTracker
+        from study.ar.process import LiveLoopProcess
 
         if self.calibration is not None:
             calibration, cal_name = self.calibration, self.calibration.source
         else:
             calibration = ArCalibration.from_file(request.calibration_path)  # StudyError naming the missing steps
             cal_name = request.calibration_path.relative_to(request.data_root).as_posix()
-        loop = live_loop_for(PolarisTracker(self.config), request.protocol, calibration, self.server, on_frame=self._on_frame)
-        meta = {**request.sidecar, "source_device": self.config.describe(), "rate_hz": self.config.rate_hz, "frame": "base", "calibration": cal_name}
-        try:
-            side = run_live_demo(loop, request.path, meta, stop_event=request.stop_event)
-        finally:
-            loop.stop()
-        if loop.error is not None:
-            raise DeviceError(f"the tracker stopped during the demonstration: {loop.error}")
-        return {"frames": loop.stats.frames_received, "feasible_fraction": loop.stats.frames_feasible / max(loop.stats.frames_solved, 1),
-                "clean_stop": bool(side.get("clean_stop"))}
+        self.capture = LiveLoopProcess(self.config, request.protocol, calibration, self.server, realtime=self.realtime)
+        meta = {**request.sidecar, "source_device": self.config.describe(), "rate_hz": self.config.rate_hz, "frame": "base",
+                "calibration": cal_name, "capture": "own process"}
+        result = self.capture.record(request.path, meta, stop_event=request.stop_event)
+        if result.error is not None:
+            raise DeviceError(f"the tracker stopped during the demonstration: {result.error}")
+        stats = result.stats
+        return {"frames": stats["frames_received"], "frames_dropped": stats["frames_dropped"],
+                "feasible_fraction": stats["frames_feasible"] / max(stats["frames_solved"], 1),
+                "clean_stop": bool(result.sidecar.get("clean_stop"))}
 
 
 class FriDemos:

@@ -34,7 +34,8 @@ from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS, DemoWriter
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError
 from study.geometry import quaternion_from_rotation
-from study.devices.fri.remote import FriIntent, FriRemote, Measurement, realtime_scheduling
+from study.devices.fri.remote import FriIntent, FriRemote, Measurement
+from study.devices.scheduling import realtime_scheduling
 from study.protocol import Protocol, load_protocol
 from study.robot.kinematics import LWR4, chain_state
 
@@ -174,7 +175,7 @@ def record_robot_demo(
         An already open remote to use (it is left open); by default one is opened on ``port`` and closed.
     realtime : bool
         Run the FRI loop (and the file writer thread) under ``SCHED_FIFO`` while recording
-        (:func:`~study.devices.fri.remote.realtime_scheduling`); recommended at a 1 ms cycle.
+        (:func:`~study.devices.scheduling.realtime_scheduling`); recommended at a 1 ms cycle.
     stop_event : threading.Event, optional
         The operator's stop: once it is set the recording ends cleanly (``stop_reason``
         ``"stopped by the operator"``) after the current cycle, and the KRC is taken out of command

@@ -48,7 +48,7 @@ from study.devices.fri.codec import (
 from study.devices.fri.errors import FriError, FriPacketError, FriTimeoutError
 from study.robot.kinematics import LWR4
 
-__all__ = ["FriIntent", "FriRemote", "FriRobot", "Measurement", "RemoteCounters", "realtime_scheduling"]
+__all__ = ["FriIntent", "FriRemote", "FriRobot", "Measurement", "RemoteCounters"]
 
 log = logging.getLogger(__name__)
 
@@ -57,29 +57,6 @@ SCHEME_CART_IMPEDANCE = 20
 SCHEME_JOINT_IMPEDANCE = 30
 REQUEST_COMMAND, REQUEST_STOP, REQUEST_CLOSE = 10, 20, 30
 GRAVITY_COMP_DAMPING = 0.7  # joint damping ratio while hand guiding
-
-
-def realtime_scheduling(enabled: bool = True, priority: int = 20) -> bool:
-    """Run the calling thread under ``SCHED_FIFO`` (as FRI remote PCs do), or back under ``SCHED_OTHER``.
-
-    An FRI loop sleeps in ``select`` almost all the time, so a real-time priority costs the machine
-    little and keeps the answer inside the cycle when other programs load the CPU.  Threads started
-    afterwards inherit the policy.  Returns False (and logs why) where the OS does not allow it.
-    """
-    import os
-
-    if not hasattr(os, "sched_setscheduler"):
-        log.warning("real-time scheduling is not available on this OS; FRI answers may be late under load")
-        return False
-    try:
-        if enabled:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        else:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, ValueError) as exc:
-        log.warning("cannot change the scheduling policy (%s); run with CAP_SYS_NICE or an rtprio limit for real-time FRI", exc)
-        return False
-    return True
 
 
 class FriIntent(str, Enum):

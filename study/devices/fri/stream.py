@@ -21,7 +21,8 @@ import numpy as np
 
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError, FriGuardError
-from study.devices.fri.remote import FriIntent, FriRemote, realtime_scheduling
+from study.devices.fri.remote import FriIntent, FriRemote
+from study.devices.scheduling import realtime_scheduling
 from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S
 
 __all__ = ["StreamSummary", "check_joint_trajectory", "rcm_error_function", "stream_joint_trajectory"]

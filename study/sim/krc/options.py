@@ -10,7 +10,7 @@ from typing import IO
 import numpy as np
 
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT
-from study.devices.fri.remote import realtime_scheduling
+from study.devices.scheduling import realtime_scheduling
 from study.errors import DeviceError, StudyError
 from study.protocol import Protocol, default_protocol_path, load_protocol
 from study.sim.krc.faults import FaultConfig

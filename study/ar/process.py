@@ -1,0 +1,305 @@
+"""The M2 live loop in a process of its own, so that nothing else the console does can cost a tracker frame.
+
+A Polaris keeps only its newest frame: a host that does not poll within one frame period (16.7 ms at
+the Vega's 60 Hz) loses that frame for good.  In the console's process the capture thread competes
+for the interpreter lock with Qt painting, pyqtgraph plots, the session runner and the tail readers,
+and ndicapy holds the lock while it waits for the tracker's reply; a busy moment there is a lost
+frame.  Here the tracker, the RCM solver and the recorder run in a child process, where only the
+operating system's scheduler stands between a frame and the disk::
+
+    console process                                  capture process (spawned per demonstration)
+    ---------------                                  ----------------------------------------------
+    LiveLoopProcess.record(path, meta, stop) ------> PolarisTracker -> LiveLoop (capture + solver
+      stop event  -------------------------------->    threads) -> M2Recorder: demo-<k>.tsv
+      HeadsetServer.publish(frame bytes) <---------- newest solved frame, packed OpenIGTLink bytes
+      .latest (the newest ArFrame)       <---------- (a sender thread keeps only the newest, so a
+      returns the sidecar                <----------  busy console never slows the child)
+
+The recording is the child's: :class:`~study.ar.recorder.M2Recorder` writes and flushes every row as
+it is solved, and the sidecar exists with ``clean_stop: false`` from the first row on.  The child
+ending any way (tracker lost, killed, crashed) therefore loses at most the frame in flight; the parent
+reports how it ended, and the rows on disk are the demonstration up to that moment.
+
+The child is started with the ``spawn`` method (a fork of a process running Qt threads is not safe),
+so starting it costs the imports, about a second, before the tracker is connected.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from study.ar.feasibility import ArFrame
+from study.ar.live import ArCalibration
+from study.errors import DeviceError
+from study.protocol import Protocol
+
+__all__ = ["CaptureResult", "LiveLoopProcess"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CaptureResult:
+    """How one recording in the capture process ended.
+
+    Attributes
+    ----------
+    sidecar : dict
+        The recording's sidecar as the child closed it (or as it was on disk if the child died).
+    error : str or None
+        Why the tracker or the loop stopped early (``"TrackerLostError: ..."``); None for a clean stop.
+    exit_code : int or None
+        The child's exit code (0 after a normal end; negative: killed by that signal).
+    stats : dict
+        The live loop's counters (``frames_received``, ``frames_solved``, ``frames_feasible``,
+        ``frames_missing``, ``read_errors``) and the tracker's (``frames_dropped``, ``crc_errors``).
+    written_s : list of float
+        ``time.monotonic()`` after each row was written and flushed (only with ``keep_timing``).
+    """
+
+    sidecar: dict[str, Any]
+    error: str | None
+    exit_code: int | None
+    stats: dict[str, Any] = field(default_factory=dict)
+    written_s: list[float] = field(default_factory=list)
+
+
+class LiveLoopProcess:
+    """Record M2 demonstrations with the live AR loop running in a child process.
+
+    Parameters
+    ----------
+    config : PolarisConfig
+        The tracker (``PolarisConfig.from_protocol`` for the lab, or the CAPI simulator's address).
+    protocol : Protocol
+        RCM, limits, headset units.
+    calibration : ArCalibration
+        The participant's transforms (eq. 1 and the headset registration).
+    server : HeadsetServer, optional
+        The console's OpenIGTLink server: every frame the child solves is published to it.
+    on_frame : callable, optional
+        Called in the recording thread with each newest :class:`ArFrame` the child sends.
+    realtime : bool
+        Run the child under ``SCHED_FIFO`` (:func:`~study.devices.scheduling.realtime_scheduling`;
+        needs CAP_SYS_NICE, falls back to normal scheduling with a warning).
+    keep_timing : bool
+        Return each row's write time (:attr:`CaptureResult.written_s`; benchmarks).
+    start_timeout_s : float
+        How long the child may take to start and connect before it counts as hung.
+    """
+
+    def __init__(
+        self,
+        config: Any,
+        protocol: Protocol,
+        calibration: ArCalibration,
+        server: Any | None = None,
+        *,
+        on_frame: Callable[[ArFrame], None] | None = None,
+        realtime: bool = False,
+        keep_timing: bool = False,
+        start_timeout_s: float = 60.0,
+    ) -> None:
+        self.config = config
+        self.protocol = protocol
+        self.calibration = calibration
+        self.server = server
+        self.on_frame = on_frame
+        self.realtime = realtime
+        self.keep_timing = keep_timing
+        self.start_timeout_s = float(start_timeout_s)
+        self.latest: ArFrame | None = None
+        self.frames_forwarded = 0
+        self.pid: int | None = None
+        self.started = threading.Event()  # set once the child has connected the tracker
+        self._ctx = mp.get_context("spawn")
+
+    def record(
+        self,
+        path: str | Path,
+        meta: dict[str, Any] | None = None,
+        *,
+        stop_event: threading.Event | None = None,
+        duration_s: float | None = None,
+    ) -> CaptureResult:
+        """Record one demonstration to ``path`` until ``stop_event`` is set, ``duration_s`` passes or the tracker stops.
+
+        Blocks the calling thread (the session runner's demo thread) while the child records.  The
+        child's end is always reported in the result, never raised: a result with ``error`` set is a
+        recording that ended early (``clean_stop: false``), a child that died without closing the
+        recording has ``exit_code`` != 0 and the sidecar from disk.
+        """
+        path = Path(path)
+        spec = {
+            "config": self.config,
+            "protocol": self.protocol,
+            "calibration": self.calibration,
+            "path": str(path),
+            "meta": dict(meta or {}),
+            "duration_s": duration_s,
+            "stream": self.server is not None,
+            "realtime": self.realtime,
+            "keep_timing": self.keep_timing,
+            "log_level": logging.getLogger("study").getEffectiveLevel(),
+        }
+        receive, send = self._ctx.Pipe(duplex=False)
+        stop = self._ctx.Event()
+        proc = self._ctx.Process(target=_child_main, args=(spec, send, stop), name="m2-capture", daemon=True)
+        self.started.clear()
+        proc.start()
+        send.close()  # the child holds the only sending end: EOF on receive = the child is gone
+        self.pid = proc.pid
+        done: dict[str, Any] | None = None
+        t_start = time.monotonic()
+        try:
+            while True:
+                if stop_event is not None and stop_event.is_set():
+                    stop.set()
+                if not self.started.is_set() and time.monotonic() - t_start > self.start_timeout_s:
+                    stop.set()
+                    proc.terminate()
+                    raise DeviceError(f"the M2 capture process did not start within {self.start_timeout_s:.0f} s; "
+                                      "is the machine overloaded?")
+                try:
+                    if not receive.poll(0.05):
+                        continue
+                    kind, *payload = receive.recv()
+                except (EOFError, OSError):
+                    break  # the child is gone
+                if kind == "frame":
+                    self._forward(*payload)
+                elif kind == "started":
+                    self.started.set()
+                elif kind == "done":
+                    done = payload[0]
+                    break
+        finally:
+            receive.close()
+            proc.join(10.0)
+            if proc.is_alive():
+                log.error("the M2 capture process did not end after its recording; terminating it")
+                proc.terminate()
+                proc.join(5.0)
+        if done is not None:
+            return CaptureResult(done["sidecar"], done["error"], proc.exitcode, done["stats"], done.get("written_s", []))
+        return CaptureResult(_sidecar_on_disk(path), f"the capture process ended without closing the recording (exit code "
+                             f"{proc.exitcode}); the rows written up to then are kept", proc.exitcode)
+
+    def _forward(self, data: bytes | None, frame: ArFrame) -> None:
+        if data is not None and self.server is not None:
+            self.server.publish(data)
+        self.latest = frame
+        self.frames_forwarded += 1
+        if self.on_frame is not None:
+            self.on_frame(frame)
+
+
+def _sidecar_on_disk(path: Path) -> dict[str, Any]:
+    from study.data import read_json, sidecar_path
+    from study.errors import DataFormatError
+
+    try:
+        return dict(read_json(sidecar_path(path)))
+    except DataFormatError:
+        return {}
+
+
+# -- the child -------------------------------------------------------------------------------------
+class _NewestFrameSender:
+    """The child's link to the parent: the solver hands over each solved frame, a thread sends the newest.
+
+    Stands in for the :class:`~study.ar.server.HeadsetServer` of an in-process loop (``publish``),
+    so the loop is the same code; a parent that is slow to read only makes older frames be skipped.
+    """
+
+    def __init__(self, conn: Any, stream: bool) -> None:
+        self._conn = conn
+        self._stream = stream
+        self._data: bytes | None = None
+        self._slot: tuple[bytes | None, ArFrame] | None = None
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closed = False
+        self._send_lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="m2-to-console", daemon=True)
+        self._thread.start()
+
+    def publish(self, data: bytes) -> int:  # the LiveLoop's server interface
+        self._data = data
+        return 0
+
+    def on_frame(self, frame: ArFrame) -> None:
+        with self._lock:
+            self._slot = (self._data if self._stream else None, frame)
+            self._data = None
+        self._wake.set()
+
+    def send(self, message: tuple[Any, ...]) -> None:
+        with self._send_lock:
+            try:
+                self._conn.send(message)
+            except (OSError, ValueError):  # the parent is gone: the recording goes on regardless
+                pass
+
+    def _run(self) -> None:
+        while not self._closed:
+            self._wake.wait(0.2)
+            self._wake.clear()
+            with self._lock:
+                slot, self._slot = self._slot, None
+            if slot is not None:
+                self.send(("frame", *slot))
+
+    def close(self) -> None:
+        self._closed = True
+        self._wake.set()
+        self._thread.join(2.0)
+
+
+def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
+    """Entry point of the capture process: connect, record, report, exit."""
+    logging.basicConfig(level=spec.get("log_level", logging.WARNING), format="capture %(levelname)s %(name)s: %(message)s")
+    from study.ar.live import finish_live_recording, live_loop_for, open_live_recording
+    from study.devices.polaris import PolarisTracker
+    from study.devices.scheduling import realtime_scheduling
+
+    if spec["realtime"]:
+        realtime_scheduling(True)
+    sender = _NewestFrameSender(conn, spec["stream"])
+    tracker = PolarisTracker(spec["config"])
+    loop = live_loop_for(tracker, spec["protocol"], spec["calibration"], sender, on_frame=sender.on_frame)  # type: ignore[arg-type]
+    written: list[float] = []
+    sidecar: dict[str, Any] = {}
+    error: str | None = None
+    try:
+        recorder = open_live_recording(loop, spec["path"], spec["meta"])
+        if spec["keep_timing"]:
+            recorder.written_s = written
+        sender.send(("started",))
+        sidecar = finish_live_recording(loop, spec["path"], stop_event=stop, duration_s=spec["duration_s"])
+    except BaseException as exc:  # noqa: BLE001 - every end is reported to the parent
+        error = f"{type(exc).__name__}: {exc}"
+        sidecar = loop.stop_recording(clean=False, reason=f"failed: {error}") or _sidecar_on_disk(Path(spec["path"]))
+    finally:
+        loop.stop()
+    if error is None and loop.error is not None:
+        error = f"{type(loop.error).__name__}: {loop.error}"
+    stats = {
+        "frames_received": loop.stats.frames_received,
+        "frames_solved": loop.stats.frames_solved,
+        "frames_feasible": loop.stats.frames_feasible,
+        "frames_missing": loop.stats.frames_missing,
+        "read_errors": loop.stats.read_errors,
+        "frames_dropped": tracker.frames_dropped,
+        "crc_errors": tracker.crc_errors,
+    }
+    sender.close()
+    sender.send(("done", {"sidecar": sidecar, "error": error, "stats": stats, "written_s": written}))
+    conn.close()

@@ -1,0 +1,164 @@
+"""The M2 live loop in its own process (study.ar.process) against the CAPI simulator process over TCP.
+
+References: the scenario's ground truth per frame number (TrackerScenario), an independent pyigtl
+client for the stream, the rows on disk, and the same loop run in this process as the control that
+shows the interpreter-lock test can fail.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+import pyigtl
+
+from study.ar.live import ArCalibration, live_loop_for, run_live_demo
+from study.ar.process import LiveLoopProcess
+from study.ar.server import HeadsetServer
+from study.data import read_demo, read_json, sidecar_path
+from study.devices.polaris import PolarisConfig, PolarisTracker
+from study.sim import capi
+from study.sim.capi.scenario import TrackerScenario, rig_for_model
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _config(proto, port: int, rate_hz: float) -> PolarisConfig:
+    return dataclasses.replace(PolarisConfig.from_protocol(proto, host="127.0.0.1", port=port, rate_hz=rate_hz), model="polaris_vega")
+
+
+def _span_and_rows(path):
+    frames = read_demo(path, strict=True).column("frame")
+    assert np.all(np.diff(frames) >= 1)  # in order, never a frame twice
+    return int(frames[-1] - frames[0] + 1), len(frames)
+
+
+def test_capture_process_records_the_scenario_and_streams_through_the_console_server(tmp_path, proto):
+    scenario = capi.ScenarioConfig(model="vega", motion="trace", rest_s=0.2, seed=5)
+    rig = rig_for_model("vega")
+    truth = TrackerScenario(scenario, rig=rig)
+    with capi.start_simulator(scenario, port=0) as sim, HeadsetServer(port=0) as server:
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
+        seen: list[int] = []
+        capture = LiveLoopProcess(_config(proto, sim.port, sim.scenario.frame_rate_hz), proto, ArCalibration.from_rig(rig), server,
+                                  on_frame=lambda f: seen.append(f.frame_number))
+        stop = threading.Event()
+        threading.Timer(3.0, stop.set).start()
+        try:
+            result = capture.record(tmp_path / "demo-1.tsv", {"modality": "M2", "synthetic": True}, stop_event=stop)
+            time.sleep(0.2)
+            received = client.get_latest_messages()
+        finally:
+            client.stop()
+    assert capture.pid not in (None, os.getpid())
+    assert result.error is None and result.exit_code == 0
+    assert result.sidecar["clean_stop"] and result.sidecar["stop_reason"] == "stopped"
+    table = read_demo(tmp_path / "demo-1.tsv", strict=True)
+    span, rows = _span_and_rows(tmp_path / "demo-1.tsv")
+    assert rows >= 60  # about 2 s of recording at 60 Hz once the child has started
+    assert span - rows == result.stats["frames_dropped"]  # every frame the driver read is on disk
+    # the recorded tips are the scenario's (eq. 1 with the ground-truth calibration; 0.25 mm RMS noise)
+    frames = table.column("frame").astype(int)
+    valid = table.valid
+    true_tips = np.array([truth.true_tip_in_base(k) for k in frames[valid]])
+    err = np.linalg.norm(table.points_mm[valid] - true_tips, axis=1)
+    assert valid.sum() > 0.9 * rows and np.median(err) < 0.5 and err.max() < 2.0
+    # what came back to this process: the newest solved frames, in order, the last of them on the wire
+    assert len(seen) > 0.5 * rows and np.all(np.diff(seen) > 0)
+    assert capture.latest is not None and capture.latest.frame_number == seen[-1]
+    assert set(frames) >= set(seen[:-1])  # forwarded frames were recorded (the last may follow the stop)
+    names = {m.device_name for m in received}
+    assert {"ArState", "ProbeTip", "RcmPort"} <= names
+
+
+def _gil_hog(stop: threading.Event, hogging: list[float]) -> None:
+    """Hold the interpreter lock in long stretches, as a busy GUI callback would (a C-level sort releases it only at the end)."""
+    data = [random.random() for _ in range(400_000)]
+    while not stop.is_set():
+        t0 = time.perf_counter()
+        sorted(data)
+        sorted(data)
+        hogging.append(time.perf_counter() - t0)
+        time.sleep(0.03)
+
+
+def test_a_busy_console_costs_the_capture_process_no_frame(tmp_path, proto):
+    """The same loop in this process loses frames while a thread hogs the interpreter lock; in its own process it does not."""
+    rig = rig_for_model("vega")
+    calibration = ArCalibration.from_rig(rig)
+    results = {}
+    hog_s: list[float] = []
+    with capi.start_simulator(capi.ScenarioConfig(model="vega", rest_s=0.0, seed=2), port=0) as sim:
+        config = _config(proto, sim.port, sim.scenario.frame_rate_hz)
+        for where in ("in this process", "own process"):
+            stop_hog = threading.Event()
+            hog = threading.Thread(target=_gil_hog, args=(stop_hog, hog_s), daemon=True)
+            path = tmp_path / f"demo-{len(results) + 1}.tsv"
+            try:
+                if where == "own process":
+                    capture = LiveLoopProcess(config, proto, calibration)
+                    stop = threading.Event()
+                    hog_started = threading.Thread(target=lambda: (capture.started.wait(30), hog.start()), daemon=True)
+                    hog_started.start()
+                    threading.Timer(4.0, stop.set).start()
+                    result = capture.record(path, {"modality": "M2"}, stop_event=stop)
+                    assert result.error is None
+                else:
+                    loop = live_loop_for(PolarisTracker(config), proto, calibration)
+                    hog.start()
+                    run_live_demo(loop, path, {"modality": "M2"}, duration_s=3.0)
+                    loop.stop()
+            finally:
+                stop_hog.set()
+                if hog.is_alive():
+                    hog.join(5.0)
+            span, rows = _span_and_rows(path)
+            results[where] = span - rows
+    assert np.median(hog_s) > 0.05  # the hog really held the lock for several frame periods at a time
+    assert results["in this process"] >= 10, results  # the control: a busy interpreter loses frames
+    assert results["own process"] <= 1, results
+
+
+def test_a_killed_capture_process_keeps_its_rows_and_says_so(tmp_path, proto):
+    rig = rig_for_model("vega")
+    with capi.start_simulator(capi.ScenarioConfig(model="vega", rest_s=0.0), port=0) as sim:
+        capture = LiveLoopProcess(_config(proto, sim.port, sim.scenario.frame_rate_hz), proto, ArCalibration.from_rig(rig))
+
+        def kill_after_a_second() -> None:
+            capture.started.wait(30)
+            time.sleep(1.2)
+            os.kill(capture.pid, signal.SIGKILL)
+
+        killer = threading.Thread(target=kill_after_a_second, daemon=True)
+        killer.start()
+        t0 = time.monotonic()
+        result = capture.record(tmp_path / "demo-1.tsv", {"modality": "M2"}, stop_event=threading.Event())
+        killer.join(5.0)
+    assert time.monotonic() - t0 < 30.0
+    assert result.exit_code == -signal.SIGKILL
+    assert "ended without closing the recording" in result.error
+    side = read_json(sidecar_path(tmp_path / "demo-1.tsv"))
+    assert side["clean_stop"] is False and result.sidecar["clean_stop"] is False
+    table = read_demo(tmp_path / "demo-1.tsv")  # readable up to the kill
+    assert len(table.data) >= 40  # ~1.2 s at 60 Hz
+    assert np.isfinite(table.points_mm[table.valid]).all()
+
+
+def test_an_unreachable_tracker_gives_the_checklist_and_a_flagged_file(tmp_path, proto):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    capture = LiveLoopProcess(_config(proto, port, 60.0), proto, ArCalibration.from_rig(rig_for_model("vega")))
+    result = capture.record(tmp_path / "demo-1.tsv", {"modality": "M2"}, stop_event=threading.Event())
+    assert result.exit_code == 0 and not capture.started.is_set()
+    assert "Is the tracker switched on" in result.error and "8765" in result.error
+    assert result.sidecar["clean_stop"] is False and result.sidecar["stop_reason"].startswith("device lost")
+    assert read_demo(tmp_path / "demo-1.tsv").data.shape[0] == 0
