@@ -1,14 +1,23 @@
-"""Polaris capture on loopback: frames lost and frame-to-disk latency at 60 Hz, with other work running.
+"""Polaris capture on loopback: frames lost and frame-to-disk latency at 60 Hz, with the console's work running.
 
 Target (issue 6): zero frames lost at 60 Hz over 10 minutes from the CAPI simulator to disk on
 loopback while the console's other work runs; frame-to-disk latency p99 reported.
 
-Set-up: the CAPI simulator process (a Polaris Vega, 60 Hz, TCP, participant tracing the contour);
-the real client (scikit-surgerynditracker) under :class:`~study.devices.polaris.PolarisTracker`,
-recorded by :func:`~study.devices.tracker_recorder.record_tracker_demo` into a demo TSV.  In the same
-process a "console" thread loads the interpreter the way the operator console and the live AR loop
-do: per 60 Hz tick, numpy work (a 7-joint Jacobian pseudo-inverse, 200x200 products) and pure-Python
-work (JSON encoding of a status message), holding the GIL about half of the time.
+Set-up: the CAPI simulator process (a Polaris Vega, 60 Hz, TCP, participant tracing the contour),
+under ``SCHED_FIFO`` where allowed: a real tracker measures on a processor of its own, and a
+simulator that the host's load delays would lose frames the host did not.
+The console's M2 path, :class:`~study.ar.process.LiveLoopProcess`: the real client
+(scikit-surgerynditracker) under :class:`~study.devices.polaris.PolarisTracker`, the live AR loop
+(RCM solve per frame) and the M2 recorder in a child process; every solved frame comes back to this
+process and is published on a :class:`~study.ar.server.HeadsetServer` that a pyigtl client (the
+hologram) reads.  In this process a "console" thread loads the interpreter the way the operator
+console does: per 60 Hz tick, numpy work (a 7-joint Jacobian pseudo-inverse, 200x200 products) and
+pure-Python work (JSON encoding of a status message), holding the GIL about half of the time, and
+once a second a 50 ms stretch in C code that never lets go of the GIL (a long replot).
+
+Rows compared: the capture process as the console starts it (``SCHED_FIFO`` where the OS allows
+it) and under normal scheduling, both 10 minutes; the same load with the tracker recorder in this
+process (the design the process replaces), the recorder alone, and the peer, 2 minutes each.
 
 * frames lost: device frame numbers missing between the first and the last row (the simulator's
   frame counter runs on its own clock, so any frame the host did not poll in time is lost);
@@ -20,8 +29,8 @@ work (JSON encoding of a status message), holding the GIL about half of the time
 Peer: the client as its documentation uses it, ``NDITracker.get_frame()`` in a loop with a
 ``time.sleep`` of half a frame period and a ``csv`` writer flushed per row, under the same load.
 
-Run: ``python benchmarks/bench_tracker.py`` (10 min, the issue's target; the peer 2 min) or
-``main(quick=True)`` (20 s each).
+Run: ``python benchmarks/bench_tracker.py`` (26 min: two 10-minute runs for the issue's target, the
+others 2 min) or ``--quick`` (20 s each).
 """
 
 from __future__ import annotations
@@ -47,7 +56,7 @@ RATE_HZ = 60.0
 
 
 class _ConsoleLoad:
-    """A thread that keeps the interpreter busy like the console and the AR loop (about 50 % GIL)."""
+    """A thread that keeps the interpreter busy like the console (about 50 % GIL, a 50 ms stretch each second)."""
 
     def __init__(self) -> None:
         self._stop = threading.Event()
@@ -57,8 +66,11 @@ class _ConsoleLoad:
     def _run(self) -> None:
         rng = np.random.default_rng(0)
         a = rng.normal(size=(200, 200))
+        long_list = rng.random(250_000).tolist()
         period = 1.0 / 60.0
         while not self._stop.is_set():
+            if self.ticks % 60 == 59:
+                sorted(long_list)  # ~50 ms in C without releasing the GIL
             t0 = time.perf_counter()
             J = rng.normal(size=(3, 7))
             np.linalg.pinv(J)
@@ -89,28 +101,66 @@ class _NoLoad:
         pass
 
 
-def _ours(seconds: float, folder: Path, *, load: bool = True) -> dict[str, float]:
+def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str, float]:
+    """The tracker recorder in the same process as the load (what a console without the capture process did)."""
     protocol = load_protocol()
     roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
-    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0) as sim:
+    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
         tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE_HZ))
         with _ConsoleLoad() if load else _NoLoad() as worker:
-            summary = record_tracker_demo(tracker, folder / f"demo-ours-{load}.tsv", seconds=seconds)
+            summary = record_tracker_demo(tracker, folder / f"demo-in-process-{load}.tsv", seconds=seconds)
         frames = summary.frame_numbers
         measured = np.array([sim.frame_time_s(int(k)) for k in frames])
-    expected = int(frames[-1] - frames[0] + 1)
-    to_disk = (summary.written_s - measured) * 1e3
     p50, p99 = summary.latency_percentiles_ms()
+    return _row(frames, summary.written_s - measured, recv_p50=p50, recv_p99=p99, load_ticks=worker.ticks)
+
+
+def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[str, float]:
+    """The console's M2 path: the live loop in its own process, frames back to the headset server here."""
+    import pyigtl
+
+    from study.ar.live import ArCalibration
+    from study.ar.process import LiveLoopProcess
+    from study.ar.server import HeadsetServer
+    from study.data import read_demo
+    from study.sim.capi.scenario import rig_for_model
+
+    protocol = load_protocol()
+    roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
+    path = folder / f"demo-capture-process-{realtime}.tsv"
+    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim, HeadsetServer(0).start() as server:
+        hologram = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
+        config = PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE_HZ, model="polaris_vega")
+        capture = LiveLoopProcess(config, protocol, ArCalibration.from_rig(rig_for_model("vega")), server, keep_timing=True,
+                                  realtime=realtime)
+        try:
+            with _ConsoleLoad() as worker:
+                result = capture.record(path, {"modality": "M2", "synthetic": True}, duration_s=seconds)
+        finally:
+            hologram.stop()
+        frames = read_demo(path, strict=True).column("frame").astype(int)
+        measured = np.array([sim.frame_time_s(int(k)) for k in frames])
+        published = server.stats().frames_published
+    if result.error is not None:
+        raise RuntimeError(f"the capture process ended early: {result.error}")
+    host = read_demo(path, strict=True).column("host_time_s")
+    written = np.asarray(result.written_s)
+    recv = (written - host) * 1e3
+    return _row(frames, written - measured, recv_p50=float(np.percentile(recv, 50)), recv_p99=float(np.percentile(recv, 99)),
+                load_ticks=worker.ticks, published=published, fifo=result.stats["realtime"])
+
+
+def _row(frames: np.ndarray, to_disk_s: np.ndarray, **extra: float) -> dict[str, float]:
+    expected = int(frames[-1] - frames[0] + 1)
+    to_disk = np.asarray(to_disk_s) * 1e3
     return {
-        "rows": summary.n_rows,
+        "rows": len(frames),
         "expected": expected,
-        "lost": expected - summary.n_rows,
+        "lost": expected - len(frames),
         "disk_p50": float(np.percentile(to_disk, 50)),
         "disk_p99": float(np.percentile(to_disk, 99)),
         "disk_max": float(np.max(to_disk)),
-        "recv_p50": p50,
-        "recv_p99": p99,
-        "load_ticks": worker.ticks,
+        **extra,
     }
 
 
@@ -119,7 +169,7 @@ def _peer(seconds: float, folder: Path) -> dict[str, float]:
 
     protocol = load_protocol()
     roms = [str(protocol.tracker.probe_rom), str(protocol.tracker.reference_rom)]
-    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0) as sim:
+    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
         import contextlib
         import io
 
@@ -152,41 +202,37 @@ def _peer(seconds: float, folder: Path) -> dict[str, float]:
                 time.sleep(0.5 / RATE_HZ)
         tracker.close()
         measured = np.array([sim.frame_time_s(k) for k in seen])
-    expected = seen[-1] - seen[0] + 1
-    to_disk = (np.asarray(written) - measured) * 1e3
-    return {
-        "rows": len(seen),
-        "expected": expected,
-        "lost": expected - len(seen),
-        "disk_p50": float(np.percentile(to_disk, 50)),
-        "disk_p99": float(np.percentile(to_disk, 99)),
-        "disk_max": float(np.max(to_disk)),
-        "recv_p50": float("nan"),
-        "recv_p99": float("nan"),
-        "load_ticks": float("nan"),
-    }
+    return _row(np.asarray(seen), np.asarray(written) - measured, recv_p50=float("nan"), recv_p99=float("nan"))
 
 
 def main(quick: bool = False) -> None:
     seconds = 20.0 if quick else 600.0
-    peer_seconds = 20.0 if quick else 120.0
+    short = 20.0 if quick else 120.0
     logging.getLogger("study.devices.polaris").setLevel(logging.ERROR)  # one warning per gap otherwise
     with tempfile.TemporaryDirectory() as tmp:
-        ours = _ours(seconds, Path(tmp))
-        quiet = _ours(peer_seconds, Path(tmp), load=False)
-        peer = _peer(peer_seconds, Path(tmp))
+        ours = _capture_process(seconds, Path(tmp), realtime=True)
+        normal = _capture_process(seconds, Path(tmp), realtime=False)
+        same = _in_process(short, Path(tmp))
+        quiet = _in_process(short, Path(tmp), load=False)
+        peer = _peer(short, Path(tmp))
     print(f"Polaris capture at {RATE_HZ:g} Hz on loopback, console load running (quick={quick})")
-    header = f"{'recorder':<46} {'s':>5} {'rows':>6} {'lost':>5} {'disk p50':>9} {'disk p99':>9} {'disk max':>9} {'recv p99':>9}"
+    header = f"{'recorder':<50} {'s':>5} {'rows':>6} {'lost':>5} {'disk p50':>9} {'disk p99':>9} {'disk max':>9} {'recv p99':>9}"
     print(header)
     print("-" * len(header))
-    for name, s, r in (("study PolarisTracker + record_tracker_demo", seconds, ours),
-                       ("  the same without the console load", peer_seconds, quiet),
-                       ("peer: NDITracker.get_frame loop + csv", peer_seconds, peer)):
-        print(f"{name:<46} {s:>5.0f} {r['rows']:>6d} {r['lost']:>5d} {r['disk_p50']:>8.2f}m {r['disk_p99']:>8.2f}m "
+    fifo = "SCHED_FIFO" if ours["fifo"] else "FIFO refused: normal"
+    for name, s, r in ((f"study: live loop in its own process, {fifo}", seconds, ours),
+                       ("  the same under normal scheduling", seconds, normal),
+                       ("  tracker recorder in the console's process", short, same),
+                       ("  the same without the console load", short, quiet),
+                       ("peer: NDITracker.get_frame loop + csv, loaded", short, peer)):
+        print(f"{name:<50} {s:>5.0f} {r['rows']:>6d} {r['lost']:>5d} {r['disk_p50']:>8.2f}m {r['disk_p99']:>8.2f}m "
               f"{r['disk_max']:>8.2f}m {r['recv_p99']:>8.2f}m")
     print("disk = camera measurement -> row flushed (ms); recv = reply received -> row flushed (ms)")
-    verdict = "met" if ours["lost"] == 0 else "NOT met"
-    print(f"target: zero frames lost over {seconds:.0f} s -> {verdict} ({ours['lost']} lost of {ours['expected']})")
+    print(f"the capture process's frames published to the headset server here: {ours['published']} "
+          f"(newest-first; the console load ran {ours['load_ticks']} ticks)")
+    for what, r in (("as the console runs it (real-time priority)", ours), ("under normal scheduling", normal)):
+        verdict = "met" if r["lost"] == 0 else "NOT met"
+        print(f"target: zero frames lost over {seconds:.0f} s, {what} -> {verdict} ({r['lost']} lost of {r['expected']})")
     load1, _, _ = os.getloadavg()
     print(f"machine load average during the run: {load1:.1f} on {os.cpu_count()} CPUs (other processes compete for the cores)")
 

@@ -59,7 +59,8 @@ class CaptureResult:
         The child's exit code (0 after a normal end; negative: killed by that signal).
     stats : dict
         The live loop's counters (``frames_received``, ``frames_solved``, ``frames_feasible``,
-        ``frames_missing``, ``read_errors``) and the tracker's (``frames_dropped``, ``crc_errors``).
+        ``frames_missing``, ``read_errors``), the tracker's (``frames_dropped``, ``crc_errors``) and
+        ``realtime`` (whether the child got ``SCHED_FIFO``).
     written_s : list of float
         ``time.monotonic()`` after each row was written and flushed (only with ``keep_timing``).
     """
@@ -88,7 +89,10 @@ class LiveLoopProcess:
         Called in the recording thread with each newest :class:`ArFrame` the child sends.
     realtime : bool
         Run the child under ``SCHED_FIFO`` (:func:`~study.devices.scheduling.realtime_scheduling`;
-        needs CAP_SYS_NICE, falls back to normal scheduling with a warning).
+        needs CAP_SYS_NICE or an rtprio limit, falls back to normal scheduling with a warning).  The
+        sidecar's ``capture`` entry says which it got.  The child sleeps in the tracker's socket
+        almost all the time, so the priority costs the rest of the machine little; it keeps the
+        child's polls on time while the console (or its BLAS threads) keeps the cores busy.
     keep_timing : bool
         Return each row's write time (:attr:`CaptureResult.written_s`; benchmarks).
     start_timeout_s : float
@@ -103,7 +107,7 @@ class LiveLoopProcess:
         server: Any | None = None,
         *,
         on_frame: Callable[[ArFrame], None] | None = None,
-        realtime: bool = False,
+        realtime: bool = True,
         keep_timing: bool = False,
         start_timeout_s: float = 60.0,
     ) -> None:
@@ -270,8 +274,8 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
     from study.devices.polaris import PolarisTracker
     from study.devices.scheduling import realtime_scheduling
 
-    if spec["realtime"]:
-        realtime_scheduling(True)
+    realtime = bool(spec["realtime"]) and realtime_scheduling(True)
+    meta = {**spec["meta"], "capture": f"own process, {'SCHED_FIFO' if realtime else 'normal scheduling'}"}
     sender = _NewestFrameSender(conn, spec["stream"])
     tracker = PolarisTracker(spec["config"])
     loop = live_loop_for(tracker, spec["protocol"], spec["calibration"], sender, on_frame=sender.on_frame)  # type: ignore[arg-type]
@@ -279,7 +283,7 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
     sidecar: dict[str, Any] = {}
     error: str | None = None
     try:
-        recorder = open_live_recording(loop, spec["path"], spec["meta"])
+        recorder = open_live_recording(loop, spec["path"], meta)
         if spec["keep_timing"]:
             recorder.written_s = written
         sender.send(("started",))
@@ -299,6 +303,7 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
         "read_errors": loop.stats.read_errors,
         "frames_dropped": tracker.frames_dropped,
         "crc_errors": tracker.crc_errors,
+        "realtime": realtime,
     }
     sender.close()
     sender.send(("done", {"sidecar": sidecar, "error": error, "stats": stats, "written_s": written}))

@@ -159,11 +159,12 @@ class TrackerLiveDemos:
         Use these transforms instead of the participant's ``calibration.json`` (the simulator's
         ground truth in tests).
     realtime : bool
-        Run the capture process under ``SCHED_FIFO`` where the OS allows it.
+        Run the capture process under ``SCHED_FIFO`` where the OS allows it (the default; normal
+        scheduling with a warning where it does not).
     """
 
     def __init__(self, config: Any, server: HeadsetServer | None = None, calibration: ArCalibration | None = None,
-                 *, realtime: bool = False) -> None:
+                 *, realtime: bool = True) -> None:
         self.config = config
         self.server = server
         self.calibration = calibration
@@ -185,7 +186,7 @@ class TrackerLiveDemos:
             cal_name = request.calibration_path.relative_to(request.data_root).as_posix()
         self.capture = LiveLoopProcess(self.config, request.protocol, calibration, self.server, realtime=self.realtime)
         meta = {**request.sidecar, "source_device": self.config.describe(), "rate_hz": self.config.rate_hz, "frame": "base",
-                "calibration": cal_name, "capture": "own process"}
+                "calibration": cal_name}
         result = self.capture.record(request.path, meta, stop_event=request.stop_event)
         if result.error is not None:
             raise DeviceError(f"the tracker stopped during the demonstration: {result.error}")

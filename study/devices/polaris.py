@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 
 _NDI_BAD_CRC = 0x100
 _PROBE_EVERY = 8
+_WARMUP_FRAMES = 30  # frames after connecting during which polling starts half a period early
 _KIND_NAMES = {"polaris": "polaris_vicra", "vega": "polaris_vega"}
 
 
@@ -411,9 +412,15 @@ class PolarisTracker:
         # Every PROBE_EVERY-th frame polling starts 1.5 ms early: a poll that still finds the old
         # frame is what keeps the estimate honest (polling only at the estimate would never see a
         # frame earlier than it); the other frames are polled just after they are due, so that a
-        # frame costs one poll (each wake-up has to win the GIL back from the rest of the program)
-        early = (stats.last_frame + 1) % _PROBE_EVERY == 0
-        return min(stats.phase) + (stats.last_frame + 1) * period + (-0.0015 if early else 0.0003)
+        # frame costs one poll (each wake-up has to win the GIL back from the rest of the program).
+        # For the first frames after connecting, polling starts half a period early: the first
+        # observations (the connection's own delays) can lie several milliseconds late, and the
+        # 1.5 ms probes alone would take a second to pull the estimate back.
+        if stats.frames < _WARMUP_FRAMES:
+            offset = -0.5 * period
+        else:
+            offset = -0.0015 if (stats.last_frame + 1) % _PROBE_EVERY == 0 else 0.0003
+        return min(stats.phase) + (stats.last_frame + 1) * period + offset
 
     def _poll(self) -> list[PoseFrame] | None:
         import ndicapy
