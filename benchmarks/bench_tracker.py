@@ -138,11 +138,11 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
                 result = capture.record(path, {"modality": "M2", "synthetic": True}, duration_s=seconds)
         finally:
             hologram.stop()
+        if result.error is not None:
+            raise RuntimeError(f"the capture process ended early: {result.error}")
         frames = read_demo(path, strict=True).column("frame").astype(int)
         measured = np.array([sim.frame_time_s(int(k)) for k in frames])
         published = server.stats().frames_published
-    if result.error is not None:
-        raise RuntimeError(f"the capture process ended early: {result.error}")
     host = read_demo(path, strict=True).column("host_time_s")
     written = np.asarray(result.written_s)
     recv = (written - host) * 1e3

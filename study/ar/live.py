@@ -191,17 +191,19 @@ class LiveLoop:
         self.stop()
 
     # -- recording -------------------------------------------------------------------------------
-    def start_recording(self, path: str | Path, meta: dict[str, Any] | None = None, *, rate_hz: float | None = None) -> M2Recorder:
+    def start_recording(self, path: str | Path, meta: dict[str, Any] | None = None, *, rate_hz: float | None = None,
+                        n_frames: int | None = None) -> M2Recorder:
         """Record every following frame to a new ``demo-<k>.tsv`` (while streaming goes on).
 
         ``t_s`` follows the device frame numbers at ``rate_hz`` (default: the source's ``rate_hz``,
-        else the sidecar's), see :class:`~study.ar.recorder.M2Recorder`.
+        else the sidecar's); ``n_frames`` limits the recording to that many device frames from the
+        first; see :class:`~study.ar.recorder.M2Recorder`.
         """
         with self._rec_lock:
             if self._recorder is not None:
                 raise StudyError(f"already recording to {self._recorder.path}; stop that recording first")
             rate = rate_hz or getattr(self.source, "rate_hz", None) or (meta or {}).get("rate_hz")
-            self._recorder = M2Recorder(path, meta, rate_hz=float(rate) if rate else None)
+            self._recorder = M2Recorder(path, meta, rate_hz=float(rate) if rate else None, n_frames=n_frames)
             return self._recorder
 
     def stop_recording(self, *, clean: bool = True, reason: str = "stopped") -> dict[str, Any] | None:
@@ -440,15 +442,17 @@ def run_live_demo(
     return finish_live_recording(loop, path, duration_s=duration_s, stop_event=stop_event)
 
 
-def open_live_recording(loop: LiveLoop, path: str | Path, meta: dict[str, Any] | None = None) -> M2Recorder:
+def open_live_recording(loop: LiveLoop, path: str | Path, meta: dict[str, Any] | None = None, *,
+                        n_frames: int | None = None) -> M2Recorder:
     """Open ``path`` for recording and start ``loop`` if it is not running; returns the recorder.
 
     The file is opened first, so the very first tracker frame is in it; a source that cannot connect
-    leaves the file with ``clean_stop: false`` and the reason, and raises.
+    leaves the file with ``clean_stop: false`` and the reason, and raises.  ``n_frames``: the
+    demonstration's length in device frames (the recording then ends by itself).
     """
     if loop.running:
-        return loop.start_recording(path, meta)
-    rec = loop.start_recording(path, meta)
+        return loop.start_recording(path, meta, n_frames=n_frames)
+    rec = loop.start_recording(path, meta, n_frames=n_frames)
     try:
         loop.start()
     except BaseException as exc:
@@ -464,18 +468,19 @@ def finish_live_recording(
     duration_s: float | None = None,
     stop_event: threading.Event | None = None,
 ) -> dict[str, Any]:
-    """Record until ``duration_s``, ``stop_event`` or the end of the source, close the recording, return its sidecar."""
-    if stop_event is None:
-        ended = loop.wait(duration_s)
-    else:
-        deadline = None if duration_s is None else time.monotonic() + duration_s
-        ended = False
-        while not stop_event.is_set():
-            if loop.wait(0.05):
-                ended = True
-                break
-            if deadline is not None and time.monotonic() >= deadline:
-                break
+    """Record until ``duration_s``, ``stop_event``, the recording's ``n_frames`` or the end of the source; return the sidecar."""
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    rec = loop._recorder
+    reason = "stopped"
+    while stop_event is None or not stop_event.is_set():
+        if loop.wait(0.05):
+            reason = "stopped: end of the tracker stream"
+            break
+        if rec is not None and rec.complete.is_set():
+            reason = "stopped: end of the demonstration"
+            break
+        if deadline is not None and time.monotonic() >= deadline:
+            break
     if loop.error is not None:
         side = loop.stop_recording(clean=False, reason=f"device lost: {loop.error}")
         if side is None:  # the solver thread already closed it
@@ -483,7 +488,7 @@ def finish_live_recording(
 
             side = read_json(sidecar_path(path))
         return side
-    side = loop.stop_recording(reason="stopped" if not ended else "stopped: end of the tracker stream")
+    side = loop.stop_recording(reason=reason)
     assert side is not None
     return side
 

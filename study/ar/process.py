@@ -132,8 +132,10 @@ class LiveLoopProcess:
         *,
         stop_event: threading.Event | None = None,
         duration_s: float | None = None,
+        n_frames: int | None = None,
     ) -> CaptureResult:
-        """Record one demonstration to ``path`` until ``stop_event`` is set, ``duration_s`` passes or the tracker stops.
+        """Record one demonstration to ``path`` until ``stop_event`` is set, ``duration_s`` passes, ``n_frames``
+        device frames are recorded or the tracker stops.
 
         Blocks the calling thread (the session runner's demo thread) while the child records.  The
         child's end is always reported in the result, never raised: a result with ``error`` set is a
@@ -148,6 +150,7 @@ class LiveLoopProcess:
             "path": str(path),
             "meta": dict(meta or {}),
             "duration_s": duration_s,
+            "n_frames": n_frames,
             "stream": self.server is not None,
             "realtime": self.realtime,
             "keep_timing": self.keep_timing,
@@ -283,7 +286,7 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
     sidecar: dict[str, Any] = {}
     error: str | None = None
     try:
-        recorder = open_live_recording(loop, spec["path"], meta)
+        recorder = open_live_recording(loop, spec["path"], meta, n_frames=spec["n_frames"])
         if spec["keep_timing"]:
             recorder.written_s = written
         sender.send(("started",))

@@ -10,6 +10,7 @@ sidecar gets a ``feasibility`` summary so the analysis can say how much of the d
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -44,17 +45,26 @@ class M2Recorder:
         The tracker's frame rate: ``t_s`` then follows the device frame numbers,
         ``(frame - first) / rate_hz`` (NDI's advice, as the tracker recorder does); without it,
         ``t_s`` is the host reception time since the first row.
+    n_frames : int, optional
+        The demonstration's length in device frames: rows whose frame number lies ``n_frames`` or
+        more past the first row's are not written, and :attr:`complete` is set once the last frame of
+        the span (or a later one) has arrived.
 
     Attributes
     ----------
     written_s : list of float or None
         Set it to a list to collect ``time.monotonic()`` after each row is written and flushed
         (frame-to-disk latency in benchmarks).
+    complete : threading.Event
+        Set when the ``n_frames`` span is recorded.
     """
 
-    def __init__(self, path: str | Path, meta: dict[str, Any] | None = None, *, rate_hz: float | None = None) -> None:
+    def __init__(self, path: str | Path, meta: dict[str, Any] | None = None, *, rate_hz: float | None = None,
+                 n_frames: int | None = None) -> None:
         if rate_hz is not None and not rate_hz > 0:
             raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
+        if n_frames is not None and n_frames < 1:
+            raise ValueError(f"n_frames: expected >= 1, got {n_frames}")
         meta = {"frame": "base", **(meta or {})}
         if rate_hz is not None:
             meta.setdefault("rate_hz", float(rate_hz))
@@ -65,12 +75,20 @@ class M2Recorder:
         self._first_frame: int | None = None
         self.counts: Counter[str] = Counter()
         self.written_s: list[float] | None = None
+        self.n_frames = n_frames
+        self.complete = threading.Event()
 
     def write(self, frame: ArFrame, *, evaluated: bool = True) -> None:
         """Append one row; ``evaluated=False`` records the position without a verdict."""
         if self._t0 is None:
             self._t0 = frame.host_time_s
             self._first_frame = frame.frame_number
+        if self.n_frames is not None:
+            past = frame.frame_number - self._first_frame
+            if past >= self.n_frames - 1:
+                self.complete.set()
+            if past >= self.n_frames:
+                return
         if self.rate_hz is not None:
             t = (frame.frame_number - self._first_frame) / self.rate_hz
         else:

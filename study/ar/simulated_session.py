@@ -1,4 +1,4 @@
-"""M2 demonstrations of a simulated study over the real CAPI wire, faster than real time.
+"""M2 demonstrations of a simulated study over the real CAPI wire, faster than real time or in real time.
 
 The path of one demonstration is the lab's::
 
@@ -17,6 +17,13 @@ frames (the simulator says how many when the demonstration is queued).
 :class:`M2CapiSession` keeps one simulator process, one tracker connection (``TSTOP:``/``TSTART:``
 between demonstrations) and one OpenIGTLink server on a free loopback port, and records
 demonstrations one after another; :func:`record_m2_over_capi` records one with a session of its own.
+
+With ``realtime=True`` (the operator console's simulated rig) the same demonstrations are recorded
+as in the lab: the simulator on its **wall clock**, and each demonstration recorded by the live loop
+in a process of its own (:class:`~study.ar.process.LiveLoopProcess`, the lab console's M2 path) with
+the driver polling on the device's clock; the connection is the child's, made for each
+demonstration (its ``TSTART:`` begins the queued one), and the solved frames are published on the
+console's headset server.
 """
 
 from __future__ import annotations
@@ -72,6 +79,11 @@ class M2CapiSession:
         Trace only the leading fraction of the contour (short tests).
     stream : bool
         Stream every frame over OpenIGTLink (a server on a free loopback port), as in the lab.
+    realtime : bool
+        Record in real time through the capture process (above) instead of on the lock-step clock.
+    server : HeadsetServer, optional
+        Publish on this (started) server instead of one of the session's own; the session leaves
+        it running when it closes.
 
     Examples
     --------
@@ -89,6 +101,8 @@ class M2CapiSession:
         seed: int = 0,
         contour_fraction: float = 1.0,
         stream: bool = True,
+        realtime: bool = False,
+        server: HeadsetServer | None = None,
     ) -> None:
         self.protocol = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
         t = self.protocol.tracker
@@ -100,14 +114,18 @@ class M2CapiSession:
             raise ValueError(f"transport must be 'pty' or 'tcp', got {self.transport!r}")
         self.scenario = ScenarioConfig(
             model=self.model, rate_hz=float(t.rate_hz), seed=int(seed), noise_rms_mm=float(t.noise_rms_mm),
-            demo_mode="per_tstart", clock="lockstep", traits=traits, contour_fraction=contour_fraction,
+            demo_mode="per_tstart", clock="wall" if realtime else "lockstep", traits=traits, contour_fraction=contour_fraction,
             protocol=str(self.protocol.path) if getattr(self.protocol, "path", None) else None,
             first_frame=1000 + int(seed) % 90000,
         )
-        self.stream = stream
+        self.stream = stream or server is not None
+        self.realtime = realtime
         self.sim: SimulatorHandle | None = None
-        self.tracker: PolarisTracker | None = None
-        self.server: HeadsetServer | None = None
+        self.config: PolarisConfig | None = None
+        self.tracker: PolarisTracker | None = None  # the lock-step connection (real time: the capture process's own)
+        self.capture: Any = None  # real time: the LiveLoopProcess of the recording in progress
+        self.server: HeadsetServer | None = server
+        self._own_server = server is None
         self.n_recorded = 0
         self.start_s: float | None = None  # wall time the last simulator start took
         self._loops: dict[tuple[str, float], LiveLoop] = {}
@@ -124,13 +142,15 @@ class M2CapiSession:
         self.start_s = time.perf_counter() - t0
         t = self.protocol.tracker
         roms = (Path(t.probe_rom), Path(t.reference_rom))
+        paced = self.realtime
         if self.transport == "pty":
-            config = PolarisConfig(kind="polaris", rom_files=roms, serial_port=self.sim.pty_name, rate_hz=float(t.rate_hz),
-                                   model=t.type, paced=False)
+            self.config = PolarisConfig(kind="polaris", rom_files=roms, serial_port=self.sim.pty_name, rate_hz=float(t.rate_hz),
+                                        model=t.type, paced=paced)
         else:
-            config = PolarisConfig(kind="vega", rom_files=roms, host=self.sim.host, port=int(self.sim.port or 0), rate_hz=float(t.rate_hz),
-                                   model=t.type, paced=False)
-        self.tracker = PolarisTracker(config)
+            self.config = PolarisConfig(kind="vega", rom_files=roms, host=self.sim.host, port=int(self.sim.port or 0),
+                                        rate_hz=float(t.rate_hz), model=t.type, paced=paced)
+        if not self.realtime:
+            self.tracker = PolarisTracker(self.config)
         if self.stream and self.server is None:
             self.server = HeadsetServer(0, "127.0.0.1")
             self.server.start()
@@ -154,7 +174,7 @@ class M2CapiSession:
         """Close the tracker, stop the simulator and the headset server (safe to call twice)."""
         with self._lock:
             self._drop_devices()
-            if self.server is not None:
+            if self.server is not None and self._own_server:
                 self.server.stop()
                 self.server = None
 
@@ -189,6 +209,7 @@ class M2CapiSession:
         meta: Mapping[str, Any] | None = None,
         traits: ParticipantTraits | None = None,
         stop_event: threading.Event | None = None,
+        calibration: ArCalibration | None = None,
     ) -> dict[str, Any]:
         """Record one M2 demonstration over the CAPI wire to ``path``; returns a summary.
 
@@ -210,13 +231,17 @@ class M2CapiSession:
             The person (default: the session's).
         stop_event : threading.Event, optional
             The operator's stop: the recording ends cleanly at once.
+        calibration : ArCalibration, optional
+            Real time only: use these transforms instead of ``calibration_path`` (the simulated rig's
+            ground truth when the calibration step was skipped).
 
         Returns
         -------
         dict
             ``n_rows``, ``n_invalid``, ``invalid_fraction``, ``fraction_feasible``, ``duration_s``
             (by frame numbers), ``n_frames_planned``, ``clean_stop``, ``stop_reason``, ``stopped_early``,
-            ``wall_s``, ``cpu_s`` (this process), ``simulator_cpu_s``, ``sidecar``.
+            ``wall_s``, ``cpu_s`` (this process; in real time the capture process's is not counted),
+            ``simulator_cpu_s``, ``sidecar``.
 
         Raises
         ------
@@ -230,39 +255,52 @@ class M2CapiSession:
         with self._lock:
             wall0, cpu0 = time.perf_counter(), time.process_time()
             self.start()
-            assert self.sim is not None and self.tracker is not None
+            assert self.sim is not None and self.config is not None
             sim_cpu0 = _process_cpu_s(self.sim.pid)
-            loop = self._loop_for(calibration_path)  # before the demo is queued: a bad calibration costs nothing
+            # the calibration before the demo is queued: a bad one costs nothing
+            if self.realtime:
+                ar_calibration = calibration or ArCalibration.from_file(calibration_path)
+            else:
+                loop = self._loop_for(calibration_path)
             demo = SessionDemo(int(demo_seed), int(repetition), traits)
             try:
                 n_frames = self.sim.queue_demo(demo)
-                if self.tracker.connected:
+                if self.tracker is not None and self.tracker.connected:
                     self.tracker.restart_tracking()  # TSTOP, TSTART: the queued demonstration begins
-                else:
+                elif self.tracker is not None:
                     self.tracker.connect()  # ... ending with TSTART
             except DeviceError:
                 self._drop_devices()
                 raise
             t = self.protocol.tracker
+            clock = "wall" if self.realtime else "lockstep"
+            how = "wall clock, the live loop in its own process" if self.realtime else "lock-step clock"
             side_meta = {
-                "source_device": f"{self.tracker.description}, CAPI simulator (lock-step clock, one demonstration per TSTART)",
+                "source_device": f"{self.config.describe()}, CAPI simulator ({how}, one demonstration per TSTART)",
                 "synthetic": True,
-                "calibration": str(calibration_path),
+                "calibration": calibration.source if calibration is not None else str(calibration_path),
                 **dict(meta or {}),
             }
             side_meta.setdefault("capi_simulation", {
                 "model": "study.sim.capi per_tstart demonstration of study.sim.participant (M2)",
-                "clock": "lockstep", "transport": self.transport, "tracker_model": self.model, "rate_hz": float(t.rate_hz),
+                "clock": clock, "transport": self.transport, "tracker_model": self.model, "rate_hz": float(t.rate_hz),
                 "noise_rms_mm": float(t.noise_rms_mm), "demo_seed": int(demo_seed), "repetition": int(repetition),
                 "contour_fraction": self.scenario.contour_fraction,
             })
-            side = record_stepped(loop, path, side_meta, n_frames=n_frames, stop_event=stop_event)
-            error = loop.error
+            if self.realtime:
+                from study.ar.process import LiveLoopProcess
+
+                self.capture = LiveLoopProcess(self.config, self.protocol, ar_calibration, self.server)
+                result = self.capture.record(path, side_meta, stop_event=stop_event, n_frames=n_frames)
+                side, error = result.sidecar, result.error
+            else:
+                side = record_stepped(loop, path, side_meta, n_frames=n_frames, stop_event=stop_event)
+                error = loop.error
             sim_cpu1 = _process_cpu_s(self.sim.pid) if self.sim is not None else None
             if error is not None:
                 self._drop_devices()
                 raise DeviceError(f"{path}: the tracker connection failed during the M2 demonstration ({error}); "
-                                  f"the {side.get('n_rows', 0)} rows recorded are kept") from error
+                                  f"the {side.get('n_rows', 0)} rows recorded are kept") from None
             self.n_recorded += 1
             n_rows = int(side.get("n_rows") or 0)
             n_invalid = int(side.get("n_invalid") or 0)
@@ -282,7 +320,7 @@ class M2CapiSession:
                 "simulator_cpu_s": None if sim_cpu0 is None or sim_cpu1 is None else sim_cpu1 - sim_cpu0,
                 "sidecar": side,
             }
-            log.info("%s: %d rows over CAPI (%s, lock-step) in %.2f s wall, %.2f s CPU", path, n_rows, self.transport,
+            log.info("%s: %d rows over CAPI (%s, %s clock) in %.2f s wall, %.2f s CPU", path, n_rows, self.transport, clock,
                      summary["wall_s"], summary["cpu_s"])
             return summary
 

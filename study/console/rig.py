@@ -13,9 +13,10 @@ calibration file checked against the protocol (:func:`check_calibration_file`), 
 AR loop on the Polaris driver (:class:`TrackerLiveDemos`), M1 over FRI (:class:`FriDemos`).  With the simulated rig they
 are :class:`~study.session.SimulatedStudy`'s (calibration procedures, simulated participant, TLX
 answers, GMM/GMR, reproduction controller), except that M2 demonstrations are recorded through the
-live AR loop (:class:`LiveArDemos`): the simulated participant's probe poses are played into
-:class:`~study.ar.live.LiveLoop`, which solves the RCM-constrained configuration for every frame,
-streams it to the headset server and writes the ``feasible`` and joint columns, as in the lab.
+live AR loop as in the lab (:class:`LiveArDemos`): the simulated participant's demonstration comes
+from a CAPI simulator process in real time, and the live loop records it in a process of its own
+through the real driver, solving the RCM-constrained configuration for every frame, streaming it to
+the headset server and writing the ``feasible`` and joint columns.
 """
 
 from __future__ import annotations
@@ -26,41 +27,36 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 
 from study.ar.feasibility import ArFrame
-from study.ar.live import ArCalibration, ReplaySource, live_loop_for
+from study.ar.live import ArCalibration
 from study.ar.server import HeadsetServer
-from study.devices.base import PoseSource
 from study.errors import DeviceError
 from study.protocol import Protocol
 from study.session import DemoRequest, SimulatedStudy, StageProviders
-from study.sim.participant import demonstrate
 from study.sim.rig import SimulatedRig
 
 __all__ = ["ConsoleRig", "FriDemos", "LiveArDemos", "TrackerLiveDemos", "check_calibration_file"]
 
 log = logging.getLogger(__name__)
 
-_MOTION_RATE_HZ = 200.0
-
-
 class LiveArDemos:
-    """An M2 ``record_demo`` provider that records through the live AR loop.
+    """The simulated rig's M2 ``record_demo`` provider: the lab's M2 path against the CAPI simulator, in real time.
 
-    For each demonstration the simulated participant's motion (the same person model and seeds as
-    :class:`~study.session.SimulatedStudy`) is turned into probe-marker poses on the simulated rig,
-    with the tracker's noise and the marker occlusions, and played into a
-    :class:`~study.ar.live.LiveLoop` at the tracker's rate, in real time.  The loop maps each pose
+    Each demonstration of the simulated participant (the same person, seeds and repetition as
+    :class:`~study.session.SimulatedStudy` draws for it) is queued on a CAPI simulator process on its
+    wall clock, and recorded as the lab console records a Polaris: the live AR loop in a process of
+    its own (:class:`~study.ar.process.LiveLoopProcess`) reads it through the real driver, maps it
     through the participant's ``calibration.json`` (eq. 1; the rig's ground truth if the calibration
-    was skipped), solves the RCM configuration, streams it to ``server`` and records every frame.
-    The recording ends when the person reaches the end dot or the operator stops it.
+    was skipped), solves the RCM configuration for every frame and records it, while every solved
+    frame is streamed on ``server``.  The recording ends when the person reaches the end dot or the
+    operator stops it.  (:class:`~study.ar.simulated_session.M2CapiSession` with ``realtime=True``.)
 
     Parameters
     ----------
     study : SimulatedStudy
     server : HeadsetServer, optional
-        Where the loop streams (the console's headset server).
+        Where the frames are published (the console's headset server).
     rig : SimulatedRig, optional
         Ground truth the simulated tracker sees (default :meth:`SimulatedRig.default`).
     """
@@ -69,73 +65,43 @@ class LiveArDemos:
         self.study = study
         self.server = server
         self.rig = rig or SimulatedRig.default()
-        self.latest: ArFrame | None = None
+        self.session: Any = None  # the M2CapiSession, started with the first demonstration
         self._lock = threading.Lock()
 
-    def source_for(self, request: DemoRequest) -> tuple[PoseSource, float]:
-        """The replayed tracker for ``request`` and its rate (Hz).
+    @property
+    def latest(self) -> ArFrame | None:
+        """The newest frame the capture process solved (None before the first)."""
+        capture = getattr(self.session, "capture", None)
+        return capture.latest if capture is not None else None
 
-        The same person, motion and noise model as :class:`~study.session.SimulatedStudy` (its seeds,
-        :func:`study.ar.simulated.simulated_probe_frames`), MISSING while the markers are occluded.
-        """
-        from study.ar.simulated import simulated_probe_frames
-        from study.devices.base import FrameStatus, PoseFrame
+    def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
+        from study.ar.simulated_session import M2CapiSession
 
         proto = self.study.protocol
         pid = request.participant.participant_id
-        rng = self.study.rng("demo", pid, request.modality.id, request.demo_number)
-        motion = demonstrate(
-            self.study.contour_mm, proto.rcm.point_mm, self.study.traits(pid), request.modality.name, rng,
-            repetition=request.repetition, rate_hz=_MOTION_RATE_HZ,
-        )
-        rate = proto.tracker.rate_hz
-        frames = simulated_probe_frames(
-            motion, self.rig, rate, rng, noise_rms_mm=proto.tracker.noise_rms_mm, first_frame=int(rng.integers(1000, 100000))
-        )
-        hidden = motion.occluded_at(np.arange(len(frames)) / rate)
-        for i in np.flatnonzero(hidden):
-            f = frames[i][0]
-            frames[i] = [PoseFrame(f.frame_number, f.host_time_s, f.tool_id, None, float("nan"), FrameStatus.MISSING)]
-        return ReplaySource(frames, rate, name="simulated probe"), rate
-
-    def _on_frame(self, frame: ArFrame) -> None:
-        self.latest = frame
-
-    def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
-        from study.ar.live import run_live_demo
-
-        proto = self.study.protocol
-        if request.calibration_path.exists():
-            calibration = ArCalibration.from_file(request.calibration_path)
-            cal_name = request.calibration_path.relative_to(request.data_root).as_posix()
-        else:
-            calibration = ArCalibration.from_rig(self.rig)
-            cal_name = "none (simulated rig ground truth)"
-        source, rate = self.source_for(request)
-        meta = {
-            **request.sidecar,
-            "source_device": f"{proto.tracker.type} probe (simulated participant, paced replay into the AR live loop "
-            "streaming to the headset server, no CAPI link)",
-            "rate_hz": rate,
-            "frame": "base",
-            "calibration": cal_name,
-            "synthetic": True,
-        }
-        with self._lock:  # one loop at a time streams to the server
-            loop = live_loop_for(source, proto, calibration, self.server, on_frame=self._on_frame)
+        rng = self.study.rng("demo", pid, request.modality.id, request.demo_number)  # SimulatedStudy's seeds
+        calibration = None if request.calibration_path.exists() else ArCalibration.from_rig(self.rig)
+        meta = {**request.sidecar, "calibration": (request.calibration_path.relative_to(request.data_root).as_posix()
+                                                   if calibration is None else "none (simulated rig ground truth)")}
+        with self._lock:  # one recording at a time streams to the server
+            if self.session is None:
+                self.session = M2CapiSession(proto, seed=self.study.seed, realtime=True, server=self.server)
             try:
-                side = run_live_demo(loop, request.path, meta, stop_event=request.stop_event)
-            finally:
-                loop.stop()
-        if loop.error is not None:
-            raise DeviceError(f"the tracker stopped during the demonstration: {loop.error}")
-        stats = loop.stats
-        return {
-            "frames": stats.frames_received,
-            "solved": stats.frames_solved,
-            "feasible_fraction": stats.frames_feasible / max(stats.frames_solved, 1),
-            "clean_stop": bool(side.get("clean_stop")),
-        }
+                summary = self.session.record(
+                    request.path, calibration_path=request.calibration_path, calibration=calibration,
+                    demo_seed=int(rng.integers(0, 2**31 - 1)), repetition=request.repetition, traits=self.study.traits(pid),
+                    meta=meta, stop_event=request.stop_event,
+                )
+            except DeviceError:
+                self.close()  # the next demonstration starts a fresh simulator
+                raise
+        return {key: summary[key] for key in ("duration_s", "stopped_early", "invalid_fraction", "fraction_feasible", "clean_stop")}
+
+    def close(self) -> None:
+        """Stop the simulator (safe to call twice)."""
+        if self.session is not None:
+            self.session.close()
+            self.session = None
 
 
 class TrackerLiveDemos:
@@ -371,6 +337,8 @@ class ConsoleRig:
                 close()
             except Exception as exc:
                 log.warning("stopping the simulated study's devices: %s", exc)
+        if isinstance(self.live, LiveArDemos):
+            self.live.close()
         for attr, what in (("tracker_sim", "the tracker simulator"), ("krc", "the virtual KRC")):
             device = getattr(self, attr)
             if device is None:

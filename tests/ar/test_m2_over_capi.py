@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import socket
 import threading
 from dataclasses import replace
 
@@ -118,3 +120,27 @@ def test_stop_event_bad_calibration_and_a_lost_tracker(tmp_path, calibration, ri
     finally:
         session.close()
         session.close()  # safe twice
+
+
+@pytest.mark.parametrize("transport", ["pty", "tcp"])
+def test_in_real_time_through_the_capture_process_every_frame_equals_the_scenario(tmp_path, calibration, rig, transport):
+    """The console's simulated rig: wall clock, the live loop in its own process, frames published on a given server."""
+    from study.ar.server import HeadsetServer
+
+    with HeadsetServer(0) as server:
+        session = M2CapiSession(traits=TRAITS, seed=3, contour_fraction=0.08, realtime=True, server=server, transport=transport)
+        with session:
+            summary = session.record(tmp_path / "demo-1.tsv", calibration_path=calibration, demo_seed=101, repetition=1,
+                                     meta={"modality": "M2"})
+            scenario = TrackerScenario(session.scenario)
+            capture = session.capture
+        assert session.server is server
+        socket.create_connection(("127.0.0.1", server.port), timeout=2.0).close()  # the console's server outlives the session
+        published = server.stats().frames_published
+    assert capture.pid not in (None, os.getpid())  # recorded in a process of its own
+    table, n_missing = _check_rows_against_the_scenario(tmp_path / "demo-1.tsv", scenario, SessionDemo(101, 1), rig, 20.0)
+    assert summary["n_rows"] == summary["n_frames_planned"] == len(table.data) and not summary["stopped_early"]
+    assert table.meta["stop_reason"] == "stopped: end of the demonstration" and table.meta["clean_stop"]
+    assert "wall clock" in table.meta["source_device"] and table.meta["capi_simulation"]["clock"] == "wall"
+    assert summary["wall_s"] >= summary["duration_s"]  # real time
+    assert published >= 0.9 * len(table.data)  # the solved frames came back to the console's server

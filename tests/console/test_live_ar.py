@@ -1,4 +1,5 @@
-"""M2 through the live AR loop: the console's recorder solves every frame, streams it to the headset
+"""M2 through the live AR loop: the console records the CAPI simulator through the real driver in a
+capture process of its own, which solves every frame; the frames are streamed on the console's headset
 server (read back with pyigtl, an independent client) and the demonstration page shows the verdict.
 
 References: the recorded joints put the instrument tip on the recorded probe tip through the robot's
@@ -62,7 +63,8 @@ def test_m2_demo_through_the_live_loop(qtbot, tmp_path, short_protocol):
         rig.stop()
     path = root / second.participant_id / "M2" / "demo-1.tsv"
     table = read_demo(path, strict=True)
-    assert table.clean_stop and "AR live loop" in table.meta["source_device"]
+    assert table.clean_stop and "CAPI over serial" in table.meta["source_device"]  # the real driver on the simulator's pty
+    assert "live loop in its own process" in table.meta["source_device"] and table.meta["capture"].startswith("own process")
     assert table.meta["rate_hz"] == short_protocol.tracker.rate_hz
     n = len(table.data)
     assert 20 <= n <= 80  # about 2 s at 20 Hz

@@ -61,7 +61,10 @@ class SimulatorState:
     ``clock="wall"``: frame k is measured at ``epoch_s + (k - first_frame) / rate_hz``;
     ``clock="lockstep"``: every TX/BX reply reports the next frame number (one frame per request), so
     the frame numbers stay consecutive however fast or slow the client polls.  With
-    ``demo_mode="per_tstart"`` each ``TSTART:`` begins the next queued demonstration at the next frame.
+    ``demo_mode="per_tstart"`` each ``TSTART:`` begins the next queued demonstration: on the lock-step
+    clock at the next frame, on the wall clock with the first frame a TX/BX reply reports after it
+    (the participant starts once the recording is under way), so a recording that starts at
+    ``TSTART:`` holds the demonstration from its first sample either way.
     """
 
     def __init__(self, scenario: TrackerScenario, epoch_s: float | None = None) -> None:
@@ -73,7 +76,7 @@ class SimulatorState:
         self.last_frame = cfg.first_frame - 1  # lock-step: the last frame number reported
         self.queue: list[SessionDemo] = cfg.queued_demos()
         self.n_started = 0
-        self.current: tuple[int, SessionDemo | None] | None = None  # (start frame, demonstration)
+        self.current: tuple[int | None, SessionDemo | None] | None = None  # (start frame, demonstration)
 
     def current_frame(self, now_s: float | None = None) -> int:
         """The frame number of the latest frame the camera has measured."""
@@ -95,12 +98,13 @@ class SimulatorState:
         """At ``TSTART:`` (``per_tstart``): the next queued demonstration starts with the next frame."""
         if not self.per_tstart:
             return
-        start = (self.last_frame + 1) if self.lockstep else self.current_frame() + 1
+        start = (self.last_frame + 1) if self.lockstep else None  # wall clock: set by the next reply (samples)
         demo = self.queue[self.n_started] if self.n_started < len(self.queue) else None
         if demo is None:
             log.info("CAPI: TSTART with no demonstration queued; the probe rests on the start dot")
         else:
-            log.info("CAPI: demonstration %d (seed %d, repetition %d) starts at frame %d", self.n_started + 1, demo.seed, demo.repetition, start)
+            log.info("CAPI: demonstration %d (seed %d, repetition %d) starts at frame %s", self.n_started + 1, demo.seed,
+                     demo.repetition, "of the next reply" if start is None else start)
         self.n_started += 1
         self.current = (start, demo)
 
@@ -115,6 +119,9 @@ class SimulatorState:
         if not self.per_tstart:
             return self.scenario.frame(frame_number)
         start, demo = self.current if self.current is not None else (self.scenario.config.first_frame, None)
+        if start is None:  # the first reply after a wall-clock TSTART
+            start = frame_number
+            self.current = (start, demo)
         return self.scenario.demo_frame(frame_number, start, demo)
 
 
