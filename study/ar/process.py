@@ -37,7 +37,6 @@ from typing import Any
 
 from study.ar.feasibility import ArFrame
 from study.ar.live import ArCalibration
-from study.errors import DeviceError
 from study.protocol import Protocol
 
 __all__ = ["CaptureResult", "LiveLoopProcess"]
@@ -164,6 +163,7 @@ class LiveLoopProcess:
         send.close()  # the child holds the only sending end: EOF on receive = the child is gone
         self.pid = proc.pid
         done: dict[str, Any] | None = None
+        failure = "the capture process ended without closing the recording"
         t_start = time.monotonic()
         try:
             while True:
@@ -172,8 +172,9 @@ class LiveLoopProcess:
                 if not self.started.is_set() and time.monotonic() - t_start > self.start_timeout_s:
                     stop.set()
                     proc.terminate()
-                    raise DeviceError(f"the M2 capture process did not start within {self.start_timeout_s:.0f} s; "
-                                      "is the machine overloaded?")
+                    failure = (f"the capture process did not connect the tracker within {self.start_timeout_s:.0f} s "
+                               "(terminated); is the tracker answering, is the machine overloaded?")
+                    break
                 try:
                     if not receive.poll(0.05):
                         continue
@@ -196,8 +197,8 @@ class LiveLoopProcess:
                 proc.join(5.0)
         if done is not None:
             return CaptureResult(done["sidecar"], done["error"], proc.exitcode, done["stats"], done.get("written_s", []))
-        return CaptureResult(_sidecar_on_disk(path), f"the capture process ended without closing the recording (exit code "
-                             f"{proc.exitcode}); the rows written up to then are kept", proc.exitcode)
+        return CaptureResult(_sidecar_on_disk(path), f"{failure} (exit code {proc.exitcode}); the rows written up to then are kept",
+                             proc.exitcode)
 
     def _forward(self, data: bytes | None, frame: ArFrame) -> None:
         if data is not None and self.server is not None:
@@ -224,10 +225,13 @@ class _NewestFrameSender:
 
     Stands in for the :class:`~study.ar.server.HeadsetServer` of an in-process loop (``publish``),
     so the loop is the same code; a parent that is slow to read only makes older frames be skipped.
+    A parent that is gone (the pipe broke) sets ``stop``: the recording is closed and the tracker
+    released rather than recording on for nobody.
     """
 
-    def __init__(self, conn: Any, stream: bool) -> None:
+    def __init__(self, conn: Any, stream: bool, stop: Any) -> None:
         self._conn = conn
+        self._stop = stop
         self._stream = stream
         self._data: bytes | None = None
         self._slot: tuple[bytes | None, ArFrame] | None = None
@@ -252,8 +256,10 @@ class _NewestFrameSender:
         with self._send_lock:
             try:
                 self._conn.send(message)
-            except (OSError, ValueError):  # the parent is gone: the recording goes on regardless
-                pass
+            except (OSError, ValueError):  # the console is gone: close the recording, release the tracker
+                if not self._stop.is_set():
+                    log.warning("the console process is gone; closing the recording")
+                    self._stop.set()
 
     def _run(self) -> None:
         while not self._closed:
@@ -279,7 +285,7 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
 
     realtime = bool(spec["realtime"]) and realtime_scheduling(True)
     meta = {**spec["meta"], "capture": f"own process, {'SCHED_FIFO' if realtime else 'normal scheduling'}"}
-    sender = _NewestFrameSender(conn, spec["stream"])
+    sender = _NewestFrameSender(conn, spec["stream"], stop)
     tracker = PolarisTracker(spec["config"])
     loop = live_loop_for(tracker, spec["protocol"], spec["calibration"], sender, on_frame=sender.on_frame)  # type: ignore[arg-type]
     written: list[float] = []

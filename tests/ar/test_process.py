@@ -163,3 +163,54 @@ def test_an_unreachable_tracker_gives_the_checklist_and_a_flagged_file(tmp_path,
     assert "Is the tracker switched on" in result.error and "8765" in result.error
     assert result.sidecar["clean_stop"] is False and result.sidecar["stop_reason"].startswith("device lost")
     assert read_demo(tmp_path / "demo-1.tsv").data.shape[0] == 0
+
+
+_CONSOLE = """
+import sys, threading
+from study.ar.live import ArCalibration
+from study.ar.process import LiveLoopProcess
+from study.devices.polaris import PolarisConfig
+from study.protocol import load_protocol
+from study.sim.capi.scenario import rig_for_model
+
+if __name__ == "__main__":
+    proto = load_protocol()
+    config = PolarisConfig.from_protocol(proto, host="127.0.0.1", port=int(sys.argv[1]), rate_hz=60.0)
+    capture = LiveLoopProcess(config, proto, ArCalibration.from_rig(rig_for_model("vega")))
+    threading.Thread(target=lambda: (capture.started.wait(30), print(capture.pid, flush=True)), daemon=True).start()
+    capture.record(sys.argv[2], {"modality": "M2"}, stop_event=threading.Event())
+"""
+
+
+def test_a_console_killed_mid_recording_does_not_leave_the_capture_process_recording(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "console.py"
+    script.write_text(_CONSOLE, encoding="utf-8")
+    path = tmp_path / "demo-1.tsv"
+    with capi.start_simulator(capi.ScenarioConfig(model="vega", rest_s=0.0), port=0) as sim:
+        console = subprocess.Popen([sys.executable, str(script), str(sim.port), str(path)], stdout=subprocess.PIPE, text=True)
+        try:
+            child = int(console.stdout.readline())  # the capture process has connected
+            time.sleep(1.0)
+            console.kill()
+            console.wait(10)
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and os.path.exists(f"/proc/{child}") and _alive(child):
+                time.sleep(0.05)
+            assert not _alive(child), "the capture process kept recording after its console was killed"
+        finally:
+            if console.poll() is None:
+                console.kill()
+    table = read_demo(path)
+    assert 30 <= len(table.data) <= 200  # about a second at 60 Hz, and it stopped
+    assert read_json(sidecar_path(path))["n_rows"] == len(table.data)  # the recording was closed by the child
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
