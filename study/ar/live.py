@@ -489,7 +489,10 @@ def finish_live_recording(
             side = read_json(sidecar_path(path))
         return side
     side = loop.stop_recording(reason=reason)
-    assert side is not None
+    if side is None:  # closed elsewhere meanwhile (the capture process's console went away)
+        from study.data import read_json, sidecar_path
+
+        side = read_json(sidecar_path(path))
     return side
 
 

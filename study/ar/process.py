@@ -225,13 +225,14 @@ class _NewestFrameSender:
 
     Stands in for the :class:`~study.ar.server.HeadsetServer` of an in-process loop (``publish``),
     so the loop is the same code; a parent that is slow to read only makes older frames be skipped.
-    A parent that is gone (the pipe broke) sets ``stop``: the recording is closed and the tracker
-    released rather than recording on for nobody.
+    A parent that is gone (the pipe broke) calls ``on_parent_gone``: the recording is closed as cut
+    and the tracker released rather than recording on for nobody.
     """
 
-    def __init__(self, conn: Any, stream: bool, stop: Any) -> None:
+    def __init__(self, conn: Any, stream: bool, on_parent_gone: Callable[[], None]) -> None:
         self._conn = conn
-        self._stop = stop
+        self._on_parent_gone = on_parent_gone
+        self.parent_gone = False
         self._stream = stream
         self._data: bytes | None = None
         self._slot: tuple[bytes | None, ArFrame] | None = None
@@ -257,9 +258,10 @@ class _NewestFrameSender:
             try:
                 self._conn.send(message)
             except (OSError, ValueError):  # the console is gone: close the recording, release the tracker
-                if not self._stop.is_set():
+                if not self.parent_gone:
+                    self.parent_gone = True
                     log.warning("the console process is gone; closing the recording")
-                    self._stop.set()
+                    self._on_parent_gone()
 
     def _run(self) -> None:
         while not self._closed:
@@ -285,7 +287,11 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
 
     realtime = bool(spec["realtime"]) and realtime_scheduling(True)
     meta = {**spec["meta"], "capture": f"own process, {'SCHED_FIFO' if realtime else 'normal scheduling'}"}
-    sender = _NewestFrameSender(conn, spec["stream"], stop)
+    def console_gone() -> None:  # a cut recording: `study resume` must not count it
+        loop.stop_recording(clean=False, reason="interrupted: the console process is gone")
+        stop.set()
+
+    sender = _NewestFrameSender(conn, spec["stream"], console_gone)
     tracker = PolarisTracker(spec["config"])
     loop = live_loop_for(tracker, spec["protocol"], spec["calibration"], sender, on_frame=sender.on_frame)  # type: ignore[arg-type]
     written: list[float] = []

@@ -205,7 +205,9 @@ def test_a_console_killed_mid_recording_does_not_leave_the_capture_process_recor
                 console.kill()
     table = read_demo(path)
     assert 30 <= len(table.data) <= 200  # about a second at 60 Hz, and it stopped
-    assert read_json(sidecar_path(path))["n_rows"] == len(table.data)  # the recording was closed by the child
+    side = read_json(sidecar_path(path))
+    assert side["n_rows"] == len(table.data)  # the recording was closed by the child ...
+    assert side["clean_stop"] is False and "console process is gone" in side["stop_reason"]  # ... as cut, not accepted on resume
 
 
 def _alive(pid: int) -> bool:
