@@ -16,8 +16,10 @@ pure-Python work (JSON encoding of a status message), holding the GIL about half
 once a second a 50 ms stretch in C code that never lets go of the GIL (a long replot).
 
 Rows compared: the capture process as the console starts it (``SCHED_FIFO`` where the OS allows
-it) and under normal scheduling, both 10 minutes; the same load with the tracker recorder in this
-process (the design the process replaces), the recorder alone, and the peer, 2 minutes each.
+it), 10 minutes; the same under normal scheduling, the same load with the tracker recorder in this
+process (the design the process replaces), the recorder alone, and the peer, 2 minutes each.  Lost
+frames are listed with their time from the start.  Run it on an otherwise idle machine: other
+real-time processes (a test run's simulators, say) compete with the capture process for the cores.
 
 * frames lost: device frame numbers missing between the first and the last row (the simulator's
   frame counter runs on its own clock, so any frame the host did not poll in time is lost);
@@ -29,8 +31,8 @@ process (the design the process replaces), the recorder alone, and the peer, 2 m
 Peer: the client as its documentation uses it, ``NDITracker.get_frame()`` in a loop with a
 ``time.sleep`` of half a frame period and a ``csv`` writer flushed per row, under the same load.
 
-Run: ``python benchmarks/bench_tracker.py`` (26 min: two 10-minute runs for the issue's target, the
-others 2 min) or ``--quick`` (20 s each).
+Run: ``python benchmarks/bench_tracker.py`` (18 min: 10 min for the issue's target, the others 2 min)
+or ``--quick`` (20 s each).
 """
 
 from __future__ import annotations
@@ -153,7 +155,10 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
 def _row(frames: np.ndarray, to_disk_s: np.ndarray, **extra: float) -> dict[str, float]:
     expected = int(frames[-1] - frames[0] + 1)
     to_disk = np.asarray(to_disk_s) * 1e3
+    steps = np.diff(frames)
+    gaps = [(float((frames[i] - frames[0]) / RATE_HZ), int(steps[i] - 1)) for i in np.flatnonzero(steps > 1)]
     return {
+        "gaps": gaps,
         "rows": len(frames),
         "expected": expected,
         "lost": expected - len(frames),
@@ -211,7 +216,7 @@ def main(quick: bool = False) -> None:
     logging.getLogger("study.devices.polaris").setLevel(logging.ERROR)  # one warning per gap otherwise
     with tempfile.TemporaryDirectory() as tmp:
         ours = _capture_process(seconds, Path(tmp), realtime=True)
-        normal = _capture_process(seconds, Path(tmp), realtime=False)
+        normal = _capture_process(short, Path(tmp), realtime=False)
         same = _in_process(short, Path(tmp))
         quiet = _in_process(short, Path(tmp), load=False)
         peer = _peer(short, Path(tmp))
@@ -221,7 +226,7 @@ def main(quick: bool = False) -> None:
     print("-" * len(header))
     fifo = "SCHED_FIFO" if ours["fifo"] else "FIFO refused: normal"
     for name, s, r in ((f"study: live loop in its own process, {fifo}", seconds, ours),
-                       ("  the same under normal scheduling", seconds, normal),
+                       ("  the same under normal scheduling", short, normal),
                        ("  tracker recorder in the console's process", short, same),
                        ("  the same without the console load", short, quiet),
                        ("peer: NDITracker.get_frame loop + csv, loaded", short, peer)):
@@ -230,9 +235,12 @@ def main(quick: bool = False) -> None:
     print("disk = camera measurement -> row flushed (ms); recv = reply received -> row flushed (ms)")
     print(f"the capture process's frames published to the headset server here: {ours['published']} "
           f"(newest-first; the console load ran {ours['load_ticks']} ticks)")
-    for what, r in (("as the console runs it (real-time priority)", ours), ("under normal scheduling", normal)):
-        verdict = "met" if r["lost"] == 0 else "NOT met"
-        print(f"target: zero frames lost over {seconds:.0f} s, {what} -> {verdict} ({r['lost']} lost of {r['expected']})")
+    verdict = "met" if ours["lost"] == 0 else "NOT met"
+    print(f"target: zero frames lost over {seconds:.0f} s as the console runs it -> {verdict} ({ours['lost']} lost of {ours['expected']})")
+    for what, r in (("own process, real-time", ours), ("own process, normal scheduling", normal)):
+        if r["gaps"]:
+            where = ", ".join(f"{n} at {t:.1f} s" for t, n in r["gaps"][:20])
+            print(f"frames lost ({what}): {where}{' ...' if len(r['gaps']) > 20 else ''}")
     load1, _, _ = os.getloadavg()
     print(f"machine load average during the run: {load1:.1f} on {os.cpu_count()} CPUs (other processes compete for the cores)")
 

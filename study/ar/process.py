@@ -20,16 +20,14 @@ it is solved, and the sidecar exists with ``clean_stop: false`` from the first r
 ending any way (tracker lost, killed, crashed) therefore loses at most the frame in flight; the parent
 reports how it ended, and the rows on disk are the demonstration up to that moment.
 
-The child is started with the ``spawn`` method (a fork of a process running Qt threads is not safe),
-so starting it costs the imports, about a second, before the tracker is connected.
+The child is started with :func:`study.devices.child.run_in_child` (the ``spawn`` method: a fork of
+a process running Qt threads is not safe), so starting it costs the imports, about a second, before
+the tracker is connected.
 """
 
 from __future__ import annotations
 
-import logging
-import multiprocessing as mp
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,11 +35,10 @@ from typing import Any
 
 from study.ar.feasibility import ArFrame
 from study.ar.live import ArCalibration
+from study.devices.child import ChildLink
 from study.protocol import Protocol
 
 __all__ = ["CaptureResult", "LiveLoopProcess"]
-
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -122,7 +119,6 @@ class LiveLoopProcess:
         self.frames_forwarded = 0
         self.pid: int | None = None
         self.started = threading.Event()  # set once the child has connected the tracker
-        self._ctx = mp.get_context("spawn")
 
     def record(
         self,
@@ -141,6 +137,8 @@ class LiveLoopProcess:
         recording that ended early (``clean_stop: false``), a child that died without closing the
         recording has ``exit_code`` != 0 and the sidecar from disk.
         """
+        from study.devices.child import run_in_child
+
         path = Path(path)
         spec = {
             "config": self.config,
@@ -153,52 +151,16 @@ class LiveLoopProcess:
             "stream": self.server is not None,
             "realtime": self.realtime,
             "keep_timing": self.keep_timing,
-            "log_level": logging.getLogger("study").getEffectiveLevel(),
         }
-        receive, send = self._ctx.Pipe(duplex=False)
-        stop = self._ctx.Event()
-        proc = self._ctx.Process(target=_child_main, args=(spec, send, stop), name="m2-capture", daemon=True)
         self.started.clear()
-        proc.start()
-        send.close()  # the child holds the only sending end: EOF on receive = the child is gone
-        self.pid = proc.pid
-        done: dict[str, Any] | None = None
-        failure = "the capture process ended without closing the recording"
-        t_start = time.monotonic()
-        try:
-            while True:
-                if stop_event is not None and stop_event.is_set():
-                    stop.set()
-                if not self.started.is_set() and time.monotonic() - t_start > self.start_timeout_s:
-                    stop.set()
-                    proc.terminate()
-                    failure = (f"the capture process did not connect the tracker within {self.start_timeout_s:.0f} s "
-                               "(terminated); is the tracker answering, is the machine overloaded?")
-                    break
-                try:
-                    if not receive.poll(0.05):
-                        continue
-                    kind, *payload = receive.recv()
-                except (EOFError, OSError):
-                    break  # the child is gone
-                if kind == "frame":
-                    self._forward(*payload)
-                elif kind == "started":
-                    self.started.set()
-                elif kind == "done":
-                    done = payload[0]
-                    break
-        finally:
-            receive.close()
-            proc.join(10.0)
-            if proc.is_alive():
-                log.error("the M2 capture process did not end after its recording; terminating it")
-                proc.terminate()
-                proc.join(5.0)
-        if done is not None:
-            return CaptureResult(done["sidecar"], done["error"], proc.exitcode, done["stats"], done.get("written_s", []))
-        return CaptureResult(_sidecar_on_disk(path), f"{failure} (exit code {proc.exitcode}); the rows written up to then are kept",
-                             proc.exitcode)
+        end = run_in_child(
+            _capture_child, spec, stop_event=stop_event, on_message=lambda m: self._forward(*m[1:]), started=self.started,
+            start_timeout_s=self.start_timeout_s, name="m2-capture", on_pid=lambda pid: setattr(self, "pid", pid),
+        )
+        if end.result is not None:
+            done = end.result
+            return CaptureResult(done["sidecar"], done["error"], end.exit_code, done["stats"], done["written_s"])
+        return CaptureResult(_sidecar_on_disk(path), f"{end.error}; the rows written up to then are kept", end.exit_code)
 
     def _forward(self, data: bytes | None, frame: ArFrame) -> None:
         if data is not None and self.server is not None:
@@ -219,27 +181,22 @@ def _sidecar_on_disk(path: Path) -> dict[str, Any]:
         return {}
 
 
-# -- the child -------------------------------------------------------------------------------------
+# -- the capture process ---------------------------------------------------------------------------
 class _NewestFrameSender:
-    """The child's link to the parent: the solver hands over each solved frame, a thread sends the newest.
+    """The child's side of the stream: the solver hands over each solved frame, a thread sends the newest.
 
     Stands in for the :class:`~study.ar.server.HeadsetServer` of an in-process loop (``publish``),
     so the loop is the same code; a parent that is slow to read only makes older frames be skipped.
-    A parent that is gone (the pipe broke) calls ``on_parent_gone``: the recording is closed as cut
-    and the tracker released rather than recording on for nobody.
     """
 
-    def __init__(self, conn: Any, stream: bool, on_parent_gone: Callable[[], None]) -> None:
-        self._conn = conn
-        self._on_parent_gone = on_parent_gone
-        self.parent_gone = False
+    def __init__(self, link: ChildLink, stream: bool) -> None:
+        self._link = link
         self._stream = stream
         self._data: bytes | None = None
         self._slot: tuple[bytes | None, ArFrame] | None = None
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._closed = False
-        self._send_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="m2-to-console", daemon=True)
         self._thread.start()
 
@@ -253,16 +210,6 @@ class _NewestFrameSender:
             self._data = None
         self._wake.set()
 
-    def send(self, message: tuple[Any, ...]) -> None:
-        with self._send_lock:
-            try:
-                self._conn.send(message)
-            except (OSError, ValueError):  # the console is gone: close the recording, release the tracker
-                if not self.parent_gone:
-                    self.parent_gone = True
-                    log.warning("the console process is gone; closing the recording")
-                    self._on_parent_gone()
-
     def _run(self) -> None:
         while not self._closed:
             self._wake.wait(0.2)
@@ -270,7 +217,7 @@ class _NewestFrameSender:
             with self._lock:
                 slot, self._slot = self._slot, None
             if slot is not None:
-                self.send(("frame", *slot))
+                self._link.send(("frame", *slot))
 
     def close(self) -> None:
         self._closed = True
@@ -278,22 +225,19 @@ class _NewestFrameSender:
         self._thread.join(2.0)
 
 
-def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
-    """Entry point of the capture process: connect, record, report, exit."""
-    logging.basicConfig(level=spec.get("log_level", logging.WARNING), format="capture %(levelname)s %(name)s: %(message)s")
+def _capture_child(spec: dict[str, Any], link: ChildLink) -> dict[str, Any]:
+    """The capture process: connect, record, report."""
     from study.ar.live import finish_live_recording, live_loop_for, open_live_recording
     from study.devices.polaris import PolarisTracker
     from study.devices.scheduling import realtime_scheduling
 
     realtime = bool(spec["realtime"]) and realtime_scheduling(True)
     meta = {**spec["meta"], "capture": f"own process, {'SCHED_FIFO' if realtime else 'normal scheduling'}"}
-    def console_gone() -> None:  # a cut recording: `study resume` must not count it
-        loop.stop_recording(clean=False, reason="interrupted: the console process is gone")
-        stop.set()
-
-    sender = _NewestFrameSender(conn, spec["stream"], console_gone)
+    sender = _NewestFrameSender(link, spec["stream"])
     tracker = PolarisTracker(spec["config"])
     loop = live_loop_for(tracker, spec["protocol"], spec["calibration"], sender, on_frame=sender.on_frame)  # type: ignore[arg-type]
+    # a console that dies leaves a cut recording: `study resume` must not count it
+    link.on_parent_gone = lambda: loop.stop_recording(clean=False, reason="interrupted: the console process is gone")
     written: list[float] = []
     sidecar: dict[str, Any] = {}
     error: str | None = None
@@ -301,13 +245,14 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
         recorder = open_live_recording(loop, spec["path"], meta, n_frames=spec["n_frames"])
         if spec["keep_timing"]:
             recorder.written_s = written
-        sender.send(("started",))
-        sidecar = finish_live_recording(loop, spec["path"], stop_event=stop, duration_s=spec["duration_s"])
+        link.started()
+        sidecar = finish_live_recording(loop, spec["path"], stop_event=link.stop, duration_s=spec["duration_s"])
     except BaseException as exc:  # noqa: BLE001 - every end is reported to the parent
         error = f"{type(exc).__name__}: {exc}"
         sidecar = loop.stop_recording(clean=False, reason=f"failed: {error}") or _sidecar_on_disk(Path(spec["path"]))
     finally:
         loop.stop()
+        sender.close()
     if error is None and loop.error is not None:
         error = f"{type(loop.error).__name__}: {loop.error}"
     stats = {
@@ -320,6 +265,4 @@ def _child_main(spec: dict[str, Any], conn: Any, stop: Any) -> None:
         "crc_errors": tracker.crc_errors,
         "realtime": realtime,
     }
-    sender.close()
-    sender.send(("done", {"sidecar": sidecar, "error": error, "stats": stats, "written_s": written}))
-    conn.close()
+    return {"sidecar": sidecar, "error": error, "stats": stats, "written_s": written}

@@ -166,21 +166,23 @@ class FriDemos:
     """An M1 ``record_demo`` provider for the robot: kinesthetic recording over FRI until the operator stops.
 
     :func:`study.devices.fri.recorder.record_robot_demo` in gravity compensation on the remote port,
+    in a process of its own (:func:`~study.devices.fri.recorder.record_robot_demo_in_child`, under
+    ``SCHED_FIFO`` where the OS allows it), so that the console's work never makes an FRI answer late;
     with the request's stop event; ``max_seconds`` is a safety limit.  A recording that does not end
     cleanly (the KRC's quality dropped, the link was lost) raises :class:`~study.errors.DeviceError`
     with the recorder's reason, so the runner flags it and the repetition can be recorded again.
     """
 
-    def __init__(self, port: int, *, max_seconds: float = 300.0, realtime: bool = False) -> None:
+    def __init__(self, port: int, *, max_seconds: float = 300.0, realtime: bool = True) -> None:
         self.port = int(port)
         self.max_seconds = float(max_seconds)
         self.realtime = realtime
         self.latest = None
 
     def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
-        from study.devices.fri.recorder import record_robot_demo
+        from study.devices.fri.recorder import record_robot_demo_in_child
 
-        summary = record_robot_demo(
+        summary = record_robot_demo_in_child(
             request.path, port=self.port, seconds=self.max_seconds, protocol=request.protocol, modality=request.modality.id,
             mode="gravity_compensation", synthetic=bool(request.participant.synthetic),
             extra_meta={**request.sidecar, "calibration": "none"}, stop_event=request.stop_event, realtime=self.realtime,

@@ -32,6 +32,20 @@ def _request(tmp_path, proto, k, stop):
                        {"participant_id": "sub-01", "modality": "M2", "repetition": 1, "synthetic": True})
 
 
+def _once_recording(rec, seconds, action):
+    """Run ``action`` ``seconds`` after the recorder's capture process has connected the tracker."""
+
+    def run():
+        deadline = time.monotonic() + 30.0
+        while rec.capture is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        rec.capture.started.wait(30.0)
+        time.sleep(seconds)
+        action()
+
+    threading.Thread(target=run, daemon=True).start()
+
+
 @pytest.mark.timeout(60)
 def test_m2_over_capi_stops_on_request_and_flags_a_dead_tracker(tmp_path, short_protocol):
     proto = short_protocol
@@ -42,7 +56,7 @@ def test_m2_over_capi_stops_on_request_and_flags_a_dead_tracker(tmp_path, short_
         truth = ArCalibration.from_rig(rig_for_model("vega"))
         rec = TrackerLiveDemos(config, calibration=truth)
         stop = threading.Event()
-        threading.Timer(1.5, stop.set).start()
+        _once_recording(rec, 1.5, stop.set)
         out = rec(_request(tmp_path, proto, 1, stop))
         table = read_demo(tmp_path / "sub-01" / "M2" / "demo-1.tsv", strict=True)
         assert table.clean_stop and out["clean_stop"]
@@ -58,7 +72,8 @@ def test_m2_over_capi_stops_on_request_and_flags_a_dead_tracker(tmp_path, short_
 
         # the tracker dies mid-demonstration: the recording keeps its rows, flagged, and the error is raised
         stop2 = threading.Event()
-        threading.Timer(1.0, sim.kill).start()
+        rec.capture = None
+        _once_recording(rec, 1.0, sim.kill)
         t0 = time.monotonic()
         with pytest.raises(DeviceError, match="tracker stopped"):
             rec(_request(tmp_path, proto, 2, stop2))
@@ -100,12 +115,30 @@ def test_m1_over_fri_stops_on_request(tmp_path, short_protocol):
     req = DemoRequest(tmp_path, person, proto, proto.modality("M1"), 1, 1, path, stop, tmp_path / "sub-01" / "calibration.json",
                       {"participant_id": "sub-01", "modality": "M1", "repetition": 1, "synthetic": True})
     traits = ParticipantTraits.sample(np.random.default_rng(2))
+    def stop_once_recording():  # the recorder starts in a process of its own: time from its first row
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not (path.exists() and len(path.read_text().splitlines()) > 1):
+            time.sleep(0.02)
+        time.sleep(1.5)
+        stop.set()
+
     with KrcProcess(port, cycle_ms=2.0, traits=traits, seed=2, max_seconds=30.0):
-        threading.Timer(1.5, stop.set).start()
+        threading.Thread(target=stop_once_recording, daemon=True).start()
         FriDemos(port)(req)
     table = read_demo(path, strict=True)
     assert table.clean_stop and table.meta["stop_reason"] == "stopped by the operator"
-    assert "FRI" in table.meta["source_device"]
+    assert "FRI" in table.meta["source_device"] and table.meta["capture"].startswith("own process")
     assert 200 <= len(table.data) <= 1000  # about 1.5 s at a 2 ms cycle, from the first CMD cycle
     q = np.column_stack([table.column(f"q{i}_rad") for i in range(1, 8)])
     assert np.all(np.isfinite(q))
+
+
+def test_m1_recorder_process_without_a_krc_raises_what_went_wrong(tmp_path, short_protocol):
+    from study.devices.fri.recorder import record_robot_demo_in_child
+    from study.sim.krc.process import free_udp_port
+
+    path = tmp_path / "demo-1.tsv"
+    t0 = time.monotonic()
+    with pytest.raises(DeviceError, match="FRI recorder process failed: FriTimeoutError: no FRI measurement packet .* the KRC"):
+        record_robot_demo_in_child(path, port=free_udp_port(), seconds=5.0, protocol=short_protocol, connect_timeout_s=1.0)
+    assert time.monotonic() - t0 < 20.0

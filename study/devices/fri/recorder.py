@@ -39,7 +39,7 @@ from study.devices.scheduling import realtime_scheduling
 from study.protocol import Protocol, load_protocol
 from study.robot.kinematics import LWR4, chain_state
 
-__all__ = ["ROBOT_DEMO_COLUMNS", "RobotDemoSummary", "record_robot_demo"]
+__all__ = ["ROBOT_DEMO_COLUMNS", "RobotDemoSummary", "record_robot_demo", "record_robot_demo_in_child"]
 
 log = logging.getLogger(__name__)
 
@@ -416,3 +416,44 @@ def _leave_command_mode(remote: FriRemote, close_krc: bool, packet_timeout_s: fl
                 pass
     except FriError as exc:
         log.info("leaving command mode: %s", exc)
+
+
+def record_robot_demo_in_child(out: str | Path, *, stop_event: threading.Event | None = None, realtime: bool = True,
+                               **kwargs: Any) -> RobotDemoSummary:
+    """:func:`record_robot_demo` in a process of its own (the operator console's M1 path).
+
+    The FRI loop answers every cycle (1 ms) from a child (:func:`study.devices.child.run_in_child`),
+    so the console's painting and plots cannot make an answer late; ``realtime`` asks for
+    ``SCHED_FIFO`` there (normal scheduling with a warning where the OS refuses), and the sidecar's
+    ``capture`` entry says which it got.  ``kwargs`` are :func:`record_robot_demo`'s (``remote``
+    excepted) and must pickle.  A console that dies ends the recording as cut.
+
+    Raises
+    ------
+    DeviceError
+        The recorder failed (no KRC, a broken link before the first row) or its process died; the
+        rows it wrote are kept, with the sidecar's ``clean_stop: false``.
+    """
+    from study.devices.child import run_in_child
+    from study.errors import DeviceError
+
+    if "remote" in kwargs:
+        raise ValueError("record_robot_demo_in_child opens its own FriRemote in the child; do not pass remote")
+    end = run_in_child(_record_robot_child, {"out": str(out), "realtime": realtime, **kwargs}, stop_event=stop_event,
+                       name="fri-recorder")
+    if end.result is None:
+        raise DeviceError(f"{out}: the FRI recorder process failed: {end.error}")
+    return end.result
+
+
+def _record_robot_child(spec: dict[str, Any], link: Any) -> RobotDemoSummary:
+    from study.devices.child import mark_cut
+
+    out = spec.pop("out")
+    rt = bool(spec.pop("realtime")) and realtime_scheduling(True)
+    extra = {**(spec.pop("extra_meta", None) or {}), "capture": f"own process, {'SCHED_FIFO' if rt else 'normal scheduling'}"}
+    summary = record_robot_demo(out, stop_event=link.stop, extra_meta=extra, **spec)
+    if link.parent_gone:
+        mark_cut(out)
+        summary.clean_stop, summary.stop_reason = False, "interrupted: the console process is gone"
+    return summary
