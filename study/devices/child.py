@@ -120,7 +120,7 @@ def run_in_child(
     on_message: Callable[[tuple[Any, ...]], None] | None = None,
     started: threading.Event | None = None,
     start_timeout_s: float | None = None,
-    name: str = "recorder",
+    name: str = "recorder",  # for messages and the process title: "the <name> process ..."
     on_pid: Callable[[int], None] | None = None,
 ) -> ChildEnd:
     """Run ``target(spec, link)`` in a spawned child and wait for it to end.
@@ -158,7 +158,7 @@ def run_in_child(
         on_pid(proc.pid)
     is_started = False
     done: tuple[Any, str | None] | None = None
-    failure = "the child process ended without reporting"
+    failure = f"the {name} process ended without reporting"
     t0 = time.monotonic()
     try:
         while True:
@@ -167,7 +167,7 @@ def run_in_child(
             if start_timeout_s is not None and not is_started and time.monotonic() - t0 > start_timeout_s:
                 stop.set()
                 proc.terminate()
-                failure = f"the child process did not connect its device within {start_timeout_s:.0f} s (terminated)"
+                failure = f"the {name} process did not connect its device within {start_timeout_s:.0f} s (terminated)"
                 break
             try:
                 if not receive.poll(0.05):

@@ -143,7 +143,7 @@ def test_a_killed_capture_process_keeps_its_rows_and_says_so(tmp_path, proto):
         killer.join(5.0)
     assert time.monotonic() - t0 < 30.0
     assert result.exit_code == -signal.SIGKILL
-    assert "ended without closing the recording" in result.error
+    assert "m2-capture process ended without reporting (exit code -9)" in result.error
     side = read_json(sidecar_path(tmp_path / "demo-1.tsv"))
     assert side["clean_stop"] is False and result.sidecar["clean_stop"] is False
     table = read_demo(tmp_path / "demo-1.tsv")  # readable up to the kill
