@@ -130,17 +130,21 @@ def test_in_real_time_through_the_capture_process_every_frame_equals_the_scenari
     with HeadsetServer(0) as server:
         session = M2CapiSession(traits=TRAITS, seed=3, contour_fraction=0.08, realtime=True, server=server, transport=transport)
         with session:
-            summary = session.record(tmp_path / "demo-1.tsv", calibration_path=calibration, demo_seed=101, repetition=1,
-                                     meta={"modality": "M2"})
+            summaries = [session.record(tmp_path / f"demo-{k}.tsv", calibration_path=calibration, demo_seed=100 + k, repetition=k,
+                                        meta={"modality": "M2"}) for k in (1, 2)]  # a new connection for each
             scenario = TrackerScenario(session.scenario)
             capture = session.capture
         assert session.server is server
         socket.create_connection(("127.0.0.1", server.port), timeout=2.0).close()  # the console's server outlives the session
         published = server.stats().frames_published
     assert capture.pid not in (None, os.getpid())  # recorded in a process of its own
-    table, n_missing = _check_rows_against_the_scenario(tmp_path / "demo-1.tsv", scenario, SessionDemo(101, 1), rig, 20.0)
-    assert summary["n_rows"] == summary["n_frames_planned"] == len(table.data) and not summary["stopped_early"]
-    assert table.meta["stop_reason"] == "stopped: end of the demonstration" and table.meta["clean_stop"]
-    assert "wall clock" in table.meta["source_device"] and table.meta["capi_simulation"]["clock"] == "wall"
-    assert summary["wall_s"] >= summary["duration_s"]  # real time
-    assert published >= 0.9 * len(table.data)  # the solved frames came back to the console's server
+    rows = 0
+    for k, summary in zip((1, 2), summaries):
+        table, n_missing = _check_rows_against_the_scenario(tmp_path / f"demo-{k}.tsv", scenario, SessionDemo(100 + k, k), rig, 20.0)
+        assert summary["n_rows"] == summary["n_frames_planned"] == len(table.data) and not summary["stopped_early"]
+        assert summary["n_invalid"] == n_missing < 0.5 * len(table.data)
+        assert table.meta["stop_reason"] == "stopped: end of the demonstration" and table.meta["clean_stop"]
+        assert "wall clock" in table.meta["source_device"] and table.meta["capi_simulation"]["clock"] == "wall"
+        assert summary["wall_s"] >= summary["duration_s"]  # real time
+        rows += len(table.data)
+    assert published >= 0.9 * rows  # the solved frames came back to the console's server

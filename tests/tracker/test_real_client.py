@@ -76,6 +76,22 @@ def test_real_client_over_pty_reads_the_scripted_poses(simulator, roms):
     assert seen["ok"] == 20
 
 
+def test_a_second_serial_client_reads_both_tools_again(simulator, roms):
+    # ndicapi sends no BREAK, so the second client finds the device as the first left it: its INIT
+    # must free the old handles, or its own tools count after them and read as MISSING
+    config = ScenarioConfig(model="vicra", seed=4)
+    sim = simulator(config, "pty")
+    for _ in range(2):
+        tracker = NDITracker({"tracker type": "polaris", "serial port": sim.pty_name,
+                              "romfiles": [str(p) for p in roms], "use quaternions": True})
+        try:
+            tracker.start_tracking()
+            seen = _read_and_compare(tracker, TrackerScenario(config), 6, q_tol=1e-6)
+        finally:
+            tracker.close()
+        assert seen["ok"] == 6
+
+
 def test_simulator_reports_occlusion_as_missing_to_the_real_client(simulator, roms):
     # the probe is occluded for the first 30 s of the simulator's clock: the client sees MISSING
     config = ScenarioConfig(model="vega", seed=5, occlusions_s=((0.0, 30.0),))

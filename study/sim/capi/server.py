@@ -209,8 +209,12 @@ class CapiDevice:
 
     # ------------------------------------------------------------------ commands
     def _cmd_init(self, params: str) -> bytes:
+        # INIT frees the port handles: the simulator serves one client at a time, and a serial client
+        # that reconnects without a BREAK (ndicapi sends none) would otherwise find the last client's
+        # handles still allocated and enabled, its own tools counted after them
         self.initialised = True
         self.tracking = False
+        self.handles.clear()
         return self._okay()
 
     def _cmd_reset(self, params: str) -> bytes:
