@@ -198,7 +198,14 @@ def drive_simulated_participant(window: MainWindow, out: Path | None = None, *, 
             else:
                 _click(w.tlx.sim_button, 'simulated questionnaire')
                 wait_until(lambda: not bridge.busy, timeout_s, "the simulated questionnaire")
+    failures: list[str] = []
+    bridge.job_failed.connect(lambda name, message: failures.append(f"{name}: {message}"))
+    attempts: dict[str, int] = {}
     while bridge.state in (SessionState.LEARNING, SessionState.REPRODUCTION):
+        step_id = bridge.runner.step.id
+        attempts[step_id] = attempts.get(step_id, 0) + 1
+        if attempts[step_id] > 3:  # an operator would stop retrying and look at the data
+            raise StudyError(f"console: {step_id} failed three times; last: {failures[-1] if failures else 'no message'}")
         w.show_page("Learning & reproduction")
         _click(w.learning.run_button, 'learning / reproduction')
         wait_until(lambda: not bridge.busy, timeout_s, "learning / reproduction")

@@ -90,6 +90,7 @@ class HologramWidget(QtWidgets.QWidget):
         self.view.opts["distance"] = 1600.0
         self.status_label = QtWidgets.QLabel("no stream")
         self.status_label.setAlignment(QtCore.Qt.AlignmentFlag.AlignLeft | QtCore.Qt.AlignmentFlag.AlignVCenter)
+        self.status_label.setWordWrap(True)  # the whole ArState line (status, frame, residuals) on a narrow panel
         self.status_label.setStyleSheet("QLabel { padding: 4px; font-weight: bold; }")
         layout = QtWidgets.QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
