@@ -24,6 +24,7 @@ from typing import Any
 
 from study.ar.feasibility import PROBE_MISSING, ArFrame, RcmEvaluator
 from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scene_transforms_mm
+from study.ar.recorder import feasibility_summary
 from study.ar.server import HeadsetServer
 from study.data import JOINT_COLUMNS
 from study.devices.base import PoseFrame
@@ -82,11 +83,4 @@ class ArColumns:
 
     def summary(self) -> dict[str, Any]:
         """Feasibility counts, in the form :class:`~study.ar.recorder.M2Recorder` puts in the sidecar."""
-        evaluated = sum(n for s, n in self.counts.items() if s != PROBE_MISSING)
-        feasible = self.counts.get("feasible", 0)
-        return {
-            "n_feasible": feasible,
-            "n_evaluated": evaluated,
-            "fraction_feasible": (feasible / evaluated) if evaluated else None,
-            "by_status": dict(sorted(self.counts.items())),
-        }
+        return feasibility_summary(self.counts)

@@ -215,6 +215,23 @@ class LiveLoop:
         return rec.close(clean=clean, reason=reason)
 
     # -- threads ---------------------------------------------------------------------------------
+    def _read(self, consecutive_bad: int) -> tuple[list[PoseFrame] | None, int]:
+        """One read of the source, and the count of corrupted replies in a row.
+
+        A reply that fails its CRC costs only that frame (None, counted in ``stats.read_errors``);
+        :data:`MAX_CONSECUTIVE_BAD_REPLIES` in a row count as a lost tracker (DeviceError).
+        """
+        assert self.source is not None
+        try:
+            return self.source.read(self.read_timeout_s), 0
+        except CapiCrcError as exc:
+            consecutive_bad += 1
+            self.stats.read_errors += 1
+            if consecutive_bad >= MAX_CONSECUTIVE_BAD_REPLIES:
+                raise DeviceError(f"{consecutive_bad} corrupted tracker replies in a row (last: {exc})") from exc
+            log.warning("tracker frame lost: %s", exc)
+            return None, consecutive_bad
+
     def _probe_of(self, frames: list[PoseFrame]) -> PoseFrame | None:
         for f in frames:
             if f.tool_id == self.probe_tool:
@@ -225,16 +242,9 @@ class LiveLoop:
         consecutive_bad = 0
         try:
             while not self._stop.is_set():
-                try:
-                    frames = self.source.read(self.read_timeout_s)
-                except CapiCrcError as exc:  # one corrupted reply: that frame is lost, the link is not
-                    consecutive_bad += 1
-                    self.stats.read_errors += 1
-                    if consecutive_bad >= MAX_CONSECUTIVE_BAD_REPLIES:
-                        raise DeviceError(f"{consecutive_bad} corrupted tracker replies in a row (last: {exc})") from exc
-                    log.warning("tracker frame lost: %s", exc)
+                frames, consecutive_bad = self._read(consecutive_bad)
+                if frames is None:
                     continue
-                consecutive_bad = 0
                 probe = self._probe_of(frames)
                 if probe is None:
                     if not frames:
@@ -483,13 +493,9 @@ def finish_live_recording(
             break
     if loop.error is not None:
         side = loop.stop_recording(clean=False, reason=f"device lost: {loop.error}")
-        if side is None:  # the solver thread already closed it
-            from study.data import read_json, sidecar_path
-
-            side = read_json(sidecar_path(path))
-        return side
-    side = loop.stop_recording(reason=reason)
-    if side is None:  # closed elsewhere meanwhile (the capture process's console went away)
+    else:
+        side = loop.stop_recording(reason=reason)
+    if side is None:  # closed meanwhile: by the solver thread after a device loss, or as cut (the console went away)
         from study.data import read_json, sidecar_path
 
         side = read_json(sidecar_path(path))
@@ -586,17 +592,8 @@ def record_stepped(
         first: int | None = None
         bad = 0
         while stop_event is None or not stop_event.is_set():
-            try:
-                frames = source.read(loop.read_timeout_s)
-            except CapiCrcError as exc:  # that frame is lost, the link is not
-                bad += 1
-                loop.stats.read_errors += 1
-                if bad >= MAX_CONSECUTIVE_BAD_REPLIES:
-                    raise DeviceError(f"{bad} corrupted tracker replies in a row (last: {exc})") from exc
-                log.warning("tracker frame lost: %s", exc)
-                continue
-            bad = 0
-            if not frames:
+            frames, bad = loop._read(bad)
+            if not frames:  # a corrupted reply (that frame is lost, the link is not), or nothing
                 continue
             probe = loop._probe_of(frames)
             number = frames[0].frame_number if probe is None else probe.frame_number

@@ -18,17 +18,33 @@ from typing import Any
 
 import numpy as np
 
-from study.ar.feasibility import ArFrame
+from study.ar.feasibility import PROBE_MISSING, ArFrame
 from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS, DemoWriter
 from study.geometry import quaternion_from_matrix
 
-__all__ = ["M2_COLUMNS", "M2Recorder"]
+__all__ = ["M2_COLUMNS", "M2Recorder", "feasibility_summary"]
 
 M2_COLUMNS = (
     "t_s", "x_mm", "y_mm", "z_mm", "valid", "frame", *QUATERNION_COLUMNS, *JOINT_COLUMNS, "feasible",
     "tip_error_mm", "rcm_error_mm", "probe_rcm_mm", "host_time_s", "quality",
 )  # fmt: skip
 NOT_EVALUATED = "not_evaluated"
+
+
+def feasibility_summary(counts: Counter[str]) -> dict[str, Any]:
+    """``{"n_feasible", "n_evaluated", "fraction_feasible", "by_status"}`` from per-status row counts.
+
+    ``n_evaluated`` counts the rows whose frame was solved with the probe visible (not
+    ``not_evaluated``, not ``probe_missing``); ``fraction_feasible`` is over those.
+    """
+    evaluated = sum(n for s, n in counts.items() if s not in (NOT_EVALUATED, PROBE_MISSING))
+    feasible = counts.get("feasible", 0)
+    return {
+        "n_feasible": feasible,
+        "n_evaluated": evaluated,
+        "fraction_feasible": (feasible / evaluated) if evaluated else None,
+        "by_status": dict(sorted(counts.items())),
+    }
 
 
 class M2Recorder:
@@ -122,14 +138,7 @@ class M2Recorder:
 
         ``fraction_feasible`` is over the evaluated samples with the probe visible.
         """
-        evaluated = sum(n for s, n in self.counts.items() if s not in (NOT_EVALUATED, "probe_missing"))
-        feasible = self.counts.get("feasible", 0)
-        return {
-            "n_feasible": feasible,
-            "n_evaluated": evaluated,
-            "fraction_feasible": (feasible / evaluated) if evaluated else None,
-            "by_status": dict(sorted(self.counts.items())),
-        }
+        return feasibility_summary(self.counts)
 
     def close(self, *, clean: bool = True, reason: str = "stopped") -> dict[str, Any]:
         """Finalise the sidecar (with the feasibility summary) and return it."""

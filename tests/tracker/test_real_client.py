@@ -62,11 +62,14 @@ def test_real_client_over_tcp_reads_the_scripted_poses(simulator, roms):
     assert seen["ok"] == 40
 
 
+def _serial_client(sim, roms) -> NDITracker:
+    return NDITracker({"tracker type": "polaris", "serial port": sim.pty_name, "romfiles": [str(p) for p in roms], "use quaternions": True})
+
+
 def test_real_client_over_pty_reads_the_scripted_poses(simulator, roms):
     config = ScenarioConfig(model="vicra", seed=4)
     sim = simulator(config, "pty")
-    tracker = NDITracker({"tracker type": "polaris", "serial port": sim.pty_name,
-                          "romfiles": [str(p) for p in roms], "use quaternions": True})
+    tracker = _serial_client(sim, roms)
     try:
         assert tracker._capture_string == "BX:0801"  # a Vicra answers BX
         tracker.start_tracking()
@@ -82,8 +85,7 @@ def test_a_second_serial_client_reads_both_tools_again(simulator, roms):
     config = ScenarioConfig(model="vicra", seed=4)
     sim = simulator(config, "pty")
     for _ in range(2):
-        tracker = NDITracker({"tracker type": "polaris", "serial port": sim.pty_name,
-                              "romfiles": [str(p) for p in roms], "use quaternions": True})
+        tracker = _serial_client(sim, roms)
         try:
             tracker.start_tracking()
             seen = _read_and_compare(tracker, TrackerScenario(config), 6, q_tol=1e-6)

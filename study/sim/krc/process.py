@@ -37,6 +37,16 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _terminate(proc: subprocess.Popen, timeout_s: float) -> None:
+    """SIGTERM (the process still writes its report), SIGKILL if it has not ended within ``timeout_s``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=timeout_s)
+
+
 class KrcProcess:
     """A virtual KRC child process sending to ``127.0.0.1:remote_port``.
 
@@ -144,12 +154,7 @@ class KrcProcess:
         if self.proc is None:
             raise DeviceError("the virtual KRC was never started")
         if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=timeout_s)
+            _terminate(self.proc, timeout_s)
         return self._collect()
 
     def _collect(self) -> dict[str, Any]:
@@ -316,16 +321,11 @@ class KrcServer:
             except OSError:
                 pass
         if terminate and self.proc.poll() is None:
-            self.proc.terminate()
+            _terminate(self.proc, timeout_s)
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=timeout_s)
+            _terminate(self.proc, timeout_s)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         if self._stderr is not None:
