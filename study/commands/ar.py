@@ -72,6 +72,7 @@ def _run_stream(args: argparse.Namespace) -> int:
     from study.ar import ArCalibration, ArStream
     from study.devices.polaris import PolarisConfig, PolarisTracker
     from study.sim.capi.scenario import rig_for_model
+    from study.sim.sources import rig_calibration
 
     proto = load_protocol(args.protocol)
     kind, where, tcp_port = _parse_tracker(args.tracker)
@@ -95,7 +96,7 @@ def _run_stream(args: argparse.Namespace) -> int:
         if args.calibration is not None:
             calibration = ArCalibration.from_file(args.calibration)
         else:
-            calibration = ArCalibration.from_rig(rig_for_model(model))
+            calibration = rig_calibration(rig_for_model(model))
             print(f"no --calibration: using the simulated rig's ground truth (Polaris {model.title()} placement); "
                   "for the real rig pass calibration.json")
         units = args.units or proto.headset.units
@@ -105,44 +106,42 @@ def _run_stream(args: argparse.Namespace) -> int:
         try:
             print(f"streaming {config.describe()} to OpenIGTLink {stream.server.bind_address}:{stream.port} (units {units}); Ctrl-C stops")
             if args.record is not None:
-                stream.loop.start_recording(
-                    args.record,
-                    {"modality": "M2", "source_device": config.describe(), "rate_hz": rate,
-                     "calibration": calibration.source, "synthetic": sim is not None},
-                )  # fmt: skip
+                stream.open_recording(args.record, {"source_device": config.describe(), "synthetic": sim is not None})
                 print(f"recording to {args.record}")
-            _report_until_done(stream.loop, stream.server, args.duration)
+            _report_until_done(stream, args.duration)
         except KeyboardInterrupt:
             print("stopping")
         finally:
             if args.record is not None:
-                side = stream.loop.stop_recording()
+                result = stream.close_recording()
+                side = result.sidecar if result is not None else None
             stream.stop()
         if side is not None:
             f = side.get("feasibility", {})
             print(f"recorded {side['n_rows']} rows to {args.record}; feasible {f.get('n_feasible')} of {f.get('n_evaluated')} solved")
-        if stream.loop.error is not None:
-            raise StudyError(f"the tracker stopped: {stream.loop.error}")
+        if stream.pipeline.error is not None:
+            raise StudyError(f"the tracker stopped: {stream.pipeline.error}")
     finally:
         if sim is not None:
             sim.stop()
     return 0
 
 
-def _report_until_done(loop, server, duration_s: float | None) -> None:
+def _report_until_done(stream, duration_s: float | None) -> None:
     start = time.monotonic()
     last = 0
-    while loop.running:
+    while stream.pipeline.running:
         if duration_s is not None and time.monotonic() - start >= duration_s:
             return
         time.sleep(0.2)
         now = int(time.monotonic() - start)
         if now != last:
             last = now
-            st = loop.stats
-            latest = loop.latest.status if loop.latest is not None else "-"
+            st = stream.stage.stats
+            latest = stream.stage.latest.status if stream.stage.latest is not None else "-"
             pct = 100.0 * st.frames_feasible / st.frames_solved if st.frames_solved else 0.0
-            print(f"t={now:4d} s  frames {st.frames_received}  feasible {pct:5.1f} %  clients {server.n_clients}  now: {latest}", flush=True)
+            print(f"t={now:4d} s  frames {stream.pipeline.stats.frames_received}  feasible {pct:5.1f} %  "
+                  f"clients {stream.server.n_clients}  now: {latest}", flush=True)
 
 
 def _run_hologram(args: argparse.Namespace) -> int:

@@ -2,7 +2,7 @@
 
 Enrols N simulated participants (pseudonyms, demographics like the paper's, counterbalanced modality
 order) and runs every stage of each one's session with the session runner and the simulated
-providers (``study.session.SimulatedStudy``), showing progress on stderr, then writes the study
+providers (``study.sim.study.SimulatedStudy``), showing progress on stderr, then writes the study
 report (``analysis.report.build_report``) into ``<out>/report/``.  Everything it writes is marked
 synthetic.
 """
@@ -22,12 +22,11 @@ from study.session import (
     SessionEvent,
     SessionRunner,
     SessionState,
-    SimulatedStudy,
     StageProviders,
-    review_by_occlusion,
     run_headless,
 )
-from study.session.simulated import DEMO_FRI_CYCLE_MS, RIGS
+from study.sim.study import SimulatedStudy, review_by_occlusion
+from study.sim.study import DEMO_FRI_CYCLE_MS, RIGS
 
 DEFAULT_OUT = Path("study-output")
 
@@ -94,7 +93,7 @@ def run_demo(
         ``model``: M1 from the participant model (no device protocol).
     fri_cycle_ms : float, optional
         FRI cycle of the lock-step M1 recordings (default
-        :data:`~study.session.simulated.DEMO_FRI_CYCLE_MS`).
+        :data:`~study.sim.study.DEMO_FRI_CYCLE_MS`).
     realtime_devices : bool
         Record M1 over FRI in real time at the protocol's cycle.
 

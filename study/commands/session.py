@@ -17,11 +17,10 @@ from study.session import (
     SessionError,
     SessionEvent,
     SessionRunner,
-    SimulatedStudy,
     StageProviders,
-    review_by_occlusion,
     run_headless,
 )
+from study.sim.study import SimulatedStudy, review_by_occlusion
 from study.data import Participant
 
 DEFAULT_ROOT = Path("participants")
@@ -125,7 +124,7 @@ def _providers(args: argparse.Namespace, runner_participant: Participant, proto)
         )
     if args.time_scale is not None and not args.time_scale > 0:
         raise SessionError(f"--time-scale must be a positive factor (1 = real time), got {args.time_scale}")
-    sim = SimulatedStudy(proto, seed=args.seed, time_scale=args.time_scale, robot_over_fri=args.robot_over_fri)
+    sim = SimulatedStudy(proto, seed=args.seed, time_scale=args.time_scale, realtime_devices=args.robot_over_fri)
     return sim.providers(), sim
 
 

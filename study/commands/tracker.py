@@ -125,7 +125,7 @@ def _sim_tracker(args: argparse.Namespace) -> int:
 
 def _record_tracker(args: argparse.Namespace) -> int:
     from study.devices.polaris import PolarisConfig, PolarisTracker
-    from study.devices.tracker_recorder import record_tracker_demo, resolve_calibration
+    from study.recording import Clock, Pipeline, PoseRows, resolve_calibration
     from study.protocol import load_protocol
 
     protocol = load_protocol(args.protocol)
@@ -159,19 +159,25 @@ def _record_tracker(args: argparse.Namespace) -> int:
     print(f"recording to {args.out}" + (f" for {args.seconds:g} s" if args.seconds else " until Ctrl-C"))
     sys.stdout.flush()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    summary = record_tracker_demo(
-        source,
-        args.out,
-        seconds=args.seconds,
-        stop_event=stop,
-        calibration=calibration,
-        meta={"modality": args.modality, "synthetic": bool(args.synthetic), "calibration": calibration_name},
-        on_frames=outlet.push if outlet is not None else None,
-    )
-    p50, p99 = summary.latency_percentiles_ms()
-    print(f"{summary.n_rows} rows ({summary.n_invalid} invalid), {summary.frames_dropped} frames dropped, "
-          f"{summary.duration_s:.2f} s, frame {summary.frame}; reception to disk p50 {p50:.2f} ms, p99 {p99:.2f} ms")
-    if not summary.clean_stop:
-        print(f"the recording was cut: {summary.stop_reason}; the rows up to the cut are kept in {summary.path}", file=sys.stderr)
+    rate = float(getattr(source, "rate_hz", 0.0) or 0.0)
+    if not rate > 0:
+        raise StudyError(f"{getattr(source, 'description', 'the source')} has no frame rate; it is needed for t_s")
+    meta = {"modality": args.modality, "synthetic": bool(args.synthetic), "calibration": calibration_name}
+    pipeline = Pipeline(source, PoseRows(calibration), clock=Clock.WALL, rate_hz=rate,
+                        on_read=outlet.push if outlet is not None else None)
+    try:
+        result = pipeline.record(args.out, meta, stop_event=stop, duration_s=args.seconds)
+    except KeyboardInterrupt:
+        stop.set()
+        result = pipeline.close_recording(reason="stopped (interrupted by the operator)")
+        pipeline.stop()
+        if result is None:
+            raise
+    latency = result.sidecar.get("receive_to_disk_ms") or {}
+    p50, p99 = (float("nan") if latency.get(k) is None else float(latency[k]) for k in ("p50", "p99"))
+    print(f"{result.n_rows} rows ({result.n_invalid} invalid), {result.frames_dropped} frames dropped, "
+          f"{result.duration_s:.2f} s, frame {result.sidecar.get('frame')}; reception to disk p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+    if not result.clean_stop:
+        print(f"the recording was cut: {result.stop_reason}; the rows up to the cut are kept in {result.path}", file=sys.stderr)
         return 3
     return 0

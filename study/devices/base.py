@@ -12,7 +12,21 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["FrameStatus", "PoseFrame", "PoseSource"]
+from study.errors import DeviceError
+
+__all__ = ["CorruptFrameError", "FrameStatus", "PoseFrame", "PoseSource", "SourceExhausted"]
+
+
+class CorruptFrameError(DeviceError):
+    """One reply from the device failed its integrity check (a CRC): that frame is lost, the link is not.
+
+    Drivers raise a subclass of it (the NDI client's ``CapiCrcError``), so the recording pipeline
+    counts lost frames without knowing which device it reads.
+    """
+
+
+class SourceExhausted(DeviceError):
+    """A finite source (a replay of recorded or simulated frames) has no more frames: a clean end."""
 
 
 class FrameStatus(str, Enum):

@@ -3,7 +3,7 @@
 A lab can run the tracker on one PC (the paper's PC-2) and the console on another, and record the
 tracker in step with its other LSL streams (eye trackers, physiology): :class:`LslPoseOutlet`
 publishes every device frame, :class:`LslPoseSource` is a :class:`~study.devices.base.PoseSource`
-over an LSL inlet, so :func:`~study.devices.tracker_recorder.record_tracker_demo` records from it
+over an LSL inlet, so the recording pipeline (:mod:`study.recording`) records from it
 unchanged.
 
 Stream layout (one stream per device, ``type = "RigidBody"``, double precision, nominal rate the

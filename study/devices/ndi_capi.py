@@ -26,6 +26,7 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum
 
+from study.devices.base import CorruptFrameError
 from study.errors import DeviceError
 
 __all__ = [
@@ -132,7 +133,7 @@ class CapiReplyError(DeviceError):
     """A reply from the tracker that cannot be used (bad CRC, truncated, malformed, or ERRORxx)."""
 
 
-class CapiCrcError(CapiReplyError):
+class CapiCrcError(CapiReplyError, CorruptFrameError):
     """The CRC of a reply (or of a command, on the device side) does not match its content."""
 
 

@@ -136,6 +136,10 @@ class PolarisConfig:
             model=t.type,
         )
 
+    def open(self) -> PolarisTracker:
+        """The driver for this tracker, not yet connected (a recipe a capture process can build)."""
+        return PolarisTracker(self)
+
     def describe(self) -> str:
         """``polaris_vicra (CAPI over serial /dev/ttyUSB0)`` or ``polaris_vega (CAPI over TCP 10.0.0.5:8765)``."""
         model = self.model or _KIND_NAMES[self.kind]

@@ -2,7 +2,8 @@
 
 The runner (:class:`SessionRunner`) is a plain model: operator actions in, events out, every
 transition in ``sub-<id>/session.jsonl``.  The work of each step comes from stage providers
-(:class:`StageProviders`): the simulated rig's (:class:`SimulatedStudy`) or the lab's devices.
+(:class:`StageProviders`): the lab's devices (:mod:`study.session.lab`) or the simulated rig's
+(:class:`study.sim.study.SimulatedStudy`, plugged in from above).
 See ``docs/session.md``.
 """
 
@@ -19,7 +20,6 @@ from study.session.providers import (
     TlxRequest,
 )
 from study.session.runner import TRANSITIONS, SessionEvent, SessionRunner, SessionState, Step, StepKind, plan_steps
-from study.session.simulated import SimulatedStudy, review_by_occlusion
 
 __all__ = [
     "TRANSITIONS",
@@ -36,7 +36,6 @@ __all__ = [
     "SessionRunner",
     "SessionState",
     "StageProviders",
-    "SimulatedStudy",
     "Step",
     "StepKind",
     "TlxRequest",
@@ -44,6 +43,5 @@ __all__ = [
     "balanced_latin_square",
     "plan_steps",
     "read_session_log",
-    "review_by_occlusion",
     "run_headless",
 ]

@@ -20,7 +20,8 @@ import pyigtl
 import pytest
 
 from study.ar.feasibility import FeasibilityLimits, RcmEvaluator
-from study.ar.live import LiveLoop
+from study.ar.stage import ArStage
+from study.recording import Clock, Pipeline
 from study.ar.messages import DEVICE_NAMES, HeadsetFrames, parse_state
 from study.ar.server import HeadsetServer
 from study.data import read_demo
@@ -96,13 +97,13 @@ def test_stream_from_the_tracker_simulator(tmp_path, proto):
         stop_churn = threading.Event()
         churned = [0]
         churner = threading.Thread(target=churn, args=(server.port, stop_churn, churned), daemon=True)
-        loop = LiveLoop(tracker, evaluator, frames, server, units="m")
+        loop = Pipeline(tracker, ArStage(evaluator, frames, server.publish, units="m"), clock=Clock.WALL)
         try:
             loop.start()
             churner.start()
-            loop.start_recording(tmp_path / "demo-1.tsv", {"modality": "M2", "source_device": tracker.description})
+            loop.open(tmp_path / "demo-1.tsv", {"modality": "M2", "source_device": tracker.description})
             time.sleep(2.5)
-            side = loop.stop_recording()
+            side = loop.close_recording().sidecar
         finally:
             stop_churn.set()
             churner.join(2.0)
@@ -170,7 +171,8 @@ def test_out_of_reach_probe_is_infeasible(tmp_path, proto):
     seen: list[str] = []
     with capi.start_simulator(scenario, port=0) as sim, HeadsetServer(port=0) as server:
         client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
-        loop = LiveLoop(tracker_for(sim, proto), evaluator, frames, server, on_frame=lambda f: seen.append(f.status))
+        stage = ArStage(evaluator, frames, server.publish, on_frame=lambda f: seen.append(f.status))
+        loop = Pipeline(tracker_for(sim, proto), stage, clock=Clock.WALL)
         try:
             loop.start()
             msg = client.wait_for_message("ArState", timeout=5.0)

@@ -1,4 +1,4 @@
-"""M2 demonstrations over the CAPI wire: simulator process -> real NDI client -> live loop -> M2 recording."""
+"""M2 demonstrations over the CAPI wire: simulator process -> real NDI client -> recording pipeline with the AR stage."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from study.ar.simulated_session import M2CapiSession, record_m2_over_capi
+from study.recording import Clock
+from study.sim.capi_session import M2CapiSession, record_m2_over_capi
 from study.calibration.chain import tip_in_base
 from study.calibration.store import save_calibration_section
 from study.data import JOINT_COLUMNS, read_demo
@@ -128,16 +129,16 @@ def test_in_real_time_through_the_capture_process_every_frame_equals_the_scenari
     from study.ar.server import HeadsetServer
 
     with HeadsetServer(0) as server:
-        session = M2CapiSession(traits=TRAITS, seed=3, contour_fraction=0.08, realtime=True, server=server, transport=transport)
+        session = M2CapiSession(traits=TRAITS, seed=3, contour_fraction=0.08, clock=Clock.WALL, server=server, transport=transport)
         with session:
             summaries = [session.record(tmp_path / f"demo-{k}.tsv", calibration_path=calibration, demo_seed=100 + k, repetition=k,
                                         meta={"modality": "M2"}) for k in (1, 2)]  # a new connection for each
             scenario = TrackerScenario(session.scenario)
-            capture = session.capture
+            capture_pid = session.capture_pid
         assert session.server is server
         socket.create_connection(("127.0.0.1", server.port), timeout=2.0).close()  # the console's server outlives the session
         published = server.stats().frames_published
-    assert capture.pid not in (None, os.getpid())  # recorded in a process of its own
+    assert capture_pid not in (None, os.getpid())  # recorded in a process of its own
     rows = 0
     for k, summary in zip((1, 2), summaries):
         table, n_missing = _check_rows_against_the_scenario(tmp_path / f"demo-{k}.tsv", scenario, SessionDemo(100 + k, k), rig, 20.0)

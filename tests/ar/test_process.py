@@ -1,4 +1,4 @@
-"""The M2 live loop in its own process (study.ar.process) against the CAPI simulator process over TCP.
+"""The M2 recording in a capture process of its own (study.recording, Placement.CHILD) against the CAPI simulator over TCP.
 
 References: the scenario's ground truth per frame number (TrackerScenario), an independent pyigtl
 client for the stream, the rows on disk, and the same loop run in this process as the control that
@@ -18,13 +18,35 @@ import numpy as np
 import pytest
 import pyigtl
 
-from study.ar.live import ArCalibration, live_loop_for, run_live_demo
-from study.ar.process import LiveLoopProcess
 from study.ar.server import HeadsetServer
+from study.ar.stage import ArStageSpec
 from study.data import read_demo, read_json, sidecar_path
-from study.devices.polaris import PolarisConfig, PolarisTracker
+from study.devices.polaris import PolarisConfig
+from study.recording import Clock, PipelineSpec, Placement, Scheduling, record
 from study.sim import capi
 from study.sim.capi.scenario import TrackerScenario, rig_for_model
+from study.sim.sources import rig_calibration
+
+
+class Capture:
+    """The console's M2 path: the AR stage on the Polaris driver, recorded in a capture process."""
+
+    def __init__(self, config, proto, calibration, server=None, on_frame=None, placement=Placement.CHILD):
+        self.spec = PipelineSpec(config, ArStageSpec(proto, calibration), clock=Clock.WALL)
+        self.server, self.on_frame, self.placement = server, on_frame, placement
+        self.started = threading.Event()
+        self.pid = None
+        self.latest = None
+
+    def _frame(self, frame):
+        self.latest = frame
+        if self.on_frame is not None:
+            self.on_frame(frame)
+
+    def record(self, path, meta, *, stop_event=None, duration_s=None):
+        return record(self.spec, path, meta, placement=self.placement, scheduling=Scheduling.FIFO, stop_event=stop_event,
+                      duration_s=duration_s, publish=self.server.publish if self.server is not None else None,
+                      on_frame=self._frame, started=self.started, on_pid=lambda pid: setattr(self, "pid", pid))
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -46,8 +68,8 @@ def test_capture_process_records_the_scenario_and_streams_through_the_console_se
     with capi.start_simulator(scenario, port=0) as sim, HeadsetServer(port=0) as server:
         client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
         seen: list[int] = []
-        capture = LiveLoopProcess(_config(proto, sim.port, sim.scenario.frame_rate_hz), proto, ArCalibration.from_rig(rig), server,
-                                  on_frame=lambda f: seen.append(f.frame_number))
+        capture = Capture(_config(proto, sim.port, sim.scenario.frame_rate_hz), proto, rig_calibration(rig), server,
+                          on_frame=lambda f: seen.append(f.frame_number))
         stop = threading.Event()
         threading.Timer(3.0, stop.set).start()
         try:
@@ -58,7 +80,7 @@ def test_capture_process_records_the_scenario_and_streams_through_the_console_se
             client.stop()
     assert capture.pid not in (None, os.getpid())
     assert result.error is None and result.exit_code == 0
-    assert result.sidecar["clean_stop"] and result.sidecar["stop_reason"] == "stopped"
+    assert result.sidecar["clean_stop"] and result.sidecar["stop_reason"] == "stopped by the operator"
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
     span, rows = _span_and_rows(tmp_path / "demo-1.tsv")
     assert rows >= 60  # about 2 s of recording at 60 Hz once the child has started
@@ -91,7 +113,7 @@ def _gil_hog(stop: threading.Event, hogging: list[float]) -> None:
 def test_a_busy_console_costs_the_capture_process_no_frame(tmp_path, proto):
     """The same loop in this process loses frames while a thread hogs the interpreter lock; in its own process it does not."""
     rig = rig_for_model("vega")
-    calibration = ArCalibration.from_rig(rig)
+    calibration = rig_calibration(rig)
     results = {}
     hog_s: list[float] = []
     # the simulator under SCHED_FIFO where allowed: a real tracker measures on a processor of its own
@@ -103,7 +125,7 @@ def test_a_busy_console_costs_the_capture_process_no_frame(tmp_path, proto):
             path = tmp_path / f"demo-{len(results) + 1}.tsv"
             try:
                 if where == "own process":
-                    capture = LiveLoopProcess(config, proto, calibration)
+                    capture = Capture(config, proto, calibration)
                     stop = threading.Event()
                     hog_started = threading.Thread(target=lambda: (capture.started.wait(30), hog.start()), daemon=True)
                     hog_started.start()
@@ -111,10 +133,9 @@ def test_a_busy_console_costs_the_capture_process_no_frame(tmp_path, proto):
                     result = capture.record(path, {"modality": "M2"}, stop_event=stop)
                     assert result.error is None
                 else:
-                    loop = live_loop_for(PolarisTracker(config), proto, calibration)
+                    control = Capture(config, proto, calibration, placement=Placement.IN_PROCESS)
                     hog.start()
-                    run_live_demo(loop, path, {"modality": "M2"}, duration_s=3.0)
-                    loop.stop()
+                    control.record(path, {"modality": "M2"}, duration_s=3.0)
             finally:
                 stop_hog.set()
                 if hog.is_alive():
@@ -129,7 +150,7 @@ def test_a_busy_console_costs_the_capture_process_no_frame(tmp_path, proto):
 def test_a_killed_capture_process_keeps_its_rows_and_says_so(tmp_path, proto):
     rig = rig_for_model("vega")
     with capi.start_simulator(capi.ScenarioConfig(model="vega", rest_s=0.0), port=0) as sim:
-        capture = LiveLoopProcess(_config(proto, sim.port, sim.scenario.frame_rate_hz), proto, ArCalibration.from_rig(rig))
+        capture = Capture(_config(proto, sim.port, sim.scenario.frame_rate_hz), proto, rig_calibration(rig))
 
         def kill_after_a_second() -> None:
             capture.started.wait(30)
@@ -143,7 +164,7 @@ def test_a_killed_capture_process_keeps_its_rows_and_says_so(tmp_path, proto):
         killer.join(5.0)
     assert time.monotonic() - t0 < 30.0
     assert result.exit_code == -signal.SIGKILL
-    assert "m2-capture process ended without reporting (exit code -9)" in result.error
+    assert "the capture process ended without reporting (exit code -9)" in result.error
     side = read_json(sidecar_path(tmp_path / "demo-1.tsv"))
     assert side["clean_stop"] is False and result.sidecar["clean_stop"] is False
     table = read_demo(tmp_path / "demo-1.tsv")  # readable up to the kill
@@ -157,7 +178,7 @@ def test_an_unreachable_tracker_gives_the_checklist_and_a_flagged_file(tmp_path,
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    capture = LiveLoopProcess(_config(proto, port, 60.0), proto, ArCalibration.from_rig(rig_for_model("vega")))
+    capture = Capture(_config(proto, port, 60.0), proto, rig_calibration(rig_for_model("vega")))
     result = capture.record(tmp_path / "demo-1.tsv", {"modality": "M2"}, stop_event=threading.Event())
     assert result.exit_code == 0 and not capture.started.is_set()
     assert "Is the tracker switched on" in result.error and "8765" in result.error
@@ -167,18 +188,21 @@ def test_an_unreachable_tracker_gives_the_checklist_and_a_flagged_file(tmp_path,
 
 _CONSOLE = """
 import sys, threading
-from study.ar.live import ArCalibration
-from study.ar.process import LiveLoopProcess
+from study.ar.stage import ArStageSpec
 from study.devices.polaris import PolarisConfig
 from study.protocol import load_protocol
+from study.recording import Clock, PipelineSpec, Placement, record
 from study.sim.capi.scenario import rig_for_model
+from study.sim.sources import rig_calibration
 
 if __name__ == "__main__":
     proto = load_protocol()
     config = PolarisConfig.from_protocol(proto, host="127.0.0.1", port=int(sys.argv[1]), rate_hz=60.0)
-    capture = LiveLoopProcess(config, proto, ArCalibration.from_rig(rig_for_model("vega")))
-    threading.Thread(target=lambda: (capture.started.wait(30), print(capture.pid, flush=True)), daemon=True).start()
-    capture.record(sys.argv[2], {"modality": "M2"}, stop_event=threading.Event())
+    spec = PipelineSpec(config, ArStageSpec(proto, rig_calibration(rig_for_model("vega"))), clock=Clock.WALL)
+    started, pid = threading.Event(), []
+    threading.Thread(target=lambda: (started.wait(30), print(pid[0], flush=True)), daemon=True).start()
+    record(spec, sys.argv[2], {"modality": "M2"}, placement=Placement.CHILD, stop_event=threading.Event(), started=started,
+           on_pid=pid.append)
 """
 
 

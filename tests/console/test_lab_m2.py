@@ -14,15 +14,15 @@ import time
 import numpy as np
 import pytest
 
-from study.ar.live import ArCalibration
 from study.calibration.store import save_calibration_section
-from study.console.rig import TrackerLiveDemos, check_calibration_file
 from study.data import Participant, read_demo, read_json, sidecar_path
 from study.devices.polaris import PolarisConfig
 from study.errors import DeviceError, StudyError
 from study.session import CalibrationRequest, DemoRequest
 from study.sim.capi import ScenarioConfig, start_simulator
+from study.session.lab import TrackerLiveDemos, check_calibration_file
 from study.sim.capi.scenario import rig_for_model
+from study.sim.sources import rig_calibration
 
 
 def _request(tmp_path, proto, k, stop):
@@ -35,11 +35,10 @@ def _request(tmp_path, proto, k, stop):
 def _once_recording(rec, seconds, action):
     """Run ``action`` ``seconds`` after the recorder's capture process has connected the tracker."""
 
+    rec.started.clear()
+
     def run():
-        deadline = time.monotonic() + 30.0
-        while rec.capture is None and time.monotonic() < deadline:
-            time.sleep(0.01)
-        rec.capture.started.wait(30.0)
+        rec.started.wait(30.0)
         time.sleep(seconds)
         action()
 
@@ -53,7 +52,7 @@ def test_m2_over_capi_stops_on_request_and_flags_a_dead_tracker(tmp_path, short_
         config = dataclasses.replace(
             PolarisConfig.from_protocol(proto, host="127.0.0.1", port=sim.port, rate_hz=sim.scenario.frame_rate_hz), model="polaris_vega"
         )
-        truth = ArCalibration.from_rig(rig_for_model("vega"))
+        truth = rig_calibration(rig_for_model("vega"))
         rec = TrackerLiveDemos(config, calibration=truth)
         stop = threading.Event()
         _once_recording(rec, 1.5, stop.set)
@@ -72,7 +71,6 @@ def test_m2_over_capi_stops_on_request_and_flags_a_dead_tracker(tmp_path, short_
 
         # the tracker dies mid-demonstration: the recording keeps its rows, flagged, and the error is raised
         stop2 = threading.Event()
-        rec.capture = None
         _once_recording(rec, 1.0, sim.kill)
         t0 = time.monotonic()
         with pytest.raises(DeviceError, match="tracker stopped"):
@@ -103,7 +101,7 @@ def test_lab_calibration_check_against_the_thresholds(tmp_path, short_protocol):
 
 @pytest.mark.timeout(60)
 def test_m1_over_fri_stops_on_request(tmp_path, short_protocol):
-    from study.console.rig import FriDemos
+    from study.session.lab import FriDemos
     from study.sim.krc.process import KrcProcess, free_udp_port
     from study.sim.participant import ParticipantTraits
 

@@ -12,7 +12,8 @@ from study.data import read_demo, read_json
 from study.geometry import quaternion_from_matrix
 from study.protocol import default_protocol_path, load_protocol
 from study.robot.kinematics import LWR4
-from study.session import SessionRunner, SimulatedStudy, run_headless
+from study.session import SessionRunner, run_headless
+from study.sim.study import SimulatedStudy
 from study.session.providers import DemoRequest
 from study.session.participants import ParticipantRegistry
 from study.sim.krc.process import KrcServer, simulated_robot_demo

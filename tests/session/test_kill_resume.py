@@ -10,7 +10,8 @@ import time
 import pytest
 
 from study.data import read_demo, read_json, session_log_path
-from study.session import ParticipantRegistry, SessionRunner, SessionState, SimulatedStudy, read_session_log, run_headless
+from study.session import ParticipantRegistry, SessionRunner, SessionState, read_session_log, run_headless
+from study.sim.study import SimulatedStudy
 
 
 def _rows(path):

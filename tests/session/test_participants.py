@@ -6,7 +6,8 @@ import pytest
 
 from study.data import read_participants, session_log_path
 from study.errors import DataFormatError
-from study.session import ConsentError, ParticipantRegistry, SessionError, SessionRunner, SimulatedStudy, balanced_latin_square
+from study.session import ConsentError, ParticipantRegistry, SessionError, SessionRunner, balanced_latin_square
+from study.sim.study import SimulatedStudy
 
 
 def test_two_conditions_alternate():

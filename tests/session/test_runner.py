@@ -13,12 +13,12 @@ from study.session import (
     ResumeError,
     SessionRunner,
     SessionState,
-    SimulatedStudy,
     StageProviders,
     TransitionError,
     read_session_log,
     run_headless,
 )
+from study.sim.study import SimulatedStudy
 
 S = SessionState
 

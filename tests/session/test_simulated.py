@@ -10,8 +10,9 @@ from study.commands.demo import run_demo
 from study.data import read_demo, read_json, read_participants
 from study.errors import StudyError
 from study.questionnaires import TlxForm, read_tlx_record
-from study.session import ParticipantRegistry, SessionRunner, SimulatedStudy, read_session_log, run_headless
-from study.session.simulated import DEMO_FRI_CYCLE_MS
+from study.session import ParticipantRegistry, SessionRunner, read_session_log, run_headless
+from study.sim.study import SimulatedStudy
+from study.sim.study import DEMO_FRI_CYCLE_MS
 from study.sim.participant import DemoMotion, arm_response
 from study.sim.tlx_model import TlxPerson, answer_tlx
 

@@ -12,7 +12,7 @@ import pyxdf
 from study.data import read_demo
 from study.devices.base import FrameStatus, PoseFrame
 from study.devices.lsl import LslPoseOutlet, LslPoseSource, channel_labels
-from study.devices.tracker_recorder import record_tracker_demo
+from study.recording import Clock, Pipeline, PoseRows
 from study.devices.xdf import XdfStream, demo_stream, export_session_xdf, write_xdf
 from study.errors import DeviceError
 
@@ -48,7 +48,7 @@ def test_outlet_to_inlet_to_recorder(tmp_path):
 
     t = threading.Thread(target=publish)
     t.start()
-    summary = record_tracker_demo(source, tmp_path / "demo-1.tsv", seconds=30 / 50.0, read_timeout_s=3.0)
+    summary = Pipeline(source, PoseRows(None), clock=Clock.WALL, read_timeout_s=3.0).record(tmp_path / "demo-1.tsv", duration_s=30 / 50.0)
     t.join()
     demo = read_demo(tmp_path / "demo-1.tsv", strict=True)
     assert summary.clean_stop and demo.meta["source_device"].startswith(f"LSL stream '{name}'")

@@ -1,4 +1,4 @@
-"""The tracker recorder end to end: simulator process -> real client -> driver -> demo TSV on disk."""
+"""Tracker recordings end to end: simulator process -> real client -> driver -> recording pipeline -> demo TSV."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ from study.calibration.store import save_calibration_section
 from study.data import read_demo
 from study.devices.base import FrameStatus
 from study.devices.polaris import PolarisConfig, PolarisTracker
-from study.devices.tracker_recorder import TRACKER_COLUMNS, TrackerRecorder, record_tracker_demo
 from study.errors import DataFormatError
+from study.recording import TRACKER_COLUMNS, Clock, Pipeline, PoseRows, Row, resolve_calibration
 from study.geometry import quaternion_from_matrix
 from study.sim.capi import ScenarioConfig, TrackerScenario
 
@@ -29,6 +29,13 @@ RATE = 40.0
 
 def _tracker(sim, roms, **kw):
     return PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE, **kw))
+
+
+def record_tracker_demo(source, path, *, seconds=None, calibration=None, meta=None, read_timeout_s=1.0, stop_event=None):
+    """The probe recording the way `study record tracker` builds it: the pipeline with the eq. (1) rows."""
+    cal, name = resolve_calibration(calibration)
+    pipeline = Pipeline(source, PoseRows(cal), clock=Clock.WALL, read_timeout_s=read_timeout_s)
+    return pipeline.record(path, {"calibration": name, **(meta or {})}, duration_s=seconds, stop_event=stop_event)
 
 
 def _calibration(tmp_path: Path, truth: TrackerScenario) -> Path:
@@ -132,7 +139,7 @@ def test_kill_9_of_the_recorder_keeps_the_rows_before_the_kill(simulator, tmp_pa
 def test_a_reply_with_a_bad_crc_is_counted_and_skipped(simulator, roms, tmp_path):
     sim = simulator(ScenarioConfig(model="vicra", rate_hz=RATE, faults=(("bad_crc", 8),)))
     summary = record_tracker_demo(_tracker(sim, roms), tmp_path / "demo-1.tsv", seconds=0.6)
-    assert summary.crc_errors == 1 and summary.clean_stop
+    assert summary.sidecar["crc_errors"] == 1 and summary.clean_stop
     assert read_demo(tmp_path / "demo-1.tsv").meta["crc_errors"] == 1
 
 
@@ -144,31 +151,39 @@ def test_a_truncated_reply_ends_the_recording_as_a_lost_device(simulator, roms, 
     assert 1 <= len(demo.data) <= 8 and demo.meta["clean_stop"] is False
 
 
-def test_extra_columns_from_a_callback_and_background_recorder(simulator, roms, tmp_path):
+class JointStage(PoseRows):
+    """A stage with one more column (the extension point of the pipeline), and one that breaks the layout."""
+
+    columns = (*PoseRows.columns, "q1_rad")
+
+    def __init__(self, broken=False):
+        super().__init__(None)
+        self.broken = broken
+
+    def rows(self, batch):
+        return [Row((*r.values, f.frame_number * 0.5) + ((1.0,) if self.broken else ()), r.tag) for f, r in zip(batch, super().rows(batch))]
+
+
+def test_a_stage_adds_columns_and_a_broken_stage_leaves_a_flagged_file(simulator, roms, tmp_path):
     sim = simulator(ScenarioConfig(model="vicra", rate_hz=RATE))
-
-    def joints(probe, frames):
-        return {"q1_rad": probe.frame_number * 0.5, "feasible": 1 if probe.ok else 0}
-
-    rec = TrackerRecorder(_tracker(sim, roms), tmp_path / "demo-1.tsv", extra_columns=("q1_rad", "feasible"), extra=joints)
-    rec.start()
-    time.sleep(0.5)
-    summary = rec.stop()
+    stop = threading.Event()
+    pipeline = Pipeline(_tracker(sim, roms), JointStage(), clock=Clock.WALL)
+    threading.Timer(0.5, stop.set).start()
+    result = pipeline.record(tmp_path / "demo-1.tsv", stop_event=stop)
     demo = read_demo(tmp_path / "demo-1.tsv", strict=True)
-    assert demo.columns[-2:] == ("q1_rad", "feasible") and summary.clean_stop
+    assert demo.columns[-1] == "q1_rad" and result.clean_stop and len(demo.data) == result.n_rows > 0
     np.testing.assert_allclose(demo.column("q1_rad"), demo.column("frame") * 0.5)
-    with pytest.raises(DataFormatError, match="not declared"):
-        record_tracker_demo(_tracker(sim, roms), tmp_path / "demo-2.tsv", seconds=0.2, extra=lambda p, f: {"q9": 1.0})
+    pipeline = Pipeline(_tracker(sim, roms), JointStage(broken=True), clock=Clock.WALL)
+    result = pipeline.record(tmp_path / "demo-2.tsv", duration_s=0.2)
+    assert result.error is not None and "header has 13 columns" in result.error
     # the failed recording is kept and flagged, not deleted
     assert read_demo(tmp_path / "demo-2.tsv").meta["clean_stop"] is False
 
 
 def test_recorder_argument_validation(roms):
     tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms))
-    with pytest.raises(ValueError, match="seconds or a stop_event"):
-        record_tracker_demo(tracker, "x.tsv")
-    with pytest.raises(ValueError, match="repeat the tracker's own columns"):
-        record_tracker_demo(tracker, "x.tsv", seconds=1.0, extra_columns=("x_mm",))
+    with pytest.raises(ValueError, match="duration_s: expected > 0"):
+        record_tracker_demo(tracker, "x.tsv", seconds=-1.0)
     assert not math.isnan(tracker.rate_hz)
 
 

@@ -155,9 +155,9 @@ def test_real_client_records_queued_demos_faster_than_real_time(simulator, roms,
         sim.queue_demo(SessionDemo(1))
 
 
-def test_tracker_recorder_on_the_lockstep_clock_writes_t_s_from_frame_numbers(simulator, roms, tmp_path):
+def test_probe_recording_on_the_lockstep_clock_writes_t_s_from_frame_numbers(simulator, roms, tmp_path):
     from study.data import read_demo
-    from study.devices.tracker_recorder import record_tracker_demo
+    from study.recording import Clock, Pipeline, PoseRows
 
     config = ScenarioConfig(model="vicra", demo_mode="per_tstart", clock="lockstep", traits=TRAITS, contour_fraction=0.2, seed=4,
                             demo_seeds=(31,))
@@ -165,7 +165,7 @@ def test_tracker_recorder_on_the_lockstep_clock_writes_t_s_from_frame_numbers(si
     n = TrackerScenario(config).demo_track(SessionDemo(31, 1)).n_frames
     tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=20.0, paced=False))
     t0 = time.monotonic()
-    summary = record_tracker_demo(tracker, tmp_path / "demo-1.tsv", seconds=n / 20.0)
+    summary = Pipeline(tracker, PoseRows(None), clock=Clock.LOCKSTEP).record(tmp_path / "demo-1.tsv", duration_s=n / 20.0)
     assert time.monotonic() - t0 < n / 20.0 / 4
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
     frames = table.column("frame")

@@ -1,4 +1,4 @@
-"""The live loop on a replayed tracker stream: recording, verdicts, stream, and a tracker drop-out."""
+"""The AR stage in the recording pipeline on a replayed tracker stream: recording, verdicts, stream, a drop-out."""
 
 from __future__ import annotations
 
@@ -8,13 +8,20 @@ import numpy as np
 import pyigtl
 import pytest
 
-from study.ar.live import LiveLoop, ReplaySource, frames_from_motion, run_live_demo
 from study.ar.server import HeadsetServer
+from study.ar.stage import ArStage
 from study.data import read_demo
 from study.devices.base import FrameStatus, PoseFrame
 from study.errors import DeviceError, StudyError
+from study.recording import Clock, Pipeline
 from study.robot.kinematics import LWR4
 from study.sim.rig import stylus_pose_from_tip
+from study.sim.sources import ReplaySource, frames_from_motion, rig_calibration
+
+
+def wall_pipeline(source, evaluator, headset_frames, server=None, **stage_kwargs):
+    stage = ArStage(evaluator, headset_frames, server.publish if server is not None else None, **stage_kwargs)
+    return Pipeline(source, stage, clock=Clock.WALL)
 
 
 def scripted_stream(proto, rig, n_good=40):
@@ -37,9 +44,9 @@ def test_recorded_m2_demo_carries_joints_and_feasibility(tmp_path, proto, rig, e
     server = HeadsetServer(port=0).start()
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
     try:
-        loop = LiveLoop(ReplaySource(frames, 60.0), evaluator, headset_frames, server, keep_latency=True)
+        loop = wall_pipeline(ReplaySource(frames, 60.0), evaluator, headset_frames, server, keep_latency=True)
         path = tmp_path / "sub-01" / "M2" / "demo-1.tsv"
-        side = run_live_demo(loop, path, {"modality": "M2", "source_device": "replay", "rate_hz": 60.0, "synthetic": True})
+        side = loop.record(path, {"modality": "M2", "source_device": "replay", "rate_hz": 60.0, "synthetic": True}).sidecar
         state = client.wait_for_message("ArState", timeout=2.0)
         loop.stop()
     finally:
@@ -92,10 +99,12 @@ class DroppingSource:
 
 def test_tracker_drop_out_keeps_the_rows(tmp_path, proto, rig, evaluator, headset_frames):
     frames, *_ = scripted_stream(proto, rig)
-    loop = LiveLoop(DroppingSource(frames, 12), evaluator, headset_frames)
+    loop = wall_pipeline(DroppingSource(frames, 12), evaluator, headset_frames)
     path = tmp_path / "demo-1.tsv"
-    side = run_live_demo(loop, path, {"modality": "M2"}, duration_s=5.0)
+    result = loop.record(path, {"modality": "M2"}, duration_s=5.0)
+    side = result.sidecar
     loop.stop()
+    assert result.error is not None and "cable pull" in result.error
     assert side["clean_stop"] is False
     assert "device lost" in side["stop_reason"] and "cable pull" in side["stop_reason"]
     table = read_demo(path, strict=True)
@@ -105,13 +114,13 @@ def test_tracker_drop_out_keeps_the_rows(tmp_path, proto, rig, evaluator, headse
 
 def test_only_one_recording_at_a_time(tmp_path, proto, rig, evaluator, headset_frames):
     frames, *_ = scripted_stream(proto, rig)
-    loop = LiveLoop(ReplaySource(frames, 60.0), evaluator, headset_frames)
-    loop.start_recording(tmp_path / "demo-1.tsv")
+    loop = wall_pipeline(ReplaySource(frames, 60.0), evaluator, headset_frames)
+    loop.open(tmp_path / "demo-1.tsv")
     with pytest.raises(StudyError, match="already recording to .*demo-1.tsv"):
-        loop.start_recording(tmp_path / "demo-2.tsv")
-    side = loop.stop_recording()
-    assert side["n_rows"] == 0 and side["clean_stop"] is True
-    assert loop.stop_recording() is None
+        loop.open(tmp_path / "demo-2.tsv")
+    result = loop.close_recording()
+    assert result.n_rows == 0 and result.clean_stop is True
+    assert loop.close_recording() is None
 
 
 def test_replay_source_stamps_and_ends():
@@ -128,9 +137,8 @@ def test_replay_source_stamps_and_ends():
 
 def test_replayed_simulated_participant_demo(tmp_path, proto, rig, evaluator, headset_frames):
     """The path `study demo` takes for M2: a simulated participant, every frame solved, streamed and recorded."""
-    from study.ar.live import replay_demo
-    from study.ar.simulated import simulated_probe_frames
     from study.sim.participant import ParticipantTraits, demonstrate
+    from study.sim.sources import simulated_probe_frames
 
     rng = np.random.default_rng(5)
     motion = demonstrate(proto.contour.sample(300), proto.rcm.point_mm, ParticipantTraits(), "ar_assisted", rng)
@@ -143,8 +151,9 @@ def test_replayed_simulated_participant_demo(tmp_path, proto, rig, evaluator, he
                     break
                 time.sleep(0.01)
             assert server.n_clients == 1
-            loop = LiveLoop(None, evaluator, headset_frames, server)
-            side = replay_demo(loop, frames, tmp_path / "demo-1.tsv", {"modality": "M2", "synthetic": True}, rate_hz=proto.tracker.rate_hz)
+            stage = ArStage(evaluator, headset_frames, server.publish)
+            loop = Pipeline(ReplaySource(frames, proto.tracker.rate_hz, speed=None), stage, clock=Clock.LOCKSTEP)
+            side = loop.record(tmp_path / "demo-1.tsv", {"modality": "M2", "synthetic": True}).sidecar
             state = client.wait_for_message("ArState", timeout=2.0)
         finally:
             client.stop()
@@ -187,73 +196,40 @@ class FlakySource:
 
 def test_crc_errors_cost_single_frames_only(tmp_path, proto, rig, evaluator, headset_frames):
     frames, *_ = scripted_stream(proto, rig)
-    loop = LiveLoop(FlakySource(frames[:30]), evaluator, headset_frames)
-    side = run_live_demo(loop, tmp_path / "demo-1.tsv", duration_s=5.0)
+    loop = wall_pipeline(FlakySource(frames[:30]), evaluator, headset_frames)
+    side = loop.record(tmp_path / "demo-1.tsv", duration_s=5.0).sidecar
     loop.stop()
     assert loop.error is None and side["clean_stop"] is True
     assert side["n_rows"] == 30 and loop.stats.read_errors == 15  # reads 3, 6, ..., 45 of the 46
 
-    loop = LiveLoop(FlakySource(frames, always_bad=True), evaluator, headset_frames)
-    side = run_live_demo(loop, tmp_path / "demo-2.tsv", duration_s=5.0)
+    loop = wall_pipeline(FlakySource(frames, always_bad=True), evaluator, headset_frames)
+    side = loop.record(tmp_path / "demo-2.tsv", duration_s=5.0).sidecar
     loop.stop()
-    assert side["clean_stop"] is False and "5 corrupted tracker replies in a row" in side["stop_reason"]
+    assert side["clean_stop"] is False and "5 corrupted replies in a row" in side["stop_reason"]
 
 
-def test_session_provider_records_until_the_operator_stops(tmp_path, proto, rig, evaluator, headset_frames):
+def test_streaming_goes_on_between_recordings_until_the_operator_stops(tmp_path, proto, rig, evaluator, headset_frames):
     import threading
-    from types import SimpleNamespace
-
-    from study.ar.live import m2_demo_provider
 
     frames, *_ = scripted_stream(proto, rig)
-    loop = LiveLoop(ReplaySource(frames * 3, 60.0), evaluator, headset_frames)
+    loop = wall_pipeline(ReplaySource(frames * 3, 60.0), evaluator, headset_frames)
     loop.start()
     try:
         stop = threading.Event()
-        request = SimpleNamespace(path=tmp_path / "demo-1.tsv", sidecar={"participant_id": "sub-01", "repetition": 1}, stop_event=stop)
+        n_before = loop.stats.frames_received
         timer = threading.Timer(0.5, stop.set)  # the operator presses stop after half a second
         timer.start()
-        notes = m2_demo_provider(loop)(request)
+        result = loop.record(tmp_path / "demo-1.tsv", {"participant_id": "sub-01", "modality": "M2"}, stop_event=stop)
         timer.join()
         assert loop.running  # streaming goes on between demonstrations
     finally:
         loop.stop()
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
-    assert table.clean_stop and table.meta["participant_id"] == "sub-01" and table.meta["modality"] == "M2"
-    assert 15 <= len(table.data) <= 90  # about 0.5 s at 60 Hz (the stop may come late on a busy PC)
-    assert notes["n_rows"] == len(table.data)
-    with pytest.raises(StudyError, match="no tracker source"):
-        LiveLoop(None, evaluator, headset_frames).start()
-
-
-def test_tracker_recorder_hook_gives_the_same_columns(tmp_path, proto, rig, evaluator, headset_frames):
-    from study.ar.columns import AR_EXTRA_COLUMNS, ArColumns
-    from study.calibration.store import CalibrationSet
-    from study.devices.tracker_recorder import record_tracker_demo
-
-    frames, tips, missing, expect = scripted_stream(proto, rig)
-    cal = CalibrationSet(rig.tip_in_stylus_mm, rig.tracker2base, rig.tracker2headset, {})
-    with HeadsetServer(port=0) as server:
-        client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
-        try:
-            cols = ArColumns(evaluator, headset_frames, server)
-            summary = record_tracker_demo(
-                ReplaySource(frames, 60.0), tmp_path / "demo-1.tsv", seconds=1.0, calibration=cal,
-                meta={"modality": "M2"}, extra_columns=cols.columns, extra=cols,
-            )  # fmt: skip
-            state = client.wait_for_message("ArState", timeout=2.0)
-        finally:
-            client.stop()
-    assert summary.clean_stop and summary.n_rows == 60
-    table = read_demo(tmp_path / "demo-1.tsv", strict=True)
-    assert set(AR_EXTRA_COLUMNS) <= set(table.columns)
-    np.testing.assert_array_equal(table.column("feasible"), expect[:60])
-    robot = LWR4(tool_length_m=proto.tool.shaft_length_mm / 1000.0)
-    q = np.column_stack([table.column(f"q{i}_rad") for i in range(1, 8)])
-    for row in np.flatnonzero(table.column("feasible") == 1):
-        np.testing.assert_allclose(robot.tool_tip(q[row]) * 1000.0, table.points_mm[row], atol=0.01)
-    assert cols.summary()["n_feasible"] == int(expect[:60].sum())
-    assert state is not None
+    assert table.clean_stop and table.meta["participant_id"] == "sub-01" and table.meta["stop_reason"] == "stopped by the operator"
+    assert len(table.data) == result.n_rows == len(result.frame_numbers) > 0
+    assert loop.stats.frames_received > n_before
+    with pytest.raises(StudyError, match="lock-step pipeline runs only inside record"):
+        Pipeline(ReplaySource(frames, 60.0), ArStage(evaluator, headset_frames), clock=Clock.LOCKSTEP).start()
 
 
 def test_a_solver_that_falls_behind_skips_solves_but_records_every_frame(tmp_path, proto, rig, evaluator, headset_frames):
@@ -261,8 +237,8 @@ def test_a_solver_that_falls_behind_skips_solves_but_records_every_frame(tmp_pat
 
     frames, tips, missing, _ = scripted_stream(proto, rig)
     # a slow consumer (20 ms per solved frame) behind a 200 Hz source: frames pile up between solves
-    loop = LiveLoop(ReplaySource(frames, 200.0), evaluator, headset_frames, on_frame=lambda f: _time.sleep(0.02))
-    side = run_live_demo(loop, tmp_path / "demo-1.tsv", {"modality": "M2"})
+    loop = wall_pipeline(ReplaySource(frames, 200.0), evaluator, headset_frames, on_frame=lambda f: _time.sleep(0.02))
+    side = loop.record(tmp_path / "demo-1.tsv", {"modality": "M2"}).sidecar
     loop.stop()
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
     assert side["clean_stop"] and len(table.data) == len(frames)  # nothing measured was lost
@@ -270,18 +246,18 @@ def test_a_solver_that_falls_behind_skips_solves_but_records_every_frame(tmp_pat
     valid = table.column("valid") > 0.5
     np.testing.assert_allclose(table.points_mm[valid], tips[valid], atol=1e-5)
     not_solved = np.isnan(table.column("feasible"))
-    assert loop.stats.frames_skipped == not_solved.sum() > len(frames) // 2
+    assert loop.stage.stats.frames_skipped == not_solved.sum() > len(frames) // 2
     assert side["feasibility"]["by_status"]["not_evaluated"] == not_solved.sum()
 
 
 def test_ar_stream_service_streams_and_records(tmp_path, proto, rig):
-    from study.ar.live import ArCalibration, ArStream
+    from study.ar.stream import ArStream
 
     frames, *_ = scripted_stream(proto, rig)
-    with ArStream(ReplaySource(frames * 4, 60.0), proto, ArCalibration.from_rig(rig), port=0) as stream:
+    with ArStream(ReplaySource(frames * 4, 60.0), proto, rig_calibration(rig), port=0) as stream:
         client = pyigtl.OpenIGTLinkClient("127.0.0.1", stream.port)
         try:
-            side = stream.record(tmp_path / "demo-1.tsv", {"modality": "M2"}, duration_s=0.5)
+            side = stream.record(tmp_path / "demo-1.tsv", {"modality": "M2"}, duration_s=0.5).sidecar
             msg = client.wait_for_message("RobotBase", timeout=2.0)
         finally:
             client.stop()
@@ -289,4 +265,5 @@ def test_ar_stream_service_streams_and_records(tmp_path, proto, rig):
     assert msg is not None
     base2headset = rig.tracker2headset @ np.linalg.inv(rig.tracker2base)
     np.testing.assert_allclose(np.array(msg.matrix)[:3, 3] * 1000.0, base2headset[:3, 3], atol=0.05)  # metres on the wire
-    assert not stream.loop.running and stream.server.n_clients == 0
+    assert not stream.pipeline.running and stream.server.n_clients == 0
+    assert side["n_rows"] == 30  # 0.5 s of tracker time at 60 Hz

@@ -33,7 +33,7 @@ session continues with the same simulated person.  The demonstrations:
   real time at the protocol's cycle instead.  With ``rig="model"`` (quick looks, or when the demos
   are paced by ``time_scale``) the model with the arm's response
   (:func:`study.sim.participant.arm_response`) and the robot's measurement noise at the protocol's
-  FRI rate, written through :class:`study.data.DemoWriter`.
+  FRI rate, through the recording pipeline (:mod:`study.recording`).
 
 Sidecars name the path each recording took in ``source_device``.
 
@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from study.data import DemoWriter
+from study.errors import DeviceError
 from study.protocol import Modality, Protocol
 from study.session.providers import (
     CalibrationRequest,
@@ -68,7 +68,7 @@ from study.session.providers import (
 from study.sim.participant import ParticipantTraits, arm_response, demonstrate
 from study.sim.tlx_model import TlxPerson, answer_tlx
 
-__all__ = ["DEMO_FRI_CYCLE_MS", "FRI_POSITION_NOISE_RMS_MM", "RIGS", "SimulatedStudy", "review_by_occlusion"]
+__all__ = ["DEMO_FRI_CYCLE_MS", "FRI_POSITION_NOISE_RMS_MM", "RIGS", "LiveArDemos", "SimulatedStudy", "review_by_occlusion"]
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +80,6 @@ MOTION_RATE_HZ = 200.0
 #: that ``study demo --participants 10`` stays within its time budget; the protocol's cycle is 1 ms)
 DEMO_FRI_CYCLE_MS = 5.0
 RIGS = ("devices", "model")
-DEMO_COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "valid", "frame")
 
 
 def _key(text: str) -> int:
@@ -102,8 +101,6 @@ class SimulatedStudy:
         With a ``time_scale`` M1 takes the model path (paced) unless ``realtime_devices``.
     fri_noise_rms_mm : float
         Measurement noise of the robot tip (M1) when it is not recorded over FRI.
-    robot_over_fri : bool
-        Deprecated spelling of ``realtime_devices=True``.
     replay_videos : bool
         Also render each reproduction's ``replay-<k>.gif`` (about 2 s each).
     rig : {"devices", "model"}
@@ -124,7 +121,6 @@ class SimulatedStudy:
     seed: int = 0
     time_scale: float | None = None
     fri_noise_rms_mm: float = FRI_POSITION_NOISE_RMS_MM
-    robot_over_fri: bool = False
     replay_videos: bool = False
     rig: str = "devices"
     realtime_devices: bool = False
@@ -137,8 +133,6 @@ class SimulatedStudy:
     def __post_init__(self) -> None:
         if self.rig not in RIGS:
             raise ValueError(f"rig: expected one of {', '.join(RIGS)}, got {self.rig!r}")
-        if self.robot_over_fri:
-            self.realtime_devices = True
         if self.fri_cycle_ms is not None and not 1.0 <= float(self.fri_cycle_ms) <= 10.0:
             raise ValueError(f"fri_cycle_ms: the FRI cycle is 1-10 ms, got {self.fri_cycle_ms:g}")
 
@@ -295,15 +289,13 @@ class SimulatedStudy:
             self.contour_mm, self.protocol.rcm.point_mm, traits, modality.name, rng,
             repetition=request.repetition, rate_hz=MOTION_RATE_HZ,
         )
-        if "tracker" in modality.devices and self.time_scale is None and self._ar_calibration(request) is not None:
-            return self._record_through_live_loop(request, motion, traits, rng)
         return self._record_model(request, motion, traits, rng)
 
     def _record_over_capi(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
         """M2 over the real tracker path: CAPI simulator process (lock-step clock) -> the Polaris
         driver on the unmodified NDI client -> the AR live loop (eq. (1), RCM solve, OpenIGTLink)
         -> the M2 recorder.  One simulator process and tracker connection serve the whole study."""
-        from study.ar.simulated_session import M2CapiSession
+        from study.sim.capi_session import M2CapiSession
 
         with self._krc_lock:
             if self._m2 is None:
@@ -352,43 +344,9 @@ class SimulatedStudy:
         cal = load_calibration(request.calibration_path)
         if cal.tracker2base is None or cal.tip_in_stylus_mm is None or cal.tracker2headset is None:
             return None
-        from study.ar.live import ArCalibration
+        from study.ar.stage import ArCalibration
 
         return ArCalibration.from_file(request.calibration_path)
-
-    def _record_through_live_loop(self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
-        """M2 through the AR live loop's per-frame path (solve, verdict, record), unpaced."""
-        from study.ar.live import ReplaySource, live_loop_for, replay_demo
-        from study.ar.simulated import simulated_probe_frames
-        from study.devices.base import FrameStatus, PoseFrame
-        from study.sim.rig import SimulatedRig
-
-        rate, noise_rms, _ = self.device(request.modality)
-        calibration = self._ar_calibration(request)
-        frames = simulated_probe_frames(motion, SimulatedRig.default(), rate, rng, noise_rms_mm=noise_rms, first_frame=int(rng.integers(1000, 100000)))
-        hidden = motion.occluded_at(np.arange(len(frames)) / rate)
-        for i in np.flatnonzero(hidden):  # markers hidden: the tracker reports the probe MISSING
-            f = frames[i][0]
-            frames[i] = [PoseFrame(f.frame_number, f.host_time_s, f.tool_id, None, float("nan"), FrameStatus.MISSING)]
-        loop = live_loop_for(ReplaySource([], rate), self.protocol, calibration)
-        rel_cal = request.calibration_path.relative_to(request.data_root).as_posix()
-        meta = {
-            **request.sidecar,
-            "source_device": f"{self.protocol.tracker.type} probe (simulated participant model, AR live loop replay, no CAPI link)",
-            "rate_hz": rate,
-            "calibration": rel_cal,
-            "synthetic": True,
-            "simulation": self._simulation_meta(
-                traits, noise_rms, "probe marker pose on the simulated rig with tracker noise, mapped by eq. (1) through the session's calibration"
-            ),
-        }
-        side = replay_demo(loop, frames, request.path, meta, rate_hz=rate)
-        return {
-            "duration_s": (side.get("n_rows", 1) - 1) / rate,
-            "stopped_early": False,
-            "invalid_fraction": (side.get("n_invalid") or 0) / max(side.get("n_rows") or 1, 1),
-            "fraction_feasible": (side.get("feasibility") or {}).get("fraction_feasible"),
-        }
 
     def _record_over_fri(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
         """M1 from the virtual KRC over FRI on loopback: lock-step from the study's KRC server,
@@ -454,19 +412,60 @@ class SimulatedStudy:
             return srv
 
     def _record_model(self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+        """The participant model's samples through the recording pipeline, without a device protocol.
+
+        M2 with a complete calibration: the probe marker poses on the simulated rig with the
+        tracker's noise, through the AR stage (eq. (1), RCM solve, verdict); with the pivot and
+        eye-to-hand only, through eq. (1) (:class:`~study.recording.PoseRows`); without them, and for
+        M1 (the arm's response to the hand, with the robot's measurement noise), the tip in {B}
+        (:class:`~study.recording.TipRows`).  Unpaced on the lock-step clock, or paced at
+        ``time_scale`` on the wall clock (the operator's stop is honoured mid-demo).
+        """
+        from study.ar.stage import ArCalibration, ArStageSpec
+        from study.calibration.store import load_calibration
+        from study.devices.base import FrameStatus, PoseFrame
+        from study.recording import Clock, PipelineSpec, Placement, PoseRows, TipRows, record
+        from study.sim.rig import SimulatedRig
+        from study.sim.sources import ReplaySource, simulated_probe_frames
+
         modality = request.modality
         rate, noise_rms, source = self.device(modality)
-        if "robot" in modality.devices:
-            motion = arm_response(motion)  # the arm's inertia between the hand and the measured tip
-        t = np.arange(0.0, motion.duration_s, 1.0 / rate)
-        tip, shaft = motion.at(t)
-        valid = np.ones(len(t), dtype=bool)
-        calibration = "none"
-        if "tracker" in modality.devices:
-            valid = ~motion.occluded_at(t)
-            tip, calibration = self._through_calibration(request, tip, shaft, noise_rms, rng)
+        cal = load_calibration(request.calibration_path) if request.calibration_path.exists() else None
+        calibrated = cal is not None and cal.tracker2base is not None and cal.tip_in_stylus_mm is not None
+        rel_cal = request.calibration_path.relative_to(request.data_root).as_posix()
+        stage: Any
+        if "tracker" in modality.devices and calibrated:
+            first = int(rng.integers(1000, 100000))
+            frames = simulated_probe_frames(motion, SimulatedRig.default(), rate, rng, noise_rms_mm=noise_rms, first_frame=first,
+                                            occlusion=True)
+            assert cal is not None
+            if cal.tracker2headset is not None:
+                stage = ArStageSpec(self.protocol, ArCalibration.from_file(request.calibration_path)).build()
+                how = "AR stage"
+            else:
+                stage = PoseRows(cal)
+                how = "eq. (1)"
+            source = f"{self.protocol.tracker.type} probe (simulated participant model through the {how}, no CAPI link)"
+            positions = "probe marker pose on the simulated rig with tracker noise, mapped by eq. (1) through the session's calibration"
+            calibration = rel_cal
         else:
+            if "robot" in modality.devices:
+                motion = arm_response(motion)  # the arm's inertia between the hand and the measured tip
+            t = np.arange(0.0, motion.duration_s, 1.0 / rate)
+            tip, _ = motion.at(t)
             tip = tip + rng.normal(scale=noise_rms / np.sqrt(3.0), size=tip.shape)
+            hidden = motion.occluded_at(t) if "tracker" in modality.devices else np.zeros(len(t), dtype=bool)
+            first = int(rng.integers(1000, 100000))
+            frames = []
+            for i in range(len(t)):
+                pose = None if hidden[i] else np.eye(4)
+                if pose is not None:
+                    pose[:3, 3] = tip[i]
+                status = FrameStatus.MISSING if hidden[i] else FrameStatus.OK
+                frames.append([PoseFrame(first + i, 0.0, "tip", pose, float("nan"), status)])
+            stage = TipRows()
+            positions = "true tip in {B} plus measurement noise"
+            calibration = "none"
         meta = {
             **request.sidecar,
             "source_device": source,
@@ -474,60 +473,23 @@ class SimulatedStudy:
             "frame": "base",
             "calibration": calibration,
             "synthetic": True,
-            "simulation": self._simulation_meta(
-                traits, noise_rms,
-                "true tip in {B} plus measurement noise" if calibration == "none"
-                else "marker pose measured in {N} with noise, mapped by eq. (1) through the session's calibration",
-            ),
+            "simulation": self._simulation_meta(traits, noise_rms, positions),
         }
-        frame0 = int(rng.integers(1000, 100000))
-        stopped = False
-        start = time.monotonic()
-        with DemoWriter(request.path, DEMO_COLUMNS, meta) as writer:
-            for i in range(len(t)):
-                if request.stop_event.is_set():
-                    stopped = True
-                    break
-                if self.time_scale:
-                    lag = t[i] / self.time_scale - (time.monotonic() - start)
-                    if lag > 0:
-                        if request.stop_event.wait(lag):
-                            stopped = True
-                            break
-                p = tip[i] if valid[i] else (np.nan, np.nan, np.nan)
-                writer.write_row((t[i], p[0], p[1], p[2], bool(valid[i]), frame0 + i))
-        return {
-            "duration_s": float(t[writer.n_rows - 1]) if writer.n_rows else 0.0,
-            "stopped_early": stopped,
-            "invalid_fraction": writer.n_invalid / max(writer.n_rows, 1),
+        paced = self.time_scale is not None
+        replay = ReplaySource(frames, rate, speed=self.time_scale if paced else None, name="simulated participant")
+        tool = frames[0][0].tool_id if frames else "probe"
+        spec = PipelineSpec(replay, stage, clock=Clock.WALL if paced else Clock.LOCKSTEP, tool_id=tool)
+        result = record(spec, request.path, meta, placement=Placement.IN_PROCESS, stop_event=request.stop_event)
+        if result.error is not None:
+            raise DeviceError(f"{request.path}: the simulated demonstration failed: {result.error}")
+        out: dict[str, Any] = {
+            "duration_s": result.duration_s,
+            "stopped_early": result.stop_reason == "stopped by the operator",
+            "invalid_fraction": result.n_invalid / max(result.n_rows, 1),
         }
-
-    def _through_calibration(
-        self, request: DemoRequest, tip_mm: np.ndarray, shaft: np.ndarray, noise_rms: float, rng: np.random.Generator
-    ) -> tuple[np.ndarray, str]:
-        """What a calibrated tracker recording reports for the true tip (eq. 1).
-
-        The probe marker's true pose on the simulated rig is measured with noise in {N}; the tip is
-        then found with the session's pivot result and mapped into {B} with its eye-to-hand result,
-        so the calibration errors end up in the data as they would in the lab.  Without a
-        calibration file the true tip plus noise is returned, marked ``"none"``.
-        """
-        from study.calibration.chain import tip_in_base
-        from study.calibration.store import load_calibration
-        from study.sim.rig import SimulatedRig, stylus_pose_from_tip
-
-        noise = rng.normal(scale=noise_rms / np.sqrt(3.0), size=tip_mm.shape)
-        path = request.calibration_path
-        if not path.exists():
-            return tip_mm + noise, "none"
-        cal = load_calibration(path)
-        if cal.tracker2base is None or cal.tip_in_stylus_mm is None:
-            return tip_mm + noise, "none"
-        rig = SimulatedRig.default()
-        stylus2tracker = stylus_pose_from_tip(tip_mm, shaft, rig)
-        stylus2tracker[:, :3, 3] += noise  # marker position noise in the camera frame
-        measured = tip_in_base(cal.tracker2base, stylus2tracker, cal.tip_in_stylus_mm)
-        return measured, path.relative_to(request.data_root).as_posix()
+        if "feasibility" in result.sidecar:
+            out["fraction_feasible"] = result.sidecar["feasibility"].get("fraction_feasible")
+        return out
 
     def answer_tlx(self, request: TlxRequest) -> None:
         """Fill in the NASA-TLX as the simulated person would (an ``answer_tlx`` provider)."""
@@ -551,3 +513,69 @@ def review_by_occlusion(max_invalid_fraction: float = 0.15):
 
     return review
 
+
+
+class LiveArDemos:
+    """The simulated rig's M2 ``record_demo`` provider in real time: the lab's M2 path against the CAPI simulator.
+
+    Each demonstration of the simulated participant (the same person, seeds and repetition as
+    :class:`SimulatedStudy` draws for it) is queued on a CAPI simulator process on its wall clock and
+    recorded as the lab console records a Polaris (:class:`~study.sim.capi_session.M2CapiSession`
+    with ``Clock.WALL``): the recording pipeline with the AR stage in a capture process of its own,
+    through the real driver and the participant's ``calibration.json`` (the rig's ground truth if
+    the calibration was skipped), every solved frame streamed on ``server``.  The recording ends
+    when the person reaches the end dot or the operator stops it.
+
+    Parameters
+    ----------
+    study : SimulatedStudy
+    server : HeadsetServer, optional
+        Where the frames are published (the console's headset server).
+    rig : SimulatedRig, optional
+        Ground truth the simulated tracker sees (default :meth:`SimulatedRig.default`).
+    """
+
+    def __init__(self, study: SimulatedStudy, server: Any = None, rig: Any = None) -> None:
+        from study.sim.rig import SimulatedRig
+
+        self.study = study
+        self.server = server
+        self.rig = rig or SimulatedRig.default()
+        self.session: Any = None  # the M2CapiSession, started with the first demonstration
+        self._lock = threading.Lock()
+
+    @property
+    def latest(self) -> Any:
+        """The newest frame the capture process solved (None before the first)."""
+        return getattr(self.session, "latest", None)
+
+    def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
+        from study.recording import Clock
+        from study.sim.capi_session import M2CapiSession
+        from study.sim.sources import rig_calibration
+
+        proto = self.study.protocol
+        pid = request.participant.participant_id
+        rng = self.study.rng("demo", pid, request.modality.id, request.demo_number)  # SimulatedStudy's seeds
+        calibration = None if request.calibration_path.exists() else rig_calibration(self.rig)
+        meta = {**request.sidecar, "calibration": (request.calibration_path.relative_to(request.data_root).as_posix()
+                                                   if calibration is None else "none (simulated rig ground truth)")}
+        with self._lock:  # one recording at a time streams to the server
+            if self.session is None:
+                self.session = M2CapiSession(proto, seed=self.study.seed, clock=Clock.WALL, server=self.server)
+            try:
+                summary = self.session.record(
+                    request.path, calibration_path=request.calibration_path, calibration=calibration,
+                    demo_seed=int(rng.integers(0, 2**31 - 1)), repetition=request.repetition, traits=self.study.traits(pid),
+                    meta=meta, stop_event=request.stop_event,
+                )
+            except DeviceError:
+                self.close()  # the next demonstration starts a fresh simulator
+                raise
+        return {key: summary[key] for key in ("duration_s", "stopped_early", "invalid_fraction", "fraction_feasible", "clean_stop")}
+
+    def close(self) -> None:
+        """Stop the simulator (safe to call twice)."""
+        if self.session is not None:
+            self.session.close()
+            self.session = None

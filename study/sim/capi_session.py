@@ -3,8 +3,8 @@
 The path of one demonstration is the lab's::
 
     CAPI simulator process --(BX over a serial pty, or TCP)--> PolarisTracker (scikit-surgerynditracker)
-        --> live AR loop (eq. (1), RCM-constrained configuration, feasibility, OpenIGTLink stream)
-        --> M2 recorder (demo-<k>.tsv with q1_rad .. q7_rad, feasible, ...)
+        --> the recording pipeline with the AR stage (eq. (1), RCM-constrained configuration,
+            feasibility, OpenIGTLink stream) --> demo-<k>.tsv with q1_rad .. q7_rad, feasible, ...
 
 with two simulated-study settings: the simulator runs on its **lock-step clock** (one frame per
 TX/BX request, ``ScenarioConfig(clock="lockstep")``) and the driver polls **unpaced**
@@ -18,10 +18,11 @@ frames (the simulator says how many when the demonstration is queued).
 between demonstrations) and one OpenIGTLink server on a free loopback port, and records
 demonstrations one after another; :func:`record_m2_over_capi` records one with a session of its own.
 
-With ``realtime=True`` (the operator console's simulated rig) the same demonstrations are recorded
-as in the lab: the simulator on its **wall clock**, and each demonstration recorded by the live loop
-in a process of its own (:class:`~study.ar.process.LiveLoopProcess`, the lab console's M2 path) with
-the driver polling on the device's clock; the connection is the child's, made for each
+Every demonstration is recorded by the one recording pipeline (:func:`study.recording.record`)
+with the AR stage (:class:`~study.ar.stage.ArStage`).  With ``clock=Clock.WALL`` (the operator
+console's simulated rig) the same demonstrations are recorded as in the lab: the simulator on its
+**wall clock**, and the pipeline in a process of its own (``Placement.CHILD``, the lab console's M2
+path) with the driver polling on the device's clock; the connection is the child's, made for each
 demonstration (its ``TSTART:`` begins the queued one), and the solved frames are published on the
 console's headset server.
 """
@@ -36,11 +37,12 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from study.ar.live import ArCalibration, LiveLoop, live_loop_for, record_stepped
 from study.ar.server import HeadsetServer
+from study.ar.stage import ArCalibration, ArStage, ArStageSpec
 from study.devices.polaris import PolarisConfig, PolarisTracker
 from study.errors import DeviceError
 from study.protocol import Protocol, load_protocol
+from study.recording import Clock, PipelineSpec, Placement, Scheduling, record
 from study.sim.capi import ScenarioConfig, SessionDemo, SimulatorHandle, start_simulator
 from study.sim.participant import ParticipantTraits
 
@@ -79,8 +81,8 @@ class M2CapiSession:
         Trace only the leading fraction of the contour (short tests).
     stream : bool
         Stream every frame over OpenIGTLink (a server on a free loopback port), as in the lab.
-    realtime : bool
-        Record in real time through the capture process (above) instead of on the lock-step clock.
+    clock : Clock
+        ``LOCKSTEP`` (the simulated study) or ``WALL``: in real time through a capture process (above).
     server : HeadsetServer, optional
         Publish on this (started) server instead of one of the session's own; the session leaves
         it running when it closes.
@@ -101,9 +103,10 @@ class M2CapiSession:
         seed: int = 0,
         contour_fraction: float = 1.0,
         stream: bool = True,
-        realtime: bool = False,
+        clock: Clock = Clock.LOCKSTEP,
         server: HeadsetServer | None = None,
     ) -> None:
+        self.clock = Clock(clock)
         self.protocol = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
         t = self.protocol.tracker
         if t.type not in _MODELS:
@@ -114,21 +117,21 @@ class M2CapiSession:
             raise ValueError(f"transport must be 'pty' or 'tcp', got {self.transport!r}")
         self.scenario = ScenarioConfig(
             model=self.model, rate_hz=float(t.rate_hz), seed=int(seed), noise_rms_mm=float(t.noise_rms_mm),
-            demo_mode="per_tstart", clock="wall" if realtime else "lockstep", traits=traits, contour_fraction=contour_fraction,
+            demo_mode="per_tstart", clock=self.clock.value, traits=traits, contour_fraction=contour_fraction,
             protocol=str(self.protocol.path) if getattr(self.protocol, "path", None) else None,
             first_frame=1000 + int(seed) % 90000,
         )
         self.stream = stream or server is not None
-        self.realtime = realtime
         self.sim: SimulatorHandle | None = None
         self.config: PolarisConfig | None = None
         self.tracker: PolarisTracker | None = None  # the lock-step connection (real time: the capture process's own)
-        self.capture: Any = None  # real time: the LiveLoopProcess of the recording in progress
+        self.latest: Any = None  # the newest solved frame (ArFrame) of the recording in progress
+        self.capture_pid: int | None = None  # wall clock: the process id of the last capture process
         self.server: HeadsetServer | None = server
         self._own_server = server is None
         self.n_recorded = 0
         self.start_s: float | None = None  # wall time the last simulator start took
-        self._loops: dict[tuple[str, float], LiveLoop] = {}
+        self._stages: dict[tuple[str, float], tuple[ArCalibration, ArStage]] = {}
         self._lock = threading.Lock()
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -142,14 +145,14 @@ class M2CapiSession:
         self.start_s = time.perf_counter() - t0
         t = self.protocol.tracker
         roms = (Path(t.probe_rom), Path(t.reference_rom))
-        paced = self.realtime
+        paced = self.clock is Clock.WALL
         if self.transport == "pty":
             self.config = PolarisConfig(kind="polaris", rom_files=roms, serial_port=self.sim.pty_name, rate_hz=float(t.rate_hz),
                                         model=t.type, paced=paced)
         else:
             self.config = PolarisConfig(kind="vega", rom_files=roms, host=self.sim.host, port=int(self.sim.port or 0),
                                         rate_hz=float(t.rate_hz), model=t.type, paced=paced)
-        if not self.realtime:
+        if self.clock is Clock.LOCKSTEP:
             self.tracker = PolarisTracker(self.config)
         if self.stream and self.server is None:
             self.server = HeadsetServer(0, "127.0.0.1")
@@ -165,7 +168,7 @@ class M2CapiSession:
             except (DeviceError, OSError) as exc:
                 log.info("closing the tracker: %s", exc)
             self.tracker = None
-        self._loops.clear()
+        self._stages.clear()
         if self.sim is not None:
             self.sim.stop()
             self.sim = None
@@ -190,14 +193,19 @@ class M2CapiSession:
         return None if self.server is None else self.server.port
 
     # -- recording ------------------------------------------------------------------------
-    def _loop_for(self, calibration_path: Path) -> LiveLoop:
+    def _stage_for(self, calibration_path: Path) -> tuple[ArCalibration, ArStage]:
+        """The participant's calibration and AR stage, kept across their demonstrations (the solver's warm start)."""
         key = (str(calibration_path), calibration_path.stat().st_mtime)
-        loop = self._loops.get(key)
-        if loop is None:
+        cached = self._stages.get(key)
+        if cached is None:
             calibration = ArCalibration.from_file(calibration_path)
-            loop = live_loop_for(self.tracker, self.protocol, calibration, self.server)
-            self._loops = {key: loop}
-        return loop
+            publish = self.server.publish if self.server is not None else None
+            cached = (calibration, ArStageSpec(self.protocol, calibration).build(publish, self._on_frame))
+            self._stages = {key: cached}
+        return cached
+
+    def _on_frame(self, frame: Any) -> None:
+        self.latest = frame
 
     def record(
         self,
@@ -258,10 +266,7 @@ class M2CapiSession:
             assert self.sim is not None and self.config is not None
             sim_cpu0 = _process_cpu_s(self.sim.pid)
             # the calibration before the demo is queued: a bad one costs nothing
-            if self.realtime:
-                ar_calibration = calibration or ArCalibration.from_file(calibration_path)
-            else:
-                loop = self._loop_for(calibration_path)
+            ar_calibration, stage = (calibration, None) if calibration is not None else self._stage_for(calibration_path)
             demo = SessionDemo(int(demo_seed), int(repetition), traits)
             try:
                 n_frames = self.sim.queue_demo(demo)
@@ -273,8 +278,8 @@ class M2CapiSession:
                 self._drop_devices()
                 raise
             t = self.protocol.tracker
-            clock = "wall" if self.realtime else "lockstep"
-            how = "wall clock, the live loop in its own process" if self.realtime else "lock-step clock"
+            clock = self.clock.value
+            how = "wall clock, the live loop in its own process" if self.clock is Clock.WALL else "lock-step clock"
             side_meta = {
                 "source_device": f"{self.config.describe()}, CAPI simulator ({how}, one demonstration per TSTART)",
                 "synthetic": True,
@@ -287,15 +292,18 @@ class M2CapiSession:
                 "noise_rms_mm": float(t.noise_rms_mm), "demo_seed": int(demo_seed), "repetition": int(repetition),
                 "contour_fraction": self.scenario.contour_fraction,
             })
-            if self.realtime:
-                from study.ar.process import LiveLoopProcess
-
-                self.capture = LiveLoopProcess(self.config, self.protocol, ar_calibration, self.server)
-                result = self.capture.record(path, side_meta, stop_event=stop_event, n_frames=n_frames)
-                side, error = result.sidecar, result.error
+            publish = self.server.publish if self.server is not None else None
+            if self.clock is Clock.WALL:  # the lab console's M2 path: the driver in a capture process
+                spec = PipelineSpec(self.config, ArStageSpec(self.protocol, ar_calibration), clock=Clock.WALL)
+                result = record(spec, path, side_meta, placement=Placement.CHILD, scheduling=Scheduling.FIFO,
+                                stop_event=stop_event, n_frames=n_frames, publish=publish, on_frame=self._on_frame,
+                                on_pid=lambda pid: setattr(self, "capture_pid", pid))
             else:
-                side = record_stepped(loop, path, side_meta, n_frames=n_frames, stop_event=stop_event)
-                error = loop.error
+                if stage is None:
+                    stage = ArStageSpec(self.protocol, ar_calibration).build(publish, self._on_frame)
+                spec = PipelineSpec(self.tracker, stage, clock=Clock.LOCKSTEP, close_source=False)
+                result = record(spec, path, side_meta, stop_event=stop_event, n_frames=n_frames)
+            side, error = result.sidecar, result.error
             sim_cpu1 = _process_cpu_s(self.sim.pid) if self.sim is not None else None
             if error is not None:
                 self._drop_devices()

@@ -1,0 +1,217 @@
+"""The M2 stage of the recording pipeline: tracker frame -> RCM configuration -> verdict -> headset, and the M2 row.
+
+:class:`ArStage` is the per-frame stage (:class:`study.recording.pipeline.Stage`) of every M2
+recording, live or simulated, in the console's process or in a capture process of its own.  For each
+batch of probe frames it solves the newest (:class:`~study.ar.feasibility.RcmEvaluator`: eq. (1), the
+RCM-constrained configuration and its feasibility), packs it as OpenIGTLink messages in the headset
+frame (:mod:`study.ar.messages`) and hands them to ``publish`` (a
+:class:`~study.ar.server.HeadsetServer`, which drops stale frames per client).  Frames that piled up
+while it was busy are recorded with their position only (``feasible`` = nan), so nothing measured is
+ever lost.
+
+One ``demo-<k>.tsv`` row per tracker frame (``docs/data-format.md``, the M2 recording)::
+
+    t_s x_mm y_mm z_mm valid frame qw qx qy qz q1_rad .. q7_rad feasible tip_error_mm rcm_error_mm
+    probe_rcm_mm host_time_s quality
+
+and the sidecar gets a ``feasibility`` summary, so the analysis can say how much of the demo was feasible.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from study.ar.feasibility import PROBE_MISSING, ArFrame, FeasibilityLimits, RcmEvaluator
+from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scene_transforms_mm
+from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS
+from study.devices.base import PoseFrame
+from study.errors import StudyError
+from study.geometry import quaternion_from_matrix
+from study.protocol import Protocol
+from study.recording.pipeline import Row
+
+__all__ = ["M2_COLUMNS", "NOT_EVALUATED", "ArCalibration", "ArStage", "ArStageSpec", "ArStats", "feasibility_summary"]
+
+M2_COLUMNS = (
+    "t_s", "x_mm", "y_mm", "z_mm", "valid", "frame", *QUATERNION_COLUMNS, *JOINT_COLUMNS, "feasible",
+    "tip_error_mm", "rcm_error_mm", "probe_rcm_mm", "host_time_s", "quality",
+)  # fmt: skip
+NOT_EVALUATED = "not_evaluated"
+_NAN4 = (math.nan,) * 4
+_NAN7 = (math.nan,) * 7
+
+
+def feasibility_summary(counts: Mapping[str, int]) -> dict[str, Any]:
+    """``{"n_feasible", "n_evaluated", "fraction_feasible", "by_status"}`` from per-status row counts.
+
+    ``n_evaluated`` counts the rows whose frame was solved with the probe visible (not
+    ``not_evaluated``, not ``probe_missing``); ``fraction_feasible`` is over those.
+    """
+    evaluated = sum(n for s, n in counts.items() if s not in (NOT_EVALUATED, PROBE_MISSING))
+    feasible = counts.get("feasible", 0)
+    return {
+        "n_feasible": feasible,
+        "n_evaluated": evaluated,
+        "fraction_feasible": (feasible / evaluated) if evaluated else None,
+        "by_status": dict(sorted(counts.items())),
+    }
+
+
+@dataclass(frozen=True, eq=False)
+class ArCalibration:
+    """The three calibrated transforms the M2 stage needs (mm).
+
+    Attributes
+    ----------
+    tracker2base : ndarray, shape (4, 4)
+        ^B_N T, eye-to-hand (eqs. 2-4).
+    tip_in_stylus_mm : ndarray, shape (3,)
+        ^S_P T, pivot calibration.
+    tracker2headset : ndarray, shape (4, 4)
+        Headset registration (eq. 5).
+    source : str
+        Where they came from, for the recording's sidecar (``calibration`` key).
+    """
+
+    tracker2base: np.ndarray
+    tip_in_stylus_mm: np.ndarray
+    tracker2headset: np.ndarray
+    source: str
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> ArCalibration:
+        """From ``calibration.json``; a missing section raises StudyError naming the step to run."""
+        from study.calibration.store import load_calibration
+
+        cal = load_calibration(path)
+        steps = {"pivot": cal.tip_in_stylus_mm, "hand-eye": cal.tracker2base, "headset": cal.tracker2headset}
+        missing = [name for name, value in steps.items() if value is None]
+        if missing:
+            todo = ", ".join(f"`study calibrate {m}`" for m in missing)
+            raise StudyError(f"{path}: the live AR stream needs the pivot, hand-eye and headset calibrations; run {todo} first")
+        return cls(cal.tracker2base, cal.tip_in_stylus_mm, cal.tracker2headset, str(path))  # type: ignore[arg-type]
+
+
+@dataclass
+class ArStats:
+    """Counters of the AR stage; ``latency_s``: tracker reception -> frame handed to the sockets, per solved frame."""
+
+    frames_solved: int = 0
+    frames_skipped: int = 0
+    frames_feasible: int = 0
+    frames_missing: int = 0
+    latency_s: list[float] | None = None
+
+
+class ArStage:
+    """Solve, judge, stream and make the M2 row of each probe frame.
+
+    Parameters
+    ----------
+    evaluator : RcmEvaluator
+        Calibration, RCM and solver.
+    frames : HeadsetFrames
+        ``tracker2base``, ``tracker2headset`` and the RCM, for the stream.
+    publish : callable, optional
+        ``publish(data: bytes)``: where the packed OpenIGTLink messages of each solved frame go (a
+        :meth:`HeadsetServer.publish`); None streams nothing.
+    units : {"m", "mm"}
+        Translation unit on the wire.
+    on_frame : callable, optional
+        Called with every solved :class:`ArFrame` (keep it short).
+    keep_latency : bool
+        Keep every solved frame's latency in :attr:`stats` (benchmarks and tests).
+    """
+
+    columns = M2_COLUMNS[1:]
+
+    def __init__(self, evaluator: RcmEvaluator, frames: HeadsetFrames, publish: Callable[[bytes], Any] | None = None, *,
+                 units: str = "m", on_frame: Callable[[ArFrame], None] | None = None, keep_latency: bool = False) -> None:
+        if units not in ("m", "mm"):
+            raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
+        self.evaluator = evaluator
+        self.frames = frames
+        self.publish = publish
+        self.units = units
+        self.on_frame = on_frame
+        self.stats = ArStats(latency_s=[] if keep_latency else None)
+        self.latest: ArFrame | None = None
+        self._wall_minus_mono = time.time() - time.monotonic()
+
+    def meta(self) -> dict[str, Any]:
+        return {"frame": "base"}
+
+    def rows(self, batch: Sequence[PoseFrame]) -> list[Row]:
+        """Solve the newest frame of ``batch`` (stream it); the older ones are recorded unsolved."""
+        self.stats.frames_skipped += len(batch) - 1
+        newest = batch[-1]
+        frame = self.evaluator.evaluate(
+            newest.pose_mm if newest.ok else None,
+            frame_number=newest.frame_number, host_time_s=newest.host_time_s, quality=newest.quality,
+        )
+        self.stats.frames_solved += 1
+        self.stats.frames_feasible += bool(frame.feasible)
+        self.stats.frames_missing += not frame.probe_visible
+        if self.publish is not None:
+            transforms = scene_transforms_mm(frame, self.evaluator.robot, self.frames)
+            stamp = newest.host_time_s + self._wall_minus_mono
+            self.publish(pack_messages(build_messages(frame, transforms, units=self.units, timestamp=stamp)))
+        if self.stats.latency_s is not None:
+            self.stats.latency_s.append(time.monotonic() - newest.host_time_s)
+        self.latest = frame
+        if self.on_frame is not None:
+            self.on_frame(frame)
+        return [*(self._unsolved_row(f) for f in batch[:-1]), self._row(frame)]
+
+    def _row(self, f: ArFrame) -> Row:
+        if not f.probe_visible:
+            return Row((*(math.nan,) * 3, False, int(f.frame_number), *_NAN4, *_NAN7, f.feasible,
+                        math.nan, math.nan, math.nan, f.host_time_s, f.quality), f.status)
+        q_wxyz = quaternion_from_matrix(f.stylus2base_mm[:3, :3])
+        return Row((*f.tip_in_base_mm, True, int(f.frame_number), *q_wxyz, *f.q_rad, f.feasible,
+                    f.tip_error_mm, f.rcm_error_mm, f.probe_rcm_distance_mm, f.host_time_s, f.quality), f.status)
+
+    def _unsolved_row(self, f: PoseFrame) -> Row:
+        """A frame the stage had no time to solve: its position (eq. (1)), no verdict."""
+        if not f.ok:
+            return Row((*(math.nan,) * 3, False, int(f.frame_number), *_NAN4, *_NAN7, math.nan,
+                        math.nan, math.nan, math.nan, f.host_time_s, math.nan), NOT_EVALUATED)
+        ev = self.evaluator
+        s2b = ev.tracker2base @ np.asarray(f.pose_mm, dtype=float)
+        tip = (s2b @ np.append(ev.tip_in_stylus_mm, 1.0))[:3]
+        q_wxyz = quaternion_from_matrix(s2b[:3, :3])
+        return Row((*tip, True, int(f.frame_number), *q_wxyz, *_NAN7, math.nan, math.nan, math.nan, math.nan,
+                    f.host_time_s, f.quality), NOT_EVALUATED)
+
+    def sidecar(self, tags: Counter[str], capture: Mapping[str, Any]) -> dict[str, Any]:
+        return {"feasibility": feasibility_summary(tags)}
+
+
+@dataclass(frozen=True, eq=False)
+class ArStageSpec:
+    """How to build an :class:`ArStage` (picklable, for a capture process): the protocol and the calibration.
+
+    ``units`` None takes the protocol's ``[headset] units``.
+    """
+
+    protocol: Protocol
+    calibration: ArCalibration
+    units: str | None = None
+    keep_latency: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def build(self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[ArFrame], None] | None = None) -> ArStage:
+        """The stage with the protocol's RCM, limits and headset units and this calibration."""
+        proto, cal = self.protocol, self.calibration
+        evaluator = RcmEvaluator(FeasibilityLimits.from_protocol(proto), cal.tracker2base, cal.tip_in_stylus_mm)
+        frames = HeadsetFrames(cal.tracker2base, cal.tracker2headset, proto.rcm.point_mm)
+        return ArStage(evaluator, frames, publish, units=self.units or proto.headset.units, on_frame=on_frame,
+                       keep_latency=self.keep_latency)
