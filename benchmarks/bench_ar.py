@@ -23,11 +23,13 @@ import time
 import numpy as np
 
 from study.ar.feasibility import FeasibilityLimits, RcmEvaluator
-from study.ar.live import LiveLoop, ReplaySource, frames_from_motion
+from study.ar.stage import ArStage
 from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scene_transforms_mm
 from study.ar.server import HeadsetServer
 from study.protocol import load_protocol
+from study.recording import Clock, Pipeline
 from study.sim.rig import SimulatedRig, stylus_pose_from_tip
+from study.sim.sources import ReplaySource, frames_from_motion
 
 RATE_HZ = 60.0
 TARGET_P99_MS = 2.0
@@ -112,15 +114,14 @@ def run_ours(proto, rig, frames, headset) -> tuple[np.ndarray, np.ndarray, int]:
         clock = ArrivalClock(server.port)
         while server.n_clients < 1:
             time.sleep(0.001)
-        loop = LiveLoop(
-            ReplaySource(frames, RATE_HZ), _evaluator(proto, rig), headset, server, keep_latency=True,
-            on_frame=lambda f: received.__setitem__(f.frame_number, f.host_time_s),
-        )  # fmt: skip
+        stage = ArStage(_evaluator(proto, rig), headset, server.publish, keep_latency=True,
+                        on_frame=lambda f: received.__setitem__(f.frame_number, f.host_time_s))
+        loop = Pipeline(ReplaySource(frames, RATE_HZ), stage, clock=Clock.WALL)
         loop.start()
         loop.wait(len(frames) / RATE_HZ + 10.0)
         loop.stop()
         time.sleep(0.1)
-    sent = np.array(loop.stats.latency_s) * 1000.0
+    sent = np.array(stage.stats.latency_s) * 1000.0
     return sent, _latencies(received, clock.collect()), len(received)
 
 

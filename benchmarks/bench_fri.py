@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from study.devices.fri import codec
-from study.devices.fri.recorder import record_robot_demo
+from study.recording import Scheduling
+from study.recording.robot import record_robot_demo
 from study.devices.fri.remote import FriRemote
 from study.sim.krc import KrcProcess
 from study.sim.participant import ParticipantTraits
@@ -165,14 +166,13 @@ def _ar_stream_child() -> None:
 def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime: bool) -> None:
     """The ablation: the same recording with DemoWriter in the FRI loop (no background thread)."""
     from study.data import DemoWriter
-    from study.devices.fri.recorder import ROBOT_DEMO_COLUMNS, _RowMaker
-    from study.devices.fri.remote import FriIntent
     from study.devices.fri.codec import FriState
-    from study.robot.kinematics import LWR4
-
+    from study.devices.fri.remote import FriIntent
+    from study.devices.fri.source import FriSource
     from study.devices.scheduling import realtime_scheduling
+    from study.recording.robot import ROBOT_DEMO_COLUMNS, RobotRows
 
-    maker = _RowMaker(LWR4(0.3))
+    maker, frames = RobotRows(300.0), FriSource(remote=remote)
     if realtime:
         realtime_scheduling(True)
     remote.wait_first(5.0)
@@ -182,7 +182,8 @@ def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
             for m in remote.exchange(0.5):
-                w.write_row(maker.row(m))
+                f = frames.frame_of(m)
+                w.write_row((f.device_time_s, *maker.rows([f])[0].values))
     remote.intent = FriIntent.CLOSE
     t_end = time.monotonic() + 1.0
     while time.monotonic() < t_end and remote.exchange(0.1):
@@ -202,7 +203,8 @@ def run_link(cycle_ms: float, seconds: float, *, ar_stream: str = "", inline_wri
                     rows = None
                     report_reason = "n/a (ablation)"
                 else:
-                    summary = record_robot_demo(out, seconds=seconds, remote=remote, close_krc=True, synthetic=True, realtime=realtime)
+                    summary = record_robot_demo(out, seconds=seconds, remote=remote, close_krc=True, synthetic=True,
+                                               scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL)
                     rows = summary.n_rows
                     report_reason = summary.stop_reason
                 report = krc.wait(10.0)

@@ -6,9 +6,9 @@ loopback while the console's other work runs; frame-to-disk latency p99 reported
 Set-up: the CAPI simulator process (a Polaris Vega, 60 Hz, TCP, participant tracing the contour),
 under ``SCHED_FIFO`` where allowed: a real tracker measures on a processor of its own, and a
 simulator that the host's load delays would lose frames the host did not.
-The console's M2 path, :class:`~study.ar.process.LiveLoopProcess`: the real client
-(scikit-surgerynditracker) under :class:`~study.devices.polaris.PolarisTracker`, the live AR loop
-(RCM solve per frame) and the M2 recorder in a child process; every solved frame comes back to this
+The console's M2 path, :func:`study.recording.record` with ``Placement.CHILD``: the real client
+(scikit-surgerynditracker) under :class:`~study.devices.polaris.PolarisTracker`, the recording
+pipeline with the AR stage (RCM solve per frame) in a capture process; every solved frame comes back to this
 process and is published on a :class:`~study.ar.server.HeadsetServer` that a pyigtl client (the
 hologram) reads.  In this process a "console" thread loads the interpreter the way the operator
 console does: per 60 Hz tick, numpy work (a 7-joint Jacobian pseudo-inverse, 200x200 products) and
@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from study.devices.polaris import PolarisConfig, PolarisTracker
-from study.devices.tracker_recorder import record_tracker_demo
+from study.recording import Clock, Pipeline, PoseRows
 from study.protocol import load_protocol
 from study.sim.capi import ScenarioConfig, start_simulator
 
@@ -110,22 +110,25 @@ def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str,
     with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
         tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE_HZ))
         with _ConsoleLoad() if load else _NoLoad() as worker:
-            summary = record_tracker_demo(tracker, folder / f"demo-in-process-{load}.tsv", seconds=seconds)
-        frames = summary.frame_numbers
+            summary = Pipeline(tracker, PoseRows(None), clock=Clock.WALL).record(folder / f"demo-in-process-{load}.tsv",
+                                                                               duration_s=seconds)
+        frames = np.asarray(summary.frame_numbers)
         measured = np.array([sim.frame_time_s(int(k)) for k in frames])
-    p50, p99 = summary.latency_percentiles_ms()
-    return _row(frames, summary.written_s - measured, recv_p50=p50, recv_p99=p99, load_ticks=worker.ticks)
+    recv = (np.asarray(summary.written_s) - np.asarray(summary.host_time_s)) * 1e3
+    return _row(frames, np.asarray(summary.written_s) - measured, recv_p50=float(np.percentile(recv, 50)),
+                recv_p99=float(np.percentile(recv, 99)), load_ticks=worker.ticks)
 
 
 def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[str, float]:
     """The console's M2 path: the live loop in its own process, frames back to the headset server here."""
     import pyigtl
 
-    from study.ar.live import ArCalibration
-    from study.ar.process import LiveLoopProcess
     from study.ar.server import HeadsetServer
+    from study.ar.stage import ArStageSpec
     from study.data import read_demo
+    from study.recording import PipelineSpec, Placement, Scheduling, record
     from study.sim.capi.scenario import rig_for_model
+    from study.sim.sources import rig_calibration
 
     protocol = load_protocol()
     roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
@@ -133,11 +136,12 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
     with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim, HeadsetServer(0).start() as server:
         hologram = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
         config = PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE_HZ, model="polaris_vega")
-        capture = LiveLoopProcess(config, protocol, ArCalibration.from_rig(rig_for_model("vega")), server, keep_timing=True,
-                                  realtime=realtime)
+        spec = PipelineSpec(config, ArStageSpec(protocol, rig_calibration(rig_for_model("vega"))), clock=Clock.WALL)
         try:
             with _ConsoleLoad() as worker:
-                result = capture.record(path, {"modality": "M2", "synthetic": True}, duration_s=seconds)
+                result = record(spec, path, {"modality": "M2", "synthetic": True}, placement=Placement.CHILD,
+                                scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL, duration_s=seconds,
+                                publish=server.publish)
         finally:
             hologram.stop()
         if result.error is not None:
@@ -145,11 +149,13 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
         frames = read_demo(path, strict=True).column("frame").astype(int)
         measured = np.array([sim.frame_time_s(int(k)) for k in frames])
         published = server.stats().frames_published
-    host = read_demo(path, strict=True).column("host_time_s")
+    # one count of what was written: the file's rows are the capture process's per-row report
+    if not np.array_equal(frames, np.asarray(result.frame_numbers)):
+        raise RuntimeError(f"{path}: the file has {len(frames)} rows, the capture process reported {len(result.frame_numbers)}")
     written = np.asarray(result.written_s)
-    recv = (written - host) * 1e3
+    recv = (written - np.asarray(result.host_time_s)) * 1e3
     return _row(frames, written - measured, recv_p50=float(np.percentile(recv, 50)), recv_p99=float(np.percentile(recv, 99)),
-                load_ticks=worker.ticks, published=published, fifo=result.stats["realtime"])
+                load_ticks=worker.ticks, published=published, fifo=result.stats["scheduling"] == "SCHED_FIFO")
 
 
 def _row(frames: np.ndarray, to_disk_s: np.ndarray, **extra: float) -> dict[str, float]:

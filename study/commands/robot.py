@@ -60,7 +60,8 @@ def _sim_robot(args: argparse.Namespace) -> int:
 
 
 def _record_robot(args: argparse.Namespace) -> int:
-    from study.devices.fri.recorder import record_robot_demo
+    from study.recording import Scheduling
+    from study.recording.robot import record_robot_demo
 
     print(f"waiting for the KRC on UDP 127.0.0.1:{args.port} ...")
     summary = record_robot_demo(
@@ -74,7 +75,7 @@ def _record_robot(args: argparse.Namespace) -> int:
         close_krc=args.close_krc,
         synthetic=args.synthetic,
         connect_timeout_s=args.connect_timeout,
-        realtime=args.realtime,
+        scheduling=Scheduling.FIFO if args.realtime else Scheduling.NORMAL,
     )
     print(
         f"{summary.path}: {summary.n_rows} rows over {summary.duration_s:.2f} s, path {summary.length_mm:.1f} mm, "

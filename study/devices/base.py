@@ -14,7 +14,7 @@ import numpy as np
 
 from study.errors import DeviceError
 
-__all__ = ["CorruptFrameError", "FrameStatus", "PoseFrame", "PoseSource", "SourceExhausted"]
+__all__ = ["CorruptFrameError", "DeviceDegraded", "FrameStatus", "PoseFrame", "PoseSource", "SourceExhausted"]
 
 
 class CorruptFrameError(DeviceError):
@@ -25,8 +25,15 @@ class CorruptFrameError(DeviceError):
     """
 
 
+class DeviceDegraded(DeviceError):
+    """The device still answers but has left the state a recording needs (FRI quality below OK, out of command mode)."""
+
+
 class SourceExhausted(DeviceError):
-    """A finite source (a replay of recorded or simulated frames) has no more frames: a clean end."""
+    """A source has no more frames (the end of a replay, a scripted participant who finished): a clean end.
+
+    Its message says why, as the recording's ``stop_reason`` after ``"stopped: "``.
+    """
 
 
 class FrameStatus(str, Enum):

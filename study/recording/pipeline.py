@@ -43,8 +43,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from study.data import DemoWriter, read_json, sidecar_path
-from study.devices.base import CorruptFrameError, FrameStatus, PoseFrame, PoseSource, SourceExhausted
+from study.data import DemoWriter, read_json, sidecar_path, write_json_atomic
+from study.devices.base import CorruptFrameError, DeviceDegraded, FrameStatus, PoseFrame, PoseSource, SourceExhausted
 from study.errors import DataFormatError, DeviceError, StudyError
 
 __all__ = [
@@ -187,10 +187,13 @@ class Recording:
     n_frames : int, optional
         The recording's length in device frames: frames ``n_frames`` or more past the first row's
         are not written, and :attr:`complete` is set once the last frame of the span has arrived.
+    duration_s : float, optional
+        The recording's length in device time (for sources stamped by the device, without a rate):
+        the first row at or past it is the last one written.
     """
 
     def __init__(self, path: str | Path, stage: Stage, meta: Mapping[str, Any] | None = None, *,
-                 rate_hz: float | None = None, n_frames: int | None = None) -> None:
+                 rate_hz: float | None = None, n_frames: int | None = None, duration_s: float | None = None) -> None:
         if rate_hz is not None and not rate_hz > 0:
             raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
         if n_frames is not None and n_frames < 1:
@@ -198,6 +201,7 @@ class Recording:
         self.stage = stage
         self.rate_hz = rate_hz
         self.n_frames = n_frames
+        self.duration_s = duration_s
         full = {**stage.meta(), **dict(meta or {})}
         if rate_hz is not None:
             full.setdefault("rate_hz", float(rate_hz))
@@ -227,6 +231,8 @@ class Recording:
             if self.writer.closed:
                 return
             for f, row in zip(frames, rows):
+                if self.duration_s is not None and self.last_t_s is not None and self.last_t_s >= self.duration_s:
+                    break
                 if self._first is None:
                     self._first = f
                 if self.n_frames is not None:
@@ -242,6 +248,8 @@ class Recording:
                 self.written_s.append(time.monotonic())
                 self.tags[row.tag] += 1
                 self.last_t_s = t
+                if self.duration_s is not None and t >= self.duration_s:
+                    self.complete.set()
 
     def close(self, *, clean: bool = True, reason: str = "stopped", capture: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Close the file and finalise the sidecar (with the stage's entries); safe to call twice."""
@@ -259,6 +267,15 @@ class Recording:
         return {"frames_dropped": int(dropped), "first_frame": nums[0] if nums else None,
                 "last_frame": nums[-1] if nums else None, "last_t_s": self.last_t_s,
                 "receive_to_disk_ms": {"p50": p50, "p99": p99}}
+
+    def add_meta(self, entries: Mapping[str, Any]) -> None:
+        """Add sidecar entries known only once the device is connected (before the first row)."""
+        with self._lock:
+            if not entries or self.writer.closed:
+                return
+            for key, value in entries.items():
+                self.writer.meta.setdefault(key, value)
+            write_json_atomic(sidecar_path(self.path), self.writer.meta)
 
     @property
     def closed(self) -> bool:
@@ -320,11 +337,17 @@ class Pipeline:
         self._ended = threading.Event()
         self._threads: list[threading.Thread] = []
         self._bad_in_a_row = 0
+        self._exhausted: SourceExhausted | None = None
 
     # -- the source ------------------------------------------------------------------------------
     def _connect(self) -> None:
         if getattr(self.source, "connected", False) is not True:
             self.source.connect()
+        connected_meta = getattr(self.source, "connected_meta", None)
+        with self._rec_lock:
+            rec = self._recording
+        if rec is not None and callable(connected_meta):
+            rec.add_meta(connected_meta())
 
     def _close_source(self) -> None:
         if not self.close_source:
@@ -364,14 +387,18 @@ class Pipeline:
                 self._recording.write(batch, rows)
 
     # -- recordings ------------------------------------------------------------------------------
-    def open(self, path: str | Path, meta: Mapping[str, Any] | None = None, *, n_frames: int | None = None) -> Recording:
+    def open(self, path: str | Path, meta: Mapping[str, Any] | None = None, *, n_frames: int | None = None,
+             duration_s: float | None = None) -> Recording:
         """Open a recording: every following frame is written to ``path`` until :meth:`close_recording`."""
         with self._rec_lock:
             if self._recording is not None:
                 raise StudyError(f"already recording to {self._recording.path}; stop that recording first")
             full = dict(meta or {})
             full.setdefault("source_device", getattr(self.source, "description", type(self.source).__name__))
-            self._recording = Recording(path, self.stage, full, rate_hz=self.rate_hz, n_frames=n_frames)
+            connected_meta = getattr(self.source, "connected_meta", None)
+            if getattr(self.source, "connected", False) is True and callable(connected_meta):
+                full = {**connected_meta(), **full}
+            self._recording = Recording(path, self.stage, full, rate_hz=self.rate_hz, n_frames=n_frames, duration_s=duration_s)
             return self._recording
 
     def close_recording(self, *, clean: bool = True, reason: str = "stopped") -> RecordingResult | None:
@@ -384,7 +411,12 @@ class Pipeline:
         return rec.result(None if clean else reason, self.stats_dict())
 
     def _capture_facts(self) -> dict[str, Any]:
-        return {"crc_errors": int(getattr(self.source, "crc_errors", self.stats.read_errors))}
+        """What the capture knows for the sidecar: CRC errors, and the source's own entries (FRI's link statistics)."""
+        facts: dict[str, Any] = {"crc_errors": int(getattr(self.source, "crc_errors", self.stats.read_errors))}
+        source_facts = getattr(self.source, "sidecar_facts", None)
+        if callable(source_facts):
+            facts.update(source_facts())
+        return facts
 
     def stats_dict(self) -> dict[str, Any]:
         """The pipeline's counters and the source's own (frames it saw dropped, CRC errors)."""
@@ -424,20 +456,16 @@ class Pipeline:
             if self.rate_hz is not None:
                 span = max(1, math.ceil(duration_s * self.rate_hz - 1e-9))
                 n_frames = span if n_frames is None else min(n_frames, span)
-        rec = self.open(path, meta, n_frames=n_frames)
-        by_time = duration_s if self.rate_hz is None else None
+        rec = self.open(path, meta, n_frames=n_frames, duration_s=duration_s if self.rate_hz is None else None)
         try:
             if self.clock is Clock.LOCKSTEP:
-                return self._record_lockstep(rec, stop_event, by_time, on_started)
-            return self._record_wall(rec, stop_event, by_time, on_started)
+                return self._record_lockstep(rec, stop_event, on_started)
+            return self._record_wall(rec, stop_event, on_started)
         except BaseException as exc:
             self.close_recording(clean=False, reason=f"failed: {type(exc).__name__}: {exc}")
             raise
 
-    def _ended_by_time(self, rec: Recording, duration_s: float | None) -> bool:
-        return duration_s is not None and rec.last_t_s is not None and rec.last_t_s >= duration_s
-
-    def _record_lockstep(self, rec: Recording, stop_event: threading.Event | None, duration_s: float | None,
+    def _record_lockstep(self, rec: Recording, stop_event: threading.Event | None,
                          on_started: Callable[[], None] | None) -> RecordingResult:
         try:
             self._connect()
@@ -456,15 +484,15 @@ class Pipeline:
                 batch = self._read()
                 if batch:
                     self._stage(batch)
-                if rec.complete.is_set() or self._ended_by_time(rec, duration_s):
+                if rec.complete.is_set():
                     break
         except SourceExhausted as exc:
             log.info("source ended: %s", exc)
-            reason = "stopped: end of the source"
+            reason = f"stopped: {exc}"
         except (DeviceError, OSError) as exc:
             self.error = exc
             log.error("device lost during the recording: %s", exc)
-            result = self.close_recording(clean=False, reason=f"device lost: {exc}")
+            result = self.close_recording(clean=False, reason=_fault_reason(exc))
             assert result is not None
             result.error = f"{type(exc).__name__}: {exc}"
             return result
@@ -484,6 +512,7 @@ class Pipeline:
             return self
         self._connect()
         self.error = None
+        self._exhausted = None
         self._stop.clear()
         self._ended.clear()
         self._threads = [
@@ -532,6 +561,7 @@ class Pipeline:
                     self._queue.put(batch)
         except SourceExhausted as exc:
             log.info("source ended: %s", exc)
+            self._exhausted = exc
         except BaseException as exc:  # the device dropped out: end the loop, keep what was recorded
             self.error = exc
             log.error("device lost: %s", exc)
@@ -569,9 +599,9 @@ class Pipeline:
                 self.close_recording(clean=False, reason=f"failed: {type(exc).__name__}: {exc}")
                 break
         if self.error is not None:
-            self.close_recording(clean=False, reason=f"device lost: {self.error}")
+            self.close_recording(clean=False, reason=_fault_reason(self.error))
 
-    def _record_wall(self, rec: Recording, stop_event: threading.Event | None, duration_s: float | None,
+    def _record_wall(self, rec: Recording, stop_event: threading.Event | None,
                      on_started: Callable[[], None] | None) -> RecordingResult:
         streaming = self.running
         if not streaming:
@@ -585,16 +615,16 @@ class Pipeline:
         reason = "stopped by the operator"
         while stop_event is None or not stop_event.is_set():
             if self.wait(0.05):
-                reason = "stopped: end of the source"
+                reason = f"stopped: {self._exhausted}" if self._exhausted is not None else "stopped: the source ended"
                 break
-            if rec.complete.is_set() or self._ended_by_time(rec, duration_s):
+            if rec.complete.is_set():
                 reason = "stopped: end of the demonstration"
                 break
         if not streaming:
             self._stop_threads()  # every frame already queued is written first
         error = self.error
         if error is not None:
-            result = self.close_recording(clean=False, reason=f"device lost: {error}")
+            result = self.close_recording(clean=False, reason=_fault_reason(error))
         else:
             result = self.close_recording(reason=reason)
         if not streaming:
@@ -605,6 +635,11 @@ class Pipeline:
         if error is not None:
             result.error = f"{type(error).__name__}: {error}"
         return result
+
+
+def _fault_reason(exc: BaseException) -> str:
+    """The ``stop_reason`` of a recording a fault ended: ``device degraded: ...`` or ``device lost: ...``."""
+    return f"device degraded: {exc}" if isinstance(exc, DeviceDegraded) else f"device lost: {exc}"
 
 
 def _sidecar_on_disk(path: Path) -> dict[str, Any]:

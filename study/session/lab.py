@@ -83,8 +83,8 @@ class TrackerLiveDemos:
 class FriDemos:
     """An M1 ``record_demo`` provider for the robot: kinesthetic recording over FRI until the operator stops.
 
-    :func:`study.devices.fri.recorder.record_robot_demo` in gravity compensation on the remote port,
-    in a process of its own (:func:`~study.devices.fri.recorder.record_robot_demo_in_child`, under
+    :func:`study.recording.robot.record_robot_demo` in gravity compensation on the remote port,
+    in a process of its own (:func:`~study.recording.robot.record_robot_demo_in_child`, under
     ``SCHED_FIFO`` where the OS allows it), so that the console's work never makes an FRI answer late;
     with the request's stop event; ``max_seconds`` is a safety limit.
     """
@@ -96,13 +96,13 @@ class FriDemos:
         self.latest = None
 
     def __call__(self, request: DemoRequest) -> Mapping[str, Any]:
-        from study.devices.fri.recorder import record_robot_demo_in_child
+        from study.recording.robot import record_robot_demo_in_child
 
         summary = record_robot_demo_in_child(
             request.path, port=self.port, seconds=self.max_seconds, protocol=request.protocol, modality=request.modality.id,
             mode="gravity_compensation", synthetic=bool(request.participant.synthetic),
             extra_meta={**request.sidecar, "calibration": "none"}, stop_event=request.stop_event,
-            realtime=self.scheduling is Scheduling.FIFO,
+            scheduling=self.scheduling,
         )
         if not summary.clean_stop:
             raise DeviceError(f"the robot recording ended early: {summary.stop_reason} ({summary.n_rows} rows kept)")

@@ -75,7 +75,7 @@ class ReplaySource:
         if not self._open:
             raise DeviceError(f"{self.name}: not connected; call connect() first")
         if self._i >= len(self._frames):
-            raise SourceExhausted(f"{self.name}: all {len(self._frames)} frames played")
+            raise SourceExhausted(f"the end of the {self.name} ({len(self._frames)} frames)")
         if self.speed is not None:
             assert self._next_t is not None
             delay = self._next_t - time.monotonic()

@@ -132,7 +132,7 @@ def test_m1_over_fri_stops_on_request(tmp_path, short_protocol):
 
 
 def test_m1_recorder_process_without_a_krc_raises_what_went_wrong(tmp_path, short_protocol):
-    from study.devices.fri.recorder import record_robot_demo_in_child
+    from study.recording.robot import record_robot_demo_in_child
     from study.sim.krc.process import free_udp_port
 
     path = tmp_path / "demo-1.tsv"

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from study.data import read_demo
-from study.devices.fri import FriRemote, FriTimeoutError, rcm_error_function, record_robot_demo, stream_joint_trajectory
-from study.devices.fri.recorder import ROBOT_DEMO_COLUMNS
+from study.devices.fri import FriRemote, FriTimeoutError, rcm_error_function, stream_joint_trajectory
+from study.recording import Scheduling
+from study.recording.robot import ROBOT_DEMO_COLUMNS, record_robot_demo
 from study.protocol import load_protocol
 from study.robot.kinematics import LWR4
 from study.sim.krc import FaultConfig, KrcProcess
@@ -23,6 +24,7 @@ pytestmark = pytest.mark.timeout(60)
 
 CYCLE_MS = 4.0  # loaded CI machines: a 4 ms cycle keeps most scheduler stalls inside a cycle
 RT = True  # both FRI loops under SCHED_FIFO where the OS allows it (as on the lab PC)
+SCHED = Scheduling.FIFO if RT else Scheduling.NORMAL
 TRAITS = ParticipantTraits(speed_factor=3.0)
 FRACTION = 0.06
 
@@ -55,7 +57,7 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
     e_rcm = rcm_error_function(proto.rcm.point_mm, model.tool_length_m)
     with FriRemote(0) as remote:
         with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=5, contour_fraction=FRACTION, log_packets=True, max_seconds=40, realtime=RT) as krc:
-            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=30, until_finished=True, synthetic=True, remote=remote, realtime=RT)
+            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=30, until_finished=True, synthetic=True, remote=remote, scheduling=SCHED)
             assert summary.clean_stop, summary.stop_reason
             tab = read_demo(summary.path, strict=True)
             q = _joints(tab)
@@ -98,7 +100,7 @@ def _faulty_record(tmp_path, faults, seconds=20.0):
     with FriRemote(0) as remote:
         with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=6, contour_fraction=0.15, faults=faults, log_packets=True, max_seconds=30, realtime=RT) as krc:
             summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=seconds, until_finished=True, synthetic=True, remote=remote,
-                                        close_krc=True, realtime=RT)
+                                        close_krc=True, scheduling=SCHED)
             report = krc.wait(10)
     tab = read_demo(summary.path, strict=True)
     return summary, tab, report, krc.packet_log
@@ -151,4 +153,5 @@ def test_krc_that_stops_sending_ends_the_recording_as_device_lost(tmp_path):
 def test_no_krc_is_a_timeout_with_a_checklist(tmp_path):
     with pytest.raises(FriTimeoutError, match="no FRI measurement packet .* Check: the KRC"):
         record_robot_demo(tmp_path / "demo-1.tsv", port=0, connect_timeout_s=0.3)
-    assert not (tmp_path / "demo-1.tsv").exists()
+    demo = read_demo(tmp_path / "demo-1.tsv")  # the file the pipeline opened first: empty, flagged, never counted
+    assert len(demo.data) == 0 and demo.meta["clean_stop"] is False and demo.meta["stop_reason"].startswith("device lost: no FRI measurement packet")

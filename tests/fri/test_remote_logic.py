@@ -94,7 +94,7 @@ def test_fri_robot_is_a_pose_source_reporting_the_flange():
 
 def test_monitor_mode_records_without_commanding(tmp_path):
     from study.data import read_demo
-    from study.devices.fri import record_robot_demo
+    from study.recording.robot import record_robot_demo
 
     with FriRemote(0) as remote:
         with KrcProcess(remote.port, cycle_ms=5.0, participant=False, max_seconds=10) as krc:

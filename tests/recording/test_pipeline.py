@@ -60,7 +60,7 @@ def test_tip_rows_on_the_lockstep_clock_are_the_frames_with_t_s_from_frame_numbe
         tip_frames.append([type(f)(f.frame_number, 0.0, "tip", pose, 0.1, f.status)])
     pipeline = Pipeline(ReplaySource(tip_frames, 20.0, speed=None), TipRows(), clock=Clock.LOCKSTEP, tool_id="tip")
     result = pipeline.record(tmp_path / "demo-1.tsv", {"modality": "M1"})
-    assert result.clean_stop and result.stop_reason == "stopped: end of the source"
+    assert result.clean_stop and result.stop_reason == "stopped: the end of the replay (50 frames)"
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
     np.testing.assert_allclose(table.t_s, np.arange(50) / 20.0, atol=1e-12)
     np.testing.assert_array_equal(table.valid, ~missing)

@@ -1,4 +1,4 @@
-"""KUKA LWR 4+ over FRI 1.x: packet codec, remote client, kinesthetic recorder, trajectory streaming.
+"""KUKA LWR 4+ over FRI 1.x: packet codec, remote client, the kinesthetic pose source, trajectory streaming.
 
 See ``docs/fri.md`` for the wire format, the handshake and the fault behaviour.
 """
@@ -19,15 +19,14 @@ from study.devices.fri.codec import (
     unpack_msr,
 )
 from study.devices.fri.errors import FriError, FriGuardError, FriPacketError, FriTimeoutError
-from study.devices.fri.recorder import ROBOT_DEMO_COLUMNS, RobotDemoSummary, record_robot_demo
 from study.devices.fri.remote import FriIntent, FriRemote, FriRobot, Measurement
+from study.devices.fri.source import FriSource, FriSourceSpec
 from study.devices.fri.stream import StreamSummary, check_joint_trajectory, rcm_error_function, stream_joint_trajectory
 
 __all__ = [
     "CMD_SIZE",
     "DEFAULT_REMOTE_PORT",
     "MSR_SIZE",
-    "ROBOT_DEMO_COLUMNS",
     "CmdData",
     "CmdFlags",
     "FriControl",
@@ -38,17 +37,17 @@ __all__ = [
     "FriQuality",
     "FriRemote",
     "FriRobot",
+    "FriSource",
+    "FriSourceSpec",
     "FriState",
     "FriTimeoutError",
     "Measurement",
     "MsrData",
-    "RobotDemoSummary",
     "StreamSummary",
     "check_joint_trajectory",
     "pack_cmd",
     "pack_msr",
     "rcm_error_function",
-    "record_robot_demo",
     "stream_joint_trajectory",
     "unpack_cmd",
     "unpack_msr",

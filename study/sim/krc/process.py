@@ -362,7 +362,7 @@ def simulated_robot_demo(
 
     Starts a virtual KRC process on a free port with the participant's scripted hand (or asks
     ``server`` for the next KRL session), records with
-    :func:`study.devices.fri.recorder.record_robot_demo` in gravity compensation until the
+    :func:`study.recording.robot.record_robot_demo` in gravity compensation until the
     participant finishes, closes FRI and stops the process.  In real time this takes about the
     length of the demonstration; in lock-step it takes as long as the two loops need.
 
@@ -399,8 +399,9 @@ def simulated_robot_demo(
     krc_report : dict
         The virtual KRC's report (statistics, transitions, counters).
     """
-    from study.devices.fri.recorder import record_robot_demo
     from study.devices.fri.remote import FriRemote
+    from study.recording import Clock, Scheduling
+    from study.recording.robot import record_robot_demo
 
     meta = {"participant_seed": seed, "repetition": repetition}
     meta.update(extra_meta or {})
@@ -408,7 +409,9 @@ def simulated_robot_demo(
     def record(remote: FriRemote) -> Any:
         return record_robot_demo(
             out, seconds=max_seconds, protocol=protocol, modality=modality, until_finished=True,
-            close_krc=True, synthetic=True, remote=remote, extra_meta=meta, realtime=realtime, stop_event=stop_event,
+            close_krc=True, synthetic=True, remote=remote, extra_meta=meta, stop_event=stop_event,
+            scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL,
+            clock=Clock.LOCKSTEP if (lockstep or (server is not None and server.lockstep)) else Clock.WALL,
         )
 
     with FriRemote(0) as remote:

@@ -1,0 +1,214 @@
+"""The LWR 4+ hand-guided over FRI as a pose source of the recording pipeline (modality M1).
+
+:class:`FriSource` is the remote PC's side of a kinesthetic demonstration: :meth:`~FriSource.connect`
+binds the FRI port, waits for the KRC and performs the handshake into joint impedance with zero
+stiffness (gravity compensation: the participant guides the arm by hand), or stays in MON for
+``mode="monitor"``; every :meth:`~FriSource.read` answers the KRC's measurements
+(:meth:`FriRemote.exchange`) and hands them out as ``"flange"`` frames with the measured joints and the
+KRC's time stamp; :meth:`~FriSource.close` takes the KRC out of command mode (and, if asked, lets the
+KRL program ``friClose``).
+
+Faults end a recording with the rows before them kept: a KRC that falls silent
+(:class:`~study.errors.DeviceError`, ``device lost``); quality below OK or a KRC that left command
+mode (:class:`~study.devices.base.DeviceDegraded`); the virtual KRC's scripted participant finishing
+(``$FRI_TO_INT[1] == 2``, with ``until_finished``) is the source's clean end
+(:class:`~study.devices.base.SourceExhausted`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from study.devices.base import DeviceDegraded, FrameStatus, PoseFrame, SourceExhausted
+from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
+from study.devices.fri.errors import FriError
+from study.devices.fri.remote import FriIntent, FriRemote, Measurement
+from study.errors import DeviceError
+
+__all__ = ["SCRIPT_PHASE_FINISHED", "FriSource", "FriSourceSpec"]
+
+log = logging.getLogger(__name__)
+
+SCRIPT_PHASE_FINISHED = 2  # $FRI_TO_INT[1] of the virtual KRC
+MODES = ("gravity_compensation", "monitor")
+
+
+def _stat_block(msr: MsrData) -> dict[str, float]:
+    return {
+        "answer_rate": float(msr.answer_rate),
+        "latency_ms": float(msr.latency_s) * 1000.0,
+        "jitter_ms": float(msr.jitter_s) * 1000.0,
+        "miss_rate": float(msr.miss_rate),
+        "miss_counter": int(msr.miss_counter),
+    }
+
+
+class FriSource:
+    """The robot over FRI as a :class:`~study.devices.base.PoseSource` for kinesthetic recordings.
+
+    Parameters
+    ----------
+    port : int
+        UDP port the remote binds (the KRL program sends there).
+    mode : {"gravity_compensation", "monitor"}
+    until_finished : bool
+        End cleanly when the virtual KRC reports that its scripted participant finished; a real KRL
+        program never sets the flag unless told to.
+    close_krc : bool
+        On close, ask the KRL program to ``friClose`` (ends the virtual KRC's session).
+    connect_timeout_s, packet_timeout_s, handshake_timeout_s : float
+        How long to wait for the first packet, between packets, and for CMD.
+    remote : FriRemote, optional
+        An already open remote to use (left open on close).
+    """
+
+    def __init__(self, port: int = DEFAULT_REMOTE_PORT, *, mode: str = "gravity_compensation", until_finished: bool = False,
+                 close_krc: bool = False, connect_timeout_s: float = 5.0, packet_timeout_s: float = 0.5,
+                 handshake_timeout_s: float = 5.0, remote: FriRemote | None = None) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode: expected 'gravity_compensation' or 'monitor', got {mode!r}")
+        self.mode = mode
+        self.until_finished = until_finished
+        self.close_krc = close_krc
+        self.connect_timeout_s = connect_timeout_s
+        self.packet_timeout_s = packet_timeout_s
+        self.handshake_timeout_s = handshake_timeout_s
+        self._own = remote is None
+        self.remote = remote or FriRemote(port)
+        self.cycle_s: float | None = None
+        self.n_missing = 0
+        self.min_quality: int | None = None
+        self.last_msr: MsrData | None = None
+        self._last_frame: int | None = None
+        self._start_stale = 0
+        self._pending: BaseException | None = None
+        self._last_rx = 0.0
+        self._connected = False
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    @property
+    def description(self) -> str:
+        return f"kuka_lwr4plus (FRI 1.x over UDP {self.remote.host}:{self.remote.port})"
+
+    def connect(self) -> None:
+        """Bind, wait for the KRC and hand-shake into the mode; FriTimeoutError with a checklist if it does not come."""
+        self.remote.open()
+        try:
+            first = self.remote.wait_first(self.connect_timeout_s)
+            if self.mode == "gravity_compensation":
+                self.remote.intent = FriIntent.GRAVITY_COMPENSATION
+                self.remote.pump_until(lambda m: m.state == FriState.CMD and m.control == FriControl.JNT_IMP,
+                                       self.handshake_timeout_s, self.packet_timeout_s)
+            else:
+                self.remote.intent = FriIntent.MONITOR
+        except BaseException:
+            if self._own:
+                self.remote.close()
+            raise
+        self.cycle_s = float(first.msr.desired_msr_sample_time_s) or 0.001
+        self._start_stale = self.remote.counters.n_stale_dropped
+        self._last_rx = time.monotonic()
+        self._connected = True
+
+    def frame_of(self, m: Measurement) -> PoseFrame:
+        """A ``"flange"`` frame carrying the measured joints (the stage computes the tool tip, eq. (12))."""
+        msr = m.msr
+        return PoseFrame(m.frame_number, m.host_time_s, "flange", None, float(msr.quality), FrameStatus.OK,
+                         float(msr.timestamp_s), np.asarray(msr.msr_jnt_pos, dtype=float))
+
+    def read(self, timeout_s: float = 1.0) -> list[PoseFrame]:
+        """Answer the KRC until a measurement arrives; the frames of every fresh measurement (usually one)."""
+        if self._pending is not None:
+            raise self._pending
+        while True:
+            got = self.remote.exchange(min(0.05, self.packet_timeout_s))
+            now = time.monotonic()
+            if got:
+                self._last_rx = now
+                return self._frames(got)
+            if now - self._last_rx > self.packet_timeout_s:
+                raise DeviceError(f"no FRI measurement for {self.packet_timeout_s:g} s (the KRC stopped sending)")
+
+    def _frames(self, got: list[Measurement]) -> list[PoseFrame]:
+        out: list[PoseFrame] = []
+        for m in got:
+            msr = m.msr
+            if self.mode == "gravity_compensation" and (msr.quality < FriQuality.OK or msr.state != FriState.CMD):
+                why = f"quality {FriQuality(msr.quality).name}" if msr.quality < FriQuality.OK else f"state {FriState(msr.state).name}"
+                fault = DeviceDegraded(f"the KRC left gravity compensation ({why}) at frame {m.frame_number}")
+                if not out:
+                    raise fault
+                self._pending = fault  # the rows before it are recorded first
+                return out
+            if self._last_frame is not None:
+                self.n_missing += m.frame_number - self._last_frame - 1
+            self._last_frame = m.frame_number
+            self.last_msr = msr
+            self.min_quality = int(msr.quality) if self.min_quality is None else min(self.min_quality, int(msr.quality))
+            out.append(self.frame_of(m))
+            if self.until_finished and int(msr.krl_int[0]) == SCRIPT_PHASE_FINISHED:
+                self._pending = SourceExhausted("the participant finished")
+                return out
+        return out
+
+    def connected_meta(self) -> dict[str, Any]:
+        """Sidecar entries known once the KRC answered: its FRI rate."""
+        assert self.cycle_s is not None
+        return {"rate_hz": round(1.0 / self.cycle_s, 3)}
+
+    def sidecar_facts(self) -> dict[str, Any]:
+        """The ``fri`` entry of the recording's sidecar (``docs/data-format.md``)."""
+        last = self.last_msr
+        return {"fri": {
+            "n_missing": self.n_missing,
+            "n_stale_dropped": self.remote.counters.n_stale_dropped - self._start_stale,
+            "min_quality": FriQuality(self.min_quality).name if self.min_quality is not None else "",
+            "krc_stat_last": _stat_block(last) if last is not None else {},
+            "cycle_ms": float(last.desired_msr_sample_time_s) * 1000.0 if last is not None else None,
+        }}
+
+    def close(self) -> None:
+        """friStop (back to MON), then optionally friClose; a KRC that is gone is not an error here."""
+        if self._connected:
+            self._connected = False
+            _leave_command_mode(self.remote, self.close_krc, self.packet_timeout_s)
+        if self._own:
+            self.remote.close()
+
+
+def _leave_command_mode(remote: FriRemote, close_krc: bool, packet_timeout_s: float) -> None:
+    try:
+        remote.intent = FriIntent.MONITOR
+        remote.pump_until(lambda m: m.state != FriState.CMD, 2.0, packet_timeout_s)
+        if close_krc:
+            remote.intent = FriIntent.CLOSE
+            remote.pump_until(lambda m: m.handshake == 30, 2.0, packet_timeout_s)
+            # keep answering while the KRL program runs its last cycles, until it falls silent (no
+            # packet for 4 cycles, at least 20 ms): the answers no longer matter to a closing KRC
+            cycle_s = float(remote.last.msr.desired_msr_sample_time_s) if remote.last is not None else 0.01
+            silence_s = max(0.02, 4.0 * cycle_s)
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline and remote.exchange(silence_s):
+                pass
+    except FriError as exc:
+        log.info("leaving command mode: %s", exc)
+
+
+class FriSourceSpec:
+    """A picklable recipe for :class:`FriSource` (a recorder process opens its own remote)."""
+
+    def __init__(self, port: int, **kwargs: Any) -> None:
+        if "remote" in kwargs:
+            raise ValueError("a recorder process opens its own FriRemote; do not pass remote")
+        self.port = int(port)
+        self.kwargs = kwargs
+
+    def open(self) -> FriSource:
+        return FriSource(self.port, **self.kwargs)
