@@ -8,6 +8,7 @@ the RCM point, tool geometry, the devices and their settings, and calibration ac
 
 from __future__ import annotations
 
+import builtins
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -232,21 +233,21 @@ class _Table:
             raise self.fail(key, expected, value)
         return value
 
-    def int(self, key: str, *, minimum: int = 1, maximum: int | None = None) -> int:
+    def int(self, key: builtins.str, *, minimum: builtins.int = 1, maximum: builtins.int | None = None) -> builtins.int:
         expected = f"an integer >= {minimum}" + (f" and <= {maximum}" if maximum is not None else "")
         value = self.get(key, expected)
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum or (maximum is not None and value > maximum):
             raise self.fail(key, expected, value)
         return value
 
-    def float(self, key: str, *, positive: bool = True) -> float:
+    def float(self, key: builtins.str, *, positive: bool = True) -> builtins.float:
         expected = "a positive number" if positive else "a number"
         value = self.get(key, expected)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or (positive and value <= 0):
             raise self.fail(key, expected, value)
         return float(value)
 
-    def vector(self, key: str, length: int) -> np.ndarray:
+    def vector(self, key: builtins.str, length: builtins.int) -> np.ndarray:
         expected = f"a list of {length} numbers"
         value = self.get(key, expected)
         if (
@@ -258,7 +259,7 @@ class _Table:
             raise self.fail(key, expected, value)
         return np.array(value, dtype=float)
 
-    def points(self, key: str, *, min_points: int) -> np.ndarray:
+    def points(self, key: builtins.str, *, min_points: builtins.int) -> np.ndarray:
         expected = f"a list of at least {min_points} [x, y, z] points"
         value = self.get(key, expected)
         if not isinstance(value, list) or len(value) < min_points:
@@ -275,7 +276,7 @@ class _Table:
             rows.append(row)
         return np.array(rows, dtype=float)
 
-    def str_list(self, key: str, choices: tuple[str, ...]) -> tuple[str, ...]:
+    def str_list(self, key: builtins.str, choices: tuple[builtins.str, ...]) -> tuple[builtins.str, ...]:
         expected = f"a non-empty list drawn from {', '.join(choices)}"
         value = self.get(key, expected)
         if not isinstance(value, list) or not value or not all(isinstance(v, str) and v in choices for v in value):

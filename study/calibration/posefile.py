@@ -149,7 +149,8 @@ def write_pose_file(path: str | Path, kind: str, data: dict[str, np.ndarray]) ->
     path.parent.mkdir(parents=True, exist_ok=True)
     names = _NPZ_REQUIRED[kind] + tuple(k for k in _NPZ_OPTIONAL[kind] if k in data)
     if path.suffix.lower() == ".npz":
-        np.savez(path, **{k: np.asarray(data[k], dtype=float) for k in names})
+        # float arrays only, so no pickling (passing allow_pickle also keeps the arrays out of that keyword)
+        np.savez(path, allow_pickle=False, **{k: np.asarray(data[k], dtype=float) for k in names})
         return path
     lines = ["\t".join(_COLUMNS[kind])]
     fmt = lambda row: "\t".join(f"{x:.6f}" for x in row)  # noqa: E731

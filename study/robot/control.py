@@ -540,9 +540,9 @@ def reproduce(
         tip[k] = st_act.tip_m
         axis[k] = st_act.axis
         if stop_rcm is not None:
-            e_rcm = float(rcm_distance(rcm_m, st_act.tip_m, st_act.axis))
-            if e_rcm > stop_rcm:
-                stopped = f"e_rcm {e_rcm * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
+            e_rcm_m = float(rcm_distance(rcm_m, st_act.tip_m, st_act.axis))
+            if e_rcm_m > stop_rcm:
+                stopped = f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
                 QD[k] = 0.0
                 k_end = k + 1
                 break
@@ -561,7 +561,7 @@ def reproduce(
         log.warning("reproduction stopped: %s", stopped)
     t, Q, Q_cmd, QD, tip, axis, xd, saturated = (a[:k_end] for a in (t, Q, Q_cmd, QD, tip, axis, xd, saturated))
     e_tra = np.linalg.norm(tip - xd, axis=1) * 1000.0
-    e_rcm = np.asarray(rcm_distance(rcm_m, tip, axis)) * 1000.0
+    e_rcm_mm = np.asarray(rcm_distance(rcm_m, tip, axis)) * 1000.0
     return ReproductionRun(
         t_s=t,
         q=Q,
@@ -570,7 +570,7 @@ def reproduce(
         axis=axis,
         desired_mm=xd * 1000.0,
         e_tra_mm=e_tra,
-        e_rcm_mm=e_rcm,
+        e_rcm_mm=e_rcm_mm,
         rcm_mm=rcm,
         start=start,
         saturated=saturated,

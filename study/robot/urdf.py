@@ -14,6 +14,7 @@ Joint names: ``lwr_a1`` .. ``lwr_a7``, then ``tool_mount`` and ``tool_tip_joint`
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -48,7 +49,7 @@ def _f(x: float) -> str:
     return repr(float(x))
 
 
-def _vec(v) -> str:
+def _vec(v: Iterable[float]) -> str:
     return " ".join(_f(x) for x in v)
 
 
@@ -167,6 +168,9 @@ def joint_limits_from_urdf(text: str) -> tuple[np.ndarray, np.ndarray]:
         lim = root.find(f"./joint[@name='{name}']/limit")
         if lim is None:
             raise ValueError(f"URDF has no limit for joint {name}")
-        lower.append(float(lim.get("lower")))
-        upper.append(float(lim.get("upper")))
+        lo, hi = lim.get("lower"), lim.get("upper")
+        if lo is None or hi is None:
+            raise ValueError(f"URDF limit of joint {name} has no lower or upper attribute")
+        lower.append(float(lo))
+        upper.append(float(hi))
     return np.array(lower), np.array(upper)
