@@ -1,4 +1,11 @@
-"""``study ar-stream`` (the live M2 loop and the headset's OpenIGTLink server) and ``study hologram``."""
+"""``study ar-stream`` (the live M2 loop and the headset's OpenIGTLink server) and ``study hologram``.
+
+The calibration comes from ``--calibration calibration.json`` or, when asked for with ``--simulated``
+(or implied by ``--tracker sim``, the simulated rig), from the simulated rig's ground truth; with a
+real tracker and neither the command stops with exit code 2.  Whatever rests on a simulated tracker or
+calibration (a ``calibration.json`` with ``"synthetic": true`` sections included) is said so on one
+line and its ``--record`` sidecar is marked ``"synthetic": true``.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +13,13 @@ import argparse
 import logging
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from study.errors import StudyError
 from study.protocol import default_protocol_path, load_protocol
+
+if TYPE_CHECKING:
+    from study.ar import ArCalibration
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +45,12 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--port", type=int, default=None, help="OpenIGTLink port (default: the protocol's, 18944)")
     p.add_argument("--bind", default=None, help="address to listen on (default: the protocol's, 127.0.0.1)")
     p.add_argument("--units", choices=("m", "mm"), default=None, help="translation unit on the wire (default: the protocol's, m)")
-    p.add_argument("--calibration", type=Path, default=None, help="calibration.json (default: the simulated rig's ground truth)")
+    cal = p.add_mutually_exclusive_group()
+    cal.add_argument("--calibration", type=Path, default=None, help="calibration.json (pivot, hand-eye and headset sections)")
+    cal.add_argument(
+        "--simulated", action="store_true",
+        help="use the simulated rig's ground-truth calibration (implied by --tracker sim); the recording is marked synthetic",
+    )
     p.add_argument("--rate-hz", type=float, default=None, help="tracker frame rate (default: the protocol's; for 'sim' the model's)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
     p.add_argument("--record", type=Path, default=None, help="also record an M2 demo TSV (a new demo-<k>.tsv)")
@@ -68,15 +84,40 @@ def _parse_tracker(text: str) -> tuple[str, str | None, int | None]:
     raise StudyError(f"--tracker {text!r}: expected HOST:PORT (a Vega or the simulator), a serial device (/dev/ttyUSB0, COM3) or 'sim'")
 
 
-def _run_stream(args: argparse.Namespace) -> int:
-    from study.ar import ArCalibration, ArStream
-    from study.devices.polaris import PolarisConfig, PolarisTracker
+def _resolve_calibration(args: argparse.Namespace, tracker_kind: str, model: str) -> tuple[ArCalibration, bool]:
+    """The calibration to stream with and whether it is simulated; a real rig without one is an error."""
+    from study.ar import ArCalibration
+    from study.calibration.store import load_calibration
     from study.sim.capi.scenario import rig_for_model
+
+    if args.calibration is not None:
+        calibration = ArCalibration.from_file(args.calibration)
+        simulated = sorted(k for k, v in load_calibration(args.calibration).sections.items()
+                           if isinstance(v, dict) and v.get("synthetic") is True)
+        if simulated:
+            print(f"{args.calibration}: the {', '.join(simulated)} section(s) come from the simulated rig (synthetic); "
+                  "a recording is marked synthetic")
+        return calibration, bool(simulated)
+    if not args.simulated and tracker_kind != "sim":
+        raise StudyError(
+            "no calibration: give --calibration FILE (the participant's calibration.json from `study calibrate`) "
+            "or --simulated (the simulated rig's ground truth, e.g. with `study sim tracker`)"
+        )
+    print(f"simulated calibration: the simulated rig's ground truth (Polaris {model.title()} placement); "
+          "a recording is marked synthetic")
+    return ArCalibration.from_rig(rig_for_model(model)), True
+
+
+def _run_stream(args: argparse.Namespace) -> int:
+    from study.ar import ArStream
+    from study.devices.polaris import PolarisConfig, PolarisTracker
 
     proto = load_protocol(args.protocol)
     kind, where, tcp_port = _parse_tracker(args.tracker)
     # the simulated rig of the protocol's tracker model (the simulators place the camera per model)
     model = "vega" if proto.tracker.type == "polaris_vega" else "vicra"
+    # before any device: a missing or incomplete calibration fails at once
+    calibration, simulated_calibration = _resolve_calibration(args, kind, model)
     sim = None
     if kind == "sim":
         from study.sim.capi import ScenarioConfig, start_simulator
@@ -92,12 +133,6 @@ def _run_stream(args: argparse.Namespace) -> int:
             config = PolarisConfig.from_protocol(proto, host=where, port=tcp_port, rate_hz=rate)
         else:
             config = PolarisConfig.from_protocol(proto, serial_port=where, rate_hz=rate)
-        if args.calibration is not None:
-            calibration = ArCalibration.from_file(args.calibration)
-        else:
-            calibration = ArCalibration.from_rig(rig_for_model(model))
-            print(f"no --calibration: using the simulated rig's ground truth (Polaris {model.title()} placement); "
-                  "for the real rig pass calibration.json")
         units = args.units or proto.headset.units
         stream = ArStream(PolarisTracker(config), proto, calibration, port=args.port, bind_address=args.bind, units=units)
         stream.start()
@@ -108,7 +143,7 @@ def _run_stream(args: argparse.Namespace) -> int:
                 stream.loop.start_recording(
                     args.record,
                     {"modality": "M2", "source_device": config.describe(), "rate_hz": rate,
-                     "calibration": calibration.source, "synthetic": sim is not None},
+                     "calibration": calibration.source, "synthetic": sim is not None or simulated_calibration},
                 )  # fmt: skip
                 print(f"recording to {args.record}")
             _report_until_done(stream.loop, stream.server, args.duration)

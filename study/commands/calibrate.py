@@ -1,9 +1,12 @@
 """``study calibrate pivot|hand-eye|headset|all``: run a calibration and write ``calibration.json``.
 
-By default each procedure runs on the simulated rig; ``--poses FILE`` reads recorded poses instead
-(formats in ``docs/calibration.md``).  The result and its errors are printed against the protocol's
-acceptance thresholds (``[calibration]``) and the section is written into the participant's
-``calibration.json`` (``--participant sub-XX --data DIR``) or into ``--out FILE``.
+Each procedure needs its input named: ``--poses FILE`` reads recorded poses (formats in
+``docs/calibration.md``), ``--simulated`` runs it on the simulated rig (says so, and the section is
+marked ``"synthetic": true`` with its error against the rig's ground truth); with neither the command
+stops with exit code 2 and asks for one.  ``all`` runs the three on the simulated rig only, so it needs
+``--simulated`` too.  The result and its errors are printed against the protocol's acceptance
+thresholds (``[calibration]``) and the section is written into the participant's ``calibration.json``
+(``--participant sub-XX --data DIR``) or into ``--out FILE``.
 """
 
 from __future__ import annotations
@@ -28,21 +31,23 @@ DEFAULT_DATA = Path("participants")
 
 
 def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
-    p = sub.add_parser("calibrate", help="pivot, eye-to-hand and headset calibration (simulated rig by default)")
+    p = sub.add_parser("calibrate", help="pivot, eye-to-hand and headset calibration (recorded poses, or --simulated)")
     psub = p.add_subparsers(dest="calibrate_command", metavar="PROCEDURE", required=True)
     helps = {
         "pivot": "pivot calibration of the tracked probe (tip offset, eq. 1)",
         "hand-eye": "eye-to-hand calibration: tracker in the robot base (eqs. 2-4), validated at held-out poses",
         "headset": "tracker-to-HoloLens point registration (eq. 5) with FRE and TRE",
-        "all": "all three simulated procedures (what a simulated session runs)",
+        "all": "all three procedures on the simulated rig (what a simulated session runs; needs --simulated)",
     }
     for name, text in helps.items():
         c = psub.add_parser(name, help=text, description=text)
         if name != "all":
             src = c.add_mutually_exclusive_group()
-            src.add_argument("--simulated", action="store_true", help="run the procedure on the simulated rig (default)")
+            src.add_argument("--simulated", action="store_true", help="run the procedure on the simulated rig (marked synthetic)")
             src.add_argument("--poses", type=Path, metavar="FILE", help="recorded poses, .tsv or .npz (docs/calibration.md)")
-            c.add_argument("--save-poses", type=Path, metavar="FILE", help="also write the simulated poses to FILE (.tsv or .npz)")
+            c.add_argument("--save-poses", type=Path, metavar="FILE", help="with --simulated: also write the simulated poses to FILE (.tsv or .npz)")
+        else:
+            c.add_argument("--simulated", action="store_true", help="required: the three procedures run on the simulated rig (marked synthetic)")
         dest = c.add_mutually_exclusive_group()
         dest.add_argument("--participant", metavar="sub-XX", help="write sub-XX/calibration.json under --data")
         dest.add_argument("--out", type=Path, help=f"calibration file to write (default ./{DEFAULT_OUT})")
@@ -67,9 +72,28 @@ def _output_path(args: argparse.Namespace) -> Path:
     return args.out or DEFAULT_OUT
 
 
+def _check_input(args: argparse.Namespace) -> None:
+    """A procedure runs on recorded poses or, when asked for, on the simulated rig; never silently simulated."""
+    if args.procedure == "all":
+        if not args.simulated:
+            raise StudyError(
+                "calibrate all runs the three procedures on the simulated rig only: pass --simulated "
+                "(for recorded poses run `study calibrate pivot|hand-eye|headset --poses FILE`)"
+            )
+        return
+    if args.poses is None and not args.simulated:
+        raise StudyError(
+            f"{args.procedure}: no input: give --poses FILE (the recorded poses, formats in docs/calibration.md) "
+            "or --simulated (run it on the simulated rig; the section is marked synthetic)"
+        )
+    if args.save_poses is not None and not args.simulated:
+        raise StudyError("--save-poses writes the simulated poses; use it with --simulated, not with --poses")
+
+
 def _poses(args: argparse.Namespace, kind: str, simulate: Any) -> tuple[dict[str, np.ndarray], bool]:
     if args.poses is not None:
         return read_pose_file(args.poses, kind), False
+    print(f"simulated rig: {kind} poses simulated (seed {args.seed}); the section is marked synthetic")
     data = simulate()
     if args.save_poses is not None:
         write_pose_file(args.save_poses, kind, data)
@@ -179,6 +203,7 @@ def _matrix(T: np.ndarray) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    _check_input(args)
     proto = load_protocol(args.protocol)
     rng = np.random.default_rng(args.seed)
     out = _output_path(args)
@@ -198,5 +223,5 @@ def _run(args: argparse.Namespace) -> int:
         raise StudyError(str(exc)) from None
     key = {"pivot": "pivot", "hand-eye": "hand_eye", "headset": "headset"}[args.procedure]
     save_calibration_section(out, key, section)
-    print(f"section {key!r} written to {out}")
+    print(f"section {key!r} written to {out}" + (" (simulated rig, synthetic)" if section["synthetic"] else ""))
     return 0 if section["accepted"] else 1

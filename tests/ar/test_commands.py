@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -40,8 +41,67 @@ def test_ar_stream_with_the_simulator_records_a_demo(tmp_path):
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=50)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "streaming" in run.stdout and "recorded" in run.stdout
+    assert "simulated calibration" in run.stdout  # --tracker sim: the simulated rig's ground truth, said so
     table = read_demo(out, strict=True)
+    assert table.meta["synthetic"] is True
     assert table.clean_stop
     assert len(table.data) >= 60  # 2 s of a 60 Hz Vega, with slack
     assert np.all(np.diff(table.column("frame")) >= 1)
     assert table.meta["feasibility"]["n_evaluated"] > 0
+
+
+@pytest.mark.parametrize("tracker", ["127.0.0.1:9", "/dev/ttyUSB9"])
+def test_real_tracker_without_calibration_is_an_error(tracker, capsys):
+    """A lab user who forgets --calibration is told what to give, before any device is touched."""
+    assert main(["ar-stream", "--tracker", tracker]) == 2
+    captured = capsys.readouterr()
+    assert "--calibration FILE" in captured.err and "--simulated" in captured.err
+    assert "streaming" not in captured.out and "simulated calibration" not in captured.out
+
+
+def test_calibration_and_simulated_are_exclusive(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["ar-stream", "--tracker", "127.0.0.1:9", "--calibration", str(tmp_path / "c.json"), "--simulated"])
+    assert exc.value.code == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tcp_simulator():
+    from study.sim.capi import ScenarioConfig, start_simulator
+
+    with start_simulator(ScenarioConfig(model="vicra", motion="static"), port=0) as sim:
+        yield sim
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("source", ["simulated", "synthetic-file", "real-file"])
+def test_recording_over_tcp_is_marked_synthetic_with_a_simulated_calibration(tmp_path, capsys, tcp_simulator, source):
+    """A tracker at HOST:PORT (here the CAPI simulator started elsewhere) with --simulated, or with a
+    calibration.json whose sections are synthetic, records a sidecar marked synthetic; a calibration
+    from recorded poses does not."""
+    cal = tmp_path / "calibration.json"
+    if source == "simulated":
+        cal_args = ["--simulated"]
+    else:
+        assert main(["calibrate", "all", "--simulated", "--out", str(cal)]) == 0
+        if source == "real-file":  # as if each section came from recorded poses
+            data = json.loads(cal.read_text(encoding="utf-8"))
+            for key in ("pivot", "hand_eye", "headset"):
+                data[key]["synthetic"] = False
+            cal.write_text(json.dumps(data), encoding="utf-8")
+        cal_args = ["--calibration", str(cal)]
+    capsys.readouterr()
+    out = tmp_path / "demo-1.tsv"
+    argv = ["ar-stream", "--tracker", f"127.0.0.1:{tcp_simulator.port}", *cal_args, "--port", "0", "--duration", "1.5",
+            "--record", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    table = read_demo(out, strict=True)
+    assert len(table.data) > 0
+    if source == "real-file":
+        assert table.meta["synthetic"] is False
+        assert "synthetic" not in text
+    else:
+        assert table.meta["synthetic"] is True
+        assert ("simulated calibration" if source == "simulated" else "come from the simulated rig (synthetic)") in text

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -48,13 +50,13 @@ def test_malformed_pose_files(tmp_path):
 
 def test_cli_simulated_then_recorded_poses(tmp_path, capsys):
     out, poses = tmp_path / "calibration.json", tmp_path / "he.tsv"
-    assert main(["calibrate", "hand-eye", "--out", str(out), "--save-poses", str(poses), "--seed", "3"]) == 0
+    assert main(["calibrate", "hand-eye", "--simulated", "--out", str(out), "--save-poses", str(poses), "--seed", "3"]) == 0
     text = capsys.readouterr().out
     assert "validation at 8 held-out configurations: median" in text and "ACCEPTED" in text
     assert main(["calibrate", "hand-eye", "--poses", str(poses), "--method", "tsai", "--out", str(out)]) == 0
     cal = load_calibration(out)
     assert cal.sections["hand_eye"]["method"] == "tsai" and cal.sections["hand_eye"]["synthetic"] is False
-    assert main(["calibrate", "pivot", "--participant", "sub-07", "--data", str(tmp_path / "p")]) == 0
+    assert main(["calibrate", "pivot", "--simulated", "--participant", "sub-07", "--data", str(tmp_path / "p")]) == 0
     assert load_calibration(tmp_path / "p" / "sub-07" / "calibration.json").tip_in_stylus_mm is not None
 
 
@@ -65,3 +67,61 @@ def test_cli_bad_poses_give_a_clear_error(tmp_path, capsys):
     assert main(["calibrate", "pivot", "--poses", str(p), "--out", str(tmp_path / "c.json")]) == 2
     assert "rotate the probe about its tip" in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()
+
+
+@pytest.mark.parametrize("procedure", ["pivot", "hand-eye", "headset"])
+def test_cli_without_poses_or_simulated_is_an_error(tmp_path, capsys, procedure):
+    """A lab user who forgets --poses gets told what to give, never simulated data."""
+    out = tmp_path / "calibration.json"
+    assert main(["calibrate", procedure, "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert "--poses FILE" in captured.err and "--simulated" in captured.err
+    assert "simulated" not in captured.out
+    assert not out.exists()
+
+
+def test_cli_all_needs_simulated(tmp_path, capsys):
+    out = tmp_path / "calibration.json"
+    assert main(["calibrate", "all", "--out", str(out)]) == 2
+    assert "pass --simulated" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_save_poses_only_with_simulated(tmp_path, capsys):
+    poses, out = tmp_path / "pivot.tsv", tmp_path / "calibration.json"
+    write_pose_file(poses, "pivot", _data("pivot"))
+    assert main(["calibrate", "pivot", "--poses", str(poses), "--save-poses", str(tmp_path / "again.tsv"), "--out", str(out)]) == 2
+    assert "use it with --simulated" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "again.tsv").exists()
+
+
+@pytest.mark.parametrize(
+    ("procedure", "key"), [("pivot", "pivot"), ("hand-eye", "hand_eye"), ("headset", "headset")]
+)
+def test_cli_simulated_says_so_and_marks_the_section_synthetic(tmp_path, capsys, procedure, key):
+    out = tmp_path / "calibration.json"
+    assert main(["calibrate", procedure, "--simulated", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "poses simulated" in text and "marked synthetic" in text
+    assert f"section {key!r} written to {out} (simulated rig, synthetic)" in text
+    section = json.loads(out.read_text(encoding="utf-8"))[key]
+    assert section["synthetic"] is True and "truth_error" in section
+
+
+def test_cli_recorded_poses_are_not_marked_synthetic(tmp_path, capsys):
+    poses, out = tmp_path / "pivot.tsv", tmp_path / "calibration.json"
+    assert main(["calibrate", "pivot", "--simulated", "--save-poses", str(poses), "--out", str(tmp_path / "sim.json")]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", "pivot", "--poses", str(poses), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "simulated" not in text and "synthetic" not in text
+    section = json.loads(out.read_text(encoding="utf-8"))["pivot"]
+    assert section["synthetic"] is False and "truth_error" not in section
+
+
+def test_cli_all_simulated_marks_every_section_synthetic(tmp_path, capsys):
+    out = tmp_path / "calibration.json"
+    assert main(["calibrate", "all", "--simulated", "--out", str(out)]) == 0
+    assert "(simulated rig, synthetic)" in capsys.readouterr().out
+    data = json.loads(out.read_text(encoding="utf-8"))
+    assert all(data[k]["synthetic"] is True for k in ("pivot", "hand_eye", "headset"))
