@@ -183,7 +183,8 @@ class Protocol:
     def missing_files(self) -> list[str]:
         """Files the protocol names that do not exist (ROM files), as messages."""
         out = []
-        for key, p in (("tracker.probe_rom", self.tracker.probe_rom), ("tracker.reference_rom", self.tracker.reference_rom)):
+        roms = (("tracker.probe_rom", self.tracker.probe_rom), ("tracker.reference_rom", self.tracker.reference_rom))
+        for key, p in roms:
             if not p.is_file():
                 out.append(f"{self.path}: key '{key}': file {p} does not exist")
         return out
@@ -236,14 +237,24 @@ class _Table:
     def int(self, key: builtins.str, *, minimum: builtins.int = 1, maximum: builtins.int | None = None) -> builtins.int:
         expected = f"an integer >= {minimum}" + (f" and <= {maximum}" if maximum is not None else "")
         value = self.get(key, expected)
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum or (maximum is not None and value > maximum):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int)
+            or value < minimum
+            or (maximum is not None and value > maximum)
+        ):
             raise self.fail(key, expected, value)
         return value
 
     def float(self, key: builtins.str, *, positive: bool = True) -> builtins.float:
         expected = "a positive number" if positive else "a number"
         value = self.get(key, expected)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or (positive and value <= 0):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not np.isfinite(value)
+            or (positive and value <= 0)
+        ):
             raise self.fail(key, expected, value)
         return float(value)
 

@@ -58,4 +58,6 @@ def tip2base(tracker2base: np.ndarray, stylus2tracker: np.ndarray, tip_in_stylus
         ^B_P T: the tip frame (marker orientation, tip position) in {B}, mm; its translation equals
         :func:`tip_in_base`.
     """
-    return np.asarray(tracker2base, dtype=float) @ np.asarray(stylus2tracker, dtype=float) @ tip_transform(tip_in_stylus_mm)
+    B_N = np.asarray(tracker2base, dtype=float)
+    N_S = np.asarray(stylus2tracker, dtype=float)
+    return B_N @ N_S @ tip_transform(tip_in_stylus_mm)

@@ -119,7 +119,8 @@ def _check_inputs(tcp2base: np.ndarray, ref2tracker: np.ndarray) -> tuple[np.nda
             T = check_transforms(value, name=name, tol=_INPUT_TOL)
         except ValueError as exc:
             raise CalibrationError(
-                f"eye_to_hand: {exc}; pass rigid poses of shape (n, 4, 4) in mm (orthonormal rotation, bottom row 0 0 0 1)"
+                f"eye_to_hand: {exc}; pass rigid poses of shape (n, 4, 4) in mm "
+                "(orthonormal rotation, bottom row 0 0 0 1)"
             ) from None
         T = T.copy()
         # project onto SO(3): matrices from files carry ~1e-6 rounding
@@ -129,7 +130,8 @@ def _check_inputs(tcp2base: np.ndarray, ref2tracker: np.ndarray) -> tuple[np.nda
     tcp, ref = out
     if len(tcp) != len(ref):
         raise CalibrationError(
-            f"eye_to_hand: got {len(tcp)} robot poses but {len(ref)} tracker poses; pass one tracker pose per robot configuration"
+            f"eye_to_hand: got {len(tcp)} robot poses but {len(ref)} tracker poses; "
+            "pass one tracker pose per robot configuration"
         )
     if len(tcp) < MIN_HAND_EYE_POSES:
         raise CalibrationError(
@@ -325,7 +327,9 @@ def _refine(
     return X, Y
 
 
-def _pairwise_tsai(tcp2base: np.ndarray, ref2tracker: np.ndarray, min_angle_deg: float) -> tuple[np.ndarray, np.ndarray, int]:
+def _pairwise_tsai(
+    tcp2base: np.ndarray, ref2tracker: np.ndarray, min_angle_deg: float
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Tsai on the selected pairs of these poses; returns (tracker2base, ref2tcp, pairs dropped)."""
     i, j = select_pose_pairs(tcp2base, min_angle_deg)
     n_all = len(tcp2base) * (len(tcp2base) - 1) // 2
@@ -462,7 +466,8 @@ def eye_to_hand(
     else:
         X, Y = _opencv_solve(method, tcp[inliers], ref[inliers])
     res = hand_eye_residuals_mm(X, Y, tcp, ref)
-    log.info("eye-to-hand (%s): %d of %d poses, residual RMS %.3f mm", method, inliers.sum(), n, np.sqrt(np.mean(res[inliers] ** 2)))
+    rms = np.sqrt(np.mean(res[inliers] ** 2))
+    log.info("eye-to-hand (%s): %d of %d poses, residual RMS %.3f mm", method, inliers.sum(), n, rms)
     return HandEyeResult(
         tracker2base=X, ref2tcp=Y, residuals_mm=res, inliers=inliers, method=method, n_pairs_dropped=n_pairs_dropped
     )

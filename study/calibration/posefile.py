@@ -77,11 +77,15 @@ def _read_npz(path: Path, kind: str) -> dict[str, np.ndarray]:
         raise DataFormatError(f"{path}: not a readable .npz file ({exc})") from None
     missing = [k for k in _NPZ_REQUIRED[kind] if k not in data]
     if missing:
-        raise DataFormatError(f"{path}: missing array(s) {', '.join(missing)} for {kind} poses (see docs/calibration.md)")
+        raise DataFormatError(
+            f"{path}: missing array(s) {', '.join(missing)} for {kind} poses (see docs/calibration.md)"
+        )
     for k, v in data.items():
         expected = (3,) if k.startswith("p_in") else (4, 4)
         if v.ndim != len(expected) + 1 or v.shape[1:] != expected:
-            raise DataFormatError(f"{path}: array {k}: expected shape (n, {', '.join(map(str, expected))}), got {v.shape}")
+            raise DataFormatError(
+                f"{path}: array {k}: expected shape (n, {', '.join(map(str, expected))}), got {v.shape}"
+            )
     return data
 
 
@@ -103,16 +107,22 @@ def _read_tsv(path: Path, kind: str) -> dict[str, np.ndarray]:
     for lineno, line in rows[1:]:
         fields = line.split("\t")
         if len(fields) != len(header):
-            raise DataFormatError(f"{path}: line {lineno}: expected {len(header)} tab-separated fields, got {len(fields)}")
+            raise DataFormatError(
+                f"{path}: line {lineno}: expected {len(header)} tab-separated fields, got {len(fields)}"
+            )
         try:
             values.append([float(fields[col[c]]) for c in numeric])
         except ValueError:
             bad = next(c for c in numeric if not _is_float(fields[col[c]]))
-            raise DataFormatError(f"{path}: line {lineno}: column {bad}: expected a number, got {fields[col[bad]]!r}") from None
+            raise DataFormatError(
+                f"{path}: line {lineno}: column {bad}: expected a number, got {fields[col[bad]]!r}"
+            ) from None
         if kind == "hand-eye":
             s = fields[col["set"]]
             if s not in _SETS:
-                raise DataFormatError(f"{path}: line {lineno}: column set: expected calibration or validation, got {s!r}")
+                raise DataFormatError(
+                    f"{path}: line {lineno}: column set: expected calibration or validation, got {s!r}"
+                )
             sets.append(s)
     if not values:
         raise DataFormatError(f"{path}: no data rows after the header")
@@ -159,7 +169,11 @@ def write_pose_file(path: str | Path, kind: str, data: dict[str, np.ndarray]) ->
     elif kind == "headset":
         lines += [fmt(r) for r in np.hstack([data["p_in_tracker"], data["p_in_headset"]])]
     else:
-        for s, tcp_key, ref_key in (("calibration", "tcp2base", "ref2tracker"), ("validation", "validation_tcp2base", "validation_ref2tracker")):
+        pose_sets = (
+            ("calibration", "tcp2base", "ref2tracker"),
+            ("validation", "validation_tcp2base", "validation_ref2tracker"),
+        )
+        for s, tcp_key, ref_key in pose_sets:
             if tcp_key in data:
                 rows = np.hstack([pq_from_transform(data[tcp_key]), pq_from_transform(data[ref_key])])
                 lines += [f"{s}\t{fmt(r)}" for r in rows]

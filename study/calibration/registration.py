@@ -71,7 +71,9 @@ def _check_points(p: np.ndarray, name: str) -> np.ndarray:
     if p.ndim != 2 or p.shape[1] != 3:
         raise CalibrationError(f"register_points: {name}: expected points of shape (n, 3) in mm, got shape {p.shape}")
     if not np.all(np.isfinite(p)):
-        raise CalibrationError(f"register_points: {name}: expected finite coordinates, got NaN or inf; drop unmeasured points")
+        raise CalibrationError(
+            f"register_points: {name}: expected finite coordinates, got NaN or inf; drop unmeasured points"
+        )
     return p
 
 
@@ -102,11 +104,14 @@ def register_points(p_in_a: np.ndarray, p_in_b: np.ndarray) -> RegistrationResul
     a = _check_points(p_in_a, "p_in_a")
     b = _check_points(p_in_b, "p_in_b")
     if a.shape != b.shape:
-        raise CalibrationError(f"register_points: p_in_a has shape {a.shape} but p_in_b has shape {b.shape}; pass paired rows")
+        raise CalibrationError(
+            f"register_points: p_in_a has shape {a.shape} but p_in_b has shape {b.shape}; pass paired rows"
+        )
     n = len(a)
     if n < MIN_POINTS:
         raise CalibrationError(
-            f"register_points: got {n} point pairs, need at least {MIN_POINTS} non-collinear points; collect more points"
+            f"register_points: got {n} point pairs, need at least {MIN_POINTS} non-collinear points; "
+            "collect more points"
         )
     for p, name in ((a, "p_in_a"), (b, "p_in_b")):
         s = _principal_extents(p)

@@ -30,7 +30,11 @@ def transform_error(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]
 
 
 def pivot_section(
-    result: PivotResult, settings: CalibrationSettings, *, synthetic: bool, true_tip_in_stylus_mm: np.ndarray | None = None
+    result: PivotResult,
+    settings: CalibrationSettings,
+    *,
+    synthetic: bool,
+    true_tip_in_stylus_mm: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """``pivot`` section; accepted if the RMS is within ``accept_pivot_rms_mm``."""
     out: dict[str, Any] = {
@@ -92,7 +96,10 @@ def headset_section(
     ``tre_mm`` is Fitzpatrick's expected TRE at ``target_in_tracker_mm`` (the RCM point, where the
     hologram matters most), or at the fiducials' centroid if no target is given.
     """
-    target = result.p_in_a.mean(axis=0) if target_in_tracker_mm is None else np.asarray(target_in_tracker_mm, dtype=float)
+    if target_in_tracker_mm is None:
+        target = result.p_in_a.mean(axis=0)
+    else:
+        target = np.asarray(target_in_tracker_mm, dtype=float)
     tre = result.tre_mm(target)
     out: dict[str, Any] = {
         "tracker2headset": result.a2b.tolist(),

@@ -94,7 +94,10 @@ def validate_hand_eye(
     tcp = check_transforms(tcp2base, name="validation tcp2base", tol=1e-4)
     ref = check_transforms(ref2tracker, name="validation ref2tracker", tol=1e-4)
     if len(tcp) != len(ref):
-        raise CalibrationError(f"validate_hand_eye: {len(tcp)} robot poses but {len(ref)} tracker poses; pass one of each per configuration")
+        raise CalibrationError(
+            f"validate_hand_eye: {len(tcp)} robot poses but {len(ref)} tracker poses; "
+            "pass one of each per configuration"
+        )
     p = np.zeros(3) if point_in_ref_mm is None else np.asarray(point_in_ref_mm, dtype=float)
     predicted = transform_points(tcp @ Y, p)
     measured = transform_points(X @ ref, p)

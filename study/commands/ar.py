@@ -44,17 +44,32 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     )
     p.add_argument("--port", type=int, default=None, help="OpenIGTLink port (default: the protocol's, 18944)")
     p.add_argument("--bind", default=None, help="address to listen on (default: the protocol's, 127.0.0.1)")
-    p.add_argument("--units", choices=("m", "mm"), default=None, help="translation unit on the wire (default: the protocol's, m)")
-    cal = p.add_mutually_exclusive_group()
-    cal.add_argument("--calibration", type=Path, default=None, help="calibration.json (pivot, hand-eye and headset sections)")
-    cal.add_argument(
-        "--simulated", action="store_true",
-        help="use the simulated rig's ground-truth calibration (implied by --tracker sim); the recording is marked synthetic",
+    p.add_argument(
+        "--units", choices=("m", "mm"), default=None, help="translation unit on the wire (default: the protocol's, m)"
     )
-    p.add_argument("--rate-hz", type=float, default=None, help="tracker frame rate (default: the protocol's; for 'sim' the model's)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+    cal = p.add_mutually_exclusive_group()
+    cal.add_argument(
+        "--calibration", type=Path, default=None, help="calibration.json (pivot, hand-eye and headset sections)"
+    )
+    cal.add_argument(
+        "--simulated",
+        action="store_true",
+        help="use the simulated rig's ground-truth calibration (implied by --tracker sim); "
+        "the recording is marked synthetic",
+    )
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=None,
+        help="tracker frame rate (default: the protocol's; for 'sim' the model's)",
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)"
+    )
     p.add_argument("--record", type=Path, default=None, help="also record an M2 demo TSV (a new demo-<k>.tsv)")
-    p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+    p.add_argument(
+        "--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)"
+    )
     p.set_defaults(func=_run_stream)
 
     h = sub.add_parser(
@@ -81,7 +96,10 @@ def _parse_tracker(text: str) -> tuple[str, str | None, int | None]:
         return "tcp", host, int(port)
     if text.startswith(("/dev/", "COM")):
         return "serial", text, None
-    raise StudyError(f"--tracker {text!r}: expected HOST:PORT (a Vega or the simulator), a serial device (/dev/ttyUSB0, COM3) or 'sim'")
+    raise StudyError(
+        f"--tracker {text!r}: expected HOST:PORT (a Vega or the simulator), "
+        "a serial device (/dev/ttyUSB0, COM3) or 'sim'"
+    )
 
 
 def _resolve_calibration(args: argparse.Namespace, tracker_kind: str, model: str) -> tuple[ArCalibration, bool]:
@@ -125,7 +143,10 @@ def _run_stream(args: argparse.Namespace) -> int:
         sim = start_simulator(ScenarioConfig(model=model, rate_hz=args.rate_hz, protocol=str(proto.path)), port=0)
         kind, where, tcp_port = "tcp", "127.0.0.1", sim.port
         rate = sim.scenario.frame_rate_hz
-        print(f"tracker simulator ({sim.scenario.tracker_model.name} at {rate:g} Hz, CAPI over TCP) started on 127.0.0.1:{sim.port}")
+        print(
+            f"tracker simulator ({sim.scenario.tracker_model.name} at {rate:g} Hz, CAPI over TCP) "
+            f"started on 127.0.0.1:{sim.port}"
+        )
     else:
         rate = args.rate_hz or proto.tracker.rate_hz
     try:
@@ -134,11 +155,16 @@ def _run_stream(args: argparse.Namespace) -> int:
         else:
             config = PolarisConfig.from_protocol(proto, serial_port=where, rate_hz=rate)
         units = args.units or proto.headset.units
-        stream = ArStream(PolarisTracker(config), proto, calibration, port=args.port, bind_address=args.bind, units=units)
+        stream = ArStream(
+            PolarisTracker(config), proto, calibration, port=args.port, bind_address=args.bind, units=units
+        )
         stream.start()
         side = None
         try:
-            print(f"streaming {config.describe()} to OpenIGTLink {stream.server.bind_address}:{stream.port} (units {units}); Ctrl-C stops")
+            print(
+                f"streaming {config.describe()} to OpenIGTLink {stream.server.bind_address}:{stream.port} "
+                f"(units {units}); Ctrl-C stops"
+            )
             if args.record is not None:
                 stream.loop.start_recording(
                     args.record,
@@ -155,7 +181,10 @@ def _run_stream(args: argparse.Namespace) -> int:
             stream.stop()
         if side is not None:
             f = side.get("feasibility", {})
-            print(f"recorded {side['n_rows']} rows to {args.record}; feasible {f.get('n_feasible')} of {f.get('n_evaluated')} solved")
+            print(
+                f"recorded {side['n_rows']} rows to {args.record}; "
+                f"feasible {f.get('n_feasible')} of {f.get('n_evaluated')} solved"
+            )
         if stream.loop.error is not None:
             raise StudyError(f"the tracker stopped: {stream.loop.error}")
     finally:
@@ -177,7 +206,11 @@ def _report_until_done(loop, server, duration_s: float | None) -> None:
             st = loop.stats
             latest = loop.latest.status if loop.latest is not None else "-"
             pct = 100.0 * st.frames_feasible / st.frames_solved if st.frames_solved else 0.0
-            print(f"t={now:4d} s  frames {st.frames_received}  feasible {pct:5.1f} %  clients {server.n_clients}  now: {latest}", flush=True)
+            print(
+                f"t={now:4d} s  frames {st.frames_received}  feasible {pct:5.1f} %  "
+                f"clients {server.n_clients}  now: {latest}",
+                flush=True,
+            )
 
 
 def _run_hologram(args: argparse.Namespace) -> int:

@@ -43,25 +43,46 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         c = psub.add_parser(name, help=text, description=text)
         if name != "all":
             src = c.add_mutually_exclusive_group()
-            src.add_argument("--simulated", action="store_true", help="run the procedure on the simulated rig (marked synthetic)")
-            src.add_argument("--poses", type=Path, metavar="FILE", help="recorded poses, .tsv or .npz (docs/calibration.md)")
-            c.add_argument("--save-poses", type=Path, metavar="FILE", help="with --simulated: also write the simulated poses to FILE (.tsv or .npz)")
+            src.add_argument(
+                "--simulated", action="store_true", help="run the procedure on the simulated rig (marked synthetic)"
+            )
+            src.add_argument(
+                "--poses", type=Path, metavar="FILE", help="recorded poses, .tsv or .npz (docs/calibration.md)"
+            )
+            c.add_argument(
+                "--save-poses",
+                type=Path,
+                metavar="FILE",
+                help="with --simulated: also write the simulated poses to FILE (.tsv or .npz)",
+            )
         else:
-            c.add_argument("--simulated", action="store_true", help="required: the three procedures run on the simulated rig (marked synthetic)")
+            c.add_argument(
+                "--simulated",
+                action="store_true",
+                help="required: the three procedures run on the simulated rig (marked synthetic)",
+            )
         dest = c.add_mutually_exclusive_group()
         dest.add_argument("--participant", metavar="sub-XX", help="write sub-XX/calibration.json under --data")
         dest.add_argument("--out", type=Path, help=f"calibration file to write (default ./{DEFAULT_OUT})")
-        c.add_argument("--data", type=Path, default=DEFAULT_DATA, help=f"data root with --participant (default ./{DEFAULT_DATA})")
+        c.add_argument(
+            "--data", type=Path, default=DEFAULT_DATA, help=f"data root with --participant (default ./{DEFAULT_DATA})"
+        )
         c.add_argument("--seed", type=int, default=0, help="random seed of the simulated procedure (default 0)")
-        c.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+        c.add_argument(
+            "--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)"
+        )
         if name == "pivot":
             c.add_argument("--ransac", action="store_true", help="reject outlier poses (tip slipped) by RANSAC")
         if name == "hand-eye":
             c.add_argument("--method", choices=HAND_EYE_METHODS, default="refined", help="solver (default refined)")
         if name in ("hand-eye", "all"):
             c.add_argument(
-                "--kinematic-error-deg", type=float, default=0.0, metavar="SD",
-                help="simulated arm: joint zero-offset errors, sd in degrees (default 0: exact model; ~0.15 gives the paper's 1.9 mm)",
+                "--kinematic-error-deg",
+                type=float,
+                default=0.0,
+                metavar="SD",
+                help="simulated arm: joint zero-offset errors, sd in degrees "
+                "(default 0: exact model; ~0.15 gives the paper's 1.9 mm)",
             )
         c.set_defaults(func=_run, procedure=name)
 
@@ -113,11 +134,14 @@ def _pivot(args: argparse.Namespace, proto: Protocol, rng: np.random.Generator, 
     cal = proto.calibration
 
     def simulate() -> dict[str, np.ndarray]:
-        return {"tool2tracker": simulate_pivot(rng, rig, n_poses=cal.pivot_poses, noise_rms_mm=proto.tracker.noise_rms_mm).tool2tracker}
+        d = simulate_pivot(rng, rig, n_poses=cal.pivot_poses, noise_rms_mm=proto.tracker.noise_rms_mm)
+        return {"tool2tracker": d.tool2tracker}
 
     data, synthetic = _poses(args, "pivot", simulate)
     r = pivot_calibration(data["tool2tracker"], ransac=args.ransac, rng=rng)
-    section = pivot_section(r, cal, synthetic=synthetic, true_tip_in_stylus_mm=rig.tip_in_stylus_mm if synthetic else None)
+    section = pivot_section(
+        r, cal, synthetic=synthetic, true_tip_in_stylus_mm=rig.tip_in_stylus_mm if synthetic else None
+    )
     print(f"pivot calibration: {r.n_inliers} of {r.n_poses} poses, rotation spread {r.rotation_spread_deg:.1f} deg")
     print(f"  tip in probe marker frame: [{', '.join(f'{v:.3f}' for v in r.tip_in_tool)}] mm")
     print(f"  pivot in tracker frame:    [{', '.join(f'{v:.3f}' for v in r.pivot_in_tracker)}] mm")
@@ -149,8 +173,12 @@ def _hand_eye(args: argparse.Namespace, proto: Protocol, rng: np.random.Generato
     r = eye_to_hand(data["tcp2base"], data["ref2tracker"], method=args.method, rng=rng)
     validation = None
     if "validation_tcp2base" in data:
-        validation = validate_hand_eye(r.tracker2base, r.ref2tcp, data["validation_tcp2base"], data["validation_ref2tracker"])
-    section = hand_eye_section(r, validation, cal, synthetic=synthetic, true_tracker2base=rig.tracker2base if synthetic else None)
+        validation = validate_hand_eye(
+            r.tracker2base, r.ref2tcp, data["validation_tcp2base"], data["validation_ref2tracker"]
+        )
+    section = hand_eye_section(
+        r, validation, cal, synthetic=synthetic, true_tracker2base=rig.tracker2base if synthetic else None
+    )
     print(f"eye-to-hand calibration ({r.method}): {r.n_inliers} of {r.n_poses} poses used")
     print(f"  tracker in robot base (tracker2base), mm:\n{_matrix(r.tracker2base)}")
     print(f"  reference marker on the flange (ref2tcp), mm:\n{_matrix(r.ref2tcp)}")
@@ -164,7 +192,10 @@ def _hand_eye(args: argparse.Namespace, proto: Protocol, rng: np.random.Generato
         print(f"  no validation poses in the file: {_verdict(section)} on the residual RMS")
     if synthetic:
         e = section["truth_error"]
-        print(f"  simulated rig: tracker2base error vs ground truth {e['translation_mm']:.3f} mm, {e['rotation_deg']:.4f} deg")
+        print(
+            f"  simulated rig: tracker2base error vs ground truth {e['translation_mm']:.3f} mm, "
+            f"{e['rotation_deg']:.4f} deg"
+        )
     return section
 
 
@@ -186,7 +217,13 @@ def _headset(args: argparse.Namespace, proto: Protocol, rng: np.random.Generator
         existing = load_calibration(out)
         if existing.tracker2base is not None:
             target = transform_points(invert(existing.tracker2base), proto.rcm.point_mm)
-    section = headset_section(r, cal, target_in_tracker_mm=target, synthetic=synthetic, true_tracker2headset=rig.tracker2headset if synthetic else None)
+    section = headset_section(
+        r,
+        cal,
+        target_in_tracker_mm=target,
+        synthetic=synthetic,
+        true_tracker2headset=rig.tracker2headset if synthetic else None,
+    )
     where = "the RCM point" if target is not None else "the fiducials' centroid (no eye-to-hand calibration yet)"
     print(f"headset registration: {r.n_points} points")
     print(f"  tracker in headset frame (tracker2headset), mm:\n{_matrix(r.a2b)}")

@@ -57,7 +57,8 @@ def check_data(data: np.ndarray, *, name: str = "data") -> np.ndarray:
     if bad.any():
         rows = np.flatnonzero(bad.any(axis=1))
         raise ValueError(
-            f"{name} holds {int(bad.sum())} NaN or infinite value(s) in {rows.size} row(s), first at row {int(rows[0])}; "
+            f"{name} holds {int(bad.sum())} NaN or infinite value(s) in {rows.size} row(s), "
+            f"first at row {int(rows[0])}; "
             "drop invalid samples before fitting (they are never interpolated in)"
         )
     return X
@@ -143,7 +144,9 @@ def _log_joint_direct(X: np.ndarray, priors: np.ndarray, means: np.ndarray, cova
     return out
 
 
-def kmeans_plusplus(X: np.ndarray, n_clusters: int, rng: np.random.Generator, n_local_trials: int | None = None) -> np.ndarray:
+def kmeans_plusplus(
+    X: np.ndarray, n_clusters: int, rng: np.random.Generator, n_local_trials: int | None = None
+) -> np.ndarray:
     """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007, with scikit-learn's local trials).
 
     Parameters
@@ -283,7 +286,9 @@ class _Lifted:
         W[:, -1] = log_priors - 0.5 * (d * _LOG_2PI + logdet + np.einsum("ki,ki->k", Pm, means))
         return W
 
-    def log_likelihood(self, priors: np.ndarray, means: np.ndarray, covariances: np.ndarray) -> tuple[float, np.ndarray]:
+    def log_likelihood(
+        self, priors: np.ndarray, means: np.ndarray, covariances: np.ndarray
+    ) -> tuple[float, np.ndarray]:
         """E-step: mean log-likelihood per sample and the responsibilities, shape (K, n)."""
         A = self.weights(priors, means, covariances) @ self.ZT
         lse, total = _log_sum_exp_columns(A)
@@ -361,7 +366,9 @@ def fit_gmm(
             f"needs at least {d + 1} samples, so at most {n // (d + 1)} components (or give more samples)"
         )
     if not (tol > 0 and max_iter >= 1 and reg_covar >= 0 and n_init >= 1):
-        raise ValueError(f"need tol > 0, max_iter >= 1, reg_covar >= 0, n_init >= 1; got {tol}, {max_iter}, {reg_covar}, {n_init}")
+        raise ValueError(
+            f"need tol > 0, max_iter >= 1, reg_covar >= 0, n_init >= 1; got {tol}, {max_iter}, {reg_covar}, {n_init}"
+        )
     rng = random_state if isinstance(random_state, np.random.Generator) else np.random.default_rng(random_state)
 
     # k-means runs in the data's own units (translation-invariant, so centred), as scikit-learn's

@@ -14,7 +14,9 @@ __all__ = ["check_mixture", "gmr", "gmr_weights"]
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 
-def check_mixture(priors: np.ndarray, means: np.ndarray, covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def check_mixture(
+    priors: np.ndarray, means: np.ndarray, covariances: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Convert and check mixture parameters.
 
     Parameters

@@ -64,7 +64,9 @@ def plot_demos_xy(ax: Any, model: LearnedTrajectory, demos: Sequence[np.ndarray]
     return ax
 
 
-def plot_time_series(axes: Sequence[Any], model: LearnedTrajectory, demos: Sequence[np.ndarray] = (), *, factor: float = 2.0) -> None:
+def plot_time_series(
+    axes: Sequence[Any], model: LearnedTrajectory, demos: Sequence[np.ndarray] = (), *, factor: float = 2.0
+) -> None:
     """x, y, z against normalised time on three axes: demos, mean and the ``factor``-sigma band."""
     std = model.std_mm
     for k, ax in enumerate(axes):
@@ -79,7 +81,9 @@ def plot_time_series(axes: Sequence[Any], model: LearnedTrajectory, demos: Seque
     axes[-1].set_xlabel("normalised time (s)")
 
 
-def save_learning_figure(path: str | Path, model: LearnedTrajectory, demos: Sequence[np.ndarray] = (), *, title: str = "") -> Path:
+def save_learning_figure(
+    path: str | Path, model: LearnedTrajectory, demos: Sequence[np.ndarray] = (), *, title: str = ""
+) -> Path:
     """Write a PNG: top view with the tube (left) and x, y, z against time (right); returns the path."""
     from matplotlib.figure import Figure  # a bare Figure renders with Agg; pyplot's global state is untouched
 

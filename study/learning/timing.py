@@ -120,6 +120,7 @@ def dtw_align(points: np.ndarray, reference_points: np.ndarray, reference_t_s: n
         For each of the demo's samples, the mean time of the reference samples DTW matched it to.
     """
     path, _ = dtw_path(points, reference_points)
-    sums = np.bincount(path[:, 0], weights=np.asarray(reference_t_s, dtype=float)[path[:, 1]], minlength=points.shape[0])
+    matched_t = np.asarray(reference_t_s, dtype=float)[path[:, 1]]
+    sums = np.bincount(path[:, 0], weights=matched_t, minlength=points.shape[0])
     counts = np.bincount(path[:, 0], minlength=points.shape[0])
     return sums / counts

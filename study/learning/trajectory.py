@@ -118,7 +118,9 @@ def select_components(
     k_lo, k_hi = int(k_range[0]), int(k_range[1])
     k_hi = min(k_hi, n // (d + 1))
     if k_lo < 1 or k_hi < k_lo:
-        raise ValueError(f"no K in {tuple(k_range)} fits {n} samples in {d} dimensions (at most {n // (d + 1)} components)")
+        raise ValueError(
+            f"no K in {tuple(k_range)} fits {n} samples in {d} dimensions (at most {n // (d + 1)} components)"
+        )
     curve: dict[int, float] = {}
     best: GaussianMixture | None = None
     for k in range(k_lo, k_hi + 1):
@@ -128,7 +130,9 @@ def select_components(
             best = g
     assert best is not None
     if best.n_components == k_hi and k_hi > k_lo:
-        logger.warning("BIC chose the largest K tried (%d); the curve may still be falling -- consider a wider k_range", k_hi)
+        logger.warning(
+            "BIC chose the largest K tried (%d); the curve may still be falling -- consider a wider k_range", k_hi
+        )
     else:
         logger.info("BIC chose K=%d of %d..%d", best.n_components, k_lo, k_hi)
     return best, curve
@@ -157,7 +161,8 @@ def _check_demos(
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
             raise ValueError(
-                f"demo {name}: {int(bad.sum())} sample(s) not flagged invalid hold NaN or infinite values, first at row {row}; "
+                f"demo {name}: {int(bad.sum())} sample(s) not flagged invalid hold NaN or infinite values, "
+                f"first at row {row}; "
                 "flag them invalid (valid = 0) so they are excluded"
             )
         t, p = a[mask, 0], a[mask, 1:]
@@ -165,7 +170,9 @@ def _check_demos(
             raise ValueError(f"demo {name}: has {t.size} valid sample(s); at least 2 are needed")
         if np.any(np.diff(t) <= 0):
             row = int(np.flatnonzero(np.diff(t) <= 0)[0])
-            raise ValueError(f"demo {name}: time t_s does not increase after valid sample {row} ({t[row]!r} then {t[row + 1]!r} s)")
+            raise ValueError(
+                f"demo {name}: time t_s does not increase after valid sample {row} ({t[row]!r} then {t[row + 1]!r} s)"
+            )
         out.append((t, p, int((~mask).sum())))
     return out
 
@@ -259,7 +266,8 @@ def learn_trajectory(
         if data.shape[0] < n_components * 5:
             raise ValueError(
                 f"n_components={n_components} is more than the {data.shape[0]} samples of {len(demos)} demos allow "
-                f"(at most {data.shape[0] // 5}: a component needs 5 samples in [t, x, y, z]); use fewer components or longer demos"
+                f"(at most {data.shape[0] // 5}: a component needs 5 samples in [t, x, y, z]); "
+                "use fewer components or longer demos"
             )
         g = fit_gmm(data, n_components, random_state=random_state, reg_covar=reg_covar, tol=tol)
         curve = {}

@@ -6,8 +6,8 @@ Pure numpy; the only I/O is the reproduction run files (:mod:`study.robot.runfil
 from study.robot.control import ControllerSettings, ReproductionRun, StepResult, control_step, damped_pinv, reproduce
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_state
-from study.robot.runfile import RUN_COLUMNS, read_run, run_path, write_run
 from study.robot.rcm import RcmIkResult, RcmStatus, insertion_depth, rcm_distance, reach_shell_m, solve_rcm_ik
+from study.robot.runfile import RUN_COLUMNS, read_run, run_path, write_run
 
 __all__ = [
     "LWR4",

@@ -103,7 +103,9 @@ class ControllerSettings:
 
     def __post_init__(self) -> None:
         if not (isinstance(self.execution_delay_cycles, int) and 0 <= self.execution_delay_cycles <= 1000):
-            raise ValueError(f"execution_delay_cycles must be an integer in [0, 1000], got {self.execution_delay_cycles!r}")
+            raise ValueError(
+                f"execution_delay_cycles must be an integer in [0, 1000], got {self.execution_delay_cycles!r}"
+            )
         if not self.servo_time_constant_s >= 0:
             raise ValueError(f"servo_time_constant_s must be >= 0, got {self.servo_time_constant_s}")
         if not 1e-5 <= self.period_s <= 0.1:
@@ -112,7 +114,9 @@ class ControllerSettings:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.tip_gain_per_s * self.period_s >= 1.0 or self.rcm_gain_per_s * self.period_s >= 1.0:
-            raise ValueError("gain x period must stay below 1 for a stable discrete loop; lower the gains or the period")
+            raise ValueError(
+                "gain x period must stay below 1 for a stable discrete loop; lower the gains or the period"
+            )
         if self.secondary not in SECONDARY_FORMS:
             raise ValueError(f"secondary must be one of {', '.join(SECONDARY_FORMS)}, got {self.secondary!r}")
         if not 0 < self.velocity_scale <= 1.0:
@@ -406,7 +410,9 @@ class ReproductionRun:
         }
 
 
-def _check_inputs(t_s: Any, desired_mm: Any, rcm_mm: Any, q0: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _check_inputs(
+    t_s: Any, desired_mm: Any, rcm_mm: Any, q0: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     t = np.asarray(t_s, dtype=float)
     X = np.asarray(desired_mm, dtype=float)
     rcm = np.asarray(rcm_mm, dtype=float)
@@ -419,7 +425,9 @@ def _check_inputs(t_s: Any, desired_mm: Any, rcm_mm: Any, q0: Any) -> tuple[np.n
         raise ReproductionError("t_s / desired_mm contain NaN or inf; drop invalid samples before reproducing")
     if np.any(np.diff(t) <= 0):
         i = int(np.flatnonzero(np.diff(t) <= 0)[0])
-        raise ReproductionError(f"t_s must increase strictly; sample {i + 1} ({t[i + 1]:.6f} s) does not come after {t[i]:.6f} s")
+        raise ReproductionError(
+            f"t_s must increase strictly; sample {i + 1} ({t[i + 1]:.6f} s) does not come after {t[i]:.6f} s"
+        )
     if rcm.shape != (3,) or not np.all(np.isfinite(rcm)):
         raise ReproductionError(f"rcm_mm: expected 3 finite numbers, got {rcm.tolist()}")
     if q0.shape != (7,) or not np.all(np.isfinite(q0)):
@@ -427,7 +435,9 @@ def _check_inputs(t_s: Any, desired_mm: Any, rcm_mm: Any, q0: Any) -> tuple[np.n
     return t, X, rcm, q0
 
 
-def resample_desired(t_s: np.ndarray, desired_mm: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def resample_desired(
+    t_s: np.ndarray, desired_mm: np.ndarray, period_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """X_d and its velocity on the control grid: a cubic interpolating spline through the samples.
 
     Returns
@@ -542,7 +552,9 @@ def reproduce(
         if stop_rcm is not None:
             e_rcm_m = float(rcm_distance(rcm_m, st_act.tip_m, st_act.axis))
             if e_rcm_m > stop_rcm:
-                stopped = f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
+                stopped = (
+                    f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
+                )
                 QD[k] = 0.0
                 k_end = k + 1
                 break

@@ -50,7 +50,8 @@ def test_malformed_pose_files(tmp_path):
 
 def test_cli_simulated_then_recorded_poses(tmp_path, capsys):
     out, poses = tmp_path / "calibration.json", tmp_path / "he.tsv"
-    assert main(["calibrate", "hand-eye", "--simulated", "--out", str(out), "--save-poses", str(poses), "--seed", "3"]) == 0
+    argv = ["calibrate", "hand-eye", "--simulated", "--out", str(out), "--save-poses", str(poses), "--seed", "3"]
+    assert main(argv) == 0
     text = capsys.readouterr().out
     assert "validation at 8 held-out configurations: median" in text and "ACCEPTED" in text
     assert main(["calibrate", "hand-eye", "--poses", str(poses), "--method", "tsai", "--out", str(out)]) == 0
@@ -90,7 +91,8 @@ def test_cli_all_needs_simulated(tmp_path, capsys):
 def test_cli_save_poses_only_with_simulated(tmp_path, capsys):
     poses, out = tmp_path / "pivot.tsv", tmp_path / "calibration.json"
     write_pose_file(poses, "pivot", _data("pivot"))
-    assert main(["calibrate", "pivot", "--poses", str(poses), "--save-poses", str(tmp_path / "again.tsv"), "--out", str(out)]) == 2
+    argv = ["calibrate", "pivot", "--poses", str(poses), "--save-poses", str(tmp_path / "again.tsv"), "--out", str(out)]
+    assert main(argv) == 2
     assert "use it with --simulated" in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "again.tsv").exists()
 
@@ -110,7 +112,8 @@ def test_cli_simulated_says_so_and_marks_the_section_synthetic(tmp_path, capsys,
 
 def test_cli_recorded_poses_are_not_marked_synthetic(tmp_path, capsys):
     poses, out = tmp_path / "pivot.tsv", tmp_path / "calibration.json"
-    assert main(["calibrate", "pivot", "--simulated", "--save-poses", str(poses), "--out", str(tmp_path / "sim.json")]) == 0
+    argv = ["calibrate", "pivot", "--simulated", "--save-poses", str(poses), "--out", str(tmp_path / "sim.json")]
+    assert main(argv) == 0
     capsys.readouterr()
     assert main(["calibrate", "pivot", "--poses", str(poses), "--out", str(out)]) == 0
     text = capsys.readouterr().out
