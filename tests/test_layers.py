@@ -1,7 +1,12 @@
-"""Import layering: each layer imports only from layers below it; Qt only in the console, pybullet
-only in the simulation, no sockets or devices in the pure maths."""
+"""Import layering as import-linter contracts (pyproject.toml ``[tool.importlinter]``): each layer imports
+only from the layers below it, the simulation sits above the runtime, Qt only in the console, pybullet
+only in the simulation, no sockets or devices in the pure maths.  The contracts are checked on the tree,
+and shown to fail on purpose on a copy with one forbidden edge."""
 
-import ast
+from __future__ import annotations
+
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -9,93 +14,61 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+LINT_IMPORTS = shutil.which("lint-imports", path=str(Path(sys.executable).parent)) or shutil.which("lint-imports")
 
-# rank of each top-level module (lower = more fundamental); a module may import ranks <= its own
-RANKS = {
-    "study.errors": 0,
-    "study.geometry": 0,
-    "study.data": 1,
-    "study.protocol": 1,
-    "study.calibration": 2,
-    "study.learning": 2,
-    "study.robot": 2,
-    "study.questionnaires": 2,
-    "analysis": 3,
-    "study.devices": 4,
-    "study.sim": 4,
-    "study.ar": 4,
-    "study.session": 5,
-    "study.console": 6,
-    "study.commands": 6,
-    "study.cli": 6,
-    "study.__main__": 6,
-    "study": 0,  # the package's own __init__ (version string only)
-}
-QT = {"PySide6", "pyqtgraph", "OpenGL", "shiboken6"}
-DEVICE_LIBS = {"socket", "serial", "pyigtl", "pylsl", "sksurgerynditracker", "ndicapi", "pybullet", "socketserver"}
+pytestmark = pytest.mark.skipif(LINT_IMPORTS is None, reason="import-linter is not installed (it is in the 'test' extra)")
 
 
-def _layer_of(module: str) -> str | None:
-    best = None
-    for name in RANKS:
-        if module == name or module.startswith(name + "."):
-            if best is None or len(name) > len(best):
-                best = name
-    return best
+def _lint(tree: Path) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, PYTHONPATH=str(tree))  # the copy's packages before the installed ones
+    return subprocess.run([LINT_IMPORTS, "--config", str(tree / "pyproject.toml"), "--no-cache"], cwd=tree, env=env,
+                          capture_output=True, text=True, timeout=300)
 
 
-def _modules():
-    for top in ("study", "analysis"):
-        for path in sorted((ROOT / top).rglob("*.py")):
-            rel = path.relative_to(ROOT).with_suffix("")
-            parts = list(rel.parts)
-            if parts[-1] == "__init__":
-                parts = parts[:-1]
-            yield ".".join(parts), path
+def _copy_tree(tmp_path: Path) -> Path:
+    tree = tmp_path / "tree"
+    for package in ("study", "analysis"):
+        shutil.copytree(ROOT / package, tree / package, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tree / "pyproject.toml")
+    return tree
 
 
-def _imports(path: Path):
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            for alias in node.names:
-                yield alias.name, node.lineno
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            yield node.module, node.lineno
+def test_the_import_contracts_hold():
+    out = subprocess.run([LINT_IMPORTS, "--config", str(ROOT / "pyproject.toml"), "--no-cache"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "0 broken" in out.stdout
 
 
-MODULES = list(_modules())
-
-
-@pytest.mark.parametrize(("module", "path"), MODULES, ids=[m for m, _ in MODULES])
-def test_module_respects_layers(module, path):
-    own = _layer_of(module)
-    assert own is not None, f"{module} is not assigned a layer in tests/test_layers.py"
-    problems = []
-    for imported, line in _imports(path):
-        top = imported.split(".")[0]
-        if top in QT and own != "study.console":
-            problems.append(f"{path.name}:{line} imports {imported}: Qt belongs in study.console only")
-        if top == "pybullet" and own != "study.sim":
-            problems.append(f"{path.name}:{line} imports pybullet: only study.sim may")
-        if top in DEVICE_LIBS and RANKS[own] <= 3:
-            problems.append(f"{path.name}:{line} imports {imported}: the pure layers touch no devices or sockets")
-        if top in ("study", "analysis"):
-            target = _layer_of(imported)
-            if target is not None and RANKS[target] > RANKS[own]:
-                problems.append(f"{path.name}:{line} imports {imported} (layer {RANKS[target]}) from layer {RANKS[own]}")
-    assert not problems, "\n".join(problems)
+@pytest.mark.parametrize(
+    ("module", "line", "expected"),
+    [
+        ("study/ar/stage.py", "from study.sim.rig import SimulatedRig", "study.ar.stage -> study.sim.rig"),
+        ("study/session/lab.py", "import study.sim.study", "study.session.lab -> study.sim.study"),
+        ("study/devices/polaris.py", "from study.recording import Pipeline", "study.devices.polaris -> study.recording"),
+        ("study/robot/kinematics.py", "import PySide6", "study.robot.kinematics -> PySide6"),
+        ("study/learning/gmm.py", "import socket", "study.learning.gmm -> socket"),
+    ],
+)
+def test_a_forbidden_edge_breaks_the_contracts(tmp_path, module, line, expected):
+    tree = _copy_tree(tmp_path)
+    target = tree / module
+    target.write_text(target.read_text(encoding="utf-8") + f"\n{line}  # the forbidden edge\n", encoding="utf-8")
+    out = _lint(tree)
+    assert out.returncode != 0, out.stdout
+    assert "BROKEN" in out.stdout and expected in out.stdout, out.stdout
 
 
 def test_core_imports_load_neither_qt_nor_pybullet():
     code = (
         "import sys, importlib\n"
         "for m in ['study.geometry','study.protocol','study.data','study.calibration','study.learning',"
-        "'study.robot','study.questionnaires','analysis','study.devices','study.session']:\n"
+        "'study.robot','study.questionnaires','analysis','study.devices','study.recording','study.ar','study.session']:\n"
         "    importlib.import_module(m)\n"
         "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('PySide6','pyqtgraph','pybullet'))\n"
-        "print(','.join(bad))\n"
+        "sim = sorted(m for m in sys.modules if m.startswith('study.sim'))\n"
+        "print(','.join(bad + sim))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == ""
+    assert out.stdout.strip() == ""  # nor the simulation: the runtime runs without it

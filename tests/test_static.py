@@ -24,7 +24,8 @@ pytestmark = pytest.mark.skipif(
 
 def _mypy(request: pytest.FixtureRequest, *args: str) -> subprocess.CompletedProcess[str]:
     # the incremental cache lives under .pytest_cache (ignored by git), not in a .mypy_cache of its own
-    cache = request.config.cache.mkdir("mypy") if request.config.cache is not None else None
+    pytest_cache = getattr(request.config, "cache", None)  # None with -p no:cacheprovider
+    cache = pytest_cache.mkdir("mypy") if pytest_cache is not None else None
     cache_args = ["--cache-dir", str(cache)] if cache is not None else []
     return subprocess.run(
         [sys.executable, "-m", "mypy", "--config-file", str(ROOT / "pyproject.toml"), *cache_args, *args],
