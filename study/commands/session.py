@@ -14,6 +14,7 @@ from pathlib import Path
 from study.protocol import default_protocol_path, load_protocol
 from study.session import (
     ParticipantRegistry,
+    ProgressState,
     SessionError,
     SessionEvent,
     SessionRunner,
@@ -21,6 +22,7 @@ from study.session import (
     StageProviders,
     review_by_occlusion,
     run_headless,
+    session_progress,
 )
 from study.data import Participant
 
@@ -100,21 +102,10 @@ def _participants(args: argparse.Namespace) -> int:
 
 
 def _progress(root: Path, p: Participant) -> str:
-    from study.data import session_log_path
-    from study.session import read_session_log
-
-    path = session_log_path(root, p.participant_id)
-    if not path.exists():
-        return "not started"
-    records, _ = read_session_log(path)
-    events = [r["event"] for r in records]
-    if "session_completed" in events:
-        return "completed"
-    done = sum(1 for e in events if e in ("step_completed", "step_skipped"))
-    last_abort = max((i for i, e in enumerate(events) if e == "session_aborted"), default=-1)
-    last_resume = max((i for i, e in enumerate(events) if e == "session_resumed"), default=-1)
-    state = "aborted" if last_abort > last_resume else "interrupted or running"
-    return f"{state}, {done} steps done"
+    progress = session_progress(root, p.participant_id)
+    if progress.state is ProgressState.INTERRUPTED:
+        return f"interrupted or running, {progress.steps_done} steps done"  # the shell cannot tell whether a console runs it
+    return progress.text
 
 
 def _providers(args: argparse.Namespace, runner_participant: Participant, proto) -> tuple[StageProviders, SimulatedStudy]:

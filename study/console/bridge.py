@@ -5,8 +5,10 @@ its subscribers on whatever thread caused an event (a demonstration that ends by
 on the provider's worker thread); the bridge re-emits each :class:`~study.session.SessionEvent`
 through a Qt signal, which Qt queues to the GUI thread.  Operator actions that can take long
 (calibration, learning, reproduction, stopping a recording) run on a :class:`QThreadPool` worker and
-report back through :attr:`SessionBridge.job_finished` / :attr:`SessionBridge.job_failed`.  The bridge
-holds no study logic: every decision is the runner's.
+report back through :attr:`SessionBridge.job_finished` / :attr:`SessionBridge.job_failed`; each job
+is a :class:`~study.console.jobs.Job` (its :class:`~study.console.jobs.JobKind` and step), so views
+ask what runs by kind, not by name.  The bridge holds no study logic: every decision is the runner's
+(or a session-layer model's, e.g. :class:`~study.session.send.RobotSend`).
 """
 
 from __future__ import annotations
@@ -21,34 +23,35 @@ from PySide6 import QtCore
 
 from study.protocol import Protocol
 from study.questionnaires import TlxForm
-from study.session import SessionEvent, SessionRunner, SessionState, StageProviders
+from study.console.jobs import Job, JobKind
+from study.session import ResumeReport, SessionRunner, SessionState, SessionStatus, StageProviders
 
-__all__ = ["CalibrationReview", "SessionBridge"]
+__all__ = ["CalibrationReview", "Job", "JobKind", "SessionBridge"]
 
 log = logging.getLogger(__name__)
 
 
 class _JobSignals(QtCore.QObject):
-    finished = QtCore.Signal(str, object)
-    failed = QtCore.Signal(str, str)
+    finished = QtCore.Signal(object, object)
+    failed = QtCore.Signal(object, str)
 
 
 class _Job(QtCore.QRunnable):
-    def __init__(self, name: str, fn: Callable[[], Any], signals: _JobSignals, done: threading.Event) -> None:
+    def __init__(self, job: Job, fn: Callable[[], Any], signals: _JobSignals, done: threading.Event) -> None:
         super().__init__()
-        self.name, self.fn, self.signals, self.done = name, fn, signals, done
+        self.job, self.fn, self.signals, self.done = job, fn, signals, done
         self.setAutoDelete(True)
 
     def run(self) -> None:  # noqa: D401 (Qt's name)
         try:
             out = self.fn()
         except Exception as exc:  # reported to the operator; the runner has logged what it must
-            log.warning("%s failed: %s", self.name, exc)
+            log.warning("%s failed: %s", self.job, exc)
             self.done.set()
-            self.signals.failed.emit(self.name, f"{exc}")
+            self.signals.failed.emit(self.job, f"{exc}")
             return
         self.done.set()
-        self.signals.finished.emit(self.name, out)
+        self.signals.finished.emit(self.job, out)
 
 
 class CalibrationReview(QtCore.QObject):
@@ -115,18 +118,18 @@ class SessionBridge(QtCore.QObject):
     -------
     event(SessionEvent)
         Every record the runner logs, on the GUI thread.
-    busy_changed(str)
-        The name of the job that started, or ``""`` when none runs.
-    job_finished(str, object), job_failed(str, str)
+    busy_changed(Job or None)
+        The job that started, or None when none runs.
+    job_finished(Job, object), job_failed(Job, str)
         A worker job's result or its error message.
     runner_changed()
         A session was opened or closed.
     """
 
     event = QtCore.Signal(object)
-    busy_changed = QtCore.Signal(str)
-    job_finished = QtCore.Signal(str, object)
-    job_failed = QtCore.Signal(str, str)
+    busy_changed = QtCore.Signal(object)
+    job_finished = QtCore.Signal(object, object)
+    job_failed = QtCore.Signal(object, str)
     runner_changed = QtCore.Signal()
 
     def __init__(
@@ -149,25 +152,25 @@ class SessionBridge(QtCore.QObject):
         self._signals = _JobSignals(self)
         self._signals.finished.connect(self._on_finished)
         self._signals.failed.connect(self._on_failed)
-        self._busy = ""
+        self._busy: Job | None = None
         self._job_done = threading.Event()
         self._job_done.set()
-        self._status: dict[str, Any] | None = None
+        self._status: SessionStatus | None = None
         self._relay = _Relay(self)
         self._relay.event.connect(self._on_relay)
         self.review = CalibrationReview(self)
 
     # -- session -----------------------------------------------------------------------------
     @property
-    def busy(self) -> str:
-        """The running job's name, ``""`` if none."""
+    def busy(self) -> Job | None:
+        """The running job, None if none (``str(job)`` is its name)."""
         return self._busy
 
     @property
     def state(self) -> SessionState | None:
         return self.runner.state if self.runner is not None else None
 
-    def open(self, participant_id: str, *, resume: bool = False, after_abort: bool = False) -> dict[str, Any] | None:
+    def open(self, participant_id: str, *, resume: bool = False, after_abort: bool = False) -> ResumeReport | None:
         """Open ``participant_id``'s session and start it (or resume it); returns what resume found.
 
         Raises whatever the runner raises (ConsentError, SessionError, ResumeError) for the view to show.
@@ -180,19 +183,19 @@ class SessionBridge(QtCore.QObject):
             providers.calibrate = self.review.wrap(providers.calibrate)
         runner = SessionRunner(self.data_root, self.protocol, person.participant_id, providers, rng=rng)
         # the runner calls this on the thread of the event, holding its lock: take the snapshot there
-        self._unsubscribe = runner.subscribe(lambda ev: self._relay.event.emit((ev, runner.status())))
+        self._unsubscribe = runner.subscribe(lambda ev: self._relay.event.emit((ev, runner.snapshot())))
         self.runner = runner
-        self._status = runner.status()
+        self._status = runner.snapshot()
         try:
             found = runner.resume(after_abort=after_abort) if resume else runner.start()
         except Exception:
             self.close_session()
             raise
-        self._status = runner.status()
+        self._status = runner.snapshot()
         self.runner_changed.emit()
-        return found
+        return ResumeReport.from_found(found) if found is not None else None
 
-    def status(self) -> dict[str, Any] | None:
+    def status(self) -> SessionStatus | None:
         """The runner's status as of its last event (never waits for the runner's lock).
 
         The runner holds its lock while a step's provider works (calibration, learning, ...), so the
@@ -200,7 +203,7 @@ class SessionBridge(QtCore.QObject):
         """
         return self._status if self.runner is not None else None
 
-    def _on_relay(self, payload: tuple[Any, dict[str, Any]]) -> None:
+    def _on_relay(self, payload: tuple[Any, SessionStatus]) -> None:
         ev, snapshot = payload
         if self.runner is not None:
             self._status = snapshot
@@ -226,58 +229,70 @@ class SessionBridge(QtCore.QObject):
             raise RuntimeError("no session is open: enrol or pick a participant on the Start page")
         return self.runner
 
+    def log_records(self) -> list[dict[str, Any]]:
+        """The open session's log records so far ([] without a session)."""
+        return self.runner.log.records() if self.runner is not None else []
+
+    @property
+    def log_path(self) -> Path | None:
+        return self.runner.log.path if self.runner is not None else None
+
+    @property
+    def tlx_answered_by_provider(self) -> bool:
+        """The session's providers can answer the NASA-TLX (a simulated participant), not only the form."""
+        return self.runner is not None and self.runner.providers.answer_tlx is not None
+
     # -- jobs --------------------------------------------------------------------------------
-    def run_job(self, name: str, fn: Callable[[], Any]) -> bool:
+    def run_job(self, job: Job, fn: Callable[[], Any]) -> bool:
         """Run ``fn`` on the worker thread; False (and nothing runs) if another job is running."""
-        if self._busy:
-            self.job_failed.emit(name, f"wait until '{self._busy}' has finished")
+        if self._busy is not None:
+            self.job_failed.emit(job, f"wait until '{self._busy}' has finished")
             return False
-        self._busy = name
+        self._busy = job
         self._job_done.clear()
-        self.busy_changed.emit(name)
-        self._pool.start(_Job(name, fn, self._signals, self._job_done))
+        self.busy_changed.emit(job)
+        self._pool.start(_Job(job, fn, self._signals, self._job_done))
         return True
 
     def wait_idle(self, timeout_s: float = 60.0) -> bool:
         """Block until the running job has returned (used on close and in tests)."""
         return self._job_done.wait(timeout_s)
 
-    def _on_finished(self, name: str, out: object) -> None:
-        self._busy = ""
-        self.busy_changed.emit("")
-        self.job_finished.emit(name, out)
+    def _on_finished(self, job: Job, out: object) -> None:
+        self._busy = None
+        self.busy_changed.emit(None)
+        self.job_finished.emit(job, out)
 
-    def _on_failed(self, name: str, message: str) -> None:
-        self._busy = ""
-        self.busy_changed.emit("")
-        self.job_failed.emit(name, message)
+    def _on_failed(self, job: Job, message: str) -> None:
+        self._busy = None
+        self.busy_changed.emit(None)
+        self.job_failed.emit(job, message)
 
     # -- operator actions (each is one runner call) --------------------------------------------
     def advance(self) -> bool:
         """Do the current step's work (calibration, learning, reproduction, finish demos) off the GUI thread."""
         runner = self._need()
-        step = runner.step
-        return self.run_job(f"advance {step.id if step else ''}".strip(), runner.advance)
+        return self.run_job(Job(JobKind.ADVANCE, runner.step), runner.advance)
 
     def start_demo(self) -> Any:
         """Start the next repetition (returns the DemoRequest); the recorder runs on its own thread."""
         return self._need().start_demo()
 
     def stop_demo(self) -> bool:
-        return self.run_job("stop demo", self._need().stop_demo)
+        return self.run_job(Job(JobKind.STOP_DEMO), self._need().stop_demo)
 
     def discard_demo(self, reason: str) -> bool:
         runner = self._need()
-        return self.run_job("discard demo", lambda: runner.discard_demo(reason))
+        return self.run_job(Job(JobKind.DISCARD_DEMO), lambda: runner.discard_demo(reason))
 
     def toggle_recording(self) -> None:
         """Space bar: start in READY, stop in RECORDING, nothing otherwise."""
-        if self.runner is None or self._busy:
+        if self.runner is None or self._busy is not None:
             return
         if self.runner.state is SessionState.READY:
             status = self.status()
             step = self.runner.step
-            if step is not None and step.modality and status["accepted"][step.modality] < status["repetitions"][step.modality]:
+            if status is not None and step is not None and step.modality and status.remaining(step.modality) > 0:
                 self.start_demo()
         elif self.runner.state is SessionState.RECORDING:
             self.stop_demo()
@@ -296,7 +311,7 @@ class SessionBridge(QtCore.QObject):
 
     def abort(self, reason: str) -> bool:
         runner = self._need()
-        return self.run_job("abort", lambda: runner.abort(reason))
+        return self.run_job(Job(JobKind.ABORT), lambda: runner.abort(reason))
 
     def shutdown(self, reason: str = "the console was closed during the recording") -> str | None:
         """End a running recording before the window closes: it is kept on disk and flagged discarded.

@@ -11,15 +11,15 @@ from PySide6 import QtCore, QtGui, QtWidgets
 from study.console.bridge import SessionBridge
 from study.console.pages import CalibrationPage, DemoPage, DevicesPage, LearningPage, LogPage, StartPage, TlxPage
 from study.console.rig import ConsoleRig
-from study.session import SessionState
+from study.session import EventKind, SessionEvent, SessionState, StepKind
 
 __all__ = ["MainWindow", "PAGES"]
 
 log = logging.getLogger(__name__)
 
 PAGES = ("Start", "Devices", "Calibration", "Demonstration", "NASA-TLX", "Learning & reproduction", "Session log")
-_STEP_PAGE = {"calibration": "Calibration", "demos": "Demonstration", "tlx": "NASA-TLX", "learning": "Learning & reproduction",
-              "reproduction": "Learning & reproduction"}
+_STEP_PAGE = {StepKind.CALIBRATION: "Calibration", StepKind.DEMOS: "Demonstration", StepKind.TLX: "NASA-TLX",
+              StepKind.LEARNING: "Learning & reproduction", StepKind.REPRODUCTION: "Learning & reproduction"}
 
 
 class MainWindow(QtWidgets.QMainWindow):
@@ -78,7 +78,7 @@ class MainWindow(QtWidgets.QMainWindow):
         bar.addAction(self.abort_action)
         bridge.event.connect(self._on_event)
         bridge.runner_changed.connect(self._update_state)
-        bridge.busy_changed.connect(lambda _n: self._update_state())
+        bridge.busy_changed.connect(lambda _job: self._update_state())
         bridge.job_failed.connect(self._on_failed)
         self.nav.setCurrentRow(0)
         self.resize(1400, 860)
@@ -112,33 +112,32 @@ class MainWindow(QtWidgets.QMainWindow):
         self.start._resume(ask=False)
         return self.bridge.runner is not None
 
-    def _on_event(self, ev: Any) -> None:
-        if ev.kind == "step_started" and self.follow_steps:
-            page = _STEP_PAGE.get(str(ev.record.get("step", "")).split(":")[0])
-            if page:
-                self.show_page(page)
+    def _on_event(self, ev: SessionEvent) -> None:
+        if ev.kind is EventKind.STEP_STARTED and self.follow_steps and ev.step is not None:
+            self.show_page(_STEP_PAGE[ev.step.kind])
         self._update_state()
 
-    def _on_failed(self, name: str, message: str) -> None:
-        self.statusBar().showMessage(f"{name}: {message}", 15000)
+    def _on_failed(self, job: Any, message: str) -> None:
+        self.statusBar().showMessage(f"{job}: {message}", 15000)
 
     def _update_state(self) -> None:
         runner = self.bridge.runner
         if runner is None:
             self.state_label.setText("no session")
         else:
-            st = self.bridge.status() or {}
-            busy = f" | working: {self.bridge.busy}" if self.bridge.busy else ""
+            st = self.bridge.status()
+            busy = f" | working: {self.bridge.busy}" if self.bridge.busy is not None else ""
             if self.bridge.review.waiting is not None:
                 busy = " | calibration results wait for Accept or Redo"
-            self.state_label.setText(f"{runner.participant_id} | {st['state']} | {st['step'] or '-'}{busy}")
+            state, step = (st.state.value, st.step_id) if st is not None else ("-", None)
+            self.state_label.setText(f"{runner.participant_id} | {state} | {step or '-'}{busy}")
         self.abort_action.setEnabled(runner is not None and runner.state not in (SessionState.COMPLETED, SessionState.ABORTED))
 
     def _pause(self) -> None:
         runner = self.bridge.runner
         if runner is None:
             return
-        if self.bridge.busy:
+        if self.bridge.busy is not None:
             self.statusBar().showMessage(f"wait until '{self.bridge.busy}' has finished before pausing", 10000)
             return
         try:

@@ -8,7 +8,7 @@ See ``docs/session.md``.
 
 from study.session.autopilot import run_headless
 from study.session.errors import ConsentError, ResumeError, SessionError, TransitionError
-from study.session.log import SessionLog, read_session_log
+from study.session.log import SessionLog, format_record, read_session_log
 from study.session.participants import ParticipantRegistry, balanced_latin_square
 from study.session.providers import (
     CalibrationRequest,
@@ -18,32 +18,65 @@ from study.session.providers import (
     StageProviders,
     TlxRequest,
 )
-from study.session.runner import TRANSITIONS, SessionEvent, SessionRunner, SessionState, Step, StepKind, plan_steps
+from study.session.runner import (
+    TRANSITIONS,
+    DemoRecord,
+    EventKind,
+    ResumeReport,
+    SessionEvent,
+    SessionRunner,
+    SessionState,
+    SessionStatus,
+    Step,
+    StepKind,
+    StepStatus,
+    plan_steps,
+)
+from study.session.progress import ProgressState, SessionProgress, progress_from_records, session_progress
+from study.session.review import CalibrationReport, CalibrationSection, review_calibration
+from study.session.send import RobotSend, SendBlock, SendGate, SendPlan
 from study.session.simulated import SimulatedStudy, review_by_occlusion
 
 __all__ = [
     "TRANSITIONS",
+    "CalibrationReport",
     "CalibrationRequest",
+    "CalibrationSection",
     "ConsentError",
+    "DemoRecord",
     "DemoRequest",
+    "EventKind",
     "LearningRequest",
     "ParticipantRegistry",
+    "ProgressState",
     "ReproductionRequest",
     "ResumeError",
+    "ResumeReport",
+    "RobotSend",
+    "SendBlock",
+    "SendGate",
+    "SendPlan",
     "SessionError",
     "SessionEvent",
     "SessionLog",
+    "SessionProgress",
     "SessionRunner",
     "SessionState",
+    "SessionStatus",
     "StageProviders",
     "SimulatedStudy",
     "Step",
     "StepKind",
+    "StepStatus",
     "TlxRequest",
     "TransitionError",
     "balanced_latin_square",
+    "format_record",
     "plan_steps",
+    "progress_from_records",
     "read_session_log",
     "review_by_occlusion",
+    "review_calibration",
     "run_headless",
+    "session_progress",
 ]

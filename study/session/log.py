@@ -24,7 +24,7 @@ from study.data import append_jsonl
 from study.data.demo import DATA_FORMAT_VERSION, utc_now_iso
 from study.errors import DataFormatError
 
-__all__ = ["SessionLog", "read_session_log"]
+__all__ = ["SessionLog", "format_record", "read_session_log", "short_value"]
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,32 @@ def read_session_log(path: str | Path) -> tuple[list[dict[str, Any]], list[str]]
             continue
         records.append(rec)
     return records, faults
+
+
+_HEADER_KEYS = frozenset({"format_version", "seq", "time_utc", "monotonic_s", "event"})
+
+
+def short_value(v: Any, width: int = 110) -> str:
+    """A log value, short: numbers to 4 significant digits, long lists of records counted, long text cut to ``width``."""
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        if len(v) > 4 and all(isinstance(x, dict) for x in v):
+            return f"[{len(v)} items]"
+        text = "[" + ", ".join(short_value(x, 40) for x in v) + "]"
+    elif isinstance(v, dict):
+        text = "{" + ", ".join(f"{k}: {short_value(x, 60)}" for k, x in v.items()) + "}"
+    else:
+        text = str(v)
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+def format_record(record: dict[str, Any]) -> str:
+    """One line for a record: ``seq``, the time of day (UTC), the event, then its non-empty keys, short."""
+    rest = ", ".join(f"{k}={short_value(v)}" for k, v in record.items() if k not in _HEADER_KEYS and v not in (None, "", [], {}))
+    return f"{record.get('seq', ''):>4} {str(record.get('time_utc', ''))[11:19]} {record.get('event', ''):<18} {rest}"
 
 
 class SessionLog:

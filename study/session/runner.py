@@ -41,7 +41,7 @@ import logging
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +76,19 @@ from study.session.providers import (
     TlxRequest,
 )
 
-__all__ = ["SessionEvent", "SessionRunner", "SessionState", "Step", "StepKind", "plan_steps"]
+__all__ = [
+    "DemoRecord",
+    "EventKind",
+    "ResumeReport",
+    "SessionEvent",
+    "SessionRunner",
+    "SessionState",
+    "SessionStatus",
+    "Step",
+    "StepKind",
+    "StepStatus",
+    "plan_steps",
+]
 
 log = logging.getLogger(__name__)
 
@@ -159,26 +171,208 @@ def plan_steps(protocol: Protocol, participant: Participant) -> tuple[Step, ...]
     return tuple(steps)
 
 
+class EventKind(StrEnum):
+    """The ``event`` of a session log record (a str: ``EventKind.STEP_STARTED == "step_started"``)."""
+
+    SESSION_STARTED = "session_started"
+    CONSENT_CHECKED = "consent_checked"
+    SESSION_RESUMED = "session_resumed"
+    SESSION_COMPLETED = "session_completed"
+    SESSION_ABORTED = "session_aborted"
+    TRANSITION = "transition"
+    ACTION = "action"
+    STEP_STARTED = "step_started"
+    STEP_COMPLETED = "step_completed"
+    STEP_SKIPPED = "step_skipped"
+    STEP_FAILED = "step_failed"
+    CALIBRATION_REJECTED = "calibration_rejected"
+    DEMO_STARTED = "demo_started"
+    DEMO_COMPLETED = "demo_completed"
+    DEMO_DISCARDED = "demo_discarded"
+    DEMO_FAILED = "demo_failed"
+    DEMO_ABORTED = "demo_aborted"
+    DEMO_INTERRUPTED = "demo_interrupted"
+    DEMO_MISSING = "demo_missing"
+    TLX_PRESENTED = "tlx_presented"
+    TLX_SAVED = "tlx_saved"
+
+    @property
+    def is_demo(self) -> bool:
+        """A record about one demonstration (it carries modality, demo number and path)."""
+        return self.value.startswith("demo_")
+
+
+class StepStatus(StrEnum):
+    """How far one step of the plan is."""
+
+    PENDING = "pending"
+    COMPLETED = "completed"
+    SKIPPED = "skipped"
+
+
+@dataclass(frozen=True)
+class DemoRecord:
+    """The typed content of a ``demo_*`` log record.
+
+    Attributes
+    ----------
+    modality : str
+    demo : int
+        The demo number ``k`` (``demo-<k>.tsv``).
+    repetition : int or None
+    path : str
+        The recording, relative to the data root.
+    n_rows, n_invalid : int or None
+        Rows and invalid rows (``demo_completed``, ``demo_discarded``).
+    reason : str or None
+        Why it was discarded or aborted.
+    error : str or None
+        Why it failed (``demo_failed``).
+    """
+
+    modality: str
+    demo: int
+    repetition: int | None
+    path: str
+    n_rows: int | None = None
+    n_invalid: int | None = None
+    reason: str | None = None
+    error: str | None = None
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> DemoRecord:
+        rep = record.get("repetition")
+
+        def count(key: str) -> int | None:
+            value = record.get(key)
+            return None if value is None else int(value)
+
+        return cls(
+            modality=str(record["modality"]),
+            demo=int(record["demo"]),
+            repetition=None if rep is None else int(rep),
+            path=str(record.get("path", "")),
+            n_rows=count("n_rows"),
+            n_invalid=count("n_invalid"),
+            reason=record.get("reason"),
+            error=record.get("error"),
+        )
+
+
 @dataclass(frozen=True)
 class SessionEvent:
     """What subscribers receive: the log record of something that just happened.
 
     Attributes
     ----------
-    kind : str
+    kind : EventKind
         The record's ``event`` (``transition``, ``action``, ``demo_completed``, ...).
     state : SessionState
         The runner's state after it.
     step : Step or None
-        The current step.
+        The current step (for ``step_started``: the step that started).
     record : dict
         The full log record.
     """
 
-    kind: str
+    kind: EventKind
     state: SessionState
     step: Step | None
     record: dict[str, Any]
+
+    @property
+    def seq(self) -> int:
+        """The record's sequence number in the log (0 if it has none)."""
+        return int(self.record.get("seq", 0))
+
+    @property
+    def demo(self) -> DemoRecord | None:
+        """The demonstration a ``demo_*`` record is about (None for other records)."""
+        return DemoRecord.from_record(self.record) if self.kind.is_demo else None
+
+
+@dataclass(frozen=True)
+class SessionStatus:
+    """A snapshot of the runner for views (:meth:`SessionRunner.snapshot`).
+
+    Attributes
+    ----------
+    participant_id : str
+    state : SessionState
+    paused_from : SessionState or None
+        The state a paused session returns to.
+    step : Step or None
+        The current step.
+    steps : dict
+        Step id -> :class:`StepStatus`, for every step of the plan, in order.
+    accepted : dict
+        Modality -> number of accepted demonstrations.
+    repetitions : dict
+        Modality -> repetitions the protocol asks for.
+    recording : int or None
+        The demo number being recorded.
+    """
+
+    participant_id: str
+    state: SessionState
+    paused_from: SessionState | None
+    step: Step | None
+    steps: dict[str, StepStatus]
+    accepted: dict[str, int]
+    repetitions: dict[str, int]
+    recording: int | None
+
+    @property
+    def step_id(self) -> str | None:
+        return self.step.id if self.step is not None else None
+
+    def remaining(self, modality: str) -> int:
+        """Repetitions of ``modality`` still to record (0 when all are accepted)."""
+        return max(self.repetitions[modality] - self.accepted[modality], 0)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The plain form :meth:`SessionRunner.status` returns (JSON-friendly)."""
+        return {
+            "participant_id": self.participant_id,
+            "state": self.state.value,
+            "paused_from": self.paused_from.value if self.paused_from else None,
+            "step": self.step_id,
+            "steps": {k: v.value for k, v in self.steps.items()},
+            "accepted": dict(self.accepted),
+            "repetitions": dict(self.repetitions),
+            "recording": self.recording,
+        }
+
+
+@dataclass(frozen=True)
+class ResumeReport:
+    """What :meth:`SessionRunner.resume` found, typed (the runner returns it as a dict).
+
+    Attributes
+    ----------
+    first_step : str or None
+        The step the session continues at.
+    interrupted : tuple of str
+        Recordings cut by the interruption (kept, flagged, recorded again).
+    recovered : tuple of str
+        Recordings (and questionnaires) completed before the interruption, kept.
+    faults : tuple of str
+        Session log lines that were cut or corrupt (skipped).
+    """
+
+    first_step: str | None
+    interrupted: tuple[str, ...] = ()
+    recovered: tuple[str, ...] = ()
+    faults: tuple[str, ...] = ()
+
+    @classmethod
+    def from_found(cls, found: Mapping[str, Any]) -> ResumeReport:
+        return cls(
+            first_step=found.get("first_step"),
+            interrupted=tuple(found.get("interrupted", ())),
+            recovered=tuple(found.get("recovered", ())),
+            faults=tuple(found.get("faults", ())),
+        )
 
 
 @dataclass(eq=False)
@@ -255,20 +449,23 @@ class SessionRunner:
         """Paths of the accepted demos of ``modality`` (clean stop, not discarded), in order."""
         return [demo_path(self.data_root, self.participant_id, modality, k) for k, _ in self._accepted[modality]]
 
-    def status(self) -> dict[str, Any]:
-        """A snapshot for views: state, current step, per-step status, accepted demo counts."""
+    def snapshot(self) -> SessionStatus:
+        """A typed snapshot for views: state, current step, per-step status, accepted demo counts."""
         with self._lock:
-            step = self.step
-            return {
-                "participant_id": self.participant_id,
-                "state": self._state.value,
-                "paused_from": self._paused_from.value if self._paused_from else None,
-                "step": step.id if step else None,
-                "steps": {s.id: self._done.get(s.id, "pending") for s in self.steps},
-                "accepted": {m: len(v) for m, v in self._accepted.items()},
-                "repetitions": {m.id: m.repetitions for m in self.protocol.modalities},
-                "recording": self._recording.request.demo_number if self._recording else None,
-            }
+            return SessionStatus(
+                participant_id=self.participant_id,
+                state=self._state,
+                paused_from=self._paused_from,
+                step=self.step,
+                steps={s.id: StepStatus(self._done.get(s.id, "pending")) for s in self.steps},
+                accepted={m: len(v) for m, v in self._accepted.items()},
+                repetitions={m.id: m.repetitions for m in self.protocol.modalities},
+                recording=self._recording.request.demo_number if self._recording else None,
+            )
+
+    def status(self) -> dict[str, Any]:
+        """The snapshot as a plain dict (:meth:`SessionStatus.as_dict`)."""
+        return self.snapshot().as_dict()
 
     def subscribe(self, callback: Callable[[SessionEvent], None]) -> Callable[[], None]:
         """Call ``callback(event)`` after every logged record; returns an unsubscribe function."""
@@ -283,7 +480,7 @@ class SessionRunner:
     # ------------------------------------------------------------------------------ internals
     def _record(self, event: str, **payload: Any) -> dict[str, Any]:
         rec = self.log.append(event, **payload)
-        ev = SessionEvent(event, self._state, self.step, rec)
+        ev = SessionEvent(EventKind(event), self._state, self.step, rec)
         for cb in list(self._listeners):
             try:
                 cb(ev)

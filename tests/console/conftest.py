@@ -1,10 +1,19 @@
-"""Console tests run Qt offscreen (set before Qt is imported); the 3D hologram needs OpenGL and is left out."""
+"""Console tests run Qt offscreen (set before Qt is imported); the 3D hologram needs OpenGL and is left out.
+
+The screenshot driver and its helpers are test tooling outside the package (``tools/console_screenshots.py``
+at the repository root): the root goes on ``sys.path`` so the tests can import ``tools.console_screenshots``.
+"""
 
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+_ROOT = str(Path(__file__).resolve().parents[2])
+if _ROOT not in sys.path:
+    sys.path.insert(0, _ROOT)
 
 import pytest  # noqa: E402
 
@@ -14,7 +23,7 @@ from study.protocol import load_protocol  # noqa: E402
 @pytest.fixture(scope="session")
 def short_protocol():
     """The paper's protocol with 2 repetitions per modality and fewer calibration poses (fast sessions)."""
-    from study.console.app import shortened_protocol
+    from tools.console_screenshots import shortened_protocol
 
     return shortened_protocol(load_protocol(), 2, calibration_poses=(100, 25, 8))
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import socket
 
-from study.console.app import build_console, wait_until
+from study.console.app import build_console
 from study.console.devcheck import run_checks
 from study.console.rig import ConsoleRig
 from study.session import ParticipantRegistry
+from tools.console_screenshots import wait_until
 
 
 def _free_tcp_port() -> int:

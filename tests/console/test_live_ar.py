@@ -14,11 +14,12 @@ import numpy as np
 import pyigtl
 import pytest
 
-from study.console.app import build_console, wait_until
+from study.console.app import build_console
 from study.console.rig import ConsoleRig
 from study.data import read_demo
 from study.robot.kinematics import LWR4
 from study.session import ParticipantRegistry, SessionState
+from tools.console_screenshots import wait_until
 
 
 @pytest.mark.timeout(60)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from study.calibration.store import load_calibration
-from study.console.app import drive_simulated_participant
 from study.data import read_demo, read_json, read_participants
 from study.questionnaires import read_tlx_record
 from study.robot.runfile import read_run
 from study.session import SessionState, read_session_log
+from tools.console_screenshots import drive_simulated_participant
 
 
 @pytest.mark.timeout(120)

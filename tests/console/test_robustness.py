@@ -11,11 +11,12 @@ import time
 import pytest
 from PySide6 import QtWidgets
 
-from study.console.app import build_console, wait_until
+from study.console.app import build_console
 from study.console.rig import ConsoleRig
 from study.data import DemoWriter, read_demo, read_json, sidecar_path
 from study.errors import DeviceError
 from study.session import ParticipantRegistry, SessionState, read_session_log
+from tools.console_screenshots import wait_until
 
 
 class FlakyRig(ConsoleRig):
