@@ -255,3 +255,32 @@ def test_resume_after_a_cut_log_record(runner_factory, root):
     seqs = [rec["seq"] for rec in records]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     assert records[n_before]["event"] == "session_resumed"
+
+
+def test_events_and_status_are_typed(runner_factory):
+    from study.session import DemoRecord, EventKind, SessionStatus, Step, StepKind, StepStatus
+
+    r = runner_factory()
+    events = []
+    r.subscribe(events.append)
+    r.start()
+    r.advance()
+    r.start_demo()
+    r.stop_demo()
+    r.discard_demo("participant lost the contour")
+    for e in events:
+        assert e.kind is EventKind(e.record["event"]) and e.kind == e.record["event"] and e.seq == e.record["seq"]
+    started = [e for e in events if e.kind is EventKind.STEP_STARTED]
+    assert [(e.step.kind, e.step.modality) for e in started] == [(StepKind.CALIBRATION, None), (StepKind.DEMOS, "M1")]
+    demos = [e.demo for e in events if e.kind.is_demo]
+    completed = next(e for e in events if e.kind is EventKind.DEMO_COMPLETED).record
+    assert demos[0] == DemoRecord("M1", 1, 1, "sub-01/M1/demo-1.tsv")
+    assert demos[1] == DemoRecord("M1", 1, 1, "sub-01/M1/demo-1.tsv", n_rows=completed["n_rows"], n_invalid=completed["n_invalid"])
+    assert demos[2].reason == "participant lost the contour" and [d.demo for d in demos] == [1, 1, 1]
+    assert all(e.demo is None for e in events if not e.kind.is_demo)
+    st = r.snapshot()
+    assert isinstance(st, SessionStatus) and st.as_dict() == r.status()
+    assert st.state is S.READY and st.step == Step(StepKind.DEMOS, "M1") and st.step_id == "demos:M1"
+    assert st.steps["calibration"] is StepStatus.SKIPPED and st.steps["demos:M1"] is StepStatus.PENDING
+    assert st.accepted == {"M1": 0, "M2": 0} and st.remaining("M1") == 2 and st.recording is None
+    assert r.status()["steps"]["calibration"] == "skipped" and type(r.status()["steps"]["calibration"]) is str
