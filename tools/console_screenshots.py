@@ -153,8 +153,11 @@ def drive_simulated_participant(window: MainWindow, out: Path | None = None, *, 
                 _click(w.demo.start_button, 'start a demonstration')
                 wait_until(lambda: bridge.state is SessionState.RECORDING, 10, "the recording to start")
                 if step.modality not in shot_modalities and "tracker" in bridge.protocol.modality(step.modality).devices:
-                    if out is not None:
-                        _settle(4.0)  # let the live view and the hologram fill
+                    if out is not None:  # let the live view and the hologram fill: 4 s of rows (a loaded machine starts the capture late)
+                        rate = bridge.protocol.tracker.rate_hz
+                        wait_until(lambda: bridge.state is not SessionState.RECORDING
+                                   or (w.demo.tail is not None and w.demo.tail.n_rows >= 4.0 * rate), timeout_s, "the live view to fill")
+                        _settle(0.5)
                     _shot(w, out, f"demonstration-{step.modality}-live", shots)
                     shot_modalities.add(step.modality)
                 wait_until(lambda: bridge.state is not SessionState.RECORDING and not bridge.busy, timeout_s, "the demonstration to end")
@@ -215,13 +218,11 @@ def drive_simulated_participant(window: MainWindow, out: Path | None = None, *, 
 
 def _fill_ratings(form_window: Any) -> None:
     """Mark each scale with a click, as a participant would (positions spread over the scale)."""
-    from PySide6 import QtGui
     from PySide6.QtTest import QTest
 
     for i, scale in enumerate(form_window.scales.values()):
         x = round(scale.mark_to_position([35, 60, 20, 45, 70, 15][i % 6] + 2.5))  # between two ticks: scored as the higher
         QTest.mouseClick(scale, QtCore.Qt.MouseButton.LeftButton, QtCore.Qt.KeyboardModifier.NoModifier, QtCore.QPoint(x, 26))
-    del QtGui
 
 
 def run_screenshots(
