@@ -26,6 +26,7 @@ from typing import Any
 
 from PySide6 import QtCore, QtWidgets
 
+from study.recording import Clock
 from study.console.app import build_console
 from study.console.rig import ConsoleRig
 from study.console.window import MainWindow
@@ -231,7 +232,7 @@ def run_screenshots(
     *,
     data: str | Path | None = None,
     with_hologram: bool = True,
-    robot_over_fri: bool = False,
+    device_clock: str = "lockstep",
     replay_videos: bool = False,
 ) -> list[Path]:
     """Drive one simulated participant through every page (2 repetitions per modality) and save PNGs.
@@ -243,7 +244,7 @@ def run_screenshots(
     out = Path(out)
     data_root = Path(data) if data is not None else out / "participants"
     protocol = shortened_protocol(load_protocol(protocol_path), 2)
-    rig = ConsoleRig(protocol, kind="simulated", time_scale=None, headset_port=0, robot_over_fri=robot_over_fri, replay_videos=replay_videos)
+    rig = ConsoleRig(protocol, kind="simulated", time_scale=None, headset_port=0, device_clock=Clock(device_clock), replay_videos=replay_videos)
     window = build_console(data_root, protocol, rig=rig, full_screen_tlx=False, with_hologram=with_hologram)
     window.resize(1440, 900)
     window.show()
@@ -257,18 +258,19 @@ def run_screenshots(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``console_screenshots.py DIR [--data DIR] [--protocol FILE] [--no-hologram] [--robot-over-fri] [--replay-videos]``."""
+    """``console_screenshots.py DIR [--data DIR] [--protocol FILE] [--no-hologram] [--device-clock lockstep|wall] [--replay-videos]``."""
     p = argparse.ArgumentParser(prog="console_screenshots.py", description=__doc__.split("\n\n")[0])
     p.add_argument("out", type=Path, help="folder for the PNGs (NN-<page>.png)")
     p.add_argument("--data", type=Path, default=None, help="study folder for the session's data (default OUT/participants)")
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
     p.add_argument("--no-hologram", action="store_true", help="leave out the 3D hologram view (no OpenGL available)")
-    p.add_argument("--robot-over-fri", action="store_true", help="simulated M1 demos from the virtual KRC over FRI (real time, with joints)")
+    p.add_argument("--device-clock", choices=("lockstep", "wall"), default="lockstep",
+                   help="wall: simulated M1 demos from the virtual KRC over FRI in real time")
     p.add_argument("--replay-videos", action="store_true", help="render each reproduction's PyBullet replay (shown on the learning page)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     shots = run_screenshots(args.out, args.protocol, data=args.data, with_hologram=not args.no_hologram,
-                            robot_over_fri=args.robot_over_fri, replay_videos=args.replay_videos)
+                            device_clock=args.device_clock, replay_videos=args.replay_videos)
     for path in shots:
         print(path)
     print(f"{len(shots)} screenshots written to {args.out}")

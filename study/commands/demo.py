@@ -26,7 +26,8 @@ from study.session import (
     run_headless,
 )
 from study.sim.study import SimulatedStudy, review_by_occlusion
-from study.sim.study import DEMO_FRI_CYCLE_MS, RIGS
+from study.recording import Clock
+from study.sim.study import DEMO_FRI_CYCLE_MS, DEMO_SOURCES
 
 DEFAULT_OUT = Path("study-output")
 
@@ -39,7 +40,7 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
     p.add_argument("--no-report", action="store_true", help="write the participants/ tree only, not <out>/report/")
     p.add_argument(
-        "--rig", choices=RIGS, default="devices",
+        "--demo-source", choices=DEMO_SOURCES, default="devices",
         help="devices (default): M1 hand-guided over FRI from the virtual KRC and M2 over CAPI from the tracker simulator, both in lock-step; model: both from the participant model, no device protocol (quick looks)",
     )
     p.add_argument(
@@ -47,8 +48,9 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         help=f"FRI cycle of the lock-step M1 recordings, 1-10 ms (default {DEMO_FRI_CYCLE_MS:g}; the protocol's cycle takes too long for a whole study)",
     )
     p.add_argument(
-        "--realtime-devices", action="store_true",
-        help="record M1 over FRI in real time at the protocol's cycle (about 25 s per demo; needs SCHED_FIFO on a busy machine)",
+        "--device-clock", choices=[c.value for c in Clock], default=Clock.LOCKSTEP.value,
+        help="the simulated devices' clock: lockstep (default) or wall (M1 over FRI in real time at the protocol's cycle, "
+        "about 25 s per demo; needs SCHED_FIFO on a busy machine)",
     )
     p.add_argument("--replay-videos", action="store_true", help="also render reproduction/replay-<k>.gif (about 2 s each)")
     p.set_defaults(func=_run)
@@ -62,11 +64,10 @@ def run_demo(
     *,
     progress: Callable[[str], None] | None = None,
     providers: Callable[[SimulatedStudy], StageProviders] | None = None,
-    robot_over_fri: bool = False,
     replay_videos: bool = False,
-    rig: str = "devices",
+    demo_source: str = "devices",
     fri_cycle_ms: float | None = None,
-    realtime_devices: bool = False,
+    device_clock: Clock = Clock.LOCKSTEP,
 ) -> Path:
     """Run a simulated study into ``out/participants``; returns that data root.
 
@@ -84,18 +85,16 @@ def run_demo(
     providers : callable, optional
         Builds the stage providers from the :class:`SimulatedStudy` (default: its own
         providers for every stage).
-    robot_over_fri : bool
-        Deprecated spelling of ``realtime_devices=True``.
     replay_videos : bool
         Render each reproduction's replay GIF.
-    rig : {"devices", "model"}
-        ``devices``: M1 over FRI from the virtual KRC in lock-step (one KRC process for the study);
-        ``model``: M1 from the participant model (no device protocol).
+    demo_source : {"devices", "model"}
+        ``devices``: M1 over FRI from the virtual KRC and M2 over CAPI from the tracker simulator (one
+        process each for the study); ``model``: both from the participant model (no device protocol).
     fri_cycle_ms : float, optional
         FRI cycle of the lock-step M1 recordings (default
         :data:`~study.sim.study.DEMO_FRI_CYCLE_MS`).
-    realtime_devices : bool
-        Record M1 over FRI in real time at the protocol's cycle.
+    device_clock : Clock
+        ``WALL``: record M1 over FRI in real time at the protocol's cycle (default ``LOCKSTEP``).
 
     Raises
     ------
@@ -108,8 +107,8 @@ def run_demo(
     if root.exists() and any(root.iterdir()):
         raise StudyError(f"{root} already holds data; choose another --out folder (data is never overwritten)")
     sim = SimulatedStudy(
-        proto, seed=seed, replay_videos=replay_videos, rig=rig, fri_cycle_ms=fri_cycle_ms,
-        realtime_devices=realtime_devices or robot_over_fri,
+        proto, seed=seed, replay_videos=replay_videos, demo_source=demo_source, fri_cycle_ms=fri_cycle_ms,
+        device_clock=device_clock,
     )
     with sim:
         _run_participants(root, proto, sim, n_participants, providers, progress)
@@ -177,8 +176,8 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     root = run_demo(
         args.out, args.participants, args.seed, proto, progress=progress,
-        replay_videos=args.replay_videos, rig=args.rig, fri_cycle_ms=args.fri_cycle_ms,
-        realtime_devices=args.realtime_devices,
+        replay_videos=args.replay_videos, demo_source=args.demo_source, fri_cycle_ms=args.fri_cycle_ms,
+        device_clock=Clock(args.device_clock),
     )
     if tty:
         print(file=sys.stderr)

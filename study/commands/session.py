@@ -56,7 +56,8 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         p.add_argument("--providers", choices=PROVIDER_SETS, default="simulated", help="who does the work of each step (default simulated)")
         p.add_argument("--seed", type=int, default=0, help="seed of the simulated participants (default 0)")
         p.add_argument("--time-scale", type=float, default=None, help="simulated demos at this many times real time (default: as fast as possible)")
-        p.add_argument("--robot-over-fri", action="store_true", help="record M1 from the virtual KRC over FRI on loopback (real time)")
+        p.add_argument("--device-clock", choices=("lockstep", "wall"), default="lockstep",
+                       help="the simulated devices' clock: lockstep (default) or wall (M1 from the virtual KRC over FRI in real time)")
         if name == "resume":
             p.add_argument("--after-abort", action="store_true", help="continue a session the operator aborted")
         p.set_defaults(func=_run if name == "run" else _resume)
@@ -115,7 +116,7 @@ def _providers(args: argparse.Namespace, runner_participant: Participant, proto)
         )
     if args.time_scale is not None and not args.time_scale > 0:
         raise SessionError(f"--time-scale must be a positive factor (1 = real time), got {args.time_scale}")
-    sim = SimulatedStudy(proto, seed=args.seed, time_scale=args.time_scale, realtime_devices=args.robot_over_fri)
+    sim = SimulatedStudy(proto, seed=args.seed, time_scale=args.time_scale, device_clock=args.device_clock)
     return sim.providers(), sim
 
 

@@ -15,6 +15,7 @@ from PySide6 import QtCore, QtWidgets
 
 from study.console.bridge import SessionBridge
 from study.console.rig import ConsoleRig
+from study.recording import Clock
 from study.console.window import MainWindow
 from study.protocol import Protocol, load_protocol
 
@@ -47,13 +48,13 @@ def run_console(
     *,
     rig_kind: str = "simulated",
     with_hologram: bool = True,
-    robot_over_fri: bool = False,
+    device_clock: str = "lockstep",
     replay_videos: bool = False,
 ) -> int:
     """Run the console until the operator closes it (``study console``)."""
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(["study console"])
     protocol = load_protocol(protocol_path)
-    rig = ConsoleRig(protocol, kind=rig_kind, robot_over_fri=robot_over_fri, replay_videos=replay_videos)
+    rig = ConsoleRig(protocol, kind=rig_kind, device_clock=Clock(device_clock), replay_videos=replay_videos)
     window = build_console(data, protocol, rig=rig, with_hologram=with_hologram)
     window.show()
     if rig_kind == "simulated":

@@ -30,11 +30,15 @@ from typing import Any
 from study.ar.server import HeadsetServer
 from study.errors import DeviceError
 from study.protocol import Protocol
+from study.recording import Clock
 from study.session import DemoRequest, StageProviders
 from study.session.lab import FriDemos, TrackerLiveDemos, check_calibration_file
 from study.sim.study import LiveArDemos, SimulatedStudy
 
-__all__ = ["ConsoleRig", "FriDemos", "LiveArDemos", "TrackerLiveDemos", "check_calibration_file"]
+#: the console's rigs: the simulators started on loopback, or the lab's devices
+RIG_KINDS = ("simulated", "lab")
+
+__all__ = ["RIG_KINDS", "ConsoleRig", "FriDemos", "LiveArDemos", "TrackerLiveDemos", "check_calibration_file"]
 
 log = logging.getLogger(__name__)
 
@@ -45,19 +49,20 @@ class ConsoleRig:
     Parameters
     ----------
     protocol : Protocol
-    kind : {"simulated", "real"}
+    kind : {"simulated", "lab"}
+        The rig: the simulators started here, or the lab's devices.
     seed : int
         Seed of the simulated participants.
     time_scale : float or None
         Pace of the simulated M1 demos (1.0 = real time, None = as fast as possible).
     live_ar : bool
-        Record simulated M2 demos through the live AR loop (real time) rather than directly.
+        Record simulated M2 demos as the lab does (real time, a capture process) rather than directly.
     headset_port : int or None
         OpenIGTLink port; None = the protocol's (0 picks a free one).
-    robot_over_fri : bool
-        Record simulated M1 demos from the virtual KRC over FRI in real time (``SimulatedStudy``'s
-        ``realtime_devices``).  Without it, unpaced sessions (``time_scale=None``) record M1 over FRI
-        in lock-step with the virtual KRC, paced ones from the participant model.
+    device_clock : Clock
+        ``WALL``: record simulated M1 demos from the virtual KRC over FRI in real time (``SimulatedStudy``'s
+        ``device_clock``).  With ``LOCKSTEP`` (the default), unpaced sessions (``time_scale=None``)
+        record M1 over FRI in lock-step with the virtual KRC, paced ones from the participant model.
     replay_videos : bool
         Render each reproduction's PyBullet replay (``replay-<k>.gif``, shown on the learning page).
     """
@@ -68,7 +73,7 @@ class ConsoleRig:
     time_scale: float | None = 1.0
     live_ar: bool = True
     headset_port: int | None = None
-    robot_over_fri: bool = False
+    device_clock: Clock = Clock.LOCKSTEP
     replay_videos: bool = False
     server: HeadsetServer | None = field(default=None, init=False)
     tracker_sim: Any = field(default=None, init=False)
@@ -77,11 +82,11 @@ class ConsoleRig:
     live: Any = field(default=None, init=False)  # the M2 recorder of the open session (LiveArDemos or TrackerLiveDemos)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("simulated", "real"):
-            raise ValueError(f"rig: expected 'simulated' or 'real', got {self.kind!r}")
+        if self.kind not in RIG_KINDS:
+            raise ValueError(f"rig: expected 'simulated' or 'lab', got {self.kind!r}")
         self.study = SimulatedStudy(
             self.protocol, seed=self.seed, time_scale=self.time_scale,
-            realtime_devices=self.robot_over_fri, replay_videos=self.replay_videos,
+            device_clock=Clock(self.device_clock), replay_videos=self.replay_videos,
         )
 
     # -- headset stream ------------------------------------------------------------------------
@@ -187,14 +192,14 @@ class ConsoleRig:
         )
 
     def providers(self, participant: Any) -> StageProviders:
-        """The stage providers for ``participant``: the lab's (``kind="real"``) or the simulated rig's.
+        """The stage providers for ``participant``: the lab's (``kind="lab"``) or the simulated rig's.
 
         Raises
         ------
         DeviceError
             With the simulated rig, for a real (non-synthetic) participant.
         """
-        if self.kind == "real":
+        if self.kind == "lab":
             return self._lab_providers()
         if not participant.synthetic:
             raise DeviceError(

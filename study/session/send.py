@@ -32,7 +32,7 @@ __all__ = ["RobotSend", "RobotTarget", "SendBlock", "SendGate", "SendPlan", "des
 
 
 class RobotTarget(TypingProtocol):
-    """Where a send goes (the console's rig): ``kind`` ``"simulated"`` or ``"real"``, its FRI port."""
+    """Where a send goes (the console's rig): ``kind`` ``"simulated"`` or ``"lab"``, its FRI port."""
 
     kind: str
 
@@ -147,7 +147,7 @@ class RobotSend:
         e_rcm = float(np.nanmax(run.e_rcm_mm))
         if not e_rcm <= limit:
             return SendGate(SendBlock.RCM_EXCEEDED, f"the simulated e_rcm reached {e_rcm:.2f} mm, above the protocol's {limit} mm")
-        if self.target.kind == "real" and self.target.fri_port is None:
+        if self.target.kind == "lab" and self.target.fri_port is None:
             return SendGate(SendBlock.NO_ROBOT, "no robot configured (the protocol's robot.fri_port)")
         if busy:
             return SendGate(SendBlock.BUSY, f"wait until '{busy}' has finished")

@@ -14,23 +14,23 @@ The simulated setup (:meth:`SimulatedStudy.providers`) has a provider for every 
 answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudonym, so a resumed
 session continues with the same simulated person.  The demonstrations:
 
-* M2 (tracked probe), by default (``rig="devices"``): over the real tracker path
+* M2 (tracked probe), by default (``demo_source="devices"``): over the real tracker path
   (:class:`study.ar.simulated_session.M2CapiSession`): the CAPI simulator process on its lock-step
   clock tracing the participant's demonstration from the recording's ``TSTART``, read by the Polaris
   driver on the unmodified NDI client, through the AR live loop (tip by eq. (1) through the session's
   calibration, the RCM-constrained configuration and its feasibility, the OpenIGTLink stream) into
   the M2 recorder; one simulator process and connection serve the whole study.  With
-  ``rig="model"`` the same model poses fed straight into the live loop's per-frame path
+  ``demo_source="model"`` the same model poses fed straight into the live loop's per-frame path
   (:func:`study.ar.live.replay_demo`), without the CAPI link;
-* M1 (hand-guided robot), by default (``rig="devices"``): the virtual KRC over FRI on loopback in
+* M1 (hand-guided robot), by default (``demo_source="devices"``): the virtual KRC over FRI on loopback in
   lock-step (its simulated clock: the same packets and handshake as a lab session, faster than real
   time), recorded by the FRI recorder (:func:`study.sim.krc.process.simulated_robot_demo`): each
   demonstration is one KRL session MON -> CMD (gravity compensation) -> friClose of a virtual KRC
   process that serves the study's demonstrations one after another
   (:class:`study.sim.krc.process.KrcServer`), at the demo FRI cycle ``fri_cycle_ms``
   (:data:`DEMO_FRI_CYCLE_MS` by default; the protocol's 1 ms cycle does not fit a whole study in the
-  time budget, ``docs/session.md``).  With ``realtime_devices`` a KRC process per demonstration in
-  real time at the protocol's cycle instead.  With ``rig="model"`` (quick looks, or when the demos
+  time budget, ``docs/session.md``).  With ``device_clock=Clock.WALL`` a KRC process per demonstration in
+  real time at the protocol's cycle instead.  With ``demo_source="model"`` (quick looks, or when the demos
   are paced by ``time_scale``) the model with the arm's response
   (:func:`study.sim.participant.arm_response`) and the robot's measurement noise at the protocol's
   FRI rate, through the recording pipeline (:mod:`study.recording`).
@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from study.errors import DeviceError
+from study.recording import Clock
 from study.protocol import Modality, Protocol
 from study.session.providers import (
     CalibrationRequest,
@@ -68,7 +69,7 @@ from study.session.providers import (
 from study.sim.participant import ParticipantTraits, arm_response, demonstrate
 from study.sim.tlx_model import TlxPerson, answer_tlx
 
-__all__ = ["DEMO_FRI_CYCLE_MS", "FRI_POSITION_NOISE_RMS_MM", "RIGS", "LiveArDemos", "SimulatedStudy", "review_by_occlusion"]
+__all__ = ["DEMO_FRI_CYCLE_MS", "FRI_POSITION_NOISE_RMS_MM", "DEMO_SOURCES", "LiveArDemos", "SimulatedStudy", "review_by_occlusion"]
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +80,7 @@ MOTION_RATE_HZ = 200.0
 #: FRI cycle (ms) of the lock-step M1 recordings of a simulated study (docs/session.md: measured so
 #: that ``study demo --participants 10`` stays within its time budget; the protocol's cycle is 1 ms)
 DEMO_FRI_CYCLE_MS = 5.0
-RIGS = ("devices", "model")
+DEMO_SOURCES = ("devices", "model")
 
 
 def _key(text: str) -> int:
@@ -98,17 +99,18 @@ class SimulatedStudy:
     time_scale : float, optional
         None: write demos as fast as possible; 1.0: at the pace of a real recording; 10: ten times
         faster than real time.
-        With a ``time_scale`` M1 takes the model path (paced) unless ``realtime_devices``.
+        With a ``time_scale`` M1 takes the model path (paced) unless ``device_clock=Clock.WALL``.
     fri_noise_rms_mm : float
         Measurement noise of the robot tip (M1) when it is not recorded over FRI.
     replay_videos : bool
         Also render each reproduction's ``replay-<k>.gif`` (about 2 s each).
-    rig : {"devices", "model"}
-        ``devices``: M1 over FRI from the virtual KRC (lock-step unless ``realtime_devices``) and M2
+    demo_source : {"devices", "model"}
+        ``devices``: M1 over FRI from the virtual KRC (lock-step unless ``device_clock=Clock.WALL``) and M2
         over CAPI from the tracker simulator (lock-step); ``model``: both from the participant model
         directly, no device protocol (M2 still through the AR live loop's per-frame path).
-    realtime_devices : bool
-        Record M1 over FRI in real time at the protocol's cycle (about 25 s per demo), one KRC process each.
+    device_clock : Clock
+        The simulated devices' clock: ``LOCKSTEP`` (default), or ``WALL`` to record M1 over FRI in real
+        time at the protocol's cycle (about 25 s per demo), one KRC process each.
     fri_cycle_ms : float, optional
         The FRI cycle of lock-step M1 recordings, 1--10 ms (default :data:`DEMO_FRI_CYCLE_MS`).
 
@@ -122,8 +124,8 @@ class SimulatedStudy:
     time_scale: float | None = None
     fri_noise_rms_mm: float = FRI_POSITION_NOISE_RMS_MM
     replay_videos: bool = False
-    rig: str = "devices"
-    realtime_devices: bool = False
+    demo_source: str = "devices"
+    device_clock: Clock = Clock.LOCKSTEP
     fri_cycle_ms: float | None = None
     _contour: np.ndarray | None = field(default=None, init=False, repr=False)
     _krc: Any = field(default=None, init=False, repr=False)
@@ -131,25 +133,26 @@ class SimulatedStudy:
     _m2: Any = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if self.rig not in RIGS:
-            raise ValueError(f"rig: expected one of {', '.join(RIGS)}, got {self.rig!r}")
+        if self.demo_source not in DEMO_SOURCES:
+            raise ValueError(f"demo_source: expected one of {', '.join(DEMO_SOURCES)}, got {self.demo_source!r}")
+        self.device_clock = Clock(self.device_clock)
         if self.fri_cycle_ms is not None and not 1.0 <= float(self.fri_cycle_ms) <= 10.0:
             raise ValueError(f"fri_cycle_ms: the FRI cycle is 1-10 ms, got {self.fri_cycle_ms:g}")
 
     @property
     def demo_fri_cycle_ms(self) -> float:
         """The FRI cycle (ms) M1 is recorded at: the protocol's in real time, else the demo cycle."""
-        if self.realtime_devices:
+        if self.device_clock is Clock.WALL:
             return float(self.protocol.robot.fri_cycle_ms)
         return float(self.fri_cycle_ms if self.fri_cycle_ms is not None else DEMO_FRI_CYCLE_MS)
 
     def m1_over_fri(self) -> bool:
         """True if M1 demos are recorded over FRI (the devices rig, unpaced or in real time)."""
-        return self.rig == "devices" and (self.realtime_devices or self.time_scale is None)
+        return self.demo_source == "devices" and (self.device_clock is Clock.WALL or self.time_scale is None)
 
     def m2_over_capi(self) -> bool:
         """True if M2 demos are recorded over the CAPI wire (the devices rig, unpaced)."""
-        return self.rig == "devices" and self.time_scale is None
+        return self.demo_source == "devices" and self.time_scale is None
 
     def close(self) -> None:
         """Stop the virtual KRC server and the tracker simulator (safe to call twice)."""
@@ -271,8 +274,8 @@ class SimulatedStudy:
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
         """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider).
 
-        M1: over FRI from the virtual KRC (lock-step, or real time with ``realtime_devices``), or
-        with ``rig="model"`` or a ``time_scale`` the model with the arm's response.  M2 (unpaced,
+        M1: over FRI from the virtual KRC (lock-step, or real time with ``device_clock=Clock.WALL``), or
+        with ``demo_source="model"`` or a ``time_scale`` the model with the arm's response.  M2 (unpaced,
         with a complete calibration): through the AR live loop (:func:`study.ar.live.replay_demo`),
         every frame solved under the RCM and recorded with the loop's joint and feasibility
         columns.  Otherwise the model's samples through eq. (1).
@@ -350,12 +353,12 @@ class SimulatedStudy:
 
     def _record_over_fri(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
         """M1 from the virtual KRC over FRI on loopback: lock-step from the study's KRC server,
-        or (``realtime_devices``) a KRC process of its own in real time."""
+        or (``device_clock=Clock.WALL``) a KRC process of its own in real time."""
         from study.sim.krc.process import simulated_robot_demo
 
         pid = request.participant.participant_id
         cycle_ms = self.demo_fri_cycle_ms
-        lockstep = not self.realtime_devices
+        lockstep = self.device_clock is Clock.LOCKSTEP
         clock = "lock-step (simulated clock)" if lockstep else "real time"
         meta = {
             **request.sidecar,

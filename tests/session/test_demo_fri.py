@@ -72,21 +72,22 @@ def test_demo_records_m1_over_fri_in_lockstep(tmp_path):
 
 
 @pytest.mark.timeout(60)
-def test_model_rig_skips_the_device_protocol(tmp_path):
+def test_model_demo_source_skips_the_device_protocol(tmp_path):
     proto = _short_protocol(tmp_path)
-    root = run_demo(tmp_path / "out", 1, 7, proto, rig="model", providers=lambda s: s.providers(learn=False, reproduce=False))
+    root = run_demo(tmp_path / "out", 1, 7, proto, demo_source="model", providers=lambda s: s.providers(learn=False, reproduce=False))
     meta = read_json(root / "sub-01" / "M1" / "demo-1.json")
     assert "no FRI link" in meta["source_device"] and meta["rate_hz"] == 1000.0 / proto.robot.fri_cycle_ms
-    with pytest.raises(ValueError, match="rig: expected one of devices, model"):
-        SimulatedStudy(proto, rig="bench")
+    with pytest.raises(ValueError, match="demo_source: expected one of devices, model"):
+        SimulatedStudy(proto, demo_source="bench")
     with pytest.raises(ValueError, match="1-10 ms"):
         SimulatedStudy(proto, fri_cycle_ms=0.5)
 
 
 def test_demo_cli_flags():
-    args = build_parser().parse_args(["demo", "--rig", "model", "--fri-cycle-ms", "2.5", "--realtime-devices"])
-    assert (args.rig, args.fri_cycle_ms, args.realtime_devices) == ("model", 2.5, True)
-    assert build_parser().parse_args(["demo"]).rig == "devices"
+    args = build_parser().parse_args(["demo", "--demo-source", "model", "--fri-cycle-ms", "2.5", "--device-clock", "wall"])
+    assert (args.demo_source, args.fri_cycle_ms, args.device_clock) == ("model", 2.5, "wall")
+    assert build_parser().parse_args(["demo"]).demo_source == "devices"
+    assert build_parser().parse_args(["demo"]).device_clock == "lockstep"
     for bad in (["--fri-cycle-ms", "0.5"], ["--fri-cycle-ms", "fast"], ["--rig", "bench"]):
         with pytest.raises(SystemExit):
             build_parser().parse_args(["demo", *bad])

@@ -47,8 +47,8 @@ def test_the_gate_checks_in_order(protocol):
 
 
 def test_the_lab_needs_a_robot_port(protocol):
-    assert RobotSend(protocol, Target("real", None)).gate(_run(), workspace_clear=True).block is SendBlock.NO_ROBOT
-    assert RobotSend(protocol, Target("real", 30200)).gate(_run(), workspace_clear=True).allowed
+    assert RobotSend(protocol, Target("lab", None)).gate(_run(), workspace_clear=True).block is SendBlock.NO_ROBOT
+    assert RobotSend(protocol, Target("lab", 30200)).gate(_run(), workspace_clear=True).allowed
     # the simulated rig (re)starts the virtual KRC when it sends: no port needed up front
     assert RobotSend(protocol, Target("simulated", None)).gate(_run(), workspace_clear=True).allowed
 
@@ -60,7 +60,7 @@ def test_plan_and_question(protocol, tmp_path):
     np.testing.assert_array_equal(plan.q_rad, run.q)
     assert plan.question() == ("Stream the reproduction run-3.tsv (0.0 s) to the robot (the virtual KRC) in joint position control? "
                                "It stops if e_rcm exceeds 5.0 mm.")
-    lab = RobotSend(protocol, Target("real", 30200)).plan(_run(n=1), None)
+    lab = RobotSend(protocol, Target("lab", 30200)).plan(_run(n=1), None)
     assert lab.period_s == pytest.approx(protocol.robot.control_period_ms / 1000.0)  # one sample: the protocol's period
     assert lab.target == "FRI UDP port 30200" and lab.run_name == ""
 

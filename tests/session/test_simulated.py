@@ -73,7 +73,7 @@ def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, 
     invalid = ~m2.valid
     assert np.all(np.isnan(m2.points_mm[invalid])) and m2.meta["n_invalid"] == int(invalid.sum())
     # the same seed and pseudonym give the same person and the same demo
-    again = SimulatedStudy(protocol, seed=5, rig="model")
+    again = SimulatedStudy(protocol, seed=5, demo_source="model")
     assert again.traits("sub-S1") == sim.traits("sub-S1")
 
 
