@@ -14,14 +14,27 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import numpy as np
 
-from study.data.jsonio import read_json, write_json_atomic
+from study.data.jsonio import read_json, to_jsonable, write_json_atomic
+from study.data.records import (
+    check_object,
+    check_version,
+    optional_bool,
+    optional_int,
+    optional_number,
+    optional_str,
+    ordered_json,
+    require,
+    split_known,
+)
 from study.errors import DataFormatError
 
 __all__ = [
@@ -29,9 +42,13 @@ __all__ = [
     "JOINT_COLUMNS",
     "QUATERNION_COLUMNS",
     "REQUIRED_COLUMNS",
+    "SIDECAR_KEYS",
+    "SIDECAR_REQUIRED_KEYS",
+    "DemoSidecar",
     "DemoTable",
     "DemoWriter",
     "read_demo",
+    "read_sidecar",
     "sidecar_path",
     "utc_now_iso",
     "write_demo",
@@ -80,6 +97,163 @@ def _check_columns(columns: tuple[str, ...], where: str) -> None:
         raise DataFormatError(f"{where}: header has empty or blank-containing column names {bad!r}")
 
 
+#: The keys of a demo sidecar in format version 1 (``docs/data-format.md``), in the documented order.
+SIDECAR_KEYS = (
+    "format_version",
+    "modality",
+    "source_device",
+    "capture",
+    "rate_hz",
+    "frame",
+    "calibration",
+    "synthetic",
+    "columns",
+    "start_time_utc",
+    "end_time_utc",
+    "clean_stop",
+    "stop_reason",
+    "n_rows",
+    "n_invalid",
+    "participant_id",
+    "repetition",
+    "discarded",
+    "interrupted",
+)
+#: The keys :class:`DemoWriter` writes itself before the first row, which every sidecar therefore
+#: has (``n_rows`` is null while the recording runs).  The other documented keys come from the
+#: recorder's metadata and may be absent.
+SIDECAR_REQUIRED_KEYS = ("format_version", "columns", "clean_stop", "n_rows")
+
+
+@dataclass(frozen=True)
+class DemoSidecar:
+    """The JSON sidecar of a ``demo-<k>.tsv`` (or ``run-<k>.tsv``), format version 1.
+
+    One attribute per documented key (``docs/data-format.md``); None where the key is absent or
+    null.  :func:`read_sidecar` reads it, :class:`DemoWriter` writes it.
+
+    Attributes
+    ----------
+    format_version : int
+        1.
+    columns : tuple of str
+        The TSV header.
+    clean_stop : bool
+        True only after a clean stop; false while recording and for a cut recording.
+    n_rows : int or None
+        Rows written; None (null) while the recording runs or after a crash.
+    modality, source_device, capture, frame, calibration : str or None
+        See the table in ``docs/data-format.md``; ``frame`` is ``base`` or ``tracker``.
+    rate_hz : float or None
+        Nominal sample rate (Hz), as stored (an int stays an int).
+    synthetic : bool or None
+        True for simulated participants or devices.
+    start_time_utc, end_time_utc : str or None
+        ISO 8601.
+    stop_reason : str or None
+        ``stopped``, ``discarded: <reason>``, ``device lost: ...``, ...
+    n_invalid : int or None
+        Rows with ``valid`` 0.
+    participant_id : str or None
+    repetition : int or None
+        Which repetition of the protocol this recording was for.
+    discarded, interrupted : bool or None
+        Set by the session when it does not count the recording / found it cut on resume.
+    extra : dict
+        Further keys a recorder adds (e.g. ``point``, ``tool``, ``simulation``, the run keys of a
+        reproduction), verbatim.
+    key_order : tuple of str
+        The keys in the order of the file read (so :meth:`to_json` writes the same object back).
+    """
+
+    format_version: int
+    columns: tuple[str, ...]
+    clean_stop: bool
+    n_rows: int | None
+    modality: str | None = None
+    source_device: str | None = None
+    capture: str | None = None
+    rate_hz: float | None = None
+    frame: str | None = None
+    calibration: str | None = None
+    synthetic: bool | None = None
+    start_time_utc: str | None = None
+    end_time_utc: str | None = None
+    stop_reason: str | None = None
+    n_invalid: int | None = None
+    participant_id: str | None = None
+    repetition: int | None = None
+    discarded: bool | None = None
+    interrupted: bool | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    key_order: tuple[str, ...] = field(default=(), repr=False, compare=False)
+
+    @classmethod
+    def from_json(cls, data: Any, where: str) -> DemoSidecar:
+        """Take a sidecar's JSON object apart.
+
+        Parameters
+        ----------
+        data : object
+            The parsed JSON.
+        where : str
+            The file, for messages.
+
+        Raises
+        ------
+        DataFormatError
+            Naming ``where`` and the key, if a required key is missing, the format version is not
+            1, or a documented key has a value of the wrong type.
+        """
+        obj = check_object(data, where, "a demo sidecar")
+        version = check_version(obj, where, DATA_FORMAT_VERSION)
+        columns = require(obj, "columns", where)
+        if not isinstance(columns, (list, tuple)) or not all(isinstance(c, str) for c in columns):
+            raise DataFormatError(f"{where}: key 'columns' is {columns!r}, expected the list of column names")
+        clean_stop = optional_bool(obj, "clean_stop", where, required=True)
+        return cls(
+            format_version=version,
+            columns=tuple(columns),
+            clean_stop=bool(clean_stop),
+            n_rows=optional_int(obj, "n_rows", where, required=True),
+            modality=optional_str(obj, "modality", where),
+            source_device=optional_str(obj, "source_device", where),
+            capture=optional_str(obj, "capture", where),
+            rate_hz=optional_number(obj, "rate_hz", where),
+            frame=optional_str(obj, "frame", where),
+            calibration=optional_str(obj, "calibration", where),
+            synthetic=optional_bool(obj, "synthetic", where),
+            start_time_utc=optional_str(obj, "start_time_utc", where),
+            end_time_utc=optional_str(obj, "end_time_utc", where),
+            stop_reason=optional_str(obj, "stop_reason", where),
+            n_invalid=optional_int(obj, "n_invalid", where),
+            participant_id=optional_str(obj, "participant_id", where),
+            repetition=optional_int(obj, "repetition", where),
+            discarded=optional_bool(obj, "discarded", where),
+            interrupted=optional_bool(obj, "interrupted", where),
+            extra=split_known(obj, SIDECAR_KEYS),
+            key_order=tuple(obj),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON object of this sidecar (the same keys, values and order as the file read)."""
+        values: dict[str, Any] = {key: getattr(self, key) for key in SIDECAR_KEYS}
+        values["columns"] = list(self.columns)
+        return ordered_json(values, SIDECAR_REQUIRED_KEYS, self.extra, self.key_order)
+
+
+def read_sidecar(path: str | Path) -> DemoSidecar:
+    """Read the sidecar of a demo (pass the ``.tsv`` or the ``.json``).
+
+    Raises
+    ------
+    DataFormatError
+        The file is missing or not JSON, or (naming the key) not a format-1 sidecar.
+    """
+    side = sidecar_path(path)
+    return DemoSidecar.from_json(read_json(side), str(side))
+
+
 class DemoWriter:
     """Append demonstration samples to a TSV as they arrive, crash-safe.
 
@@ -92,6 +266,17 @@ class DemoWriter:
     meta : dict
         Sidecar content (source device, rate, calibration, modality, ...).  ``format_version``,
         ``columns``, ``start_time_utc``, ``clean_stop`` and the row counts are filled in here.
+
+    Attributes
+    ----------
+    sidecar : DemoSidecar
+        The sidecar as last written; ``meta`` is its JSON object.
+
+    Raises
+    ------
+    DataFormatError
+        If the file exists, the columns lack ``t_s x_mm y_mm z_mm``, or ``meta`` gives a documented
+        sidecar key a value of the wrong type (the message names the key).
     """
 
     def __init__(self, path: str | Path, columns: tuple[str, ...] | list[str], meta: dict[str, Any] | None = None) -> None:
@@ -101,15 +286,17 @@ class DemoWriter:
         if self.path.exists():
             raise DataFormatError(f"{self.path}: already exists; recordings are never overwritten, choose a new demo number")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.meta: dict[str, Any] = {"format_version": DATA_FORMAT_VERSION, **(meta or {})}
-        self.meta.update(
+        self.sidecar: DemoSidecar
+        self.meta: dict[str, Any]
+        opening: dict[str, Any] = {"format_version": DATA_FORMAT_VERSION, **(meta or {})}
+        opening.update(
             columns=list(self.columns),
             start_time_utc=utc_now_iso(),
             clean_stop=False,
             n_rows=None,
             n_invalid=None,
         )
-        write_json_atomic(sidecar_path(self.path), self.meta)
+        self._write_sidecar(opening)
         self._file = open(self.path, "x", encoding="utf-8", newline="\n")
         self._file.write("\t".join(self.columns) + "\n")
         self._file.flush()
@@ -154,7 +341,8 @@ class DemoWriter:
         os.fsync(self._file.fileno())
         self._file.close()
         self.closed = True
-        self.meta.update(
+        closing = dict(self.meta)
+        closing.update(
             clean_stop=bool(clean),
             stop_reason=reason,
             end_time_utc=utc_now_iso(),
@@ -162,14 +350,21 @@ class DemoWriter:
             n_invalid=self.n_invalid if self._valid_index is not None else 0,
         )
         if extra:
-            self.meta.update(extra)
-        write_json_atomic(sidecar_path(self.path), self.meta)
+            closing.update(extra)
+        self._write_sidecar(closing)
         return self.meta
+
+    def _write_sidecar(self, content: dict[str, Any]) -> None:
+        """Check ``content`` as a :class:`DemoSidecar` and write it (atomically)."""
+        side = sidecar_path(self.path)
+        self.sidecar = DemoSidecar.from_json(to_jsonable(content), str(side))
+        self.meta = self.sidecar.to_json()
+        write_json_atomic(side, self.meta)
 
     def __enter__(self) -> DemoWriter:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
         if exc_type is None:
             self.close()
         else:
@@ -196,9 +391,14 @@ class DemoTable:
     data : ndarray, shape (n_rows, n_columns)
         Every complete row before the first fault, as float.
     meta : dict or None
-        The JSON sidecar, None if it is missing.
+        The JSON sidecar as read, None if it is missing or not JSON.
     fault : str or None
         ``"<file>:<line>: <reason>"`` if the file was truncated or corrupt (rows before it are kept).
+    problems : tuple of str
+        What is wrong with the sidecar (missing, not JSON, a missing key, ...), one message each.
+    sidecar : DemoSidecar or None
+        The sidecar as a typed record; None if it is missing or not a format-1 sidecar (``problems``
+        says why).
     """
 
     path: Path
@@ -207,6 +407,7 @@ class DemoTable:
     meta: dict[str, Any] | None = None
     fault: str | None = None
     problems: tuple[str, ...] = field(default=())
+    sidecar: DemoSidecar | None = None
 
     def column(self, name: str) -> np.ndarray:
         try:
@@ -236,7 +437,8 @@ class DemoTable:
 
     @property
     def clean_stop(self) -> bool:
-        return bool(self.meta and self.meta.get("clean_stop"))
+        """True if the sidecar says the recording stopped cleanly (False without a sidecar)."""
+        return self.sidecar is not None and self.sidecar.clean_stop
 
 
 def read_demo(path: str | Path, *, strict: bool = False) -> DemoTable:
@@ -295,18 +497,19 @@ def read_demo(path: str | Path, *, strict: bool = False) -> DemoTable:
         raise DataFormatError(fault)
     data = np.array(rows, dtype=float).reshape(len(rows), len(columns))
     meta = None
+    sidecar = None
     problems = []
     side = sidecar_path(path)
     if side.exists():
         try:
-            meta = read_json(side)
+            raw = read_json(side)
+            meta = raw if isinstance(raw, dict) else None
+            sidecar = DemoSidecar.from_json(raw, str(side))
         except DataFormatError as exc:
             problems.append(str(exc))
     else:
         problems.append(f"{side}: sidecar missing")
-    if meta is not None and meta.get("format_version") not in (None, DATA_FORMAT_VERSION):
-        problems.append(f"{side}: format_version {meta.get('format_version')!r}, this reader knows {DATA_FORMAT_VERSION}")
-    return DemoTable(path=path, columns=columns, data=data, meta=meta, fault=fault, problems=tuple(problems))
+    return DemoTable(path=path, columns=columns, data=data, meta=meta, fault=fault, problems=tuple(problems), sidecar=sidecar)
 
 
 def _is_float(text: str) -> bool:

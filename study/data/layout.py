@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import os
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,9 +27,13 @@ __all__ = [
     "Participant",
     "calibration_path",
     "check_participant_id",
+    "demo_files",
     "demo_numbers",
     "demo_path",
     "modality_dir",
+    "next_demo_number",
+    "next_number",
+    "numbered_files",
     "participant_dir",
     "participants_path",
     "read_participants",
@@ -94,15 +99,55 @@ def demo_path(root: str | Path, participant_id: str, modality: str, k: int) -> P
     return modality_dir(root, participant_id, modality) / f"demo-{k}.tsv"
 
 
+def numbered_files(folder: str | Path, stem: str) -> list[tuple[int, Path]]:
+    """The ``<stem>-<k>.tsv`` files in ``folder``, as ``(k, path)`` sorted by k.
+
+    The one place that knows how recordings are numbered: ``demo-<k>.tsv`` in a modality folder,
+    ``run-<k>.tsv`` in ``reproduction/``.  Other names (``demo-1-old.tsv``, ``run-1-fri.json``) are
+    not numbered recordings and are left out; a missing folder has none.
+
+    Parameters
+    ----------
+    folder : path-like
+    stem : str
+        ``"demo"`` or ``"run"``.
+
+    Returns
+    -------
+    list of (int, Path)
+    """
+    pattern = re.compile(rf"{re.escape(stem)}-(\d+)\.tsv")
+    found = []
+    for p in Path(folder).glob(f"{stem}-*.tsv"):
+        m = pattern.fullmatch(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found, key=lambda kp: kp[0])
+
+
+def next_number(numbers: Iterable[int]) -> int:
+    """The number after the highest in ``numbers`` (1 if there is none): numbers are never reused."""
+    return max(numbers, default=0) + 1
+
+
+def demo_files(folder: str | Path) -> list[tuple[int, Path]]:
+    """The ``demo-<k>.tsv`` files of a modality folder, as ``(k, path)`` sorted by k."""
+    return numbered_files(folder, "demo")
+
+
 def demo_numbers(root: str | Path, participant_id: str, modality: str) -> list[int]:
     """The demo numbers present for a participant and modality, sorted."""
-    folder = modality_dir(root, participant_id, modality)
-    out = []
-    for p in folder.glob("demo-*.tsv"):
-        m = re.fullmatch(r"demo-(\d+)\.tsv", p.name)
-        if m:
-            out.append(int(m.group(1)))
-    return sorted(out)
+    return [k for k, _ in demo_files(modality_dir(root, participant_id, modality))]
+
+
+def next_demo_number(root: str | Path, participant_id: str, modality: str, used: Iterable[int] = ()) -> int:
+    """The number of the next demonstration: after every one on disk and every one in ``used``.
+
+    ``used`` holds numbers handed out this session whose file may not exist yet (a recording that
+    failed before its first write); discarded and cut recordings stay on disk, so their numbers are
+    never reused.
+    """
+    return next_number([*demo_numbers(root, participant_id, modality), *used])
 
 
 def tlx_path(root: str | Path, participant_id: str, modality: str) -> Path:
