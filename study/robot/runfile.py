@@ -7,21 +7,51 @@ command was scaled to the velocity limits), which readers that do not know them 
 
 The controller runs at 1 kHz; ``decimate`` keeps every n-th sample in the file, while the maxima
 in the sidecar are always those of the full-rate run.
+
+The sidecar is a demo sidecar (:class:`study.data.DemoSidecar`, written by the same
+:class:`study.data.DemoWriter`) plus the run's own keys (:class:`RunSidecar`).  One reader,
+:func:`read_run_table`, serves the robot code (:func:`read_run`) and the analysis.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from study.data.demo import JOINT_COLUMNS, read_demo, utc_now_iso, write_demo
+from study.data.demo import JOINT_COLUMNS, SIDECAR_REQUIRED_KEYS, DemoSidecar, DemoTable, read_demo, sidecar_path, utc_now_iso, write_demo
+from study.data.jsonio import read_json, to_jsonable
+from study.data.layout import next_number, numbered_files
+from study.data.records import (
+    check_object,
+    optional_bool,
+    optional_int,
+    optional_number,
+    optional_object,
+    optional_str,
+    optional_vector,
+    ordered_json,
+)
 from study.errors import DataFormatError
 from study.robot.control import ControllerSettings, ReproductionRun
 
-__all__ = ["RUN_COLUMNS", "read_run", "run_path", "write_run"]
+__all__ = [
+    "RUN_COLUMNS",
+    "RUN_KEYS",
+    "RUN_REQUIRED_KEYS",
+    "RunSidecar",
+    "RunTable",
+    "next_run_number",
+    "read_run",
+    "read_run_sidecar",
+    "read_run_table",
+    "run_files",
+    "run_path",
+    "write_run",
+]
 
 VELOCITY_COLUMNS = tuple(f"qd{i}_rad_s" for i in range(1, 8))
 RUN_COLUMNS = (
@@ -30,6 +60,206 @@ RUN_COLUMNS = (
     + VELOCITY_COLUMNS
     + ("saturated",)
 )
+#: The run's own sidecar keys with a typed attribute in :class:`RunSidecar` (``docs/data-format.md``).
+RUN_KEYS = (
+    "kind",
+    "target",
+    "rcm_mm",
+    "source",
+    "tool_length_mm",
+    "controller",
+    "control_period_s",
+    "record_period_s",
+    "decimate",
+    "e_tra_max_mm",
+    "e_rcm_max_mm",
+    "completed",
+    "stopped_reason",
+    "joint_limit_events",
+    "replay_check",
+    "replay",
+)
+#: What :func:`write_run` always writes, so every run sidecar has it.
+RUN_REQUIRED_KEYS = ("target", "rcm_mm")
+_DEFAULT_TOOL_LENGTH_MM = 300.0
+
+
+@dataclass(frozen=True)
+class RunSidecar:
+    """The JSON sidecar of a ``run-<k>.tsv``, format version 1.
+
+    Attributes
+    ----------
+    recording : DemoSidecar
+        The keys every TSV sidecar has (``columns``, ``clean_stop``, ``n_rows``, ``synthetic``,
+        ``modality``, ``participant_id``, ``frame``, ...); its ``extra`` holds the run's other keys
+        (``start_q_rad``, ``n_steps``, ``e_tra_rms_mm``, ``written_utc``, ``protocol``,
+        ``home_deg``, ...), verbatim.
+    target : str
+        ``simulation`` (what the robot did over FRI goes to ``run-<k>-fri.json``).
+    rcm_mm : tuple of 3 float
+        P_rcm in {B}, mm.
+    kind : str or None
+        ``reproduction``.
+    source : str or None
+        The learned trajectory (``sub-<id>/<modality>/gmr.tsv``, relative to the data root).
+    tool_length_mm : float or None
+        Shaft length the run was computed with (mm).
+    controller : dict or None
+        :class:`~study.robot.control.ControllerSettings` as a JSON object, plus ``law``.
+    control_period_s, record_period_s : float or None
+        Control period and the period of the rows in the TSV (s).
+    decimate : int or None
+        Every how many control steps a row was written.
+    e_tra_max_mm, e_rcm_max_mm : float or None
+        Maxima of e_tra and e_rcm (eq. (17)) at the full control rate (mm).
+    completed : bool or None
+    stopped_reason : str or None
+        Why the run stopped early; None if it completed.
+    joint_limit_events : list of str or None
+    replay_check : dict or None
+        The PyBullet replay check (:func:`study.sim.scene_reproduce`).
+    replay : str or None
+        The replay video, relative to the run's folder.
+    key_order : tuple of str
+        The keys in the order of the file read.
+    """
+
+    recording: DemoSidecar
+    target: str
+    rcm_mm: tuple[float, float, float]
+    kind: str | None = None
+    source: str | None = None
+    tool_length_mm: float | None = None
+    controller: Mapping[str, Any] | None = None
+    control_period_s: float | None = None
+    record_period_s: float | None = None
+    decimate: int | None = None
+    e_tra_max_mm: float | None = None
+    e_rcm_max_mm: float | None = None
+    completed: bool | None = None
+    stopped_reason: str | None = None
+    joint_limit_events: tuple[str, ...] | None = None
+    replay_check: Mapping[str, Any] | None = None
+    replay: str | None = None
+    key_order: tuple[str, ...] = field(default=(), repr=False, compare=False)
+
+    @classmethod
+    def from_json(cls, data: Any, where: str) -> RunSidecar:
+        """Take a run sidecar's JSON object apart.
+
+        Raises
+        ------
+        DataFormatError
+            Naming ``where`` and the key: a required key (demo or run) missing, or a value of the
+            wrong type.
+        """
+        obj = check_object(data, where, "a reproduction run sidecar")
+        recording = DemoSidecar.from_json({k: v for k, v in obj.items() if k not in RUN_KEYS}, where)
+        fields = _run_fields(obj, where)
+        return cls(recording=recording, **fields, key_order=tuple(obj))
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON object of this sidecar (the same keys, values and order as the file read)."""
+        values: dict[str, Any] = {key: getattr(self, key) for key in RUN_KEYS}
+        values["rcm_mm"] = list(self.rcm_mm)
+        if self.joint_limit_events is not None:
+            values["joint_limit_events"] = list(self.joint_limit_events)
+        return ordered_json(values, RUN_REQUIRED_KEYS + SIDECAR_REQUIRED_KEYS, self.recording.to_json(), self.key_order)
+
+
+def _run_fields(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """The typed run keys of a sidecar object (shared by the writer's check and the reader)."""
+    rcm = optional_vector(obj, "rcm_mm", where, 3, required=True)
+    events = obj.get("joint_limit_events")
+    if events is not None and (not isinstance(events, Sequence) or isinstance(events, str) or not all(isinstance(e, str) for e in events)):
+        raise DataFormatError(f"{where}: key 'joint_limit_events' is {events!r}, expected a list of strings")
+    return {
+        "target": optional_str(obj, "target", where, required=True),
+        "rcm_mm": rcm,
+        "kind": optional_str(obj, "kind", where),
+        "source": optional_str(obj, "source", where),
+        "tool_length_mm": optional_number(obj, "tool_length_mm", where),
+        "controller": optional_object(obj, "controller", where),
+        "control_period_s": optional_number(obj, "control_period_s", where),
+        "record_period_s": optional_number(obj, "record_period_s", where),
+        "decimate": optional_int(obj, "decimate", where),
+        "e_tra_max_mm": optional_number(obj, "e_tra_max_mm", where),
+        "e_rcm_max_mm": optional_number(obj, "e_rcm_max_mm", where),
+        "completed": optional_bool(obj, "completed", where),
+        "stopped_reason": optional_str(obj, "stopped_reason", where),
+        "joint_limit_events": None if events is None else tuple(events),
+        "replay_check": optional_object(obj, "replay_check", where),
+        "replay": optional_str(obj, "replay", where),
+    }
+
+
+def read_run_sidecar(path: str | Path) -> RunSidecar:
+    """Read ``run-<k>.json`` (pass the ``.tsv`` or the ``.json``).
+
+    Raises
+    ------
+    DataFormatError
+        The file is missing or not JSON, or (naming the file and the key) not a format-1 run sidecar.
+    """
+    side = sidecar_path(path)
+    return RunSidecar.from_json(read_json(side), str(side))
+
+
+@dataclass(frozen=True, eq=False)
+class RunTable:
+    """A reproduction run as read from disk, columns as they are.
+
+    Attributes
+    ----------
+    table : DemoTable
+        The TSV (every complete row before a fault) and the raw sidecar.
+    sidecar : RunSidecar or None
+        The typed sidecar; None if it is missing or not a format-1 run sidecar (``problems`` says why).
+    problems : tuple of str
+        What is wrong with the sidecar, one message each (file and key named).
+    """
+
+    table: DemoTable
+    sidecar: RunSidecar | None
+    problems: tuple[str, ...] = ()
+
+    @property
+    def path(self) -> Path:
+        return self.table.path
+
+    def columns_mm(self, names: Sequence[str]) -> np.ndarray | None:
+        """The columns ``names`` side by side, shape (n, len(names)); None if one is absent."""
+        if not all(self.table.has(c) for c in names):
+            return None
+        return np.column_stack([self.table.column(c) for c in names]).reshape(len(self.table.data), len(names))
+
+
+def read_run_table(path: str | Path, *, strict: bool = False) -> RunTable:
+    """Read a run TSV and its sidecar; the one reader of run files.
+
+    Parameters
+    ----------
+    path : path-like
+        ``.../reproduction/run-<k>.tsv``.
+    strict : bool
+        As for :func:`study.data.read_demo`: a corrupt row raises instead of ending the table.
+
+    Raises
+    ------
+    DataFormatError
+        If the TSV is missing, empty or lacks ``t_s x_mm y_mm z_mm`` (a bad sidecar is reported in
+        ``problems`` instead, so the rows stay usable).
+    """
+    table = read_demo(path, strict=strict)
+    problems = list(table.problems)
+    sidecar = None
+    if table.meta is not None and table.sidecar is not None:
+        try:
+            sidecar = RunSidecar.from_json(table.meta, str(sidecar_path(table.path)))
+        except DataFormatError as exc:
+            problems.append(str(exc))
+    return RunTable(table=table, sidecar=sidecar, problems=tuple(problems))
 
 
 def run_path(reproduction_dir: str | Path, k: int) -> Path:
@@ -37,6 +267,16 @@ def run_path(reproduction_dir: str | Path, k: int) -> Path:
     if k < 1:
         raise ValueError(f"run number must be >= 1, got {k}")
     return Path(reproduction_dir) / f"run-{k}.tsv"
+
+
+def run_files(reproduction_dir: str | Path) -> list[tuple[int, Path]]:
+    """The ``run-<k>.tsv`` files of a ``reproduction/`` folder, as ``(k, path)`` sorted by k."""
+    return numbered_files(reproduction_dir, "run")
+
+
+def next_run_number(reproduction_dir: str | Path) -> int:
+    """The number of the next run in ``reproduction_dir`` (after the highest on disk; 1 if none)."""
+    return next_number(k for k, _ in run_files(reproduction_dir))
 
 
 def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | None = None, *, decimate: int = 1) -> Path:
@@ -56,7 +296,8 @@ def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | Non
     Raises
     ------
     DataFormatError
-        If the file exists already (runs are never overwritten).
+        If the file exists already (runs are never overwritten), or ``meta`` gives a documented
+        key a value of the wrong type (the message names it).
     """
     if decimate < 1:
         raise ValueError(f"decimate must be >= 1, got {decimate}")
@@ -93,19 +334,26 @@ def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | Non
         "written_utc": utc_now_iso(),
     }
     side.update(meta or {})
-    write_demo(path, RUN_COLUMNS, rows, side)
+    where = str(sidecar_path(path))
+    _run_fields(to_jsonable(side), where)  # the run keys, checked as the reader reads them
+    write_demo(path, RUN_COLUMNS, rows, side)  # the demo keys: DemoWriter writes a DemoSidecar
     return Path(path)
 
 
 def read_run(path: str | Path) -> ReproductionRun:
     """Read a run written by :func:`write_run` (or any TSV with the documented columns).
 
+    A missing or malformed sidecar leaves the RCM point NaN and the controller settings and tool
+    length at their defaults (the sidecar as read, if any, is in ``meta``).
+
     Raises
     ------
     DataFormatError
-        Missing file, or a required column is absent (the message names it).
+        Missing file, a required column is absent (the message names it), or the sidecar's
+        ``controller`` settings are invalid.
     """
-    table = read_demo(path)
+    run_table = read_run_table(path)
+    table = run_table.table
     needed = ("xd_mm", "yd_mm", "zd_mm", "e_tra_mm", "e_rcm_mm", "ax", "ay", "az") + JOINT_COLUMNS
     missing = [c for c in needed if not table.has(c)]
     if missing:
@@ -120,17 +368,18 @@ def read_run(path: str | Path) -> ReproductionRun:
     n = len(table.data)
     qd = cols(VELOCITY_COLUMNS) if all(table.has(c) for c in VELOCITY_COLUMNS) else np.full((n, 7), np.nan)
     saturated = table.column("saturated") > 0.5 if table.has("saturated") else np.zeros(n, dtype=bool)
+    side = run_table.sidecar
     settings = ControllerSettings()
-    ctrl = meta.get("controller")
-    if isinstance(ctrl, dict):
-        known = {k: v for k, v in ctrl.items() if k in ControllerSettings.__dataclass_fields__}
+    if side is not None and side.controller is not None:
+        known = {k: v for k, v in side.controller.items() if k in ControllerSettings.__dataclass_fields__}
         if "depth_range_m" in known:
             known["depth_range_m"] = tuple(known["depth_range_m"])
         try:
             settings = ControllerSettings(**known)
         except (TypeError, ValueError) as exc:
             raise DataFormatError(f"{table.path}: sidecar 'controller' settings are invalid: {exc}") from None
-    rcm = np.asarray(meta.get("rcm_mm", [np.nan] * 3), dtype=float)
+    rcm = np.asarray(side.rcm_mm if side is not None else [np.nan] * 3, dtype=float)
+    tool_length_mm = side.tool_length_mm if side is not None and side.tool_length_mm is not None else _DEFAULT_TOOL_LENGTH_MM
     return ReproductionRun(
         t_s=table.t_s,
         q=cols(JOINT_COLUMNS),
@@ -143,9 +392,9 @@ def read_run(path: str | Path) -> ReproductionRun:
         rcm_mm=rcm,
         start=None,
         saturated=saturated,
-        limit_events=list(meta.get("joint_limit_events") or []),
-        stopped_reason=meta.get("stopped_reason"),
+        limit_events=list(side.joint_limit_events or []) if side is not None else [],
+        stopped_reason=side.stopped_reason if side is not None else None,
         settings=settings,
-        tool_length_m=float(meta.get("tool_length_mm", 300.0)) / 1000.0,
+        tool_length_m=float(tool_length_mm) / 1000.0,
         meta=meta,
     )
