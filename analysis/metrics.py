@@ -1,6 +1,6 @@
 """Performance metrics of demonstrations and reproductions (paper Sec. III-B3, eqs. (16)-(17)).
 
-Pure numpy, no I/O.  Positions in millimetres, times in seconds.
+Pure numpy, no I/O; e_rcm is :func:`study.robot.rcm.rcm_distance`.  Positions in millimetres, times in seconds.
 
 Invalid samples
 ---------------
@@ -23,6 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from study.robot.rcm import rcm_distance
 
 __all__ = [
     "DemoMetrics",
@@ -207,7 +209,12 @@ def rcm_error(rcm_mm: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray) -> np.nd
     Returns
     -------
     ndarray, shape (n,)
-        Distances in mm.
+        Distances in mm (NaN where a row has NaN).
+
+    Notes
+    -----
+    Checks the shapes for the analysis and evaluates :func:`study.robot.rcm.rcm_distance`, the
+    one implementation of eq. (17).
     """
     rcm = np.asarray(rcm_mm, dtype=float)
     if rcm.shape != (3,):
@@ -220,8 +227,11 @@ def rcm_error(rcm_mm: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray) -> np.nd
     if np.any(norm[np.isfinite(norm)] < 1e-12):
         i = int(np.argmax(norm < 1e-12))
         raise ValueError(f"axis: row {i} is a zero vector; the shaft direction must be non-zero")
-    u1 = tip - rcm
-    return np.linalg.norm(np.cross(u1, u2), axis=1) / norm
+    out = np.full(len(tip), np.nan)
+    rows = np.isfinite(norm)  # rcm_distance rejects a non-finite axis; such rows stay NaN here
+    if rows.any():
+        out[rows] = rcm_distance(rcm, tip[rows], u2[rows])
+    return out
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,9 @@ __all__ = [
     "RcmIkResult",
     "RcmStatus",
     "insertion_depth",
+    "perpendicular_basis",
     "rcm_distance",
+    "rcm_offset",
     "reach_shell_m",
     "solve_rcm_ik",
 ]
@@ -90,7 +92,9 @@ def rcm_distance(rcm_m: np.ndarray, tip_m: np.ndarray, axis: np.ndarray) -> np.n
     """Distance from the RCM point to the instrument axis line, eq. (17) right.
 
     ``e_rcm = ||u1 x u2|| / ||u2||`` with ``u1 = X_r - P_rcm`` (RCM to tip) and ``u2`` the shaft
-    direction.  Any unit is fine as long as ``rcm_m`` and ``tip_m`` share it.
+    direction.  Any unit is fine as long as ``rcm_m`` and ``tip_m`` share it.  The one
+    implementation of e_rcm: the controller, the FRI stream guard, the virtual KRC and the analysis
+    call it (or :func:`rcm_offset`, its vector form).
 
     Parameters
     ----------
@@ -115,6 +119,37 @@ def rcm_distance(rcm_m: np.ndarray, tip_m: np.ndarray, axis: np.ndarray) -> np.n
     u1 = tip - rcm
     d = np.linalg.norm(np.cross(u1, u2), axis=-1) / norm2
     return float(d) if np.ndim(d) == 0 else d
+
+
+def rcm_offset(rcm_m: np.ndarray, point_m: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, float]:
+    """Eq. (17) as a vector: from the shaft line's point nearest the RCM to the RCM.
+
+    With the unit shaft direction ``a`` and any point ``X`` on the shaft line (the tip, the flange),
+    the nearest point is ``p_c = X + d a`` with ``d = (P_rcm - X) . a``, and the offset is
+    ``e = P_rcm - p_c``; ``||e||`` is e_rcm of :func:`rcm_distance`.  Written out in floats for one
+    configuration: the virtual KRC evaluates it every cycle.
+
+    Parameters
+    ----------
+    rcm_m : array-like, shape (3,)
+        P_rcm.
+    point_m : array-like, shape (3,)
+        A point of the shaft line, in the unit of ``rcm_m``.
+    axis : array-like, shape (3,)
+        Unit shaft direction ``a``.
+
+    Returns
+    -------
+    e : ndarray, shape (3,)
+        ``P_rcm - p_c``, perpendicular to ``a``.
+    d : float
+        Signed distance of ``p_c`` from ``point_m`` along ``a``.
+    """
+    ax, ay, az = float(axis[0]), float(axis[1]), float(axis[2])
+    tx, ty, tz = float(point_m[0]), float(point_m[1]), float(point_m[2])
+    rx, ry, rz = float(rcm_m[0]), float(rcm_m[1]), float(rcm_m[2])
+    d = (rx - tx) * ax + (ry - ty) * ay + (rz - tz) * az
+    return np.array([rx - (tx + d * ax), ry - (ty + d * ay), rz - (tz + d * az)]), d
 
 
 def insertion_depth(rcm_m: np.ndarray, tip_m: np.ndarray, axis: np.ndarray) -> np.ndarray | float:
@@ -154,8 +189,24 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def _perp_basis(a: np.ndarray) -> np.ndarray:
-    """Two unit vectors (2, 3) orthogonal to the unit vector ``a`` and to each other."""
+def perpendicular_basis(a: np.ndarray) -> np.ndarray:
+    """Two unit vectors orthogonal to the unit shaft direction ``a`` and to each other.
+
+    ``u = a x h / ||a x h||`` with the helper ``h = e_x`` (``e_y`` when ``a`` is within about 25
+    degrees of x), and ``w = a x u``; ``(u, w, a)`` is right-handed.  The basis in which the RCM's
+    two lateral task rows are written (the solver here, the controller, the virtual KRC's arm).
+    Written out in floats: it runs every control cycle.
+
+    Parameters
+    ----------
+    a : array-like, shape (3,)
+        Unit vector.
+
+    Returns
+    -------
+    ndarray, shape (2, 3)
+        Rows ``u`` and ``w``.
+    """
     x, y, z = float(a[0]), float(a[1]), float(a[2])
     if abs(x) < 0.9:  # u = a x e_x
         u = (0.0, z, -y)
@@ -165,6 +216,9 @@ def _perp_basis(a: np.ndarray) -> np.ndarray:
     u = (u[0] / n, u[1] / n, u[2] / n)
     v = (y * u[2] - z * u[1], z * u[0] - x * u[2], x * u[1] - y * u[0])
     return np.array([u, v])
+
+
+_perp_basis = perpendicular_basis  # the name study.robot.control imports
 
 
 def solve_rcm_ik(
@@ -290,8 +344,7 @@ def solve_rcm_ik(
     d_tip = st.tip_m - target
     tip_err = float(np.sqrt(d_tip @ d_tip))
     u1 = st.tip_m - rcm
-    c = _cross(u1, st.axis)
-    rcm_err = float(np.sqrt(c @ c))  # eq. (17), the axis is unit length
+    rcm_err = float(rcm_distance(rcm, st.tip_m, st.axis))  # eq. (17)
     depth = float(u1 @ st.axis)
     at_limit = np.abs(q) >= limits - 1e-9
     if not converged:
@@ -333,13 +386,13 @@ def _iterate(
         if sin_t > 1e-12:
             e_o = cross * (np.arctan2(sin_t, cos_t) / sin_t)  # rotation vector taking a to a_des
         elif cos_t < 0:
-            e_o = _perp_basis(a)[0] * np.pi
+            e_o = perpendicular_basis(a)[0] * np.pi
         else:
             e_o = np.zeros(3)
         off = _cross(st.tip_m - rcm, a)
         if e_p @ e_p <= tol2 and off @ off <= tol2:
             return q, st, True, it - 1, 0.0
-        B = _perp_basis(a)
+        B = perpendicular_basis(a)
         J = np.empty((5, 7))
         J[:3] = st.tip_jacobian()
         J[3:] = B @ st.joint_axes.T

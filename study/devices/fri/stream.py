@@ -24,6 +24,7 @@ from study.devices.fri.errors import FriError, FriGuardError
 from study.devices.fri.remote import FriIntent, FriRemote
 from study.devices.scheduling import realtime_scheduling
 from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S
+from study.robot.rcm import rcm_distance
 
 __all__ = ["StreamSummary", "check_joint_trajectory", "rcm_error_function", "stream_joint_trajectory"]
 
@@ -33,7 +34,8 @@ log = logging.getLogger(__name__)
 def rcm_error_function(rcm_mm: np.ndarray, tool_length_m: float) -> Callable[[np.ndarray], float]:
     """e_rcm of a configuration (eq. 17): distance (mm) from the RCM to the instrument's shaft line.
 
-    ``e_rcm = |u1 x u2| / |u2|`` with ``u1`` from the RCM to the tool tip and ``u2`` the shaft vector.
+    ``e_rcm = |u1 x u2| / |u2|`` with ``u1`` from the RCM to the tool tip and ``u2`` the shaft vector
+    (:func:`study.robot.rcm.rcm_distance`).
     """
     model = LWR4(tool_length_m)
     rcm_m = np.asarray(rcm_mm, dtype=float) / 1000.0
@@ -41,8 +43,7 @@ def rcm_error_function(rcm_mm: np.ndarray, tool_length_m: float) -> Callable[[np
     def e_rcm_mm(q: np.ndarray) -> float:
         F = model.flange_pose(q)
         u2 = F[:3, 2]
-        u1 = F[:3, 3] + u2 * model.tool_length_m - rcm_m
-        return float(np.linalg.norm(np.cross(u1, u2)) / np.linalg.norm(u2) * 1000.0)
+        return float(rcm_distance(rcm_m, F[:3, 3] + u2 * model.tool_length_m, u2)) * 1000.0
 
     return e_rcm_mm
 

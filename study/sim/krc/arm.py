@@ -25,11 +25,11 @@ tremor, as on the real robot.  Units: metres, radians, seconds, newtons.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import sqrt
 
 import numpy as np
 
 from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S, ChainState, chain_state
+from study.robot.rcm import perpendicular_basis, rcm_offset
 
 __all__ = ["AdmittanceParams", "SimulatedArm", "initial_configuration", "shaft_rcm_error_m"]
 
@@ -46,22 +46,6 @@ class AdmittanceParams:
     max_hand_force_n: float = 40.0
 
 
-def _orthonormal_pair(a: np.ndarray) -> np.ndarray:
-    """(2, 3) two unit vectors perpendicular to unit ``a`` and to each other.
-
-    The same pair as ``u = a x h / |a x h|``, ``a x u`` with the helper ``h`` = x (or y when ``a`` is
-    near x), written out in floats: this runs every cycle of the virtual KRC.
-    """
-    ax, ay, az = float(a[0]), float(a[1]), float(a[2])
-    if abs(ax) < 0.9:  # h = x: a x h = (0, az, -ay)
-        ux, uy, uz = 0.0, az, -ay
-    else:  # h = y: a x h = (-az, 0, ax)
-        ux, uy, uz = -az, 0.0, ax
-    n = sqrt(ux * ux + uy * uy + uz * uz)
-    ux, uy, uz = ux / n, uy / n, uz / n
-    return np.array([[ux, uy, uz], [ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux]])
-
-
 def shaft_rcm_error_m(flange2base: np.ndarray, rcm_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lateral error of the shaft at the RCM (eq. 17, e_rcm as a vector).
 
@@ -76,8 +60,8 @@ def shaft_rcm_error_m(flange2base: np.ndarray, rcm_m: np.ndarray) -> tuple[np.nd
 
 
 def _shaft_rcm_error(p_f: np.ndarray, a: np.ndarray, rcm_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    p_c = p_f + a * float(np.dot(rcm_m - p_f, a))
-    return rcm_m - p_c, p_c
+    e, d = rcm_offset(rcm_m, p_f, a)
+    return e, p_f + d * a
 
 
 _NO_ROWS = np.zeros((0, 7))
@@ -105,12 +89,9 @@ def _task(
     if rcm_m is None:
         return tip, J_tip, s, _NO_ROWS, _NO_ERROR
     a = s.axis
-    ax, ay, az = a.tolist()
-    tx, ty, tz = tip.tolist()
-    rx, ry, rz = rcm_m.tolist()
-    d = (rx - tx) * ax + (ry - ty) * ay + (rz - tz) * az  # p_c = tip + d a
-    ex, ey, ez = rx - (tx + d * ax), ry - (ty + d * ay), rz - (tz + d * az)
-    basis = _orthonormal_pair(a)
+    e, d = rcm_offset(rcm_m, tip, a)  # eq. (17) as a vector; p_c = tip + d a
+    ex, ey, ez = e.tolist()
+    basis = perpendicular_basis(a)
     (ux, uy, uz), (wx, wy, wz) = basis.tolist()
     e_rcm = np.array([ux * ex + uy * ey + uz * ez, wx * ex + wy * ey + wz * ez])
     J_rcm = basis @ J_tip + d * (np.array([[wx, wy, wz], [-ux, -uy, -uz]]) @ s.joint_axes.T)
