@@ -17,17 +17,18 @@ from typing import Any
 import numpy as np
 
 from analysis.metrics import DemoMetrics, ErrorSummary, demo_metrics, error_summary, rcm_error, tracking_error
-from study.data import read_demo, read_json, read_participants
+from study.calibration.store import CalibrationSet, load_calibration
+from study.data import DemoSidecar, demo_files, read_demo, read_json, read_participants
 from study.data.layout import Participant
 from study.errors import DataFormatError, StudyError
+from study.questionnaires.tlx import SUBSCALE_IDS, tlx_equations
+from study.robot.runfile import RunSidecar, read_run_table, run_files
 
 __all__ = ["TLX_SUBSCALES", "DemoRecord", "RunRecord", "Skipped", "StudyData", "TlxRecord", "find_data_root", "load_study", "score_tlx"]
 
 log = logging.getLogger(__name__)
 
-TLX_SUBSCALES = ("MD", "PD", "TD", "PE", "EF", "FR")
-_DEMO_RE = re.compile(r"demo-(\d+)\.tsv")
-_RUN_RE = re.compile(r"run-(\d+)\.tsv")
+TLX_SUBSCALES = SUBSCALE_IDS  # MD PD TD PE EF FR
 _SCORE_TOL = 0.01  # tlx.json stores scores rounded to about 3 decimals
 _ERROR_CHECK_MM = 0.01  # stored vs recomputed e_tra/e_rcm: 6-decimal positions and unit axes allow ~1e-4 mm
 
@@ -109,7 +110,7 @@ class StudyData:
     modalities: tuple[str, ...] = ()
     demos: list[DemoRecord] = field(default_factory=list)
     tlx: dict[tuple[str, str], TlxRecord] = field(default_factory=dict)
-    calibration: dict[str, dict[str, Any]] = field(default_factory=dict)
+    calibration: dict[str, CalibrationSet] = field(default_factory=dict)
     gmr_paths: dict[tuple[str, str], Path] = field(default_factory=dict)
     runs: list[RunRecord] = field(default_factory=list)
     skipped: list[Skipped] = field(default_factory=list)
@@ -180,6 +181,9 @@ def _number(value: Any, what: str) -> float:
 def score_tlx(data: dict[str, Any], where: str) -> tuple[dict[str, float], dict[str, float] | None, float, float, dict[str, float] | None]:
     """Recompute NASA-TLX scores from a ``tlx.json`` dict (Hart & Staveland 1988).
 
+    The answers are checked here (any rating 0-100, weights summing to 15; the messages name the
+    file and the subscale) and scored by :func:`study.questionnaires.tlx.tlx_equations`.
+
     Returns
     -------
     ratings, weights, raw, weighted, adjusted
@@ -199,17 +203,14 @@ def score_tlx(data: dict[str, Any], where: str) -> tuple[dict[str, float], dict[
     bad = [s for s, r in ratings.items() if not 0 <= r <= 100]
     if bad:
         raise DataFormatError(f"{where}: ratings {', '.join(f'{s}={ratings[s]}' for s in bad)} outside 0-100")
-    raw = sum(ratings.values()) / 6.0
-    weights = adjusted = None
-    weighted = math.nan
-    w = data.get("weights")
+    weights = None
+    w = data.get("weights")  # optional: a raw-TLX file has none (or null)
     if isinstance(w, dict) and w:
         weights = {s: _number(w.get(s), f"{where}: weights.{s}") for s in TLX_SUBSCALES}
         if abs(sum(weights.values()) - 15.0) > 1e-9:
             raise DataFormatError(f"{where}: weights sum to {sum(weights.values())}, not 15 (one per pairwise comparison)")
-        adjusted = {s: weights[s] * ratings[s] / 15.0 for s in TLX_SUBSCALES}
-        weighted = sum(adjusted.values())
-    return ratings, weights, raw, weighted, adjusted
+    raw, weighted, adjusted = tlx_equations(ratings, weights)
+    return ratings, weights, raw, math.nan if weighted is None else weighted, adjusted
 
 
 def _without_path(message: object, path: Path) -> str:
@@ -268,7 +269,7 @@ def load_study(root: str | Path) -> StudyData:
             if sub.name == "reproduction":
                 _load_runs(data, pid, sub)
                 continue
-            if not any(sub.glob("demo-*.tsv")) and not (sub / "tlx.json").exists() and not (sub / "gmr.tsv").exists():
+            if not demo_files(sub) and not (sub / "tlx.json").exists() and not (sub / "gmr.tsv").exists():
                 data.notes.append(f"{data.rel(sub)}/: no demos, tlx.json or gmr.tsv; not a modality folder, ignored")
                 continue
             modalities.add(sub.name)
@@ -294,7 +295,7 @@ def load_study(root: str | Path) -> StudyData:
 
 def _load_modality(data: StudyData, pid: str, folder: Path) -> None:
     modality = folder.name
-    demos = sorted(((int(m.group(1)), p) for p in folder.glob("demo-*.tsv") if (m := _DEMO_RE.fullmatch(p.name))), key=lambda kp: kp[0])
+    demos = demo_files(folder)
     if not demos:
         data.skip(folder, "no demo-<k>.tsv files")
     for k, path in demos:
@@ -309,25 +310,31 @@ def _load_modality(data: StudyData, pid: str, folder: Path) -> None:
         data.gmr_paths[(pid, modality)] = gmr
 
 
+def _sidecar_note(data: StudyData, path: Path, problems: tuple[str, ...], what: str) -> None:
+    """Note that a sidecar is missing or unusable, and why (the reader's message without the path)."""
+    why = "; ".join(_without_path(_without_path(p, path.with_suffix(".json")), path) for p in problems) or "sidecar missing"
+    data.notes.append(f"{data.rel(path)}: sidecar missing or unreadable ({why}); {what}")
+
+
 def _load_demo(data: StudyData, pid: str, modality: str, k: int, path: Path) -> None:
     try:
         table = read_demo(path)
     except DataFormatError as exc:
         data.skip(path, _without_path(exc, path))
         return
-    meta = table.meta or {}
-    if table.meta is None:
-        data.notes.append(f"{data.rel(path)}: sidecar missing or unreadable; the demo is analysed without it")
-    if meta.get("synthetic"):
+    side: DemoSidecar | None = table.sidecar
+    if side is None:
+        _sidecar_note(data, path, table.problems, "the demo is analysed without it")
+    if side is not None and side.synthetic:
         data.mark_synthetic("demonstration sidecars say synthetic")
     if table.fault:
         data.skip(path, f"{_without_path(table.fault, path)}; an incomplete demonstration is not compared with complete ones")
         return
-    if meta.get("discarded"):
-        data.skip(path, f"discarded by the operator ({meta.get('stop_reason', 'no reason given')})")
+    if side is not None and side.discarded:
+        data.skip(path, f"discarded by the operator ({side.stop_reason if side.stop_reason is not None else 'no reason given'})")
         return
-    if table.meta is not None and not table.clean_stop:
-        data.skip(path, f"recording was cut (sidecar clean_stop false, stop_reason {meta.get('stop_reason', 'none')!r}); rows kept on disk, not analysed as a complete demonstration")
+    if side is not None and not side.clean_stop:
+        data.skip(path, f"recording was cut (sidecar clean_stop false, stop_reason {side.stop_reason if side.stop_reason is not None else 'none'!r}); rows kept on disk, not analysed as a complete demonstration")
         return
     if len(table.data) == 0:
         data.skip(path, "empty demonstration (header only, no samples)")
@@ -337,7 +344,7 @@ def _load_demo(data: StudyData, pid: str, modality: str, k: int, path: Path) -> 
     except ValueError as exc:
         data.skip(path, f"no metrics: {exc}")
         return
-    if meta.get("frame") == "tracker":
+    if side is not None and side.frame == "tracker":
         data.notes.append(f"{data.rel(path)}: positions in the tracker frame; L_tra, T_tot and V_avg do not depend on the frame (rigid motion)")
     data.demos.append(
         DemoRecord(
@@ -346,86 +353,86 @@ def _load_demo(data: StudyData, pid: str, modality: str, k: int, path: Path) -> 
             demo=k,
             metrics=m,
             path=path,
-            rate_hz=float(meta.get("rate_hz", math.nan) or math.nan),
-            source_device=str(meta.get("source_device", "unknown")),
-            synthetic=bool(meta.get("synthetic", False)),
+            rate_hz=float(side.rate_hz or math.nan) if side is not None and side.rate_hz is not None else math.nan,
+            source_device=side.source_device if side is not None and side.source_device is not None else "unknown",
+            synthetic=bool(side.synthetic) if side is not None else False,
         )
     )
 
 
+def _stored_score(record: dict[str, Any], key: str) -> float | None:
+    """A score stored in ``tlx.json`` (``raw``, ``weighted``), None if absent or not a number."""
+    value = record[key] if key in record else None
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
 def _load_tlx(data: StudyData, pid: str, modality: str, path: Path) -> None:
     try:
-        raw_json = read_json(path)
-        ratings, weights, raw, weighted, adjusted = score_tlx(raw_json, data.rel(path))
+        record = read_json(path)
+        ratings, weights, raw, weighted, adjusted = score_tlx(record, data.rel(path))
     except DataFormatError as exc:
         data.skip(path, _without_path(_without_path(exc, path), Path(data.rel(path))))
         return
-    if raw_json.get("synthetic"):
+    synthetic = bool(record["synthetic"]) if "synthetic" in record else False
+    if synthetic:
         data.mark_synthetic("tlx.json files say synthetic")
     for key, ours in (("raw", raw), ("weighted", weighted)):
-        stored = raw_json.get(key)
-        if isinstance(stored, (int, float)) and math.isfinite(ours) and abs(float(stored) - ours) > _SCORE_TOL:
-            data.notes.append(f"{data.rel(path)}: stored {key} score {stored} differs from the one recomputed from the answers ({ours:.3f}); the recomputed score is used")
-    data.tlx[(pid, modality)] = TlxRecord(pid, modality, ratings, weights, raw, weighted, adjusted, bool(raw_json.get("synthetic", False)))
+        stored = _stored_score(record, key)
+        if stored is not None and math.isfinite(ours) and abs(stored - ours) > _SCORE_TOL:
+            data.notes.append(f"{data.rel(path)}: stored {key} score {record[key]} differs from the one recomputed from the answers ({ours:.3f}); the recomputed score is used")
+    data.tlx[(pid, modality)] = TlxRecord(pid, modality, ratings, weights, raw, weighted, adjusted, synthetic)
 
 
 def _load_calibration(data: StudyData, pid: str, path: Path) -> None:
-    from study.calibration.store import load_calibration
-
     try:
         cal = load_calibration(path)
     except DataFormatError as exc:
         data.skip(path, _without_path(exc, path))
         return
-    data.calibration[pid] = cal.sections
-    if any(isinstance(s, dict) and s.get("synthetic") for s in cal.sections.values()):
+    data.calibration[pid] = cal
+    if cal.synthetic:
         data.mark_synthetic("calibration.json marks simulated calibrations")
 
 
-def _find_rcm(meta: dict[str, Any]) -> np.ndarray | None:
-    for key in ("rcm_mm", "rcm_point_mm", "p_rcm_mm", "rcm"):
-        v = meta.get(key)
-        if isinstance(v, dict):
-            v = v.get("point_mm", v.get("rcm_mm"))
-        try:
-            arr = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            continue
-        if arr.shape == (3,) and np.all(np.isfinite(arr)):
-            return arr
+def _run_modality(side: RunSidecar | None) -> str | None:
+    """The modality a run reproduces: the sidecar's ``modality``, else the folder of its ``source``.
+
+    ``study.sim.scene_reproduce`` writes both; a run written without ``modality`` still names its
+    learned trajectory (``sub-01/M2/gmr.tsv`` -> ``M2``).
+    """
+    if side is None:
+        return None
+    if side.recording.modality is not None:
+        return side.recording.modality
+    if side.source:
+        parent = Path(side.source).parent.name
+        return parent if parent and not parent.startswith("sub-") else None
     return None
 
 
-def _run_source(meta: dict[str, Any]) -> str:
-    for key in ("gmr", "gmr_tsv", "trajectory", "learned_trajectory", "source", "learned_from"):
-        v = meta.get(key)
-        if isinstance(v, str) and v:
-            return v
-    return "unknown"
-
-
 def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
-    runs = sorted(((int(m.group(1)), p) for p in folder.glob("run-*.tsv") if (m := _RUN_RE.fullmatch(p.name))), key=lambda kp: kp[0])
-    for k, path in runs:
+    for k, path in run_files(folder):
         try:
-            table = read_demo(path)
+            run = read_run_table(path)
         except DataFormatError as exc:
             data.skip(path, _without_path(exc, path))
             continue
-        meta = table.meta or {}
+        table, side = run.table, run.sidecar
+        if side is None:
+            _sidecar_note(data, path, run.problems, "no RCM point, source or target for this run")
         if table.fault:
             data.notes.append(f"{data.rel(path)}: {_without_path(table.fault, path)}; the rows before it are summarised")
         if len(table.data) == 0:
             data.skip(path, "empty reproduction run (no samples)")
             continue
-        if meta.get("synthetic") or meta.get("target") == "simulation":
+        if side is not None and (side.recording.synthetic or side.target == "simulation"):
             data.mark_synthetic("reproduction runs are simulated")
         needed = ("xd_mm", "yd_mm", "zd_mm")
-        if not all(table.has(c) for c in needed):
+        xd = run.columns_mm(needed)
+        if xd is None:
             data.skip(path, f"no desired-trajectory columns {' '.join(needed)}: e_tra cannot be computed")
             continue
         x = table.points_mm
-        xd = table.data[:, [table.columns.index(c) for c in needed]]
         ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(xd), axis=1)
         if ok.sum() == 0:
             data.skip(path, "no finite samples")
@@ -440,10 +447,11 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
             worst = float(np.max(np.abs(e_tra - e_tra_eq)))
             if worst > _ERROR_CHECK_MM:
                 data.notes.append(f"{data.rel(path)}: column e_tra_mm differs from ||X_d - X_r|| by up to {worst:.4f} mm")
-        rcm = _find_rcm(meta)
+        rcm = np.asarray(side.rcm_mm, dtype=float) if side is not None else None
         e_rcm_eq = None
-        if rcm is not None and all(table.has(c) for c in ("ax", "ay", "az")):
-            axis = table.data[:, [table.columns.index(c) for c in ("ax", "ay", "az")]][ok]
+        axis_all = run.columns_mm(("ax", "ay", "az"))
+        if rcm is not None and axis_all is not None:
+            axis = axis_all[ok]
             good = np.all(np.isfinite(axis), axis=1) & (np.linalg.norm(np.nan_to_num(axis), axis=1) > 1e-12)
             if good.all():
                 e_rcm_eq = rcm_error(rcm, x[ok], axis)
@@ -457,25 +465,20 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
                     data.notes.append(f"{data.rel(path)}: column e_rcm_mm differs from eq. (17) by up to {worst:.4f} mm")
         elif e_rcm_eq is not None:
             e_rcm, e_rcm_source = e_rcm_eq, "recomputed (eq. 17)"
-        modality = meta.get("modality") if isinstance(meta.get("modality"), str) else None
-        source = _run_source(meta)
-        if modality is None and source != "unknown":  # "sub-01/M2/gmr.tsv" -> M2
-            parent = Path(source).parent.name
-            modality = parent if parent and not parent.startswith("sub-") else None
         t = table.t_s[ok]
         data.runs.append(
             RunRecord(
                 participant_id=pid,
                 run=k,
-                source=source,
-                modality=modality,
+                source=side.source if side is not None and side.source else "unknown",
+                modality=_run_modality(side),
                 e_tra_source=e_tra_source,
-                target=str(meta.get("target", "unknown")),
+                target=side.target if side is not None else "unknown",
                 e_tra=error_summary(e_tra),
                 e_rcm=error_summary(e_rcm) if e_rcm is not None else None,
                 e_rcm_source=e_rcm_source,
                 duration_s=float(t[-1] - t[0]) if len(t) > 1 else 0.0,
                 path=path,
-                rcm_mm=tuple(float(v) for v in rcm) if rcm is not None else None,
+                rcm_mm=(float(rcm[0]), float(rcm[1]), float(rcm[2])) if rcm is not None else None,
             )
         )

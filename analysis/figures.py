@@ -17,8 +17,9 @@ import numpy as np
 from analysis.dataset import TLX_SUBSCALES, RunRecord
 from analysis.results import Results
 from analysis.stats import significance_stars
-from study.data import read_demo
+from study.data import DemoTable, read_demo
 from study.errors import DataFormatError
+from study.robot.runfile import read_run_table
 
 __all__ = ["FIGURES", "figure_calibration", "figure_fig8ab", "figure_fig8c", "figure_fig9", "figure_fig10", "save_figure", "select_example"]
 
@@ -83,9 +84,18 @@ def select_example(res: Results) -> tuple[str, str, RunRecord | None] | None:
     return None
 
 
-def _read(path: Path):
+def _read(path: Path) -> DemoTable | None:
     try:
         return read_demo(path)
+    except DataFormatError as exc:
+        log.warning("figure: cannot read %s: %s", path, exc)
+        return None
+
+
+def _read_run(path: Path) -> DemoTable | None:
+    """A run's rows, through the one reader of run files."""
+    try:
+        return read_run_table(path).table
     except DataFormatError as exc:
         log.warning("figure: cannot read %s: %s", path, exc)
         return None
@@ -124,7 +134,7 @@ def figure_fig8ab(res: Results):
     demos = [d for d in data.demos if d.participant_id == pid and d.modality == mod]
     tables = [t for t in (_read(d.path) for d in demos) if t is not None]
     gmr = _read(data.gmr_paths[(pid, mod)]) if (pid, mod) in data.gmr_paths else None
-    run_t = _read(run.path) if run is not None else None
+    run_t = _read_run(run.path) if run is not None else None
     fig = _new_figure(12, 9)
     grid = fig.add_gridspec(2, 2)
     ax_a = fig.add_subplot(grid[0, 0], projection="3d")
@@ -204,7 +214,7 @@ def figure_fig8c(res: Results):
     if pick is None or pick[2] is None:
         return None
     run = pick[2]
-    t = _read(run.path)
+    t = _read_run(run.path)
     if t is None:
         return None
     fig = _new_figure(10, 4.5)

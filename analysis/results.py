@@ -223,37 +223,33 @@ def _reproduction_table(data: StudyData) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(REPRODUCTION_COLUMNS))
 
 
-def _get(d: dict, *keys: str) -> float:
-    for k in keys:
-        if not isinstance(d, dict):
-            return math.nan
-        d = d.get(k)
-    try:
-        return float(d)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return math.nan
+def _mm(value: float | int | None) -> float:
+    """A number of a calibration section as float (NaN where the file has none)."""
+    return math.nan if value is None else float(value)
 
 
 def _calibration_table(data: StudyData) -> pd.DataFrame:
     rows = []
-    for pid, s in sorted(data.calibration.items()):
+    for pid, cal in sorted(data.calibration.items()):
+        pivot, hand_eye, headset = cal.pivot, cal.hand_eye, cal.headset
+        validation = hand_eye.validation if hand_eye is not None else None
         rows.append(
             {
                 "participant_id": pid,
-                "pivot_rms_mm": _get(s, "pivot", "rms_mm"),
-                "pivot_max_mm": _get(s, "pivot", "max_mm"),
-                "pivot_threshold_mm": _get(s, "pivot", "threshold_mm"),
-                "hand_eye_n_poses": _get(s, "hand_eye", "n_poses"),
-                "hand_eye_residual_rms_mm": _get(s, "hand_eye", "residual_rms_mm"),
-                "validation_median_mm": _get(s, "hand_eye", "validation", "median_mm"),
-                "validation_sd_mm": _get(s, "hand_eye", "validation", "sd_mm"),
-                "validation_max_mm": _get(s, "hand_eye", "validation", "max_mm"),
-                "validation_n": _get(s, "hand_eye", "validation", "n"),
-                "hand_eye_threshold_mm": _get(s, "hand_eye", "threshold_mm"),
-                "headset_fre_mm": _get(s, "headset", "fre_mm"),
-                "headset_tre_mm": _get(s, "headset", "tre_mm"),
-                "headset_threshold_mm": _get(s, "headset", "threshold_mm"),
-                "method": str(s.get("hand_eye", {}).get("method", "")) if isinstance(s.get("hand_eye"), dict) else "",
+                "pivot_rms_mm": _mm(pivot.rms_mm) if pivot else math.nan,
+                "pivot_max_mm": _mm(pivot.max_mm) if pivot else math.nan,
+                "pivot_threshold_mm": _mm(pivot.threshold_mm) if pivot else math.nan,
+                "hand_eye_n_poses": _mm(hand_eye.n_poses) if hand_eye else math.nan,
+                "hand_eye_residual_rms_mm": _mm(hand_eye.residual_rms_mm) if hand_eye else math.nan,
+                "validation_median_mm": _mm(validation.median_mm) if validation else math.nan,
+                "validation_sd_mm": _mm(validation.sd_mm) if validation else math.nan,
+                "validation_max_mm": _mm(validation.max_mm) if validation else math.nan,
+                "validation_n": _mm(validation.n) if validation else math.nan,
+                "hand_eye_threshold_mm": _mm(hand_eye.threshold_mm) if hand_eye else math.nan,
+                "headset_fre_mm": _mm(headset.fre_mm) if headset else math.nan,
+                "headset_tre_mm": _mm(headset.tre_mm) if headset else math.nan,
+                "headset_threshold_mm": _mm(headset.threshold_mm) if headset else math.nan,
+                "method": hand_eye.method or "" if hand_eye else "",
             }
         )
     return pd.DataFrame(rows, columns=["participant_id", "pivot_rms_mm", "pivot_max_mm", "pivot_threshold_mm", "hand_eye_n_poses", "hand_eye_residual_rms_mm", "validation_median_mm", "validation_sd_mm", "validation_max_mm", "validation_n", "hand_eye_threshold_mm", "headset_fre_mm", "headset_tre_mm", "headset_threshold_mm", "method"])

@@ -12,6 +12,7 @@ from study.questionnaires.tlx import (
     read_tlx_record,
     round_to_tick,
     score_tlx,
+    tlx_equations,
     weights_from_comparisons,
 )
 
@@ -27,5 +28,6 @@ __all__ = [
     "read_tlx_record",
     "round_to_tick",
     "score_tlx",
+    "tlx_equations",
     "weights_from_comparisons",
 ]

@@ -57,6 +57,7 @@ __all__ = [
     "read_tlx_record",
     "round_to_tick",
     "score_tlx",
+    "tlx_equations",
     "weights_from_comparisons",
 ]
 
@@ -334,13 +335,44 @@ def score_tlx(ratings: Mapping[str, Any], weights: Mapping[str, Any] | None = No
     4, 1 give raw 45.0 and weighted (350 + 0 + 150 + 60 + 240 + 40) / 15 = 56.0.
     """
     r = _check_ratings(ratings)
-    raw = sum(r.values()) / len(SUBSCALE_IDS)
     if weights is None:
-        return TlxScores(ratings=r, raw=float(raw))
+        raw, _, _ = tlx_equations(r)
+        return TlxScores(ratings=r, raw=raw)
     w = _check_weights(weights)
-    adjusted = {item: w[item] * r[item] / 15.0 for item in SUBSCALE_IDS}
-    weighted = sum(w[item] * r[item] for item in SUBSCALE_IDS) / 15.0
-    return TlxScores(ratings=r, raw=float(raw), weights=w, weighted=float(weighted), adjusted=adjusted)
+    raw, weighted, adjusted = tlx_equations(r, w)
+    return TlxScores(ratings=r, raw=raw, weights=w, weighted=weighted, adjusted=adjusted)
+
+
+def tlx_equations(
+    ratings: Mapping[str, float], weights: Mapping[str, float] | None = None
+) -> tuple[float, float | None, dict[str, float] | None]:
+    """The NASA-TLX scores of ratings and weights that are already checked (Hart & Staveland 1988).
+
+    The one implementation of the scoring equations: :func:`score_tlx` calls it after checking the
+    answers against the instrument, and the analysis after checking a ``tlx.json`` it reads.
+
+    Parameters
+    ----------
+    ratings : mapping
+        r_i (0-100) for each of the six subscales :data:`SUBSCALE_IDS`.
+    weights : mapping, optional
+        w_i (0-5, summing to 15) for each subscale.
+
+    Returns
+    -------
+    raw : float
+        RTLX, ``sum_i r_i / 6``.
+    weighted : float or None
+        ``sum_i w_i r_i / 15``; None without weights.
+    adjusted : dict or None
+        ``w_i r_i / 15`` per subscale (they sum to ``weighted``); None without weights.
+    """
+    raw = float(sum(ratings[item] for item in SUBSCALE_IDS) / len(SUBSCALE_IDS))
+    if weights is None:
+        return raw, None, None
+    adjusted = {item: weights[item] * ratings[item] / 15.0 for item in SUBSCALE_IDS}
+    weighted = float(sum(weights[item] * ratings[item] for item in SUBSCALE_IDS) / 15.0)
+    return raw, weighted, adjusted
 
 
 def _check_weights(weights: Mapping[str, Any]) -> dict[str, int]:

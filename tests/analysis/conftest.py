@@ -141,7 +141,7 @@ def write_tree(root: Path, *, n_participants: int = 4, n_demos: int = 3, synthet
                 keep = [j for j, c in enumerate(rcols) if c not in ("e_tra_mm", "e_rcm_mm")]
                 rcols, table = [rcols[j] for j in keep], table[:, keep]
             _write_tsv(root / pid / "reproduction" / "run-1.tsv", rcols, table,
-                       {"trajectory": f"{pid}/M2/gmr.tsv", "rcm_mm": RCM_MM.tolist(), "target": "simulation", "synthetic": synthetic,
+                       {"source": f"{pid}/M2/gmr.tsv", "rcm_mm": RCM_MM.tolist(), "target": "simulation", "synthetic": synthetic,
                         "e_tra_max_mm": E_TRA_MM, "e_rcm_max_mm": E_RCM_MM})
     return root
 
