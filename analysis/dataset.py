@@ -209,8 +209,12 @@ def score_tlx(data: dict[str, Any], where: str) -> tuple[dict[str, float], dict[
         weights = {s: _number(w.get(s), f"{where}: weights.{s}") for s in TLX_SUBSCALES}
         if abs(sum(weights.values()) - 15.0) > 1e-9:
             raise DataFormatError(f"{where}: weights sum to {sum(weights.values())}, not 15 (one per pairwise comparison)")
-    raw, weighted, adjusted = tlx_equations(ratings, weights)
-    return ratings, weights, raw, math.nan if weighted is None else weighted, adjusted
+    raw, _, adjusted = tlx_equations(ratings, weights)
+    # The weighted score as the report has always summed it: over the adjusted scores.  It can
+    # differ from tlx_equations' sum(w r) / 15 in the last bit, and the rank tests see such a bit as
+    # a broken tie, so switching would change reported numbers (left to a deliberate decision).
+    weighted = math.nan if adjusted is None else sum(adjusted.values())
+    return ratings, weights, raw, weighted, adjusted
 
 
 def _without_path(message: object, path: Path) -> str:

@@ -156,3 +156,95 @@ def test_json_atomic_and_jsonl(tmp_path):
     with pytest.raises(DataFormatError, match=r"bad.json: line 2"):
         read_json(tmp_path / "bad.json")
     json.loads((tmp_path / "a.json").read_text())
+
+
+# --- the typed demo sidecar (DemoSidecar): one reader/writer pair --------------------------------------------
+
+
+def test_sidecar_round_trip_keeps_keys_values_and_order(tmp_path):
+    from study.data import DemoSidecar, read_sidecar
+
+    path = tmp_path / "M2" / "demo-3.tsv"
+    meta = {"participant_id": "sub-01", "modality": "M2", "repetition": 2, "synthetic": True, "source_device": "polaris_vicra (sim)",
+            "rate_hz": 20, "frame": "base", "calibration": "sub-01/calibration.json", "point": "tip", "simulation": {"seed": 4}}
+    w = DemoWriter(path, COLUMNS[:4] + ("valid",), meta)
+    opened = read_json(sidecar_path(path))
+    # the keys the writer has always written, in the order it has always written them
+    assert list(opened) == ["format_version", *meta, "columns", "start_time_utc", "clean_stop", "n_rows", "n_invalid"]
+    assert opened["n_rows"] is None and opened["n_invalid"] is None and opened["rate_hz"] == 20 and isinstance(opened["rate_hz"], int)
+    side = read_sidecar(path)
+    assert side.to_json() == opened and list(side.to_json()) == list(opened)
+    assert (side.clean_stop, side.n_rows, side.modality, side.repetition, side.rate_hz) == (False, None, "M2", 2, 20)
+    assert side.extra == {"point": "tip", "simulation": {"seed": 4}}
+    w.write_row((0.0, 1.0, 2.0, 3.0, 1))
+    w.write_row((0.05, float("nan"), float("nan"), float("nan"), 0))
+    closed_meta = w.close(reason="stopped", extra={"discarded": True})
+    on_disk = read_json(sidecar_path(path))
+    assert closed_meta == on_disk
+    assert list(on_disk) == list(opened) + ["stop_reason", "end_time_utc", "discarded"]
+    back = read_sidecar(path)
+    assert back.to_json() == on_disk and list(back.to_json()) == list(on_disk)
+    assert (back.clean_stop, back.n_rows, back.n_invalid, back.stop_reason, back.discarded) == (True, 2, 1, "stopped", True)
+    assert w.sidecar == back
+    # a record built in code writes the documented keys that are set, in the documented order
+    made = DemoSidecar(format_version=1, columns=("t_s", "x_mm", "y_mm", "z_mm"), clean_stop=True, n_rows=0, modality="M1")
+    assert list(made.to_json()) == ["format_version", "modality", "columns", "clean_stop", "n_rows"]
+    assert DemoSidecar.from_json(made.to_json(), "x.json") == made
+    table = read_demo(path)
+    assert table.sidecar == back and table.clean_stop and table.problems == ()
+
+
+@pytest.mark.parametrize("key", ["format_version", "columns", "clean_stop", "n_rows"])
+def test_sidecar_missing_required_key_names_file_and_key(tmp_path, key):
+    from study.data import read_sidecar
+
+    path = tmp_path / "demo-1.tsv"
+    write_demo(path, COLUMNS[:4], np.zeros((2, 4)), {"modality": "M1"})
+    meta = read_json(sidecar_path(path))
+    del meta[key]
+    write_json_atomic(sidecar_path(path), meta)
+    with pytest.raises(DataFormatError, match=rf"demo-1\.json: key '{key}' is missing; it is required in format version 1"):
+        read_sidecar(path)
+    # read_demo keeps the rows and says what is wrong with the sidecar
+    table = read_demo(path)
+    assert len(table.data) == 2 and table.sidecar is None and table.meta == meta
+    assert any(f"key '{key}' is missing" in p for p in table.problems)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [("rate_hz", "fast", "a number"), ("clean_stop", "yes", "true or false"), ("n_rows", 2.5, "a whole number"),
+     ("modality", 2, "a string"), ("columns", "t_s x_mm", "the list of column names"), ("format_version", 2, None)],
+)
+def test_sidecar_wrong_type_names_file_and_key(tmp_path, key, value, expected):
+    from study.data import read_sidecar
+
+    path = tmp_path / "demo-1.tsv"
+    write_demo(path, COLUMNS[:4], np.zeros((1, 4)), {"modality": "M1", "rate_hz": 20.0})
+    meta = read_json(sidecar_path(path))
+    meta[key] = value
+    write_json_atomic(sidecar_path(path), meta)
+    match = r"demo-1\.json: format_version 2, this reader knows 1" if expected is None else rf"demo-1\.json: key '{key}' is .*, expected {expected}"
+    with pytest.raises(DataFormatError, match=match):
+        read_sidecar(path)
+
+
+def test_writer_rejects_a_documented_key_of_the_wrong_type(tmp_path):
+    with pytest.raises(DataFormatError, match=r"demo-1\.json: key 'repetition' is 'two', expected a whole number"):
+        DemoWriter(tmp_path / "demo-1.tsv", COLUMNS[:4], {"repetition": "two"})
+    assert not (tmp_path / "demo-1.tsv").exists()
+
+
+def test_numbering_of_demos_and_runs(tmp_path):
+    from study.data import demo_files, next_demo_number, numbered_files
+
+    folder = tmp_path / "sub-01" / "M1"
+    assert demo_files(folder) == [] and next_demo_number(tmp_path, "sub-01", "M1") == 1
+    for name in ("demo-10.tsv", "demo-2.tsv", "demo-1-old.tsv", "demo-x.tsv", "demo-3.json", "run-1.tsv"):
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text("t_s\tx_mm\ty_mm\tz_mm\n", encoding="utf-8")
+    assert demo_files(folder) == [(2, folder / "demo-2.tsv"), (10, folder / "demo-10.tsv")]
+    assert demo_numbers(tmp_path, "sub-01", "M1") == [2, 10]
+    assert next_demo_number(tmp_path, "sub-01", "M1") == 11
+    assert next_demo_number(tmp_path, "sub-01", "M1", used={12}) == 13  # handed out, not yet on disk
+    assert numbered_files(folder, "run") == [(1, folder / "run-1.tsv")]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from analysis.dataset import find_data_root, score_tlx
@@ -43,3 +44,18 @@ def test_find_data_root(tmp_path):
     assert find_data_root(tmp_path / "out" / "participants") == tmp_path / "out" / "participants"
     with pytest.raises(StudyError, match="is this a study data root"):
         find_data_root(tmp_path)
+
+
+def test_analysis_scores_tlx_with_the_questionnaire_module():
+    """One implementation of the TLX equations: the analysis scores with the questionnaire module."""
+    from study.questionnaires import PAIRS, weights_from_comparisons
+    from study.questionnaires import score_tlx as questionnaire_score
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        ratings = {s: int(5 * rng.integers(0, 21)) for s in WORKED["ratings"]}
+        weights = weights_from_comparisons({"left": a, "right": b, "chosen": (a, b)[rng.integers(2)]} for a, b in PAIRS)
+        _, _, raw, weighted, adjusted = score_tlx({"ratings": ratings, "weights": weights}, "tlx.json")
+        ref = questionnaire_score(ratings, weights)
+        assert (raw, adjusted) == (ref.raw, ref.adjusted)
+        assert weighted == pytest.approx(ref.weighted, rel=1e-15, abs=1e-12)  # summed over the adjusted scores

@@ -185,3 +185,14 @@ def test_every_pair_choice_pattern_gives_weights_summing_to_15():
         w = weights_from_comparisons([{"left": a, "right": b, "chosen": a if p else b} for (a, b), p in zip(PAIRS, picks)])
         assert sum(w.values()) == 15 and all(0 <= v <= 5 for v in w.values())
     assert list(itertools.islice(PAIRS, 2)) == [("MD", "PD"), ("MD", "TD")]
+
+
+def test_tlx_equations_hand_values():
+    from study.questionnaires import tlx_equations
+
+    ratings = {"MD": 70, "PD": 20, "TD": 50, "PE": 30, "EF": 60, "FR": 40}
+    weights = {"MD": 5, "PD": 0, "TD": 3, "PE": 2, "EF": 4, "FR": 1}
+    raw, weighted, adjusted = tlx_equations(ratings, weights)
+    assert raw == 45.0 and weighted == 56.0  # (350 + 0 + 150 + 60 + 240 + 40) / 15
+    assert adjusted == {"MD": 350 / 15, "PD": 0.0, "TD": 10.0, "PE": 4.0, "EF": 16.0, "FR": 40 / 15}
+    assert tlx_equations(ratings) == (45.0, None, None)

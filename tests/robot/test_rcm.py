@@ -160,3 +160,50 @@ def test_hand_computed_rcm_configuration(robot):
     np.testing.assert_allclose(robot.tool_axis(res.q), [0.0, 0.0, -1.0], atol=1e-6)
     assert res.insertion_depth_m == pytest.approx(0.120, abs=1e-7)
     np.testing.assert_allclose(solve_rcm_ik(tip, rcm, q_hand, robot).q, q_hand, atol=1e-12)
+
+
+# --- one e_rcm (eq. (17)) and one shaft basis for every layer -------------------------------------------------
+
+
+def test_rcm_offset_hand_values():
+    from study.robot.rcm import rcm_offset
+
+    # tip (3, 4, 12) on a shaft along z: the shaft point nearest the origin is (3, 4, 0), 12 behind the tip
+    e, d = rcm_offset(np.zeros(3), np.array([3.0, 4.0, 12.0]), np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(e, [-3.0, -4.0, 0.0])
+    assert d == pytest.approx(-12.0)
+    assert np.linalg.norm(e) == pytest.approx(5.0) == rcm_distance([0, 0, 0], [3, 4, 12], [0, 0, 1])
+
+
+def test_perpendicular_basis_hand_values_and_properties():
+    from study.robot.rcm import perpendicular_basis
+
+    np.testing.assert_allclose(perpendicular_basis(np.array([0.0, 0.0, 1.0])), [[0, 1, 0], [-1, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(perpendicular_basis(np.array([1.0, 0.0, 0.0])), [[0, 0, 1], [0, -1, 0]], atol=1e-15)  # helper e_y
+    rng = np.random.default_rng(17)
+    for a in rng.normal(size=(200, 3)):
+        a /= np.linalg.norm(a)
+        u, w = perpendicular_basis(a)
+        frame = np.array([u, w, a])
+        np.testing.assert_allclose(frame @ frame.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(frame) == pytest.approx(1.0)  # (u, w, a) right-handed
+
+
+def test_every_layer_computes_e_rcm_with_rcm_distance(proto, robot):
+    """The FRI guard, the virtual KRC's arm and the analysis give the hand-made 4 mm of eq. (17)."""
+    from analysis.metrics import rcm_error
+    from study.devices.fri.stream import rcm_error_function
+    from study.robot import chain_state
+    from study.robot.rcm import perpendicular_basis
+    from study.sim.krc.arm import shaft_rcm_error_m
+
+    q = np.radians(proto.robot.home_deg)
+    st = chain_state(q, robot.tool_length_m)
+    u = perpendicular_basis(st.axis)[0]
+    rcm_m = st.tip_m - 0.12 * st.axis + 0.004 * u  # 4 mm beside the shaft, 120 mm above the tip
+    assert rcm_distance(rcm_m, st.tip_m, st.axis) == pytest.approx(0.004, abs=1e-12)
+    assert rcm_error_function(rcm_m * 1000.0, robot.tool_length_m)(q) == pytest.approx(4.0, abs=1e-9)
+    assert rcm_error(rcm_m * 1000.0, st.tip_m[None] * 1000.0, st.axis[None])[0] == pytest.approx(4.0, abs=1e-9)
+    e, p_c = shaft_rcm_error_m(robot.flange_pose(q), rcm_m)
+    np.testing.assert_allclose(e, 0.004 * u, atol=1e-12)
+    np.testing.assert_allclose(p_c, st.tip_m - 0.12 * st.axis, atol=1e-12)

@@ -58,3 +58,54 @@ def test_reading_a_demo_is_a_clear_error(tmp_path):
     demo.write_text("t_s\tx_mm\ty_mm\tz_mm\n0\t1\t2\t3\n", encoding="utf-8")
     with pytest.raises(DataFormatError, match="not a reproduction run: missing column"):
         read_run(demo)
+
+
+def test_run_sidecar_round_trip(tmp_path, short_run):
+    from study.data import read_json
+    from study.robot.runfile import RUN_REQUIRED_KEYS, read_run_sidecar, read_run_table
+
+    meta = {"source": "sub-01/M2/gmr.tsv", "participant_id": "sub-01", "modality": "M2", "synthetic": True, "protocol": "paper"}
+    path = write_run(short_run, run_path(tmp_path / "reproduction", 1), meta, decimate=3)
+    on_disk = read_json(path.with_suffix(".json"))
+    side = read_run_sidecar(path)
+    assert side.to_json() == on_disk and list(side.to_json()) == list(on_disk)  # same keys, values and order
+    assert side.target == "simulation" and side.kind == "reproduction" and side.source == "sub-01/M2/gmr.tsv"
+    np.testing.assert_allclose(side.rcm_mm, short_run.rcm_mm)
+    assert side.decimate == 3 and side.e_rcm_max_mm == pytest.approx(short_run.e_rcm_max_mm)
+    assert side.recording.modality == "M2" and side.recording.clean_stop and side.recording.n_rows == len(read_run(path).t_s)
+    assert side.recording.extra["protocol"] == "paper" and "start_q_rad" in side.recording.extra
+    assert set(RUN_REQUIRED_KEYS) <= set(on_disk)
+    table = read_run_table(path)
+    assert table.sidecar == side and table.problems == ()
+
+
+def test_run_sidecar_missing_key_is_a_clear_error(tmp_path, short_run):
+    from study.data import read_json, write_json_atomic
+    from study.robot.runfile import read_run_sidecar, read_run_table
+
+    path = write_run(short_run, tmp_path / "run-1.tsv")
+    side = read_json(path.with_suffix(".json"))
+    del side["rcm_mm"]
+    write_json_atomic(path.with_suffix(".json"), side)
+    with pytest.raises(DataFormatError, match=r"run-1\.json: key 'rcm_mm' is missing"):
+        read_run_sidecar(path)
+    table = read_run_table(path)  # the rows stay usable; the problem is reported
+    assert table.sidecar is None and any("key 'rcm_mm' is missing" in p for p in table.problems)
+    assert np.isnan(read_run(path).rcm_mm).all()
+
+
+def test_write_run_checks_the_run_keys(tmp_path, short_run):
+    with pytest.raises(DataFormatError, match=r"run-1\.json: key 'source' is 3, expected a string"):
+        write_run(short_run, tmp_path / "run-1.tsv", {"source": 3})
+    assert not (tmp_path / "run-1.tsv").exists()
+
+
+def test_run_numbering(tmp_path, short_run):
+    from study.robot.runfile import next_run_number, run_files
+
+    folder = tmp_path / "reproduction"
+    assert next_run_number(folder) == 1 and run_files(folder) == []
+    write_run(short_run, run_path(folder, 1))
+    write_run(short_run, run_path(folder, 3))
+    (folder / "run-3-fri.json").write_text("{}", encoding="utf-8")
+    assert [k for k, _ in run_files(folder)] == [1, 3] and next_run_number(folder) == 4
