@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,6 +21,10 @@ from analysis.stats import significance_stars
 from study.data import DemoTable, read_demo
 from study.errors import DataFormatError
 from study.robot.runfile import read_run_table
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["FIGURES", "figure_calibration", "figure_fig8ab", "figure_fig8c", "figure_fig9", "figure_fig10", "save_figure", "select_example"]
 
@@ -33,7 +38,7 @@ def _color(mod: str, i: int = 0) -> str:
     return COLORS.get(mod, _FALLBACK[i % len(_FALLBACK)])
 
 
-def _new_figure(w: float, h: float):
+def _new_figure(w: float, h: float) -> Figure:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -42,7 +47,7 @@ def _new_figure(w: float, h: float):
     return fig
 
 
-def save_figure(fig, out_dir: Path, name: str) -> dict[str, Path]:
+def save_figure(fig: Figure, out_dir: Path, name: str) -> dict[str, Path]:
     """Write ``name.png`` (110 dpi) and ``name.svg`` into ``out_dir``; returns both paths."""
     out = {"png": out_dir / f"{name}.png", "svg": out_dir / f"{name}.svg"}
     fig.savefig(out["png"], dpi=110)
@@ -101,7 +106,7 @@ def _read_run(path: Path) -> DemoTable | None:
         return None
 
 
-def _set_equal_3d(ax, pts: np.ndarray) -> None:
+def _set_equal_3d(ax: Any, pts: np.ndarray) -> None:
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
         return
@@ -118,12 +123,12 @@ def _normalised(t: np.ndarray) -> np.ndarray:
     return (t - np.nanmin(t)) / span if span > 0 else np.zeros_like(t)
 
 
-def _legend(ax, **kwargs) -> None:
+def _legend(ax: Axes, **kwargs: Any) -> None:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(**kwargs)
 
 
-def figure_fig8ab(res: Results):
+def figure_fig8ab(res: Results) -> Figure | None:
     """Fig. 8a-b: the demonstrations of one participant and modality, the GMR mean with its
     +-2 sigma tube, and the reproduced trajectory.  Returns None if there is nothing to show."""
     pick = select_example(res)
@@ -174,7 +179,7 @@ def figure_fig8ab(res: Results):
         every.append(gp)
     else:
         ax_b.text2D(0.05, 0.9, f"no gmr.tsv for {pid} {mod}", transform=ax_b.transAxes)
-    if run_t is not None:
+    if run_t is not None and run is not None:
         rp = run_t.points_mm
         ax_b.plot(rp[:, 0], rp[:, 1], rp[:, 2], color="#e41a1c", lw=1.2, ls="--", label=f"reproduced (run {run.run})")
         ax_top.plot(rp[:, 0], rp[:, 1], color="#e41a1c", lw=1.0, ls="--", label=f"reproduced (run {run.run})")
@@ -208,7 +213,7 @@ def figure_fig8ab(res: Results):
     return fig
 
 
-def figure_fig8c(res: Results):
+def figure_fig8c(res: Results) -> Figure | None:
     """Fig. 8c: e_tra and e_rcm over time for the run shown in Fig. 8b (None without runs)."""
     pick = select_example(res)
     if pick is None or pick[2] is None:
@@ -252,7 +257,7 @@ def figure_fig8c(res: Results):
     return fig
 
 
-def _box_with_points(ax, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator) -> None:
+def _box_with_points(ax: Axes, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator) -> None:
     """Box plots with every participant's point; with ``pairs`` (n, 2), a grey line joins each
     participant's two points (drawn at the same jittered positions)."""
     clean = [v[np.isfinite(v)] for v in values]
@@ -270,7 +275,7 @@ def _box_with_points(ax, values: list[np.ndarray], labels: list[str], pairs: np.
         ax.scatter(np.full(len(v), i + 1.0) + rng.uniform(-0.12, 0.12, size=len(v)), v, s=14, color=_color(labels[i], i), alpha=0.8, zorder=3, edgecolor="none")
 
 
-def _stars(ax, p: float, label: str) -> None:
+def _stars(ax: Axes, p: float, label: str) -> None:
     mark = significance_stars(p)
     if not mark:
         return
@@ -293,10 +298,11 @@ def _pairs(res: Results, metric: str) -> np.ndarray | None:
     wide = res.per_participant.pivot(index="participant_id", columns="modality", values=metric)
     if not all(m in wide.columns for m in res.pair):
         return None
-    return wide[list(res.pair)].to_numpy(float)
+    pairs: np.ndarray = wide[list(res.pair)].to_numpy(float)
+    return pairs
 
 
-def figure_fig9(res: Results):
+def figure_fig9(res: Results) -> Figure | None:
     """Fig. 9: L_tra, T_tot, V_avg (per-participant medians) and the TLX total per modality, with
     individual points, paired lines and the signed-rank significance marks."""
     if res.pair is None or len(res.per_participant) == 0:
@@ -325,7 +331,7 @@ def figure_fig9(res: Results):
     return fig
 
 
-def figure_fig10(res: Results):
+def figure_fig10(res: Results) -> Figure | None:
     """Fig. 10: the six NASA-TLX subscales per modality (None without TLX)."""
     if res.pair is None:
         return None
@@ -363,7 +369,7 @@ def figure_fig10(res: Results):
     return fig
 
 
-def figure_calibration(res: Results):
+def figure_calibration(res: Results) -> Figure | None:
     """Calibration quality per participant against the acceptance thresholds (None without files)."""
     cal = res.calibration
     if len(cal) == 0:

@@ -89,7 +89,8 @@ def valid_segments(n: int, valid: np.ndarray | None = None, *arrays: np.ndarray)
     ndarray of bool, shape (max(n - 1, 0),)
     """
     ok = _valid_mask(n, valid, *arrays)
-    return ok[1:] & ok[:-1]
+    both: np.ndarray = ok[1:] & ok[:-1]
+    return both
 
 
 def trajectory_length(points_mm: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -188,7 +189,8 @@ def tracking_error(desired_mm: np.ndarray, actual_mm: np.ndarray) -> np.ndarray:
     a = _points(actual_mm, "actual_mm")
     if d.shape != a.shape:
         raise ValueError(f"desired_mm {d.shape} and actual_mm {a.shape} must have the same shape")
-    return np.linalg.norm(d - a, axis=1)
+    e: np.ndarray = np.linalg.norm(d - a, axis=1)
+    return e
 
 
 def rcm_error(rcm_mm: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray) -> np.ndarray:

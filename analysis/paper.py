@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,7 +51,7 @@ class ComparisonRow:
     ours: str
 
 
-def _fmt(v: float, digits: int = 2) -> str:
+def _fmt(v: float | None, digits: int = 2) -> str:
     return "n/a" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
@@ -65,7 +66,7 @@ def _p(v: float) -> str:
     return f"{v:.2g}" if v < 0.001 else f"{v:.4f}"
 
 
-def _stat(res: Results, metric: str, test: str) -> dict:
+def _stat(res: Results, metric: str, test: str) -> dict[str, Any]:
     d = res.stats_detail
     if d is None or len(d) == 0:
         return {}
@@ -73,11 +74,11 @@ def _stat(res: Results, metric: str, test: str) -> dict:
     return row.iloc[0].to_dict() if len(row) else {}
 
 
-def _mean_sd(row: dict, mod: str) -> str:
+def _mean_sd(row: dict[str, Any], mod: str) -> str:
     return f"{mod} {_fmt(row.get(f'mean_{mod}', math.nan))} +- {_fmt(row.get(f'sd_{mod}', math.nan))}"
 
 
-def _tests(rs: dict, sr: dict) -> str:
+def _tests(rs: dict[str, Any], sr: dict[str, Any]) -> str:
     return f"rank-sum p = {_p(rs.get('p_value', math.nan))}; signed-rank p = {_p(sr.get('p_value', math.nan))} (n = {sr.get('n', 0)} pairs)"
 
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -42,6 +43,9 @@ from analysis.paper import paper_comparison
 from analysis.results import Results, compute_results
 from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED
 from study.errors import StudyError
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["ReportSummary", "build_report", "render_html"]
 
@@ -220,7 +224,7 @@ def render_html(res: Results, fig_files: list[tuple[str, str, dict[str, Path]]],
     )
 
 
-def _write_pdf(path: Path, res: Results, figs: list) -> None:
+def _write_pdf(path: Path, res: Results, figs: list[Figure]) -> None:
     from matplotlib.backends.backend_pdf import PdfPages
     from matplotlib.figure import Figure
 

@@ -108,7 +108,7 @@ def _per_participant(data: StudyData, metrics: pd.DataFrame, use_adjusted: bool)
     rows = []
     for pid, mod in keys:
         row: dict[str, object] = {"participant_id": pid, "modality": mod}
-        if med is not None and (pid, mod) in med.index:
+        if med is not None and counts is not None and (pid, mod) in med.index:
             row.update(med.loc[(pid, mod)].to_dict())
             row["n_demos"] = int(counts.loc[(pid, mod)])
         else:

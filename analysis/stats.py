@@ -92,7 +92,8 @@ class TestResult:
 
 def _clean(values: np.ndarray, name: str) -> np.ndarray:
     v = np.asarray(values, dtype=float).ravel()
-    return v[np.isfinite(v)]
+    finite: np.ndarray = v[np.isfinite(v)]
+    return finite
 
 
 def rank_biserial_unpaired(x: np.ndarray, y: np.ndarray) -> float:
@@ -479,7 +480,7 @@ def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 
         return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, note="paired differences have zero spread")
     dz = float(np.mean(d) / sd)
     analysis = TTestPower()
-    notes = []
+    notes: list[str] = []
 
     def power_at(nobs: float) -> float:
         with warnings.catch_warnings():

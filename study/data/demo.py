@@ -430,7 +430,7 @@ class DemoTable:
     @property
     def valid(self) -> np.ndarray:
         """Boolean mask of valid samples: the ``valid`` column if present, and finite positions."""
-        ok = np.all(np.isfinite(self.points_mm), axis=1)
+        ok: np.ndarray = np.all(np.isfinite(self.points_mm), axis=1)
         if "valid" in self.columns:
             ok &= self.column("valid") > 0.5
         return ok
