@@ -248,3 +248,19 @@ def test_numbering_of_demos_and_runs(tmp_path):
     assert next_demo_number(tmp_path, "sub-01", "M1") == 11
     assert next_demo_number(tmp_path, "sub-01", "M1", used={12}) == 13  # handed out, not yet on disk
     assert numbered_files(folder, "run") == [(1, folder / "run-1.tsv")]
+
+
+def test_update_sidecar_keeps_the_other_keys_and_checks_the_change(tmp_path):
+    from study.data import read_sidecar, update_sidecar
+
+    path = tmp_path / "demo-1.tsv"
+    write_demo(path, COLUMNS[:4], np.zeros((2, 4)), {"modality": "M1", "device_note": "x"})
+    before = read_json(sidecar_path(path))
+    after = update_sidecar(path, discarded=True, stop_reason="discarded: tremor")
+    on_disk = read_json(sidecar_path(path))
+    assert list(on_disk) == list(before) + ["discarded"] and on_disk["stop_reason"] == "discarded: tremor"
+    assert {k: v for k, v in on_disk.items() if k not in ("discarded", "stop_reason")} == {k: v for k, v in before.items() if k != "stop_reason"}
+    assert after == read_sidecar(path) and after.discarded is True
+    with pytest.raises(DataFormatError, match=r"demo-1\.json: key 'interrupted' is 'yes', expected true or false"):
+        update_sidecar(path, interrupted="yes")
+    assert read_json(sidecar_path(path)) == on_disk  # nothing written

@@ -13,6 +13,7 @@ from study.data.demo import (
     read_demo,
     read_sidecar,
     sidecar_path,
+    update_sidecar,
     write_demo,
 )
 from study.data.jsonio import append_jsonl, read_json, read_jsonl, write_json_atomic
@@ -66,6 +67,7 @@ __all__ = [
     "session_log_path",
     "sidecar_path",
     "tlx_path",
+    "update_sidecar",
     "write_demo",
     "write_json_atomic",
     "write_participants",

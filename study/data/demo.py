@@ -50,6 +50,7 @@ __all__ = [
     "read_demo",
     "read_sidecar",
     "sidecar_path",
+    "update_sidecar",
     "utc_now_iso",
     "write_demo",
 ]
@@ -240,6 +241,33 @@ class DemoSidecar:
         values: dict[str, Any] = {key: getattr(self, key) for key in SIDECAR_KEYS}
         values["columns"] = list(self.columns)
         return ordered_json(values, SIDECAR_REQUIRED_KEYS, self.extra, self.key_order)
+
+
+def update_sidecar(path: str | Path, **changes: Any) -> DemoSidecar:
+    """Change keys of a demo's sidecar on disk (atomically) and return the new record.
+
+    For the session's marks on a recording that is already closed (``discarded``, ``interrupted``,
+    a new ``stop_reason``): the other keys keep their values and order, new keys go last, and the
+    result is checked as :func:`read_sidecar` reads it before it is written.
+
+    Parameters
+    ----------
+    path : path-like
+        The ``demo-<k>.tsv`` (or its ``.json``).
+    **changes
+        Keys and their new values (documented or not).
+
+    Raises
+    ------
+    DataFormatError
+        If the sidecar on disk is missing or not a format-1 sidecar, or a change gives a documented
+        key a value of the wrong type (the file and the key are named; nothing is written then).
+    """
+    side = sidecar_path(path)
+    content = {**read_sidecar(side).to_json(), **to_jsonable(changes)}
+    record = DemoSidecar.from_json(content, str(side))
+    write_json_atomic(side, record.to_json())
+    return record
 
 
 def read_sidecar(path: str | Path) -> DemoSidecar:

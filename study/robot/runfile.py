@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from study.data.demo import JOINT_COLUMNS, SIDECAR_REQUIRED_KEYS, DemoSidecar, DemoTable, read_demo, sidecar_path, utc_now_iso, write_demo
-from study.data.jsonio import read_json, to_jsonable
+from study.data.jsonio import read_json, to_jsonable, write_json_atomic
 from study.data.layout import next_number, numbered_files
 from study.data.records import (
     check_object,
@@ -50,6 +50,7 @@ __all__ = [
     "read_run_table",
     "run_files",
     "run_path",
+    "update_run_sidecar",
     "write_run",
 ]
 
@@ -204,6 +205,23 @@ def read_run_sidecar(path: str | Path) -> RunSidecar:
     """
     side = sidecar_path(path)
     return RunSidecar.from_json(read_json(side), str(side))
+
+
+def update_run_sidecar(path: str | Path, **changes: Any) -> RunSidecar:
+    """Change keys of a run's sidecar on disk (e.g. ``replay_check`` and ``replay`` once the replay
+    has been checked) and return the new record; checked as :func:`read_run_sidecar` reads it.
+
+    Raises
+    ------
+    DataFormatError
+        If the sidecar on disk is not a format-1 run sidecar, or a change has the wrong type (file and
+        key named; nothing is written then).
+    """
+    side = sidecar_path(path)
+    content = {**read_run_sidecar(side).to_json(), **to_jsonable(changes)}
+    record = RunSidecar.from_json(content, str(side))
+    write_json_atomic(side, record.to_json())
+    return record
 
 
 @dataclass(frozen=True, eq=False)

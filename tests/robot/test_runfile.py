@@ -109,3 +109,17 @@ def test_run_numbering(tmp_path, short_run):
     write_run(short_run, run_path(folder, 3))
     (folder / "run-3-fri.json").write_text("{}", encoding="utf-8")
     assert [k for k, _ in run_files(folder)] == [1, 3] and next_run_number(folder) == 4
+
+
+def test_update_run_sidecar(tmp_path, short_run):
+    from study.data import read_json
+    from study.robot.runfile import update_run_sidecar
+
+    path = write_run(short_run, tmp_path / "run-1.tsv")
+    before = read_json(path.with_suffix(".json"))
+    side = update_run_sidecar(path, replay_check={"ok": True}, replay="replay-1.gif")
+    on_disk = read_json(path.with_suffix(".json"))
+    assert on_disk == {**before, "replay_check": {"ok": True}, "replay": "replay-1.gif"} and list(on_disk)[: len(before)] == list(before)
+    assert side.replay == "replay-1.gif" and side.replay_check == {"ok": True}
+    with pytest.raises(DataFormatError, match=r"run-1\.json: key 'replay' is 5, expected a string"):
+        update_run_sidecar(path, replay=5)
