@@ -20,7 +20,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from study.data import demo_numbers, demo_path, modality_dir, read_demo, write_json_atomic
+from study.data import demo_files, modality_dir, read_demo, write_json_atomic
 from study.data.jsonio import read_json, to_jsonable
 from study.errors import DataFormatError, StudyError
 from study.learning.gmm import GaussianMixture
@@ -245,11 +245,11 @@ def learn_for_participant(
     """
     root = Path(data_root)
     folder = modality_dir(root, participant_id, modality)
-    numbers = demo_numbers(root, participant_id, modality)
-    if not numbers:
+    demos = demo_files(folder)
+    if not demos:
         raise LearningError(f"{folder}: no demo-<k>.tsv files; record demonstrations of {modality} first")
     summary = learn_from_demo_files(
-        [demo_path(root, participant_id, modality, k) for k in numbers],
+        [path for _, path in demos],
         folder if out_dir is None else out_dir,
         data_root=root, label=f"{participant_id} {modality}", n_components=n_components, plot=plot,
         plot_path=plot_path, **learn_kwargs,
