@@ -59,3 +59,23 @@ def test_analysis_scores_tlx_with_the_questionnaire_module():
         ref = questionnaire_score(ratings, weights)
         assert (raw, adjusted) == (ref.raw, ref.adjusted)
         assert weighted == pytest.approx(ref.weighted, rel=1e-15, abs=1e-12)  # summed over the adjusted scores
+
+
+def test_runs_are_read_through_the_run_sidecar_without_guessing(make_tree):
+    """The RCM point, source and target come from the keys write_run's callers write; a missing
+    required key is reported with the file and the key, and nothing else is tried."""
+    from analysis.dataset import load_study
+    from study.data import read_json, write_json_atomic
+
+    root = make_tree("runs", n_participants=2, n_demos=2, run_error_columns=False)
+    side_path = root / "sub-01" / "reproduction" / "run-1.json"
+    run = load_study(root).runs[0]
+    assert (run.source, run.modality, run.target) == ("sub-01/M2/gmr.tsv", "M2", "simulation")
+    assert run.rcm_mm == pytest.approx((-334.3, 523.5, 224.8)) and run.e_rcm.max_mm == pytest.approx(2.0, abs=1e-4)
+    side = read_json(side_path)
+    side["rcm_point_mm"] = side.pop("rcm_mm")  # a key no writer writes is not looked for
+    write_json_atomic(side_path, side)
+    data = load_study(root)
+    run = data.runs[0]
+    assert run.rcm_mm is None and run.e_rcm is None and run.source == "unknown"
+    assert any("run-1" in n and "key 'rcm_mm' is missing" in n for n in data.notes), data.notes
