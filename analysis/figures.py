@@ -11,14 +11,20 @@ from __future__ import annotations
 import logging
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from analysis.dataset import TLX_SUBSCALES, RunRecord
 from analysis.results import Results
 from analysis.stats import significance_stars
-from study.data import read_demo
+from study.data import DemoTable, read_demo
 from study.errors import DataFormatError
+from study.robot.runfile import read_run_table
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["FIGURES", "figure_calibration", "figure_fig8ab", "figure_fig8c", "figure_fig9", "figure_fig10", "save_figure", "select_example"]
 
@@ -32,7 +38,7 @@ def _color(mod: str, i: int = 0) -> str:
     return COLORS.get(mod, _FALLBACK[i % len(_FALLBACK)])
 
 
-def _new_figure(w: float, h: float):
+def _new_figure(w: float, h: float) -> Figure:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -41,7 +47,7 @@ def _new_figure(w: float, h: float):
     return fig
 
 
-def save_figure(fig, out_dir: Path, name: str) -> dict[str, Path]:
+def save_figure(fig: Figure, out_dir: Path, name: str) -> dict[str, Path]:
     """Write ``name.png`` (110 dpi) and ``name.svg`` into ``out_dir``; returns both paths."""
     out = {"png": out_dir / f"{name}.png", "svg": out_dir / f"{name}.svg"}
     fig.savefig(out["png"], dpi=110)
@@ -83,7 +89,7 @@ def select_example(res: Results) -> tuple[str, str, RunRecord | None] | None:
     return None
 
 
-def _read(path: Path):
+def _read(path: Path) -> DemoTable | None:
     try:
         return read_demo(path)
     except DataFormatError as exc:
@@ -91,7 +97,16 @@ def _read(path: Path):
         return None
 
 
-def _set_equal_3d(ax, pts: np.ndarray) -> None:
+def _read_run(path: Path) -> DemoTable | None:
+    """A run's rows, through the one reader of run files."""
+    try:
+        return read_run_table(path).table
+    except DataFormatError as exc:
+        log.warning("figure: cannot read %s: %s", path, exc)
+        return None
+
+
+def _set_equal_3d(ax: Any, pts: np.ndarray) -> None:
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
         return
@@ -108,12 +123,12 @@ def _normalised(t: np.ndarray) -> np.ndarray:
     return (t - np.nanmin(t)) / span if span > 0 else np.zeros_like(t)
 
 
-def _legend(ax, **kwargs) -> None:
+def _legend(ax: Axes, **kwargs: Any) -> None:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(**kwargs)
 
 
-def figure_fig8ab(res: Results):
+def figure_fig8ab(res: Results) -> Figure | None:
     """Fig. 8a-b: the demonstrations of one participant and modality, the GMR mean with its
     +-2 sigma tube, and the reproduced trajectory.  Returns None if there is nothing to show."""
     pick = select_example(res)
@@ -124,7 +139,7 @@ def figure_fig8ab(res: Results):
     demos = [d for d in data.demos if d.participant_id == pid and d.modality == mod]
     tables = [t for t in (_read(d.path) for d in demos) if t is not None]
     gmr = _read(data.gmr_paths[(pid, mod)]) if (pid, mod) in data.gmr_paths else None
-    run_t = _read(run.path) if run is not None else None
+    run_t = _read_run(run.path) if run is not None else None
     fig = _new_figure(12, 9)
     grid = fig.add_gridspec(2, 2)
     ax_a = fig.add_subplot(grid[0, 0], projection="3d")
@@ -164,7 +179,7 @@ def figure_fig8ab(res: Results):
         every.append(gp)
     else:
         ax_b.text2D(0.05, 0.9, f"no gmr.tsv for {pid} {mod}", transform=ax_b.transAxes)
-    if run_t is not None:
+    if run_t is not None and run is not None:
         rp = run_t.points_mm
         ax_b.plot(rp[:, 0], rp[:, 1], rp[:, 2], color="#e41a1c", lw=1.2, ls="--", label=f"reproduced (run {run.run})")
         ax_top.plot(rp[:, 0], rp[:, 1], color="#e41a1c", lw=1.0, ls="--", label=f"reproduced (run {run.run})")
@@ -198,13 +213,13 @@ def figure_fig8ab(res: Results):
     return fig
 
 
-def figure_fig8c(res: Results):
+def figure_fig8c(res: Results) -> Figure | None:
     """Fig. 8c: e_tra and e_rcm over time for the run shown in Fig. 8b (None without runs)."""
     pick = select_example(res)
     if pick is None or pick[2] is None:
         return None
     run = pick[2]
-    t = _read(run.path)
+    t = _read_run(run.path)
     if t is None:
         return None
     fig = _new_figure(10, 4.5)
@@ -242,7 +257,7 @@ def figure_fig8c(res: Results):
     return fig
 
 
-def _box_with_points(ax, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator) -> None:
+def _box_with_points(ax: Axes, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator) -> None:
     """Box plots with every participant's point; with ``pairs`` (n, 2), a grey line joins each
     participant's two points (drawn at the same jittered positions)."""
     clean = [v[np.isfinite(v)] for v in values]
@@ -260,7 +275,7 @@ def _box_with_points(ax, values: list[np.ndarray], labels: list[str], pairs: np.
         ax.scatter(np.full(len(v), i + 1.0) + rng.uniform(-0.12, 0.12, size=len(v)), v, s=14, color=_color(labels[i], i), alpha=0.8, zorder=3, edgecolor="none")
 
 
-def _stars(ax, p: float, label: str) -> None:
+def _stars(ax: Axes, p: float, label: str) -> None:
     mark = significance_stars(p)
     if not mark:
         return
@@ -283,10 +298,11 @@ def _pairs(res: Results, metric: str) -> np.ndarray | None:
     wide = res.per_participant.pivot(index="participant_id", columns="modality", values=metric)
     if not all(m in wide.columns for m in res.pair):
         return None
-    return wide[list(res.pair)].to_numpy(float)
+    pairs: np.ndarray = wide[list(res.pair)].to_numpy(float)
+    return pairs
 
 
-def figure_fig9(res: Results):
+def figure_fig9(res: Results) -> Figure | None:
     """Fig. 9: L_tra, T_tot, V_avg (per-participant medians) and the TLX total per modality, with
     individual points, paired lines and the signed-rank significance marks."""
     if res.pair is None or len(res.per_participant) == 0:
@@ -315,7 +331,7 @@ def figure_fig9(res: Results):
     return fig
 
 
-def figure_fig10(res: Results):
+def figure_fig10(res: Results) -> Figure | None:
     """Fig. 10: the six NASA-TLX subscales per modality (None without TLX)."""
     if res.pair is None:
         return None
@@ -353,7 +369,7 @@ def figure_fig10(res: Results):
     return fig
 
 
-def figure_calibration(res: Results):
+def figure_calibration(res: Results) -> Figure | None:
     """Calibration quality per participant against the acceptance thresholds (None without files)."""
     cal = res.calibration
     if len(cal) == 0:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from analysis.dataset import find_data_root, score_tlx
@@ -43,3 +44,38 @@ def test_find_data_root(tmp_path):
     assert find_data_root(tmp_path / "out" / "participants") == tmp_path / "out" / "participants"
     with pytest.raises(StudyError, match="is this a study data root"):
         find_data_root(tmp_path)
+
+
+def test_analysis_scores_tlx_with_the_questionnaire_module():
+    """One implementation of the TLX equations: the analysis scores with the questionnaire module."""
+    from study.questionnaires import PAIRS, weights_from_comparisons
+    from study.questionnaires import score_tlx as questionnaire_score
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        ratings = {s: int(5 * rng.integers(0, 21)) for s in WORKED["ratings"]}
+        weights = weights_from_comparisons({"left": a, "right": b, "chosen": (a, b)[rng.integers(2)]} for a, b in PAIRS)
+        _, _, raw, weighted, adjusted = score_tlx({"ratings": ratings, "weights": weights}, "tlx.json")
+        ref = questionnaire_score(ratings, weights)
+        assert (raw, adjusted) == (ref.raw, ref.adjusted)
+        assert weighted == pytest.approx(ref.weighted, rel=1e-15, abs=1e-12)  # summed over the adjusted scores
+
+
+def test_runs_are_read_through_the_run_sidecar_without_guessing(make_tree):
+    """The RCM point, source and target come from the keys write_run's callers write; a missing
+    required key is reported with the file and the key, and nothing else is tried."""
+    from analysis.dataset import load_study
+    from study.data import read_json, write_json_atomic
+
+    root = make_tree("runs", n_participants=2, n_demos=2, run_error_columns=False)
+    side_path = root / "sub-01" / "reproduction" / "run-1.json"
+    run = load_study(root).runs[0]
+    assert (run.source, run.modality, run.target) == ("sub-01/M2/gmr.tsv", "M2", "simulation")
+    assert run.rcm_mm == pytest.approx((-334.3, 523.5, 224.8)) and run.e_rcm.max_mm == pytest.approx(2.0, abs=1e-4)
+    side = read_json(side_path)
+    side["rcm_point_mm"] = side.pop("rcm_mm")  # a key no writer writes is not looked for
+    write_json_atomic(side_path, side)
+    data = load_study(root)
+    run = data.runs[0]
+    assert run.rcm_mm is None and run.e_rcm is None and run.source == "unknown"
+    assert any("run-1" in n and "key 'rcm_mm' is missing" in n for n in data.notes), data.notes
