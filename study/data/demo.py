@@ -382,6 +382,12 @@ class DemoWriter:
         self._write_sidecar(closing)
         return self.meta
 
+    def add_meta(self, entries: dict[str, Any]) -> None:
+        """Add sidecar entries known only once the device is connected (before the first row); given keys win."""
+        if self.closed or not entries:
+            return
+        self._write_sidecar({**entries, **self.meta})
+
     def _write_sidecar(self, content: dict[str, Any]) -> None:
         """Check ``content`` as a :class:`DemoSidecar` and write it (atomically)."""
         side = sidecar_path(self.path)

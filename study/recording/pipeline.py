@@ -43,7 +43,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from study.data import DemoWriter, read_json, sidecar_path, write_json_atomic
+from study.data import DemoWriter, read_json, sidecar_path
 from study.devices.base import CorruptFrameError, DeviceDegraded, FrameStatus, PoseFrame, PoseSource, SourceExhausted
 from study.errors import DataFormatError, DeviceError, StudyError
 
@@ -271,11 +271,7 @@ class Recording:
     def add_meta(self, entries: Mapping[str, Any]) -> None:
         """Add sidecar entries known only once the device is connected (before the first row)."""
         with self._lock:
-            if not entries or self.writer.closed:
-                return
-            for key, value in entries.items():
-                self.writer.meta.setdefault(key, value)
-            write_json_atomic(sidecar_path(self.path), self.writer.meta)
+            self.writer.add_meta(dict(entries))
 
     @property
     def closed(self) -> bool:
