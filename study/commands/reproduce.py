@@ -50,10 +50,9 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
 
 
 def _next_run(out: Path) -> int:
-    k = 1
-    while (out / f"run-{k}.tsv").exists():
-        k += 1
-    return k
+    from study.robot.runfile import next_run_number
+
+    return next_run_number(out)
 
 
 def _reproduce(args: argparse.Namespace) -> int:

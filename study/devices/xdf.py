@@ -25,6 +25,7 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from study.data.demo import read_demo
+from study.data.layout import demo_files
 from study.errors import DataFormatError
 
 __all__ = ["XdfStream", "demo_stream", "export_session_xdf", "write_xdf"]
@@ -206,7 +207,7 @@ def export_session_xdf(participant_dir: str | Path, out: str | Path) -> Path:
     """
     folder = Path(participant_dir)
     streams = []
-    for tsv in sorted(folder.glob("*/demo-*.tsv")):
+    for tsv in (path for modality in sorted(p for p in folder.iterdir() if p.is_dir()) for _, path in demo_files(modality)):
         try:
             streams.append(demo_stream(tsv, name=f"{folder.name}/{tsv.parent.name}/{tsv.stem}"))
         except DataFormatError:

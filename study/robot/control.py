@@ -37,7 +37,7 @@ from scipy.interpolate import make_interp_spline
 
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_state
-from study.robot.rcm import RcmIkResult, _perp_basis, rcm_distance, solve_rcm_ik
+from study.robot.rcm import RcmIkResult, perpendicular_basis, rcm_distance, solve_rcm_ik
 
 __all__ = [
     "ControllerSettings",
@@ -304,7 +304,7 @@ def control_command(
         )
     )
     if settings.secondary == "priority":
-        B = _perp_basis(axis)
+        B = perpendicular_basis(axis)
         T = B @ (Jw @ N)  # (2, 7): the wrist motions the null space can make
         T_pinv, _ = _damped_pinv_2(T, settings.singular_threshold_m, settings.max_damping_m)
         qd = qd1 + T_pinv @ (B @ (vw - Jw @ qd1))

@@ -218,7 +218,6 @@ def perpendicular_basis(a: np.ndarray) -> np.ndarray:
     return np.array([u, v])
 
 
-_perp_basis = perpendicular_basis  # the name study.robot.control imports
 
 
 def solve_rcm_ik(

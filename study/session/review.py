@@ -312,22 +312,18 @@ def load_learned(data_root: str | Path, participant_id: str, modality: str, k: f
 
 
 # -------------------------------------------------------------------------------- reproduction
-def _run_number(side: Path) -> int:
-    tail = side.stem.split("-")[1] if "-" in side.stem else ""
-    return int(tail) if tail.isdigit() else 0
-
-
 def newest_run(data_root: str | Path, participant_id: str, modality: str) -> Path | None:
     """The newest reproduction run (``reproduction/run-<k>.tsv``) of ``modality``, from the runs' sidecars."""
-    folder = reproduction_dir(Path(data_root), participant_id)
+    from study.robot.runfile import read_run_sidecar, run_files
+
     best = None
-    for side in sorted(folder.glob("run-*.json"), key=_run_number):
+    for _, path in run_files(reproduction_dir(Path(data_root), participant_id)):
         try:
-            meta = read_json(side)
+            side = read_run_sidecar(path)
         except StudyError:
             continue
-        if isinstance(meta, Mapping) and meta.get("modality") == modality:
-            best = side.with_suffix(".tsv")
+        if side.recording.modality == modality:
+            best = path
     return best
 
 

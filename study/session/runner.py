@@ -50,9 +50,9 @@ import numpy as np
 from study.data import (
     Participant,
     calibration_path,
-    demo_numbers,
     demo_path,
     modality_dir,
+    next_demo_number,
     read_json,
     reproduction_dir,
     session_log_path,
@@ -60,7 +60,7 @@ from study.data import (
     tlx_path,
     write_json_atomic,
 )
-from study.data.demo import utc_now_iso
+from study.data.demo import DemoSidecar, read_sidecar, update_sidecar, utc_now_iso
 from study.errors import DataFormatError
 from study.protocol import Protocol
 from study.questionnaires import QuestionnaireError, TlxForm, read_tlx_record
@@ -657,7 +657,7 @@ class SessionRunner:
             for k, rep in accepted:
                 path = demo_path(self.data_root, self.participant_id, modality, k)
                 meta = self._sidecar(path)
-                if path.exists() and meta is not None and meta.get("clean_stop") is True:
+                if path.exists() and meta is not None and meta.clean_stop is True:
                     keep.append((k, rep))
                 else:
                     log.error("%s: accepted demo is missing or no longer clean on disk; it will be recorded again", path)
@@ -669,7 +669,7 @@ class SessionRunner:
             meta = self._sidecar(path)
             step_id = Step(StepKind.DEMOS, modality).id
             reps = self.protocol.modality(modality).repetitions
-            if meta is not None and meta.get("clean_stop") is True and step_id not in self._done and len(self._accepted[modality]) < reps:
+            if meta is not None and meta.clean_stop is True and step_id not in self._done and len(self._accepted[modality]) < reps:
                 # the recording was closed cleanly, the crash came before the log said so
                 rep = len(self._accepted[modality]) + 1
                 self._accept(modality, k, rep, path, meta, recovered=True)
@@ -710,29 +710,23 @@ class SessionRunner:
 
     # ------------------------------------------------------------------------------ sidecars
     @staticmethod
-    def _sidecar(path: Path) -> dict[str, Any] | None:
-        side = sidecar_path(path)
-        if not side.exists():
+    def _sidecar(path: Path) -> DemoSidecar | None:
+        if not sidecar_path(path).exists():
             return None
         try:
-            meta = read_json(side)
+            return read_sidecar(path)
         except DataFormatError as exc:
             log.warning("%s", exc)
             return None
-        return meta if isinstance(meta, dict) else None
 
     def _update_sidecar(self, path: Path, **changes: Any) -> None:
-        meta = self._sidecar(path)
-        if meta is None:
+        if self._sidecar(path) is None:
             return
-        meta.update(changes)
-        write_json_atomic(sidecar_path(path), meta)
+        update_sidecar(path, **changes)
 
     # ------------------------------------------------------------------------------ demonstrations
     def _next_demo_number(self, modality: str) -> int:
-        on_disk = demo_numbers(self.data_root, self.participant_id, modality)
-        used = self._used_numbers[modality] | set(on_disk)
-        return max(used, default=0) + 1
+        return next_demo_number(self.data_root, self.participant_id, modality, used=self._used_numbers[modality])
 
     def start_demo(self) -> DemoRequest:
         """Start recording the next repetition (READY -> RECORDING); returns the request.
@@ -806,7 +800,7 @@ class SessionRunner:
                 self._update_sidecar(req.path, clean_stop=False, discarded=True, stop_reason=f"aborted: {rec.reason}")
                 self._record("demo_aborted", **base, reason=rec.reason)
                 return  # abort() makes the transition
-            if error is not None or meta is None or meta.get("clean_stop") is not True:
+            if error is not None or meta is None or meta.clean_stop is not True:
                 why = f"{type(error).__name__}: {error}" if error is not None else (
                     "the provider wrote no sidecar" if meta is None else "the recording did not stop cleanly"
                 )
@@ -816,14 +810,14 @@ class SessionRunner:
                 return
             if rec.intent == "discard":
                 self._update_sidecar(req.path, discarded=True, stop_reason=f"discarded: {rec.reason}")
-                self._record("demo_discarded", **base, reason=rec.reason, n_rows=meta.get("n_rows"))
+                self._record("demo_discarded", **base, reason=rec.reason, n_rows=meta.n_rows)
                 self._transition(SessionState.READY, f"demo {req.demo_number} discarded")
                 return
             self._accept(modality, req.demo_number, req.repetition, req.path, meta, notes=dict(notes or {}), stopped_by="operator" if rec.intent == "stop" else "recording end")
             self._transition(SessionState.READY, f"demo {req.demo_number} completed")
 
-    def _accept(self, modality: str, k: int, rep: int, path: Path, meta: dict[str, Any], **extra: Any) -> None:
-        if meta.get("repetition") != rep:
+    def _accept(self, modality: str, k: int, rep: int, path: Path, meta: DemoSidecar, **extra: Any) -> None:
+        if meta.repetition != rep:
             self._update_sidecar(path, repetition=rep)
         self._accepted[modality].append((k, rep))
         self._record(
@@ -832,8 +826,8 @@ class SessionRunner:
             demo=k,
             repetition=rep,
             path=self._rel(path),
-            n_rows=meta.get("n_rows"),
-            n_invalid=meta.get("n_invalid"),
+            n_rows=meta.n_rows,
+            n_invalid=meta.n_invalid,
             **extra,
         )
 

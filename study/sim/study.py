@@ -251,12 +251,10 @@ class SimulatedStudy:
         crash: it is returned as ``{"reproduced": False, "reason": ...}`` and logged.
         """
         from study.robot.errors import ReproductionError
-        from study.robot.runfile import run_path
+        from study.robot.runfile import next_run_number, run_path
         from study.sim.scene_reproduce import reproduce_for_participant
 
-        k = 1
-        while run_path(request.out_dir, k).exists():
-            k += 1
+        k = next_run_number(request.out_dir)
         try:
             summary = reproduce_for_participant(
                 request.gmr_path, request.out_dir, self.protocol, k=k, replay=self.replay_videos,

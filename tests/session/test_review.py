@@ -130,7 +130,12 @@ def test_newest_run_of_a_modality_and_its_replay(tmp_path):
     assert newest_run(tmp_path, "sub-01", "M1") is None
     folder.mkdir(parents=True)
     for k, m in ((1, "M1"), (2, "M2"), (10, "M1"), (9, "M1")):
-        (folder / f"run-{k}.json").write_text(json.dumps({"modality": m, "replay": f"replay-{k}.gif"}))
+        (folder / f"run-{k}.tsv").write_text("t_s\tx_mm\ty_mm\tz_mm\n")
+        (folder / f"run-{k}.json").write_text(json.dumps({
+            "format_version": 1, "columns": ["t_s", "x_mm", "y_mm", "z_mm"], "clean_stop": True, "n_rows": 0,
+            "modality": m, "target": "simulation", "rcm_mm": [0.0, 0.0, 0.0], "replay": f"replay-{k}.gif"}))
+    (folder / "run-2-fri.json").write_text(json.dumps({"modality": "M1"}))  # the FRI send record is not a run
+    (folder / "run-11.tsv").write_text("t_s\tx_mm\ty_mm\tz_mm\n")
     (folder / "run-11.json").write_text("{not json")
     assert newest_run(tmp_path, "sub-01", "M1") == folder / "run-10.tsv"  # by number, not by name (run-9 sorts after run-10)
     assert newest_run(tmp_path, "sub-01", "M2") == folder / "run-2.tsv"
