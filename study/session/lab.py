@@ -117,29 +117,13 @@ def check_calibration_file(request: CalibrationRequest) -> Mapping[str, Any]:
     section is there and within the protocol's thresholds (pivot RMS, eye-to-hand validation median,
     headset FRE).  A missing file raises StudyError saying which commands to run.
     """
-    from study.calibration.store import load_calibration
+    from study.session.review import review_calibration
 
-    path = request.path
-    if not path.exists():
+    report = review_calibration(request.path, request.protocol)
+    if report is None:
         pid = request.participant.participant_id
         raise StudyError(
-            f"{path} does not exist: run `study calibrate pivot|hand-eye|headset --poses FILE --participant {pid} "
+            f"{request.path} does not exist: run `study calibrate pivot|hand-eye|headset --poses FILE --participant {pid} "
             f"--data {request.data_root}` with the recorded poses, then run this step again"
         )
-    cal = load_calibration(path).sections
-    acc = request.protocol.calibration
-    checks = {
-        "pivot": ("rms_mm", lambda s: s.get("rms_mm"), acc.accept_pivot_rms_mm),
-        "hand_eye": ("validation median", lambda s: (s.get("validation") or {}).get("median_mm"), acc.accept_hand_eye_median_mm),
-        "headset": ("fre_mm", lambda s: s.get("fre_mm"), acc.accept_headset_fre_mm),
-    }
-    sections: dict[str, Any] = {}
-    for name, (what, get, limit) in checks.items():
-        sec = cal.get(name)
-        if not isinstance(sec, dict):
-            sections[name] = {"accepted": False, "reason": "missing: run that calibration step"}
-            continue
-        value = get(sec)
-        ok = isinstance(value, (int, float)) and float(value) <= limit
-        sections[name] = {"accepted": bool(ok), what: value, "threshold_mm": limit}
-    return {"accepted": all(v["accepted"] for v in sections.values()), "sections": sections}
+    return report.summary()

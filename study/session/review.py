@@ -5,7 +5,7 @@ No Qt here; the console's pages draw these records.
 * :func:`review_calibration` reads ``calibration.json`` (through
   :func:`study.calibration.store.load_calibration`) and checks each section against the protocol's
   thresholds: pivot RMS, eye-to-hand validation median, headset FRE (paper Sec. III-A).  The
-  check is the one the lab rig's ``calibrate`` step makes (``study.console.rig.check_calibration_file``),
+  check is the one the lab rig's ``calibrate`` step makes (``study.session.lab.check_calibration_file``),
   and :meth:`CalibrationReport.summary` gives that step's summary, so it could use this function.
 * :func:`calibration_rejection` says why the last calibration attempt of a session was not accepted,
   from the session log.

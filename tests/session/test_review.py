@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from study.data import reproduction_dir
-from study.errors import DataFormatError
+from study.errors import DataFormatError, StudyError
 from study.session.review import (
     CalibrationSection,
     HandEyeReview,
@@ -82,13 +82,20 @@ def test_a_malformed_transform_is_named(tmp_path, protocol):
         review_calibration(path, protocol)
 
 
-def test_summary_is_the_lab_calibration_step(tmp_path, protocol):
-    from study.console.rig import check_calibration_file
+def test_the_lab_calibration_step_returns_the_review(tmp_path, protocol):
+    from study.session.lab import check_calibration_file
 
-    for kwargs in ({}, {"he_median": 1.0}, {"sections": ("pivot", "headset")}, {"pivot_rms": 0.9, "fre": 7.5}):
-        path = _calibration(tmp_path / "sub-01" / "calibration.json", **kwargs)
-        request = SimpleNamespace(path=path, participant=SimpleNamespace(participant_id="sub-01"), data_root=tmp_path, protocol=protocol)
-        assert review_calibration(path, protocol).summary() == check_calibration_file(request), kwargs
+    limit = protocol.calibration.accept_hand_eye_median_mm
+    path = _calibration(tmp_path / "sub-01" / "calibration.json", he_median=limit + 0.1)
+    request = SimpleNamespace(path=path, participant=SimpleNamespace(participant_id="sub-01"), data_root=tmp_path, protocol=protocol)
+    out = check_calibration_file(request)
+    assert out["accepted"] is False and out["sections"]["hand_eye"] == {
+        "accepted": False, "validation median": pytest.approx(limit + 0.1), "threshold_mm": limit}
+    assert out["sections"]["pivot"]["accepted"] is True
+    missing = SimpleNamespace(path=tmp_path / "sub-02" / "calibration.json", participant=SimpleNamespace(participant_id="sub-02"),
+                              data_root=tmp_path, protocol=protocol)
+    with pytest.raises(StudyError, match="study calibrate pivot.*--participant sub-02"):
+        check_calibration_file(missing)
 
 
 def _rec(event, **payload):
