@@ -24,7 +24,17 @@ from study.errors import DataFormatError, StudyError
 from study.questionnaires.tlx import SUBSCALE_IDS, tlx_equations
 from study.robot.runfile import RunSidecar, read_run_table, run_files
 
-__all__ = ["TLX_SUBSCALES", "DemoRecord", "RunRecord", "Skipped", "StudyData", "TlxRecord", "find_data_root", "load_study", "score_tlx"]
+__all__ = [
+    "TLX_SUBSCALES",
+    "DemoRecord",
+    "RunRecord",
+    "Skipped",
+    "StudyData",
+    "TlxRecord",
+    "find_data_root",
+    "load_study",
+    "score_tlx",
+]
 
 log = logging.getLogger(__name__)
 
@@ -157,7 +167,9 @@ def find_data_root(path: str | Path) -> Path:
     """
     path = Path(path)
     if not path.is_dir():
-        raise StudyError(f"{path}: no such folder; give the data root (the folder with participants.tsv and sub-* folders)")
+        raise StudyError(
+            f"{path}: no such folder; give the data root (the folder with participants.tsv and sub-* folders)"
+        )
 
     def looks_like_root(p: Path) -> bool:
         return (p / "participants.tsv").exists() or any(c.is_dir() and c.name.startswith("sub-") for c in p.iterdir())
@@ -166,7 +178,9 @@ def find_data_root(path: str | Path) -> Path:
         return path
     if (path / "participants").is_dir() and looks_like_root(path / "participants"):
         return path / "participants"
-    raise StudyError(f"{path}: no participants.tsv and no sub-* folders here or in {path / 'participants'}; is this a study data root?")
+    raise StudyError(
+        f"{path}: no participants.tsv and no sub-* folders here or in {path / 'participants'}; is this a study data root?"
+    )
 
 
 def _number(value: Any, what: str) -> float:
@@ -178,7 +192,9 @@ def _number(value: Any, what: str) -> float:
     return v
 
 
-def score_tlx(data: dict[str, Any], where: str) -> tuple[dict[str, float], dict[str, float] | None, float, float, dict[str, float] | None]:
+def score_tlx(
+    data: dict[str, Any], where: str
+) -> tuple[dict[str, float], dict[str, float] | None, float, float, dict[str, float] | None]:
     """Recompute NASA-TLX scores from a ``tlx.json`` dict (Hart & Staveland 1988).
 
     The answers are checked here (any rating 0-100, weights summing to 15; the messages name the
@@ -208,7 +224,9 @@ def score_tlx(data: dict[str, Any], where: str) -> tuple[dict[str, float], dict[
     if isinstance(w, dict) and w:
         weights = {s: _number(w.get(s), f"{where}: weights.{s}") for s in TLX_SUBSCALES}
         if abs(sum(weights.values()) - 15.0) > 1e-9:
-            raise DataFormatError(f"{where}: weights sum to {sum(weights.values())}, not 15 (one per pairwise comparison)")
+            raise DataFormatError(
+                f"{where}: weights sum to {sum(weights.values())}, not 15 (one per pairwise comparison)"
+            )
     raw, _, adjusted = tlx_equations(ratings, weights)
     # The weighted score as the report has always summed it: over the adjusted scores.  It can
     # differ from tlx_equations' sum(w r) / 15 in the last bit, and the rank tests see such a bit as
@@ -222,7 +240,7 @@ def _without_path(message: object, path: Path) -> str:
     text = str(message)
     prefix = str(path)
     if text.startswith(prefix):
-        text = text[len(prefix):].lstrip(":")
+        text = text[len(prefix) :].lstrip(":")
         text = re.sub(r"^(\d+):\s*", r"line \1: ", text).strip()
     return text
 
@@ -285,13 +303,18 @@ def load_study(root: str | Path) -> StudyData:
     # participants without a usable demo in one of the compared modalities
     pair = data.comparison
     if pair is None:
-        data.notes.append(f"modalities found: {', '.join(data.modalities) or 'none'}; two are needed for the comparison, so no tests were run")
+        data.notes.append(
+            f"modalities found: {', '.join(data.modalities) or 'none'}; two are needed for the comparison, so no tests were run"
+        )
     else:
         have = {(d.participant_id, d.modality) for d in data.demos}
         for pid in data.participants:
             lacking = [m for m in pair if (pid, m) not in have]
             if lacking and len(lacking) < 2:
-                data.skip(f"{pid}/", f"no usable demonstration in {', '.join(lacking)}: left out of the paired (signed-rank) tests of the demonstration metrics, kept in the rank-sum tests and the mixed model")
+                data.skip(
+                    f"{pid}/",
+                    f"no usable demonstration in {', '.join(lacking)}: left out of the paired (signed-rank) tests of the demonstration metrics, kept in the rank-sum tests and the mixed model",
+                )
             elif lacking:
                 data.skip(f"{pid}/", "no usable demonstration in any modality")
     return data
@@ -316,7 +339,10 @@ def _load_modality(data: StudyData, pid: str, folder: Path) -> None:
 
 def _sidecar_note(data: StudyData, path: Path, problems: tuple[str, ...], what: str) -> None:
     """Note that a sidecar is missing or unusable, and why (the reader's message without the path)."""
-    why = "; ".join(_without_path(_without_path(p, path.with_suffix(".json")), path) for p in problems) or "sidecar missing"
+    why = (
+        "; ".join(_without_path(_without_path(p, path.with_suffix(".json")), path) for p in problems)
+        or "sidecar missing"
+    )
     data.notes.append(f"{data.rel(path)}: sidecar missing or unreadable ({why}); {what}")
 
 
@@ -332,13 +358,21 @@ def _load_demo(data: StudyData, pid: str, modality: str, k: int, path: Path) -> 
     if side is not None and side.synthetic:
         data.mark_synthetic("demonstration sidecars say synthetic")
     if table.fault:
-        data.skip(path, f"{_without_path(table.fault, path)}; an incomplete demonstration is not compared with complete ones")
+        data.skip(
+            path, f"{_without_path(table.fault, path)}; an incomplete demonstration is not compared with complete ones"
+        )
         return
     if side is not None and side.discarded:
-        data.skip(path, f"discarded by the operator ({side.stop_reason if side.stop_reason is not None else 'no reason given'})")
+        data.skip(
+            path,
+            f"discarded by the operator ({side.stop_reason if side.stop_reason is not None else 'no reason given'})",
+        )
         return
     if side is not None and not side.clean_stop:
-        data.skip(path, f"recording was cut (sidecar clean_stop false, stop_reason {side.stop_reason if side.stop_reason is not None else 'none'!r}); rows kept on disk, not analysed as a complete demonstration")
+        data.skip(
+            path,
+            f"recording was cut (sidecar clean_stop false, stop_reason {side.stop_reason if side.stop_reason is not None else 'none'!r}); rows kept on disk, not analysed as a complete demonstration",
+        )
         return
     if len(table.data) == 0:
         data.skip(path, "empty demonstration (header only, no samples)")
@@ -349,7 +383,9 @@ def _load_demo(data: StudyData, pid: str, modality: str, k: int, path: Path) -> 
         data.skip(path, f"no metrics: {exc}")
         return
     if side is not None and side.frame == "tracker":
-        data.notes.append(f"{data.rel(path)}: positions in the tracker frame; L_tra, T_tot and V_avg do not depend on the frame (rigid motion)")
+        data.notes.append(
+            f"{data.rel(path)}: positions in the tracker frame; L_tra, T_tot and V_avg do not depend on the frame (rigid motion)"
+        )
     data.demos.append(
         DemoRecord(
             participant_id=pid,
@@ -383,7 +419,9 @@ def _load_tlx(data: StudyData, pid: str, modality: str, path: Path) -> None:
     for key, ours in (("raw", raw), ("weighted", weighted)):
         stored = _stored_score(record, key)
         if stored is not None and math.isfinite(ours) and abs(stored - ours) > _SCORE_TOL:
-            data.notes.append(f"{data.rel(path)}: stored {key} score {record[key]} differs from the one recomputed from the answers ({ours:.3f}); the recomputed score is used")
+            data.notes.append(
+                f"{data.rel(path)}: stored {key} score {record[key]} differs from the one recomputed from the answers ({ours:.3f}); the recomputed score is used"
+            )
     data.tlx[(pid, modality)] = TlxRecord(pid, modality, ratings, weights, raw, weighted, adjusted, synthetic)
 
 
@@ -425,7 +463,9 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
         if side is None:
             _sidecar_note(data, path, run.problems, "no RCM point, source or target for this run")
         if table.fault:
-            data.notes.append(f"{data.rel(path)}: {_without_path(table.fault, path)}; the rows before it are summarised")
+            data.notes.append(
+                f"{data.rel(path)}: {_without_path(table.fault, path)}; the rows before it are summarised"
+            )
         if len(table.data) == 0:
             data.skip(path, "empty reproduction run (no samples)")
             continue
@@ -450,7 +490,9 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
             e_tra, e_tra_source = table.column("e_tra_mm")[ok], "file column e_tra_mm"
             worst = float(np.max(np.abs(e_tra - e_tra_eq)))
             if worst > _ERROR_CHECK_MM:
-                data.notes.append(f"{data.rel(path)}: column e_tra_mm differs from ||X_d - X_r|| by up to {worst:.4f} mm")
+                data.notes.append(
+                    f"{data.rel(path)}: column e_tra_mm differs from ||X_d - X_r|| by up to {worst:.4f} mm"
+                )
         rcm = np.asarray(side.rcm_mm, dtype=float) if side is not None else None
         e_rcm_eq = None
         axis_all = run.columns_mm(("ax", "ay", "az"))
@@ -466,7 +508,9 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
                 worst = float(np.max(np.abs(e_rcm - e_rcm_eq)))
                 e_rcm_source += f" (eq. (17) on the stored values agrees within {worst:.1e} mm)"
                 if worst > _ERROR_CHECK_MM:
-                    data.notes.append(f"{data.rel(path)}: column e_rcm_mm differs from eq. (17) by up to {worst:.4f} mm")
+                    data.notes.append(
+                        f"{data.rel(path)}: column e_rcm_mm differs from eq. (17) by up to {worst:.4f} mm"
+                    )
         elif e_rcm_eq is not None:
             e_rcm, e_rcm_source = e_rcm_eq, "recomputed (eq. 17)"
         t = table.t_s[ok]

@@ -26,7 +26,16 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["FIGURES", "figure_calibration", "figure_fig8ab", "figure_fig8c", "figure_fig9", "figure_fig10", "save_figure", "select_example"]
+__all__ = [
+    "FIGURES",
+    "figure_calibration",
+    "figure_fig8ab",
+    "figure_fig8c",
+    "figure_fig9",
+    "figure_fig10",
+    "save_figure",
+    "select_example",
+]
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +88,7 @@ def select_example(res: Results) -> tuple[str, str, RunRecord | None] | None:
         mod = _run_modality(run, data.modalities) or pref
         if mod:
             return run.participant_id, mod, run
-    for (pid, mod) in sorted(data.gmr_paths):
+    for pid, mod in sorted(data.gmr_paths):
         return pid, mod, None
     for d in data.demos:
         if d.modality == pref:
@@ -234,7 +243,10 @@ def figure_fig8c(res: Results) -> Figure | None:
         e_tra = tracking_error(xd, t.points_mm)
     ax1.plot(t.t_s, e_tra, color="#377eb8")
     ax1.set_ylabel("e_tra (mm)")
-    ax1.set_title(f"(c) {run.participant_id} run {run.run}: e_tra max {run.e_tra.max_mm:.3g} mm" + (f", e_rcm max {run.e_rcm.max_mm:.3g} mm" if run.e_rcm else ""))
+    ax1.set_title(
+        f"(c) {run.participant_id} run {run.run}: e_tra max {run.e_tra.max_mm:.3g} mm"
+        + (f", e_rcm max {run.e_rcm.max_mm:.3g} mm" if run.e_rcm else "")
+    )
     rcm = np.array(run.rcm_mm) if run.rcm_mm is not None else None
     e_rcm = None
     if t.has("e_rcm_mm"):
@@ -257,7 +269,9 @@ def figure_fig8c(res: Results) -> Figure | None:
     return fig
 
 
-def _box_with_points(ax: Axes, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator) -> None:
+def _box_with_points(
+    ax: Axes, values: list[np.ndarray], labels: list[str], pairs: np.ndarray | None, rng: np.random.Generator
+) -> None:
     """Box plots with every participant's point; with ``pairs`` (n, 2), a grey line joins each
     participant's two points (drawn at the same jittered positions)."""
     clean = [v[np.isfinite(v)] for v in values]
@@ -265,14 +279,24 @@ def _box_with_points(ax: Axes, values: list[np.ndarray], labels: list[str], pair
     if pairs is not None:
         jitter = rng.uniform(-0.12, 0.12, size=len(pairs))
         for j in range(2):
-            ax.scatter(j + 1.0 + jitter, pairs[:, j], s=14, color=_color(labels[j], j), alpha=0.8, zorder=3, edgecolor="none")
+            ax.scatter(
+                j + 1.0 + jitter, pairs[:, j], s=14, color=_color(labels[j], j), alpha=0.8, zorder=3, edgecolor="none"
+            )
         if len(pairs) <= 60:  # legible up to a few dozen people
             for (x, y), dj in zip(pairs, jitter):
                 if np.isfinite(x) and np.isfinite(y):
                     ax.plot([1 + dj, 2 + dj], [x, y], color="0.6", lw=0.5, zorder=2)
         return
     for i, v in enumerate(clean):
-        ax.scatter(np.full(len(v), i + 1.0) + rng.uniform(-0.12, 0.12, size=len(v)), v, s=14, color=_color(labels[i], i), alpha=0.8, zorder=3, edgecolor="none")
+        ax.scatter(
+            np.full(len(v), i + 1.0) + rng.uniform(-0.12, 0.12, size=len(v)),
+            v,
+            s=14,
+            color=_color(labels[i], i),
+            alpha=0.8,
+            zorder=3,
+            edgecolor="none",
+        )
 
 
 def _stars(ax: Axes, p: float, label: str) -> None:
@@ -327,7 +351,10 @@ def figure_fig9(res: Results) -> Figure | None:
         _box_with_points(ax, vals, list(res.pair), _pairs(res, metric), rng)
         _stars(ax, _p_of(res, metric), "signed-rank")
         ax.set_title(title, fontsize=9)
-    fig.suptitle("Per-participant values (demonstration metrics: median of each participant's demos). * p<0.05, ** p<0.01, *** p<0.001, signed-rank", fontsize=9)
+    fig.suptitle(
+        "Per-participant values (demonstration metrics: median of each participant's demos). * p<0.05, ** p<0.01, *** p<0.001, signed-rank",
+        fontsize=9,
+    )
     return fig
 
 
@@ -347,7 +374,9 @@ def figure_fig10(res: Results) -> Figure | None:
         vals = [sub[s].to_numpy(float) for s in TLX_SUBSCALES]
         vals = [v[np.isfinite(v)] for v in vals]
         pos = np.arange(len(TLX_SUBSCALES)) + (j - 0.5) * width
-        bp = ax.boxplot(vals, positions=pos, widths=width * 0.8, showfliers=False, patch_artist=True, medianprops={"color": "k"})
+        bp = ax.boxplot(
+            vals, positions=pos, widths=width * 0.8, showfliers=False, patch_artist=True, medianprops={"color": "k"}
+        )
         for patch in bp["boxes"]:
             patch.set_facecolor(_color(mod, j))
             patch.set_alpha(0.35)
@@ -364,7 +393,10 @@ def figure_fig10(res: Results) -> Figure | None:
     ax.set_xticks(np.arange(len(TLX_SUBSCALES)), TLX_SUBSCALES)
     ax.set_ylim(top=ymax * 1.15 + 1e-9)
     ax.set_ylabel(res.subscale_scale)
-    ax.set_title(f"NASA-TLX subscales per modality ({res.subscale_scale}); marks: signed-rank, Holm-corrected over the six", fontsize=9)
+    ax.set_title(
+        f"NASA-TLX subscales per modality ({res.subscale_scale}); marks: signed-rank, Holm-corrected over the six",
+        fontsize=9,
+    )
     ax.legend()
     return fig
 

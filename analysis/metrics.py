@@ -56,7 +56,9 @@ def _times(t_s: np.ndarray, n: int | None = None) -> np.ndarray:
     finite = t[np.isfinite(t)]
     if np.any(np.diff(finite) < 0):
         i = int(np.argmax(np.diff(finite) < 0))
-        raise ValueError(f"t_s must not decrease (sample {i + 1}: {finite[i]} s then {finite[i + 1]} s); sort the samples by time")
+        raise ValueError(
+            f"t_s must not decrease (sample {i + 1}: {finite[i]} s then {finite[i + 1]} s); sort the samples by time"
+        )
     return t
 
 
@@ -116,7 +118,9 @@ def trajectory_length(points_mm: np.ndarray, valid: np.ndarray | None = None) ->
     p = _points(points_mm)
     seg_ok = valid_segments(len(p), valid, p)
     if _valid_mask(len(p), valid, p).sum() < 2:
-        raise ValueError(f"trajectory_length: needs at least 2 valid samples, got {int(_valid_mask(len(p), valid, p).sum())} of {len(p)}")
+        raise ValueError(
+            f"trajectory_length: needs at least 2 valid samples, got {int(_valid_mask(len(p), valid, p).sum())} of {len(p)}"
+        )
     d = np.linalg.norm(np.diff(p, axis=0), axis=1)
     return float(np.sum(d[seg_ok]))
 
@@ -318,4 +322,6 @@ def error_summary(errors_mm: np.ndarray) -> ErrorSummary:
     e = e[np.isfinite(e)]
     if e.size == 0:
         raise ValueError("error_summary: no finite error values")
-    return ErrorSummary(max_mm=float(e.max()), mean_mm=float(e.mean()), rms_mm=float(np.sqrt(np.mean(e**2))), n=int(e.size))
+    return ErrorSummary(
+        max_mm=float(e.max()), mean_mm=float(e.mean()), rms_mm=float(np.sqrt(np.mean(e**2))), n=int(e.size)
+    )

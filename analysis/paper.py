@@ -91,13 +91,22 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     ours: dict[str, str] = {}
     ages = np.array([p.age for p in parts if p.age is not None], dtype=float)
     sexes = {s: sum(p.sex == s for p in parts) for s in ("m", "f", "x")}
-    age = f", age {ages.min():.0f}-{ages.max():.0f} (mean {ages.mean():.1f}, sd {np.std(ages, ddof=1) if len(ages) > 1 else math.nan:.2f})" if len(ages) else ""
-    ours["participants"] = f"{len(data.participants)} ({sexes['m']} m, {sexes['f']} f{', ' + str(sexes['x']) + ' x' if sexes['x'] else ''}){age}"
+    age = (
+        f", age {ages.min():.0f}-{ages.max():.0f} (mean {ages.mean():.1f}, sd {np.std(ages, ddof=1) if len(ages) > 1 else math.nan:.2f})"
+        if len(ages)
+        else ""
+    )
+    ours["participants"] = (
+        f"{len(data.participants)} ({sexes['m']} m, {sexes['f']} f{', ' + str(sexes['x']) + ' x' if sexes['x'] else ''}){age}"
+    )
     orders = sorted({",".join(p.modality_order) for p in parts})
     ours["design"] = f"modalities {', '.join(data.modalities) or 'none'}; orders {'; '.join(orders) or 'n/a'}"
     if len(res.metrics):
         reps = res.metrics.groupby(["participant_id", "modality"]).size().groupby("modality").agg(["min", "max"])
-        ours["repetitions"] = "; ".join(f"{m}: {int(r['min'])}" + (f"-{int(r['max'])}" if r["max"] != r["min"] else "") + " usable per participant" for m, r in reps.iterrows())
+        ours["repetitions"] = "; ".join(
+            f"{m}: {int(r['min'])}" + (f"-{int(r['max'])}" if r["max"] != r["min"] else "") + " usable per participant"
+            for m, r in reps.iterrows()
+        )
     else:
         ours["repetitions"] = "no usable demonstrations"
     trackers = sorted({(d.source_device, d.rate_hz) for d in data.demos if d.modality == b})
@@ -106,14 +115,30 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     ours["robot"] = "; ".join(f"{s} at {r:g} Hz" for s, r in robots) or "n/a"
     cal = res.calibration
     if len(cal):
-        ours["pivot"] = f"maximum error median {_fmt(np.nanmedian(cal['pivot_max_mm']), 3)} mm (worst {_fmt(np.nanmax(cal['pivot_max_mm']), 3)} mm) over {len(cal)} participants" if np.isfinite(cal["pivot_max_mm"]).any() else "no pivot section"
-        ours["hand_eye"] = f"{_fmt(np.nanmedian(cal['hand_eye_n_poses']), 0)} configurations, method {', '.join(sorted(set(cal['method']) - {''})) or 'n/a'}" if np.isfinite(cal["hand_eye_n_poses"]).any() else "no hand-eye section"
-        ours["validation"] = f"median {_fmt(np.nanmedian(cal['validation_median_mm']))} +- {_fmt(np.nanmedian(cal['validation_sd_mm']))} mm at {_fmt(np.nanmedian(cal['validation_n']), 0)} positions (median over participants)" if np.isfinite(cal["validation_median_mm"]).any() else "no validation figures"
+        ours["pivot"] = (
+            f"maximum error median {_fmt(np.nanmedian(cal['pivot_max_mm']), 3)} mm (worst {_fmt(np.nanmax(cal['pivot_max_mm']), 3)} mm) over {len(cal)} participants"
+            if np.isfinite(cal["pivot_max_mm"]).any()
+            else "no pivot section"
+        )
+        ours["hand_eye"] = (
+            f"{_fmt(np.nanmedian(cal['hand_eye_n_poses']), 0)} configurations, method {', '.join(sorted(set(cal['method']) - {''})) or 'n/a'}"
+            if np.isfinite(cal["hand_eye_n_poses"]).any()
+            else "no hand-eye section"
+        )
+        ours["validation"] = (
+            f"median {_fmt(np.nanmedian(cal['validation_median_mm']))} +- {_fmt(np.nanmedian(cal['validation_sd_mm']))} mm at {_fmt(np.nanmedian(cal['validation_n']), 0)} positions (median over participants)"
+            if np.isfinite(cal["validation_median_mm"]).any()
+            else "no validation figures"
+        )
     else:
         for k in ("pivot", "hand_eye", "validation"):
             ours[k] = "no calibration.json in the data"
     rcms = sorted({r.rcm_mm for r in data.runs if r.rcm_mm is not None})
-    ours["rcm"] = "; ".join("[" + ", ".join(f"{v:.1f}" for v in p) + "] mm" for p in rcms) if rcms else "not in the reproduction sidecars"
+    ours["rcm"] = (
+        "; ".join("[" + ", ".join(f"{v:.1f}" for v in p) + "] mm" for p in rcms)
+        if rcms
+        else "not in the reproduction sidecars"
+    )
     rep = res.reproduction
     if len(rep):
         targets = ", ".join(sorted(set(rep["target"])))
@@ -123,15 +148,27 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
         )
     else:
         ours["reproduction"] = "no reproduction runs in the data"
-    total = "tlx_weighted" if np.isfinite(res.per_participant.get("tlx_weighted", np.array([np.nan]))).any() else "tlx_raw"
+    total = (
+        "tlx_weighted" if np.isfinite(res.per_participant.get("tlx_weighted", np.array([np.nan]))).any() else "tlx_raw"
+    )
     rs, sr = _stat(res, total, "rank_sum"), _stat(res, total, "signed_rank")
-    ours["tlx_total"] = f"{'weighted' if total == 'tlx_weighted' else 'raw'} TLX: {_mean_sd(rs, a)}, {_mean_sd(rs, b)}; {_tests(rs, sr)}" if rs.get("n") else "no tlx.json in the data"
+    ours["tlx_total"] = (
+        f"{'weighted' if total == 'tlx_weighted' else 'raw'} TLX: {_mean_sd(rs, a)}, {_mean_sd(rs, b)}; {_tests(rs, sr)}"
+        if rs.get("n")
+        else "no tlx.json in the data"
+    )
     rs, sr = _stat(res, "PD", "rank_sum"), _stat(res, "PD", "signed_rank")
-    ours["tlx_pd"] = f"{res.subscale_scale}: {_mean_sd(rs, a)}, {_mean_sd(rs, b)}; {_tests(rs, sr)}, Holm {_p(sr.get('p_holm', math.nan))}" if rs.get("n") else "no tlx.json in the data"
+    ours["tlx_pd"] = (
+        f"{res.subscale_scale}: {_mean_sd(rs, a)}, {_mean_sd(rs, b)}; {_tests(rs, sr)}, Holm {_p(sr.get('p_holm', math.nan))}"
+        if rs.get("n")
+        else "no tlx.json in the data"
+    )
     rs, sr = _stat(res, "MD", "rank_sum"), _stat(res, "MD", "signed_rank")
     if rs.get("n"):
         diff = rs.get(f"mean_{b}", math.nan) - rs.get(f"mean_{a}", math.nan)
-        ours["tlx_md"] = f"{b} {'higher' if diff > 0 else 'lower'} than {a} by {_fmt(abs(diff))}; signed-rank p = {_p(sr.get('p_value', math.nan))} ({significance_stars(sr.get('p_value', math.nan))})"
+        ours["tlx_md"] = (
+            f"{b} {'higher' if diff > 0 else 'lower'} than {a} by {_fmt(abs(diff))}; signed-rank p = {_p(sr.get('p_value', math.nan))} ({significance_stars(sr.get('p_value', math.nan))})"
+        )
     else:
         ours["tlx_md"] = "no tlx.json in the data"
     others = []

@@ -69,13 +69,17 @@ class ReportSummary:
 def _check_out_dir(root: Path, out_dir: Path) -> None:
     root_r, out_r = root.resolve(), out_dir.resolve()
     if out_r == root_r:
-        raise StudyError(f"{out_dir}: the report must not be written into the data root itself; choose another --out folder")
+        raise StudyError(
+            f"{out_dir}: the report must not be written into the data root itself; choose another --out folder"
+        )
     try:
         rel = out_r.relative_to(root_r)
     except ValueError:
         return
     if rel.parts and rel.parts[0].startswith("sub-"):
-        raise StudyError(f"{out_dir}: lies inside a participant folder of the data root; choose a folder outside {root}")
+        raise StudyError(
+            f"{out_dir}: lies inside a participant folder of the data root; choose a folder outside {root}"
+        )
 
 
 def _fmt_cell(v: object) -> str:
@@ -85,7 +89,9 @@ def _fmt_cell(v: object) -> str:
         a = abs(float(v))
         if a != 0 and (a < 1e-3 or a >= 1e6):
             return f"{float(v):.3g}"
-        return f"{float(v):.4g}" if a < 1 else f"{float(v):.4f}".rstrip("0").rstrip(".") if a < 1000 else f"{float(v):.1f}"
+        return (
+            f"{float(v):.4g}" if a < 1 else f"{float(v):.4f}".rstrip("0").rstrip(".") if a < 1000 else f"{float(v):.1f}"
+        )
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
     return html.escape(str(v))
@@ -100,10 +106,18 @@ def _table(df: pd.DataFrame, empty: str, max_rows: int | None = None) -> str:
     for row in shown.itertuples(index=False):
         cells = []
         for v in row:
-            cls = ' class="num"' if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) else ""
+            cls = (
+                ' class="num"'
+                if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                else ""
+            )
             cells.append(f"<td{cls}>{_fmt_cell(v)}</td>")
         body.append("<tr>" + "".join(cells) + "</tr>")
-    more = f'<p class="note">First {max_rows} of {len(df)} rows; all of them are in the CSV file.</p>' if shown is not df else ""
+    more = (
+        f'<p class="note">First {max_rows} of {len(df)} rows; all of them are in the CSV file.</p>'
+        if shown is not df
+        else ""
+    )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>{more}"
 
 
@@ -139,7 +153,11 @@ Subscales are compared as <b>{res.subscale_scale}</b>; the paper's subscale valu
 def _banner(data: StudyData) -> str:
     if not data.synthetic:
         return ""
-    return '<div class="banner">SYNTHETIC DATA: these results come from simulated participants and devices, not from people.' + _list(data.synthetic_reasons, "") + "</div>"
+    return (
+        '<div class="banner">SYNTHETIC DATA: these results come from simulated participants and devices, not from people.'
+        + _list(data.synthetic_reasons, "")
+        + "</div>"
+    )
 
 
 def _quality(res: Results) -> str:
@@ -162,8 +180,10 @@ def _figures_html(fig_files: list[tuple[str, str, dict[str, Path]]], missing: li
     out = []
     for name, caption, paths in fig_files:
         b64 = base64.b64encode(paths["png"].read_bytes()).decode("ascii")
-        out.append(f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{b64}"><figcaption>{html.escape(caption)} '
-                   f'(<code>{paths["png"].name}</code>, <code>{paths["svg"].name}</code>)</figcaption></figure>')
+        out.append(
+            f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{b64}"><figcaption>{html.escape(caption)} '
+            f"(<code>{paths['png'].name}</code>, <code>{paths['svg'].name}</code>)</figcaption></figure>"
+        )
     if missing:
         out.append(_list(missing, ""))
     return "\n".join(out)
@@ -177,21 +197,49 @@ def _rate_notes(res: Results) -> list[str]:
     flat = {r for rs in rates.values() for r in rs}
     if len(flat) > 1:
         desc = "; ".join(f"{m} at {', '.join(f'{r:g}' for r in rs)} Hz" for m, rs in rates.items())
-        return [f"sampling rates differ ({desc}): L_tra (eq. (16)) sums every sample-to-sample step, so measurement noise adds more length at a higher rate; compare L_tra and V_avg across modalities with this in mind"]
+        return [
+            f"sampling rates differ ({desc}): L_tra (eq. (16)) sums every sample-to-sample step, so measurement noise adds more length at a higher rate; compare L_tra and V_avg across modalities with this in mind"
+        ]
     return []
 
 
-def render_html(res: Results, fig_files: list[tuple[str, str, dict[str, Path]]], missing_figs: list[str], files: list[str]) -> str:
+def render_html(
+    res: Results, fig_files: list[tuple[str, str, dict[str, Path]]], missing_figs: list[str], files: list[str]
+) -> str:
     """Fill the report template (``analysis/templates/report.html``, :class:`string.Template`)."""
     from study import __version__
 
     data = res.data
-    template = string.Template(resources.files("analysis").joinpath("templates/report.html").read_text(encoding="utf-8"))
+    template = string.Template(
+        resources.files("analysis").joinpath("templates/report.html").read_text(encoding="utf-8")
+    )
     a, b = res.pair or ("-", "-")
     paper = pd.DataFrame([(r.what, r.paper, r.ours) for r in paper_comparison(res)], columns=["item", "paper", "ours"])
     summary_cols = [c for c in res.stats_detail.columns if c.startswith(("n_", "median_", "mean_", "sd_"))]
-    summary = res.stats_detail[res.stats_detail["test"] == "signed_rank"][["metric", "unit", "scale", *summary_cols]] if len(res.stats_detail) and "unit" in res.stats_detail else pd.DataFrame()
-    stats = res.stats_detail[["metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high", "stars", "note"]] if len(res.stats_detail) and "stars" in res.stats_detail else res.stats
+    summary = (
+        res.stats_detail[res.stats_detail["test"] == "signed_rank"][["metric", "unit", "scale", *summary_cols]]
+        if len(res.stats_detail) and "unit" in res.stats_detail
+        else pd.DataFrame()
+    )
+    stats = (
+        res.stats_detail[
+            [
+                "metric",
+                "test",
+                "n",
+                "statistic",
+                "p_value",
+                "p_holm",
+                "effect_size",
+                "ci_low",
+                "ci_high",
+                "stars",
+                "note",
+            ]
+        ]
+        if len(res.stats_detail) and "stars" in res.stats_detail
+        else res.stats
+    )
     notes = list(data.notes) + list(res.notes) + _rate_notes(res)
     return template.substitute(
         title="AR-assisted robot learning study: report" + (" (SYNTHETIC DATA)" if data.synthetic else ""),
@@ -215,11 +263,20 @@ def render_html(res: Results, fig_files: list[tuple[str, str, dict[str, Path]]],
         summary_table=_table(summary, "No group summaries."),
         mixed_table=_table(res.mixed, "No mixed model."),
         power_table=_table(res.power, "No power analysis."),
-        reproduction_table=_table(res.reproduction, "No reproduction runs in the data (reproduction/run-<k>.tsv).", max_rows=100),
+        reproduction_table=_table(
+            res.reproduction, "No reproduction runs in the data (reproduction/run-<k>.tsv).", max_rows=100
+        ),
         calibration_table=_table(res.calibration, "No calibration.json in the data.", max_rows=100),
         quality=_quality(res),
-        skipped=_table(pd.DataFrame([(s.what, s.reason) for s in data.skipped], columns=["what", "why skipped"]), "Nothing was skipped.", max_rows=200),
-        notes=_list(notes[:200] + ([f"... and {len(notes) - 200} more notes of the same kinds"] if len(notes) > 200 else []), "No further notes."),
+        skipped=_table(
+            pd.DataFrame([(s.what, s.reason) for s in data.skipped], columns=["what", "why skipped"]),
+            "Nothing was skipped.",
+            max_rows=200,
+        ),
+        notes=_list(
+            notes[:200] + ([f"... and {len(notes) - 200} more notes of the same kinds"] if len(notes) > 200 else []),
+            "No further notes.",
+        ),
         files=_list(files, ""),
     )
 
@@ -233,9 +290,16 @@ def _write_pdf(path: Path, res: Results, figs: list[Figure]) -> None:
         text = ["AR-assisted robot learning study: report", ""]
         if res.data.synthetic:
             text += ["SYNTHETIC DATA: simulated participants and devices", ""]
-        text += [f"{len(res.data.participants)} participants, {len(res.data.demos)} demonstrations", "", "Primary test: Wilcoxon signed-rank on per-participant values", ""]
+        text += [
+            f"{len(res.data.participants)} participants, {len(res.data.demos)} demonstrations",
+            "",
+            "Primary test: Wilcoxon signed-rank on per-participant values",
+            "",
+        ]
         for r in res.stats.itertuples():
-            text.append(f"{r.metric:14s} {r.test:12s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  r={r.effect_size:.2f} [{r.ci_low:.2f}, {r.ci_high:.2f}]")
+            text.append(
+                f"{r.metric:14s} {r.test:12s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  r={r.effect_size:.2f} [{r.ci_low:.2f}, {r.ci_high:.2f}]"
+            )
         text += ["", "The paper beside ours:"]
         for row in paper_comparison(res):
             text.append(f"- {row.what}: paper {row.paper}")
@@ -246,7 +310,15 @@ def _write_pdf(path: Path, res: Results, figs: list[Figure]) -> None:
             pdf.savefig(fig)
 
 
-def build_report(data_dir: str | Path, out_dir: str | Path, *, pdf: bool = False, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED, figures: bool = True) -> ReportSummary:
+def build_report(
+    data_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    pdf: bool = False,
+    n_boot: int = DEFAULT_BOOTSTRAP,
+    seed: int = DEFAULT_SEED,
+    figures: bool = True,
+) -> ReportSummary:
     """Analyse a data root and write the report files into ``out_dir``.
 
     Parameters

@@ -25,7 +25,16 @@ import numpy as np
 import pandas as pd
 
 from analysis.dataset import TLX_SUBSCALES, StudyData
-from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED, holm, mixed_model, power_analysis, rank_sum, signed_rank, significance_stars
+from analysis.stats import (
+    DEFAULT_BOOTSTRAP,
+    DEFAULT_SEED,
+    holm,
+    mixed_model,
+    power_analysis,
+    rank_sum,
+    signed_rank,
+    significance_stars,
+)
 
 __all__ = [
     "DEMO_METRICS",
@@ -61,8 +70,22 @@ REPRODUCTION_COLUMNS = (
     "e_rcm_source",
 )
 # Holm families: the tests within one family are corrected together (docs/analysis.md).
-FAMILIES = {m: "demonstration" for m in DEMO_METRICS} | {"tlx_raw": "tlx_total", "tlx_weighted": "tlx_total"} | {s: "tlx_subscale" for s in TLX_SUBSCALES}
-POWER_COLUMNS = ["metric", "n_pairs", "effect_dz", "power_observed", "n_pairs_t_test_80", "n_pairs_signed_rank_80", "effect_d_between", "n_per_group_independent_80", "note"]
+FAMILIES = (
+    {m: "demonstration" for m in DEMO_METRICS}
+    | {"tlx_raw": "tlx_total", "tlx_weighted": "tlx_total"}
+    | {s: "tlx_subscale" for s in TLX_SUBSCALES}
+)
+POWER_COLUMNS = [
+    "metric",
+    "n_pairs",
+    "effect_dz",
+    "power_observed",
+    "n_pairs_t_test_80",
+    "n_pairs_signed_rank_80",
+    "effect_d_between",
+    "n_per_group_independent_80",
+    "note",
+]
 UNIT_DEMO = "participant (median of that participant's demonstrations per modality)"
 UNIT_TLX = "participant (one questionnaire per modality)"
 
@@ -93,9 +116,38 @@ def _metrics_tables(data: StudyData) -> tuple[pd.DataFrame, pd.DataFrame]:
     for d in data.demos:
         m = d.metrics
         rows.append((d.participant_id, d.modality, d.demo, m.L_tra_mm, m.T_tot_s, m.V_avg_mm_s, m.invalid_fraction))
-        quality.append((d.participant_id, d.modality, d.demo, m.n_samples, m.n_invalid, m.invalid_fraction, m.n_gaps, m.gap_s, d.rate_hz, d.source_device, "yes" if d.synthetic else "no"))
+        quality.append(
+            (
+                d.participant_id,
+                d.modality,
+                d.demo,
+                m.n_samples,
+                m.n_invalid,
+                m.invalid_fraction,
+                m.n_gaps,
+                m.gap_s,
+                d.rate_hz,
+                d.source_device,
+                "yes" if d.synthetic else "no",
+            )
+        )
     metrics = pd.DataFrame(rows, columns=list(METRICS_COLUMNS))
-    q = pd.DataFrame(quality, columns=["participant_id", "modality", "demo", "n_samples", "n_invalid", "invalid_fraction", "n_gaps", "gap_s", "rate_hz", "source_device", "synthetic"])
+    q = pd.DataFrame(
+        quality,
+        columns=[
+            "participant_id",
+            "modality",
+            "demo",
+            "n_samples",
+            "n_invalid",
+            "invalid_fraction",
+            "n_gaps",
+            "gap_s",
+            "rate_hz",
+            "source_device",
+            "synthetic",
+        ],
+    )
     key = ["participant_id", "modality", "demo"]
     return metrics.sort_values(key, ignore_index=True), q.sort_values(key, ignore_index=True)
 
@@ -132,10 +184,17 @@ def _describe(v: np.ndarray) -> dict[str, float]:
     v = v[np.isfinite(v)]
     if v.size == 0:
         return {"n": 0, "median": math.nan, "mean": math.nan, "sd": math.nan}
-    return {"n": int(v.size), "median": float(np.median(v)), "mean": float(np.mean(v)), "sd": float(np.std(v, ddof=1)) if v.size > 1 else math.nan}
+    return {
+        "n": int(v.size),
+        "median": float(np.median(v)),
+        "mean": float(np.mean(v)),
+        "sd": float(np.std(v, ddof=1)) if v.size > 1 else math.nan,
+    }
 
 
-def _stats_tables(per: pd.DataFrame, metrics: pd.DataFrame, pair: tuple[str, str], n_boot: int, seed: int, subscale_scale: str) -> tuple[pd.DataFrame, pd.DataFrame]:
+def _stats_tables(
+    per: pd.DataFrame, metrics: pd.DataFrame, pair: tuple[str, str], n_boot: int, seed: int, subscale_scale: str
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     a, b = pair
     wide = per.pivot(index="participant_id", columns="modality")
     detail = []
@@ -153,11 +212,25 @@ def _stats_tables(per: pd.DataFrame, metrics: pd.DataFrame, pair: tuple[str, str
         for res in (rank_sum(xa, ya, n_boot=n_boot, seed=seed), signed_rank(xp, yp, n_boot=n_boot, seed=seed)):
             detail.append(
                 {
-                    "metric": metric, "test": res.test, "n": res.n, "statistic": res.statistic, "p_value": res.p_value,
-                    "effect_size": res.effect_size, "ci_low": res.ci_low, "ci_high": res.ci_high,
-                    "family": FAMILIES[metric], "unit": unit, "scale": scale,
-                    f"n_{a}": da["n"], f"median_{a}": da["median"], f"mean_{a}": da["mean"], f"sd_{a}": da["sd"],
-                    f"n_{b}": db["n"], f"median_{b}": db["median"], f"mean_{b}": db["mean"], f"sd_{b}": db["sd"],
+                    "metric": metric,
+                    "test": res.test,
+                    "n": res.n,
+                    "statistic": res.statistic,
+                    "p_value": res.p_value,
+                    "effect_size": res.effect_size,
+                    "ci_low": res.ci_low,
+                    "ci_high": res.ci_high,
+                    "family": FAMILIES[metric],
+                    "unit": unit,
+                    "scale": scale,
+                    f"n_{a}": da["n"],
+                    f"median_{a}": da["median"],
+                    f"mean_{a}": da["mean"],
+                    f"sd_{a}": da["sd"],
+                    f"n_{b}": db["n"],
+                    f"median_{b}": db["median"],
+                    f"mean_{b}": db["mean"],
+                    f"sd_{b}": db["sd"],
                     "note": res.note,
                 }
             )
@@ -175,16 +248,46 @@ def _stats_tables(per: pd.DataFrame, metrics: pd.DataFrame, pair: tuple[str, str
         da, db = _describe(xa), _describe(ya)
         pooled.append(
             {
-                "metric": metric, "test": "rank_sum_pooled_demos", "n": res.n, "statistic": res.statistic, "p_value": res.p_value,
-                "p_holm": math.nan, "effect_size": res.effect_size, "ci_low": res.ci_low, "ci_high": res.ci_high,
-                "family": "", "unit": "demonstration (pooled; demonstrations of one person are not independent)", "scale": "",
-                f"n_{a}": da["n"], f"median_{a}": da["median"], f"mean_{a}": da["mean"], f"sd_{a}": da["sd"],
-                f"n_{b}": db["n"], f"median_{b}": db["median"], f"mean_{b}": db["mean"], f"sd_{b}": db["sd"],
-                "note": "for comparison only", "stars": significance_stars(res.p_value),
+                "metric": metric,
+                "test": "rank_sum_pooled_demos",
+                "n": res.n,
+                "statistic": res.statistic,
+                "p_value": res.p_value,
+                "p_holm": math.nan,
+                "effect_size": res.effect_size,
+                "ci_low": res.ci_low,
+                "ci_high": res.ci_high,
+                "family": "",
+                "unit": "demonstration (pooled; demonstrations of one person are not independent)",
+                "scale": "",
+                f"n_{a}": da["n"],
+                f"median_{a}": da["median"],
+                f"mean_{a}": da["mean"],
+                f"sd_{a}": da["sd"],
+                f"n_{b}": db["n"],
+                f"median_{b}": db["median"],
+                f"mean_{b}": db["mean"],
+                f"sd_{b}": db["sd"],
+                "note": "for comparison only",
+                "stars": significance_stars(res.p_value),
             }
         )
     detail_df = pd.concat([df, pd.DataFrame(pooled)], ignore_index=True)
-    front = ["metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high", "stars", "family", "unit", "scale"]
+    front = [
+        "metric",
+        "test",
+        "n",
+        "statistic",
+        "p_value",
+        "p_holm",
+        "effect_size",
+        "ci_low",
+        "ci_high",
+        "stars",
+        "family",
+        "unit",
+        "scale",
+    ]
     detail_df = detail_df[front + [c for c in detail_df.columns if c not in front]]
     return df[list(STATS_COLUMNS)].copy(), detail_df
 
@@ -193,11 +296,48 @@ def _mixed_table(metrics: pd.DataFrame, pair: tuple[str, str]) -> pd.DataFrame:
     rows = []
     sub = metrics[metrics["modality"].isin(pair)]
     for metric in DEMO_METRICS:
-        res = mixed_model(metric, sub[metric].to_numpy(float), list(sub["modality"]), sub["demo"].to_numpy(float), list(sub["participant_id"]), reference=pair[0])
+        res = mixed_model(
+            metric,
+            sub[metric].to_numpy(float),
+            list(sub["modality"]),
+            sub["demo"].to_numpy(float),
+            list(sub["participant_id"]),
+            reference=pair[0],
+        )
         if not res.terms:
-            rows.append({"metric": metric, "term": "", "estimate": math.nan, "se": math.nan, "ci_low": math.nan, "ci_high": math.nan, "p_value": math.nan, "n_obs": res.n_obs, "n_participants": res.n_groups, "group_var": math.nan, "converged": False, "note": res.note})
+            rows.append(
+                {
+                    "metric": metric,
+                    "term": "",
+                    "estimate": math.nan,
+                    "se": math.nan,
+                    "ci_low": math.nan,
+                    "ci_high": math.nan,
+                    "p_value": math.nan,
+                    "n_obs": res.n_obs,
+                    "n_participants": res.n_groups,
+                    "group_var": math.nan,
+                    "converged": False,
+                    "note": res.note,
+                }
+            )
         for t in res.terms:
-            rows.append({"metric": metric, "term": t.term, "estimate": t.estimate, "se": t.se, "ci_low": t.ci_low, "ci_high": t.ci_high, "p_value": t.p_value, "n_obs": res.n_obs, "n_participants": res.n_groups, "group_var": res.group_var, "converged": res.converged, "note": res.note})
+            rows.append(
+                {
+                    "metric": metric,
+                    "term": t.term,
+                    "estimate": t.estimate,
+                    "se": t.se,
+                    "ci_low": t.ci_low,
+                    "ci_high": t.ci_high,
+                    "p_value": t.p_value,
+                    "n_obs": res.n_obs,
+                    "n_participants": res.n_groups,
+                    "group_var": res.group_var,
+                    "converged": res.converged,
+                    "note": res.note,
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -209,8 +349,19 @@ def _power_table(per: pd.DataFrame, pair: tuple[str, str]) -> pd.DataFrame:
         if (metric, a) not in wide.columns or (metric, b) not in wide.columns:
             continue
         r = power_analysis(metric, wide[(metric, a)].to_numpy(float), wide[(metric, b)].to_numpy(float))
-        rows.append({"metric": metric, "n_pairs": r.n_pairs, "effect_dz": r.effect_dz, "power_observed": r.power_observed, "n_pairs_t_test_80": r.n_t_test, "n_pairs_signed_rank_80": r.n_signed_rank,
-                     "effect_d_between": r.effect_d, "n_per_group_independent_80": r.n_per_group_independent, "note": r.note})
+        rows.append(
+            {
+                "metric": metric,
+                "n_pairs": r.n_pairs,
+                "effect_dz": r.effect_dz,
+                "power_observed": r.power_observed,
+                "n_pairs_t_test_80": r.n_t_test,
+                "n_pairs_signed_rank_80": r.n_signed_rank,
+                "effect_d_between": r.effect_d,
+                "n_per_group_independent_80": r.n_per_group_independent,
+                "note": r.note,
+            }
+        )
     return pd.DataFrame(rows, columns=POWER_COLUMNS)
 
 
@@ -219,7 +370,23 @@ def _reproduction_table(data: StudyData) -> pd.DataFrame:
     for r in data.runs:
         nan3 = (math.nan, math.nan, math.nan)
         rc = (r.e_rcm.max_mm, r.e_rcm.mean_mm, r.e_rcm.rms_mm) if r.e_rcm else nan3
-        rows.append((r.participant_id, r.run, r.modality or "", r.source, r.target, r.e_tra.n, r.duration_s, r.e_tra.max_mm, r.e_tra.mean_mm, r.e_tra.rms_mm, *rc, r.e_tra_source, r.e_rcm_source))
+        rows.append(
+            (
+                r.participant_id,
+                r.run,
+                r.modality or "",
+                r.source,
+                r.target,
+                r.e_tra.n,
+                r.duration_s,
+                r.e_tra.max_mm,
+                r.e_tra.mean_mm,
+                r.e_tra.rms_mm,
+                *rc,
+                r.e_tra_source,
+                r.e_rcm_source,
+            )
+        )
     return pd.DataFrame(rows, columns=list(REPRODUCTION_COLUMNS))
 
 
@@ -252,7 +419,26 @@ def _calibration_table(data: StudyData) -> pd.DataFrame:
                 "method": hand_eye.method or "" if hand_eye else "",
             }
         )
-    return pd.DataFrame(rows, columns=["participant_id", "pivot_rms_mm", "pivot_max_mm", "pivot_threshold_mm", "hand_eye_n_poses", "hand_eye_residual_rms_mm", "validation_median_mm", "validation_sd_mm", "validation_max_mm", "validation_n", "hand_eye_threshold_mm", "headset_fre_mm", "headset_tre_mm", "headset_threshold_mm", "method"])
+    return pd.DataFrame(
+        rows,
+        columns=[
+            "participant_id",
+            "pivot_rms_mm",
+            "pivot_max_mm",
+            "pivot_threshold_mm",
+            "hand_eye_n_poses",
+            "hand_eye_residual_rms_mm",
+            "validation_median_mm",
+            "validation_sd_mm",
+            "validation_max_mm",
+            "validation_n",
+            "hand_eye_threshold_mm",
+            "headset_fre_mm",
+            "headset_tre_mm",
+            "headset_threshold_mm",
+            "method",
+        ],
+    )
 
 
 def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> Results:
@@ -283,7 +469,22 @@ def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: i
     else:
         stats = pd.DataFrame(columns=list(STATS_COLUMNS))
         detail = pd.DataFrame(columns=list(STATS_COLUMNS))
-        mixed = pd.DataFrame(columns=["metric", "term", "estimate", "se", "ci_low", "ci_high", "p_value", "n_obs", "n_participants", "group_var", "converged", "note"])
+        mixed = pd.DataFrame(
+            columns=[
+                "metric",
+                "term",
+                "estimate",
+                "se",
+                "ci_low",
+                "ci_high",
+                "p_value",
+                "n_obs",
+                "n_participants",
+                "group_var",
+                "converged",
+                "note",
+            ]
+        )
         power = pd.DataFrame(columns=POWER_COLUMNS)
     return Results(
         data=data,

@@ -233,7 +233,9 @@ def rank_sum(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, s
     y = _clean(y, "y")
     n = len(x) + len(y)
     if len(x) < 1 or len(y) < 1:
-        return TestResult("rank_sum", n, math.nan, math.nan, math.nan, math.nan, math.nan, "needs at least one value per modality")
+        return TestResult(
+            "rank_sum", n, math.nan, math.nan, math.nan, math.nan, math.nan, "needs at least one value per modality"
+        )
     res = sps.mannwhitneyu(x, y, alternative="two-sided", method="auto")
     es = rank_biserial_unpaired(x, y)
     lo, hi = bootstrap_ci_rank_biserial_unpaired(x, y, n_boot=n_boot, seed=seed)
@@ -242,7 +244,9 @@ def rank_sum(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, s
     return TestResult("rank_sum", n, float(res.statistic), float(res.pvalue), es, lo, hi, note)
 
 
-def signed_rank(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> TestResult:
+def signed_rank(
+    x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED
+) -> TestResult:
     """Wilcoxon signed-rank test on paired values, the primary test of the within-subject design.
 
     Parameters
@@ -267,7 +271,9 @@ def signed_rank(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP
     if n < 1:
         return TestResult("signed_rank", n, math.nan, math.nan, math.nan, math.nan, math.nan, "no complete pairs")
     if np.all(d == 0):
-        return TestResult("signed_rank", n, math.nan, math.nan, math.nan, math.nan, math.nan, "every paired difference is zero")
+        return TestResult(
+            "signed_rank", n, math.nan, math.nan, math.nan, math.nan, math.nan, "every paired difference is zero"
+        )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = sps.wilcoxon(x, y)
@@ -360,7 +366,14 @@ class MixedModelResult:
     note: str = ""
 
 
-def mixed_model(metric: str, values: np.ndarray, modality: list[str], repetition: np.ndarray, participant: list[str], reference: str | None = None) -> MixedModelResult:
+def mixed_model(
+    metric: str,
+    values: np.ndarray,
+    modality: list[str],
+    repetition: np.ndarray,
+    participant: list[str],
+    reference: str | None = None,
+) -> MixedModelResult:
     """Fit a linear mixed model over every demonstration (statsmodels ``mixedlm``).
 
     ``value ~ modality + repetition``, random intercept per participant, REML.  Never raises for a
@@ -381,7 +394,14 @@ def mixed_model(metric: str, values: np.ndarray, modality: list[str], repetition
     import pandas as pd
     import statsmodels.formula.api as smf
 
-    df = pd.DataFrame({"value": np.asarray(values, dtype=float), "modality": list(modality), "repetition": np.asarray(repetition, dtype=float), "participant": list(participant)})
+    df = pd.DataFrame(
+        {
+            "value": np.asarray(values, dtype=float),
+            "modality": list(modality),
+            "repetition": np.asarray(repetition, dtype=float),
+            "participant": list(participant),
+        }
+    )
     df = df[np.isfinite(df["value"])]
     n_obs, n_groups = len(df), df["participant"].nunique()
     levels = sorted(df["modality"].unique())
@@ -389,7 +409,12 @@ def mixed_model(metric: str, values: np.ndarray, modality: list[str], repetition
         levels.remove(reference)
         levels.insert(0, reference)
     if len(levels) < 2 or n_groups < 2 or n_obs < 6:
-        return MixedModelResult(metric, n_obs, n_groups, note=f"too little data to fit (observations {n_obs}, participants {n_groups}, modalities {len(levels)})")
+        return MixedModelResult(
+            metric,
+            n_obs,
+            n_groups,
+            note=f"too little data to fit (observations {n_obs}, participants {n_groups}, modalities {len(levels)})",
+        )
     formula = f"value ~ C(modality, Treatment(reference={levels[0]!r})) + repetition"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -457,7 +482,9 @@ class PowerResult:
     note: str = ""
 
 
-def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 0.05, target_power: float = 0.8) -> PowerResult:
+def power_analysis(
+    metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 0.05, target_power: float = 0.8
+) -> PowerResult:
     """Power and follow-up sample size from per-participant pairs (statsmodels ``TTestPower``).
 
     Parameters
@@ -477,7 +504,9 @@ def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 
         return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, note="needs at least 3 pairs")
     sd = float(np.std(d, ddof=1))
     if sd == 0:
-        return PowerResult(metric, n, math.nan, math.nan, math.nan, math.nan, note="paired differences have zero spread")
+        return PowerResult(
+            metric, n, math.nan, math.nan, math.nan, math.nan, note="paired differences have zero spread"
+        )
     dz = float(np.mean(d) / sd)
     analysis = TTestPower()
     notes: list[str] = []
@@ -500,7 +529,9 @@ def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                n_t = float(analysis.solve_power(effect_size=abs(dz), alpha=alpha, power=target_power, alternative="two-sided"))
+                n_t = float(
+                    analysis.solve_power(effect_size=abs(dz), alpha=alpha, power=target_power, alternative="two-sided")
+                )
             if not np.isfinite(n_t):
                 raise ValueError("no finite solution")
         except Exception as exc:  # vanishing effects have no finite solution
@@ -516,7 +547,11 @@ def power_analysis(metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                n_ind = float(TTestIndPower().solve_power(effect_size=abs(d_ind), alpha=alpha, power=target_power, alternative="two-sided"))
+                n_ind = float(
+                    TTestIndPower().solve_power(
+                        effect_size=abs(d_ind), alpha=alpha, power=target_power, alternative="two-sided"
+                    )
+                )
         except Exception:  # no finite solution for vanishing or enormous effects
             n_ind = math.nan
         if not np.isfinite(n_ind):

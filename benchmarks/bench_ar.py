@@ -23,9 +23,9 @@ import time
 import numpy as np
 
 from study.ar.feasibility import FeasibilityLimits, RcmEvaluator
-from study.ar.stage import ArStage
 from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scene_transforms_mm
 from study.ar.server import HeadsetServer
+from study.ar.stage import ArStage
 from study.protocol import load_protocol
 from study.recording import Clock, Pipeline
 from study.sim.rig import SimulatedRig, stylus_pose_from_tip
@@ -114,8 +114,13 @@ def run_ours(proto, rig, frames, headset) -> tuple[np.ndarray, np.ndarray, int]:
         clock = ArrivalClock(server.port)
         while server.n_clients < 1:
             time.sleep(0.001)
-        stage = ArStage(_evaluator(proto, rig), headset, server.publish, keep_latency=True,
-                        on_frame=lambda f: received.__setitem__(f.frame_number, f.host_time_s))
+        stage = ArStage(
+            _evaluator(proto, rig),
+            headset,
+            server.publish,
+            keep_latency=True,
+            on_frame=lambda f: received.__setitem__(f.frame_number, f.host_time_s),
+        )
         loop = Pipeline(ReplaySource(frames, RATE_HZ), stage, clock=Clock.WALL)
         loop.start()
         loop.wait(len(frames) / RATE_HZ + 10.0)
@@ -144,7 +149,9 @@ def run_pyigtl(proto, rig, frames, headset) -> tuple[np.ndarray, int]:
     try:
         for _ in range(len(frames)):
             probe_frame = source.read()[0]
-            f = ev.evaluate(probe_frame.pose_mm, frame_number=probe_frame.frame_number, host_time_s=probe_frame.host_time_s)
+            f = ev.evaluate(
+                probe_frame.pose_mm, frame_number=probe_frame.frame_number, host_time_s=probe_frame.host_time_s
+            )
             for m in build_messages(f, scene_transforms_mm(f, ev.robot, headset)):
                 server.send_message(m, wait=False)
             received[f.frame_number] = f.host_time_s

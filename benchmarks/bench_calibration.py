@@ -31,15 +31,23 @@ def main(quick: bool = False) -> None:
     seeds = range(3) if quick else range(8)
     noise_levels = (0.1, 0.25, 0.5)
     scenarios = [(noise, 0.0) for noise in noise_levels] + [(0.25, 0.1)]
-    print("Eye-to-hand: tracker2base error vs ground truth (50 poses; median / max over "
-          f"{len(seeds)} seeds; OpenCV methods as OpenCV computes them, ours = 'refined')")
+    print(
+        "Eye-to-hand: tracker2base error vs ground truth (50 poses; median / max over "
+        f"{len(seeds)} seeds; OpenCV methods as OpenCV computes them, ours = 'refined')"
+    )
     header = f"{'noise mm':>8} {'occl.':>5} {'method':>11} {'rot med deg':>11} {'rot max deg':>11} {'trans med mm':>12} {'trans max mm':>12} {'ms/solve':>9}"
     print(header)
     print("-" * len(header))
     for noise, occluded in scenarios:
         data = [
-            simulate_hand_eye(np.random.default_rng(1000 + s), rig, n_poses=50, n_validation=0,
-                              noise_rms_mm=noise, occluded_fraction=occluded)
+            simulate_hand_eye(
+                np.random.default_rng(1000 + s),
+                rig,
+                n_poses=50,
+                n_validation=0,
+                noise_rms_mm=noise,
+                occluded_fraction=occluded,
+            )
             for s in seeds
         ]
         for method in HAND_EYE_METHODS:
@@ -50,8 +58,10 @@ def main(quick: bool = False) -> None:
                 times.append(time.perf_counter() - t0)
                 errs.append(_errors(r.tracker2base, rig.tracker2base))
             e = np.array(errs)
-            print(f"{noise:8.2f} {occluded:5.0%} {method:>11} {np.median(e[:, 0]):11.4f} {e[:, 0].max():11.4f} "
-                  f"{np.median(e[:, 1]):12.3f} {e[:, 1].max():12.3f} {1000 * np.mean(times):9.1f}")
+            print(
+                f"{noise:8.2f} {occluded:5.0%} {method:>11} {np.median(e[:, 0]):11.4f} {e[:, 0].max():11.4f} "
+                f"{np.median(e[:, 1]):12.3f} {e[:, 1].max():12.3f} {1000 * np.mean(times):9.1f}"
+            )
         print()
     print("Pivot calibration: tip error vs ground truth (200 poses, +-35 deg cone)")
     print(f"{'noise mm':>8} {'tip med mm':>10} {'tip max mm':>10} {'RMS med mm':>10} {'ms/solve':>9}")
@@ -64,7 +74,9 @@ def main(quick: bool = False) -> None:
             times.append(time.perf_counter() - t0)
             errs.append(np.linalg.norm(r.tip_in_tool - rig.tip_in_stylus_mm))
             rms.append(r.rms_mm)
-        print(f"{noise:8.2f} {np.median(errs):10.3f} {np.max(errs):10.3f} {np.median(rms):10.3f} {1000 * np.mean(times):9.2f}")
+        print(
+            f"{noise:8.2f} {np.median(errs):10.3f} {np.max(errs):10.3f} {np.median(rms):10.3f} {1000 * np.mean(times):9.2f}"
+        )
 
 
 if __name__ == "__main__":

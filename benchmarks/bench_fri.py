@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from study.devices.fri import codec
+from study.devices.fri.remote import FriRemote
 from study.recording import Scheduling
 from study.recording.robot import record_robot_demo
-from study.devices.fri.remote import FriRemote
 from study.sim.krc import KrcProcess
 from study.sim.participant import ParticipantTraits
 
@@ -40,8 +40,34 @@ TARGET_ANSWER_RATE = 0.995
 
 
 def _numpy_msr_dtype() -> np.dtype:
-    names = ["head", "realData", "intData", "boolFill", "timestamp", "stateQuality", "times", "stat", "missCounter", "robot", "temperature", "data"]
-    formats = [("<u2", 4), ("<f4", 16), ("<i4", 16), ("<u2", 2), "<f4", ("<u2", 2), ("<f4", 3), ("<f4", 4), "<u4", ("<u2", 4), ("<f4", 7), ("<f4", 175)]
+    names = [
+        "head",
+        "realData",
+        "intData",
+        "boolFill",
+        "timestamp",
+        "stateQuality",
+        "times",
+        "stat",
+        "missCounter",
+        "robot",
+        "temperature",
+        "data",
+    ]
+    formats = [
+        ("<u2", 4),
+        ("<f4", 16),
+        ("<i4", 16),
+        ("<u2", 2),
+        "<f4",
+        ("<u2", 2),
+        ("<f4", 3),
+        ("<f4", 4),
+        "<u4",
+        ("<u2", 4),
+        ("<f4", 7),
+        ("<f4", 175),
+    ]
     offsets = [0, 8, 72, 136, 140, 144, 148, 160, 176, 180, 188, 216]
     return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": 916})
 
@@ -90,7 +116,10 @@ class _ArStream:
         self._stop = threading.Event()
         self.n_frames = 0
         self.n_bytes = 0
-        self._threads = [threading.Thread(target=self._publish, daemon=True), threading.Thread(target=self._drain, daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._publish, daemon=True),
+            threading.Thread(target=self._drain, daemon=True),
+        ]
         for th in self._threads:
             th.start()
 
@@ -192,19 +221,34 @@ def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime
         realtime_scheduling(False)
 
 
-def run_link(cycle_ms: float, seconds: float, *, ar_stream: str = "", inline_writer: bool = False, realtime: bool = False) -> dict:
+def run_link(
+    cycle_ms: float, seconds: float, *, ar_stream: str = "", inline_writer: bool = False, realtime: bool = False
+) -> dict:
     with tempfile.TemporaryDirectory() as tmp, FriRemote(0) as remote:
         ar = {"process": _ArStreamProcess, "thread": _ArStream, "": lambda: None}[ar_stream]()
         try:
-            with KrcProcess(remote.port, cycle_ms=cycle_ms, traits=ParticipantTraits(), seed=0, max_seconds=seconds + 30, realtime=realtime) as krc:
+            with KrcProcess(
+                remote.port,
+                cycle_ms=cycle_ms,
+                traits=ParticipantTraits(),
+                seed=0,
+                max_seconds=seconds + 30,
+                realtime=realtime,
+            ) as krc:
                 out = Path(tmp) / "demo-1.tsv"
                 if inline_writer:
                     _inline_writer_record(out, remote, seconds, realtime)
                     rows = None
                     report_reason = "n/a (ablation)"
                 else:
-                    summary = record_robot_demo(out, seconds=seconds, remote=remote, close_krc=True, synthetic=True,
-                                               scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL)
+                    summary = record_robot_demo(
+                        out,
+                        seconds=seconds,
+                        remote=remote,
+                        close_krc=True,
+                        synthetic=True,
+                        scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL,
+                    )
                     rows = summary.n_rows
                     report_reason = summary.stop_reason
                 report = krc.wait(10.0)
@@ -247,7 +291,9 @@ def main(quick: bool = False) -> None:
         if r["stop_reason"] not in ("stopped", "n/a (ablation)"):
             print(f"    recording ended early: {r['stop_reason']}")
         sys.stdout.flush()
-    print(f"\ntarget: >= {100 * TARGET_ANSWER_RATE:.1f} % of cycles answered in time (loopback, this machine's load included)")
+    print(
+        f"\ntarget: >= {100 * TARGET_ANSWER_RATE:.1f} % of cycles answered in time (loopback, this machine's load included)"
+    )
 
 
 if __name__ == "__main__":

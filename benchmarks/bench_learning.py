@@ -70,8 +70,10 @@ def main(quick: bool = False) -> None:
     repeats = 2 if quick else 3
     rng = np.random.default_rng(0)
     threads = os.environ.get("OMP_NUM_THREADS") or os.environ.get("OPENBLAS_NUM_THREADS") or "default"
-    print(f"GMM fit: {n} x 4 samples, K={K}, tol 1e-3, max 100 iterations, seed 0; median of {repeats} runs "
-          f"(gmr: 1 run); BLAS/OpenMP threads: {threads}")
+    print(
+        f"GMM fit: {n} x 4 samples, K={K}, tol 1e-3, max 100 iterations, seed 0; median of {repeats} runs "
+        f"(gmr: 1 run); BLAS/OpenMP threads: {threads}"
+    )
     header = f"{'data':<8} {'method':<26} {'fit s':>8} {'iter':>5} {'LL/sample':>11} {'vs sklearn':>11}"
     print(header)
     print("-" * len(header))
@@ -99,8 +101,10 @@ def main(quick: bool = False) -> None:
         for method, t, it, ll in rows:
             print(f"{name:<8} {method:<26} {t:8.3f} {it if it >= 0 else '-':>5} {ll:11.5f} {t / t_sk:10.2f}x")
         verdict = "met" if t_ours <= t_sk and ll_ours >= ll_sk - 1e-3 else "NOT met"
-        print(f"{'':<8} target (<= 1.0x sklearn time, LL >= sklearn's - tol 1e-3): {verdict}; "
-              f"LL ours - sklearn = {ll_ours - ll_sk:+.5f}")
+        print(
+            f"{'':<8} target (<= 1.0x sklearn time, LL >= sklearn's - tol 1e-3): {verdict}; "
+            f"LL ours - sklearn = {ll_ours - ll_sk:+.5f}"
+        )
         models[name] = g
 
     g = models["demos"]
@@ -124,7 +128,9 @@ def main(quick: bool = False) -> None:
     print("-" * len(header))
     print(f"{'study.learning.gmr (mean + covariance)':<42} {t_ours * 1e3:9.3f} {'':>20}")
     print(f"{'gmr GMM.predict (mean only)':<42} {t_pred * 1e3:9.3f} {err_mean:20.2e}")
-    print(f"{'gmr GMM.condition + to_mvn (mean + cov)':<42} {t_cond * 1e4:9.3f} {err_cov:20.2e}   (100 steps timed, x10)")
+    print(
+        f"{'gmr GMM.condition + to_mvn (mean + cov)':<42} {t_cond * 1e4:9.3f} {err_cov:20.2e}   (100 steps timed, x10)"
+    )
     print(f"target (<= 2 ms): {'met' if t_ours * 1e3 <= 2.0 else 'NOT met'}")
 
 

@@ -30,7 +30,10 @@ def write_tree(root: Path, n_participants: int, seed: int = 0) -> int:
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True)
     header = "participant_id\tage\tsex\thandedness\tconsent\tmodality_order\tsynthetic\tenrolled_utc\n"
-    rows = [f"sub-{i:04d}\t{rng.integers(20, 40)}\tm\tright\tyes\t{'M1,M2' if i % 2 else 'M2,M1'}\tyes\t2026-01-01T00:00:00+00:00\n" for i in range(1, n_participants + 1)]
+    rows = [
+        f"sub-{i:04d}\t{rng.integers(20, 40)}\tm\tright\tyes\t{'M1,M2' if i % 2 else 'M2,M1'}\tyes\t2026-01-01T00:00:00+00:00\n"
+        for i in range(1, n_participants + 1)
+    ]
     (root / "participants.tsv").write_text(header + "".join(rows), encoding="utf-8")
     n = 0
     for i in range(1, n_participants + 1):
@@ -44,17 +47,37 @@ def write_tree(root: Path, n_participants: int, seed: int = 0) -> int:
                 p = np.column_stack([v * t, 5 * np.sin(t), np.zeros_like(t)]) + rng.normal(0, 0.2, (N_SAMPLES, 3))
                 valid = (rng.random(N_SAMPLES) > 0.02).astype(float)
                 p[valid == 0] = np.nan
-                body = "\n".join("\t".join("nan" if not np.isfinite(c) else f"{c:.6f}" for c in row) for row in np.column_stack([t, p, valid]))
+                body = "\n".join(
+                    "\t".join("nan" if not np.isfinite(c) else f"{c:.6f}" for c in row)
+                    for row in np.column_stack([t, p, valid])
+                )
                 (folder / f"demo-{k}.tsv").write_text("t_s\tx_mm\ty_mm\tz_mm\tvalid\n" + body + "\n", encoding="utf-8")
-                meta = {"format_version": 1, "modality": mod, "rate_hz": RATE_HZ, "frame": "base", "synthetic": True, "clean_stop": True,
-                        "source_device": "benchmark generator", "columns": ["t_s", "x_mm", "y_mm", "z_mm", "valid"], "n_rows": N_SAMPLES}
+                meta = {
+                    "format_version": 1,
+                    "modality": mod,
+                    "rate_hz": RATE_HZ,
+                    "frame": "base",
+                    "synthetic": True,
+                    "clean_stop": True,
+                    "source_device": "benchmark generator",
+                    "columns": ["t_s", "x_mm", "y_mm", "z_mm", "valid"],
+                    "n_rows": N_SAMPLES,
+                }
                 (folder / f"demo-{k}.json").write_text(json.dumps(meta), encoding="utf-8")
                 n += 1
             ratings = {s: int(5 * rng.integers(0, 21)) for s in SUBSCALES}
             w = rng.multinomial(15, [1 / 6] * 6)
             weights = dict(zip(SUBSCALES, map(int, w)))
-            tlx = {"format_version": 1, "modality": mod, "variant": "weighted", "ratings": ratings, "weights": weights,
-                   "raw": sum(ratings.values()) / 6, "weighted": sum(weights[s] * ratings[s] for s in SUBSCALES) / 15, "synthetic": True}
+            tlx = {
+                "format_version": 1,
+                "modality": mod,
+                "variant": "weighted",
+                "ratings": ratings,
+                "weights": weights,
+                "raw": sum(ratings.values()) / 6,
+                "weighted": sum(weights[s] * ratings[s] for s in SUBSCALES) / 15,
+                "synthetic": True,
+            }
             (folder / "tlx.json").write_text(json.dumps(tlx), encoding="utf-8")
     return n
 
@@ -81,8 +104,12 @@ def main(quick: bool = False) -> None:
     from analysis.results import compute_results
 
     sizes = (10, 30, 100) if quick else (10, 100, 1000)
-    print(f"study report: {N_DEMOS} demos x 2 modalities x {N_SAMPLES} samples per participant, bootstrap 2000; seconds (best of 3 up to 100 participants)")
-    print(f"{'participants':>12} {'demos':>6} {'read+metrics':>13} {'pandas peer':>12} {'statistics':>11} {'full report':>12} {'ms/participant':>15}")
+    print(
+        f"study report: {N_DEMOS} demos x 2 modalities x {N_SAMPLES} samples per participant, bootstrap 2000; seconds (best of 3 up to 100 participants)"
+    )
+    print(
+        f"{'participants':>12} {'demos':>6} {'read+metrics':>13} {'pandas peer':>12} {'statistics':>11} {'full report':>12} {'ms/participant':>15}"
+    )
     per = []
     with tempfile.TemporaryDirectory(prefix="bench-report-") as tmp:
         warm = Path(tmp) / "warm-up" / "participants"  # imports, font cache: not part of any row
@@ -105,11 +132,15 @@ def main(quick: bool = False) -> None:
                 build_report(root, root.parent / "report", figures=True)
                 t_full = min(t_full, time.perf_counter() - t0)
             per.append(t_full / n)
-            print(f"{n:>12d} {n_demos:>6d} {t_load:>13.2f} {t_peer:>12.2f} {t_stats:>11.2f} {t_full:>12.2f} {1000 * t_full / n:>15.1f}")
+            print(
+                f"{n:>12d} {n_demos:>6d} {t_load:>13.2f} {t_peer:>12.2f} {t_stats:>11.2f} {t_full:>12.2f} {1000 * t_full / n:>15.1f}"
+            )
     totals = [p * s for p, s in zip(per, sizes)]
     for (n0, t0_), (n1, t1_) in zip(zip(sizes, totals), zip(sizes[1:], totals[1:])):
         print(f"marginal cost {n0} -> {n1} participants: {1000 * (t1_ - t0_) / (n1 - n0):.1f} ms per participant")
-    print("linear growth shows as a steady marginal cost; the fixed cost (figures, HTML, model set-up) dominates small studies")
+    print(
+        "linear growth shows as a steady marginal cost; the fixed cost (figures, HTML, model set-up) dominates small studies"
+    )
 
 
 if __name__ == "__main__":

@@ -84,11 +84,17 @@ class PyBulletStep:
         R = np.array(pb.getMatrixFromQuaternion(tip_state[1])).reshape(3, 3)
         wR = np.array(pb.getMatrixFromQuaternion(wrist_state[1])).reshape(3, 3)
         wrist = np.array(wrist_state[0]) - wR @ self.wrist_com
-        J = np.array(pb.calculateJacobian(b, TIP_LINK, [0.0, 0.0, 0.0], ql, self.zeros, self.zeros, physicsClientId=c)[0])
-        Jw = np.array(pb.calculateJacobian(b, self.wrist_link, [0.0, 0.0, 0.0], ql, self.zeros, self.zeros, physicsClientId=c)[0])
+        J = np.array(
+            pb.calculateJacobian(b, TIP_LINK, [0.0, 0.0, 0.0], ql, self.zeros, self.zeros, physicsClientId=c)[0]
+        )
+        Jw = np.array(
+            pb.calculateJacobian(b, self.wrist_link, [0.0, 0.0, 0.0], ql, self.zeros, self.zeros, physicsClientId=c)[0]
+        )
         return tip, wrist, R[:, 2], J, Jw
 
-    def step(self, q: np.ndarray, xd: np.ndarray, vd: np.ndarray, rcm: np.ndarray, settings: ControllerSettings) -> np.ndarray:
+    def step(
+        self, q: np.ndarray, xd: np.ndarray, vd: np.ndarray, rcm: np.ndarray, settings: ControllerSettings
+    ) -> np.ndarray:
         tip, wrist, axis, J, Jw = self.kinematics(q)
         qd, *_ = control_command(
             J, Jw, tip, wrist, axis, xd, vd, rcm, self.robot.wrist_to_tip_m, self.robot.velocity_limits_rad_s, settings
@@ -124,8 +130,16 @@ def bench_step(proto, robot: LWR4, n: int, tmp: Path) -> list[tuple[str, str, st
         peer.close()
     fk = _time_us(lambda: chain_state(q, robot.tool_length_m), n)
     return [
-        ("controller step, numpy (FK + J, J_w + DLS + null space)", f"{ours:.1f} us", f"<= {STEP_TARGET_US:.0f} us: {'PASS' if ours <= STEP_TARGET_US else 'FAIL'}"),
-        ("same step, pybullet calculateJacobian + getLinkState", f"{theirs:.1f} us", f"pybullet / numpy = {theirs / ours:.2f}"),
+        (
+            "controller step, numpy (FK + J, J_w + DLS + null space)",
+            f"{ours:.1f} us",
+            f"<= {STEP_TARGET_US:.0f} us: {'PASS' if ours <= STEP_TARGET_US else 'FAIL'}",
+        ),
+        (
+            "same step, pybullet calculateJacobian + getLinkState",
+            f"{theirs:.1f} us",
+            f"pybullet / numpy = {theirs / ours:.2f}",
+        ),
         ("  commands agree (max |qd_numpy - qd_pybullet|)", f"{worst:.1e} rad/s", "50 configurations"),
         ("  kinematics only: numpy FK + both Jacobians", f"{kin_ours:.1f} us", f"pybullet: {kin_theirs:.1f} us"),
         ("  one-pass forward kinematics alone", f"{fk:.1f} us", ""),
@@ -154,9 +168,16 @@ def bench_ik(proto, robot: LWR4, quick: bool) -> list[tuple[str, str, str]]:
         solve_rcm_ik(x, rcm, np.zeros(7), robot)
     cold_ms = (time.perf_counter() - t0) / 4 * 1e3
     return [
-        (f"RCM solve, warm start, 60 Hz along the contour ({len(frames)} frames)", f"p50 {np.median(us):.0f} us, p99 {np.percentile(us, 99):.0f} us, max {us.max():.0f} us",
-         f"{feasible}/{len(frames)} feasible, {np.mean(iters):.1f} iterations avg, max {max(iters)}"),
-        ("RCM solve, cold start from q = 0 (singular)", f"{cold_ms:.1f} ms", f"{sum(r.feasible for r in cold)}/4 feasible (geometric seed)"),
+        (
+            f"RCM solve, warm start, 60 Hz along the contour ({len(frames)} frames)",
+            f"p50 {np.median(us):.0f} us, p99 {np.percentile(us, 99):.0f} us, max {us.max():.0f} us",
+            f"{feasible}/{len(frames)} feasible, {np.mean(iters):.1f} iterations avg, max {max(iters)}",
+        ),
+        (
+            "RCM solve, cold start from q = 0 (singular)",
+            f"{cold_ms:.1f} ms",
+            f"{sum(r.feasible for r in cold)}/4 feasible (geometric seed)",
+        ),
     ]
 
 
@@ -170,8 +191,14 @@ def bench_reproduction(proto, robot: LWR4, quick: bool) -> tuple[list[tuple[str,
             if quick and secondary == "paper":
                 continue
             t0 = time.perf_counter()
-            run = reproduce(t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot,
-                            settings=ControllerSettings(secondary=secondary))
+            run = reproduce(
+                t,
+                X,
+                proto.rcm.point_mm,
+                np.radians(proto.robot.home_deg),
+                robot=robot,
+                settings=ControllerSettings(secondary=secondary),
+            )
             wall = time.perf_counter() - t0
             ok = run.e_tra_max_mm <= E_TRA_TARGET_MM and run.e_rcm_max_mm <= E_RCM_TARGET_MM
             ok &= run.max_velocity_ratio(robot) <= 1.0 and not run.limit_events
@@ -187,8 +214,14 @@ def bench_reproduction(proto, robot: LWR4, quick: bool) -> tuple[list[tuple[str,
                 run_keep = run
     # sensitivity: an arm that follows the command 1 cycle late through a 5 ms servo lag (assumed values)
     t, X = contour_trajectory(proto, 10.0)
-    lag = reproduce(t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot,
-                    settings=ControllerSettings(execution_delay_cycles=1, servo_time_constant_s=0.005))
+    lag = reproduce(
+        t,
+        X,
+        proto.rcm.point_mm,
+        np.radians(proto.robot.home_deg),
+        robot=robot,
+        settings=ControllerSettings(execution_delay_cycles=1, servo_time_constant_s=0.005),
+    )
     rows.append(
         (
             "contour at 10 mm/s, arm 1 cycle late + 5 ms servo lag (assumed)",
@@ -196,7 +229,9 @@ def bench_reproduction(proto, robot: LWR4, quick: bool) -> tuple[list[tuple[str,
             "the command is integrated open loop (FRI joint-position mode)",
         )
     )
-    rows.append(("paper's real robot (Fig. 8c)", "e_tra max 0.4 mm, e_rcm max 4.5 mm", "targets in simulation: 0.1 / 0.5 mm"))
+    rows.append(
+        ("paper's real robot (Fig. 8c)", "e_tra max 0.4 mm, e_rcm max 4.5 mm", "targets in simulation: 0.1 / 0.5 mm")
+    )
     return rows, run_keep
 
 
@@ -211,9 +246,16 @@ def bench_replay(proto, run, tmp: Path) -> list[tuple[str, str, str]]:
         render_replay(run, geometry, tmp / "replay.gif", fps=8.0, max_frames=24, scene=scene)
         per_frame = (time.perf_counter() - t0) / 24 * 1e3
     return [
-        (f"replay check every 10 ms ({rep.n_checked} samples of a {rep.duration_s:.1f} s run)", f"{cpu_factor:.0f}x real time (CPU), {rep.realtime_factor:.0f}x (wall)",
-         f">= {REALTIME_TARGET:.0f}x: {'PASS' if cpu_factor >= REALTIME_TARGET else 'FAIL'}; {'ok' if rep.ok else 'PROBLEMS'}, FK dev {rep.fk_max_deviation_mm:.1e} mm"),
-        (f"replay check every 1 ms ({rep1.n_checked} samples)", f"{rep1.realtime_factor:.0f}x real time", f"{'ok' if rep1.ok else 'PROBLEMS'}"),
+        (
+            f"replay check every 10 ms ({rep.n_checked} samples of a {rep.duration_s:.1f} s run)",
+            f"{cpu_factor:.0f}x real time (CPU), {rep.realtime_factor:.0f}x (wall)",
+            f">= {REALTIME_TARGET:.0f}x: {'PASS' if cpu_factor >= REALTIME_TARGET else 'FAIL'}; {'ok' if rep.ok else 'PROBLEMS'}, FK dev {rep.fk_max_deviation_mm:.1e} mm",
+        ),
+        (
+            f"replay check every 1 ms ({rep1.n_checked} samples)",
+            f"{rep1.realtime_factor:.0f}x real time",
+            f"{'ok' if rep1.ok else 'PROBLEMS'}",
+        ),
         ("GIF frame (TinyRenderer 320x240)", f"{per_frame:.1f} ms/frame", "offscreen, no GPU"),
     ]
 

@@ -50,8 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from study.devices.polaris import PolarisConfig, PolarisTracker
-from study.recording import Clock, Pipeline, PoseRows
 from study.protocol import load_protocol
+from study.recording import Clock, Pipeline, PoseRows
 from study.sim.capi import ScenarioConfig, start_simulator
 
 RATE_HZ = 60.0
@@ -110,13 +110,19 @@ def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str,
     with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
         tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE_HZ))
         with _ConsoleLoad() if load else _NoLoad() as worker:
-            summary = Pipeline(tracker, PoseRows(None), clock=Clock.WALL).record(folder / f"demo-in-process-{load}.tsv",
-                                                                               duration_s=seconds)
+            summary = Pipeline(tracker, PoseRows(None), clock=Clock.WALL).record(
+                folder / f"demo-in-process-{load}.tsv", duration_s=seconds
+            )
         frames = np.asarray(summary.frame_numbers)
         measured = np.array([sim.frame_time_s(int(k)) for k in frames])
     recv = (np.asarray(summary.written_s) - np.asarray(summary.host_time_s)) * 1e3
-    return _row(frames, np.asarray(summary.written_s) - measured, recv_p50=float(np.percentile(recv, 50)),
-                recv_p99=float(np.percentile(recv, 99)), load_ticks=worker.ticks)
+    return _row(
+        frames,
+        np.asarray(summary.written_s) - measured,
+        recv_p50=float(np.percentile(recv, 50)),
+        recv_p99=float(np.percentile(recv, 99)),
+        load_ticks=worker.ticks,
+    )
 
 
 def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[str, float]:
@@ -133,15 +139,24 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
     protocol = load_protocol()
     roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
     path = folder / f"demo-capture-process-{realtime}.tsv"
-    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim, HeadsetServer(0).start() as server:
+    with (
+        start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim,
+        HeadsetServer(0).start() as server,
+    ):
         hologram = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
         config = PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE_HZ, model="polaris_vega")
         spec = PipelineSpec(config, ArStageSpec(protocol, rig_calibration(rig_for_model("vega"))), clock=Clock.WALL)
         try:
             with _ConsoleLoad() as worker:
-                result = record(spec, path, {"modality": "M2", "synthetic": True}, placement=Placement.CHILD,
-                                scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL, duration_s=seconds,
-                                publish=server.publish)
+                result = record(
+                    spec,
+                    path,
+                    {"modality": "M2", "synthetic": True},
+                    placement=Placement.CHILD,
+                    scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL,
+                    duration_s=seconds,
+                    publish=server.publish,
+                )
         finally:
             hologram.stop()
         if result.error is not None:
@@ -151,11 +166,20 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
         published = server.stats().frames_published
     # one count of what was written: the file's rows are the capture process's per-row report
     if not np.array_equal(frames, np.asarray(result.frame_numbers)):
-        raise RuntimeError(f"{path}: the file has {len(frames)} rows, the capture process reported {len(result.frame_numbers)}")
+        raise RuntimeError(
+            f"{path}: the file has {len(frames)} rows, the capture process reported {len(result.frame_numbers)}"
+        )
     written = np.asarray(result.written_s)
     recv = (written - np.asarray(result.host_time_s)) * 1e3
-    return _row(frames, written - measured, recv_p50=float(np.percentile(recv, 50)), recv_p99=float(np.percentile(recv, 99)),
-                load_ticks=worker.ticks, published=published, fifo=result.stats["scheduling"] == "SCHED_FIFO")
+    return _row(
+        frames,
+        written - measured,
+        recv_p50=float(np.percentile(recv, 50)),
+        recv_p99=float(np.percentile(recv, 99)),
+        load_ticks=worker.ticks,
+        published=published,
+        fifo=result.stats["scheduling"] == "SCHED_FIFO",
+    )
 
 
 def _row(frames: np.ndarray, to_disk_s: np.ndarray, **extra: float) -> dict[str, float]:
@@ -188,8 +212,15 @@ def _peer(seconds: float, folder: Path) -> dict[str, float]:
         saved = os.dup(1)
         os.dup2(devnull, 1)  # the client's ping prints to stdout
         try:
-            tracker = NDITracker({"tracker type": "vega", "ip address": "127.0.0.1", "port": sim.port,
-                                  "romfiles": roms, "use quaternions": True})
+            tracker = NDITracker(
+                {
+                    "tracker type": "vega",
+                    "ip address": "127.0.0.1",
+                    "port": sim.port,
+                    "romfiles": roms,
+                    "use quaternions": True,
+                }
+            )
         finally:
             os.dup2(saved, 1)
             os.close(saved)
@@ -197,7 +228,11 @@ def _peer(seconds: float, folder: Path) -> dict[str, float]:
         tracker.start_tracking()
         seen: list[int] = []
         written: list[float] = []
-        with contextlib.redirect_stdout(io.StringIO()), open(folder / "demo-peer.tsv", "w", newline="") as f, _ConsoleLoad():
+        with (
+            contextlib.redirect_stdout(io.StringIO()),
+            open(folder / "demo-peer.tsv", "w", newline="") as f,
+            _ConsoleLoad(),
+        ):
             w = csv.writer(f, delimiter="\t")
             t_end = time.monotonic() + seconds
             last = None
@@ -231,24 +266,34 @@ def main(quick: bool = False) -> None:
     print(header)
     print("-" * len(header))
     fifo = "SCHED_FIFO" if ours["fifo"] else "FIFO refused: normal"
-    for name, s, r in ((f"study: live loop in its own process, {fifo}", seconds, ours),
-                       ("  the same under normal scheduling", short, normal),
-                       ("  tracker recorder in the console's process", short, same),
-                       ("  the same without the console load", short, quiet),
-                       ("peer: NDITracker.get_frame loop + csv, loaded", short, peer)):
-        print(f"{name:<50} {s:>5.0f} {r['rows']:>6d} {r['lost']:>5d} {r['disk_p50']:>8.2f}m {r['disk_p99']:>8.2f}m "
-              f"{r['disk_max']:>8.2f}m {r['recv_p99']:>8.2f}m")
+    for name, s, r in (
+        (f"study: live loop in its own process, {fifo}", seconds, ours),
+        ("  the same under normal scheduling", short, normal),
+        ("  tracker recorder in the console's process", short, same),
+        ("  the same without the console load", short, quiet),
+        ("peer: NDITracker.get_frame loop + csv, loaded", short, peer),
+    ):
+        print(
+            f"{name:<50} {s:>5.0f} {r['rows']:>6d} {r['lost']:>5d} {r['disk_p50']:>8.2f}m {r['disk_p99']:>8.2f}m "
+            f"{r['disk_max']:>8.2f}m {r['recv_p99']:>8.2f}m"
+        )
     print("disk = camera measurement -> row flushed (ms); recv = reply received -> row flushed (ms)")
-    print(f"the capture process's frames published to the headset server here: {ours['published']} "
-          f"(newest-first; the console load ran {ours['load_ticks']} ticks)")
+    print(
+        f"the capture process's frames published to the headset server here: {ours['published']} "
+        f"(newest-first; the console load ran {ours['load_ticks']} ticks)"
+    )
     verdict = "met" if ours["lost"] == 0 else "NOT met"
-    print(f"target: zero frames lost over {seconds:.0f} s as the console runs it -> {verdict} ({ours['lost']} lost of {ours['expected']})")
+    print(
+        f"target: zero frames lost over {seconds:.0f} s as the console runs it -> {verdict} ({ours['lost']} lost of {ours['expected']})"
+    )
     for what, r in (("own process, real-time", ours), ("own process, normal scheduling", normal)):
         if r["gaps"]:
             where = ", ".join(f"{n} at {t:.1f} s" for t, n in r["gaps"][:20])
             print(f"frames lost ({what}): {where}{' ...' if len(r['gaps']) > 20 else ''}")
     load1, _, _ = os.getloadavg()
-    print(f"machine load average during the run: {load1:.1f} on {os.cpu_count()} CPUs (other processes compete for the cores)")
+    print(
+        f"machine load average during the run: {load1:.1f} on {os.cpu_count()} CPUs (other processes compete for the cores)"
+    )
 
 
 if __name__ == "__main__":

@@ -238,9 +238,7 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def random_transforms(
-    n: int, rng: np.random.Generator, *, translation_scale: float = 100.0
-) -> np.ndarray:
+def random_transforms(n: int, rng: np.random.Generator, *, translation_scale: float = 100.0) -> np.ndarray:
     """``n`` uniformly random rotations with normal translations (std ``translation_scale``), (n, 4, 4)."""
     out = np.zeros((n, 4, 4))
     out[:, :3, :3] = Rotation.random(n, random_state=rng).as_matrix()

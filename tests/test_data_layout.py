@@ -28,8 +28,15 @@ COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz", "valid", "fram
 def _rows(n=50, seed=0):
     rng = np.random.default_rng(seed)
     rows = np.column_stack(
-        [np.arange(n) * 0.05, rng.normal(-334, 10, n), rng.normal(523, 10, n), rng.normal(104, 2, n),
-         rng.normal(size=(n, 4)), np.ones(n), np.arange(n) + 1000]
+        [
+            np.arange(n) * 0.05,
+            rng.normal(-334, 10, n),
+            rng.normal(523, 10, n),
+            rng.normal(104, 2, n),
+            rng.normal(size=(n, 4)),
+            np.ones(n),
+            np.arange(n) + 1000,
+        ]
     )
     rows[7, 1:4] = np.nan
     rows[7, 8] = 0
@@ -97,7 +104,11 @@ def test_corrupt_cell_names_file_line_and_column(tmp_path):
 
 @pytest.mark.parametrize(
     ("header", "message"),
-    [("", "missing header"), ("t_s\tx_mm\ty_mm", "missing the required column"), ("t_s\tx_mm\ty_mm\tz_mm\tx_mm", "repeats the column")],
+    [
+        ("", "missing header"),
+        ("t_s\tx_mm\ty_mm", "missing the required column"),
+        ("t_s\tx_mm\ty_mm\tz_mm\tx_mm", "repeats the column"),
+    ],
 )
 def test_bad_header(tmp_path, header, message):
     path = tmp_path / "demo-1.tsv"
@@ -122,7 +133,13 @@ def test_participants_round_trip(tmp_path):
     write_participants(tmp_path, people)
     assert read_participants(tmp_path) == people
     assert (tmp_path / "participants.tsv").read_text().splitlines()[0].split("\t")[:6] == [
-        "participant_id", "age", "sex", "handedness", "consent", "modality_order"]
+        "participant_id",
+        "age",
+        "sex",
+        "handedness",
+        "consent",
+        "modality_order",
+    ]
 
 
 @pytest.mark.parametrize("pid", ["Jane Doe", "01", "sub-", "sub-0 1"])
@@ -165,13 +182,28 @@ def test_sidecar_round_trip_keeps_keys_values_and_order(tmp_path):
     from study.data import DemoSidecar, read_sidecar
 
     path = tmp_path / "M2" / "demo-3.tsv"
-    meta = {"participant_id": "sub-01", "modality": "M2", "repetition": 2, "synthetic": True, "source_device": "polaris_vicra (sim)",
-            "rate_hz": 20, "frame": "base", "calibration": "sub-01/calibration.json", "point": "tip", "simulation": {"seed": 4}}
+    meta = {
+        "participant_id": "sub-01",
+        "modality": "M2",
+        "repetition": 2,
+        "synthetic": True,
+        "source_device": "polaris_vicra (sim)",
+        "rate_hz": 20,
+        "frame": "base",
+        "calibration": "sub-01/calibration.json",
+        "point": "tip",
+        "simulation": {"seed": 4},
+    }
     w = DemoWriter(path, COLUMNS[:4] + ("valid",), meta)
     opened = read_json(sidecar_path(path))
     # the keys the writer has always written, in the order it has always written them
     assert list(opened) == ["format_version", *meta, "columns", "start_time_utc", "clean_stop", "n_rows", "n_invalid"]
-    assert opened["n_rows"] is None and opened["n_invalid"] is None and opened["rate_hz"] == 20 and isinstance(opened["rate_hz"], int)
+    assert (
+        opened["n_rows"] is None
+        and opened["n_invalid"] is None
+        and opened["rate_hz"] == 20
+        and isinstance(opened["rate_hz"], int)
+    )
     side = read_sidecar(path)
     assert side.to_json() == opened and list(side.to_json()) == list(opened)
     assert (side.clean_stop, side.n_rows, side.modality, side.repetition, side.rate_hz) == (False, None, "M2", 2, 20)
@@ -184,10 +216,18 @@ def test_sidecar_round_trip_keeps_keys_values_and_order(tmp_path):
     assert list(on_disk) == list(opened) + ["stop_reason", "end_time_utc", "discarded"]
     back = read_sidecar(path)
     assert back.to_json() == on_disk and list(back.to_json()) == list(on_disk)
-    assert (back.clean_stop, back.n_rows, back.n_invalid, back.stop_reason, back.discarded) == (True, 2, 1, "stopped", True)
+    assert (back.clean_stop, back.n_rows, back.n_invalid, back.stop_reason, back.discarded) == (
+        True,
+        2,
+        1,
+        "stopped",
+        True,
+    )
     assert w.sidecar == back
     # a record built in code writes the documented keys that are set, in the documented order
-    made = DemoSidecar(format_version=1, columns=("t_s", "x_mm", "y_mm", "z_mm"), clean_stop=True, n_rows=0, modality="M1")
+    made = DemoSidecar(
+        format_version=1, columns=("t_s", "x_mm", "y_mm", "z_mm"), clean_stop=True, n_rows=0, modality="M1"
+    )
     assert list(made.to_json()) == ["format_version", "modality", "columns", "clean_stop", "n_rows"]
     assert DemoSidecar.from_json(made.to_json(), "x.json") == made
     table = read_demo(path)
@@ -203,7 +243,9 @@ def test_sidecar_missing_required_key_names_file_and_key(tmp_path, key):
     meta = read_json(sidecar_path(path))
     del meta[key]
     write_json_atomic(sidecar_path(path), meta)
-    with pytest.raises(DataFormatError, match=rf"demo-1\.json: key '{key}' is missing; it is required in format version 1"):
+    with pytest.raises(
+        DataFormatError, match=rf"demo-1\.json: key '{key}' is missing; it is required in format version 1"
+    ):
         read_sidecar(path)
     # read_demo keeps the rows and says what is wrong with the sidecar
     table = read_demo(path)
@@ -213,8 +255,14 @@ def test_sidecar_missing_required_key_names_file_and_key(tmp_path, key):
 
 @pytest.mark.parametrize(
     ("key", "value", "expected"),
-    [("rate_hz", "fast", "a number"), ("clean_stop", "yes", "true or false"), ("n_rows", 2.5, "a whole number"),
-     ("modality", 2, "a string"), ("columns", "t_s x_mm", "the list of column names"), ("format_version", 2, None)],
+    [
+        ("rate_hz", "fast", "a number"),
+        ("clean_stop", "yes", "true or false"),
+        ("n_rows", 2.5, "a whole number"),
+        ("modality", 2, "a string"),
+        ("columns", "t_s x_mm", "the list of column names"),
+        ("format_version", 2, None),
+    ],
 )
 def test_sidecar_wrong_type_names_file_and_key(tmp_path, key, value, expected):
     from study.data import read_sidecar
@@ -224,7 +272,11 @@ def test_sidecar_wrong_type_names_file_and_key(tmp_path, key, value, expected):
     meta = read_json(sidecar_path(path))
     meta[key] = value
     write_json_atomic(sidecar_path(path), meta)
-    match = r"demo-1\.json: format_version 2, this reader knows 1" if expected is None else rf"demo-1\.json: key '{key}' is .*, expected {expected}"
+    match = (
+        r"demo-1\.json: format_version 2, this reader knows 1"
+        if expected is None
+        else rf"demo-1\.json: key '{key}' is .*, expected {expected}"
+    )
     with pytest.raises(DataFormatError, match=match):
         read_sidecar(path)
 
@@ -259,7 +311,9 @@ def test_update_sidecar_keeps_the_other_keys_and_checks_the_change(tmp_path):
     after = update_sidecar(path, discarded=True, stop_reason="discarded: tremor")
     on_disk = read_json(sidecar_path(path))
     assert list(on_disk) == list(before) + ["discarded"] and on_disk["stop_reason"] == "discarded: tremor"
-    assert {k: v for k, v in on_disk.items() if k not in ("discarded", "stop_reason")} == {k: v for k, v in before.items() if k != "stop_reason"}
+    assert {k: v for k, v in on_disk.items() if k not in ("discarded", "stop_reason")} == {
+        k: v for k, v in before.items() if k != "stop_reason"
+    }
     assert after == read_sidecar(path) and after.discarded is True
     with pytest.raises(DataFormatError, match=r"demo-1\.json: key 'interrupted' is 'yes', expected true or false"):
         update_sidecar(path, interrupted="yes")

@@ -24,7 +24,10 @@ def test_matches_geometry_on_random_rotations():
         (np.diag([1.0, -1.0, -1.0]), (0.0, 1.0, 0.0, 0.0)),  # half turns: w = 0, the axis positive
         (np.diag([-1.0, 1.0, -1.0]), (0.0, 0.0, 1.0, 0.0)),
         (np.diag([-1.0, -1.0, 1.0]), (0.0, 0.0, 0.0, 1.0)),
-        (np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), (np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5))),  # +90 deg about z
+        (
+            np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+            (np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)),
+        ),  # +90 deg about z
     ],
 )
 def test_hand_computed_cases(R, expected):

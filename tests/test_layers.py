@@ -16,13 +16,21 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 LINT_IMPORTS = shutil.which("lint-imports", path=str(Path(sys.executable).parent)) or shutil.which("lint-imports")
 
-pytestmark = pytest.mark.skipif(LINT_IMPORTS is None, reason="import-linter is not installed (it is in the 'test' extra)")
+pytestmark = pytest.mark.skipif(
+    LINT_IMPORTS is None, reason="import-linter is not installed (it is in the 'test' extra)"
+)
 
 
 def _lint(tree: Path) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, PYTHONPATH=str(tree))  # the copy's packages before the installed ones
-    return subprocess.run([LINT_IMPORTS, "--config", str(tree / "pyproject.toml"), "--no-cache"], cwd=tree, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [LINT_IMPORTS, "--config", str(tree / "pyproject.toml"), "--no-cache"],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def _copy_tree(tmp_path: Path) -> Path:
@@ -34,8 +42,13 @@ def _copy_tree(tmp_path: Path) -> Path:
 
 
 def test_the_import_contracts_hold():
-    out = subprocess.run([LINT_IMPORTS, "--config", str(ROOT / "pyproject.toml"), "--no-cache"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=300)
+    out = subprocess.run(
+        [LINT_IMPORTS, "--config", str(ROOT / "pyproject.toml"), "--no-cache"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "0 broken" in out.stdout
 
@@ -45,7 +58,11 @@ def test_the_import_contracts_hold():
     [
         ("study/ar/stage.py", "from study.sim.rig import SimulatedRig", "study.ar.stage -> study.sim.rig"),
         ("study/session/lab.py", "import study.sim.study", "study.session.lab -> study.sim.study"),
-        ("study/devices/polaris.py", "from study.recording import Pipeline", "study.devices.polaris -> study.recording"),
+        (
+            "study/devices/polaris.py",
+            "from study.recording import Pipeline",
+            "study.devices.polaris -> study.recording",
+        ),
         ("study/robot/kinematics.py", "import PySide6", "study.robot.kinematics -> PySide6"),
         ("study/learning/gmm.py", "import socket", "study.learning.gmm -> socket"),
     ],

@@ -54,16 +54,25 @@ def _replace(old, new):
         ("this is = = not toml", "not valid TOML"),
         (_replace("format_version = 1", "format_version = 7"), "key 'format_version'"),
         (_replace('tlx = "weighted"', 'tlx = "heavy"'), r"key 'study.tlx': expected one of raw, weighted"),
-        (_replace("repetitions = 6", "repetitions = 0"), r"key 'modalities\[0\].repetitions': expected an integer >= 1"),
+        (
+            _replace("repetitions = 6", "repetitions = 0"),
+            r"key 'modalities\[0\].repetitions': expected an integer >= 1",
+        ),
         (_replace("repetitions = 6", 'repetitions = "six"'), r"modalities\[0\].repetitions"),
         (_replace('devices = ["robot"]', 'devices = ["joystick"]'), r"modalities\[0\].devices"),
         (_replace('id = "M2"', 'id = "M1"'), "unique"),
-        (_replace("point_mm = [-334.3, 523.5, 224.8]", "point_mm = [-334.3, 523.5]"), r"key 'rcm.point_mm': expected a list of 3 numbers"),
+        (
+            _replace("point_mm = [-334.3, 523.5, 224.8]", "point_mm = [-334.3, 523.5]"),
+            r"key 'rcm.point_mm': expected a list of 3 numbers",
+        ),
         (_replace("insertion_depth_mm = [20.0, 220.0]", "insertion_depth_mm = [220.0, 20.0]"), "min < max"),
         (_replace("    [-349.2, 545.0, 102.1],", "    [-349.2, 545.0],"), r"key 'contour.points_mm\[1\]'"),
         (_replace("fri_cycle_ms = 1.0", "fri_cycle_ms = 0.1"), "between 1 and 100 ms"),
         (_replace('type = "polaris_vicra"', 'type = "optitrack"'), r"key 'tracker.type'"),
-        (_replace("shaft_length_mm = 300.0", "shaft_length_mm = -3"), r"key 'tool.shaft_length_mm': expected a positive number"),
+        (
+            _replace("shaft_length_mm = 300.0", "shaft_length_mm = -3"),
+            r"key 'tool.shaft_length_mm': expected a positive number",
+        ),
         (_replace("port = 8765", "port = 99999"), r"key 'tracker.port'"),
         (re.sub(r"\[headset\][^\[]*", "", GOOD), r"key 'headset' is missing: expected a table"),
         (_replace("hand_eye_poses = 50\n", ""), r"key 'calibration.hand_eye_poses' is missing"),
@@ -83,13 +92,17 @@ def test_missing_file(tmp_path):
 
 def test_cli_check_reports_error_without_traceback(tmp_path):
     path = _write(tmp_path, _replace("repetitions = 6", "repetitions = -1"))
-    proc = subprocess.run([sys.executable, "-m", "study", "protocol", "check", str(path)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "study", "protocol", "check", str(path)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2
     assert "modalities[0].repetitions" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
 def test_cli_check_good_file():
-    proc = subprocess.run([sys.executable, "-m", "study", "protocol", "check"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "study", "protocol", "check"], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0, proc.stderr
     assert "valid protocol 'tumor_resection'" in proc.stdout

@@ -6,7 +6,14 @@ recording pipeline (:mod:`study.recording`); the M2 recording's columns.
 """
 
 from study.ar.feasibility import ArFrame, FeasibilityLimits, RcmEvaluator, probe_shaft_rcm_distance_mm
-from study.ar.messages import DEVICE_NAMES, HeadsetFrames, build_messages, pack_messages, parse_state, scene_transforms_mm
+from study.ar.messages import (
+    DEVICE_NAMES,
+    HeadsetFrames,
+    build_messages,
+    pack_messages,
+    parse_state,
+    scene_transforms_mm,
+)
 from study.ar.server import HeadsetServer
 from study.ar.stage import M2_COLUMNS, ArCalibration, ArStage, ArStageSpec, feasibility_summary
 from study.ar.stream import ArStream

@@ -217,8 +217,19 @@ class RcmEvaluator:
         nan3 = np.full(3, np.nan)
         if stylus2tracker_mm is None:
             return ArFrame(
-                frame_number, host_time_s, False, np.full((4, 4), np.nan), nan3, self.q_prev.copy(),
-                PROBE_MISSING, np.nan, np.nan, np.nan, np.nan, 0.0, quality,
+                frame_number,
+                host_time_s,
+                False,
+                np.full((4, 4), np.nan),
+                nan3,
+                self.q_prev.copy(),
+                PROBE_MISSING,
+                np.nan,
+                np.nan,
+                np.nan,
+                np.nan,
+                0.0,
+                quality,
             )
         stylus2tracker = np.asarray(stylus2tracker_mm, dtype=float)
         stylus2base = self.tracker2base @ stylus2tracker

@@ -205,7 +205,14 @@ class HologramClient:
         If nothing arrived for this long, drop the connection and connect again.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 18944, scene: HologramScene | None = None, *, reconnect_after_s: float = 1.5) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 18944,
+        scene: HologramScene | None = None,
+        *,
+        reconnect_after_s: float = 1.5,
+    ) -> None:
         self.host = host
         self.port = int(port)
         self.scene = scene if scene is not None else HologramScene()

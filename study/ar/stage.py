@@ -96,7 +96,9 @@ class ArCalibration:
         missing = [name for name, value in steps.items() if value is None]
         if missing:
             todo = ", ".join(f"`study calibrate {m}`" for m in missing)
-            raise StudyError(f"{path}: the live AR stream needs the pivot, hand-eye and headset calibrations; run {todo} first")
+            raise StudyError(
+                f"{path}: the live AR stream needs the pivot, hand-eye and headset calibrations; run {todo} first"
+            )
         return cls(cal.tracker2base, cal.tip_in_stylus_mm, cal.tracker2headset, str(path))  # type: ignore[arg-type]
 
 
@@ -133,8 +135,16 @@ class ArStage:
 
     columns = M2_COLUMNS[1:]
 
-    def __init__(self, evaluator: RcmEvaluator, frames: HeadsetFrames, publish: Callable[[bytes], Any] | None = None, *,
-                 units: str = "m", on_frame: Callable[[ArFrame], None] | None = None, keep_latency: bool = False) -> None:
+    def __init__(
+        self,
+        evaluator: RcmEvaluator,
+        frames: HeadsetFrames,
+        publish: Callable[[bytes], Any] | None = None,
+        *,
+        units: str = "m",
+        on_frame: Callable[[ArFrame], None] | None = None,
+        keep_latency: bool = False,
+    ) -> None:
         if units not in ("m", "mm"):
             raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
         self.evaluator = evaluator
@@ -155,7 +165,9 @@ class ArStage:
         newest = batch[-1]
         frame = self.evaluator.evaluate(
             newest.pose_mm if newest.ok else None,
-            frame_number=newest.frame_number, host_time_s=newest.host_time_s, quality=newest.quality,
+            frame_number=newest.frame_number,
+            host_time_s=newest.host_time_s,
+            quality=newest.quality,
         )
         self.stats.frames_solved += 1
         self.stats.frames_feasible += bool(frame.feasible)
@@ -173,23 +185,79 @@ class ArStage:
 
     def _row(self, f: ArFrame) -> Row:
         if not f.probe_visible:
-            return Row((*(math.nan,) * 3, False, int(f.frame_number), *_NAN4, *_NAN7, f.feasible,
-                        math.nan, math.nan, math.nan, f.host_time_s, f.quality), f.status)
+            return Row(
+                (
+                    *(math.nan,) * 3,
+                    False,
+                    int(f.frame_number),
+                    *_NAN4,
+                    *_NAN7,
+                    f.feasible,
+                    math.nan,
+                    math.nan,
+                    math.nan,
+                    f.host_time_s,
+                    f.quality,
+                ),
+                f.status,
+            )
         q_wxyz = quaternion_from_matrix(f.stylus2base_mm[:3, :3])
-        return Row((*f.tip_in_base_mm, True, int(f.frame_number), *q_wxyz, *f.q_rad, f.feasible,
-                    f.tip_error_mm, f.rcm_error_mm, f.probe_rcm_distance_mm, f.host_time_s, f.quality), f.status)
+        return Row(
+            (
+                *f.tip_in_base_mm,
+                True,
+                int(f.frame_number),
+                *q_wxyz,
+                *f.q_rad,
+                f.feasible,
+                f.tip_error_mm,
+                f.rcm_error_mm,
+                f.probe_rcm_distance_mm,
+                f.host_time_s,
+                f.quality,
+            ),
+            f.status,
+        )
 
     def _unsolved_row(self, f: PoseFrame) -> Row:
         """A frame the stage had no time to solve: its position (eq. (1)), no verdict."""
         if not f.ok:
-            return Row((*(math.nan,) * 3, False, int(f.frame_number), *_NAN4, *_NAN7, math.nan,
-                        math.nan, math.nan, math.nan, f.host_time_s, math.nan), NOT_EVALUATED)
+            return Row(
+                (
+                    *(math.nan,) * 3,
+                    False,
+                    int(f.frame_number),
+                    *_NAN4,
+                    *_NAN7,
+                    math.nan,
+                    math.nan,
+                    math.nan,
+                    math.nan,
+                    f.host_time_s,
+                    math.nan,
+                ),
+                NOT_EVALUATED,
+            )
         ev = self.evaluator
         s2b = ev.tracker2base @ np.asarray(f.pose_mm, dtype=float)
         tip = (s2b @ np.append(ev.tip_in_stylus_mm, 1.0))[:3]
         q_wxyz = quaternion_from_matrix(s2b[:3, :3])
-        return Row((*tip, True, int(f.frame_number), *q_wxyz, *_NAN7, math.nan, math.nan, math.nan, math.nan,
-                    f.host_time_s, f.quality), NOT_EVALUATED)
+        return Row(
+            (
+                *tip,
+                True,
+                int(f.frame_number),
+                *q_wxyz,
+                *_NAN7,
+                math.nan,
+                math.nan,
+                math.nan,
+                math.nan,
+                f.host_time_s,
+                f.quality,
+            ),
+            NOT_EVALUATED,
+        )
 
     def sidecar(self, tags: Counter[str], capture: Mapping[str, Any]) -> dict[str, Any]:
         return {"feasibility": feasibility_summary(tags)}
@@ -208,10 +276,18 @@ class ArStageSpec:
     keep_latency: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
-    def build(self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[ArFrame], None] | None = None) -> ArStage:
+    def build(
+        self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[ArFrame], None] | None = None
+    ) -> ArStage:
         """The stage with the protocol's RCM, limits and headset units and this calibration."""
         proto, cal = self.protocol, self.calibration
         evaluator = RcmEvaluator(FeasibilityLimits.from_protocol(proto), cal.tracker2base, cal.tip_in_stylus_mm)
         frames = HeadsetFrames(cal.tracker2base, cal.tracker2headset, proto.rcm.point_mm)
-        return ArStage(evaluator, frames, publish, units=self.units or proto.headset.units, on_frame=on_frame,
-                       keep_latency=self.keep_latency)
+        return ArStage(
+            evaluator,
+            frames,
+            publish,
+            units=self.units or proto.headset.units,
+            on_frame=on_frame,
+            keep_latency=self.keep_latency,
+        )

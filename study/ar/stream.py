@@ -43,11 +43,24 @@ class ArStream:
     >>> stream.stop()
     """
 
-    def __init__(self, source: PoseSource, proto: Protocol, calibration: ArCalibration, *, port: int | None = None,
-                 bind_address: str | None = None, units: str | None = None, keep_latency: bool = False) -> None:
-        self.server = HeadsetServer(proto.headset.igtl_port if port is None else port, bind_address or proto.headset.bind_address)
+    def __init__(
+        self,
+        source: PoseSource,
+        proto: Protocol,
+        calibration: ArCalibration,
+        *,
+        port: int | None = None,
+        bind_address: str | None = None,
+        units: str | None = None,
+        keep_latency: bool = False,
+    ) -> None:
+        self.server = HeadsetServer(
+            proto.headset.igtl_port if port is None else port, bind_address or proto.headset.bind_address
+        )
         self.calibration = calibration
-        self.stage: ArStage = ArStageSpec(proto, calibration, units, keep_latency=keep_latency).build(self.server.publish)
+        self.stage: ArStage = ArStageSpec(proto, calibration, units, keep_latency=keep_latency).build(
+            self.server.publish
+        )
         self.pipeline = Pipeline(source, self.stage, clock=Clock.WALL)
 
     @property
@@ -72,8 +85,14 @@ class ArStream:
         """Close the recording :meth:`open_recording` opened (None if there was none)."""
         return self.pipeline.close_recording()
 
-    def record(self, path: str | Path, meta: Mapping[str, Any] | None = None, *, stop_event: threading.Event | None = None,
-               duration_s: float | None = None) -> RecordingResult:
+    def record(
+        self,
+        path: str | Path,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        stop_event: threading.Event | None = None,
+        duration_s: float | None = None,
+    ) -> RecordingResult:
         """Record one M2 demo while streaming, until ``stop_event`` or ``duration_s`` of tracker time."""
         full = {"modality": "M2", "calibration": self.calibration.source, **dict(meta or {})}
         return self.pipeline.record(path, full, stop_event=stop_event, duration_s=duration_s)

@@ -433,8 +433,13 @@ def eye_to_hand(
         rng = rng if rng is not None else np.random.default_rng(0)
         sample = min(max(MIN_HAND_EYE_POSES + 3, n // 6), 10)
         inliers = _ransac(
-            tcp, ref, threshold_mm=inlier_threshold_mm, iterations=ransac_iterations,
-            sample_size=sample, min_angle_deg=min_pair_angle_deg, rng=rng,
+            tcp,
+            ref,
+            threshold_mm=inlier_threshold_mm,
+            iterations=ransac_iterations,
+            sample_size=sample,
+            min_angle_deg=min_pair_angle_deg,
+            rng=rng,
         )
         if inliers.sum() < MIN_HAND_EYE_POSES:
             raise CalibrationError(

@@ -128,9 +128,7 @@ def register_points(p_in_a: np.ndarray, p_in_b: np.ndarray) -> RegistrationResul
     a2b[:3, :3] = R
     a2b[:3, 3] = cb - R @ ca
     residuals = np.linalg.norm(b - (a @ R.T + a2b[:3, 3]), axis=1)
-    return RegistrationResult(
-        a2b=a2b, fre_mm=float(np.sqrt(np.mean(residuals**2))), residuals_mm=residuals, p_in_a=a
-    )
+    return RegistrationResult(a2b=a2b, fre_mm=float(np.sqrt(np.mean(residuals**2))), residuals_mm=residuals, p_in_a=a)
 
 
 def expected_tre_mm(fiducials_mm: np.ndarray, target_mm: np.ndarray, *, fle_mm: float) -> float | np.ndarray:

@@ -64,7 +64,9 @@ def _numbers(obj: Mapping[str, Any], key: str, where: str) -> tuple[float, ...] 
     value = obj.get(key)
     if value is None:
         return None
-    if not isinstance(value, (list, tuple)) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+    if not isinstance(value, (list, tuple)) or any(
+        isinstance(v, bool) or not isinstance(v, (int, float)) for v in value
+    ):
         raise DataFormatError(f"{where}: key {key!r} is {value!r}, expected a list of numbers")
     return tuple(value)
 
@@ -109,8 +111,19 @@ class PivotSection:
     extra: Mapping[str, Any] = field(default_factory=dict, repr=False)
     key_order: tuple[str, ...] = field(default=(), repr=False)
 
-    KEYS = ("tip_in_stylus_mm", "pivot_in_tracker_mm", "rms_mm", "max_mm", "n_poses", "n_inliers", "rotation_spread_deg",
-            "accepted", "threshold_mm", "synthetic", "truth_error")
+    KEYS = (
+        "tip_in_stylus_mm",
+        "pivot_in_tracker_mm",
+        "rms_mm",
+        "max_mm",
+        "n_poses",
+        "n_inliers",
+        "rotation_spread_deg",
+        "accepted",
+        "threshold_mm",
+        "synthetic",
+        "truth_error",
+    )
 
     @classmethod
     def from_json(cls, data: Any, where: str) -> PivotSection:
@@ -230,8 +243,20 @@ class HandEyeSection:
     extra: Mapping[str, Any] = field(default_factory=dict, repr=False)
     key_order: tuple[str, ...] = field(default=(), repr=False)
 
-    KEYS = ("tracker2base", "ref2tcp", "method", "residual_rms_mm", "residual_max_mm", "validation", "n_poses", "n_inliers",
-            "accepted", "threshold_mm", "synthetic", "truth_error")
+    KEYS = (
+        "tracker2base",
+        "ref2tcp",
+        "method",
+        "residual_rms_mm",
+        "residual_max_mm",
+        "validation",
+        "n_poses",
+        "n_inliers",
+        "accepted",
+        "threshold_mm",
+        "synthetic",
+        "truth_error",
+    )
 
     @classmethod
     def from_json(cls, data: Any, where: str) -> HandEyeSection:
@@ -298,7 +323,17 @@ class HeadsetSection:
     extra: Mapping[str, Any] = field(default_factory=dict, repr=False)
     key_order: tuple[str, ...] = field(default=(), repr=False)
 
-    KEYS = ("tracker2headset", "fre_mm", "tre_mm", "tre_target_in_tracker_mm", "n_points", "accepted", "threshold_mm", "synthetic", "truth_error")
+    KEYS = (
+        "tracker2headset",
+        "fre_mm",
+        "tre_mm",
+        "tre_target_in_tracker_mm",
+        "n_points",
+        "accepted",
+        "threshold_mm",
+        "synthetic",
+        "truth_error",
+    )
 
     @classmethod
     def from_json(cls, data: Any, where: str) -> HeadsetSection:

@@ -111,19 +111,26 @@ def _resolve_calibration(args: argparse.Namespace, tracker_kind: str, model: str
 
     if args.calibration is not None:
         calibration = ArCalibration.from_file(args.calibration)
-        simulated = sorted(k for k, v in load_calibration(args.calibration).sections.items()
-                           if isinstance(v, dict) and v.get("synthetic") is True)
+        simulated = sorted(
+            k
+            for k, v in load_calibration(args.calibration).sections.items()
+            if isinstance(v, dict) and v.get("synthetic") is True
+        )
         if simulated:
-            print(f"{args.calibration}: the {', '.join(simulated)} section(s) come from the simulated rig (synthetic); "
-                  "a recording is marked synthetic")
+            print(
+                f"{args.calibration}: the {', '.join(simulated)} section(s) come from the simulated rig (synthetic); "
+                "a recording is marked synthetic"
+            )
         return calibration, bool(simulated)
     if not args.simulated and tracker_kind != "sim":
         raise StudyError(
             "no calibration: give --calibration FILE (the participant's calibration.json from `study calibrate`) "
             "or --simulated (the simulated rig's ground truth, e.g. with `study sim tracker`)"
         )
-    print(f"simulated calibration: the simulated rig's ground truth (Polaris {model.title()} placement); "
-          "a recording is marked synthetic")
+    print(
+        f"simulated calibration: the simulated rig's ground truth (Polaris {model.title()} placement); "
+        "a recording is marked synthetic"
+    )
     return rig_calibration(rig_for_model(model)), True
 
 
@@ -168,7 +175,8 @@ def _run_stream(args: argparse.Namespace) -> int:
             )
             if args.record is not None:
                 stream.open_recording(
-                    args.record, {"source_device": config.describe(), "synthetic": sim is not None or simulated_calibration}
+                    args.record,
+                    {"source_device": config.describe(), "synthetic": sim is not None or simulated_calibration},
                 )
                 print(f"recording to {args.record}")
             _report_until_done(stream, args.duration)

@@ -160,13 +160,19 @@ def _hand_eye(args: argparse.Namespace, proto: Protocol, rng: np.random.Generato
 
     def simulate() -> dict[str, np.ndarray]:
         d = simulate_hand_eye(
-            rng, rig, n_poses=cal.hand_eye_poses, n_validation=cal.validation_positions,
-            workspace_mm=cal.workspace_mm, noise_rms_mm=proto.tracker.noise_rms_mm,
+            rng,
+            rig,
+            n_poses=cal.hand_eye_poses,
+            n_validation=cal.validation_positions,
+            workspace_mm=cal.workspace_mm,
+            noise_rms_mm=proto.tracker.noise_rms_mm,
             kinematic_error_deg=args.kinematic_error_deg,
         )
         return {
-            "tcp2base": d.tcp2base, "ref2tracker": d.ref2tracker,
-            "validation_tcp2base": d.validation_tcp2base, "validation_ref2tracker": d.validation_ref2tracker,
+            "tcp2base": d.tcp2base,
+            "ref2tracker": d.ref2tracker,
+            "validation_tcp2base": d.validation_tcp2base,
+            "validation_ref2tracker": d.validation_ref2tracker,
         }
 
     data, synthetic = _poses(args, "hand-eye", simulate)

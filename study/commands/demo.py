@@ -17,6 +17,7 @@ from pathlib import Path
 
 from study.errors import StudyError
 from study.protocol import Protocol, default_protocol_path, load_protocol
+from study.recording import Clock
 from study.session import (
     ParticipantRegistry,
     SessionEvent,
@@ -25,9 +26,7 @@ from study.session import (
     StageProviders,
     run_headless,
 )
-from study.sim.study import SimulatedStudy, review_by_occlusion
-from study.recording import Clock
-from study.sim.study import DEMO_FRI_CYCLE_MS, DEMO_SOURCES
+from study.sim.study import DEMO_FRI_CYCLE_MS, DEMO_SOURCES, SimulatedStudy, review_by_occlusion
 
 DEFAULT_OUT = Path("study-output")
 
@@ -37,22 +36,33 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--participants", type=int, default=10, help="number of simulated participants (default 10)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated study (default 0)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
-    p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+    p.add_argument(
+        "--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)"
+    )
     p.add_argument("--no-report", action="store_true", help="write the participants/ tree only, not <out>/report/")
     p.add_argument(
-        "--demo-source", choices=DEMO_SOURCES, default="devices",
+        "--demo-source",
+        choices=DEMO_SOURCES,
+        default="devices",
         help="devices (default): M1 hand-guided over FRI from the virtual KRC and M2 over CAPI from the tracker simulator, both in lock-step; model: both from the participant model, no device protocol (quick looks)",
     )
     p.add_argument(
-        "--fri-cycle-ms", type=_cycle_ms, default=DEMO_FRI_CYCLE_MS, metavar="MS",
+        "--fri-cycle-ms",
+        type=_cycle_ms,
+        default=DEMO_FRI_CYCLE_MS,
+        metavar="MS",
         help=f"FRI cycle of the lock-step M1 recordings, 1-10 ms (default {DEMO_FRI_CYCLE_MS:g}; the protocol's cycle takes too long for a whole study)",
     )
     p.add_argument(
-        "--device-clock", choices=[c.value for c in Clock], default=Clock.LOCKSTEP.value,
+        "--device-clock",
+        choices=[c.value for c in Clock],
+        default=Clock.LOCKSTEP.value,
         help="the simulated devices' clock: lockstep (default) or wall (M1 over FRI in real time at the protocol's cycle, "
         "about 25 s per demo; needs SCHED_FIFO on a busy machine)",
     )
-    p.add_argument("--replay-videos", action="store_true", help="also render reproduction/replay-<k>.gif (about 2 s each)")
+    p.add_argument(
+        "--replay-videos", action="store_true", help="also render reproduction/replay-<k>.gif (about 2 s each)"
+    )
     p.set_defaults(func=_run)
 
 
@@ -107,7 +117,11 @@ def run_demo(
     if root.exists() and any(root.iterdir()):
         raise StudyError(f"{root} already holds data; choose another --out folder (data is never overwritten)")
     sim = SimulatedStudy(
-        proto, seed=seed, replay_videos=replay_videos, demo_source=demo_source, fri_cycle_ms=fri_cycle_ms,
+        proto,
+        seed=seed,
+        replay_videos=replay_videos,
+        demo_source=demo_source,
+        fri_cycle_ms=fri_cycle_ms,
         device_clock=device_clock,
     )
     with sim:
@@ -116,8 +130,12 @@ def run_demo(
 
 
 def _run_participants(
-    root: Path, proto: Protocol, sim: SimulatedStudy, n_participants: int,
-    providers: Callable[[SimulatedStudy], StageProviders] | None, progress: Callable[[str], None] | None,
+    root: Path,
+    proto: Protocol,
+    sim: SimulatedStudy,
+    n_participants: int,
+    providers: Callable[[SimulatedStudy], StageProviders] | None,
+    progress: Callable[[str], None] | None,
 ) -> None:
     build = providers or (lambda s: s.providers())
     reg = ParticipantRegistry(root, proto)
@@ -125,7 +143,9 @@ def _run_participants(
     total_steps = 0
     done_steps = 0
     for i, person in enumerate(people, start=1):
-        runner = SessionRunner(root, proto, person.participant_id, build(sim), rng=sim.rng("tlx-form", person.participant_id))
+        runner = SessionRunner(
+            root, proto, person.participant_id, build(sim), rng=sim.rng("tlx-form", person.participant_id)
+        )
         total_steps = len(runner.steps) * n_participants
         if progress is not None:
 
@@ -136,13 +156,21 @@ def _run_participants(
                     done_steps += 1
                     progress(_bar(done_steps, total_steps, f"{i}/{n_participants} {pid} {r['step']} {event.kind[5:]}"))
                 elif event.kind in ("demo_completed", "demo_discarded"):
-                    progress(_bar(done_steps, total_steps, f"{i}/{n_participants} {pid} {r['modality']} demo {r['demo']} {event.kind[5:]}"))
+                    progress(
+                        _bar(
+                            done_steps,
+                            total_steps,
+                            f"{i}/{n_participants} {pid} {r['modality']} demo {r['demo']} {event.kind[5:]}",
+                        )
+                    )
 
             runner.subscribe(report)
         runner.start()
         state = run_headless(runner, review=review_by_occlusion())
         if state is not SessionState.COMPLETED:
-            raise StudyError(f"{person.participant_id}: the simulated session ended {state.value}; see {runner.log.path}")
+            raise StudyError(
+                f"{person.participant_id}: the simulated session ended {state.value}; see {runner.log.path}"
+            )
 
 
 def _cycle_ms(text: str) -> float:
@@ -175,13 +203,21 @@ def _run(args: argparse.Namespace) -> int:
 
     t0 = time.monotonic()
     root = run_demo(
-        args.out, args.participants, args.seed, proto, progress=progress,
-        replay_videos=args.replay_videos, demo_source=args.demo_source, fri_cycle_ms=args.fri_cycle_ms,
+        args.out,
+        args.participants,
+        args.seed,
+        proto,
+        progress=progress,
+        replay_videos=args.replay_videos,
+        demo_source=args.demo_source,
+        fri_cycle_ms=args.fri_cycle_ms,
         device_clock=Clock(args.device_clock),
     )
     if tty:
         print(file=sys.stderr)
-    print(f"simulated study written to {root} ({args.participants} participants, synthetic data, {time.monotonic() - t0:.1f} s)")
+    print(
+        f"simulated study written to {root} ({args.participants} participants, synthetic data, {time.monotonic() - t0:.1f} s)"
+    )
     if args.no_report:
         return 0
     from analysis.report import build_report
@@ -190,5 +226,7 @@ def _run(args: argparse.Namespace) -> int:
     summary = build_report(root, Path(args.out) / "report", figures=True)
     if tty:
         print(file=sys.stderr)
-    print(f"study report written to {summary.out_dir / 'report.html'} (SYNTHETIC DATA: simulated participants), {time.monotonic() - t0:.1f} s in all")
+    print(
+        f"study report written to {summary.out_dir / 'report.html'} (SYNTHETIC DATA: simulated participants), {time.monotonic() - t0:.1f} s in all"
+    )
     return 0

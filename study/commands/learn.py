@@ -19,9 +19,15 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("participant", help="participant id, e.g. sub-01")
     p.add_argument("--data", type=Path, default=Path("participants"), help="data root (default ./participants)")
     p.add_argument("--modality", required=True, help="modality id from the protocol, e.g. M2")
-    p.add_argument("--components", type=int, default=None, metavar="K", help="number of Gaussians (default: chosen by BIC)")
-    p.add_argument("--align", choices=("phase", "dtw"), default="phase",
-                   help="time alignment: phase normalisation (default) or phase + DTW to the median-duration demo")
+    p.add_argument(
+        "--components", type=int, default=None, metavar="K", help="number of Gaussians (default: chosen by BIC)"
+    )
+    p.add_argument(
+        "--align",
+        choices=("phase", "dtw"),
+        default="phase",
+        help="time alignment: phase normalisation (default) or phase + DTW to the median-duration demo",
+    )
     p.add_argument("--max-samples", type=int, default=300, help="samples per demo used for fitting (default 300)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: the modality folder)")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE", help="plot file (default <out>/gmr.png)")
@@ -31,12 +37,20 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
 
 def _run(args: argparse.Namespace) -> int:
     summary = learn_for_participant(
-        args.data, args.participant, args.modality,
-        n_components=args.components, plot=not args.no_plot, out_dir=args.out, plot_path=args.plot,
-        align=args.align, max_samples_per_demo=args.max_samples,
+        args.data,
+        args.participant,
+        args.modality,
+        n_components=args.components,
+        plot=not args.no_plot,
+        out_dir=args.out,
+        plot_path=args.plot,
+        align=args.align,
+        max_samples_per_demo=args.max_samples,
     )
-    print(f"{summary['participant_id']} {summary['modality']}: learned X_d from {len(summary['demos'])} demos, "
-          f"K={summary['n_components']}" + (" (BIC)" if summary["bic"] else ""))
+    print(
+        f"{summary['participant_id']} {summary['modality']}: learned X_d from {len(summary['demos'])} demos, "
+        f"K={summary['n_components']}" + (" (BIC)" if summary["bic"] else "")
+    )
     for s in summary["skipped"]:
         print(f"  skipped {s['demo']}: {s['reason']}")
     if summary["bic"]:
@@ -44,8 +58,10 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  BIC by K: {curve}")
         if summary["bic_at_upper_bound"]:
             print("  note: BIC chose the largest K tried; the curve may still be falling")
-    print(f"  mean duration {summary['mean_duration_s']:.2f} s, 1-sigma up to {summary['max_std_mm']:.2f} mm "
-          f"(mean {summary['mean_std_mm']:.2f} mm)")
+    print(
+        f"  mean duration {summary['mean_duration_s']:.2f} s, 1-sigma up to {summary['max_std_mm']:.2f} mm "
+        f"(mean {summary['mean_std_mm']:.2f} mm)"
+    )
     for kind, path in summary["files"].items():
         print(f"  {kind}: {path}")
     return 0

@@ -11,7 +11,9 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p = sub.add_parser("protocol", help="validate and show study protocol files")
     psub = p.add_subparsers(dest="protocol_command", metavar="ACTION", required=True)
     check = psub.add_parser("check", help="validate a protocol file and summarise it")
-    check.add_argument("file", nargs="?", default=str(default_protocol_path()), help="protocol .toml (default: the paper's study)")
+    check.add_argument(
+        "file", nargs="?", default=str(default_protocol_path()), help="protocol .toml (default: the paper's study)"
+    )
     check.set_defaults(func=_check)
 
 
@@ -22,7 +24,9 @@ def _check(args: argparse.Namespace) -> int:
         print(f"  {m.id} {m.name}: {m.repetitions} repetitions, devices {', '.join(m.devices)}")
     print(f"  contour: {len(proto.contour.points_mm)} points, {proto.contour.length_mm():.1f} mm long")
     print(f"  RCM: {proto.rcm.point_mm.tolist()} mm; tool shaft {proto.tool.shaft_length_mm} mm")
-    print(f"  tracker: {proto.tracker.type} at {proto.tracker.rate_hz} Hz; TLX: {proto.tlx}; order: {proto.counterbalancing}")
+    print(
+        f"  tracker: {proto.tracker.type} at {proto.tracker.rate_hz} Hz; TLX: {proto.tlx}; order: {proto.counterbalancing}"
+    )
     missing = proto.missing_files()
     for msg in missing:
         print(f"  warning: {msg}")

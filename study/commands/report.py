@@ -17,10 +17,23 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
             "Whatever cannot be used is skipped and listed with the reason."
         ),
     )
-    p.add_argument("data_dir", type=Path, metavar="DATA_DIR", help="the data root (participants.tsv, sub-*), or the folder `study demo --out` wrote")
-    p.add_argument("--out", type=Path, required=True, metavar="OUT_DIR", help="folder for the report files (created if needed)")
+    p.add_argument(
+        "data_dir",
+        type=Path,
+        metavar="DATA_DIR",
+        help="the data root (participants.tsv, sub-*), or the folder `study demo --out` wrote",
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, metavar="OUT_DIR", help="folder for the report files (created if needed)"
+    )
     p.add_argument("--pdf", action="store_true", help="also write report.pdf (figures and the main tables)")
-    p.add_argument("--bootstrap", type=int, default=2000, metavar="N", help="bootstrap resamples for the effect-size CIs (default 2000)")
+    p.add_argument(
+        "--bootstrap",
+        type=int,
+        default=2000,
+        metavar="N",
+        help="bootstrap resamples for the effect-size CIs (default 2000)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
     p.add_argument("--no-figures", action="store_true", help="tables and HTML only (faster)")
     p.set_defaults(func=_run)
@@ -32,16 +45,22 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.bootstrap < 100:
         raise StudyError(f"--bootstrap {args.bootstrap}: use at least 100 resamples for a 95 % CI (default 2000)")
-    summary = build_report(args.data_dir, args.out, pdf=args.pdf, n_boot=args.bootstrap, seed=args.seed, figures=not args.no_figures)
+    summary = build_report(
+        args.data_dir, args.out, pdf=args.pdf, n_boot=args.bootstrap, seed=args.seed, figures=not args.no_figures
+    )
     res = summary.results
-    print(f"report of {summary.n_participants} participants and {summary.n_demos} demonstrations written to {summary.out_dir}")
+    print(
+        f"report of {summary.n_participants} participants and {summary.n_demos} demonstrations written to {summary.out_dir}"
+    )
     if summary.synthetic:
         print("  SYNTHETIC DATA: simulated participants and devices")
     if res is not None and len(res.stats):
         print("  primary test (signed-rank on per-participant values):")
         for r in res.stats[res.stats["test"] == "signed_rank"].itertuples():
             if r.n:
-                print(f"    {r.metric:13s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  r={r.effect_size:+.2f} [{r.ci_low:+.2f}, {r.ci_high:+.2f}]")
+                print(
+                    f"    {r.metric:13s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  r={r.effect_size:+.2f} [{r.ci_low:+.2f}, {r.ci_high:+.2f}]"
+                )
     for line in summary.figures_missing:
         print(f"  {line}")
     if summary.skipped:

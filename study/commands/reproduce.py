@@ -20,24 +20,52 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--gmr", type=Path, help="a gmr.tsv from the learning stage (t_s x_mm y_mm z_mm ...)")
     src.add_argument("--trajectory", type=Path, help="any TSV with t_s x_mm y_mm z_mm in the robot base frame")
-    p.add_argument("--out", type=Path, help="the reproduction folder (default: <participant>/reproduction next to a --gmr file)")
-    p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+    p.add_argument(
+        "--out", type=Path, help="the reproduction folder (default: <participant>/reproduction next to a --gmr file)"
+    )
+    p.add_argument(
+        "--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)"
+    )
     p.add_argument("-k", "--run", type=int, default=None, help="run number k (default: the next free one)")
     video = p.add_mutually_exclusive_group()
     video.add_argument("--replay", type=Path, help="where to write the replay GIF (default <out>/replay-<k>.gif)")
     video.add_argument("--no-replay", action="store_true", help="skip the video (the replay check still runs)")
-    p.add_argument("--record-every", type=int, default=10, help="keep every n-th 1 ms control sample in the TSV (default 10)")
-    p.add_argument("--secondary", choices=("priority", "paper"), default="priority",
-                   help="null-space RCM term: task-priority (default) or eq. (15) as printed")
-    p.add_argument("--delay-cycles", type=int, default=0,
-                   help="execution model: the simulated joints follow the command this many periods late (default 0)")
-    p.add_argument("--servo-ms", type=float, default=0.0,
-                   help="execution model: first-order joint servo time constant in ms (default 0 = exact)")
-    p.add_argument("--robot", choices=("sim", "fri"), default="sim",
-                   help="sim (default): simulation and replay check only; fri: then, if the check passed, stream the joint "
-                   "commands to the robot over FRI (on the simulated rig, a virtual KRC: study sim robot --no-participant)")
-    p.add_argument("--fri-port", type=int, default=None, help="UDP port this PC binds for FRI (default: the protocol's fri_port)")
-    p.add_argument("--realtime", action="store_true", help="stream under SCHED_FIFO where the OS allows it (keeps the 1 ms cycle under load)")
+    p.add_argument(
+        "--record-every", type=int, default=10, help="keep every n-th 1 ms control sample in the TSV (default 10)"
+    )
+    p.add_argument(
+        "--secondary",
+        choices=("priority", "paper"),
+        default="priority",
+        help="null-space RCM term: task-priority (default) or eq. (15) as printed",
+    )
+    p.add_argument(
+        "--delay-cycles",
+        type=int,
+        default=0,
+        help="execution model: the simulated joints follow the command this many periods late (default 0)",
+    )
+    p.add_argument(
+        "--servo-ms",
+        type=float,
+        default=0.0,
+        help="execution model: first-order joint servo time constant in ms (default 0 = exact)",
+    )
+    p.add_argument(
+        "--robot",
+        choices=("sim", "fri"),
+        default="sim",
+        help="sim (default): simulation and replay check only; fri: then, if the check passed, stream the joint "
+        "commands to the robot over FRI (on the simulated rig, a virtual KRC: study sim robot --no-participant)",
+    )
+    p.add_argument(
+        "--fri-port", type=int, default=None, help="UDP port this PC binds for FRI (default: the protocol's fri_port)"
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="stream under SCHED_FIFO where the OS allows it (keeps the 1 ms cycle under load)",
+    )
     p.set_defaults(func=_reproduce)
 
     r = sub.add_parser("robot", help="the robot model (LWR 4+ URDF)")
@@ -75,28 +103,39 @@ def _reproduce(args: argparse.Namespace) -> int:
         args.record_every = 1  # the robot gets every control sample
     replay: bool | Path = False if args.no_replay else (args.replay or True)
     try:
-        settings = settings_from_protocol(proto, secondary=args.secondary, execution_delay_cycles=args.delay_cycles,
-                                          servo_time_constant_s=args.servo_ms / 1000.0)
+        settings = settings_from_protocol(
+            proto,
+            secondary=args.secondary,
+            execution_delay_cycles=args.delay_cycles,
+            servo_time_constant_s=args.servo_ms / 1000.0,
+        )
     except ValueError as exc:
         raise StudyError(f"controller settings: {exc}") from None
     meta = {}
     if args.gmr is not None:
         meta = {"modality": args.gmr.resolve().parent.name, "participant_id": args.gmr.resolve().parent.parent.name}
-    summary = reproduce_trajectory_file(source, out, proto, k=k, replay=replay, record_every=args.record_every,
-                                        settings=settings, meta=meta)
+    summary = reproduce_trajectory_file(
+        source, out, proto, k=k, replay=replay, record_every=args.record_every, settings=settings, meta=meta
+    )
     check = summary["check"]
-    print(f"reproduced {source} -> {summary['run_tsv']} ({summary['n_steps']} steps of {settings.period_s * 1000:g} ms, simulation)")
+    print(
+        f"reproduced {source} -> {summary['run_tsv']} ({summary['n_steps']} steps of {settings.period_s * 1000:g} ms, simulation)"
+    )
     print(f"  e_tra max {summary['e_tra_max_mm']:.3g} mm (rms {summary['e_tra_rms_mm']:.3g} mm)")
     print(f"  e_rcm max {summary['e_rcm_max_mm']:.3g} mm (rms {summary['e_rcm_rms_mm']:.3g} mm)")
-    print(f"  joint velocity: peak {100 * summary['max_velocity_ratio']:.1f} % of the limit, "
-          f"{summary['velocity_saturated_steps']} saturated steps")
+    print(
+        f"  joint velocity: peak {100 * summary['max_velocity_ratio']:.1f} % of the limit, "
+        f"{summary['velocity_saturated_steps']} saturated steps"
+    )
     for line in summary["joint_limit_events"]:
         print(f"  joint limit: {line}")
     if not summary["completed"]:
         print(f"  STOPPED: {summary['stopped_reason']}")
-    print(f"  replay check ({check['n_checked']} samples, {check['realtime_factor']:.0f}x real time): "
-          f"{'ok' if check['ok'] else 'PROBLEMS'}; self-collision {'yes' if check['self_collision'] else 'no'}, "
-          f"phantom {'yes' if check['phantom_collision'] else 'no'}, wall {'yes' if check['wall_collision'] else 'no'}")
+    print(
+        f"  replay check ({check['n_checked']} samples, {check['realtime_factor']:.0f}x real time): "
+        f"{'ok' if check['ok'] else 'PROBLEMS'}; self-collision {'yes' if check['self_collision'] else 'no'}, "
+        f"phantom {'yes' if check['phantom_collision'] else 'no'}, wall {'yes' if check['wall_collision'] else 'no'}"
+    )
     for line in check["joint_limit_violations"] + check["velocity_limit_violations"] + check["contacts"]:
         print(f"    {line}")
     if summary["replay"]:
@@ -120,11 +159,16 @@ def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespa
     run = read_demo(run_tsv, strict=True)
     q = np.column_stack([run.column(c) for c in JOINT_COLUMNS])
     port = args.fri_port if args.fri_port is not None else proto.robot.fri_port
-    print(f"  streaming {len(q)} joint commands every {period_s * 1000:g} ms to the robot (FRI, this PC on UDP {port}) ...")
+    print(
+        f"  streaming {len(q)} joint commands every {period_s * 1000:g} ms to the robot (FRI, this PC on UDP {port}) ..."
+    )
     result = stream_joint_trajectory(
-        q, period_s, port,
+        q,
+        period_s,
+        port,
         rcm_error_mm=rcm_error_function(proto.rcm.point_mm, proto.tool.shaft_length_mm / 1000.0),
-        max_rcm_error_mm=proto.rcm.max_error_mm, realtime=args.realtime,
+        max_rcm_error_mm=proto.rcm.max_error_mm,
+        realtime=args.realtime,
     )
     record = {
         "format_version": 1,
@@ -140,14 +184,18 @@ def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespa
     out = run_tsv.with_name(run_tsv.stem + "-fri.json")
     write_json_atomic(out, record)
     state = "completed" if result.completed else f"STOPPED ({result.stop_reason})"
-    print(f"  robot: {state}; {result.n_commanded} samples commanded, measured e_rcm max {result.max_rcm_error_mm:.3g} mm -> {out}")
+    print(
+        f"  robot: {state}; {result.n_commanded} samples commanded, measured e_rcm max {result.max_rcm_error_mm:.3g} mm -> {out}"
+    )
     return 0 if result.completed else 1
 
 
 def _urdf(args: argparse.Namespace) -> int:
     from study.robot.urdf import write_urdf
 
-    length_mm = args.tool_length_mm if args.tool_length_mm is not None else load_protocol(args.protocol).tool.shaft_length_mm
+    length_mm = (
+        args.tool_length_mm if args.tool_length_mm is not None else load_protocol(args.protocol).tool.shaft_length_mm
+    )
     path = write_urdf(args.out, length_mm / 1000.0)
     print(f"wrote {path} (KUKA LWR 4+ with a {length_mm:g} mm shaft; generated from study.robot.kinematics)")
     return 0

@@ -29,25 +29,43 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         description="Bind the FRI port as the remote PC, bring the KRC into gravity compensation and write "
         "the demo TSV (tool tip by forward kinematics, joints, FRI time stamp and quality).",
     )
-    r.add_argument("--port", type=int, default=DEFAULT_REMOTE_PORT, help=f"UDP port to bind (default {DEFAULT_REMOTE_PORT})")
+    r.add_argument(
+        "--port", type=int, default=DEFAULT_REMOTE_PORT, help=f"UDP port to bind (default {DEFAULT_REMOTE_PORT})"
+    )
     r.add_argument("--seconds", type=float, default=60.0, help="longest recording in seconds (default 60)")
-    r.add_argument("--out", type=Path, required=True, help="the demo TSV to create (e.g. participants/sub-01/M1/demo-1.tsv)")
-    r.add_argument("--mode", choices=("gravity_compensation", "monitor"), default="gravity_compensation",
-                   help="gravity_compensation (hand guiding, the default) or monitor (record without commanding)")
-    r.add_argument("--until-finished", action="store_true", help="stop when the virtual KRC's scripted participant finishes")
+    r.add_argument(
+        "--out", type=Path, required=True, help="the demo TSV to create (e.g. participants/sub-01/M1/demo-1.tsv)"
+    )
+    r.add_argument(
+        "--mode",
+        choices=("gravity_compensation", "monitor"),
+        default="gravity_compensation",
+        help="gravity_compensation (hand guiding, the default) or monitor (record without commanding)",
+    )
+    r.add_argument(
+        "--until-finished", action="store_true", help="stop when the virtual KRC's scripted participant finishes"
+    )
     r.add_argument("--close-krc", action="store_true", help="ask the KRL program to friClose at the end")
     r.add_argument("--modality", default="M1", help="protocol modality id for the sidecar (default M1)")
     r.add_argument("--synthetic", action="store_true", help="mark the demo as synthetic (virtual KRC)")
     r.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (tool length)")
-    r.add_argument("--realtime", action="store_true", help="run the FRI loop under SCHED_FIFO (recommended at 1 ms; needs CAP_SYS_NICE)")
-    r.add_argument("--connect-timeout", type=float, default=5.0, help="seconds to wait for the first FRI packet (default 5)")
+    r.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run the FRI loop under SCHED_FIFO (recommended at 1 ms; needs CAP_SYS_NICE)",
+    )
+    r.add_argument(
+        "--connect-timeout", type=float, default=5.0, help="seconds to wait for the first FRI packet (default 5)"
+    )
     r.set_defaults(func=_record_robot)
 
 
 def _sim_robot(args: argparse.Namespace) -> int:
     from study.sim.krc.options import run_from_args
 
-    print(f"virtual KRC: sending FRI to {args.remote}:{args.port} every {args.cycle_ms:g} ms from port {args.krc_port} (Ctrl-C to stop)")
+    print(
+        f"virtual KRC: sending FRI to {args.remote}:{args.port} every {args.cycle_ms:g} ms from port {args.krc_port} (Ctrl-C to stop)"
+    )
     report = run_from_args(args)
     p50 = report.get("latency_ms_p50")
     p99 = report.get("latency_ms_p99")

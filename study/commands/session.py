@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from study.data import Participant
 from study.protocol import default_protocol_path, load_protocol
 from study.session import (
     ParticipantRegistry,
@@ -23,7 +24,6 @@ from study.session import (
     session_progress,
 )
 from study.sim.study import SimulatedStudy, review_by_occlusion
-from study.data import Participant
 
 DEFAULT_ROOT = Path("participants")
 PROVIDER_SETS = ("simulated",)
@@ -31,33 +31,68 @@ PROVIDER_SETS = ("simulated",)
 
 def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--root", type=Path, default=DEFAULT_ROOT, help=f"data root holding participants.tsv (default ./{DEFAULT_ROOT})")
-        p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)")
+        p.add_argument(
+            "--root",
+            type=Path,
+            default=DEFAULT_ROOT,
+            help=f"data root holding participants.tsv (default ./{DEFAULT_ROOT})",
+        )
+        p.add_argument(
+            "--protocol", default=str(default_protocol_path()), help="protocol file (default: the paper's study)"
+        )
 
-    p = sub.add_parser("enrol", help="enrol a participant (pseudonym, demographics, consent, counterbalanced modality order)")
+    p = sub.add_parser(
+        "enrol", help="enrol a participant (pseudonym, demographics, consent, counterbalanced modality order)"
+    )
     common(p)
-    p.add_argument("--id", dest="participant_id", default=None, help="pseudonym sub-<letters/digits> (default: the next sub-NN); never a name")
+    p.add_argument(
+        "--id",
+        dest="participant_id",
+        default=None,
+        help="pseudonym sub-<letters/digits> (default: the next sub-NN); never a name",
+    )
     p.add_argument("--age", type=int, default=None, help="age in years")
     p.add_argument("--sex", default="n/a", choices=("f", "m", "x", "n/a"))
     p.add_argument("--handedness", default="n/a", choices=("left", "right", "ambidextrous", "n/a"))
-    p.add_argument("--consent", required=True, choices=("yes", "no"), help="informed consent given (no session starts without yes)")
+    p.add_argument(
+        "--consent", required=True, choices=("yes", "no"), help="informed consent given (no session starts without yes)"
+    )
     p.add_argument("--synthetic", action="store_true", help="a simulated participant")
     p.set_defaults(func=_enrol)
 
     p = sub.add_parser("participants", help="list the enrolled participants and their session progress")
     common(p)
-    p.add_argument("--consent", metavar="ID=yes|no", default=None, help="record a participant's consent (e.g. sub-03=yes)")
+    p.add_argument(
+        "--consent", metavar="ID=yes|no", default=None, help="record a participant's consent (e.g. sub-03=yes)"
+    )
     p.set_defaults(func=_participants)
 
-    for name, helptext in (("run", "run a participant's session headless with a provider set"), ("resume", "continue an interrupted session at its first incomplete step")):
+    for name, helptext in (
+        ("run", "run a participant's session headless with a provider set"),
+        ("resume", "continue an interrupted session at its first incomplete step"),
+    ):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("participant_id", metavar="sub-<id>")
         common(p)
-        p.add_argument("--providers", choices=PROVIDER_SETS, default="simulated", help="who does the work of each step (default simulated)")
+        p.add_argument(
+            "--providers",
+            choices=PROVIDER_SETS,
+            default="simulated",
+            help="who does the work of each step (default simulated)",
+        )
         p.add_argument("--seed", type=int, default=0, help="seed of the simulated participants (default 0)")
-        p.add_argument("--time-scale", type=float, default=None, help="simulated demos at this many times real time (default: as fast as possible)")
-        p.add_argument("--device-clock", choices=("lockstep", "wall"), default="lockstep",
-                       help="the simulated devices' clock: lockstep (default) or wall (M1 from the virtual KRC over FRI in real time)")
+        p.add_argument(
+            "--time-scale",
+            type=float,
+            default=None,
+            help="simulated demos at this many times real time (default: as fast as possible)",
+        )
+        p.add_argument(
+            "--device-clock",
+            choices=("lockstep", "wall"),
+            default="lockstep",
+            help="the simulated devices' clock: lockstep (default) or wall (M1 from the virtual KRC over FRI in real time)",
+        )
         if name == "resume":
             p.add_argument("--after-abort", action="store_true", help="continue a session the operator aborted")
         p.set_defaults(func=_run if name == "run" else _resume)
@@ -77,7 +112,9 @@ def _enrol(args: argparse.Namespace) -> int:
         participant_id=args.participant_id,
         synthetic=args.synthetic,
     )
-    print(f"enrolled {p.participant_id}: modality order {','.join(p.modality_order)}, consent {'yes' if p.consent else 'no'}")
+    print(
+        f"enrolled {p.participant_id}: modality order {','.join(p.modality_order)}, consent {'yes' if p.consent else 'no'}"
+    )
     return 0
 
 
@@ -96,8 +133,10 @@ def _participants(args: argparse.Namespace) -> int:
         return 0
     print(f"{'id':<10} {'age':>4} {'sex':<4} {'hand':<6} {'consent':<8} {'order':<8} {'synthetic':<10} session")
     for p in people:
-        print(f"{p.participant_id:<10} {p.age if p.age is not None else 'n/a':>4} {p.sex:<4} {p.handedness[:5]:<6} "
-              f"{'yes' if p.consent else 'no':<8} {','.join(p.modality_order):<8} {'yes' if p.synthetic else 'no':<10} {_progress(args.root, p)}")
+        print(
+            f"{p.participant_id:<10} {p.age if p.age is not None else 'n/a':>4} {p.sex:<4} {p.handedness[:5]:<6} "
+            f"{'yes' if p.consent else 'no':<8} {','.join(p.modality_order):<8} {'yes' if p.synthetic else 'no':<10} {_progress(args.root, p)}"
+        )
     return 0
 
 
@@ -108,7 +147,9 @@ def _progress(root: Path, p: Participant) -> str:
     return progress.text
 
 
-def _providers(args: argparse.Namespace, runner_participant: Participant, proto) -> tuple[StageProviders, SimulatedStudy]:
+def _providers(
+    args: argparse.Namespace, runner_participant: Participant, proto
+) -> tuple[StageProviders, SimulatedStudy]:
     if not runner_participant.synthetic:
         raise SessionError(
             f"{runner_participant.participant_id} is a real participant: the simulated providers write synthetic data and "
@@ -125,12 +166,16 @@ def _drive(args: argparse.Namespace, resume: bool) -> int:
     reg = ParticipantRegistry(args.root, proto)
     person = reg.get(args.participant_id)
     providers, sim = _providers(args, person, proto)
-    runner = SessionRunner(args.root, proto, person.participant_id, providers, rng=sim.rng("tlx-form", person.participant_id))
+    runner = SessionRunner(
+        args.root, proto, person.participant_id, providers, rng=sim.rng("tlx-form", person.participant_id)
+    )
     runner.subscribe(_print_progress)
     if resume:
         found = runner.resume(after_abort=args.after_abort)
         for path in found["interrupted"]:
-            print(f"{path}: cut by the interruption, kept and flagged (clean_stop false); its repetition is recorded again")
+            print(
+                f"{path}: cut by the interruption, kept and flagged (clean_stop false); its repetition is recorded again"
+            )
         for path in found["recovered"]:
             print(f"{path}: completed before the interruption, kept")
     else:

@@ -25,9 +25,14 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     where.add_argument("--port", type=int, default=8765, help="TCP port (default 8765, the Vega's; 0 = any free port)")
     where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (the serial path) instead of TCP")
     sim.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
-    sim.add_argument("--scenario", default="trace",
-                     help="'trace' (a simulated participant traces the contour), 'static', or a scenario JSON file")
-    sim.add_argument("--model", choices=("vicra", "vega"), default=None, help="tracker model (default: the scenario's, vicra)")
+    sim.add_argument(
+        "--scenario",
+        default="trace",
+        help="'trace' (a simulated participant traces the contour), 'static', or a scenario JSON file",
+    )
+    sim.add_argument(
+        "--model", choices=("vicra", "vega"), default=None, help="tracker model (default: the scenario's, vicra)"
+    )
     sim.add_argument("--rate", type=float, default=None, help="frame rate in Hz (default: the model's, 20 or 60)")
     sim.add_argument("--seed", type=int, default=None)
     sim.add_argument("--noise-mm", type=float, default=None, help="3-D RMS position noise (mm)")
@@ -44,14 +49,18 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     src = rec.add_mutually_exclusive_group()
     src.add_argument("--host", default=None, help="network tracker (Vega) or simulator address")
     src.add_argument("--serial", default=None, help="serial port of a Vicra/Spectra (or the simulator's pty)")
-    src.add_argument("--lsl", default=None, metavar="NAME", help="record from the LSL stream NAME (a tracker on another PC)")
+    src.add_argument(
+        "--lsl", default=None, metavar="NAME", help="record from the LSL stream NAME (a tracker on another PC)"
+    )
     rec.add_argument("--port", type=int, default=None, help="TCP port (default: the protocol's, 8765)")
     rec.add_argument("--seconds", type=float, default=None, help="duration (default: until Ctrl-C)")
     rec.add_argument("--out", required=True, type=Path, help="the demo TSV to create (e.g. .../M2/demo-1.tsv)")
     cal = rec.add_mutually_exclusive_group()
     cal.add_argument("--calibration", type=Path, default=None, help="calibration.json (tip in {B}); default: none")
     cal.add_argument("--no-calibration", action="store_true", help="record in the tracker frame")
-    rec.add_argument("--protocol", type=Path, default=None, help="protocol file (ROM files, rate); default: the paper's")
+    rec.add_argument(
+        "--protocol", type=Path, default=None, help="protocol file (ROM files, rate); default: the paper's"
+    )
     rec.add_argument("--rate", type=float, default=None, help="tracker frame rate in Hz (default: the protocol's)")
     rec.add_argument("--modality", default="M2", help="modality id for the sidecar (default M2)")
     rec.add_argument("--synthetic", action="store_true", help="mark the recording as synthetic (simulated device)")
@@ -89,8 +98,17 @@ def _sim_tracker(args: argparse.Namespace) -> int:
             config = ScenarioConfig.load(args.scenario)
         except ValueError as exc:
             raise StudyError(str(exc)) from None
-    overrides = {k: v for k, v in (("model", args.model), ("rate_hz", args.rate), ("seed", args.seed),
-                                   ("noise_rms_mm", args.noise_mm), ("occlusion_rate_per_s", args.occlusion_rate)) if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("model", args.model),
+            ("rate_hz", args.rate),
+            ("seed", args.seed),
+            ("noise_rms_mm", args.noise_mm),
+            ("occlusion_rate_per_s", args.occlusion_rate),
+        )
+        if v is not None
+    }
     try:
         config = ScenarioConfig.from_dict({**json.loads(config.to_json()), **overrides})
     except (TypeError, ValueError) as exc:
@@ -100,16 +118,24 @@ def _sim_tracker(args: argparse.Namespace) -> int:
     try:
         server.open()
     except OSError as exc:
-        raise StudyError(f"sim tracker: cannot listen on {args.host}:{args.port} ({exc.strerror or exc}); "
-                         "is another simulator running? choose another --port") from None
+        raise StudyError(
+            f"sim tracker: cannot listen on {args.host}:{args.port} ({exc.strerror or exc}); "
+            "is another simulator running? choose another --port"
+        ) from None
     model = config.tracker_model
-    print(f"simulated {model.name} at {scenario.rate_hz:g} Hz ({config.motion}, seed {config.seed}, "
-          f"noise {config.noise_rms_mm:g} mm RMS)")
+    print(
+        f"simulated {model.name} at {scenario.rate_hz:g} Hz ({config.motion}, seed {config.seed}, "
+        f"noise {config.noise_rms_mm:g} mm RMS)"
+    )
     if args.pty:
-        print(f"serial port: {server.pty_name}   (record with: study record tracker --serial {server.pty_name} --out FILE)")
+        print(
+            f"serial port: {server.pty_name}   (record with: study record tracker --serial {server.pty_name} --out FILE)"
+        )
     else:
-        print(f"listening on {args.host}:{server.port}   (record with: study record tracker --host {args.host} "
-              f"--port {server.port} --out FILE)")
+        print(
+            f"listening on {args.host}:{server.port}   (record with: study record tracker --host {args.host} "
+            f"--port {server.port} --out FILE)"
+        )
     print("stop with Ctrl-C")
     sys.stdout.flush()
     signal.signal(signal.SIGTERM, lambda *a: server.shutdown())
@@ -125,8 +151,8 @@ def _sim_tracker(args: argparse.Namespace) -> int:
 
 def _record_tracker(args: argparse.Namespace) -> int:
     from study.devices.polaris import PolarisConfig, PolarisTracker
-    from study.recording import Clock, Pipeline, PoseRows, resolve_calibration
     from study.protocol import load_protocol
+    from study.recording import Clock, Pipeline, PoseRows, resolve_calibration
 
     protocol = load_protocol(args.protocol)
     if args.out.exists():
@@ -140,22 +166,30 @@ def _record_tracker(args: argparse.Namespace) -> int:
     else:
         # --serial: serial; --host: TCP; neither: the protocol's serial port if it names one, else its host
         serial_port = args.serial if args.serial else ("" if args.host else None)
-        config = PolarisConfig.from_protocol(protocol, serial_port=serial_port, host=args.host, port=args.port, rate_hz=args.rate)
+        config = PolarisConfig.from_protocol(
+            protocol, serial_port=serial_port, host=args.host, port=args.port, rate_hz=args.rate
+        )
         source = PolarisTracker(config)
     outlet = None
     if args.publish_lsl:
         from study.devices.lsl import LslPoseOutlet
 
-        outlet = LslPoseOutlet(args.publish_lsl, tool_ids=("probe", "reference"), rate_hz=args.rate or protocol.tracker.rate_hz,
-                               source_id=f"study-tracker-{args.publish_lsl}")
+        outlet = LslPoseOutlet(
+            args.publish_lsl,
+            tool_ids=("probe", "reference"),
+            rate_hz=args.rate or protocol.tracker.rate_hz,
+            source_id=f"study-tracker-{args.publish_lsl}",
+        )
     stop = threading.Event()
     print(f"connecting to {getattr(source, 'description', 'the tracker')} ...")
     sys.stdout.flush()
     source.connect()
     if calibration is None:
-        print("no calibration: positions are written in the tracker frame {N} (the sidecar says \"frame\": \"tracker\")")
+        print('no calibration: positions are written in the tracker frame {N} (the sidecar says "frame": "tracker")')
     elif calibration.tracker2base is None or calibration.tip_in_stylus_mm is None:
-        print("the calibration lacks the pivot or the eye-to-hand result: positions are written in the tracker frame {N}")
+        print(
+            "the calibration lacks the pivot or the eye-to-hand result: positions are written in the tracker frame {N}"
+        )
     print(f"recording to {args.out}" + (f" for {args.seconds:g} s" if args.seconds else " until Ctrl-C"))
     sys.stdout.flush()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
@@ -163,8 +197,13 @@ def _record_tracker(args: argparse.Namespace) -> int:
     if not rate > 0:
         raise StudyError(f"{getattr(source, 'description', 'the source')} has no frame rate; it is needed for t_s")
     meta = {"modality": args.modality, "synthetic": bool(args.synthetic), "calibration": calibration_name}
-    pipeline = Pipeline(source, PoseRows(calibration), clock=Clock.WALL, rate_hz=rate,
-                        on_read=outlet.push if outlet is not None else None)
+    pipeline = Pipeline(
+        source,
+        PoseRows(calibration),
+        clock=Clock.WALL,
+        rate_hz=rate,
+        on_read=outlet.push if outlet is not None else None,
+    )
     try:
         result = pipeline.record(args.out, meta, stop_event=stop, duration_s=args.seconds)
     except KeyboardInterrupt:
@@ -175,9 +214,14 @@ def _record_tracker(args: argparse.Namespace) -> int:
             raise
     latency = result.sidecar.get("receive_to_disk_ms") or {}
     p50, p99 = (float("nan") if latency.get(k) is None else float(latency[k]) for k in ("p50", "p99"))
-    print(f"{result.n_rows} rows ({result.n_invalid} invalid), {result.frames_dropped} frames dropped, "
-          f"{result.duration_s:.2f} s, frame {result.sidecar.get('frame')}; reception to disk p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+    print(
+        f"{result.n_rows} rows ({result.n_invalid} invalid), {result.frames_dropped} frames dropped, "
+        f"{result.duration_s:.2f} s, frame {result.sidecar.get('frame')}; reception to disk p50 {p50:.2f} ms, p99 {p99:.2f} ms"
+    )
     if not result.clean_stop:
-        print(f"the recording was cut: {result.stop_reason}; the rows up to the cut are kept in {result.path}", file=sys.stderr)
+        print(
+            f"the recording was cut: {result.stop_reason}; the rows up to the cut are kept in {result.path}",
+            file=sys.stderr,
+        )
         return 3
     return 0

@@ -15,9 +15,9 @@ from PySide6 import QtCore, QtWidgets
 
 from study.console.bridge import SessionBridge
 from study.console.rig import ConsoleRig
-from study.recording import Clock
 from study.console.window import MainWindow
 from study.protocol import Protocol, load_protocol
+from study.recording import Clock
 
 __all__ = ["build_console", "run_console"]
 
@@ -37,9 +37,14 @@ def build_console(
     """Create the window (a QApplication must exist)."""
     rig = rig or ConsoleRig(protocol, kind=rig_kind)
     bridge = SessionBridge(
-        data_root, protocol, rig.providers, rng_for=lambda pid: rig.study.rng("tlx-form", pid),
+        data_root,
+        protocol,
+        rig.providers,
+        rng_for=lambda pid: rig.study.rng("tlx-form", pid),
     )
-    return MainWindow(bridge, rig, with_hologram=with_hologram, full_screen_tlx=full_screen_tlx, follow_steps=follow_steps)
+    return MainWindow(
+        bridge, rig, with_hologram=with_hologram, full_screen_tlx=full_screen_tlx, follow_steps=follow_steps
+    )
 
 
 def run_console(

@@ -21,9 +21,9 @@ from typing import Any
 
 from PySide6 import QtCore
 
+from study.console.jobs import Job, JobKind
 from study.protocol import Protocol
 from study.questionnaires import TlxForm
-from study.console.jobs import Job, JobKind
 from study.session import ResumeReport, SessionRunner, SessionState, SessionStatus, StageProviders
 
 __all__ = ["CalibrationReview", "Job", "JobKind", "SessionBridge"]

@@ -65,7 +65,13 @@ class DeviceStatus:
 
 
 def check_tracker(
-    host: str, port: int, *, protocol: str | None = None, rate_hz: float | None = None, model: str | None = None, seconds: float = 1.0
+    host: str,
+    port: int,
+    *,
+    protocol: str | None = None,
+    rate_hz: float | None = None,
+    model: str | None = None,
+    seconds: float = 1.0,
 ) -> DeviceStatus:
     """Connect to a Polaris over CAPI/TCP (or the simulator), read for ``seconds`` and report.
 
@@ -103,9 +109,13 @@ def check_tracker(
         status.frames = n
         status.dropped = int(tracker.frames_dropped)
         status.visibility = ", ".join(f"{tool} {100.0 * k / max(n, 1):.0f} %" for tool, k in seen.items())
-        status.quality = ", ".join(f"{tool} {sum(v) / len(v):.2f} mm RMS" for tool, v in rms.items() if v) or "no tool seen"
+        status.quality = (
+            ", ".join(f"{tool} {sum(v) / len(v):.2f} mm RMS" for tool, v in rms.items() if v) or "no tool seen"
+        )
         if not any(seen.values()):
-            status.message = "connected, but no tool is visible: check the ROM files and that the markers face the camera"
+            status.message = (
+                "connected, but no tool is visible: check the ROM files and that the markers face the camera"
+            )
     except Exception as exc:
         status.message = f"connected, then lost: {exc}"
     finally:
@@ -178,13 +188,19 @@ def run_checks(
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        return [DeviceStatus(d, False, message=f"the device check did not finish within {timeout_s:.0f} s") for d in _asked(tracker, robot_port)]
+        return [
+            DeviceStatus(d, False, message=f"the device check did not finish within {timeout_s:.0f} s")
+            for d in _asked(tracker, robot_port)
+        ]
     line = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
     try:
         rows = json.loads(line)
     except json.JSONDecodeError:
         err = out.stderr.strip()[-400:]
-        return [DeviceStatus(d, False, message=f"the device check failed: {err or 'no output'}") for d in _asked(tracker, robot_port)]
+        return [
+            DeviceStatus(d, False, message=f"the device check failed: {err or 'no output'}")
+            for d in _asked(tracker, robot_port)
+        ]
     return [DeviceStatus(**r) for r in rows]
 
 
@@ -193,7 +209,9 @@ def _asked(tracker: Any, robot_port: Any) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m study.console.devcheck", description="check the tracker and the robot link")
+    parser = argparse.ArgumentParser(
+        prog="python -m study.console.devcheck", description="check the tracker and the robot link"
+    )
     parser.add_argument("--tracker", default=None, metavar="HOST:PORT")
     parser.add_argument("--tracker-rate", type=float, default=None)
     parser.add_argument("--tracker-model", default=None)
@@ -204,7 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     out = []
     if args.tracker:
         host, _, port = args.tracker.rpartition(":")
-        out.append(check_tracker(host, int(port), protocol=args.protocol, rate_hz=args.tracker_rate, model=args.tracker_model))
+        out.append(
+            check_tracker(host, int(port), protocol=args.protocol, rate_hz=args.tracker_rate, model=args.tracker_model)
+        )
     if args.robot_port is not None:
         out.append(check_robot(args.robot_port))
     sys.stdout.write(json.dumps([asdict(s) for s in out], default=str) + "\n")  # machine-readable, for the console

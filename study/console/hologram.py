@@ -102,15 +102,28 @@ class HologramWidget(QtWidgets.QWidget):
         self.grid.setSpacing(100, 100)
         self.grid.setColor((90, 90, 100, 120))
         self.view.addItem(self.grid)
-        self.links = gl.GLLinePlotItem(pos=np.zeros((2, 3)), width=9.0, color=COLOURS["missing"], antialias=True, mode="line_strip")
+        self.links = gl.GLLinePlotItem(
+            pos=np.zeros((2, 3)), width=9.0, color=COLOURS["missing"], antialias=True, mode="line_strip"
+        )
         self.joints = gl.GLScatterPlotItem(pos=np.zeros((1, 3)), size=22.0, color=(0.9, 0.9, 0.9, 1.0), pxMode=True)
         self.instrument = gl.GLLinePlotItem(pos=np.zeros((2, 3)), width=4.0, color=INSTRUMENT_COLOUR, antialias=True)
         self.probe = gl.GLLinePlotItem(pos=np.zeros((2, 3)), width=4.0, color=PROBE_COLOUR, antialias=True)
         self.probe_tip = gl.GLScatterPlotItem(pos=np.zeros((1, 3)), size=14.0, color=PROBE_COLOUR, pxMode=True)
         self.rcm = gl.GLScatterPlotItem(pos=np.zeros((1, 3)), size=20.0, color=RCM_COLOUR, pxMode=True)
         self.gmr_mean = gl.GLLinePlotItem(pos=np.zeros((2, 3)), width=3.0, color=GMR_COLOUR, antialias=True)
-        self.gmr_tube = gl.GLMeshItem(smooth=False, color=TUBE_COLOUR, shader=None, glOptions="translucent", drawEdges=False)
-        for item in (self.links, self.joints, self.instrument, self.probe, self.probe_tip, self.rcm, self.gmr_mean, self.gmr_tube):
+        self.gmr_tube = gl.GLMeshItem(
+            smooth=False, color=TUBE_COLOUR, shader=None, glOptions="translucent", drawEdges=False
+        )
+        for item in (
+            self.links,
+            self.joints,
+            self.instrument,
+            self.probe,
+            self.probe_tip,
+            self.rcm,
+            self.gmr_mean,
+            self.gmr_tube,
+        ):
             item.setVisible(False)
             self.view.addItem(item)
 
@@ -225,7 +238,9 @@ class HologramWidget(QtWidgets.QWidget):
             self.gmr_tube.setVisible(True)
         self._gmr_drawn_for = base2display.copy()
 
-    def set_camera(self, *, distance_mm: float | None = None, elevation_deg: float | None = None, azimuth_deg: float | None = None) -> None:
+    def set_camera(
+        self, *, distance_mm: float | None = None, elevation_deg: float | None = None, azimuth_deg: float | None = None
+    ) -> None:
         self.view.setCameraPosition(distance=distance_mm, elevation=elevation_deg, azimuth=azimuth_deg)
 
     def save_screenshot(self, path: str | Path) -> Path:
@@ -251,7 +266,9 @@ class HologramWindow(QtWidgets.QMainWindow):
         self.widget.connect_to(host, port)
 
 
-def main(host: str, port: int, *, gmr: str | Path | None = None, screenshot: str | Path | None = None, after_s: float = 3.0) -> int:
+def main(
+    host: str, port: int, *, gmr: str | Path | None = None, screenshot: str | Path | None = None, after_s: float = 3.0
+) -> int:
     """Run the stand-alone hologram (``study hologram``).
 
     With ``screenshot``, save a PNG after ``after_s`` seconds and quit (checks without a person).
@@ -262,6 +279,7 @@ def main(host: str, port: int, *, gmr: str | Path | None = None, screenshot: str
         win.widget.load_gmr(gmr)
     win.show()
     if screenshot is not None:
+
         def shoot() -> None:
             win.widget.save_screenshot(screenshot)
             win.close()
@@ -269,4 +287,3 @@ def main(host: str, port: int, *, gmr: str | Path | None = None, screenshot: str
 
         QtCore.QTimer.singleShot(int(after_s * 1000), shoot)
     return int(app.exec())
-

@@ -26,7 +26,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-
 from study.ar.server import HeadsetServer
 from study.errors import DeviceError
 from study.protocol import Protocol
@@ -41,6 +40,7 @@ RIG_KINDS = ("simulated", "lab")
 __all__ = ["RIG_KINDS", "ConsoleRig", "FriDemos", "LiveArDemos", "TrackerLiveDemos", "check_calibration_file"]
 
 log = logging.getLogger(__name__)
+
 
 @dataclass
 class ConsoleRig:
@@ -85,8 +85,11 @@ class ConsoleRig:
         if self.kind not in RIG_KINDS:
             raise ValueError(f"rig: expected 'simulated' or 'lab', got {self.kind!r}")
         self.study = SimulatedStudy(
-            self.protocol, seed=self.seed, time_scale=self.time_scale,
-            device_clock=Clock(self.device_clock), replay_videos=self.replay_videos,
+            self.protocol,
+            seed=self.seed,
+            time_scale=self.time_scale,
+            device_clock=Clock(self.device_clock),
+            replay_videos=self.replay_videos,
         )
 
     # -- headset stream ------------------------------------------------------------------------
@@ -114,15 +117,22 @@ class ConsoleRig:
         if self.krc is None or not self.krc.running:
             self.robot_port = free_udp_port()
             self.krc = KrcProcess(
-                remote_port=self.robot_port, participant=False, cycle_ms=self.protocol.robot.fri_cycle_ms,
-                max_seconds=8 * 3600.0, protocol=self.protocol.path,
+                remote_port=self.robot_port,
+                participant=False,
+                cycle_ms=self.protocol.robot.fri_cycle_ms,
+                max_seconds=8 * 3600.0,
+                protocol=self.protocol.path,
             ).start()
         return {"tracker": f"127.0.0.1:{self.tracker_sim.port}", "robot": f"udp 127.0.0.1:{self.robot_port}"}
 
     @property
     def tracker_address(self) -> tuple[str, int] | None:
         if self.kind == "simulated":
-            return ("127.0.0.1", int(self.tracker_sim.port)) if self.tracker_sim is not None and self.tracker_sim.alive else None
+            return (
+                ("127.0.0.1", int(self.tracker_sim.port))
+                if self.tracker_sim is not None and self.tracker_sim.alive
+                else None
+            )
         return (self.protocol.tracker.host, self.protocol.tracker.port)
 
     @property
@@ -187,8 +197,12 @@ class ConsoleRig:
             return m1(request)
 
         return StageProviders(
-            calibrate=check_calibration_file, record_demo=record_demo, answer_tlx=None,
-            learn=self.study.learn, reproduce=self.study.reproduce, name="lab (console)",
+            calibrate=check_calibration_file,
+            record_demo=record_demo,
+            answer_tlx=None,
+            learn=self.study.learn,
+            reproduce=self.study.reproduce,
+            name="lab (console)",
         )
 
     def providers(self, participant: Any) -> StageProviders:
@@ -220,6 +234,10 @@ class ConsoleRig:
             return fast(request)
 
         return StageProviders(
-            calibrate=base.calibrate, record_demo=record_demo, answer_tlx=base.answer_tlx,
-            learn=base.learn, reproduce=base.reproduce, name="simulated (M2 through the live AR loop)",
+            calibrate=base.calibrate,
+            record_demo=record_demo,
+            answer_tlx=base.answer_tlx,
+            learn=base.learn,
+            reproduce=base.reproduce,
+            name="simulated (M2 through the live AR loop)",
         )

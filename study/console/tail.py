@@ -121,7 +121,11 @@ class DemoTail:
                     new_valid += 1
                 else:
                     self.n_invalid += 1
-                self._points.append((row.get("x_mm", math.nan), row.get("y_mm", math.nan), row.get("z_mm", math.nan)) if valid else (math.nan,) * 3)
+                self._points.append(
+                    (row.get("x_mm", math.nan), row.get("y_mm", math.nan), row.get("z_mm", math.nan))
+                    if valid
+                    else (math.nan,) * 3
+                )
                 self._last = row
                 if math.isfinite(row.get("feasible", math.nan)):
                     self._feasible = row["feasible"]

@@ -138,7 +138,9 @@ class TlxFormWidget(QtWidgets.QWidget):
 
     submitted = QtCore.Signal()
 
-    def __init__(self, form: TlxForm, submit: Callable[[TlxForm], object], parent: QtWidgets.QWidget | None = None) -> None:
+    def __init__(
+        self, form: TlxForm, submit: Callable[[TlxForm], object], parent: QtWidgets.QWidget | None = None
+    ) -> None:
         super().__init__(parent)
         self.form = form
         self._submit = submit
@@ -181,7 +183,9 @@ class TlxFormWidget(QtWidgets.QWidget):
         rl.addLayout(grid)
         rl.addStretch(1)
         self.ratings_status = QtWidgets.QLabel()
-        self.next_button = QtWidgets.QPushButton("Continue to the comparisons" if form.variant == "weighted" else "Finish")
+        self.next_button = QtWidgets.QPushButton(
+            "Continue to the comparisons" if form.variant == "weighted" else "Finish"
+        )
         self.next_button.clicked.connect(self._after_ratings)
         bottom = QtWidgets.QHBoxLayout()
         bottom.addWidget(self.ratings_status, 1)
@@ -196,7 +200,9 @@ class TlxFormWidget(QtWidgets.QWidget):
         self.comparison_title.setStyleSheet("QLabel { font-size: 18px; }")
         self.comparison_title.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         cl.addWidget(self.comparison_title)
-        question = QtWidgets.QLabel("Which of the two contributed <b>more</b> to the workload of the task you just did?")
+        question = QtWidgets.QLabel(
+            "Which of the two contributed <b>more</b> to the workload of the task you just did?"
+        )
         question.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         question.setWordWrap(True)
         cl.addWidget(question)
@@ -208,7 +214,9 @@ class TlxFormWidget(QtWidgets.QWidget):
             b.setMinimumSize(320, 140)
             b.setMaximumHeight(240)
             b.setSizePolicy(QtWidgets.QSizePolicy.Policy.Expanding, QtWidgets.QSizePolicy.Policy.Preferred)
-            b.setStyleSheet("QPushButton { font-size: 28px; font-weight: bold; } QPushButton:checked { background: #9cc4f0; }")
+            b.setStyleSheet(
+                "QPushButton { font-size: 28px; font-weight: bold; } QPushButton:checked { background: #9cc4f0; }"
+            )
             b.clicked.connect(lambda _=False, side=side: self._choose(side))
             pair.addWidget(b)
         cl.addStretch(1)
@@ -278,7 +286,9 @@ class TlxFormWidget(QtWidgets.QWidget):
     def _choose(self, side: str) -> None:
         c = self.form.comparisons[self.comparison_index]
         self.form.choose(self.comparison_index, c.left if side == "left" else c.right)
-        nxt = next((x.index for x in self.form.comparisons if x.chosen is None and x.index > self.comparison_index), None)
+        nxt = next(
+            (x.index for x in self.form.comparisons if x.chosen is None and x.index > self.comparison_index), None
+        )
         if nxt is None:
             nxt = next((x.index for x in self.form.comparisons if x.chosen is None), self.comparison_index)
         self.show_comparison(nxt)
@@ -309,7 +319,9 @@ class TlxFormWidget(QtWidgets.QWidget):
             return
         except Exception as exc:  # the session refused it (wrong state); keep the answers on screen
             log.error("NASA-TLX could not be stored: %s", exc)
-            self._say(f"The answers could not be stored ({exc}); they are still on the form - please call the experimenter.")
+            self._say(
+                f"The answers could not be stored ({exc}); they are still on the form - please call the experimenter."
+            )
             return
         self.submitted.emit()
         self.close()

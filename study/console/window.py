@@ -18,8 +18,13 @@ __all__ = ["MainWindow", "PAGES"]
 log = logging.getLogger(__name__)
 
 PAGES = ("Start", "Devices", "Calibration", "Demonstration", "NASA-TLX", "Learning & reproduction", "Session log")
-_STEP_PAGE = {StepKind.CALIBRATION: "Calibration", StepKind.DEMOS: "Demonstration", StepKind.TLX: "NASA-TLX",
-              StepKind.LEARNING: "Learning & reproduction", StepKind.REPRODUCTION: "Learning & reproduction"}
+_STEP_PAGE = {
+    StepKind.CALIBRATION: "Calibration",
+    StepKind.DEMOS: "Demonstration",
+    StepKind.TLX: "NASA-TLX",
+    StepKind.LEARNING: "Learning & reproduction",
+    StepKind.REPRODUCTION: "Learning & reproduction",
+}
 
 
 class MainWindow(QtWidgets.QMainWindow):
@@ -37,7 +42,15 @@ class MainWindow(QtWidgets.QMainWindow):
         Switch to the page of each new step of the session.
     """
 
-    def __init__(self, bridge: SessionBridge, rig: ConsoleRig, *, with_hologram: bool = True, full_screen_tlx: bool = True, follow_steps: bool = True) -> None:
+    def __init__(
+        self,
+        bridge: SessionBridge,
+        rig: ConsoleRig,
+        *,
+        with_hologram: bool = True,
+        full_screen_tlx: bool = True,
+        follow_steps: bool = True,
+    ) -> None:
         super().__init__()
         self.bridge = bridge
         self.rig = rig
@@ -50,7 +63,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.tlx = TlxPage(bridge, full_screen=full_screen_tlx)
         self.learning = LearningPage(bridge, rig)
         self.log_page = LogPage(bridge)
-        self.pages: dict[str, QtWidgets.QWidget] = dict(zip(PAGES, (self.start, self.devices, self.calibration, self.demo, self.tlx, self.learning, self.log_page)))
+        self.pages: dict[str, QtWidgets.QWidget] = dict(
+            zip(PAGES, (self.start, self.devices, self.calibration, self.demo, self.tlx, self.learning, self.log_page))
+        )
         self.nav = QtWidgets.QListWidget()
         self.nav.addItems(list(PAGES))
         self.nav.setFixedWidth(230)
@@ -102,7 +117,8 @@ class MainWindow(QtWidgets.QMainWindow):
             return False
         pid = waiting[0]
         q = QtWidgets.QMessageBox.question(
-            self, "Interrupted session",
+            self,
+            "Interrupted session",
             f"{pid} has an interrupted session{' (and ' + str(len(waiting) - 1) + ' more)' if len(waiting) > 1 else ''}. "
             "Resume it now at its first incomplete step? Recordings cut by the interruption are kept and flagged.",
         )
@@ -131,7 +147,9 @@ class MainWindow(QtWidgets.QMainWindow):
                 busy = " | calibration results wait for Accept or Redo"
             state, step = (st.state.value, st.step_id) if st is not None else ("-", None)
             self.state_label.setText(f"{runner.participant_id} | {state} | {step or '-'}{busy}")
-        self.abort_action.setEnabled(runner is not None and runner.state not in (SessionState.COMPLETED, SessionState.ABORTED))
+        self.abort_action.setEnabled(
+            runner is not None and runner.state not in (SessionState.COMPLETED, SessionState.ABORTED)
+        )
 
     def _pause(self) -> None:
         runner = self.bridge.runner
@@ -149,15 +167,23 @@ class MainWindow(QtWidgets.QMainWindow):
             self.statusBar().showMessage(str(exc), 10000)
 
     def _abort(self) -> None:
-        reason, ok = QtWidgets.QInputDialog.getText(self, "Abort session", "Why is the session aborted? (written to the log)")
+        reason, ok = QtWidgets.QInputDialog.getText(
+            self, "Abort session", "Why is the session aborted? (written to the log)"
+        )
         if ok and reason.strip():
             self.bridge.abort(reason.strip())
 
     def closeEvent(self, event: QtGui.QCloseEvent) -> None:  # noqa: N802
         runner = self.bridge.runner
-        if runner is not None and runner.state is SessionState.RECORDING and self.isVisible() and not getattr(self, "_close_confirmed", False):
+        if (
+            runner is not None
+            and runner.state is SessionState.RECORDING
+            and self.isVisible()
+            and not getattr(self, "_close_confirmed", False)
+        ):
             q = QtWidgets.QMessageBox.question(
-                self, "Close during a recording",
+                self,
+                "Close during a recording",
                 "A demonstration is being recorded. Close anyway? The partial recording stays on disk, flagged, every "
                 "completed demonstration is kept, and the session can be resumed later.",
             )

@@ -307,12 +307,16 @@ class DemoWriter:
         sidecar key a value of the wrong type (the message names the key).
     """
 
-    def __init__(self, path: str | Path, columns: tuple[str, ...] | list[str], meta: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, path: str | Path, columns: tuple[str, ...] | list[str], meta: dict[str, Any] | None = None
+    ) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
         _check_columns(self.columns, str(self.path))
         if self.path.exists():
-            raise DataFormatError(f"{self.path}: already exists; recordings are never overwritten, choose a new demo number")
+            raise DataFormatError(
+                f"{self.path}: already exists; recordings are never overwritten, choose a new demo number"
+            )
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.sidecar: DemoSidecar
         self.meta: dict[str, Any]
@@ -346,7 +350,9 @@ class DemoWriter:
         else:
             values = list(row)
             if len(values) != len(self.columns):
-                raise DataFormatError(f"{self.path}: row has {len(values)} values, header has {len(self.columns)} columns")
+                raise DataFormatError(
+                    f"{self.path}: row has {len(values)} values, header has {len(self.columns)} columns"
+                )
         self._file.write("\t".join(_format_cell(v) for v in values) + "\n")
         self._file.flush()
         self.n_rows += 1
@@ -357,7 +363,9 @@ class DemoWriter:
             os.fsync(self._file.fileno())
             self._last_fsync = now
 
-    def close(self, *, clean: bool = True, reason: str = "stopped", extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    def close(
+        self, *, clean: bool = True, reason: str = "stopped", extra: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
         """Close the file and finalise the sidecar.
 
         ``clean=False`` (a device dropped out, an abort) keeps ``clean_stop: false`` and records the
@@ -398,14 +406,18 @@ class DemoWriter:
     def __enter__(self) -> DemoWriter:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         if exc_type is None:
             self.close()
         else:
             self.close(clean=False, reason=f"{exc_type.__name__}: {exc}")
 
 
-def write_demo(path: str | Path, columns: tuple[str, ...] | list[str], rows: np.ndarray, meta: dict[str, Any] | None = None) -> DemoTable:
+def write_demo(
+    path: str | Path, columns: tuple[str, ...] | list[str], rows: np.ndarray, meta: dict[str, Any] | None = None
+) -> DemoTable:
     """Write a whole recording at once (simulated demos, reproductions); returns what was written."""
     rows = np.asarray(rows, dtype=float)
     with DemoWriter(path, columns, meta) as w:
@@ -514,7 +526,9 @@ def read_demo(path: str | Path, *, strict: bool = False) -> DemoTable:
     for i, line in enumerate(body, start=2):
         is_last = i == len(body) + 1
         if is_last and not ends_with_newline:
-            fault = f"{path}:{i}: truncated last line (no line end; the recording was cut); {len(rows)} rows before it kept"
+            fault = (
+                f"{path}:{i}: truncated last line (no line end; the recording was cut); {len(rows)} rows before it kept"
+            )
             break
         cells = line.rstrip("\r").split("\t")
         if len(cells) != len(columns):
@@ -543,7 +557,9 @@ def read_demo(path: str | Path, *, strict: bool = False) -> DemoTable:
             problems.append(str(exc))
     else:
         problems.append(f"{side}: sidecar missing")
-    return DemoTable(path=path, columns=columns, data=data, meta=meta, fault=fault, problems=tuple(problems), sidecar=sidecar)
+    return DemoTable(
+        path=path, columns=columns, data=data, meta=meta, fault=fault, problems=tuple(problems), sidecar=sidecar
+    )
 
 
 def _is_float(text: str) -> bool:

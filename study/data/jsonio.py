@@ -115,7 +115,10 @@ def read_jsonl(path: str | Path) -> tuple[list[dict[str, Any]], str | None]:
         try:
             rec = json.loads(line)
         except json.JSONDecodeError as exc:
-            return records, f"{path}:{i}: corrupt or truncated record ({exc.msg}); {len(records)} records before it kept"
+            return (
+                records,
+                f"{path}:{i}: corrupt or truncated record ({exc.msg}); {len(records)} records before it kept",
+            )
         if not isinstance(rec, dict):
             return records, f"{path}:{i}: expected a JSON object per line; {len(records)} records before it kept"
         records.append(rec)

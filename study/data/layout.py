@@ -44,7 +44,16 @@ __all__ = [
 ]
 
 _ID_RE = re.compile(r"^sub-[A-Za-z0-9]+$")
-PARTICIPANT_COLUMNS = ("participant_id", "age", "sex", "handedness", "consent", "modality_order", "synthetic", "enrolled_utc")
+PARTICIPANT_COLUMNS = (
+    "participant_id",
+    "age",
+    "sex",
+    "handedness",
+    "consent",
+    "modality_order",
+    "synthetic",
+    "enrolled_utc",
+)
 SEXES = ("f", "m", "x", "n/a")
 HANDEDNESS = ("left", "right", "ambidextrous", "n/a")
 
@@ -72,7 +81,9 @@ class Participant:
         if self.sex not in SEXES:
             raise DataFormatError(f"{self.participant_id}: sex {self.sex!r} is not one of {', '.join(SEXES)}")
         if self.handedness not in HANDEDNESS:
-            raise DataFormatError(f"{self.participant_id}: handedness {self.handedness!r} is not one of {', '.join(HANDEDNESS)}")
+            raise DataFormatError(
+                f"{self.participant_id}: handedness {self.handedness!r} is not one of {', '.join(HANDEDNESS)}"
+            )
 
 
 def check_participant_id(participant_id: str) -> str:
@@ -238,4 +249,3 @@ def read_participants(root: str | Path) -> list[Participant]:
         except DataFormatError as exc:
             raise DataFormatError(f"{path}:{i}: {exc}") from None
     return out
-

@@ -81,7 +81,9 @@ def optional_bool(data: Mapping[str, Any], key: str, where: str, *, required: bo
     return value
 
 
-def optional_int(data: Mapping[str, Any], key: str, where: str, *, required: bool = False, nullable: bool = True) -> int | None:
+def optional_int(
+    data: Mapping[str, Any], key: str, where: str, *, required: bool = False, nullable: bool = True
+) -> int | None:
     """A whole number (or null; absent too unless ``required``)."""
     value = require(data, key, where) if required else data.get(key)
     if value is None and nullable:
@@ -104,7 +106,9 @@ def optional_number(data: Mapping[str, Any], key: str, where: str, *, required: 
     return value
 
 
-def optional_vector(data: Mapping[str, Any], key: str, where: str, n: int, *, required: bool = False) -> tuple[float, ...] | None:
+def optional_vector(
+    data: Mapping[str, Any], key: str, where: str, n: int, *, required: bool = False
+) -> tuple[float, ...] | None:
     """A list of ``n`` finite numbers (e.g. a point in mm), as a tuple; null / absent gives None."""
     value = require(data, key, where) if required else data.get(key)
     if value is None and not required:
@@ -119,7 +123,9 @@ def optional_vector(data: Mapping[str, Any], key: str, where: str, n: int, *, re
     return tuple(value)
 
 
-def optional_object(data: Mapping[str, Any], key: str, where: str, *, required: bool = False) -> Mapping[str, Any] | None:
+def optional_object(
+    data: Mapping[str, Any], key: str, where: str, *, required: bool = False
+) -> Mapping[str, Any] | None:
     """A JSON object (or null / absent, unless ``required``)."""
     value = require(data, key, where) if required else data.get(key)
     if value is None and not required:
@@ -135,7 +141,9 @@ def split_known(data: Mapping[str, Any], known: Sequence[str]) -> dict[str, Any]
     return {k: v for k, v in data.items() if k not in names}
 
 
-def ordered_json(values: Mapping[str, Any], required: Sequence[str], extra: Mapping[str, Any], key_order: Sequence[str]) -> dict[str, Any]:
+def ordered_json(
+    values: Mapping[str, Any], required: Sequence[str], extra: Mapping[str, Any], key_order: Sequence[str]
+) -> dict[str, Any]:
     """Assemble a record's JSON object in the order of the file it was read from.
 
     Parameters

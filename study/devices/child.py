@@ -196,7 +196,9 @@ def run_in_child(
     return ChildEnd(None, f"{failure} (exit code {proc.exitcode})", proc.exitcode, proc.pid)
 
 
-def _entry(target: Callable[[dict[str, Any], ChildLink], Any], spec: dict[str, Any], conn: Any, stop: Any, level: int) -> None:
+def _entry(
+    target: Callable[[dict[str, Any], ChildLink], Any], spec: dict[str, Any], conn: Any, stop: Any, level: int
+) -> None:
     logging.basicConfig(level=level, format="child %(levelname)s %(name)s: %(message)s")
     link = ChildLink(conn, stop)
     try:

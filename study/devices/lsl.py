@@ -35,7 +35,17 @@ log = logging.getLogger(__name__)
 LSL_STATUS = {FrameStatus.OK: 0, FrameStatus.MISSING: 1, FrameStatus.DISABLED: 2, FrameStatus.OUT_OF_VOLUME: 3}
 _STATUS_FROM_CODE = {v: k for k, v in LSL_STATUS.items()}
 _PER_TOOL = ("status", "quality", "qw", "qx", "qy", "qz", "x_mm", "y_mm", "z_mm")
-_UNITS = {"status": "code", "quality": "mm", "qw": "", "qx": "", "qy": "", "qz": "", "x_mm": "mm", "y_mm": "mm", "z_mm": "mm"}
+_UNITS = {
+    "status": "code",
+    "quality": "mm",
+    "qw": "",
+    "qx": "",
+    "qy": "",
+    "qz": "",
+    "x_mm": "mm",
+    "y_mm": "mm",
+    "z_mm": "mm",
+}
 
 
 def channel_labels(tool_ids: Sequence[str]) -> list[str]:
@@ -69,7 +79,9 @@ class LslPoseOutlet:
 
         self.tool_ids = tuple(tool_ids)
         labels = channel_labels(self.tool_ids)
-        info = pylsl.StreamInfo(name, "RigidBody", len(labels), float(rate_hz), pylsl.cf_double64, source_id or f"study-{name}")
+        info = pylsl.StreamInfo(
+            name, "RigidBody", len(labels), float(rate_hz), pylsl.cf_double64, source_id or f"study-{name}"
+        )
         desc = info.desc()
         desc.append_child_value("manufacturer", "NDI (via study.devices)")
         desc.append_child_value("tools", ",".join(self.tool_ids))
@@ -173,7 +185,9 @@ class LslPoseSource:
             ch = ch.next_sibling()
         self.tool_ids = tuple(t for t in tools.split(",") if t) if tools else ()
         if not self.tool_ids or labels != channel_labels(self.tool_ids):
-            raise DeviceError(f"LSL stream {self.name!r} is not a pose stream of this platform (channels {labels[:4]}...)")
+            raise DeviceError(
+                f"LSL stream {self.name!r} is not a pose stream of this platform (channels {labels[:4]}...)"
+            )
         if not self._rate:
             self._rate = full.nominal_srate() or None
         self.description = f"LSL stream {self.name!r} from {full.hostname()} ({full.source_id()})"
@@ -196,15 +210,23 @@ class LslPoseSource:
         self._last_frame = frame
         out = []
         for i, tool in enumerate(self.tool_ids):
-            c = sample[1 + 9 * i: 10 + 9 * i]
+            c = sample[1 + 9 * i : 10 + 9 * i]
             status = _STATUS_FROM_CODE.get(int(c[0]), FrameStatus.DISABLED)
             pose = None
             if status is FrameStatus.OK:
                 pose = np.eye(4)
                 pose[:3, :3] = matrix_from_quaternion(c[2:6])
                 pose[:3, 3] = c[6:9]
-            out.append(PoseFrame(frame_number=frame, host_time_s=host_time, tool_id=tool, pose_mm=pose,
-                                 quality=float(c[1]), status=status))
+            out.append(
+                PoseFrame(
+                    frame_number=frame,
+                    host_time_s=host_time,
+                    tool_id=tool,
+                    pose_mm=pose,
+                    quality=float(c[1]),
+                    status=status,
+                )
+            )
         return out
 
     def close(self) -> None:

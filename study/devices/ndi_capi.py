@@ -186,7 +186,7 @@ def parse_command(line: bytes) -> CapiCommand:
     if not m:
         raise CapiDeviceErrorReply(CapiError.INVALID_COMMAND, f"not a CAPI command: {line[:40]!r}")
     name = m.group(0).decode("ascii")
-    rest = line[len(name):]
+    rest = line[len(name) :]
     if rest.startswith(b":"):
         if len(rest) < 5:
             raise CapiDeviceErrorReply(CapiError.BAD_COMMAND_CRC, f"{name}: command without its CRC: {line[:40]!r}")
@@ -194,10 +194,14 @@ def parse_command(line: bytes) -> CapiCommand:
         try:
             crc = int(crc_text.decode("ascii"), 16)
         except (UnicodeDecodeError, ValueError):
-            raise CapiDeviceErrorReply(CapiError.BAD_COMMAND_CRC, f"{name}: CRC {crc_text!r} is not 4 hex digits") from None
+            raise CapiDeviceErrorReply(
+                CapiError.BAD_COMMAND_CRC, f"{name}: CRC {crc_text!r} is not 4 hex digits"
+            ) from None
         if crc16(body) != crc:
-            raise CapiDeviceErrorReply(CapiError.BAD_COMMAND_CRC, f"{name}: CRC {crc:04X} does not match {crc16(body):04X}")
-        params = body[len(name) + 1:]
+            raise CapiDeviceErrorReply(
+                CapiError.BAD_COMMAND_CRC, f"{name}: CRC {crc:04X} does not match {crc16(body):04X}"
+            )
+        params = body[len(name) + 1 :]
         had_crc = True
     elif rest.startswith(b" ") or not rest:
         params = rest[1:]
@@ -369,8 +373,10 @@ def parse_tx_reply(body: str) -> TrackingReply:
     def take(n: int, what: str) -> str:
         nonlocal pos
         if pos + n > len(body):
-            raise CapiTruncatedError(f"TX reply cut short in {what} (needs {n} characters at offset {pos}, has {len(body) - pos})")
-        out = body[pos:pos + n]
+            raise CapiTruncatedError(
+                f"TX reply cut short in {what} (needs {n} characters at offset {pos}, has {len(body) - pos})"
+            )
+        out = body[pos : pos + n]
         pos += n
         return out
 
@@ -387,7 +393,7 @@ def parse_tx_reply(body: str) -> TrackingReply:
         rest = body[pos:]
         if rest.startswith("UNOCCUPIED"):
             take(10, "UNOCCUPIED")
-            if body[pos:pos + 1] == "\n":
+            if body[pos : pos + 1] == "\n":
                 take(1, "line end")
             continue
         if rest.startswith("DISABLED"):
@@ -399,18 +405,18 @@ def parse_tx_reply(body: str) -> TrackingReply:
                 status, q, t, rms = HandleStatus.MISSING, None, None, math.nan
             else:
                 field = take(51, "transform")
-                q = tuple(_parse_signed(field[6 * i:6 * i + 6], 1e-4, "quaternion") for i in range(4))
-                t = tuple(_parse_signed(field[24 + 7 * i:31 + 7 * i], 1e-2, "translation") for i in range(3))
+                q = tuple(_parse_signed(field[6 * i : 6 * i + 6], 1e-4, "quaternion") for i in range(4))
+                t = tuple(_parse_signed(field[24 + 7 * i : 31 + 7 * i], 1e-2, "translation") for i in range(3))
                 rms = _parse_signed(field[45:51], 1e-4, "RMS error")
                 status = HandleStatus.VALID
             port_status = hex_field(8, "port status")
             frame = hex_field(8, "frame number")
             reports.append(HandleReport(handle, status, q, t, rms, port_status, frame))  # type: ignore[arg-type]
-        if body[pos:pos + 1] == "\n":
+        if body[pos : pos + 1] == "\n":
             take(1, "line end")
     system_status = hex_field(4, "system status")
     if pos != len(body):
-        raise CapiReplyError(f"TX reply has {len(body) - pos} unexpected trailing characters: {body[pos:pos + 20]!r}")
+        raise CapiReplyError(f"TX reply has {len(body) - pos} unexpected trailing characters: {body[pos : pos + 20]!r}")
     return TrackingReply(tuple(reports), system_status)
 
 
@@ -465,7 +471,7 @@ def parse_bx_reply(raw: bytes) -> TrackingReply:
         raise CapiTruncatedError(f"BX reply announces {length + 8} bytes but has {len(raw)} (truncated)")
     if len(raw) > length + 8:
         raise CapiReplyError(f"BX reply announces {length + 8} bytes but has {len(raw)} (trailing bytes)")
-    body = raw[6:6 + length]
+    body = raw[6 : 6 + length]
     (body_crc,) = struct.unpack_from("<H", raw, 6 + length)
     if crc16(body) != body_crc:
         raise CapiCrcError(f"BX body CRC {body_crc:04X} does not match {crc16(body):04X}")
@@ -473,7 +479,9 @@ def parse_bx_reply(raw: bytes) -> TrackingReply:
 
     def need(n: int, what: str) -> None:
         if pos + n > len(body):
-            raise CapiTruncatedError(f"BX body cut short in {what} (needs {n} bytes at offset {pos}, has {len(body) - pos})")
+            raise CapiTruncatedError(
+                f"BX body cut short in {what} (needs {n} bytes at offset {pos}, has {len(body) - pos})"
+            )
 
     need(1, "handle count")
     count = body[0]

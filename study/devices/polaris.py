@@ -102,7 +102,9 @@ class PolarisConfig:
         if self.kind not in _KIND_NAMES:
             raise ValueError(f"PolarisConfig.kind must be 'polaris' (serial) or 'vega' (TCP), got {self.kind!r}")
         if len(self.rom_files) != len(self.tool_ids):
-            raise ValueError(f"PolarisConfig: {len(self.rom_files)} ROM files for {len(self.tool_ids)} tools {self.tool_ids}")
+            raise ValueError(
+                f"PolarisConfig: {len(self.rom_files)} ROM files for {len(self.tool_ids)} tools {self.tool_ids}"
+            )
         if self.kind == "polaris" and not self.serial_port:
             raise ValueError("PolarisConfig: a serial Polaris needs serial_port (e.g. /dev/ttyUSB0 or COM3)")
         if not 1.0 <= self.rate_hz <= 500.0:
@@ -311,7 +313,9 @@ class PolarisTracker:
                     f"{cfg.describe()}: cannot open a TCP connection ({exc.strerror or exc}). Please check:\n{_checklist(cfg)}"
                 ) from None
         elif not os.path.exists(str(cfg.serial_port)) and not str(cfg.serial_port).upper().startswith("COM"):
-            raise DeviceError(f"{cfg.describe()}: serial port {cfg.serial_port} does not exist. Please check:\n{_checklist(cfg)}")
+            raise DeviceError(
+                f"{cfg.describe()}: serial port {cfg.serial_port} does not exist. Please check:\n{_checklist(cfg)}"
+            )
 
         from sksurgerynditracker.nditracker import NDITracker  # the real client; imported here (it loads ndicapi)
 
@@ -321,7 +325,9 @@ class PolarisTracker:
                 tracker = NDITracker(cfg.client_configuration())
                 tracker.start_tracking()
         except (OSError, ValueError, KeyError) as exc:
-            raise DeviceError(f"{cfg.describe()}: the tracker did not answer as expected ({exc}). Please check:\n{_checklist(cfg)}") from None
+            raise DeviceError(
+                f"{cfg.describe()}: the tracker did not answer as expected ({exc}). Please check:\n{_checklist(cfg)}"
+            ) from None
         self._tracker = tracker
         self._device = tracker._device  # ndicapi handle: needed for the error code and port status after each frame
         self._binary = tracker._capture_string.startswith("BX")
@@ -331,7 +337,9 @@ class PolarisTracker:
             self._set_receive_timeout(_socket_fds() - before)
         self._stats = _Stats(last_new_s=time.monotonic())
         self._lost = False
-        log.info("%s: tracking %s with %s replies", cfg.describe(), ", ".join(cfg.tool_ids), "BX" if self._binary else "TX")
+        log.info(
+            "%s: tracking %s with %s replies", cfg.describe(), ", ".join(cfg.tool_ids), "BX" if self._binary else "TX"
+        )
 
     def restart_tracking(self) -> None:
         """Stop and start tracking again (``TSTOP:``, ``TSTART:``) on the open connection.
@@ -352,7 +360,9 @@ class PolarisTracker:
             self._tracker.start_tracking()
         except (OSError, ValueError) as exc:  # the client closed its ndicapi handle on the error
             self._tracker = self._device = None
-            raise DeviceError(f"{self.config.describe()}: the tracker did not restart tracking ({exc}); connect again") from None
+            raise DeviceError(
+                f"{self.config.describe()}: the tracker did not restart tracking ({exc}); connect again"
+            ) from None
         self._stats = _Stats(last_new_s=time.monotonic())
 
     def _set_receive_timeout(self, fds: set[int]) -> None:
@@ -364,7 +374,9 @@ class PolarisTracker:
             try:
                 seconds = int(self.config.read_timeout_s)
                 micros = int((self.config.read_timeout_s - seconds) * 1e6)
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, np.array([seconds, micros], dtype=np.int64).tobytes())
+                s.setsockopt(
+                    socket.SOL_SOCKET, socket.SO_RCVTIMEO, np.array([seconds, micros], dtype=np.int64).tobytes()
+                )
             except OSError as exc:
                 log.debug("cannot set a receive time-out on fd %d: %s", fd, exc)
             finally:
@@ -444,9 +456,13 @@ class PolarisTracker:
         if err:
             if err == _NDI_BAD_CRC:
                 stats.crc_errors += 1
-                raise CapiCrcError(f"{self.config.describe()}: a reply failed its CRC check ({text}); that frame is lost")
+                raise CapiCrcError(
+                    f"{self.config.describe()}: a reply failed its CRC check ({text}); that frame is lost"
+                )
             if err < 0x100:
-                raise CapiDeviceErrorReply(err, f"{self.config.describe()}: the tracker answered ERROR{err:02X} ({text})")
+                raise CapiDeviceErrorReply(
+                    err, f"{self.config.describe()}: the tracker answered ERROR{err:02X} ({text})"
+                )
             self._lost = True
             raise TrackerLostError(f"{self.config.describe()}: {text}; the connection to the tracker is lost")
         numbers = [int(f) for f in frame_numbers if f is not None and not math.isnan(f)]
@@ -459,7 +475,9 @@ class PolarisTracker:
             gap = frame - stats.last_frame - 1
             stats.dropped += gap
             stats.gaps.append((stats.last_frame, frame))
-            log.warning("%s: %d frame(s) dropped between %d and %d", self.config.describe(), gap, stats.last_frame, frame)
+            log.warning(
+                "%s: %d frame(s) dropped between %d and %d", self.config.describe(), gap, stats.last_frame, frame
+            )
         stats.last_frame = frame
         stats.last_new_s = host_time
         stats.phase.append(host_time - frame / self.config.rate_hz)

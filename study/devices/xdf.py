@@ -30,7 +30,14 @@ from study.errors import DataFormatError
 
 __all__ = ["XdfStream", "demo_stream", "export_session_xdf", "write_xdf"]
 
-_TAG_FILE_HEADER, _TAG_STREAM_HEADER, _TAG_SAMPLES, _TAG_CLOCK_OFFSET, _TAG_BOUNDARY, _TAG_STREAM_FOOTER = 1, 2, 3, 4, 5, 6
+_TAG_FILE_HEADER, _TAG_STREAM_HEADER, _TAG_SAMPLES, _TAG_CLOCK_OFFSET, _TAG_BOUNDARY, _TAG_STREAM_FOOTER = (
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+)
 _BOUNDARY_UUID = bytes([0x43, 0xA5, 0x46, 0xDC, 0xCB, 0xF5, 0x41, 0x0F, 0xB3, 0x0E, 0xD5, 0x46, 0x73, 0x83, 0xCB, 0xE4])
 _CHUNK_SAMPLES = 1000
 
@@ -73,7 +80,9 @@ class XdfStream:
                 f"got {data.shape}"
             )
         if len(self.channel_units) != len(self.channel_labels):
-            raise ValueError(f"XDF stream {self.name!r}: {len(self.channel_units)} units for {len(self.channel_labels)} channels")
+            raise ValueError(
+                f"XDF stream {self.name!r}: {len(self.channel_units)} units for {len(self.channel_labels)} channels"
+            )
         if ts.size and not np.all(np.isfinite(ts)):
             raise ValueError(f"XDF stream {self.name!r}: time stamps must be finite")
 
@@ -181,7 +190,11 @@ def demo_stream(tsv_path: str | Path, *, name: str | None = None) -> XdfStream:
     for c in demo.columns:
         unit = c.rsplit("_", 1)[1] if "_" in c and c.rsplit("_", 1)[1] in ("mm", "s", "rad", "deg") else ""
         units.append(unit)
-    desc = {k: str(meta[k]) for k in ("modality", "source_device", "frame", "calibration", "clean_stop", "stop_reason") if k in meta}
+    desc = {
+        k: str(meta[k])
+        for k in ("modality", "source_device", "frame", "calibration", "clean_stop", "stop_reason")
+        if k in meta
+    }
     return XdfStream(
         name=name or Path(tsv_path).stem,
         type="RigidBody",
@@ -207,7 +220,9 @@ def export_session_xdf(participant_dir: str | Path, out: str | Path) -> Path:
     """
     folder = Path(participant_dir)
     streams = []
-    for tsv in (path for modality in sorted(p for p in folder.iterdir() if p.is_dir()) for _, path in demo_files(modality)):
+    for tsv in (
+        path for modality in sorted(p for p in folder.iterdir() if p.is_dir()) for _, path in demo_files(modality)
+    ):
         try:
             streams.append(demo_stream(tsv, name=f"{folder.name}/{tsv.parent.name}/{tsv.stem}"))
         except DataFormatError:

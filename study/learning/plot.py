@@ -74,8 +74,14 @@ def plot_time_series(
             t = d[:, 0] - d[0, 0]
             span = t[-1] if t[-1] > 0 else 1.0
             ax.plot(t / span * model.mean_duration_s, d[:, k + 1], color="0.6", lw=0.6)
-        ax.fill_between(model.t_s, model.mean_mm[:, k] - factor * std[:, k], model.mean_mm[:, k] + factor * std[:, k],
-                        color="tab:blue", alpha=0.25, lw=0)
+        ax.fill_between(
+            model.t_s,
+            model.mean_mm[:, k] - factor * std[:, k],
+            model.mean_mm[:, k] + factor * std[:, k],
+            color="tab:blue",
+            alpha=0.25,
+            lw=0,
+        )
         ax.plot(model.t_s, model.mean_mm[:, k], color="tab:red", lw=1.5)
         ax.set_ylabel(f"{_AXES[k]} (mm)")
     axes[-1].set_xlabel("normalised time (s)")

@@ -43,8 +43,16 @@ logger = logging.getLogger(__name__)
 
 MODEL_FORMAT_VERSION = 1
 TRAJECTORY_COLUMNS = (
-    "t_s", "x_mm", "y_mm", "z_mm",
-    "cov_xx_mm2", "cov_xy_mm2", "cov_xz_mm2", "cov_yy_mm2", "cov_yz_mm2", "cov_zz_mm2",
+    "t_s",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "cov_xx_mm2",
+    "cov_xy_mm2",
+    "cov_xz_mm2",
+    "cov_yy_mm2",
+    "cov_yz_mm2",
+    "cov_zz_mm2",
 )
 _TRIU = (np.array([0, 0, 0, 1, 1, 2]), np.array([0, 1, 2, 1, 2, 2]))
 
@@ -95,8 +103,13 @@ def save_model(path: str | Path, model: LearnedTrajectory) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
         os.close(fd)
         try:
-            np.savez(tmp, priors=g.priors, means=g.means, covariances=g.covariances,
-                     metadata=np.array(json.dumps(to_jsonable(meta), allow_nan=False)))
+            np.savez(
+                tmp,
+                priors=g.priors,
+                means=g.means,
+                covariances=g.covariances,
+                metadata=np.array(json.dumps(to_jsonable(meta), allow_nan=False)),
+            )
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -131,7 +144,9 @@ def load_model(path: str | Path) -> LearnedTrajectory:
     else:
         raise DataFormatError(f"{path}: a model file ends in .json or .npz")
     if meta.get("format_version") != MODEL_FORMAT_VERSION:
-        raise DataFormatError(f"{path}: format_version {meta.get('format_version')!r}, this reader knows {MODEL_FORMAT_VERSION}")
+        raise DataFormatError(
+            f"{path}: format_version {meta.get('format_version')!r}, this reader knows {MODEL_FORMAT_VERSION}"
+        )
     try:
         priors, means, covs = check_mixture(arrays["priors"], arrays["means"], arrays["covariances"])
         norm = meta["time_normalisation"]
@@ -141,14 +156,21 @@ def load_model(path: str | Path) -> LearnedTrajectory:
     except (KeyError, TypeError, ValueError) as exc:
         raise DataFormatError(f"{path}: malformed model ({type(exc).__name__}: {exc})") from None
     g = GaussianMixture(
-        priors=priors, means=means, covariances=covs,
+        priors=priors,
+        means=means,
+        covariances=covs,
         log_likelihood=float(fit.get("log_likelihood_per_sample") or np.nan),
-        n_iter=int(fit.get("n_iter", 0)), converged=bool(fit.get("converged", False)), n_samples=int(fit.get("n_samples", 0)),
+        n_iter=int(fit.get("n_iter", 0)),
+        converged=bool(fit.get("converged", False)),
+        n_samples=int(fit.get("n_samples", 0)),
     )
     mean, cov = gmr(priors, means, covs, t_grid)
     demos = meta.get("demos", [])
     return LearnedTrajectory(
-        t_s=t_grid, mean_mm=mean, cov_mm2=cov, gmm=g,
+        t_s=t_grid,
+        mean_mm=mean,
+        cov_mm2=cov,
+        gmm=g,
         mean_duration_s=float(norm["mean_duration_s"]),
         durations_s=tuple(float(d) for d in norm.get("durations_s", [])),
         align=str(norm["method"]),
@@ -194,7 +216,9 @@ def read_trajectory_tsv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.nd
         with open(path, encoding="utf-8") as f:
             header = tuple(f.readline().rstrip("\r\n").split("\t"))
             if header[: len(TRAJECTORY_COLUMNS)] != TRAJECTORY_COLUMNS:
-                raise DataFormatError(f"{path}:1: expected the header {' '.join(TRAJECTORY_COLUMNS)}, got {' '.join(header)!r}")
+                raise DataFormatError(
+                    f"{path}:1: expected the header {' '.join(TRAJECTORY_COLUMNS)}, got {' '.join(header)!r}"
+                )
             table = np.loadtxt(f, delimiter="\t", ndmin=2)
     except FileNotFoundError:
         raise DataFormatError(f"{path}: file not found") from None
@@ -251,8 +275,12 @@ def learn_for_participant(
     summary = learn_from_demo_files(
         [path for _, path in demos],
         folder if out_dir is None else out_dir,
-        data_root=root, label=f"{participant_id} {modality}", n_components=n_components, plot=plot,
-        plot_path=plot_path, **learn_kwargs,
+        data_root=root,
+        label=f"{participant_id} {modality}",
+        n_components=n_components,
+        plot=plot,
+        plot_path=plot_path,
+        **learn_kwargs,
     )
     summary.update(participant_id=participant_id, modality=modality)
     return summary
@@ -295,7 +323,11 @@ def learn_from_demo_files(
     prefix = f"{label}: " if label else ""
     demos, valid, names, skipped, frames = [], [], [], [], set()
     for path in map(Path, demo_paths):
-        rel = path.relative_to(data_root).as_posix() if data_root is not None and path.is_relative_to(data_root) else str(path)
+        rel = (
+            path.relative_to(data_root).as_posix()
+            if data_root is not None and path.is_relative_to(data_root)
+            else str(path)
+        )
         table = read_demo(path)
         if table.meta and table.meta.get("discarded"):
             skipped.append({"demo": rel, "reason": "discarded by the operator"})
@@ -327,7 +359,8 @@ def learn_from_demo_files(
 
         files["plot"] = save_learning_figure(
             Path(plot_path) if plot_path is not None else out / "gmr.png",
-            model, [d[v] for d, v in zip(demos, valid)],
+            model,
+            [d[v] for d, v in zip(demos, valid)],
             title=f"{prefix}{len(demos)} demos, K={model.n_components}",
         )
     summary = {

@@ -276,7 +276,11 @@ def learn_trajectory(
     mean, cov = gmr(g.priors, g.means, g.covariances, t_grid)
     logger.info(
         "learned X_d from %d demos (%d samples, %s), K=%d, mean duration %.2f s",
-        len(demos), data.shape[0], align, g.n_components, mean_duration,
+        len(demos),
+        data.shape[0],
+        align,
+        g.n_components,
+        mean_duration,
     )
     return LearnedTrajectory(
         t_s=t_grid,

@@ -98,40 +98,57 @@ class Subscale:
 # and the rating sheet.  Do not edit the wording.
 SUBSCALES: tuple[Subscale, ...] = (
     Subscale(
-        "MD", "Mental Demand", "Low", "High",
+        "MD",
+        "Mental Demand",
+        "Low",
+        "High",
         "How mentally demanding was the task?",
         "How much mental and perceptual activity was required (e.g., thinking, deciding, calculating, "
         "remembering, looking, searching, etc.)? Was the task easy or demanding, simple or complex, "
         "exacting or forgiving?",
     ),
     Subscale(
-        "PD", "Physical Demand", "Low", "High",
+        "PD",
+        "Physical Demand",
+        "Low",
+        "High",
         "How physically demanding was the task?",
         "How much physical activity was required (e.g., pushing, pulling, turning, controlling, "
         "activating, etc.)? Was the task easy or demanding, slow or brisk, slack or strenuous, "
         "restful or laborious?",
     ),
     Subscale(
-        "TD", "Temporal Demand", "Low", "High",
+        "TD",
+        "Temporal Demand",
+        "Low",
+        "High",
         "How hurried or rushed was the pace of the task?",
         "How much time pressure did you feel due to the rate or pace at which the tasks or task "
         "elements occurred? Was the pace slow and leisurely or rapid and frantic?",
     ),
     Subscale(
-        "PE", "Performance", "Good", "Poor",
+        "PE",
+        "Performance",
+        "Good",
+        "Poor",
         "How successful were you in accomplishing what you were asked to do?",
         "How successful do you think you were in accomplishing the goals of the task set by the "
         "experimenter (or yourself)? How satisfied were you with your performance in accomplishing "
         "these goals?",
     ),
     Subscale(
-        "EF", "Effort", "Low", "High",
+        "EF",
+        "Effort",
+        "Low",
+        "High",
         "How hard did you have to work to accomplish your level of performance?",
-        "How hard did you have to work (mentally and physically) to accomplish your level of "
-        "performance?",
+        "How hard did you have to work (mentally and physically) to accomplish your level of performance?",
     ),
     Subscale(
-        "FR", "Frustration", "Low", "High",
+        "FR",
+        "Frustration",
+        "Low",
+        "High",
         "How insecure, discouraged, irritated, stressed, and annoyed were you?",
         "How insecure, discouraged, irritated, stressed and annoyed versus secure, gratified, "
         "content, relaxed and complacent did you feel during the task?",
@@ -206,10 +223,14 @@ def check_rating(item: str, value: Any) -> int:
 
 def _check_ratings(ratings: Mapping[str, Any]) -> dict[str, int]:
     if not isinstance(ratings, Mapping):
-        raise QuestionnaireError(f"NASA-TLX: ratings must map the subscales {', '.join(SUBSCALE_IDS)} to 0-100, got {ratings!r}")
+        raise QuestionnaireError(
+            f"NASA-TLX: ratings must map the subscales {', '.join(SUBSCALE_IDS)} to 0-100, got {ratings!r}"
+        )
     unknown = sorted(set(ratings) - set(SUBSCALE_IDS))
     if unknown:
-        raise QuestionnaireError(f"NASA-TLX: unknown subscale(s) {', '.join(map(str, unknown))}; the subscales are {', '.join(SUBSCALE_IDS)}")
+        raise QuestionnaireError(
+            f"NASA-TLX: unknown subscale(s) {', '.join(map(str, unknown))}; the subscales are {', '.join(SUBSCALE_IDS)}"
+        )
     return {item: check_rating(item, ratings.get(item)) for item in SUBSCALE_IDS}
 
 
@@ -377,7 +398,9 @@ def tlx_equations(
 
 def _check_weights(weights: Mapping[str, Any]) -> dict[str, int]:
     if not isinstance(weights, Mapping):
-        raise QuestionnaireError(f"NASA-TLX: weights must map the subscales {', '.join(SUBSCALE_IDS)} to 0-5, got {weights!r}")
+        raise QuestionnaireError(
+            f"NASA-TLX: weights must map the subscales {', '.join(SUBSCALE_IDS)} to 0-5, got {weights!r}"
+        )
     unknown = sorted(set(weights) - set(SUBSCALE_IDS))
     if unknown:
         raise QuestionnaireError(f"NASA-TLX: unknown subscale(s) {', '.join(map(str, unknown))} in the weights")
@@ -386,8 +409,15 @@ def _check_weights(weights: Mapping[str, Any]) -> dict[str, int]:
         v = weights.get(item)
         if v is None:
             raise QuestionnaireError(f"NASA-TLX weight {item} ({subscale(item).title}) is missing")
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or float(v) != int(v) or not 0 <= v <= 5:
-            raise QuestionnaireError(f"NASA-TLX weight {item} ({subscale(item).title}): expected a whole number 0-5 (times chosen), got {v!r}")
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, (int, float, np.integer, np.floating))
+            or float(v) != int(v)
+            or not 0 <= v <= 5
+        ):
+            raise QuestionnaireError(
+                f"NASA-TLX weight {item} ({subscale(item).title}): expected a whole number 0-5 (times chosen), got {v!r}"
+            )
         out[item] = int(v)
     total = sum(out.values())
     if total != 15:
@@ -480,7 +510,9 @@ class TlxForm:
             raise QuestionnaireError(f"NASA-TLX comparison index {index!r}: expected 0 to {len(self._comparisons) - 1}")
         c = self._comparisons[int(index)]
         if chosen not in (c.left, c.right):
-            raise QuestionnaireError(f"NASA-TLX comparison {index} ({c.left} vs {c.right}): the choice {chosen!r} is neither {c.left} nor {c.right}")
+            raise QuestionnaireError(
+                f"NASA-TLX comparison {index} ({c.left} vs {c.right}): the choice {chosen!r} is neither {c.left} nor {c.right}"
+            )
         self._comparisons[int(index)] = Comparison(c.index, c.left, c.right, chosen)
         self._emit("comparison", int(index), chosen)
 
@@ -507,7 +539,9 @@ class TlxForm:
         weights = weights_from_comparisons(self._comparisons) if self.variant == "weighted" else None
         return score_tlx({k: v for k, v in self._ratings.items()}, weights)
 
-    def to_record(self, *, completed_utc: str, synthetic: bool = False, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def to_record(
+        self, *, completed_utc: str, synthetic: bool = False, extra: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
         """The ``tlx.json`` content (``docs/data-format.md``) of the completed form."""
         s = self.scores()
         record: dict[str, Any] = {
@@ -544,7 +578,9 @@ def read_tlx_record(record: Mapping[str, Any], *, where: str = "tlx.json") -> Tl
         if not isinstance(record, Mapping):
             raise QuestionnaireError("expected a JSON object")
         if record.get("format_version") != TLX_FORMAT_VERSION:
-            raise QuestionnaireError(f"format_version {record.get('format_version')!r}, this reader knows {TLX_FORMAT_VERSION}")
+            raise QuestionnaireError(
+                f"format_version {record.get('format_version')!r}, this reader knows {TLX_FORMAT_VERSION}"
+            )
         variant = record.get("variant")
         if variant not in VARIANTS:
             raise QuestionnaireError(f"variant {variant!r} is not one of {', '.join(VARIANTS)}")
@@ -553,7 +589,9 @@ def read_tlx_record(record: Mapping[str, Any], *, where: str = "tlx.json") -> Tl
             weights = weights_from_comparisons(record.get("comparisons") or [])
             scores = score_tlx(ratings or {}, weights)
             if record.get("weights") != weights:
-                raise QuestionnaireError(f"stored weights {record.get('weights')!r} differ from the comparisons' {weights!r}")
+                raise QuestionnaireError(
+                    f"stored weights {record.get('weights')!r} differ from the comparisons' {weights!r}"
+                )
             checks = [("weighted", record.get("weighted"), scores.weighted)]
             stored_adj = record.get("adjusted") or {}
             checks += [(f"adjusted.{k}", stored_adj.get(k), v) for k, v in (scores.adjusted or {}).items()]

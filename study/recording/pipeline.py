@@ -170,7 +170,6 @@ class RecordingResult:
         return int(sum(gaps))
 
 
-
 class Recording:
     """One open ``demo-<k>.tsv``: the only place rows are written and counted.
 
@@ -192,8 +191,16 @@ class Recording:
         the first row at or past it is the last one written.
     """
 
-    def __init__(self, path: str | Path, stage: Stage, meta: Mapping[str, Any] | None = None, *,
-                 rate_hz: float | None = None, n_frames: int | None = None, duration_s: float | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        stage: Stage,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        rate_hz: float | None = None,
+        n_frames: int | None = None,
+        duration_s: float | None = None,
+    ) -> None:
         if rate_hz is not None and not rate_hz > 0:
             raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
         if n_frames is not None and n_frames < 1:
@@ -251,7 +258,9 @@ class Recording:
                 if self.duration_s is not None and t >= self.duration_s:
                     self.complete.set()
 
-    def close(self, *, clean: bool = True, reason: str = "stopped", capture: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def close(
+        self, *, clean: bool = True, reason: str = "stopped", capture: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
         """Close the file and finalise the sidecar (with the stage's entries); safe to call twice."""
         with self._lock:
             if self.writer.closed:
@@ -264,9 +273,13 @@ class Recording:
         dropped = sum(b - a - 1 for a, b in zip(nums, nums[1:]) if b - a > 1)
         lat = [(w - h) * 1e3 for w, h in zip(self.written_s, self.host_time_s)]
         p50, p99 = (float(np.percentile(lat, 50)), float(np.percentile(lat, 99))) if lat else (None, None)
-        return {"frames_dropped": int(dropped), "first_frame": nums[0] if nums else None,
-                "last_frame": nums[-1] if nums else None, "last_t_s": self.last_t_s,
-                "receive_to_disk_ms": {"p50": p50, "p99": p99}}
+        return {
+            "frames_dropped": int(dropped),
+            "first_frame": nums[0] if nums else None,
+            "last_frame": nums[-1] if nums else None,
+            "last_t_s": self.last_t_s,
+            "receive_to_disk_ms": {"p50": p50, "p99": p99},
+        }
 
     def add_meta(self, entries: Mapping[str, Any]) -> None:
         """Add sidecar entries known only once the device is connected (before the first row)."""
@@ -278,12 +291,22 @@ class Recording:
         return self.writer.closed
 
     def result(self, error: str | None = None, stats: Mapping[str, Any] | None = None) -> RecordingResult:
-        return RecordingResult(self.path, dict(self.writer.meta), error, dict(stats or {}), list(self.frame_numbers),
-                               list(self.host_time_s), list(self.written_s), duration_s=float(self.last_t_s or 0.0))
+        return RecordingResult(
+            self.path,
+            dict(self.writer.meta),
+            error,
+            dict(stats or {}),
+            list(self.frame_numbers),
+            list(self.host_time_s),
+            list(self.written_s),
+            duration_s=float(self.last_t_s or 0.0),
+        )
 
 
 def _missing(first: PoseFrame, tool_id: str) -> PoseFrame:
-    return PoseFrame(first.frame_number, first.host_time_s, tool_id, None, math.nan, FrameStatus.MISSING, first.device_time_s)
+    return PoseFrame(
+        first.frame_number, first.host_time_s, tool_id, None, math.nan, FrameStatus.MISSING, first.device_time_s
+    )
 
 
 class Pipeline:
@@ -312,9 +335,18 @@ class Pipeline:
         Called in the capture thread with every read's frames, all tools (an LSL outlet's ``push``).
     """
 
-    def __init__(self, source: PoseSource, stage: Stage, *, clock: Clock = Clock.WALL, tool_id: str = "probe",
-                 rate_hz: float | None = None, read_timeout_s: float = 1.0, close_source: bool = True,
-                 on_read: Callable[[list[PoseFrame]], None] | None = None) -> None:
+    def __init__(
+        self,
+        source: PoseSource,
+        stage: Stage,
+        *,
+        clock: Clock = Clock.WALL,
+        tool_id: str = "probe",
+        rate_hz: float | None = None,
+        read_timeout_s: float = 1.0,
+        close_source: bool = True,
+        on_read: Callable[[list[PoseFrame]], None] | None = None,
+    ) -> None:
         self.source = source
         self.stage = stage
         self.clock = Clock(clock)
@@ -383,8 +415,14 @@ class Pipeline:
                 self._recording.write(batch, rows)
 
     # -- recordings ------------------------------------------------------------------------------
-    def open(self, path: str | Path, meta: Mapping[str, Any] | None = None, *, n_frames: int | None = None,
-             duration_s: float | None = None) -> Recording:
+    def open(
+        self,
+        path: str | Path,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        n_frames: int | None = None,
+        duration_s: float | None = None,
+    ) -> Recording:
         """Open a recording: every following frame is written to ``path`` until :meth:`close_recording`."""
         with self._rec_lock:
             if self._recording is not None:
@@ -394,7 +432,9 @@ class Pipeline:
             connected_meta = getattr(self.source, "connected_meta", None)
             if getattr(self.source, "connected", False) is True and callable(connected_meta):
                 full = {**connected_meta(), **full}
-            self._recording = Recording(path, self.stage, full, rate_hz=self.rate_hz, n_frames=n_frames, duration_s=duration_s)
+            self._recording = Recording(
+                path, self.stage, full, rate_hz=self.rate_hz, n_frames=n_frames, duration_s=duration_s
+            )
             return self._recording
 
     def close_recording(self, *, clean: bool = True, reason: str = "stopped") -> RecordingResult | None:
@@ -426,9 +466,16 @@ class Pipeline:
             out.update(vars(stage_stats))
         return out
 
-    def record(self, path: str | Path, meta: Mapping[str, Any] | None = None, *, stop_event: threading.Event | None = None,
-               n_frames: int | None = None, duration_s: float | None = None,
-               on_started: Callable[[], None] | None = None) -> RecordingResult:
+    def record(
+        self,
+        path: str | Path,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        stop_event: threading.Event | None = None,
+        n_frames: int | None = None,
+        duration_s: float | None = None,
+        on_started: Callable[[], None] | None = None,
+    ) -> RecordingResult:
         """Record one demonstration to ``path`` and return how it ended.
 
         Ends when ``stop_event`` is set (the operator's stop: ``"stopped by the operator"``), when
@@ -461,8 +508,9 @@ class Pipeline:
             self.close_recording(clean=False, reason=f"failed: {type(exc).__name__}: {exc}")
             raise
 
-    def _record_lockstep(self, rec: Recording, stop_event: threading.Event | None,
-                         on_started: Callable[[], None] | None) -> RecordingResult:
+    def _record_lockstep(
+        self, rec: Recording, stop_event: threading.Event | None, on_started: Callable[[], None] | None
+    ) -> RecordingResult:
         try:
             self._connect()
         except BaseException as exc:
@@ -597,8 +645,9 @@ class Pipeline:
         if self.error is not None:
             self.close_recording(clean=False, reason=_fault_reason(self.error))
 
-    def _record_wall(self, rec: Recording, stop_event: threading.Event | None,
-                     on_started: Callable[[], None] | None) -> RecordingResult:
+    def _record_wall(
+        self, rec: Recording, stop_event: threading.Event | None, on_started: Callable[[], None] | None
+    ) -> RecordingResult:
         streaming = self.running
         if not streaming:
             try:

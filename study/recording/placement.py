@@ -69,8 +69,9 @@ class SourceSpec(Protocol):
 class StageSpec(Protocol):
     """A picklable recipe for a stage (:class:`~study.ar.stage.ArStageSpec`, :class:`PoseRowsSpec`)."""
 
-    def build(self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[Any], None] | None = None) -> Stage:
-        ...
+    def build(
+        self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[Any], None] | None = None
+    ) -> Stage: ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,11 +98,21 @@ class PipelineSpec:
     read_timeout_s: float = 1.0
     close_source: bool = True
 
-    def build(self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[Any], None] | None = None) -> Pipeline:
-        source = self.source.open() if hasattr(self.source, "open") and not hasattr(self.source, "read") else self.source
+    def build(
+        self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[Any], None] | None = None
+    ) -> Pipeline:
+        source = (
+            self.source.open() if hasattr(self.source, "open") and not hasattr(self.source, "read") else self.source
+        )
         stage = self.stage.build(publish, on_frame) if hasattr(self.stage, "build") else self.stage
-        return Pipeline(source, stage, clock=self.clock, tool_id=self.tool_id, read_timeout_s=self.read_timeout_s,
-                        close_source=self.close_source)
+        return Pipeline(
+            source,
+            stage,
+            clock=self.clock,
+            tool_id=self.tool_id,
+            read_timeout_s=self.read_timeout_s,
+            close_source=self.close_source,
+        )
 
 
 def record(
@@ -158,11 +169,28 @@ def record(
     """
     placement, scheduling = Placement(placement), Scheduling(scheduling)
     if placement is Placement.IN_PROCESS:
-        return _record_here(spec, path, meta, scheduling=scheduling, stop_event=stop_event, n_frames=n_frames,
-                            duration_s=duration_s, publish=publish, on_frame=on_frame,
-                            on_started=started.set if started is not None else None, capture="this process")
-    child_spec = {"spec": spec, "path": str(path), "meta": dict(meta or {}), "n_frames": n_frames, "duration_s": duration_s,
-                  "stream": publish is not None, "scheduling": scheduling.value}
+        return _record_here(
+            spec,
+            path,
+            meta,
+            scheduling=scheduling,
+            stop_event=stop_event,
+            n_frames=n_frames,
+            duration_s=duration_s,
+            publish=publish,
+            on_frame=on_frame,
+            on_started=started.set if started is not None else None,
+            capture="this process",
+        )
+    child_spec = {
+        "spec": spec,
+        "path": str(path),
+        "meta": dict(meta or {}),
+        "n_frames": n_frames,
+        "duration_s": duration_s,
+        "stream": publish is not None,
+        "scheduling": scheduling.value,
+    }
 
     def forward(message: tuple[Any, ...]) -> None:
         _, data, frame = message
@@ -171,20 +199,42 @@ def record(
         if on_frame is not None and frame is not None:
             on_frame(frame)
 
-    end = run_in_child(_capture_child, child_spec, stop_event=stop_event, on_message=forward, started=started,
-                       start_timeout_s=start_timeout_s, name="capture", on_pid=on_pid)
+    end = run_in_child(
+        _capture_child,
+        child_spec,
+        stop_event=stop_event,
+        on_message=forward,
+        started=started,
+        start_timeout_s=start_timeout_s,
+        name="capture",
+        on_pid=on_pid,
+    )
     if isinstance(end.result, RecordingResult):
         end.result.exit_code = end.exit_code
         return end.result
-    return RecordingResult(Path(path), _sidecar_on_disk(Path(path)), f"{end.error}; the rows written up to then are kept",
-                           exit_code=end.exit_code)
+    return RecordingResult(
+        Path(path),
+        _sidecar_on_disk(Path(path)),
+        f"{end.error}; the rows written up to then are kept",
+        exit_code=end.exit_code,
+    )
 
 
-def _record_here(spec: PipelineSpec, path: str | Path, meta: Mapping[str, Any] | None, *, scheduling: Scheduling,
-                 stop_event: threading.Event | None, n_frames: int | None, duration_s: float | None,
-                 publish: Callable[[bytes], Any] | None, on_frame: Callable[[Any], None] | None,
-                 on_started: Callable[[], None] | None, capture: str,
-                 on_pipeline: Callable[[Pipeline], None] | None = None) -> RecordingResult:
+def _record_here(
+    spec: PipelineSpec,
+    path: str | Path,
+    meta: Mapping[str, Any] | None,
+    *,
+    scheduling: Scheduling,
+    stop_event: threading.Event | None,
+    n_frames: int | None,
+    duration_s: float | None,
+    publish: Callable[[bytes], Any] | None,
+    on_frame: Callable[[Any], None] | None,
+    on_started: Callable[[], None] | None,
+    capture: str,
+    on_pipeline: Callable[[Pipeline], None] | None = None,
+) -> RecordingResult:
     fifo = scheduling is Scheduling.FIFO and realtime_scheduling(True)
     try:
         pipeline = spec.build(publish, on_frame)
@@ -193,7 +243,9 @@ def _record_here(spec: PipelineSpec, path: str | Path, meta: Mapping[str, Any] |
         full = dict(meta or {})
         if scheduling is Scheduling.FIFO or capture != "this process":
             full["capture"] = f"{capture}, {'SCHED_FIFO' if fifo else 'normal scheduling'}"
-        result = pipeline.record(path, full, stop_event=stop_event, n_frames=n_frames, duration_s=duration_s, on_started=on_started)
+        result = pipeline.record(
+            path, full, stop_event=stop_event, n_frames=n_frames, duration_s=duration_s, on_started=on_started
+        )
         result.stats["scheduling"] = "SCHED_FIFO" if fifo else "normal"
         return result
     finally:
@@ -254,10 +306,20 @@ def _capture_child(child: dict[str, Any], link: ChildLink) -> RecordingResult:
     link.on_parent_gone = cut
     path = Path(child["path"])
     try:
-        return _record_here(child["spec"], path, child["meta"], scheduling=Scheduling(child["scheduling"]),
-                            stop_event=link.stop, n_frames=child["n_frames"], duration_s=child["duration_s"],
-                            publish=sender.publish, on_frame=sender.on_frame, on_started=link.started, capture="own process",
-                            on_pipeline=holder.append)
+        return _record_here(
+            child["spec"],
+            path,
+            child["meta"],
+            scheduling=Scheduling(child["scheduling"]),
+            stop_event=link.stop,
+            n_frames=child["n_frames"],
+            duration_s=child["duration_s"],
+            publish=sender.publish,
+            on_frame=sender.on_frame,
+            on_started=link.started,
+            capture="own process",
+            on_pipeline=holder.append,
+        )
     except BaseException as exc:  # noqa: BLE001 - every end is reported to the parent
         return RecordingResult(path, _sidecar_on_disk(path), f"{type(exc).__name__}: {exc}")
     finally:

@@ -40,12 +40,23 @@ from study.recording.pipeline import Clock, RecordingResult, Row
 from study.recording.placement import PipelineSpec, Placement, Scheduling, record
 from study.robot.kinematics import chain_state
 
-__all__ = ["ROBOT_DEMO_COLUMNS", "RobotDemoSummary", "RobotRows", "RobotRowsSpec", "record_robot_demo", "record_robot_demo_in_child"]
+__all__ = [
+    "ROBOT_DEMO_COLUMNS",
+    "RobotDemoSummary",
+    "RobotRows",
+    "RobotRowsSpec",
+    "record_robot_demo",
+    "record_robot_demo_in_child",
+]
 
 log = logging.getLogger(__name__)
 
 ROBOT_DEMO_COLUMNS = (
-    ("t_s", "x_mm", "y_mm", "z_mm") + QUATERNION_COLUMNS + ("valid", "frame") + JOINT_COLUMNS + ("device_time_s", "quality", "host_time_s")
+    ("t_s", "x_mm", "y_mm", "z_mm")
+    + QUATERNION_COLUMNS
+    + ("valid", "frame")
+    + JOINT_COLUMNS
+    + ("device_time_s", "quality", "host_time_s")
 )
 _SWITCH_INTERVAL_S = 0.0002
 
@@ -90,9 +101,18 @@ class RobotDemoSummary:
     def from_result(cls, result: RecordingResult) -> RobotDemoSummary:
         side = result.sidecar
         fri = side.get("fri") or {}
-        return cls(result.path, result.n_rows, result.duration_s, result.clean_stop, result.stop_reason,
-                   int(fri.get("n_missing") or 0), int(fri.get("n_stale_dropped") or 0), str(fri.get("min_quality") or ""),
-                   dict(fri.get("krc_stat_last") or {}), float(result.stats.get("tool_path_mm") or 0.0))
+        return cls(
+            result.path,
+            result.n_rows,
+            result.duration_s,
+            result.clean_stop,
+            result.stop_reason,
+            int(fri.get("n_missing") or 0),
+            int(fri.get("n_stale_dropped") or 0),
+            str(fri.get("min_quality") or ""),
+            dict(fri.get("krc_stat_last") or {}),
+            float(result.stats.get("tool_path_mm") or 0.0),
+        )
 
 
 @dataclass
@@ -136,7 +156,9 @@ class RobotRows:
                 lx, ly, lz = self._last_tip
                 self.stats.tool_path_mm += sqrt((x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2)
             self._last_tip = (x, y, z)
-            out.append(Row((x, y, z, *quat, 1, f.frame_number, *q.tolist(), f.device_time_s, int(f.quality), f.host_time_s)))
+            out.append(
+                Row((x, y, z, *quat, 1, f.frame_number, *q.tolist(), f.device_time_s, int(f.quality), f.host_time_s))
+            )
         return out
 
     def sidecar(self, tags: Counter[str], capture: Mapping[str, Any]) -> dict[str, Any]:
@@ -155,12 +177,22 @@ class RobotRowsSpec:
 
 def _pipeline_spec(source: Any, proto: Protocol, clock: Clock) -> PipelineSpec:
     # the source's packet time-out bounds silence; the pipeline's read time-out is only its upper bound
-    return PipelineSpec(source, RobotRowsSpec(proto.tool.shaft_length_mm), clock=clock, tool_id="flange", read_timeout_s=5.0)
+    return PipelineSpec(
+        source, RobotRowsSpec(proto.tool.shaft_length_mm), clock=clock, tool_id="flange", read_timeout_s=5.0
+    )
 
 
-def _meta(modality: str, mode: str, synthetic: bool, description: str, extra_meta: Mapping[str, Any] | None) -> dict[str, Any]:
-    return {"modality": modality, "source_device": description, "calibration": "none (tool tip by forward kinematics of the measured joints)",
-            "synthetic": bool(synthetic), "fri_mode": mode, **dict(extra_meta or {})}
+def _meta(
+    modality: str, mode: str, synthetic: bool, description: str, extra_meta: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    return {
+        "modality": modality,
+        "source_device": description,
+        "calibration": "none (tool tip by forward kinematics of the measured joints)",
+        "synthetic": bool(synthetic),
+        "fri_mode": mode,
+        **dict(extra_meta or {}),
+    }
 
 
 def record_robot_demo(
@@ -228,14 +260,28 @@ def record_robot_demo(
     if not seconds > 0:
         raise ValueError(f"seconds: expected a positive duration, got {seconds}")
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
-    source = FriSource(port, mode=mode, until_finished=until_finished, close_krc=close_krc, connect_timeout_s=connect_timeout_s,
-                       packet_timeout_s=packet_timeout_s, handshake_timeout_s=handshake_timeout_s, remote=remote)
+    source = FriSource(
+        port,
+        mode=mode,
+        until_finished=until_finished,
+        close_krc=close_krc,
+        connect_timeout_s=connect_timeout_s,
+        packet_timeout_s=packet_timeout_s,
+        handshake_timeout_s=handshake_timeout_s,
+        remote=remote,
+    )
     meta = _meta(modality, mode, synthetic, source.description, extra_meta)
     switch = sys.getswitchinterval()
     sys.setswitchinterval(_SWITCH_INTERVAL_S)  # bound how long the writer thread can hold the GIL
     try:
-        result = record(_pipeline_spec(source, proto, clock), out, meta, scheduling=scheduling, stop_event=stop_event,
-                        duration_s=seconds)
+        result = record(
+            _pipeline_spec(source, proto, clock),
+            out,
+            meta,
+            scheduling=scheduling,
+            stop_event=stop_event,
+            duration_s=seconds,
+        )
     finally:
         sys.setswitchinterval(switch)
     summary = RobotDemoSummary.from_result(result)
@@ -243,11 +289,20 @@ def record_robot_demo(
     return summary
 
 
-def record_robot_demo_in_child(out: str | Path, *, stop_event: threading.Event | None = None,
-                               scheduling: Scheduling = Scheduling.FIFO, port: int = DEFAULT_REMOTE_PORT, seconds: float = 60.0,
-                               protocol: Protocol | str | Path | None = None, modality: str = "M1",
-                               mode: str = "gravity_compensation", synthetic: bool = False,
-                               extra_meta: dict[str, Any] | None = None, **source_kwargs: Any) -> RobotDemoSummary:
+def record_robot_demo_in_child(
+    out: str | Path,
+    *,
+    stop_event: threading.Event | None = None,
+    scheduling: Scheduling = Scheduling.FIFO,
+    port: int = DEFAULT_REMOTE_PORT,
+    seconds: float = 60.0,
+    protocol: Protocol | str | Path | None = None,
+    modality: str = "M1",
+    mode: str = "gravity_compensation",
+    synthetic: bool = False,
+    extra_meta: dict[str, Any] | None = None,
+    **source_kwargs: Any,
+) -> RobotDemoSummary:
     """:func:`record_robot_demo` in a process of its own (the operator console's M1 path).
 
     The FRI loop answers every cycle (1 ms) from a capture process (``Placement.CHILD``), so the
@@ -265,8 +320,15 @@ def record_robot_demo_in_child(out: str | Path, *, stop_event: threading.Event |
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
     spec = FriSourceSpec(port, mode=mode, **source_kwargs)
     meta = _meta(modality, mode, synthetic, f"kuka_lwr4plus (FRI 1.x over UDP 127.0.0.1:{port})", extra_meta)
-    result = record(_pipeline_spec(spec, proto, Clock.WALL), out, meta, placement=Placement.CHILD, scheduling=scheduling,
-                    stop_event=stop_event, duration_s=seconds)
+    result = record(
+        _pipeline_spec(spec, proto, Clock.WALL),
+        out,
+        meta,
+        placement=Placement.CHILD,
+        scheduling=scheduling,
+        stop_event=stop_event,
+        duration_s=seconds,
+    )
     if result.exit_code not in (0, None) or (result.error is not None and result.n_rows == 0):
         raise DeviceError(f"{out}: the FRI recorder process failed: {result.error}")
     return RobotDemoSummary.from_result(result)

@@ -69,7 +69,8 @@ class PoseRows:
         out: dict[str, Any] = {"frame": self.frame, "point": self.point, "tool": "probe"}
         if self.frame == "tracker":
             out["frame_note"] = "positions are in the tracker frame {N}: " + (
-                "no calibration was used" if self.calibration is None
+                "no calibration was used"
+                if self.calibration is None
                 else "the calibration lacks the pivot (tip) or the eye-to-hand (tracker2base) result"
             )
         return out

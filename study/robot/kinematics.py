@@ -31,9 +31,7 @@ __all__ = [
 JOINT_OFFSETS_M = np.array([0.11, 0.2005, 0.20, 0.20, 0.20, 0.19, 0.078])
 FLANGE_OFFSET_M = 0.0  # the flange coincides with the A7 frame (A6 -> flange = 0.078 m)
 #: joint axes in each joint's own frame
-JOINT_AXES = np.array(
-    [[0, 0, 1], [0, -1, 0], [0, 0, 1], [0, 1, 0], [0, 0, 1], [0, -1, 0], [0, 0, 1]], dtype=float
-)
+JOINT_AXES = np.array([[0, 0, 1], [0, -1, 0], [0, 0, 1], [0, 1, 0], [0, 0, 1], [0, -1, 0], [0, 0, 1]], dtype=float)
 POSITION_LIMITS_RAD = np.radians([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 170.0])
 SOFT_LIMITS_RAD = np.radians([160.0, 110.0, 160.0, 110.0, 160.0, 110.0, 160.0])
 VELOCITY_LIMITS_RAD_S = np.radians([110.0, 110.0, 128.0, 128.0, 204.0, 184.0, 184.0])
@@ -285,15 +283,23 @@ def chain_state(q: np.ndarray, tool_length_m: float) -> ChainState:
         s = sin(qi)
         if kind == "z":  # R @ Rz(q): a' = c a + s b, b' = -s a + c b
             ax_, ay_, az_, bx, by, bz = (
-                c * ax_ + s * bx, c * ay_ + s * by, c * az_ + s * bz,
-                c * bx - s * ax_, c * by - s * ay_, c * bz - s * az_,
+                c * ax_ + s * bx,
+                c * ay_ + s * by,
+                c * az_ + s * bz,
+                c * bx - s * ax_,
+                c * by - s * ay_,
+                c * bz - s * az_,
             )
             axes.append((cx, cy, cz))
         else:  # R @ Ry(sign q): a' = c a - s' c_, c' = s' a + c c_
             s *= sign
             ax_, ay_, az_, cx, cy, cz = (
-                c * ax_ - s * cx, c * ay_ - s * cy, c * az_ - s * cz,
-                s * ax_ + c * cx, s * ay_ + c * cy, s * az_ + c * cz,
+                c * ax_ - s * cx,
+                c * ay_ - s * cy,
+                c * az_ - s * cz,
+                s * ax_ + c * cx,
+                s * ay_ + c * cy,
+                s * az_ + c * cz,
             )
             axes.append((sign * bx, sign * by, sign * bz))
     fx = px + cx * FLANGE_OFFSET_M

@@ -218,8 +218,6 @@ def perpendicular_basis(a: np.ndarray) -> np.ndarray:
     return np.array([u, v])
 
 
-
-
 def solve_rcm_ik(
     tip_target_m: np.ndarray,
     rcm_m: np.ndarray,
@@ -301,13 +299,19 @@ def solve_rcm_ik(
         if a_des @ inward < 0:  # tip outside the body: show the shaft pulled back through the port
             a_des = -a_des
             reasons.append(
-                (RcmStatus.INSERTION_DEPTH, f"the tip target is outside the body, {depth_wanted * 1e3:.1f} mm from the RCM on the outer side of the wall")
+                (
+                    RcmStatus.INSERTION_DEPTH,
+                    f"the tip target is outside the body, {depth_wanted * 1e3:.1f} mm from the RCM on the outer side of the wall",
+                )
             )
     if reasons:  # outside the body: already said
         pass
     elif depth_wanted >= L:
         reasons.append(
-            (RcmStatus.INSERTION_DEPTH, f"the tip target is {depth_wanted * 1e3:.1f} mm beyond the RCM; the shaft is {L * 1e3:.0f} mm long")
+            (
+                RcmStatus.INSERTION_DEPTH,
+                f"the tip target is {depth_wanted * 1e3:.1f} mm beyond the RCM; the shaft is {L * 1e3:.0f} mm long",
+            )
         )
     elif not lo_d <= depth_wanted <= hi_d:
         reasons.append(
@@ -331,8 +335,17 @@ def solve_rcm_ik(
         )
 
     # --- damped Newton iterations from the warm start; a geometric seed if that fails ------------
-    solve = dict(target=target, rcm=rcm, a_des=a_des, limits=limits, L=L, tolerance_m=tolerance_m,
-                 max_iterations=max_iterations, max_step_rad=max_step_rad, damping=damping)
+    solve = dict(
+        target=target,
+        rcm=rcm,
+        a_des=a_des,
+        limits=limits,
+        L=L,
+        tolerance_m=tolerance_m,
+        max_iterations=max_iterations,
+        max_step_rad=max_step_rad,
+        damping=damping,
+    )
     q, st, converged, it, err = _iterate(np.clip(q, -limits, limits), **solve)
     cold_start = False
     if not converged and not (reasons and reasons[0][0] is RcmStatus.OUT_OF_REACH):
@@ -349,9 +362,17 @@ def solve_rcm_ik(
     if not converged:
         if at_limit.any():
             names = ", ".join(f"A{i + 1}" for i in np.flatnonzero(at_limit))
-            reasons.append((RcmStatus.JOINT_LIMIT, f"{names} at the joint limit; tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm"))
+            reasons.append(
+                (
+                    RcmStatus.JOINT_LIMIT,
+                    f"{names} at the joint limit; tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm",
+                )
+            )
         reasons.append(
-            (RcmStatus.NOT_CONVERGED, f"no solution after {it} iterations: tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm")
+            (
+                RcmStatus.NOT_CONVERGED,
+                f"no solution after {it} iterations: tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm",
+            )
         )
     if reasons:
         status, message = reasons[0]
@@ -360,14 +381,29 @@ def solve_rcm_ik(
     if status is not RcmStatus.FEASIBLE:
         log.debug("solve_rcm_ik: %s: %s", status.value, message)
     return RcmIkResult(
-        q=q, status=status, tip_error_m=tip_err, rcm_error_m=rcm_err, insertion_depth_m=depth, iterations=it,
-        message=message, cold_start=cold_start,
+        q=q,
+        status=status,
+        tip_error_m=tip_err,
+        rcm_error_m=rcm_err,
+        insertion_depth_m=depth,
+        iterations=it,
+        message=message,
+        cold_start=cold_start,
     )
 
 
 def _iterate(
-    q: np.ndarray, *, target: np.ndarray, rcm: np.ndarray, a_des: np.ndarray, limits: np.ndarray, L: float,
-    tolerance_m: float, max_iterations: int, max_step_rad: float, damping: float,
+    q: np.ndarray,
+    *,
+    target: np.ndarray,
+    rcm: np.ndarray,
+    a_des: np.ndarray,
+    limits: np.ndarray,
+    L: float,
+    tolerance_m: float,
+    max_iterations: int,
+    max_step_rad: float,
+    damping: float,
 ) -> tuple[np.ndarray, ChainState, bool, int, float]:
     """Damped Newton on [tip (3); shaft direction (2)] from ``q``; returns (q, state, converged, iterations, error)."""
     eye5 = damping * damping * np.eye(5)

@@ -22,7 +22,16 @@ from typing import Any
 
 import numpy as np
 
-from study.data.demo import JOINT_COLUMNS, SIDECAR_REQUIRED_KEYS, DemoSidecar, DemoTable, read_demo, sidecar_path, utc_now_iso, write_demo
+from study.data.demo import (
+    JOINT_COLUMNS,
+    SIDECAR_REQUIRED_KEYS,
+    DemoSidecar,
+    DemoTable,
+    read_demo,
+    sidecar_path,
+    utc_now_iso,
+    write_demo,
+)
 from study.data.jsonio import read_json, to_jsonable, write_json_atomic
 from study.data.layout import next_number, numbered_files
 from study.data.records import (
@@ -173,7 +182,9 @@ def _run_fields(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
     """The typed run keys of a sidecar object (shared by the writer's check and the reader)."""
     rcm = optional_vector(obj, "rcm_mm", where, 3, required=True)
     events = obj.get("joint_limit_events")
-    if events is not None and (not isinstance(events, Sequence) or isinstance(events, str) or not all(isinstance(e, str) for e in events)):
+    if events is not None and (
+        not isinstance(events, Sequence) or isinstance(events, str) or not all(isinstance(e, str) for e in events)
+    ):
         raise DataFormatError(f"{where}: key 'joint_limit_events' is {events!r}, expected a list of strings")
     return {
         "target": optional_str(obj, "target", where, required=True),
@@ -397,7 +408,9 @@ def read_run(path: str | Path) -> ReproductionRun:
         except (TypeError, ValueError) as exc:
             raise DataFormatError(f"{table.path}: sidecar 'controller' settings are invalid: {exc}") from None
     rcm = np.asarray(side.rcm_mm if side is not None else [np.nan] * 3, dtype=float)
-    tool_length_mm = side.tool_length_mm if side is not None and side.tool_length_mm is not None else _DEFAULT_TOOL_LENGTH_MM
+    tool_length_mm = (
+        side.tool_length_mm if side is not None and side.tool_length_mm is not None else _DEFAULT_TOOL_LENGTH_MM
+    )
     return ReproductionRun(
         t_s=table.t_s,
         q=cols(JOINT_COLUMNS),

@@ -11,6 +11,7 @@ from study.session.autopilot import run_headless
 from study.session.errors import ConsentError, ResumeError, SessionError, TransitionError
 from study.session.log import SessionLog, format_record, read_session_log
 from study.session.participants import ParticipantRegistry, balanced_latin_square
+from study.session.progress import ProgressState, SessionProgress, progress_from_records, session_progress
 from study.session.providers import (
     CalibrationRequest,
     DemoRequest,
@@ -19,6 +20,7 @@ from study.session.providers import (
     StageProviders,
     TlxRequest,
 )
+from study.session.review import CalibrationReport, CalibrationSection, review_calibration
 from study.session.runner import (
     TRANSITIONS,
     DemoRecord,
@@ -33,8 +35,6 @@ from study.session.runner import (
     StepStatus,
     plan_steps,
 )
-from study.session.progress import ProgressState, SessionProgress, progress_from_records, session_progress
-from study.session.review import CalibrationReport, CalibrationSection, review_calibration
 from study.session.send import RobotSend, SendBlock, SendGate, SendPlan
 
 __all__ = [

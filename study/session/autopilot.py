@@ -26,7 +26,9 @@ log = logging.getLogger(__name__)
 Review = Callable[[DemoRequest, Mapping[str, Any]], "str | None"]
 
 
-def run_headless(runner: SessionRunner, *, review: Review | None = None, max_failures: int = 3, demo_timeout_s: float | None = 600.0) -> SessionState:
+def run_headless(
+    runner: SessionRunner, *, review: Review | None = None, max_failures: int = 3, demo_timeout_s: float | None = 600.0
+) -> SessionState:
     """Run ``runner`` (already started or resumed) until it is COMPLETED or ABORTED.
 
     Parameters

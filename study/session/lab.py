@@ -47,8 +47,14 @@ class TrackerLiveDemos:
         ``FIFO`` (the default) where the OS allows it, normal scheduling with a warning where not.
     """
 
-    def __init__(self, config: Any, server: HeadsetServer | None = None, calibration: ArCalibration | None = None,
-                 *, scheduling: Scheduling = Scheduling.FIFO) -> None:
+    def __init__(
+        self,
+        config: Any,
+        server: HeadsetServer | None = None,
+        calibration: ArCalibration | None = None,
+        *,
+        scheduling: Scheduling = Scheduling.FIFO,
+    ) -> None:
         self.config = config
         self.server = server
         self.calibration = calibration
@@ -67,17 +73,34 @@ class TrackerLiveDemos:
             cal_name = request.calibration_path.relative_to(request.data_root).as_posix()
         self.latest = None
         self.started.clear()
-        meta = {**request.sidecar, "source_device": self.config.describe(), "rate_hz": self.config.rate_hz, "frame": "base",
-                "calibration": cal_name}
+        meta = {
+            **request.sidecar,
+            "source_device": self.config.describe(),
+            "rate_hz": self.config.rate_hz,
+            "frame": "base",
+            "calibration": cal_name,
+        }
         spec = PipelineSpec(self.config, ArStageSpec(request.protocol, calibration), clock=Clock.WALL)
-        result = record(spec, request.path, meta, placement=Placement.CHILD, scheduling=self.scheduling,
-                        stop_event=request.stop_event, publish=self.server.publish if self.server is not None else None,
-                        on_frame=self._on_frame, started=self.started)
+        result = record(
+            spec,
+            request.path,
+            meta,
+            placement=Placement.CHILD,
+            scheduling=self.scheduling,
+            stop_event=request.stop_event,
+            publish=self.server.publish if self.server is not None else None,
+            on_frame=self._on_frame,
+            started=self.started,
+        )
         if result.error is not None:
             raise DeviceError(f"the tracker stopped during the demonstration: {result.error}")
         feasibility = result.sidecar.get("feasibility") or {}
-        return {"frames": result.stats.get("frames_received"), "frames_dropped": result.frames_dropped,
-                "fraction_feasible": feasibility.get("fraction_feasible"), "clean_stop": result.clean_stop}
+        return {
+            "frames": result.stats.get("frames_received"),
+            "frames_dropped": result.frames_dropped,
+            "fraction_feasible": feasibility.get("fraction_feasible"),
+            "clean_stop": result.clean_stop,
+        }
 
 
 class FriDemos:
@@ -99,9 +122,15 @@ class FriDemos:
         from study.recording.robot import record_robot_demo_in_child
 
         summary = record_robot_demo_in_child(
-            request.path, port=self.port, seconds=self.max_seconds, protocol=request.protocol, modality=request.modality.id,
-            mode="gravity_compensation", synthetic=bool(request.participant.synthetic),
-            extra_meta={**request.sidecar, "calibration": "none"}, stop_event=request.stop_event,
+            request.path,
+            port=self.port,
+            seconds=self.max_seconds,
+            protocol=request.protocol,
+            modality=request.modality.id,
+            mode="gravity_compensation",
+            synthetic=bool(request.participant.synthetic),
+            extra_meta={**request.sidecar, "calibration": "none"},
+            stop_event=request.stop_event,
             scheduling=self.scheduling,
         )
         if not summary.clean_stop:

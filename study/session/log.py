@@ -83,7 +83,9 @@ def short_value(v: Any, width: int = 110) -> str:
 
 def format_record(record: dict[str, Any]) -> str:
     """One line for a record: ``seq``, the time of day (UTC), the event, then its non-empty keys, short."""
-    rest = ", ".join(f"{k}={short_value(v)}" for k, v in record.items() if k not in _HEADER_KEYS and v not in (None, "", [], {}))
+    rest = ", ".join(
+        f"{k}={short_value(v)}" for k, v in record.items() if k not in _HEADER_KEYS and v not in (None, "", [], {})
+    )
     return f"{record.get('seq', ''):>4} {str(record.get('time_utc', ''))[11:19]} {record.get('event', ''):<18} {rest}"
 
 

@@ -162,7 +162,9 @@ class ParticipantRegistry:
         pid = participant_id if participant_id is not None else self.next_id(people)
         check_participant_id(pid)
         if any(p.participant_id == pid for p in people):
-            raise SessionError(f"{pid} is already enrolled in {self.root / 'participants.tsv'}; choose another pseudonym")
+            raise SessionError(
+                f"{pid} is already enrolled in {self.root / 'participants.tsv'}; choose another pseudonym"
+            )
         person = Participant(
             participant_id=pid,
             age=age,
@@ -175,7 +177,13 @@ class ParticipantRegistry:
         )
         write_participants(self.root, [*people, person])
         participant_dir(self.root, pid).mkdir(parents=True, exist_ok=True)
-        log.info("enrolled %s (order %s, consent %s%s)", pid, ",".join(person.modality_order), consent, ", synthetic" if synthetic else "")
+        log.info(
+            "enrolled %s (order %s, consent %s%s)",
+            pid,
+            ",".join(person.modality_order),
+            consent,
+            ", synthetic" if synthetic else "",
+        )
         return person
 
     def set_consent(self, participant_id: str, consent: bool) -> Participant:
@@ -187,7 +195,14 @@ class ParticipantRegistry:
         for p in people:
             if p.participant_id == participant_id:
                 changed = Participant(
-                    p.participant_id, p.age, p.sex, p.handedness, bool(consent), p.modality_order, p.synthetic, p.enrolled_utc
+                    p.participant_id,
+                    p.age,
+                    p.sex,
+                    p.handedness,
+                    bool(consent),
+                    p.modality_order,
+                    p.synthetic,
+                    p.enrolled_utc,
                 )
                 out.append(changed)
             else:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from study.calibration.store import load_calibration
-from study.data import modality_dir, read_json, reproduction_dir
+from study.data import modality_dir, reproduction_dir
 from study.errors import StudyError
 from study.protocol import Protocol
 from study.session.runner import EventKind
@@ -164,7 +164,11 @@ class CalibrationReport:
             if not s.present:
                 sections[s.section.value] = {"accepted": False, "reason": "missing: run that calibration step"}
             else:
-                sections[s.section.value] = {"accepted": s.within_threshold, s.section.metric: s.value_mm, "threshold_mm": s.threshold_mm}
+                sections[s.section.value] = {
+                    "accepted": s.within_threshold,
+                    s.section.metric: s.value_mm,
+                    "threshold_mm": s.threshold_mm,
+                }
         return {"accepted": self.accepted, "sections": sections}
 
 
@@ -207,32 +211,58 @@ def review_calibration(path: str | Path, protocol: Protocol) -> CalibrationRepor
         sec = data.get(which.value)
         limit = limits[which]
         if not isinstance(sec, Mapping):
-            reviews.append(SectionReview(which, present=False, value_mm=None, threshold_mm=limit, within_threshold=False))
+            reviews.append(
+                SectionReview(which, present=False, value_mm=None, threshold_mm=limit, within_threshold=False)
+            )
             continue
-        common = {"section": which, "present": True, "threshold_mm": limit,
-                  "recorded_threshold_mm": _number(sec.get("threshold_mm")), "recorded_accepted": _flag(sec.get("accepted"))}
+        common = {
+            "section": which,
+            "present": True,
+            "threshold_mm": limit,
+            "recorded_threshold_mm": _number(sec.get("threshold_mm")),
+            "recorded_accepted": _flag(sec.get("accepted")),
+        }
         if which is CalibrationSection.PIVOT:
             value = _number(sec.get("rms_mm"))
             tip = sec.get("tip_in_stylus_mm") or []
-            reviews.append(PivotReview(
-                **common, value_mm=value, within_threshold=value is not None and value <= limit,
-                tip_in_stylus_mm=tuple(float(x) for x in tip), rms_mm=value, max_mm=_number(sec.get("max_mm")),
-            ))
+            reviews.append(
+                PivotReview(
+                    **common,
+                    value_mm=value,
+                    within_threshold=value is not None and value <= limit,
+                    tip_in_stylus_mm=tuple(float(x) for x in tip),
+                    rms_mm=value,
+                    max_mm=_number(sec.get("max_mm")),
+                )
+            )
         elif which is CalibrationSection.HAND_EYE:
             validation = sec.get("validation") if isinstance(sec.get("validation"), Mapping) else {}
             value = _number(validation.get("median_mm"))
-            reviews.append(HandEyeReview(
-                **common, value_mm=value, within_threshold=value is not None and value <= limit,
-                method=str(sec.get("method", "")), n_poses=_count(sec.get("n_poses")),
-                residual_rms_mm=_number(sec.get("residual_rms_mm")), validation_median_mm=value,
-                validation_sd_mm=_number(validation.get("sd_mm")), validation_n=_count(validation.get("n")),
-            ))
+            reviews.append(
+                HandEyeReview(
+                    **common,
+                    value_mm=value,
+                    within_threshold=value is not None and value <= limit,
+                    method=str(sec.get("method", "")),
+                    n_poses=_count(sec.get("n_poses")),
+                    residual_rms_mm=_number(sec.get("residual_rms_mm")),
+                    validation_median_mm=value,
+                    validation_sd_mm=_number(validation.get("sd_mm")),
+                    validation_n=_count(validation.get("n")),
+                )
+            )
         else:
             value = _number(sec.get("fre_mm"))
-            reviews.append(HeadsetReview(
-                **common, value_mm=value, within_threshold=value is not None and value <= limit,
-                n_points=_count(sec.get("n_points")), fre_mm=value, tre_mm=_number(sec.get("tre_mm")),
-            ))
+            reviews.append(
+                HeadsetReview(
+                    **common,
+                    value_mm=value,
+                    within_threshold=value is not None and value <= limit,
+                    n_points=_count(sec.get("n_points")),
+                    fre_mm=value,
+                    tre_mm=_number(sec.get("tre_mm")),
+                )
+            )
     return CalibrationReport(path, tuple(reviews))
 
 
@@ -242,8 +272,14 @@ def calibration_rejection(records: Sequence[Mapping[str, Any]]) -> str:
     Reads the newest of ``calibration_rejected``, ``step_completed`` and ``step_failed``: a redo asked
     for by the operator, the sections outside the thresholds, or the calibration step's error.
     """
-    last = next((r for r in reversed(records) if r.get("event") in (
-        EventKind.CALIBRATION_REJECTED, EventKind.STEP_COMPLETED, EventKind.STEP_FAILED)), None)
+    last = next(
+        (
+            r
+            for r in reversed(records)
+            if r.get("event") in (EventKind.CALIBRATION_REJECTED, EventKind.STEP_COMPLETED, EventKind.STEP_FAILED)
+        ),
+        None,
+    )
     if last is None:
         return ""
     if last["event"] == EventKind.CALIBRATION_REJECTED:

@@ -494,7 +494,9 @@ class SessionRunner:
             raise TransitionError(f"{self.participant_id}: no transition from {frm.value} to {to.value} ({cause})")
         self._state = to
         step = self.step
-        self._record("transition", **{"from": frm.value, "to": to.value, "step": step.id if step else None, "cause": cause})
+        self._record(
+            "transition", **{"from": frm.value, "to": to.value, "step": step.id if step else None, "cause": cause}
+        )
 
     def _require(self, action: str, *states: SessionState) -> None:
         if self._state not in states:
@@ -506,7 +508,9 @@ class SessionRunner:
                 hint = "; a demonstration is being recorded: stop or discard it first"
             elif self._state in _FINAL:
                 hint = f"; the session is {self._state.value}"
-            raise TransitionError(f"{self.participant_id}: {action} is not possible in state {self._state.value} (only in {allowed}){hint}")
+            raise TransitionError(
+                f"{self.participant_id}: {action} is not possible in state {self._state.value} (only in {allowed}){hint}"
+            )
 
     def _action(self, action: str, **payload: Any) -> None:
         step = self.step
@@ -605,11 +609,15 @@ class SessionRunner:
             self._require("resume", SessionState.NOT_STARTED)
             self.participant = self.registry.require_consent(self.participant_id)
             if not self.log.exists:
-                raise ResumeError(f"{self.participant_id} has no session log at {self.log.path}: start the session with `study run {self.participant_id}`")
+                raise ResumeError(
+                    f"{self.participant_id} has no session log at {self.log.path}: start the session with `study run {self.participant_id}`"
+                )
             records, faults = read_session_log(self.log.path)
             started = next((r for r in records if r["event"] == "session_started"), None)
             if started is None:
-                raise ResumeError(f"{self.log.path}: no session_started record; the log is not a session log this runner wrote")
+                raise ResumeError(
+                    f"{self.log.path}: no session_started record; the log is not a session log this runner wrote"
+                )
             planned = [s.id for s in self.steps]
             if started.get("steps") != planned:
                 raise ResumeError(
@@ -617,8 +625,12 @@ class SessionRunner:
                     f"{planned}; resume with the protocol the session started with"
                 )
             if any(r["event"] == "session_completed" for r in records):
-                raise ResumeError(f"{self.participant_id}: the session is already complete ({self.log.path}); nothing to resume")
-            last_abort = next((r for r in reversed(records) if r["event"] in ("session_aborted", "session_resumed")), None)
+                raise ResumeError(
+                    f"{self.participant_id}: the session is already complete ({self.log.path}); nothing to resume"
+                )
+            last_abort = next(
+                (r for r in reversed(records) if r["event"] in ("session_aborted", "session_resumed")), None
+            )
             if last_abort is not None and last_abort["event"] == "session_aborted" and not after_abort:
                 raise ResumeError(
                     f"{self.participant_id}: the session was aborted ({last_abort.get('reason', 'no reason given')}); "
@@ -660,7 +672,9 @@ class SessionRunner:
                 if path.exists() and meta is not None and meta.clean_stop is True:
                     keep.append((k, rep))
                 else:
-                    log.error("%s: accepted demo is missing or no longer clean on disk; it will be recorded again", path)
+                    log.error(
+                        "%s: accepted demo is missing or no longer clean on disk; it will be recorded again", path
+                    )
                     self._record("demo_missing", modality=modality, demo=k, repetition=rep, path=self._rel(path))
             self._accepted[modality] = [(k, i + 1) for i, (k, _) in enumerate(keep)]
         interrupted, recovered = [], []
@@ -669,7 +683,12 @@ class SessionRunner:
             meta = self._sidecar(path)
             step_id = Step(StepKind.DEMOS, modality).id
             reps = self.protocol.modality(modality).repetitions
-            if meta is not None and meta.clean_stop is True and step_id not in self._done and len(self._accepted[modality]) < reps:
+            if (
+                meta is not None
+                and meta.clean_stop is True
+                and step_id not in self._done
+                and len(self._accepted[modality]) < reps
+            ):
                 # the recording was closed cleanly, the crash came before the log said so
                 rep = len(self._accepted[modality]) + 1
                 self._accept(modality, k, rep, path, meta, recovered=True)
@@ -771,7 +790,12 @@ class SessionRunner:
             rec = _Recording(request)
             self._recording = rec
             self._transition(SessionState.RECORDING, f"demo {k} started")
-            rec.thread = threading.Thread(target=self._run_provider, args=(rec,), name=f"demo-{self.participant_id}-{modality.id}-{k}", daemon=True)
+            rec.thread = threading.Thread(
+                target=self._run_provider,
+                args=(rec,),
+                name=f"demo-{self.participant_id}-{modality.id}-{k}",
+                daemon=True,
+            )
             rec.thread.start()
             return request
 
@@ -794,15 +818,22 @@ class SessionRunner:
             req = rec.request
             modality = req.modality.id
             meta = self._sidecar(req.path)
-            base = {"modality": modality, "demo": req.demo_number, "repetition": req.repetition, "path": self._rel(req.path)}
+            base = {
+                "modality": modality,
+                "demo": req.demo_number,
+                "repetition": req.repetition,
+                "path": self._rel(req.path),
+            }
             self._recording = None
             if rec.intent == "abort":
                 self._update_sidecar(req.path, clean_stop=False, discarded=True, stop_reason=f"aborted: {rec.reason}")
                 self._record("demo_aborted", **base, reason=rec.reason)
                 return  # abort() makes the transition
             if error is not None or meta is None or meta.clean_stop is not True:
-                why = f"{type(error).__name__}: {error}" if error is not None else (
-                    "the provider wrote no sidecar" if meta is None else "the recording did not stop cleanly"
+                why = (
+                    f"{type(error).__name__}: {error}"
+                    if error is not None
+                    else ("the provider wrote no sidecar" if meta is None else "the recording did not stop cleanly")
                 )
                 self._update_sidecar(req.path, clean_stop=False, discarded=True, stop_reason=f"failed: {why}")
                 self._record("demo_failed", **base, error=why)
@@ -813,7 +844,15 @@ class SessionRunner:
                 self._record("demo_discarded", **base, reason=rec.reason, n_rows=meta.n_rows)
                 self._transition(SessionState.READY, f"demo {req.demo_number} discarded")
                 return
-            self._accept(modality, req.demo_number, req.repetition, req.path, meta, notes=dict(notes or {}), stopped_by="operator" if rec.intent == "stop" else "recording end")
+            self._accept(
+                modality,
+                req.demo_number,
+                req.repetition,
+                req.path,
+                meta,
+                notes=dict(notes or {}),
+                stopped_by="operator" if rec.intent == "stop" else "recording end",
+            )
             self._transition(SessionState.READY, f"demo {req.demo_number} completed")
 
     def _accept(self, modality: str, k: int, rep: int, path: Path, meta: DemoSidecar, **extra: Any) -> None:
@@ -880,7 +919,9 @@ class SessionRunner:
             Outside RECORDING and READY, or in READY with no accepted demo in this step.
         """
         if not isinstance(reason, str) or not reason.strip():
-            raise ValueError("discard_demo needs a reason (e.g. 'participant lost the contour'); it is written to the log and the sidecar")
+            raise ValueError(
+                "discard_demo needs a reason (e.g. 'participant lost the contour'); it is written to the log and the sidecar"
+            )
         reason = reason.strip()
         with self._lock:
             self._require("discard_demo", SessionState.RECORDING, SessionState.READY)
@@ -896,7 +937,9 @@ class SessionRunner:
                 path = demo_path(self.data_root, self.participant_id, modality.id, k)
                 self._action("discard_demo", demo=k, reason=reason)
                 self._update_sidecar(path, discarded=True, stop_reason=f"discarded: {reason}")
-                self._record("demo_discarded", modality=modality.id, demo=k, repetition=rep, path=self._rel(path), reason=reason)
+                self._record(
+                    "demo_discarded", modality=modality.id, demo=k, repetition=rep, path=self._rel(path), reason=reason
+                )
         if rec is not None and not self._end_recording(rec, "discard", reason, timeout_s):
             # it ended by itself just before the request and was accepted: discard it now
             with self._lock:
@@ -927,7 +970,9 @@ class SessionRunner:
                 self._complete_step(demos=[self._rel(p) for p in self.accepted_demos(modality.id)])
             elif step.kind is StepKind.TLX:
                 if self.providers.answer_tlx is None:
-                    raise TransitionError("the NASA-TLX is answered on the form in this setup: take tlx_form(), fill it in and submit_tlx(form)")
+                    raise TransitionError(
+                        "the NASA-TLX is answered on the form in this setup: take tlx_form(), fill it in and submit_tlx(form)"
+                    )
                 form = self.tlx_form()
                 self.providers.answer_tlx(TlxRequest(self.participant, self.protocol, self._modality(), form))
                 self.submit_tlx(form)
@@ -944,7 +989,9 @@ class SessionRunner:
             out = provider(request)
         except Exception as exc:
             self._record("step_failed", step=step.id if step else None, error=f"{type(exc).__name__}: {exc}")
-            raise SessionError(f"{self.participant_id}: {name} failed: {exc} (the step can be repeated with advance(), or aborted)") from exc
+            raise SessionError(
+                f"{self.participant_id}: {name} failed: {exc} (the step can be repeated with advance(), or aborted)"
+            ) from exc
         return dict(out or {})
 
     def _run_calibration(self) -> None:
@@ -952,7 +999,11 @@ class SessionRunner:
             self._complete_step("skipped", reason="no calibration provider in this setup")
             return
         path = calibration_path(self.data_root, self.participant_id)
-        summary = self._call("calibration", self.providers.calibrate, CalibrationRequest(self.data_root, self.participant, self.protocol, path))
+        summary = self._call(
+            "calibration",
+            self.providers.calibrate,
+            CalibrationRequest(self.data_root, self.participant, self.protocol, path),
+        )
         if summary.get("accepted", True) is False:
             self._record("calibration_rejected", summary=summary)
             return  # stays in CALIBRATION: repeat with advance()
@@ -964,8 +1015,12 @@ class SessionRunner:
             self._complete_step("skipped", reason="no learning provider in this setup")
             return
         request = LearningRequest(
-            self.data_root, self.participant, self.protocol, modality,
-            tuple(self.accepted_demos(modality.id)), modality_dir(self.data_root, self.participant_id, modality.id),
+            self.data_root,
+            self.participant,
+            self.protocol,
+            modality,
+            tuple(self.accepted_demos(modality.id)),
+            modality_dir(self.data_root, self.participant_id, modality.id),
         )
         self._complete_step(outputs=self._call("learning", self.providers.learn, request))
 
@@ -978,7 +1033,14 @@ class SessionRunner:
         if not gmr.exists():
             self._complete_step("skipped", reason=f"no learned trajectory {self._rel(gmr)}")
             return
-        request = ReproductionRequest(self.data_root, self.participant, self.protocol, modality, gmr, reproduction_dir(self.data_root, self.participant_id))
+        request = ReproductionRequest(
+            self.data_root,
+            self.participant,
+            self.protocol,
+            modality,
+            gmr,
+            reproduction_dir(self.data_root, self.participant_id),
+        )
         self._complete_step(outputs=self._call("reproduction", self.providers.reproduce, request))
 
     def tlx_form(self) -> TlxForm:
@@ -1007,11 +1069,19 @@ class SessionRunner:
             self._require("submit_tlx", SessionState.QUESTIONNAIRE)
             modality = self._modality()
             if form.modality != modality.id:
-                raise QuestionnaireError(f"this form is for {form.modality}, the questionnaire now is for {modality.id}")
-            record = form.to_record(completed_utc=utc_now_iso(), synthetic=self.participant.synthetic, extra={"participant_id": self.participant_id})
+                raise QuestionnaireError(
+                    f"this form is for {form.modality}, the questionnaire now is for {modality.id}"
+                )
+            record = form.to_record(
+                completed_utc=utc_now_iso(),
+                synthetic=self.participant.synthetic,
+                extra={"participant_id": self.participant_id},
+            )
             path = tlx_path(self.data_root, self.participant_id, modality.id)
             write_json_atomic(path, record)
-            self._record("tlx_saved", modality=modality.id, path=self._rel(path), raw=record["raw"], weighted=record["weighted"])
+            self._record(
+                "tlx_saved", modality=modality.id, path=self._rel(path), raw=record["raw"], weighted=record["weighted"]
+            )
             self._complete_step(path=self._rel(path))
             return record
 

@@ -22,7 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import Any, Protocol as TypingProtocol
+from typing import Any
+from typing import Protocol as TypingProtocol
 
 import numpy as np
 
@@ -143,16 +144,23 @@ class RobotSend:
             return SendGate(SendBlock.NO_RUN, "no simulated reproduction of this modality yet")
         meta = run.meta or {}
         if meta.get("stopped_reason") or not bool(meta.get("completed", True)):
-            return SendGate(SendBlock.NOT_COMPLETED, f"the simulated reproduction did not complete ({meta.get('stopped_reason')})")
+            return SendGate(
+                SendBlock.NOT_COMPLETED, f"the simulated reproduction did not complete ({meta.get('stopped_reason')})"
+            )
         e_rcm = float(np.nanmax(run.e_rcm_mm))
         if not e_rcm <= limit:
-            return SendGate(SendBlock.RCM_EXCEEDED, f"the simulated e_rcm reached {e_rcm:.2f} mm, above the protocol's {limit} mm")
+            return SendGate(
+                SendBlock.RCM_EXCEEDED, f"the simulated e_rcm reached {e_rcm:.2f} mm, above the protocol's {limit} mm"
+            )
         if self.target.kind == "lab" and self.target.fri_port is None:
             return SendGate(SendBlock.NO_ROBOT, "no robot configured (the protocol's robot.fri_port)")
         if busy:
             return SendGate(SendBlock.BUSY, f"wait until '{busy}' has finished")
         if not workspace_clear:
-            return SendGate(SendBlock.WORKSPACE_NOT_CONFIRMED, "confirm that the workspace is clear and someone is at the emergency stop")
+            return SendGate(
+                SendBlock.WORKSPACE_NOT_CONFIRMED,
+                "confirm that the workspace is clear and someone is at the emergency stop",
+            )
         return SendGate(None)
 
     def plan(self, run: Any, run_path: Path | None) -> SendPlan:
@@ -161,8 +169,11 @@ class RobotSend:
         period = float(np.median(np.diff(t))) if len(t) > 1 else self.protocol.robot.control_period_ms / 1000.0
         target = "the virtual KRC" if self.target.kind == "simulated" else f"FRI UDP port {self.target.fri_port}"
         return SendPlan(
-            q_rad=np.asarray(run.q, dtype=float), period_s=period, duration_s=float(t[-1]) if len(t) else 0.0,
-            run_name=run_path.name if run_path is not None else "", target=target,
+            q_rad=np.asarray(run.q, dtype=float),
+            period_s=period,
+            duration_s=float(t[-1]) if len(t) else 0.0,
+            run_name=run_path.name if run_path is not None else "",
+            target=target,
             max_rcm_error_mm=self.protocol.rcm.max_error_mm,
         )
 
@@ -176,6 +187,8 @@ class RobotSend:
 
         def work() -> Any:
             port = target.robot_port_for_use()
-            return stream_joint_trajectory(plan.q_rad, plan.period_s, port, rcm_error_mm=err, max_rcm_error_mm=plan.max_rcm_error_mm)
+            return stream_joint_trajectory(
+                plan.q_rad, plan.period_s, port, rcm_error_mm=err, max_rcm_error_mm=plan.max_rcm_error_mm
+            )
 
         return work

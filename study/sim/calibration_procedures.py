@@ -59,10 +59,16 @@ log = logging.getLogger(__name__)
 
 #: sphere centres of the reference tool in {R}: planar (normal +z), asymmetric, ~60 mm across
 REFERENCE_MARKERS_MM = np.array([[0.0, 0.0, 0.0], [0.0, 50.0, 0.0], [-25.0, 28.0, 0.0], [32.0, 38.0, 0.0]]) - [
-    1.75, 29.0, 0.0
+    1.75,
+    29.0,
+    0.0,
 ]
 #: sphere centres of the probe's marker in {S}: in the stylus y-z plane (normal +x), along the handle
-PROBE_MARKERS_MM = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 60.0], [0.0, 32.0, 105.0], [0.0, -30.0, 120.0]]) - [0.0, 0.5, 71.25]
+PROBE_MARKERS_MM = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 60.0], [0.0, 32.0, 105.0], [0.0, -30.0, 120.0]]) - [
+    0.0,
+    0.5,
+    71.25,
+]
 #: Polaris Vicra pyramid, distance in front of the camera (along its -z axis)
 VICRA_DEPTH_MM = (557.0, 1336.0)
 #: approximate half-width / depth ratios of the Vicra pyramid (x, y)
@@ -280,7 +286,9 @@ def simulate_pivot(
     direction towards the camera; the marker plane faces the camera, rolled by up to ``max_roll_deg``.
     """
     rig = rig or SimulatedRig.default()
-    pivot = np.array([40.0, -60.0, -950.0]) if pivot_in_tracker_mm is None else np.asarray(pivot_in_tracker_mm, dtype=float)
+    pivot = (
+        np.array([40.0, -60.0, -950.0]) if pivot_in_tracker_mm is None else np.asarray(pivot_in_tracker_mm, dtype=float)
+    )
     axis0 = -pivot / np.linalg.norm(pivot)
     tilt = np.radians(max_tilt_deg) * np.sqrt(rng.uniform(size=n_poses))
     azim = rng.uniform(0.0, 2.0 * np.pi, size=n_poses)
@@ -328,10 +336,14 @@ def simulate_headset(
     ``headset_noise_mm`` that of the HoloLens fiducial / spatial-anchor positions.
     """
     rig = rig or SimulatedRig.default()
-    center = np.array([0.0, 0.0, -950.0]) if center_in_tracker_mm is None else np.asarray(center_in_tracker_mm, dtype=float)
+    center = (
+        np.array([0.0, 0.0, -950.0]) if center_in_tracker_mm is None else np.asarray(center_in_tracker_mm, dtype=float)
+    )
     true = center + rng.uniform(-0.5, 0.5, size=(n_points, 3)) * np.asarray(extent_mm)
     p_n = true + rng.normal(scale=tracker_noise_mm / np.sqrt(3.0), size=true.shape)
-    p_h = transform_points(rig.tracker2headset, true) + rng.normal(scale=headset_noise_mm / np.sqrt(3.0), size=true.shape)
+    p_h = transform_points(rig.tracker2headset, true) + rng.normal(
+        scale=headset_noise_mm / np.sqrt(3.0), size=true.shape
+    )
     return HeadsetData(p_in_tracker=p_n, p_in_headset=p_h)
 
 
@@ -373,11 +385,18 @@ def run_simulated_calibration(
     summary["pivot"] = pivot_section(pivot, cal, synthetic=True, true_tip_in_stylus_mm=rig.tip_in_stylus_mm)
 
     he_data = simulate_hand_eye(
-        rng, rig, n_poses=cal.hand_eye_poses, n_validation=cal.validation_positions,
-        workspace_mm=cal.workspace_mm, noise_rms_mm=noise, kinematic_error_deg=kinematic_error_deg,
+        rng,
+        rig,
+        n_poses=cal.hand_eye_poses,
+        n_validation=cal.validation_positions,
+        workspace_mm=cal.workspace_mm,
+        noise_rms_mm=noise,
+        kinematic_error_deg=kinematic_error_deg,
     )
     he = eye_to_hand(he_data.tcp2base, he_data.ref2tracker, rng=rng)
-    validation = validate_hand_eye(he.tracker2base, he.ref2tcp, he_data.validation_tcp2base, he_data.validation_ref2tracker)
+    validation = validate_hand_eye(
+        he.tracker2base, he.ref2tcp, he_data.validation_tcp2base, he_data.validation_ref2tracker
+    )
     summary["hand_eye"] = hand_eye_section(he, validation, cal, synthetic=True, true_tracker2base=rig.tracker2base)
 
     hs_data = simulate_headset(rng, rig, n_points=cal.headset_points)

@@ -116,8 +116,14 @@ class M2CapiSession:
         if self.transport not in ("pty", "tcp"):
             raise ValueError(f"transport must be 'pty' or 'tcp', got {self.transport!r}")
         self.scenario = ScenarioConfig(
-            model=self.model, rate_hz=float(t.rate_hz), seed=int(seed), noise_rms_mm=float(t.noise_rms_mm),
-            demo_mode="per_tstart", clock=self.clock.value, traits=traits, contour_fraction=contour_fraction,
+            model=self.model,
+            rate_hz=float(t.rate_hz),
+            seed=int(seed),
+            noise_rms_mm=float(t.noise_rms_mm),
+            demo_mode="per_tstart",
+            clock=self.clock.value,
+            traits=traits,
+            contour_fraction=contour_fraction,
             protocol=str(self.protocol.path) if getattr(self.protocol, "path", None) else None,
             first_frame=1000 + int(seed) % 90000,
         )
@@ -147,18 +153,36 @@ class M2CapiSession:
         roms = (Path(t.probe_rom), Path(t.reference_rom))
         paced = self.clock is Clock.WALL
         if self.transport == "pty":
-            self.config = PolarisConfig(kind="polaris", rom_files=roms, serial_port=self.sim.pty_name, rate_hz=float(t.rate_hz),
-                                        model=t.type, paced=paced)
+            self.config = PolarisConfig(
+                kind="polaris",
+                rom_files=roms,
+                serial_port=self.sim.pty_name,
+                rate_hz=float(t.rate_hz),
+                model=t.type,
+                paced=paced,
+            )
         else:
-            self.config = PolarisConfig(kind="vega", rom_files=roms, host=self.sim.host, port=int(self.sim.port or 0),
-                                        rate_hz=float(t.rate_hz), model=t.type, paced=paced)
+            self.config = PolarisConfig(
+                kind="vega",
+                rom_files=roms,
+                host=self.sim.host,
+                port=int(self.sim.port or 0),
+                rate_hz=float(t.rate_hz),
+                model=t.type,
+                paced=paced,
+            )
         if self.clock is Clock.LOCKSTEP:
             self.tracker = PolarisTracker(self.config)
         if self.stream and self.server is None:
             self.server = HeadsetServer(0, "127.0.0.1")
             self.server.start()
-        log.info("M2 CAPI session: simulator pid %d on %s (%s), started in %.2f s",
-                 self.sim.pid, self.sim.address, self.model, self.start_s)
+        log.info(
+            "M2 CAPI session: simulator pid %d on %s (%s), started in %.2f s",
+            self.sim.pid,
+            self.sim.address,
+            self.model,
+            self.start_s,
+        )
         return self
 
     def _drop_devices(self) -> None:
@@ -266,7 +290,9 @@ class M2CapiSession:
             assert self.sim is not None and self.config is not None
             sim_cpu0 = _process_cpu_s(self.sim.pid)
             # the calibration before the demo is queued: a bad one costs nothing
-            ar_calibration, stage = (calibration, None) if calibration is not None else self._stage_for(calibration_path)
+            ar_calibration, stage = (
+                (calibration, None) if calibration is not None else self._stage_for(calibration_path)
+            )
             demo = SessionDemo(int(demo_seed), int(repetition), traits)
             try:
                 n_frames = self.sim.queue_demo(demo)
@@ -286,18 +312,35 @@ class M2CapiSession:
                 "calibration": calibration.source if calibration is not None else str(calibration_path),
                 **dict(meta or {}),
             }
-            side_meta.setdefault("capi_simulation", {
-                "model": "study.sim.capi per_tstart demonstration of study.sim.participant (M2)",
-                "clock": clock, "transport": self.transport, "tracker_model": self.model, "rate_hz": float(t.rate_hz),
-                "noise_rms_mm": float(t.noise_rms_mm), "demo_seed": int(demo_seed), "repetition": int(repetition),
-                "contour_fraction": self.scenario.contour_fraction,
-            })
+            side_meta.setdefault(
+                "capi_simulation",
+                {
+                    "model": "study.sim.capi per_tstart demonstration of study.sim.participant (M2)",
+                    "clock": clock,
+                    "transport": self.transport,
+                    "tracker_model": self.model,
+                    "rate_hz": float(t.rate_hz),
+                    "noise_rms_mm": float(t.noise_rms_mm),
+                    "demo_seed": int(demo_seed),
+                    "repetition": int(repetition),
+                    "contour_fraction": self.scenario.contour_fraction,
+                },
+            )
             publish = self.server.publish if self.server is not None else None
             if self.clock is Clock.WALL:  # the lab console's M2 path: the driver in a capture process
                 spec = PipelineSpec(self.config, ArStageSpec(self.protocol, ar_calibration), clock=Clock.WALL)
-                result = record(spec, path, side_meta, placement=Placement.CHILD, scheduling=Scheduling.FIFO,
-                                stop_event=stop_event, n_frames=n_frames, publish=publish, on_frame=self._on_frame,
-                                on_pid=lambda pid: setattr(self, "capture_pid", pid))
+                result = record(
+                    spec,
+                    path,
+                    side_meta,
+                    placement=Placement.CHILD,
+                    scheduling=Scheduling.FIFO,
+                    stop_event=stop_event,
+                    n_frames=n_frames,
+                    publish=publish,
+                    on_frame=self._on_frame,
+                    on_pid=lambda pid: setattr(self, "capture_pid", pid),
+                )
             else:
                 if stage is None:
                     stage = ArStageSpec(self.protocol, ar_calibration).build(publish, self._on_frame)
@@ -307,8 +350,10 @@ class M2CapiSession:
             sim_cpu1 = _process_cpu_s(self.sim.pid) if self.sim is not None else None
             if error is not None:
                 self._drop_devices()
-                raise DeviceError(f"{path}: the tracker connection failed during the M2 demonstration ({error}); "
-                                  f"the {side.get('n_rows', 0)} rows recorded are kept") from None
+                raise DeviceError(
+                    f"{path}: the tracker connection failed during the M2 demonstration ({error}); "
+                    f"the {side.get('n_rows', 0)} rows recorded are kept"
+                ) from None
             self.n_recorded += 1
             n_rows = int(side.get("n_rows") or 0)
             n_invalid = int(side.get("n_invalid") or 0)
@@ -328,8 +373,15 @@ class M2CapiSession:
                 "simulator_cpu_s": None if sim_cpu0 is None or sim_cpu1 is None else sim_cpu1 - sim_cpu0,
                 "sidecar": side,
             }
-            log.info("%s: %d rows over CAPI (%s, %s clock) in %.2f s wall, %.2f s CPU", path, n_rows, self.transport, clock,
-                     summary["wall_s"], summary["cpu_s"])
+            log.info(
+                "%s: %d rows over CAPI (%s, %s clock) in %.2f s wall, %.2f s CPU",
+                path,
+                n_rows,
+                self.transport,
+                clock,
+                summary["wall_s"],
+                summary["cpu_s"],
+            )
             return summary
 
 
@@ -352,8 +404,22 @@ def record_m2_over_capi(
     (a simulator start costs about a second).
     """
     if session is not None:
-        return session.record(path, calibration_path=calibration_path, demo_seed=demo_seed, repetition=repetition,
-                              meta=meta, traits=traits, stop_event=stop_event)
+        return session.record(
+            path,
+            calibration_path=calibration_path,
+            demo_seed=demo_seed,
+            repetition=repetition,
+            meta=meta,
+            traits=traits,
+            stop_event=stop_event,
+        )
     with M2CapiSession(protocol, traits=traits) as own:
-        return own.record(path, calibration_path=calibration_path, demo_seed=demo_seed, repetition=repetition,
-                          meta=meta, traits=traits, stop_event=stop_event)
+        return own.record(
+            path,
+            calibration_path=calibration_path,
+            demo_seed=demo_seed,
+            repetition=repetition,
+            meta=meta,
+            traits=traits,
+            stop_event=stop_event,
+        )

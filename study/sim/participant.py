@@ -58,15 +58,26 @@ class ModalityStyle:
 DEFAULT_STYLES: dict[str, ModalityStyle] = {
     # M1: hand-guiding the robot in gravity compensation
     "kinesthetic": ModalityStyle(
-        speed_mm_s=6.5, speed_sd_between=0.20, deviation_rms_mm=1.6, tremor_rms_mm=0.03,
-        pause_rate_per_s=0.06, pause_s=0.8, orientation_wobble_deg=0.0,
+        speed_mm_s=6.5,
+        speed_sd_between=0.20,
+        deviation_rms_mm=1.6,
+        tremor_rms_mm=0.03,
+        pause_rate_per_s=0.06,
+        pause_s=0.8,
+        orientation_wobble_deg=0.0,
         correction_rms_mm=0.8,
     ),
     # M2: the light tracked probe with the AR hologram
     "ar_assisted": ModalityStyle(
-        speed_mm_s=10.5, speed_sd_between=0.20, deviation_rms_mm=0.8, tremor_rms_mm=0.06,
-        pause_rate_per_s=0.04, pause_s=0.6, orientation_wobble_deg=3.0,
-        occlusion_rate_per_s=0.03, occlusion_s=0.4,
+        speed_mm_s=10.5,
+        speed_sd_between=0.20,
+        deviation_rms_mm=0.8,
+        tremor_rms_mm=0.06,
+        pause_rate_per_s=0.04,
+        pause_s=0.6,
+        orientation_wobble_deg=3.0,
+        occlusion_rate_per_s=0.03,
+        occlusion_s=0.4,
     ),
 }
 
@@ -165,7 +176,9 @@ def arm_response(motion: DemoMotion, natural_hz: float = 2.0, damping: float = 0
     return DemoMotion(t_s=motion.t_s, tip_mm=tip, shaft_dir=motion.shaft_dir, occluded=motion.occluded)
 
 
-def _band_noise(n: int, rate_hz: float, band: tuple[float | None, float], rms: float, rng: np.random.Generator, dims: int) -> np.ndarray:
+def _band_noise(
+    n: int, rate_hz: float, band: tuple[float | None, float], rms: float, rng: np.random.Generator, dims: int
+) -> np.ndarray:
     if rms <= 0 or n < 20:
         return np.zeros((n, dims))
     white = rng.normal(size=(n, dims))

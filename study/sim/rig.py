@@ -52,9 +52,13 @@ class SimulatedRig:
         x_axis /= np.linalg.norm(x_axis)
         y_axis = np.cross(z_axis, x_axis)
         tracker2base = make_transform(np.column_stack([x_axis, y_axis, z_axis]), camera)
-        ref2tcp = make_transform(Rotation.from_euler("xyz", [10.0, -5.0, 30.0], degrees=True).as_matrix(), [35.0, -20.0, 60.0])
+        ref2tcp = make_transform(
+            Rotation.from_euler("xyz", [10.0, -5.0, 30.0], degrees=True).as_matrix(), [35.0, -20.0, 60.0]
+        )
         tip_in_stylus = np.array([-2.1, 1.4, -158.6])
-        headset2tracker = make_transform(Rotation.from_euler("zyx", [25.0, -10.0, 5.0], degrees=True).as_matrix(), [120.0, -300.0, -1400.0])
+        headset2tracker = make_transform(
+            Rotation.from_euler("zyx", [25.0, -10.0, 5.0], degrees=True).as_matrix(), [120.0, -300.0, -1400.0]
+        )
         return cls(
             tracker2base=tracker2base,
             ref2tcp=ref2tcp,
@@ -67,7 +71,9 @@ class SimulatedRig:
         return invert(self.tracker2base)
 
 
-def stylus_pose_from_tip(tip_in_base_mm: np.ndarray, shaft_dir_in_base: np.ndarray, rig: SimulatedRig, roll_rad: float | np.ndarray = 0.0) -> np.ndarray:
+def stylus_pose_from_tip(
+    tip_in_base_mm: np.ndarray, shaft_dir_in_base: np.ndarray, rig: SimulatedRig, roll_rad: float | np.ndarray = 0.0
+) -> np.ndarray:
     """The probe-marker pose ``stylus2tracker`` that puts the probe tip at ``tip_in_base_mm``.
 
     The probe's shaft (from the tip towards the handle) is the stylus frame's +z axis, so that

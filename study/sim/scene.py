@@ -89,7 +89,9 @@ class Contact:
     depth_mm: float  # penetration (positive = overlapping)
 
     def __str__(self) -> str:
-        return f"t = {self.t_s:.3f} s: {self.kind} collision {self.link_a} / {self.link_b} ({self.depth_mm:.1f} mm deep)"
+        return (
+            f"t = {self.t_s:.3f} s: {self.kind} collision {self.link_a} / {self.link_b} ({self.depth_mm:.1f} mm deep)"
+        )
 
 
 @dataclass(eq=False)
@@ -173,7 +175,10 @@ class ReplayScene:
         c = self.client
         flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
         self.robot = pb.loadURDF(str(urdf), useFixedBase=True, flags=flags, physicsClientId=c)
-        infos = [pb.getJointInfo(self.robot, j, physicsClientId=c) for j in range(pb.getNumJoints(self.robot, physicsClientId=c))]
+        infos = [
+            pb.getJointInfo(self.robot, j, physicsClientId=c)
+            for j in range(pb.getNumJoints(self.robot, physicsClientId=c))
+        ]
         names = [i[1].decode() for i in infos]
         if tuple(names[:7]) != JOINT_NAMES:
             raise RuntimeError(f"unexpected joints in the generated URDF: {names}")
@@ -197,7 +202,9 @@ class ReplayScene:
         half = np.array([(hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2, g.phantom_height_mm / 2]) / 1000.0
         centre = np.array([(hi[0] + lo[0]) / 2, (hi[1] + lo[1]) / 2, top - g.phantom_height_mm / 2]) / 1000.0
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=c)
-        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half.tolist(), rgbaColor=[0.95, 0.75, 0.7, 1.0], physicsClientId=c)
+        vis = pb.createVisualShape(
+            pb.GEOM_BOX, halfExtents=half.tolist(), rgbaColor=[0.95, 0.75, 0.7, 1.0], physicsClientId=c
+        )
         return pb.createMultiBody(0.0, col, vis, basePosition=centre.tolist(), physicsClientId=c)
 
     def _add_wall(self) -> list[int]:
@@ -217,7 +224,9 @@ class ReplayScene:
         ids = []
         for half, pos in boxes:
             col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
-            vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.9, 0.6, 0.55, 0.6], physicsClientId=c)
+            vis = pb.createVisualShape(
+                pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.9, 0.6, 0.55, 0.6], physicsClientId=c
+            )
             ids.append(pb.createMultiBody(0.0, col, vis, basePosition=pos, physicsClientId=c))
         return ids
 
@@ -238,7 +247,9 @@ class ReplayScene:
 
     def tool_tip_m(self) -> np.ndarray:
         """PyBullet's forward kinematics of the tool tip in {B} (m), at the current ``q``."""
-        return np.array(pb.getLinkState(self.robot, TIP_LINK, computeForwardKinematics=True, physicsClientId=self.client)[0])
+        return np.array(
+            pb.getLinkState(self.robot, TIP_LINK, computeForwardKinematics=True, physicsClientId=self.client)[0]
+        )
 
     def link_poses(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Link frames (position (3,), rotation (3, 3)) of links 0..8, from the COM frames and the
@@ -273,7 +284,15 @@ class ReplayScene:
             found.append(Contact(t_s, kind, self.link_names.get(link_a, str(link_a)), name_b, -dist * 1000.0))
         return found
 
-    def render(self, width: int = 320, height: int = 240, *, distance_m: float = 1.35, yaw_deg: float = 60.0, pitch_deg: float = -20.0) -> np.ndarray:
+    def render(
+        self,
+        width: int = 320,
+        height: int = 240,
+        *,
+        distance_m: float = 1.35,
+        yaw_deg: float = 60.0,
+        pitch_deg: float = -20.0,
+    ) -> np.ndarray:
         """An RGB frame (height, width, 3) uint8 from TinyRenderer, looking at the port."""
         c = self.client
         target = (self.geometry.rcm_mm / 2000.0 + [0.0, 0.0, 0.25]).tolist()  # between base and port
@@ -308,7 +327,9 @@ def _sample_indices(t_s: np.ndarray, period_s: float) -> np.ndarray:
     return idx
 
 
-def check_run(run: ReproductionRun, geometry: SceneGeometry, *, check_period_s: float = 0.01, scene: ReplayScene | None = None) -> ReplayCheck:
+def check_run(
+    run: ReproductionRun, geometry: SceneGeometry, *, check_period_s: float = 0.01, scene: ReplayScene | None = None
+) -> ReplayCheck:
     """Replay ``run`` in PyBullet and check limits, collisions and forward kinematics.
 
     Parameters
@@ -327,7 +348,9 @@ def check_run(run: ReproductionRun, geometry: SceneGeometry, *, check_period_s: 
     t0 = time.perf_counter()
     scene = scene or ReplayScene(run.tool_length_m, geometry)
     try:
-        report = ReplayCheck(check_period_s=check_period_s, duration_s=float(run.t_s[-1] - run.t_s[0]) if len(run.t_s) else 0.0)
+        report = ReplayCheck(
+            check_period_s=check_period_s, duration_s=float(run.t_s[-1] - run.t_s[0]) if len(run.t_s) else 0.0
+        )
         # limits at every sample, against the URDF's numbers as PyBullet read them
         below = run.q < scene.lower - 1e-9
         above = run.q > scene.upper + 1e-9
@@ -352,7 +375,9 @@ def check_run(run: ReproductionRun, geometry: SceneGeometry, *, check_period_s: 
         tips = np.empty((len(idx), 3))
         for n, i in enumerate(idx):
             scene.set_q(run.q[i])
-            tips[n] = pb.getLinkState(scene.robot, TIP_LINK, computeForwardKinematics=True, physicsClientId=scene.client)[0]
+            tips[n] = pb.getLinkState(
+                scene.robot, TIP_LINK, computeForwardKinematics=True, physicsClientId=scene.client
+            )[0]
             found = scene.contacts_now(float(run.t_s[i]))
             if found:
                 report.n_contact_samples += 1
@@ -368,7 +393,12 @@ def check_run(run: ReproductionRun, geometry: SceneGeometry, *, check_period_s: 
         if own:
             scene.close()
     report.elapsed_s = time.perf_counter() - t0
-    log.info("replay check: %d samples, %s, %.0fx real time", report.n_checked, "ok" if report.ok else "problems", report.realtime_factor)
+    log.info(
+        "replay check: %d samples, %s, %.0fx real time",
+        report.n_checked,
+        "ok" if report.ok else "problems",
+        report.realtime_factor,
+    )
     return report
 
 
@@ -413,7 +443,9 @@ def render_replay(
     path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix.lower()
     if suffix == ".gif":
-        frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000.0 / fps)), loop=0, optimize=False)
+        frames[0].save(
+            path, save_all=True, append_images=frames[1:], duration=int(round(1000.0 / fps)), loop=0, optimize=False
+        )
     elif suffix == ".png":
         frames[len(frames) // 2].save(path)
     else:

@@ -123,7 +123,13 @@ def reproduce_trajectory_file(
     robot = LWR4(proto.tool.shaft_length_mm / 1000.0)
     settings = settings or settings_from_protocol(proto)
     run: ReproductionRun = reproduce(
-        t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot, period_s=settings.period_s, settings=settings
+        t,
+        X,
+        proto.rcm.point_mm,
+        np.radians(proto.robot.home_deg),
+        robot=robot,
+        period_s=settings.period_s,
+        settings=settings,
     )
     tsv = run_path(out_dir, k)
     side = {
@@ -148,7 +154,10 @@ def reproduce_trajectory_file(
     write_json_atomic(sidecar_path(tsv), sidecar)
     log.info(
         "reproduction %s: e_tra max %.4f mm, e_rcm max %.4f mm, replay check %s",
-        tsv, run.e_tra_max_mm, run.e_rcm_max_mm, "ok" if check.ok else "found problems",
+        tsv,
+        run.e_tra_max_mm,
+        run.e_rcm_max_mm,
+        "ok" if check.ok else "found problems",
     )
     return summary
 

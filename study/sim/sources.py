@@ -44,8 +44,15 @@ class ReplaySource:
         frames' own times, e.g. a scenario's clock).
     """
 
-    def __init__(self, frames: Sequence[list[PoseFrame]], rate_hz: float, *, speed: float | None = 1.0, restamp: bool = True,
-                 name: str = "replay") -> None:
+    def __init__(
+        self,
+        frames: Sequence[list[PoseFrame]],
+        rate_hz: float,
+        *,
+        speed: float | None = 1.0,
+        restamp: bool = True,
+        name: str = "replay",
+    ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
         if speed is not None and not speed > 0:
@@ -86,8 +93,16 @@ class ReplaySource:
             self._next_t += 1.0 / (self.rate_hz * self.speed)
         now = time.monotonic()
         out = [
-            PoseFrame(f.frame_number, now if self.restamp else f.host_time_s, f.tool_id, f.pose_mm, f.quality, f.status,
-                      f.device_time_s, f.joints_rad)
+            PoseFrame(
+                f.frame_number,
+                now if self.restamp else f.host_time_s,
+                f.tool_id,
+                f.pose_mm,
+                f.quality,
+                f.status,
+                f.device_time_s,
+                f.joints_rad,
+            )
             for f in self._frames[self._i]
         ]
         self._i += 1
@@ -162,7 +177,11 @@ def simulated_probe_frames(
     tip, shaft = motion.at(t)
     tip = tip + rng.normal(scale=noise_rms_mm / np.sqrt(3.0), size=tip.shape)
     return frames_from_motion(
-        tip, shaft, lambda p, d: stylus_pose_from_tip(p, d, rig), first_frame=first_frame, quality_mm=0.6 * noise_rms_mm,
+        tip,
+        shaft,
+        lambda p, d: stylus_pose_from_tip(p, d, rig),
+        first_frame=first_frame,
+        quality_mm=0.6 * noise_rms_mm,
         missing=motion.occluded_at(t) if occlusion else None,
     )
 

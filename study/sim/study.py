@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -56,8 +55,8 @@ from typing import Any
 import numpy as np
 
 from study.errors import DeviceError
-from study.recording import Clock
 from study.protocol import Modality, Protocol
+from study.recording import Clock
 from study.session.providers import (
     CalibrationRequest,
     DemoRequest,
@@ -69,7 +68,14 @@ from study.session.providers import (
 from study.sim.participant import ParticipantTraits, arm_response, demonstrate
 from study.sim.tlx_model import TlxPerson, answer_tlx
 
-__all__ = ["DEMO_FRI_CYCLE_MS", "FRI_POSITION_NOISE_RMS_MM", "DEMO_SOURCES", "LiveArDemos", "SimulatedStudy", "review_by_occlusion"]
+__all__ = [
+    "DEMO_FRI_CYCLE_MS",
+    "FRI_POSITION_NOISE_RMS_MM",
+    "DEMO_SOURCES",
+    "LiveArDemos",
+    "SimulatedStudy",
+    "review_by_occlusion",
+]
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +207,11 @@ class SimulatedStudy:
         """(rate Hz, 3D RMS noise mm, source description) of the device that records ``modality``."""
         if "robot" in modality.devices:
             rate = 1000.0 / self.protocol.robot.fri_cycle_ms
-            return rate, self.fri_noise_rms_mm, f"{self.protocol.robot.model} measured tip (simulated participant model, no FRI link)"
+            return (
+                rate,
+                self.fri_noise_rms_mm,
+                f"{self.protocol.robot.model} measured tip (simulated participant model, no FRI link)",
+            )
         if "tracker" in modality.devices:
             t = self.protocol.tracker
             return t.rate_hz, t.noise_rms_mm, f"{t.type} probe tip (simulated participant model, no CAPI link)"
@@ -223,7 +233,9 @@ class SimulatedStudy:
         """Run the simulated calibration procedures (a ``calibrate`` provider)."""
         from study.sim.calibration_procedures import run_simulated_calibration
 
-        sections = run_simulated_calibration(request.path, self.protocol, self.rng("calibration", request.participant.participant_id))
+        sections = run_simulated_calibration(
+            request.path, self.protocol, self.rng("calibration", request.participant.participant_id)
+        )
         keys = ("rms_mm", "max_mm", "residual_rms_mm", "fre_mm", "tre_mm", "accepted")
         brief = {name: {k: v for k, v in sec.items() if k in keys} for name, sec in sections.items()}
         if "hand_eye" in sections and "validation" in sections["hand_eye"]:
@@ -235,7 +247,11 @@ class SimulatedStudy:
         from study.learning.store import learn_for_participant
 
         summary = learn_for_participant(
-            request.data_root, request.participant.participant_id, request.modality.id, plot=False, out_dir=request.out_dir
+            request.data_root,
+            request.participant.participant_id,
+            request.modality.id,
+            plot=False,
+            out_dir=request.out_dir,
         )
         used = set(summary.get("demos", []))
         expected = {p.relative_to(request.data_root).as_posix() for p in request.demo_paths}
@@ -257,7 +273,11 @@ class SimulatedStudy:
         k = next_run_number(request.out_dir)
         try:
             summary = reproduce_for_participant(
-                request.gmr_path, request.out_dir, self.protocol, k=k, replay=self.replay_videos,
+                request.gmr_path,
+                request.out_dir,
+                self.protocol,
+                k=k,
+                replay=self.replay_videos,
                 meta={"participant_id": request.participant.participant_id, "modality": request.modality.id},
             )
         except ReproductionError as exc:
@@ -269,6 +289,7 @@ class SimulatedStudy:
             **{key: summary.get(key) for key in ("e_tra_max_mm", "e_rcm_max_mm", "completed")},
             "replay_check_ok": (summary.get("check") or {}).get("ok"),
         }
+
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
         """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider).
 
@@ -287,12 +308,19 @@ class SimulatedStudy:
         if "tracker" in modality.devices and self.m2_over_capi() and self._ar_calibration(request) is not None:
             return self._record_over_capi(request, traits, rng)
         motion = demonstrate(
-            self.contour_mm, self.protocol.rcm.point_mm, traits, modality.name, rng,
-            repetition=request.repetition, rate_hz=MOTION_RATE_HZ,
+            self.contour_mm,
+            self.protocol.rcm.point_mm,
+            traits,
+            modality.name,
+            rng,
+            repetition=request.repetition,
+            rate_hz=MOTION_RATE_HZ,
         )
         return self._record_model(request, motion, traits, rng)
 
-    def _record_over_capi(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+    def _record_over_capi(
+        self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator
+    ) -> Mapping[str, Any]:
         """M2 over the real tracker path: CAPI simulator process (lock-step clock) -> the Polaris
         driver on the unmodified NDI client -> the AR live loop (eq. (1), RCM solve, OpenIGTLink)
         -> the M2 recorder.  One simulator process and tracker connection serve the whole study."""
@@ -306,14 +334,20 @@ class SimulatedStudy:
             **request.sidecar,
             "calibration": request.calibration_path.relative_to(request.data_root).as_posix(),
             "simulation": self._simulation_meta(
-                traits, self.protocol.tracker.noise_rms_mm,
+                traits,
+                self.protocol.tracker.noise_rms_mm,
                 "probe marker pose from the CAPI simulator (lock-step clock), eq. (1) through the session's calibration",
             ),
         }
         try:
             summary = session.record(
-                request.path, calibration_path=request.calibration_path, demo_seed=int(rng.integers(0, 2**31 - 1)),
-                repetition=request.repetition, traits=traits, meta=meta, stop_event=request.stop_event,
+                request.path,
+                calibration_path=request.calibration_path,
+                demo_seed=int(rng.integers(0, 2**31 - 1)),
+                repetition=request.repetition,
+                traits=traits,
+                meta=meta,
+                stop_event=request.stop_event,
             )
         except Exception:
             with self._krc_lock:  # a lost link: the next demo starts a fresh simulator
@@ -349,7 +383,9 @@ class SimulatedStudy:
 
         return ArCalibration.from_file(request.calibration_path)
 
-    def _record_over_fri(self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+    def _record_over_fri(
+        self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator
+    ) -> Mapping[str, Any]:
         """M1 from the virtual KRC over FRI on loopback: lock-step from the study's KRC server,
         or (``device_clock=Clock.WALL``) a KRC process of its own in real time."""
         from study.sim.krc.process import simulated_robot_demo
@@ -363,7 +399,9 @@ class SimulatedStudy:
             "source_device": f"{self.protocol.robot.model} (FRI 1.x over UDP 127.0.0.1, virtual KRC, {clock}, {cycle_ms:g} ms cycle)",
             "calibration": "none",
             "simulation": {
-                **self._simulation_meta(traits, 0.0, "tool tip by forward kinematics of the joints the virtual KRC measured"),
+                **self._simulation_meta(
+                    traits, 0.0, "tool tip by forward kinematics of the joints the virtual KRC measured"
+                ),
                 "model": "study.sim.krc (virtual KRC, admittance arm guided by study.sim.participant)",
                 "fri_clock": "lockstep" if lockstep else "realtime",
                 "fri_cycle_ms": cycle_ms,
@@ -374,18 +412,42 @@ class SimulatedStudy:
         if lockstep:
             server = self._krc_server(cycle_ms)
             summary, report = simulated_robot_demo(
-                request.path, traits, seed=seed, repetition=request.repetition, cycle_ms=cycle_ms,
-                protocol=self.protocol.path, modality=request.modality.id, extra_meta=meta, realtime=False,
-                server=server, stop_event=request.stop_event, max_seconds=600.0,
+                request.path,
+                traits,
+                seed=seed,
+                repetition=request.repetition,
+                cycle_ms=cycle_ms,
+                protocol=self.protocol.path,
+                modality=request.modality.id,
+                extra_meta=meta,
+                realtime=False,
+                server=server,
+                stop_event=request.stop_event,
+                max_seconds=600.0,
             )
         else:
             summary, report = simulated_robot_demo(
-                request.path, traits, seed=seed, repetition=request.repetition, cycle_ms=cycle_ms,
-                protocol=self.protocol.path, modality=request.modality.id, extra_meta=meta, realtime=True,
+                request.path,
+                traits,
+                seed=seed,
+                repetition=request.repetition,
+                cycle_ms=cycle_ms,
+                protocol=self.protocol.path,
+                modality=request.modality.id,
+                extra_meta=meta,
+                realtime=True,
                 stop_event=request.stop_event,
             )
-        log.info("%s %s demo %d over FRI (%s, %g ms): %d rows, %s", pid, request.modality.id, request.demo_number, clock, cycle_ms,
-                 summary.n_rows, summary.stop_reason)
+        log.info(
+            "%s %s demo %d over FRI (%s, %g ms): %d rows, %s",
+            pid,
+            request.modality.id,
+            request.demo_number,
+            clock,
+            cycle_ms,
+            summary.n_rows,
+            summary.stop_reason,
+        )
         return {
             "fri_cycle_ms": cycle_ms,
             "fri_clock": "lockstep" if lockstep else "realtime",
@@ -412,7 +474,9 @@ class SimulatedStudy:
                 self._krc = srv
             return srv
 
-    def _record_model(self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator) -> Mapping[str, Any]:
+    def _record_model(
+        self, request: DemoRequest, motion: Any, traits: ParticipantTraits, rng: np.random.Generator
+    ) -> Mapping[str, Any]:
         """The participant model's samples through the recording pipeline, without a device protocol.
 
         M2 with a complete calibration: the probe marker poses on the simulated rig with the
@@ -437,8 +501,9 @@ class SimulatedStudy:
         stage: Any
         if "tracker" in modality.devices and calibrated:
             first = int(rng.integers(1000, 100000))
-            frames = simulated_probe_frames(motion, SimulatedRig.default(), rate, rng, noise_rms_mm=noise_rms, first_frame=first,
-                                            occlusion=True)
+            frames = simulated_probe_frames(
+                motion, SimulatedRig.default(), rate, rng, noise_rms_mm=noise_rms, first_frame=first, occlusion=True
+            )
             assert cal is not None
             if cal.tracker2headset is not None:
                 stage = ArStageSpec(self.protocol, ArCalibration.from_file(request.calibration_path)).build()
@@ -515,7 +580,6 @@ def review_by_occlusion(max_invalid_fraction: float = 0.15):
     return review
 
 
-
 class LiveArDemos:
     """The simulated rig's M2 ``record_demo`` provider in real time: the lab's M2 path against the CAPI simulator.
 
@@ -559,21 +623,35 @@ class LiveArDemos:
         pid = request.participant.participant_id
         rng = self.study.rng("demo", pid, request.modality.id, request.demo_number)  # SimulatedStudy's seeds
         calibration = None if request.calibration_path.exists() else rig_calibration(self.rig)
-        meta = {**request.sidecar, "calibration": (request.calibration_path.relative_to(request.data_root).as_posix()
-                                                   if calibration is None else "none (simulated rig ground truth)")}
+        meta = {
+            **request.sidecar,
+            "calibration": (
+                request.calibration_path.relative_to(request.data_root).as_posix()
+                if calibration is None
+                else "none (simulated rig ground truth)"
+            ),
+        }
         with self._lock:  # one recording at a time streams to the server
             if self.session is None:
                 self.session = M2CapiSession(proto, seed=self.study.seed, clock=Clock.WALL, server=self.server)
             try:
                 summary = self.session.record(
-                    request.path, calibration_path=request.calibration_path, calibration=calibration,
-                    demo_seed=int(rng.integers(0, 2**31 - 1)), repetition=request.repetition, traits=self.study.traits(pid),
-                    meta=meta, stop_event=request.stop_event,
+                    request.path,
+                    calibration_path=request.calibration_path,
+                    calibration=calibration,
+                    demo_seed=int(rng.integers(0, 2**31 - 1)),
+                    repetition=request.repetition,
+                    traits=self.study.traits(pid),
+                    meta=meta,
+                    stop_event=request.stop_event,
                 )
             except DeviceError:
                 self.close()  # the next demonstration starts a fresh simulator
                 raise
-        return {key: summary[key] for key in ("duration_s", "stopped_early", "invalid_fraction", "fraction_feasible", "clean_stop")}
+        return {
+            key: summary[key]
+            for key in ("duration_s", "stopped_early", "invalid_fraction", "fraction_feasible", "clean_stop")
+        }
 
     def close(self) -> None:
         """Stop the simulator (safe to call twice)."""

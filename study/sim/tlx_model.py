@@ -90,7 +90,9 @@ class TlxPerson:
         """Raw mark positions (0-100) for one questionnaire after ``modality_name``."""
         means = self._table(self.rating_means, modality_name)
         return {
-            i: float(np.clip(means[i] + self.level + self.subscale_offsets[i] + rng.normal(0.0, self.answer_sd), 0.0, 100.0))
+            i: float(
+                np.clip(means[i] + self.level + self.subscale_offsets[i] + rng.normal(0.0, self.answer_sd), 0.0, 100.0)
+            )
             for i in SUBSCALE_IDS
         }
 

@@ -43,9 +43,17 @@ def duration_s(i: int, modality: str, k: int) -> float:
 
 def tlx_answers(i: int, modality: str) -> tuple[dict[str, int], dict[str, int]]:
     """Ratings (steps of 5) and weights (sum 15) of participant i after a modality."""
-    base = {"MD": 40, "PD": 70, "TD": 50, "PE": 30, "EF": 60, "FR": 35} if modality == "M1" else {"MD": 45, "PD": 30, "TD": 45, "PE": 25, "EF": 45, "FR": 30}
+    base = (
+        {"MD": 40, "PD": 70, "TD": 50, "PE": 30, "EF": 60, "FR": 35}
+        if modality == "M1"
+        else {"MD": 45, "PD": 30, "TD": 45, "PE": 25, "EF": 45, "FR": 30}
+    )
     ratings = {s: int(min(100, max(0, v + 5 * ((i * (j + 1)) % 3 - 1)))) for j, (s, v) in enumerate(base.items())}
-    weights = {"MD": 3, "PD": 4, "TD": 2, "PE": 2, "EF": 3, "FR": 1} if i % 2 else {"MD": 2, "PD": 5, "TD": 2, "PE": 1, "EF": 4, "FR": 1}
+    weights = (
+        {"MD": 3, "PD": 4, "TD": 2, "PE": 2, "EF": 3, "FR": 1}
+        if i % 2
+        else {"MD": 2, "PD": 5, "TD": 2, "PE": 1, "EF": 4, "FR": 1}
+    )
     return ratings, weights
 
 
@@ -64,7 +72,14 @@ def _write_tsv(path: Path, columns: list[str], rows: np.ndarray, meta: dict) -> 
     for r in rows:
         lines.append("\t".join("nan" if not math.isfinite(v) else f"{v:.6f}" for v in r))
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    meta = {"format_version": 1, "columns": columns, "clean_stop": True, "stop_reason": "stopped", "n_rows": len(rows), **meta}
+    meta = {
+        "format_version": 1,
+        "columns": columns,
+        "clean_stop": True,
+        "stop_reason": "stopped",
+        "n_rows": len(rows),
+        **meta,
+    }
     write_json_atomic(path.with_suffix(".json"), meta)
 
 
@@ -82,11 +97,30 @@ def demo_rows(i: int, modality: str, k: int) -> np.ndarray:
     return np.column_stack([t, p, np.ones(n)])
 
 
-def write_tree(root: Path, *, n_participants: int = 4, n_demos: int = 3, synthetic: bool = True, runs: bool = True, calibration: bool = True, gmr: bool = True, tlx: bool = True, run_error_columns: bool = True) -> Path:
+def write_tree(
+    root: Path,
+    *,
+    n_participants: int = 4,
+    n_demos: int = 3,
+    synthetic: bool = True,
+    runs: bool = True,
+    calibration: bool = True,
+    gmr: bool = True,
+    tlx: bool = True,
+    run_error_columns: bool = True,
+) -> Path:
     """Write a data root with known values; returns the root."""
     parts = [
-        Participant(f"sub-{i:02d}", age=24 + i, sex="f" if i == 2 else "m", handedness="right", consent=True,
-                    modality_order=("M1", "M2") if i % 2 else ("M2", "M1"), synthetic=synthetic, enrolled_utc="2026-01-01T00:00:00+00:00")
+        Participant(
+            f"sub-{i:02d}",
+            age=24 + i,
+            sex="f" if i == 2 else "m",
+            handedness="right",
+            consent=True,
+            modality_order=("M1", "M2") if i % 2 else ("M2", "M1"),
+            synthetic=synthetic,
+            enrolled_utc="2026-01-01T00:00:00+00:00",
+        )
         for i in range(1, n_participants + 1)
     ]
     write_participants(root, parts)
@@ -95,30 +129,87 @@ def write_tree(root: Path, *, n_participants: int = 4, n_demos: int = 3, synthet
         pid = f"sub-{i:02d}"
         for mod in ("M1", "M2"):
             for k in range(1, n_demos + 1):
-                meta = {"modality": mod, "rate_hz": RATE_HZ, "frame": "base", "synthetic": synthetic,
-                        "source_device": "kuka_lwr4plus (FRI 1.x)" if mod == "M1" else "polaris_vicra (CAPI over TCP 127.0.0.1:8765)"}
+                meta = {
+                    "modality": mod,
+                    "rate_hz": RATE_HZ,
+                    "frame": "base",
+                    "synthetic": synthetic,
+                    "source_device": "kuka_lwr4plus (FRI 1.x)"
+                    if mod == "M1"
+                    else "polaris_vicra (CAPI over TCP 127.0.0.1:8765)",
+                }
                 _write_tsv(root / pid / mod / f"demo-{k}.tsv", cols, demo_rows(i, mod, k), meta)
             if tlx:
                 ratings, weights = tlx_answers(i, mod)
                 raw = sum(ratings.values()) / 6
                 weighted = sum(weights[s] * ratings[s] for s in SUBSCALES) / 15
-                write_json_atomic(root / pid / mod / "tlx.json", {
-                    "format_version": 1, "modality": mod, "variant": "weighted", "ratings": ratings, "comparisons": [], "weights": weights,
-                    "raw": round(raw, 3), "weighted": round(weighted, 3), "adjusted": {s: round(weights[s] * ratings[s] / 15, 3) for s in SUBSCALES},
-                    "order": "ratings_then_weights", "completed_utc": "2026-01-01T00:00:00+00:00", "synthetic": synthetic})
+                write_json_atomic(
+                    root / pid / mod / "tlx.json",
+                    {
+                        "format_version": 1,
+                        "modality": mod,
+                        "variant": "weighted",
+                        "ratings": ratings,
+                        "comparisons": [],
+                        "weights": weights,
+                        "raw": round(raw, 3),
+                        "weighted": round(weighted, 3),
+                        "adjusted": {s: round(weights[s] * ratings[s] / 15, 3) for s in SUBSCALES},
+                        "order": "ratings_then_weights",
+                        "completed_utc": "2026-01-01T00:00:00+00:00",
+                        "synthetic": synthetic,
+                    },
+                )
             if gmr and mod == "M2":
                 t = np.linspace(0, 10, 50)
                 mean = np.column_stack([np.linspace(-360, -330, 50), np.full(50, 500.0), np.full(50, 102.0)])
                 cov = np.tile([0.25, 0.0, 0.0, 0.25, 0.0, 0.09], (50, 1))
-                gcols = ["t_s", "x_mm", "y_mm", "z_mm", "cov_xx_mm2", "cov_xy_mm2", "cov_xz_mm2", "cov_yy_mm2", "cov_yz_mm2", "cov_zz_mm2"]
-                _write_tsv(root / pid / mod / "gmr.tsv", gcols, np.column_stack([t, mean, cov]), {"synthetic": synthetic})
+                gcols = [
+                    "t_s",
+                    "x_mm",
+                    "y_mm",
+                    "z_mm",
+                    "cov_xx_mm2",
+                    "cov_xy_mm2",
+                    "cov_xz_mm2",
+                    "cov_yy_mm2",
+                    "cov_yz_mm2",
+                    "cov_zz_mm2",
+                ]
+                _write_tsv(
+                    root / pid / mod / "gmr.tsv", gcols, np.column_stack([t, mean, cov]), {"synthetic": synthetic}
+                )
         if calibration:
             cal = root / pid / "calibration.json"
-            save_calibration_section(cal, "pivot", {"tip_in_stylus_mm": [-2.1, 1.4, -158.6], "pivot_in_tracker_mm": [0, 0, -1000], "rms_mm": 0.1 + 0.01 * i,
-                                                    "max_mm": 0.3 + 0.01 * i, "n_poses": 200, "accepted": True, "threshold_mm": 0.5, "synthetic": synthetic})
-            save_calibration_section(cal, "hand_eye", {"tracker2base": np.eye(4).tolist(), "ref2tcp": np.eye(4).tolist(), "method": "tsai", "residual_rms_mm": 0.3,
-                                                       "validation": {"median_mm": 1.8 + 0.1 * i, "sd_mm": 0.3, "max_mm": 2.6, "n": 8},
-                                                       "n_poses": 50, "accepted": True, "threshold_mm": 2.5, "synthetic": synthetic})
+            save_calibration_section(
+                cal,
+                "pivot",
+                {
+                    "tip_in_stylus_mm": [-2.1, 1.4, -158.6],
+                    "pivot_in_tracker_mm": [0, 0, -1000],
+                    "rms_mm": 0.1 + 0.01 * i,
+                    "max_mm": 0.3 + 0.01 * i,
+                    "n_poses": 200,
+                    "accepted": True,
+                    "threshold_mm": 0.5,
+                    "synthetic": synthetic,
+                },
+            )
+            save_calibration_section(
+                cal,
+                "hand_eye",
+                {
+                    "tracker2base": np.eye(4).tolist(),
+                    "ref2tcp": np.eye(4).tolist(),
+                    "method": "tsai",
+                    "residual_rms_mm": 0.3,
+                    "validation": {"median_mm": 1.8 + 0.1 * i, "sd_mm": 0.3, "max_mm": 2.6, "n": 8},
+                    "n_poses": 50,
+                    "accepted": True,
+                    "threshold_mm": 2.5,
+                    "synthetic": synthetic,
+                },
+            )
         if runs and i == 1:
             n = 101
             t = np.linspace(0, 10, n)
@@ -135,14 +226,37 @@ def write_tree(root: Path, *, n_participants: int = 4, n_demos: int = 3, synthet
             e_tra = np.full(n, E_TRA_MM)
             e_rcm = np.full(n, E_RCM_MM)
             q = np.zeros((n, 7))
-            rcols = ["t_s", "x_mm", "y_mm", "z_mm", "xd_mm", "yd_mm", "zd_mm", "e_tra_mm", "e_rcm_mm", "ax", "ay", "az"] + [f"q{j}_rad" for j in range(1, 8)]
+            rcols = [
+                "t_s",
+                "x_mm",
+                "y_mm",
+                "z_mm",
+                "xd_mm",
+                "yd_mm",
+                "zd_mm",
+                "e_tra_mm",
+                "e_rcm_mm",
+                "ax",
+                "ay",
+                "az",
+            ] + [f"q{j}_rad" for j in range(1, 8)]
             table = np.column_stack([t, x, xd, e_tra, e_rcm, axis, q])
             if not run_error_columns:  # the analysis must then evaluate eq. (17) itself
                 keep = [j for j, c in enumerate(rcols) if c not in ("e_tra_mm", "e_rcm_mm")]
                 rcols, table = [rcols[j] for j in keep], table[:, keep]
-            _write_tsv(root / pid / "reproduction" / "run-1.tsv", rcols, table,
-                       {"source": f"{pid}/M2/gmr.tsv", "rcm_mm": RCM_MM.tolist(), "target": "simulation", "synthetic": synthetic,
-                        "e_tra_max_mm": E_TRA_MM, "e_rcm_max_mm": E_RCM_MM})
+            _write_tsv(
+                root / pid / "reproduction" / "run-1.tsv",
+                rcols,
+                table,
+                {
+                    "source": f"{pid}/M2/gmr.tsv",
+                    "rcm_mm": RCM_MM.tolist(),
+                    "target": "simulation",
+                    "synthetic": synthetic,
+                    "e_tra_max_mm": E_TRA_MM,
+                    "e_rcm_max_mm": E_RCM_MM,
+                },
+            )
     return root
 
 

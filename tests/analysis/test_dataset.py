@@ -10,7 +10,10 @@ import pytest
 from analysis.dataset import find_data_root, score_tlx
 from study.errors import DataFormatError, StudyError
 
-WORKED = {"ratings": {"MD": 70, "PD": 20, "TD": 50, "PE": 30, "EF": 60, "FR": 40}, "weights": {"MD": 5, "PD": 0, "TD": 3, "PE": 2, "EF": 4, "FR": 1}}
+WORKED = {
+    "ratings": {"MD": 70, "PD": 20, "TD": 50, "PE": 30, "EF": 60, "FR": 40},
+    "weights": {"MD": 5, "PD": 0, "TD": 3, "PE": 2, "EF": 4, "FR": 1},
+}
 
 
 def test_tlx_scores_match_the_manual_worked_example():

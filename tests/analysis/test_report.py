@@ -20,7 +20,13 @@ from study.cli import main as study_main
 METRICS_COLUMNS = ["participant_id", "modality", "demo", "L_tra_mm", "T_tot_s", "V_avg_mm_s", "invalid_fraction"]
 STATS_COLUMNS = ["metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high"]
 STATS_METRICS = {"L_tra_mm", "T_tot_s", "V_avg_mm_s", "tlx_raw", "tlx_weighted", "MD", "PD", "TD", "PE", "EF", "FR"}
-FIGURES = ["fig8ab_demonstrations_gmr", "fig8c_reproduction_errors", "fig9_performance", "fig10_tlx_subscales", "calibration_quality"]
+FIGURES = [
+    "fig8ab_demonstrations_gmr",
+    "fig8c_reproduction_errors",
+    "fig9_performance",
+    "fig10_tlx_subscales",
+    "calibration_quality",
+]
 
 
 def recompute_demo(path: Path) -> tuple[float, float, float]:
@@ -48,7 +54,17 @@ def built(tmp_path_factory):
 
 def test_every_file_is_written(built):
     _, _, out, summary = built
-    for name in ("metrics.csv", "stats.csv", "reproduction.csv", "report.html", "report.pdf", "skipped.csv", "mixed_model.csv", "power.csv", "per_participant.csv"):
+    for name in (
+        "metrics.csv",
+        "stats.csv",
+        "reproduction.csv",
+        "report.html",
+        "report.pdf",
+        "skipped.csv",
+        "mixed_model.csv",
+        "power.csv",
+        "per_participant.csv",
+    ):
         assert (out / name).stat().st_size > 0, name
     for fig in FIGURES:
         assert (out / f"{fig}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -89,8 +105,13 @@ def test_stats_csv_matches_scipy_on_recomputed_per_participant_values(built):
             V = np.median([v[0] / v[1] for v in vals])
             ratings, weights = known.tlx_answers(i, mod)
             d = per.setdefault(mod, {})
-            for key, v in (("L_tra_mm", L), ("T_tot_s", T), ("V_avg_mm_s", V), ("tlx_raw", sum(ratings.values()) / 6),
-                           ("tlx_weighted", sum(weights[k] * ratings[k] for k in ratings) / 15)):
+            for key, v in (
+                ("L_tra_mm", L),
+                ("T_tot_s", T),
+                ("V_avg_mm_s", V),
+                ("tlx_raw", sum(ratings.values()) / 6),
+                ("tlx_weighted", sum(weights[k] * ratings[k] for k in ratings) / 15),
+            ):
                 d.setdefault(key, []).append(v)
             for k in ratings:
                 d.setdefault(k, []).append(weights[k] * ratings[k] / 15)  # weighted adjusted subscale
@@ -120,7 +141,16 @@ def test_stats_csv_matches_scipy_on_recomputed_per_participant_values(built):
 def test_reproduction_csv_matches_the_constructed_errors(built):
     known, _, out, _ = built
     r = pd.read_csv(out / "reproduction.csv")
-    assert {"participant_id", "run", "e_tra_max_mm", "e_tra_mean_mm", "e_tra_rms_mm", "e_rcm_max_mm", "e_rcm_mean_mm", "e_rcm_rms_mm"} <= set(r.columns)
+    assert {
+        "participant_id",
+        "run",
+        "e_tra_max_mm",
+        "e_tra_mean_mm",
+        "e_tra_rms_mm",
+        "e_rcm_max_mm",
+        "e_rcm_mean_mm",
+        "e_rcm_rms_mm",
+    } <= set(r.columns)
     row = r.iloc[0]
     assert (row.participant_id, row.run) == ("sub-01", 1)
     for c in ("e_tra_max_mm", "e_tra_mean_mm", "e_tra_rms_mm"):
@@ -149,7 +179,28 @@ def test_html_is_self_contained_with_banner_paper_numbers_and_unit_of_analysis(b
     assert html.count("data:image/png;base64,") == len(FIGURES)
     assert not re.search(r'<img[^>]+src="(?!data:)', html)  # nothing loaded from elsewhere
     assert "<script" not in html and "<link" not in html
-    for number in ("0.384", "1.93", "0.34", "-334.3", "523.5", "224.8", "0.4 mm", "4.5 mm", "32.14", "4.39", "26.98", "4.75", "0.0231", "7.30", "1.53", "4.37", "1.56", "0.0021", "26.3", "2.16"):
+    for number in (
+        "0.384",
+        "1.93",
+        "0.34",
+        "-334.3",
+        "523.5",
+        "224.8",
+        "0.4 mm",
+        "4.5 mm",
+        "32.14",
+        "4.39",
+        "26.98",
+        "4.75",
+        "0.0231",
+        "7.30",
+        "1.53",
+        "4.37",
+        "1.56",
+        "0.0021",
+        "26.3",
+        "2.16",
+    ):
         assert number in html, number
     assert "Unit of analysis of the tests: the participant" in html
 
@@ -229,7 +280,12 @@ def test_report_on_study_demo_output(tmp_path, capsys):
     proto = tmp_path / "short.toml"
     proto.write_text(text.replace("repetitions = 6", "repetitions = 2"), encoding="utf-8")
     demo = tmp_path / "demo"
-    assert study_main(["demo", "--participants", "2", "--seed", "4", "--out", str(demo), "--no-report", "--protocol", str(proto)]) == 0
+    assert (
+        study_main(
+            ["demo", "--participants", "2", "--seed", "4", "--out", str(demo), "--no-report", "--protocol", str(proto)]
+        )
+        == 0
+    )
     capsys.readouterr()
     out = tmp_path / "demo_report"
     summary = build_report(demo, out, n_boot=200, figures=False)  # figures: see the fixture-tree tests
@@ -274,10 +330,14 @@ def test_cut_discarded_tracker_frame_and_no_consent(make_tree, tmp_path):
     root = make_tree("flags", n_participants=3, n_demos=2, runs=False, calibration=False)
     side = root / "sub-01" / "M1" / "demo-1.json"
     meta = json.loads(side.read_text(encoding="utf-8"))
-    side.write_text(json.dumps({**meta, "clean_stop": False, "stop_reason": "device lost: FRI timeout"}), encoding="utf-8")
+    side.write_text(
+        json.dumps({**meta, "clean_stop": False, "stop_reason": "device lost: FRI timeout"}), encoding="utf-8"
+    )
     side = root / "sub-01" / "M2" / "demo-2.json"
     meta = json.loads(side.read_text(encoding="utf-8"))
-    side.write_text(json.dumps({**meta, "discarded": True, "stop_reason": "discarded: probe slipped"}), encoding="utf-8")
+    side.write_text(
+        json.dumps({**meta, "discarded": True, "stop_reason": "discarded: probe slipped"}), encoding="utf-8"
+    )
     side = root / "sub-02" / "M2" / "demo-1.json"
     meta = json.loads(side.read_text(encoding="utf-8"))
     side.write_text(json.dumps({**meta, "frame": "tracker"}), encoding="utf-8")

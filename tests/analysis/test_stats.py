@@ -87,7 +87,9 @@ def test_bootstrap_cis_are_seeded_and_match_a_loop_reference():
     ix = rng.integers(0, 10, size=(400, 10))
     iy = rng.integers(0, 10, size=(400, 10))
     ru = np.array([rank_biserial_unpaired(M1[a], M2[b]) for a, b in zip(ix, iy)])
-    assert bootstrap_ci_rank_biserial_unpaired(M1, M2, n_boot=400, seed=3) == pytest.approx(tuple(np.quantile(ru, [0.025, 0.975])))
+    assert bootstrap_ci_rank_biserial_unpaired(M1, M2, n_boot=400, seed=3) == pytest.approx(
+        tuple(np.quantile(ru, [0.025, 0.975]))
+    )
     res = signed_rank(M1, M2, n_boot=500, seed=7)
     assert res.ci_low <= res.effect_size <= res.ci_high
 
@@ -140,7 +142,9 @@ def test_mixed_model_failure_is_reported_not_raised():
     small = mixed_model("T_tot_s", np.array([1.0, 2.0]), ["M1", "M2"], np.array([1, 1]), ["sub-01", "sub-01"])
     assert not small.converged and "too little data" in small.note
     n = 24
-    const = mixed_model("T_tot_s", np.ones(n), ["M1", "M2"] * 12, np.tile([1, 2, 3], 8), [f"sub-{i % 4}" for i in range(n)])
+    const = mixed_model(
+        "T_tot_s", np.ones(n), ["M1", "M2"] * 12, np.tile([1, 2, 3], 8), [f"sub-{i % 4}" for i in range(n)]
+    )
     assert isinstance(const.note, str)
     if not const.terms:
         assert not const.converged
@@ -162,6 +166,7 @@ def test_power_analysis_against_statsmodels_and_a_textbook_value():
     huge = power_analysis("V_avg_mm_s", np.arange(10.0) + 100, np.arange(10.0) + 0.01 * np.sin(np.arange(10)))
     assert huge.power_observed == pytest.approx(1.0) and huge.n_t_test == 2.0
     assert "3 pairs" in power_analysis("x", [1.0, 2.0], [0.0, 1.0]).note
+
 
 small_ints = st.lists(st.integers(0, 6), min_size=3, max_size=14)  # many ties, like 0-100 TLX steps
 
@@ -197,5 +202,7 @@ def test_power_between_subject_alternative_against_statsmodels():
     d = (x.mean() - y.mean()) / math.sqrt((x.var(ddof=1) + y.var(ddof=1)) / 2)
     res = power_analysis("tlx_weighted", x, y)
     assert res.effect_d == pytest.approx(d)
-    assert res.n_per_group_independent == pytest.approx(TTestIndPower().solve_power(effect_size=d, alpha=0.05, power=0.8))
+    assert res.n_per_group_independent == pytest.approx(
+        TTestIndPower().solve_power(effect_size=d, alpha=0.05, power=0.8)
+    )
     assert res.n_per_group_independent > res.n_t_test  # the paired design needs fewer people here

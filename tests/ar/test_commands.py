@@ -36,8 +36,22 @@ def test_missing_calibration_section_names_the_step(tmp_path, capsys):
 @pytest.mark.timeout(60)
 def test_ar_stream_with_the_simulator_records_a_demo(tmp_path):
     out = tmp_path / "demo-1.tsv"
-    cmd = [sys.executable, "-m", "study", "ar-stream", "--tracker", "sim", "--rate-hz", "60", "--port", "0",
-           "--duration", "2", "--record", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "study",
+        "ar-stream",
+        "--tracker",
+        "sim",
+        "--rate-hz",
+        "60",
+        "--port",
+        "0",
+        "--duration",
+        "2",
+        "--record",
+        str(out),
+    ]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=50)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "streaming" in run.stdout and "recorded" in run.stdout
@@ -93,8 +107,18 @@ def test_recording_over_tcp_is_marked_synthetic_with_a_simulated_calibration(tmp
         cal_args = ["--calibration", str(cal)]
     capsys.readouterr()
     out = tmp_path / "demo-1.tsv"
-    argv = ["ar-stream", "--tracker", f"127.0.0.1:{tcp_simulator.port}", *cal_args, "--port", "0", "--duration", "1.5",
-            "--record", str(out)]
+    argv = [
+        "ar-stream",
+        "--tracker",
+        f"127.0.0.1:{tcp_simulator.port}",
+        *cal_args,
+        "--port",
+        "0",
+        "--duration",
+        "1.5",
+        "--record",
+        str(out),
+    ]
     assert main(argv) == 0
     text = capsys.readouterr().out
     table = read_demo(out, strict=True)

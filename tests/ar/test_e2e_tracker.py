@@ -20,12 +20,12 @@ import pyigtl
 import pytest
 
 from study.ar.feasibility import FeasibilityLimits, RcmEvaluator
-from study.ar.stage import ArStage
-from study.recording import Clock, Pipeline
 from study.ar.messages import DEVICE_NAMES, HeadsetFrames, parse_state
 from study.ar.server import HeadsetServer
+from study.ar.stage import ArStage
 from study.data import read_demo
 from study.geometry import transform_points
+from study.recording import Clock, Pipeline
 
 capi = pytest.importorskip("study.sim.capi")
 polaris = pytest.importorskip("study.devices.polaris")

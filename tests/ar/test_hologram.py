@@ -100,7 +100,9 @@ def test_hologram_window_screenshot_shows_the_robot(tmp_path, proto, evaluator, 
     pts = proto.contour.sample(60)
     cols = "t_s x_mm y_mm z_mm cov_xx_mm2 cov_xy_mm2 cov_xz_mm2 cov_yy_mm2 cov_yz_mm2 cov_zz_mm2".split()
     rows = [[i / 10, *p, 4.0, 0.0, 0.0, 4.0, 0.0, 1.0] for i, p in enumerate(pts)]
-    gmr.write_text("\t".join(cols) + "\n" + "".join("\t".join(f"{v:.6f}" for v in r) + "\n" for r in rows), encoding="utf-8")
+    gmr.write_text(
+        "\t".join(cols) + "\n" + "".join("\t".join(f"{v:.6f}" for v in r) + "\n" for r in rows), encoding="utf-8"
+    )
     shot = tmp_path / f"hologram-{case}.png"
     with HeadsetServer(port=0) as server:
         stop = threading.Event()
@@ -113,7 +115,21 @@ def test_hologram_window_screenshot_shows_the_robot(tmp_path, proto, evaluator, 
         publisher.start()
         try:
             study = [sys.executable, "-m", "study"]
-            cmd = prefix + study + ["hologram", "--port", str(server.port), "--gmr", str(gmr), "--screenshot", str(shot), "--after", "2.0"]
+            cmd = (
+                prefix
+                + study
+                + [
+                    "hologram",
+                    "--port",
+                    str(server.port),
+                    "--gmr",
+                    str(gmr),
+                    "--screenshot",
+                    str(shot),
+                    "--after",
+                    "2.0",
+                ]
+            )
             env = {k: v for k, v in os.environ.items() if k != "QT_QPA_PLATFORM"}
             env["QT_QPA_PLATFORM"] = "xcb"
             out = subprocess.run(cmd, capture_output=True, text=True, timeout=90, env=env, cwd=Path(__file__).parent)

@@ -10,14 +10,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from study.recording import Clock
-from study.sim.capi_session import M2CapiSession, record_m2_over_capi
 from study.calibration.chain import tip_in_base
 from study.calibration.store import save_calibration_section
 from study.data import JOINT_COLUMNS, read_demo
 from study.devices.base import FrameStatus
 from study.errors import DeviceError, StudyError
+from study.recording import Clock
 from study.sim.capi import SessionDemo, TrackerScenario
+from study.sim.capi_session import M2CapiSession, record_m2_over_capi
 from study.sim.participant import ParticipantTraits
 
 pytestmark = pytest.mark.timeout(60)
@@ -66,8 +66,15 @@ def test_a_session_records_demos_that_equal_the_scenario_through_eq1(tmp_path, c
         demos = [(101, 1), (102, 2)]
         summaries = []
         for k, (seed, rep) in enumerate(demos, start=1):
-            summaries.append(session.record(tmp_path / f"demo-{k}.tsv", calibration_path=calibration, demo_seed=seed, repetition=rep,
-                                            meta={"modality": "M2", "participant_id": "sub-01"}))
+            summaries.append(
+                session.record(
+                    tmp_path / f"demo-{k}.tsv",
+                    calibration_path=calibration,
+                    demo_seed=seed,
+                    repetition=rep,
+                    meta={"modality": "M2", "participant_id": "sub-01"},
+                )
+            )
         assert session.sim.pid == pid and session.n_recorded == 2  # one simulator process for both
         published = session.server.stats().frames_published
         scenario = TrackerScenario(session.scenario)
@@ -88,7 +95,9 @@ def test_a_session_records_demos_that_equal_the_scenario_through_eq1(tmp_path, c
 
 def test_a_standalone_call_records_the_whole_contour_on_a_session_of_its_own(tmp_path, calibration, rig):
     out = tmp_path / "demo-1.tsv"
-    summary = record_m2_over_capi(out, calibration_path=calibration, traits=TRAITS, demo_seed=101, repetition=1, meta={"modality": "M2"})
+    summary = record_m2_over_capi(
+        out, calibration_path=calibration, traits=TRAITS, demo_seed=101, repetition=1, meta={"modality": "M2"}
+    )
     with M2CapiSession(traits=TRAITS, seed=3, contour_fraction=0.3) as session:
         s2 = session.record(tmp_path / "demo-2.tsv", calibration_path=calibration, demo_seed=101, repetition=1)
     # the full contour takes longer than the 30 % one, and the standalone call's recording is complete
@@ -124,24 +133,40 @@ def test_stop_event_bad_calibration_and_a_lost_tracker(tmp_path, calibration, ri
 
 
 @pytest.mark.parametrize("transport", ["pty", "tcp"])
-def test_in_real_time_through_the_capture_process_every_frame_equals_the_scenario(tmp_path, calibration, rig, transport):
+def test_in_real_time_through_the_capture_process_every_frame_equals_the_scenario(
+    tmp_path, calibration, rig, transport
+):
     """The console's simulated rig: wall clock, the live loop in its own process, frames published on a given server."""
     from study.ar.server import HeadsetServer
 
     with HeadsetServer(0) as server:
-        session = M2CapiSession(traits=TRAITS, seed=3, contour_fraction=0.08, clock=Clock.WALL, server=server, transport=transport)
+        session = M2CapiSession(
+            traits=TRAITS, seed=3, contour_fraction=0.08, clock=Clock.WALL, server=server, transport=transport
+        )
         with session:
-            summaries = [session.record(tmp_path / f"demo-{k}.tsv", calibration_path=calibration, demo_seed=100 + k, repetition=k,
-                                        meta={"modality": "M2"}) for k in (1, 2)]  # a new connection for each
+            summaries = [
+                session.record(
+                    tmp_path / f"demo-{k}.tsv",
+                    calibration_path=calibration,
+                    demo_seed=100 + k,
+                    repetition=k,
+                    meta={"modality": "M2"},
+                )
+                for k in (1, 2)
+            ]  # a new connection for each
             scenario = TrackerScenario(session.scenario)
             capture_pid = session.capture_pid
         assert session.server is server
-        socket.create_connection(("127.0.0.1", server.port), timeout=2.0).close()  # the console's server outlives the session
+        socket.create_connection(
+            ("127.0.0.1", server.port), timeout=2.0
+        ).close()  # the console's server outlives the session
         published = server.stats().frames_published
     assert capture_pid not in (None, os.getpid())  # recorded in a process of its own
     rows = 0
     for k, summary in zip((1, 2), summaries):
-        table, n_missing = _check_rows_against_the_scenario(tmp_path / f"demo-{k}.tsv", scenario, SessionDemo(100 + k, k), rig, 20.0)
+        table, n_missing = _check_rows_against_the_scenario(
+            tmp_path / f"demo-{k}.tsv", scenario, SessionDemo(100 + k, k), rig, 20.0
+        )
         assert summary["n_rows"] == summary["n_frames_planned"] == len(table.data) and not summary["stopped_early"]
         assert summary["n_invalid"] == n_missing < 0.5 * len(table.data)
         assert table.meta["stop_reason"] == "stopped: end of the demonstration" and table.meta["clean_stop"]

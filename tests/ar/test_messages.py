@@ -47,8 +47,13 @@ def parse_wire(data: bytes):
         content = body[ext_size : size - meta_header - meta_size]
         out.append(
             dict(
-                version=version, type=mtype.rstrip(b"\0").decode(), device=device.rstrip(b"\0").decode(),
-                time=sec + frac / 2**32, ext_size=ext_size, msg_id=msg_id, content=content,
+                version=version,
+                type=mtype.rstrip(b"\0").decode(),
+                device=device.rstrip(b"\0").decode(),
+                time=sec + frac / 2**32,
+                ext_size=ext_size,
+                msg_id=msg_id,
+                content=content,
             )
         )
         off += 58 + size

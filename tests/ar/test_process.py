@@ -15,8 +15,8 @@ import threading
 import time
 
 import numpy as np
-import pytest
 import pyigtl
+import pytest
 
 from study.ar.server import HeadsetServer
 from study.ar.stage import ArStageSpec
@@ -44,15 +44,28 @@ class Capture:
             self.on_frame(frame)
 
     def record(self, path, meta, *, stop_event=None, duration_s=None):
-        return record(self.spec, path, meta, placement=self.placement, scheduling=Scheduling.FIFO, stop_event=stop_event,
-                      duration_s=duration_s, publish=self.server.publish if self.server is not None else None,
-                      on_frame=self._frame, started=self.started, on_pid=lambda pid: setattr(self, "pid", pid))
+        return record(
+            self.spec,
+            path,
+            meta,
+            placement=self.placement,
+            scheduling=Scheduling.FIFO,
+            stop_event=stop_event,
+            duration_s=duration_s,
+            publish=self.server.publish if self.server is not None else None,
+            on_frame=self._frame,
+            started=self.started,
+            on_pid=lambda pid: setattr(self, "pid", pid),
+        )
+
 
 pytestmark = pytest.mark.timeout(120)
 
 
 def _config(proto, port: int, rate_hz: float) -> PolarisConfig:
-    return dataclasses.replace(PolarisConfig.from_protocol(proto, host="127.0.0.1", port=port, rate_hz=rate_hz), model="polaris_vega")
+    return dataclasses.replace(
+        PolarisConfig.from_protocol(proto, host="127.0.0.1", port=port, rate_hz=rate_hz), model="polaris_vega"
+    )
 
 
 def _span_and_rows(path):
@@ -68,8 +81,13 @@ def test_capture_process_records_the_scenario_and_streams_through_the_console_se
     with capi.start_simulator(scenario, port=0) as sim, HeadsetServer(port=0) as server:
         client = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
         seen: list[int] = []
-        capture = Capture(_config(proto, sim.port, sim.scenario.frame_rate_hz), proto, rig_calibration(rig), server,
-                          on_frame=lambda f: seen.append(f.frame_number))
+        capture = Capture(
+            _config(proto, sim.port, sim.scenario.frame_rate_hz),
+            proto,
+            rig_calibration(rig),
+            server,
+            on_frame=lambda f: seen.append(f.frame_number),
+        )
         stop = threading.Event()
         threading.Timer(3.0, stop.set).start()
         try:
@@ -214,7 +232,9 @@ def test_a_console_killed_mid_recording_does_not_leave_the_capture_process_recor
     script.write_text(_CONSOLE, encoding="utf-8")
     path = tmp_path / "demo-1.tsv"
     with capi.start_simulator(capi.ScenarioConfig(model="vega", rest_s=0.0), port=0) as sim:
-        console = subprocess.Popen([sys.executable, str(script), str(sim.port), str(path)], stdout=subprocess.PIPE, text=True)
+        console = subprocess.Popen(
+            [sys.executable, str(script), str(sim.port), str(path)], stdout=subprocess.PIPE, text=True
+        )
         try:
             child = int(console.stdout.readline())  # the capture process has connected
             time.sleep(1.0)
@@ -231,7 +251,9 @@ def test_a_console_killed_mid_recording_does_not_leave_the_capture_process_recor
     assert 30 <= len(table.data) <= 200  # about a second at 60 Hz, and it stopped
     side = read_json(sidecar_path(path))
     assert side["n_rows"] == len(table.data)  # the recording was closed by the child ...
-    assert side["clean_stop"] is False and "console process is gone" in side["stop_reason"]  # ... as cut, not accepted on resume
+    assert (
+        side["clean_stop"] is False and "console process is gone" in side["stop_reason"]
+    )  # ... as cut, not accepted on resume
 
 
 def _alive(pid: int) -> bool:

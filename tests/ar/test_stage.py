@@ -35,7 +35,9 @@ def scripted_stream(proto, rig, n_good=40):
     missing = np.zeros(len(tips), dtype=bool)
     missing[n_good + 10 : n_good + 15] = True
     expect = np.array([1] * n_good + [0] * 10 + [0] * 5 + [1] * 10)
-    frames = frames_from_motion(tips, dirs, lambda p, d: stylus_pose_from_tip(p, d, rig), first_frame=100, missing=missing)
+    frames = frames_from_motion(
+        tips, dirs, lambda p, d: stylus_pose_from_tip(p, d, rig), first_frame=100, missing=missing
+    )
     return frames, tips, missing, expect
 
 
@@ -46,7 +48,9 @@ def test_recorded_m2_demo_carries_joints_and_feasibility(tmp_path, proto, rig, e
     try:
         loop = wall_pipeline(ReplaySource(frames, 60.0), evaluator, headset_frames, server, keep_latency=True)
         path = tmp_path / "sub-01" / "M2" / "demo-1.tsv"
-        side = loop.record(path, {"modality": "M2", "source_device": "replay", "rate_hz": 60.0, "synthetic": True}).sidecar
+        side = loop.record(
+            path, {"modality": "M2", "source_device": "replay", "rate_hz": 60.0, "synthetic": True}
+        ).sidecar
         state = client.wait_for_message("ArState", timeout=2.0)
         loop.stop()
     finally:
@@ -225,14 +229,20 @@ def test_streaming_goes_on_between_recordings_until_the_operator_stops(tmp_path,
     finally:
         loop.stop()
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
-    assert table.clean_stop and table.meta["participant_id"] == "sub-01" and table.meta["stop_reason"] == "stopped by the operator"
+    assert (
+        table.clean_stop
+        and table.meta["participant_id"] == "sub-01"
+        and table.meta["stop_reason"] == "stopped by the operator"
+    )
     assert len(table.data) == result.n_rows == len(result.frame_numbers) > 0
     assert loop.stats.frames_received > n_before
     with pytest.raises(StudyError, match="lock-step pipeline runs only inside record"):
         Pipeline(ReplaySource(frames, 60.0), ArStage(evaluator, headset_frames), clock=Clock.LOCKSTEP).start()
 
 
-def test_a_solver_that_falls_behind_skips_solves_but_records_every_frame(tmp_path, proto, rig, evaluator, headset_frames):
+def test_a_solver_that_falls_behind_skips_solves_but_records_every_frame(
+    tmp_path, proto, rig, evaluator, headset_frames
+):
     import time as _time
 
     frames, tips, missing, _ = scripted_stream(proto, rig)
@@ -264,6 +274,8 @@ def test_ar_stream_service_streams_and_records(tmp_path, proto, rig):
     assert side["clean_stop"] and side["calibration"] == "ground truth (simulated)"
     assert msg is not None
     base2headset = rig.tracker2headset @ np.linalg.inv(rig.tracker2base)
-    np.testing.assert_allclose(np.array(msg.matrix)[:3, 3] * 1000.0, base2headset[:3, 3], atol=0.05)  # metres on the wire
+    np.testing.assert_allclose(
+        np.array(msg.matrix)[:3, 3] * 1000.0, base2headset[:3, 3], atol=0.05
+    )  # metres on the wire
     assert not stream.pipeline.running and stream.server.n_clients == 0
     assert side["n_rows"] == 30  # 0.5 s of tracker time at 60 Hz

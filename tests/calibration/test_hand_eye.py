@@ -55,8 +55,10 @@ def test_pairwise_tsai_equals_opencv_tsai_on_the_pairs_opencv_keeps(polaris_data
     assert 0.2 < keep.mean() < 1.0
     ours = _tsai_on_pairs(tcp, ref, i[keep], j[keep])
     R, t = cv2.calibrateHandEye(
-        [m[:3, :3] for m in base2tcp], [m[:3, 3:4] for m in base2tcp],
-        [m[:3, :3] for m in ref], [m[:3, 3:4] for m in ref],
+        [m[:3, :3] for m in base2tcp],
+        [m[:3, 3:4] for m in base2tcp],
+        [m[:3, :3] for m in ref],
+        [m[:3, 3:4] for m in ref],
         method=cv2.CALIB_HAND_EYE_TSAI,
     )
     np.testing.assert_allclose(ours[:3, :3], R, atol=1e-9)
@@ -106,7 +108,9 @@ def test_validation_median_sd_max_match_a_hand_computation(polaris_data):
 
 
 def test_pair_selection_leaves_out_near_0_and_near_180_pairs():
-    R = Rotation.from_rotvec([[0, 0, 0], [0, 0, np.radians(2.0)], [np.radians(90), 0, 0], [0, np.radians(179), 0]]).as_matrix()
+    R = Rotation.from_rotvec(
+        [[0, 0, 0], [0, 0, np.radians(2.0)], [np.radians(90), 0, 0], [0, np.radians(179), 0]]
+    ).as_matrix()
     T = np.tile(np.eye(4), (4, 1, 1))
     T[:, :3, :3] = R
     i, j = select_pose_pairs(T, 5.0)

@@ -58,7 +58,9 @@ def test_ransac_rejects_poses_where_the_tip_slipped():
     plain = pivot_calibration(T)
     robust = pivot_calibration(T, ransac=True, inlier_threshold_mm=1.0, rng=np.random.default_rng(0))
     assert np.linalg.norm(robust.tip_in_tool - RIG.tip_in_stylus_mm) < 0.1
-    assert np.linalg.norm(plain.tip_in_tool - RIG.tip_in_stylus_mm) > 3 * np.linalg.norm(robust.tip_in_tool - RIG.tip_in_stylus_mm)
+    assert np.linalg.norm(plain.tip_in_tool - RIG.tip_in_stylus_mm) > 3 * np.linalg.norm(
+        robust.tip_in_tool - RIG.tip_in_stylus_mm
+    )
     assert not robust.inliers[bad].any()
     assert robust.n_inliers >= 175
 

@@ -21,8 +21,10 @@ def _data(kind: str) -> dict[str, np.ndarray]:
     if kind == "headset":
         return {"p_in_tracker": rng.normal(size=(4, 3)) * 100, "p_in_headset": rng.normal(size=(4, 3)) * 100}
     return {
-        "tcp2base": random_transforms(6, rng), "ref2tracker": random_transforms(6, rng),
-        "validation_tcp2base": random_transforms(2, rng), "validation_ref2tracker": random_transforms(2, rng),
+        "tcp2base": random_transforms(6, rng),
+        "ref2tracker": random_transforms(6, rng),
+        "validation_tcp2base": random_transforms(2, rng),
+        "validation_ref2tracker": random_transforms(2, rng),
     }
 
 
@@ -97,9 +99,7 @@ def test_cli_save_poses_only_with_simulated(tmp_path, capsys):
     assert not out.exists() and not (tmp_path / "again.tsv").exists()
 
 
-@pytest.mark.parametrize(
-    ("procedure", "key"), [("pivot", "pivot"), ("hand-eye", "hand_eye"), ("headset", "headset")]
-)
+@pytest.mark.parametrize(("procedure", "key"), [("pivot", "pivot"), ("hand-eye", "hand_eye"), ("headset", "headset")])
 def test_cli_simulated_says_so_and_marks_the_section_synthetic(tmp_path, capsys, procedure, key):
     out = tmp_path / "calibration.json"
     assert main(["calibrate", procedure, "--simulated", "--out", str(out)]) == 0

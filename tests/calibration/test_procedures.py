@@ -85,6 +85,8 @@ def test_joint_offset_errors_raise_the_validation_error_to_the_papers_size():
     for k in (0.0, 0.15):
         d = simulate_hand_eye(np.random.default_rng(7), RIG, kinematic_error_deg=k)
         r = eye_to_hand(d.tcp2base, d.ref2tracker)
-        medians.append(validate_hand_eye(r.tracker2base, r.ref2tcp, d.validation_tcp2base, d.validation_ref2tracker).median_mm)
+        medians.append(
+            validate_hand_eye(r.tracker2base, r.ref2tcp, d.validation_tcp2base, d.validation_ref2tracker).median_mm
+        )
     assert medians[0] < 0.4
     assert 0.7 < medians[1] < 4.0

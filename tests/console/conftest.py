@@ -35,7 +35,9 @@ def console(qtbot, tmp_path, short_protocol):
     from study.console.rig import ConsoleRig
 
     rig = ConsoleRig(short_protocol, kind="simulated", time_scale=None, live_ar=False, headset_port=0)
-    window = build_console(tmp_path / "participants", short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False)
+    window = build_console(
+        tmp_path / "participants", short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False
+    )
     qtbot.addWidget(window)
     window.show()
     yield window

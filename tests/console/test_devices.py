@@ -30,7 +30,9 @@ def test_missing_tracker_and_robot_are_reported_with_what_to_check():
 
 def test_pages_say_what_is_missing(qtbot, tmp_path, short_protocol):
     rig = ConsoleRig(short_protocol, kind="lab", headset_port=0)
-    window = build_console(tmp_path / "participants", short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False)
+    window = build_console(
+        tmp_path / "participants", short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False
+    )
     qtbot.addWidget(window)
     try:
         page = window.devices

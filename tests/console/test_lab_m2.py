@@ -19,8 +19,8 @@ from study.data import Participant, read_demo, read_json, sidecar_path
 from study.devices.polaris import PolarisConfig
 from study.errors import DeviceError, StudyError
 from study.session import CalibrationRequest, DemoRequest
-from study.sim.capi import ScenarioConfig, start_simulator
 from study.session.lab import TrackerLiveDemos, check_calibration_file
+from study.sim.capi import ScenarioConfig, start_simulator
 from study.sim.capi.scenario import rig_for_model
 from study.sim.sources import rig_calibration
 
@@ -28,8 +28,18 @@ from study.sim.sources import rig_calibration
 def _request(tmp_path, proto, k, stop):
     person = Participant("sub-01", 30, "f", "right", True, ("M2", "M1"), True)
     path = tmp_path / "sub-01" / "M2" / f"demo-{k}.tsv"
-    return DemoRequest(tmp_path, person, proto, proto.modality("M2"), 1, k, path, stop, tmp_path / "sub-01" / "calibration.json",
-                       {"participant_id": "sub-01", "modality": "M2", "repetition": 1, "synthetic": True})
+    return DemoRequest(
+        tmp_path,
+        person,
+        proto,
+        proto.modality("M2"),
+        1,
+        k,
+        path,
+        stop,
+        tmp_path / "sub-01" / "calibration.json",
+        {"participant_id": "sub-01", "modality": "M2", "repetition": 1, "synthetic": True},
+    )
 
 
 def _once_recording(rec, seconds, action):
@@ -50,7 +60,8 @@ def test_m2_over_capi_stops_on_request_and_flags_a_dead_tracker(tmp_path, short_
     proto = short_protocol
     with start_simulator(ScenarioConfig(model="vega", rest_s=0.0), port=0) as sim:
         config = dataclasses.replace(
-            PolarisConfig.from_protocol(proto, host="127.0.0.1", port=sim.port, rate_hz=sim.scenario.frame_rate_hz), model="polaris_vega"
+            PolarisConfig.from_protocol(proto, host="127.0.0.1", port=sim.port, rate_hz=sim.scenario.frame_rate_hz),
+            model="polaris_vega",
         )
         truth = rig_calibration(rig_for_model("vega"))
         rec = TrackerLiveDemos(config, calibration=truth)
@@ -90,7 +101,11 @@ def test_lab_calibration_check_against_the_thresholds(tmp_path, short_protocol):
         check_calibration_file(req)
     save_calibration_section(path, "pivot", {"tip_in_stylus_mm": [0.0, 0.0, -150.0], "rms_mm": 0.3})
     out = check_calibration_file(req)
-    assert not out["accepted"] and out["sections"]["pivot"]["accepted"] and "missing" in out["sections"]["hand_eye"]["reason"]
+    assert (
+        not out["accepted"]
+        and out["sections"]["pivot"]["accepted"]
+        and "missing" in out["sections"]["hand_eye"]["reason"]
+    )
     eye = np.eye(4).tolist()
     save_calibration_section(path, "hand_eye", {"tracker2base": eye, "ref2tcp": eye, "validation": {"median_mm": 2.6}})
     save_calibration_section(path, "headset", {"tracker2headset": eye, "fre_mm": 1.0})
@@ -110,9 +125,20 @@ def test_m1_over_fri_stops_on_request(tmp_path, short_protocol):
     person = Participant("sub-01", 30, "f", "right", True, ("M1", "M2"), True)
     path = tmp_path / "sub-01" / "M1" / "demo-1.tsv"
     stop = threading.Event()
-    req = DemoRequest(tmp_path, person, proto, proto.modality("M1"), 1, 1, path, stop, tmp_path / "sub-01" / "calibration.json",
-                      {"participant_id": "sub-01", "modality": "M1", "repetition": 1, "synthetic": True})
+    req = DemoRequest(
+        tmp_path,
+        person,
+        proto,
+        proto.modality("M1"),
+        1,
+        1,
+        path,
+        stop,
+        tmp_path / "sub-01" / "calibration.json",
+        {"participant_id": "sub-01", "modality": "M1", "repetition": 1, "synthetic": True},
+    )
     traits = ParticipantTraits.sample(np.random.default_rng(2))
+
     def stop_once_recording():  # the recorder starts in a process of its own: time from its first row
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and not (path.exists() and len(path.read_text().splitlines()) > 1):
@@ -137,6 +163,10 @@ def test_m1_recorder_process_without_a_krc_raises_what_went_wrong(tmp_path, shor
 
     path = tmp_path / "demo-1.tsv"
     t0 = time.monotonic()
-    with pytest.raises(DeviceError, match="FRI recorder process failed: FriTimeoutError: no FRI measurement packet .* the KRC"):
-        record_robot_demo_in_child(path, port=free_udp_port(), seconds=5.0, protocol=short_protocol, connect_timeout_s=1.0)
+    with pytest.raises(
+        DeviceError, match="FRI recorder process failed: FriTimeoutError: no FRI measurement packet .* the KRC"
+    ):
+        record_robot_demo_in_child(
+            path, port=free_udp_port(), seconds=5.0, protocol=short_protocol, connect_timeout_s=1.0
+        )
     assert time.monotonic() - t0 < 20.0

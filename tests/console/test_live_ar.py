@@ -64,8 +64,12 @@ def test_m2_demo_through_the_live_loop(qtbot, tmp_path, short_protocol):
         rig.stop()
     path = root / second.participant_id / "M2" / "demo-1.tsv"
     table = read_demo(path, strict=True)
-    assert table.clean_stop and "CAPI over serial" in table.meta["source_device"]  # the real driver on the simulator's pty
-    assert "live loop in its own process" in table.meta["source_device"] and table.meta["capture"].startswith("own process")
+    assert (
+        table.clean_stop and "CAPI over serial" in table.meta["source_device"]
+    )  # the real driver on the simulator's pty
+    assert "live loop in its own process" in table.meta["source_device"] and table.meta["capture"].startswith(
+        "own process"
+    )
     assert table.meta["rate_hz"] == short_protocol.tracker.rate_hz
     n = len(table.data)
     assert 20 <= n <= 80  # about 2 s at 20 Hz

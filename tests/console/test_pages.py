@@ -15,7 +15,12 @@ def test_jobs_by_kind():
     learn = Job(JobKind.ADVANCE, Step(StepKind.LEARNING, "M2"))
     demos = Job(JobKind.ADVANCE, Step(StepKind.DEMOS, "M1"))
     assert [str(j) for j in (cal, learn, demos, Job(JobKind.STOP_DEMO), Job(JobKind.SEND_TO_ROBOT))] == [
-        "advance calibration", "advance learning:M2", "advance demos:M1", "stop demo", "send to robot"]
+        "advance calibration",
+        "advance learning:M2",
+        "advance demos:M1",
+        "stop demo",
+        "send to robot",
+    ]
     assert cal.advances(StepKind.CALIBRATION) and not cal.advances(StepKind.LEARNING, StepKind.REPRODUCTION)
     assert learn.advances(StepKind.LEARNING, StepKind.REPRODUCTION)
     assert not Job(JobKind.ABORT).advances(StepKind.CALIBRATION)
@@ -26,7 +31,9 @@ def test_jobs_by_kind():
 def _log(root, pid, events):
     path = session_log_path(root, pid)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(json.dumps({"format_version": 1, "seq": i + 1, "event": e}) + "\n" for i, e in enumerate(events)))
+    path.write_text(
+        "".join(json.dumps({"format_version": 1, "seq": i + 1, "event": e}) + "\n" for i, e in enumerate(events))
+    )
 
 
 def test_start_page_progress_column_and_buttons(console, tmp_path, short_protocol):
@@ -40,7 +47,12 @@ def test_start_page_progress_column_and_buttons(console, tmp_path, short_protoco
     page = console.start
     page.refresh()
     column = {page.table.item(r, 0).text(): page.table.item(r, 7).text() for r in range(page.table.rowCount())}
-    assert column == {"sub-01": "not started", "sub-02": "interrupted, 2 steps done", "sub-03": "aborted, 1 steps done", "sub-04": "completed"}
+    assert column == {
+        "sub-01": "not started",
+        "sub-02": "interrupted, 2 steps done",
+        "sub-03": "aborted, 1 steps done",
+        "sub-04": "completed",
+    }
     expected = {"sub-01": (True, False), "sub-02": (False, True), "sub-03": (False, True), "sub-04": (False, False)}
     for pid, (start, resume) in expected.items():
         page.select(pid)
@@ -58,11 +70,21 @@ def test_calibration_table_from_the_file(console, tmp_path, short_protocol, qtbo
     qtbot.waitUntil(lambda: bridge.status() is not None and bridge.status().state is SessionState.CALIBRATION)
     assert page.table.rowCount() == 0 and "Press 'Run calibration'" in page.state_label.text()
     eye = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
-    calibration_path(root, p.participant_id).write_text(json.dumps({
-        "format_version": 1,
-        "pivot": {"tip_in_stylus_mm": [1.234, -5.0, 160.126], "rms_mm": 0.3, "max_mm": 0.71, "threshold_mm": 0.5, "accepted": True},
-        "headset": {"tracker2headset": eye, "n_points": 8, "fre_mm": 6.25, "tre_mm": 3.3, "accepted": False},
-    }))
+    calibration_path(root, p.participant_id).write_text(
+        json.dumps(
+            {
+                "format_version": 1,
+                "pivot": {
+                    "tip_in_stylus_mm": [1.234, -5.0, 160.126],
+                    "rms_mm": 0.3,
+                    "max_mm": 0.71,
+                    "threshold_mm": 0.5,
+                    "accepted": True,
+                },
+                "headset": {"tracker2headset": eye, "n_points": 8, "fre_mm": 6.25, "tre_mm": 3.3, "accepted": False},
+            }
+        )
+    )
     page.refresh()
     rows = [[page.table.item(r, c).text() for c in range(5)] for r in range(page.table.rowCount())]
     assert rows == [
@@ -81,4 +103,6 @@ def test_log_page_lines(console, tmp_path, short_protocol, qtbot):
     records = bridge.log_records()
     qtbot.waitUntil(lambda: console.log_page.text.document().blockCount() == len(records))
     assert console.log_page.text.toPlainText().split("\n") == [format_record(r) for r in records]
-    assert records[0]["event"] == "session_started" and console.log_page.path_label.text() == str(session_log_path(root, p.participant_id))
+    assert records[0]["event"] == "session_started" and console.log_page.path_label.text() == str(
+        session_log_path(root, p.participant_id)
+    )

@@ -71,7 +71,9 @@ def _skip_calibration(window):
 @pytest.fixture
 def flaky(qtbot, tmp_path, short_protocol):
     rig = FlakyRig(short_protocol, kind="simulated", time_scale=None, live_ar=False, headset_port=0)
-    window = build_console(tmp_path / "participants", short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False)
+    window = build_console(
+        tmp_path / "participants", short_protocol, rig=rig, with_hologram=False, full_screen_tlx=False
+    )
     qtbot.addWidget(window)
     window.show()
     yield window, rig
@@ -87,7 +89,13 @@ def test_device_drop_out_mid_demo_is_flagged_and_the_window_goes_on(flaky, tmp_p
     _skip_calibration(window)
     bridge, page = window.bridge, window.demo
     qtbot.keyClick(page, " ")  # space starts
-    wait_until(lambda: bridge.state is SessionState.READY and bridge.runner.status()["accepted"][bridge.runner.step.modality] == 1, 20, "demo 1")
+    wait_until(
+        lambda: (
+            bridge.state is SessionState.READY and bridge.runner.status()["accepted"][bridge.runner.step.modality] == 1
+        ),
+        20,
+        "demo 1",
+    )
     m = bridge.runner.step.modality
     wait_until(page.start_button.isEnabled, 5, "the start button")
     page.start_button.click()  # demo 2: the device drops out after 40 rows
@@ -112,7 +120,9 @@ def test_device_drop_out_mid_demo_is_flagged_and_the_window_goes_on(flaky, tmp_p
     assert [r["demo"] for r in records if r["event"] == "demo_completed"] == [1, 3]
 
 
-def test_closing_mid_demo_keeps_completed_demos_and_flags_the_partial_one(flaky, tmp_path, qtbot, monkeypatch, short_protocol):
+def test_closing_mid_demo_keeps_completed_demos_and_flags_the_partial_one(
+    flaky, tmp_path, qtbot, monkeypatch, short_protocol
+):
     window, rig = flaky
     rig.fail_demo, rig.slow_demo = None, 2
     root = tmp_path / "participants"
@@ -120,13 +130,19 @@ def test_closing_mid_demo_keeps_completed_demos_and_flags_the_partial_one(flaky,
     _skip_calibration(window)
     bridge, page = window.bridge, window.demo
     page.start_button.click()
-    wait_until(lambda: bridge.state is SessionState.READY and not bridge.busy and page.start_button.isEnabled(), 20, "demo 1")
+    wait_until(
+        lambda: bridge.state is SessionState.READY and not bridge.busy and page.start_button.isEnabled(), 20, "demo 1"
+    )
     m = bridge.runner.step.modality
     page.start_button.click()
     wait_until(lambda: bridge.state is SessionState.RECORDING, 5, "demo 2 to record")
     time.sleep(0.3)
     asked = []
-    monkeypatch.setattr(QtWidgets.QMessageBox, "question", lambda *a, **k: asked.append(a[2]) or QtWidgets.QMessageBox.StandardButton.Yes)
+    monkeypatch.setattr(
+        QtWidgets.QMessageBox,
+        "question",
+        lambda *a, **k: asked.append(a[2]) or QtWidgets.QMessageBox.StandardButton.Yes,
+    )
     window.close()
     assert asked and "partial recording stays on disk" in asked[0]
     side1 = read_json(sidecar_path(root / pid / m / "demo-1.tsv"))

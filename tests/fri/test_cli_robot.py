@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 import pytest
 
 from study.cli import main
@@ -18,8 +17,23 @@ pytestmark = pytest.mark.timeout(60)
 
 def test_sim_robot_without_a_remote_never_leaves_monitor(tmp_path, capsys):
     report = tmp_path / "krc.json"
-    code = main(["sim", "robot", "--port", str(free_udp_port()), "--krc-port", "0", "--cycle-ms", "5", "--seconds", "0.5",
-                 "--no-participant", "--report", str(report)])
+    code = main(
+        [
+            "sim",
+            "robot",
+            "--port",
+            str(free_udp_port()),
+            "--krc-port",
+            "0",
+            "--cycle-ms",
+            "5",
+            "--seconds",
+            "0.5",
+            "--no-participant",
+            "--report",
+            str(report),
+        ]
+    )
     assert code == 0
     r = json.loads(report.read_text())
     assert 80 <= r["n_cycles"] <= 110  # 0.5 s at 5 ms
@@ -37,9 +51,30 @@ def test_sim_robot_rejects_a_bad_cycle(capsys):
 def test_record_robot_writes_a_demo(tmp_path, capsys):
     port = free_udp_port()
     out = tmp_path / "sub-01" / "M1" / "demo-1.tsv"
-    with KrcProcess(port, cycle_ms=4.0, traits=ParticipantTraits(speed_factor=3.0), contour_fraction=0.04, max_seconds=30, realtime=True) as krc:
-        code = main(["record", "robot", "--port", str(port), "--seconds", "20", "--out", str(out), "--until-finished",
-                     "--close-krc", "--synthetic", "--realtime"])
+    with KrcProcess(
+        port,
+        cycle_ms=4.0,
+        traits=ParticipantTraits(speed_factor=3.0),
+        contour_fraction=0.04,
+        max_seconds=30,
+        realtime=True,
+    ) as krc:
+        code = main(
+            [
+                "record",
+                "robot",
+                "--port",
+                str(port),
+                "--seconds",
+                "20",
+                "--out",
+                str(out),
+                "--until-finished",
+                "--close-krc",
+                "--synthetic",
+                "--realtime",
+            ]
+        )
         krc.wait(10)
     assert code == 0
     tab = read_demo(out, strict=True)
@@ -49,7 +84,18 @@ def test_record_robot_writes_a_demo(tmp_path, capsys):
 
 
 def test_record_robot_without_a_krc_is_a_clear_error(tmp_path, capsys):
-    code = main(["record", "robot", "--port", str(free_udp_port()), "--out", str(tmp_path / "demo-1.tsv"), "--connect-timeout", "0.3"])
+    code = main(
+        [
+            "record",
+            "robot",
+            "--port",
+            str(free_udp_port()),
+            "--out",
+            str(tmp_path / "demo-1.tsv"),
+            "--connect-timeout",
+            "0.3",
+        ]
+    )
     assert code == 2
     assert "no FRI measurement packet" in capsys.readouterr().err
 
@@ -64,12 +110,32 @@ def test_record_robot_killed_mid_recording_keeps_its_rows(tmp_path):
 
     port = free_udp_port()
     out = tmp_path / "demo-1.tsv"
-    with KrcProcess(port, cycle_ms=4.0, traits=ParticipantTraits(), max_seconds=30, exit_if_unanswered_s=1.0, realtime=True) as krc:
-        rec = subprocess.Popen([sys.executable, "-m", "study", "record", "robot", "--port", str(port), "--seconds", "20", "--out", str(out), "--realtime"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with KrcProcess(
+        port, cycle_ms=4.0, traits=ParticipantTraits(), max_seconds=30, exit_if_unanswered_s=1.0, realtime=True
+    ) as krc:
+        rec = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "study",
+                "record",
+                "robot",
+                "--port",
+                str(port),
+                "--seconds",
+                "20",
+                "--out",
+                str(out),
+                "--realtime",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and rec.poll() is None and (not out.exists() or out.stat().st_size < 10000):
+            while (
+                time.monotonic() < deadline and rec.poll() is None and (not out.exists() or out.stat().st_size < 10000)
+            ):
                 time.sleep(0.05)
             assert rec.poll() is None, "the recorder ended before it could be killed"
             os.kill(rec.pid, signal.SIGKILL)
@@ -87,8 +153,14 @@ def test_record_robot_killed_mid_recording_keeps_its_rows(tmp_path):
 def test_simulated_robot_demo_for_the_session_runner(tmp_path):
     from study.sim.krc import simulated_robot_demo
 
-    summary, report = simulated_robot_demo(tmp_path / "demo-3.tsv", ParticipantTraits(speed_factor=3.0), seed=11, repetition=3,
-                                           cycle_ms=4.0, contour_fraction=0.04)
+    summary, report = simulated_robot_demo(
+        tmp_path / "demo-3.tsv",
+        ParticipantTraits(speed_factor=3.0),
+        seed=11,
+        repetition=3,
+        cycle_ms=4.0,
+        contour_fraction=0.04,
+    )
     assert summary.clean_stop and summary.stop_reason == "stopped: the participant finished"
     tab = read_demo(summary.path, strict=True)
     assert tab.meta["participant_seed"] == 11 and tab.meta["repetition"] == 3 and tab.meta["modality"] == "M1"

@@ -13,7 +13,14 @@ def test_lockstep_demo_runs_faster_than_real_time_on_the_device_clock(tmp_path):
     out = tmp_path / "demo-1.tsv"
     start = time.monotonic()
     summary, report = simulated_robot_demo(
-        out, ParticipantTraits(), seed=4, cycle_ms=5.0, contour_fraction=0.25, realtime=False, lockstep=True, max_seconds=60.0
+        out,
+        ParticipantTraits(),
+        seed=4,
+        cycle_ms=5.0,
+        contour_fraction=0.25,
+        realtime=False,
+        lockstep=True,
+        max_seconds=60.0,
     )
     wall_s = time.monotonic() - start
     table = read_demo(out)

@@ -12,9 +12,9 @@ import pytest
 
 from study.data import read_demo
 from study.devices.fri import FriRemote, FriTimeoutError, rcm_error_function, stream_joint_trajectory
+from study.protocol import load_protocol
 from study.recording import Scheduling
 from study.recording.robot import ROBOT_DEMO_COLUMNS, record_robot_demo
-from study.protocol import load_protocol
 from study.robot.kinematics import LWR4
 from study.sim.krc import FaultConfig, KrcProcess
 from study.sim.krc.options import build_script
@@ -56,13 +56,36 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
     model = LWR4(proto.tool.shaft_length_mm / 1000)
     e_rcm = rcm_error_function(proto.rcm.point_mm, model.tool_length_m)
     with FriRemote(0) as remote:
-        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=5, contour_fraction=FRACTION, log_packets=True, max_seconds=40, realtime=RT) as krc:
-            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=30, until_finished=True, synthetic=True, remote=remote, scheduling=SCHED)
+        with KrcProcess(
+            remote.port,
+            cycle_ms=CYCLE_MS,
+            traits=TRAITS,
+            seed=5,
+            contour_fraction=FRACTION,
+            log_packets=True,
+            max_seconds=40,
+            realtime=RT,
+        ) as krc:
+            summary = record_robot_demo(
+                tmp_path / "demo-1.tsv",
+                seconds=30,
+                until_finished=True,
+                synthetic=True,
+                remote=remote,
+                scheduling=SCHED,
+            )
             assert summary.clean_stop, summary.stop_reason
             tab = read_demo(summary.path, strict=True)
             q = _joints(tab)
-            replay = stream_joint_trajectory(q[::2], 2 * CYCLE_MS / 1000, rcm_error_mm=e_rcm, max_rcm_error_mm=proto.rcm.max_error_mm,
-                                             close_krc=True, remote=remote, realtime=RT)
+            replay = stream_joint_trajectory(
+                q[::2],
+                2 * CYCLE_MS / 1000,
+                rcm_error_mm=e_rcm,
+                max_rcm_error_mm=proto.rcm.max_error_mm,
+                close_krc=True,
+                remote=remote,
+                realtime=RT,
+            )
             report = krc.wait(10)
     # the demo file: layout, sidecar, and values that match the KRC's own log
     assert tab.columns == ROBOT_DEMO_COLUMNS and tab.meta["clean_stop"] and tab.meta["synthetic"]
@@ -90,7 +113,12 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
     assert replay.max_rcm_error_mm < 1.0
     # the KRC: MON -> CMD (JNT_IMP) -> MON -> CMD (POSITION) -> MON -> friClose
     steps = [(t["from"], t["to"], t["reason"].split(" ")[0]) for t in report["transitions"]]
-    assert steps == [("MON", "CMD", "friStart"), ("CMD", "MON", "friStop"), ("MON", "CMD", "friStart"), ("CMD", "MON", "friStop")]
+    assert steps == [
+        ("MON", "CMD", "friStart"),
+        ("CMD", "MON", "friStop"),
+        ("MON", "CMD", "friStart"),
+        ("CMD", "MON", "friStop"),
+    ]
     assert "JNT_IMP" in report["transitions"][0]["reason"] and "POSITION" in report["transitions"][2]["reason"]
     assert report["closed"] and report["n_cmd_bad"] == 0 and report["n_cmd_for_reordered"] == 0
     assert report["n_cmd_applied"] <= report["n_cmd_in_time"]
@@ -98,9 +126,26 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
 
 def _faulty_record(tmp_path, faults, seconds=20.0):
     with FriRemote(0) as remote:
-        with KrcProcess(remote.port, cycle_ms=CYCLE_MS, traits=TRAITS, seed=6, contour_fraction=0.15, faults=faults, log_packets=True, max_seconds=30, realtime=RT) as krc:
-            summary = record_robot_demo(tmp_path / "demo-1.tsv", seconds=seconds, until_finished=True, synthetic=True, remote=remote,
-                                        close_krc=True, scheduling=SCHED)
+        with KrcProcess(
+            remote.port,
+            cycle_ms=CYCLE_MS,
+            traits=TRAITS,
+            seed=6,
+            contour_fraction=0.15,
+            faults=faults,
+            log_packets=True,
+            max_seconds=30,
+            realtime=RT,
+        ) as krc:
+            summary = record_robot_demo(
+                tmp_path / "demo-1.tsv",
+                seconds=seconds,
+                until_finished=True,
+                synthetic=True,
+                remote=remote,
+                close_krc=True,
+                scheduling=SCHED,
+            )
             report = krc.wait(10)
     tab = read_demo(summary.path, strict=True)
     return summary, tab, report, krc.packet_log
@@ -123,7 +168,9 @@ def test_packet_loss_ends_the_recording_flagged_with_every_row_intact(tmp_path):
 
 
 def test_reordered_measurements_are_recorded_in_order_and_never_answered(tmp_path):
-    summary, tab, report, log = _faulty_record(tmp_path, FaultConfig(reorder_msr=0.02, start_after_s=0.9, seed=2), seconds=2.0)
+    summary, tab, report, log = _faulty_record(
+        tmp_path, FaultConfig(reorder_msr=0.02, start_after_s=0.9, seed=2), seconds=2.0
+    )
     _check_rows_match_krc(tab, log)
     assert report["faults"]["n_msr_reordered"] > 0
     assert summary.n_stale_dropped > 0 and tab.meta["fri"]["n_stale_dropped"] == summary.n_stale_dropped
@@ -154,4 +201,8 @@ def test_no_krc_is_a_timeout_with_a_checklist(tmp_path):
     with pytest.raises(FriTimeoutError, match="no FRI measurement packet .* Check: the KRC"):
         record_robot_demo(tmp_path / "demo-1.tsv", port=0, connect_timeout_s=0.3)
     demo = read_demo(tmp_path / "demo-1.tsv")  # the file the pipeline opened first: empty, flagged, never counted
-    assert len(demo.data) == 0 and demo.meta["clean_stop"] is False and demo.meta["stop_reason"].startswith("device lost: no FRI measurement packet")
+    assert (
+        len(demo.data) == 0
+        and demo.meta["clean_stop"] is False
+        and demo.meta["stop_reason"].startswith("device lost: no FRI measurement packet")
+    )

@@ -12,11 +12,13 @@ from study.learning.gmm import kmeans_plusplus
 
 TRUE_PRIORS = np.array([0.5, 0.3, 0.2])
 TRUE_MEANS = np.array([[0.0, 0.0, 0.0], [8.0, 2.0, -3.0], [-4.0, 9.0, 5.0]])
-TRUE_COVS = np.array([
-    [[1.0, 0.5, 0.0], [0.5, 2.0, 0.3], [0.0, 0.3, 0.5]],
-    [[0.5, 0.0, 0.0], [0.0, 0.5, -0.2], [0.0, -0.2, 1.0]],
-    [[2.0, -0.8, 0.0], [-0.8, 1.0, 0.0], [0.0, 0.0, 0.3]],
-])
+TRUE_COVS = np.array(
+    [
+        [[1.0, 0.5, 0.0], [0.5, 2.0, 0.3], [0.0, 0.3, 0.5]],
+        [[0.5, 0.0, 0.0], [0.0, 0.5, -0.2], [0.0, -0.2, 1.0]],
+        [[2.0, -0.8, 0.0], [-0.8, 1.0, 0.0], [0.0, 0.0, 0.3]],
+    ]
+)
 
 
 def sample_mixture(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -57,7 +59,9 @@ def test_trajectory_shaped_data_against_sklearn() -> None:
     """[t, x, y, z] of noisy demos with K=8: at least sklearn's log-likelihood (within its tolerance)."""
     rng = np.random.default_rng(2)
     t = np.tile(np.linspace(0.0, 20.0, 400), 6)
-    X = np.column_stack([t, 30 * np.cos(t / 6), 25 * np.sin(t / 6), 0.5 * np.sin(t)]) + rng.normal(scale=[0, 0.8, 0.8, 0.2], size=(t.size, 4))
+    X = np.column_stack([t, 30 * np.cos(t / 6), 25 * np.sin(t / 6), 0.5 * np.sin(t)]) + rng.normal(
+        scale=[0, 0.8, 0.8, 0.2], size=(t.size, 4)
+    )
     g = fit_gmm(X, 8, random_state=0)
     sk = SkGaussianMixture(8, random_state=0).fit(X)
     assert g.score(X) >= sk.score(X) - 2e-3

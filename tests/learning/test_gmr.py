@@ -40,7 +40,9 @@ def test_single_component_is_linear_regression() -> None:
     """One Gaussian fitted to (t, y) by maximum likelihood: GMR is the least-squares line and its residual variance."""
     rng = np.random.default_rng(7)
     t = rng.uniform(0.0, 10.0, 500)
-    Y = np.column_stack([2.0 + 0.5 * t, -1.0 - 0.3 * t, 4.0 + 0.0 * t]) + rng.normal(scale=[0.2, 0.5, 0.1], size=(500, 3))
+    Y = np.column_stack([2.0 + 0.5 * t, -1.0 - 0.3 * t, 4.0 + 0.0 * t]) + rng.normal(
+        scale=[0.2, 0.5, 0.1], size=(500, 3)
+    )
     data = np.column_stack([t, Y])
     mu = data.mean(axis=0)
     sigma = np.cov(data.T, bias=True)

@@ -15,7 +15,9 @@ def straight_model(sigma_mm: float) -> LearnedTrajectory:
     mean = np.column_stack([t * 3.0, np.full_like(t, 5.0), np.zeros_like(t)])
     cov = np.broadcast_to(np.diag([sigma_mm**2, sigma_mm**2, 0.01]), (t.size, 3, 3)).copy()
     g = GaussianMixture(priors=np.ones(1), means=np.zeros((1, 4)), covariances=np.eye(4)[None])
-    return LearnedTrajectory(t_s=t, mean_mm=mean, cov_mm2=cov, gmm=g, mean_duration_s=10.0, durations_s=(10.0,), align="phase")
+    return LearnedTrajectory(
+        t_s=t, mean_mm=mean, cov_mm2=cov, gmm=g, mean_duration_s=10.0, durations_s=(10.0,), align="phase"
+    )
 
 
 def test_tube_half_width_is_two_sigma_across_the_path() -> None:

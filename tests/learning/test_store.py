@@ -37,7 +37,12 @@ def write_participant(root: Path, rng: np.random.Generator, n: int = 4, rate_hz:
             valid[30:60] = 0
             p[30:60] = np.nan
         meta = {"modality": "M2", "rate_hz": rate_hz, "frame": "base", "synthetic": True}
-        write_demo(demo_path(root, "sub-01", "M2", k), ("t_s", "x_mm", "y_mm", "z_mm", "valid"), np.column_stack([t, p, valid]), meta)
+        write_demo(
+            demo_path(root, "sub-01", "M2", k),
+            ("t_s", "x_mm", "y_mm", "z_mm", "valid"),
+            np.column_stack([t, p, valid]),
+            meta,
+        )
 
 
 @pytest.fixture
@@ -47,7 +52,9 @@ def model():
     for _ in range(3):
         t = np.linspace(0.0, rng.uniform(8, 12), 200)
         demos.append(np.column_stack([t, curve(t / t[-1]) + rng.normal(scale=0.3, size=(200, 3))]))
-    return learn_trajectory(demos, k_range=(2, 6), names=["sub-01/M2/demo-1.tsv", "sub-01/M2/demo-2.tsv", "sub-01/M2/demo-3.tsv"])
+    return learn_trajectory(
+        demos, k_range=(2, 6), names=["sub-01/M2/demo-1.tsv", "sub-01/M2/demo-2.tsv", "sub-01/M2/demo-3.tsv"]
+    )
 
 
 @pytest.mark.parametrize("suffix", [".json", ".npz"])
@@ -132,7 +139,9 @@ def test_cli_learn(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     root = tmp_path / "participants"
     write_participant(root, np.random.default_rng(3), n=3)
     out = tmp_path / "learned"
-    assert main(["learn", "sub-01", "--data", str(root), "--modality", "M2", "--components", "5", "--out", str(out)]) == 0
+    assert (
+        main(["learn", "sub-01", "--data", str(root), "--modality", "M2", "--components", "5", "--out", str(out)]) == 0
+    )
     text = capsys.readouterr().out
     assert "learned X_d from 3 demos, K=5" in text
     assert (out / "gmr.tsv").exists() and (out / "gmr-model.json").exists()

@@ -35,7 +35,9 @@ def test_second_hand_computed_example():
     s = score_tlx(ratings, weights)
     assert s.raw == pytest.approx(250 / 6)
     assert s.weighted == pytest.approx((340 + 10 + 70 + 195 + 275 + 0) / 15)  # 59.333
-    assert s.adjusted == pytest.approx({"MD": 340 / 15, "PD": 10 / 15, "TD": 70 / 15, "PE": 13.0, "EF": 275 / 15, "FR": 0.0})
+    assert s.adjusted == pytest.approx(
+        {"MD": 340 / 15, "PD": 10 / 15, "TD": 70 / 15, "PE": 13.0, "EF": 275 / 15, "FR": 0.0}
+    )
 
 
 def test_raw_only_has_no_weighted_score():
@@ -43,7 +45,9 @@ def test_raw_only_has_no_weighted_score():
     assert s.raw == pytest.approx(45.0) and s.weighted is None and s.adjusted is None
 
 
-@pytest.mark.parametrize("mark, tick", [(0, 0), (35, 35), (37, 40), (35.2, 40), (99, 100), (100, 100), (35.0000001, 35), (0.1, 5)])
+@pytest.mark.parametrize(
+    "mark, tick", [(0, 0), (35, 35), (37, 40), (35.2, 40), (99, 100), (100, 100), (35.0000001, 35), (0.1, 5)]
+)
 def test_marks_between_ticks_round_up(mark, tick):
     assert round_to_tick(mark) == tick
 
@@ -87,7 +91,9 @@ def test_weights_must_sum_to_15_and_be_counts():
 
 
 def _answers(choose_left):
-    return [{"index": i, "left": a, "right": b, "chosen": a if choose_left(a, b) else b} for i, (a, b) in enumerate(PAIRS)]
+    return [
+        {"index": i, "left": a, "right": b, "chosen": a if choose_left(a, b) else b} for i, (a, b) in enumerate(PAIRS)
+    ]
 
 
 def test_weights_from_comparisons_count_choices():
@@ -125,7 +131,11 @@ def test_form_presents_each_pair_once_in_random_order_and_side():
         assert [c.index for c in f.comparisons] == list(range(15))
     presented = [tuple((c.left, c.right) for c in f.comparisons) for f in forms]
     assert len(set(presented)) == 4  # different orders / sides per seed
-    flipped = sum(tuple(sorted((c.left, c.right), key="MD PD TD PE EF FR".split().index)) != (c.left, c.right) for f in forms for c in f.comparisons)
+    flipped = sum(
+        tuple(sorted((c.left, c.right), key="MD PD TD PE EF FR".split().index)) != (c.left, c.right)
+        for f in forms
+        for c in f.comparisons
+    )
     assert 10 < flipped < 50  # about half of 60 shown right-to-left
 
 
@@ -182,7 +192,9 @@ def test_every_pair_choice_pattern_gives_weights_summing_to_15():
     rng = np.random.default_rng(3)
     for _ in range(50):
         picks = rng.random(15) < 0.5
-        w = weights_from_comparisons([{"left": a, "right": b, "chosen": a if p else b} for (a, b), p in zip(PAIRS, picks)])
+        w = weights_from_comparisons(
+            [{"left": a, "right": b, "chosen": a if p else b} for (a, b), p in zip(PAIRS, picks)]
+        )
         assert sum(w.values()) == 15 and all(0 <= v <= 5 for v in w.values())
     assert list(itertools.islice(PAIRS, 2)) == [("MD", "PD"), ("MD", "TD")]
 

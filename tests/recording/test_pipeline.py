@@ -33,7 +33,13 @@ def contour_frames(proto, rig, n=240, first=500, missing_every=0):
     missing = np.zeros(n, dtype=bool)
     if missing_every:
         missing[::missing_every] = True
-    return frames_from_motion(tips, dirs, lambda p, d: stylus_pose_from_tip(p, d, rig), first_frame=first, missing=missing), tips, missing
+    return (
+        frames_from_motion(
+            tips, dirs, lambda p, d: stylus_pose_from_tip(p, d, rig), first_frame=first, missing=missing
+        ),
+        tips,
+        missing,
+    )
 
 
 def assert_counts_agree(result, path):
@@ -128,8 +134,15 @@ def test_capture_process_stopped_at_many_moments_reports_exactly_the_rows_of_its
 
         spec = PipelineSpec(ReplaySource(frames, 120.0), stage, clock=Clock.WALL)
         path = tmp_path / f"demo-{i + 1}.tsv"
-        result = record(spec, path, {"modality": "M2"}, placement=Placement.CHILD, stop_event=stop, on_frame=on_frame,
-                        start_timeout_s=120.0)
+        result = record(
+            spec,
+            path,
+            {"modality": "M2"},
+            placement=Placement.CHILD,
+            stop_event=stop,
+            on_frame=on_frame,
+            start_timeout_s=120.0,
+        )
         assert result.error is None and result.exit_code == 0 and result.clean_stop
         assert result.sidecar["capture"].startswith("own process")
         rows.append(assert_counts_agree(result, path))

@@ -100,7 +100,9 @@ def test_singular_configuration_gives_bounded_commands(robot):
     assert np.linalg.svd(J, compute_uv=False)[-1] < 1e-12
     _, lam = damped_pinv(J, 0.04, 0.04)
     assert lam == pytest.approx(0.04)
-    step = control_step(q, st.tip_m + [0.0, 0.0, 0.05], np.zeros(3), st.tip_m + [0.0, 0.0, 0.1], robot, ControllerSettings())
+    step = control_step(
+        q, st.tip_m + [0.0, 0.0, 0.05], np.zeros(3), st.tip_m + [0.0, 0.0, 0.1], robot, ControllerSettings()
+    )
     assert np.all(np.isfinite(step.qd))
     assert np.all(np.abs(step.qd) <= robot.velocity_limits_rad_s + 1e-12)
 
@@ -191,13 +193,21 @@ def test_execution_model_lags_and_the_run_records_the_joints(proto, robot, traje
     q0 = np.radians(proto.robot.home_deg)
     ideal = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot)
     np.testing.assert_array_equal(ideal.q, ideal.q_cmd)
-    lag = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot,
-                    settings=ControllerSettings(execution_delay_cycles=2, servo_time_constant_s=0.005))
+    lag = reproduce(
+        t,
+        X,
+        proto.rcm.point_mm,
+        q0,
+        robot=robot,
+        settings=ControllerSettings(execution_delay_cycles=2, servo_time_constant_s=0.005),
+    )
     # the command is the same (the controller does not see the arm), the joints follow it late
     np.testing.assert_allclose(lag.q_cmd, ideal.q_cmd, atol=1e-12)
     assert np.max(np.abs(lag.q - lag.q_cmd)) > 1e-5
     # a pure delay of d cycles reproduces the command exactly d samples later
-    delayed = reproduce(t, X, proto.rcm.point_mm, q0, robot=robot, settings=ControllerSettings(execution_delay_cycles=3))
+    delayed = reproduce(
+        t, X, proto.rcm.point_mm, q0, robot=robot, settings=ControllerSettings(execution_delay_cycles=3)
+    )
     np.testing.assert_allclose(delayed.q[3:], delayed.q_cmd[:-3], atol=1e-12)
     # errors are those of the executed joints: roughly speed x (delay + lag)
     assert ideal.e_tra_max_mm < lag.e_tra_max_mm < 0.5

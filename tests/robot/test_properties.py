@@ -29,7 +29,9 @@ def test_rcm_distance_is_invariant_under_rigid_motion(rcm, tip, axis, rotvec, sh
 
 @settings(max_examples=25, deadline=None)
 @given(
-    dx=st.floats(-0.04, 0.04), dy=st.floats(-0.04, 0.04), depth=st.floats(0.06, 0.20),
+    dx=st.floats(-0.04, 0.04),
+    dy=st.floats(-0.04, 0.04),
+    depth=st.floats(0.06, 0.20),
 )
 def test_solver_answers_hold_under_forward_kinematics(dx, dy, depth):
     """Targets in a box below the port: answers checked with the foundation FK and an independent reach test."""

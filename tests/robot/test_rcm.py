@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from study.robot import LWR4, RcmStatus, rcm_distance, solve_rcm_ik
+from study.robot import RcmStatus, rcm_distance, solve_rcm_ik
 
 
 def _point_line_distance(p, a, d):
@@ -179,7 +179,9 @@ def test_perpendicular_basis_hand_values_and_properties():
     from study.robot.rcm import perpendicular_basis
 
     np.testing.assert_allclose(perpendicular_basis(np.array([0.0, 0.0, 1.0])), [[0, 1, 0], [-1, 0, 0]], atol=1e-15)
-    np.testing.assert_allclose(perpendicular_basis(np.array([1.0, 0.0, 0.0])), [[0, 0, 1], [0, -1, 0]], atol=1e-15)  # helper e_y
+    np.testing.assert_allclose(
+        perpendicular_basis(np.array([1.0, 0.0, 0.0])), [[0, 0, 1], [0, -1, 0]], atol=1e-15
+    )  # helper e_y
     rng = np.random.default_rng(17)
     for a in rng.normal(size=(200, 3)):
         a /= np.linalg.norm(a)

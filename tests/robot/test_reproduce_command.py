@@ -10,7 +10,18 @@ from study.data import read_json, write_demo
 from study.robot import read_run
 from study.sim.scene_reproduce import reproduce_for_participant
 
-GMR_COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm", "cov_xx_mm2", "cov_xy_mm2", "cov_xz_mm2", "cov_yy_mm2", "cov_yz_mm2", "cov_zz_mm2")
+GMR_COLUMNS = (
+    "t_s",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "cov_xx_mm2",
+    "cov_xy_mm2",
+    "cov_xz_mm2",
+    "cov_yy_mm2",
+    "cov_yz_mm2",
+    "cov_zz_mm2",
+)
 
 
 @pytest.fixture()
@@ -25,7 +36,9 @@ def gmr_file(tmp_path, proto, trajectory):
 
 def test_reproduce_for_participant_writes_the_layout(gmr_file, proto):
     out = gmr_file.parent.parent / "reproduction"
-    summary = reproduce_for_participant(gmr_file, out, proto, k=2, replay=True, gif_width=64, gif_height=48, gif_max_frames=4)
+    summary = reproduce_for_participant(
+        gmr_file, out, proto, k=2, replay=True, gif_width=64, gif_height=48, gif_max_frames=4
+    )
     assert summary["completed"] and summary["check"]["ok"]
     assert summary["e_tra_max_mm"] <= 0.1 and summary["e_rcm_max_mm"] <= 0.5
     assert (out / "run-2.tsv").exists() and (out / "replay-2.gif").exists()
@@ -66,7 +79,12 @@ def test_cli_infeasible_start_is_a_clear_error(tmp_path, capsys):
 
 def test_cli_tracker_frame_is_refused(tmp_path, capsys):
     path = tmp_path / "demo-1.tsv"
-    write_demo(path, ("t_s", "x_mm", "y_mm", "z_mm"), np.array([[0.0, 1.0, 2.0, 3.0], [1.0, 1.0, 2.0, 4.0]]), {"frame": "tracker"})
+    write_demo(
+        path,
+        ("t_s", "x_mm", "y_mm", "z_mm"),
+        np.array([[0.0, 1.0, 2.0, 3.0], [1.0, 1.0, 2.0, 4.0]]),
+        {"frame": "tracker"},
+    )
     assert main(["reproduce", "--trajectory", str(path), "--out", str(tmp_path / "r")]) == 2
     assert "tracker frame" in capsys.readouterr().err
 

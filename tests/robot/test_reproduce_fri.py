@@ -26,8 +26,20 @@ def test_reproduce_streams_the_checked_run_to_the_virtual_krc(tmp_path, capsys):
     _trajectory(traj, proto)
     port = free_udp_port()
     with KrcProcess(port, participant=False, lockstep=True, cycle_ms=1.0, max_seconds=60.0) as krc:
-        code = study_main(["reproduce", "--trajectory", str(traj), "--out", str(tmp_path / "rep"), "--no-replay",
-                           "--robot", "fri", "--fri-port", str(port)])
+        code = study_main(
+            [
+                "reproduce",
+                "--trajectory",
+                str(traj),
+                "--out",
+                str(tmp_path / "rep"),
+                "--no-replay",
+                "--robot",
+                "fri",
+                "--fri-port",
+                str(port),
+            ]
+        )
         report = krc.wait(10.0)
     out = capsys.readouterr().out
     assert code == 0, out
@@ -56,8 +68,20 @@ def test_reproduce_refuses_to_send_a_run_that_failed_its_check(tmp_path, capsys)
         t, x, y, z = (float(v) for v in r.split("\t"))
         shifted.append(f"{t:.6f}\t{x:.6f}\t{y + (150.0 if t > 0.7 else 0.0):.6f}\t{z:.6f}")
     traj.write_text("\n".join([header, *shifted]) + "\n")
-    code = study_main(["reproduce", "--trajectory", str(traj), "--out", str(tmp_path / "rep"), "--no-replay",
-                       "--robot", "fri", "--fri-port", str(free_udp_port())])
+    code = study_main(
+        [
+            "reproduce",
+            "--trajectory",
+            str(traj),
+            "--out",
+            str(tmp_path / "rep"),
+            "--no-replay",
+            "--robot",
+            "fri",
+            "--fri-port",
+            str(free_udp_port()),
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 1
     assert "not sent to the robot" in out

@@ -64,7 +64,13 @@ def test_run_sidecar_round_trip(tmp_path, short_run):
     from study.data import read_json
     from study.robot.runfile import RUN_REQUIRED_KEYS, read_run_sidecar, read_run_table
 
-    meta = {"source": "sub-01/M2/gmr.tsv", "participant_id": "sub-01", "modality": "M2", "synthetic": True, "protocol": "paper"}
+    meta = {
+        "source": "sub-01/M2/gmr.tsv",
+        "participant_id": "sub-01",
+        "modality": "M2",
+        "synthetic": True,
+        "protocol": "paper",
+    }
     path = write_run(short_run, run_path(tmp_path / "reproduction", 1), meta, decimate=3)
     on_disk = read_json(path.with_suffix(".json"))
     side = read_run_sidecar(path)
@@ -72,7 +78,11 @@ def test_run_sidecar_round_trip(tmp_path, short_run):
     assert side.target == "simulation" and side.kind == "reproduction" and side.source == "sub-01/M2/gmr.tsv"
     np.testing.assert_allclose(side.rcm_mm, short_run.rcm_mm)
     assert side.decimate == 3 and side.e_rcm_max_mm == pytest.approx(short_run.e_rcm_max_mm)
-    assert side.recording.modality == "M2" and side.recording.clean_stop and side.recording.n_rows == len(read_run(path).t_s)
+    assert (
+        side.recording.modality == "M2"
+        and side.recording.clean_stop
+        and side.recording.n_rows == len(read_run(path).t_s)
+    )
     assert side.recording.extra["protocol"] == "paper" and "start_q_rad" in side.recording.extra
     assert set(RUN_REQUIRED_KEYS) <= set(on_disk)
     table = read_run_table(path)
@@ -119,7 +129,9 @@ def test_update_run_sidecar(tmp_path, short_run):
     before = read_json(path.with_suffix(".json"))
     side = update_run_sidecar(path, replay_check={"ok": True}, replay="replay-1.gif")
     on_disk = read_json(path.with_suffix(".json"))
-    assert on_disk == {**before, "replay_check": {"ok": True}, "replay": "replay-1.gif"} and list(on_disk)[: len(before)] == list(before)
+    assert on_disk == {**before, "replay_check": {"ok": True}, "replay": "replay-1.gif"} and list(on_disk)[
+        : len(before)
+    ] == list(before)
     assert side.replay == "replay-1.gif" and side.replay_check == {"ok": True}
     with pytest.raises(DataFormatError, match=r"run-1\.json: key 'replay' is 5, expected a string"):
         update_run_sidecar(path, replay=5)

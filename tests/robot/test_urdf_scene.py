@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from study.robot import LWR4, ReproductionRun, chain_state, rcm_distance, reproduce, solve_rcm_ik
+from study.robot import ReproductionRun, chain_state, rcm_distance, reproduce, solve_rcm_ik
 from study.robot.kinematics import JOINT_AXES, JOINT_OFFSETS_M, VELOCITY_LIMITS_RAD_S
 from study.robot.urdf import JOINT_NAMES, joint_limits_from_urdf, lwr4_urdf
 from study.sim.scene import ReplayScene, SceneGeometry, check_run, render_replay
@@ -32,9 +32,18 @@ def _static_run(robot, qs, rcm_mm, qd=None, dt=0.01) -> ReproductionRun:
     axis = np.array([s.axis for s in states])
     n = len(qs)
     return ReproductionRun(
-        t_s=np.arange(n) * dt, q=qs, qd=np.zeros((n, 7)) if qd is None else qd, tip_mm=tip, axis=axis, desired_mm=tip,
-        e_tra_mm=np.zeros(n), e_rcm_mm=np.asarray(rcm_distance(rcm_mm, tip, axis)), rcm_mm=np.asarray(rcm_mm, float),
-        start=None, saturated=np.zeros(n, dtype=bool), tool_length_m=robot.tool_length_m,
+        t_s=np.arange(n) * dt,
+        q=qs,
+        qd=np.zeros((n, 7)) if qd is None else qd,
+        tip_mm=tip,
+        axis=axis,
+        desired_mm=tip,
+        e_tra_mm=np.zeros(n),
+        e_rcm_mm=np.asarray(rcm_distance(rcm_mm, tip, axis)),
+        rcm_mm=np.asarray(rcm_mm, float),
+        start=None,
+        saturated=np.zeros(n, dtype=bool),
+        tool_length_m=robot.tool_length_m,
     )
 
 
@@ -43,7 +52,9 @@ def test_urdf_carries_the_model_numbers(robot):
     for i, name in enumerate(JOINT_NAMES):
         j = root.find(f"./joint[@name='{name}']")
         assert j.get("type") == "revolute"
-        np.testing.assert_array_equal([float(v) for v in j.find("origin").get("xyz").split()], [0, 0, JOINT_OFFSETS_M[i]])
+        np.testing.assert_array_equal(
+            [float(v) for v in j.find("origin").get("xyz").split()], [0, 0, JOINT_OFFSETS_M[i]]
+        )
         np.testing.assert_array_equal([float(v) for v in j.find("axis").get("xyz").split()], JOINT_AXES[i])
         assert float(j.find("limit").get("velocity")) == VELOCITY_LIMITS_RAD_S[i]
     lo, hi = joint_limits_from_urdf(lwr4_urdf(robot.tool_length_m))

@@ -41,7 +41,14 @@ def root(tmp_path):
 
 def hold_recorder(request):
     """A recorder that writes samples at about 200 Hz until the stop event, like a device recorder."""
-    meta = {**request.sidecar, "source_device": "test recorder", "rate_hz": 200.0, "frame": "base", "calibration": "none", "synthetic": True}
+    meta = {
+        **request.sidecar,
+        "source_device": "test recorder",
+        "rate_hz": 200.0,
+        "frame": "base",
+        "calibration": "none",
+        "synthetic": True,
+    }
     t0 = time.monotonic()
     with DemoWriter(request.path, ("t_s", "x_mm", "y_mm", "z_mm"), meta) as w:
         i = 0

@@ -12,23 +12,26 @@ from study.data import read_demo, read_json
 from study.geometry import quaternion_from_matrix
 from study.protocol import default_protocol_path, load_protocol
 from study.robot.kinematics import LWR4
-from study.session import SessionRunner, run_headless
-from study.sim.study import SimulatedStudy
-from study.session.providers import DemoRequest
 from study.session.participants import ParticipantRegistry
+from study.session.providers import DemoRequest
 from study.sim.krc.process import KrcServer, simulated_robot_demo
 from study.sim.participant import ParticipantTraits
+from study.sim.study import SimulatedStudy
 
 JOINTS = [f"q{i}_rad" for i in range(1, 8)]
 
 
 def _short_protocol(folder, repetitions=1):
     """The paper's protocol with one repetition per modality and the first third of the contour."""
-    text = default_protocol_path().read_text(encoding="utf-8").replace("repetitions = 6", f"repetitions = {repetitions}")
+    text = (
+        default_protocol_path().read_text(encoding="utf-8").replace("repetitions = 6", f"repetitions = {repetitions}")
+    )
     text = text.replace('"roms/', f'"{default_protocol_path().parent.as_posix()}/roms/')  # the copy lives elsewhere
     start = text.index("points_mm = [")
     end = text.index("\n]\n", start) + 2
-    short = "points_mm = [[-334.3, 544.8, 103.0], [-349.2, 545.0, 102.1], [-357.6, 534.7, 102.1], [-356.5, 523.5, 102.8]]"
+    short = (
+        "points_mm = [[-334.3, 544.8, 103.0], [-349.2, 545.0, 102.1], [-357.6, 534.7, 102.1], [-356.5, 523.5, 102.8]]"
+    )
     path = folder / "short.toml"
     path.write_text(text[:start] + short + text[end:], encoding="utf-8")
     return load_protocol(path)
@@ -48,13 +51,19 @@ def _check_rows_are_forward_kinematics(table, tool_length_m):
 @pytest.mark.timeout(120)
 def test_demo_records_m1_over_fri_in_lockstep(tmp_path):
     proto = _short_protocol(tmp_path)
-    root = run_demo(tmp_path / "out", 1, 7, proto, fri_cycle_ms=4.0, providers=lambda s: s.providers(learn=False, reproduce=False))
+    root = run_demo(
+        tmp_path / "out", 1, 7, proto, fri_cycle_ms=4.0, providers=lambda s: s.providers(learn=False, reproduce=False)
+    )
     demos = sorted((root / "sub-01" / "M1").glob("demo-*.tsv"))
     assert len(demos) == 1
     table = read_demo(demos[0])
     meta = table.meta
     assert meta["clean_stop"] is True and meta["stop_reason"] == "stopped: the participant finished"
-    assert "FRI 1.x" in meta["source_device"] and "lock-step" in meta["source_device"] and "4 ms cycle" in meta["source_device"]
+    assert (
+        "FRI 1.x" in meta["source_device"]
+        and "lock-step" in meta["source_device"]
+        and "4 ms cycle" in meta["source_device"]
+    )
     assert meta["rate_hz"] == pytest.approx(250.0) and meta["simulation"]["fri_cycle_ms"] == 4.0
     assert meta["simulation"]["protocol_fri_cycle_ms"] == proto.robot.fri_cycle_ms
     assert meta["synthetic"] is True and meta["participant_id"] == "sub-01" and meta["repetition"] == 1
@@ -74,7 +83,14 @@ def test_demo_records_m1_over_fri_in_lockstep(tmp_path):
 @pytest.mark.timeout(60)
 def test_model_demo_source_skips_the_device_protocol(tmp_path):
     proto = _short_protocol(tmp_path)
-    root = run_demo(tmp_path / "out", 1, 7, proto, demo_source="model", providers=lambda s: s.providers(learn=False, reproduce=False))
+    root = run_demo(
+        tmp_path / "out",
+        1,
+        7,
+        proto,
+        demo_source="model",
+        providers=lambda s: s.providers(learn=False, reproduce=False),
+    )
     meta = read_json(root / "sub-01" / "M1" / "demo-1.json")
     assert "no FRI link" in meta["source_device"] and meta["rate_hz"] == 1000.0 / proto.robot.fri_cycle_ms
     with pytest.raises(ValueError, match="demo_source: expected one of devices, model"):
@@ -84,7 +100,9 @@ def test_model_demo_source_skips_the_device_protocol(tmp_path):
 
 
 def test_demo_cli_flags():
-    args = build_parser().parse_args(["demo", "--demo-source", "model", "--fri-cycle-ms", "2.5", "--device-clock", "wall"])
+    args = build_parser().parse_args(
+        ["demo", "--demo-source", "model", "--fri-cycle-ms", "2.5", "--device-clock", "wall"]
+    )
     assert (args.demo_source, args.fri_cycle_ms, args.device_clock) == ("model", 2.5, "wall")
     assert build_parser().parse_args(["demo"]).demo_source == "devices"
     assert build_parser().parse_args(["demo"]).device_clock == "lockstep"
@@ -100,7 +118,13 @@ def test_one_server_serves_sessions_each_with_its_own_handshake(tmp_path):
         reports = []
         for k in (1, 2):
             summary, report = simulated_robot_demo(
-                tmp_path / f"demo-{k}.tsv", traits, seed=k, repetition=k, contour_fraction=0.1, realtime=False, server=server
+                tmp_path / f"demo-{k}.tsv",
+                traits,
+                seed=k,
+                repetition=k,
+                contour_fraction=0.1,
+                realtime=False,
+                server=server,
             )
             assert summary.clean_stop, summary.stop_reason
             reports.append(report)
@@ -122,8 +146,15 @@ def test_stop_event_ends_the_fri_recording_cleanly(tmp_path):
     stop = threading.Event()
     with SimulatedStudy(proto, seed=2, fri_cycle_ms=5.0) as sim:
         request = DemoRequest(
-            data_root=root, participant=p, protocol=proto, modality=proto.modality("M1"), repetition=1, demo_number=1,
-            path=root / p.participant_id / "M1" / "demo-1.tsv", stop_event=stop, calibration_path=root / "none.json",
+            data_root=root,
+            participant=p,
+            protocol=proto,
+            modality=proto.modality("M1"),
+            repetition=1,
+            demo_number=1,
+            path=root / p.participant_id / "M1" / "demo-1.tsv",
+            stop_event=stop,
+            calibration_path=root / "none.json",
             sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
         )
         stop.set()  # the operator stops before the first CMD cycle
@@ -134,7 +165,9 @@ def test_stop_event_ends_the_fri_recording_cleanly(tmp_path):
         # the KRC was taken back out of command mode and closed: the next session starts from MON;
         # this time the operator stops mid-demonstration
         stop2 = threading.Event()
-        request2 = DemoRequest(**{**request.__dict__, "demo_number": 2, "path": request.path.with_name("demo-2.tsv"), "stop_event": stop2})
+        request2 = DemoRequest(
+            **{**request.__dict__, "demo_number": 2, "path": request.path.with_name("demo-2.tsv"), "stop_event": stop2}
+        )
         worker = threading.Thread(target=sim.record_demo, args=(request2,))
         worker.start()
         import time
@@ -166,9 +199,16 @@ def test_a_krc_that_dies_mid_demo_leaves_a_cut_recording_and_the_next_demo_a_fre
 
     def request(k):
         return DemoRequest(
-            data_root=root, participant=p, protocol=proto, modality=proto.modality("M1"), repetition=1, demo_number=k,
-            path=root / p.participant_id / "M1" / f"demo-{k}.tsv", stop_event=threading.Event(),
-            calibration_path=root / "none.json", sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
+            data_root=root,
+            participant=p,
+            protocol=proto,
+            modality=proto.modality("M1"),
+            repetition=1,
+            demo_number=k,
+            path=root / p.participant_id / "M1" / f"demo-{k}.tsv",
+            stop_event=threading.Event(),
+            calibration_path=root / "none.json",
+            sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
         )
 
     with SimulatedStudy(proto, seed=3, fri_cycle_ms=1.0) as sim:
@@ -188,7 +228,9 @@ def test_a_krc_that_dies_mid_demo_leaves_a_cut_recording_and_the_next_demo_a_fre
         assert "virtual KRC server ended without a report" in str(outcome["result"])
         cut = read_demo(first.path)
         assert cut.meta["clean_stop"] is False and cut.meta["stop_reason"].startswith("device lost")
-        assert len(cut.t_s) > 300 and np.all(np.diff(cut.data[:, cut.columns.index("frame")]) == 1)  # the rows before the cut kept
+        assert len(cut.t_s) > 300 and np.all(
+            np.diff(cut.data[:, cut.columns.index("frame")]) == 1
+        )  # the rows before the cut kept
         _check_rows_are_forward_kinematics(cut, proto.tool.shaft_length_mm / 1000.0)
         second = request(2)
         sim.record_demo(second)  # a fresh KRC server for the next demonstration

@@ -28,7 +28,19 @@ def test_kill_9_mid_demo_then_resume(tmp_path, make_protocol, root):
     m1 = root / "sub-01" / "M1"
     # the child: `study run` with the simulated rig paced at 10x real time (an M1 demo takes ~2 s)
     child = subprocess.Popen(
-        [sys.executable, "-m", "study", "run", "sub-01", "--root", str(root), "--protocol", str(protocol.path), "--time-scale", "10"],
+        [
+            sys.executable,
+            "-m",
+            "study",
+            "run",
+            "sub-01",
+            "--root",
+            str(root),
+            "--protocol",
+            str(protocol.path),
+            "--time-scale",
+            "10",
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -52,7 +64,9 @@ def test_kill_9_mid_demo_then_resume(tmp_path, make_protocol, root):
     assert cut_rows >= 500
 
     sim = SimulatedStudy(protocol, seed=0)
-    runner = SessionRunner(root, protocol, "sub-01", sim.providers(learn=False, reproduce=False))  # demos are what matters here
+    runner = SessionRunner(
+        root, protocol, "sub-01", sim.providers(learn=False, reproduce=False)
+    )  # demos are what matters here
     found = runner.resume()
     assert found["interrupted"] == ["sub-01/M1/demo-2.tsv"] and found["first_step"] == "demos:M1"
     assert runner.state is SessionState.READY and runner.status()["accepted"]["M1"] == 1

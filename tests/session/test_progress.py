@@ -14,7 +14,10 @@ from study.session import ParticipantRegistry, ProgressState, SessionProgress, p
 def _write_log(root, pid, events):
     path = session_log_path(root, pid)
     path.parent.mkdir(parents=True, exist_ok=True)
-    lines = [json.dumps({"format_version": 1, "seq": i + 1, "time_utc": "2026-01-01T00:00:00Z", "event": e, "step": "x"}) for i, e in enumerate(events)]
+    lines = [
+        json.dumps({"format_version": 1, "seq": i + 1, "time_utc": "2026-01-01T00:00:00Z", "event": e, "step": "x"})
+        for i, e in enumerate(events)
+    ]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
 
@@ -22,16 +25,27 @@ def _write_log(root, pid, events):
 START = ["session_started", "consent_checked", "transition", "step_started"]
 
 
-@pytest.mark.parametrize(("events", "state", "done"), [
-    (START, ProgressState.INTERRUPTED, 0),
-    (START + ["step_completed", "step_started", "step_skipped", "step_started"], ProgressState.INTERRUPTED, 2),
-    (START + ["step_completed", "session_aborted"], ProgressState.ABORTED, 1),
-    (START + ["step_completed", "session_aborted", "session_resumed", "step_completed"], ProgressState.INTERRUPTED, 2),
-    (START + ["session_aborted", "session_resumed", "session_aborted"], ProgressState.ABORTED, 0),
-    (START + ["step_completed"] * 9 + ["session_completed"], ProgressState.COMPLETED, 9),
-    # a completed session stays completed whatever came before it
-    (START + ["session_aborted", "session_resumed", "step_skipped", "session_completed"], ProgressState.COMPLETED, 1),
-])
+@pytest.mark.parametrize(
+    ("events", "state", "done"),
+    [
+        (START, ProgressState.INTERRUPTED, 0),
+        (START + ["step_completed", "step_started", "step_skipped", "step_started"], ProgressState.INTERRUPTED, 2),
+        (START + ["step_completed", "session_aborted"], ProgressState.ABORTED, 1),
+        (
+            START + ["step_completed", "session_aborted", "session_resumed", "step_completed"],
+            ProgressState.INTERRUPTED,
+            2,
+        ),
+        (START + ["session_aborted", "session_resumed", "session_aborted"], ProgressState.ABORTED, 0),
+        (START + ["step_completed"] * 9 + ["session_completed"], ProgressState.COMPLETED, 9),
+        # a completed session stays completed whatever came before it
+        (
+            START + ["session_aborted", "session_resumed", "step_skipped", "session_completed"],
+            ProgressState.COMPLETED,
+            1,
+        ),
+    ],
+)
 def test_progress_from_a_written_log(root, events, state, done):
     _write_log(root, "sub-07", events)
     progress = session_progress(root, "sub-07")

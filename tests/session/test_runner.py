@@ -44,8 +44,15 @@ def _sidecar(root, modality, k, pid="sub-01"):
 def test_plan_and_start(runner_factory):
     r = runner_factory()
     assert [s.id for s in r.steps] == [
-        "calibration", "demos:M1", "tlx:M1", "demos:M2", "tlx:M2",
-        "learning:M1", "learning:M2", "reproduction:M1", "reproduction:M2",
+        "calibration",
+        "demos:M1",
+        "tlx:M1",
+        "demos:M2",
+        "tlx:M2",
+        "learning:M1",
+        "learning:M2",
+        "reproduction:M1",
+        "reproduction:M2",
     ]
     assert r.state is S.NOT_STARTED and r.step is None
     with pytest.raises(TransitionError, match="start_demo is not possible in state not_started"):
@@ -180,7 +187,12 @@ def test_every_transition_is_logged_and_published(runner_factory, root):
     assert [e.record for e in events] == records  # subscribers see exactly what is logged
     assert [rec["seq"] for rec in records] == list(range(1, len(records) + 1))
     transitions = [(rec["from"], rec["to"]) for rec in records if rec["event"] == "transition"]
-    assert transitions == [("not_started", "calibration"), ("calibration", "ready"), ("ready", "recording"), ("recording", "ready")]
+    assert transitions == [
+        ("not_started", "calibration"),
+        ("calibration", "ready"),
+        ("ready", "recording"),
+        ("recording", "ready"),
+    ]
     for frm, to in transitions:
         assert SessionState(to) in TRANSITIONS[SessionState(frm)]
     actions = [rec["action"] for rec in records if rec["event"] == "action"]
@@ -208,7 +220,9 @@ def test_provider_failure_flags_the_demo_and_allows_a_repeat(runner_factory, roo
     assert r.wait_demo(5.0)
     assert r.state is S.READY and r.status()["accepted"]["M1"] == 0
     meta = _sidecar(root, "M1", 1)
-    assert meta["clean_stop"] is False and "tracker stopped answering" in meta["stop_reason"] and meta["discarded"] is True
+    assert (
+        meta["clean_stop"] is False and "tracker stopped answering" in meta["stop_reason"] and meta["discarded"] is True
+    )
     r.start_demo()
     r.stop_demo()
     assert [p.name for p in r.accepted_demos("M1")] == ["demo-2.tsv"]
@@ -224,7 +238,12 @@ def test_learning_gets_the_accepted_demos_and_reproduction_its_output(runner_fac
         return {"gmr": "gmr.tsv"}
 
     reproduced = []
-    providers = StageProviders(record_demo=sim.record_demo, answer_tlx=sim.answer_tlx, learn=learn, reproduce=lambda req: reproduced.append(req.gmr_path.name) or {})
+    providers = StageProviders(
+        record_demo=sim.record_demo,
+        answer_tlx=sim.answer_tlx,
+        learn=learn,
+        reproduce=lambda req: reproduced.append(req.gmr_path.name) or {},
+    )
     r = runner_factory(providers=providers)
     r.start()
     state = run_headless(r, review=lambda req, meta: "first one is practice" if req.demo_number == 1 else None)
@@ -275,7 +294,9 @@ def test_events_and_status_are_typed(runner_factory):
     demos = [e.demo for e in events if e.kind.is_demo]
     completed = next(e for e in events if e.kind is EventKind.DEMO_COMPLETED).record
     assert demos[0] == DemoRecord("M1", 1, 1, "sub-01/M1/demo-1.tsv")
-    assert demos[1] == DemoRecord("M1", 1, 1, "sub-01/M1/demo-1.tsv", n_rows=completed["n_rows"], n_invalid=completed["n_invalid"])
+    assert demos[1] == DemoRecord(
+        "M1", 1, 1, "sub-01/M1/demo-1.tsv", n_rows=completed["n_rows"], n_invalid=completed["n_invalid"]
+    )
     assert demos[2].reason == "participant lost the contour" and [d.demo for d in demos] == [1, 1, 1]
     assert all(e.demo is None for e in events if not e.kind.is_demo)
     st = r.snapshot()

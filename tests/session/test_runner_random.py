@@ -15,7 +15,17 @@ from study.session import (
     read_session_log,
 )
 
-ACTIONS = ("start_demo", "stop_demo", "discard_recording", "discard_last", "advance", "pause", "unpause", "submit_tlx", "abort")
+ACTIONS = (
+    "start_demo",
+    "stop_demo",
+    "discard_recording",
+    "discard_last",
+    "advance",
+    "pause",
+    "unpause",
+    "submit_tlx",
+    "abort",
+)
 WEIGHTS = np.array([0.25, 0.2, 0.04, 0.04, 0.2, 0.06, 0.11, 0.1, 0.005])
 
 
@@ -24,7 +34,9 @@ def test_random_action_sequences_keep_the_invariants(tmp_path, make_protocol, re
     protocol = make_protocol(tmp_path)
     root = tmp_path / "participants"
     ParticipantRegistry(root, protocol).enrol(consent=True, synthetic=True)
-    runner = SessionRunner(root, protocol, "sub-01", StageProviders(record_demo=recorder, name="test"), rng=np.random.default_rng(seed))
+    runner = SessionRunner(
+        root, protocol, "sub-01", StageProviders(record_demo=recorder, name="test"), rng=np.random.default_rng(seed)
+    )
     runner.start()
     rng = np.random.default_rng(seed)
     for _ in range(150):
@@ -79,10 +91,16 @@ def test_random_action_sequences_keep_the_invariants(tmp_path, make_protocol, re
         accepted = {p.name for p in runner.accepted_demos(m)}
         for k in demo_numbers(root, "sub-01", m):
             meta = read_json(root / "sub-01" / m / f"demo-{k}.json")
-            assert (f"demo-{k}.tsv" in accepted) == (meta["clean_stop"] is True and not meta.get("discarded")), (m, k, meta)
+            assert (f"demo-{k}.tsv" in accepted) == (meta["clean_stop"] is True and not meta.get("discarded")), (
+                m,
+                k,
+                meta,
+            )
     # a fresh runner rebuilt from the log agrees (unless the session is over)
     if runner.state not in (SessionState.COMPLETED, SessionState.ABORTED):
-        again = SessionRunner(root, protocol, "sub-01", StageProviders(record_demo=recorder), rng=np.random.default_rng(0))
+        again = SessionRunner(
+            root, protocol, "sub-01", StageProviders(record_demo=recorder), rng=np.random.default_rng(0)
+        )
         again.resume()
         assert again.status()["accepted"] == runner.status()["accepted"]
         assert {k: v for k, v in again.status()["steps"].items() if v != "pending"} == {

@@ -39,7 +39,9 @@ def test_the_gate_checks_in_order(protocol):
     nan = _run()
     nan.e_rcm_mm[2] = np.nan  # a NaN sample does not hide the maximum
     assert send.gate(nan, **ok).allowed
-    assert send.gate(_run(), busy="advance learning:M1", workspace_clear=True) == SendGate(SendBlock.BUSY, "wait until 'advance learning:M1' has finished")
+    assert send.gate(_run(), busy="advance learning:M1", workspace_clear=True) == SendGate(
+        SendBlock.BUSY, "wait until 'advance learning:M1' has finished"
+    )
     assert send.gate(_run(), busy=None, workspace_clear=False).block is SendBlock.WORKSPACE_NOT_CONFIRMED
     assert send.gate(_run(), busy="", workspace_clear=True) == SendGate(None, "")
     # a failed earlier check wins over later ones
@@ -58,8 +60,10 @@ def test_plan_and_question(protocol, tmp_path):
     plan = RobotSend(protocol, Target()).plan(run, tmp_path / "run-3.tsv")
     assert plan.period_s == pytest.approx(0.004) and plan.duration_s == pytest.approx(0.02)
     np.testing.assert_array_equal(plan.q_rad, run.q)
-    assert plan.question() == ("Stream the reproduction run-3.tsv (0.0 s) to the robot (the virtual KRC) in joint position control? "
-                               "It stops if e_rcm exceeds 5.0 mm.")
+    assert plan.question() == (
+        "Stream the reproduction run-3.tsv (0.0 s) to the robot (the virtual KRC) in joint position control? "
+        "It stops if e_rcm exceeds 5.0 mm."
+    )
     lab = RobotSend(protocol, Target("lab", 30200)).plan(_run(n=1), None)
     assert lab.period_s == pytest.approx(protocol.robot.control_period_ms / 1000.0)  # one sample: the protocol's period
     assert lab.target == "FRI UDP port 30200" and lab.run_name == ""
@@ -81,12 +85,16 @@ def test_the_job_streams_the_plan_to_the_target_port(protocol, monkeypatch):
     job = send.job(send.plan(run, None))
     assert target.asked == 0  # nothing happens until the worker runs it
     summary = job()
-    assert target.asked == 1 and seen["port"] == 49001 and seen["limit"] == 5.0 and seen["period"] == pytest.approx(0.004)
+    assert (
+        target.asked == 1 and seen["port"] == 49001 and seen["limit"] == 5.0 and seen["period"] == pytest.approx(0.004)
+    )
     np.testing.assert_array_equal(seen["q"], run.q)
     # the e_rcm guard is the protocol's RCM and tool: the same as the stream module computes for them
     q0 = run.q[0]
     ref = stream.rcm_error_function(protocol.rcm.point_mm, protocol.tool.shaft_length_mm / 1000.0)
     assert seen["err"](q0) == pytest.approx(ref(q0))
     assert describe_stream(summary) == "Robot: completed (finished); 5 samples commanded, max measured e_rcm 0.43 mm"
-    stopped = SimpleNamespace(completed=False, stop_reason="e_rcm 5.2 mm", n_commanded=12, max_rcm_error_mm=float("nan"))
+    stopped = SimpleNamespace(
+        completed=False, stop_reason="e_rcm 5.2 mm", n_commanded=12, max_rcm_error_mm=float("nan")
+    )
     assert describe_stream(stopped) == "Robot: stopped (e_rcm 5.2 mm); 12 samples commanded, max measured e_rcm -"

@@ -11,9 +11,8 @@ from study.data import read_demo, read_json, read_participants
 from study.errors import StudyError
 from study.questionnaires import TlxForm, read_tlx_record
 from study.session import ParticipantRegistry, SessionRunner, read_session_log, run_headless
-from study.sim.study import SimulatedStudy
-from study.sim.study import DEMO_FRI_CYCLE_MS
 from study.sim.participant import DemoMotion, arm_response
+from study.sim.study import DEMO_FRI_CYCLE_MS, SimulatedStudy
 from study.sim.tlx_model import TlxPerson, answer_tlx
 
 
@@ -23,7 +22,9 @@ def test_arm_response_lags_a_ramp_by_two_zeta_over_omega():
     hand = np.column_stack([v * t, np.zeros_like(t), np.zeros_like(t)])
     out = arm_response(DemoMotion(t, hand, np.tile([0.0, 0.0, 1.0], (len(t), 1))), natural_hz=2.0, damping=0.7)
     lag = hand[-1, 0] - out.tip_mm[-1, 0]
-    assert lag == pytest.approx(2 * 0.7 * v / (2 * np.pi * 2.0), rel=0.01)  # steady-state ramp error of a 2nd-order system
+    assert lag == pytest.approx(
+        2 * 0.7 * v / (2 * np.pi * 2.0), rel=0.01
+    )  # steady-state ramp error of a 2nd-order system
     with pytest.raises(ValueError, match="natural_hz > 0"):
         arm_response(out, natural_hz=0.0)
 
@@ -49,14 +50,18 @@ def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, 
     reg = ParticipantRegistry(root, protocol)
     sim = SimulatedStudy(protocol, seed=5)
     p = reg.enrol(consent=True, synthetic=True, participant_id="sub-S1")
-    runner = SessionRunner(root, protocol, p.participant_id, sim.providers(learn=False, reproduce=False), rng=np.random.default_rng(0))
+    runner = SessionRunner(
+        root, protocol, p.participant_id, sim.providers(learn=False, reproduce=False), rng=np.random.default_rng(0)
+    )
     runner.start()
     assert run_headless(runner).value == "completed"
     m1 = read_demo(root / "sub-S1/M1/demo-1.tsv")
     m2 = read_demo(root / "sub-S1/M2/demo-1.tsv")
     # M1 over FRI from the virtual KRC in lock-step at the demo cycle, M2 over CAPI at the tracker's rate
     cycle_s = DEMO_FRI_CYCLE_MS / 1000.0
-    assert np.median(np.diff(m1.t_s)) == pytest.approx(cycle_s, abs=2e-6) and m1.meta["rate_hz"] == pytest.approx(1.0 / cycle_s)
+    assert np.median(np.diff(m1.t_s)) == pytest.approx(cycle_s, abs=2e-6) and m1.meta["rate_hz"] == pytest.approx(
+        1.0 / cycle_s
+    )
     assert "FRI 1.x" in m1.meta["source_device"] and m1.meta["fri"]["n_missing"] == 0
     assert np.median(np.diff(m2.t_s)) == pytest.approx(0.05) and m2.meta["rate_hz"] == 20.0
     assert m2.meta["calibration"] == "sub-S1/calibration.json" and m1.meta["calibration"] == "none"
@@ -98,8 +103,22 @@ def test_demo_tree_follows_the_data_format(tmp_path, protocol):
                 table = read_demo(d)
                 assert table.columns[:4] == ("t_s", "x_mm", "y_mm", "z_mm") and table.fault is None
                 meta = table.meta
-                for key in ("format_version", "modality", "source_device", "rate_hz", "frame", "calibration", "synthetic",
-                            "columns", "start_time_utc", "end_time_utc", "clean_stop", "stop_reason", "n_rows", "n_invalid"):
+                for key in (
+                    "format_version",
+                    "modality",
+                    "source_device",
+                    "rate_hz",
+                    "frame",
+                    "calibration",
+                    "synthetic",
+                    "columns",
+                    "start_time_utc",
+                    "end_time_utc",
+                    "clean_stop",
+                    "stop_reason",
+                    "n_rows",
+                    "n_invalid",
+                ):
                     assert key in meta, (d, key)
                 assert meta["clean_stop"] is True and meta["synthetic"] is True and meta["modality"] == m
                 assert meta["n_rows"] == table.data.shape[0]

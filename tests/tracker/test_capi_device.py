@@ -68,8 +68,12 @@ def test_scenario_validation_messages():
 
 
 def test_cli_sim_tracker_starts_and_stops():
-    out = subprocess.run([sys.executable, "-m", "study", "sim", "tracker", "--port", "0", "--seconds", "0.5", "--model", "vega"],
-                         capture_output=True, text=True, timeout=30)
+    out = subprocess.run(
+        [sys.executable, "-m", "study", "sim", "tracker", "--port", "0", "--seconds", "0.5", "--model", "vega"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert out.returncode == 0, out.stderr
     assert "simulated Polaris Vega at 60 Hz" in out.stdout and "listening on 127.0.0.1:" in out.stdout
 

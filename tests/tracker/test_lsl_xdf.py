@@ -12,9 +12,9 @@ import pyxdf
 from study.data import read_demo
 from study.devices.base import FrameStatus, PoseFrame
 from study.devices.lsl import LslPoseOutlet, LslPoseSource, channel_labels
-from study.recording import Clock, Pipeline, PoseRows
 from study.devices.xdf import XdfStream, demo_stream, export_session_xdf, write_xdf
 from study.errors import DeviceError
+from study.recording import Clock, Pipeline, PoseRows
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -48,7 +48,9 @@ def test_outlet_to_inlet_to_recorder(tmp_path):
 
     t = threading.Thread(target=publish)
     t.start()
-    summary = Pipeline(source, PoseRows(None), clock=Clock.WALL, read_timeout_s=3.0).record(tmp_path / "demo-1.tsv", duration_s=30 / 50.0)
+    summary = Pipeline(source, PoseRows(None), clock=Clock.WALL, read_timeout_s=3.0).record(
+        tmp_path / "demo-1.tsv", duration_s=30 / 50.0
+    )
     t.join()
     demo = read_demo(tmp_path / "demo-1.tsv", strict=True)
     assert summary.clean_stop and demo.meta["source_device"].startswith(f"LSL stream '{name}'")
@@ -72,7 +74,9 @@ def test_xdf_round_trip_through_pyxdf(tmp_path):
     ts = 1000.0 + np.arange(1500) / 60.0
     data = np.column_stack([np.arange(1500), np.sin(ts), np.full(1500, np.nan)])
     labels = channel_labels(("probe",))[:3]
-    path = write_xdf(tmp_path / "s.xdf", [XdfStream("probe", "RigidBody", labels, ["count", "code", "mm"], 60.0, ts, data, "src-1")])
+    path = write_xdf(
+        tmp_path / "s.xdf", [XdfStream("probe", "RigidBody", labels, ["count", "code", "mm"], 60.0, ts, data, "src-1")]
+    )
     streams, header = pyxdf.load_xdf(str(path), dejitter_timestamps=False)
     assert header["info"]["version"] == ["1.0"]
     (s,) = streams
@@ -89,7 +93,9 @@ def test_session_export_of_recorded_demos(tmp_path):
 
     sub = tmp_path / "sub-01"
     for k in (1, 2):
-        with DemoWriter(sub / "M2" / f"demo-{k}.tsv", ("t_s", "x_mm", "y_mm", "z_mm", "host_time_s"), {"rate_hz": 20.0}) as w:
+        with DemoWriter(
+            sub / "M2" / f"demo-{k}.tsv", ("t_s", "x_mm", "y_mm", "z_mm", "host_time_s"), {"rate_hz": 20.0}
+        ) as w:
             for i in range(10):
                 w.write_row([i / 20, i, 0, 0, 50.0 * k + i / 20])
     with DemoWriter(sub / "M1" / "demo-1.tsv", ("t_s", "x_mm", "y_mm", "z_mm"), {}) as w:  # no host clock: skipped

@@ -77,7 +77,9 @@ def _reports(rng):
         if status is HandleStatus.VALID:
             q = rng.normal(size=4)
             q /= np.linalg.norm(q)
-            out.append(HandleReport(0x0A + i, status, tuple(q), tuple(rng.uniform(-2000, 2000, 3)), 0.2, 0x31, 123456 + i))
+            out.append(
+                HandleReport(0x0A + i, status, tuple(q), tuple(rng.uniform(-2000, 2000, 3)), 0.2, 0x31, 123456 + i)
+            )
         elif status is HandleStatus.MISSING:
             out.append(HandleReport(0x0A + i, status, port_status=0x71, frame_number=123456))
         else:
@@ -90,7 +92,12 @@ def test_tx_round_trip_to_the_capi_quantisation():
     parsed = parse_tx_reply(parse_text_reply(build_tx_reply(reports, 0x0002)))
     assert parsed.system_status == 0x0002
     for a, b in zip(reports, parsed.handles):
-        assert (a.handle, a.status, a.port_status, a.frame_number) == (b.handle, b.status, b.port_status, b.frame_number)
+        assert (a.handle, a.status, a.port_status, a.frame_number) == (
+            b.handle,
+            b.status,
+            b.port_status,
+            b.frame_number,
+        )
         if a.status is HandleStatus.VALID:
             np.testing.assert_allclose(b.t_mm, a.t_mm, atol=0.005)
             np.testing.assert_allclose(b.q_wxyz, a.q_wxyz, atol=0.5e-4)
@@ -181,4 +188,3 @@ def test_fuzz_the_simulated_device_always_answers(data):
         parse_command(data)
     except CapiDeviceErrorReply:
         pass
-

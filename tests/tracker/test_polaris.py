@@ -29,8 +29,13 @@ def test_driver_frames_follow_the_scenario_with_statuses(simulator, roms):
     # out of volume and occluded episodes scripted on the simulator's clock, then normal tracking
     # every 0.6 s on the simulator's clock: 0.15 s out of volume, then 0.15 s occluded
     starts = np.arange(0.0, 60.0, 0.6)
-    config = ScenarioConfig(model="vicra", rate_hz=40.0, seed=11, out_of_volume_s=tuple((t, t + 0.15) for t in starts),
-                            occlusions_s=tuple((t + 0.3, t + 0.45) for t in starts))
+    config = ScenarioConfig(
+        model="vicra",
+        rate_hz=40.0,
+        seed=11,
+        out_of_volume_s=tuple((t, t + 0.15) for t in starts),
+        occlusions_s=tuple((t + 0.3, t + 0.45) for t in starts),
+    )
     sim = simulator(config, "tcp")  # (the pty path is covered with the bare client in test_real_client)
     truth = TrackerScenario(config)
     tracker = PolarisTracker(_config(sim, roms, 40.0))
@@ -127,7 +132,9 @@ def test_config_from_protocol_and_validation(roms):
 def test_a_tracker_that_stops_answering_times_out_instead_of_freezing(simulator, roms):
     # SIGSTOP: the connection stays open but no reply comes; the socket time-out turns it into an error
     sim = simulator(ScenarioConfig(model="vega"))
-    tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=60.0, read_timeout_s=0.5))
+    tracker = PolarisTracker(
+        PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=60.0, read_timeout_s=0.5)
+    )
     tracker.connect()
     tracker.read()
     sim.process.send_signal(signal.SIGSTOP)

@@ -51,8 +51,15 @@ def _read_and_compare(tracker: NDITracker, truth: TrackerScenario, n_frames: int
 def test_real_client_over_tcp_reads_the_scripted_poses(simulator, roms):
     config = ScenarioConfig(model="vega", seed=3)
     sim = simulator(config, "tcp")
-    tracker = NDITracker({"tracker type": "vega", "ip address": "127.0.0.1", "port": sim.port,
-                          "romfiles": [str(p) for p in roms], "use quaternions": True})
+    tracker = NDITracker(
+        {
+            "tracker type": "vega",
+            "ip address": "127.0.0.1",
+            "port": sim.port,
+            "romfiles": [str(p) for p in roms],
+            "use quaternions": True,
+        }
+    )
     try:
         assert tracker._capture_string == "TX:0801"  # the Vega freeze tag selects TX
         tracker.start_tracking()
@@ -63,7 +70,14 @@ def test_real_client_over_tcp_reads_the_scripted_poses(simulator, roms):
 
 
 def _serial_client(sim, roms) -> NDITracker:
-    return NDITracker({"tracker type": "polaris", "serial port": sim.pty_name, "romfiles": [str(p) for p in roms], "use quaternions": True})
+    return NDITracker(
+        {
+            "tracker type": "polaris",
+            "serial port": sim.pty_name,
+            "romfiles": [str(p) for p in roms],
+            "use quaternions": True,
+        }
+    )
 
 
 def test_real_client_over_pty_reads_the_scripted_poses(simulator, roms):
@@ -98,8 +112,15 @@ def test_simulator_reports_occlusion_as_missing_to_the_real_client(simulator, ro
     # the probe is occluded for the first 30 s of the simulator's clock: the client sees MISSING
     config = ScenarioConfig(model="vega", seed=5, occlusions_s=((0.0, 30.0),))
     sim = simulator(config, "tcp")
-    tracker = NDITracker({"tracker type": "vega", "ip address": "127.0.0.1", "port": sim.port,
-                          "romfiles": [str(p) for p in roms], "use quaternions": True})
+    tracker = NDITracker(
+        {
+            "tracker type": "vega",
+            "ip address": "127.0.0.1",
+            "port": sim.port,
+            "romfiles": [str(p) for p in roms],
+            "use quaternions": True,
+        }
+    )
     try:
         tracker.start_tracking()
         seen = _read_and_compare(tracker, TrackerScenario(config), 20, q_tol=0.6e-4)

@@ -18,9 +18,8 @@ from study.calibration.store import save_calibration_section
 from study.data import read_demo
 from study.devices.base import FrameStatus
 from study.devices.polaris import PolarisConfig, PolarisTracker
-from study.errors import DataFormatError
-from study.recording import TRACKER_COLUMNS, Clock, Pipeline, PoseRows, Row, resolve_calibration
 from study.geometry import quaternion_from_matrix
+from study.recording import TRACKER_COLUMNS, Clock, Pipeline, PoseRows, Row, resolve_calibration
 from study.sim.capi import ScenarioConfig, TrackerScenario
 
 pytestmark = pytest.mark.timeout(60)
@@ -31,7 +30,9 @@ def _tracker(sim, roms, **kw):
     return PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE, **kw))
 
 
-def record_tracker_demo(source, path, *, seconds=None, calibration=None, meta=None, read_timeout_s=1.0, stop_event=None):
+def record_tracker_demo(
+    source, path, *, seconds=None, calibration=None, meta=None, read_timeout_s=1.0, stop_event=None
+):
     """The probe recording the way `study record tracker` builds it: the pipeline with the eq. (1) rows."""
     cal, name = resolve_calibration(calibration)
     pipeline = Pipeline(source, PoseRows(cal), clock=Clock.WALL, read_timeout_s=read_timeout_s)
@@ -47,11 +48,18 @@ def _calibration(tmp_path: Path, truth: TrackerScenario) -> Path:
 
 def test_calibrated_recording_is_the_tip_in_base_with_occlusion_invalid(simulator, roms, tmp_path):
     # occluded 0.2 s of every 0.5 s, wherever the recording falls on the simulator's clock
-    config = ScenarioConfig(model="vicra", rate_hz=RATE, seed=21, occlusions_s=tuple((t, t + 0.2) for t in np.arange(0.0, 60.0, 0.5)))
+    config = ScenarioConfig(
+        model="vicra", rate_hz=RATE, seed=21, occlusions_s=tuple((t, t + 0.2) for t in np.arange(0.0, 60.0, 0.5))
+    )
     truth = TrackerScenario(config)
     sim = simulator(config)
-    summary = record_tracker_demo(_tracker(sim, roms), tmp_path / "demo-1.tsv", seconds=1.0,
-                                  calibration=_calibration(tmp_path, truth), meta={"modality": "M2", "synthetic": True})
+    summary = record_tracker_demo(
+        _tracker(sim, roms),
+        tmp_path / "demo-1.tsv",
+        seconds=1.0,
+        calibration=_calibration(tmp_path, truth),
+        meta={"modality": "M2", "synthetic": True},
+    )
     demo = read_demo(tmp_path / "demo-1.tsv", strict=True)
     assert demo.columns == TRACKER_COLUMNS
     assert demo.meta["clean_stop"] is True and demo.meta["frame"] == "base" and demo.meta["modality"] == "M2"
@@ -114,9 +122,28 @@ def test_kill_9_of_the_recorder_keeps_the_rows_before_the_kill(simulator, tmp_pa
     out = tmp_path / "demo-1.tsv"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "study", "record", "tracker", "--host", "127.0.0.1", "--port", str(sim.port),
-         "--rate", str(RATE), "--seconds", "30", "--out", str(out), "--no-calibration", "--synthetic"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+        [
+            sys.executable,
+            "-m",
+            "study",
+            "record",
+            "tracker",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(sim.port),
+            "--rate",
+            str(RATE),
+            "--seconds",
+            "30",
+            "--out",
+            str(out),
+            "--no-calibration",
+            "--synthetic",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
     )
     try:
         deadline = time.monotonic() + 20
@@ -161,7 +188,10 @@ class JointStage(PoseRows):
         self.broken = broken
 
     def rows(self, batch):
-        return [Row((*r.values, f.frame_number * 0.5) + ((1.0,) if self.broken else ()), r.tag) for f, r in zip(batch, super().rows(batch))]
+        return [
+            Row((*r.values, f.frame_number * 0.5) + ((1.0,) if self.broken else ()), r.tag)
+            for f, r in zip(batch, super().rows(batch))
+        ]
 
 
 def test_a_stage_adds_columns_and_a_broken_stage_leaves_a_flagged_file(simulator, roms, tmp_path):

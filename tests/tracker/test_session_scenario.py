@@ -40,7 +40,9 @@ def test_bad_session_options_say_what_is_wrong(kwargs, message):
 
 
 def test_session_config_round_trips_through_json():
-    config = ScenarioConfig(demo_mode="per_tstart", clock="lockstep", traits=TRAITS, demo_seeds=(4, 9), demo_repetitions=(2, 3))
+    config = ScenarioConfig(
+        demo_mode="per_tstart", clock="lockstep", traits=TRAITS, demo_seeds=(4, 9), demo_repetitions=(2, 3)
+    )
     again = ScenarioConfig.from_json(config.to_json())
     assert again == config
     assert again.participant_traits == ParticipantTraits(1.3, 0.8, 1.1, 0.04)
@@ -60,8 +62,15 @@ def test_demo_track_is_the_participant_model_sampled_at_the_tracker_rate():
             break
     else:
         pytest.fail("no occluded demonstration among 40 seeds")
-    motion = demonstrate(proto.contour.sample(600), proto.rcm.point_mm, TRAITS, "ar_assisted", np.random.default_rng(seed),
-                         repetition=2, rate_hz=200.0)
+    motion = demonstrate(
+        proto.contour.sample(600),
+        proto.rcm.point_mm,
+        TRAITS,
+        "ar_assisted",
+        np.random.default_rng(seed),
+        repetition=2,
+        rate_hz=200.0,
+    )
     t = np.arange(track.n_frames) / 20.0
     assert abs(t[-1] - motion.duration_s) <= 1 / 20.0
     tip, _ = motion.at(t)
@@ -74,8 +83,9 @@ def test_demo_track_is_the_participant_model_sampled_at_the_tracker_rate():
 
 
 def test_lockstep_device_counts_one_frame_per_request_and_starts_a_demo_per_tstart():
-    config = ScenarioConfig(demo_mode="per_tstart", clock="lockstep", traits=TRAITS, demo_seeds=(3, 5), first_frame=50,
-                            contour_fraction=0.2)
+    config = ScenarioConfig(
+        demo_mode="per_tstart", clock="lockstep", traits=TRAITS, demo_seeds=(3, 5), first_frame=50, contour_fraction=0.2
+    )
     scenario = TrackerScenario(config)
     dev = CapiDevice(scenario, epoch_s=0.0)
 
@@ -112,7 +122,9 @@ def test_lockstep_device_counts_one_frame_per_request_and_starts_a_demo_per_tsta
 
 @pytest.mark.parametrize("transport", ["tcp", "pty"])
 def test_real_client_records_queued_demos_faster_than_real_time(simulator, roms, transport):
-    config = ScenarioConfig(model="vicra", demo_mode="per_tstart", clock="lockstep", traits=TRAITS, contour_fraction=0.25, seed=8)
+    config = ScenarioConfig(
+        model="vicra", demo_mode="per_tstart", clock="lockstep", traits=TRAITS, contour_fraction=0.25, seed=8
+    )
     sim = simulator(config, transport)
     if transport == "tcp":
         pc = PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=20.0, paced=False)
@@ -159,13 +171,22 @@ def test_probe_recording_on_the_lockstep_clock_writes_t_s_from_frame_numbers(sim
     from study.data import read_demo
     from study.recording import Clock, Pipeline, PoseRows
 
-    config = ScenarioConfig(model="vicra", demo_mode="per_tstart", clock="lockstep", traits=TRAITS, contour_fraction=0.2, seed=4,
-                            demo_seeds=(31,))
+    config = ScenarioConfig(
+        model="vicra",
+        demo_mode="per_tstart",
+        clock="lockstep",
+        traits=TRAITS,
+        contour_fraction=0.2,
+        seed=4,
+        demo_seeds=(31,),
+    )
     sim = simulator(config, "tcp")
     n = TrackerScenario(config).demo_track(SessionDemo(31, 1)).n_frames
     tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=20.0, paced=False))
     t0 = time.monotonic()
-    summary = Pipeline(tracker, PoseRows(None), clock=Clock.LOCKSTEP).record(tmp_path / "demo-1.tsv", duration_s=n / 20.0)
+    summary = Pipeline(tracker, PoseRows(None), clock=Clock.LOCKSTEP).record(
+        tmp_path / "demo-1.tsv", duration_s=n / 20.0
+    )
     assert time.monotonic() - t0 < n / 20.0 / 4
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
     frames = table.column("frame")

@@ -15,7 +15,14 @@ from study.console.pages._base import Page, fmt, title
 from study.data import calibration_path
 from study.errors import StudyError
 from study.session import SessionState, StepKind, StepStatus
-from study.session.review import HandEyeReview, HeadsetReview, PivotReview, SectionReview, calibration_rejection, review_calibration
+from study.session.review import (
+    HandEyeReview,
+    HeadsetReview,
+    PivotReview,
+    SectionReview,
+    calibration_rejection,
+    review_calibration,
+)
 
 __all__ = ["CalibrationPage"]
 
@@ -88,16 +95,22 @@ class CalibrationPage(Page):
         done = st.steps.get(StepKind.CALIBRATION.value)
         rejected = calibration_rejection(self.bridge.log_records())
         if waiting:
-            self.state_label.setText("<b>Within the protocol's thresholds.</b> Look at the results below: <b>Accept</b> them, or <b>Redo</b> the calibration.")
+            self.state_label.setText(
+                "<b>Within the protocol's thresholds.</b> Look at the results below: <b>Accept</b> them, or <b>Redo</b> the calibration."
+            )
         elif busy:
             self.state_label.setText("Running the calibration procedures...")
         elif done is StepStatus.COMPLETED:
-            self.state_label.setText("<font color='#070'><b>Accepted</b></font>: every step is within the protocol's thresholds; the session moved on.")
+            self.state_label.setText(
+                "<font color='#070'><b>Accepted</b></font>: every step is within the protocol's thresholds; the session moved on."
+            )
         elif done is StepStatus.SKIPPED:
             self.state_label.setText("Calibration was skipped in this setup (no calibration provider).")
         elif rejected:
             self.run_button.setText("Redo calibration")
-            self.state_label.setText(f"<font color='#b00'><b>Not accepted</b></font>: {rejected}. Check the setup and redo it.")
+            self.state_label.setText(
+                f"<font color='#b00'><b>Not accepted</b></font>: {rejected}. Check the setup and redo it."
+            )
         else:
             self.state_label.setText("Press 'Run calibration' to record and solve the three steps.")
         self._fill_table()
@@ -108,7 +121,9 @@ class CalibrationPage(Page):
         if runner is None:
             return
         try:
-            report = review_calibration(calibration_path(self.bridge.data_root, runner.participant_id), self.bridge.protocol)
+            report = review_calibration(
+                calibration_path(self.bridge.data_root, runner.participant_id), self.bridge.protocol
+            )
         except StudyError as exc:
             self.state_label.setText(str(exc))
             return
@@ -129,13 +144,27 @@ class CalibrationPage(Page):
 def _row(s: SectionReview) -> tuple[str, str, str, str, bool | None]:
     """The table row of one section: step, result, error, threshold (as the procedure stored it), accepted."""
     if isinstance(s, PivotReview):
-        return (s.section.label, f"tip in stylus {np.round(s.tip_in_stylus_mm, 2).tolist()} mm",
-                f"RMS {fmt(s.rms_mm, 'mm', 3)}, max {fmt(s.max_mm, 'mm', 3)}", fmt(s.recorded_threshold_mm, "mm"), s.recorded_accepted)
+        return (
+            s.section.label,
+            f"tip in stylus {np.round(s.tip_in_stylus_mm, 2).tolist()} mm",
+            f"RMS {fmt(s.rms_mm, 'mm', 3)}, max {fmt(s.max_mm, 'mm', 3)}",
+            fmt(s.recorded_threshold_mm, "mm"),
+            s.recorded_accepted,
+        )
     if isinstance(s, HandEyeReview):
-        return (s.section.label, f"{s.method}, {s.n_poses} poses, residual {fmt(s.residual_rms_mm, 'mm')}",
-                f"validation median {fmt(s.validation_median_mm, 'mm')} +- {fmt(s.validation_sd_mm, 'mm')} (n={s.validation_n})",
-                fmt(s.recorded_threshold_mm, "mm"), s.recorded_accepted)
+        return (
+            s.section.label,
+            f"{s.method}, {s.n_poses} poses, residual {fmt(s.residual_rms_mm, 'mm')}",
+            f"validation median {fmt(s.validation_median_mm, 'mm')} +- {fmt(s.validation_sd_mm, 'mm')} (n={s.validation_n})",
+            fmt(s.recorded_threshold_mm, "mm"),
+            s.recorded_accepted,
+        )
     assert isinstance(s, HeadsetReview)
     threshold = s.recorded_threshold_mm if s.recorded_threshold_mm is not None else s.threshold_mm
-    return (s.section.label, f"{s.n_points} points", f"FRE {fmt(s.fre_mm, 'mm')}, TRE {fmt(s.tre_mm, 'mm')}", fmt(threshold, "mm"),
-            s.recorded_accepted)
+    return (
+        s.section.label,
+        f"{s.n_points} points",
+        f"FRE {fmt(s.fre_mm, 'mm')}, TRE {fmt(s.tre_mm, 'mm')}",
+        fmt(threshold, "mm"),
+        s.recorded_accepted,
+    )

@@ -31,7 +31,14 @@ log = logging.getLogger(__name__)
 class DemoPage(Page):
     """The current modality and repetition, start/stop/discard, the live tool tip over the contour."""
 
-    def __init__(self, bridge: SessionBridge, rig: ConsoleRig, *, with_hologram: bool = True, parent: QtWidgets.QWidget | None = None) -> None:
+    def __init__(
+        self,
+        bridge: SessionBridge,
+        rig: ConsoleRig,
+        *,
+        with_hologram: bool = True,
+        parent: QtWidgets.QWidget | None = None,
+    ) -> None:
         super().__init__(bridge, parent)
         self.rig = rig
         self.tail: DemoTail | None = None
@@ -62,8 +69,25 @@ class DemoPage(Page):
         self.top.addLegend(offset=(5, 5))
         self.top.plot(contour[:, 0], contour[:, 1], pen=CONTOUR_PEN, name="reference contour")
         self.side.plot(contour[:, 0], contour[:, 2], pen=CONTOUR_PEN)
-        self.top.plot([contour[0, 0]], [contour[0, 1]], pen=None, symbol="o", symbolBrush=(220, 30, 30), symbolSize=11, name="start")
-        self.top.plot([contour[-1, 0]], [contour[-1, 1]], pen=None, symbol="o", symbolBrush=(255, 255, 255), symbolPen="k", symbolSize=11, name="end")
+        self.top.plot(
+            [contour[0, 0]],
+            [contour[0, 1]],
+            pen=None,
+            symbol="o",
+            symbolBrush=(220, 30, 30),
+            symbolSize=11,
+            name="start",
+        )
+        self.top.plot(
+            [contour[-1, 0]],
+            [contour[-1, 1]],
+            pen=None,
+            symbol="o",
+            symbolBrush=(255, 255, 255),
+            symbolPen="k",
+            symbolSize=11,
+            name="end",
+        )
         self.side.plot([rcm[0]], [rcm[2]], pen=None, symbol="t", symbolBrush=(240, 190, 20), symbolSize=13)
         label = pg.TextItem("RCM port", color=(150, 110, 0), anchor=(0, 0.5))
         label.setPos(rcm[0] + 4, rcm[2])
@@ -73,8 +97,14 @@ class DemoPage(Page):
         self.top_dot = self.top.plot([], [], pen=None, symbol="o", symbolBrush=(20, 90, 200), symbolSize=9)
         self.side_dot = self.side.plot([], [], pen=None, symbol="o", symbolBrush=(20, 90, 200), symbolSize=9)
         pad = 25.0
-        self.top.setRange(xRange=(contour[:, 0].min() - pad, contour[:, 0].max() + pad), yRange=(contour[:, 1].min() - pad, contour[:, 1].max() + pad))
-        self.side.setRange(xRange=(contour[:, 0].min() - pad, contour[:, 0].max() + pad), yRange=(contour[:, 2].min() - 30, rcm[2] + 20))
+        self.top.setRange(
+            xRange=(contour[:, 0].min() - pad, contour[:, 0].max() + pad),
+            yRange=(contour[:, 1].min() - pad, contour[:, 1].max() + pad),
+        )
+        self.side.setRange(
+            xRange=(contour[:, 0].min() - pad, contour[:, 0].max() + pad),
+            yRange=(contour[:, 2].min() - 30, rcm[2] + 20),
+        )
 
         # M1: joints against their limits
         self.joints = pg.PlotWidget(title="Joint positions / limits (M1)")
@@ -83,7 +113,9 @@ class DemoPage(Page):
         self.joints.setYRange(0.3, 7.7)
         self.joints.setLabel("bottom", "q / limit")
         self.joints.getAxis("left").setTicks([[(i + 1, f"q{i + 1}") for i in range(7)]])
-        self.joint_bars = pg.BarGraphItem(x0=np.zeros(7), y=np.arange(1, 8), height=0.6, width=np.zeros(7), brush=(90, 150, 90))
+        self.joint_bars = pg.BarGraphItem(
+            x0=np.zeros(7), y=np.arange(1, 8), height=0.6, width=np.zeros(7), brush=(90, 150, 90)
+        )
         self.joints.addItem(self.joint_bars)
         for x in (-1.0, 1.0):
             self.joints.addLine(x=x, pen=pg.mkPen((200, 30, 30), width=2))
@@ -98,16 +130,20 @@ class DemoPage(Page):
         self.hologram_note.setWordWrap(True)
         if with_hologram:
             try:
-                from study.console.hologram import HologramWidget
                 from study.ar.receiver import HologramScene
+                from study.console.hologram import HologramWidget
 
                 self.hologram = HologramWidget(HologramScene(bridge.protocol.probe.shaft_length_mm))
                 self.hologram.setMinimumSize(320, 260)
             except Exception as exc:  # no OpenGL (e.g. offscreen): the 2D views remain
                 log.warning("hologram view not available: %s", exc)
-                self.hologram_note.setText(f"3D hologram view not available here ({exc}); the 2D views show the tool tip.")
+                self.hologram_note.setText(
+                    f"3D hologram view not available here ({exc}); the 2D views show the tool tip."
+                )
         else:
-            self.hologram_note.setText("3D hologram view switched off (no OpenGL here); the 2D views show the tool tip.")
+            self.hologram_note.setText(
+                "3D hologram view switched off (no OpenGL here); the 2D views show the tool tip."
+            )
 
         layout = QtWidgets.QVBoxLayout(self)
         layout.addWidget(title("Demonstration"))
@@ -176,7 +212,9 @@ class DemoPage(Page):
         runner = self.bridge.runner
         if runner is None:
             return
-        reason, ok = QtWidgets.QInputDialog.getText(self, "Discard demonstration", "Why is this demonstration discarded? (kept on disk, flagged)")
+        reason, ok = QtWidgets.QInputDialog.getText(
+            self, "Discard demonstration", "Why is this demonstration discarded? (kept on disk, flagged)"
+        )
         if ok and reason.strip():
             self.bridge.discard_demo(reason.strip())
         elif ok:
@@ -190,7 +228,9 @@ class DemoPage(Page):
         self.live_label.setText("")
         self.message.setText("")
         self.feasible_label.setText("RCM configuration: no frame yet")
-        self.feasible_label.setStyleSheet("QLabel { font-size: 14px; font-weight: bold; padding: 4px; background: #dddddd; }")
+        self.feasible_label.setStyleSheet(
+            "QLabel { font-size: 14px; font-weight: bold; padding: 4px; background: #dddddd; }"
+        )
 
     def _on_event(self, ev: SessionEvent) -> None:
         if ev.kind is EventKind.STEP_STARTED and ev.step is not None and ev.step.kind is StepKind.DEMOS:
@@ -202,16 +242,26 @@ class DemoPage(Page):
         if ev.kind is EventKind.DEMO_STARTED:
             self.tail = DemoTail(self.bridge.data_root / d.path)
             self.message.setText(f"Recording demo {d.demo} (repetition {d.repetition}) to {d.path}")
-            if self.hologram is not None and self.rig.server is not None and "tracker" in self.bridge.protocol.modality(d.modality).devices:
+            if (
+                self.hologram is not None
+                and self.rig.server is not None
+                and "tracker" in self.bridge.protocol.modality(d.modality).devices
+            ):
                 if self.hologram.client is None:
                     self.hologram.connect_to("127.0.0.1", self.rig.server.port)
         elif ev.kind is EventKind.DEMO_COMPLETED:
-            self.message.setText(f"Demo {d.demo} accepted as repetition {d.repetition}: {d.n_rows} rows, {d.n_invalid} invalid.")
+            self.message.setText(
+                f"Demo {d.demo} accepted as repetition {d.repetition}: {d.n_rows} rows, {d.n_invalid} invalid."
+            )
         elif ev.kind is EventKind.DEMO_DISCARDED:
-            self.message.setText(f"Demo {d.demo} discarded ({d.reason}); it stays on disk, flagged. The repetition is recorded again.")
+            self.message.setText(
+                f"Demo {d.demo} discarded ({d.reason}); it stays on disk, flagged. The repetition is recorded again."
+            )
         elif ev.kind is EventKind.DEMO_FAILED:
-            self.message.setText(f"<font color='#b00'><b>Demo {d.demo} failed</b>: {d.error}. The rows recorded so far are on disk "
-                                 "(flagged); completed demos are kept. Check the device, then start the repetition again.</font>")
+            self.message.setText(
+                f"<font color='#b00'><b>Demo {d.demo} failed</b>: {d.error}. The rows recorded so far are on disk "
+                "(flagged); completed demos are kept. Check the device, then start the repetition again.</font>"
+            )
 
     def poll(self) -> None:
         if self.tail is None:
@@ -228,16 +278,22 @@ class DemoPage(Page):
                 self.side_dot.setData([last[-1, 0]], [last[-1, 2]])
         valid = "-" if not math.isfinite(s.valid_fraction) else f"{100 * s.valid_fraction:.0f} %"
         rate = fmt(s.rate_hz, "Hz", 0) if recording else "stopped"
-        self.live_label.setText(f"rate {rate} | valid (last second) {valid} | rows {s.n_rows} ({s.n_invalid} invalid) | t {fmt(s.elapsed_s, 's', 1)}")
+        self.live_label.setText(
+            f"rate {rate} | valid (last second) {valid} | rows {s.n_rows} ({s.n_invalid} invalid) | t {fmt(s.elapsed_s, 's', 1)}"
+        )
         modality = self._modality()
         if modality is not None and "tracker" in modality.devices:
             live = self.rig.live.latest if self.rig.live is not None else None
             status = live.status if (live is not None and recording) else None
             if status is None and math.isfinite(s.feasible):
                 status = "feasible" if s.feasible > 0.5 else "infeasible"
-            colour = "#9be59b" if status == "feasible" else ("#dddddd" if status in (None, "probe_missing") else "#f4a9a0")
+            colour = (
+                "#9be59b" if status == "feasible" else ("#dddddd" if status in (None, "probe_missing") else "#f4a9a0")
+            )
             self.feasible_label.setText(f"RCM configuration: {status or 'no frame yet'}")
-            self.feasible_label.setStyleSheet(f"QLabel {{ font-size: 14px; font-weight: bold; padding: 4px; background: {colour}; }}")
+            self.feasible_label.setStyleSheet(
+                f"QLabel {{ font-size: 14px; font-weight: bold; padding: 4px; background: {colour}; }}"
+            )
         if s.joints_rad is not None:
             frac = np.clip(s.joints_rad / POSITION_LIMITS_RAD, -1.2, 1.2)
             brushes = [pg.mkBrush(220, 60, 40) if abs(f) > 0.9 else pg.mkBrush(90, 150, 90) for f in frac]
@@ -246,8 +302,10 @@ class DemoPage(Page):
             self.joints_note.setText("Bars: joint position over its limit (red beyond 90 %).")
         elif modality is not None and "robot" in modality.devices:
             self.joints.setVisible(False)
-            self.joints_note.setText("Joint positions against their limits appear here when the recorder writes joint columns "
-                                     "(the FRI recorder does); this recorder writes the tip only.")
+            self.joints_note.setText(
+                "Joint positions against their limits appear here when the recorder writes joint columns "
+                "(the FRI recorder does); this recorder writes the tip only."
+            )
 
     def refresh(self) -> None:
         st = self.status()
@@ -255,7 +313,14 @@ class DemoPage(Page):
         busy = self.bridge.busy is not None
         state = st.state if st else None
         if st is None or modality is None:
-            self.header.setText("No demonstration step now." + (f" Session state: {st.state.value}, step {st.step_id}." if st else " Open a session on the Start page."))
+            self.header.setText(
+                "No demonstration step now."
+                + (
+                    f" Session state: {st.state.value}, step {st.step_id}."
+                    if st
+                    else " Open a session on the Start page."
+                )
+            )
             for b in (self.start_button, self.stop_button, self.discard_button, self.next_button):
                 b.setEnabled(False)
             self.m1_box.setVisible(False)
@@ -272,7 +337,9 @@ class DemoPage(Page):
             now = f"{n} of {reps} accepted - next: repetition <b>{n + 1}</b> (press Start or space)"
         else:
             now = f"all <b>{reps}</b> repetitions accepted - continue to the questionnaire"
-        self.header.setText(f"<span style='font-size:16px'><b>{modality.id}</b> ({modality.name}): {now}</span><br>{modality.description}")
+        self.header.setText(
+            f"<span style='font-size:16px'><b>{modality.id}</b> ({modality.name}): {now}</span><br>{modality.description}"
+        )
         ready = state is SessionState.READY
         self.start_button.setEnabled(ready and n < reps and not busy)
         self.stop_button.setEnabled(recording and not busy)

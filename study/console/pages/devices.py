@@ -31,7 +31,9 @@ class DevicesPage(Page):
         self.check_button = QtWidgets.QPushButton("Check devices")
         self.check_button.clicked.connect(self.check)
         self.table = QtWidgets.QTableWidget(3, 7)
-        self.table.setHorizontalHeaderLabels(["device", "connected", "rate", "dropped", "quality", "tools seen", "message"])
+        self.table.setHorizontalHeaderLabels(
+            ["device", "connected", "rate", "dropped", "quality", "tools seen", "message"]
+        )
         self.table.verticalHeader().setVisible(False)
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
         self.table.horizontalHeader().setStretchLastSection(True)
@@ -60,12 +62,18 @@ class DevicesPage(Page):
         if self.rig.kind == "simulated":
             sims = []
             if self.rig.tracker_address:
-                sims.append(f"tracker simulator (Polaris Vega, CAPI over TCP {self.rig.tracker_address[0]}:{self.rig.tracker_address[1]})")
+                sims.append(
+                    f"tracker simulator (Polaris Vega, CAPI over TCP {self.rig.tracker_address[0]}:{self.rig.tracker_address[1]})"
+                )
             if self.rig.fri_port:
                 sims.append(f"virtual KRC (FRI 1.x to UDP 127.0.0.1:{self.rig.fri_port})")
             self.rig_label.setText(
                 "<b>Simulated rig</b> (settings: --rig simulated). "
-                + ("Running: " + "; ".join(sims) + "." if sims else "The simulators are not running: press 'Start the simulators'.")
+                + (
+                    "Running: " + "; ".join(sims) + "."
+                    if sims
+                    else "The simulators are not running: press 'Start the simulators'."
+                )
                 + " Simulated participants' M2 demonstrations go through the live AR loop to the headset stream."
             )
         else:
@@ -109,9 +117,21 @@ class DevicesPage(Page):
                 self.rig.start_simulators()  # restarts a simulator that ended (the virtual KRC ends when nobody answers it)
             out = run_checks(tracker, port, protocol=proto, tracker_rate_hz=rate, tracker_model=model)
             if tracker is None:
-                out.append(DeviceStatus("tracker", False, message="no tracker: the simulator is not running (start the simulators) or none is configured"))
+                out.append(
+                    DeviceStatus(
+                        "tracker",
+                        False,
+                        message="no tracker: the simulator is not running (start the simulators) or none is configured",
+                    )
+                )
             if port is None:
-                out.append(DeviceStatus("robot", False, message="no robot: the virtual KRC is not running (start the simulators) or none is configured"))
+                out.append(
+                    DeviceStatus(
+                        "robot",
+                        False,
+                        message="no robot: the virtual KRC is not running (start the simulators) or none is configured",
+                    )
+                )
             return out
 
         self._run_thread(work, self.checked.emit)
@@ -144,8 +164,15 @@ class DevicesPage(Page):
 
     def _row(self, s: DeviceStatus) -> None:
         r = {"tracker": 0, "robot": 1, "headset": 2}[s.device]
-        cells = [s.device + (f"\n{s.description}" if s.description else ""), "yes" if s.connected else "NO",
-                 fmt(s.rate_hz, "Hz", 1), str(s.dropped) if s.connected else "-", s.quality or "-", s.visibility or "-", s.message]
+        cells = [
+            s.device + (f"\n{s.description}" if s.description else ""),
+            "yes" if s.connected else "NO",
+            fmt(s.rate_hz, "Hz", 1),
+            str(s.dropped) if s.connected else "-",
+            s.quality or "-",
+            s.visibility or "-",
+            s.message,
+        ]
         for c, value in enumerate(cells):
             item = QtWidgets.QTableWidgetItem(value)
             if c == 1:
@@ -157,12 +184,20 @@ class DevicesPage(Page):
     def _headset_row(self) -> None:
         server = self.rig.server
         if server is None:
-            s = DeviceStatus("headset", False, message="the headset stream is not running (it starts with the simulators or the first M2 demonstration)")
+            s = DeviceStatus(
+                "headset",
+                False,
+                message="the headset stream is not running (it starts with the simulators or the first M2 demonstration)",
+            )
         else:
             st = server.stats()
             s = DeviceStatus(
-                "headset", True, f"OpenIGTLink server {server.bind_address}:{server.port}", frames=st.frames_published,
-                quality=f"{server.n_clients} client(s)", message=f"{st.frames_published} frames published",
+                "headset",
+                True,
+                f"OpenIGTLink server {server.bind_address}:{server.port}",
+                frames=st.frames_published,
+                quality=f"{server.n_clients} client(s)",
+                message=f"{st.frames_published} frames published",
             )
         self.results["headset"] = s
         self._row(s)

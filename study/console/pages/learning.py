@@ -51,9 +51,13 @@ class LearningPage(Page):
         self.err_plot = plot("Reproduction errors (eq. 17)", "t (s)", "error (mm, log scale)")
         self.err_plot.setLogMode(y=True)
         self.err_plot.addLegend(offset=(5, 5))
-        self.rcm_line = pg.InfiniteLine(pos=np.log10(bridge.protocol.rcm.max_error_mm), angle=0,
-                                        pen=pg.mkPen((200, 30, 30), width=1, style=QtCore.Qt.PenStyle.DashLine),
-                                        label=f"e_rcm limit {bridge.protocol.rcm.max_error_mm:g} mm", labelOpts={"position": 0.8, "color": (200, 30, 30)})
+        self.rcm_line = pg.InfiniteLine(
+            pos=np.log10(bridge.protocol.rcm.max_error_mm),
+            angle=0,
+            pen=pg.mkPen((200, 30, 30), width=1, style=QtCore.Qt.PenStyle.DashLine),
+            label=f"e_rcm limit {bridge.protocol.rcm.max_error_mm:g} mm",
+            labelOpts={"position": 0.8, "color": (200, 30, 30)},
+        )
         self.slider = QtWidgets.QSlider(QtCore.Qt.Orientation.Horizontal)
         self.slider.valueChanged.connect(self._replay_at)
         self.play_button = QtWidgets.QPushButton("Play replay")
@@ -112,8 +116,11 @@ class LearningPage(Page):
         runs_here = step is not None and step.kind in (StepKind.LEARNING, StepKind.REPRODUCTION)
         self.run_button.setEnabled(runs_here and job is None)
         if runs_here:
-            what = ("Learn X_d by GMM/GMR (eqs. 6-11) from the accepted demos of" if step.kind is StepKind.LEARNING
-                    else "Reproduce in simulation, under the RCM (eqs. 13-15), the trajectory learned from")
+            what = (
+                "Learn X_d by GMM/GMR (eqs. 6-11) from the accepted demos of"
+                if step.kind is StepKind.LEARNING
+                else "Reproduce in simulation, under the RCM (eqs. 13-15), the trajectory learned from"
+            )
             self.run_button.setText(f"Run {step.kind.value} ({step.modality})")
             self.info.setText(f"{what} <b>{step.modality}</b>.")
             if self.which.currentText() != step.modality:
@@ -161,12 +168,20 @@ class LearningPage(Page):
                 pts = read_demo(path).points_mm[::20]
             except StudyError:
                 continue
-            self.gmr_plot.plot(pts[:, 0], pts[:, 1], pen=DEMO_PEN, name="accepted demos" if i == 0 else None, connect="finite")
+            self.gmr_plot.plot(
+                pts[:, 0], pts[:, 1], pen=DEMO_PEN, name="accepted demos" if i == 0 else None, connect="finite"
+            )
         learned = load_learned(root, pid, m)
         if learned is not None:
             outline, mean = learned.tube_xy, learned.mean_mm
-            self.gmr_plot.plot(outline[:, 0], outline[:, 1], pen=pg.mkPen((190, 40, 160, 160), width=1), fillLevel=None,
-                               brush=None, name="2-sigma tube (x-y)")
+            self.gmr_plot.plot(
+                outline[:, 0],
+                outline[:, 1],
+                pen=pg.mkPen((190, 40, 160, 160), width=1),
+                fillLevel=None,
+                brush=None,
+                name="2-sigma tube (x-y)",
+            )
             self.gmr_plot.plot(mean[:, 0], mean[:, 1], pen=GMR_PEN, name="GMR mean X_d")
         run_path = newest_run(root, pid, m)
         if run_path is not None:
@@ -180,11 +195,21 @@ class LearningPage(Page):
             r = self._run
             self.gmr_plot.plot(r.tip_mm[:, 0], r.tip_mm[:, 1], pen=RUN_PEN, name="simulated reproduction X_r")
             floor = 1e-6  # log scale: exact zeros are drawn at 1 nm
-            self.err_plot.plot(r.t_s, np.maximum(r.e_tra_mm, floor), pen=pg.mkPen((20, 90, 200), width=2),
-                               name=f"e_tra (max {np.nanmax(r.e_tra_mm):.3g} mm)")
-            self.err_plot.plot(r.t_s, np.maximum(r.e_rcm_mm, floor), pen=pg.mkPen((230, 120, 20), width=2),
-                               name=f"e_rcm (max {np.nanmax(r.e_rcm_mm):.3g} mm)")
-            self.replay_tip = self.gmr_plot.plot([], [], pen=None, symbol="o", symbolBrush=(230, 120, 20), symbolSize=12)
+            self.err_plot.plot(
+                r.t_s,
+                np.maximum(r.e_tra_mm, floor),
+                pen=pg.mkPen((20, 90, 200), width=2),
+                name=f"e_tra (max {np.nanmax(r.e_tra_mm):.3g} mm)",
+            )
+            self.err_plot.plot(
+                r.t_s,
+                np.maximum(r.e_rcm_mm, floor),
+                pen=pg.mkPen((230, 120, 20), width=2),
+                name=f"e_rcm (max {np.nanmax(r.e_rcm_mm):.3g} mm)",
+            )
+            self.replay_tip = self.gmr_plot.plot(
+                [], [], pen=None, symbol="o", symbolBrush=(230, 120, 20), symbolSize=12
+            )
             self.replay_shaft = self.gmr_plot.plot([], [], pen=pg.mkPen((60, 60, 60), width=3))
             self.err_plot.enableAutoRange()
             self.gmr_plot.enableAutoRange()

@@ -44,6 +44,8 @@ class LogPage(Page):
             self._last_seq = max((int(r.get("seq", 0)) for r in records), default=0)
 
     def _append(self, ev: SessionEvent) -> None:
-        if self._shown == id(self.bridge.runner) and ev.seq > self._last_seq:  # events queued before the page read the log
+        if (
+            self._shown == id(self.bridge.runner) and ev.seq > self._last_seq
+        ):  # events queued before the page read the log
             self.text.appendPlainText(format_record(ev.record))  # appending keeps the view at the newest line
             self._last_seq = ev.seq

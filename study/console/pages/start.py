@@ -28,7 +28,9 @@ class StartPage(Page):
         change.clicked.connect(self._choose_folder)
 
         self.table = QtWidgets.QTableWidget(0, 8)
-        self.table.setHorizontalHeaderLabels(["participant", "age", "sex", "hand", "consent", "order", "synthetic", "session"])
+        self.table.setHorizontalHeaderLabels(
+            ["participant", "age", "sex", "hand", "consent", "order", "synthetic", "session"]
+        )
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
         self.table.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.SingleSelection)
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
@@ -100,7 +102,9 @@ class StartPage(Page):
         return ParticipantRegistry(self.bridge.data_root, self.bridge.protocol)
 
     def _choose_folder(self) -> None:
-        folder = QtWidgets.QFileDialog.getExistingDirectory(self, "Study folder (the data root holding participants.tsv)", str(self.bridge.data_root))
+        folder = QtWidgets.QFileDialog.getExistingDirectory(
+            self, "Study folder (the data root holding participants.tsv)", str(self.bridge.data_root)
+        )
         if folder:
             self.set_data_root(Path(folder))
 
@@ -140,9 +144,16 @@ class StartPage(Page):
         self.table.blockSignals(True)
         self.table.setRowCount(len(people))
         for r, p in enumerate(people):
-            cells = [p.participant_id, "n/a" if p.age is None else str(p.age), p.sex, p.handedness,
-                     "yes" if p.consent else "no", ",".join(p.modality_order), "yes" if p.synthetic else "no",
-                     self.progress(p.participant_id).text]
+            cells = [
+                p.participant_id,
+                "n/a" if p.age is None else str(p.age),
+                p.sex,
+                p.handedness,
+                "yes" if p.consent else "no",
+                ",".join(p.modality_order),
+                "yes" if p.synthetic else "no",
+                self.progress(p.participant_id).text,
+            ]
             for c, value in enumerate(cells):
                 self.table.setItem(r, c, QtWidgets.QTableWidgetItem(value))
         self.table.resizeColumnsToContents()
@@ -156,17 +167,24 @@ class StartPage(Page):
         if runner is not None:
             st = self.bridge.status()
             state, step = (st.state.value, st.step_id) if st is not None else ("-", None)
-            self.session_label.setText(f"Open session: <b>{runner.participant_id}</b>, state <b>{state}</b>, step {step or '-'}")
+            self.session_label.setText(
+                f"Open session: <b>{runner.participant_id}</b>, state <b>{state}</b>, step {step or '-'}"
+            )
         else:
             self.session_label.setText("No session open.")
 
     def _update_enrol(self) -> None:
         self.enrol_button.setEnabled(self.consent.isChecked())
-        self.enrol_button.setToolTip("" if self.consent.isChecked() else "tick the consent box first: no session starts without consent")
+        self.enrol_button.setToolTip(
+            "" if self.consent.isChecked() else "tick the consent box first: no session starts without consent"
+        )
 
     def _selection_changed(self) -> None:
         pid = self.selected_id()
-        open_ = self.bridge.runner is not None and self.bridge.state not in (SessionState.COMPLETED, SessionState.ABORTED)
+        open_ = self.bridge.runner is not None and self.bridge.state not in (
+            SessionState.COMPLETED,
+            SessionState.ABORTED,
+        )
         if pid is None:
             self.start_button.setEnabled(False)
             self.resume_button.setEnabled(False)
@@ -220,7 +238,8 @@ class StartPage(Page):
         after_abort = progress.state is ProgressState.ABORTED
         if ask or after_abort:
             q = QtWidgets.QMessageBox.question(
-                self, "Resume session",
+                self,
+                "Resume session",
                 f"{pid} has an {progress.state.value} session ({progress.steps_done} steps done). Resume it at its first incomplete step?"
                 + ("\nIt was aborted: resuming continues it anyway." if after_abort else ""),
             )
@@ -234,13 +253,18 @@ class StartPage(Page):
         if found is not None:
             notes = [f"{p}: cut by the interruption, kept and flagged; recorded again" for p in found.interrupted]
             notes += [f"{p}: completed before the interruption, kept" for p in found.recovered]
-            self.session_label.setText("Resumed at " + str(found.first_step) + ("<br>" + "<br>".join(notes) if notes else ""))
+            self.session_label.setText(
+                "Resumed at " + str(found.first_step) + ("<br>" + "<br>".join(notes) if notes else "")
+            )
         self.refresh()
 
     def interrupted(self) -> list[str]:
         """Participants whose session was interrupted (for the resume prompt at launch)."""
         try:
-            return [p.participant_id for p in self.registry.all()
-                    if p.consent and self.progress(p.participant_id).state is ProgressState.INTERRUPTED]
+            return [
+                p.participant_id
+                for p in self.registry.all()
+                if p.consent and self.progress(p.participant_id).state is ProgressState.INTERRUPTED
+            ]
         except StudyError:
             return []

@@ -25,7 +25,9 @@ class TlxPage(Page):
 
     form_opened = QtCore.Signal(object)
 
-    def __init__(self, bridge: SessionBridge, *, full_screen: bool = True, parent: QtWidgets.QWidget | None = None) -> None:
+    def __init__(
+        self, bridge: SessionBridge, *, full_screen: bool = True, parent: QtWidgets.QWidget | None = None
+    ) -> None:
         super().__init__(bridge, parent)
         self.full_screen = full_screen
         self.window: Any = None
@@ -81,8 +83,10 @@ class TlxPage(Page):
         self.sim_button.setVisible(synthetic and self.bridge.tlx_answered_by_provider)
         self.sim_button.setEnabled(in_q and idle)
         if in_q and step is not None:
-            self.info.setText(f"The participant now rates the workload of <b>{step.modality}</b>: six scales, then 15 pairwise comparisons "
-                              "(weighted TLX), in a separate full-screen window. No answer is pre-selected.")
+            self.info.setText(
+                f"The participant now rates the workload of <b>{step.modality}</b>: six scales, then 15 pairwise comparisons "
+                "(weighted TLX), in a separate full-screen window. No answer is pre-selected."
+            )
         else:
             self.info.setText("The NASA-TLX follows the last repetition of each modality.")
         self._show_last()
@@ -103,7 +107,9 @@ class TlxPage(Page):
         except StudyError as exc:
             self.result_label.setText(str(exc))
             return
-        self.result_label.setText(f"Stored {where}: raw TLX {fmt(scores.raw, digits=1)}, weighted {fmt(scores.weighted, digits=1)} (0-100)")
+        self.result_label.setText(
+            f"Stored {where}: raw TLX {fmt(scores.raw, digits=1)}, weighted {fmt(scores.weighted, digits=1)} (0-100)"
+        )
         items = list(scores.ratings)
         self.result.setRowCount(len(items))
         for r, k in enumerate(items):

@@ -137,14 +137,29 @@ def _floats(obj: object, fields: tuple[tuple[str, tuple[int, ...]], ...]) -> lis
 
 
 _MSR_FLOAT_FIELDS = (
-    ("temperature", (7,)), ("msr_jnt_pos", (7,)), ("msr_cart_pos", (12,)), ("cmd_jnt_pos", (7,)),
-    ("cmd_jnt_pos_fri_offset", (7,)), ("cmd_cart_pos", (12,)), ("cmd_cart_pos_fri_offset", (12,)),
-    ("msr_jnt_trq", (7,)), ("est_ext_jnt_trq", (7,)), ("est_ext_tcp_ft", (6,)), ("jacobian", (6, 7)),
-    ("mass_matrix", (7, 7)), ("gravity", (7,)),
+    ("temperature", (7,)),
+    ("msr_jnt_pos", (7,)),
+    ("msr_cart_pos", (12,)),
+    ("cmd_jnt_pos", (7,)),
+    ("cmd_jnt_pos_fri_offset", (7,)),
+    ("cmd_cart_pos", (12,)),
+    ("cmd_cart_pos_fri_offset", (12,)),
+    ("msr_jnt_trq", (7,)),
+    ("est_ext_jnt_trq", (7,)),
+    ("est_ext_tcp_ft", (6,)),
+    ("jacobian", (6, 7)),
+    ("mass_matrix", (7, 7)),
+    ("gravity", (7,)),
 )
 _CMD_FLOAT_FIELDS = (
-    ("jnt_pos", (7,)), ("cart_pos", (12,)), ("add_jnt_trq", (7,)), ("add_tcp_ft", (6,)), ("jnt_stiffness", (7,)),
-    ("jnt_damping", (7,)), ("cart_stiffness", (6,)), ("cart_damping", (6,)),
+    ("jnt_pos", (7,)),
+    ("cart_pos", (12,)),
+    ("add_jnt_trq", (7,)),
+    ("add_tcp_ft", (6,)),
+    ("jnt_stiffness", (7,)),
+    ("jnt_damping", (7,)),
+    ("cart_stiffness", (6,)),
+    ("cart_damping", (6,)),
 )
 
 

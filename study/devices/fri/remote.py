@@ -266,9 +266,13 @@ class FriRemote:
             return {}
         m = self.last.msr
         return {
-            "quality": int(m.quality), "state": int(m.state), "answer_rate": float(m.answer_rate),
-            "latency_ms": float(m.latency_s) * 1000.0, "jitter_ms": float(m.jitter_s) * 1000.0,
-            "miss_rate": float(m.miss_rate), "miss_counter": int(m.miss_counter),
+            "quality": int(m.quality),
+            "state": int(m.state),
+            "answer_rate": float(m.answer_rate),
+            "latency_ms": float(m.latency_s) * 1000.0,
+            "jitter_ms": float(m.jitter_s) * 1000.0,
+            "miss_rate": float(m.miss_rate),
+            "miss_counter": int(m.miss_counter),
         }
 
     # --- helpers built on exchange ------------------------------------------------------------------
@@ -285,7 +289,9 @@ class FriRemote:
             "no firewall drops UDP; no other program holds the port"
         )
 
-    def pump_until(self, predicate: Callable[[MsrData], bool], timeout_s: float, packet_timeout_s: float = 0.5) -> Measurement:
+    def pump_until(
+        self, predicate: Callable[[MsrData], bool], timeout_s: float, packet_timeout_s: float = 0.5
+    ) -> Measurement:
         """Keep answering until ``predicate(newest msr)`` holds; raise FriTimeoutError after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         last_rx = time.monotonic()
@@ -293,7 +299,9 @@ class FriRemote:
             now = time.monotonic()
             if now >= deadline:
                 state = FriState(self.last.msr.state).name if self.last else "nothing received"
-                raise FriTimeoutError(f"the KRC did not reach the expected state within {timeout_s:g} s (last state {state})")
+                raise FriTimeoutError(
+                    f"the KRC did not reach the expected state within {timeout_s:g} s (last state {state})"
+                )
             got = self.exchange(min(0.05, deadline - now))
             if got:
                 last_rx = time.monotonic()
@@ -316,7 +324,15 @@ class FriRobot:
         What the remote asks of the KRC while reading (monitor by default).
     """
 
-    def __init__(self, port: int = DEFAULT_REMOTE_PORT, *, host: str = "127.0.0.1", tool_length_m: float = 0.0, connect_timeout_s: float = 5.0, intent: FriIntent = FriIntent.MONITOR) -> None:
+    def __init__(
+        self,
+        port: int = DEFAULT_REMOTE_PORT,
+        *,
+        host: str = "127.0.0.1",
+        tool_length_m: float = 0.0,
+        connect_timeout_s: float = 5.0,
+        intent: FriIntent = FriIntent.MONITOR,
+    ) -> None:
         self.remote = FriRemote(port, host)
         self.remote.intent = intent
         self.model = LWR4(tool_length_m)
@@ -336,8 +352,14 @@ class FriRobot:
         flange = self.model.flange_pose(q)
         flange[:3, 3] *= 1000.0
         return PoseFrame(
-            frame_number=m.frame_number, host_time_s=m.host_time_s, tool_id="flange", pose_mm=flange,
-            quality=float(m.msr.quality), status=FrameStatus.OK, device_time_s=float(m.msr.timestamp_s), joints_rad=q,
+            frame_number=m.frame_number,
+            host_time_s=m.host_time_s,
+            tool_id="flange",
+            pose_mm=flange,
+            quality=float(m.msr.quality),
+            status=FrameStatus.OK,
+            device_time_s=float(m.msr.timestamp_s),
+            joints_rad=q,
         )
 
     def read(self, timeout_s: float = 1.0) -> list[PoseFrame]:

@@ -66,9 +66,18 @@ class FriSource:
         An already open remote to use (left open on close).
     """
 
-    def __init__(self, port: int = DEFAULT_REMOTE_PORT, *, mode: str = "gravity_compensation", until_finished: bool = False,
-                 close_krc: bool = False, connect_timeout_s: float = 5.0, packet_timeout_s: float = 0.5,
-                 handshake_timeout_s: float = 5.0, remote: FriRemote | None = None) -> None:
+    def __init__(
+        self,
+        port: int = DEFAULT_REMOTE_PORT,
+        *,
+        mode: str = "gravity_compensation",
+        until_finished: bool = False,
+        close_krc: bool = False,
+        connect_timeout_s: float = 5.0,
+        packet_timeout_s: float = 0.5,
+        handshake_timeout_s: float = 5.0,
+        remote: FriRemote | None = None,
+    ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode: expected 'gravity_compensation' or 'monitor', got {mode!r}")
         self.mode = mode
@@ -104,8 +113,11 @@ class FriSource:
             first = self.remote.wait_first(self.connect_timeout_s)
             if self.mode == "gravity_compensation":
                 self.remote.intent = FriIntent.GRAVITY_COMPENSATION
-                self.remote.pump_until(lambda m: m.state == FriState.CMD and m.control == FriControl.JNT_IMP,
-                                       self.handshake_timeout_s, self.packet_timeout_s)
+                self.remote.pump_until(
+                    lambda m: m.state == FriState.CMD and m.control == FriControl.JNT_IMP,
+                    self.handshake_timeout_s,
+                    self.packet_timeout_s,
+                )
             else:
                 self.remote.intent = FriIntent.MONITOR
         except BaseException:
@@ -120,8 +132,16 @@ class FriSource:
     def frame_of(self, m: Measurement) -> PoseFrame:
         """A ``"flange"`` frame carrying the measured joints (the stage computes the tool tip, eq. (12))."""
         msr = m.msr
-        return PoseFrame(m.frame_number, m.host_time_s, "flange", None, float(msr.quality), FrameStatus.OK,
-                         float(msr.timestamp_s), np.asarray(msr.msr_jnt_pos, dtype=float))
+        return PoseFrame(
+            m.frame_number,
+            m.host_time_s,
+            "flange",
+            None,
+            float(msr.quality),
+            FrameStatus.OK,
+            float(msr.timestamp_s),
+            np.asarray(msr.msr_jnt_pos, dtype=float),
+        )
 
     def read(self, timeout_s: float = 1.0) -> list[PoseFrame]:
         """Answer the KRC until a measurement arrives; the frames of every fresh measurement (usually one)."""
@@ -141,7 +161,11 @@ class FriSource:
         for m in got:
             msr = m.msr
             if self.mode == "gravity_compensation" and (msr.quality < FriQuality.OK or msr.state != FriState.CMD):
-                why = f"quality {FriQuality(msr.quality).name}" if msr.quality < FriQuality.OK else f"state {FriState(msr.state).name}"
+                why = (
+                    f"quality {FriQuality(msr.quality).name}"
+                    if msr.quality < FriQuality.OK
+                    else f"state {FriState(msr.state).name}"
+                )
                 fault = DeviceDegraded(f"the KRC left gravity compensation ({why}) at frame {m.frame_number}")
                 if not out:
                     raise fault
@@ -166,13 +190,15 @@ class FriSource:
     def sidecar_facts(self) -> dict[str, Any]:
         """The ``fri`` entry of the recording's sidecar (``docs/data-format.md``)."""
         last = self.last_msr
-        return {"fri": {
-            "n_missing": self.n_missing,
-            "n_stale_dropped": self.remote.counters.n_stale_dropped - self._start_stale,
-            "min_quality": FriQuality(self.min_quality).name if self.min_quality is not None else "",
-            "krc_stat_last": _stat_block(last) if last is not None else {},
-            "cycle_ms": float(last.desired_msr_sample_time_s) * 1000.0 if last is not None else None,
-        }}
+        return {
+            "fri": {
+                "n_missing": self.n_missing,
+                "n_stale_dropped": self.remote.counters.n_stale_dropped - self._start_stale,
+                "min_quality": FriQuality(self.min_quality).name if self.min_quality is not None else "",
+                "krc_stat_last": _stat_block(last) if last is not None else {},
+                "cycle_ms": float(last.desired_msr_sample_time_s) * 1000.0 if last is not None else None,
+            }
+        }
 
     def close(self) -> None:
         """friStop (back to MON), then optionally friClose; a KRC that is gone is not an error here."""

@@ -214,8 +214,12 @@ def stream_joint_trajectory(
         If no KRC answers or the handshake to CMD fails.
     """
     q = check_joint_trajectory(
-        q_rad, period_s, position_margin_rad=position_margin_rad, velocity_fraction=velocity_fraction,
-        rcm_error_mm=rcm_error_mm, max_rcm_error_mm=max_rcm_error_mm,
+        q_rad,
+        period_s,
+        position_margin_rad=position_margin_rad,
+        velocity_fraction=velocity_fraction,
+        rcm_error_mm=rcm_error_mm,
+        max_rcm_error_mm=max_rcm_error_mm,
     )
     own = remote is None
     remote = remote or FriRemote(remote_port)
@@ -260,7 +264,11 @@ def stream_joint_trajectory(
         start_commanded = remote.counters.n_commanded
         remote.joint_target = target
         remote.intent = FriIntent.JOINT_POSITION
-        remote.pump_until(lambda m: m.state == FriState.CMD and m.control == FriControl.POSITION, handshake_timeout_s, packet_timeout_s)
+        remote.pump_until(
+            lambda m: m.state == FriState.CMD and m.control == FriControl.POSITION,
+            handshake_timeout_s,
+            packet_timeout_s,
+        )
         max_e = 0.0 if rcm_error_mm is not None else float("nan")
         last_rx = time.monotonic()
         reason = ""
@@ -276,7 +284,11 @@ def stream_joint_trajectory(
             last_rx = now
             msr = got[-1].msr
             if msr.quality < FriQuality.OK or msr.state != FriState.CMD:
-                why = f"quality {FriQuality(msr.quality).name}" if msr.quality < FriQuality.OK else f"state {FriState(msr.state).name}"
+                why = (
+                    f"quality {FriQuality(msr.quality).name}"
+                    if msr.quality < FriQuality.OK
+                    else f"state {FriState(msr.state).name}"
+                )
                 reason = f"stopped: the KRC left joint position control ({why})"
                 break
             if rcm_error_mm is not None and state["t_start"] is not None:
@@ -300,7 +312,12 @@ def stream_joint_trajectory(
             summary.q_commanded_rad = np.array([r[2] for r in state["log"]])
         if remote.last is not None:
             m = remote.last.msr
-            summary.krc_stat = {"answer_rate": float(m.answer_rate), "latency_ms": m.latency_s * 1000.0, "jitter_ms": m.jitter_s * 1000.0, "miss_counter": int(m.miss_counter)}
+            summary.krc_stat = {
+                "answer_rate": float(m.answer_rate),
+                "latency_ms": m.latency_s * 1000.0,
+                "jitter_ms": m.jitter_s * 1000.0,
+                "miss_counter": int(m.miss_counter),
+            }
         remote.joint_target = None
         try:
             remote.intent = FriIntent.MONITOR

@@ -27,7 +27,16 @@ from typing import IO, Any
 from study.errors import DeviceError
 from study.sim.capi.scenario import MODELS, DemoTrack, ScenarioConfig, SessionDemo, ToolSample, TrackerScenario
 
-__all__ = ["MODELS", "DemoTrack", "ScenarioConfig", "SessionDemo", "SimulatorHandle", "ToolSample", "TrackerScenario", "start_simulator"]
+__all__ = [
+    "MODELS",
+    "DemoTrack",
+    "ScenarioConfig",
+    "SessionDemo",
+    "SimulatorHandle",
+    "ToolSample",
+    "TrackerScenario",
+    "start_simulator",
+]
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +103,9 @@ class SimulatorHandle:
         try:
             reply = json.loads(line.decode("utf-8").splitlines()[0])
         except (ValueError, IndexError):
-            raise DeviceError(f"the CAPI simulator (pid {self.pid}) did not acknowledge the demonstration (said {line[:200]!r})") from None
+            raise DeviceError(
+                f"the CAPI simulator (pid {self.pid}) did not acknowledge the demonstration (said {line[:200]!r})"
+            ) from None
         if "error" in reply:
             raise DeviceError(f"the CAPI simulator rejected the demonstration: {reply['error']}")
         return int(reply["n_frames"])
@@ -184,7 +195,16 @@ def start_simulator(
     scenario = scenario or ScenarioConfig()
     if transport not in ("tcp", "pty"):
         raise ValueError(f"transport must be 'tcp' or 'pty', got {transport!r}")
-    cmd = [sys.executable, "-m", "study.sim.capi", "--scenario-json", scenario.to_json(), "--log-level", log_level, "--watch-stdin"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "study.sim.capi",
+        "--scenario-json",
+        scenario.to_json(),
+        "--log-level",
+        log_level,
+        "--watch-stdin",
+    ]
     cmd += ["--pty"] if transport == "pty" else ["--host", host, "--port", str(port)]
     cmd += ["--realtime"] if realtime else []
     # stdin is a pipe the child watches: if this process dies, the simulator exits too

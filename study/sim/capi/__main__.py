@@ -24,9 +24,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal instead of TCP")
     parser.add_argument("--log-level", default="WARNING")
-    parser.add_argument("--watch-stdin", action="store_true", help="exit when stdin closes (the parent process is gone)")
-    parser.add_argument("--realtime", action="store_true",
-                        help="serve under SCHED_FIFO (a real tracker has a processor of its own; needs CAP_SYS_NICE)")
+    parser.add_argument(
+        "--watch-stdin", action="store_true", help="exit when stdin closes (the parent process is gone)"
+    )
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="serve under SCHED_FIFO (a real tracker has a processor of its own; needs CAP_SYS_NICE)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     if args.realtime:
@@ -50,8 +55,15 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    info = {"transport": server.transport, "host": server.host, "port": server.port if server.transport == "tcp" else None,
-            "pty": server.pty_name, "epoch_s": server.epoch_s, "pid": os.getpid(), "rate_hz": scenario.rate_hz}
+    info = {
+        "transport": server.transport,
+        "host": server.host,
+        "port": server.port if server.transport == "tcp" else None,
+        "pty": server.pty_name,
+        "epoch_s": server.epoch_s,
+        "pid": os.getpid(),
+        "rate_hz": scenario.rate_hz,
+    }
     sys.stdout.write(json.dumps(info) + "\n")
     sys.stdout.flush()
     try:

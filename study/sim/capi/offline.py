@@ -66,7 +66,18 @@ def synthesize_tracker_demo(
     for k in frames:
         sample = scenario.frame(int(k))[probe]
         ok = sample.status is FrameStatus.OK
-        replay.append([PoseFrame(int(k), scenario.time_s(int(k)), "probe", sample.pose_mm if ok else None, sample.rms_mm, sample.status)])
+        replay.append(
+            [
+                PoseFrame(
+                    int(k),
+                    scenario.time_s(int(k)),
+                    "probe",
+                    sample.pose_mm if ok else None,
+                    sample.rms_mm,
+                    sample.status,
+                )
+            ]
+        )
     source = ReplaySource(replay, scenario.rate_hz, speed=None, restamp=False, name="scenario frames")
     result = Pipeline(source, PoseRows(cal), clock=Clock.LOCKSTEP).record(path, sidecar)
     return result.sidecar

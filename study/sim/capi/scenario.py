@@ -41,7 +41,17 @@ from study.robot.kinematics import LWR4
 from study.sim.participant import ParticipantTraits, demonstrate
 from study.sim.rig import SimulatedRig, stylus_pose_from_tip
 
-__all__ = ["MODELS", "DemoTrack", "ScenarioConfig", "SessionDemo", "ToolSample", "TrackerModel", "TrackerScenario", "in_volume", "rig_for_model"]
+__all__ = [
+    "MODELS",
+    "DemoTrack",
+    "ScenarioConfig",
+    "SessionDemo",
+    "ToolSample",
+    "TrackerModel",
+    "TrackerScenario",
+    "in_volume",
+    "rig_for_model",
+]
 
 
 @dataclass(frozen=True)
@@ -87,10 +97,14 @@ def _normalise_traits(traits: Any) -> tuple[tuple[str, float], ...]:
         try:
             items = {str(k): v for k, v in traits}
         except (TypeError, ValueError):
-            raise ValueError(f"scenario traits: expected a mapping of {', '.join(_TRAIT_FIELDS)}, got {traits!r}") from None
+            raise ValueError(
+                f"scenario traits: expected a mapping of {', '.join(_TRAIT_FIELDS)}, got {traits!r}"
+            ) from None
     unknown = set(items) - set(_TRAIT_FIELDS)
     if unknown:
-        raise ValueError(f"scenario traits: unknown field(s) {', '.join(sorted(unknown))}; known: {', '.join(_TRAIT_FIELDS)}")
+        raise ValueError(
+            f"scenario traits: unknown field(s) {', '.join(sorted(unknown))}; known: {', '.join(_TRAIT_FIELDS)}"
+        )
     out = []
     for name in sorted(items):
         value = float(items[name])
@@ -120,7 +134,11 @@ class SessionDemo:
             object.__setattr__(self, "traits", _normalise_traits(self.traits))
 
     def to_dict(self) -> dict[str, Any]:
-        return {"seed": self.seed, "repetition": self.repetition, "traits": None if self.traits is None else dict(self.traits)}
+        return {
+            "seed": self.seed,
+            "repetition": self.repetition,
+            "traits": None if self.traits is None else dict(self.traits),
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SessionDemo:
@@ -260,7 +278,7 @@ class ScenarioConfig:
                     raise ValueError(f"scenario {name}: expected [start, end] intervals with start < end, got {iv!r}")
         for fault in self.faults:
             if len(fault) != 2 or fault[0] not in ("bad_crc", "truncate") or int(fault[1]) < 1:
-                raise ValueError(f"scenario faults: expected [\"bad_crc\" | \"truncate\", n >= 1], got {fault!r}")
+                raise ValueError(f'scenario faults: expected ["bad_crc" | "truncate", n >= 1], got {fault!r}')
         if self.first_frame < 0:
             raise ValueError(f"scenario first_frame must be >= 0, got {self.first_frame}")
 
@@ -290,7 +308,9 @@ class ScenarioConfig:
         known = set(cls.__dataclass_fields__)
         unknown = set(data) - known
         if unknown:
-            raise ValueError(f"scenario: unknown key(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}")
+            raise ValueError(
+                f"scenario: unknown key(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}"
+            )
         data = dict(data)
         for name in ("occlusions_s", "out_of_volume_s"):
             if name in data:
@@ -369,7 +389,9 @@ class TrackerScenario:
         """
         _ = self._cycle
         if not 1 <= k <= len(self._segments):
-            raise ValueError(f"demo_frames: k must be 1..{len(self._segments)} for this scenario (motion {self.config.motion!r})")
+            raise ValueError(
+                f"demo_frames: k must be 1..{len(self._segments)} for this scenario (motion {self.config.motion!r})"
+            )
         a, b = self._segments[k - 1]
         offset = self.config.first_frame + cycle * self.cycle_frames
         return range(offset + a, offset + b)
@@ -420,7 +442,7 @@ class TrackerScenario:
                 if t >= duration:
                     break
                 length = rng.exponential(cfg.occlusion_mean_s)
-                missing[int(t * rate):int((t + length) * rate) + 1] = True
+                missing[int(t * rate) : int((t + length) * rate) + 1] = True
         return stylus2tracker, tip, missing
 
     @property
@@ -473,15 +495,22 @@ class TrackerScenario:
         contour = self.protocol.contour.sample(600)
         contour = contour[: max(2, int(round(len(contour) * self.config.contour_fraction)))]
         motion = demonstrate(
-            contour, self.protocol.rcm.point_mm, traits, "ar_assisted", np.random.default_rng(demo.seed),
-            repetition=demo.repetition, rate_hz=200.0,
+            contour,
+            self.protocol.rcm.point_mm,
+            traits,
+            "ar_assisted",
+            np.random.default_rng(demo.seed),
+            repetition=demo.repetition,
+            rate_hz=200.0,
         )
         rate = self.rate_hz
         t = np.arange(0.0, motion.duration_s + 0.5 / rate, 1.0 / rate)
         t = t[t <= motion.duration_s + 1e-9]
         tip, shaft = motion.at(t)
         roll = np.radians(20.0) * np.sin(t * 0.3)
-        track = DemoTrack(stylus_pose_from_tip(tip, shaft, self.rig, roll), tip, np.asarray(motion.occluded_at(t), dtype=bool))
+        track = DemoTrack(
+            stylus_pose_from_tip(tip, shaft, self.rig, roll), tip, np.asarray(motion.occluded_at(t), dtype=bool)
+        )
         if len(cache) > 64:
             cache.clear()
         cache[demo] = track
@@ -575,7 +604,9 @@ class TrackerScenario:
                 pose = probe_pose.copy()
                 if any(a <= t < b for a, b in cfg.out_of_volume_s):
                     # lifted away from the camera, beyond the far end of the pyramid
-                    pose[:3, 3] += np.array([0.0, 0.0, -1.0]) * (self.config.tracker_model.volume_far_mm + 150.0 + pose[2, 3])
+                    pose[:3, 3] += np.array([0.0, 0.0, -1.0]) * (
+                        self.config.tracker_model.volume_far_mm + 150.0 + pose[2, 3]
+                    )
                 missing = probe_missing or any(a <= t < b for a, b in cfg.occlusions_s)
             else:
                 pose = self.ref2tracker.copy()

@@ -103,8 +103,13 @@ class SimulatorState:
         if demo is None:
             log.info("CAPI: TSTART with no demonstration queued; the probe rests on the start dot")
         else:
-            log.info("CAPI: demonstration %d (seed %d, repetition %d) starts at frame %s", self.n_started + 1, demo.seed,
-                     demo.repetition, "of the next reply" if start is None else start)
+            log.info(
+                "CAPI: demonstration %d (seed %d, repetition %d) starts at frame %s",
+                self.n_started + 1,
+                demo.seed,
+                demo.repetition,
+                "of the next reply" if start is None else start,
+            )
         self.n_started += 1
         self.current = (start, demo)
 
@@ -151,7 +156,9 @@ class CapiDevice:
         one by default).
     """
 
-    def __init__(self, scenario: TrackerScenario, epoch_s: float | None = None, state: SimulatorState | None = None) -> None:
+    def __init__(
+        self, scenario: TrackerScenario, epoch_s: float | None = None, state: SimulatorState | None = None
+    ) -> None:
         self.scenario = scenario
         self.state = state if state is not None else SimulatorState(scenario, epoch_s)
         self.epoch_s = self.state.epoch_s
@@ -296,7 +303,7 @@ class CapiDevice:
             raise self._fail(CapiError.INCORRECT_PARAMETERS, "PVWR: address or data not hexadecimal") from None
         if len(data) != 64 or address % 64 or address + 64 > _ROM_BYTES:
             raise self._fail(CapiError.PARAMETER_RANGE, f"PVWR: {len(data)} bytes at address {address:04X}")
-        h.rom[address:address + 64] = data
+        h.rom[address : address + 64] = data
         h.rom_written = True
         return self._okay()
 
@@ -392,7 +399,9 @@ class CapiDevice:
                 if not not_normally_reported:
                     out.append(HandleReport(n, HandleStatus.MISSING, port_status=bits, frame_number=frame))
                     continue
-            quat = sample.quaternion if sample.quaternion is not None else quaternion_from_matrix(sample.pose_mm[:3, :3])
+            quat = (
+                sample.quaternion if sample.quaternion is not None else quaternion_from_matrix(sample.pose_mm[:3, :3])
+            )
             q = tuple(float(v) for v in quat)
             t = tuple(float(v) for v in sample.pose_mm[:3, 3])
             out.append(HandleReport(n, HandleStatus.VALID, q, t, float(sample.rms_mm), bits, frame))  # type: ignore[arg-type]
@@ -412,7 +421,9 @@ class CapiServer:
         TCP port; 0 picks a free one (see :attr:`port` after :meth:`open`).
     """
 
-    def __init__(self, scenario: TrackerScenario, *, transport: str = "tcp", host: str = "127.0.0.1", port: int = 8765) -> None:
+    def __init__(
+        self, scenario: TrackerScenario, *, transport: str = "tcp", host: str = "127.0.0.1", port: int = 8765
+    ) -> None:
         if transport not in ("tcp", "pty"):
             raise ValueError(f"transport must be 'tcp' or 'pty', got {transport!r}")
         self.scenario = scenario
@@ -588,8 +599,8 @@ class CapiServer:
             end = buf.find(b"\r")
             if end < 0:
                 break
-            line = bytes(buf[:end + 1])
-            del buf[:end + 1]
+            line = bytes(buf[: end + 1])
+            del buf[: end + 1]
             self._write(fd, self._devices[fd].handle_line(line))
         if buf:
             self._partial_since.setdefault(fd, time.monotonic())

@@ -11,15 +11,21 @@ from study.sim.krc.options import add_krc_arguments, run_from_args, serve_demos
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m study.sim.krc", description="Virtual KUKA KRC speaking FRI 1.x over UDP (loopback).")
+    parser = argparse.ArgumentParser(
+        prog="python -m study.sim.krc", description="Virtual KUKA KRC speaking FRI 1.x over UDP (loopback)."
+    )
     add_krc_arguments(parser)
     parser.add_argument(
-        "--serve", action="store_true",
+        "--serve",
+        action="store_true",
         help="run one KRL session per JSON request line on stdin (a report line each on stdout) until stdin closes",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)], format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         if args.serve:
             serve_demos(args, sys.stdin, sys.stdout)

@@ -71,7 +71,11 @@ _NO_ERROR.flags.writeable = False
 
 
 def _task(
-    model: LWR4, q: np.ndarray, rcm_m: np.ndarray | None, state: ChainState | None = None, J_tip: np.ndarray | None = None
+    model: LWR4,
+    q: np.ndarray,
+    rcm_m: np.ndarray | None,
+    state: ChainState | None = None,
+    J_tip: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, ChainState, np.ndarray, np.ndarray]:
     """Tip position (3,), tip Jacobian (3, 7), the chain state and the 2-row RCM task (rows (2, 7), error (2,)).
 
@@ -106,7 +110,13 @@ def _solve(A: np.ndarray, b: np.ndarray, damping: float = 1e-4) -> np.ndarray:
 
 
 def initial_configuration(
-    model: LWR4, q_home: np.ndarray, tip_m: np.ndarray, rcm_m: np.ndarray | None, *, iterations: int = 300, tol_m: float = 1e-6
+    model: LWR4,
+    q_home: np.ndarray,
+    tip_m: np.ndarray,
+    rcm_m: np.ndarray | None,
+    *,
+    iterations: int = 300,
+    tol_m: float = 1e-6,
 ) -> np.ndarray:
     """The joint configuration nearest ``q_home`` with the tool tip at ``tip_m`` and the shaft through the RCM.
 
@@ -139,7 +149,9 @@ def initial_configuration(
         b = np.concatenate([e_tip, e_rcm])
         q = np.clip(q + _solve(A, b, 1e-3), -POSITION_LIMITS_RAD, POSITION_LIMITS_RAD)
     if err > 1e-4:
-        raise ValueError(f"cannot place the tool tip at {np.round(tip_m * 1000, 1).tolist()} mm under the RCM (residual {err * 1000:.2f} mm)")
+        raise ValueError(
+            f"cannot place the tool tip at {np.round(tip_m * 1000, 1).tolist()} mm under the RCM (residual {err * 1000:.2f} mm)"
+        )
     return q
 
 
@@ -156,7 +168,9 @@ class SimulatedArm:
     params : AdmittanceParams
     """
 
-    def __init__(self, model: LWR4, q0: np.ndarray, rcm_m: np.ndarray | None = None, params: AdmittanceParams | None = None) -> None:
+    def __init__(
+        self, model: LWR4, q0: np.ndarray, rcm_m: np.ndarray | None = None, params: AdmittanceParams | None = None
+    ) -> None:
         self.model = model
         self._state: ChainState | None = None
         self._tip_jacobian: np.ndarray | None = None

@@ -54,7 +54,11 @@ class FaultConfig:
     @property
     def active(self) -> bool:
         return bool(
-            self.drop_msr or self.drop_cmd or self.reorder_msr or (self.late_cmd_fraction and self.late_cmd_s) or self.silent_after_s is not None
+            self.drop_msr
+            or self.drop_cmd
+            or self.reorder_msr
+            or (self.late_cmd_fraction and self.late_cmd_s)
+            or self.silent_after_s is not None
         )
 
 

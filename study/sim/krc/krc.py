@@ -64,7 +64,9 @@ SCHEME_TO_CTRL = {10: FriControl.POSITION, 20: FriControl.CART_IMP, 30: FriContr
 PHASE_WAITING, PHASE_GUIDING, PHASE_FINISHED = 0, 1, 2
 CLOSING_PACKETS = 10
 ZERO_STIFFNESS_NM_RAD = 1e-3
-KRL_JOINT_STIFFNESS_NM_RAD = 1000.0  # what FRIControl.src sets before friStart in joint impedance (not zero: no JNTSTIFF, no hand guiding)
+KRL_JOINT_STIFFNESS_NM_RAD = (
+    1000.0  # what FRIControl.src sets before friStart in joint impedance (not zero: no JNTSTIFF, no hand guiding)
+)
 # constant blocks of every measurement (read-only: shared by every packet)
 _TEMPERATURE = np.full(7, 30.0)
 _ZEROS_7 = np.zeros(7)
@@ -120,7 +122,9 @@ class KrcConfig:
         if not 0.001 <= self.cycle_s <= 0.010 + 1e-12:
             raise ValueError(f"cycle_s: the virtual KRC runs a 1-10 ms cycle, got {self.cycle_s * 1000:g} ms")
         if self.remote_host not in ("127.0.0.1", "localhost"):
-            raise ValueError(f"remote_host: the virtual KRC talks over loopback only (127.0.0.1), got {self.remote_host!r}")
+            raise ValueError(
+                f"remote_host: the virtual KRC talks over loopback only (127.0.0.1), got {self.remote_host!r}"
+            )
 
 
 class HandScript:
@@ -197,8 +201,16 @@ class VirtualKrc:
         self.phase = PHASE_WAITING
         self.transitions: list[dict[str, Any]] = []
         self.counters = dict(
-            n_sent=0, n_cmd_received=0, n_cmd_in_time=0, n_cmd_late_or_stale=0, n_cmd_duplicate=0,
-            n_cmd_bad=0, n_cmd_applied=0, n_cmd_for_reordered=0, n_cycles_cmd=0, n_overruns=0,
+            n_sent=0,
+            n_cmd_received=0,
+            n_cmd_in_time=0,
+            n_cmd_late_or_stale=0,
+            n_cmd_duplicate=0,
+            n_cmd_bad=0,
+            n_cmd_applied=0,
+            n_cmd_for_reordered=0,
+            n_cycles_cmd=0,
+            n_overruns=0,
         )
         self.min_quality_in_cmd: int | None = None
         self._stop = False
@@ -288,7 +300,9 @@ class VirtualKrc:
         ax, ay, az = st.axis.tolist()
         Zt = st.joint_axes.T
         J = np.empty((6, 7))
-        J[:3] = self.arm.tip_jacobian() - self.model.tool_length_m * (np.array([[0.0, az, -ay], [-az, 0.0, ax], [ay, -ax, 0.0]]) @ Zt)
+        J[:3] = self.arm.tip_jacobian() - self.model.tool_length_m * (
+            np.array([[0.0, az, -ay], [-az, 0.0, ax], [ay, -ax, 0.0]]) @ Zt
+        )
         J[3:] = Zt[::-1]
         krl_int = np.zeros(16, dtype=np.int64)
         krl_int[0] = self.phase
@@ -299,17 +313,35 @@ class VirtualKrc:
         ft[:3] = self.arm.hand_force
         s = self.stats
         return MsrData(
-            send_seq=seq, refl_seq=refl, krl_real=krl_real, krl_int=krl_int, timestamp_s=t,
-            state=int(self.state), quality=int(s.quality),
-            desired_msr_sample_time_s=self.config.cycle_s, desired_cmd_sample_time_s=self.config.cycle_s,
-            answer_rate=s.answer_rate, latency_s=s.latency_s, jitter_s=s.jitter_s, miss_rate=s.miss_rate,
-            miss_counter=s.miss_counter, power=0x7F, control=int(self.control),
+            send_seq=seq,
+            refl_seq=refl,
+            krl_real=krl_real,
+            krl_int=krl_int,
+            timestamp_s=t,
+            state=int(self.state),
+            quality=int(s.quality),
+            desired_msr_sample_time_s=self.config.cycle_s,
+            desired_cmd_sample_time_s=self.config.cycle_s,
+            answer_rate=s.answer_rate,
+            latency_s=s.latency_s,
+            jitter_s=s.jitter_s,
+            miss_rate=s.miss_rate,
+            miss_counter=s.miss_counter,
+            power=0x7F,
+            control=int(self.control),
             temperature=_TEMPERATURE,
-            msr_jnt_pos=self.arm.q, msr_cart_pos=frame.ravel(),
-            cmd_jnt_pos=self.q_krl, cmd_jnt_pos_fri_offset=self.q_cmd - self.q_krl,
-            cmd_cart_pos=frame.ravel(), cmd_cart_pos_fri_offset=_ZEROS_12,
-            msr_jnt_trq=_ZEROS_7, est_ext_jnt_trq=_ZEROS_7,
-            est_ext_tcp_ft=ft, jacobian=J, mass_matrix=_ZEROS_7x7, gravity=_ZEROS_7,
+            msr_jnt_pos=self.arm.q,
+            msr_cart_pos=frame.ravel(),
+            cmd_jnt_pos=self.q_krl,
+            cmd_jnt_pos_fri_offset=self.q_cmd - self.q_krl,
+            cmd_cart_pos=frame.ravel(),
+            cmd_cart_pos_fri_offset=_ZEROS_12,
+            msr_jnt_trq=_ZEROS_7,
+            est_ext_jnt_trq=_ZEROS_7,
+            est_ext_tcp_ft=ft,
+            jacobian=J,
+            mass_matrix=_ZEROS_7x7,
+            gravity=_ZEROS_7,
         )
 
     # --- the loop -----------------------------------------------------------------------------------
@@ -401,7 +433,9 @@ class VirtualKrc:
             if self._closing:
                 self._closing += 1
             seq = (seq + 1) & 0xFFFF
-            refl = fresh_cmd.send_seq if fresh_cmd is not None else (last_request_cmd.send_seq if last_request_cmd else 0)
+            refl = (
+                fresh_cmd.send_seq if fresh_cmd is not None else (last_request_cmd.send_seq if last_request_cmd else 0)
+            )
             msr = self._measurement(seq, refl, t)
             sent = link.send_msr(pack_msr(msr), seq, t)
             sent_at = time.monotonic()

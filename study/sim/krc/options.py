@@ -17,7 +17,15 @@ from study.sim.krc.faults import FaultConfig
 from study.sim.krc.krc import HandScript, KrcConfig, VirtualKrc, install_signal_handlers
 from study.sim.participant import ParticipantTraits, demonstrate
 
-__all__ = ["DEFAULT_KRC_PORT", "SERVE_REQUEST_KEYS", "add_krc_arguments", "build_script", "krc_from_args", "run_from_args", "serve_demos"]
+__all__ = [
+    "DEFAULT_KRC_PORT",
+    "SERVE_REQUEST_KEYS",
+    "add_krc_arguments",
+    "build_script",
+    "krc_from_args",
+    "run_from_args",
+    "serve_demos",
+]
 
 DEFAULT_KRC_PORT = 49939
 log = logging.getLogger(__name__)
@@ -26,34 +34,87 @@ log = logging.getLogger(__name__)
 def add_krc_arguments(p: argparse.ArgumentParser) -> None:
     """Add the virtual KRC's options to ``p``."""
     p.add_argument("--remote", default="127.0.0.1", help="the remote PC's address (loopback only; default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=DEFAULT_REMOTE_PORT, help=f"the remote PC's FRI port (default {DEFAULT_REMOTE_PORT})")
-    p.add_argument("--krc-port", type=int, default=DEFAULT_KRC_PORT, help=f"the fixed port the KRC sends from (default {DEFAULT_KRC_PORT}; 0 = any)")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=DEFAULT_REMOTE_PORT,
+        help=f"the remote PC's FRI port (default {DEFAULT_REMOTE_PORT})",
+    )
+    p.add_argument(
+        "--krc-port",
+        type=int,
+        default=DEFAULT_KRC_PORT,
+        help=f"the fixed port the KRC sends from (default {DEFAULT_KRC_PORT}; 0 = any)",
+    )
     p.add_argument("--cycle-ms", type=float, default=1.0, help="FRI cycle in ms, 1-10 (default 1)")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: until the remote closes FRI or Ctrl-C)")
-    p.add_argument("--lockstep", action="store_true", help="simulated clock: each cycle starts once the remote answered the last (faster than real time, same packets)")
-    p.add_argument("--realtime", action="store_true", help="run the KRC loop under SCHED_FIFO (needs CAP_SYS_NICE; keeps the cycle under load)")
-    p.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (contour, RCM, tool, home position)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="stop after this many seconds (default: until the remote closes FRI or Ctrl-C)",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="simulated clock: each cycle starts once the remote answered the last (faster than real time, same packets)",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run the KRC loop under SCHED_FIFO (needs CAP_SYS_NICE; keeps the cycle under load)",
+    )
+    p.add_argument(
+        "--protocol", default=str(default_protocol_path()), help="protocol file (contour, RCM, tool, home position)"
+    )
     g = p.add_argument_group("scripted participant (hand guiding in gravity compensation)")
     g.add_argument("--no-participant", action="store_true", help="no hand: the arm only moves by joint commands")
     g.add_argument("--seed", type=int, default=0, help="seed of the participant's demonstration (default 0)")
     g.add_argument("--repetition", type=int, default=1, help="1-based repetition number (practice effect; default 1)")
     g.add_argument("--speed-factor", type=float, default=1.0, help="participant trait: speed multiplier (default 1)")
-    g.add_argument("--precision-factor", type=float, default=1.0, help="participant trait: path-deviation multiplier (default 1)")
+    g.add_argument(
+        "--precision-factor", type=float, default=1.0, help="participant trait: path-deviation multiplier (default 1)"
+    )
     g.add_argument("--tremor-factor", type=float, default=1.0, help="participant trait: tremor multiplier (default 1)")
-    g.add_argument("--contour-fraction", type=float, default=1.0, help="trace only this leading fraction of the contour (shorter demos; default 1)")
+    g.add_argument(
+        "--contour-fraction",
+        type=float,
+        default=1.0,
+        help="trace only this leading fraction of the contour (shorter demos; default 1)",
+    )
     f = p.add_argument_group("fault injection (tests and benchmarks)")
     f.add_argument("--drop-msr", type=float, default=0.0, help="probability a measurement packet is lost")
     f.add_argument("--drop-cmd", type=float, default=0.0, help="probability a command packet is lost")
-    f.add_argument("--reorder-msr", type=float, default=0.0, help="probability a measurement is delivered after the next one")
+    f.add_argument(
+        "--reorder-msr", type=float, default=0.0, help="probability a measurement is delivered after the next one"
+    )
     f.add_argument("--late-cmd-fraction", type=float, default=0.0, help="fraction of command packets that arrive late")
     f.add_argument("--late-cmd-ms", type=float, default=0.0, help="how late those command packets arrive (ms)")
-    f.add_argument("--silent-after-s", type=float, default=None, help="stop sending after this many seconds (a KRC that dies)")
-    f.add_argument("--faults-after-s", type=float, default=0.0, help="loss, reordering and late answers start after this many seconds")
+    f.add_argument(
+        "--silent-after-s", type=float, default=None, help="stop sending after this many seconds (a KRC that dies)"
+    )
+    f.add_argument(
+        "--faults-after-s",
+        type=float,
+        default=0.0,
+        help="loss, reordering and late answers start after this many seconds",
+    )
     f.add_argument("--fault-seed", type=int, default=0, help="seed of the fault decisions")
-    p.add_argument("--exit-if-unanswered-s", type=float, default=None, help="end once the remote has not answered for this long (default: keep sending)")
+    p.add_argument(
+        "--exit-if-unanswered-s",
+        type=float,
+        default=None,
+        help="end once the remote has not answered for this long (default: keep sending)",
+    )
     o = p.add_argument_group("outputs")
-    o.add_argument("--report", type=Path, default=None, help="write a JSON report (statistics, transitions, counters) at exit")
-    o.add_argument("--log", type=Path, default=None, help="write a TSV of every measurement sent (seq, time, state, quality, joints) at exit")
+    o.add_argument(
+        "--report", type=Path, default=None, help="write a JSON report (statistics, transitions, counters) at exit"
+    )
+    o.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help="write a TSV of every measurement sent (seq, time, state, quality, joints) at exit",
+    )
 
 
 def build_script(
@@ -129,8 +190,12 @@ def _krc_from_args(args: argparse.Namespace, protocol: Protocol | None) -> Virtu
     )
     script = None
     if not args.no_participant:
-        traits = ParticipantTraits(speed_factor=args.speed_factor, precision_factor=args.precision_factor, tremor_factor=args.tremor_factor)
-        script = build_script(proto, traits, seed=args.seed, repetition=args.repetition, contour_fraction=args.contour_fraction)
+        traits = ParticipantTraits(
+            speed_factor=args.speed_factor, precision_factor=args.precision_factor, tremor_factor=args.tremor_factor
+        )
+        script = build_script(
+            proto, traits, seed=args.seed, repetition=args.repetition, contour_fraction=args.contour_fraction
+        )
     return VirtualKrc(config, script)
 
 
@@ -141,12 +206,22 @@ def run_from_args(args: argparse.Namespace) -> dict:
     install_signal_handlers(krc)
     if getattr(args, "realtime", False):
         realtime_scheduling(True)
-    log.info("virtual KRC sending from 127.0.0.1:%d to %s:%d every %g ms", krc.port, args.remote, args.port, args.cycle_ms)
+    log.info(
+        "virtual KRC sending from 127.0.0.1:%d to %s:%d every %g ms", krc.port, args.remote, args.port, args.cycle_ms
+    )
     return krc.run()
 
 
 #: what one serving request may set (JSON keys = the options' destinations); the rest stays as started
-SERVE_REQUEST_KEYS = ("port", "seed", "repetition", "contour_fraction", "speed_factor", "precision_factor", "tremor_factor")
+SERVE_REQUEST_KEYS = (
+    "port",
+    "seed",
+    "repetition",
+    "contour_fraction",
+    "speed_factor",
+    "precision_factor",
+    "tremor_factor",
+)
 
 
 def serve_demos(args: argparse.Namespace, requests: IO[str], replies: IO[str]) -> int:
@@ -192,7 +267,9 @@ def serve_demos(args: argparse.Namespace, requests: IO[str], replies: IO[str]) -
             request = json.loads(line)
             unknown = set(request) - set(SERVE_REQUEST_KEYS)
             if not isinstance(request, dict) or unknown:
-                raise DeviceError(f"virtual KRC: unknown request keys {sorted(unknown)}; expected some of {list(SERVE_REQUEST_KEYS)}")
+                raise DeviceError(
+                    f"virtual KRC: unknown request keys {sorted(unknown)}; expected some of {list(SERVE_REQUEST_KEYS)}"
+                )
             demo_args = argparse.Namespace(**{**vars(args), **request, "report": None})
             krc = krc_from_args(demo_args, proto)
             krc.open()
@@ -201,7 +278,14 @@ def serve_demos(args: argparse.Namespace, requests: IO[str], replies: IO[str]) -
             replies.flush()
             continue
         current[:] = [krc]
-        log.info("virtual KRC session %d sending from 127.0.0.1:%d to %s:%d every %g ms", n + 1, krc.port, args.remote, demo_args.port, args.cycle_ms)
+        log.info(
+            "virtual KRC session %d sending from 127.0.0.1:%d to %s:%d every %g ms",
+            n + 1,
+            krc.port,
+            args.remote,
+            demo_args.port,
+            args.cycle_ms,
+        )
         report = krc.run()
         current.clear()
         n += 1

@@ -103,15 +103,45 @@ class KrcProcess:
         traits = traits or ParticipantTraits()
         faults = faults or FaultConfig()
         args = [
-            sys.executable, "-m", "study.sim.krc",
-            "--port", str(self.remote_port), "--krc-port", str(self.krc_port), "--cycle-ms", repr(float(cycle_ms)),
-            "--protocol", str(protocol or default_protocol_path()), "--report", str(self.report_path),
-            "--seed", str(seed), "--repetition", str(repetition), "--contour-fraction", repr(float(contour_fraction)),
-            "--speed-factor", repr(traits.speed_factor), "--precision-factor", repr(traits.precision_factor),
-            "--tremor-factor", repr(traits.tremor_factor),
-            "--drop-msr", repr(faults.drop_msr), "--drop-cmd", repr(faults.drop_cmd), "--reorder-msr", repr(faults.reorder_msr),
-            "--late-cmd-fraction", repr(faults.late_cmd_fraction), "--late-cmd-ms", repr(faults.late_cmd_s * 1000.0),
-            "--fault-seed", str(faults.seed), "--faults-after-s", repr(faults.start_after_s),
+            sys.executable,
+            "-m",
+            "study.sim.krc",
+            "--port",
+            str(self.remote_port),
+            "--krc-port",
+            str(self.krc_port),
+            "--cycle-ms",
+            repr(float(cycle_ms)),
+            "--protocol",
+            str(protocol or default_protocol_path()),
+            "--report",
+            str(self.report_path),
+            "--seed",
+            str(seed),
+            "--repetition",
+            str(repetition),
+            "--contour-fraction",
+            repr(float(contour_fraction)),
+            "--speed-factor",
+            repr(traits.speed_factor),
+            "--precision-factor",
+            repr(traits.precision_factor),
+            "--tremor-factor",
+            repr(traits.tremor_factor),
+            "--drop-msr",
+            repr(faults.drop_msr),
+            "--drop-cmd",
+            repr(faults.drop_cmd),
+            "--reorder-msr",
+            repr(faults.reorder_msr),
+            "--late-cmd-fraction",
+            repr(faults.late_cmd_fraction),
+            "--late-cmd-ms",
+            repr(faults.late_cmd_s * 1000.0),
+            "--fault-seed",
+            str(faults.seed),
+            "--faults-after-s",
+            repr(faults.start_after_s),
         ]
         if faults.silent_after_s is not None:
             args += ["--silent-after-s", repr(faults.silent_after_s)]
@@ -164,7 +194,9 @@ class KrcProcess:
             self._stderr.close()
         if not self.report_path.exists():
             err = self._stderr_path.read_text() if self._stderr_path.exists() else ""
-            raise DeviceError(f"the virtual KRC ended (exit code {self.proc.returncode if self.proc else '?'}) without a report: {err.strip()[-500:]}")
+            raise DeviceError(
+                f"the virtual KRC ended (exit code {self.proc.returncode if self.proc else '?'}) without a report: {err.strip()[-500:]}"
+            )
         self.report = json.loads(self.report_path.read_text())
         if self.log_path is not None and self.log_path.exists():
             import numpy as np
@@ -231,10 +263,22 @@ class KrcServer:
         self.lockstep = bool(lockstep)
         self.krc_port = free_udp_port()
         self.args = [
-            sys.executable, "-m", "study.sim.krc", "--serve",
-            "--port", "0", "--krc-port", str(self.krc_port), "--cycle-ms", repr(self.cycle_ms),
-            "--protocol", str(protocol or default_protocol_path()), "--seconds", repr(float(max_seconds)),
-            "--exit-if-unanswered-s", repr(float(exit_if_unanswered_s)),
+            sys.executable,
+            "-m",
+            "study.sim.krc",
+            "--serve",
+            "--port",
+            "0",
+            "--krc-port",
+            str(self.krc_port),
+            "--cycle-ms",
+            repr(self.cycle_ms),
+            "--protocol",
+            str(protocol or default_protocol_path()),
+            "--seconds",
+            repr(float(max_seconds)),
+            "--exit-if-unanswered-s",
+            repr(float(exit_if_unanswered_s)),
         ]
         if lockstep:
             self.args.append("--lockstep")
@@ -253,7 +297,12 @@ class KrcServer:
         self._stderr = open(self._stderr_path, "w")
         self.proc = subprocess.Popen(self.args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr)
         self._buffer = b""
-        log.info("virtual KRC server started (pid %d, cycle %g ms%s)", self.proc.pid, self.cycle_ms, ", lock-step" if self.lockstep else "")
+        log.info(
+            "virtual KRC server started (pid %d, cycle %g ms%s)",
+            self.proc.pid,
+            self.cycle_ms,
+            ", lock-step" if self.lockstep else "",
+        )
         return self
 
     @property
@@ -261,15 +310,26 @@ class KrcServer:
         return self.proc is not None and self.proc.poll() is None
 
     def request(
-        self, remote_port: int, traits: ParticipantTraits, *, seed: int, repetition: int = 1, contour_fraction: float = 1.0
+        self,
+        remote_port: int,
+        traits: ParticipantTraits,
+        *,
+        seed: int,
+        repetition: int = 1,
+        contour_fraction: float = 1.0,
     ) -> None:
         """Start the next KRL session, sending to ``127.0.0.1:remote_port`` (open the remote first)."""
         if not self.running:
             raise DeviceError(f"the virtual KRC server is not running{self._exit_note()}; start() it first")
         assert self.proc is not None and self.proc.stdin is not None
         line = {
-            "port": int(remote_port), "seed": int(seed), "repetition": int(repetition), "contour_fraction": float(contour_fraction),
-            "speed_factor": traits.speed_factor, "precision_factor": traits.precision_factor, "tremor_factor": traits.tremor_factor,
+            "port": int(remote_port),
+            "seed": int(seed),
+            "repetition": int(repetition),
+            "contour_fraction": float(contour_fraction),
+            "speed_factor": traits.speed_factor,
+            "precision_factor": traits.precision_factor,
+            "tremor_factor": traits.tremor_factor,
         }
         try:
             self.proc.stdin.write((json.dumps(line) + "\n").encode("utf-8"))
@@ -408,8 +468,16 @@ def simulated_robot_demo(
 
     def record(remote: FriRemote) -> Any:
         return record_robot_demo(
-            out, seconds=max_seconds, protocol=protocol, modality=modality, until_finished=True,
-            close_krc=True, synthetic=True, remote=remote, extra_meta=meta, stop_event=stop_event,
+            out,
+            seconds=max_seconds,
+            protocol=protocol,
+            modality=modality,
+            until_finished=True,
+            close_krc=True,
+            synthetic=True,
+            remote=remote,
+            extra_meta=meta,
+            stop_event=stop_event,
             scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL,
             clock=Clock.LOCKSTEP if (lockstep or (server is not None and server.lockstep)) else Clock.WALL,
         )
@@ -425,8 +493,15 @@ def simulated_robot_demo(
                 raise
             return summary, server.wait_report(20.0)  # the session ended with friClose
         with KrcProcess(
-            remote.port, cycle_ms=cycle_ms, traits=traits, seed=seed, repetition=repetition,
-            contour_fraction=contour_fraction, max_seconds=max_seconds, protocol=protocol, realtime=realtime,
+            remote.port,
+            cycle_ms=cycle_ms,
+            traits=traits,
+            seed=seed,
+            repetition=repetition,
+            contour_fraction=contour_fraction,
+            max_seconds=max_seconds,
+            protocol=protocol,
+            realtime=realtime,
             lockstep=lockstep,
         ) as krc:
             summary = record(remote)
