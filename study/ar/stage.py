@@ -185,82 +185,44 @@ class ArStage:
 
     def _row(self, f: ArFrame) -> Row:
         if not f.probe_visible:
-            return Row(
-                (
-                    *(math.nan,) * 3,
-                    False,
-                    int(f.frame_number),
-                    *_NAN4,
-                    *_NAN7,
-                    f.feasible,
-                    math.nan,
-                    math.nan,
-                    math.nan,
-                    f.host_time_s,
-                    f.quality,
-                ),
-                f.status,
-            )
-        q_wxyz = quaternion_from_matrix(f.stylus2base_mm[:3, :3])
-        return Row(
-            (
-                *f.tip_in_base_mm,
-                True,
-                int(f.frame_number),
-                *q_wxyz,
-                *f.q_rad,
-                f.feasible,
-                f.tip_error_mm,
-                f.rcm_error_mm,
-                f.probe_rcm_distance_mm,
-                f.host_time_s,
-                f.quality,
-            ),
-            f.status,
-        )
+            return _m2_row(f.frame_number, f.host_time_s, f.quality, f.status, feasible=f.feasible)
+        return _m2_row(
+            f.frame_number, f.host_time_s, f.quality, f.status, tip=f.tip_in_base_mm,
+            q_wxyz=quaternion_from_matrix(f.stylus2base_mm[:3, :3]), joints=f.q_rad, feasible=f.feasible,
+            errors=(f.tip_error_mm, f.rcm_error_mm, f.probe_rcm_distance_mm),
+        )  # fmt: skip
 
     def _unsolved_row(self, f: PoseFrame) -> Row:
         """A frame the stage had no time to solve: its position (eq. (1)), no verdict."""
         if not f.ok:
-            return Row(
-                (
-                    *(math.nan,) * 3,
-                    False,
-                    int(f.frame_number),
-                    *_NAN4,
-                    *_NAN7,
-                    math.nan,
-                    math.nan,
-                    math.nan,
-                    math.nan,
-                    f.host_time_s,
-                    math.nan,
-                ),
-                NOT_EVALUATED,
-            )
+            return _m2_row(f.frame_number, f.host_time_s, math.nan, NOT_EVALUATED)
         ev = self.evaluator
         s2b = ev.tracker2base @ np.asarray(f.pose_mm, dtype=float)
         tip = (s2b @ np.append(ev.tip_in_stylus_mm, 1.0))[:3]
-        q_wxyz = quaternion_from_matrix(s2b[:3, :3])
-        return Row(
-            (
-                *tip,
-                True,
-                int(f.frame_number),
-                *q_wxyz,
-                *_NAN7,
-                math.nan,
-                math.nan,
-                math.nan,
-                math.nan,
-                f.host_time_s,
-                f.quality,
-            ),
-            NOT_EVALUATED,
-        )
+        return _m2_row(f.frame_number, f.host_time_s, f.quality, NOT_EVALUATED, tip=tip,
+                       q_wxyz=quaternion_from_matrix(s2b[:3, :3]))  # fmt: skip
 
     def sidecar(self, tags: Counter[str], capture: Mapping[str, Any]) -> dict[str, Any]:
         return {"feasibility": feasibility_summary(tags)}
+
+
+def _m2_row(
+    frame_number: int,
+    host_time_s: float,
+    quality: float,
+    tag: str,
+    *,
+    tip: Any = None,
+    q_wxyz: Any = _NAN4,
+    joints: Any = _NAN7,
+    feasible: float | bool = math.nan,
+    errors: tuple[float, float, float] = (math.nan, math.nan, math.nan),
+) -> Row:
+    """One M2 row after ``t_s`` (:data:`M2_COLUMNS`); no ``tip``: the probe was not seen (``valid`` 0, nan)."""
+    visible = tip is not None
+    position = tuple(tip) if visible else (math.nan,) * 3
+    values = (*position, visible, int(frame_number), *q_wxyz, *joints, feasible, *errors, host_time_s, quality)
+    return Row(values, tag)
 
 
 @dataclass(frozen=True, eq=False)

@@ -414,12 +414,13 @@ def record_m2_over_capi(
             stop_event=stop_event,
         )
     with M2CapiSession(protocol, traits=traits) as own:
-        return own.record(
+        return record_m2_over_capi(
             path,
             calibration_path=calibration_path,
+            traits=traits,
             demo_seed=demo_seed,
             repetition=repetition,
             meta=meta,
-            traits=traits,
+            session=own,
             stop_event=stop_event,
         )

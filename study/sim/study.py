@@ -409,35 +409,21 @@ class SimulatedStudy:
             },
         }
         seed = int(rng.integers(0, 2**31 - 1))
-        if lockstep:
-            server = self._krc_server(cycle_ms)
-            summary, report = simulated_robot_demo(
-                request.path,
-                traits,
-                seed=seed,
-                repetition=request.repetition,
-                cycle_ms=cycle_ms,
-                protocol=self.protocol.path,
-                modality=request.modality.id,
-                extra_meta=meta,
-                realtime=False,
-                server=server,
-                stop_event=request.stop_event,
-                max_seconds=600.0,
-            )
-        else:
-            summary, report = simulated_robot_demo(
-                request.path,
-                traits,
-                seed=seed,
-                repetition=request.repetition,
-                cycle_ms=cycle_ms,
-                protocol=self.protocol.path,
-                modality=request.modality.id,
-                extra_meta=meta,
-                realtime=True,
-                stop_event=request.stop_event,
-            )
+        # lock-step: a KRL session of the study's KRC server; real time: a KRC process of its own
+        summary, report = simulated_robot_demo(
+            request.path,
+            traits,
+            seed=seed,
+            repetition=request.repetition,
+            cycle_ms=cycle_ms,
+            protocol=self.protocol.path,
+            modality=request.modality.id,
+            extra_meta=meta,
+            realtime=not lockstep,
+            server=self._krc_server(cycle_ms) if lockstep else None,
+            stop_event=request.stop_event,
+            max_seconds=600.0 if lockstep else 120.0,
+        )
         log.info(
             "%s %s demo %d over FRI (%s, %g ms): %d rows, %s",
             pid,
