@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from study.calibration.store import load_calibration
+from study.calibration.store import HandEyeSection, PivotSection, load_calibration
 from study.data import modality_dir, reproduction_dir
 from study.errors import StudyError
 from study.protocol import Protocol
@@ -199,18 +199,19 @@ def review_calibration(path: str | Path, protocol: Protocol) -> CalibrationRepor
     path = Path(path)
     if not path.exists():
         return None
-    data = load_calibration(path).sections
+    cal = load_calibration(path)  # the typed sections (study.calibration.store), checked as it reads them
     acc = protocol.calibration
     limits = {
         CalibrationSection.PIVOT: float(acc.accept_pivot_rms_mm),
         CalibrationSection.HAND_EYE: float(acc.accept_hand_eye_median_mm),
         CalibrationSection.HEADSET: float(acc.accept_headset_fre_mm),
     }
+    sections = {CalibrationSection.PIVOT: cal.pivot, CalibrationSection.HAND_EYE: cal.hand_eye,
+                CalibrationSection.HEADSET: cal.headset}  # fmt: skip
     reviews: list[SectionReview] = []
-    for which in CalibrationSection:
-        sec = data.get(which.value)
+    for which, sec in sections.items():
         limit = limits[which]
-        if not isinstance(sec, Mapping):
+        if sec is None:
             reviews.append(
                 SectionReview(which, present=False, value_mm=None, threshold_mm=limit, within_threshold=False)
             )
@@ -219,48 +220,47 @@ def review_calibration(path: str | Path, protocol: Protocol) -> CalibrationRepor
             "section": which,
             "present": True,
             "threshold_mm": limit,
-            "recorded_threshold_mm": _number(sec.get("threshold_mm")),
-            "recorded_accepted": _flag(sec.get("accepted")),
+            "recorded_threshold_mm": sec.threshold_mm,
+            "recorded_accepted": sec.accepted,
         }
-        if which is CalibrationSection.PIVOT:
-            value = _number(sec.get("rms_mm"))
-            tip = sec.get("tip_in_stylus_mm") or []
+        if isinstance(sec, PivotSection):
+            value = sec.rms_mm
             reviews.append(
                 PivotReview(
                     **common,
                     value_mm=value,
                     within_threshold=value is not None and value <= limit,
-                    tip_in_stylus_mm=tuple(float(x) for x in tip),
+                    tip_in_stylus_mm=tuple(float(x) for x in sec.tip_in_stylus_mm),
                     rms_mm=value,
-                    max_mm=_number(sec.get("max_mm")),
+                    max_mm=sec.max_mm,
                 )
             )
-        elif which is CalibrationSection.HAND_EYE:
-            validation = sec.get("validation") if isinstance(sec.get("validation"), Mapping) else {}
-            value = _number(validation.get("median_mm"))
+        elif isinstance(sec, HandEyeSection):
+            validation = sec.validation
+            value = validation.median_mm if validation is not None else None
             reviews.append(
                 HandEyeReview(
                     **common,
                     value_mm=value,
                     within_threshold=value is not None and value <= limit,
-                    method=str(sec.get("method", "")),
-                    n_poses=_count(sec.get("n_poses")),
-                    residual_rms_mm=_number(sec.get("residual_rms_mm")),
+                    method=sec.method or "",
+                    n_poses=sec.n_poses,
+                    residual_rms_mm=sec.residual_rms_mm,
                     validation_median_mm=value,
-                    validation_sd_mm=_number(validation.get("sd_mm")),
-                    validation_n=_count(validation.get("n")),
+                    validation_sd_mm=validation.sd_mm if validation is not None else None,
+                    validation_n=validation.n if validation is not None else None,
                 )
             )
         else:
-            value = _number(sec.get("fre_mm"))
+            value = sec.fre_mm
             reviews.append(
                 HeadsetReview(
                     **common,
                     value_mm=value,
                     within_threshold=value is not None and value <= limit,
-                    n_points=_count(sec.get("n_points")),
+                    n_points=sec.n_points,
                     fre_mm=value,
-                    tre_mm=_number(sec.get("tre_mm")),
+                    tre_mm=sec.tre_mm,
                 )
             )
     return CalibrationReport(path, tuple(reviews))
