@@ -1,6 +1,6 @@
 """One tracker frame of the M2 demonstration turned into a robot configuration and a verdict.
 
-For every probe pose the live loop asks: *could the robot put its instrument tip where the probe tip
+For every probe pose the AR stage asks: *could the robot put its instrument tip where the probe tip
 is, with its shaft through the RCM port?* (paper Sec. II-C, Fig. 1b/6).  This module holds that
 question without any I/O:
 

@@ -180,7 +180,7 @@ class ConsoleRig:
 
     # -- providers -----------------------------------------------------------------------------
     def _lab_providers(self) -> StageProviders:
-        """The lab's devices: calibration checked from file, M2 through the live loop on the Polaris, M1 over FRI.
+        """The lab's devices: calibration checked from file, M2 through the AR stage on the Polaris, M1 over FRI.
 
         Learning and reproduction are the same computations as for simulated participants (on the
         recorded demos; the reproduction runs in simulation, the robot is only moved by "send to robot").

@@ -281,7 +281,7 @@ class M2CapiSession:
             The simulator or the tracker connection failed; rows written before the failure are kept
             (``clean_stop: false``) and the next call starts a fresh simulator.
         StudyError
-            The calibration lacks a section the live loop needs.
+            The calibration lacks a section the AR stage needs.
         """
         calibration_path = Path(calibration_path)
         with self._lock:
@@ -305,7 +305,7 @@ class M2CapiSession:
                 raise
             t = self.protocol.tracker
             clock = self.clock.value
-            how = "wall clock, the live loop in its own process" if self.clock is Clock.WALL else "lock-step clock"
+            how = "wall clock, the recording pipeline in its own process" if self.clock is Clock.WALL else "lock-step clock"
             side_meta = {
                 "source_device": f"{self.config.describe()}, CAPI simulator ({how}, one demonstration per TSTART)",
                 "synthetic": True,

@@ -15,13 +15,13 @@ answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudon
 session continues with the same simulated person.  The demonstrations:
 
 * M2 (tracked probe), by default (``demo_source="devices"``): over the real tracker path
-  (:class:`study.ar.simulated_session.M2CapiSession`): the CAPI simulator process on its lock-step
+  (:class:`study.sim.capi_session.M2CapiSession`): the CAPI simulator process on its lock-step
   clock tracing the participant's demonstration from the recording's ``TSTART``, read by the Polaris
-  driver on the unmodified NDI client, through the AR live loop (tip by eq. (1) through the session's
-  calibration, the RCM-constrained configuration and its feasibility, the OpenIGTLink stream) into
-  the M2 recorder; one simulator process and connection serve the whole study.  With
-  ``demo_source="model"`` the same model poses fed straight into the live loop's per-frame path
-  (:func:`study.ar.live.replay_demo`), without the CAPI link;
+  driver on the unmodified NDI client, through the recording pipeline with the AR stage (tip by
+  eq. (1) through the session's calibration, the RCM-constrained configuration and its feasibility,
+  the OpenIGTLink stream); one simulator process and connection serve the whole study.  With
+  ``demo_source="model"`` the same model poses as a replay source through the same pipeline and
+  stage (:meth:`SimulatedStudy._record_model`), without the CAPI link;
 * M1 (hand-guided robot), by default (``demo_source="devices"``): the virtual KRC over FRI on loopback in
   lock-step (its simulated clock: the same packets and handshake as a lab session, faster than real
   time), recorded by the FRI recorder (:func:`study.sim.krc.process.simulated_robot_demo`): each
@@ -39,8 +39,8 @@ Sidecars name the path each recording took in ``source_device``.
 
 Everything written is marked synthetic.  With ``time_scale`` the model's samples are written at the
 pace of a real recording (``1.0``) or that many times faster, and the stop event is honoured
-mid-demo, like a device recorder (M2 then takes the model path too, with the same eq. (1) mapping
-but without the live loop's columns); without it, a demonstration is written as fast as it goes.
+mid-demo, like a device recorder (M2 then takes the model path too, paced on the wall clock, through
+the same AR stage); without it, a demonstration is written as fast as it goes.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ class SimulatedStudy:
     demo_source : {"devices", "model"}
         ``devices``: M1 over FRI from the virtual KRC (lock-step unless ``device_clock=Clock.WALL``) and M2
         over CAPI from the tracker simulator (lock-step); ``model``: both from the participant model
-        directly, no device protocol (M2 still through the AR live loop's per-frame path).
+        directly, no device protocol (M2 still through the AR stage).
     device_clock : Clock
         The simulated devices' clock: ``LOCKSTEP`` (default), or ``WALL`` to record M1 over FRI in real
         time at the protocol's cycle (about 25 s per demo), one KRC process each.
@@ -295,9 +295,10 @@ class SimulatedStudy:
 
         M1: over FRI from the virtual KRC (lock-step, or real time with ``device_clock=Clock.WALL``), or
         with ``demo_source="model"`` or a ``time_scale`` the model with the arm's response.  M2 (unpaced,
-        with a complete calibration): through the AR live loop (:func:`study.ar.live.replay_demo`),
-        every frame solved under the RCM and recorded with the loop's joint and feasibility
-        columns.  Otherwise the model's samples through eq. (1).
+        with a complete calibration): over CAPI from the tracker simulator through the recording
+        pipeline with the AR stage, every frame solved under the RCM and recorded with its joint and
+        feasibility columns; with ``demo_source="model"`` the model's samples through the same stage
+        (or eq. (1) alone without the headset registration).
         """
         pid = request.participant.participant_id
         modality = request.modality
@@ -322,8 +323,8 @@ class SimulatedStudy:
         self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator
     ) -> Mapping[str, Any]:
         """M2 over the real tracker path: CAPI simulator process (lock-step clock) -> the Polaris
-        driver on the unmodified NDI client -> the AR live loop (eq. (1), RCM solve, OpenIGTLink)
-        -> the M2 recorder.  One simulator process and tracker connection serve the whole study."""
+        driver on the unmodified NDI client -> the recording pipeline with the AR stage (eq. (1), RCM
+        solve, OpenIGTLink).  One simulator process and tracker connection serve the whole study."""
         from study.sim.capi_session import M2CapiSession
 
         with self._krc_lock:

@@ -15,7 +15,7 @@ from study.errors import DeviceError
 
 
 def frame_bytes(frame_id: int, pad: int = 0) -> bytes:
-    """A frame as the live loop sends it: TRANSFORM(s) and a STRING, message id = frame number."""
+    """A frame as the AR stage sends it: TRANSFORM(s) and a STRING, message id = frame number."""
     msgs = []
     for k in range(1 + pad):
         t = pyigtl.TransformMessage(np.eye(4), device_name=f"RobotA{k % 7 + 1}")

@@ -67,7 +67,7 @@ def test_m2_demo_through_the_live_loop(qtbot, tmp_path, short_protocol):
     assert (
         table.clean_stop and "CAPI over serial" in table.meta["source_device"]
     )  # the real driver on the simulator's pty
-    assert "live loop in its own process" in table.meta["source_device"] and table.meta["capture"].startswith(
+    assert "recording pipeline in its own process" in table.meta["source_device"] and table.meta["capture"].startswith(
         "own process"
     )
     assert table.meta["rate_hz"] == short_protocol.tracker.rate_hz

@@ -1,7 +1,7 @@
 """The Demonstration page: the current modality and repetition, start/stop/discard, the live tool tip over the contour.
 
 The live view follows the growing ``demo-<k>.tsv`` (:class:`~study.console.tail.DemoTail`); in M2 the
-RCM verdict comes from the live loop (the rig's recorder), in M1 the joints from the recorder's
+RCM verdict comes from the AR stage (the rig's recorder), in M1 the joints from the recorder's
 joint columns.
 """
 
