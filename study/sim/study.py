@@ -404,7 +404,7 @@ class SimulatedStudy:
                     traits, 0.0, "tool tip by forward kinematics of the joints the virtual KRC measured"
                 ),
                 "model": "study.sim.krc (virtual KRC, admittance arm guided by study.sim.participant)",
-                "fri_clock": "lockstep" if lockstep else "realtime",
+                "fri_clock": "lockstep" if lockstep else "wall",
                 "fri_cycle_ms": cycle_ms,
                 "protocol_fri_cycle_ms": float(self.protocol.robot.fri_cycle_ms),
             },
@@ -437,7 +437,7 @@ class SimulatedStudy:
         )
         return {
             "fri_cycle_ms": cycle_ms,
-            "fri_clock": "lockstep" if lockstep else "realtime",
+            "fri_clock": "lockstep" if lockstep else "wall",
             "duration_s": summary.duration_s,
             "stopped_early": not summary.clean_stop or summary.stop_reason == "stopped by the operator",
             "krc_answer_rate": report.get("answer_rate") if isinstance(report, dict) else None,
