@@ -204,14 +204,7 @@ def _record_tracker(args: argparse.Namespace) -> int:
         rate_hz=rate,
         on_read=outlet.push if outlet is not None else None,
     )
-    try:
-        result = pipeline.record(args.out, meta, stop_event=stop, duration_s=args.seconds)
-    except KeyboardInterrupt:
-        stop.set()
-        result = pipeline.close_recording(reason="stopped (interrupted by the operator)")
-        pipeline.stop()
-        if result is None:
-            raise
+    result = pipeline.record(args.out, meta, stop_event=stop, duration_s=args.seconds)  # Ctrl-C stops it cleanly
     latency = result.sidecar.get("receive_to_disk_ms") or {}
     p50, p99 = (float("nan") if latency.get(k) is None else float(latency[k]) for k in ("p50", "p99"))
     print(

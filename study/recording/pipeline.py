@@ -658,13 +658,17 @@ class Pipeline:
         if on_started is not None:
             on_started()
         reason = "stopped by the operator"
-        while stop_event is None or not stop_event.is_set():
-            if self.wait(0.05):
-                reason = f"stopped: {self._exhausted}" if self._exhausted is not None else "stopped: the source ended"
-                break
-            if rec.complete.is_set():
-                reason = "stopped: end of the demonstration"
-                break
+        try:
+            while stop_event is None or not stop_event.is_set():
+                if self.wait(0.05):
+                    ended = self._exhausted
+                    reason = f"stopped: {ended}" if ended is not None else "stopped: the source ended"
+                    break
+                if rec.complete.is_set():
+                    reason = "stopped: end of the demonstration"
+                    break
+        except KeyboardInterrupt:  # Ctrl-C at the command line is the operator's stop
+            reason = "stopped (interrupted by the operator)"
         if not streaming:
             self._stop_threads()  # every frame already queued is written first
         error = self.error
