@@ -234,3 +234,25 @@ def test_offline_synthesis_matches_the_live_rows(simulator, roms, tmp_path):
     np.testing.assert_allclose(offline.data[:, cols], live.data[:, cols], atol=0.01)
     demo = truth.demo_frames(1)
     assert len(demo) > 5 * RATE and demo.start == config.first_frame + round(config.rest_s * RATE)
+
+
+def test_ctrl_c_of_the_recorder_ends_the_recording_cleanly(simulator, tmp_path):
+    sim = simulator(ScenarioConfig(model="vicra", rate_hz=RATE))
+    out = tmp_path / "demo-1.tsv"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    args = ["--host", "127.0.0.1", "--port", str(sim.port), "--rate", str(RATE), "--out", str(out), "--no-calibration"]
+    proc = subprocess.Popen([sys.executable, "-m", "study", "record", "tracker", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and (not out.exists() or out.read_text().count("\n") < 11):
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    demo = read_demo(out, strict=True)
+    assert demo.meta["clean_stop"] is True and demo.meta["stop_reason"] == "stopped (interrupted by the operator)"
+    assert len(demo.data) == demo.meta["n_rows"] >= 10
