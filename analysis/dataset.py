@@ -179,7 +179,8 @@ def find_data_root(path: str | Path) -> Path:
     if (path / "participants").is_dir() and looks_like_root(path / "participants"):
         return path / "participants"
     raise StudyError(
-        f"{path}: no participants.tsv and no sub-* folders here or in {path / 'participants'}; is this a study data root?"
+        f"{path}: no participants.tsv and no sub-* folders here or "
+        f"in {path / 'participants'}; is this a study data root?"
     )
 
 
@@ -304,7 +305,8 @@ def load_study(root: str | Path) -> StudyData:
     pair = data.comparison
     if pair is None:
         data.notes.append(
-            f"modalities found: {', '.join(data.modalities) or 'none'}; two are needed for the comparison, so no tests were run"
+            f"modalities found: {', '.join(data.modalities) or 'none'}; "
+            "two are needed for the comparison, so no tests were run"
         )
     else:
         have = {(d.participant_id, d.modality) for d in data.demos}
@@ -313,7 +315,8 @@ def load_study(root: str | Path) -> StudyData:
             if lacking and len(lacking) < 2:
                 data.skip(
                     f"{pid}/",
-                    f"no usable demonstration in {', '.join(lacking)}: left out of the paired (signed-rank) tests of the demonstration metrics, kept in the rank-sum tests and the mixed model",
+                    f"no usable demonstration in {', '.join(lacking)}: left out of the paired (signed-rank) "
+                    "tests of the demonstration metrics, kept in the rank-sum tests and the mixed model",
                 )
             elif lacking:
                 data.skip(f"{pid}/", "no usable demonstration in any modality")
@@ -371,7 +374,9 @@ def _load_demo(data: StudyData, pid: str, modality: str, k: int, path: Path) -> 
     if side is not None and not side.clean_stop:
         data.skip(
             path,
-            f"recording was cut (sidecar clean_stop false, stop_reason {side.stop_reason if side.stop_reason is not None else 'none'!r}); rows kept on disk, not analysed as a complete demonstration",
+            "recording was cut (sidecar clean_stop false, stop_reason "
+            f"{side.stop_reason if side.stop_reason is not None else 'none'!r}); "
+            "rows kept on disk, not analysed as a complete demonstration",
         )
         return
     if len(table.data) == 0:
@@ -384,7 +389,8 @@ def _load_demo(data: StudyData, pid: str, modality: str, k: int, path: Path) -> 
         return
     if side is not None and side.frame == "tracker":
         data.notes.append(
-            f"{data.rel(path)}: positions in the tracker frame; L_tra, T_tot and V_avg do not depend on the frame (rigid motion)"
+            f"{data.rel(path)}: positions in the tracker frame; L_tra, "
+            "T_tot and V_avg do not depend on the frame (rigid motion)"
         )
     data.demos.append(
         DemoRecord(
@@ -420,7 +426,8 @@ def _load_tlx(data: StudyData, pid: str, modality: str, path: Path) -> None:
         stored = _stored_score(record, key)
         if stored is not None and math.isfinite(ours) and abs(stored - ours) > _SCORE_TOL:
             data.notes.append(
-                f"{data.rel(path)}: stored {key} score {record[key]} differs from the one recomputed from the answers ({ours:.3f}); the recomputed score is used"
+                f"{data.rel(path)}: stored {key} score {record[key]} differs from the one "
+                f"recomputed from the answers ({ours:.3f}); the recomputed score is used"
             )
     data.tlx[(pid, modality)] = TlxRecord(pid, modality, ratings, weights, raw, weighted, adjusted, synthetic)
 

@@ -352,7 +352,8 @@ def figure_fig9(res: Results) -> Figure | None:
         _stars(ax, _p_of(res, metric), "signed-rank")
         ax.set_title(title, fontsize=9)
     fig.suptitle(
-        "Per-participant values (demonstration metrics: median of each participant's demos). * p<0.05, ** p<0.01, *** p<0.001, signed-rank",
+        "Per-participant values (demonstration metrics: median of each "
+        "participant's demos). * p<0.05, ** p<0.01, *** p<0.001, signed-rank",
         fontsize=9,
     )
     return fig

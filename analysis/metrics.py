@@ -119,7 +119,8 @@ def trajectory_length(points_mm: np.ndarray, valid: np.ndarray | None = None) ->
     seg_ok = valid_segments(len(p), valid, p)
     if _valid_mask(len(p), valid, p).sum() < 2:
         raise ValueError(
-            f"trajectory_length: needs at least 2 valid samples, got {int(_valid_mask(len(p), valid, p).sum())} of {len(p)}"
+            "trajectory_length: needs at least 2 valid samples, got "
+            f"{int(_valid_mask(len(p), valid, p).sum())} of {len(p)}"
         )
     d = np.linalg.norm(np.diff(p, axis=0), axis=1)
     return float(np.sum(d[seg_ok]))

@@ -79,7 +79,10 @@ def _mean_sd(row: dict[str, Any], mod: str) -> str:
 
 
 def _tests(rs: dict[str, Any], sr: dict[str, Any]) -> str:
-    return f"rank-sum p = {_p(rs.get('p_value', math.nan))}; signed-rank p = {_p(sr.get('p_value', math.nan))} (n = {sr.get('n', 0)} pairs)"
+    return (
+        f"rank-sum p = {_p(rs.get('p_value', math.nan))}; signed-rank p = "
+        f"{_p(sr.get('p_value', math.nan))} (n = {sr.get('n', 0)} pairs)"
+    )
 
 
 def paper_comparison(res: Results) -> list[ComparisonRow]:
@@ -92,12 +95,14 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     ages = np.array([p.age for p in parts if p.age is not None], dtype=float)
     sexes = {s: sum(p.sex == s for p in parts) for s in ("m", "f", "x")}
     age = (
-        f", age {ages.min():.0f}-{ages.max():.0f} (mean {ages.mean():.1f}, sd {np.std(ages, ddof=1) if len(ages) > 1 else math.nan:.2f})"
+        f", age {ages.min():.0f}-{ages.max():.0f} (mean {ages.mean():.1f}, "
+        f"sd {np.std(ages, ddof=1) if len(ages) > 1 else math.nan:.2f})"
         if len(ages)
         else ""
     )
     ours["participants"] = (
-        f"{len(data.participants)} ({sexes['m']} m, {sexes['f']} f{', ' + str(sexes['x']) + ' x' if sexes['x'] else ''}){age}"
+        f"{len(data.participants)} ({sexes['m']} m, {sexes['f']} "
+        f"f{', ' + str(sexes['x']) + ' x' if sexes['x'] else ''}){age}"
     )
     orders = sorted({",".join(p.modality_order) for p in parts})
     ours["design"] = f"modalities {', '.join(data.modalities) or 'none'}; orders {'; '.join(orders) or 'n/a'}"
@@ -116,17 +121,21 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     cal = res.calibration
     if len(cal):
         ours["pivot"] = (
-            f"maximum error median {_fmt(np.nanmedian(cal['pivot_max_mm']), 3)} mm (worst {_fmt(np.nanmax(cal['pivot_max_mm']), 3)} mm) over {len(cal)} participants"
+            f"maximum error median {_fmt(np.nanmedian(cal['pivot_max_mm']), 3)} mm (worst "
+            f"{_fmt(np.nanmax(cal['pivot_max_mm']), 3)} mm) over {len(cal)} participants"
             if np.isfinite(cal["pivot_max_mm"]).any()
             else "no pivot section"
         )
         ours["hand_eye"] = (
-            f"{_fmt(np.nanmedian(cal['hand_eye_n_poses']), 0)} configurations, method {', '.join(sorted(set(cal['method']) - {''})) or 'n/a'}"
+            f"{_fmt(np.nanmedian(cal['hand_eye_n_poses']), 0)} configurations, "
+            f"method {', '.join(sorted(set(cal['method']) - {''})) or 'n/a'}"
             if np.isfinite(cal["hand_eye_n_poses"]).any()
             else "no hand-eye section"
         )
         ours["validation"] = (
-            f"median {_fmt(np.nanmedian(cal['validation_median_mm']))} +- {_fmt(np.nanmedian(cal['validation_sd_mm']))} mm at {_fmt(np.nanmedian(cal['validation_n']), 0)} positions (median over participants)"
+            f"median {_fmt(np.nanmedian(cal['validation_median_mm']))} +- "
+            f"{_fmt(np.nanmedian(cal['validation_sd_mm']))} mm at "
+            f"{_fmt(np.nanmedian(cal['validation_n']), 0)} positions (median over participants)"
             if np.isfinite(cal["validation_median_mm"]).any()
             else "no validation figures"
         )
@@ -143,8 +152,9 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     if len(rep):
         targets = ", ".join(sorted(set(rep["target"])))
         ours["reproduction"] = (
-            f"{_g(rep['e_tra_max_mm'].max())} mm, {_g(rep['e_rcm_max_mm'].max())} mm (worst of {len(rep)} run{'s' if len(rep) != 1 else ''}, "
-            f"target {targets}; median of the maxima {_g(rep['e_tra_max_mm'].median())}, {_g(rep['e_rcm_max_mm'].median())} mm)"
+            f"{_g(rep['e_tra_max_mm'].max())} mm, {_g(rep['e_rcm_max_mm'].max())} mm (worst of "
+            f"{len(rep)} run{'s' if len(rep) != 1 else ''}, target {targets}; median of the "
+            f"maxima {_g(rep['e_tra_max_mm'].median())}, {_g(rep['e_rcm_max_mm'].median())} mm)"
         )
     else:
         ours["reproduction"] = "no reproduction runs in the data"
@@ -153,13 +163,15 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     )
     rs, sr = _stat(res, total, "rank_sum"), _stat(res, total, "signed_rank")
     ours["tlx_total"] = (
-        f"{'weighted' if total == 'tlx_weighted' else 'raw'} TLX: {_mean_sd(rs, a)}, {_mean_sd(rs, b)}; {_tests(rs, sr)}"
+        f"{'weighted' if total == 'tlx_weighted' else 'raw'} TLX: "
+        f"{_mean_sd(rs, a)}, {_mean_sd(rs, b)}; {_tests(rs, sr)}"
         if rs.get("n")
         else "no tlx.json in the data"
     )
     rs, sr = _stat(res, "PD", "rank_sum"), _stat(res, "PD", "signed_rank")
     ours["tlx_pd"] = (
-        f"{res.subscale_scale}: {_mean_sd(rs, a)}, {_mean_sd(rs, b)}; {_tests(rs, sr)}, Holm {_p(sr.get('p_holm', math.nan))}"
+        f"{res.subscale_scale}: {_mean_sd(rs, a)}, {_mean_sd(rs, b)}; "
+        f"{_tests(rs, sr)}, Holm {_p(sr.get('p_holm', math.nan))}"
         if rs.get("n")
         else "no tlx.json in the data"
     )
@@ -167,7 +179,8 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
     if rs.get("n"):
         diff = rs.get(f"mean_{b}", math.nan) - rs.get(f"mean_{a}", math.nan)
         ours["tlx_md"] = (
-            f"{b} {'higher' if diff > 0 else 'lower'} than {a} by {_fmt(abs(diff))}; signed-rank p = {_p(sr.get('p_value', math.nan))} ({significance_stars(sr.get('p_value', math.nan))})"
+            f"{b} {'higher' if diff > 0 else 'lower'} than {a} by {_fmt(abs(diff))}; signed-rank p = "
+            f"{_p(sr.get('p_value', math.nan))} ({significance_stars(sr.get('p_value', math.nan))})"
         )
     else:
         ours["tlx_md"] = "no tlx.json in the data"

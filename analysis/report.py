@@ -139,14 +139,19 @@ the median of their demonstrations in each modality; TLX scores are one question
 <li><b>Primary test</b> (within-subject design): Wilcoxon signed-rank on the per-participant pairs
 (<code>scipy.stats.wilcoxon</code>, default arguments). <b>The paper's test</b>, reported for comparison:
 Wilcoxon rank-sum, two-sided (<code>scipy.stats.mannwhitneyu</code>, method auto), which ignores the pairing.
-The rank-sum over pooled demonstrations is in <code>stats_detail.csv</code> only: demonstrations of one person are not independent.</li>
-<li><b>Effect sizes</b>: rank-biserial correlations (matched-pairs for the signed-rank test), positive when {a} &gt; {b},
-with percentile-bootstrap 95 % CIs ({res.n_boot} resamples, seed {res.seed}; participants resampled for the paired test).</li>
+The rank-sum over pooled demonstrations is in <code>stats_detail.csv</code> only: \
+demonstrations of one person are not independent.</li>
+<li><b>Effect sizes</b>: rank-biserial correlations (matched-pairs for the signed-rank test), \
+positive when {a} &gt; {b},
+with percentile-bootstrap 95 % CIs ({res.n_boot} resamples, seed {res.seed}; \
+participants resampled for the paired test).</li>
 <li><b>Multiple comparisons</b>: Holm within families, per test: the three demonstration metrics; the two TLX totals;
 the six TLX subscales. <code>p_holm</code> is the corrected p-value.</li>
 <li><b>NASA-TLX scaling</b>: raw TLX = mean of the six ratings (0-100); weighted TLX = &Sigma; w&middot;r / 15 (0-100).
-Subscales are compared as <b>{res.subscale_scale}</b>; the paper's subscale values (7.30, 4.37) are on the weighted adjusted scale.</li>
-<li><b>Learning effects</b>: linear mixed model over all demonstrations (metric ~ modality + repetition, random intercept per participant).</li>
+Subscales are compared as <b>{res.subscale_scale}</b>; \
+the paper's subscale values (7.30, 4.37) are on the weighted adjusted scale.</li>
+<li><b>Learning effects</b>: linear mixed model over all demonstrations \
+(metric ~ modality + repetition, random intercept per participant).</li>
 </ul>"""
 
 
@@ -154,9 +159,8 @@ def _banner(data: StudyData) -> str:
     if not data.synthetic:
         return ""
     return (
-        '<div class="banner">SYNTHETIC DATA: these results come from simulated participants and devices, not from people.'
-        + _list(data.synthetic_reasons, "")
-        + "</div>"
+        '<div class="banner">SYNTHETIC DATA: these results come from simulated participants and devices, '
+        "not from people." + _list(data.synthetic_reasons, "") + "</div>"
     )
 
 
@@ -181,7 +185,8 @@ def _figures_html(fig_files: list[tuple[str, str, dict[str, Path]]], missing: li
     for name, caption, paths in fig_files:
         b64 = base64.b64encode(paths["png"].read_bytes()).decode("ascii")
         out.append(
-            f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{b64}"><figcaption>{html.escape(caption)} '
+            f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{b64}">'
+            f"<figcaption>{html.escape(caption)} "
             f"(<code>{paths['png'].name}</code>, <code>{paths['svg'].name}</code>)</figcaption></figure>"
         )
     if missing:
@@ -198,7 +203,8 @@ def _rate_notes(res: Results) -> list[str]:
     if len(flat) > 1:
         desc = "; ".join(f"{m} at {', '.join(f'{r:g}' for r in rs)} Hz" for m, rs in rates.items())
         return [
-            f"sampling rates differ ({desc}): L_tra (eq. (16)) sums every sample-to-sample step, so measurement noise adds more length at a higher rate; compare L_tra and V_avg across modalities with this in mind"
+            f"sampling rates differ ({desc}): L_tra (eq. (16)) sums every sample-to-sample step, so measurement "
+            "noise adds more length at a higher rate; compare L_tra and V_avg across modalities with this in mind"
         ]
     return []
 
@@ -298,7 +304,8 @@ def _write_pdf(path: Path, res: Results, figs: list[Figure]) -> None:
         ]
         for r in res.stats.itertuples():
             text.append(
-                f"{r.metric:14s} {r.test:12s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  r={r.effect_size:.2f} [{r.ci_low:.2f}, {r.ci_high:.2f}]"
+                f"{r.metric:14s} {r.test:12s} n={r.n:<4d} p={r.p_value:.3g}  "
+                f"p_holm={r.p_holm:.3g}  r={r.effect_size:.2f} [{r.ci_low:.2f}, {r.ci_high:.2f}]"
             )
         text += ["", "The paper beside ours:"]
         for row in paper_comparison(res):

@@ -35,7 +35,10 @@ def main(quick: bool = False) -> None:
         "Eye-to-hand: tracker2base error vs ground truth (50 poses; median / max over "
         f"{len(seeds)} seeds; OpenCV methods as OpenCV computes them, ours = 'refined')"
     )
-    header = f"{'noise mm':>8} {'occl.':>5} {'method':>11} {'rot med deg':>11} {'rot max deg':>11} {'trans med mm':>12} {'trans max mm':>12} {'ms/solve':>9}"
+    header = (
+        f"{'noise mm':>8} {'occl.':>5} {'method':>11} {'rot med deg':>11} "
+        f"{'rot max deg':>11} {'trans med mm':>12} {'trans max mm':>12} {'ms/solve':>9}"
+    )
     print(header)
     print("-" * len(header))
     for noise, occluded in scenarios:
@@ -75,7 +78,8 @@ def main(quick: bool = False) -> None:
             errs.append(np.linalg.norm(r.tip_in_tool - rig.tip_in_stylus_mm))
             rms.append(r.rms_mm)
         print(
-            f"{noise:8.2f} {np.median(errs):10.3f} {np.max(errs):10.3f} {np.median(rms):10.3f} {1000 * np.mean(times):9.2f}"
+            f"{noise:8.2f} {np.median(errs):10.3f} {np.max(errs):10.3f} "
+            f"{np.median(rms):10.3f} {1000 * np.mean(times):9.2f}"
         )
 
 

@@ -5,9 +5,10 @@ recording a kinesthetic demonstration, over 60 s; the same at 2 ms with the AR s
 to the headset, 60 Hz) running during the recording.  The AR stream runs as its own process (as
 ``study ar-stream`` does) and, for comparison, as threads inside the recording process, where it
 shares the GIL with the FRI loop.  Each run is shown with normal scheduling and with both FRI loops
-under ``SCHED_FIFO``.  The figures are the virtual KRC's own (``study.sim.krc.stats``): a cycle is answered in time if the command echoing its measurement arrived
-before the next measurement left; latency is measurement sent -> command received; jitter is the
-max - min latency over the KRC's 100-cycle window (median and worst window reported).
+under ``SCHED_FIFO``.  The figures are the virtual KRC's own (``study.sim.krc.stats``): a cycle is
+answered in time if the command echoing its measurement arrived before the next measurement left;
+latency is measurement sent -> command received; jitter is the max - min latency over the KRC's
+100-cycle window (median and worst window reported).
 
 There is no other FRI 1.x implementation in Python to race, so the peer comparison is for the codec:
 our ``struct`` pack/unpack against numpy structured dtypes laid out from the same offset table.
@@ -278,21 +279,27 @@ def main(quick: bool = False) -> None:
         ("1 ms, DemoWriter inline (ablation), SCHED_FIFO", dict(cycle_ms=1.0, inline_writer=True, realtime=True)),
     ]
     print(f"FRI link on loopback, {seconds:g} s per run, figures from the virtual KRC's statistics")
-    head = f"{'run':<49} {'run s':>6} {'cycles':>7} {'answered':>9} {'miss':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} {'minQ CMD':>9} {'target':>7}"
+    head = (
+        f"{'run':<49} {'run s':>6} {'cycles':>7} {'answered':>9} {'miss':>6} {'p50 ms':>7} "
+        f"{'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} {'minQ CMD':>9} {'target':>7}"
+    )
     print(head)
     for name, kw in runs:
         r = run_link(seconds=seconds, **kw)
         ok = r["answer_rate"] >= TARGET_ANSWER_RATE
         print(
-            f"{name:<49} {r['n_cycles'] * kw['cycle_ms'] / 1000:6.1f} {r['n_cycles']:7d} {100 * r['answer_rate']:8.3f}% {r['miss_counter']:6d} {r['latency_ms_p50']:7.3f} "
-            f"{r['latency_ms_p99']:7.3f} {r['latency_ms_max']:7.2f} {r.get('jitter_ms_window_median', float('nan')):8.3f} "
-            f"{r.get('jitter_ms_window_max', float('nan')):8.3f} {str(r['min_quality_in_cmd']):>9} {'met' if ok else 'MISSED':>7}"
+            f"{name:<49} {r['n_cycles'] * kw['cycle_ms'] / 1000:6.1f} {r['n_cycles']:7d} "
+            f"{100 * r['answer_rate']:8.3f}% {r['miss_counter']:6d} {r['latency_ms_p50']:7.3f} "
+            f"{r['latency_ms_p99']:7.3f} {r['latency_ms_max']:7.2f} "
+            f"{r.get('jitter_ms_window_median', float('nan')):8.3f} {r.get('jitter_ms_window_max', float('nan')):8.3f} "
+            f"{str(r['min_quality_in_cmd']):>9} {'met' if ok else 'MISSED':>7}"
         )
         if r["stop_reason"] not in ("stopped", "n/a (ablation)"):
             print(f"    recording ended early: {r['stop_reason']}")
         sys.stdout.flush()
     print(
-        f"\ntarget: >= {100 * TARGET_ANSWER_RATE:.1f} % of cycles answered in time (loopback, this machine's load included)"
+        f"\ntarget: >= {100 * TARGET_ANSWER_RATE:.1f} % of cycles "
+        "answered in time (loopback, this machine's load included)"
     )
 
 

@@ -31,7 +31,8 @@ def write_tree(root: Path, n_participants: int, seed: int = 0) -> int:
     root.mkdir(parents=True)
     header = "participant_id\tage\tsex\thandedness\tconsent\tmodality_order\tsynthetic\tenrolled_utc\n"
     rows = [
-        f"sub-{i:04d}\t{rng.integers(20, 40)}\tm\tright\tyes\t{'M1,M2' if i % 2 else 'M2,M1'}\tyes\t2026-01-01T00:00:00+00:00\n"
+        f"sub-{i:04d}\t{rng.integers(20, 40)}\tm\tright\tyes\t{'M1,M2' if i % 2 else 'M2,M1'}\tyes\t"
+        "2026-01-01T00:00:00+00:00\n"
         for i in range(1, n_participants + 1)
     ]
     (root / "participants.tsv").write_text(header + "".join(rows), encoding="utf-8")
@@ -105,10 +106,12 @@ def main(quick: bool = False) -> None:
 
     sizes = (10, 30, 100) if quick else (10, 100, 1000)
     print(
-        f"study report: {N_DEMOS} demos x 2 modalities x {N_SAMPLES} samples per participant, bootstrap 2000; seconds (best of 3 up to 100 participants)"
+        f"study report: {N_DEMOS} demos x 2 modalities x {N_SAMPLES} samples per "
+        "participant, bootstrap 2000; seconds (best of 3 up to 100 participants)"
     )
     print(
-        f"{'participants':>12} {'demos':>6} {'read+metrics':>13} {'pandas peer':>12} {'statistics':>11} {'full report':>12} {'ms/participant':>15}"
+        f"{'participants':>12} {'demos':>6} {'read+metrics':>13} {'pandas peer':>12} "
+        f"{'statistics':>11} {'full report':>12} {'ms/participant':>15}"
     )
     per = []
     with tempfile.TemporaryDirectory(prefix="bench-report-") as tmp:
@@ -133,13 +136,15 @@ def main(quick: bool = False) -> None:
                 t_full = min(t_full, time.perf_counter() - t0)
             per.append(t_full / n)
             print(
-                f"{n:>12d} {n_demos:>6d} {t_load:>13.2f} {t_peer:>12.2f} {t_stats:>11.2f} {t_full:>12.2f} {1000 * t_full / n:>15.1f}"
+                f"{n:>12d} {n_demos:>6d} {t_load:>13.2f} {t_peer:>12.2f} "
+                f"{t_stats:>11.2f} {t_full:>12.2f} {1000 * t_full / n:>15.1f}"
             )
     totals = [p * s for p, s in zip(per, sizes)]
     for (n0, t0_), (n1, t1_) in zip(zip(sizes, totals), zip(sizes[1:], totals[1:])):
         print(f"marginal cost {n0} -> {n1} participants: {1000 * (t1_ - t0_) / (n1 - n0):.1f} ms per participant")
     print(
-        "linear growth shows as a steady marginal cost; the fixed cost (figures, HTML, model set-up) dominates small studies"
+        "linear growth shows as a steady marginal cost; the fixed "
+        "cost (figures, HTML, model set-up) dominates small studies"
     )
 
 

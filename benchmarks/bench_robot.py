@@ -204,10 +204,12 @@ def bench_reproduction(proto, robot: LWR4, quick: bool) -> tuple[list[tuple[str,
             ok &= run.max_velocity_ratio(robot) <= 1.0 and not run.limit_events
             rows.append(
                 (
-                    f"contour {proto.contour.length_mm():.0f} mm at {speed:g} mm/s mean, {secondary} ({len(run.t_s)} steps)",
+                    f"contour {proto.contour.length_mm():.0f} mm at "
+                    f"{speed:g} mm/s mean, {secondary} ({len(run.t_s)} steps)",
                     f"e_tra max {run.e_tra_max_mm:.2e} mm, e_rcm max {run.e_rcm_max_mm:.2e} mm",
-                    f"peak qd {100 * run.max_velocity_ratio(robot):.0f} % of limit, limits hit {len(run.limit_events)}; "
-                    f"{wall / len(run.t_s) * 1e6:.0f} us/step; {'PASS' if ok else ('(paper form, for comparison)' if secondary == 'paper' else 'FAIL')}",
+                    f"peak qd {100 * run.max_velocity_ratio(robot):.0f} % of limit, limits hit "
+                    f"{len(run.limit_events)}; {wall / len(run.t_s) * 1e6:.0f} us/step; "
+                    f"{'PASS' if ok else ('(paper form, for comparison)' if secondary == 'paper' else 'FAIL')}",
                 )
             )
             if speed == 10.0 and secondary == "priority":
@@ -249,7 +251,8 @@ def bench_replay(proto, run, tmp: Path) -> list[tuple[str, str, str]]:
         (
             f"replay check every 10 ms ({rep.n_checked} samples of a {rep.duration_s:.1f} s run)",
             f"{cpu_factor:.0f}x real time (CPU), {rep.realtime_factor:.0f}x (wall)",
-            f">= {REALTIME_TARGET:.0f}x: {'PASS' if cpu_factor >= REALTIME_TARGET else 'FAIL'}; {'ok' if rep.ok else 'PROBLEMS'}, FK dev {rep.fk_max_deviation_mm:.1e} mm",
+            f">= {REALTIME_TARGET:.0f}x: {'PASS' if cpu_factor >= REALTIME_TARGET else 'FAIL'}; "
+            f"{'ok' if rep.ok else 'PROBLEMS'}, FK dev {rep.fk_max_deviation_mm:.1e} mm",
         ),
         (
             f"replay check every 1 ms ({rep1.n_checked} samples)",

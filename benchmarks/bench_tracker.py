@@ -262,7 +262,10 @@ def main(quick: bool = False) -> None:
         quiet = _in_process(short, Path(tmp), load=False)
         peer = _peer(short, Path(tmp))
     print(f"Polaris capture at {RATE_HZ:g} Hz on loopback, console load running (quick={quick})")
-    header = f"{'recorder':<50} {'s':>5} {'rows':>6} {'lost':>5} {'disk p50':>9} {'disk p99':>9} {'disk max':>9} {'recv p99':>9}"
+    header = (
+        f"{'recorder':<50} {'s':>5} {'rows':>6} {'lost':>5} "
+        f"{'disk p50':>9} {'disk p99':>9} {'disk max':>9} {'recv p99':>9}"
+    )
     print(header)
     print("-" * len(header))
     fifo = "SCHED_FIFO" if ours["fifo"] else "FIFO refused: normal"
@@ -284,7 +287,8 @@ def main(quick: bool = False) -> None:
     )
     verdict = "met" if ours["lost"] == 0 else "NOT met"
     print(
-        f"target: zero frames lost over {seconds:.0f} s as the console runs it -> {verdict} ({ours['lost']} lost of {ours['expected']})"
+        f"target: zero frames lost over {seconds:.0f} s as the console "
+        f"runs it -> {verdict} ({ours['lost']} lost of {ours['expected']})"
     )
     for what, r in (("own process, real-time", ours), ("own process, normal scheduling", normal)):
         if r["gaps"]:
@@ -292,7 +296,8 @@ def main(quick: bool = False) -> None:
             print(f"frames lost ({what}): {where}{' ...' if len(r['gaps']) > 20 else ''}")
     load1, _, _ = os.getloadavg()
     print(
-        f"machine load average during the run: {load1:.1f} on {os.cpu_count()} CPUs (other processes compete for the cores)"
+        f"machine load average during the run: {load1:.1f} on "
+        f"{os.cpu_count()} CPUs (other processes compete for the cores)"
     )
 
 

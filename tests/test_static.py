@@ -1,7 +1,9 @@
-"""Static checks: mypy passes on the core packages, with the configuration in pyproject.toml.
+"""Static checks: mypy passes on the core packages and ruff on the whole tree, with the configuration in
+pyproject.toml.
 
 The strictness (untyped defs, unused ignores, ...) and the modules left out (study/data,
-study/robot/rcm.py, study/robot/runfile.py) are set in ``[tool.mypy]``; this test only runs it.
+study/robot/rcm.py, study/robot/runfile.py) are set in ``[tool.mypy]``; the lint rules and the line
+length in ``[tool.ruff]``; these tests only run the tools.
 """
 
 from __future__ import annotations
@@ -15,10 +17,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ("study/geometry.py", "study/protocol.py", "study/calibration", "study/learning", "study/robot")
+# the folders ruff checks and formats
+LINTED = ("study", "analysis", "tests", "tools", "benchmarks")
 
-pytestmark = pytest.mark.skipif(
+needs_mypy = pytest.mark.skipif(
     importlib.util.find_spec("mypy") is None,
     reason="mypy is not installed (it is in the 'test' extra: pip install -e '.[test]')",
+)
+needs_ruff = pytest.mark.skipif(
+    importlib.util.find_spec("ruff") is None,
+    reason="ruff is not installed (it is in the 'test' extra: pip install -e '.[test]')",
 )
 
 
@@ -36,6 +44,7 @@ def _mypy(request: pytest.FixtureRequest, *args: str) -> subprocess.CompletedPro
     )
 
 
+@needs_mypy
 def test_mypy_core_packages_clean(request: pytest.FixtureRequest) -> None:
     for rel in CORE:
         assert (ROOT / rel).exists(), f"{rel} is gone: update CORE here and files in [tool.mypy]"
@@ -44,6 +53,7 @@ def test_mypy_core_packages_clean(request: pytest.FixtureRequest) -> None:
     assert "Success" in proc.stdout, proc.stdout + proc.stderr
 
 
+@needs_mypy
 def test_mypy_run_reports_errors(request: pytest.FixtureRequest, tmp_path: Path) -> None:
     """The same invocation does fail on a type error, so a clean run above means something."""
     bad = tmp_path / "bad_module.py"
@@ -51,3 +61,39 @@ def test_mypy_run_reports_errors(request: pytest.FixtureRequest, tmp_path: Path)
     proc = _mypy(request, str(bad))
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "Incompatible types in assignment" in proc.stdout
+
+
+def _ruff(*args: str, paths: tuple[str, ...] = LINTED) -> subprocess.CompletedProcess[str]:
+    # no cache: ruff would otherwise write a .ruff_cache into the checkout
+    return subprocess.run(
+        [sys.executable, "-m", "ruff", *args, "--no-cache", *paths],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+
+
+@needs_ruff
+def test_ruff_check_clean() -> None:
+    proc = _ruff("check")
+    assert proc.returncode == 0, f"ruff check found problems (exit {proc.returncode}):\n{proc.stdout}{proc.stderr}"
+
+
+@needs_ruff
+def test_ruff_format_leaves_the_tree_unchanged() -> None:
+    proc = _ruff("format", "--check")
+    assert proc.returncode == 0, (
+        f"ruff format would reformat files (exit {proc.returncode}; run `ruff format {' '.join(LINTED)}`):\n"
+        f"{proc.stdout}{proc.stderr}"
+    )
+
+
+@needs_ruff
+def test_ruff_check_reports_errors(tmp_path: Path) -> None:
+    """The same invocation does fail on an unused import, so a clean run above means something."""
+    bad = tmp_path / "bad_module.py"
+    bad.write_text("import os\n", encoding="utf-8")
+    proc = _ruff("check", paths=(str(bad),))
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "F401" in proc.stdout

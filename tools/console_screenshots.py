@@ -163,9 +163,8 @@ def drive_simulated_participant(
                     step.modality not in shot_modalities
                     and "tracker" in bridge.protocol.modality(step.modality).devices
                 ):
-                    if (
-                        out is not None
-                    ):  # let the live view and the hologram fill: 4 s of rows (a loaded machine starts the capture late)
+                    # let the live view and the hologram fill: 4 s of rows (a loaded machine starts the capture late)
+                    if out is not None:
                         rate = bridge.protocol.tracker.rate_hz
                         wait_until(
                             lambda: (
@@ -294,7 +293,8 @@ def run_screenshots(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``console_screenshots.py DIR [--data DIR] [--protocol FILE] [--no-hologram] [--device-clock lockstep|wall] [--replay-videos]``."""
+    """``console_screenshots.py DIR [--data DIR] [--protocol FILE] [--no-hologram]
+    [--device-clock lockstep|wall] [--replay-videos]``."""
     p = argparse.ArgumentParser(prog="console_screenshots.py", description=__doc__.split("\n\n")[0])
     p.add_argument("out", type=Path, help="folder for the PNGs (NN-<page>.png)")
     p.add_argument(

@@ -119,7 +119,8 @@ class HeadsetServer:
                 else "check that the bind address is one of this PC's interfaces (protocol [headset] bind_address)"
             )
             raise DeviceError(
-                f"OpenIGTLink server: cannot listen on {self.bind_address}:{self._requested_port} ({exc.strerror}); {hint}"
+                "OpenIGTLink server: cannot listen on "
+                f"{self.bind_address}:{self._requested_port} ({exc.strerror}); {hint}"
             ) from None
         listener.listen(16)
         listener.setblocking(False)

@@ -20,8 +20,8 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         help="the operator console: enrol, devices, calibration, demonstrations, NASA-TLX, learning, reproduction",
         description=(
             "Open the operator console. With the simulated rig (the default) the tracker simulator (CAPI over TCP) "
-            "and the virtual KRC (FRI over UDP) are started on loopback for you. Screenshots of every page (a simulated "
-            f"participant driven through the window's buttons) come from the repository's {SCREENSHOT_TOOL}."
+            "and the virtual KRC (FRI over UDP) are started on loopback for you. Screenshots of every page (a "
+            f"simulated participant driven through the window's buttons) come from the repository's {SCREENSHOT_TOOL}."
         ),
     )
     p.add_argument(
@@ -60,8 +60,9 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
 def _run(args: argparse.Namespace) -> int:
     if args.screenshot is not None:
         raise StudyError(
-            f"--screenshot is no longer part of `study console`: run `xvfb-run -a python {SCREENSHOT_TOOL} {args.screenshot}` "
-            "from a checkout of the repository (same --data, --protocol, --no-hologram, --device-clock, --replay-videos options)"
+            "--screenshot is no longer part of `study console`: run `xvfb-run -a python "
+            f"{SCREENSHOT_TOOL} {args.screenshot}` from a checkout of the repository (same "
+            "--data, --protocol, --no-hologram, --device-clock, --replay-videos options)"
         )
     from study.console.app import run_console
 

@@ -44,21 +44,29 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         "--demo-source",
         choices=DEMO_SOURCES,
         default="devices",
-        help="devices (default): M1 hand-guided over FRI from the virtual KRC and M2 over CAPI from the tracker simulator, both in lock-step; model: both from the participant model, no device protocol (quick looks)",
+        help=(
+            "devices (default): M1 hand-guided over FRI from the virtual KRC and M2 over CAPI from the tracker "
+            "simulator, both in lock-step; model: both from the participant model, no device protocol (quick looks)"
+        ),
     )
     p.add_argument(
         "--fri-cycle-ms",
         type=_cycle_ms,
         default=DEMO_FRI_CYCLE_MS,
         metavar="MS",
-        help=f"FRI cycle of the lock-step M1 recordings, 1-10 ms (default {DEMO_FRI_CYCLE_MS:g}; the protocol's cycle takes too long for a whole study)",
+        help=(
+            "FRI cycle of the lock-step M1 recordings, 1-10 ms (default "
+            f"{DEMO_FRI_CYCLE_MS:g}; the protocol's cycle takes too long for a whole study)"
+        ),
     )
     p.add_argument(
         "--device-clock",
         choices=[c.value for c in Clock],
         default=Clock.LOCKSTEP.value,
-        help="the simulated devices' clock: lockstep (default) or wall (M1 over FRI in real time at the protocol's cycle, "
-        "about 25 s per demo; needs SCHED_FIFO on a busy machine)",
+        help=(
+            "the simulated devices' clock: lockstep (default) or wall (M1 over FRI in real time "
+            "at the protocol's cycle, about 25 s per demo; needs SCHED_FIFO on a busy machine)"
+        ),
     )
     p.add_argument(
         "--replay-videos", action="store_true", help="also render reproduction/replay-<k>.gif (about 2 s each)"
@@ -216,7 +224,8 @@ def _run(args: argparse.Namespace) -> int:
     if tty:
         print(file=sys.stderr)
     print(
-        f"simulated study written to {root} ({args.participants} participants, synthetic data, {time.monotonic() - t0:.1f} s)"
+        f"simulated study written to {root} ({args.participants} "
+        f"participants, synthetic data, {time.monotonic() - t0:.1f} s)"
     )
     if args.no_report:
         return 0
@@ -227,6 +236,7 @@ def _run(args: argparse.Namespace) -> int:
     if tty:
         print(file=sys.stderr)
     print(
-        f"study report written to {summary.out_dir / 'report.html'} (SYNTHETIC DATA: simulated participants), {time.monotonic() - t0:.1f} s in all"
+        f"study report written to {summary.out_dir / 'report.html'} "
+        f"(SYNTHETIC DATA: simulated participants), {time.monotonic() - t0:.1f} s in all"
     )
     return 0

@@ -25,7 +25,8 @@ def _check(args: argparse.Namespace) -> int:
     print(f"  contour: {len(proto.contour.points_mm)} points, {proto.contour.length_mm():.1f} mm long")
     print(f"  RCM: {proto.rcm.point_mm.tolist()} mm; tool shaft {proto.tool.shaft_length_mm} mm")
     print(
-        f"  tracker: {proto.tracker.type} at {proto.tracker.rate_hz} Hz; TLX: {proto.tlx}; order: {proto.counterbalancing}"
+        f"  tracker: {proto.tracker.type} at {proto.tracker.rate_hz} Hz; "
+        f"TLX: {proto.tlx}; order: {proto.counterbalancing}"
     )
     missing = proto.missing_files()
     for msg in missing:

@@ -50,7 +50,8 @@ def _run(args: argparse.Namespace) -> int:
     )
     res = summary.results
     print(
-        f"report of {summary.n_participants} participants and {summary.n_demos} demonstrations written to {summary.out_dir}"
+        f"report of {summary.n_participants} participants and "
+        f"{summary.n_demos} demonstrations written to {summary.out_dir}"
     )
     if summary.synthetic:
         print("  SYNTHETIC DATA: simulated participants and devices")
@@ -59,7 +60,8 @@ def _run(args: argparse.Namespace) -> int:
         for r in res.stats[res.stats["test"] == "signed_rank"].itertuples():
             if r.n:
                 print(
-                    f"    {r.metric:13s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  r={r.effect_size:+.2f} [{r.ci_low:+.2f}, {r.ci_high:+.2f}]"
+                    f"    {r.metric:13s} n={r.n:<4d} p={r.p_value:.3g}  p_holm={r.p_holm:.3g}  "
+                    f"r={r.effect_size:+.2f} [{r.ci_low:+.2f}, {r.ci_high:+.2f}]"
                 )
     for line in summary.figures_missing:
         print(f"  {line}")

@@ -119,7 +119,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     )
     check = summary["check"]
     print(
-        f"reproduced {source} -> {summary['run_tsv']} ({summary['n_steps']} steps of {settings.period_s * 1000:g} ms, simulation)"
+        f"reproduced {source} -> {summary['run_tsv']} ({summary['n_steps']} "
+        f"steps of {settings.period_s * 1000:g} ms, simulation)"
     )
     print(f"  e_tra max {summary['e_tra_max_mm']:.3g} mm (rms {summary['e_tra_rms_mm']:.3g} mm)")
     print(f"  e_rcm max {summary['e_rcm_max_mm']:.3g} mm (rms {summary['e_rcm_rms_mm']:.3g} mm)")
@@ -160,7 +161,8 @@ def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespa
     q = np.column_stack([run.column(c) for c in JOINT_COLUMNS])
     port = args.fri_port if args.fri_port is not None else proto.robot.fri_port
     print(
-        f"  streaming {len(q)} joint commands every {period_s * 1000:g} ms to the robot (FRI, this PC on UDP {port}) ..."
+        f"  streaming {len(q)} joint commands every {period_s * 1000:g} ms "
+        f"to the robot (FRI, this PC on UDP {port}) ..."
     )
     result = stream_joint_trajectory(
         q,
@@ -185,7 +187,8 @@ def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespa
     write_json_atomic(out, record)
     state = "completed" if result.completed else f"STOPPED ({result.stop_reason})"
     print(
-        f"  robot: {state}; {result.n_commanded} samples commanded, measured e_rcm max {result.max_rcm_error_mm:.3g} mm -> {out}"
+        f"  robot: {state}; {result.n_commanded} samples commanded, "
+        f"measured e_rcm max {result.max_rcm_error_mm:.3g} mm -> {out}"
     )
     return 0 if result.completed else 1
 

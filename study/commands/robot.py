@@ -64,7 +64,8 @@ def _sim_robot(args: argparse.Namespace) -> int:
     from study.sim.krc.options import run_from_args
 
     print(
-        f"virtual KRC: sending FRI to {args.remote}:{args.port} every {args.cycle_ms:g} ms from port {args.krc_port} (Ctrl-C to stop)"
+        f"virtual KRC: sending FRI to {args.remote}:{args.port} every "
+        f"{args.cycle_ms:g} ms from port {args.krc_port} (Ctrl-C to stop)"
     )
     report = run_from_args(args)
     p50 = report.get("latency_ms_p50")

@@ -91,7 +91,10 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
             "--device-clock",
             choices=("lockstep", "wall"),
             default="lockstep",
-            help="the simulated devices' clock: lockstep (default) or wall (M1 from the virtual KRC over FRI in real time)",
+            help=(
+                "the simulated devices' clock: lockstep (default) or "
+                "wall (M1 from the virtual KRC over FRI in real time)"
+            ),
         )
         if name == "resume":
             p.add_argument("--after-abort", action="store_true", help="continue a session the operator aborted")
@@ -113,7 +116,8 @@ def _enrol(args: argparse.Namespace) -> int:
         synthetic=args.synthetic,
     )
     print(
-        f"enrolled {p.participant_id}: modality order {','.join(p.modality_order)}, consent {'yes' if p.consent else 'no'}"
+        f"enrolled {p.participant_id}: modality order "
+        f"{','.join(p.modality_order)}, consent {'yes' if p.consent else 'no'}"
     )
     return 0
 
@@ -134,8 +138,9 @@ def _participants(args: argparse.Namespace) -> int:
     print(f"{'id':<10} {'age':>4} {'sex':<4} {'hand':<6} {'consent':<8} {'order':<8} {'synthetic':<10} session")
     for p in people:
         print(
-            f"{p.participant_id:<10} {p.age if p.age is not None else 'n/a':>4} {p.sex:<4} {p.handedness[:5]:<6} "
-            f"{'yes' if p.consent else 'no':<8} {','.join(p.modality_order):<8} {'yes' if p.synthetic else 'no':<10} {_progress(args.root, p)}"
+            f"{p.participant_id:<10} {p.age if p.age is not None else 'n/a':>4} {p.sex:<4} "
+            f"{p.handedness[:5]:<6} {'yes' if p.consent else 'no':<8} {','.join(p.modality_order):<8} "
+            f"{'yes' if p.synthetic else 'no':<10} {_progress(args.root, p)}"
         )
     return 0
 
@@ -143,7 +148,8 @@ def _participants(args: argparse.Namespace) -> int:
 def _progress(root: Path, p: Participant) -> str:
     progress = session_progress(root, p.participant_id)
     if progress.state is ProgressState.INTERRUPTED:
-        return f"interrupted or running, {progress.steps_done} steps done"  # the shell cannot tell whether a console runs it
+        # the shell cannot tell whether a console runs it
+        return f"interrupted or running, {progress.steps_done} steps done"
     return progress.text
 
 
@@ -152,8 +158,8 @@ def _providers(
 ) -> tuple[StageProviders, SimulatedStudy]:
     if not runner_participant.synthetic:
         raise SessionError(
-            f"{runner_participant.participant_id} is a real participant: the simulated providers write synthetic data and "
-            "are only used for synthetic participants; run real sessions from the console with the lab devices"
+            f"{runner_participant.participant_id} is a real participant: the simulated providers write synthetic data "
+            "and are only used for synthetic participants; run real sessions from the console with the lab devices"
         )
     if args.time_scale is not None and not args.time_scale > 0:
         raise SessionError(f"--time-scale must be a positive factor (1 = real time), got {args.time_scale}")
@@ -174,7 +180,8 @@ def _drive(args: argparse.Namespace, resume: bool) -> int:
         found = runner.resume(after_abort=args.after_abort)
         for path in found["interrupted"]:
             print(
-                f"{path}: cut by the interruption, kept and flagged (clean_stop false); its repetition is recorded again"
+                f"{path}: cut by the interruption, kept and flagged "
+                "(clean_stop false); its repetition is recorded again"
             )
         for path in found["recovered"]:
             print(f"{path}: completed before the interruption, kept")

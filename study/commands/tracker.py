@@ -129,7 +129,8 @@ def _sim_tracker(args: argparse.Namespace) -> int:
     )
     if args.pty:
         print(
-            f"serial port: {server.pty_name}   (record with: study record tracker --serial {server.pty_name} --out FILE)"
+            f"serial port: {server.pty_name}   "
+            f"(record with: study record tracker --serial {server.pty_name} --out FILE)"
         )
     else:
         print(
@@ -215,8 +216,9 @@ def _record_tracker(args: argparse.Namespace) -> int:
     latency = result.sidecar.get("receive_to_disk_ms") or {}
     p50, p99 = (float("nan") if latency.get(k) is None else float(latency[k]) for k in ("p50", "p99"))
     print(
-        f"{result.n_rows} rows ({result.n_invalid} invalid), {result.frames_dropped} frames dropped, "
-        f"{result.duration_s:.2f} s, frame {result.sidecar.get('frame')}; reception to disk p50 {p50:.2f} ms, p99 {p99:.2f} ms"
+        f"{result.n_rows} rows ({result.n_invalid} invalid), {result.frames_dropped} "
+        f"frames dropped, {result.duration_s:.2f} s, frame {result.sidecar.get('frame')}; "
+        f"reception to disk p50 {p50:.2f} ms, p99 {p99:.2f} ms"
     )
     if not result.clean_stop:
         print(

@@ -216,7 +216,8 @@ class HologramWidget(QtWidgets.QWidget):
         self.status_label.setText(text)
         r, g, b, _ = colour
         self.status_label.setStyleSheet(
-            f"QLabel {{ padding: 4px; font-weight: bold; color: black; background: rgb({int(r * 255)}, {int(g * 255)}, {int(b * 255)}); }}"
+            f"QLabel {{ padding: 4px; font-weight: bold; color: black; "
+            f"background: rgb({int(r * 255)}, {int(g * 255)}, {int(b * 255)}); }}"
         )
         self.view.update()
 

@@ -119,8 +119,9 @@ class MainWindow(QtWidgets.QMainWindow):
         q = QtWidgets.QMessageBox.question(
             self,
             "Interrupted session",
-            f"{pid} has an interrupted session{' (and ' + str(len(waiting) - 1) + ' more)' if len(waiting) > 1 else ''}. "
-            "Resume it now at its first incomplete step? Recordings cut by the interruption are kept and flagged.",
+            f"{pid} has an interrupted "
+            f"session{' (and ' + str(len(waiting) - 1) + ' more)' if len(waiting) > 1 else ''}. Resume it "
+            "now at its first incomplete step? Recordings cut by the interruption are kept and flagged.",
         )
         if q != QtWidgets.QMessageBox.StandardButton.Yes:
             return False

@@ -532,7 +532,10 @@ def read_demo(path: str | Path, *, strict: bool = False) -> DemoTable:
             break
         cells = line.rstrip("\r").split("\t")
         if len(cells) != len(columns):
-            fault = f"{path}:{i}: expected {len(columns)} tab-separated values, found {len(cells)}; {len(rows)} rows before it kept"
+            fault = (
+                f"{path}:{i}: expected {len(columns)} tab-separated values, "
+                f"found {len(cells)}; {len(rows)} rows before it kept"
+            )
             break
         try:
             rows.append([float(c) for c in cells])

@@ -170,9 +170,9 @@ class LslPoseSource:
         found = pylsl.resolve_byprop("name", self.name, 1, self.resolve_timeout_s)
         if not found:
             raise DeviceError(
-                f"no LSL stream named {self.name!r} found within {self.resolve_timeout_s:g} s. Check that the tracker PC "
-                "is publishing it (study record tracker --publish-lsl NAME), that both PCs are on the same network, "
-                "and that the firewall lets LSL's multicast and TCP/UDP ports 16571-16604 through."
+                f"no LSL stream named {self.name!r} found within {self.resolve_timeout_s:g} s. Check that the "
+                "tracker PC is publishing it (study record tracker --publish-lsl NAME), that both PCs are on the "
+                "same network, and that the firewall lets LSL's multicast and TCP/UDP ports 16571-16604 through."
             )
         info = found[0]
         inlet = pylsl.StreamInlet(info, max_buflen=30, recover=True)

@@ -296,8 +296,8 @@ class PolarisTracker:
         missing = [str(p) for p in cfg.rom_files if not Path(p).is_file()]
         if missing:
             raise DeviceError(
-                f"{cfg.describe()}: tool definition file(s) not found: {', '.join(missing)}. Check the ROM paths "
-                "in the protocol's [tracker] section (probe_rom, reference_rom); they are relative to the protocol file."
+                f"{cfg.describe()}: tool definition file(s) not found: {', '.join(missing)}. Check the ROM paths in "
+                "the protocol's [tracker] section (probe_rom, reference_rom); they are relative to the protocol file."
             )
         if cfg.kind == "vega":
             if shutil.which("ping") is None:
@@ -310,7 +310,8 @@ class PolarisTracker:
                     pass
             except OSError as exc:
                 raise DeviceError(
-                    f"{cfg.describe()}: cannot open a TCP connection ({exc.strerror or exc}). Please check:\n{_checklist(cfg)}"
+                    f"{cfg.describe()}: cannot open a TCP connection "
+                    f"({exc.strerror or exc}). Please check:\n{_checklist(cfg)}"
                 ) from None
         elif not os.path.exists(str(cfg.serial_port)) and not str(cfg.serial_port).upper().startswith("COM"):
             raise DeviceError(

@@ -28,7 +28,8 @@ def realtime_scheduling(enabled: bool = True, priority: int = 20) -> bool:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, ValueError) as exc:
         log.warning(
-            "cannot change the scheduling policy (%s); grant CAP_SYS_NICE or an rtprio limit for real-time device loops",
+            "cannot change the scheduling policy (%s); grant "
+            "CAP_SYS_NICE or an rtprio limit for real-time device loops",
             exc,
         )
         return False

@@ -76,8 +76,8 @@ class XdfStream:
         data = np.asarray(self.data, dtype=float)
         if data.ndim != 2 or data.shape[0] != ts.shape[0] or data.shape[1] != len(self.channel_labels):
             raise ValueError(
-                f"XDF stream {self.name!r}: expected data of shape (n, {len(self.channel_labels)}) with n = {ts.shape[0]} time stamps, "
-                f"got {data.shape}"
+                f"XDF stream {self.name!r}: expected data of shape (n, "
+                f"{len(self.channel_labels)}) with n = {ts.shape[0]} time stamps, got {data.shape}"
             )
         if len(self.channel_units) != len(self.channel_labels):
             raise ValueError(

@@ -416,7 +416,8 @@ def _check_weights(weights: Mapping[str, Any]) -> dict[str, int]:
             or not 0 <= v <= 5
         ):
             raise QuestionnaireError(
-                f"NASA-TLX weight {item} ({subscale(item).title}): expected a whole number 0-5 (times chosen), got {v!r}"
+                f"NASA-TLX weight {item} ({subscale(item).title}): "
+                f"expected a whole number 0-5 (times chosen), got {v!r}"
             )
         out[item] = int(v)
     total = sum(out.values())
@@ -511,7 +512,8 @@ class TlxForm:
         c = self._comparisons[int(index)]
         if chosen not in (c.left, c.right):
             raise QuestionnaireError(
-                f"NASA-TLX comparison {index} ({c.left} vs {c.right}): the choice {chosen!r} is neither {c.left} nor {c.right}"
+                f"NASA-TLX comparison {index} ({c.left} vs {c.right}): "
+                f"the choice {chosen!r} is neither {c.left} nor {c.right}"
             )
         self._comparisons[int(index)] = Comparison(c.index, c.left, c.right, chosen)
         self._emit("comparison", int(index), chosen)

@@ -301,7 +301,8 @@ def solve_rcm_ik(
             reasons.append(
                 (
                     RcmStatus.INSERTION_DEPTH,
-                    f"the tip target is outside the body, {depth_wanted * 1e3:.1f} mm from the RCM on the outer side of the wall",
+                    f"the tip target is outside the body, {depth_wanted * 1e3:.1f} mm from the RCM "
+                    "on the outer side of the wall",
                 )
             )
     if reasons:  # outside the body: already said
@@ -330,7 +331,8 @@ def solve_rcm_ik(
             0,
             (
                 RcmStatus.OUT_OF_REACH,
-                f"the wrist would have to be {reach * 1e3:.0f} mm from the shoulder; the arm reaches {inner * 1e3:.0f}-{outer * 1e3:.0f} mm",
+                f"the wrist would have to be {reach * 1e3:.0f} mm from the "
+                f"shoulder; the arm reaches {inner * 1e3:.0f}-{outer * 1e3:.0f} mm",
             ),
         )
 
@@ -371,7 +373,8 @@ def solve_rcm_ik(
         reasons.append(
             (
                 RcmStatus.NOT_CONVERGED,
-                f"no solution after {it} iterations: tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm",
+                f"no solution after {it} iterations: tip off by "
+                f"{tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm",
             )
         )
     if reasons:

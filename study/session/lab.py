@@ -152,7 +152,7 @@ def check_calibration_file(request: CalibrationRequest) -> Mapping[str, Any]:
     if report is None:
         pid = request.participant.participant_id
         raise StudyError(
-            f"{request.path} does not exist: run `study calibrate pivot|hand-eye|headset --poses FILE --participant {pid} "
-            f"--data {request.data_root}` with the recorded poses, then run this step again"
+            f"{request.path} does not exist: run `study calibrate pivot|hand-eye|headset --poses FILE "
+            f"--participant {pid} --data {request.data_root}` with the recorded poses, then run this step again"
         )
     return report.summary()

@@ -65,7 +65,8 @@ _HEADER_KEYS = frozenset({"format_version", "seq", "time_utc", "monotonic_s", "e
 
 
 def short_value(v: Any, width: int = 110) -> str:
-    """A log value, short: numbers to 4 significant digits, long lists of records counted, long text cut to ``width``."""
+    """A log value, short: numbers to 4 significant digits, long lists of records counted, long text cut to
+    ``width``."""
     if isinstance(v, bool) or v is None:
         return str(v)
     if isinstance(v, float):

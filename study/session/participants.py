@@ -216,8 +216,9 @@ class ParticipantRegistry:
         p = self.get(participant_id)
         if not p.consent:
             raise ConsentError(
-                f"{participant_id} has not given informed consent (participants.tsv consent=no): no session step may run. "
-                f"Once consent is recorded, set it with `study participants --root {self.root} --consent {participant_id}=yes`"
+                f"{participant_id} has not given informed consent (participants.tsv "
+                "consent=no): no session step may run. Once consent is recorded, set it with "
+                f"`study participants --root {self.root} --consent {participant_id}=yes`"
             )
         return p
 
@@ -225,6 +226,6 @@ class ParticipantRegistry:
         """DataFormatError if the participant's order is not a permutation of the protocol's modalities."""
         if sorted(participant.modality_order) != sorted(self.protocol.modality_ids):
             raise DataFormatError(
-                f"{participant.participant_id}: modality_order {','.join(participant.modality_order)!r} is not an order "
-                f"of the protocol's modalities {', '.join(self.protocol.modality_ids)}"
+                f"{participant.participant_id}: modality_order {','.join(participant.modality_order)!r} "
+                f"is not an order of the protocol's modalities {', '.join(self.protocol.modality_ids)}"
             )

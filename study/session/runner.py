@@ -509,7 +509,8 @@ class SessionRunner:
             elif self._state in _FINAL:
                 hint = f"; the session is {self._state.value}"
             raise TransitionError(
-                f"{self.participant_id}: {action} is not possible in state {self._state.value} (only in {allowed}){hint}"
+                f"{self.participant_id}: {action} is not possible in "
+                f"state {self._state.value} (only in {allowed}){hint}"
             )
 
     def _action(self, action: str, **payload: Any) -> None:
@@ -610,7 +611,8 @@ class SessionRunner:
             self.participant = self.registry.require_consent(self.participant_id)
             if not self.log.exists:
                 raise ResumeError(
-                    f"{self.participant_id} has no session log at {self.log.path}: start the session with `study run {self.participant_id}`"
+                    f"{self.participant_id} has no session log at {self.log.path}: "
+                    f"start the session with `study run {self.participant_id}`"
                 )
             records, faults = read_session_log(self.log.path)
             started = next((r for r in records if r["event"] == "session_started"), None)
@@ -621,8 +623,8 @@ class SessionRunner:
             planned = [s.id for s in self.steps]
             if started.get("steps") != planned:
                 raise ResumeError(
-                    f"{self.log.path}: the session was planned as {started.get('steps')} but the protocol and participant now give "
-                    f"{planned}; resume with the protocol the session started with"
+                    f"{self.log.path}: the session was planned as {started.get('steps')} but the protocol "
+                    f"and participant now give {planned}; resume with the protocol the session started with"
                 )
             if any(r["event"] == "session_completed" for r in records):
                 raise ResumeError(
@@ -883,8 +885,8 @@ class SessionRunner:
                 rec.request.stop_event.set()
         if not rec.done.wait(timeout_s):
             raise SessionError(
-                f"{rec.request.path}: the demonstration provider did not stop within {timeout_s:.0f} s of the stop request; "
-                "check the device connection (the rows recorded so far are on disk)"
+                f"{rec.request.path}: the demonstration provider did not stop within {timeout_s:.0f} s "
+                "of the stop request; check the device connection (the rows recorded so far are on disk)"
             )
         return applies
 
@@ -920,7 +922,8 @@ class SessionRunner:
         """
         if not isinstance(reason, str) or not reason.strip():
             raise ValueError(
-                "discard_demo needs a reason (e.g. 'participant lost the contour'); it is written to the log and the sidecar"
+                "discard_demo needs a reason (e.g. 'participant lost the contour'); "
+                "it is written to the log and the sidecar"
             )
         reason = reason.strip()
         with self._lock:
@@ -971,7 +974,8 @@ class SessionRunner:
             elif step.kind is StepKind.TLX:
                 if self.providers.answer_tlx is None:
                     raise TransitionError(
-                        "the NASA-TLX is answered on the form in this setup: take tlx_form(), fill it in and submit_tlx(form)"
+                        "the NASA-TLX is answered on the form in this setup: "
+                        "take tlx_form(), fill it in and submit_tlx(form)"
                     )
                 form = self.tlx_form()
                 self.providers.answer_tlx(TlxRequest(self.participant, self.protocol, self._modality(), form))

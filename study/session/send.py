@@ -95,8 +95,8 @@ class SendPlan:
     def question(self) -> str:
         """The confirmation the operator answers before the robot moves."""
         return (
-            f"Stream the reproduction {self.run_name} ({self.duration_s:.1f} s) to the robot ({self.target}) in joint position "
-            f"control? It stops if e_rcm exceeds {self.max_rcm_error_mm} mm."
+            f"Stream the reproduction {self.run_name} ({self.duration_s:.1f} s) to the robot ({self.target}) "
+            f"in joint position control? It stops if e_rcm exceeds {self.max_rcm_error_mm} mm."
         )
 
 
@@ -109,8 +109,8 @@ def _mm(value: float | None) -> str:
 def describe_stream(summary: Any) -> str:
     """One line on what a stream did (a :class:`~study.devices.fri.stream.StreamSummary`)."""
     return (
-        f"Robot: {'completed' if summary.completed else 'stopped'} ({summary.stop_reason}); {summary.n_commanded} samples commanded, "
-        f"max measured e_rcm {_mm(summary.max_rcm_error_mm)}"
+        f"Robot: {'completed' if summary.completed else 'stopped'} ({summary.stop_reason}); "
+        f"{summary.n_commanded} samples commanded, max measured e_rcm {_mm(summary.max_rcm_error_mm)}"
     )
 
 

@@ -358,8 +358,9 @@ def check_run(
             bad = np.flatnonzero(below[:, j] | above[:, j])
             if len(bad):
                 report.joint_limit_violations.append(
-                    f"A{j + 1} outside [{np.degrees(scene.lower[j]):.1f}, {np.degrees(scene.upper[j]):.1f}] deg "
-                    f"at {len(bad)} samples from t = {run.t_s[bad[0]]:.3f} s (worst {np.degrees(np.abs(run.q[bad, j]).max()):.2f} deg)"
+                    f"A{j + 1} outside [{np.degrees(scene.lower[j]):.1f}, "
+                    f"{np.degrees(scene.upper[j]):.1f}] deg at {len(bad)} samples from t = "
+                    f"{run.t_s[bad[0]]:.3f} s (worst {np.degrees(np.abs(run.q[bad, j]).max()):.2f} deg)"
                 )
         if np.all(np.isfinite(run.qd)):
             ratio = np.abs(run.qd) / scene.max_velocity

@@ -336,7 +336,8 @@ class SimulatedStudy:
             "simulation": self._simulation_meta(
                 traits,
                 self.protocol.tracker.noise_rms_mm,
-                "probe marker pose from the CAPI simulator (lock-step clock), eq. (1) through the session's calibration",
+                "probe marker pose from the CAPI simulator (lock-step clock), "
+                "eq. (1) through the session's calibration",
             ),
         }
         try:
@@ -396,7 +397,9 @@ class SimulatedStudy:
         clock = "lock-step (simulated clock)" if lockstep else "real time"
         meta = {
             **request.sidecar,
-            "source_device": f"{self.protocol.robot.model} (FRI 1.x over UDP 127.0.0.1, virtual KRC, {clock}, {cycle_ms:g} ms cycle)",
+            "source_device": (
+                f"{self.protocol.robot.model} (FRI 1.x over UDP 127.0.0.1, virtual KRC, {clock}, {cycle_ms:g} ms cycle)"
+            ),
             "calibration": "none",
             "simulation": {
                 **self._simulation_meta(
@@ -512,7 +515,10 @@ class SimulatedStudy:
                 stage = PoseRows(cal)
                 how = "eq. (1)"
             source = f"{self.protocol.tracker.type} probe (simulated participant model through the {how}, no CAPI link)"
-            positions = "probe marker pose on the simulated rig with tracker noise, mapped by eq. (1) through the session's calibration"
+            positions = (
+                "probe marker pose on the simulated rig with tracker "
+                "noise, mapped by eq. (1) through the session's calibration"
+            )
             calibration = rel_cal
         else:
             if "robot" in modality.devices:

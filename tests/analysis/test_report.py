@@ -310,7 +310,8 @@ def test_analysis_imports_neither_qt_nor_pybullet():
         "import sys, analysis.report, analysis.figures, analysis.stats, analysis.metrics, study.commands.report\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pybullet', 'pyqtgraph', 'shiboken6')]\n"
         "assert not bad, bad\n"
-        "import matplotlib; assert matplotlib.get_backend().lower() in ('agg',) or 'matplotlib.pyplot' not in sys.modules\n"
+        "import matplotlib; assert matplotlib.get_backend().lower() in ('agg',) "
+        "or 'matplotlib.pyplot' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 

@@ -1,4 +1,6 @@
-"""M2 demonstrations over the CAPI wire: simulator process -> real NDI client -> recording pipeline with the AR stage."""
+"""M2 demonstrations over the CAPI wire: simulator process -> real NDI client -> recording pipeline
+with the AR stage.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The M2 recording in a capture process of its own (study.recording, Placement.CHILD) against the CAPI simulator over TCP.
+"""The M2 recording in a capture process of its own (study.recording, Placement.CHILD) against the CAPI
+simulator over TCP.
 
 References: the scenario's ground truth per frame number (TrackerScenario), an independent pyigtl
 client for the stream, the rows on disk, and the same loop run in this process as the control that
@@ -118,7 +119,8 @@ def test_capture_process_records_the_scenario_and_streams_through_the_console_se
 
 
 def _gil_hog(stop: threading.Event, hogging: list[float]) -> None:
-    """Hold the interpreter lock in long stretches, as a busy GUI callback would (a C-level sort releases it only at the end)."""
+    """Hold the interpreter lock in long stretches, as a busy GUI callback would (a C-level sort releases it
+    only at the end)."""
     data = [random.random() for _ in range(400_000)]
     while not stop.is_set():
         t0 = time.perf_counter()
@@ -129,7 +131,8 @@ def _gil_hog(stop: threading.Event, hogging: list[float]) -> None:
 
 
 def test_a_busy_console_costs_the_capture_process_no_frame(tmp_path, proto):
-    """The same loop in this process loses frames while a thread hogs the interpreter lock; in its own process it does not."""
+    """The same loop in this process loses frames while a thread hogs the interpreter lock; in its own
+    process it does not."""
     rig = rig_for_model("vega")
     calibration = rig_calibration(rig)
     results = {}
@@ -219,8 +222,8 @@ if __name__ == "__main__":
     spec = PipelineSpec(config, ArStageSpec(proto, rig_calibration(rig_for_model("vega"))), clock=Clock.WALL)
     started, pid = threading.Event(), []
     threading.Thread(target=lambda: (started.wait(30), print(pid[0], flush=True)), daemon=True).start()
-    record(spec, sys.argv[2], {"modality": "M2"}, placement=Placement.CHILD, stop_event=threading.Event(), started=started,
-           on_pid=pid.append)
+    record(spec, sys.argv[2], {"modality": "M2"}, placement=Placement.CHILD, stop_event=threading.Event(),
+           started=started, on_pid=pid.append)
 """
 
 

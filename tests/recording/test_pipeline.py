@@ -116,7 +116,8 @@ def test_in_process_stops_at_any_moment_keep_file_sidecar_and_result_equal(tmp_p
 
 @pytest.mark.slow
 def test_capture_process_stopped_at_many_moments_reports_exactly_the_rows_of_its_file(tmp_path, proto, rig):
-    """The child's per-row report, the sidecar's n_rows and the file agree however the stop falls (issue: one row off)."""
+    """The child's per-row report, the sidecar's n_rows and the file agree however the stop falls
+    (issue: one row off)."""
     frames, *_ = contour_frames(proto, rig, n=300)
     stage = ArStageSpec(proto, rig_calibration(rig))
     moments = [0, 1, 2, 5, 17, 60]  # frames forwarded to this process before the operator's stop

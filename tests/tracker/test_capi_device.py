@@ -82,7 +82,8 @@ def test_simulator_exits_when_its_parent_is_gone():
     # a parent that starts a simulator and dies (kill -9) without stopping it leaves nothing running
     code = (
         "import os, signal, sys; from study.sim.capi import start_simulator, ScenarioConfig; "
-        "h = start_simulator(ScenarioConfig(motion='static')); print(h.pid, flush=True); os.kill(os.getpid(), signal.SIGKILL)"
+        "h = start_simulator(ScenarioConfig(motion='static')); print(h.pid, flush=True); "
+        "os.kill(os.getpid(), signal.SIGKILL)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     pid = int(out.stdout.split()[0])

@@ -34,10 +34,13 @@ class CalibrationPage(Page):
         super().__init__(bridge, parent)
         cal = bridge.protocol.calibration
         self.steps_label = QtWidgets.QLabel(
-            f"1. <b>Pivot</b> calibration of the probe ({cal.pivot_poses} poses; accept RMS &le; {cal.accept_pivot_rms_mm} mm)<br>"
-            f"2. <b>Eye-to-hand</b> (AX = XB, eqs. 3-4; {cal.hand_eye_poses} robot poses, {cal.validation_positions} validation "
-            f"positions; accept median &le; {cal.accept_hand_eye_median_mm} mm)<br>"
-            f"3. <b>Headset</b> registration (eq. 5; {cal.headset_points} points; accept FRE &le; {cal.accept_headset_fre_mm} mm)"
+            f"1. <b>Pivot</b> calibration of the probe ({cal.pivot_poses} poses; "
+            f"accept RMS &le; {cal.accept_pivot_rms_mm} mm)<br>"
+            f"2. <b>Eye-to-hand</b> (AX = XB, eqs. 3-4; {cal.hand_eye_poses} robot poses, "
+            f"{cal.validation_positions} validation positions; "
+            f"accept median &le; {cal.accept_hand_eye_median_mm} mm)<br>"
+            f"3. <b>Headset</b> registration (eq. 5; {cal.headset_points} points; "
+            f"accept FRE &le; {cal.accept_headset_fre_mm} mm)"
         )
         self.run_button = QtWidgets.QPushButton("Run calibration")
         self.run_button.clicked.connect(self._run)
@@ -96,13 +99,15 @@ class CalibrationPage(Page):
         rejected = calibration_rejection(self.bridge.log_records())
         if waiting:
             self.state_label.setText(
-                "<b>Within the protocol's thresholds.</b> Look at the results below: <b>Accept</b> them, or <b>Redo</b> the calibration."
+                "<b>Within the protocol's thresholds.</b> Look at the results "
+                "below: <b>Accept</b> them, or <b>Redo</b> the calibration."
             )
         elif busy:
             self.state_label.setText("Running the calibration procedures...")
         elif done is StepStatus.COMPLETED:
             self.state_label.setText(
-                "<font color='#070'><b>Accepted</b></font>: every step is within the protocol's thresholds; the session moved on."
+                "<font color='#070'><b>Accepted</b></font>: every step is "
+                "within the protocol's thresholds; the session moved on."
             )
         elif done is StepStatus.SKIPPED:
             self.state_label.setText("Calibration was skipped in this setup (no calibration provider).")
@@ -155,7 +160,8 @@ def _row(s: SectionReview) -> tuple[str, str, str, str, bool | None]:
         return (
             s.section.label,
             f"{s.method}, {s.n_poses} poses, residual {fmt(s.residual_rms_mm, 'mm')}",
-            f"validation median {fmt(s.validation_median_mm, 'mm')} +- {fmt(s.validation_sd_mm, 'mm')} (n={s.validation_n})",
+            f"validation median {fmt(s.validation_median_mm, 'mm')} "
+            f"+- {fmt(s.validation_sd_mm, 'mm')} (n={s.validation_n})",
             fmt(s.recorded_threshold_mm, "mm"),
             s.recorded_accepted,
         )

@@ -279,7 +279,8 @@ class DemoPage(Page):
         valid = "-" if not math.isfinite(s.valid_fraction) else f"{100 * s.valid_fraction:.0f} %"
         rate = fmt(s.rate_hz, "Hz", 0) if recording else "stopped"
         self.live_label.setText(
-            f"rate {rate} | valid (last second) {valid} | rows {s.n_rows} ({s.n_invalid} invalid) | t {fmt(s.elapsed_s, 's', 1)}"
+            f"rate {rate} | valid (last second) {valid} | rows {s.n_rows} "
+            f"({s.n_invalid} invalid) | t {fmt(s.elapsed_s, 's', 1)}"
         )
         modality = self._modality()
         if modality is not None and "tracker" in modality.devices:
@@ -338,7 +339,8 @@ class DemoPage(Page):
         else:
             now = f"all <b>{reps}</b> repetitions accepted - continue to the questionnaire"
         self.header.setText(
-            f"<span style='font-size:16px'><b>{modality.id}</b> ({modality.name}): {now}</span><br>{modality.description}"
+            f"<span style='font-size:16px'><b>{modality.id}</b> "
+            f"({modality.name}): {now}</span><br>{modality.description}"
         )
         ready = state is SessionState.READY
         self.start_button.setEnabled(ready and n < reps and not busy)

@@ -63,7 +63,8 @@ class DevicesPage(Page):
             sims = []
             if self.rig.tracker_address:
                 sims.append(
-                    f"tracker simulator (Polaris Vega, CAPI over TCP {self.rig.tracker_address[0]}:{self.rig.tracker_address[1]})"
+                    "tracker simulator (Polaris Vega, CAPI over TCP "
+                    f"{self.rig.tracker_address[0]}:{self.rig.tracker_address[1]})"
                 )
             if self.rig.fri_port:
                 sims.append(f"virtual KRC (FRI 1.x to UDP 127.0.0.1:{self.rig.fri_port})")
@@ -79,8 +80,8 @@ class DevicesPage(Page):
         else:
             t = self.bridge.protocol.tracker
             self.rig_label.setText(
-                f"<b>Lab devices</b> (settings: --rig real): tracker {t.type} at {t.serial_port or f'{t.host}:{t.port}'}, "
-                f"robot FRI on UDP port {self.bridge.protocol.robot.fri_port}."
+                f"<b>Lab devices</b> (settings: --rig real): tracker {t.type} at "
+                f"{t.serial_port or f'{t.host}:{t.port}'}, robot FRI on UDP port {self.bridge.protocol.robot.fri_port}."
             )
         self.sim_button.setVisible(self.rig.kind == "simulated")
         running = self.rig.tracker_address is not None and self.rig.fri_port is not None
@@ -114,7 +115,8 @@ class DevicesPage(Page):
 
         def work() -> list[DeviceStatus]:
             if self.rig.kind == "simulated" and self.rig.tracker_sim is not None:
-                self.rig.start_simulators()  # restarts a simulator that ended (the virtual KRC ends when nobody answers it)
+                # restarts a simulator that ended (the virtual KRC ends when nobody answers it)
+                self.rig.start_simulators()
             out = run_checks(tracker, port, protocol=proto, tracker_rate_hz=rate, tracker_model=model)
             if tracker is None:
                 out.append(
@@ -187,7 +189,9 @@ class DevicesPage(Page):
             s = DeviceStatus(
                 "headset",
                 False,
-                message="the headset stream is not running (it starts with the simulators or the first M2 demonstration)",
+                message=(
+                    "the headset stream is not running (it starts with the simulators or the first M2 demonstration)"
+                ),
             )
         else:
             st = server.stats()

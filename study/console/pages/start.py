@@ -193,7 +193,8 @@ class StartPage(Page):
         p = next((x for x in self.registry.all() if x.participant_id == pid), None)
         consent = bool(p and p.consent)
         self.selected_label.setText(
-            f"<b>{pid}</b>: modality order <b>{','.join(p.modality_order) if p else '?'}</b>; session {progress.state.value}"
+            f"<b>{pid}</b>: modality order <b>{','.join(p.modality_order) if p else '?'}</b>; "
+            f"session {progress.state.value}"
             + ("" if consent else " - <font color='#b00'>no consent recorded: no session step may run</font>")
         )
         self.start_button.setEnabled(consent and progress.state is ProgressState.NOT_STARTED and not open_)
@@ -240,7 +241,8 @@ class StartPage(Page):
             q = QtWidgets.QMessageBox.question(
                 self,
                 "Resume session",
-                f"{pid} has an {progress.state.value} session ({progress.steps_done} steps done). Resume it at its first incomplete step?"
+                f"{pid} has an {progress.state.value} session ({progress.steps_done} "
+                "steps done). Resume it at its first incomplete step?"
                 + ("\nIt was aborted: resuming continues it anyway." if after_abort else ""),
             )
             if q != QtWidgets.QMessageBox.StandardButton.Yes:

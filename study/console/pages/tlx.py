@@ -84,8 +84,8 @@ class TlxPage(Page):
         self.sim_button.setEnabled(in_q and idle)
         if in_q and step is not None:
             self.info.setText(
-                f"The participant now rates the workload of <b>{step.modality}</b>: six scales, then 15 pairwise comparisons "
-                "(weighted TLX), in a separate full-screen window. No answer is pre-selected."
+                f"The participant now rates the workload of <b>{step.modality}</b>: six scales, then 15 pairwise "
+                "comparisons (weighted TLX), in a separate full-screen window. No answer is pre-selected."
             )
         else:
             self.info.setText("The NASA-TLX follows the last repetition of each modality.")

@@ -234,8 +234,8 @@ def stream_joint_trajectory(
         if np.max(np.abs(q_now - q[0])) > max_start_offset_rad:
             if not approach:
                 raise FriGuardError(
-                    f"the arm is {np.degrees(np.max(np.abs(q_now - q[0]))):.2f} deg from the trajectory's first sample; "
-                    "bring it there first (approach=True ramps to it)"
+                    f"the arm is {np.degrees(np.max(np.abs(q_now - q[0]))):.2f} deg from the "
+                    "trajectory's first sample; bring it there first (approach=True ramps to it)"
                 )
             ramp = _approach(q_now, q[0], cycle_s)
         summary.approach_s = len(ramp) * cycle_s

@@ -3,8 +3,9 @@
 A whole simulated study (``study demo``: 10 participants x 6 demonstrations) cannot wait for every
 demonstration in real time.  :func:`synthesize_tracker_demo` writes the rows the live path
 (simulator process -> real client -> the recording pipeline with :class:`~study.recording.PoseRows`)
-would write for the same scenario frames, through the same pipeline and stage (a lock-step replay); only the wire's quantisation (0.01 mm in TX, float32 in BX) and
-the host's reception times differ (``host_time_s`` is the frame's time on the scenario clock).
+would write for the same scenario frames, through the same pipeline and stage (a lock-step replay);
+only the wire's quantisation (0.01 mm in TX, float32 in BX) and the host's reception times differ
+(``host_time_s`` is the frame's time on the scenario clock).
 The sidecar says ``"synthetic": true`` and ``"source_device"`` names the offline path.
 """
 

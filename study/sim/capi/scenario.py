@@ -258,7 +258,8 @@ class ScenarioConfig:
             raise ValueError(f"scenario clock must be 'wall' or 'lockstep', got {self.clock!r}")
         if self.demo_repetitions and len(self.demo_repetitions) != len(self.demo_seeds):
             raise ValueError(
-                f"scenario demo_repetitions: {len(self.demo_repetitions)} values for {len(self.demo_seeds)} demo_seeds; give one per seed or none"
+                f"scenario demo_repetitions: {len(self.demo_repetitions)} values "
+                f"for {len(self.demo_seeds)} demo_seeds; give one per seed or none"
             )
         if any(r < 1 for r in self.demo_repetitions):
             raise ValueError(f"scenario demo_repetitions must be >= 1, got {list(self.demo_repetitions)}")

@@ -150,7 +150,8 @@ def initial_configuration(
         q = np.clip(q + _solve(A, b, 1e-3), -POSITION_LIMITS_RAD, POSITION_LIMITS_RAD)
     if err > 1e-4:
         raise ValueError(
-            f"cannot place the tool tip at {np.round(tip_m * 1000, 1).tolist()} mm under the RCM (residual {err * 1000:.2f} mm)"
+            f"cannot place the tool tip at {np.round(tip_m * 1000, 1).tolist()} mm under the RCM "
+            f"(residual {err * 1000:.2f} mm)"
         )
     return q
 

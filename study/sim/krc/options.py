@@ -56,7 +56,9 @@ def add_krc_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--lockstep",
         action="store_true",
-        help="simulated clock: each cycle starts once the remote answered the last (faster than real time, same packets)",
+        help=(
+            "simulated clock: each cycle starts once the remote answered the last (faster than real time, same packets)"
+        ),
     )
     p.add_argument(
         "--realtime",

@@ -195,7 +195,8 @@ class KrcProcess:
         if not self.report_path.exists():
             err = self._stderr_path.read_text() if self._stderr_path.exists() else ""
             raise DeviceError(
-                f"the virtual KRC ended (exit code {self.proc.returncode if self.proc else '?'}) without a report: {err.strip()[-500:]}"
+                f"the virtual KRC ended (exit code {self.proc.returncode if self.proc else '?'}) "
+                f"without a report: {err.strip()[-500:]}"
             )
         self.report = json.loads(self.report_path.read_text())
         if self.log_path is not None and self.log_path.exists():
