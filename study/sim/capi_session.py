@@ -305,7 +305,8 @@ class M2CapiSession:
                 raise
             t = self.protocol.tracker
             clock = self.clock.value
-            how = "wall clock, the recording pipeline in its own process" if self.clock is Clock.WALL else "lock-step clock"
+            wall = self.clock is Clock.WALL
+            how = "wall clock, the recording pipeline in its own process" if wall else "lock-step clock"
             side_meta = {
                 "source_device": f"{self.config.describe()}, CAPI simulator ({how}, one demonstration per TSTART)",
                 "synthetic": True,

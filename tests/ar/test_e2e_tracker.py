@@ -1,4 +1,5 @@
-"""End to end: the CAPI simulator process -> the Polaris driver -> the recording pipeline with the AR stage -> OpenIGTLink -> pyigtl.
+"""End to end: the CAPI simulator process -> the Polaris driver -> the recording pipeline with the AR stage
+-> OpenIGTLink -> pyigtl.
 
 An independent pyigtl client receives the stream; from the link transforms it received the test
 recomputes that the instrument shaft passes the RCM and that the instrument tip is at the probe

@@ -138,7 +138,7 @@ def test_stop_event_bad_calibration_and_a_lost_tracker(tmp_path, calibration, ri
 def test_in_real_time_through_the_capture_process_every_frame_equals_the_scenario(
     tmp_path, calibration, rig, transport
 ):
-    """The console's simulated rig: wall clock, the pipeline in a capture process, frames published on a given server."""
+    """The console's simulated rig: wall clock, the pipeline in a capture process, frames published on a server."""
     from study.ar.server import HeadsetServer
 
     with HeadsetServer(0) as server:
