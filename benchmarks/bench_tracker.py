@@ -16,7 +16,7 @@ pure-Python work (JSON encoding of a status message), holding the GIL about half
 once a second a 50 ms stretch in C code that never lets go of the GIL (a long replot).
 
 Rows compared: the capture process as the console starts it (``SCHED_FIFO`` where the OS allows
-it), 10 minutes; the same under normal scheduling, the same load with the tracker recorder in this
+it), 10 minutes; the same under normal scheduling, the same load with the probe recording in this
 process (the design the process replaces), the recorder alone, and the peer, 2 minutes each.  Lost
 frames are listed with their time from the start.  Run it on an otherwise idle machine: other
 real-time processes (a test run's simulators, say) compete with the capture process for the cores.
@@ -104,7 +104,7 @@ class _NoLoad:
 
 
 def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str, float]:
-    """The tracker recorder in the same process as the load (what a console without the capture process did)."""
+    """The probe recording (PoseRows, wall clock) in the same process as the load (a console without the capture process)."""
     protocol = load_protocol()
     roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
     with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
@@ -126,7 +126,7 @@ def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str,
 
 
 def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[str, float]:
-    """The console's M2 path: the live loop in its own process, frames back to the headset server here."""
+    """The console's M2 path: the pipeline with the AR stage in a capture process, frames back to the headset server here."""
     import pyigtl
 
     from study.ar.server import HeadsetServer
@@ -270,9 +270,9 @@ def main(quick: bool = False) -> None:
     print("-" * len(header))
     fifo = "SCHED_FIFO" if ours["fifo"] else "FIFO refused: normal"
     for name, s, r in (
-        (f"study: live loop in its own process, {fifo}", seconds, ours),
+        (f"study: pipeline in a capture process, {fifo}", seconds, ours),
         ("  the same under normal scheduling", short, normal),
-        ("  tracker recorder in the console's process", short, same),
+        ("  probe recording in the console's process", short, same),
         ("  the same without the console load", short, quiet),
         ("peer: NDITracker.get_frame loop + csv, loaded", short, peer),
     ):
