@@ -104,7 +104,7 @@ class _NoLoad:
 
 
 def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str, float]:
-    """The probe recording (PoseRows, wall clock) in the same process as the load (a console without the capture process)."""
+    """The probe recording (PoseRows, wall clock) in the same process as the load (no capture process)."""
     protocol = load_protocol()
     roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
     with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
@@ -126,7 +126,7 @@ def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str,
 
 
 def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[str, float]:
-    """The console's M2 path: the pipeline with the AR stage in a capture process, frames back to the headset server here."""
+    """The console's M2 path: the pipeline with the AR stage in a capture process, frames back to the server."""
     import pyigtl
 
     from study.ar.server import HeadsetServer
