@@ -310,6 +310,24 @@ class FriRemote:
             elif time.monotonic() - last_rx > packet_timeout_s:
                 raise FriTimeoutError(f"the KRC stopped sending (no measurement for {packet_timeout_s:g} s)")
 
+    def leave_command_mode(self, close_krc: bool = False, packet_timeout_s: float = 0.5) -> None:
+        """friStop (back to MON), then optionally friClose; raises :class:`FriError` if the KRC does not follow.
+
+        After friClose it keeps answering while the KRL program runs its last cycles, until the KRC
+        falls silent (no packet for 4 cycles, at least 20 ms): the answers no longer matter to it.
+        """
+        self.intent = FriIntent.MONITOR
+        self.pump_until(lambda m: m.state != FriState.CMD, 2.0, packet_timeout_s)
+        if not close_krc:
+            return
+        self.intent = FriIntent.CLOSE
+        self.pump_until(lambda m: m.handshake == 30, 2.0, packet_timeout_s)
+        cycle_s = float(self.last.msr.desired_msr_sample_time_s) if self.last is not None else 0.01
+        silence_s = max(0.02, 4.0 * cycle_s)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and self.exchange(silence_s):
+            pass
+
 
 class FriRobot:
     """The LWR 4+ over FRI as a :class:`~study.devices.base.PoseSource` (tool id ``"flange"``).

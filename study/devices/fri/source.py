@@ -204,27 +204,12 @@ class FriSource:
         """friStop (back to MON), then optionally friClose; a KRC that is gone is not an error here."""
         if self._connected:
             self._connected = False
-            _leave_command_mode(self.remote, self.close_krc, self.packet_timeout_s)
+            try:
+                self.remote.leave_command_mode(self.close_krc, self.packet_timeout_s)
+            except FriError as exc:  # a KRC that is gone is not an error here
+                log.info("leaving command mode: %s", exc)
         if self._own:
             self.remote.close()
-
-
-def _leave_command_mode(remote: FriRemote, close_krc: bool, packet_timeout_s: float) -> None:
-    try:
-        remote.intent = FriIntent.MONITOR
-        remote.pump_until(lambda m: m.state != FriState.CMD, 2.0, packet_timeout_s)
-        if close_krc:
-            remote.intent = FriIntent.CLOSE
-            remote.pump_until(lambda m: m.handshake == 30, 2.0, packet_timeout_s)
-            # keep answering while the KRL program runs its last cycles, until it falls silent (no
-            # packet for 4 cycles, at least 20 ms): the answers no longer matter to a closing KRC
-            cycle_s = float(remote.last.msr.desired_msr_sample_time_s) if remote.last is not None else 0.01
-            silence_s = max(0.02, 4.0 * cycle_s)
-            deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline and remote.exchange(silence_s):
-                pass
-    except FriError as exc:
-        log.info("leaving command mode: %s", exc)
 
 
 class FriSourceSpec:

@@ -320,14 +320,7 @@ def stream_joint_trajectory(
             }
         remote.joint_target = None
         try:
-            remote.intent = FriIntent.MONITOR
-            remote.pump_until(lambda m: m.state != FriState.CMD, 2.0, packet_timeout_s)
-            if close_krc:
-                remote.intent = FriIntent.CLOSE
-                remote.pump_until(lambda m: m.handshake == 30, 2.0, packet_timeout_s)
-                deadline = time.monotonic() + 1.0
-                while time.monotonic() < deadline and remote.exchange(0.1):
-                    pass
+            remote.leave_command_mode(close_krc, packet_timeout_s)
         except FriError as exc:
             log.info("leaving command mode: %s", exc)
             summary.completed = False if not summary.completed else summary.completed
