@@ -193,18 +193,18 @@ def _ar_stream_child() -> None:
     print(ar.n_frames, flush=True)
 
 
-def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime: bool) -> None:
+def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, fifo: bool) -> None:
     """The ablation: the same recording with DemoWriter in the FRI loop (no background thread)."""
     from study.data import DemoWriter
     from study.devices.fri.codec import FriState
     from study.devices.fri.remote import FriIntent
     from study.devices.fri.source import FriSource
-    from study.devices.scheduling import realtime_scheduling
+    from study.devices.scheduling import fifo_scheduling
     from study.recording.robot import ROBOT_DEMO_COLUMNS, RobotRows
 
     maker, frames = RobotRows(300.0), FriSource(remote=remote)
-    if realtime:
-        realtime_scheduling(True)
+    if fifo:
+        fifo_scheduling(True)
     remote.wait_first(5.0)
     remote.intent = FriIntent.GRAVITY_COMPENSATION
     remote.pump_until(lambda m: m.state == FriState.CMD, 5.0)
@@ -218,12 +218,12 @@ def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, realtime
     t_end = time.monotonic() + 1.0
     while time.monotonic() < t_end and remote.exchange(0.1):
         pass
-    if realtime:
-        realtime_scheduling(False)
+    if fifo:
+        fifo_scheduling(False)
 
 
 def run_link(
-    cycle_ms: float, seconds: float, *, ar_stream: str = "", inline_writer: bool = False, realtime: bool = False
+    cycle_ms: float, seconds: float, *, ar_stream: str = "", inline_writer: bool = False, fifo: bool = False
 ) -> dict:
     with tempfile.TemporaryDirectory() as tmp, FriRemote(0) as remote:
         ar = {"process": _ArStreamProcess, "thread": _ArStream, "": lambda: None}[ar_stream]()
@@ -234,11 +234,11 @@ def run_link(
                 traits=ParticipantTraits(),
                 seed=0,
                 max_seconds=seconds + 30,
-                realtime=realtime,
+                fifo=fifo,
             ) as krc:
                 out = Path(tmp) / "demo-1.tsv"
                 if inline_writer:
-                    _inline_writer_record(out, remote, seconds, realtime)
+                    _inline_writer_record(out, remote, seconds, fifo)
                     rows = None
                     report_reason = "n/a (ablation)"
                 else:
@@ -248,7 +248,7 @@ def run_link(
                         remote=remote,
                         close_krc=True,
                         synthetic=True,
-                        scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL,
+                        scheduling=Scheduling.FIFO if fifo else Scheduling.NORMAL,
                     )
                     rows = summary.n_rows
                     report_reason = summary.stop_reason
@@ -272,11 +272,11 @@ def main(quick: bool = False) -> None:
     print()
     runs = [
         ("1 ms, recording", dict(cycle_ms=1.0)),
-        ("1 ms, recording, SCHED_FIFO", dict(cycle_ms=1.0, realtime=True)),
+        ("1 ms, recording, SCHED_FIFO", dict(cycle_ms=1.0, fifo=True)),
         ("2 ms, recording + AR stream process", dict(cycle_ms=2.0, ar_stream="process")),
-        ("2 ms, recording + AR stream process, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream="process", realtime=True)),
-        ("2 ms, AR stream threads in-process, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream="thread", realtime=True)),
-        ("1 ms, DemoWriter inline (ablation), SCHED_FIFO", dict(cycle_ms=1.0, inline_writer=True, realtime=True)),
+        ("2 ms, recording + AR stream process, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream="process", fifo=True)),
+        ("2 ms, AR stream threads in-process, SCHED_FIFO", dict(cycle_ms=2.0, ar_stream="thread", fifo=True)),
+        ("1 ms, DemoWriter inline (ablation), SCHED_FIFO", dict(cycle_ms=1.0, inline_writer=True, fifo=True)),
     ]
     print(f"FRI link on loopback, {seconds:g} s per run, figures from the virtual KRC's statistics")
     head = (

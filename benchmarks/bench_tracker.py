@@ -107,7 +107,7 @@ def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str,
     """The probe recording (PoseRows, wall clock) in the same process as the load (no capture process)."""
     protocol = load_protocol()
     roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
-    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
+    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, fifo=True) as sim:
         tracker = PolarisTracker(PolarisConfig(kind="vega", rom_files=roms, port=sim.port, rate_hz=RATE_HZ))
         with _ConsoleLoad() if load else _NoLoad() as worker:
             summary = Pipeline(tracker, PoseRows(None), clock=Clock.WALL).record(
@@ -125,7 +125,7 @@ def _in_process(seconds: float, folder: Path, *, load: bool = True) -> dict[str,
     )
 
 
-def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[str, float]:
+def _capture_process(seconds: float, folder: Path, *, fifo: bool) -> dict[str, float]:
     """The console's M2 path: the pipeline with the AR stage in a capture process, frames back to the server."""
     import pyigtl
 
@@ -138,9 +138,9 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
 
     protocol = load_protocol()
     roms = (protocol.tracker.probe_rom, protocol.tracker.reference_rom)
-    path = folder / f"demo-capture-process-{realtime}.tsv"
+    path = folder / f"demo-capture-process-{fifo}.tsv"
     with (
-        start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim,
+        start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, fifo=True) as sim,
         HeadsetServer(0).start() as server,
     ):
         hologram = pyigtl.OpenIGTLinkClient("127.0.0.1", server.port)
@@ -153,7 +153,7 @@ def _capture_process(seconds: float, folder: Path, *, realtime: bool) -> dict[st
                     path,
                     {"modality": "M2", "synthetic": True},
                     placement=Placement.CHILD,
-                    scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL,
+                    scheduling=Scheduling.FIFO if fifo else Scheduling.NORMAL,
                     duration_s=seconds,
                     publish=server.publish,
                 )
@@ -204,7 +204,7 @@ def _peer(seconds: float, folder: Path) -> dict[str, float]:
 
     protocol = load_protocol()
     roms = [str(protocol.tracker.probe_rom), str(protocol.tracker.reference_rom)]
-    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, realtime=True) as sim:
+    with start_simulator(ScenarioConfig(model="vega", rate_hz=RATE_HZ), port=0, fifo=True) as sim:
         import contextlib
         import io
 
@@ -256,8 +256,8 @@ def main(quick: bool = False) -> None:
     short = 20.0 if quick else 120.0
     logging.getLogger("study.devices.polaris").setLevel(logging.ERROR)  # one warning per gap otherwise
     with tempfile.TemporaryDirectory() as tmp:
-        ours = _capture_process(seconds, Path(tmp), realtime=True)
-        normal = _capture_process(short, Path(tmp), realtime=False)
+        ours = _capture_process(seconds, Path(tmp), fifo=True)
+        normal = _capture_process(short, Path(tmp), fifo=False)
         same = _in_process(short, Path(tmp))
         quiet = _in_process(short, Path(tmp), load=False)
         peer = _peer(short, Path(tmp))

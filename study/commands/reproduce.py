@@ -62,7 +62,7 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         "--fri-port", type=int, default=None, help="UDP port this PC binds for FRI (default: the protocol's fri_port)"
     )
     p.add_argument(
-        "--realtime",
+        "--fifo",
         action="store_true",
         help="stream under SCHED_FIFO where the OS allows it (keeps the 1 ms cycle under load)",
     )
@@ -170,7 +170,7 @@ def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespa
         port,
         rcm_error_mm=rcm_error_function(proto.rcm.point_mm, proto.tool.shaft_length_mm / 1000.0),
         max_rcm_error_mm=proto.rcm.max_error_mm,
-        realtime=args.realtime,
+        fifo=args.fifo,
     )
     record = {
         "format_version": 1,

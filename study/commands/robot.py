@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     r.add_argument("--synthetic", action="store_true", help="mark the demo as synthetic (virtual KRC)")
     r.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (tool length)")
     r.add_argument(
-        "--realtime",
+        "--fifo",
         action="store_true",
         help="run the FRI loop under SCHED_FIFO (recommended at 1 ms; needs CAP_SYS_NICE)",
     )
@@ -94,7 +94,7 @@ def _record_robot(args: argparse.Namespace) -> int:
         close_krc=args.close_krc,
         synthetic=args.synthetic,
         connect_timeout_s=args.connect_timeout,
-        scheduling=Scheduling.FIFO if args.realtime else Scheduling.NORMAL,
+        scheduling=Scheduling.FIFO if args.fifo else Scheduling.NORMAL,
     )
     print(
         f"{summary.path}: {summary.n_rows} rows over {summary.duration_s:.2f} s, path {summary.length_mm:.1f} mm, "

@@ -5,12 +5,12 @@ from __future__ import annotations
 import logging
 import os
 
-__all__ = ["realtime_scheduling"]
+__all__ = ["fifo_scheduling"]
 
 log = logging.getLogger(__name__)
 
 
-def realtime_scheduling(enabled: bool = True, priority: int = 20) -> bool:
+def fifo_scheduling(enabled: bool = True, priority: int = 20) -> bool:
     """Run the calling thread under ``SCHED_FIFO`` (as FRI remote PCs do), or back under ``SCHED_OTHER``.
 
     A device loop sleeps in ``select`` or ``recv`` almost all the time, so a real-time priority

@@ -36,7 +36,7 @@ from typing import Any, Protocol
 
 from study.devices.base import PoseSource
 from study.devices.child import ChildLink, run_in_child
-from study.devices.scheduling import realtime_scheduling
+from study.devices.scheduling import fifo_scheduling
 from study.recording.pipeline import Clock, Pipeline, RecordingResult, Stage, _sidecar_on_disk
 
 __all__ = ["PipelineSpec", "Placement", "Scheduling", "SourceSpec", "StageSpec", "record"]
@@ -235,7 +235,7 @@ def _record_here(
     capture: str,
     on_pipeline: Callable[[Pipeline], None] | None = None,
 ) -> RecordingResult:
-    fifo = scheduling is Scheduling.FIFO and realtime_scheduling(True)
+    fifo = scheduling is Scheduling.FIFO and fifo_scheduling(True)
     try:
         pipeline = spec.build(publish, on_frame)
         if on_pipeline is not None:
@@ -250,7 +250,7 @@ def _record_here(
         return result
     finally:
         if fifo:
-            realtime_scheduling(False)
+            fifo_scheduling(False)
 
 
 class _NewestFrameSender:

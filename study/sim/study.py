@@ -423,7 +423,7 @@ class SimulatedStudy:
             protocol=self.protocol.path,
             modality=request.modality.id,
             extra_meta=meta,
-            realtime=not lockstep,
+            fifo=not lockstep,
             server=self._krc_server(cycle_ms) if lockstep else None,
             stop_event=request.stop_event,
             max_seconds=600.0 if lockstep else 120.0,

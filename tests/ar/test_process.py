@@ -138,7 +138,7 @@ def test_a_busy_console_costs_the_capture_process_no_frame(tmp_path, proto):
     results = {}
     hog_s: list[float] = []
     # the simulator under SCHED_FIFO where allowed: a real tracker measures on a processor of its own
-    with capi.start_simulator(capi.ScenarioConfig(model="vega", rest_s=0.0, seed=2), port=0, realtime=True) as sim:
+    with capi.start_simulator(capi.ScenarioConfig(model="vega", rest_s=0.0, seed=2), port=0, fifo=True) as sim:
         config = _config(proto, sim.port, sim.scenario.frame_rate_hz)
         for where in ("in this process", "own process"):
             stop_hog = threading.Event()

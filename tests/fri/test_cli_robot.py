@@ -57,7 +57,7 @@ def test_record_robot_writes_a_demo(tmp_path, capsys):
         traits=ParticipantTraits(speed_factor=3.0),
         contour_fraction=0.04,
         max_seconds=30,
-        realtime=True,
+        fifo=True,
     ) as krc:
         code = main(
             [
@@ -72,7 +72,7 @@ def test_record_robot_writes_a_demo(tmp_path, capsys):
                 "--until-finished",
                 "--close-krc",
                 "--synthetic",
-                "--realtime",
+                "--fifo",
             ]
         )
         krc.wait(10)
@@ -111,7 +111,7 @@ def test_record_robot_killed_mid_recording_keeps_its_rows(tmp_path):
     port = free_udp_port()
     out = tmp_path / "demo-1.tsv"
     with KrcProcess(
-        port, cycle_ms=4.0, traits=ParticipantTraits(), max_seconds=30, exit_if_unanswered_s=1.0, realtime=True
+        port, cycle_ms=4.0, traits=ParticipantTraits(), max_seconds=30, exit_if_unanswered_s=1.0, fifo=True
     ) as krc:
         rec = subprocess.Popen(
             [
@@ -126,7 +126,7 @@ def test_record_robot_killed_mid_recording_keeps_its_rows(tmp_path):
                 "20",
                 "--out",
                 str(out),
-                "--realtime",
+                "--fifo",
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,

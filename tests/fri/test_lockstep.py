@@ -18,7 +18,7 @@ def test_lockstep_demo_runs_faster_than_real_time_on_the_device_clock(tmp_path):
         seed=4,
         cycle_ms=5.0,
         contour_fraction=0.25,
-        realtime=False,
+        fifo=False,
         lockstep=True,
         max_seconds=60.0,
     )

@@ -64,7 +64,7 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
             contour_fraction=FRACTION,
             log_packets=True,
             max_seconds=40,
-            realtime=RT,
+            fifo=RT,
         ) as krc:
             summary = record_robot_demo(
                 tmp_path / "demo-1.tsv",
@@ -84,7 +84,7 @@ def test_guided_demo_and_replay_through_mon_cmd_mon(tmp_path, proto):
                 max_rcm_error_mm=proto.rcm.max_error_mm,
                 close_krc=True,
                 remote=remote,
-                realtime=RT,
+                fifo=RT,
             )
             report = krc.wait(10)
     # the demo file: layout, sidecar, and values that match the KRC's own log
@@ -135,7 +135,7 @@ def _faulty_record(tmp_path, faults, seconds=20.0):
             faults=faults,
             log_packets=True,
             max_seconds=30,
-            realtime=RT,
+            fifo=RT,
         ) as krc:
             summary = record_robot_demo(
                 tmp_path / "demo-1.tsv",

@@ -123,7 +123,7 @@ def test_one_server_serves_sessions_each_with_its_own_handshake(tmp_path):
                 seed=k,
                 repetition=k,
                 contour_fraction=0.1,
-                realtime=False,
+                fifo=False,
                 server=server,
             )
             assert summary.clean_stop, summary.stop_reason

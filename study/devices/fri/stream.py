@@ -22,7 +22,7 @@ import numpy as np
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError, FriGuardError
 from study.devices.fri.remote import FriIntent, FriRemote
-from study.devices.scheduling import realtime_scheduling
+from study.devices.scheduling import fifo_scheduling
 from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S
 from study.robot.rcm import rcm_distance
 
@@ -179,7 +179,7 @@ def stream_joint_trajectory(
     handshake_timeout_s: float = 5.0,
     close_krc: bool = False,
     remote: FriRemote | None = None,
-    realtime: bool = False,
+    fifo: bool = False,
 ) -> StreamSummary:
     """Stream a joint trajectory to the robot in joint position control, guarded.
 
@@ -203,7 +203,7 @@ def stream_joint_trajectory(
         ``friClose`` at the end (ends the virtual KRC's process).
     remote : FriRemote, optional
         An already open remote (left open); by default one is opened on ``remote_port``.
-    realtime : bool
+    fifo : bool
         Run the loop under ``SCHED_FIFO`` while streaming (recommended at a 1 ms cycle).
 
     Raises
@@ -225,7 +225,7 @@ def stream_joint_trajectory(
     remote = remote or FriRemote(remote_port)
     remote.open()
     summary = StreamSummary()
-    rt = realtime and realtime_scheduling(True)
+    rt = fifo and fifo_scheduling(True)
     try:
         first = remote.wait_first(connect_timeout_s)
         cycle_s = float(first.msr.desired_cmd_sample_time_s) or 0.001
@@ -329,6 +329,6 @@ def stream_joint_trajectory(
     finally:
         remote.joint_target = None
         if rt:
-            realtime_scheduling(False)
+            fifo_scheduling(False)
         if own:
             remote.close()

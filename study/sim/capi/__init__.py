@@ -167,7 +167,7 @@ def start_simulator(
     host: str = "127.0.0.1",
     timeout_s: float = 20.0,
     log_level: str = "WARNING",
-    realtime: bool = False,
+    fifo: bool = False,
 ) -> SimulatorHandle:
     """Start the CAPI simulator in its own process and wait until it listens.
 
@@ -182,7 +182,7 @@ def start_simulator(
         Bind address (loopback unless a lab wants the simulator reachable from another PC).
     timeout_s : float
         How long to wait for the child to report that it is listening.
-    realtime : bool
+    fifo : bool
         Serve under ``SCHED_FIFO`` where the OS allows it: a real tracker measures and answers on a
         processor of its own, which a simulator sharing the host's cores does not have (benchmarks
         that measure the host's side).
@@ -206,7 +206,7 @@ def start_simulator(
         "--watch-stdin",
     ]
     cmd += ["--pty"] if transport == "pty" else ["--host", host, "--port", str(port)]
-    cmd += ["--realtime"] if realtime else []
+    cmd += ["--fifo"] if fifo else []
     # stdin is a pipe the child watches: if this process dies, the simulator exits too
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.PIPE)
     assert proc.stdout is not None

@@ -28,16 +28,16 @@ def main(argv: list[str] | None = None) -> int:
         "--watch-stdin", action="store_true", help="exit when stdin closes (the parent process is gone)"
     )
     parser.add_argument(
-        "--realtime",
+        "--fifo",
         action="store_true",
         help="serve under SCHED_FIFO (a real tracker has a processor of its own; needs CAP_SYS_NICE)",
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    if args.realtime:
-        from study.devices.scheduling import realtime_scheduling
+    if args.fifo:
+        from study.devices.scheduling import fifo_scheduling
 
-        realtime_scheduling(True)
+        fifo_scheduling(True)
     config = ScenarioConfig.from_json(args.scenario_json) if args.scenario_json else ScenarioConfig()
     scenario = TrackerScenario(config)
     if config.demo_mode == "per_tstart":

@@ -10,7 +10,7 @@ from typing import IO
 import numpy as np
 
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT
-from study.devices.scheduling import realtime_scheduling
+from study.devices.scheduling import fifo_scheduling
 from study.errors import DeviceError, StudyError
 from study.protocol import Protocol, default_protocol_path, load_protocol
 from study.sim.krc.faults import FaultConfig
@@ -61,7 +61,7 @@ def add_krc_arguments(p: argparse.ArgumentParser) -> None:
         ),
     )
     p.add_argument(
-        "--realtime",
+        "--fifo",
         action="store_true",
         help="run the KRC loop under SCHED_FIFO (needs CAP_SYS_NICE; keeps the cycle under load)",
     )
@@ -206,8 +206,8 @@ def run_from_args(args: argparse.Namespace) -> dict:
     krc = krc_from_args(args)
     krc.open()
     install_signal_handlers(krc)
-    if getattr(args, "realtime", False):
-        realtime_scheduling(True)
+    if getattr(args, "fifo", False):
+        fifo_scheduling(True)
     log.info(
         "virtual KRC sending from 127.0.0.1:%d to %s:%d every %g ms", krc.port, args.remote, args.port, args.cycle_ms
     )
@@ -257,8 +257,8 @@ def serve_demos(args: argparse.Namespace, requests: IO[str], replies: IO[str]) -
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    if getattr(args, "realtime", False):
-        realtime_scheduling(True)
+    if getattr(args, "fifo", False):
+        fifo_scheduling(True)
     n = 0
     for line in requests:
         if stopping[0]:

@@ -70,7 +70,7 @@ class KrcProcess:
         The KRC's own port (default: a free one).
     log_packets : bool
         Keep the per-packet log (``packet_log`` after :meth:`stop`).
-    realtime : bool
+    fifo : bool
         Run the KRC's loop under ``SCHED_FIFO`` (where the OS allows it).
     exit_if_unanswered_s : float or None
         The process ends by itself once its remote has been silent this long (an orphan never lingers).
@@ -91,7 +91,7 @@ class KrcProcess:
         protocol: str | Path | None = None,
         krc_port: int | None = None,
         log_packets: bool = False,
-        realtime: bool = False,
+        fifo: bool = False,
         exit_if_unanswered_s: float | None = 15.0,
         lockstep: bool = False,
     ) -> None:
@@ -147,8 +147,8 @@ class KrcProcess:
             args += ["--silent-after-s", repr(faults.silent_after_s)]
         if not participant:
             args.append("--no-participant")
-        if realtime:
-            args.append("--realtime")
+        if fifo:
+            args.append("--fifo")
         if lockstep:
             args.append("--lockstep")
         if exit_if_unanswered_s is not None:
@@ -242,7 +242,7 @@ class KrcServer:
     protocol : path-like, optional
     lockstep : bool
         Run every session on the simulated clock (the default here: the server is for simulated studies).
-    realtime : bool
+    fifo : bool
         Run the KRC's loop under ``SCHED_FIFO``.
     max_seconds : float
         Longest session (KRC time).
@@ -256,7 +256,7 @@ class KrcServer:
         cycle_ms: float = 1.0,
         protocol: str | Path | None = None,
         lockstep: bool = True,
-        realtime: bool = False,
+        fifo: bool = False,
         max_seconds: float = 600.0,
         exit_if_unanswered_s: float = 15.0,
     ) -> None:
@@ -283,8 +283,8 @@ class KrcServer:
         ]
         if lockstep:
             self.args.append("--lockstep")
-        if realtime:
-            self.args.append("--realtime")
+        if fifo:
+            self.args.append("--fifo")
         self.proc: subprocess.Popen | None = None
         self.n_sessions = 0
         self._tmp = tempfile.TemporaryDirectory(prefix="virtual-krc-server-")
@@ -414,7 +414,7 @@ def simulated_robot_demo(
     modality: str = "M1",
     max_seconds: float = 120.0,
     extra_meta: dict[str, Any] | None = None,
-    realtime: bool = True,
+    fifo: bool = True,
     lockstep: bool = False,
     server: KrcServer | None = None,
     stop_event: threading.Event | None = None,
@@ -440,7 +440,7 @@ def simulated_robot_demo(
         With ``server`` the server's cycle is used.
     contour_fraction : float
         Trace only the leading fraction of the contour (short runs).
-    realtime : bool
+    fifo : bool
         Run both FRI loops under ``SCHED_FIFO`` where the OS allows it (a warning is logged where it
         does not).  Without it a loaded machine stalls the loops for several ms now and then, the
         KRC's quality drops below OK and the demo ends early, flagged ``device degraded``.
@@ -479,7 +479,7 @@ def simulated_robot_demo(
             remote=remote,
             extra_meta=meta,
             stop_event=stop_event,
-            scheduling=Scheduling.FIFO if realtime else Scheduling.NORMAL,
+            scheduling=Scheduling.FIFO if fifo else Scheduling.NORMAL,
             clock=Clock.LOCKSTEP if (lockstep or (server is not None and server.lockstep)) else Clock.WALL,
         )
 
@@ -502,7 +502,7 @@ def simulated_robot_demo(
             contour_fraction=contour_fraction,
             max_seconds=max_seconds,
             protocol=protocol,
-            realtime=realtime,
+            fifo=fifo,
             lockstep=lockstep,
         ) as krc:
             summary = record(remote)
