@@ -158,7 +158,12 @@ def test_replayed_simulated_participant_demo(tmp_path, proto, rig, evaluator, he
             stage = ArStage(evaluator, headset_frames, server.publish)
             loop = Pipeline(ReplaySource(frames, proto.tracker.rate_hz, speed=None), stage, clock=Clock.LOCKSTEP)
             side = loop.record(tmp_path / "demo-1.tsv", {"modality": "M2", "synthetic": True}).sidecar
-            state = client.wait_for_message("ArState", timeout=2.0)
+            # the client reads in its own thread: take its messages in order until the newest frame's
+            state, last = None, frames[-1][0].frame_number
+            while (msg := client.wait_for_message("ArState", timeout=2.0)) is not None:
+                state = msg
+                if _frame_of(state) == last:
+                    break
         finally:
             client.stop()
     table = read_demo(tmp_path / "demo-1.tsv", strict=True)
@@ -172,7 +177,11 @@ def test_replayed_simulated_participant_demo(tmp_path, proto, rig, evaluator, he
     tip_true, _ = motion.at(t_true)
     err = np.linalg.norm(table.points_mm - tip_true, axis=1)
     assert np.sqrt(np.mean(err**2)) == pytest.approx(proto.tracker.noise_rms_mm, rel=0.25)  # only the tracker noise
-    assert state is not None and int(state.string.split("frame=")[1].split()[0]) == frames[-1][0].frame_number
+    assert state is not None and _frame_of(state) == frames[-1][0].frame_number
+
+
+def _frame_of(state):
+    return int(state.string.split("frame=")[1].split()[0])
 
 
 class FlakySource:
