@@ -242,7 +242,10 @@ def record_robot_demo(
         ``FIFO``: run the FRI loop (and the writer thread) under ``SCHED_FIFO`` while recording;
         recommended at a 1 ms cycle.
     clock : Clock
-        ``LOCKSTEP`` with the virtual KRC's simulated clock, else ``WALL``.
+        ``WALL`` (the default, also against the virtual KRC's lock-step clock): the FRI exchange in the
+        capture thread, rows written in the stage thread, so an answer never waits for the disk.
+        ``LOCKSTEP`` answers, stages and writes in one thread (a KRC that waits for every answer
+        without a time-out).
     stop_event : threading.Event, optional
         The operator's stop: the recording ends cleanly (``"stopped by the operator"``) and the KRC is
         taken out of command mode.

@@ -480,7 +480,9 @@ def simulated_robot_demo(
             extra_meta=meta,
             stop_event=stop_event,
             scheduling=Scheduling.FIFO if fifo else Scheduling.NORMAL,
-            clock=Clock.LOCKSTEP if (lockstep or (server is not None and server.lockstep)) else Clock.WALL,
+            # the wall-clock pipeline also against the lock-step KRC: its capture thread answers every cycle
+            # while the stage thread writes, so an answer never waits for the disk (a flush, the periodic fsync)
+            clock=Clock.WALL,
         )
 
     with FriRemote(0) as remote:
