@@ -189,6 +189,9 @@ class Recording:
     duration_s : float, optional
         The recording's length in device time (for sources stamped by the device, without a rate):
         the first row at or past it is the last one written.
+    stop_event : threading.Event, optional
+        The operator's stop: once it is set no further row is written (a frame the capture thread
+        read after the stop is not recorded).
     """
 
     def __init__(
@@ -200,6 +203,7 @@ class Recording:
         rate_hz: float | None = None,
         n_frames: int | None = None,
         duration_s: float | None = None,
+        stop_event: threading.Event | None = None,
     ) -> None:
         if rate_hz is not None and not rate_hz > 0:
             raise ValueError(f"rate_hz: expected > 0, got {rate_hz}")
@@ -209,6 +213,7 @@ class Recording:
         self.rate_hz = rate_hz
         self.n_frames = n_frames
         self.duration_s = duration_s
+        self.stop_event = stop_event
         full = {**stage.meta(), **dict(meta or {})}
         if rate_hz is not None:
             full.setdefault("rate_hz", float(rate_hz))
@@ -235,7 +240,7 @@ class Recording:
     def write(self, frames: Sequence[PoseFrame], rows: Sequence[Row]) -> None:
         """Write the rows of these frames (in order), counting each as it is written."""
         with self._lock:
-            if self.writer.closed:
+            if self.writer.closed or (self.stop_event is not None and self.stop_event.is_set()):
                 return
             for f, row in zip(frames, rows):
                 if self.duration_s is not None and self.last_t_s is not None and self.last_t_s >= self.duration_s:
@@ -422,8 +427,10 @@ class Pipeline:
         *,
         n_frames: int | None = None,
         duration_s: float | None = None,
+        stop_event: threading.Event | None = None,
     ) -> Recording:
-        """Open a recording: every following frame is written to ``path`` until :meth:`close_recording`."""
+        """Open a recording: every following frame is written to ``path`` until :meth:`close_recording`
+        (or until ``stop_event`` is set)."""
         with self._rec_lock:
             if self._recording is not None:
                 raise StudyError(f"already recording to {self._recording.path}; stop that recording first")
@@ -433,7 +440,13 @@ class Pipeline:
             if getattr(self.source, "connected", False) is True and callable(connected_meta):
                 full = {**connected_meta(), **full}
             self._recording = Recording(
-                path, self.stage, full, rate_hz=self.rate_hz, n_frames=n_frames, duration_s=duration_s
+                path,
+                self.stage,
+                full,
+                rate_hz=self.rate_hz,
+                n_frames=n_frames,
+                duration_s=duration_s,
+                stop_event=stop_event,
             )
             return self._recording
 
@@ -499,7 +512,13 @@ class Pipeline:
             if self.rate_hz is not None:
                 span = max(1, math.ceil(duration_s * self.rate_hz - 1e-9))
                 n_frames = span if n_frames is None else min(n_frames, span)
-        rec = self.open(path, meta, n_frames=n_frames, duration_s=duration_s if self.rate_hz is None else None)
+        rec = self.open(
+            path,
+            meta,
+            n_frames=n_frames,
+            duration_s=duration_s if self.rate_hz is None else None,
+            stop_event=stop_event,
+        )
         try:
             if self.clock is Clock.LOCKSTEP:
                 return self._record_lockstep(rec, stop_event, on_started)

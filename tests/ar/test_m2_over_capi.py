@@ -37,7 +37,7 @@ def calibration(tmp_path, rig):
     return path
 
 
-def _check_rows_against_the_scenario(path, scenario, demo, rig, rate_hz):
+def _check_rows_against_the_scenario(path, scenario, demo, rig, rate_hz, *, every_frame_solved=True):
     table = read_demo(path, strict=True)
     frames = table.column("frame").astype(int)
     start = frames[0]
@@ -57,7 +57,14 @@ def _check_rows_against_the_scenario(path, scenario, demo, rig, rate_hz):
         np.testing.assert_allclose(xyz[i], expected, atol=2e-3)  # BX float32 on the wire
     joints = np.column_stack([table.column(c) for c in JOINT_COLUMNS])
     feasible = table.column("feasible")
-    assert np.isfinite(joints[valid]).all() and np.isin(feasible[valid], (0.0, 1.0)).all()  # every visible frame solved
+    solved = np.isfinite(feasible)
+    if every_frame_solved:  # the lock-step clock solves every frame
+        assert solved.all()
+    # on the wall clock a frame that came while the stage was busy is recorded unsolved, and says so
+    unsolved = valid & ~solved
+    assert np.isnan(joints[unsolved]).all()
+    assert (~solved).sum() == table.meta["feasibility"]["by_status"].get("not_evaluated", 0)
+    assert np.isfinite(joints[valid & solved]).all() and np.isin(feasible[solved], (0.0, 1.0)).all()
     return table, n_missing
 
 
@@ -167,7 +174,7 @@ def test_in_real_time_through_the_capture_process_every_frame_equals_the_scenari
     rows = 0
     for k, summary in zip((1, 2), summaries):
         table, n_missing = _check_rows_against_the_scenario(
-            tmp_path / f"demo-{k}.tsv", scenario, SessionDemo(100 + k, k), rig, 20.0
+            tmp_path / f"demo-{k}.tsv", scenario, SessionDemo(100 + k, k), rig, 20.0, every_frame_solved=False
         )
         assert summary["n_rows"] == summary["n_frames_planned"] == len(table.data) and not summary["stopped_early"]
         assert summary["n_invalid"] == n_missing < 0.5 * len(table.data)
