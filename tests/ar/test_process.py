@@ -113,7 +113,8 @@ def test_capture_process_records_the_scenario_and_streams_through_the_console_se
     # what came back to this process: the newest solved frames, in order, the last of them on the wire
     assert len(seen) > 0.5 * rows and np.all(np.diff(seen) > 0)
     assert capture.latest is not None and capture.latest.frame_number == seen[-1]
-    assert set(frames) >= set(seen[:-1])  # forwarded frames were recorded (the last may follow the stop)
+    # every forwarded frame is in the file, but those staged after the operator's stop (not recorded)
+    assert all(k > frames[-1] for k in set(seen) - set(frames))
     names = {m.device_name for m in received}
     assert {"ArState", "ProbeTip", "RcmPort"} <= names
 
