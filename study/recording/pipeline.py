@@ -166,8 +166,7 @@ class RecordingResult:
     @property
     def frames_dropped(self) -> int:
         """Device frames between the first and the last row that never arrived."""
-        gaps = [b - a - 1 for a, b in zip(self.frame_numbers, self.frame_numbers[1:]) if b - a > 1]
-        return int(sum(gaps))
+        return frames_missing_between(self.frame_numbers)
 
 
 class Recording:
@@ -275,7 +274,7 @@ class Recording:
 
     def _facts(self) -> dict[str, Any]:
         nums = self.frame_numbers
-        dropped = sum(b - a - 1 for a, b in zip(nums, nums[1:]) if b - a > 1)
+        dropped = frames_missing_between(nums)
         lat = [(w - h) * 1e3 for w, h in zip(self.written_s, self.host_time_s)]
         p50, p99 = (float(np.percentile(lat, 50)), float(np.percentile(lat, 99))) if lat else (None, None)
         return {
@@ -306,6 +305,11 @@ class Recording:
             list(self.written_s),
             duration_s=float(self.last_t_s or 0.0),
         )
+
+
+def frames_missing_between(frame_numbers: Sequence[int]) -> int:
+    """Device frames between the first and the last of ``frame_numbers`` that never arrived (gaps)."""
+    return int(sum(b - a - 1 for a, b in zip(frame_numbers, frame_numbers[1:]) if b - a > 1))
 
 
 def _missing(first: PoseFrame, tool_id: str) -> PoseFrame:
