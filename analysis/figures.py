@@ -16,8 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from analysis.dataset import TLX_SUBSCALES, RunRecord
-from analysis.results import Results
-from analysis.stats import significance_stars
+from analysis.results import MARK_RULE, Results, figure_mark
 from study.data import DemoTable, read_demo
 from study.errors import DataFormatError
 from study.robot.runfile import read_run_table
@@ -56,11 +55,26 @@ def _new_figure(w: float, h: float) -> Figure:
     return fig
 
 
-def save_figure(fig: Figure, out_dir: Path, name: str) -> dict[str, Path]:
-    """Write ``name.png`` (110 dpi) and ``name.svg`` into ``out_dir``; returns both paths."""
+SYNTHETIC_MARK = "SYNTHETIC DATA: simulated participants and devices, not measurements of people"
+
+
+def save_figure(fig: Figure, out_dir: Path, name: str, *, synthetic: bool = False) -> dict[str, Path]:
+    """Write ``name.png`` (110 dpi) and ``name.svg`` into ``out_dir``; returns both paths.
+
+    With ``synthetic`` the figure carries :data:`SYNTHETIC_MARK` twice: as a visible red line at its
+    top and in each file's metadata (the PNG's ``Description`` text chunk, the SVG's Dublin Core
+    ``dc:description``), so a figure copied out of the report still says what it shows.
+    """
     out = {"png": out_dir / f"{name}.png", "svg": out_dir / f"{name}.svg"}
-    fig.savefig(out["png"], dpi=110)
-    fig.savefig(out["svg"])
+    description = "AR-assisted robot learning study report figure"
+    if synthetic:
+        fig.text(0.5, 0.995, SYNTHETIC_MARK, ha="center", va="top", color="#b00020", fontsize=9, weight="bold")
+        engine = fig.get_layout_engine()
+        if engine is not None:  # keep the mark clear of the axes
+            engine.set(rect=(0.0, 0.0, 1.0, 0.965))
+        description = f"{SYNTHETIC_MARK}. {description}"
+    fig.savefig(out["png"], dpi=110, metadata={"Description": description})
+    fig.savefig(out["svg"], metadata={"Description": description})
     return out
 
 
@@ -299,8 +313,7 @@ def _box_with_points(
         )
 
 
-def _stars(ax: Axes, p: float, label: str) -> None:
-    mark = significance_stars(p)
+def _stars(ax: Axes, mark: str, p: float, label: str) -> None:
     if not mark:
         return
     lo, hi = ax.get_ylim()
@@ -308,12 +321,6 @@ def _stars(ax: Axes, p: float, label: str) -> None:
     ax.plot([1, 1, 2, 2], [y, y + 0.02 * (hi - lo), y + 0.02 * (hi - lo), y], color="k", lw=0.8)
     ax.text(1.5, y + 0.03 * (hi - lo), f"{mark}  ({label} p = {p:.2g})", ha="center", va="bottom", fontsize=8)
     ax.set_ylim(lo, hi + 0.15 * (hi - lo))
-
-
-def _p_of(res: Results, metric: str, test: str = "signed_rank") -> float:
-    s = res.stats
-    row = s[(s["metric"] == metric) & (s["test"] == test)]
-    return float(row["p_value"].iloc[0]) if len(row) else float("nan")
 
 
 def _pairs(res: Results, metric: str) -> np.ndarray | None:
@@ -328,13 +335,13 @@ def _pairs(res: Results, metric: str) -> np.ndarray | None:
 
 def figure_fig9(res: Results) -> Figure | None:
     """Fig. 9: L_tra, T_tot, V_avg (per-participant medians) and the TLX total per modality, with
-    individual points, paired lines and the signed-rank significance marks."""
+    individual points, paired lines and the significance marks of :data:`analysis.results.MARK_RULE`."""
     if res.pair is None or len(res.per_participant) == 0:
         return None
     per = res.per_participant
     total = "tlx_weighted" if np.isfinite(per["tlx_weighted"]).any() else "tlx_raw"
     panels = [
-        ("L_tra_mm", "(a) trajectory length L_tra (mm)"),
+        ("L_tra_filtered_mm", "(a) trajectory length L_tra, filtered (mm)"),
         ("T_tot_s", "(b) time T_tot (s)"),
         ("V_avg_mm_s", "(c) average velocity V_avg (mm/s)"),
         (total, f"(d) NASA-TLX total ({'weighted' if total == 'tlx_weighted' else 'raw'}, 0-100)"),
@@ -349,11 +356,11 @@ def figure_fig9(res: Results) -> Figure | None:
             ax.set_title(title, fontsize=9)
             continue
         _box_with_points(ax, vals, list(res.pair), _pairs(res, metric), rng)
-        _stars(ax, _p_of(res, metric), "signed-rank")
+        mark, p = figure_mark(res, metric)
+        _stars(ax, mark, p, "Holm")
         ax.set_title(title, fontsize=9)
     fig.suptitle(
-        "Per-participant values (demonstration metrics: median of each "
-        "participant's demos). * p<0.05, ** p<0.01, *** p<0.001, signed-rank",
+        "Per-participant values (demonstration metrics: median of each participant's demos).\n" + MARK_RULE,
         fontsize=9,
     )
     return fig
@@ -386,18 +393,13 @@ def figure_fig10(res: Results) -> Figure | None:
         ax.plot([], [], color=_color(mod, j), lw=6, alpha=0.5, label=mod)
     ymax = np.nanmax(per[list(TLX_SUBSCALES)].to_numpy(float))
     for i, s in enumerate(TLX_SUBSCALES):
-        s_row = res.stats_detail[(res.stats_detail["metric"] == s) & (res.stats_detail["test"] == "signed_rank")]
-        if len(s_row):
-            p_h = float(s_row["p_holm"].iloc[0])
-            mark = significance_stars(p_h)
+        mark, _ = figure_mark(res, s)
+        if mark:
             ax.text(i, ymax * 1.05, mark, ha="center", fontsize=8)
     ax.set_xticks(np.arange(len(TLX_SUBSCALES)), TLX_SUBSCALES)
     ax.set_ylim(top=ymax * 1.15 + 1e-9)
     ax.set_ylabel(res.subscale_scale)
-    ax.set_title(
-        f"NASA-TLX subscales per modality ({res.subscale_scale}); marks: signed-rank, Holm-corrected over the six",
-        fontsize=9,
-    )
+    ax.set_title(f"NASA-TLX subscales per modality ({res.subscale_scale})\n{MARK_RULE}", fontsize=9)
     ax.legend()
     return fig
 
@@ -437,7 +439,11 @@ def figure_calibration(res: Results) -> Figure | None:
 FIGURES = (
     ("fig8ab_demonstrations_gmr", "Fig. 8a-b: demonstrations, GMR tube and reproduced trajectory", figure_fig8ab),
     ("fig8c_reproduction_errors", "Fig. 8c: e_tra and e_rcm over time during reproduction", figure_fig8c),
-    ("fig9_performance", "Fig. 9: L_tra, T_tot, V_avg and NASA-TLX total per modality", figure_fig9),
-    ("fig10_tlx_subscales", "Fig. 10: NASA-TLX subscales per modality", figure_fig10),
+    (
+        "fig9_performance",
+        f"Fig. 9: L_tra (filtered), T_tot, V_avg and NASA-TLX total per modality. {MARK_RULE}.",
+        figure_fig9,
+    ),
+    ("fig10_tlx_subscales", f"Fig. 10: NASA-TLX subscales per modality. {MARK_RULE}.", figure_fig10),
     ("calibration_quality", "Calibration quality", figure_calibration),
 )

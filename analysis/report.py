@@ -44,8 +44,9 @@ import pandas as pd
 
 from analysis.dataset import StudyData, find_data_root, load_study
 from analysis.figures import FIGURES, save_figure
-from analysis.paper import paper_comparison
-from analysis.results import Results, compute_results
+from analysis.metrics import FILTER_CUTOFF_HZ, FILTER_RATE_HZ, rate_noise_table
+from analysis.paper import floor_note, paper_comparison
+from analysis.results import MARK_RULE, Results, compute_results
 from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED
 from study.data.jsonio import fsync_dir
 from study.errors import StudyError
@@ -90,6 +91,8 @@ def _check_out_dir(root: Path, out_dir: Path) -> None:
 
 def _fmt_cell(v: object) -> str:
     if isinstance(v, (float, np.floating)):
+        if math.isinf(float(v)):
+            return "∞" if v > 0 else "-∞"
         if not math.isfinite(float(v)):
             return "n/a"
         a = abs(float(v))
@@ -136,26 +139,32 @@ def _list(items: list[str], empty: str) -> str:
 def _methods(res: Results) -> str:
     a, b = res.pair or ("first", "second")
     return f"""<ul>
-<li><b>Demonstration metrics</b> (L_tra eq. (16), T_tot, V_avg = L_tra/T_tot): computed per demonstration
-(<code>metrics.csv</code>). A segment between two samples counts only if both are valid; a gap of invalid
-(occluded) samples adds neither length nor time, and its share is reported per demonstration
-(<code>invalid_fraction</code>; gaps in <code>demo_quality.csv</code>).</li>
-<li><b>Unit of analysis of the tests: the participant.</b> For L_tra, T_tot and V_avg each participant contributes
+<li><b>Demonstration metrics</b> (<code>metrics.csv</code>, definitions in <code>docs/analysis.md</code>):
+T_tot = time from the first to the last sample (the clock runs while the markers are hidden);
+<code>T_valid_s</code> = the time in segments whose two samples are valid; V_avg = L_tra / T_tot.
+<b>L_tra, the primary length, is the filtered length</b> (<code>L_tra_filtered_mm</code>): each unbroken run of
+valid samples resampled to {FILTER_RATE_HZ:g} Hz and low-pass filtered (zero-phase Butterworth, {FILTER_CUTOFF_HZ:g} Hz),
+so that the device's rate and noise do not change it; gaps are never bridged. Eq. (16) on the recorded samples
+(<code>L_tra_mm</code>) is beside it; see the rate and noise table under Demonstration quality.</li>
+<li><b>Unit of analysis of the tests: the participant.</b> For the demonstration metrics each participant contributes
 the median of their demonstrations in each modality; TLX scores are one questionnaire per participant and modality.</li>
-<li><b>Primary test</b> (within-subject design): Wilcoxon signed-rank on the per-participant pairs
-(<code>scipy.stats.wilcoxon</code>, default arguments). <b>The paper's test</b>, reported for comparison:
-Wilcoxon rank-sum, two-sided (<code>scipy.stats.mannwhitneyu</code>, method auto), which ignores the pairing.
+<li><b>Primary test</b> (the design is within-subject: our reading, the paper does not name it): Wilcoxon signed-rank
+on the per-participant pairs (<code>scipy.stats.wilcoxon</code>, default arguments: exact up to 50 pairs, so with
+n pairs no p below 2/2<sup>n</sup>). <b>The paper's test</b>, reported for comparison: Wilcoxon rank-sum, two-sided
+(<code>scipy.stats.mannwhitneyu</code>, method auto), which ignores the pairing.
 The rank-sum over pooled demonstrations is in <code>stats_detail.csv</code> only: \
 demonstrations of one person are not independent.</li>
 <li><b>Effect sizes</b>: rank-biserial correlations (matched-pairs for the signed-rank test), \
 positive when {a} &gt; {b},
 with percentile-bootstrap 95 % CIs ({res.n_boot} resamples, seed {res.seed}; \
-participants resampled for the paired test).</li>
-<li><b>Multiple comparisons</b>: Holm within families, per test: the three demonstration metrics; the two TLX totals;
-the six TLX subscales. <code>p_holm</code> is the corrected p-value.</li>
+participants resampled for the paired test); no CI under complete separation, where the bootstrap has one value.</li>
+<li><b>Multiple comparisons</b>: Holm within families, per test: the three demonstration metrics (filtered L_tra,
+T_tot, V_avg); the two TLX totals; the six TLX subscales; eq. (16)'s raw length on its own.
+<code>p_holm</code> is the corrected p-value. {MARK_RULE}: the same rule in every figure and table.</li>
 <li><b>NASA-TLX scaling</b>: raw TLX = mean of the six ratings (0-100); weighted TLX = &Sigma; w&middot;r / 15 (0-100).
 Subscales are compared as <b>{res.subscale_scale}</b>; \
-the paper's subscale values (7.30, 4.37) are on the weighted adjusted scale.</li>
+the paper's subscale values (7.30, 4.37) are consistent with the weighted adjusted scale (and with 0-10 or 0-20
+ratings): the paper does not say which.</li>
 <li><b>Learning effects</b>: linear mixed model over all demonstrations \
 (metric ~ modality + repetition, random intercept per participant).</li>
 </ul>"""
@@ -200,19 +209,17 @@ def _figures_html(fig_files: list[tuple[str, str, dict[str, Path]]], missing: li
     return "\n".join(out)
 
 
-def _rate_notes(res: Results) -> list[str]:
-    q = res.quality
-    if len(q) == 0:
-        return []
-    rates = {m: sorted(set(g["rate_hz"].dropna())) for m, g in q.groupby("modality")}
-    flat = {r for rs in rates.values() for r in rs}
-    if len(flat) > 1:
-        desc = "; ".join(f"{m} at {', '.join(f'{r:g}' for r in rs)} Hz" for m, rs in rates.items())
-        return [
-            f"sampling rates differ ({desc}): L_tra (eq. (16)) sums every sample-to-sample step, so measurement "
-            "noise adds more length at a higher rate; compare L_tra and V_avg across modalities with this in mind"
-        ]
-    return []
+def _rate_noise() -> tuple[str, str]:
+    """The measured effect of sampling rate and noise on both lengths (:func:`analysis.metrics.rate_noise_table`)."""
+    table = rate_noise_table()
+    spread = {c: float(table[c].max() - table[c].min()) for c in ("L_tra_raw_pct", "L_tra_filtered_pct")}
+    intro = (
+        "One simulated hand motion (a known curve with tremor), sampled at each rate with white noise of each "
+        "size, measured both ways as % of its true length. Eq. (16) on the raw samples grows with noise times "
+        f"rate (spread {spread['L_tra_raw_pct']:.1f} points across the cells); the filtered length moves by "
+        f"{spread['L_tra_filtered_pct']:.1f} points. The report's primary L_tra is the filtered one."
+    )
+    return intro, _table(table, "")
 
 
 def render_html(
@@ -242,6 +249,7 @@ def render_html(
                 "statistic",
                 "p_value",
                 "p_holm",
+                "p_floor",
                 "effect_size",
                 "ci_low",
                 "ci_high",
@@ -252,7 +260,8 @@ def render_html(
         if len(res.stats_detail) and "stars" in res.stats_detail
         else res.stats
     )
-    notes = list(data.notes) + list(res.notes) + _rate_notes(res)
+    notes = list(data.notes) + list(res.notes)
+    rate_noise_intro, rate_noise = _rate_noise()
     return template.substitute(
         title="AR-assisted robot learning study: report" + (" (SYNTHETIC DATA)" if data.synthetic else ""),
         banner=_banner(data),
@@ -264,6 +273,10 @@ def render_html(
         modalities=html.escape(", ".join(data.modalities) or "none"),
         comparison=html.escape(f"{a} vs {b}" if res.pair else "not possible (fewer than two modalities)"),
         methods=_methods(res),
+        mark_rule=html.escape(MARK_RULE),
+        floor_note=html.escape(floor_note(res)),
+        rate_noise_intro=html.escape(rate_noise_intro),
+        rate_noise_table=rate_noise,
         paper_table=_table(paper, ""),
         figures=_figures_html(fig_files, missing_figs),
         first=html.escape(a),
@@ -306,6 +319,7 @@ def _write_pdf(path: Path, res: Results, figs: list[Figure]) -> None:
             f"{len(res.data.participants)} participants, {len(res.data.demos)} demonstrations",
             "",
             "Primary test: Wilcoxon signed-rank on per-participant values",
+            MARK_RULE,
             "",
         ]
         for r in res.stats.itertuples():
@@ -419,7 +433,7 @@ def _write_report(out: Path, res: Results, *, pdf: bool, figures: bool) -> tuple
             if fig is None:
                 missing.append(f"{caption}: not drawn, the data lack what it shows")
                 continue
-            paths = save_figure(fig, out, name)
+            paths = save_figure(fig, out, name, synthetic=data.synthetic)
             written.extend(paths.values())
             fig_files.append((name, caption, paths))
             figs.append(fig)

@@ -41,6 +41,9 @@ __all__ = [
     "METRICS_COLUMNS",
     "STATS_COLUMNS",
     "STATS_METRICS",
+    "MARK_RULE",
+    "MARK_TEST",
+    "figure_mark",
     "REPRODUCTION_COLUMNS",
     "Results",
     "compute_results",
@@ -48,16 +51,37 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-DEMO_METRICS = ("L_tra_mm", "T_tot_s", "V_avg_mm_s")
+#: per-participant demonstration metrics, tested; the filtered length is the primary L_tra
+#: (docs/analysis.md), eq. (16) on the raw samples stays beside it
+DEMO_METRICS = ("L_tra_filtered_mm", "L_tra_mm", "T_tot_s", "V_avg_mm_s")
 STATS_METRICS = DEMO_METRICS + ("tlx_raw", "tlx_weighted") + TLX_SUBSCALES
-METRICS_COLUMNS = ("participant_id", "modality", "demo", "L_tra_mm", "T_tot_s", "V_avg_mm_s", "invalid_fraction")
+METRICS_COLUMNS = (
+    "participant_id",
+    "modality",
+    "demo",
+    "L_tra_filtered_mm",
+    "L_tra_mm",
+    "T_tot_s",
+    "V_avg_mm_s",
+    "T_valid_s",
+    "V_valid_mm_s",
+    "invalid_fraction",
+)
 STATS_COLUMNS = ("metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high")
+#: The one rule behind every significance mark (figures, tables): stated under each figure.
+MARK_TEST = "signed_rank"
+MARK_RULE = (
+    "Marks: Wilcoxon signed-rank on per-participant pairs (the primary test), Holm-corrected within its "
+    "family; * p < 0.05, ** p < 0.01, *** p < 0.001, n.s. otherwise"
+)
 REPRODUCTION_COLUMNS = (
     "participant_id",
     "run",
     "modality",
     "source",
     "target",
+    "controller",
+    "execution_model",
     "n_samples",
     "duration_s",
     "e_tra_max_mm",
@@ -71,7 +95,8 @@ REPRODUCTION_COLUMNS = (
 )
 # Holm families: the tests within one family are corrected together (docs/analysis.md).
 FAMILIES = (
-    {m: "demonstration" for m in DEMO_METRICS}
+    {m: "demonstration" for m in ("L_tra_filtered_mm", "T_tot_s", "V_avg_mm_s")}
+    | {"L_tra_mm": "demonstration_raw_length"}  # eq. (16) on raw samples: beside the primary length
     | {"tlx_raw": "tlx_total", "tlx_weighted": "tlx_total"}
     | {s: "tlx_subscale" for s in TLX_SUBSCALES}
 )
@@ -79,9 +104,10 @@ POWER_COLUMNS = [
     "metric",
     "n_pairs",
     "effect_dz",
-    "power_observed",
-    "n_pairs_t_test_80",
+    "power_signed_rank",
     "n_pairs_signed_rank_80",
+    "power_t_test",
+    "n_pairs_t_test_80",
     "effect_d_between",
     "n_per_group_independent_80",
     "note",
@@ -115,7 +141,20 @@ def _metrics_tables(data: StudyData) -> tuple[pd.DataFrame, pd.DataFrame]:
     rows, quality = [], []
     for d in data.demos:
         m = d.metrics
-        rows.append((d.participant_id, d.modality, d.demo, m.L_tra_mm, m.T_tot_s, m.V_avg_mm_s, m.invalid_fraction))
+        rows.append(
+            (
+                d.participant_id,
+                d.modality,
+                d.demo,
+                m.L_tra_filtered_mm,
+                m.L_tra_mm,
+                m.T_tot_s,
+                m.V_avg_mm_s,
+                m.T_valid_s,
+                m.V_valid_mm_s,
+                m.invalid_fraction,
+            )
+        )
         quality.append(
             (
                 d.participant_id,
@@ -180,6 +219,18 @@ def _per_participant(data: StudyData, metrics: pd.DataFrame, use_adjusted: bool)
     return pd.DataFrame(rows, columns=cols)
 
 
+def figure_mark(res: Results, metric: str) -> tuple[str, float]:
+    """The mark of ``metric`` under :data:`MARK_RULE` and the p-value it comes from ("" and NaN if untested)."""
+    d = res.stats_detail
+    if d is None or len(d) == 0 or "p_holm" not in d:
+        return "", math.nan
+    row = d[(d["metric"] == metric) & (d["test"] == MARK_TEST)]
+    if not len(row):
+        return "", math.nan
+    p = float(row["p_holm"].iloc[0])
+    return significance_stars(p), p
+
+
 def _describe(v: np.ndarray) -> dict[str, float]:
     v = v[np.isfinite(v)]
     if v.size == 0:
@@ -232,13 +283,15 @@ def _stats_tables(
                     f"mean_{b}": db["mean"],
                     f"sd_{b}": db["sd"],
                     "note": res.note,
+                    "p_floor": res.p_floor,
+                    "separation": res.separation,
                 }
             )
     df = pd.DataFrame(detail)
     df["p_holm"] = math.nan
     for (family, test), idx in df.groupby(["family", "test"]).groups.items():
         df.loc[idx, "p_holm"] = holm(df.loc[idx, "p_value"].to_numpy(float))
-    df["stars"] = [significance_stars(p) for p in df["p_value"]]
+    df["stars"] = [significance_stars(p) for p in df["p_holm"]]  # MARK_RULE, for every test's row
     # for comparison only: the paper may have pooled all demonstrations (not independent samples)
     pooled = []
     for metric in DEMO_METRICS:
@@ -268,8 +321,10 @@ def _stats_tables(
                 f"median_{b}": db["median"],
                 f"mean_{b}": db["mean"],
                 f"sd_{b}": db["sd"],
-                "note": "for comparison only",
-                "stars": significance_stars(res.p_value),
+                "note": "; ".join(n for n in ("for comparison only", res.note) if n),
+                "p_floor": res.p_floor,
+                "separation": res.separation,
+                "stars": "",
             }
         )
     detail_df = pd.concat([df, pd.DataFrame(pooled)], ignore_index=True)
@@ -354,9 +409,10 @@ def _power_table(per: pd.DataFrame, pair: tuple[str, str]) -> pd.DataFrame:
                 "metric": metric,
                 "n_pairs": r.n_pairs,
                 "effect_dz": r.effect_dz,
-                "power_observed": r.power_observed,
-                "n_pairs_t_test_80": r.n_t_test,
+                "power_signed_rank": r.power_signed_rank,
                 "n_pairs_signed_rank_80": r.n_signed_rank,
+                "power_t_test": r.power_observed,
+                "n_pairs_t_test_80": r.n_t_test,
                 "effect_d_between": r.effect_d,
                 "n_per_group_independent_80": r.n_per_group_independent,
                 "note": r.note,
@@ -377,6 +433,8 @@ def _reproduction_table(data: StudyData) -> pd.DataFrame:
                 r.modality or "",
                 r.source,
                 r.target,
+                r.controller,
+                r.execution_model,
                 r.e_tra.n,
                 r.duration_s,
                 r.e_tra.max_mm,

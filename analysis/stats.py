@@ -44,7 +44,12 @@ __all__ = [
     "bootstrap_ci_rank_biserial_unpaired",
     "holm",
     "mixed_model",
+    "p_value_floor",
     "power_analysis",
+    "separation_note",
+    "signed_rank_power",
+    "signed_rank_pvalues",
+    "signed_rank_sample_size",
     "rank_biserial_paired",
     "rank_biserial_unpaired",
     "rank_sum",
@@ -78,6 +83,13 @@ class TestResult:
         Percentile-bootstrap 95 % CI of the effect size (NaN when it cannot be computed).
     note : str
         Why a value is NaN, or other caveats (ties, all differences zero, ...).
+    p_floor : float
+        The smallest p-value this test can give with these sample sizes (:func:`p_value_floor`):
+        ``2 / 2**n`` for the exact signed-rank test with n non-zero pairs, 0.00195 at n = 10.
+    separation : bool
+        Complete separation: every pair (signed-rank) or every value pair (rank-sum) favours the
+        same modality, so the effect size is +-1 and its bootstrap CI degenerates to one point;
+        the CI is then NaN and ``note`` says so (:func:`separation_note`).
     """
 
     test: str
@@ -88,6 +100,8 @@ class TestResult:
     ci_low: float
     ci_high: float
     note: str = ""
+    p_floor: float = math.nan
+    separation: bool = False
 
 
 def _clean(values: np.ndarray, name: str) -> np.ndarray:
@@ -214,6 +228,55 @@ def bootstrap_ci_rank_biserial_paired(
     return float(lo), float(hi)
 
 
+def p_value_floor(test: str, n_x: int, n_y: int | None = None) -> float:
+    """The smallest two-sided p-value ``test`` can give for these sample sizes.
+
+    It is the test's p-value at complete separation, computed with the same scipy call and method
+    choice as the test itself, so it is exact for whatever scipy does at these sizes: for the
+    signed-rank test with ``n_x`` non-zero pairs (exact distribution up to 50 pairs) it is
+    ``2 / 2**n_x`` (0.00195 for 10 pairs: a p < 0.001 is unreachable below 11 pairs); for the
+    rank-sum test it is ``2 / C(n_x + n_y, n_x)`` where scipy computes it exactly (both samples
+    under 8) and the normal approximation's value otherwise.
+
+    Parameters
+    ----------
+    test : {"signed_rank", "rank_sum"}
+    n_x : int
+        Pairs (signed-rank, zero differences already dropped) or size of the first sample.
+    n_y : int, optional
+        Size of the second sample (rank-sum).
+    """
+    if test == "signed_rank":
+        if n_x < 1:
+            return math.nan
+        return float(sps.wilcoxon(np.arange(1.0, n_x + 1.0)).pvalue)
+    if test == "rank_sum":
+        if n_x < 1 or not n_y:
+            return math.nan
+        x = np.arange(float(n_x))
+        return float(sps.mannwhitneyu(x, x.max() + 1.0 + np.arange(float(n_y)), alternative="two-sided").pvalue)
+    raise ValueError(f"p_value_floor: unknown test {test!r} (signed_rank or rank_sum)")
+
+
+def separation_note(test: str, n: int) -> str:
+    """What a complete separation means for the effect size's interval (one sentence)."""
+    who = (
+        "every participant's pair"
+        if test == "signed_rank"
+        else "every value of one modality against every value of the other"
+    )
+    bound = (
+        f"; with {n} of {n} pairs in one direction the share of such people is at least "
+        f"{0.025 ** (1.0 / n):.2f} (one-sided 97.5 % Clopper-Pearson bound)"
+        if test == "signed_rank" and n > 0
+        else ""
+    )
+    return (
+        f"complete separation ({who} favours the same modality): the effect size is at its bound "
+        f"and the bootstrap interval degenerates to a point, so no CI is given{bound}"
+    )
+
+
 def rank_sum(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> TestResult:
     """Wilcoxon rank-sum test (two-sided), the paper's test.
 
@@ -240,8 +303,15 @@ def rank_sum(x: np.ndarray, y: np.ndarray, *, n_boot: int = DEFAULT_BOOTSTRAP, s
     es = rank_biserial_unpaired(x, y)
     lo, hi = bootstrap_ci_rank_biserial_unpaired(x, y, n_boot=n_boot, seed=seed)
     n_ties = len(np.concatenate([x, y])) - len(np.unique(np.concatenate([x, y])))
-    note = f"{n_ties} tied values" if n_ties else ""
-    return TestResult("rank_sum", n, float(res.statistic), float(res.pvalue), es, lo, hi, note)
+    notes = [f"{n_ties} tied values"] if n_ties else []
+    separated = abs(es) == 1.0 and min(len(x), len(y)) >= 2
+    if separated:
+        lo = hi = math.nan
+        notes.append(separation_note("rank_sum", n))
+    floor = p_value_floor("rank_sum", len(x), len(y))
+    return TestResult(
+        "rank_sum", n, float(res.statistic), float(res.pvalue), es, lo, hi, "; ".join(notes), floor, separated
+    )
 
 
 def signed_rank(
@@ -288,7 +358,14 @@ def signed_rank(
     if n_ties:
         notes.append(f"{n_ties} tied |differences|")
     notes.extend(str(w.message) for w in caught)
-    return TestResult("signed_rank", n, float(res.statistic), float(res.pvalue), es, lo, hi, "; ".join(notes))
+    separated = abs(es) == 1.0 and len(absd) >= 2
+    if separated:
+        lo = hi = math.nan
+        notes.append(separation_note("signed_rank", len(absd)))
+    floor = p_value_floor("signed_rank", len(absd))
+    return TestResult(
+        "signed_rank", n, float(res.statistic), float(res.pvalue), es, lo, hi, "; ".join(notes), floor, separated
+    )
 
 
 def holm(p_values: list[float] | np.ndarray, alpha: float = 0.05) -> np.ndarray:
@@ -445,9 +522,85 @@ def mixed_model(
     return MixedModelResult(metric, n_obs, n_groups, terms, group_var, converged, "; ".join(notes))
 
 
+def _signed_rank_null_cdf(n: int) -> np.ndarray:
+    """P(W+ <= w) for w = 0..n(n+1)/2 under H0, no ties (counts of subsets of {1..n} by sum)."""
+    counts = np.zeros(n * (n + 1) // 2 + 1)
+    counts[0] = 1.0
+    for k in range(1, n + 1):
+        counts[k:] = counts[k:] + counts[:-k].copy()
+    cdf: np.ndarray = np.cumsum(counts) / 2.0**n
+    return cdf
+
+
+def signed_rank_pvalues(d: np.ndarray) -> np.ndarray:
+    """Two-sided Wilcoxon signed-rank p-values of many samples at once, one per row of ``d``.
+
+    ``d`` (m, n) holds paired differences without zeros or ties (continuous data).  For n <= 50 the
+    exact null distribution is used, as ``scipy.stats.wilcoxon`` does by default; above, the normal
+    approximation without continuity correction (scipy's default there).  Equal to scipy's p-value
+    row by row (tested), and vectorised so a power simulation takes milliseconds.
+    """
+    d = np.atleast_2d(np.asarray(d, dtype=float))
+    m, n = d.shape
+    ranks = np.argsort(np.argsort(np.abs(d), axis=1), axis=1) + 1.0
+    w_plus = np.sum(np.where(d > 0, ranks, 0.0), axis=1)
+    total = n * (n + 1) / 2.0
+    w = np.minimum(w_plus, total - w_plus)
+    if n <= 50:
+        cdf = _signed_rank_null_cdf(n)
+        p = 2.0 * cdf[w.astype(int)]
+    else:
+        sd = math.sqrt(n * (n + 1) * (2 * n + 1) / 24.0)
+        p = 2.0 * sps.norm.cdf((w - total / 2.0) / sd)
+    out: np.ndarray = np.minimum(p, 1.0)
+    return out
+
+
+def signed_rank_power(dz: float, n: int, *, alpha: float = 0.05, n_sim: int = 4000, seed: int = DEFAULT_SEED) -> float:
+    """Power of the two-sided Wilcoxon signed-rank test for ``n`` pairs, by simulation.
+
+    The model: paired differences normal with standardised mean ``dz`` (Cohen's d_z), ``n_sim``
+    simulated studies (seeded), each tested with :func:`signed_rank_pvalues` -- the same exact
+    test the report's primary analysis uses, so its floor (no p below ``2 / 2**n``) is included:
+    below 6 pairs the power at alpha 0.05 is 0.
+    """
+    if n < 1:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    d = rng.normal(loc=dz, scale=1.0, size=(n_sim, n))
+    return float(np.mean(signed_rank_pvalues(d) < alpha))
+
+
+def signed_rank_sample_size(
+    dz: float, *, alpha: float = 0.05, power: float = 0.8, n_max: int = 200, n_sim: int = 4000, seed: int = DEFAULT_SEED
+) -> float:
+    """Smallest number of pairs whose simulated signed-rank power reaches ``power`` (:func:`signed_rank_power`).
+
+    Bisection over n in [1, ``n_max``] with common random numbers (the same seed at every n);
+    ``inf`` when even ``n_max`` pairs fall short (a vanishing effect).
+    """
+    if not np.isfinite(dz) or signed_rank_power(dz, n_max, alpha=alpha, n_sim=n_sim, seed=seed) < power:
+        return math.inf
+    lo, hi = 1, n_max  # power(lo) < target <= power(hi)
+    if signed_rank_power(dz, lo, alpha=alpha, n_sim=n_sim, seed=seed) >= power:
+        return float(lo)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if signed_rank_power(dz, mid, alpha=alpha, n_sim=n_sim, seed=seed) >= power:
+            hi = mid
+        else:
+            lo = mid
+    return float(hi)
+
+
 @dataclass(frozen=True)
 class PowerResult:
     """Planning a follow-up study from an observed paired effect.
+
+    The model behind every figure: the paired differences ``d = x - y`` are normal with the
+    observed mean and sd (effect d_z = mean / sd), two-sided tests at ``alpha``, participants
+    independent.  The primary figure is for the primary test (the exact signed-rank test); the
+    paired t-test and the between-subject t-test are there for comparison.
 
     Attributes
     ----------
@@ -456,13 +609,15 @@ class PowerResult:
         Pairs observed.
     effect_dz : float
         Cohen's d_z = mean(d) / sd(d) of the paired differences ``d = x - y``.
+    power_signed_rank : float
+        Simulated power of the exact signed-rank test with ``n_pairs`` (:func:`signed_rank_power`).
+    n_signed_rank : float
+        Pairs for ``target_power`` with the signed-rank test (:func:`signed_rank_sample_size`;
+        ``inf`` above 200 pairs).
     power_observed : float
         Power of a two-sided paired t-test with ``n_pairs`` at ``alpha`` for ``effect_dz``.
     n_t_test : float
         Pairs for ``target_power`` with the paired t-test (statsmodels ``TTestPower``).
-    n_signed_rank : float
-        The same divided by the Wilcoxon signed-rank test's asymptotic relative efficiency, 3/pi
-        (Lehmann 1975): a planning figure for the nonparametric test.
     effect_d : float
         Cohen's d between the modalities (pooled sd), for a between-subject follow-up.
     n_per_group_independent : float
@@ -480,12 +635,13 @@ class PowerResult:
     effect_d: float = math.nan
     n_per_group_independent: float = math.nan
     note: str = ""
+    power_signed_rank: float = math.nan
 
 
 def power_analysis(
     metric: str, x: np.ndarray, y: np.ndarray, *, alpha: float = 0.05, target_power: float = 0.8
 ) -> PowerResult:
-    """Power and follow-up sample size from per-participant pairs (statsmodels ``TTestPower``).
+    """Power and follow-up sample size from per-participant pairs (model: :class:`PowerResult`).
 
     Parameters
     ----------
@@ -518,13 +674,13 @@ def power_analysis(
         if not np.isfinite(pw):  # the noncentral t fails for very large effects: normal approximation
             pw = float(sps.norm.sf(sps.norm.isf(alpha / 2.0) - abs(dz) * math.sqrt(nobs)))
             if "normal approximation" not in " ".join(notes):
-                notes.append("power from the normal approximation (noncentral t overflowed)")
+                notes.append("t-test power from the normal approximation (noncentral t overflowed)")
         return pw
 
     power = power_at(n)
     if power_at(2) >= target_power:
         n_t = 2.0
-        notes.append(f"2 pairs already reach power {target_power}")
+        notes.append(f"2 pairs already reach t-test power {target_power}")
     else:
         try:
             with warnings.catch_warnings():
@@ -536,7 +692,13 @@ def power_analysis(
                 raise ValueError("no finite solution")
         except Exception as exc:  # vanishing effects have no finite solution
             n_t = math.nan
-            notes.append(f"no sample size found for power {target_power} ({exc})")
+            notes.append(f"no t-test sample size found for power {target_power} ({exc})")
+    power_sr = signed_rank_power(abs(dz), n, alpha=alpha)
+    n_sr = signed_rank_sample_size(abs(dz), alpha=alpha, power=target_power)
+    if not np.isfinite(n_sr):
+        notes.append(f"the signed-rank test does not reach power {target_power} with 200 pairs")
+    elif n_sr <= 6:
+        notes.append("the exact signed-rank test needs at least 6 pairs to reach p < 0.05 at all")
     # between-subject alternative: Cohen's d with the pooled sd of the two modalities
     from statsmodels.stats.power import TTestIndPower
 
@@ -556,4 +718,4 @@ def power_analysis(
             n_ind = math.nan
         if not np.isfinite(n_ind):
             n_ind = math.nan
-    return PowerResult(metric, n, dz, power, n_t, n_t / (3.0 / math.pi), d_ind, n_ind, "; ".join(notes))
+    return PowerResult(metric, n, dz, power, n_t, n_sr, d_ind, n_ind, "; ".join(notes), power_sr)

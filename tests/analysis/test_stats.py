@@ -18,11 +18,15 @@ from analysis.stats import (
     bootstrap_ci_rank_biserial_unpaired,
     holm,
     mixed_model,
+    p_value_floor,
     power_analysis,
     rank_biserial_paired,
     rank_biserial_unpaired,
     rank_sum,
     signed_rank,
+    signed_rank_power,
+    signed_rank_pvalues,
+    signed_rank_sample_size,
     significance_stars,
 )
 
@@ -162,10 +166,58 @@ def test_power_analysis_against_statsmodels_and_a_textbook_value():
     assert res.effect_dz == pytest.approx(dz)
     assert res.power_observed == pytest.approx(TTestPower().power(effect_size=abs(dz), nobs=15, alpha=0.05))
     assert res.n_t_test == pytest.approx(TTestPower().solve_power(effect_size=abs(dz), alpha=0.05, power=0.8))
-    assert res.n_signed_rank == pytest.approx(res.n_t_test * math.pi / 3)
+    # the simulated exact signed-rank plan is near the t-test's divided by the ARE 3/pi (Lehmann 1975)
+    assert res.n_signed_rank == pytest.approx(res.n_t_test * math.pi / 3, abs=3)
     huge = power_analysis("V_avg_mm_s", np.arange(10.0) + 100, np.arange(10.0) + 0.01 * np.sin(np.arange(10)))
     assert huge.power_observed == pytest.approx(1.0) and huge.n_t_test == 2.0
+    # ... but the exact signed-rank test cannot reach p < 0.05 with fewer than 6 pairs (2/2**5 = 0.0625)
+    assert huge.n_signed_rank == 6 and huge.power_signed_rank == 1.0
     assert "3 pairs" in power_analysis("x", [1.0, 2.0], [0.0, 1.0]).note
+
+
+def test_vectorised_signed_rank_p_values_equal_scipy():
+    rng = np.random.default_rng(5)
+    for n in (3, 6, 10, 25, 50, 51, 80):
+        d = rng.normal(0.4, 1.0, size=(30, n))
+        ref = np.array([sps.wilcoxon(row).pvalue for row in d])
+        np.testing.assert_allclose(signed_rank_pvalues(d), ref, rtol=1e-10)
+
+
+def test_signed_rank_power_against_the_exact_null_and_a_hand_computed_floor():
+    # under H0 the rejection rate is the exact test's size: the null mass of {p < 0.05}; for 10 pairs
+    # P(W <= 8) = 25/1024 on each side (subsets of 1..10 with sum <= 8 counted by hand), size 0.0488
+    counts = np.zeros(56)
+    counts[0] = 1
+    for k in range(1, 11):
+        counts[k:] = counts[k:] + counts[:-k].copy()
+    assert counts[:9].sum() == 25
+    size = 2 * 25 / 1024
+    sim = signed_rank_power(0.0, 10, n_sim=20000, seed=3)
+    assert sim == pytest.approx(size, abs=4 * math.sqrt(size * (1 - size) / 20000))
+    assert signed_rank_power(10.0, 5) == 0.0  # the floor: 2/2**5 = 0.0625 > 0.05 whatever the effect
+    assert signed_rank_power(10.0, 6) == 1.0
+    assert signed_rank_sample_size(0.0) == math.inf
+    n_half = signed_rank_sample_size(0.5)
+    assert signed_rank_power(0.5, int(n_half)) >= 0.8 > signed_rank_power(0.5, int(n_half) - 1)
+
+
+def test_exact_floors_and_complete_separation():
+    assert p_value_floor("signed_rank", 10) == pytest.approx(2 / 2**10)  # 0.00195: *** unreachable
+    assert p_value_floor("signed_rank", 11) == pytest.approx(2 / 2**11)
+    assert p_value_floor("rank_sum", 5, 5) == pytest.approx(2 / math.comb(10, 5))  # scipy exact below 8
+    # ten perfectly separated pairs: p is the floor, the effect +1, and no CI but a stated bound
+    x = np.arange(10.0) + 10.0 + np.linspace(0, 1, 10)
+    y = np.arange(10.0)
+    sr = signed_rank(x, y, n_boot=200)
+    assert sr.p_value == pytest.approx(sr.p_floor) and sr.effect_size == 1.0 and sr.separation
+    assert math.isnan(sr.ci_low) and math.isnan(sr.ci_high)
+    assert "complete separation" in sr.note and f"{0.025**0.1:.2f}" in sr.note  # Clopper-Pearson 0.69
+    rs = rank_sum(x + 100, y, n_boot=200)
+    assert rs.separation and math.isnan(rs.ci_low) and rs.p_value == pytest.approx(rs.p_floor)
+    mixed = signed_rank(y + np.array([1, -1] * 5) * 0.5 + 0.2, y, n_boot=200)
+    assert not mixed.separation and np.isfinite(mixed.ci_low)
+    with pytest.raises(ValueError, match="unknown test"):
+        p_value_floor("t_test", 10)
 
 
 small_ints = st.lists(st.integers(0, 6), min_size=3, max_size=14)  # many ties, like 0-100 TLX steps
