@@ -18,9 +18,10 @@ from analysis.results import MARK_RULE, Results, figure_mark
 
 __all__ = ["PAPER", "STATEMENTS", "ComparisonRow", "floor_note", "paper_comparison"]
 
-#: The paper's own words, verbatim (LaTeX markup dropped; "[...]" where the quote skips text), by key: the only source of the
-#: "paper" column below.  A value the paper does not state is not attributed to it; where the
-#: report needs one (a tracker rate, the name of the +- statistic) it is said to be ours.
+#: The paper's own words, verbatim (LaTeX markup dropped; "[...]" where the quote skips text), by
+#: key: the only source of the "paper" column below.  A value the paper does not state is not
+#: attributed to it; where the report needs one (a tracker rate, the name of the +- statistic) it is
+#: said to be ours.
 STATEMENTS: dict[str, tuple[str, str]] = {
     "participants": (
         "Sec. III-B2",
@@ -177,7 +178,7 @@ def _floor(row: dict[str, Any]) -> str:
     if not (np.isfinite(p) and np.isfinite(floor)):
         return ""
     if p <= floor * (1 + 1e-9):
-        return f", the smallest p this test can give at this n"
+        return ", the smallest p this test can give at this n"
     return f", smallest possible {_p(floor)}"
 
 
