@@ -1,42 +1,61 @@
 """Performance metrics of demonstrations and reproductions (paper Sec. III-B3, eqs. (16)-(17)).
 
-Pure numpy, no I/O; e_rcm is :func:`study.robot.rcm.rcm_distance`.  Positions in millimetres, times in seconds.
+Pure numpy/scipy, no I/O; e_rcm is :func:`study.robot.rcm.rcm_distance`.  Positions in millimetres,
+times in seconds.
 
 Invalid samples
 ---------------
 A sample is invalid when the tracker lost the tool (occlusion, out of volume): its ``valid`` flag
-is 0 or its position is NaN (``docs/data-format.md``).  Such samples are never interpolated.  The
-rule used by every metric here:
+is 0 or its position is NaN (``docs/data-format.md``).  Such samples are never interpolated and a
+gap is never bridged.  The rules:
 
-* a segment ``X_{t-1} -> X_t`` counts only when **both** of its samples are valid;
-* a run of invalid samples (a *gap*) therefore contributes **neither length nor time**: L_tra sums
-  the valid segments only (eq. (16)), T_tot sums the durations of the same valid segments, and
-  ``V_avg = L_tra / T_tot`` is the speed while the tool was seen;
+* **T_tot** is the time the demonstration took, ``t_last - t_first`` over every sample with a finite
+  time stamp, valid or not: the clock keeps running while the markers are hidden, and a modality
+  with occlusions (M2, optical tracking) must not look faster for them;
+* **L_tra** (eq. (16)) counts a segment ``X_{t-1} -> X_t`` only when **both** of its samples are
+  valid, so a gap adds no length;
+* **T_valid** sums the durations of the same valid segments (the time the tool was seen);
+* ``V_avg = L_tra / T_tot`` (the paper's average velocity) and ``V_valid = L_tra / T_valid`` (the
+  speed while the tool was seen);
+* **L_tra_filtered** (:func:`filtered_length`) measures each run of consecutive valid samples on
+  its own, after resampling and a low-pass filter, and sums the runs' lengths;
 * nothing is hidden: :func:`demo_metrics` returns the fraction of invalid samples, the number of
-  gaps and the time they span, and the report lists them per demonstration.
+  gaps and the time they span (``gap_s = T_tot - T_valid``), and the report lists them per
+  demonstration.
 
-Without invalid samples T_tot is simply ``t_last - t_first``.
+Without invalid samples ``T_valid == T_tot`` and ``V_valid == V_avg``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.signal import butter, sosfiltfilt
 
 from study.robot.rcm import rcm_distance
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "DemoMetrics",
     "ErrorSummary",
+    "FILTER_CUTOFF_HZ",
+    "FILTER_ORDER",
+    "FILTER_RATE_HZ",
     "average_velocity",
     "demo_metrics",
     "error_summary",
+    "filtered_length",
+    "rate_noise_table",
     "rcm_error",
     "total_time",
     "tracking_error",
     "trajectory_length",
     "valid_segments",
+    "valid_time",
 ]
 
 
@@ -126,8 +145,39 @@ def trajectory_length(points_mm: np.ndarray, valid: np.ndarray | None = None) ->
     return float(np.sum(d[seg_ok]))
 
 
-def total_time(t_s: np.ndarray, valid: np.ndarray | None = None, points_mm: np.ndarray | None = None) -> float:
-    """Time cost T_tot of a demonstration (s).
+def total_time(t_s: np.ndarray) -> float:
+    """Time cost T_tot of a demonstration: ``t_last - t_first`` (s), Sec. III-B3.
+
+    Every sample with a finite time stamp counts, valid or not: the clock keeps running while the
+    tracker cannot see the tool, so an occlusion is part of the time the demonstration took.
+
+    Parameters
+    ----------
+    t_s : array-like, shape (n,)
+        Sample times in s, non-decreasing (NaN stamps are ignored).
+
+    Returns
+    -------
+    float
+        Duration in s.
+
+    Raises
+    ------
+    ValueError
+        If the times decrease or fewer than two are finite.
+    """
+    t = _times(t_s)
+    finite = t[np.isfinite(t)]
+    if len(finite) < 2:
+        raise ValueError(f"total_time: needs at least 2 finite time stamps, got {len(finite)} of {len(t)}")
+    return float(finite[-1] - finite[0])
+
+
+def valid_time(t_s: np.ndarray, valid: np.ndarray | None = None, points_mm: np.ndarray | None = None) -> float:
+    """Time T_valid during which the tool was seen (s): the summed durations of the valid segments.
+
+    A segment counts when both of its samples are valid, the rule of :func:`trajectory_length`, so
+    ``trajectory_length / valid_time`` is the speed while the tool was seen.
 
     Parameters
     ----------
@@ -140,14 +190,22 @@ def total_time(t_s: np.ndarray, valid: np.ndarray | None = None, points_mm: np.n
     Returns
     -------
     float
-        ``t[-1] - t[0]`` when every sample is valid; otherwise the summed duration of the valid
-        segments (a gap contributes no time, the same rule as :func:`trajectory_length`).
+        ``t[-1] - t[0]`` when every sample is valid; otherwise less, by the time spanned by the gaps
+        and the segments that touch them.
+
+    Raises
+    ------
+    ValueError
+        If the times decrease, the shapes disagree, or fewer than two samples are valid.
     """
     t = _times(t_s)
-    arrays = [t] if points_mm is None else [t, _points(points_mm)]
+    arrays = [t]
+    if points_mm is not None:
+        arrays.append(_points(points_mm))
+        _times(t, len(arrays[1]))  # the row counts must match
     ok = _valid_mask(len(t), valid, *arrays)
     if ok.sum() < 2:
-        raise ValueError(f"total_time: needs at least 2 valid samples, got {int(ok.sum())} of {len(t)}")
+        raise ValueError(f"valid_time: needs at least 2 valid samples, got {int(ok.sum())} of {len(t)}")
     seg_ok = ok[1:] & ok[:-1]
     return float(np.sum(np.diff(t)[seg_ok]))
 
@@ -169,10 +227,125 @@ def average_velocity(points_mm: np.ndarray, t_s: np.ndarray, valid: np.ndarray |
     p = _points(points_mm)
     t = _times(t_s, len(p))
     length = trajectory_length(p, _valid_mask(len(p), valid, t))
-    duration = total_time(t, valid, p)
+    duration = total_time(t)
     if duration <= 0:
-        raise ValueError("average_velocity: T_tot is 0 s (every valid sample has the same time stamp)")
+        raise ValueError("average_velocity: T_tot is 0 s (every sample has the same time stamp)")
     return length / duration
+
+
+#: Common rate (Hz) every run of valid samples is resampled to before filtering: above the rate of
+#: every tracker of the study (Vicra 20 Hz, headset 60 Hz), so those are interpolated and never
+#: decimated, and 40 times the cut-off, so the digital filter behaves like its analogue prototype.
+#: The 1 kHz FRI stream is decimated, which folds only its micrometre encoder noise.
+FILTER_RATE_HZ = 100.0
+#: Cut-off (Hz) of each pass of the low-pass filter.  Run forwards and backwards the response is
+#: ``1 / (1 + (f / fc)**4)``: -3 dB at 0.802 fc = 2.0 Hz (Winter's correction factor for a
+#: dual-pass filter), the upper edge of the motion of interest (hand tracing with deviations and
+#: corrections below about 2 Hz); -40 dB at 8 Hz, the lower edge of physiological tremor (8-12 Hz);
+#: below the Nyquist frequency of the slowest device (Vicra 20 Hz -> 10 Hz).  Fixed, not chosen per
+#: recording: ``docs/analysis.md`` says why Winter's residual analysis does not pick it here.
+FILTER_CUTOFF_HZ = 2.5
+#: Order of the Butterworth filter of one pass; run forwards and backwards (zero phase) it is the
+#: "fourth-order zero-lag Butterworth" of biomechanics (D. A. Winter, *Biomechanics and Motor
+#: Control of Human Movement*, 4th ed., Wiley 2009, ch. 3).
+FILTER_ORDER = 2
+
+
+def _valid_runs(ok: np.ndarray) -> list[tuple[int, int]]:
+    """``[start, stop)`` index ranges of the runs of consecutive True in ``ok``."""
+    edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)
+    return [(int(a), int(b)) for a, b in zip(starts, stops)]
+
+
+def _piece_length(t: np.ndarray, p: np.ndarray, rate_hz: float, cutoff_hz: float, order: int) -> float:
+    """Filtered length of one run of valid samples (see :func:`filtered_length`)."""
+    if len(p) < 2:
+        return 0.0
+    span = float(t[-1] - t[0])
+    if span * cutoff_hz < 1.0:
+        # shorter than one period of the cut-off: no low-pass can tell motion from noise inside it;
+        # the motion is taken as straight (least-squares line in time) and its chord is the length
+        tc = t - t.mean()
+        denom = float(np.sum(tc**2))
+        if denom == 0.0:
+            return 0.0
+        slope = (tc @ (p - p.mean(axis=0))) / denom
+        return float(np.linalg.norm(slope) * span)
+    n = int(round(span * rate_hz)) + 1
+    grid = np.linspace(t[0], t[-1], n)
+    q = np.column_stack([np.interp(grid, t, p[:, k]) for k in range(3)])
+    sos = butter(order, cutoff_hz, btype="low", fs=(n - 1) / span, output="sos")
+    # odd padding (point reflection about the end sample, sosfiltfilt's default) continues the
+    # position and velocity across the ends, so the filter sees no artificial stop; one cut-off
+    # period of padding lets the start-up transient decay outside the data
+    pad = min(n - 1, int(np.ceil(rate_hz / cutoff_hz)))
+    q = sosfiltfilt(sos, q, axis=0, padtype="odd", padlen=pad)
+    return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=1)))
+
+
+def filtered_length(
+    t_s: np.ndarray,
+    points_mm: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    rate_hz: float = FILTER_RATE_HZ,
+    cutoff_hz: float = FILTER_CUTOFF_HZ,
+    order: int = FILTER_ORDER,
+) -> float:
+    """Trajectory length of the low-passed motion (mm): L_tra that does not grow with rate and noise.
+
+    Eq. (16) on raw samples adds every sample's noise and tremor to the length, more at a higher
+    rate.  Here the recording is cut at every invalid sample into runs of consecutive valid samples
+    (a gap is never bridged); each run is resampled to ``rate_hz`` (linear interpolation in time,
+    the grid spanning the run's first to last time stamp), low-pass filtered with a Butterworth of
+    ``order`` run forwards and backwards (``scipy.signal.sosfiltfilt``, zero phase, odd padding of
+    one cut-off period), and measured with eq. (16); the runs' lengths are summed.
+
+    Short runs are handled explicitly: a run of one sample has length 0; a run shorter than one
+    period of the cut-off (``1 / cutoff_hz`` s, 0.4 s by default) is taken as straight, and its
+    length is the chord of a least-squares line through its samples in time (for two samples, the
+    distance between them).
+
+    Parameters
+    ----------
+    t_s : array-like, shape (n,)
+        Sample times in s, non-decreasing.
+    points_mm : array-like, shape (n, 3)
+        Tool-tip positions in mm (NaN rows are invalid samples).
+    valid : array-like of bool, shape (n,), optional
+        Validity flags (samples with a NaN time or position are invalid too).
+    rate_hz : float
+        Common rate of the resampled runs, :data:`FILTER_RATE_HZ` by default.
+    cutoff_hz : float
+        Cut-off of the low-pass filter, :data:`FILTER_CUTOFF_HZ`; below ``rate_hz / 2``.
+    order : int
+        Butterworth order of one pass, :data:`FILTER_ORDER`.
+
+    Returns
+    -------
+    float
+        Length in mm.
+
+    Raises
+    ------
+    ValueError
+        If the shapes are wrong, the times decrease, fewer than two samples are valid, or the
+        filter parameters are out of range.
+    """
+    p = _points(points_mm)
+    t = _times(t_s, len(p))
+    if not (np.isfinite(rate_hz) and np.isfinite(cutoff_hz) and 0 < cutoff_hz < rate_hz / 2):
+        raise ValueError(
+            f"filtered_length: needs 0 < cutoff_hz < rate_hz / 2, got cutoff_hz={cutoff_hz!r}, rate_hz={rate_hz!r}"
+        )
+    if int(order) != order or order < 1:
+        raise ValueError(f"filtered_length: order must be a positive integer, got {order!r}")
+    ok = _valid_mask(len(p), valid, p, t)
+    if ok.sum() < 2:
+        raise ValueError(f"filtered_length: needs at least 2 valid samples, got {int(ok.sum())} of {len(p)}")
+    return float(sum(_piece_length(t[a:b], p[a:b], rate_hz, cutoff_hz, int(order)) for a, b in _valid_runs(ok)))
 
 
 def tracking_error(desired_mm: np.ndarray, actual_mm: np.ndarray) -> np.ndarray:
@@ -243,24 +416,37 @@ def rcm_error(rcm_mm: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray) -> np.nd
 
 @dataclass(frozen=True)
 class DemoMetrics:
-    """The demonstration metrics of one recording (Sec. III-B3).
+    """The demonstration metrics of one recording (Sec. III-B3), with the rules of this module.
 
     Attributes
     ----------
-    L_tra_mm, T_tot_s, V_avg_mm_s : float
-        Eq. (16), the time cost and their ratio, with the invalid-sample rule of this module.
+    L_tra_mm : float
+        Eq. (16) on the recorded samples, valid segments only.
+    L_tra_filtered_mm : float
+        :func:`filtered_length`: the length of the low-passed motion, independent of rate and noise.
+    T_tot_s : float
+        ``t_last - t_first``, the time the demonstration took, occlusions included.
+    T_valid_s : float
+        The summed durations of the valid segments (the time the tool was seen).
+    V_avg_mm_s : float
+        ``L_tra / T_tot``, the paper's average velocity.
+    V_valid_mm_s : float
+        ``L_tra / T_valid``, the speed while the tool was seen.
     n_samples, n_invalid : int
     invalid_fraction : float
         ``n_invalid / n_samples``.
     n_gaps : int
         Runs of consecutive invalid samples between valid ones (leading/trailing runs included).
     gap_s : float
-        Time not counted in T_tot because it lies inside a gap or touches one.
+        ``T_tot - T_valid``: time inside a gap or on a segment that touches one.
     """
 
     L_tra_mm: float
+    L_tra_filtered_mm: float
     T_tot_s: float
+    T_valid_s: float
     V_avg_mm_s: float
+    V_valid_mm_s: float
     n_samples: int
     n_invalid: int
     invalid_fraction: float
@@ -280,21 +466,26 @@ def demo_metrics(t_s: np.ndarray, points_mm: np.ndarray, valid: np.ndarray | Non
     Raises
     ------
     ValueError
-        Fewer than two valid samples, zero duration, a length or duration that is not finite
-        (overflow from an absurd coordinate), or malformed arrays.
+        Fewer than two valid samples, no two consecutive valid samples (no segment to measure),
+        zero duration, a length or duration that is not finite (overflow from an absurd
+        coordinate), or malformed arrays.
     """
     p = _points(points_mm)
     t = _times(t_s, len(p))
     ok = _valid_mask(len(p), valid, p, t)
     length = trajectory_length(p, ok)
-    duration = total_time(t, ok)
+    seg_ok = ok[1:] & ok[:-1]
+    if not seg_ok.any():
+        raise ValueError(f"no two consecutive valid samples ({int(ok.sum())} valid of {len(p)}): no segment to measure")
+    duration = total_time(t)
+    seen = valid_time(t, ok)
     if not (np.isfinite(length) and np.isfinite(duration)):
         raise ValueError(
             f"L_tra = {length!r} mm, T_tot = {duration!r} s: not finite (a coordinate or time stamp out of range)"
         )
-    if duration <= 0:
+    if duration <= 0 or seen <= 0:
         raise ValueError("T_tot is 0 s (every valid sample has the same time stamp)")
-    seg_ok = ok[1:] & ok[:-1]
+    filtered = filtered_length(t, p, ok)
     dt = np.diff(t)
     gap_s = float(np.nansum(dt[~seg_ok])) if len(dt) else 0.0
     bad = ~ok
@@ -302,14 +493,88 @@ def demo_metrics(t_s: np.ndarray, points_mm: np.ndarray, valid: np.ndarray | Non
     n_invalid = int(bad.sum())
     return DemoMetrics(
         L_tra_mm=length,
+        L_tra_filtered_mm=filtered,
         T_tot_s=duration,
+        T_valid_s=seen,
         V_avg_mm_s=length / duration,
+        V_valid_mm_s=length / seen,
         n_samples=len(p),
         n_invalid=n_invalid,
         invalid_fraction=n_invalid / len(p),
         n_gaps=n_gaps,
         gap_s=gap_s,
     )
+
+
+#: The motion of :func:`rate_noise_table`: a helix of radius 20 mm and 2 mm pitch per radian traced
+#: at 10 mm/s (the participant model's M2 speed, 10.5 mm/s) for 12 s, its radius swinging by
+#: 0.5 mm at 1 Hz (a deviation inside the motion of interest), plus tremor of 0.1 mm RMS (3D) in
+#: 8-12 Hz (the participant model's probe tremor, 0.1-0.2 mm).
+TABLE_SPEED_MM_S = 10.0
+TABLE_DURATION_S = 12.0
+TABLE_TREMOR_RMS_MM = 0.1
+
+
+def _table_motion(t: np.ndarray) -> np.ndarray:
+    radius, pitch = 20.0, 2.0
+    w = TABLE_SPEED_MM_S / np.hypot(radius, pitch)  # rad/s along the helix
+    r = radius + 0.5 * np.sin(2.0 * np.pi * 1.0 * t)
+    return np.column_stack([r * np.cos(w * t), r * np.sin(w * t), pitch * w * t])
+
+
+def _table_tremor(t: np.ndarray, rng: np.random.Generator, n_lines: int = 16) -> np.ndarray:
+    """Tremor as a sum of sinusoids in 8-12 Hz with random phases: a continuous-time signal, so every
+    rate samples the same motion."""
+    f = rng.uniform(8.0, 12.0, size=(n_lines, 3))
+    phase = rng.uniform(0.0, 2.0 * np.pi, size=(n_lines, 3))
+    amp = TABLE_TREMOR_RMS_MM / np.sqrt(3.0) * np.sqrt(2.0 / n_lines)  # per-axis rms = total / sqrt(3)
+    out: np.ndarray = amp * np.sin(2.0 * np.pi * f[None] * t[:, None, None] + phase[None]).sum(axis=1)
+    return out
+
+
+def rate_noise_table(
+    rates_hz: tuple[float, ...] = (20.0, 60.0, 200.0),
+    noise_mm: tuple[float, ...] = (0.0, 0.1, 0.25),
+    *,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """L_tra (eq. (16)) and :func:`filtered_length` of one hand motion sampled at several rates and noises.
+
+    The motion (module constants ``TABLE_*``): a helix traced at 10 mm/s for 12 s with a 1 Hz
+    deviation, plus 8-12 Hz tremor; each device samples it at ``rate_hz`` from t = 0 and adds white
+    noise of ``noise_mm`` (sd per axis).  The true length is that of the motion without tremor,
+    sampled at 10 kHz over the same time span as the device's samples.  The tremor and the noise
+    are drawn from ``numpy.random.default_rng(seed)``: the same tremor for every cell.
+
+    Parameters
+    ----------
+    rates_hz : tuple of float
+        Sampling rates of the simulated devices.
+    noise_mm : tuple of float
+        White-noise sd per axis (mm).
+    seed : int
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per (rate, noise): ``rate_hz, noise_mm, L_tra_raw_pct, L_tra_filtered_pct``, each
+        length as % of the true length (100 = exact).
+    """
+    import pandas as pd
+
+    rows = []
+    for i, rate in enumerate(rates_hz):
+        t = np.arange(int(np.floor(TABLE_DURATION_S * rate)) + 1) / rate
+        dense = np.linspace(t[0], t[-1], int(10_000 * (t[-1] - t[0])) + 1)
+        true = float(np.sum(np.linalg.norm(np.diff(_table_motion(dense), axis=0), axis=1)))
+        motion = _table_motion(t) + _table_tremor(t, np.random.default_rng([seed, 0]))
+        for k, sd in enumerate(noise_mm):
+            noise = np.random.default_rng([seed, 1, i, k]).normal(0.0, 1.0, size=motion.shape)
+            p = motion + sd * noise
+            rows.append(
+                (float(rate), float(sd), 100.0 * trajectory_length(p) / true, 100.0 * filtered_length(t, p) / true)
+            )
+    return pd.DataFrame(rows, columns=["rate_hz", "noise_mm", "L_tra_raw_pct", "L_tra_filtered_pct"])
 
 
 @dataclass(frozen=True)
