@@ -44,7 +44,7 @@ import pandas as pd
 
 from analysis.dataset import StudyData, find_data_root, load_study
 from analysis.figures import FIGURES, save_figure
-from analysis.metrics import FILTER_CUTOFF_HZ, FILTER_RATE_HZ, rate_noise_table
+from analysis.metrics import FILTER_CUTOFF_HZ, FILTER_ORDER, FILTER_RATE_HZ, rate_noise_table
 from analysis.paper import floor_note, paper_comparison
 from analysis.results import MARK_RULE, Results, compute_results
 from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED
@@ -143,8 +143,8 @@ def _methods(res: Results) -> str:
 T_tot = time from the first to the last sample (the clock runs while the markers are hidden);
 <code>T_valid_s</code> = the time in segments whose two samples are valid; V_avg = L_tra / T_tot.
 <b>L_tra, the primary length, is the filtered length</b> (<code>L_tra_filtered_mm</code>): each unbroken run of
-valid samples resampled to {FILTER_RATE_HZ:g} Hz and low-pass filtered (zero-phase Butterworth,
-{FILTER_CUTOFF_HZ:g} Hz), so that the device's rate and noise do not change it; gaps are never bridged.
+valid samples resampled to {FILTER_RATE_HZ:g} Hz and low-pass filtered (zero-lag Butterworth, order
+{FILTER_ORDER} run forwards and backwards, {FILTER_CUTOFF_HZ:g} Hz per pass), so that the device's rate and noise do not change it; gaps are never bridged.
 Eq. (16) on the recorded samples
 (<code>L_tra_mm</code>) is beside it; see the rate and noise table under Demonstration quality.</li>
 <li><b>Unit of analysis of the tests: the participant.</b> For the demonstration metrics each participant contributes

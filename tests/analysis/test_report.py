@@ -17,9 +17,20 @@ from statsmodels.stats.multitest import multipletests
 from analysis.report import build_report
 from study.cli import main as study_main
 
-METRICS_COLUMNS = ["participant_id", "modality", "demo", "L_tra_mm", "T_tot_s", "V_avg_mm_s", "invalid_fraction"]
+METRICS_COLUMNS = [
+    "participant_id",
+    "modality",
+    "demo",
+    "L_tra_filtered_mm",
+    "L_tra_mm",
+    "T_tot_s",
+    "V_avg_mm_s",
+    "T_valid_s",
+    "V_valid_mm_s",
+    "invalid_fraction",
+]
 STATS_COLUMNS = ["metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high"]
-STATS_METRICS = {"L_tra_mm", "T_tot_s", "V_avg_mm_s", "tlx_raw", "tlx_weighted", "MD", "PD", "TD", "PE", "EF", "FR"}
+STATS_METRICS = {"L_tra_filtered_mm", "L_tra_mm", "T_tot_s", "V_avg_mm_s", "tlx_raw", "tlx_weighted", "MD", "PD", "TD", "PE", "EF", "FR"}
 FIGURES = [
     "fig8ab_demonstrations_gmr",
     "fig8c_reproduction_errors",
@@ -30,13 +41,23 @@ FIGURES = [
 
 
 def recompute_demo(path: Path) -> tuple[float, float, float]:
-    """L_tra, T_tot and the invalid fraction straight from the TSV, with pandas (independent code)."""
+    """L_tra, T_tot and the invalid fraction straight from the TSV, with pandas (independent code).
+
+    T_tot is the time from the first to the last sample; the valid-only time is :func:`recompute_valid_time`.
+    """
     df = pd.read_csv(path, sep="\t")
     ok = (df["valid"] > 0.5) & df[["x_mm", "y_mm", "z_mm"]].notna().all(axis=1)
     both = (ok & ok.shift(1, fill_value=False)).to_numpy()[1:]
     steps = np.sqrt((df[["x_mm", "y_mm", "z_mm"]].diff() ** 2).sum(axis=1, min_count=3)).to_numpy()[1:]
-    dt = df["t_s"].diff().to_numpy()[1:]
-    return float(steps[both].sum()), float(dt[both].sum()), float((~ok).mean())
+    return float(steps[both].sum()), float(df["t_s"].iloc[-1] - df["t_s"].iloc[0]), float((~ok).mean())
+
+
+def recompute_valid_time(path: Path) -> float:
+    """The time in segments whose two samples are valid (T_valid_s), with pandas."""
+    df = pd.read_csv(path, sep="\t")
+    ok = (df["valid"] > 0.5) & df[["x_mm", "y_mm", "z_mm"]].notna().all(axis=1)
+    both = (ok & ok.shift(1, fill_value=False)).to_numpy()[1:]
+    return float(df["t_s"].diff().to_numpy()[1:][both].sum())
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +108,10 @@ def test_metrics_csv_columns_and_numbers(built):
         assert r.V_avg_mm_s == pytest.approx(true_len / true_t, rel=1e-5)
         L, T, inv = recompute_demo(root / r.participant_id / r.modality / f"demo-{r.demo}.tsv")
         assert (r.L_tra_mm, r.T_tot_s, r.invalid_fraction) == pytest.approx((L, T, inv), abs=1e-8)
+        T_valid = recompute_valid_time(root / r.participant_id / r.modality / f"demo-{r.demo}.tsv")
+        assert r.T_valid_s == pytest.approx(T_valid, abs=1e-8) and r.V_valid_mm_s == pytest.approx(L / T_valid)
+        # the fixture's paths are straight sides traced at constant speed: filtering keeps their length
+        assert r.L_tra_filtered_mm == pytest.approx(true_len, rel=0.03)
 
 
 def test_stats_csv_matches_scipy_on_recomputed_per_participant_values(built):
@@ -96,6 +121,7 @@ def test_stats_csv_matches_scipy_on_recomputed_per_participant_values(built):
     assert set(s["metric"]) == STATS_METRICS and set(s["test"]) == {"rank_sum", "signed_rank"}
     # recompute the unit of analysis from the raw TSVs and the TLX answers
     per: dict[str, dict[str, list[float]]] = {}
+    metrics = pd.read_csv(out / "metrics.csv")
     for i in range(1, 5):
         pid = f"sub-{i:02d}"
         for mod in ("M1", "M2"):
@@ -105,6 +131,8 @@ def test_stats_csv_matches_scipy_on_recomputed_per_participant_values(built):
             V = np.median([v[0] / v[1] for v in vals])
             ratings, weights = known.tlx_answers(i, mod)
             d = per.setdefault(mod, {})
+            mine = metrics[(metrics.participant_id == pid) & (metrics.modality == mod)]
+            d.setdefault("L_tra_filtered_mm", []).append(float(mine["L_tra_filtered_mm"].median()))
             for key, v in (
                 ("L_tra_mm", L),
                 ("T_tot_s", T),
@@ -130,7 +158,10 @@ def test_stats_csv_matches_scipy_on_recomputed_per_participant_values(built):
             ref_w = sps.wilcoxon(x, y)
         assert sr.p_value == pytest.approx(ref_w.pvalue, rel=1e-9)
         assert sr.statistic == pytest.approx(ref_w.statistic)
-        assert sr.ci_low <= sr.effect_size <= sr.ci_high
+        if np.isfinite(sr.ci_low):
+            assert sr.ci_low <= sr.effect_size <= sr.ci_high
+        else:  # complete separation: no interval, the effect at its bound
+            assert abs(sr.effect_size) == 1.0
         if metric in ("MD", "PD", "TD", "PE", "EF", "FR"):
             subscale_p[metric] = sr.p_value
     # Holm across the six subscales, signed-rank family
