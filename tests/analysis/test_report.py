@@ -35,8 +35,8 @@ def recompute_demo(path: Path) -> tuple[float, float, float]:
     ok = (df["valid"] > 0.5) & df[["x_mm", "y_mm", "z_mm"]].notna().all(axis=1)
     both = (ok & ok.shift(1, fill_value=False)).to_numpy()[1:]
     steps = np.sqrt((df[["x_mm", "y_mm", "z_mm"]].diff() ** 2).sum(axis=1, min_count=3)).to_numpy()[1:]
-    dt = df["t_s"].diff().to_numpy()[1:]
-    return float(steps[both].sum()), float(dt[both].sum()), float((~ok).mean())
+    t = df["t_s"].dropna()  # T_tot = t_last - t_first: the clock runs through occlusions
+    return float(steps[both].sum()), float(t.iloc[-1] - t.iloc[0]), float((~ok).mean())
 
 
 @pytest.fixture(scope="module")
