@@ -19,7 +19,7 @@ import numpy as np
 from analysis.metrics import DemoMetrics, ErrorSummary, demo_metrics, error_summary, rcm_error, tracking_error
 from study.calibration.store import CalibrationSet, load_calibration
 from study.data import DemoSidecar, demo_files, read_demo, read_json
-from study.data.demo import recording_files, recording_problem
+from study.data.demo import recording_files, recording_problem, sidecar_path
 from study.data.layout import Participant, read_registry
 from study.errors import DataFormatError, StudyError
 from study.questionnaires.errors import QuestionnaireError
@@ -97,7 +97,18 @@ class TlxRecord:
 
 @dataclass(frozen=True)
 class RunRecord:
-    """One reproduction run with e_tra and e_rcm summaries (eq. (17))."""
+    """One reproduction run with e_tra and e_rcm summaries (eq. (17)).
+
+    Attributes
+    ----------
+    controller : str
+        The null-space form it was computed with (the sidecar's ``controller.secondary``):
+        ``"paper"`` (eq. (15) as printed) or ``"priority"`` (task priority); ``""`` when the sidecar
+        does not say (older data) or says something unusable (a note says what).
+    execution_model : str
+        One line on what executed the joint command (the sidecar's ``execution_model.description``:
+        the simulated arm's delay, servo lag and limits); ``""`` when absent or unusable.
+    """
 
     participant_id: str
     run: int
@@ -111,6 +122,8 @@ class RunRecord:
     duration_s: float
     path: Path
     rcm_mm: tuple[float, float, float] | None
+    controller: str = ""
+    execution_model: str = ""
 
 
 @dataclass
@@ -458,6 +471,26 @@ def _run_modality(side: RunSidecar | None) -> str | None:
     return None
 
 
+def _run_facts(data: StudyData, path: Path, side: RunSidecar | None) -> tuple[str, str]:
+    """The run's controller form and execution model from its sidecar, ``""`` where it has none.
+
+    A malformed value leaves that fact empty with a note naming the file and the key; the run itself
+    stays in the analysis (its errors do not depend on the sidecar's words).
+    """
+    if side is None:
+        return "", ""
+    facts = []
+    for read, what in ((side.controller_form, "controller form"), (side.execution_description, "execution model")):
+        try:
+            facts.append(read() or "")
+        except DataFormatError as exc:
+            data.notes.append(
+                f"{data.rel(path)}: {_without_path(exc, sidecar_path(path))}; the run's {what} is unknown"
+            )
+            facts.append("")
+    return facts[0], facts[1]
+
+
 def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
     runs, others = recording_files(folder, "run")
     for path, reason in others:
@@ -520,6 +553,7 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
         elif e_rcm_eq is not None:
             e_rcm, e_rcm_source = e_rcm_eq, "recomputed (eq. 17)"
         t = table.t_s[ok]
+        controller, execution_model = _run_facts(data, path, side)
         data.runs.append(
             RunRecord(
                 participant_id=pid,
@@ -534,5 +568,7 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
                 duration_s=float(t[-1] - t[0]) if len(t) > 1 else 0.0,
                 path=path,
                 rcm_mm=(float(rcm[0]), float(rcm[1]), float(rcm[2])) if rcm is not None else None,
+                controller=controller,
+                execution_model=execution_model,
             )
         )

@@ -137,7 +137,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     check = summary["check"]
     print(
         f"reproduced {source} -> {summary['run_tsv']} ({summary['n_steps']} "
-        f"steps of {settings.period_s * 1000:g} ms, simulation)"
+        f"steps of {settings.period_s * 1000:g} ms, simulation; null-space term: {settings.equation})"
     )
     print(f"  e_tra max {summary['e_tra_max_mm']:.3g} mm (rms {summary['e_tra_rms_mm']:.3g} mm)")
     print(f"  e_rcm max {summary['e_rcm_max_mm']:.3g} mm (rms {summary['e_rcm_rms_mm']:.3g} mm)")
@@ -163,16 +163,23 @@ def _reproduce(args: argparse.Namespace) -> int:
         if not ok:
             print("  not sent to the robot: the simulated run or its replay check failed (see above)")
             return 1
-        return _send_over_fri(Path(summary["run_tsv"]), proto, settings.period_s, args)
+        return _send_over_fri(Path(summary["run_tsv"]), proto, settings, args)
     return 0 if ok else 1
 
 
-def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespace) -> int:
-    """Stream a checked run's joints to the robot in joint position control (guarded, ``docs/fri.md``)."""
+def _send_over_fri(run_tsv: Path, proto, settings, args: argparse.Namespace) -> int:
+    """Stream a checked run's joints to the robot in joint position control (guarded, ``docs/fri.md``).
+
+    The record (``run-<k>-fri.json``) states the controller form the streamed joints were computed
+    with and that the robot over FRI executed them (``docs/data-format.md``).
+    """
     import numpy as np
 
     from study.data import JOINT_COLUMNS, read_demo, write_json_atomic
     from study.devices.fri.stream import rcm_error_function, stream_joint_trajectory
+    from study.robot.control import ExecutionModel
+
+    period_s = settings.period_s
 
     run = read_demo(run_tsv, strict=True)
     q = np.column_stack([run.column(c) for c in JOINT_COLUMNS])
@@ -201,6 +208,8 @@ def _send_over_fri(run_tsv: Path, proto, period_s: float, args: argparse.Namespa
         "max_measured_rcm_error_mm": result.max_rcm_error_mm,
         "q_measured_end_rad": result.q_measured_rad[-1] if len(result.q_measured_rad) else None,
         "krc_stat": result.krc_stat,
+        "controller": settings.to_json(),
+        "execution_model": ExecutionModel.over_fri(period_s, port, proto.robot.krc_address).to_json(),
     }
     out = run_tsv.with_name(run_tsv.stem + "-fri.json")
     write_json_atomic(out, record)

@@ -29,7 +29,7 @@ limits, and position limits enforced (and reported) at every step.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -40,7 +40,10 @@ from study.robot.kinematics import LWR4, ChainState, chain_state
 from study.robot.rcm import RcmIkResult, perpendicular_basis, rcm_distance, solve_rcm_ik
 
 __all__ = [
+    "SECONDARY_EQUATIONS",
+    "SECONDARY_FORMS",
     "ControllerSettings",
+    "ExecutionModel",
     "ReproductionRun",
     "StepResult",
     "control_command",
@@ -54,6 +57,10 @@ log = logging.getLogger(__name__)
 
 DEFAULT_TOOL_LENGTH_M = 0.300  # the protocol's shaft (tool.shaft_length_mm = 300)
 SECONDARY_FORMS = ("priority", "paper")
+#: what each form of the null-space term implements, as a run's sidecar states it (``controller.equation``)
+SECONDARY_EQUATIONS = {"priority": "task priority (Siciliano-Slotine)", "paper": "eq. (15) as printed"}
+#: the control law of every form, as a run's sidecar states it (``controller.law``)
+CONTROL_LAW = "eqs. (13)-(15), damped least squares"
 #: the longest X_d a reproduction accepts (s): a study's demonstration takes about half a minute; a
 #: longer t_s is a wrong unit or a broken file (5e6 s at 1 ms would be ~37 GiB of joint arrays)
 MAX_REPRODUCTION_S = 600.0
@@ -129,6 +136,140 @@ class ControllerSettings:
             raise ValueError(f"secondary must be one of {', '.join(SECONDARY_FORMS)}, got {self.secondary!r}")
         if not 0 < self.velocity_scale <= 1.0:
             raise ValueError(f"velocity_scale must be in (0, 1], got {self.velocity_scale}")
+
+    @property
+    def equation(self) -> str:
+        """What the secondary form implements: ``eq. (15) as printed`` or ``task priority (Siciliano-Slotine)``."""
+        return SECONDARY_EQUATIONS[self.secondary]
+
+    def to_json(self) -> dict[str, Any]:
+        """The settings as a run sidecar's ``controller`` object: the form first, then every setting.
+
+        ``secondary``, ``equation`` (:data:`SECONDARY_EQUATIONS`) and ``law``, then the fields of
+        this dataclass by name (gains, limits, the execution model's parameters), so that
+        ``ControllerSettings(**{k: v for k in fields})`` gives the settings back.
+        """
+        fields = asdict(self)
+        return {"secondary": fields.pop("secondary"), "equation": self.equation, "law": CONTROL_LAW, **fields}
+
+
+#: what the simulated execution does not model (``ExecutionModel.not_modelled``, docs/robot.md)
+_NOT_MODELLED_SIMULATION = (
+    "joint dynamics and torque limits",
+    "joint-specific tracking errors and compliance",
+    "encoder noise",
+    "FRI latency and packet loss",
+)
+
+
+@dataclass(frozen=True)
+class ExecutionModel:
+    """What executed a reproduction's joint command: the simulated arm's model, or the robot over FRI.
+
+    Stated in every run sidecar (``execution_model``, ``docs/data-format.md``) so that runs from
+    different arms are never compared as if they were alike.
+
+    Attributes
+    ----------
+    target : {"simulation", "fri"}
+        The simulated LWR 4+ of :func:`reproduce`, or the robot (or the virtual KRC) over FRI.
+    description : str
+        One line for people (the report, the console).
+    delay_cycles : int or None
+        Simulation: the joints follow the command this many control periods late.
+    servo_time_constant_s : float or None
+        Simulation: first-order lag of the joints behind the (delayed) command (s); 0 = none.
+    period_s : float
+        The control period the command was computed at (s); on FRI, the streaming period.
+    joint_velocity_limits_rad_s : tuple of 7 float or None
+        Simulation: the joint rates the command is held to.  The *controller* enforces them (it
+        scales its command uniformly to ``velocity_scale`` times the datasheet limits); the
+        simulated execution applies no rate limit of its own (its lag only slows the joints).
+    joint_position_limits : str or None
+        Simulation: what happens at a joint's position limit.
+    not_modelled : tuple of str
+        What the execution leaves out (empty for the robot: it has all of it).
+    """
+
+    target: str
+    description: str
+    delay_cycles: int | None
+    servo_time_constant_s: float | None
+    period_s: float
+    joint_velocity_limits_rad_s: tuple[float, ...] | None
+    joint_position_limits: str | None
+    not_modelled: tuple[str, ...] = ()
+
+    @classmethod
+    def simulated(cls, settings: ControllerSettings, velocity_limits_rad_s: Any) -> ExecutionModel:
+        """The execution of :func:`reproduce` with ``settings`` (its loop is the source of every word).
+
+        Parameters
+        ----------
+        settings : ControllerSettings
+        velocity_limits_rad_s : array-like, shape (7,)
+            The arm's datasheet joint-velocity limits (``LWR4.velocity_limits_rad_s``).
+        """
+        limits = np.asarray(velocity_limits_rad_s, dtype=float) * settings.velocity_scale
+        d, tau, period = settings.execution_delay_cycles, settings.servo_time_constant_s, settings.period_s
+        if d == 0 and tau == 0.0:
+            how = "joints execute the integrated command q += qd T exactly (no delay, no servo lag)"
+        else:
+            parts = [f"{d} control period(s) ({d * period * 1e3:g} ms) late" if d else "without delay"]
+            parts.append(f"through a first-order servo lag of {tau * 1e3:g} ms" if tau else "without servo lag")
+            how = f"joints follow the integrated command {' '.join(parts)} (assumed values, not LWR 4+ data)"
+        rate = f"{100 * settings.velocity_scale:g} % of the datasheet limits"
+        description = (
+            f"simulated LWR 4+ at {period * 1e3:g} ms: {how}; joint rates held to {rate} by the controller's "
+            "uniform scaling, joint positions clamped at their limits; no dynamics, compliance, noise or FRI latency"
+        )
+        return cls(
+            target="simulation",
+            description=description,
+            delay_cycles=d,
+            servo_time_constant_s=tau,
+            period_s=period,
+            joint_velocity_limits_rad_s=tuple(float(v) for v in limits),
+            joint_position_limits="the command is clamped at the limit (the run's joint_limit_events)",
+            not_modelled=_NOT_MODELLED_SIMULATION,
+        )
+
+    @classmethod
+    def over_fri(cls, period_s: float, port: int, krc_address: str | None = None) -> ExecutionModel:
+        """The robot over FRI: a checked simulated run's joints streamed in joint position control.
+
+        Parameters
+        ----------
+        period_s : float
+            Streaming period (s), one run sample per period.
+        port : int
+            The UDP port this PC bound.
+        krc_address : str, optional
+            The KRC's address the remote locked onto (None: the first KRC that sent).
+        """
+        krc = f"the KRC at {krc_address}" if krc_address else "the first KRC that sent"
+        description = (
+            f"the robot over FRI in joint position control: the simulated run's joint positions streamed every "
+            f"{period_s * 1e3:g} ms to {krc} (this PC on UDP {port}); its servo, latency and limits are the "
+            "robot's own, not modelled (on the simulated rig, the virtual KRC's)"
+        )
+        return cls(
+            target="fri",
+            description=description,
+            delay_cycles=None,
+            servo_time_constant_s=None,
+            period_s=period_s,
+            joint_velocity_limits_rad_s=None,
+            joint_position_limits=None,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """The record as a sidecar's ``execution_model`` object (tuples as lists)."""
+        out = asdict(self)
+        for key in ("joint_velocity_limits_rad_s", "not_modelled"):
+            if out[key] is not None:
+                out[key] = list(out[key])
+        return out
 
 
 def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:

@@ -16,7 +16,7 @@ The sidecar is a demo sidecar (:class:`study.data.DemoSidecar`, written by the s
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +45,8 @@ from study.data.records import (
     ordered_json,
 )
 from study.errors import DataFormatError
-from study.robot.control import ControllerSettings, ReproductionRun
+from study.robot.control import SECONDARY_FORMS, ControllerSettings, ExecutionModel, ReproductionRun
+from study.robot.kinematics import LWR4
 
 __all__ = [
     "RUN_COLUMNS",
@@ -78,6 +79,7 @@ RUN_KEYS = (
     "source",
     "tool_length_mm",
     "controller",
+    "execution_model",
     "control_period_s",
     "record_period_s",
     "decimate",
@@ -116,7 +118,13 @@ class RunSidecar:
     tool_length_mm : float or None
         Shaft length the run was computed with (mm).
     controller : dict or None
-        :class:`~study.robot.control.ControllerSettings` as a JSON object, plus ``law``.
+        :meth:`ControllerSettings.to_json <study.robot.control.ControllerSettings.to_json>`: the
+        null-space form (``secondary``, ``equation``), ``law``, the gains and limits.  Read the form
+        with :meth:`controller_form`.
+    execution_model : dict or None
+        :meth:`ExecutionModel.to_json <study.robot.control.ExecutionModel.to_json>`: what executed
+        the command (the simulated arm's delay, servo lag and limits); None in runs written before
+        it was recorded.  Its one-line ``description``: :meth:`execution_description`.
     control_period_s, record_period_s : float or None
         Control period and the period of the rows in the TSV (s).
     decimate : int or None
@@ -142,6 +150,7 @@ class RunSidecar:
     source: str | None = None
     tool_length_mm: float | None = None
     controller: Mapping[str, Any] | None = None
+    execution_model: Mapping[str, Any] | None = None
     control_period_s: float | None = None
     record_period_s: float | None = None
     decimate: int | None = None
@@ -153,6 +162,7 @@ class RunSidecar:
     replay_check: Mapping[str, Any] | None = None
     replay: str | None = None
     key_order: tuple[str, ...] = field(default=(), repr=False, compare=False)
+    where: str = field(default="", repr=False, compare=False)
 
     @classmethod
     def from_json(cls, data: Any, where: str) -> RunSidecar:
@@ -167,7 +177,51 @@ class RunSidecar:
         obj = check_object(data, where, "a reproduction run sidecar")
         recording = DemoSidecar.from_json({k: v for k, v in obj.items() if k not in RUN_KEYS}, where)
         fields = _run_fields(obj, where)
-        return cls(recording=recording, **fields, key_order=tuple(obj))
+        return cls(recording=recording, **fields, key_order=tuple(obj), where=where)
+
+    def controller_form(self) -> str | None:
+        """The null-space form the run was computed with (``controller.secondary``).
+
+        Returns
+        -------
+        str or None
+            ``"paper"`` (eq. (15) as printed) or ``"priority"`` (task priority); None when the
+            sidecar has no ``controller`` or it has no ``secondary`` (runs written without it).
+
+        Raises
+        ------
+        DataFormatError
+            ``secondary`` is there but is not one of the forms (file and key named).
+        """
+        if self.controller is None or "secondary" not in self.controller:
+            return None
+        form = self.controller["secondary"]
+        if not isinstance(form, str) or form not in SECONDARY_FORMS:
+            raise DataFormatError(
+                f"{self.where}: key 'controller.secondary' is {form!r}, expected one of {', '.join(SECONDARY_FORMS)}"
+            )
+        return form
+
+    def execution_description(self) -> str | None:
+        """The one-line description of what executed the run (``execution_model.description``).
+
+        Returns
+        -------
+        str or None
+            None when the sidecar has no ``execution_model`` (runs written before it was recorded)
+            or it has no ``description``.
+
+        Raises
+        ------
+        DataFormatError
+            ``description`` is there but is not a string (file and key named).
+        """
+        if self.execution_model is None or "description" not in self.execution_model:
+            return None
+        text = self.execution_model["description"]
+        if not isinstance(text, str):
+            raise DataFormatError(f"{self.where}: key 'execution_model.description' is {text!r}, expected a string")
+        return text
 
     def to_json(self) -> dict[str, Any]:
         """The JSON object of this sidecar (the same keys, values and order as the file read)."""
@@ -193,6 +247,7 @@ def _run_fields(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
         "source": optional_str(obj, "source", where),
         "tool_length_mm": optional_number(obj, "tool_length_mm", where),
         "controller": optional_object(obj, "controller", where),
+        "execution_model": optional_object(obj, "execution_model", where),
         "control_period_s": optional_number(obj, "control_period_s", where),
         "record_period_s": optional_number(obj, "record_period_s", where),
         "decimate": optional_int(obj, "decimate", where),
@@ -353,7 +408,10 @@ def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | Non
         "frame": "base",
         "rcm_mm": run.rcm_mm,
         "tool_length_mm": run.tool_length_m * 1000.0,
-        "controller": {**asdict(run.settings), "law": "eqs. (13)-(15), damped least squares"},
+        "controller": run.settings.to_json(),
+        "execution_model": ExecutionModel.simulated(
+            run.settings, LWR4(run.tool_length_m).velocity_limits_rad_s
+        ).to_json(),
         "control_period_s": run.settings.period_s,
         "record_period_s": run.settings.period_s * decimate,
         "decimate": decimate,

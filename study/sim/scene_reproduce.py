@@ -1,16 +1,22 @@
 """Reproduce a learned trajectory in simulation and replay it in the PyBullet scene, into the data layout.
 
-``reproduce_for_participant`` is what the session runner and ``study demo`` call after learning;
-``study reproduce`` is the same for a person at the command line.  Files written
-(``docs/data-format.md``): ``reproduction/run-<k>.tsv`` + ``run-<k>.json`` and, unless disabled,
-``reproduction/replay-<k>.gif``.  The run is written before the replay check and the video, and the
-check's result is added to the sidecar afterwards, so a failure there never loses the run.
+``reproduce_for_participant`` is what the session runner and ``study demo`` call after learning:
+it reproduces the learned trajectory once with each form of the null-space term in
+:data:`STUDY_FORMS` (eq. (15) as printed, then task priority), so that the study's reproduction
+rows compare the paper's controller with the default one on the same X_d.  ``study reproduce`` is
+one such run for a person at the command line.  Files written (``docs/data-format.md``):
+``reproduction/run-<k>.tsv`` + ``run-<k>.json`` (the sidecar states the form and the simulated
+arm's execution model) and, unless disabled, ``reproduction/replay-<k>.gif``.  The run is written
+before the replay check and the video, and the check's result is added to the sidecar afterwards,
+so a failure there never loses the run.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +26,23 @@ from study.data import read_demo, read_json, write_json_atomic
 from study.data.demo import sidecar_path
 from study.protocol import Protocol, load_protocol
 from study.robot import LWR4, ControllerSettings, ReproductionError, ReproductionRun, reproduce, run_path, write_run
-from study.robot.control import refuse_invalid_samples
+from study.robot.control import SECONDARY_FORMS, refuse_invalid_samples
 from study.sim.scene import SceneGeometry, check_run, render_replay
 
-__all__ = ["load_trajectory", "reproduce_for_participant", "reproduce_trajectory_file", "settings_from_protocol"]
+__all__ = [
+    "STUDY_FORMS",
+    "load_trajectory",
+    "reproduce_for_participant",
+    "reproduce_trajectory_file",
+    "settings_from_protocol",
+]
 
 log = logging.getLogger(__name__)
+
+#: the null-space forms a participant's learned trajectory is reproduced with, in run order: the
+#: paper's eq. (15) as printed first (run k), then task priority (run k + 1, the default of
+#: ``study reproduce`` and the run the console shows as the newest)
+STUDY_FORMS = ("paper", "priority")
 
 
 def settings_from_protocol(proto: Protocol, **overrides: Any) -> ControllerSettings:
@@ -115,8 +132,8 @@ def reproduce_trajectory_file(
     Returns
     -------
     dict
-        The run summary (e_tra/e_rcm maxima, limits, completion), ``check`` (the replay check),
-        and ``run_tsv`` / ``replay`` paths.
+        The run summary (e_tra/e_rcm maxima, limits, completion), ``secondary`` (the null-space
+        form), ``check`` (the replay check), and ``run_tsv`` / ``replay`` paths.
     """
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
     trajectory_tsv = Path(trajectory_tsv)
@@ -145,7 +162,13 @@ def reproduce_trajectory_file(
     write_run(run, tsv, side, decimate=record_every)
     geometry = SceneGeometry.from_protocol(proto)
     check = check_run(run, geometry)
-    summary: dict[str, Any] = {**run.summary(), "check": check.summary(), "run_tsv": str(tsv), "replay": None}
+    summary: dict[str, Any] = {
+        **run.summary(),
+        "secondary": settings.secondary,
+        "check": check.summary(),
+        "run_tsv": str(tsv),
+        "replay": None,
+    }
     sidecar = read_json(sidecar_path(tsv))
     sidecar["replay_check"] = check.summary()
     if replay:
@@ -155,8 +178,9 @@ def reproduce_trajectory_file(
         summary["replay"] = str(gif)
     write_json_atomic(sidecar_path(tsv), sidecar)
     log.info(
-        "reproduction %s: e_tra max %.4f mm, e_rcm max %.4f mm, replay check %s",
+        "reproduction %s (%s): e_tra max %.4f mm, e_rcm max %.4f mm, replay check %s",
         tsv,
+        settings.equation,
         run.e_tra_max_mm,
         run.e_rcm_max_mm,
         "ok" if check.ok else "found problems",
@@ -170,14 +194,64 @@ def reproduce_for_participant(
     protocol: Protocol | str | Path | None = None,
     k: int = 1,
     replay: bool = True,
+    *,
+    forms: Sequence[str] = STUDY_FORMS,
+    settings: ControllerSettings | None = None,
     **kwargs: Any,
-) -> dict[str, Any]:
-    """The session runner's entry point: reproduce a participant's learned trajectory (gmr.tsv).
+) -> list[dict[str, Any]]:
+    """The session runner's entry point: reproduce a participant's learned trajectory (gmr.tsv) once per form.
 
-    ``out_dir`` is the participant's ``reproduction/`` folder (``study.data.reproduction_dir``).
-    Keyword arguments go to :func:`reproduce_trajectory_file`.  Returns its summary dict.
+    Parameters
+    ----------
+    gmr_tsv : path-like
+        ``sub-<id>/<modality>/gmr.tsv``.
+    out_dir : path-like
+        The participant's ``reproduction/`` folder (``study.data.reproduction_dir``).
+    protocol : Protocol or path, optional
+    k : int
+        Number of the first run: the runs are ``run-<k>``, ``run-<k+1>``, ... in the order of ``forms``.
+    replay : bool
+        Render each run's ``replay-<k>.gif``.
+    forms : sequence of {"paper", "priority"}
+        The null-space forms (``ControllerSettings.secondary``), one run each; default
+        :data:`STUDY_FORMS` (eq. (15) as printed, then task priority).
+    settings : ControllerSettings, optional
+        Everything but the form (default :func:`settings_from_protocol`).
+    **kwargs
+        Further arguments of :func:`reproduce_trajectory_file` (``meta``, ``record_every``, GIF size).
+
+    Returns
+    -------
+    list of dict
+        The summary of each run (:func:`reproduce_trajectory_file`, with its ``secondary``), in run order.
+
+    Raises
+    ------
+    ReproductionError
+        As :func:`reproduce_trajectory_file` (the manual insertion is the same for every form, so an
+        infeasible start writes no run).
+    ValueError
+        ``forms`` is empty or names an unknown form (nothing is written).
     """
+    unknown = [f for f in forms if f not in SECONDARY_FORMS]
+    if not forms or unknown:
+        raise ValueError(f"forms: expected one or more of {', '.join(SECONDARY_FORMS)}, got {list(forms)!r}")
     gmr_tsv = Path(gmr_tsv)
+    proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
+    base = settings or settings_from_protocol(proto)
     extra = {"modality": gmr_tsv.parent.name, "participant_id": gmr_tsv.parent.parent.name}
     extra.update(kwargs.pop("meta", None) or {})
-    return reproduce_trajectory_file(gmr_tsv, out_dir, protocol, k=k, replay=replay, meta=extra, **kwargs)
+    summaries = []
+    for i, form in enumerate(forms):
+        summary = reproduce_trajectory_file(
+            gmr_tsv,
+            out_dir,
+            proto,
+            k=k + i,
+            replay=replay,
+            meta=extra,
+            settings=replace(base, secondary=form),
+            **kwargs,
+        )
+        summaries.append(summary)
+    return summaries

@@ -8,7 +8,8 @@ The simulated setup (:meth:`SimulatedStudy.providers`) has a provider for every 
 * NASA-TLX: the answer model of :mod:`study.sim.tlx_model`;
 * learning: :func:`study.learning.store.learn_for_participant` (GMM/GMR) on the accepted demos;
 * reproduction: :func:`study.sim.scene_reproduce.reproduce_for_participant` (the RCM-constrained
-  controller on the learned trajectory, its PyBullet replay check and, optionally, the replay video).
+  controller on the learned trajectory, once with eq. (15) as printed and once with task priority,
+  each run's PyBullet replay check and, optionally, its replay video).
 
 :class:`SimulatedStudy` derives each participant's traits (:mod:`study.sim.participant`) and TLX
 answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudonym, so a resumed
@@ -260,35 +261,41 @@ class SimulatedStudy:
         return {k: summary.get(k) for k in ("n_components", "demos", "mean_duration_s", "max_std_mm")}
 
     def reproduce(self, request: ReproductionRequest) -> Mapping[str, Any]:
-        """Reproduce X_d under the RCM in simulation, check it in the PyBullet scene and write
-        ``run-<k>`` (a ``reproduce`` provider, :func:`study.sim.scene_reproduce.reproduce_for_participant`).
+        """Reproduce X_d under the RCM in simulation with both null-space forms, check each run in
+        the PyBullet scene and write ``run-<k>`` (eq. (15) as printed) and ``run-<k+1>`` (task
+        priority): a ``reproduce`` provider, :func:`study.sim.scene_reproduce.reproduce_for_participant`
+        with :data:`~study.sim.scene_reproduce.STUDY_FORMS`.
 
         A trajectory the controller cannot start (no feasible manual insertion) is a result, not a
         crash: it is returned as ``{"reproduced": False, "reason": ...}`` and logged.
         """
         from study.robot.errors import ReproductionError
         from study.robot.runfile import next_run_number, run_path
-        from study.sim.scene_reproduce import reproduce_for_participant
+        from study.sim.scene_reproduce import STUDY_FORMS, reproduce_for_participant
 
         k = next_run_number(request.out_dir)
         try:
-            summary = reproduce_for_participant(
+            summaries = reproduce_for_participant(
                 request.gmr_path,
                 request.out_dir,
                 self.protocol,
                 k=k,
                 replay=self.replay_videos,
+                forms=STUDY_FORMS,
                 meta={"participant_id": request.participant.participant_id, "modality": request.modality.id},
             )
         except ReproductionError as exc:
             log.warning("%s: %s", request.gmr_path, exc)
             return {"reproduced": False, "reason": str(exc)}
-        return {
-            "reproduced": True,
-            "run": run_path(request.out_dir, k).relative_to(request.data_root).as_posix(),
-            **{key: summary.get(key) for key in ("e_tra_max_mm", "e_rcm_max_mm", "completed")},
-            "replay_check_ok": (summary.get("check") or {}).get("ok"),
-        }
+        runs = [
+            {
+                "run": run_path(request.out_dir, k + i).relative_to(request.data_root).as_posix(),
+                **{key: summary.get(key) for key in ("secondary", "e_tra_max_mm", "e_rcm_max_mm", "completed")},
+                "replay_check_ok": (summary.get("check") or {}).get("ok"),
+            }
+            for i, summary in enumerate(summaries)
+        ]
+        return {"reproduced": True, "runs": runs}
 
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
         """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider).

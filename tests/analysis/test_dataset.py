@@ -88,3 +88,48 @@ def test_runs_are_read_through_the_run_sidecar_without_guessing(make_tree):
     run = data.runs[0]
     assert run.rcm_mm is None and run.e_rcm is None and run.source == "unknown"
     assert any("run-1" in n and "key 'rcm_mm' is missing" in n for n in data.notes), data.notes
+
+
+def test_runs_carry_the_controller_form_and_execution_model(make_tree, tmp_path):
+    """A run written by the real writer gives its form and the simulated arm's description; an
+    older sidecar without them gives "", a malformed value "" with a note, and the run stays."""
+    from analysis.dataset import load_study
+    from study.data import read_json, write_json_atomic
+    from study.protocol import load_protocol
+    from study.robot import ControllerSettings, reproduce, write_run
+    from study.robot.control import ExecutionModel
+    from study.robot.kinematics import VELOCITY_LIMITS_RAD_S
+
+    root = make_tree("forms", n_participants=2, n_demos=2)
+    proto = load_protocol()
+    contour = proto.contour.sample(200)[:10]  # the first ~8 mm of the contour in 1 s
+    settings = ControllerSettings(secondary="paper", execution_delay_cycles=1)
+    run = reproduce(
+        np.linspace(0.0, 1.0, len(contour)),
+        contour,
+        proto.rcm.point_mm,
+        np.radians(proto.robot.home_deg),
+        settings=settings,
+    )
+    folder = root / "sub-01" / "reproduction"
+    write_run(run, folder / "run-2.tsv", {"source": "sub-01/M1/gmr.tsv", "modality": "M1"}, decimate=10)
+    data = load_study(root)
+    by_run = {r.run: r for r in data.runs if r.participant_id == "sub-01"}
+    assert (by_run[1].controller, by_run[1].execution_model) == ("", "")  # the fixture's sidecar predates them
+    assert by_run[2].controller == "paper" and by_run[2].modality == "M1"
+    assert by_run[2].execution_model == ExecutionModel.simulated(settings, VELOCITY_LIMITS_RAD_S).description
+    assert "1 control period(s) (1 ms) late" in by_run[2].execution_model
+    assert not any("run-2" in n for n in data.notes), data.notes
+
+    side_path = folder / "run-2.json"
+    side = read_json(side_path)
+    side["controller"]["secondary"] = 15
+    side["execution_model"]["description"] = ["a", "list"]
+    write_json_atomic(side_path, side)
+    data = load_study(root)
+    run2 = next(r for r in data.runs if r.participant_id == "sub-01" and r.run == 2)
+    assert (run2.controller, run2.execution_model) == ("", "")
+    assert run2.rcm_mm == pytest.approx(tuple(proto.rcm.point_mm)) and run2.target == "simulation"  # the rest is kept
+    notes = [n for n in data.notes if "run-2" in n]
+    assert any("'controller.secondary' is 15" in n and "controller form is unknown" in n for n in notes), notes
+    assert any("'execution_model.description'" in n and "execution model is unknown" in n for n in notes), notes

@@ -79,7 +79,7 @@ def test_whole_participant_through_the_console(console, short_protocol, tmp_path
     for m in ("M1", "M2"):
         assert (sub / m / "gmr.tsv").exists() and (sub / m / "gmr-model.json").exists()
     runs = sorted((sub / "reproduction").glob("run-*.tsv"))
-    assert len(runs) == 2
+    assert len(runs) == 4  # per modality: eq. (15) as printed, then task priority
     for path in runs:
         run = read_run(path)
         assert run.meta["completed"] is True

@@ -1,4 +1,4 @@
-"""``study reproduce`` and ``reproduce_for_participant``: files in the data layout, printed maxima."""
+"""``study reproduce`` and ``reproduce_for_participant``: files in the data layout, the forms, printed maxima."""
 
 from __future__ import annotations
 
@@ -34,21 +34,49 @@ def gmr_file(tmp_path, proto, trajectory):
     return path
 
 
-def test_reproduce_for_participant_writes_the_layout(gmr_file, proto):
+def test_reproduce_for_participant_writes_both_forms_paper_first(gmr_file, proto):
+    """One learned trajectory, two runs: eq. (15) as printed (run-k), task priority (run-k+1), each
+    sidecar naming its form and the simulated arm; the printed form keeps the RCM measurably worse."""
     out = gmr_file.parent.parent / "reproduction"
-    summary = reproduce_for_participant(
+    summaries = reproduce_for_participant(
         gmr_file, out, proto, k=2, replay=True, gif_width=64, gif_height=48, gif_max_frames=4
     )
-    assert summary["completed"] and summary["check"]["ok"]
-    assert summary["e_tra_max_mm"] <= 0.1 and summary["e_rcm_max_mm"] <= 0.5
-    assert (out / "run-2.tsv").exists() and (out / "replay-2.gif").exists()
-    side = read_json(out / "run-2.json")
-    assert side["source"] == "sub-01/M2/gmr.tsv"
-    assert side["participant_id"] == "sub-01" and side["modality"] == "M2"
-    assert side["replay"] == "replay-2.gif" and side["replay_check"]["ok"] is True
-    assert side["target"] == "simulation" and side["clean_stop"] is True
-    run = read_run(out / "run-2.tsv")
-    assert run.e_tra_max_mm == pytest.approx(summary["e_tra_max_mm"], abs=1e-6)  # 100 Hz file, 1 kHz maxima close
+    assert [s["secondary"] for s in summaries] == ["paper", "priority"]
+    for k, summary, form, equation in (
+        (2, summaries[0], "paper", "eq. (15) as printed"),
+        (3, summaries[1], "priority", "task priority (Siciliano-Slotine)"),
+    ):
+        assert summary["completed"] and summary["check"]["ok"]
+        assert (out / f"run-{k}.tsv").exists() and (out / f"replay-{k}.gif").exists()
+        side = read_json(out / f"run-{k}.json")
+        assert side["source"] == "sub-01/M2/gmr.tsv"
+        assert side["participant_id"] == "sub-01" and side["modality"] == "M2"
+        assert side["replay"] == f"replay-{k}.gif" and side["replay_check"]["ok"] is True
+        assert side["target"] == "simulation" and side["clean_stop"] is True
+        assert side["controller"]["secondary"] == form and side["controller"]["equation"] == equation
+        model = side["execution_model"]
+        assert model["target"] == "simulation" and model["delay_cycles"] == 0 and model["servo_time_constant_s"] == 0
+        run = read_run(out / f"run-{k}.tsv")
+        assert run.settings.secondary == form
+        assert run.e_tra_max_mm == pytest.approx(summary["e_tra_max_mm"], abs=1e-6)  # 100 Hz file, 1 kHz maxima close
+    paper, prio = read_run(out / "run-2.tsv"), read_run(out / "run-3.tsv")
+    np.testing.assert_allclose(paper.desired_mm, prio.desired_mm)  # the same X_d
+    # measured on this X_d (the first 2.7 s of the contour at 10 mm/s mean): e_tra max 4.8e-3 mm with
+    # both forms (the primary task is the same); e_rcm max 0.49 mm with eq. (15) as printed against
+    # 5.8e-6 mm with task priority, a factor of about 8e4; the bounds below leave a factor of 2 to 80
+    assert summaries[0]["e_tra_max_mm"] <= 0.1 and summaries[1]["e_tra_max_mm"] <= 0.1
+    assert 0.2 < summaries[0]["e_rcm_max_mm"] < 1.0
+    assert summaries[1]["e_rcm_max_mm"] < 1e-3
+    assert summaries[0]["e_rcm_max_mm"] > 1000 * summaries[1]["e_rcm_max_mm"]
+
+
+def test_reproduce_for_participant_refuses_an_unknown_form(gmr_file, proto):
+    out = gmr_file.parent.parent / "reproduction"
+    with pytest.raises(ValueError, match="forms: expected one or more of priority, paper, got"):
+        reproduce_for_participant(gmr_file, out, proto, forms=("paper", "pid"), replay=False)
+    with pytest.raises(ValueError, match="forms"):
+        reproduce_for_participant(gmr_file, out, proto, forms=(), replay=False)
+    assert not out.exists() or not any(out.iterdir())
 
 
 def test_cli_reproduce_prints_maxima(gmr_file, capsys):
@@ -58,9 +86,15 @@ def test_cli_reproduce_prints_maxima(gmr_file, capsys):
     assert "e_tra max" in out and "e_rcm max" in out and "replay check" in out and ": ok;" in out
     repro = gmr_file.parent.parent / "reproduction"
     assert (repro / "run-1.tsv").exists() and not (repro / "replay-1.gif").exists()
-    # a second call takes the next run number; nothing is overwritten
-    assert main(["reproduce", "--gmr", str(gmr_file), "--no-replay"]) == 0
+    assert "null-space term: task priority (Siciliano-Slotine)" in out
+    assert read_json(repro / "run-1.json")["controller"]["secondary"] == "priority"
+    # a second call takes the next run number; nothing is overwritten; the form is the one asked for
+    assert main(["reproduce", "--gmr", str(gmr_file), "--no-replay", "--secondary", "paper"]) == 0
+    assert "null-space term: eq. (15) as printed" in capsys.readouterr().out
     assert (repro / "run-2.tsv").exists()
+    side = read_json(repro / "run-2.json")
+    assert side["controller"]["secondary"] == "paper" and side["controller"]["equation"] == "eq. (15) as printed"
+    assert side["execution_model"]["target"] == "simulation"
 
 
 def test_cli_trajectory_needs_out(gmr_file, capsys):

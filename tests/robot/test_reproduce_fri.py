@@ -46,6 +46,14 @@ def test_reproduce_streams_the_checked_run_to_the_virtual_krc(tmp_path, capsys):
     record = json.loads((tmp_path / "rep" / "run-1-fri.json").read_text())
     run = read_demo(tmp_path / "rep" / "run-1.tsv")
     assert record["completed"] is True and record["target"] == "fri"
+    # the record says which controller computed the joints and that the robot over FRI executed them
+    assert record["controller"]["secondary"] == "priority"
+    assert record["controller"]["equation"] == "task priority (Siciliano-Slotine)"
+    model = record["execution_model"]
+    assert model["target"] == "fri" and model["delay_cycles"] is None and model["servo_time_constant_s"] is None
+    assert model["description"].startswith("the robot over FRI in joint position control")
+    assert f"UDP {port}" in model["description"]
+    assert json.loads((tmp_path / "rep" / "run-1.json").read_text())["execution_model"]["target"] == "simulation"
     assert record["n_commanded"] >= len(run.data)  # the approach ramp from the KRC's pose, then every sample
     # what the KRC measured while commanding stays on the RCM (eq. 17), as the simulation said
     assert record["max_measured_rcm_error_mm"] < proto.rcm.max_error_mm

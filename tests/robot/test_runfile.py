@@ -135,3 +135,70 @@ def test_update_run_sidecar(tmp_path, short_run):
     assert side.replay == "replay-1.gif" and side.replay_check == {"ok": True}
     with pytest.raises(DataFormatError, match=r"run-1\.json: key 'replay' is 5, expected a string"):
         update_run_sidecar(path, replay=5)
+
+
+# the LWR 4+ datasheet joint-velocity limits A1..A7 (deg/s), typed here from the datasheet, not the model
+DATASHEET_VELOCITY_DEG_S = (110.0, 110.0, 128.0, 128.0, 204.0, 184.0, 184.0)
+
+
+def test_sidecar_states_the_controller_form_and_the_execution_model(tmp_path, proto, robot, trajectory):
+    """What went into the run comes back from the sidecar: the form, its equation, the gains, the
+    simulated arm's delay, servo lag and the joint rates the controller holds the command to."""
+    from study.robot import ControllerSettings
+    from study.robot.runfile import read_run_sidecar
+
+    t, X = trajectory(proto, n=30)
+    settings = ControllerSettings(
+        secondary="paper", execution_delay_cycles=2, servo_time_constant_s=0.005, velocity_scale=0.5
+    )
+    run = reproduce(t[:6], X[:6], proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot, settings=settings)
+    side = read_run_sidecar(write_run(run, tmp_path / "run-1.tsv"))
+    assert side.controller_form() == "paper"
+    assert side.controller["equation"] == "eq. (15) as printed"
+    assert side.controller["tip_gain_per_s"] == 60.0 and side.controller["rcm_gain_per_s"] == 60.0
+    model = side.execution_model
+    assert model["target"] == "simulation" and model["period_s"] == 0.001
+    assert model["delay_cycles"] == 2 and model["servo_time_constant_s"] == 0.005
+    np.testing.assert_allclose(model["joint_velocity_limits_rad_s"], 0.5 * np.radians(DATASHEET_VELOCITY_DEG_S))
+    assert model["joint_position_limits"].startswith("the command is clamped")
+    assert "FRI latency and packet loss" in model["not_modelled"]
+    text = side.execution_description()
+    assert "2 control period(s) (2 ms) late" in text and "servo lag of 5 ms" in text and "50 % of the datasheet" in text
+    assert read_run(tmp_path / "run-1.tsv").settings == settings  # the added words do not disturb the settings
+
+    exact = reproduce(t[:6], X[:6], proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot)
+    side = read_run_sidecar(write_run(exact, tmp_path / "run-2.tsv"))
+    assert side.controller_form() == "priority"
+    assert side.controller["equation"] == "task priority (Siciliano-Slotine)"
+    assert side.execution_model["delay_cycles"] == 0 and side.execution_model["servo_time_constant_s"] == 0.0
+    assert "exactly (no delay, no servo lag)" in side.execution_description()
+    assert "100 % of the datasheet" in side.execution_description()
+
+
+def test_controller_form_and_execution_model_read_defensively(tmp_path, short_run):
+    """An older sidecar without the facts gives None; a malformed one a DataFormatError naming the key."""
+    from study.data import read_json, write_json_atomic
+    from study.robot.runfile import read_run_sidecar
+
+    path = write_run(short_run, tmp_path / "run-1.tsv")
+    side_path = path.with_suffix(".json")
+    original = read_json(side_path)
+    old = {k: v for k, v in original.items() if k != "execution_model"}
+    old["controller"] = {k: v for k, v in original["controller"].items() if k not in ("secondary", "equation")}
+    write_json_atomic(side_path, old)
+    side = read_run_sidecar(path)
+    assert side.controller_form() is None and side.execution_description() is None
+    write_json_atomic(side_path, {k: v for k, v in old.items() if k != "controller"})
+    assert read_run_sidecar(path).controller_form() is None
+
+    bad = {**original, "controller": {**original["controller"], "secondary": "pid"}}
+    bad["execution_model"] = {**original["execution_model"], "description": 3}
+    write_json_atomic(side_path, bad)
+    side = read_run_sidecar(path)
+    with pytest.raises(DataFormatError, match=r"run-1\.json: key 'controller\.secondary' is 'pid', expected one of"):
+        side.controller_form()
+    with pytest.raises(DataFormatError, match=r"run-1\.json: key 'execution_model\.description' is 3, expected a str"):
+        side.execution_description()
+    write_json_atomic(side_path, {**original, "execution_model": "exact"})
+    with pytest.raises(DataFormatError, match="execution_model"):
+        read_run_sidecar(path)

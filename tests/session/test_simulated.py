@@ -1,7 +1,6 @@
 """The simulated setup: recordings at each device's rate, the arm model, the TLX answer model, the
 whole `study demo` tree against docs/data-format.md."""
 
-import json
 
 import numpy as np
 import pytest
@@ -127,8 +126,13 @@ def test_demo_tree_follows_the_data_format(tmp_path, protocol):
             assert sum(tlx["adjusted"].values()) == pytest.approx(tlx["weighted"])
             read_tlx_record(tlx)
             assert (sub / m / "gmr.tsv").exists() and (sub / m / "gmr-model.json").exists()
-        runs = sorted((sub / "reproduction").glob("run-*.json"))
-        assert len(runs) == 2 and all(json.loads(r.read_text())["synthetic"] for r in runs)
+        # each learned trajectory is reproduced with eq. (15) as printed, then with task priority
+        runs = [read_json(sub / "reproduction" / f"run-{k}.json") for k in range(1, 5)]
+        assert not (sub / "reproduction" / "run-5.json").exists()
+        assert all(r["synthetic"] for r in runs)
+        assert [r["controller"]["secondary"] for r in runs] == ["paper", "priority", "paper", "priority"]
+        assert runs[0]["modality"] == runs[1]["modality"] != runs[2]["modality"] == runs[3]["modality"]
+        assert all(r["execution_model"]["target"] == "simulation" for r in runs)
     with pytest.raises(StudyError, match="already holds data"):
         run_demo(tmp_path / "out", 2, 4, protocol)
     with pytest.raises(StudyError, match="at least 1"):
