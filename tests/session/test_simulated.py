@@ -1,7 +1,6 @@
 """The simulated setup: recordings at each device's rate, the arm model, the TLX answer model, the
 whole `study demo` tree against docs/data-format.md."""
 
-
 import numpy as np
 import pytest
 
