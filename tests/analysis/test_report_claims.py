@@ -36,7 +36,7 @@ def reports(tmp_path_factory):
     spec.loader.exec_module(tree)
     base = tmp_path_factory.mktemp("claims")
     synthetic = tree.write_tree(base / "synthetic" / "participants", n_participants=6, n_demos=2)
-    real = tree.write_tree(base / "real" / "participants", n_participants=3, n_demos=2, synthetic=False)
+    real = tree.write_tree(base / "real" / "participants", n_participants=3, n_demos=2, synthetic=False, runs=False)
     out_s, out_r = base / "report-synthetic", base / "report-real"
     return build_report(synthetic, out_s, n_boot=200, seed=1), build_report(real, out_r, n_boot=200, seed=1)
 
@@ -115,7 +115,7 @@ def test_one_marking_rule_in_both_figures(reports):
     metrics9 = ["L_tra_filtered_mm", "T_tot_s", "V_avg_mm_s", total]
     assert _panel_marks(fig9) == [significance_stars(0.0005) if m == "T_tot_s" else "" for m in metrics9]
     texts10 = [t.get_text() for t in fig10.axes[0].texts]
-    assert texts10 == ["***", "***"]  # MD and PD only, from the corrected p, as in Fig. 9
+    assert texts10 == ["***", "***", "n.s.", "n.s.", "n.s.", "n.s."]  # MD, PD, TD, PE, EF, FR: corrected p, as Fig. 9
     for metric in ("T_tot_s", "PD", "L_tra_filtered_mm"):
         assert figure_mark(res, metric)[0] == significance_stars(float(detail.loc[sr & (detail.metric == metric), "p_holm"].iloc[0]))
     assert MARK_RULE in fig9._suptitle.get_text() and MARK_RULE in fig10.axes[0].get_title()
