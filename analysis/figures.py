@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from analysis.dataset import TLX_SUBSCALES, RunRecord
-from analysis.results import MARK_RULE, Results, figure_mark
+from analysis.results import CONTROLLER_NAMES, MARK_RULE, Results, figure_mark
 from study.data import DemoTable, read_demo
 from study.errors import DataFormatError
 from study.robot.runfile import read_run_table
@@ -92,8 +92,12 @@ def select_example(res: Results) -> tuple[str, str, RunRecord | None] | None:
     trajectory if there is one, else one with a learned trajectory, else the first with demos."""
     data = res.data
     pref = res.pair[1] if res.pair else (data.modalities[0] if data.modalities else None)
-    # prefer the second modality (M2, the paper's framework, as in its Fig. 8)
-    runs = sorted(data.runs, key=lambda r: (_run_modality(r, data.modalities) != pref, r.participant_id, r.run))
+    # prefer the second modality (M2, the paper's framework, as in its Fig. 8) and the paper's
+    # controller form, eq. (15), so that Fig. 8c compares like with like
+    runs = sorted(
+        data.runs,
+        key=lambda r: (_run_modality(r, data.modalities) != pref, r.controller != "paper", r.participant_id, r.run),
+    )
     for run in runs:
         mod = _run_modality(run, data.modalities) or pref
         if mod and (run.participant_id, mod) in data.gmr_paths:
@@ -258,8 +262,8 @@ def figure_fig8c(res: Results) -> Figure | None:
     ax1.plot(t.t_s, e_tra, color="#377eb8")
     ax1.set_ylabel("e_tra (mm)")
     ax1.set_title(
-        f"(c) {run.participant_id} run {run.run}: e_tra max {run.e_tra.max_mm:.3g} mm"
-        + (f", e_rcm max {run.e_rcm.max_mm:.3g} mm" if run.e_rcm else "")
+        f"(c) {run.participant_id} run {run.run} ({CONTROLLER_NAMES.get(run.controller, run.controller)}): "
+        f"e_tra max {run.e_tra.max_mm:.3g} mm" + (f", e_rcm max {run.e_rcm.max_mm:.3g} mm" if run.e_rcm else "")
     )
     rcm = np.array(run.rcm_mm) if run.rcm_mm is not None else None
     e_rcm = None

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from analysis.results import MARK_RULE, Results, figure_mark
+from analysis.results import CONTROLLER_NAMES, MARK_RULE, Results, figure_mark
 
 __all__ = ["PAPER", "STATEMENTS", "ComparisonRow", "floor_note", "paper_comparison"]
 
@@ -208,7 +208,7 @@ def _reproduction(res: Results) -> tuple[str, str]:
     rep = res.reproduction
     if not len(rep):
         return "no reproduction runs in the data", "no reproduction runs in the data"
-    forms = {"paper": "eq. (15) as printed", "priority": "task priority (Siciliano-Slotine)", "": "not recorded"}
+    forms = CONTROLLER_NAMES
     controllers = [c for c in ("paper", "priority", "") if c in set(rep["controller"])]
     controllers += sorted(set(rep["controller"]) - set(controllers))
     lines = []

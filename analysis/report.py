@@ -144,7 +144,8 @@ T_tot = time from the first to the last sample (the clock runs while the markers
 <code>T_valid_s</code> = the time in segments whose two samples are valid; V_avg = L_tra / T_tot.
 <b>L_tra, the primary length, is the filtered length</b> (<code>L_tra_filtered_mm</code>): each unbroken run of
 valid samples resampled to {FILTER_RATE_HZ:g} Hz and low-pass filtered (zero-lag Butterworth, order
-{FILTER_ORDER} run forwards and backwards, {FILTER_CUTOFF_HZ:g} Hz per pass), so that the device's rate and noise do not change it; gaps are never bridged.
+{FILTER_ORDER} run forwards and backwards, {FILTER_CUTOFF_HZ:g} Hz per pass), so that the device's rate and
+noise do not change it; gaps are never bridged.
 Eq. (16) on the recorded samples
 (<code>L_tra_mm</code>) is beside it; see the rate and noise table under Demonstration quality.</li>
 <li><b>Unit of analysis of the tests: the participant.</b> For the demonstration metrics each participant contributes

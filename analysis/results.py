@@ -41,6 +41,7 @@ __all__ = [
     "METRICS_COLUMNS",
     "STATS_COLUMNS",
     "STATS_METRICS",
+    "CONTROLLER_NAMES",
     "MARK_RULE",
     "MARK_TEST",
     "figure_mark",
@@ -68,6 +69,8 @@ METRICS_COLUMNS = (
     "invalid_fraction",
 )
 STATS_COLUMNS = ("metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high")
+#: How the report names a run's null-space RCM term (``RunRecord.controller``, docs/robot.md)
+CONTROLLER_NAMES = {"paper": "eq. (15) as printed", "priority": "task priority (Siciliano-Slotine)", "": "not recorded"}
 #: The one rule behind every significance mark (figures, tables): stated under each figure.
 MARK_TEST = "signed_rank"
 MARK_RULE = (

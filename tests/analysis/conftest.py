@@ -253,8 +253,6 @@ def write_tree(
                     "rcm_mm": RCM_MM.tolist(),
                     "target": "simulation",
                     "synthetic": synthetic,
-                    "controller": {"secondary": "paper", "equation": "eq. (15) as printed"},
-                    "execution_model": {"description": "test fixture: the commanded joints, no dynamics"},
                     "e_tra_max_mm": E_TRA_MM,
                     "e_rcm_max_mm": E_RCM_MM,
                 },

@@ -30,7 +30,20 @@ METRICS_COLUMNS = [
     "invalid_fraction",
 ]
 STATS_COLUMNS = ["metric", "test", "n", "statistic", "p_value", "p_holm", "effect_size", "ci_low", "ci_high"]
-STATS_METRICS = {"L_tra_filtered_mm", "L_tra_mm", "T_tot_s", "V_avg_mm_s", "tlx_raw", "tlx_weighted", "MD", "PD", "TD", "PE", "EF", "FR"}
+STATS_METRICS = {
+    "L_tra_filtered_mm",
+    "L_tra_mm",
+    "T_tot_s",
+    "V_avg_mm_s",
+    "tlx_raw",
+    "tlx_weighted",
+    "MD",
+    "PD",
+    "TD",
+    "PE",
+    "EF",
+    "FR",
+}
 FIGURES = [
     "fig8ab_demonstrations_gmr",
     "fig8c_reproduction_errors",

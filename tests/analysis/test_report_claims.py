@@ -17,6 +17,7 @@ from analysis.paper import PAPER, STATEMENTS, paper_comparison
 from analysis.report import build_report
 from analysis.results import MARK_RULE, compute_results, figure_mark
 from analysis.stats import significance_stars
+from study.data import read_json, write_json_atomic
 
 NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
 #: labels that carry digits but no claim: modality names, equation and figure numbers
@@ -36,6 +37,9 @@ def reports(tmp_path_factory):
     spec.loader.exec_module(tree)
     base = tmp_path_factory.mktemp("claims")
     synthetic = tree.write_tree(base / "synthetic" / "participants", n_participants=6, n_demos=2)
+    side = synthetic / "sub-01" / "reproduction" / "run-1.json"  # a run that says how it was made
+    facts = {"controller": {"secondary": "paper"}, "execution_model": {"description": "commanded joints"}}
+    write_json_atomic(side, read_json(side) | facts)
     real = tree.write_tree(base / "real" / "participants", n_participants=3, n_demos=2, synthetic=False, runs=False)
     out_s, out_r = base / "report-synthetic", base / "report-real"
     return build_report(synthetic, out_s, n_boot=200, seed=1), build_report(real, out_r, n_boot=200, seed=1)
@@ -117,7 +121,9 @@ def test_one_marking_rule_in_both_figures(reports):
     texts10 = [t.get_text() for t in fig10.axes[0].texts]
     assert texts10 == ["***", "***", "n.s.", "n.s.", "n.s.", "n.s."]  # MD, PD, TD, PE, EF, FR: corrected p, as Fig. 9
     for metric in ("T_tot_s", "PD", "L_tra_filtered_mm"):
-        assert figure_mark(res, metric)[0] == significance_stars(float(detail.loc[sr & (detail.metric == metric), "p_holm"].iloc[0]))
+        assert figure_mark(res, metric)[0] == significance_stars(
+            float(detail.loc[sr & (detail.metric == metric), "p_holm"].iloc[0])
+        )
     assert MARK_RULE in fig9._suptitle.get_text() and MARK_RULE in fig10.axes[0].get_title()
     captions = dict((name, caption) for name, caption, _ in FIGURES)
     assert MARK_RULE in captions["fig9_performance"] and MARK_RULE in captions["fig10_tlx_subscales"]
