@@ -40,6 +40,10 @@ _UPPER_ARM_M = float(JOINT_OFFSETS_M[2] + JOINT_OFFSETS_M[3])
 _FOREARM_M = float(JOINT_OFFSETS_M[4] + JOINT_OFFSETS_M[5])
 
 
+#: How close (rad) to a joint limit a stalled answer must be for the failure to be the limit's
+LIMIT_STALL_RAD = float(np.radians(1.0))
+
+
 class RcmStatus(str, Enum):
     """Outcome of :func:`solve_rcm_ik`, shown live on the console and the headset."""
 
@@ -360,14 +364,17 @@ def solve_rcm_ik(
     u1 = st.tip_m - rcm
     rcm_err = float(rcm_distance(rcm, st.tip_m, st.axis))  # eq. (17)
     depth = float(u1 @ st.axis)
-    at_limit = np.abs(q) >= limits - 1e-9
+    # a stalled iteration whose answer presses against a limit (the damped steps shrink before they
+    # reach it exactly) is the limit's doing, not a numerical failure
+    at_limit = np.abs(q) >= limits - LIMIT_STALL_RAD
     if not converged:
         if at_limit.any():
             names = ", ".join(f"A{i + 1}" for i in np.flatnonzero(at_limit))
             reasons.append(
                 (
                     RcmStatus.JOINT_LIMIT,
-                    f"{names} at the joint limit; tip off by {tip_err * 1e3:.2f} mm, RCM off by {rcm_err * 1e3:.2f} mm",
+                    f"{names} at (or within 1 deg of) the joint limit; tip off by {tip_err * 1e3:.2f} mm, "
+                    f"RCM off by {rcm_err * 1e3:.2f} mm",
                 )
             )
         reasons.append(

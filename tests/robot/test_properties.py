@@ -52,6 +52,22 @@ def test_solver_answers_hold_under_forward_kinematics(dx, dy, depth):
         if not res.feasible:
             assert res.status == "out_of_reach", res.message
         return
+    if not res.feasible:  # in reach, but the joint limits (not in the reach test) may still forbid it
+        assert res.status == "joint_limit", res.message
+        assert np.any(np.abs(res.q) >= ROBOT.position_limits_rad - np.radians(1.0) - 1e-12), np.degrees(res.q)
+        return
     assert res.feasible, res.message
     assert res.tip_error_m <= 1e-7 and res.rcm_error_m <= 1e-7
     assert abs(res.insertion_depth_m - np.linalg.norm(target - RCM)) < 1e-6
+
+
+def test_a_target_beyond_the_wrist_limit_is_reported_as_the_limit():
+    """Found by the property test above: in reach, but A6 would need more than its 120 deg.
+
+    Walking the target there from a feasible neighbour in 1 mm steps takes A6 from 111.7 deg to its
+    limit before the target is reached, so no answer within the limits exists; from the home pose
+    the iteration stalls 0.7 deg short of the limit, which is the limit's doing, not a numerical failure.
+    """
+    res = solve_rcm_ik(RCM + np.array([0.0, -0.0390625, -0.0625]), RCM, HOME, ROBOT)
+    assert not res.feasible and res.status == "joint_limit", res.message
+    assert "A6" in res.message

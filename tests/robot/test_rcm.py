@@ -132,7 +132,7 @@ def test_joint_limit_reported(proto, robot):
     # keep A2, A4, A6 within +-40 deg: the port is too far out for such a straight arm
     res = solve_rcm_ik(target, rcm, np.radians(proto.robot.home_deg), robot, q_limit_margin_rad=np.radians(80.0))
     assert res.status is RcmStatus.JOINT_LIMIT
-    assert "at the joint limit" in res.message
+    assert "the joint limit" in res.message
     assert np.all(np.abs(res.q) <= robot.position_limits_rad - np.radians(80.0) + 1e-12)
 
 
