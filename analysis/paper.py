@@ -20,7 +20,7 @@ __all__ = ["PAPER", "STATEMENTS", "ComparisonRow", "floor_note", "paper_comparis
 
 #: The paper's own words, verbatim (LaTeX markup dropped; "[...]" where the quote skips text), by
 #: key: the only source of the "paper" column below.  A value the paper does not state is not
-#: attributed to it; where the report needs one (a tracker rate, the name of the +- statistic) it is
+#: attributed to it; where the report needs one (a tracker rate, the name of the ± statistic) it is
 #: said to be ours.
 STATEMENTS: dict[str, tuple[str, str]] = {
     "participants": (
@@ -169,7 +169,7 @@ def _stat(res: Results, metric: str, test: str) -> dict[str, Any]:
 
 
 def _mean_sd(row: dict[str, Any], mod: str) -> str:
-    return f"{mod} {_fmt(row.get(f'mean_{mod}', math.nan))} +- {_fmt(row.get(f'sd_{mod}', math.nan))}"
+    return f"{mod} {_fmt(row.get(f'mean_{mod}', math.nan))} ± {_fmt(row.get(f'sd_{mod}', math.nan))}"
 
 
 def _floor(row: dict[str, Any]) -> str:
@@ -285,7 +285,7 @@ def paper_comparison(res: Results) -> list[ComparisonRow]:
             else "no hand-eye section"
         )
         ours["validation"] = (
-            f"median {_fmt(np.nanmedian(cal['validation_median_mm']))} +- "
+            f"median {_fmt(np.nanmedian(cal['validation_median_mm']))} ± "
             f"{_fmt(np.nanmedian(cal['validation_sd_mm']))} mm at "
             f"{_fmt(np.nanmedian(cal['validation_n']), 0)} positions (median over participants)"
             if np.isfinite(cal["validation_median_mm"]).any()
