@@ -31,6 +31,7 @@ is synthetic and is marked so in the data.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -176,19 +177,24 @@ def arm_response(motion: DemoMotion, natural_hz: float = 2.0, damping: float = 0
     return DemoMotion(t_s=motion.t_s, tip_mm=tip, shaft_dir=motion.shaft_dir, occluded=motion.occluded)
 
 
+@functools.lru_cache(maxsize=64)
+def _band_sos(rate_hz: float, low: float | None, high: float) -> np.ndarray:
+    """Second-order Butterworth low- or band-pass (SOS) for :func:`_band_noise`, designed once per band."""
+    nyq = rate_hz / 2.0
+    if low is None:
+        sos = butter(2, min(high / nyq, 0.99), btype="low", output="sos")
+    else:
+        sos = butter(2, [low / nyq, min(high / nyq, 0.99)], btype="band", output="sos")
+    return np.asarray(sos)
+
+
 def _band_noise(
     n: int, rate_hz: float, band: tuple[float | None, float], rms: float, rng: np.random.Generator, dims: int
 ) -> np.ndarray:
     if rms <= 0 or n < 20:
         return np.zeros((n, dims))
     white = rng.normal(size=(n, dims))
-    low, high = band
-    nyq = rate_hz / 2.0
-    if low is None:
-        sos = butter(2, min(high / nyq, 0.99), btype="low", output="sos")
-    else:
-        sos = butter(2, [low / nyq, min(high / nyq, 0.99)], btype="band", output="sos")
-    x = sosfiltfilt(sos, white, axis=0)
+    x = sosfiltfilt(_band_sos(rate_hz, band[0], band[1]).copy(), white, axis=0)
     x -= x.mean(axis=0)
     x *= rms / max(np.sqrt(np.mean(np.sum(x**2, axis=1))), 1e-12)
     return x
@@ -238,9 +244,19 @@ def demonstrate(
     n_pauses = rng.poisson(style.pause_rate_per_s * length / speed)
     for start in rng.integers(int(rate_hz), max(int(rate_hz) + 1, int(est_n / 2)), size=n_pauses):
         pause_mask[start : start + int(style.pause_s * rate_hz * rng.uniform(0.5, 1.5))] = True
-    s = [0.0]
-    i = 0
     ramp_s = 0.6
+    # Until the tip is within speed * ramp_s of the end, the speed does not depend on the progress:
+    # that stretch is a cumulative sum (the same additions in the same order as the loop below,
+    # so the same floats); only the slow-down into the end dot is stepped one sample at a time.
+    idx = np.arange(est_n - 1)
+    v_free = speed * np.maximum(modulation[:-1], 0.2)
+    v_free *= np.minimum(1.0, (idx * dt + dt) / ramp_s)
+    v_free[pause_mask[:-1]] = 0.0
+    s_free = np.cumsum(np.concatenate([[0.0], v_free * dt]))
+    # step i uses the progress before it, s_free[i]; it is free while length - s_free[i] >= speed * ramp_s
+    tail = np.flatnonzero(length - s_free[:-1] < speed * ramp_s)
+    i = int(tail[0]) if len(tail) else est_n - 1
+    s = s_free[: i + 1].tolist()
     while s[-1] < length and i < est_n - 1:
         v = speed * max(modulation[i], 0.2)
         t = i * dt

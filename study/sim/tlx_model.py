@@ -15,10 +15,17 @@ noise of one answer (sd ``answer_sd``).  The mark is scored like a pencil mark (
 just gave (on a 0-1 scale: what felt heavy also feels important).  A pair (a, b) is answered with a
 Bradley-Terry choice, P(a) = 1 / (1 + exp(-(I_a - I_b) / ``choice_temperature``)).
 
-The means go in the direction of the paper's findings (Fu et al., Sec. IV-C: M2 lower total and
-physical demand than M1, mental demand a little higher), at roughly its size; they are not tuned to
-reproduce its p-values.  The answers do not depend on how the simulated demonstrations went.
-Everything this model answers is synthetic.
+**Calibration to the paper.**  The defaults are fitted (by simulation, ``docs/cohort.md``) so that
+10-person studies reproduce Fu et al., Sec. IV-C: weighted-TLX totals 32.14 +- 4.39 (M1) and
+26.98 +- 4.75 (M2), physical demand's adjusted score (w r / 15) 7.30 +- 1.53 and 4.37 +- 1.56,
+mental demand a little higher in M2, the other subscales similar.  The paper's small spread of the
+physical-demand score fixes most of the rest: its weight must be nearly the same for everyone
+(consistent pairwise choices, a small ``choice_temperature``), and its rating can vary little
+(small ``subscale_sd`` and ``answer_sd``), so the spread of the totals comes mostly from the
+person's ``level``, shared by both modalities.  The totals of one person in M1 and M2 therefore
+correlate strongly (about 0.87 across people); the paper does not report this correlation, it is
+our assumption, and it is what gives the paired signed-rank test its power.  The answers do not
+depend on how the simulated demonstrations went.  Everything this model answers is synthetic.
 """
 
 from __future__ import annotations
@@ -30,18 +37,35 @@ import numpy as np
 
 from study.questionnaires.tlx import SUBSCALE_IDS, TlxForm
 
-__all__ = ["DEFAULT_IMPORTANCE", "DEFAULT_RATING_MEANS", "TlxPerson", "answer_tlx"]
+__all__ = [
+    "DEFAULT_ANSWER_SD",
+    "DEFAULT_CHOICE_TEMPERATURE",
+    "DEFAULT_IMPORTANCE",
+    "DEFAULT_IMPORTANCE_SD",
+    "DEFAULT_LEVEL_SD",
+    "DEFAULT_RATING_MEANS",
+    "DEFAULT_SUBSCALE_SD",
+    "TlxPerson",
+    "answer_tlx",
+]
 
 #: population mean mark (0-100) per modality *name* and subscale
 DEFAULT_RATING_MEANS: dict[str, dict[str, float]] = {
-    "kinesthetic": {"MD": 30.0, "PD": 35.0, "TD": 25.0, "PE": 25.0, "EF": 40.0, "FR": 20.0},
-    "ar_assisted": {"MD": 32.0, "PD": 20.0, "TD": 20.0, "PE": 20.0, "EF": 30.0, "FR": 15.0},
+    "kinesthetic": {"MD": 29.0, "PD": 24.1, "TD": 31.2, "PE": 29.5, "EF": 34.9, "FR": 28.8},
+    "ar_assisted": {"MD": 20.9, "PD": 21.4, "TD": 12.3, "PE": 20.7, "EF": 33.8, "FR": 25.3},
 }
 #: population importance (log-odds scale) per modality name and subscale
 DEFAULT_IMPORTANCE: dict[str, dict[str, float]] = {
-    "kinesthetic": {"MD": 0.6, "PD": 0.6, "TD": -0.4, "PE": 0.2, "EF": 0.6, "FR": -0.6},
-    "ar_assisted": {"MD": 0.6, "PD": -0.3, "TD": -0.3, "PE": 0.3, "EF": 0.5, "FR": -0.6},
+    "kinesthetic": {"MD": 0.3, "PD": 0.9, "TD": -1.1, "PE": -0.3, "EF": 1.1, "FR": -0.9},
+    "ar_assisted": {"MD": 1.07, "PD": 0.17, "TD": -0.93, "PE": -0.03, "EF": 0.87, "FR": -1.13},
 }
+#: sd of a person's overall level (0-100 scale), of their own view of one subscale, and of their
+#: offset of one subscale's importance (log-odds); the noise of one mark; the choice temperature
+DEFAULT_LEVEL_SD = 4.0
+DEFAULT_SUBSCALE_SD = 2.0
+DEFAULT_IMPORTANCE_SD = 0.2
+DEFAULT_ANSWER_SD = 2.5
+DEFAULT_CHOICE_TEMPERATURE = 0.25
 
 
 @dataclass(frozen=True)
@@ -65,8 +89,8 @@ class TlxPerson:
     level: float = 0.0
     subscale_offsets: dict[str, float] = field(default_factory=lambda: {i: 0.0 for i in SUBSCALE_IDS})
     importance_offsets: dict[str, float] = field(default_factory=lambda: {i: 0.0 for i in SUBSCALE_IDS})
-    answer_sd: float = 6.0
-    choice_temperature: float = 0.5
+    answer_sd: float = DEFAULT_ANSWER_SD
+    choice_temperature: float = DEFAULT_CHOICE_TEMPERATURE
     rating_means: Mapping[str, Mapping[str, float]] = field(default_factory=lambda: DEFAULT_RATING_MEANS)
     importance: Mapping[str, Mapping[str, float]] = field(default_factory=lambda: DEFAULT_IMPORTANCE)
 
@@ -75,9 +99,9 @@ class TlxPerson:
         cls,
         rng: np.random.Generator,
         *,
-        level_sd: float = 7.0,
-        subscale_sd: float = 6.0,
-        importance_sd: float = 0.5,
+        level_sd: float = DEFAULT_LEVEL_SD,
+        subscale_sd: float = DEFAULT_SUBSCALE_SD,
+        importance_sd: float = DEFAULT_IMPORTANCE_SD,
     ) -> TlxPerson:
         """Draw a person (individual differences around the population)."""
         return cls(
