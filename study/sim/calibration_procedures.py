@@ -16,9 +16,12 @@ Tracker noise is modelled where it arises: each marker sphere's measured positio
 noise of ``noise_rms_mm`` (Vicra: 0.25 mm RMS) and the tool pose is re-fitted to the tool geometry,
 so position and orientation noise are consistent with the tool's size.  A half-occluded reference
 tool (``occluded_fraction``) displaces one sphere's centroid by 4-10 mm before the fit.  The robot's
-true flange pose deviates from its kinematics by ``robot_error_mm`` (repeatability; the real arm's
-absolute kinematic error, which the paper's 1.93 mm validation error includes, is not modelled
-unless this is raised).  Everything is synthetic and marked so in ``calibration.json``.
+true flange pose deviates from its kinematics by ``robot_error_mm`` (repeatability) and, in
+:func:`run_simulated_calibration` (the path ``study demo`` takes), by joint zero-offset errors of
+:data:`DEFAULT_KINEMATIC_ERROR_DEG` (the absolute kinematic error of an arm that is not
+kinematically calibrated, which the paper's 1.93 mm validation error includes); the pivot recording
+has the jitter of a resting tool, :data:`DEFAULT_PIVOT_NOISE_RMS_MM` (the paper's 0.384 mm maximum
+pivot error).  Everything is synthetic and marked so in ``calibration.json``.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ from study.sim.rig import SimulatedRig
 __all__ = [
     "PROBE_MARKERS_MM",
     "REFERENCE_MARKERS_MM",
+    "DEFAULT_KINEMATIC_ERROR_DEG",
+    "DEFAULT_PIVOT_NOISE_RMS_MM",
     "VICRA_DEPTH_MM",
     "HandEyeData",
     "HeadsetData",
@@ -73,6 +78,15 @@ PROBE_MARKERS_MM = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 60.0], [0.0, 32.0, 105.
 VICRA_DEPTH_MM = (557.0, 1336.0)
 #: approximate half-width / depth ratios of the Vicra pyramid (x, y)
 _VICRA_HALF_WIDTH_RATIO = (0.35, 0.33)
+#: joint zero-offset errors (sd, deg) of the simulated, not kinematically calibrated arm: our
+#: assumption, chosen so that the eye-to-hand validation error is of the paper's size (Sec. IV-A:
+#: median 1.93 +- 0.34 mm at 8 positions; docs/cohort.md quotes the simulated figures)
+DEFAULT_KINEMATIC_ERROR_DEG = 0.15
+#: 3-D RMS noise (mm) per marker sphere of the poses recorded for the pivot calibration: the probe
+#: rests in the divot, so the frame-to-frame jitter of a static tool counts, below the Vicra's
+#: 0.25 mm RMS volumetric accuracy; chosen (our assumption) so that the maximum pivot error is of the
+#: paper's size (Sec. IV-A: 0.384 mm)
+DEFAULT_PIVOT_NOISE_RMS_MM = 0.12
 #: default centre of the eye-to-hand workspace box in {B}: between the robot and the camera, above the phantom
 DEFAULT_WORKSPACE_CENTER_MM = np.array([-200.0, 450.0, 350.0])
 
@@ -353,7 +367,8 @@ def run_simulated_calibration(
     rng: np.random.Generator,
     rig: SimulatedRig | None = None,
     *,
-    kinematic_error_deg: float = 0.0,
+    kinematic_error_deg: float = DEFAULT_KINEMATIC_ERROR_DEG,
+    pivot_noise_rms_mm: float = DEFAULT_PIVOT_NOISE_RMS_MM,
 ) -> dict[str, Any]:
     """Run the three simulated procedures for one participant and write ``calibration.json``.
 
@@ -367,8 +382,12 @@ def run_simulated_calibration(
     rig : SimulatedRig, optional
         Ground truth (default :meth:`SimulatedRig.default`).
     kinematic_error_deg : float
-        Joint zero-offset errors of the simulated arm (see :func:`simulate_hand_eye`); 0 = the robot
-        model is exact, about 0.15 gives validation errors of the paper's size (1.9 mm).
+        Joint zero-offset errors (sd, deg) of the simulated arm (see :func:`simulate_hand_eye`);
+        0 = the robot model is exact.  The default, :data:`DEFAULT_KINEMATIC_ERROR_DEG`, gives
+        validation errors of the paper's size (about 1.9 mm).
+    pivot_noise_rms_mm : float
+        3-D RMS noise per marker sphere of the pivot recording (:data:`DEFAULT_PIVOT_NOISE_RMS_MM`);
+        the eye-to-hand and headset procedures use the protocol's ``[tracker] noise_rms_mm``.
 
     Returns
     -------
@@ -380,7 +399,7 @@ def run_simulated_calibration(
     noise = protocol.tracker.noise_rms_mm
     summary: dict[str, Any] = {}
 
-    pivot_data = simulate_pivot(rng, rig, n_poses=cal.pivot_poses, noise_rms_mm=noise)
+    pivot_data = simulate_pivot(rng, rig, n_poses=cal.pivot_poses, noise_rms_mm=pivot_noise_rms_mm)
     pivot = pivot_calibration(pivot_data.tool2tracker)
     summary["pivot"] = pivot_section(pivot, cal, synthetic=True, true_tip_in_stylus_mm=rig.tip_in_stylus_mm)
 
