@@ -23,7 +23,7 @@ physical-demand score fixes most of the rest: its weight must be nearly the same
 (consistent pairwise choices, a small ``choice_temperature``), and its rating can vary little
 (small ``subscale_sd`` and ``answer_sd``), so the spread of the totals comes mostly from the
 person's ``level``, shared by both modalities.  The totals of one person in M1 and M2 therefore
-correlate strongly (about 0.87 across people); the paper does not report this correlation, it is
+correlate strongly (about 0.88 across people); the paper does not report this correlation, it is
 our assumption, and it is what gives the paired signed-rank test its power.  The answers do not
 depend on how the simulated demonstrations went.  Everything this model answers is synthetic.
 """
@@ -51,8 +51,8 @@ __all__ = [
 
 #: population mean mark (0-100) per modality *name* and subscale
 DEFAULT_RATING_MEANS: dict[str, dict[str, float]] = {
-    "kinesthetic": {"MD": 29.0, "PD": 24.1, "TD": 31.2, "PE": 29.5, "EF": 34.9, "FR": 28.8},
-    "ar_assisted": {"MD": 20.9, "PD": 21.4, "TD": 12.3, "PE": 20.7, "EF": 33.8, "FR": 25.3},
+    "kinesthetic": {"MD": 29.2, "PD": 24.0, "TD": 35.2, "PE": 29.4, "EF": 34.3, "FR": 30.5},
+    "ar_assisted": {"MD": 20.6, "PD": 21.5, "TD": 13.0, "PE": 21.0, "EF": 33.5, "FR": 27.0},
 }
 #: population importance (log-odds scale) per modality name and subscale
 DEFAULT_IMPORTANCE: dict[str, dict[str, float]] = {
@@ -61,11 +61,11 @@ DEFAULT_IMPORTANCE: dict[str, dict[str, float]] = {
 }
 #: sd of a person's overall level (0-100 scale), of their own view of one subscale, and of their
 #: offset of one subscale's importance (log-odds); the noise of one mark; the choice temperature
-DEFAULT_LEVEL_SD = 4.0
+DEFAULT_LEVEL_SD = 4.2
 DEFAULT_SUBSCALE_SD = 2.0
-DEFAULT_IMPORTANCE_SD = 0.2
+DEFAULT_IMPORTANCE_SD = 0.15
 DEFAULT_ANSWER_SD = 2.5
-DEFAULT_CHOICE_TEMPERATURE = 0.25
+DEFAULT_CHOICE_TEMPERATURE = 0.2
 
 
 @dataclass(frozen=True)

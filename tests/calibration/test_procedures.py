@@ -61,7 +61,9 @@ def test_observe_tool_without_noise_is_exact_and_noise_has_the_requested_rms():
 def test_run_simulated_calibration_writes_a_loadable_accepted_calibration(tmp_path):
     proto = load_protocol()
     path = tmp_path / "sub-01" / "calibration.json"
-    summary = run_simulated_calibration(path, proto, np.random.default_rng(0))
+    # an exact robot model (no joint zero-offset errors): the chain must then match the rig's truth;
+    # the default's kinematic error (the paper's 1.9 mm validation error) is tested in tests/sim
+    summary = run_simulated_calibration(path, proto, np.random.default_rng(0), kinematic_error_deg=0.0)
     cal = load_calibration(path)
     assert set(cal.sections) == {"format_version", "pivot", "hand_eye", "headset"}
     assert all(summary[s]["accepted"] and summary[s]["synthetic"] for s in ("pivot", "hand_eye", "headset"))

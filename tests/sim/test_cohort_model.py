@@ -47,7 +47,8 @@ def tlx_population() -> dict[str, np.ndarray]:
 def test_tlx_population_reproduces_the_papers_mean_and_sd(tlx_population, column, modality, mean, sd, tolerance):
     v = tlx_population[modality][:, column]
     assert v.mean() == pytest.approx(mean, rel=tolerance / 2)  # the mean is pinned tighter than the study's tolerance
-    assert v.std(ddof=1) == pytest.approx(sd, rel=tolerance)
+    # the paper's sd is of 10 people: the sd within groups of 10, averaged over the 60 groups
+    assert v.reshape(60, 10).std(axis=1, ddof=1).mean() == pytest.approx(sd, rel=tolerance)
 
 
 def test_tlx_subscales_go_the_papers_way(tlx_population):
@@ -63,7 +64,7 @@ def test_tlx_subscales_go_the_papers_way(tlx_population):
 
 def test_tlx_totals_of_one_person_correlate_as_documented(tlx_population):
     rho = np.corrcoef(tlx_population["kinesthetic"][:, 0], tlx_population["ar_assisted"][:, 0])[0, 1]
-    assert 0.75 < rho < 0.95  # docs/cohort.md: about 0.87 (our assumption; the paper does not report it)
+    assert 0.75 < rho < 0.95  # docs/cohort.md: about 0.88 (our assumption; the paper does not report it)
 
 
 def test_default_calibration_gives_the_papers_pivot_and_validation_errors(tmp_path):
