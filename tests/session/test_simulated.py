@@ -40,8 +40,10 @@ def test_tlx_model_goes_the_papers_way_on_average(protocol):
             scores[name].append(form.scores())
     m1, m2 = scores["kinesthetic"], scores["ar_assisted"]
     assert np.mean([s.weighted for s in m1]) > np.mean([s.weighted for s in m2]) + 3
-    assert np.mean([s.adjusted["PD"] for s in m1]) > 2 * np.mean([s.adjusted["PD"] for s in m2])
-    assert np.mean([s.ratings["MD"] for s in m2]) >= np.mean([s.ratings["MD"] for s in m1])
+    # the paper's figures are adjusted scores (w r / 15): PD 7.30 in M1 vs 4.37 in M2 (ratio 1.67),
+    # MD a little higher in M2
+    assert np.mean([s.adjusted["PD"] for s in m1]) > 1.4 * np.mean([s.adjusted["PD"] for s in m2])
+    assert np.mean([s.adjusted["MD"] for s in m2]) >= np.mean([s.adjusted["MD"] for s in m1])
     assert all(r % 5 == 0 for s in m1 for r in s.ratings.values())
     assert np.std([s.weighted for s in m1]) > 4  # people differ
 
