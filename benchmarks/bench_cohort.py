@@ -65,21 +65,22 @@ class Outcome(NamedTuple):
     paper: str
     m2_lower: bool | None  # the paper's direction (None: no difference reported)
     paper_alpha: float  # the significance level the paper reports (or 0.05)
+    significant: bool  # the paper reports a significant difference
     target: tuple[float, float, float, float, float] | None = None  # m1 mean, m1 sd, m2 mean, m2 sd, tolerance
 
 
 OUTCOMES = (
-    Outcome("L_tra (filtered)", "M2 lower, p < 0.01", True, 0.01),
-    Outcome("L_tra eq. (16) raw", "(paper: M2 lower)", True, 0.01),
-    Outcome("T_tot", "M2 lower, p < 0.001", True, 0.001),
-    Outcome("V_avg", "M2 higher", False, 0.05),
-    Outcome("TLX weighted", "32.14+-4.39 / 26.98+-4.75, p=0.0231", True, 0.05, (32.14, 4.39, 26.98, 4.75, 0.15)),
-    Outcome("MD adjusted", "M2 a little higher, n.s.", False, 0.05),
-    Outcome("PD adjusted", "7.30+-1.53 / 4.37+-1.56, p=0.0021", True, 0.01, (7.30, 1.53, 4.37, 1.56, 0.20)),
-    Outcome("TD adjusted", "n.s.", None, 0.05),
-    Outcome("PE adjusted", "n.s.", None, 0.05),
-    Outcome("EF adjusted", "n.s.", None, 0.05),
-    Outcome("FR adjusted", "n.s.", None, 0.05),
+    Outcome("L_tra (filtered)", "M2 lower, p < 0.01", True, 0.01, True),
+    Outcome("L_tra eq. (16) raw", "(paper: M2 lower)", True, 0.01, True),
+    Outcome("T_tot", "M2 lower, p < 0.001", True, 0.001, True),
+    Outcome("V_avg", "M2 higher", False, 0.05, False),
+    Outcome("TLX weighted", "32.14+-4.39 / 26.98+-4.75, p=0.0231", True, 0.05, True, (32.14, 4.39, 26.98, 4.75, 0.15)),
+    Outcome("MD adjusted", "M2 a little higher, n.s.", False, 0.05, False),
+    Outcome("PD adjusted", "7.30+-1.53 / 4.37+-1.56, p=0.0021", True, 0.01, True, (7.30, 1.53, 4.37, 1.56, 0.20)),
+    Outcome("TD adjusted", "n.s.", None, 0.05, False),
+    Outcome("PE adjusted", "n.s.", None, 0.05, False),
+    Outcome("EF adjusted", "n.s.", None, 0.05, False),
+    Outcome("FR adjusted", "n.s.", None, 0.05, False),
 )
 
 
@@ -212,8 +213,10 @@ def main(quick: bool = False) -> None:
         if o.target is not None:
             t1, ts1, t2, ts2, tol = o.target
             ok = all(abs(v / t - 1.0) <= tol for v, t in ((m1, t1), (s1, ts1), (m2, t2), (s2, ts2)))
-        elif o.m2_lower is not None:
-            ok = direction >= 0.9
+        elif o.significant or (o.m2_lower is not None and o.name.startswith("V_avg")):
+            ok = direction >= 0.9  # a clear difference: the paper's direction in (nearly) every study
+        elif o.m2_lower is not None:  # "a little", n.s.: more often the paper's way, rarely significant
+            ok = direction > 0.5 and np.mean(p_rs < 0.05) < 0.5
         else:  # "similar": no paper-significant difference, so power should stay low
             ok = np.mean(p_rs < 0.05) < 0.5
         rho = np.corrcoef(x.ravel(), y.ravel())[0, 1]
