@@ -25,8 +25,10 @@ the synthetic study can and cannot show:
   ``occluded`` mask that a tracker simulator or recorder turns into missing frames.
 
 Defaults follow the direction and rough size of the paper's results (M2 faster and shorter, Fig. 9),
-not its exact numbers, which are for the analysis to reproduce.  Everything produced from this model
-is synthetic and is marked so in the data.
+not its exact numbers (the paper gives none for the demonstrations); ``docs/cohort.md`` lists every
+parameter with its source and quotes ``benchmarks/bench_cohort.py``: over 200 simulated 10-person
+studies M2 has the lower filtered L_tra, the lower T_tot and the higher V_avg in every study.
+Everything produced from this model is synthetic and is marked so in the data.
 """
 
 from __future__ import annotations
