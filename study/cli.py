@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "study.commands.ar",
     "study.commands.session",
     "study.commands.report",
+    "study.commands.export",
     "study.commands.console",
 )
 
