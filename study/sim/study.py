@@ -138,6 +138,7 @@ class SimulatedStudy:
     _krc: Any = field(default=None, init=False, repr=False)
     _krc_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
     _m2: Any = field(default=None, init=False, repr=False)
+    _calibration_attempts: dict[str, int] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.demo_source not in DEMO_SOURCES:
@@ -234,9 +235,13 @@ class SimulatedStudy:
         """Run the simulated calibration procedures (a ``calibrate`` provider)."""
         from study.sim.calibration_procedures import run_simulated_calibration
 
-        sections = run_simulated_calibration(
-            request.path, self.protocol, self.rng("calibration", request.participant.participant_id)
-        )
+        pid = request.participant.participant_id
+        # a repeated calibration is a new recording with new noise (the first attempt keeps the seed
+        # it always had); counted in this process, so a resumed session starts again at attempt 1
+        attempt = self._calibration_attempts.get(pid, 0) + 1
+        self._calibration_attempts[pid] = attempt
+        parts = ("calibration", pid) if attempt == 1 else ("calibration", pid, attempt)
+        sections = run_simulated_calibration(request.path, self.protocol, self.rng(*parts))
         keys = ("rms_mm", "max_mm", "residual_rms_mm", "fre_mm", "tre_mm", "accepted")
         brief = {name: {k: v for k, v in sec.items() if k in keys} for name, sec in sections.items()}
         if "hand_eye" in sections and "validation" in sections["hand_eye"]:

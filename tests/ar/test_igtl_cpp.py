@@ -210,8 +210,8 @@ class ArStreamCommand:
         """Ctrl-C, as an operator stops it; (exit code, stderr)."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(timeout=30)
+        try:  # a bound for a hung process, not a speed requirement: a loaded 2-core machine is slow to stop
+            self.proc.wait(timeout=120)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()

@@ -78,3 +78,24 @@ def test_default_calibration_gives_the_papers_pivot_and_validation_errors(tmp_pa
     # paper Sec. IV-A: pivot maximum error 0.384 mm; validation median 1.93 +- 0.34 mm at 8 positions
     assert 0.25 < np.mean(pivots) < 0.55
     assert 1.3 < np.mean(medians) < 2.5
+
+
+def test_a_repeated_simulated_calibration_is_a_new_recording(tmp_path):
+    """A rejected calibration is repeated by recording again: new noise, not the same numbers three
+    times (which aborted a session whose first validation came out at 2.53 mm against 2.5 mm)."""
+    from study.data.layout import Participant
+    from study.protocol import load_protocol
+    from study.session.providers import CalibrationRequest
+    from study.sim.study import SimulatedStudy
+
+    protocol = load_protocol()
+    person = Participant("sub-01", 27, "f", "right", True, ("M1", "M2"), synthetic=True)
+    request = CalibrationRequest(tmp_path, person, protocol, tmp_path / "calibration.json")
+
+    def median(summary):
+        return summary["sections"]["hand_eye"]["validation_median_mm"]
+
+    study = SimulatedStudy(protocol, seed=0)
+    first, second = median(study.calibrate(request)), median(study.calibrate(request))
+    assert first != second
+    assert median(SimulatedStudy(protocol, seed=0).calibrate(request)) == first  # attempt 1 keeps its seed

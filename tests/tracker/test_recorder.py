@@ -194,17 +194,32 @@ class JointStage(PoseRows):
         ]
 
 
+def _stop_after_rows(path: Path, rows: int, stop: threading.Event, bound_s: float = 60.0) -> None:
+    """Set ``stop`` once ``path`` holds ``rows`` data rows (on a busy machine the first frames come
+    late, so a fixed recording time may see none), or after ``bound_s`` so that a hang still ends."""
+    end = time.monotonic() + bound_s
+    while time.monotonic() < end:
+        try:
+            if path.read_bytes().count(b"\n") - 1 >= rows:
+                break
+        except FileNotFoundError:
+            pass
+        time.sleep(0.02)
+    stop.set()
+
+
 def test_a_stage_adds_columns_and_a_broken_stage_leaves_a_flagged_file(simulator, roms, tmp_path):
     sim = simulator(ScenarioConfig(model="vicra", rate_hz=RATE))
     stop = threading.Event()
     pipeline = Pipeline(_tracker(sim, roms), JointStage(), clock=Clock.WALL)
-    threading.Timer(0.5, stop.set).start()
+    watcher = threading.Thread(target=_stop_after_rows, args=(tmp_path / "demo-1.tsv", 5, stop), daemon=True)
+    watcher.start()
     result = pipeline.record(tmp_path / "demo-1.tsv", stop_event=stop)
     demo = read_demo(tmp_path / "demo-1.tsv", strict=True)
     assert demo.columns[-1] == "q1_rad" and result.clean_stop and len(demo.data) == result.n_rows > 0
     np.testing.assert_allclose(demo.column("q1_rad"), demo.column("frame") * 0.5)
     pipeline = Pipeline(_tracker(sim, roms), JointStage(broken=True), clock=Clock.WALL)
-    result = pipeline.record(tmp_path / "demo-2.tsv", duration_s=0.2)
+    result = pipeline.record(tmp_path / "demo-2.tsv", duration_s=30.0)  # the first frame ends it
     assert result.error is not None and "header has 13 columns" in result.error
     # the failed recording is kept and flagged, not deleted
     assert read_demo(tmp_path / "demo-2.tsv").meta["clean_stop"] is False
