@@ -69,10 +69,18 @@ def _bids(args: argparse.Namespace) -> int:
 
 
 def _mcap(args: argparse.Namespace) -> int:
-    from study.export.foxglove import export_mcap
+    from study.errors import StudyError
+    from study.export.foxglove import export_study_mcap
 
-    paths = export_mcap(args.data_dir, args.out, participant=args.participant)
-    print(f"wrote {len(paths)} MCAP file(s) to {args.out}")
+    result = export_study_mcap(args.data_dir, args.out, participant=args.participant)
+    if not result.paths:
+        why = "; ".join(f"{s.what}: {s.reason}" for s in result.skipped[:5]) or "no demonstrations or runs found"
+        raise StudyError(f"nothing to export from {args.data_dir} ({why})")
+    print(f"wrote {len(result.paths)} MCAP file(s) to {args.out}")
+    if result.skipped:
+        print(f"  left out {len(result.skipped)} item(s), listed with the reason:")
+        for s in result.skipped:
+            print(f"    {s.what}: {s.reason}")
     return 0
 
 

@@ -72,7 +72,7 @@ from study.calibration.store import CalibrationSet
 from study.data.demo import JOINT_COLUMNS, QUATERNION_COLUMNS, DemoTable, read_demo
 from study.data.layout import consented_participant
 from study.errors import DataFormatError, StudyError
-from study.geometry import matrix_from_quaternion, quaternion_from_matrix
+from study.geometry import matrix_from_quaternion, quaternion_from_matrix, quaternion_from_rotation
 from study.learning.store import read_trajectory_tsv
 from study.robot.kinematics import LWR4
 from study.robot.runfile import RunSidecar, read_run_table
@@ -192,7 +192,7 @@ def _pose(p_m: Sequence[float], q_wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0)) 
 
 def _transform(ns: int, parent: str, child: str, A2B: np.ndarray) -> FrameTransform:
     """``child2parent`` (4, 4), translation in metres, as a FrameTransform (pose of child in parent)."""
-    q = quaternion_from_matrix(A2B[:3, :3])
+    q = quaternion_from_rotation(A2B[:3, :3].tolist())  # one matrix a sample: the plain-float conversion
     return FrameTransform(
         timestamp=_stamp(ns),
         parent_frame_id=parent,
@@ -265,6 +265,7 @@ class _File:
         self._stream.flush()
         os.fsync(self._stream.fileno())
         self._stream.close()
+        os.chmod(self._tmp, 0o644)  # mkstemp makes it private; an export is meant to be shared
         self._tmp.replace(self.path)
         return self.path
 
@@ -464,7 +465,7 @@ def _write_samples(
             out.add("/joint_states", ns, js)
         q = _unit_or_none(quats[i]) if quats is not None else None
         if q is None and flange is not None and owner != "stylus":
-            q = quaternion_from_matrix(flange[:3, :3])  # the shaft lies along the flange z axis
+            q = np.asarray(quaternion_from_rotation(flange[:3, :3].tolist()))  # the shaft lies along the flange z axis
         if valid[i]:
             out.add(
                 "/tip",
