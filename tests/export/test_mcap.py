@@ -154,6 +154,11 @@ def test_one_file_per_usable_recording_of_consenting_participants(exported):
     )
     assert names == expected
     assert sorted(p.name for p in out.iterdir()) == expected  # no temporary files left
+    with open(out / "sub-01_M2_demo-3.mcap", "rb") as f:
+        (meta,) = list(make_reader(f).iter_metadata())
+    assert meta.name == "study"
+    assert meta.metadata["participant_id"] == "sub-01" and meta.metadata["recording"] == "sub-01/M2/demo-3.tsv"
+    assert meta.metadata["modality"] == "M2" and meta.metadata["synthetic"] == "yes"
     reasons = {s.what: s.reason for s in result.skipped}
     assert "cut" in reasons["sub-02/M1/demo-3.tsv"]
     assert "consent" in reasons["sub-03"]
