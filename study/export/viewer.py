@@ -183,13 +183,12 @@ def _log_tip(
     colour: tuple[int, ...],
     radius_mm: float,
 ) -> None:
-    """One row per sample: a point where ``ok``, no point (an empty row) elsewhere."""
+    """One row per sample: a point where ``ok``, no point (an empty row) elsewhere; style logged once."""
+    rec.log(entity, rr.Points3D.from_fields(colors=[colour], radii=[radius_mm]), static=True)
     rec.send_columns(
         entity,
         indexes=_times(name, t_s),
-        columns=rr.Points3D.columns(
-            positions=points_mm[ok], colors=np.tile(colour, (int(ok.sum()), 1)), radii=np.full(int(ok.sum()), radius_mm)
-        ).partition(ok.astype(int)),
+        columns=rr.Points3D.columns(positions=points_mm[ok]).partition(ok.astype(int)),
     )
 
 
@@ -314,14 +313,17 @@ def _log_runs(
                 length_mm = protocol.tool.shaft_length_mm
                 summary.notes.append(f"{study.rel(r.path)}: no tool_length_mm; the protocol's shaft length is used")
             strips = _arm_strips(LWR4(length_mm / 1000.0), q[q_ok])
+            rec.log(  # per row two strips, links then instrument: their colours and radii once
+                f"{base}/arm",
+                rr.LineStrips3D.from_fields(colors=[_LINK_COLOUR, _SHAFT_COLOUR], radii=[4.0, 1.5]),
+                static=True,
+            )
             rec.send_columns(
                 f"{base}/arm",
                 indexes=_times(name, t[q_ok]),
-                columns=rr.LineStrips3D.columns(
-                    strips=[s for pair in strips for s in pair],
-                    colors=np.tile([_LINK_COLOUR, _SHAFT_COLOUR], (len(strips), 1)),
-                    radii=np.tile([4.0, 1.5], len(strips)),
-                ).partition(np.full(len(strips), 2)),
+                columns=rr.LineStrips3D.columns(strips=[s for pair in strips for s in pair]).partition(
+                    np.full(len(strips), 2)
+                ),
             )
         else:
             summary.notes.append(f"{study.rel(r.path)}: no joint columns q1_rad..q7_rad; the arm is not shown")
@@ -351,9 +353,14 @@ def _log_runs(
         summary.recordings.append(name)
 
 
+def _study_name(root: Path) -> str:
+    """The study's name: its data root's folder, or the one above ``participants/`` (``study demo --out``)."""
+    return root.parent.name if root.name == "participants" else root.name
+
+
 def _notes_markdown(summary: ViewSummary) -> str:
     lines = [
-        f"# {summary.root.name}",
+        f"# {_study_name(summary.root)}",
         "",
         f"Participants: {', '.join(summary.participants) or 'none'}; {len(summary.recordings)} recordings.",
         "",
@@ -432,7 +439,7 @@ def log_study(
         proto, summary.protocol_source = find_study_protocol(study.root, pids)
     log.info("phantom contour from %s", summary.protocol_source)
 
-    rec.send_recording_name(study.root.parent.name if study.root.name == "participants" else study.root.name)
+    rec.send_recording_name(_study_name(study.root))
     rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # {B}: z up
     rec.log(
         "/phantom/contour",
