@@ -49,13 +49,20 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         description=(
             "The phantom contour, every demonstration per modality with its validity, the GMR mean and 2-sigma "
             "tube, each reproduction with the arm and the RCM, and time series of speed, e_tra and e_rcm, one "
-            "timeline per recording. See docs/data-format.md, section Rerun."
+            "timeline per recording. See docs/data-format.md, section Rerun viewer."
         ),
     )
     view.add_argument("data_dir", type=Path, metavar="DATA", help="the data root, or the folder `study demo` wrote")
     view.add_argument("--participant", default=None, metavar="ID", help="only this participant (e.g. sub-01)")
     view.add_argument(
         "--save", type=Path, default=None, metavar="FILE", help="write FILE.rrd instead of opening the viewer"
+    )
+    view.add_argument(
+        "--protocol",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="protocol whose phantom contour is shown (default: the one the session logs name, else the shipped one)",
     )
     view.set_defaults(func=_view)
 
@@ -79,7 +86,7 @@ def _mcap(args: argparse.Namespace) -> int:
 def _view(args: argparse.Namespace) -> int:
     from study.export.viewer import view
 
-    saved = view(args.data_dir, participant=args.participant, save=args.save)
+    saved = view(args.data_dir, participant=args.participant, save=args.save, protocol=args.protocol)
     if saved is not None:
         print(f"wrote {saved}")
     return 0

@@ -294,14 +294,24 @@ def test_cli_view_save(tree_mod, tmp_path, capsys):
     assert Rrd(out).rows("/sub-01/M1/demo-1/tip") == len(df_rows(root, "sub-01", "M1", 1))
     assert study_main(["view", str(root), "--participant", "sub-09", "--save", str(out)]) == 3
     assert "sub-09: not a consenting participant" in capsys.readouterr().err
+    out.unlink()
+    assert study_main(["view", str(root), "--protocol", str(tmp_path / "none.toml"), "--save", str(out)]) == 3
+    assert "protocol file not found" in capsys.readouterr().err and not out.exists()
+    assert study_main(["view", str(root), "--protocol", str(default_protocol_path()), "--save", str(out)]) == 0
+    assert f"{default_protocol_path()} (given)" in Rrd(out).static["/notes"]["TextDocument:text"][0][0]
 
 
 def test_dataframe_query(study):
-    """Rerun's dataframe API (DataFusion) sees the same rows; needs ``rerun-sdk[catalog]``."""
+    """Rerun's dataframe API (DataFusion) on the recording's own timeline; needs ``rerun-sdk[catalog]``."""
     pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
     root, _, rrd = study
     df = df_rows(root, "sub-01", "M2", 2)
-    table = rrd.store.reader(index="sub-01/M2/demo-2", contents="/sub-01/M2/demo-2/valid").to_pandas()
-    assert len(table) == len(df)
-    values = np.array([v[0] for v in table["/sub-01/M2/demo-2:Scalars:scalars"]])
-    np.testing.assert_array_equal(values, (df["valid"] > 0.5).astype(float))
+    table = rrd.store.reader(index="sub-01/M2/demo-2", contents="/sub-01/M2/demo-2/**").to_pandas()
+    assert len(table) == len(df)  # one row per sample on the recording's timeline
+    np.testing.assert_allclose(table["sub-01/M2/demo-2"].dt.total_seconds(), df["t_s"], atol=1e-9)
+    valid = np.array([v[0] for v in table["/sub-01/M2/demo-2/valid:Scalars:scalars"]])
+    np.testing.assert_array_equal(valid, (df["valid"] > 0.5).astype(float))
+    tips = table["/sub-01/M2/demo-2/tip:Points3D:positions"]
+    assert [len(p) for p in tips] == [1 if v else 0 for v in valid]
+    speed = table["/sub-01/M2/demo-2/speed:Scalars:scalars"]
+    assert int(speed.notna().sum()) == len(_speed_reference(df)[0])  # none at the first sample and the gap
