@@ -315,3 +315,37 @@ def test_dataframe_query(study):
     assert [len(p) for p in tips] == [1 if v else 0 for v in valid]
     speed = table["/sub-01/M2/demo-2/speed:Scalars:scalars"]
     assert int(speed.notna().sum()) == len(_speed_reference(df)[0])  # none at the first sample and the gap
+
+
+@pytest.mark.slow
+def test_view_of_a_study_demo(tmp_path, capsys):
+    """A short ``study demo`` (1 participant, 2 demos per modality, participant model): every complete
+    recording is there with its rows, the arm's tip is the run's tool tip, the protocol is the demo's."""
+    text = default_protocol_path().read_text(encoding="utf-8")
+    text = text.replace('"roms/', f'"{default_protocol_path().parent.as_posix()}/roms/')
+    assert text.count("repetitions = 6") == 2
+    demo = tmp_path / "demo"
+    demo.mkdir()
+    proto = demo / "short.toml"  # beside the data root, where view looks for the file the log names
+    proto.write_text(text.replace("repetitions = 6", "repetitions = 2"), encoding="utf-8")
+    args = ["demo", "--participants", "1", "--seed", "3", "--out", str(demo), "--no-report"]
+    assert study_main([*args, "--protocol", str(proto), "--demo-source", "model"]) == 0
+    capsys.readouterr()
+    root = demo / "participants"
+    rrd = Rrd(view(demo, save=tmp_path / "demo.rrd"))
+    demos = sorted(root.glob("sub-*/M*/demo-*.tsv"))
+    runs = sorted(root.glob("sub-*/reproduction/run-*.tsv"))
+    assert len(demos) == 4 and len(runs) >= 2
+    for path in demos:
+        df = pd.read_csv(path, sep="\t")
+        entity = "/" + path.relative_to(root).with_suffix("").as_posix()
+        assert rrd.rows(f"{entity}/tip") == rrd.rows(f"{entity}/valid") == len(df)
+    for path in runs:
+        df = pd.read_csv(path, sep="\t")
+        entity = "/" + path.relative_to(root).with_suffix("").as_posix()
+        assert rrd.rows(f"{entity}/arm") == rrd.rows(f"{entity}/e_rcm") == len(df)
+        tips = np.array([row[1][-1] for row in rrd.temporal[f"{entity}/arm"]["LineStrips3D:strips"]])
+        # forward kinematics of the stored 6-decimal joints lands on the stored tool tip
+        assert np.max(np.linalg.norm(tips - df[["x_mm", "y_mm", "z_mm"]].to_numpy(), axis=1)) < 0.01
+    notes = rrd.static["/notes"]["TextDocument:text"][0][0]
+    assert f"{proto} (named by sub-01/session.jsonl" in notes
