@@ -27,6 +27,7 @@ Only enrolled participants who consented, and only complete recordings, are logg
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -108,9 +109,10 @@ class ViewSummary:
 
 
 def _colour(modality: str, order: list[str]) -> tuple[int, int, int]:
+    """M1 blue, M2 orange, any other modality a colour of its own (by its place in ``order``)."""
     if modality in _MODALITY_COLOURS:
         return _MODALITY_COLOURS[modality]
-    return _OTHER_COLOURS[order.index(modality) % len(_OTHER_COLOURS)] if modality in order else _OTHER_COLOURS[0]
+    return _OTHER_COLOURS[order.index(modality) % len(_OTHER_COLOURS)]
 
 
 def find_study_protocol(root: Path, participants: list[str]) -> tuple[Protocol, str]:
@@ -396,7 +398,7 @@ def log_study(
     data_dir: str | Path | StudyData,
     *,
     participant: str | None = None,
-    protocol: str | Path | None = None,
+    protocol: str | Path | Protocol | None = None,
 ) -> ViewSummary:
     """Log a study's recordings into ``rec``.
 
@@ -409,8 +411,8 @@ def log_study(
         :func:`analysis.dataset.load_study` read from it.
     participant : str, optional
         Only this participant (``sub-01``); by default every consenting participant.
-    protocol : path-like, optional
-        The protocol file whose contour is shown; by default the one the session logs name
+    protocol : path-like or Protocol, optional
+        The protocol (file) whose contour is shown; by default the one the session logs name
         (:func:`find_study_protocol`).
 
     Returns
@@ -433,7 +435,7 @@ def log_study(
     ]
     summary.notes = [n for n in study.notes if participant is None or n.startswith(f"{participant}/")]
     if protocol is not None:
-        proto = load_protocol(protocol)
+        proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
         summary.protocol_source = f"{proto.path} (given)"
     else:
         proto, summary.protocol_source = find_study_protocol(study.root, pids)
@@ -508,26 +510,32 @@ def view(
     """
     study = load_study(data_dir)  # checked before anything is written or spawned
     _selected(study, participant)
-    proto_path = Path(protocol) if protocol is not None else None
-    if proto_path is not None:
-        load_protocol(proto_path)
-    target: Path | None = None
-    if save is not None:
-        target = Path(save)
-        if target.suffix == "":
-            target = target.with_suffix(".rrd")
-        if target.resolve().is_relative_to(study.root.resolve()):
-            raise StudyError(f"{target}: inside the data root {study.root}; write the .rrd file elsewhere")
-        target.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream(APPLICATION_ID)
-    if target is not None:
-        rec.save(target)  # a file sink; the blueprint follows once the entities are known
-    else:
+    proto = load_protocol(protocol) if protocol is not None else None
+    if save is None:
+        rec = rr.RecordingStream(APPLICATION_ID)
         rec.spawn()
-    summary = log_study(rec, study, participant=participant, protocol=proto_path)
-    rec.send_blueprint(study_blueprint(summary), make_active=True, make_default=True)
-    rec.flush()
-    if target is not None:
-        rec.disconnect()  # closes the file (with its footer)
-    log.info("logged %d recordings of %d participants", len(summary.recordings), len(summary.participants))
+        summary = log_study(rec, study, participant=participant, protocol=proto)
+        rec.send_blueprint(study_blueprint(summary), make_active=True, make_default=True)
+        rec.flush()
+        log.info("sent %d recordings of %d participants", len(summary.recordings), len(summary.participants))
+        return None
+    target = Path(save)
+    if target.suffix == "":
+        target = target.with_suffix(".rrd")
+    if target.resolve().is_relative_to(study.root.resolve()):
+        raise StudyError(f"{target}: inside the data root {study.root}; write the .rrd file elsewhere")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_name(f".{target.name}.partial")  # renamed once complete: no half-written .rrd
+    try:
+        rec = rr.RecordingStream(APPLICATION_ID)
+        rec.save(partial)  # a file sink; the blueprint follows once the entities are known
+        summary = log_study(rec, study, participant=participant, protocol=proto)
+        rec.send_blueprint(study_blueprint(summary), make_active=True, make_default=True)
+        rec.flush()
+        rec.disconnect()  # closes the file, with its footer
+        os.replace(partial, target)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    log.info("wrote %d recordings of %d participants to %s", len(summary.recordings), len(summary.participants), target)
     return target

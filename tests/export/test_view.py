@@ -130,6 +130,7 @@ def study(tree_mod, tmp_path_factory):
 def test_the_file_is_one_recording_with_a_blueprint(study):
     root, out, rrd = study
     assert out == root.parent / "out" / "study.rrd" and out.is_file()
+    assert sorted(p.name for p in out.parent.iterdir()) == ["study.rrd"]  # written aside, then renamed
     assert (rrd.n_recordings, rrd.n_blueprints) == (1, 1)
 
 
