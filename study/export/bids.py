@@ -364,6 +364,10 @@ def _write_recording(
     ]
     _write_tsv(base.with_name(base.name + "_motion.tsv"), None, rows)
     duration = float(t[-1] - t[0])
+    effective = (len(t) - 1) / duration if duration > 0 else None
+    if sidecar.get("SamplingFrequency") is None:  # a number is required: the effective rate stands in
+        sidecar = {**sidecar, "SamplingFrequency": effective if effective is not None else 1.0}
+        sidecar["SamplingFrequencyNote"] = "no nominal rate recorded: SamplingFrequency is the effective rate"
     meta: dict[str, Any] = {
         **({"Description": description} if description else {}),
         "TaskName": TASK_LABEL,
@@ -372,7 +376,7 @@ def _write_recording(
         "SoftwareVersions": f"{PLATFORM} {study.__version__} (recorder and export)",
         **sidecar,
         "RecordingDuration": duration,
-        "SamplingFrequencyEffective": (len(t) - 1) / duration if duration > 0 else NA,
+        "SamplingFrequencyEffective": effective if effective is not None else NA,
         "MissingValues": NA,
         **_channel_counts(channels),
     }
@@ -426,7 +430,7 @@ def _export_demos(exp: _Export) -> None:
             "TrackingSystemName": system.name,
             "Manufacturer": system.manufacturer,
             "ManufacturersModelName": system.model,
-            "SamplingFrequency": rec.rate_hz if math.isfinite(rec.rate_hz) else NA,
+            "SamplingFrequency": rec.rate_hz if math.isfinite(rec.rate_hz) else None,
             "SubjectArtefactDescription": (
                 f"{int((~table.valid).sum())} of {len(table.t_s)} samples invalid (occluded, missing or out of volume)"
             ),
@@ -462,7 +466,7 @@ def _export_runs(exp: _Export, subjects: set[str]) -> None:
         # no desc entity: the 1.11 schema does not allow it on motion files; the derivative dataset says what they are
         stem = f"sub-{label}_task-{TASK_LABEL}_tracksys-{system.label}{acq}_run-{rec.run}"
         base = deriv / f"sub-{label}" / "motion" / stem
-        rate = (1.0 / side.record_period_s) if side is not None and side.record_period_s else NA
+        rate = (1.0 / side.record_period_s) if side is not None and side.record_period_s else None
         sidecar: dict[str, Any] = {
             "TrackingSystemName": system.name,
             "Manufacturer": system.manufacturer,
