@@ -63,8 +63,8 @@ def _tree_module():
 known = _tree_module()
 
 
-def _validate(dataset: Path) -> list[tuple[str, dict]]:
-    """Every issue of the dataset and of its derivatives, as (which dataset, issue)."""
+def _validate(dataset: Path, derivatives: bool = True) -> list[tuple[str, dict]]:
+    """Every issue of the dataset and of its derivatives (checked to be there), as (which dataset, issue)."""
     out = subprocess.run(
         [VALIDATOR, str(dataset), "--recursive", "--max-rows", "-1", "--format", "json"],
         capture_output=True,
@@ -76,7 +76,8 @@ def _validate(dataset: Path) -> list[tuple[str, dict]]:
     issues = [("raw", i) for i in report["issues"]["issues"]]
     for name, sub in report.get("derivativesSummary", {}).items():
         issues += [(name, i) for i in sub["issues"]["issues"]]
-    assert "derivatives/reproduction" in " ".join(report.get("derivativesSummary", {})), report.keys()
+    if derivatives:
+        assert "derivatives/reproduction" in " ".join(report.get("derivativesSummary", {})), report.keys()
     return issues
 
 
@@ -290,8 +291,21 @@ def test_cut_and_invalid_recordings(tmp_path):
         cells = lines[i].split("\t")
         lines[i] = "\t".join([cells[0], "nan", "nan", "nan", "0.000000"])
     demo.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    # sub-02 M1 demo-2: recorded without calibration (tracker frame) by a device the export does not know
+    side = root / "sub-02" / "M1" / "demo-2.json"
+    meta = json.loads(side.read_text(encoding="utf-8"))
+    meta["frame"], meta["source_device"] = "tracker", "optitrack_duo (NatNet)"
+    side.write_text(json.dumps(meta), encoding="utf-8")
     summary = export_bids(root, tmp_path / "bids")
     out = tmp_path / "bids"
+    (odd,) = out.glob("sub-02/motion/*acq-M1_run-2_motion.tsv")
+    assert "_tracksys-unknown_" in odd.name
+    _, odd_channels, odd_meta = _read_recording(odd)
+    assert set(odd_channels.loc[odd_channels["type"] == "POS", "reference_frame"]) == {"tracker"}
+    levels = json.loads(Path(str(odd).replace("_motion.tsv", "_channels.json")).read_text(encoding="utf-8"))
+    assert set(levels["reference_frame"]["Levels"]) == {"tracker"}
+    assert odd_meta["SourceDevice"] == "optitrack_duo (NatNet)"
+    assert any("is not a known device" in item.reason for item in summary.left_out)
     assert not list(out.glob("sub-01/motion/*acq-M1_run-2_*"))
     assert any(item.what == "sub-01/M1/demo-2.tsv" and "recording was cut" in item.reason for item in summary.left_out)
     f = out / "sub-02" / "motion" / f"sub-02_task-{TASK_LABEL}_tracksys-NDIPolaris_acq-M2_run-1_motion.tsv"
@@ -302,6 +316,8 @@ def test_cut_and_invalid_recordings(tmp_path):
     assert _check_round_trip(out, root) == 7
     length, _ = _metrics_from_bids(data, channels)
     assert length < known.line_mm(2, 1) - 1.0  # the gap adds no length
+    if VALIDATOR is not None:
+        assert [i["code"] for _, i in _validate(out, derivatives=False) if i["severity"] == "error"] == []
 
 
 def test_bad_input_is_the_report_error(tmp_path):
