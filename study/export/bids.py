@@ -343,7 +343,6 @@ def _channel_counts(channels: list[Channel]) -> dict[str, int]:
 
 
 def _write_recording(
-    exp: _Export,
     base: Path,
     table: DemoTable,
     channels: list[Channel],
@@ -408,6 +407,9 @@ def _write_recording(
 def _export_demos(exp: _Export) -> None:
     data = exp.data
     for rec in sorted(data.demos, key=lambda d: (d.participant_id, d.modality, d.demo)):
+        if not rec.modality.isalnum():
+            exp.leave_out(data.rel(rec.path), f"modality id {rec.modality!r} is not a BIDS label (letters and digits)")
+            continue
         table = read_demo(rec.path)  # the reader load_study used; it accepted this recording
         side = table.sidecar
         assert side is not None  # load_study keeps only recordings with a readable sidecar
@@ -438,7 +440,7 @@ def _export_demos(exp: _Export) -> None:
             "SourceRecording": data.rel(rec.path),
             "Synthetic": bool(side.synthetic),
         }
-        _write_recording(exp, base, table, channels, sidecar)
+        _write_recording(base, table, channels, sidecar)
         exp.recordings.append(str(base.relative_to(exp.out)) + "_motion.tsv")
         exp.scans.setdefault(rec.participant_id, []).append(
             (f"motion/{stem}_motion.tsv", _acq_time(side, float(table.t_s[0])))
@@ -485,7 +487,7 @@ def _export_runs(exp: _Export, subjects: set[str]) -> None:
         if side is not None:
             sidecar["Completed"] = side.completed if side.completed is not None else NA
             sidecar["ControllerSettings"] = dict(side.controller) if side.controller is not None else NA
-        _write_recording(exp, base, table, channels, sidecar, description=RUN_DESCRIPTION)
+        _write_recording(base, table, channels, sidecar, description=RUN_DESCRIPTION)
         exp.runs.append(str(base.relative_to(exp.out)) + "_motion.tsv")
 
 
