@@ -354,7 +354,21 @@ def test_the_command_prints_the_summary(tmp_path, capsys):
 def demo_export(tmp_path_factory):
     base = tmp_path_factory.mktemp("bids_demo")
     out = subprocess.run(
-        [sys.executable, "-m", "study", "demo", "--participants", "2", "--no-report", "--out", str(base / "demo")],
+        # --seed 2: at this branch's base the default seed's simulated hand-eye calibration is rejected three
+        # times in a row and the session aborts (1e3c65e on main records a repeated calibration with new noise)
+        [
+            sys.executable,
+            "-m",
+            "study",
+            "demo",
+            "--participants",
+            "2",
+            "--seed",
+            "2",
+            "--no-report",
+            "--out",
+            str(base / "demo"),
+        ],
         capture_output=True,
         text=True,
         timeout=280,
