@@ -585,7 +585,11 @@ def _tlx(exp: _Export, subjects: set[str]) -> int:
 def _scans(exp: _Export) -> None:
     for pid, entries in exp.scans.items():
         label = _label(pid)
-        _write_tsv(exp.out / f"sub-{label}" / f"sub-{label}_scans.tsv", ["filename", "acq_time"], sorted(entries))
+        _write_tsv(
+            exp.out / f"sub-{label}" / f"sub-{label}_scans.tsv",
+            ["filename", "acq_time"],
+            [list(e) for e in sorted(entries)],
+        )
         _write_json(
             exp.out / f"sub-{label}" / f"sub-{label}_scans.json",
             {
@@ -781,8 +785,8 @@ def _leave_out_columns(exp: _Export) -> None:
     for col, where in sorted(exp.dropped_columns.items()):
         reason = _DROPPED.get(col, "no Motion-BIDS channel type for it")
         groups.setdefault((reason, ", ".join(sorted(where))), []).append(col)
-    for (reason, where), cols in groups.items():
-        exp.leave_out(f"column{'s' if len(cols) > 1 else ''} {', '.join(cols)} ({where})", reason)
+    for (reason, found_in), cols in groups.items():
+        exp.leave_out(f"column{'s' if len(cols) > 1 else ''} {', '.join(cols)} ({found_in})", reason)
 
 
 #: Parts of the data root the BIDS dataset does not carry.
