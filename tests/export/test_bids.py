@@ -354,16 +354,12 @@ def test_the_command_prints_the_summary(tmp_path, capsys):
 def demo_export(tmp_path_factory):
     base = tmp_path_factory.mktemp("bids_demo")
     out = subprocess.run(
-        # --seed 2: at this branch's base the default seed's simulated hand-eye calibration is rejected three
-        # times in a row and the session aborts (1e3c65e on main records a repeated calibration with new noise)
         [
             sys.executable,
             "-m",
             "study",
             "demo",
             "--participants",
-            "2",
-            "--seed",
             "2",
             "--no-report",
             "--out",
