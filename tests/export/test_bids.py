@@ -235,15 +235,20 @@ def test_round_trip_gives_the_native_metrics(tree_export):
     assert duration == pytest.approx(known.duration_s(2, "M1", 2), abs=1e-9)
 
 
-@needs_validator
-def test_the_official_validator_accepts_the_tree_export(tree_export):
-    _, out, _ = tree_export
+def _assert_valid(out: Path) -> None:
+    """The validator finds no error, and only the warnings docs/data-format.md explains."""
     issues = _validate(out)
     errors = [(where, i["code"], i.get("location")) for where, i in issues if i["severity"] == "error"]
     assert errors == []
     warnings = {(i["code"], i.get("subCode")) for _, i in issues if i["severity"] == "warning"}
     assert {c for c, _ in warnings} <= DOCUMENTED_WARNINGS, warnings
     assert {s for _, s in warnings} <= DOCUMENTED_SUBCODES, warnings
+
+
+@needs_validator
+def test_the_official_validator_accepts_the_tree_export(tree_export):
+    _, out, _ = tree_export
+    _assert_valid(out)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -378,12 +383,7 @@ def demo_export(tmp_path_factory):
 @needs_validator
 def test_the_official_validator_accepts_the_demo_export(demo_export):
     _, out, summary = demo_export
-    issues = _validate(out)
-    errors = [(where, i["code"], i.get("location")) for where, i in issues if i["severity"] == "error"]
-    assert errors == []
-    warnings = {(i["code"], i.get("subCode")) for _, i in issues if i["severity"] == "warning"}
-    assert {c for c, _ in warnings} <= DOCUMENTED_WARNINGS, warnings
-    assert {s for _, s in warnings} <= DOCUMENTED_SUBCODES, warnings
+    _assert_valid(out)
     assert summary.synthetic and len(summary.participants) == 2 and summary.runs
 
 
