@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 import study
-from analysis.dataset import StudyData, TlxRecord, find_data_root, load_study
+from analysis.dataset import Skipped, StudyData, TlxRecord, find_data_root, load_study
 from study.data import DemoSidecar, DemoTable, read_demo
 from study.data.layout import Participant
 from study.errors import StudyError
@@ -139,12 +139,9 @@ class Channel:
     description: str
 
 
-@dataclass(frozen=True)
-class LeftOut:
-    """Something of the data root that is not in the BIDS dataset, and why."""
-
-    what: str
-    reason: str
+#: Something of the data root that is not in the BIDS dataset, and why: the analysis's own record
+#: of what it could not use (``what``, ``reason``), so the report, the MCAP export and this one share it
+LeftOut = Skipped
 
 
 @dataclass(frozen=True)
