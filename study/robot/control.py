@@ -651,6 +651,21 @@ def resample_desired(
     return t, spline(inside), vd
 
 
+def _rcm_distance_point(rcm_m: np.ndarray, tip_m: np.ndarray, axis: np.ndarray) -> float:
+    """:func:`~study.robot.rcm.rcm_distance` of one configuration in Python floats, for the per-step stop check.
+
+    The same formula (``|u1 x u2| / |u2|``) without numpy's per-call overhead (``np.cross`` costs more
+    than the whole control step's arithmetic at 1 kHz); it only decides whether to stop, so the
+    recorded e_rcm stays the vectorised :func:`rcm_distance` of the whole run.
+    """
+    r0, r1, r2 = rcm_m.tolist()
+    p0, p1, p2 = tip_m.tolist()
+    a0, a1, a2 = axis.tolist()
+    u0, u1, u2 = p0 - r0, p1 - r1, p2 - r2
+    c0, c1, c2 = u1 * a2 - u2 * a1, u2 * a0 - u0 * a2, u0 * a1 - u1 * a0
+    return ((c0 * c0 + c1 * c1 + c2 * c2) / (a0 * a0 + a1 * a1 + a2 * a2)) ** 0.5
+
+
 def reproduce(
     t_s: np.ndarray,
     desired_mm: np.ndarray,
@@ -743,7 +758,7 @@ def reproduce(
         tip[k] = st_act.tip_m
         axis[k] = st_act.axis
         if stop_rcm is not None:
-            e_rcm_m = float(rcm_distance(rcm_m, st_act.tip_m, st_act.axis))
+            e_rcm_m = _rcm_distance_point(rcm_m, st_act.tip_m, st_act.axis)
             if e_rcm_m > stop_rcm:
                 stopped = (
                     f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"

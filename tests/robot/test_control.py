@@ -213,3 +213,16 @@ def test_execution_model_lags_and_the_run_records_the_joints(proto, robot, traje
     assert ideal.e_tra_max_mm < lag.e_tra_max_mm < 0.5
     tips = np.array([robot.tool_tip(q) for q in lag.q[::50]]) * 1000.0
     np.testing.assert_allclose(tips, lag.tip_mm[::50], atol=1e-9)
+
+
+def test_the_stop_checks_scalar_e_rcm_is_eq_17():
+    """The per-step stop check's float form agrees with the vectorised e_rcm (and a hand case)."""
+    from study.robot.control import _rcm_distance_point
+    from study.robot.rcm import rcm_distance
+
+    # hand case: the RCM 3 m off a shaft along x through the origin
+    assert _rcm_distance_point(np.array([5.0, 3.0, 0.0]), np.zeros(3), np.array([2.0, 0.0, 0.0])) == 3.0
+    rng = np.random.default_rng(4)
+    rcm, tip, axis = rng.normal(size=(3, 200, 3))
+    scalar = np.array([_rcm_distance_point(r, t, a) for r, t, a in zip(rcm, tip, axis, strict=True)])
+    np.testing.assert_allclose(scalar, rcm_distance(rcm, tip, axis), rtol=1e-12, atol=0.0)
