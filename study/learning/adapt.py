@@ -25,6 +25,7 @@ trajectory's length.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Protocol
 
@@ -46,6 +47,8 @@ CORRELATION_TIME_RANGE_S = (0.5, 5.0)
 #: the adapted mean may deviate from the learned mean by at most this many times the largest via-point
 #: residual (plus 0.1 mm); more means near-coincident via-points that conflict (a ValueError)
 MAX_OVERSHOOT = 2.0
+#: grid spacing (s) on which the mean's Rice length is measured (the study's 50 Hz)
+_RICE_SPACING_S = 0.02
 #: the correlation time is at least this many samples of the trajectory's grid
 _MIN_SAMPLES_PER_ELL = 3
 #: relative diagonal jitter of the noise-free interpolation (keeps coincident, agreeing via-points solvable)
@@ -88,10 +91,26 @@ class GaussianTrajectory:
     cov_mm2: np.ndarray
 
     def __post_init__(self) -> None:
-        t, mean, cov = _check_trajectory(self)
-        object.__setattr__(self, "t_s", t)
-        object.__setattr__(self, "mean_mm", mean)
-        object.__setattr__(self, "cov_mm2", cov)
+        for name, a in zip(("t_s", "mean_mm", "cov_mm2"), _check_trajectory(self)):
+            a = np.array(a, dtype=float)  # an own, read-only copy: the cached square roots stay valid
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    @classmethod
+    def of(cls, trajectory: TrajectoryLike) -> GaussianTrajectory:
+        """The mean and covariance of any trajectory (e.g. a LearnedTrajectory), as read-only copies.
+
+        Wrap a trajectory once when it is adapted repeatedly (the online controller): the square roots
+        of its covariance (:attr:`sqrt_cov_mm2`) are then computed once, not at every adaptation.
+        """
+        return cls(t_s=trajectory.t_s, mean_mm=trajectory.mean_mm, cov_mm2=trajectory.cov_mm2)
+
+    @cached_property
+    def sqrt_cov_mm2(self) -> np.ndarray:
+        """Symmetric square roots ``L(t) = Sigma_d(t)^(1/2)``, shape (m, 3, 3), mm (computed once)."""
+        out = _sqrtm_psd(self.cov_mm2)
+        out.setflags(write=False)
+        return out
 
     @classmethod
     def from_tsv(cls, path: str | Path) -> GaussianTrajectory:
@@ -157,10 +176,13 @@ def correlation_time_s(trajectory: TrajectoryLike) -> float:
     twice the median time standard deviation of the components, ``ell = 2 median_k sqrt(Sigma_tt,k)``
     -- the half-width of the window over which one component explains the trajectory, i.e. the time
     over which the demonstrators' deviations are modelled as one piece.  Without it (a
-    :class:`GaussianTrajectory` read from ``gmr.tsv``): a tenth of the duration, which is the same rule
-    for K = 10 components tiling the time axis evenly (``sigma_t ~ T / (2 K)``).  Either is clipped to
-    :data:`CORRELATION_TIME_RANGE_S` and to at most a quarter of the duration (and at least three
-    samples of the grid).
+    :class:`GaussianTrajectory` read from ``gmr.tsv``): the mean's own correlation time, the Rice length
+    of its velocity ``sqrt(sum |v - v_bar|^2 / sum |a|^2)`` (``v``, ``a`` the mean's velocity and
+    acceleration on the grid; for a velocity with a squared-exponential autocorrelation of length
+    ``lambda`` it is ``lambda``).  On the study's learned trajectories the two agree within ~20 %
+    (``docs/shared-control.md``).  Either is clipped to :data:`CORRELATION_TIME_RANGE_S` and to at most a
+    quarter of the duration, and is at least three grid samples.  A mean without acceleration (a
+    straight line or a point) gets the upper end.
 
     Parameters
     ----------
@@ -172,18 +194,33 @@ def correlation_time_s(trajectory: TrajectoryLike) -> float:
     float
         ``ell``, s.
     """
-    t, _, _ = _check_trajectory(trajectory)
-    return _derived_correlation_time(trajectory, t)
+    t, mean, _ = _check_trajectory(trajectory)
+    return _derived_correlation_time(trajectory, t, mean)
 
 
-def _derived_correlation_time(trajectory: TrajectoryLike, t: np.ndarray) -> float:
+def _rice_length_s(t: np.ndarray, mean: np.ndarray) -> float:
+    """``sqrt(sum |v - v_bar|^2 / sum |a|^2)`` on a grid of at most 50 Hz (so file rounding adds no noise)."""
+    stride = max(1, int(round(_RICE_SPACING_S / float(np.median(np.diff(t))))))
+    ts, xs = t[::stride], mean[::stride]
+    if ts.size < 3:
+        return np.inf
+    v = np.gradient(xs, ts, axis=0)
+    a = np.gradient(v, ts, axis=0)
+    num, den = float(np.sum((v - v.mean(axis=0)) ** 2)), float(np.sum(a**2))
+    v_scale = float(np.sqrt(np.mean(np.sum(v**2, axis=1))))
+    if np.sqrt(den / ts.size) * (ts[-1] - ts[0]) <= 1e-9 * max(v_scale, 1e-12):
+        return np.inf  # no acceleration beyond rounding: a straight line or a point
+    return float(np.sqrt(num / den))
+
+
+def _derived_correlation_time(trajectory: TrajectoryLike, t: np.ndarray, mean: np.ndarray) -> float:
     duration = float(t[-1] - t[0])
     gmm = getattr(trajectory, "gmm", None)
     covariances = getattr(gmm, "covariances", None)
     if covariances is not None and np.ndim(covariances) == 3:
         ell = 2.0 * float(np.median(np.sqrt(np.asarray(covariances, dtype=float)[:, 0, 0])))
     else:
-        ell = duration / 10.0
+        ell = _rice_length_s(t, mean)
     lo, hi = CORRELATION_TIME_RANGE_S
     hi = max(lo, min(hi, duration / 4.0))
     ell = float(np.clip(ell, lo, hi))
@@ -294,7 +331,7 @@ def condition_on_via_points(
     if n == 0:
         return mean_out, cov_out
     if correlation_time_s is None:
-        ell = _derived_correlation_time(trajectory, t_grid)
+        ell = _derived_correlation_time(trajectory, t_grid, mean)
     else:
         ell = float(correlation_time_s)
         dt_max = float(np.max(np.diff(t_grid)))
@@ -343,12 +380,13 @@ def condition_on_via_points(
     for i in range(n):
         l_blk[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = l_v[i]
     core = l_blk @ np.linalg.solve(k_vv, l_blk)  # (3n, 3n), L_v (K_vv + S)^-1 L_v
-    core = 0.5 * (core + core.T).reshape(n, 3, n, 3)
-    # whitened reduction M(t) = sum_jk psi_j psi_k core_jk, eigenvalues clipped to [0, 1]
-    red = np.einsum("wj,jakb,wk->wab", psi_wv, core, psi_wv)
-    vals, vecs = np.linalg.eigh(red)
-    red = (vecs * np.clip(vals, 0.0, 1.0)[:, None, :]) @ np.swapaxes(vecs, 1, 2)
-    l_w = _sqrtm_psd(cov[win])
+    core = 0.5 * (core + core.T)
+    # the whitened reduction M(t) = sum_jk psi_j(t) psi_k(t) core_jk (w, 3, 3), PSD by construction
+    w = win.size
+    red = (psi_wv @ core.reshape(n, 9 * n)).reshape(w, 3, n, 3)
+    red = (np.swapaxes(red, 2, 3) @ psi_wv[:, None, :, None])[..., 0]
+    sqrt_cov = getattr(trajectory, "sqrt_cov_mm2", None)
+    l_w = np.asarray(sqrt_cov)[win] if sqrt_cov is not None else _sqrtm_psd(cov[win])
     cov_w = cov[win] - l_w @ red @ l_w
     cov_out[win] = 0.5 * (cov_w + np.swapaxes(cov_w, 1, 2))
     return mean_out, cov_out

@@ -149,6 +149,12 @@ def test_properties_on_random_trajectories_and_via_points(c) -> None:
     np.testing.assert_array_equal(cov, np.swapaxes(cov, 1, 2))
     assert np.all(np.linalg.eigvalsh(cov) >= -1e-9)
     assert np.all(np.linalg.eigvalsh(traj.cov_mm2 - cov) >= -1e-9)
+    # one via-point: the correction never bulges beyond its own size where the tube widens (the
+    # grid's interpolation at an off-grid time adds at most 2.5 (h / ell)^2, bounded here by 10)
+    if t_v.size == 1:
+        r = np.linalg.norm(p_v[0] - np.array([np.interp(t_v[0], t, traj.mean_mm[:, k]) for k in range(3)]))
+        h = float(np.max(np.diff(t)))
+        assert np.linalg.norm(mean - traj.mean_mm, axis=1).max() <= r * (1 + 10 * (h / ell) ** 2) + 1e-12
 
 
 @settings(max_examples=30, deadline=None)
@@ -161,6 +167,27 @@ def test_via_points_at_the_mean_change_nothing(seed: int, n: int, sd: float) -> 
     mean, cov = condition_on_via_points(traj, t_v, p_v, sd, correlation_time_s=1.0)
     np.testing.assert_allclose(mean, traj.mean_mm, atol=1e-9)
     assert np.all(np.linalg.eigvalsh(traj.cov_mm2 - cov) >= -1e-9)
+
+
+def test_gaussian_trajectory_copies_read_only_and_caches_the_square_roots() -> None:
+    src = smooth_trajectory(np.random.default_rng(4))
+    cov = src.cov_mm2.copy()
+    g = GaussianTrajectory(t_s=src.t_s, mean_mm=src.mean_mm, cov_mm2=cov)
+    cov[0] = 0.0  # the caller's array changing does not reach g
+    np.testing.assert_array_equal(g.cov_mm2, src.cov_mm2)
+    with pytest.raises(ValueError, match="read-only"):
+        g.mean_mm[0, 0] = 1.0
+    ref = np.array([np.real(sqrtm(c)) for c in g.cov_mm2[::25]])
+    np.testing.assert_allclose(g.sqrt_cov_mm2[::25], ref, atol=1e-10)
+    assert g.sqrt_cov_mm2 is g.sqrt_cov_mm2
+
+    # the cached and the uncached paths agree (a plain object has no sqrt_cov_mm2)
+    class Plain:
+        t_s, mean_mm, cov_mm2 = src.t_s, src.mean_mm, src.cov_mm2
+
+    args = ([2.0, 5.0], src.mean_mm[[100, 250]] + 2.0, [0.5, 1.0])
+    for a, b in zip(condition_on_via_points(g, *args), condition_on_via_points(Plain(), *args)):
+        np.testing.assert_allclose(a, b, atol=1e-12)
 
 
 # --- a learned trajectory ---------------------------------------------------------------------------
@@ -212,15 +239,33 @@ def test_learned_trajectory_adapted_at_three_via_points(learned, tmp_path) -> No
     m2, c2 = condition_on_via_points(g, t_v, p_v, sd, correlation_time_s=ell)
     np.testing.assert_allclose(m2, mean, atol=1e-5)
     np.testing.assert_allclose(c2, cov, atol=1e-5)
+    # GaussianTrajectory.of keeps the numbers (and adapts the same way)
+    g2 = GaussianTrajectory.of(model)
+    np.testing.assert_array_equal(g2.cov_mm2, model.cov_mm2)
+    m3, c3 = condition_on_via_points(g2, t_v, p_v, sd, correlation_time_s=ell)
+    np.testing.assert_allclose(m3, mean, atol=1e-12)
+    np.testing.assert_allclose(c3, cov, atol=1e-12)
 
 
-def test_correlation_time_without_the_mixture_is_a_tenth_of_the_duration() -> None:
-    traj = smooth_trajectory(np.random.default_rng(0), duration_s=24.0)
-    assert correlation_time_s(traj) == pytest.approx(2.4)
-    short = smooth_trajectory(np.random.default_rng(0), duration_s=3.0)  # clipped up to 0.5 s; T/4 = 0.75 s
-    assert correlation_time_s(short) == pytest.approx(0.5)
-    long = smooth_trajectory(np.random.default_rng(0), m=2001, duration_s=90.0)  # clipped down to 5 s
-    assert correlation_time_s(long) == pytest.approx(5.0)
+def circle(omega: float, duration_s: float, m: int) -> GaussianTrajectory:
+    t = np.linspace(0.0, duration_s, m)
+    mean = np.column_stack([20 * np.cos(omega * t), 20 * np.sin(omega * t), np.zeros(m)])
+    return GaussianTrajectory(t_s=t, mean_mm=mean, cov_mm2=np.broadcast_to(np.eye(3), (m, 3, 3)).copy())
+
+
+def test_correlation_time_without_the_mixture_is_the_rice_length_of_the_velocity() -> None:
+    # a circle at angular rate omega: |v - v_bar| = 20 omega (over whole turns), |a| = 20 omega^2 -> 1 / omega
+    omega = 2 * np.pi / 8.0
+    assert correlation_time_s(circle(omega, 24.0, 1201)) == pytest.approx(1 / omega, rel=2e-3)
+    # the same on a 1 kHz grid (measured on 50 Hz, so not the finer differences)
+    assert correlation_time_s(circle(omega, 24.0, 24001)) == pytest.approx(1 / omega, rel=2e-3)
+    # clipped: up to 0.5 s; down to T/4 (here 2 s) and to 5 s; a straight line gets the upper end
+    assert correlation_time_s(circle(2 * np.pi / 1.0, 10.0, 1001)) == pytest.approx(0.5)
+    assert correlation_time_s(circle(2 * np.pi / 60.0, 8.0, 401)) == pytest.approx(2.0)
+    assert correlation_time_s(circle(2 * np.pi / 60.0, 120.0, 6001)) == pytest.approx(5.0)
+    t = np.linspace(0.0, 12.0, 601)
+    line = GaussianTrajectory(t_s=t, mean_mm=np.outer(t, [1.0, 2.0, 0.0]), cov_mm2=np.tile(np.eye(3), (601, 1, 1)))
+    assert correlation_time_s(line) == pytest.approx(3.0)
 
 
 # --- bad input ----------------------------------------------------------------------------------
