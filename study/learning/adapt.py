@@ -13,10 +13,10 @@ via-point conditioning, Paraschos et al. 2013):
 
 * covariance: ``Sigma'(t) = Sigma_d(t) - K_tv (K_vv + S)^-1 K_vt``, ``S = blockdiag(sd_i^2 I_3)``;
 * mean: the noise-free interpolation of the residuals ``r_i = p_i - mu(t_i)`` with the correlation
-  alone, ``delta(t) = sum_j psi(|t - t_j| / ell) w_j`` with ``Psi_vv W = R`` -- the posterior mean of
-  the "correlation-normalised" process (kernel ``psi I_3``, trusted over the demonstrators' spread),
-  which passes through each ``p_i`` and never amplifies a residual where the tube widens (the docs give
-  the numbers that led to this choice).
+  alone, ``delta(t) = sum_j psi(|t - t_j| / ell) w_j`` with ``B W = R`` (``B = Psi_vv`` read through the
+  grid's linear interpolation) -- the posterior mean of the "correlation-normalised" process (kernel
+  ``psi I_3``; the operator trusted over the demonstrators' spread), which passes through each ``p_i``
+  and does not amplify a correction where the tube widens (the docs give the numbers behind this choice).
 
 Only samples within ``ell`` of a via-point change, so the cost grows with the window, not with the
 trajectory's length.
@@ -397,6 +397,8 @@ def _conflict_message(
 ) -> str:
     """Name the pair of via-points that conflict most: close in time, far apart in their corrections."""
     n = t_v.size
+    if n < 2:  # not reachable with psi <= 1; kept so that the message never names a pair that is not there
+        return f"via-point 0 (t = {t_v[0]:.6g} s): the interpolation misses it by {np.max(miss / tol):.3g} x tolerance"
     best, pair = -1.0, (0, 0)
     for i in range(n):
         for j in range(i + 1, n):
