@@ -328,3 +328,14 @@ def test_near_coincident_conflicting_via_points_raise(traj) -> None:
     # coincident and conflicting
     with pytest.raises(ValueError, match=r"conflict"):
         condition_on_via_points(traj, t[[200, 200]], p_v, 0.5, correlation_time_s=1.0)
+
+
+def test_a_zero_tube_and_times_off_an_end_by_rounding(traj) -> None:
+    flat = GaussianTrajectory(t_s=traj.t_s, mean_mm=traj.mean_mm, cov_mm2=np.zeros_like(traj.cov_mm2))
+    end = traj.t_s[-1] * (1 + 1e-12)  # off the end by rounding only: taken as the end
+    p_v = traj.mean_mm[[0, -1]] + np.array([[1.0, 0, 0], [0, 2.0, 0]])
+    mean, cov = condition_on_via_points(flat, [0.0, end], p_v, 0.5, correlation_time_s=1.0)
+    np.testing.assert_allclose(mean[[0, -1]], p_v, atol=1e-9)
+    np.testing.assert_array_equal(cov, 0.0)  # nothing to narrow
+    with pytest.raises(ValueError, match="outside the trajectory's time range"):
+        condition_on_via_points(flat, [traj.t_s[-1] + 1e-6], p_v[:1], 0.5)
