@@ -11,7 +11,7 @@ from __future__ import annotations
 import builtins
 import ipaddress
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +31,12 @@ __all__ = [
     "Protocol",
     "RcmSettings",
     "RobotSettings",
+    "SharedControlCondition",
     "ToolGeometry",
     "TrackerSettings",
     "default_protocol_path",
     "load_protocol",
+    "with_shared_control",
 ]
 
 PROTOCOL_FORMAT_VERSION = 1
@@ -58,6 +60,41 @@ class Modality:
     description: str
     devices: tuple[str, ...]
     repetitions: int
+
+
+@dataclass(frozen=True)
+class SharedControlCondition:
+    """The optional shared-control condition (issue #20): reproduction adjusted online by the operator.
+
+    After the reproduction steps, the robot reproduces the trajectory learned from ``learned_from``
+    ``repetitions`` times while the operator may add via-points, hold and undo
+    (:mod:`study.robot.shared`); then the NASA-TLX of the condition.  Its files live in
+    ``sub-<id>/<id>/`` like a modality's.
+
+    Attributes
+    ----------
+    id : str
+        The condition id, also its folder (default ``"M3"``); distinct from every modality id.
+    name : str
+    learned_from : str
+        The modality whose ``gmr.tsv`` is adapted.
+    repetitions : int
+        Adapted runs per participant.
+    via_point_sd_mm : float
+        The tolerance (standard deviation, mm) of an operator via-point.
+    tlx : bool
+        Whether a NASA-TLX follows the runs.
+    correction_threshold_mm : float
+        The simulated operator corrects where the trajectory passes farther than this from the contour.
+    """
+
+    id: str = "M3"
+    name: str = "shared_control"
+    learned_from: str = "M2"
+    repetitions: int = 3
+    via_point_sd_mm: float = 1.0
+    tlx: bool = True
+    correction_threshold_mm: float = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -227,6 +264,8 @@ class Protocol:
     tracker: TrackerSettings
     headset: HeadsetSettings
     calibration: CalibrationSettings
+    #: the shared-control condition, None when the protocol has none or it is disabled
+    shared_control: SharedControlCondition | None = None
 
     def modality(self, modality_id: str) -> Modality:
         for m in self.modalities:
@@ -352,6 +391,83 @@ class _Table:
         if not isinstance(value, list) or not value or not all(isinstance(v, str) and v in choices for v in value):
             raise self.fail(key, expected, value)
         return tuple(value)
+
+    def bool(self, key: builtins.str) -> builtins.bool:
+        value = self.get(key, "true or false")
+        if not isinstance(value, bool):
+            raise self.fail(key, "true or false", value)
+        return value
+
+
+_SHARED_CONTROL_KEYS = frozenset(
+    {"enabled", "id", "name", "learned_from", "repetitions", "via_point_sd_mm", "tlx", "correction_threshold_mm"}
+)
+
+
+def _shared_control(
+    top: _Table, modality_ids: tuple[str, ...], *, force: bool = False
+) -> SharedControlCondition | None:
+    """The ``[shared_control]`` table; None if absent or ``enabled = false`` (unless ``force``)."""
+    if "shared_control" not in top.data:
+        return SharedControlCondition() if force else None
+    t = top.table("shared_control")
+    unknown = sorted(set(t.data) - _SHARED_CONTROL_KEYS)
+    if unknown:
+        raise t.fail(unknown[0], f"one of the keys {', '.join(sorted(_SHARED_CONTROL_KEYS))}", t.data[unknown[0]])
+    enabled = t.bool("enabled")
+    default = SharedControlCondition()
+    cond = SharedControlCondition(
+        id=t.str("id") if "id" in t.data else default.id,
+        name=t.str("name") if "name" in t.data else default.name,
+        learned_from=t.str("learned_from", modality_ids) if "learned_from" in t.data else default.learned_from,
+        repetitions=t.int("repetitions", minimum=1, maximum=100) if "repetitions" in t.data else default.repetitions,
+        via_point_sd_mm=t.float("via_point_sd_mm") if "via_point_sd_mm" in t.data else default.via_point_sd_mm,
+        tlx=t.bool("tlx") if "tlx" in t.data else default.tlx,
+        correction_threshold_mm=(
+            t.float("correction_threshold_mm")
+            if "correction_threshold_mm" in t.data
+            else default.correction_threshold_mm
+        ),
+    )
+    if cond.id in modality_ids:
+        raise t.fail("id", f"a condition id distinct from the modality ids ({', '.join(modality_ids)})", cond.id)
+    if cond.learned_from not in modality_ids:
+        raise t.fail("learned_from", f"one of {', '.join(modality_ids)}", cond.learned_from)
+    return cond if (enabled or force) else None
+
+
+def with_shared_control(protocol: Protocol, **overrides: Any) -> Protocol:
+    """A copy of ``protocol`` with the shared-control condition enabled (``study demo --shared-control``).
+
+    The condition's settings come from the protocol file's ``[shared_control]`` table (whatever its
+    ``enabled``), else the defaults of :class:`SharedControlCondition`; ``overrides`` replace fields
+    (``repetitions=1``, ...).
+
+    Raises
+    ------
+    ProtocolError
+        If the table is malformed, or an override is not a field or clashes with a modality id.
+    """
+    if protocol.shared_control is not None:
+        cond = protocol.shared_control
+    else:
+        try:
+            raw = tomllib.loads(protocol.path.read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError):
+            raw = {}
+        cond = _shared_control(_Table(protocol.path, raw), protocol.modality_ids, force=True)
+        assert cond is not None
+    fields = set(SharedControlCondition.__dataclass_fields__)
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ProtocolError(f"shared_control has no setting {bad[0]!r} (settings: {', '.join(sorted(fields))})")
+    cond = replace(cond, **overrides)
+    if cond.id in protocol.modality_ids or cond.learned_from not in protocol.modality_ids:
+        raise ProtocolError(
+            f"{protocol.path}: shared_control: id {cond.id!r} must differ from the modality ids and "
+            f"learned_from {cond.learned_from!r} must be one of them ({', '.join(protocol.modality_ids)})"
+        )
+    return replace(protocol, shared_control=cond)
 
 
 #: consecutive contour points closer than this (mm) are the same point: a zero-length spline segment
@@ -590,4 +706,5 @@ def load_protocol(path: str | Path | None = None) -> Protocol:
         tracker=tracker,
         headset=headset,
         calibration=calibration,
+        shared_control=_shared_control(top, tuple(ids)),
     )

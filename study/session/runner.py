@@ -77,6 +77,7 @@ from study.session.providers import (
 )
 
 __all__ = [
+    "SHARED_CONTROL_ACTIONS",
     "DemoRecord",
     "EventKind",
     "ResumeReport",
@@ -93,6 +94,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _JOIN_TIMEOUT_S = 30.0
+
+#: the ``action`` of a ``shared_control`` log record (:meth:`SessionRunner.log_shared_control`)
+SHARED_CONTROL_ACTIONS = ("via_point", "refused", "hold", "resume", "undo", "run_saved")
 
 
 class StepKind(str, Enum):
@@ -195,6 +199,7 @@ class EventKind(StrEnum):
     DEMO_MISSING = "demo_missing"
     TLX_PRESENTED = "tlx_presented"
     TLX_SAVED = "tlx_saved"
+    SHARED_CONTROL = "shared_control"
 
     @property
     def is_demo(self) -> bool:
@@ -476,6 +481,59 @@ class SessionRunner:
                 self._listeners.remove(callback)
 
         return unsubscribe
+
+    def log_shared_control(self, action: str, **payload: Any) -> dict[str, Any]:
+        """Append a ``shared_control`` record to the session log (fsynced) and notify subscribers.
+
+        For the operator inputs of a shared-control reproduction (the console's Adjust mode, the
+        simulated operator of the ``shared`` step) and for each saved run.  Allowed in any state of
+        a session that has been started (the log exists), so that the console can log an
+        exploratory run outside the ``shared`` step.
+
+        Parameters
+        ----------
+        action : str
+            One of :data:`SHARED_CONTROL_ACTIONS`: ``via_point`` (an accepted via-point),
+            ``refused`` (a via-point the controller refused; say why in ``reason``), ``hold``,
+            ``resume``, ``undo``, ``run_saved`` (a run file written; give its ``path``).
+        **payload
+            JSON-ready keys of the record; by convention ``at_s`` (run time, s), ``phase_s``,
+            ``t_s``, ``point_mm``, ``sd_mm``, ``seq``, ``source``, ``reason``, ``run``, ``path``.
+            numpy arrays and scalars are converted to lists and numbers.  ``condition`` defaults
+            to the protocol's shared-control condition id (``"M3"`` without one).
+
+        Returns
+        -------
+        dict
+            The record as written.
+
+        Raises
+        ------
+        ValueError
+            For an unknown action.
+        TransitionError
+            If the session has no log yet (start or resume it first).
+        """
+        if action not in SHARED_CONTROL_ACTIONS:
+            raise ValueError(
+                f"unknown shared-control action {action!r}; expected one of {', '.join(SHARED_CONTROL_ACTIONS)}"
+            )
+        with self._lock:
+            if not self.log.exists:
+                raise TransitionError(
+                    f"{self.participant_id}: the session has not started (no {self.log.path.name}); "
+                    "start() or resume() it before logging shared-control inputs"
+                )
+            step = self.step
+            condition = self.protocol.shared_control.id if self.protocol.shared_control is not None else "M3"
+            fields = {"condition": condition, **{k: _jsonable(v) for k, v in payload.items()}}
+            return self._record(
+                "shared_control",
+                action=action,
+                state=self._state.value,
+                step=step.id if step else None,
+                **fields,
+            )
 
     # ------------------------------------------------------------------------------ internals
     def _record(self, event: str, **payload: Any) -> dict[str, Any]:
@@ -1126,6 +1184,21 @@ class SessionRunner:
             self._paused_from = None
             self._transition(SessionState.ABORTED, f"aborted: {reason}")
             self._record("session_aborted", reason=reason)
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` with numpy arrays and scalars (also inside lists, tuples and dicts) made plain."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return value.as_posix()
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
 
 
 def _count_rows(path: Path) -> int:
