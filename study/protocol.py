@@ -96,6 +96,16 @@ class SharedControlCondition:
     tlx: bool = True
     correction_threshold_mm: float = 2.0
 
+    def as_modality(self) -> Modality:
+        """The condition as a :class:`Modality` record, for what treats it like one (its NASA-TLX)."""
+        return Modality(
+            id=self.id,
+            name=self.name,
+            description=f"reproduction of the trajectory learned from {self.learned_from}, adjusted by the operator",
+            devices=("robot",),
+            repetitions=self.repetitions,
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class Contour:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from study.errors import ProtocolError
-from study.protocol import default_protocol_path, load_protocol
+from study.protocol import SharedControlCondition, default_protocol_path, load_protocol, with_shared_control
 
 GOOD = default_protocol_path().read_text(encoding="utf-8")
 
@@ -168,3 +168,65 @@ def test_cli_duplicate_contour_points_are_a_domain_error(tmp_path, capsys, comma
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "contour.points_mm[1] and [2]" in err
     assert not (tmp_path / "o" / "participants").exists()
+
+
+# ------------------------------------------------------------------------------ the shared-control condition
+def test_shipped_protocol_has_the_condition_disabled():
+    p = load_protocol()
+    assert p.shared_control is None
+    assert "[shared_control]" in GOOD and "\nenabled = false\n" in GOOD
+
+
+def test_enabled_condition_is_parsed(tmp_path):
+    text = _replace("\nenabled = false\n", "\nenabled = true\n").replace("repetitions = 3 ", "repetitions = 2 ", 1)
+    cond = load_protocol(_write(tmp_path, text)).shared_control
+    assert cond == SharedControlCondition(
+        id="M3",
+        name="shared_control",
+        learned_from="M2",
+        repetitions=2,
+        via_point_sd_mm=1.0,
+        tlx=True,
+        correction_threshold_mm=2.0,
+    )
+    assert cond.as_modality().id == "M3" and cond.as_modality().repetitions == 2
+
+
+def test_condition_absent_is_none_and_can_be_enabled(tmp_path):
+    start = GOOD.index("[shared_control]")
+    end = GOOD.index("[contour]")
+    p = load_protocol(_write(tmp_path, GOOD[:start] + GOOD[end:]))
+    assert p.shared_control is None
+    on = with_shared_control(p, repetitions=1)
+    assert on.shared_control == SharedControlCondition(repetitions=1)
+    assert p.shared_control is None  # a copy: the original is unchanged
+    # from the shipped file: its (disabled) table's settings
+    shipped = with_shared_control(load_protocol())
+    assert shipped.shared_control is not None and shipped.shared_control.correction_threshold_mm == 2.0
+    with pytest.raises(ProtocolError, match="no setting 'speed'"):
+        with_shared_control(p, speed=2)
+    with pytest.raises(ProtocolError, match="must differ from the modality ids"):
+        with_shared_control(p, id="M1")
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ('learned_from = "M2"', 'learned_from = "M7"', r"key 'shared_control.learned_from': expected one of M1, M2"),
+        ('id = "M3"', 'id = "M1"', r"key 'shared_control.id': expected a condition id distinct from the modality"),
+        ("repetitions = 3 ", "repetitions = 0 ", r"key 'shared_control.repetitions': expected an integer >= 1"),
+        ("via_point_sd_mm = 1.0", "via_point_sd_mm = 0.0", r"key 'shared_control.via_point_sd_mm': expected a posi"),
+        ("correction_threshold_mm = 2.0", "correction_threshold_mm = -1", "shared_control.correction_threshold_mm"),
+        ("\nenabled = false\n", '\nenabled = "no"\n', r"key 'shared_control.enabled': expected true or false"),
+        ("tlx = true", "tlx = 1", r"key 'shared_control.tlx': expected true or false"),
+        (
+            "\nenabled = false\n",
+            "\nenabled = false\nspeed = 2\n",
+            r"key 'shared_control.speed': expected one of the keys",
+        ),
+        ("\nenabled = false\n", "\n", r"key 'shared_control.enabled' is missing"),
+    ],
+)
+def test_malformed_condition_names_the_key(tmp_path, old, new, message):
+    with pytest.raises(ProtocolError, match=message):
+        load_protocol(_write(tmp_path, _replace(old, new)))

@@ -12,7 +12,14 @@ provider                  request                                 returns
 ``answer_tlx``            :class:`TlxRequest`                     None (fills ``request.form``)
 ``learn``                 :class:`LearningRequest`                dict of outputs (logged)
 ``reproduce``             :class:`ReproductionRequest`            dict of outputs (logged)
+``shared_control``        :class:`SharedControlRequest`           :class:`SharedRunResult`
 ========================  =====================================  ======================================
+
+A ``shared_control`` provider runs ONE repetition of the shared-control condition per call (the
+runner calls it once per repetition, so that a session killed mid-condition keeps the runs done
+and resumes at the next one): it writes ``request.run_path`` (``run-<k>.tsv`` and its
+``run-<k>.json`` sidecar, :mod:`study.robot.runfile`) and returns the run's path and the sidecar's
+``shared_control`` object, from which the runner logs every operator input.
 
 A ``record_demo`` provider records one demonstration to ``request.path`` through
 :class:`study.data.DemoWriter`, putting ``request.sidecar`` into the sidecar meta, and returns when
@@ -34,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from study.data import Participant
-from study.protocol import Modality, Protocol
+from study.protocol import Modality, Protocol, SharedControlCondition
 from study.questionnaires import TlxForm
 
 __all__ = [
@@ -42,6 +49,8 @@ __all__ = [
     "DemoRequest",
     "LearningRequest",
     "ReproductionRequest",
+    "SharedControlRequest",
+    "SharedRunResult",
     "StageProviders",
     "TlxRequest",
 ]
@@ -128,6 +137,57 @@ class ReproductionRequest:
     out_dir: Path
 
 
+@dataclass(frozen=True, eq=False)
+class SharedControlRequest:
+    """Run one repetition of the shared-control condition.
+
+    Attributes
+    ----------
+    condition : SharedControlCondition
+        The protocol's condition (id, learned_from, via_point_sd_mm, correction_threshold_mm, ...).
+    gmr_path : Path
+        The learned ``gmr.tsv`` of ``condition.learned_from``, the trajectory to adapt.
+    out_dir : Path
+        ``sub-<id>/<condition id>/``.
+    repetition : int
+        Which repetition (1..condition.repetitions) this run is.
+    run_number : int
+        k of ``run-<k>.tsv``; never reused (a run cut by a crash keeps its number).
+    run_path : Path
+        ``out_dir / f"run-{run_number}.tsv"``, the run file to write.
+    """
+
+    data_root: Path
+    participant: Participant
+    protocol: Protocol
+    condition: SharedControlCondition
+    gmr_path: Path
+    out_dir: Path
+    repetition: int
+    run_number: int
+    run_path: Path
+
+
+@dataclass(frozen=True)
+class SharedRunResult:
+    """What a ``shared_control`` provider returns for one run.
+
+    Attributes
+    ----------
+    path : Path
+        The run file written (``run-<k>.tsv``).
+    shared_control : dict
+        The sidecar's ``shared_control`` object (via_points, holds, n_accepted, n_refused, ...;
+        docs/data-format.md), the operator inputs the runner logs.
+    summary : dict
+        A few figures of the run for the log (e_tra, e_rcm, ...).
+    """
+
+    path: Path
+    shared_control: Mapping[str, Any]
+    summary: Mapping[str, Any] = field(default_factory=dict)
+
+
 @dataclass
 class StageProviders:
     """The providers of one setup (simulated rig, lab devices); any may be None (see module doc)."""
@@ -137,5 +197,6 @@ class StageProviders:
     answer_tlx: Callable[[TlxRequest], None] | None = None
     learn: Callable[[LearningRequest], Mapping[str, Any] | None] | None = None
     reproduce: Callable[[ReproductionRequest], Mapping[str, Any] | None] | None = None
+    shared_control: Callable[[SharedControlRequest], SharedRunResult] | None = None
     #: a name for the log ("simulated", "lab", ...)
     name: str = "custom"

@@ -17,9 +17,17 @@ States and what moves between them::
     READY --advance()--> next step                  (only once all repetitions are accepted)
     QUESTIONNAIRE --submit_tlx(form) / advance()--> next step
     LEARNING / REPRODUCTION --advance()--> next step
+    REPRODUCTION (step shared:M3) --advance()--> next step   (runs every repetition left)
     any state but RECORDING --pause()--> PAUSED --unpause()--> the state it paused in
     any non-final state --abort(reason)--> ABORTED
     last step done --> COMPLETED
+
+With the protocol's shared-control condition (``[shared_control] enabled = true``, issue #20) the
+plan ends with ``shared:M3`` (state REPRODUCTION; the ``shared_control`` provider runs one
+repetition per call, the runner calls it for each repetition left) and ``tlx:M3``; every operator
+input of every run is logged as a ``shared_control`` record with its run time, then ``run_saved``.
+A session killed during the condition resumes at its next repetition: a run whose sidecar was
+written counts (``recovered``), a run cut before its sidecar keeps its number and is repeated.
 
 Crash safety: a demo's sidecar is finalised on disk before ``demo_completed`` is logged, the log is
 fsynced before the runner moves on, and tlx.json is written atomically before its step completes.
@@ -72,12 +80,15 @@ from study.session.providers import (
     DemoRequest,
     LearningRequest,
     ReproductionRequest,
+    SharedControlRequest,
+    SharedRunResult,
     StageProviders,
     TlxRequest,
 )
 
 __all__ = [
     "SHARED_CONTROL_ACTIONS",
+    "shared_control_events",
     "DemoRecord",
     "EventKind",
     "ResumeReport",
@@ -105,6 +116,7 @@ class StepKind(str, Enum):
     TLX = "tlx"
     LEARNING = "learning"
     REPRODUCTION = "reproduction"
+    SHARED = "shared"  # the shared-control condition's runs (issue #20)
 
 
 class SessionState(str, Enum):
@@ -128,6 +140,7 @@ _STEP_STATE = {
     StepKind.TLX: SessionState.QUESTIONNAIRE,
     StepKind.LEARNING: SessionState.LEARNING,
     StepKind.REPRODUCTION: SessionState.REPRODUCTION,
+    StepKind.SHARED: SessionState.REPRODUCTION,
 }
 _STEP_STATES = frozenset(_STEP_STATE.values())
 _FINAL = frozenset({SessionState.COMPLETED, SessionState.ABORTED})
@@ -172,6 +185,11 @@ def plan_steps(protocol: Protocol, participant: Participant) -> tuple[Step, ...]
         steps += [Step(StepKind.DEMOS, m), Step(StepKind.TLX, m)]
     steps += [Step(StepKind.LEARNING, m) for m in order]
     steps += [Step(StepKind.REPRODUCTION, m) for m in order]
+    condition = protocol.shared_control
+    if condition is not None:
+        steps.append(Step(StepKind.SHARED, condition.id))
+        if condition.tlx:
+            steps.append(Step(StepKind.TLX, condition.id))
     return tuple(steps)
 
 
@@ -433,6 +451,8 @@ class SessionRunner:
         self._recording: _Recording | None = None
         self._form: TlxForm | None = None
         self._listeners: list[Callable[[SessionEvent], None]] = []
+        self._shared_runs: list[tuple[int, int]] = []  # (run number, repetition) saved
+        self._used_runs: set[int] = set()
 
     # ------------------------------------------------------------------------------ read-only
     @property
@@ -603,9 +623,21 @@ class SessionRunner:
         self._enter(self._index + 1, f"{step.id} {status}")
 
     def _modality(self) -> Any:
+        """The current step's modality (the shared-control condition as a Modality for its steps)."""
         step = self.step
         assert step is not None and step.modality is not None
+        condition = self.protocol.shared_control
+        if condition is not None and step.modality == condition.id:
+            return condition.as_modality()
         return self.protocol.modality(step.modality)
+
+    def shared_runs(self) -> list[Path]:
+        """Paths of the saved runs of the shared-control condition, in order (empty without one)."""
+        condition = self.protocol.shared_control
+        if condition is None:
+            return []
+        folder = modality_dir(self.data_root, self.participant_id, condition.id)
+        return [folder / f"run-{k}.tsv" for k, _ in self._shared_runs]
 
     # ------------------------------------------------------------------------------ start / resume
     def start(self) -> None:
@@ -723,6 +755,11 @@ class SessionRunner:
                 self._accepted[r["modality"]] = [a for a in self._accepted[r["modality"]] if a[0] != key[1]]
             elif ev == "demo_missing":
                 self._accepted[r["modality"]] = [a for a in self._accepted[r["modality"]] if a[0] != int(r["demo"])]
+            elif ev == "shared_control" and r.get("run") is not None:
+                self._used_runs.add(int(r["run"]))
+                shared_step = self.protocol.shared_control and Step(StepKind.SHARED, self.protocol.shared_control.id).id
+                if r.get("action") == "run_saved" and r.get("step") == shared_step and r.get("repetition") is not None:
+                    self._shared_runs.append((int(r["run"]), int(r["repetition"])))
         # every accepted demo must still be on disk with its clean sidecar
         for modality, accepted in self._accepted.items():
             keep = []
@@ -772,6 +809,7 @@ class SessionRunner:
                 sidecar=meta is not None,
             )
             interrupted.append(self._rel(path))
+        recovered += self._replay_shared_runs(records)
         # a TLX saved just before a crash counts if it validates
         for step in self.steps:
             if step.kind is StepKind.TLX and step.id not in self._done:
@@ -786,6 +824,36 @@ class SessionRunner:
                     self._record("step_completed", step=step.id, recovered=True, path=self._rel(path))
                     recovered.append(self._rel(path))
         return {"interrupted": interrupted, "recovered": recovered}
+
+    def _replay_shared_runs(self, records: list[dict[str, Any]]) -> list[str]:
+        """Shared-control runs written before a crash but not logged as saved: count them if complete."""
+        condition = self.protocol.shared_control
+        if condition is None or Step(StepKind.SHARED, condition.id).id in self._done:
+            return []
+        out_dir = modality_dir(self.data_root, self.participant_id, condition.id)
+        saved = {k for k, _ in self._shared_runs}
+        logged = {int(r["run"]) for r in records if r["event"] == "shared_control" and r.get("run") is not None}
+        recovered = []
+        for path in sorted(out_dir.glob("run-*.tsv"), key=lambda p: int(p.stem[4:]) if p.stem[4:].isdigit() else 0):
+            if not path.stem[4:].isdigit():
+                continue
+            k = int(path.stem[4:])
+            self._used_runs.add(k)
+            if k in saved or len(self._shared_runs) >= condition.repetitions:
+                continue
+            try:
+                shared = read_json(path.with_suffix(".json")).get("shared_control")
+            except DataFormatError:
+                shared = None
+            if not isinstance(shared, Mapping):
+                log.warning("%s was cut before its sidecar was written; the repetition is run again", path)
+                continue
+            repetition = len(self._shared_runs) + 1
+            if k in logged:  # its inputs were logged before the crash: only the run_saved is missing
+                shared = {key: v for key, v in shared.items() if key not in ("via_points", "holds")}
+            self._save_shared_run(k, repetition, path, shared, {}, recovered=True)
+            recovered.append(self._rel(path))
+        return recovered
 
     # ------------------------------------------------------------------------------ sidecars
     @staticmethod
@@ -1042,19 +1110,23 @@ class SessionRunner:
                 self._run_calibration()
             elif step.kind is StepKind.LEARNING:
                 self._run_learning()
+            elif step.kind is StepKind.SHARED:
+                self._run_shared_control()
             else:
                 self._run_reproduction()
 
-    def _call(self, name: str, provider: Callable[[Any], Any], request: Any) -> Mapping[str, Any]:
+    def _invoke(self, name: str, provider: Callable[[Any], Any], request: Any) -> Any:
         step = self.step
         try:
-            out = provider(request)
+            return provider(request)
         except Exception as exc:
             self._record("step_failed", step=step.id if step else None, error=f"{type(exc).__name__}: {exc}")
             raise SessionError(
                 f"{self.participant_id}: {name} failed: {exc} (the step can be repeated with advance(), or aborted)"
             ) from exc
-        return dict(out or {})
+
+    def _call(self, name: str, provider: Callable[[Any], Any], request: Any) -> Mapping[str, Any]:
+        return dict(self._invoke(name, provider, request) or {})
 
     def _run_calibration(self) -> None:
         if self.providers.calibrate is None:
@@ -1104,6 +1176,65 @@ class SessionRunner:
             reproduction_dir(self.data_root, self.participant_id),
         )
         self._complete_step(outputs=self._call("reproduction", self.providers.reproduce, request))
+
+    def _run_shared_control(self) -> None:
+        """Run the repetitions of the shared-control condition still to do, one provider call each."""
+        condition = self.protocol.shared_control
+        assert condition is not None
+        gmr = modality_dir(self.data_root, self.participant_id, condition.learned_from) / "gmr.tsv"
+        if self.providers.shared_control is None:
+            self._complete_step("skipped", reason="no shared-control provider in this setup")
+            return
+        if not gmr.exists():
+            self._complete_step("skipped", reason=f"no learned trajectory {self._rel(gmr)}")
+            return
+        out_dir = modality_dir(self.data_root, self.participant_id, condition.id)
+        while len(self._shared_runs) < condition.repetitions:
+            repetition = len(self._shared_runs) + 1
+            k = self._next_run_number(out_dir)
+            request = SharedControlRequest(
+                data_root=self.data_root,
+                participant=self.participant,
+                protocol=self.protocol,
+                condition=condition,
+                gmr_path=gmr,
+                out_dir=out_dir,
+                repetition=repetition,
+                run_number=k,
+                run_path=out_dir / f"run-{k}.tsv",
+            )
+            self._used_runs.add(k)
+            result = self._invoke("shared-control run", self.providers.shared_control, request)
+            if not isinstance(result, SharedRunResult):
+                raise SessionError(
+                    f"the shared_control provider returned {type(result).__name__}, not a SharedRunResult "
+                    "(study.session.providers)"
+                )
+            self._save_shared_run(k, repetition, result.path, result.shared_control, dict(result.summary))
+        self._complete_step(runs=[self._rel(p) for p in self.shared_runs()])
+
+    def _next_run_number(self, out_dir: Path) -> int:
+        on_disk = {int(p.stem[4:]) for p in out_dir.glob("run-*.tsv") if p.stem[4:].isdigit()}
+        return max(on_disk | self._used_runs, default=0) + 1
+
+    def _save_shared_run(
+        self, k: int, repetition: int, path: Path, shared: Mapping[str, Any], summary: dict[str, Any], **extra: Any
+    ) -> None:
+        """Log the operator inputs of run ``k`` (from its sidecar's shared_control object), then run_saved."""
+        for event in shared_control_events(shared):
+            self.log_shared_control(event.pop("action"), run=k, repetition=repetition, **event)
+        self._shared_runs.append((k, repetition))
+        self.log_shared_control(
+            "run_saved",
+            run=k,
+            repetition=repetition,
+            path=self._rel(Path(path)),
+            learned_from=self.protocol.shared_control.learned_from if self.protocol.shared_control else None,
+            n_accepted=shared.get("n_accepted"),
+            n_refused=shared.get("n_refused"),
+            summary=summary,
+            **extra,
+        )
 
     def tlx_form(self) -> TlxForm:
         """The NASA-TLX form of the current QUESTIONNAIRE step (the same object until submitted)."""
@@ -1184,6 +1315,43 @@ class SessionRunner:
             self._paused_from = None
             self._transition(SessionState.ABORTED, f"aborted: {reason}")
             self._record("session_aborted", reason=reason)
+
+
+def shared_control_events(shared: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The operator inputs of one shared-control run as log payloads, in run-time order.
+
+    Parameters
+    ----------
+    shared : mapping
+        A run sidecar's ``shared_control`` object (docs/data-format.md): ``via_points`` (each with
+        ``added_at_s``, ``accepted``, ``undone_at_s``, ...) and ``holds`` (each with ``at_s`` and
+        ``action`` hold/resume).
+
+    Returns
+    -------
+    list of dict
+        ``{"action": "via_point" | "refused" | "undo" | "hold" | "resume", "at_s": run time, ...}``.
+    """
+    events: list[dict[str, Any]] = []
+    for vp in shared.get("via_points", ()):
+        common = {k: vp.get(k) for k in ("seq", "t_s", "point_mm", "sd_mm", "source")}
+        action = "via_point" if vp.get("accepted") else "refused"
+        events.append({"action": action, "at_s": vp.get("added_at_s"), **common, "reason": vp.get("reason")})
+        if vp.get("undone_at_s") is not None:
+            events.append({"action": "undo", "at_s": vp["undone_at_s"], "seq": vp.get("seq")})
+    for hold in shared.get("holds", ()):
+        action = str(hold.get("action", "hold"))
+        if action not in ("hold", "resume"):
+            raise DataFormatError(f"shared_control.holds: unknown action {action!r} (expected hold or resume)")
+        events.append(
+            {
+                "action": action,
+                "at_s": hold.get("at_s"),
+                **{k: v for k, v in hold.items() if k not in ("action", "at_s")},
+            }
+        )
+    events.sort(key=lambda e: float("inf") if e["at_s"] is None else float(e["at_s"]))
+    return events
 
 
 def _jsonable(value: Any) -> Any:

@@ -26,6 +26,14 @@ person's ``level``, shared by both modalities.  The totals of one person in M1 a
 correlate strongly (about 0.88 across people); the paper does not report this correlation, it is
 our assumption, and it is what gives the paired signed-rank test its power.  The answers do not
 depend on how the simulated demonstrations went.  Everything this model answers is synthetic.
+
+**Shared control (M3, issue #20; no data: our assumption).**  After the shared-control condition
+(name ``shared_control``) the robot does the motion and the person only corrects it, so the mean
+physical demand is well below M1's (the arm is not hand-guided: 10 instead of 24) and effort a
+little lower; watching the robot and deciding where to correct adds mental demand (M1's + 6) and
+some temporal demand (the robot sets the pace, though a hold can stop it).  Physical demand weighs
+less in the comparisons, mental demand more.  Each number is M1's shifted by a stated amount
+(:data:`SHARED_CONTROL_SHIFT`), so the assumption is in one place.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ __all__ = [
     "DEFAULT_LEVEL_SD",
     "DEFAULT_RATING_MEANS",
     "DEFAULT_SUBSCALE_SD",
+    "SHARED_CONTROL_SHIFT",
     "TlxPerson",
     "answer_tlx",
 ]
@@ -59,6 +68,18 @@ DEFAULT_IMPORTANCE: dict[str, dict[str, float]] = {
     "kinesthetic": {"MD": 0.3, "PD": 0.9, "TD": -1.1, "PE": -0.3, "EF": 1.1, "FR": -0.9},
     "ar_assisted": {"MD": 1.07, "PD": 0.17, "TD": -0.93, "PE": -0.03, "EF": 0.87, "FR": -1.13},
 }
+#: the shared-control condition's mean marks and importances: M1's (kinesthetic) shifted by these
+SHARED_CONTROL_SHIFT: dict[str, dict[str, float]] = {
+    "rating": {"MD": 6.0, "PD": -14.0, "TD": -5.0, "PE": 0.0, "EF": -6.0, "FR": 0.0},
+    "importance": {"MD": 0.5, "PD": -0.6, "TD": 0.0, "PE": 0.0, "EF": 0.0, "FR": 0.0},
+}
+DEFAULT_RATING_MEANS["shared_control"] = {
+    i: DEFAULT_RATING_MEANS["kinesthetic"][i] + SHARED_CONTROL_SHIFT["rating"][i] for i in SUBSCALE_IDS
+}
+DEFAULT_IMPORTANCE["shared_control"] = {
+    i: DEFAULT_IMPORTANCE["kinesthetic"][i] + SHARED_CONTROL_SHIFT["importance"][i] for i in SUBSCALE_IDS
+}
+
 #: sd of a person's overall level (0-100 scale), of their own view of one subscale, and of their
 #: offset of one subscale's importance (log-odds); the noise of one mark; the choice temperature
 DEFAULT_LEVEL_SD = 4.2
