@@ -7,7 +7,16 @@ from study.robot.control import ControllerSettings, ReproductionRun, StepResult,
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_state
 from study.robot.rcm import RcmIkResult, RcmStatus, insertion_depth, rcm_distance, reach_shell_m, solve_rcm_ik
-from study.robot.runfile import RUN_COLUMNS, read_run, run_path, write_run
+from study.robot.runfile import RUN_COLUMNS, SHARED_COLUMNS, read_run, run_path, write_run
+from study.robot.shared import (
+    OperatorEvent,
+    SharedControl,
+    SharedRun,
+    SharedStep,
+    ViaPointRecord,
+    learned_mahalanobis,
+    reproduce_shared,
+)
 
 __all__ = [
     "LWR4",
@@ -15,7 +24,15 @@ __all__ = [
     "ControllerSettings",
     "ReproductionError",
     "ReproductionRun",
+    "OperatorEvent",
+    "SharedControl",
+    "SharedRun",
+    "SharedStep",
     "StepResult",
+    "ViaPointRecord",
+    "learned_mahalanobis",
+    "reproduce_shared",
+    "SHARED_COLUMNS",
     "control_step",
     "damped_pinv",
     "read_run",

@@ -47,11 +47,13 @@ from study.data.records import (
 from study.errors import DataFormatError
 from study.robot.control import SECONDARY_FORMS, ControllerSettings, ExecutionModel, ReproductionRun
 from study.robot.kinematics import LWR4
+from study.robot.shared import SharedRun, ViaPointRecord
 
 __all__ = [
     "RUN_COLUMNS",
     "RUN_KEYS",
     "RUN_REQUIRED_KEYS",
+    "SHARED_COLUMNS",
     "RunSidecar",
     "RunTable",
     "next_run_number",
@@ -71,6 +73,8 @@ RUN_COLUMNS = (
     + VELOCITY_COLUMNS
     + ("saturated",)
 )
+#: The extra columns of an adapted (shared-control) run, after :data:`RUN_COLUMNS` (docs/data-format.md).
+SHARED_COLUMNS = ("phase_s", "rate", "learned_x_mm", "learned_y_mm", "learned_z_mm", "learned_mahalanobis")
 #: The run's own sidecar keys with a typed attribute in :class:`RunSidecar` (``docs/data-format.md``).
 RUN_KEYS = (
     "kind",
@@ -90,6 +94,8 @@ RUN_KEYS = (
     "joint_limit_events",
     "replay_check",
     "replay",
+    "learned_from",
+    "shared_control",
 )
 #: What :func:`write_run` always writes, so every run sidecar has it.
 RUN_REQUIRED_KEYS = ("target", "rcm_mm")
@@ -139,6 +145,11 @@ class RunSidecar:
         The PyBullet replay check (:func:`study.sim.scene_reproduce`).
     replay : str or None
         The replay video, relative to the run's folder.
+    learned_from : str or None
+        An adapted run: the modality whose ``gmr.tsv`` was adapted (``M2``).
+    shared_control : dict or None
+        An adapted run: the ``shared_control`` object (condition, gmr, correlation_time_s,
+        min_lead_s, blend_s, hold_ramp_s, via_points, holds, n_accepted, n_refused).
     key_order : tuple of str
         The keys in the order of the file read.
     """
@@ -161,6 +172,8 @@ class RunSidecar:
     joint_limit_events: tuple[str, ...] | None = None
     replay_check: Mapping[str, Any] | None = None
     replay: str | None = None
+    learned_from: str | None = None
+    shared_control: Mapping[str, Any] | None = None
     key_order: tuple[str, ...] = field(default=(), repr=False, compare=False)
     where: str = field(default="", repr=False, compare=False)
 
@@ -258,7 +271,25 @@ def _run_fields(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
         "joint_limit_events": None if events is None else tuple(events),
         "replay_check": optional_object(obj, "replay_check", where),
         "replay": optional_str(obj, "replay", where),
+        "learned_from": optional_str(obj, "learned_from", where),
+        "shared_control": _shared_control(obj, where),
     }
+
+
+def _shared_control(obj: Mapping[str, Any], where: str) -> Mapping[str, Any] | None:
+    """The ``shared_control`` object, its lists checked (``via_points`` and ``holds`` are lists of objects)."""
+    shared = optional_object(obj, "shared_control", where)
+    if shared is None:
+        return None
+    for key in ("via_points", "holds"):
+        items = shared.get(key, [])
+        if not isinstance(items, list) or not all(isinstance(v, Mapping) for v in items):
+            raise DataFormatError(f"{where}: key 'shared_control.{key}' is {items!r}, expected a list of objects")
+    for i, vp in enumerate(shared.get("via_points", [])):
+        for key in ("seq", "t_s", "point_mm", "accepted"):
+            if key not in vp:
+                raise DataFormatError(f"{where}: 'shared_control.via_points[{i}]' has no key {key!r}")
+    return shared
 
 
 def read_run_sidecar(path: str | Path) -> RunSidecar:
@@ -377,6 +408,10 @@ def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | Non
     decimate : int
         Keep every ``decimate``-th control sample (and always the last one).
 
+    A :class:`~study.robot.shared.SharedRun` adds the :data:`SHARED_COLUMNS` and the sidecar keys
+    ``modality`` (its condition), ``learned_from`` (``M2``; ``meta`` may say otherwise) and
+    ``shared_control`` (docs/data-format.md).
+
     Raises
     ------
     DataFormatError
@@ -389,6 +424,11 @@ def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | Non
     idx = np.arange(0, n, decimate)
     if n and idx[-1] != n - 1:
         idx = np.append(idx, n - 1)
+    columns = RUN_COLUMNS
+    shared_rows: list[np.ndarray] = []
+    if isinstance(run, SharedRun):
+        columns = RUN_COLUMNS + SHARED_COLUMNS
+        shared_rows = [run.phase_s[idx], run.rate[idx], run.learned_mm[idx], run.learned_mahalanobis[idx]]
     rows = np.column_stack(
         [
             run.t_s[idx],
@@ -400,6 +440,7 @@ def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | Non
             run.q[idx],
             run.qd[idx],
             run.saturated[idx].astype(float),
+            *shared_rows,
         ]
     )
     side: dict[str, Any] = {
@@ -420,15 +461,22 @@ def write_run(run: ReproductionRun, path: str | Path, meta: dict[str, Any] | Non
         **run.summary(),
         "written_utc": utc_now_iso(),
     }
+    if isinstance(run, SharedRun):
+        side["modality"] = run.shared.get("condition", "M3")
+        side["learned_from"] = "M2"
+        side["shared_control"] = run.shared
     side.update(meta or {})
     where = str(sidecar_path(path))
     _run_fields(to_jsonable(side), where)  # the run keys, checked as the reader reads them
-    write_demo(path, RUN_COLUMNS, rows, side)  # the demo keys: DemoWriter writes a DemoSidecar
+    write_demo(path, columns, rows, side)  # the demo keys: DemoWriter writes a DemoSidecar
     return Path(path)
 
 
 def read_run(path: str | Path) -> ReproductionRun:
     """Read a run written by :func:`write_run` (or any TSV with the documented columns).
+
+    An adapted run (the :data:`SHARED_COLUMNS` present) comes back as a
+    :class:`~study.robot.shared.SharedRun` with its via-points and holds from the sidecar.
 
     A missing or malformed sidecar leaves the RCM point NaN and the controller settings and tool
     length at their defaults (the sidecar as read, if any, is in ``meta``).
@@ -469,7 +517,7 @@ def read_run(path: str | Path) -> ReproductionRun:
     tool_length_mm = (
         side.tool_length_mm if side is not None and side.tool_length_mm is not None else _DEFAULT_TOOL_LENGTH_MM
     )
-    return ReproductionRun(
+    common = dict(
         t_s=table.t_s,
         q=cols(JOINT_COLUMNS),
         qd=qd,
@@ -486,4 +534,31 @@ def read_run(path: str | Path) -> ReproductionRun:
         settings=settings,
         tool_length_m=float(tool_length_mm) / 1000.0,
         meta=meta,
+    )
+    if not all(table.has(c) for c in SHARED_COLUMNS):
+        return ReproductionRun(**common)
+    shared = dict(side.shared_control) if side is not None and side.shared_control is not None else {}
+    records = [
+        ViaPointRecord(
+            seq=int(v["seq"]),
+            added_at_s=float(v.get("added_at_s", float("nan"))),
+            t_s=float(v["t_s"]),
+            point_mm=tuple(float(x) for x in v["point_mm"]),  # type: ignore[arg-type]
+            sd_mm=float(v.get("sd_mm", float("nan"))),
+            source=str(v.get("source", "")),
+            accepted=bool(v["accepted"]),
+            reason=v.get("reason"),
+            undone_at_s=v.get("undone_at_s"),
+        )
+        for v in shared.get("via_points", [])
+    ]
+    return SharedRun(
+        **common,
+        phase_s=table.column("phase_s"),
+        rate=table.column("rate"),
+        learned_mm=cols(("learned_x_mm", "learned_y_mm", "learned_z_mm")),
+        learned_mahalanobis=table.column("learned_mahalanobis"),
+        via_points=records,
+        holds=[dict(h) for h in shared.get("holds", [])],
+        shared=shared,
     )
