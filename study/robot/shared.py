@@ -336,7 +336,8 @@ class SharedControl:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if not (np.isfinite(min_lead_s) and min_lead_s >= blend_s):
             raise ValueError(
-                f"min_lead_s must be >= blend_s ({blend_s:g} s) so that a blend ends before its via-point, got {min_lead_s!r}"
+                f"min_lead_s must be >= blend_s ({blend_s:g} s) so that a blend ends before its via-point, "
+                f"got {min_lead_s!r}"
             )
         if correlation_time_s is not None and not (np.isfinite(correlation_time_s) and correlation_time_s > 0):
             raise ValueError(f"correlation_time_s must be a finite number > 0 or None, got {correlation_time_s!r}")
@@ -362,8 +363,9 @@ class SharedControl:
         )
         if not self.start.feasible:
             raise ReproductionError(
-                f"manual insertion impossible: no configuration puts the tip at X_d(0) = {np.round(mean[0], 1).tolist()} mm "
-                f"with the shaft through the RCM {np.round(rcm, 1).tolist()} mm ({self.start.status.value}: {self.start.message})"
+                "manual insertion impossible: no configuration puts the tip at X_d(0) = "
+                f"{np.round(mean[0], 1).tolist()} mm with the shaft through the RCM {np.round(rcm, 1).tolist()} mm "
+                f"({self.start.status.value}: {self.start.message})"
             )
         # state
         self.q = self.start.q.copy()
@@ -558,7 +560,10 @@ class SharedControl:
             elif not (np.isfinite(sd) and sd > 0):
                 reason = f"sd_mm must be a finite number > 0, got {sd!r}"
             elif not np.isfinite(t_s) or t_s > self.phase_end_s:
-                reason = f"phase {t_s:.3f} s is outside the trajectory ({self.phase_start_s:.3f} to {self.phase_end_s:.3f} s)"
+                reason = (
+                    f"phase {t_s:.3f} s is outside the trajectory "
+                    f"({self.phase_start_s:.3f} to {self.phase_end_s:.3f} s)"
+                )
             elif t_s < phase + self.min_lead_s:
                 reason = (
                     f"phase {t_s:.3f} s is not at least {self.min_lead_s:g} s ahead of the current phase {phase:.3f} s"
@@ -659,9 +664,10 @@ class SharedControl:
                 ratio = np.abs(res.q - q_prev) / (phi - prev_phi) / limits
                 j = int(np.argmax(ratio))
                 if ratio[j] > 1.0:
+                    speed = np.linalg.norm(np.array(x) - np.array(spline(prev_phi)[0])) / (phi - prev_phi)
                     return (
                         f"{where} needs A{j + 1} at {100 * ratio[j]:.0f} % of its velocity limit at the learned speed "
-                        f"(the tip would have to move {np.linalg.norm(np.array(x) - np.array(spline(prev_phi)[0])) / (phi - prev_phi):.0f} mm/s)"
+                        f"(the tip would have to move at {speed:.0f} mm/s)"
                     )
             q_prev, prev_phi = res.q, phi
         return None
