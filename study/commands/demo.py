@@ -5,6 +5,11 @@ order) and runs every stage of each one's session with the session runner and th
 providers (``study.sim.study.SimulatedStudy``), showing progress on stderr, then writes the study
 report (``analysis.report.build_report``) into ``<out>/report/``.  Everything it writes is marked
 synthetic.
+
+``--shared-control`` enables the protocol's shared-control condition (``[shared_control]``, issue #20)
+for this study: after the reproductions each participant has the condition's adapted runs with the
+simulated operator (``sub-<id>/M3/run-<k>``) and its NASA-TLX; each session log's ``session_started``
+record names the condition, and its plan ends with ``shared:M3`` and ``tlx:M3``.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from pathlib import Path
 
 from study.commands import args as types
 from study.errors import StudyError
-from study.protocol import Protocol, default_protocol_path, load_protocol
+from study.protocol import Protocol, default_protocol_path, load_protocol, with_shared_control
 from study.recording import Clock
 from study.session import (
     ParticipantRegistry,
@@ -75,6 +80,14 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     )
     p.add_argument(
         "--replay-videos", action="store_true", help="also render reproduction/replay-<k>.gif (about 2 s each)"
+    )
+    p.add_argument(
+        "--shared-control",
+        action="store_true",
+        help=(
+            "enable the protocol's shared-control condition (M3: reproductions adjusted online by the "
+            "simulated operator, with its NASA-TLX), off in the paper's protocol"
+        ),
     )
     p.set_defaults(func=_run)
 
@@ -193,6 +206,15 @@ def _bar(done: int, total: int, text: str, width: int = 30) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     proto = load_protocol(args.protocol)
+    if args.shared_control:
+        proto = with_shared_control(proto)
+        cond = proto.shared_control
+        assert cond is not None
+        print(
+            f"shared-control condition {cond.id} enabled: {cond.repetitions} adapted runs of the trajectory "
+            f"learned from {cond.learned_from} per participant",
+            file=sys.stderr,
+        )
     tty = sys.stderr.isatty()
     last = [0.0]
 

@@ -48,7 +48,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
@@ -667,6 +667,7 @@ class SessionRunner:
                 steps=[s.id for s in self.steps],
                 providers=self.providers.name,
                 synthetic=self.participant.synthetic,
+                shared_control=asdict(self.protocol.shared_control) if self.protocol.shared_control else None,
             )
             self._record("consent_checked", consent=True)
             self._enter(0, "start")

@@ -9,7 +9,11 @@ The simulated setup (:meth:`SimulatedStudy.providers`) has a provider for every 
 * learning: :func:`study.learning.store.learn_for_participant` (GMM/GMR) on the accepted demos;
 * reproduction: :func:`study.sim.scene_reproduce.reproduce_for_participant` (the RCM-constrained
   controller on the learned trajectory, once with eq. (15) as printed and once with task priority,
-  each run's PyBullet replay check and, optionally, its replay video).
+  each run's PyBullet replay check and, optionally, its replay video);
+* shared control (the protocol's optional M3 condition): one run per call of
+  :func:`study.robot.shared.reproduce_shared` on the learned ``gmr.tsv`` with the simulated operator
+  (:mod:`study.sim.operator`) correcting it towards the contour, written with
+  :func:`study.robot.runfile.write_run` (:meth:`SimulatedStudy.shared_control`).
 
 :class:`SimulatedStudy` derives each participant's traits (:mod:`study.sim.participant`) and TLX
 answering style (:mod:`study.sim.tlx_model`) from the study seed and the pseudonym, so a resumed
@@ -63,6 +67,8 @@ from study.session.providers import (
     DemoRequest,
     LearningRequest,
     ReproductionRequest,
+    SharedControlRequest,
+    SharedRunResult,
     StageProviders,
     TlxRequest,
 )
@@ -228,6 +234,7 @@ class SimulatedStudy:
             answer_tlx=self.answer_tlx,
             learn=self.learn if learn else None,
             reproduce=self.reproduce if reproduce else None,
+            shared_control=self.shared_control if self.protocol.shared_control is not None else None,
             name="simulated",
         )
 
@@ -301,6 +308,72 @@ class SimulatedStudy:
             for i, summary in enumerate(summaries)
         ]
         return {"reproduced": True, "runs": runs}
+
+    def shared_control(self, request: SharedControlRequest) -> SharedRunResult:
+        """One run of the shared-control condition with the simulated operator (a ``shared_control`` provider).
+
+        The learned trajectory of ``request.gmr_path`` is reproduced by
+        :func:`study.robot.shared.reproduce_shared` at the protocol's control period while the
+        simulated operator (:func:`study.sim.operator.simulated_operator`) adds via-points on the
+        contour where the trajectory strays more than the condition's ``correction_threshold_mm``
+        from it; in one repetition of each participant (drawn from the seed) it also holds for
+        about 1 s.  The run is written to ``request.run_path`` marked synthetic.
+
+        Raises
+        ------
+        ReproductionError
+            If the learned trajectory cannot be started (no manual insertion at X_d(0)).
+        """
+        from study.learning import GaussianTrajectory
+        from study.robot.kinematics import LWR4
+        from study.robot.runfile import write_run
+        from study.robot.shared import reproduce_shared
+        from study.sim.operator import simulated_operator
+        from study.sim.scene_reproduce import settings_from_protocol
+
+        cond = request.condition
+        pid = request.participant.participant_id
+        trajectory = GaussianTrajectory.from_tsv(request.gmr_path)
+        hold_repetition = int(self.rng("shared-hold", pid).integers(1, cond.repetitions + 1))
+        operator = simulated_operator(
+            self.protocol,
+            trajectory,
+            self.rng("shared-operator", pid, request.repetition),
+            repetition=request.repetition,
+            hold_repetition=hold_repetition,
+        )
+        gmr = request.gmr_path.relative_to(request.data_root).as_posix()
+        run = reproduce_shared(
+            trajectory,
+            self.protocol.rcm.point_mm,
+            np.radians(self.protocol.robot.home_deg),
+            operator=operator,
+            robot=LWR4(self.protocol.tool.shaft_length_mm / 1000.0),
+            settings=settings_from_protocol(self.protocol),
+            sd_mm=cond.via_point_sd_mm,
+            shared_meta={"condition": cond.id, "gmr": gmr},
+        )
+        write_run(
+            run,
+            request.run_path,
+            {
+                "participant_id": pid,
+                "modality": cond.id,
+                "learned_from": cond.learned_from,
+                "repetition": request.repetition,
+                "source": gmr,
+                "synthetic": True,
+                "protocol": self.protocol.name,
+                "home_deg": self.protocol.robot.home_deg,
+                "operator": "simulated_operator",
+            },
+        )
+        summary = {
+            key: value
+            for key, value in run.summary().items()
+            if key in ("duration_s", "e_tra_max_mm", "e_rcm_max_mm", "completed", "stopped_reason")
+        }
+        return SharedRunResult(path=request.run_path, shared_control=run.shared, summary=summary)
 
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:
         """Record one simulated demonstration to ``request.path`` (a ``record_demo`` provider).

@@ -5,8 +5,10 @@ import json
 import numpy as np
 import pytest
 
+from study.commands.demo import run_demo
 from study.data import DemoWriter, read_json, session_log_path, tlx_path
 from study.protocol import with_shared_control
+from study.robot.runfile import read_run_table
 from study.session import (
     ParticipantRegistry,
     SessionRunner,
@@ -237,3 +239,77 @@ def test_kill_mid_condition_then_resume(m3_protocol, root, after_sidecar):
         assert [r["action"] for r in records if r["event"] == "shared_control" and r["run"] == 2].count("hold") == 1
     assert again.shared_runs() == [root / "sub-01" / "M3" / f"run-{k}.tsv" for k in runs]
     assert (root / "sub-01" / "M3" / "tlx.json").exists()
+
+
+# ---------------------------------------------------------------------------------- the simulated study
+@pytest.mark.timeout(300)
+def test_simulated_session_with_the_condition_end_to_end(tmp_path, make_protocol):
+    # a lower correction threshold than the protocol's 2 mm, so that the operator surely corrects
+    proto = with_shared_control(make_protocol(tmp_path, repetitions=2), correction_threshold_mm=0.5)
+    root = run_demo(
+        tmp_path / "out", 1, 3, proto, demo_source="model", providers=lambda s: s.providers(reproduce=False)
+    )
+    sub = root / "sub-01"
+    records, faults = read_session_log(sub / "session.jsonl")
+    assert not faults and records[-1]["event"] == "session_completed"
+    started = records[0]
+    assert started["steps"][-2:] == ["shared:M3", "tlx:M3"] and started["shared_control"]["id"] == "M3"
+    runs = sorted((sub / "M3").glob("run-*.tsv"))
+    assert [p.name for p in runs] == ["run-1.tsv", "run-2.tsv", "run-3.tsv"]
+    shared_recs = [r for r in records if r["event"] == "shared_control"]
+    n_vp = 0
+    for k, path in enumerate(runs, start=1):
+        table = read_run_table(path)
+        side = table.sidecar
+        assert table.problems == () and side is not None
+        meta = table.table.meta
+        assert meta["synthetic"] is True and meta["modality"] == "M3" and meta["learned_from"] == "M2"
+        assert meta["participant_id"] == "sub-01" and meta["repetition"] == k
+        sc = meta["shared_control"]
+        assert sc["condition"] == "M3" and sc["gmr"] == "sub-01/M2/gmr.tsv"
+        for col in ("phase_s", "rate", "learned_x_mm", "learned_mahalanobis"):
+            assert col in table.table.columns
+        vps = sc["via_points"]
+        assert all(v["source"] == "simulated_operator" for v in vps)
+        n_vp += len(vps)
+        # the log holds each via-point of the run with its run time, and the run_saved
+        logged = [r for r in shared_recs if r["run"] == k and r["action"] in ("via_point", "refused")]
+        assert [(r["seq"], r["at_s"]) for r in logged] == [(v["seq"], v["added_at_s"]) for v in vps]
+        saved = [r for r in shared_recs if r["run"] == k and r["action"] == "run_saved"]
+        assert len(saved) == 1 and saved[0]["path"] == f"sub-01/M3/run-{k}.tsv"
+        # the e_rcm of the run stays tiny
+        e_rcm = table.table.data[:, table.table.columns.index("e_rcm_mm")]
+        assert e_rcm.max() < 0.5
+    assert n_vp >= 1  # the simulated operator corrected something
+    holds = [r for r in shared_recs if r["action"] in ("hold", "resume")]
+    assert [r["action"] for r in holds] == ["hold", "resume"]  # one repetition holds once
+    assert 0.8 < holds[1]["at_s"] - holds[0]["at_s"] < 1.2
+    tlx = read_json(sub / "M3" / "tlx.json")
+    assert tlx["modality"] == "M3" and tlx["synthetic"] is True
+
+
+@pytest.mark.timeout(120)
+def test_without_the_condition_nothing_m3_appears(tmp_path, make_protocol):
+    proto = make_protocol(tmp_path, repetitions=1)
+    root = run_demo(
+        tmp_path / "out",
+        1,
+        3,
+        proto,
+        demo_source="model",
+        providers=lambda s: s.providers(calibrate=False, learn=False, reproduce=False),
+    )
+    sub = root / "sub-01"
+    assert not (sub / "M3").exists()
+    text = (sub / "session.jsonl").read_text(encoding="utf-8")
+    assert "M3" not in text
+    records, _ = read_session_log(sub / "session.jsonl")
+    assert records[0]["shared_control"] is None
+    assert not any(r["event"] == "shared_control" for r in records)
+
+
+def test_demo_command_has_the_option():
+    from study.cli import build_parser
+
+    assert build_parser().parse_args(["demo", "--shared-control"]).shared_control is True
+    assert build_parser().parse_args(["demo"]).shared_control is False
