@@ -458,15 +458,14 @@ def with_shared_control(protocol: Protocol, **overrides: Any) -> Protocol:
     ProtocolError
         If the table is malformed, or an override is not a field or clashes with a modality id.
     """
-    if protocol.shared_control is not None:
-        cond = protocol.shared_control
-    else:
+    cond = protocol.shared_control
+    if cond is None:
         try:
             raw = tomllib.loads(protocol.path.read_text(encoding="utf-8"))
         except (OSError, tomllib.TOMLDecodeError):
             raw = {}
         cond = _shared_control(_Table(protocol.path, raw), protocol.modality_ids, force=True)
-        assert cond is not None
+    assert cond is not None
     fields = set(SharedControlCondition.__dataclass_fields__)
     bad = sorted(set(overrides) - fields)
     if bad:
