@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 from study.commands import args as types
 from study.protocol import default_protocol_path, load_protocol
 
@@ -83,6 +85,47 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
         action="store_true",
         help="stream under SCHED_FIFO where the OS allows it (keeps the 1 ms cycle under load)",
     )
+    shared = p.add_argument_group(
+        "shared control",
+        "online adaptation during the reproduction (docs/shared-control.md): the operator's inputs scripted here; "
+        "needs --gmr (the learned covariance); writes <participant>/M3/run-<k>.tsv/.json",
+    )
+    shared.add_argument(
+        "--shared-control",
+        action="store_true",
+        help="run the phase-based shared-control follower instead of the plain reproduction (no PyBullet replay)",
+    )
+    shared.add_argument(
+        "--via-point",
+        type=_via_point,
+        action="append",
+        default=[],
+        metavar="PHASE_S:X,Y,Z[:SD]",
+        help="a via-point at phase PHASE_S (s on the trajectory's time axis) through X,Y,Z mm in {B}, tolerance SD mm "
+        "(default 1); requested --via-lead seconds of run time before its phase; repeatable",
+    )
+    shared.add_argument(
+        "--via-lead",
+        type=types.non_negative_float,
+        default=1.0,
+        help="how long before its phase a scripted via-point is requested (run time, s; default 1.0)",
+    )
+    shared.add_argument(
+        "--hold-at",
+        type=types.non_negative_float,
+        action="append",
+        default=[],
+        metavar="RUN_S",
+        help="hold (ramp the phase rate to 0) at this run time (s); repeatable",
+    )
+    shared.add_argument(
+        "--resume-at",
+        type=types.non_negative_float,
+        action="append",
+        default=[],
+        metavar="RUN_S",
+        help="resume (ramp the phase rate back to 1) at this run time (s); repeatable",
+    )
     p.set_defaults(func=_reproduce)
 
     r = sub.add_parser("robot", help="the robot model (LWR 4+ URDF)")
@@ -92,6 +135,24 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     u.add_argument("--protocol", default=str(default_protocol_path()), help="protocol file (tool shaft length)")
     u.add_argument("--tool-length-mm", type=types.positive_float, help="shaft length instead of the protocol's")
     u.set_defaults(func=_urdf)
+
+
+def _via_point(text: str) -> tuple[float, tuple[float, float, float], float | None]:
+    """``PHASE_S:X,Y,Z[:SD]`` -> (phase, point, sd)."""
+    parts = text.split(":")
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError
+        phase = float(parts[0])
+        xyz = tuple(float(v) for v in parts[1].split(","))
+        sd = float(parts[2]) if len(parts) == 3 else None
+        if len(xyz) != 3 or not all(np.isfinite([phase, *xyz])) or (sd is not None and not sd > 0):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected PHASE_S:X,Y,Z[:SD] (e.g. 7.0:-340.5,540.2,103.0:0.5; SD > 0 in mm), got {text!r}"
+        ) from None
+    return phase, xyz, sd  # type: ignore[return-value]
 
 
 def _next_run(out: Path) -> int:
@@ -108,6 +169,10 @@ def _reproduce(args: argparse.Namespace) -> int:
     source = args.gmr or args.trajectory
     if not source.is_file():
         raise StudyError(f"{source}: file not found; pass a gmr.tsv (--gmr) or a trajectory TSV (--trajectory)")
+    if args.shared_control:
+        return _reproduce_shared(args, proto)
+    if args.via_point or args.hold_at or args.resume_at:
+        raise StudyError("--via-point, --hold-at and --resume-at need --shared-control")
     out = args.out
     if out is None:
         if args.gmr is None:
@@ -219,6 +284,79 @@ def _send_over_fri(run_tsv: Path, proto, settings, args: argparse.Namespace) -> 
         f"measured e_rcm max {result.max_rcm_error_mm:.3g} mm -> {out}"
     )
     return 0 if result.completed else 1
+
+
+def _reproduce_shared(args: argparse.Namespace, proto) -> int:
+    """``--shared-control``: the phase-based follower with the scripted operator inputs, on sim or over FRI."""
+    from study.errors import StudyError
+    from study.learning import GaussianTrajectory
+    from study.robot import LWR4, OperatorEvent, SharedControl, reproduce_shared
+    from study.robot.runfile import next_run_number, write_run
+    from study.sim.scene_reproduce import settings_from_protocol
+
+    if args.gmr is None:
+        raise StudyError(
+            "--shared-control needs --gmr (a gmr.tsv with the learned covariance: the adaptation conditions on it)"
+        )
+    gmr = args.gmr.resolve()
+    trajectory = GaussianTrajectory.from_tsv(gmr)
+    participant = gmr.parent.parent.name
+    learned_from = gmr.parent.name
+    out = args.out or gmr.parent.parent / "M3"
+    k = args.run or next_run_number(out)
+    try:
+        settings = settings_from_protocol(proto, secondary=args.secondary)
+    except ValueError as exc:
+        raise StudyError(f"controller settings: {exc}") from None
+    events = [
+        OperatorEvent(max(0.0, phase - args.via_lead), "via_point", t_s=phase, point_mm=xyz, sd_mm=sd)
+        for phase, xyz, sd in args.via_point
+    ]
+    events += [OperatorEvent(t, "hold") for t in args.hold_at] + [OperatorEvent(t, "resume") for t in args.resume_at]
+    robot = LWR4(proto.tool.shaft_length_mm / 1000.0)
+    q0 = np.radians(proto.robot.home_deg)
+    shared_meta = {"condition": "M3", "gmr": f"{participant}/{learned_from}/{gmr.name}"}
+    meta = {"participant_id": participant, "learned_from": learned_from, "source": shared_meta["gmr"]}
+    path = out / f"run-{k}.tsv"
+    if args.robot == "sim":
+        run = reproduce_shared(
+            trajectory, proto.rcm.point_mm, q0, robot=robot, settings=settings, events=events, shared_meta=shared_meta
+        )
+        write_run(run, path, meta, decimate=args.record_every)
+        where = "simulation"
+        completed, stopped, e_rcm = run.completed, run.stopped_reason, run.e_rcm_max_mm
+        records = run.via_points
+    else:
+        from study.devices.fri.shared import run_shared_over_fri
+
+        control = SharedControl(trajectory, proto.rcm.point_mm, q0, robot=robot, settings=settings)
+        port = args.fri_port if args.fri_port is not None else proto.robot.fri_port
+        print(f"shared control over FRI (joint impedance, this PC on UDP {port}) ...")
+        summary = run_shared_over_fri(
+            control,
+            port,
+            events=events,
+            max_rcm_error_mm=proto.rcm.max_error_mm,
+            fifo=args.fifo,
+            krc_address=proto.robot.krc_address,
+            krl=proto.robot.krl,
+            shared_meta=shared_meta,
+        )
+        run = summary.to_run(control)
+        write_run(run, path, {**meta, **summary.run_meta()}, decimate=args.record_every)
+        where = "robot over FRI"
+        completed, stopped, e_rcm = summary.completed, summary.stop_reason, summary.max_rcm_error_mm
+        records = control.via_points
+    for v in records:
+        state = "accepted" if v.accepted else f"REFUSED: {v.reason}"
+        print(f"  via-point {v.seq} at phase {v.t_s:g} s (asked at {v.added_at_s:.3f} s): {state}")
+    for h in run.holds:
+        print(f"  {h['action']} at {h['at_s']:.3f} s (phase {h['phase_s']:.3f} s)")
+    print(
+        f"shared-control run ({where}) -> {path}: {len(run.t_s)} steps, e_tra max {run.e_tra_max_mm:.3g} mm, "
+        f"e_rcm max {e_rcm:.3g} mm" + ("" if completed else f"; STOPPED: {stopped}")
+    )
+    return 0 if completed else 1
 
 
 def _urdf(args: argparse.Namespace) -> int:

@@ -304,3 +304,60 @@ def test_bad_input_is_refused_with_a_message(setup, robot):
     assert not rec.accepted and "3 finite numbers" in rec.reason
     rec = ctl.add_via_point(2.0, _offset(traj, 2.0, [0, 0, 0]), sd_mm=-1.0)
     assert not rec.accepted and "sd_mm" in rec.reason
+
+
+def test_cli_reproduce_shared_control_on_the_simulated_arm(setup, tmp_path, capsys):
+    from study.cli import main as study_main
+
+    traj = setup[0]
+    gmr = tmp_path / "sub-01" / "M2" / "gmr.tsv"
+    gmr.parent.mkdir(parents=True)
+    with open(gmr, "w") as f:
+        f.write("t_s\tx_mm\ty_mm\tz_mm\tcov_xx_mm2\tcov_xy_mm2\tcov_xz_mm2\tcov_yy_mm2\tcov_yz_mm2\tcov_zz_mm2\n")
+        for t, p, c in zip(traj.t_s, traj.mean_mm, traj.cov_mm2, strict=True):
+            cells = [t, *p, c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2], c[2, 2]]
+            f.write("\t".join(f"{v:.6f}" for v in cells) + "\n")
+    near = ",".join(f"{v:.3f}" for v in _offset(traj, 3.0, [1.0, -1.0, 0.0]))
+    far = ",".join(f"{v:.3f}" for v in _offset(traj, 4.5, [300.0, 0.0, 0.0]))
+    code = study_main(
+        [
+            "reproduce",
+            "--gmr",
+            str(gmr),
+            "--shared-control",
+            "--via-point",
+            f"3.0:{near}:0.5",
+            "--via-point",
+            f"4.5:{far}",
+            "--hold-at",
+            "1.0",
+            "--resume-at",
+            "1.5",
+            "--no-replay",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "via-point 1 at phase 3 s (asked at 2.000 s): accepted" in out
+    assert "via-point 2 at phase 4.5 s (asked at 3.500 s): REFUSED: " in out
+    assert "hold at 1.000 s" in out and "resume at 1.500 s" in out
+    path = tmp_path / "sub-01" / "M3" / "run-1.tsv"
+    side = json.loads(path.with_suffix(".json").read_text())
+    assert side["shared_control"]["gmr"] == "sub-01/M2/gmr.tsv" and side["learned_from"] == "M2"
+    assert [v["accepted"] for v in side["shared_control"]["via_points"]] == [True, False]
+    assert [h["action"] for h in side["shared_control"]["holds"]] == ["hold", "resume"]
+    assert study_main(["reproduce", "--gmr", str(gmr), "--via-point", f"3.0:{near}"]) != 0
+    captured = capsys.readouterr()
+    assert "need --shared-control" in captured.out + captured.err
+
+
+def test_cli_via_point_syntax_is_checked():
+    import argparse
+
+    from study.commands.reproduce import _via_point
+
+    assert _via_point("7:1,2,3:0.5") == (7.0, (1.0, 2.0, 3.0), 0.5)
+    assert _via_point("7:1,2,3") == (7.0, (1.0, 2.0, 3.0), None)
+    for bad in ("7:1,2", "x:1,2,3", "7:1,2,3:-1", "7"):
+        with pytest.raises(argparse.ArgumentTypeError, match="PHASE_S:X,Y,Z"):
+            _via_point(bad)
