@@ -1,13 +1,18 @@
 """The shared-control condition M3 in the session: its log records, its plan, and a simulated session."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
 from study.commands.demo import run_demo
 from study.data import DemoWriter, read_json, session_log_path, tlx_path
-from study.protocol import with_shared_control
+from study.protocol import load_protocol, with_shared_control
 from study.robot.runfile import read_run_table
 from study.session import (
     ParticipantRegistry,
@@ -313,3 +318,65 @@ def test_demo_command_has_the_option():
 
     assert build_parser().parse_args(["demo", "--shared-control"]).shared_control is True
     assert build_parser().parse_args(["demo"]).shared_control is False
+
+
+@pytest.mark.timeout(300)
+def test_kill_9_mid_condition_then_resume(tmp_path, make_protocol, root):
+    """A real child process running `study run` with the condition is killed with SIGKILL during its second
+    run; resume keeps the first run byte for byte and runs the repetitions left."""
+    base = make_protocol(tmp_path, repetitions=2)
+    text = base.path.read_text(encoding="utf-8")
+    old = "\nenabled = false\n"
+    assert old in text
+    path = tmp_path / "m3.toml"
+    path.write_text(text.replace(old, "\nenabled = true\n").replace("repetitions = 3 ", "repetitions = 2 "), "utf-8")
+    protocol = load_protocol(path)
+    assert protocol.shared_control is not None and protocol.shared_control.repetitions == 2
+    ParticipantRegistry(root, protocol).enrol(consent=True, synthetic=True, participant_id="sub-01")
+    m3 = root / "sub-01" / "M3"
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "study",
+            "run",
+            "sub-01",
+            "--root",
+            str(root),
+            "--protocol",
+            str(path),
+            "--time-scale",
+            "100",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while not (m3 / "run-1.json").exists():  # the first run is written, the second is being computed
+            assert child.poll() is None, "the session process ended before it could be killed"
+            assert time.monotonic() < deadline, "the session never reached its first shared-control run"
+            time.sleep(0.05)
+        os.kill(child.pid, signal.SIGKILL)
+        assert child.wait(10) == -signal.SIGKILL
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(10)
+    run1 = (m3 / "run-1.tsv").read_bytes(), (m3 / "run-1.json").read_bytes()
+    assert not (m3 / "run-2.json").exists()
+
+    sim = SimulatedStudy(protocol, seed=0)
+    runner = SessionRunner(root, protocol, "sub-01", sim.providers(), rng=np.random.default_rng(0))
+    found = runner.resume()
+    assert found["first_step"] == "shared:M3"
+    # run 1 counts whether the kill came before or after its run_saved was logged
+    assert runner.shared_runs() == [m3 / "run-1.tsv"]
+    assert run_headless(runner) is SessionState.COMPLETED
+    assert ((m3 / "run-1.tsv").read_bytes(), (m3 / "run-1.json").read_bytes()) == run1
+    assert sorted(p.name for p in m3.glob("run-*.tsv")) == ["run-1.tsv", "run-2.tsv"]
+    records, faults = read_session_log(session_log_path(root, "sub-01"))
+    saved = [r for r in records if r["event"] == "shared_control" and r["action"] == "run_saved"]
+    assert [(r["run"], r["repetition"]) for r in saved] == [(1, 1), (2, 2)]
+    assert read_json(m3 / "run-2.json")["repetition"] == 2
+    assert (m3 / "tlx.json").exists() and records[-1]["event"] == "session_completed"
