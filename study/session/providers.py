@@ -19,7 +19,10 @@ A ``shared_control`` provider runs ONE repetition of the shared-control conditio
 runner calls it once per repetition, so that a session killed mid-condition keeps the runs done
 and resumes at the next one): it writes ``request.run_path`` (``run-<k>.tsv`` and its
 ``run-<k>.json`` sidecar, :mod:`study.robot.runfile`) and returns the run's path and the sidecar's
-``shared_control`` object, from which the runner logs every operator input.
+``shared_control`` object, from which the runner logs every operator input.  The sidecar carries
+``participant_id``, ``modality`` (the condition id), ``learned_from`` and ``repetition``: on resume
+the runner counts a run written before a crash (but not yet logged) only if its sidecar has its
+``repetition``.
 
 A ``record_demo`` provider records one demonstration to ``request.path`` through
 :class:`study.data.DemoWriter`, putting ``request.sidecar`` into the sidecar meta, and returns when

@@ -756,10 +756,10 @@ class SessionRunner:
                 self._accepted[r["modality"]] = [a for a in self._accepted[r["modality"]] if a[0] != key[1]]
             elif ev == "demo_missing":
                 self._accepted[r["modality"]] = [a for a in self._accepted[r["modality"]] if a[0] != int(r["demo"])]
-            elif ev == "shared_control" and r.get("run") is not None:
+            elif ev == "shared_control" and _is_count(r.get("run")):
                 self._used_runs.add(int(r["run"]))
                 shared_step = self.protocol.shared_control and Step(StepKind.SHARED, self.protocol.shared_control.id).id
-                if r.get("action") == "run_saved" and r.get("step") == shared_step and r.get("repetition") is not None:
+                if r.get("action") == "run_saved" and r.get("step") == shared_step and _is_count(r.get("repetition")):
                     self._shared_runs.append((int(r["run"]), int(r["repetition"])))
         # every accepted demo must still be on disk with its clean sidecar
         for modality, accepted in self._accepted.items():
@@ -833,7 +833,7 @@ class SessionRunner:
             return []
         out_dir = modality_dir(self.data_root, self.participant_id, condition.id)
         saved = {k for k, _ in self._shared_runs}
-        logged = {int(r["run"]) for r in records if r["event"] == "shared_control" and r.get("run") is not None}
+        logged = {int(r["run"]) for r in records if r["event"] == "shared_control" and _is_count(r.get("run"))}
         recovered = []
         for path in sorted(out_dir.glob("run-*.tsv"), key=lambda p: int(p.stem[4:]) if p.stem[4:].isdigit() else 0):
             if not path.stem[4:].isdigit():
@@ -843,11 +843,14 @@ class SessionRunner:
             if k in saved or len(self._shared_runs) >= condition.repetitions:
                 continue
             try:
-                shared = read_json(path.with_suffix(".json")).get("shared_control")
+                side = read_json(path.with_suffix(".json"))
             except DataFormatError:
-                shared = None
+                side = {}
+            shared = side.get("shared_control")
             if not isinstance(shared, Mapping):
                 log.warning("%s was cut before its sidecar was written; the repetition is run again", path)
+                continue
+            if side.get("repetition") is None:  # not a run of this step (the console's Adjust mode): keep its number
                 continue
             repetition = len(self._shared_runs) + 1
             if k in logged:  # its inputs were logged before the crash: only the run_saved is missing
@@ -1353,6 +1356,11 @@ def shared_control_events(shared: Mapping[str, Any]) -> list[dict[str, Any]]:
         )
     events.sort(key=lambda e: float("inf") if e["at_s"] is None else float(e["at_s"]))
     return events
+
+
+def _is_count(value: Any) -> bool:
+    """A run or repetition number as a log record holds it (an int >= 1, not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
 def _jsonable(value: Any) -> Any:

@@ -138,6 +138,7 @@ class FakeShared:
             "kind": "reproduction",
             "modality": request.condition.id,
             "learned_from": "M2",
+            "repetition": request.repetition,
             "shared_control": obj,
         }
         request.run_path.with_suffix(".json").write_text(json.dumps(sidecar), encoding="utf-8")
@@ -223,6 +224,10 @@ def test_kill_mid_condition_then_resume(m3_protocol, root, after_sidecar):
     with pytest.raises(_Crash):
         run_headless(runner)
     run1 = (root / "sub-01" / "M3" / "run-1.json").read_bytes()
+    # a run the console's Adjust mode saved in the folder (no repetition in its sidecar) is not one of the step's
+    console_run = root / "sub-01" / "M3" / "run-9.tsv"
+    console_run.write_text("t_s\tx_mm\n0.0\t1.0\n", encoding="utf-8")
+    console_run.with_suffix(".json").write_text(json.dumps({"shared_control": _shared_object(9)}), encoding="utf-8")
 
     shared = FakeShared()
     again = _runner(root, m3_protocol, shared, sim)
@@ -231,12 +236,12 @@ def test_kill_mid_condition_then_resume(m3_protocol, root, after_sidecar):
     assert found["recovered"] == (["sub-01/M3/run-2.tsv"] if after_sidecar else [])
     assert run_headless(again) is SessionState.COMPLETED
     # the cut run keeps its number (never overwritten); the repetitions left get new numbers
-    expected = [(3, 3)] if after_sidecar else [(2, 3), (3, 4)]
+    expected = [(3, 10)] if after_sidecar else [(2, 10), (3, 11)]
     assert [(r.repetition, r.run_number) for r in shared.requests] == expected
     assert (root / "sub-01" / "M3" / "run-1.json").read_bytes() == run1
     records, _ = read_session_log(session_log_path(root, "sub-01"))
     saved = [r for r in records if r["event"] == "shared_control" and r["action"] == "run_saved"]
-    runs = [1, 2, 3] if after_sidecar else [1, 3, 4]
+    runs = [1, 2, 10] if after_sidecar else [1, 10, 11]
     assert [(r["run"], r["repetition"]) for r in saved] == list(zip(runs, [1, 2, 3], strict=True))
     if after_sidecar:
         assert saved[1]["recovered"] is True
