@@ -166,7 +166,7 @@ class OperatorEvent:
             raise ValueError("a via_point OperatorEvent needs t_s (its phase, s) and point_mm (x, y, z in mm)")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class SharedStep:
     """One control period of :meth:`SharedControl.step`: the state it was computed at and the command.
 
@@ -181,8 +181,8 @@ class SharedStep:
     q_next : ndarray, shape (7,)
         The command for the next period, ``q + qd T`` clamped to the position limits.
     qd : ndarray, shape (7,)
-    tip_mm : ndarray, shape (3,)
-        Forward kinematics of ``q``.
+    tip_m : ndarray, shape (3,)
+        Forward kinematics of ``q`` (m); :attr:`tip_mm` in mm.
     axis : ndarray, shape (3,)
     saturated : bool
     """
@@ -195,27 +195,32 @@ class SharedStep:
     q: np.ndarray
     q_next: np.ndarray
     qd: np.ndarray
-    tip_mm: np.ndarray
+    tip_m: np.ndarray
     axis: np.ndarray
     saturated: bool
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        return self.tip_m * 1000.0
 
 
 class _Spline:
     """The not-a-knot cubic spline of a (m, 3) mean on t_s, evaluated with Python floats (cheap at 1 kHz)."""
 
-    __slots__ = ("x", "coef", "t0", "t1")
+    __slots__ = ("x", "rows", "last")
 
     def __init__(self, t_s: np.ndarray, mean_mm: np.ndarray) -> None:
         sp = CubicSpline(t_s, mean_mm, bc_type="not-a-knot" if len(t_s) > 3 else "natural")
         self.x = [float(v) for v in sp.x]
-        self.coef = np.ascontiguousarray(np.transpose(sp.c, (1, 0, 2)))  # (m-1, 4, 3)
-        self.t0, self.t1 = self.x[0], self.x[-1]
+        # per interval the 12 coefficients (cubic, quadratic, linear, constant) x (x, y, z) as Python floats
+        self.rows = np.transpose(sp.c, (1, 0, 2)).reshape(len(self.x) - 1, 12).tolist()
+        self.last = len(self.x) - 2
 
     def __call__(self, phi: float) -> tuple[list[float], list[float]]:
         i = bisect.bisect_right(self.x, phi) - 1
-        i = 0 if i < 0 else (len(self.x) - 2 if i > len(self.x) - 2 else i)
+        i = 0 if i < 0 else (self.last if i > self.last else i)
         d = phi - self.x[i]
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2), (e0, e1, e2) = self.coef[i].tolist()
+        a0, a1, a2, b0, b1, b2, c0, c1, c2, e0, e1, e2 = self.rows[i]
         pos = [((a0 * d + b0) * d + c0) * d + e0, ((a1 * d + b1) * d + c1) * d + e1, ((a2 * d + b2) * d + c2) * d + e2]
         vel = [
             (3.0 * a0 * d + 2.0 * b0) * d + c0,
@@ -459,8 +464,10 @@ class SharedControl:
                     self._base = last.spline
                     self._blends = []
         at_end = phi >= self.phase_end_s
-        xd_m = np.array(x) / 1000.0
-        vd_m_s = np.zeros(3) if at_end else np.array(dx) * (rate / 1000.0)
+        xd_m = np.array((x[0] * 1e-3, x[1] * 1e-3, x[2] * 1e-3))
+        g = 0.0 if at_end else rate
+        v_mm_s = (dx[0] * g, dx[1] * g, dx[2] * g)
+        vd_m_s = np.array((v_mm_s[0] * 1e-3, v_mm_s[1] * 1e-3, v_mm_s[2] * 1e-3))
         q = self.q
         st = chain_state(q, self.robot.tool_length_m)
         res = control_step(q, xd_m, vd_m_s, self._rcm_m, self.robot, self.settings, state=st)
@@ -478,12 +485,12 @@ class SharedControl:
             t_s=self.t_s,
             phase_s=phi,
             rate=rate,
-            desired_mm=xd_m * 1000.0,
-            velocity_mm_s=vd_m_s * 1000.0,
+            desired_mm=np.array(x),
+            velocity_mm_s=np.array(v_mm_s),
             q=q,
             q_next=q_next,
             qd=res.qd,
-            tip_mm=st.tip_m * 1000.0,
+            tip_m=st.tip_m,
             axis=st.axis,
             saturated=res.saturated,
         )
@@ -838,7 +845,7 @@ def reproduce_shared(
         s = control.step()
         rows.append(s)
         if stop_rcm is not None:
-            e = float(rcm_distance(control._rcm_m, s.tip_mm / 1000.0, s.axis))
+            e = float(rcm_distance(control._rcm_m, s.tip_m, s.axis))
             if e > stop_rcm:
                 stopped = f"e_rcm {e * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {s.t_s:.3f} s"
                 break
@@ -847,7 +854,7 @@ def reproduce_shared(
     t = np.array([r.t_s for r in rows])
     Q = np.array([r.q for r in rows]).reshape(-1, 7)
     QD = np.array([r.qd for r in rows]).reshape(-1, 7)
-    tip = np.array([r.tip_mm for r in rows]).reshape(-1, 3)
+    tip = np.array([r.tip_m for r in rows]).reshape(-1, 3) * 1000.0
     axis = np.array([r.axis for r in rows]).reshape(-1, 3)
     xd = np.array([r.desired_mm for r in rows]).reshape(-1, 3)
     phase = np.array([r.phase_s for r in rows])
