@@ -575,20 +575,20 @@ class SharedControl:
                 reason = (
                     f"phase {t_s:.3f} s is not at least {self.min_lead_s:g} s ahead of the current phase {phase:.3f} s"
                 )
-            new = None
+            new: np.ndarray | None = None
             if reason is None:
                 kept = [*self._accepted, record]
                 try:
                     new = self._condition(kept)
                 except ValueError as exc:
                     reason = f"the conditioning refused it: {exc}"
-            if reason is None:
+            if new is not None and reason is None:
                 reason = self._infeasible(new, phase, q)
             with self._lock:
                 record.accepted = reason is None
                 record.reason = reason
                 self.via_points.append(record)
-                if reason is None:
+                if new is not None and reason is None:
                     self._accepted.append(record)
                     self._stack.append(new)
                     self._pending.append(_Change(new, _Spline(self._t_grid, new), record.t_s))
