@@ -24,6 +24,7 @@ _STEP_PAGE = {
     StepKind.TLX: "NASA-TLX",
     StepKind.LEARNING: "Learning & reproduction",
     StepKind.REPRODUCTION: "Learning & reproduction",
+    StepKind.SHARED: "Learning & reproduction",  # its Adjust mode
 }
 
 

@@ -1,5 +1,6 @@
 """The Learning & reproduction page: GMR over the demos with its tube, the simulated reproduction (e_tra,
-e_rcm), its replay, and *Send to robot...*.
+e_rcm), its replay, and *Send to robot...* (the *Review* mode); shared control of a simulated
+reproduction (the *Adjust* mode, :mod:`study.console.pages.adjust`).
 
 What is drawn comes from :mod:`study.session.review` (the learned trajectory and its tube, the newest
 run of a modality, its replay video); whether and what is sent to the robot from
@@ -16,6 +17,7 @@ import pyqtgraph as pg
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from study.console.bridge import Job, JobKind, SessionBridge
+from study.console.pages.adjust import AdjustPanel
 from study.console.pages._base import CONTOUR_PEN, DEMO_PEN, GMR_PEN, RUN_PEN, Page, plot, title
 from study.console.rig import ConsoleRig
 from study.data import read_demo
@@ -75,8 +77,22 @@ class LearningPage(Page):
         self._play.setInterval(40)
         self._play.timeout.connect(self._advance_replay)
 
+        self.review_button = QtWidgets.QPushButton("Review")
+        self.adjust_button = QtWidgets.QPushButton("Adjust")
+        self.modes = QtWidgets.QButtonGroup(self)
+        for i, b in enumerate((self.review_button, self.adjust_button)):
+            b.setCheckable(True)
+            self.modes.addButton(b, i)
+        self.review_button.setChecked(True)
+        self.modes.idClicked.connect(self.set_mode)
+        self.adjust = AdjustPanel(bridge)
+
         layout = QtWidgets.QVBoxLayout(self)
-        layout.addWidget(title("Learning and reproduction"))
+        head = QtWidgets.QHBoxLayout()
+        head.addWidget(title("Learning and reproduction"), 1)
+        head.addWidget(self.review_button)
+        head.addWidget(self.adjust_button)
+        layout.addLayout(head)
         layout.addWidget(self.info)
         row = QtWidgets.QHBoxLayout()
         row.addWidget(self.run_button)
@@ -84,6 +100,13 @@ class LearningPage(Page):
         row.addWidget(QtWidgets.QLabel("show modality:"))
         row.addWidget(self.which)
         layout.addLayout(row)
+        review = QtWidgets.QWidget()
+        layout_review = QtWidgets.QVBoxLayout(review)
+        layout_review.setContentsMargins(0, 0, 0, 0)
+        self.stack = QtWidgets.QStackedWidget()
+        self.stack.addWidget(review)
+        self.stack.addWidget(self.adjust)
+        layout.addWidget(self.stack, 1)
         self.video = QtWidgets.QLabel()
         self.video.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         self.video.setVisible(False)
@@ -92,38 +115,57 @@ class LearningPage(Page):
         plots.addWidget(self.gmr_plot, 1)
         plots.addWidget(self.err_plot, 1)
         plots.addWidget(self.video)
-        layout.addLayout(plots, 1)
+        layout_review.addLayout(plots, 1)
         rep = QtWidgets.QHBoxLayout()
         rep.addWidget(self.play_button)
         rep.addWidget(self.slider, 1)
         rep.addWidget(self.replay_label)
-        layout.addLayout(rep)
+        layout_review.addLayout(rep)
         send = QtWidgets.QHBoxLayout()
         send.addWidget(self.clear_box)
         send.addWidget(self.send_button)
         send.addWidget(self.send_label, 1)
-        layout.addLayout(send)
+        layout_review.addLayout(send)
         bridge.job_finished.connect(self._job_done)
         bridge.job_failed.connect(self._job_failed)
         self.refresh()
+
+    @property
+    def mode(self) -> str:
+        """``"review"`` or ``"adjust"``."""
+        return ("review", "adjust")[self.stack.currentIndex()]
+
+    def set_mode(self, mode: int | str) -> None:
+        """Show the Review (0, ``"review"``) or the Adjust (1, ``"adjust"``) mode."""
+        i = ("review", "adjust").index(mode) if isinstance(mode, str) else int(mode)
+        self.modes.button(i).setChecked(True)
+        self.stack.setCurrentIndex(i)
+        self.which.setEnabled(i == 0)
+        if i == 0:
+            self.adjust.stop()
 
     def refresh(self) -> None:
         st = self.status()
         step = st.step if st is not None else None
         job = self.bridge.busy
-        busy = job is not None and job.advances(StepKind.LEARNING, StepKind.REPRODUCTION)
+        kinds = (StepKind.LEARNING, StepKind.REPRODUCTION, StepKind.SHARED)
+        busy = job is not None and job.advances(*kinds)
         self.progress.setVisible(busy)
-        runs_here = step is not None and step.kind in (StepKind.LEARNING, StepKind.REPRODUCTION)
+        runs_here = step is not None and step.kind in kinds
         self.run_button.setEnabled(runs_here and job is None)
         if runs_here:
-            what = (
-                "Learn X_d by GMM/GMR (eqs. 6-11) from the accepted demos of"
-                if step.kind is StepKind.LEARNING
-                else "Reproduce in simulation, under the RCM (eqs. 13-15), the trajectory learned from"
-            )
+            what = {
+                StepKind.LEARNING: "Learn X_d by GMM/GMR (eqs. 6-11) from the accepted demos of",
+                StepKind.REPRODUCTION: "Reproduce in simulation, under the RCM (eqs. 13-15), the trajectory learned from",
+                StepKind.SHARED: "Run the shared-control condition (the simulated operator adjusts the reproduction;"
+                " the Adjust mode lets you do it by hand) of",
+            }[step.kind]
             self.run_button.setText(f"Run {step.kind.value} ({step.modality})")
             self.info.setText(f"{what} <b>{step.modality}</b>.")
-            if self.which.currentText() != step.modality:
+            if step.kind is StepKind.SHARED:
+                if self.mode != "adjust":
+                    self.set_mode("adjust")
+            elif self.which.currentText() != step.modality:
                 self.which.setCurrentText(step.modality)
         elif st is not None and st.state is SessionState.COMPLETED:
             self.run_button.setText("Run this step")
