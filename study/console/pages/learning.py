@@ -17,8 +17,8 @@ import pyqtgraph as pg
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from study.console.bridge import Job, JobKind, SessionBridge
-from study.console.pages.adjust import AdjustPanel
 from study.console.pages._base import CONTOUR_PEN, DEMO_PEN, GMR_PEN, RUN_PEN, Page, plot, title
+from study.console.pages.adjust import AdjustPanel
 from study.console.rig import ConsoleRig
 from study.data import read_demo
 from study.errors import StudyError
@@ -156,7 +156,8 @@ class LearningPage(Page):
         if runs_here:
             what = {
                 StepKind.LEARNING: "Learn X_d by GMM/GMR (eqs. 6-11) from the accepted demos of",
-                StepKind.REPRODUCTION: "Reproduce in simulation, under the RCM (eqs. 13-15), the trajectory learned from",
+                StepKind.REPRODUCTION: "Reproduce in simulation, under the RCM (eqs. 13-15), the trajectory"
+                " learned from",
                 StepKind.SHARED: "Run the shared-control condition (the simulated operator adjusts the reproduction;"
                 " the Adjust mode lets you do it by hand) of",
             }[step.kind]
