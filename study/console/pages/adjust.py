@@ -264,19 +264,31 @@ def _via_point_json(rec: ViaPointRecord) -> dict[str, Any]:
     return rec.to_json()
 
 
-def _tube_outline(mean: np.ndarray, cov: np.ndarray, axes: tuple[int, int]) -> np.ndarray:
+def _tube_outline(mean: np.ndarray, cov: np.ndarray, axes: tuple[int, int], *, across: bool) -> np.ndarray:
+    """Closed outline of the 2-sigma tube in the plane of ``axes``, shape (2m + 1, 2).
+
+    ``across``: mean +- 2 sd across the path in that plane (:func:`study.session.review.tube_outline_xy`,
+    the top view).  Otherwise mean +- 2 sd of the second axis (the side view's z: the path folds back
+    and forth in x-z, where a normal across it turns erratically).
+    """
     a = list(axes)
-    return tube_outline_xy(mean[:, a], cov[:, a][:, :, a])
+    if across:
+        return tube_outline_xy(mean[:, a], cov[:, a][:, :, a])
+    off = 2.0 * np.sqrt(np.maximum(cov[:, a[1], a[1]], 0.0))
+    upper = np.column_stack([mean[:, a[0]], mean[:, a[1]] + off])
+    lower = np.column_stack([mean[:, a[0]], mean[:, a[1]] - off])
+    return np.vstack([upper, lower[::-1], upper[:1]])
 
 
 class _View:
     """One projection (top: x-y, side: x-z) of the learned mean, its tube, the adapted trajectory,
     the executed tip, the phase marker, the via-points and the draggable handles."""
 
-    def __init__(self, heading: str, axes: tuple[int, int], names: tuple[str, str]) -> None:
+    def __init__(self, heading: str, axes: tuple[int, int], names: tuple[str, str], *, top: bool) -> None:
         self.axes = axes
+        self.is_top = top
         self.widget = plot(heading, f"{names[0]} (mm)", f"{names[1]} (mm)")
-        self.widget.setAspectLocked(True)
+        self.widget.setAspectLocked(top)  # the side view magnifies z: its tube is about a millimetre
         self.widget.addLegend(offset=(5, 5))
         self.handles: list[pg.TargetItem] = []
 
@@ -285,23 +297,37 @@ class _View:
         return pts[:, self.axes[0]], pts[:, self.axes[1]]
 
     def draw_learned(self, learned: LearnedTrajectory, contour: np.ndarray | None) -> None:
+        """Clear the view and draw the learned mean and its 2-sigma tube; the range is fixed to them (a drag
+        or a far via-point does not rescale the view)."""
         w = self.widget
         w.clear()
         self.handles = []
         if contour is not None:
             w.plot(*self.xy(contour), pen=CONTOUR_PEN, name="reference contour")
-        tube = _tube_outline(learned.mean_mm, learned.cov_mm2, self.axes)
-        w.plot(tube[:, 0], tube[:, 1], pen=TUBE_PEN, fillLevel=None, brush=None, name="learned 2-sigma tube")
+        tube = _tube_outline(learned.mean_mm, learned.cov_mm2, self.axes, across=self.is_top)
+        fill = QtWidgets.QGraphicsPathItem(pg.arrayToQPath(tube[:, 0], tube[:, 1]))
+        fill.setBrush(TUBE_BRUSH)
+        fill.setPen(pg.mkPen(None))
+        w.addItem(fill)
+        w.plot(tube[:, 0], tube[:, 1], pen=TUBE_PEN, name="learned 2-sigma tube")
         w.plot(*self.xy(learned.mean_mm), pen=GMR_PEN, name="learned mean X_d")
         self.adapted = w.plot([], [], pen=ADAPTED_PEN, name="adapted X_d")
         self.tip = w.plot([], [], pen=RUN_PEN, name="executed tip")
         self.vias = w.plot([], [], pen=None, symbol="star", symbolSize=16, symbolBrush=(20, 140, 60), name="via-points")
-        self.refused = w.plot([], [], pen=None, symbol="x", symbolSize=14, symbolBrush=(200, 30, 30))
+        self.refused = w.plot(
+            [], [], pen=None, symbol="x", symbolSize=14, symbolBrush=(200, 30, 30), name="refused via-points"
+        )
         self.marker = w.plot([], [], pen=None, symbol="o", symbolSize=14, symbolBrush=(20, 20, 20), name="phase")
+        for item in (self.vias, self.refused, self.marker):
+            item.setZValue(50)  # above the handles (a handle under a via-point stays draggable by its rim)
+        lo, hi = tube.min(axis=0), tube.max(axis=0)
+        pad = np.maximum(0.08 * (hi - lo), 2.0)
+        w.disableAutoRange()
+        w.setRange(xRange=(lo[0] - pad[0], hi[0] + pad[0]), yRange=(lo[1] - pad[1], hi[1] + pad[1]), padding=0)
 
     def add_handle(self, pos: tuple[float, float], on_release: Callable[[pg.TargetItem], None]) -> pg.TargetItem:
         h = pg.TargetItem(
-            pos=pos, size=11, symbol="o", pen=HANDLE_PEN, brush=pg.mkBrush(255, 255, 255, 200), movable=True
+            pos=pos, size=9, symbol="o", pen=HANDLE_PEN, brush=pg.mkBrush(255, 255, 255, 160), movable=True
         )
         h.sigPositionChangeFinished.connect(on_release)
         self.widget.addItem(h)
@@ -354,8 +380,8 @@ class AdjustPanel(QtWidgets.QWidget):
         self.state_label = QtWidgets.QLabel()
         self.message = QtWidgets.QLabel()
         self.message.setWordWrap(True)
-        self.top = _View("Top view (x-y): drag a handle ahead of the phase", (0, 1), ("x", "y"))
-        self.side = _View("Side view (x-z)", (0, 2), ("x", "z"))
+        self.top = _View("Top view (x-y): drag a handle ahead of the phase", (0, 1), ("x", "y"), top=True)
+        self.side = _View("Side view (x-z, z magnified)", (0, 2), ("x", "z"), top=False)
         self.timer = QtCore.QTimer(self)
         self.timer.setInterval(int(interval_ms))
         self.timer.timeout.connect(self.tick)

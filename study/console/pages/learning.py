@@ -97,7 +97,8 @@ class LearningPage(Page):
         row = QtWidgets.QHBoxLayout()
         row.addWidget(self.run_button)
         row.addWidget(self.progress, 1)
-        row.addWidget(QtWidgets.QLabel("show modality:"))
+        self.which_label = QtWidgets.QLabel("show modality:")
+        row.addWidget(self.which_label)
         row.addWidget(self.which)
         layout.addLayout(row)
         review = QtWidgets.QWidget()
@@ -140,7 +141,8 @@ class LearningPage(Page):
         i = ("review", "adjust").index(mode) if isinstance(mode, str) else int(mode)
         self.modes.button(i).setChecked(True)
         self.stack.setCurrentIndex(i)
-        self.which.setEnabled(i == 0)
+        self.which.setVisible(i == 0)  # the Adjust mode has its own choice of modality
+        self.which_label.setVisible(i == 0)
         if i == 0:
             self.adjust.stop()
 
