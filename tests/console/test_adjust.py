@@ -146,7 +146,7 @@ def test_adjust_drag_hold_resume_undo_logged_and_saved(adjust, qtbot):
     # -- a via-point far outside the workspace is refused and the page says why
     far = panel.drop_via_point(view, panel._handle_idx[-1], (before[-1, 0] + 900.0, before[-1, 1] + 900.0))
     assert far is not None and not far.accepted and far.reason
-    assert "refused" in panel.message.text() and far.reason.split()[0] in panel.message.text()
+    assert "refused" in panel.message.text() and far.reason in panel.message.text()
 
     # -- run to the end: saved in sub-<id>/M3/run-1 and logged
     for _ in range(5000):
@@ -191,3 +191,21 @@ def test_adjust_without_a_learned_trajectory_says_so(console, tmp_path, short_pr
     qtbot.waitUntil(lambda: console.bridge.runner is not None)
     assert panel.start() is None and "no learned trajectory for M2" in panel.message.text()
     assert not panel.hold_button.isEnabled() and not panel.undo_button.isEnabled()
+
+
+def test_the_shared_step_shows_the_adjust_mode_once(console, monkeypatch):
+    from study.console import window
+    from study.session import SessionStatus, Step, StepKind
+
+    assert window._STEP_PAGE[StepKind.SHARED] == "Learning & reproduction"
+    page = console.learning
+    assert page.mode == "review"
+    step = Step(StepKind.SHARED, "M3")
+    status = SessionStatus("sub-01", SessionState.REPRODUCTION, None, step, {}, {}, {}, None)
+    monkeypatch.setattr(console.bridge, "status", lambda: status)
+    page.refresh()
+    assert page.mode == "adjust" and page.run_button.text() == "Run shared (M3)"
+    assert "shared-control condition" in page.info.text()
+    page.review_button.click()
+    page.refresh()  # the same step: the operator's choice of mode stands
+    assert page.mode == "review"

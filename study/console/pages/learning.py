@@ -86,6 +86,7 @@ class LearningPage(Page):
         self.review_button.setChecked(True)
         self.modes.idClicked.connect(self.set_mode)
         self.adjust = AdjustPanel(bridge)
+        self._adjust_shown_for: str | None = None
 
         layout = QtWidgets.QVBoxLayout(self)
         head = QtWidgets.QHBoxLayout()
@@ -137,14 +138,15 @@ class LearningPage(Page):
         return ("review", "adjust")[self.stack.currentIndex()]
 
     def set_mode(self, mode: int | str) -> None:
-        """Show the Review (0, ``"review"``) or the Adjust (1, ``"adjust"``) mode."""
+        """Show the Review (0, ``"review"``) or the Adjust (1, ``"adjust"``) mode.
+
+        A shared-control run keeps running in the Review mode (it is the simulated arm's, not the view's).
+        """
         i = ("review", "adjust").index(mode) if isinstance(mode, str) else int(mode)
         self.modes.button(i).setChecked(True)
         self.stack.setCurrentIndex(i)
         self.which.setVisible(i == 0)  # the Adjust mode has its own choice of modality
         self.which_label.setVisible(i == 0)
-        if i == 0:
-            self.adjust.stop()
 
     def refresh(self) -> None:
         st = self.status()
@@ -166,7 +168,8 @@ class LearningPage(Page):
             self.run_button.setText(f"Run {step.kind.value} ({step.modality})")
             self.info.setText(f"{what} <b>{step.modality}</b>.")
             if step.kind is StepKind.SHARED:
-                if self.mode != "adjust":
+                if self._adjust_shown_for != step.id:  # once per step: the operator may go back to Review
+                    self._adjust_shown_for = step.id
                     self.set_mode("adjust")
             elif self.which.currentText() != step.modality:
                 self.which.setCurrentText(step.modality)
