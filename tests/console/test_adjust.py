@@ -159,7 +159,7 @@ def test_adjust_drag_hold_resume_undo_logged_and_saved(adjust, qtbot):
     records = [json.loads(line) for line in session_log_path(root, pid).read_text().splitlines()]
     shared = [r for r in records if r["event"] == "shared_control"]
     assert [r["action"] for r in shared] == ["via_point", "hold", "resume", "undo", "refused", "run_saved"]
-    assert all(r["condition"] == "M3" for r in shared)
+    assert all(r["condition"] == "M3" and r["run"] == 1 and r["operator"] == "console" for r in shared)
     times = [r["at_s"] for r in shared]
     assert times == sorted(times) and times[0] > 0.0
     assert shared[0]["seq"] == rec.seq and shared[0]["point_mm"] == pytest.approx(list(expected))

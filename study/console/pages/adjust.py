@@ -29,6 +29,7 @@ from study.console.bridge import SessionBridge
 from study.console.pages._base import CONTOUR_PEN, GMR_PEN, RUN_PEN, plot
 from study.data.layout import modality_dir
 from study.errors import StudyError
+from study.learning import GaussianTrajectory
 from study.protocol import Protocol
 from study.robot import LWR4, SharedControl, SharedRun, SharedStep, ViaPointRecord
 from study.robot.errors import ReproductionError
@@ -103,6 +104,8 @@ class AdjustRun:
         None logs nothing (:attr:`logged` is False).
     meta : dict, optional
         Extra sidecar keys of the run file.
+    protocol_name : str, optional
+        Written in the sidecar (``protocol``).
     """
 
     def __init__(
@@ -114,6 +117,7 @@ class AdjustRun:
         sd_mm: float = 1.0,
         log_input: Callable[..., Any] | None = None,
         meta: dict[str, Any] | None = None,
+        protocol_name: str | None = None,
     ) -> None:
         self.control = control
         self.learned = learned
@@ -121,9 +125,12 @@ class AdjustRun:
         self.sd_mm = float(sd_mm)
         self._log = log_input
         self.meta = dict(meta or {})
+        self.protocol_name = protocol_name
         self.steps: list[SharedStep] = []
         self.stopped_reason: str | None = None
         self.saved: Path | None = None
+        #: the run number this run will be written as (its inputs are logged with it as ``run``)
+        self.k = next_run_number(source.out_dir)
 
     @property
     def logged(self) -> bool:
@@ -137,7 +144,8 @@ class AdjustRun:
 
     def _record(self, action: str, **payload: Any) -> None:
         if self._log is not None:
-            self._log(action, at_s=float(self.control.t_s), phase_s=float(self.control.phase_s), **payload)
+            c = self.control
+            self._log(action, run=self.k, at_s=float(c.t_s), phase_s=float(c.phase_s), operator="console", **payload)
 
     # -- the controller ---------------------------------------------------------------------
     def advance(self, n_steps: int) -> int:
@@ -237,7 +245,9 @@ class AdjustRun:
             return self.saved
         out = self.source.out_dir
         out.mkdir(parents=True, exist_ok=True)
-        path = run_path(out, next_run_number(out))
+        if run_path(out, self.k).exists():  # written meanwhile (the runner's shared step): the next free number
+            self.k = next_run_number(out)
+        path = run_path(out, self.k)
         gmr = self.source.gmr_path.relative_to(self.source.data_root).as_posix()
         meta = {
             "participant_id": self.source.participant_id,
@@ -246,6 +256,7 @@ class AdjustRun:
             "source": gmr,
             "target": "simulation",
             "operator": "console",
+            "protocol": self.protocol_name,
             **self.meta,
         }
         write_run(self.shared_run(gmr=gmr), path, meta, decimate=self.decimate)
@@ -430,9 +441,10 @@ class AdjustPanel(QtWidgets.QWidget):
             self._say(f"{pid} has no learned trajectory for {modality} yet (run its learning step first).", error=True)
             return None
         proto = self.bridge.protocol
+        source = AdjustSource(root, pid, modality, self.condition)
         try:
             control = SharedControl(
-                learned,
+                GaussianTrajectory.from_tsv(source.gmr_path),  # the same file; caches what the adaptation needs
                 proto.rcm.point_mm,
                 np.radians(proto.robot.home_deg),
                 robot=LWR4(proto.tool.shaft_length_mm / 1000.0),
@@ -443,8 +455,7 @@ class AdjustPanel(QtWidgets.QWidget):
             self._say(f"Cannot start shared control on {modality}: {exc}", error=True)
             return None
         log_input = getattr(runner, "log_shared_control", None)
-        source = AdjustSource(root, pid, modality, self.condition)
-        self.run = AdjustRun(control, learned, source, sd_mm=self.sd_mm, log_input=log_input)
+        self.run = AdjustRun(control, learned, source, sd_mm=self.sd_mm, log_input=log_input, protocol_name=proto.name)
         contour = proto.contour.sample(300)
         for view in (self.top, self.side):
             view.draw_learned(learned, contour)
