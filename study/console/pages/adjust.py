@@ -15,6 +15,7 @@ the controller's state and turns mouse and button input into calls on the model.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -474,9 +475,10 @@ class AdjustPanel(QtWidgets.QWidget):
         self._handle_idx = sorted({int(np.argmin(np.abs(t - m))) for m in marks})
         adapted = run.control.adapted_mm
         for view in (self.top, self.side):
+            on_release = functools.partial(self._released, view)
             for i in self._handle_idx:
                 x, y = view.xy(adapted[i])
-                view.add_handle((float(x[0]), float(y[0])), lambda h, v=view: self._released(v, h))
+                view.add_handle((float(x[0]), float(y[0])), on_release)
 
     # -- the run ----------------------------------------------------------------------------
     def tick(self) -> None:
@@ -529,13 +531,14 @@ class AdjustPanel(QtWidgets.QWidget):
         )
 
     def _update_buttons(self) -> None:
-        live = self.run is not None and self.run.saved is None
-        held = live and bool(self.run.control.held)
+        run = self.run if self.run is not None and self.run.saved is None else None
+        live = run is not None
+        held = run is not None and bool(run.control.held)
         self.start_button.setEnabled(not live)
         self.hold_button.setEnabled(live and not held)
         self.resume_button.setEnabled(live and held)
         self.undo_button.setEnabled(
-            live and any(v.accepted and v.undone_at_s is None for v in self.run.control.via_points)
+            run is not None and any(v.accepted and v.undone_at_s is None for v in run.control.via_points)
         )
         self.which.setEnabled(not live)
 
