@@ -317,7 +317,9 @@ class _View:
         if contour is not None:
             w.plot(*self.xy(contour), pen=CONTOUR_PEN, name="reference contour")
         tube = _tube_outline(learned.mean_mm, learned.cov_mm2, self.axes, across=self.is_top)
-        fill = QtWidgets.QGraphicsPathItem(pg.arrayToQPath(tube[:, 0], tube[:, 1]))
+        outline = pg.arrayToQPath(tube[:, 0], tube[:, 1])
+        outline.setFillRule(QtCore.Qt.FillRule.WindingFill)  # a folded outline is filled, not holed
+        fill = QtWidgets.QGraphicsPathItem(outline)
         fill.setBrush(TUBE_BRUSH)
         fill.setPen(pg.mkPen(None))
         w.addItem(fill)
