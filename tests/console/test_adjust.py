@@ -209,3 +209,53 @@ def test_the_shared_step_shows_the_adjust_mode_once(console, monkeypatch):
     page.review_button.click()
     page.refresh()  # the same step: the operator's choice of mode stands
     assert page.mode == "review"
+
+
+def test_adjust_run_model_matches_reproduce_shared(tmp_path, short_protocol):
+    """The console's stepping (AdjustRun, no window) gives the run study.robot.reproduce_shared gives for the
+    same input at the same run time, and the file it writes reads back as that run."""
+    from study.console.pages.adjust import AdjustRun, AdjustSource
+    from study.learning import GaussianTrajectory
+    from study.robot import LWR4, ControllerSettings, SharedControl, reproduce_shared
+    from study.robot.runfile import read_run
+    from study.robot.shared import OperatorEvent
+    from study.session.review import load_learned
+
+    root = tmp_path / "participants"
+    gmr = modality_dir(root, "sub-01", "M2") / "gmr.tsv"
+    _learned_from_synthetic_demos(short_protocol, gmr, duration_s=2.0)
+    traj = GaussianTrajectory.from_tsv(gmr)
+    settings = ControllerSettings()
+    robot = LWR4(short_protocol.tool.shaft_length_mm / 1000.0)
+    args = (traj, short_protocol.rcm.point_mm, np.radians(short_protocol.robot.home_deg))
+    i = len(traj.t_s) * 3 // 4
+    point = traj.mean_mm[i] + np.array([0.0, 1.5, 0.0])
+    logged = []
+    run = AdjustRun(
+        SharedControl(*args, robot=robot, settings=settings),
+        load_learned(root, "sub-01", "M2"),
+        AdjustSource(root, "sub-01", "M2", "M3"),
+        log_input=lambda action, **payload: logged.append((action, payload)),
+    )
+    assert run.advance(500) == 500
+    assert run.add_via_point(traj.t_s[i], point).accepted
+    while not run.done:
+        run.advance(1000)
+    path = run.save()
+    ref = reproduce_shared(
+        *args,
+        robot=robot,
+        settings=settings,
+        events=[OperatorEvent(at_s=0.5, kind="via_point", t_s=float(traj.t_s[i]), point_mm=tuple(point), sd_mm=1.0)],
+    )
+    mine = run.shared_run()
+    assert len(mine.t_s) == len(ref.t_s)
+    for name in ("tip_mm", "desired_mm", "q", "phase_s", "e_rcm_mm", "learned_mahalanobis"):
+        np.testing.assert_allclose(getattr(mine, name), getattr(ref, name), atol=1e-9, err_msg=name)
+    assert [a for a, _ in logged] == ["via_point", "run_saved"]
+    assert logged[0][1]["at_s"] == pytest.approx(0.5) and logged[0][1]["t_s"] == pytest.approx(traj.t_s[i])
+    back = read_run(path)
+    idx = np.r_[np.arange(0, len(mine.t_s), run.decimate), len(mine.t_s) - 1]
+    idx = np.unique(idx)
+    np.testing.assert_allclose(back.tip_mm, mine.tip_mm[idx], atol=1e-3)  # the TSV keeps 6 decimals
+    np.testing.assert_allclose(back.phase_s, mine.phase_s[idx], atol=1e-6)

@@ -9,7 +9,7 @@ to the controller (which decides: a refused via-point comes back with its reason
 At the end the run is written with :mod:`study.robot.runfile` as ``sub-<id>/<condition>/run-<k>``.
 
 :class:`AdjustRun` is the model (one run: the controller, its samples, the log, the run file); it
-holds no Qt, so a test drives it without a window.  :class:`AdjustPanel` is its view: it reflects
+uses no Qt (a test drives it without a window).  :class:`AdjustPanel` is its view: it reflects
 the controller's state and turns mouse and button input into calls on the model.
 """
 
@@ -457,14 +457,16 @@ class AdjustPanel(QtWidgets.QWidget):
         except (ReproductionError, StudyError, ValueError) as exc:
             self._say(f"Cannot start shared control on {modality}: {exc}", error=True)
             return None
-        log_input = getattr(runner, "log_shared_control", None)
+        log_input = runner.log_shared_control
         self.run = AdjustRun(control, learned, source, sd_mm=self.sd_mm, log_input=log_input, protocol_name=proto.name)
         contour = proto.contour.sample(300)
         for view in (self.top, self.side):
             view.draw_learned(learned, contour)
         self._make_handles()
-        logged = "every input is logged in session.jsonl" if log_input is not None else "inputs are NOT logged"
-        self._say(f"Shared control on the trajectory learned from {modality} ({logged}).")
+        self._say(
+            f"Shared control on the trajectory learned from {modality}: drag a handle ahead of the phase to add a "
+            f"via-point; every input is logged in {pid}'s session.jsonl."
+        )
         self.redraw()
         self.timer.start()
         return self.run
@@ -512,7 +514,7 @@ class AdjustPanel(QtWidgets.QWidget):
         here = np.asarray(c.desired_mm())
         accepted = np.array([v.point_mm for v in c.via_points if v.accepted and v.undone_at_s is None]).reshape(-1, 3)
         refused = np.array([v.point_mm for v in c.via_points if not v.accepted]).reshape(-1, 3)
-        ahead = c.phase_s + getattr(c, "min_lead_s", 0.0)
+        ahead = c.phase_s + c.min_lead_s
         for view in (self.top, self.side):
             view.adapted.setData(*view.xy(adapted))
             view.tip.setData(*view.xy(tip)) if len(tip) else view.tip.setData([], [])
