@@ -130,6 +130,8 @@ class AdjustRun:
         self.steps: list[SharedStep] = []
         self.stopped_reason: str | None = None
         self.saved: Path | None = None
+        #: why the last undo was refused (None if it was not)
+        self.undo_refused: str | None = None
         #: the run number this run will be written as (its inputs are logged with it as ``run``)
         self.k = next_run_number(source.out_dir)
 
@@ -189,10 +191,18 @@ class AdjustRun:
         self._record("resume", source="console")
 
     def undo(self) -> ViaPointRecord | None:
-        """Remove the newest accepted via-point (None if there is none; nothing is logged then)."""
-        rec = self.control.undo(source="console")
+        """Remove the newest accepted via-point; the record undone, or None (nothing to undo, or the
+        controller refused: :attr:`undo_refused` says why, logged as ``undo`` with ``accepted: false``)."""
+        c = self.control
+        had = any(v.accepted and v.undone_at_s is None for v in c.via_points)
+        rec = c.undo(source="console")
+        self.undo_refused = None
         if rec is not None:
             self._record("undo", **_via_point_json(rec))
+        elif had:
+            last = c.events()[-1]
+            self.undo_refused = str(last.get("reason") or "the controller refused the undo")
+            self._record("undo", seq=last.get("seq"), accepted=False, reason=self.undo_refused, source="console")
         return rec
 
     # -- the run file -----------------------------------------------------------------------
@@ -591,7 +601,12 @@ class AdjustPanel(QtWidgets.QWidget):
         if self.run is None or self.run.saved is not None:
             return
         rec = self.run.undo()
-        self._say(f"Via-point {rec.seq} undone." if rec is not None else "Nothing to undo.")
+        if rec is not None:
+            self._say(f"Via-point {rec.seq} undone.")
+        elif self.run.undo_refused:
+            self._say(f"Undo refused: {self.run.undo_refused}", error=True)
+        else:
+            self._say("Nothing to undo.")
         self.redraw()
 
     def stop(self) -> None:
