@@ -40,7 +40,13 @@ def _over_fri(setup, robot, proto, events=(), inputs=None, mode="joint_impedance
     port = free_udp_port()
     with KrcProcess(port, participant=False, lockstep=True, cycle_ms=1.0, max_seconds=60.0) as krc:
         summary = run_shared_over_fri(
-            control, port, events=events, inputs=inputs, control_mode=mode, max_rcm_error_mm=proto.rcm.max_error_mm
+            control,
+            port,
+            events=events,
+            inputs=inputs,
+            control_mode=mode,
+            max_rcm_error_mm=proto.rcm.max_error_mm,
+            connect_timeout_s=30.0,  # the KRC process may start slowly on a loaded machine
         )
         krc.wait(10.0)
     return control, summary
@@ -74,7 +80,11 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
     for e in ev[:3]:
         in_blend |= (summary.phase_s[:-1] >= e["phase_s"] - 1e-9) & (summary.phase_s[:-1] <= e["phase_s"] + 0.301)
     assert dqd.max() <= 3.0 * dqd[~in_blend].max()
-    np.testing.assert_allclose(summary.q_measured_rad[1:], summary.q_commanded_rad[:-1], atol=1e-9)
+    # the measured joints are the previous cycle's command (a cycle the KRC had no fresh answer for, it
+    # holds: then they lag by one cycle more, never by more than two cycles' motion)
+    lag = np.max(np.abs(summary.q_measured_rad[1:] - summary.q_commanded_rad[:-1]), axis=1)
+    assert np.mean(lag <= 1e-6) >= 0.99  # the wire carries float32 joints
+    assert lag.max() <= 2.0 * np.max(np.abs(summary.qd_rad_s)) * 0.001 + 1e-9
     # the executed desired passes within max(0.1 mm, sd) of each accepted via-point
     for v in control.via_points[:3]:
         at = [np.interp(v.t_s, summary.phase_s, summary.desired_mm[:, j]) for j in range(3)]
