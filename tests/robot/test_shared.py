@@ -361,3 +361,21 @@ def test_cli_via_point_syntax_is_checked():
     for bad in ("7:1,2", "x:1,2,3", "7:1,2,3:-1", "7"):
         with pytest.raises(argparse.ArgumentTypeError, match="PHASE_S:X,Y,Z"):
             _via_point(bad)
+
+
+def test_an_operator_callable_is_called_every_step_and_may_adapt(setup, robot):
+    traj = setup[0]
+    calls = []
+
+    def operator(control):
+        calls.append(control.t_s)
+        if abs(control.t_s - 1.0) < 5e-4:
+            control.add_via_point(2.0, _offset(traj, 2.0, [1.0, 0.0, 0.0]), 0.5, source="simulated_operator")
+
+    run = _run(setup, robot, operator=operator)
+    assert run.completed and len(calls) == len(run.t_s)
+    np.testing.assert_allclose(calls, run.t_s, atol=1e-12)
+    (v,) = run.via_points
+    assert v.accepted and v.source == "simulated_operator" and v.added_at_s == pytest.approx(1.0, abs=5e-4)
+    at = [np.interp(2.0, run.phase_s, run.desired_mm[:, j]) for j in range(3)]
+    assert np.linalg.norm(np.asarray(at) - v.point_mm) <= 0.5

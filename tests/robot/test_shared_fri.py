@@ -60,6 +60,8 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
         OperatorEvent(1.4, "via_point", t_s=2.4, point_mm=_offset(traj, 2.4, [-1.0, 1.5, 0.5]), sd_mm=0.3),
         OperatorEvent(2.2, "via_point", t_s=3.2, point_mm=_offset(traj, 3.2, [0.0, -1.5, -0.5]), sd_mm=1.0),
         OperatorEvent(2.4, "via_point", t_s=3.5, point_mm=_offset(traj, 3.5, [300.0, 0.0, 0.0])),
+        OperatorEvent(2.6, "hold"),
+        OperatorEvent(3.4, "resume"),
     ]
     control, summary = _over_fri(setup, robot, proto, events, inputs)
     assert summary.completed, summary.stop_reason
@@ -71,8 +73,13 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
     assert "reach" in control.via_points[3].reason or "velocity" in control.via_points[3].reason
     # every input is logged, with its run time at or after the scripted time
     ev = summary.events
-    assert [e["action"] for e in ev] == ["via_point"] * 3 + ["refused"]
+    assert [e["action"] for e in ev] == ["via_point"] * 3 + ["refused", "hold", "resume"]
     assert all(e["at_s"] >= s.at_s - 1e-9 for e, s in zip(ev, events, strict=True))
+    # the hold: the phase stood still while the rate was 0, and so did the measured arm
+    held = summary.rate == 0.0
+    assert held.sum() > 100
+    assert np.ptp(summary.phase_s[held]) <= 1e-12
+    assert np.max(np.ptp(summary.q_measured_rad[np.flatnonzero(held)[5:]], axis=0)) < 1e-6
     # joint command continuous: the largest step of the commanded velocity <= 3x the normal one (the same
     # run's, outside the blend windows), and the measured joints follow the command
     dqd = np.max(np.abs(np.diff(summary.qd_rad_s, axis=0)), axis=1)
@@ -96,6 +103,7 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
     assert side["target"] == "fri" and side["execution_model"]["target"] == "fri"
     assert "joint impedance" in side["execution_model"]["description"]
     assert [v["accepted"] for v in side["shared_control"]["via_points"]] == accepted
+    assert [h["action"] for h in side["shared_control"]["holds"]] == ["hold", "resume"]
     assert side["shared_control"]["n_refused"] == 1
     df = pd.read_csv(path, sep="\t", comment="#")
     assert tuple(df.columns) == RUN_COLUMNS + SHARED_COLUMNS
