@@ -382,6 +382,8 @@ class SharedControl:
         self.via_points: list[ViaPointRecord] = []
         self.holds: list[dict[str, Any]] = []
         self.limit_events: list[str] = []
+        #: (run time, phase, length of phase) of every blend, as it started at a step
+        self.blend_windows: list[tuple[float, float, float]] = []
         self._events: list[dict[str, Any]] = []
         self._at_limit = np.zeros(7, dtype=bool)
         self._ramp: tuple[float, float, float] | None = None  # (t0, rate0, rate1)
@@ -432,6 +434,7 @@ class SharedControl:
             if change.blend_until_s is not None:
                 length = max(min(length, change.blend_until_s - self.phase_s), MIN_BLEND_S)
             self._blends.append(_Blend(change.spline, self.phase_s, length))
+            self.blend_windows.append((self.t_s, self.phase_s, length))
         self._pending.clear()
 
     def _rate_at(self, t: float) -> float:
@@ -508,8 +511,12 @@ class SharedControl:
         return out
 
     # --- operator inputs -------------------------------------------------------------------------
-    def _log(self, action: str, source: str, **payload: Any) -> dict[str, Any]:
-        entry = {"at_s": self.t_s, "action": action, "phase_s": self.phase_s, "source": source, **payload}
+    def _log(
+        self, action: str, source: str, *, at: tuple[float, float] | None = None, **payload: Any
+    ) -> dict[str, Any]:
+        """Append an event; ``at`` = (run time, phase) of the request (default: now)."""
+        at_s, phase_s = at if at is not None else (self.t_s, self.phase_s)
+        entry = {"at_s": at_s, "action": action, "phase_s": phase_s, "source": source, **payload}
         self._events.append(entry)
         return entry
 
@@ -593,7 +600,8 @@ class SharedControl:
                     self._stack.append(new)
                     self._pending.append(_Change(new, _Spline(self._t_grid, new), record.t_s))
                 payload = {k: v for k, v in record.to_json().items() if k != "source"}
-                self._log("via_point" if reason is None else "refused", source, **payload)
+                payload.pop("added_at_s")  # the event's at_s
+                self._log("via_point" if reason is None else "refused", source, at=(run_t, phase), **payload)
         if reason is None:
             log.info("via-point %d at phase %.3f s accepted", record.seq, record.t_s)
         else:

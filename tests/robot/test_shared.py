@@ -140,7 +140,7 @@ def test_three_adaptations_are_accepted_continuous_and_pass_their_via_points(ada
     # largest step-to-step change of the SAME run outside the blend windows (phase in [phi0, phi0 + blend_s])
     dqd = np.max(np.abs(np.diff(run.qd, axis=0)), axis=1)
     in_blend = np.zeros(len(dqd), dtype=bool)
-    for v in run.via_points:
+    for v in run.via_points:  # simulated: each change is picked up at the step of its request
         phi0 = np.interp(v.added_at_s, run.t_s, run.phase_s)
         in_blend |= (run.phase_s[:-1] >= phi0 - 1e-9) & (run.phase_s[:-1] <= phi0 + run.shared["blend_s"] + 1e-3)
     normal = dqd[~in_blend].max()

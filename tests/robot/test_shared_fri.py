@@ -84,8 +84,9 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
     # run's, outside the blend windows), and the measured joints follow the command
     dqd = np.max(np.abs(np.diff(summary.qd_rad_s, axis=0)), axis=1)
     in_blend = np.zeros(len(dqd), dtype=bool)
-    for e in ev[:3]:
-        in_blend |= (summary.phase_s[:-1] >= e["phase_s"] - 1e-9) & (summary.phase_s[:-1] <= e["phase_s"] + 0.301)
+    assert len(control.blend_windows) == 3
+    for _, phi0, length in control.blend_windows:
+        in_blend |= (summary.phase_s[:-1] >= phi0 - 1e-9) & (summary.phase_s[:-1] <= phi0 + length + 1e-3)
     assert dqd.max() <= 3.0 * dqd[~in_blend].max()
     # the measured joints are the previous cycle's command (a cycle the KRC had no fresh answer for, it
     # holds: then they lag by one cycle more, never by more than two cycles' motion)

@@ -187,8 +187,13 @@ class SharedFriSummary:
         period_s = float(np.median(np.diff(self.krc_time_s))) if len(self.krc_time_s) > 1 else 0.001
         model = ExecutionModel.over_fri(period_s, self.port, self.krc_address)
         out = model.to_json()
-        if self.control_mode == "joint_impedance":
-            out["description"] = out["description"].replace("joint position control", "joint impedance control")
+        mode = self.control_mode.replace("_", " ")
+        krc = f"the KRC at {self.krc_address}" if self.krc_address else "the first KRC that sent"
+        out["description"] = (
+            f"the robot over FRI in {mode} control: the shared-control follower's joint command, computed online "
+            f"once per {period_s * 1e3:g} ms cycle, sent to {krc} (this PC on UDP {self.port}); its servo, latency "
+            "and limits are the robot's own, not modelled (on the simulated rig, the virtual KRC's)"
+        )
         return {
             "target": "fri",
             "execution_model": out,
