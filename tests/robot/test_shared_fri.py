@@ -40,7 +40,13 @@ def _over_fri(setup, robot, proto, events=(), inputs=None, mode="joint_impedance
     port = free_udp_port()
     with KrcProcess(port, participant=False, lockstep=True, cycle_ms=1.0, max_seconds=60.0) as krc:
         summary = run_shared_over_fri(
-            control, port, events=events, inputs=inputs, control_mode=mode, max_rcm_error_mm=proto.rcm.max_error_mm
+            control,
+            port,
+            events=events,
+            inputs=inputs,
+            control_mode=mode,
+            max_rcm_error_mm=proto.rcm.max_error_mm,
+            connect_timeout_s=30.0,  # the KRC process may start slowly on a loaded machine
         )
         krc.wait(10.0)
     return control, summary
@@ -54,6 +60,8 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
         OperatorEvent(1.4, "via_point", t_s=2.4, point_mm=_offset(traj, 2.4, [-1.0, 1.5, 0.5]), sd_mm=0.3),
         OperatorEvent(2.2, "via_point", t_s=3.2, point_mm=_offset(traj, 3.2, [0.0, -1.5, -0.5]), sd_mm=1.0),
         OperatorEvent(2.4, "via_point", t_s=3.5, point_mm=_offset(traj, 3.5, [300.0, 0.0, 0.0])),
+        OperatorEvent(2.6, "hold"),
+        OperatorEvent(3.4, "resume"),
     ]
     control, summary = _over_fri(setup, robot, proto, events, inputs)
     assert summary.completed, summary.stop_reason
@@ -65,16 +73,26 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
     assert "reach" in control.via_points[3].reason or "velocity" in control.via_points[3].reason
     # every input is logged, with its run time at or after the scripted time
     ev = summary.events
-    assert [e["action"] for e in ev] == ["via_point"] * 3 + ["refused"]
+    assert [e["action"] for e in ev] == ["via_point"] * 3 + ["refused", "hold", "resume"]
     assert all(e["at_s"] >= s.at_s - 1e-9 for e, s in zip(ev, events, strict=True))
+    # the hold: the phase stood still while the rate was 0, and so did the measured arm
+    held = summary.rate == 0.0
+    assert held.sum() > 100
+    assert np.ptp(summary.phase_s[held]) <= 1e-12
+    assert np.max(np.ptp(summary.q_measured_rad[np.flatnonzero(held)[5:]], axis=0)) < 1e-6
     # joint command continuous: the largest step of the commanded velocity <= 3x the normal one (the same
     # run's, outside the blend windows), and the measured joints follow the command
     dqd = np.max(np.abs(np.diff(summary.qd_rad_s, axis=0)), axis=1)
     in_blend = np.zeros(len(dqd), dtype=bool)
-    for e in ev[:3]:
-        in_blend |= (summary.phase_s[:-1] >= e["phase_s"] - 1e-9) & (summary.phase_s[:-1] <= e["phase_s"] + 0.301)
+    assert len(control.blend_windows) == 3
+    for _, phi0, length in control.blend_windows:
+        in_blend |= (summary.phase_s[:-1] >= phi0 - 1e-9) & (summary.phase_s[:-1] <= phi0 + length + 1e-3)
     assert dqd.max() <= 3.0 * dqd[~in_blend].max()
-    np.testing.assert_allclose(summary.q_measured_rad[1:], summary.q_commanded_rad[:-1], atol=1e-9)
+    # the measured joints are the previous cycle's command (a cycle the KRC had no fresh answer for, it
+    # holds: then they lag by one cycle more, never by more than two cycles' motion)
+    lag = np.max(np.abs(summary.q_measured_rad[1:] - summary.q_commanded_rad[:-1]), axis=1)
+    assert np.mean(lag <= 1e-6) >= 0.99  # the wire carries float32 joints
+    assert lag.max() <= 2.0 * np.max(np.abs(summary.qd_rad_s)) * 0.001 + 1e-9
     # the executed desired passes within max(0.1 mm, sd) of each accepted via-point
     for v in control.via_points[:3]:
         at = [np.interp(v.t_s, summary.phase_s, summary.desired_mm[:, j]) for j in range(3)]
@@ -86,6 +104,7 @@ def test_three_adaptations_over_fri_in_joint_impedance(setup, robot, proto, tmp_
     assert side["target"] == "fri" and side["execution_model"]["target"] == "fri"
     assert "joint impedance" in side["execution_model"]["description"]
     assert [v["accepted"] for v in side["shared_control"]["via_points"]] == accepted
+    assert [h["action"] for h in side["shared_control"]["holds"]] == ["hold", "resume"]
     assert side["shared_control"]["n_refused"] == 1
     df = pd.read_csv(path, sep="\t", comment="#")
     assert tuple(df.columns) == RUN_COLUMNS + SHARED_COLUMNS
