@@ -60,6 +60,7 @@ __all__ = [
     "ViaPointRecord",
     "learned_mahalanobis",
     "reproduce_shared",
+    "shared_run_from_steps",
     "smoothstep5",
 ]
 
@@ -859,6 +860,30 @@ def reproduce_shared(
                 break
     if stopped:
         log.warning("shared reproduction stopped: %s", stopped)
+    return shared_run_from_steps(control, rows, stopped_reason=stopped, shared_meta=shared_meta)
+
+
+def shared_run_from_steps(
+    control: SharedControl,
+    steps: Sequence[SharedStep],
+    *,
+    stopped_reason: str | None = None,
+    shared_meta: dict[str, Any] | None = None,
+) -> SharedRun:
+    """The :class:`SharedRun` of ``control`` from the steps it made (:func:`reproduce_shared`, the console).
+
+    Parameters
+    ----------
+    control : SharedControl
+        After its last step (its via-points, holds and events are the run's).
+    steps : sequence of SharedStep
+        Every step, in order.
+    stopped_reason : str, optional
+        Why the run ended early (its last commanded velocity is then zero).
+    shared_meta : dict, optional
+        Keys of the ``shared_control`` object (``condition``, ``gmr``).
+    """
+    rows = list(steps)
     t = np.array([r.t_s for r in rows])
     Q = np.array([r.q for r in rows]).reshape(-1, 7)
     QD = np.array([r.qd for r in rows]).reshape(-1, 7)
@@ -867,10 +892,9 @@ def reproduce_shared(
     xd = np.array([r.desired_mm for r in rows]).reshape(-1, 3)
     phase = np.array([r.phase_s for r in rows])
     rate = np.array([r.rate for r in rows])
-    if stopped:
+    if stopped_reason and len(QD):
         QD[-1] = 0.0
-    learned, maha = learned_mahalanobis(trajectory, phase, tip)
-    shared = control.shared_json(**(shared_meta or {}))
+    learned, maha = learned_mahalanobis(control.trajectory, phase, tip)
     return SharedRun(
         t_s=t,
         q=Q,
@@ -884,8 +908,8 @@ def reproduce_shared(
         start=control.start,
         saturated=np.array([r.saturated for r in rows], dtype=bool),
         limit_events=list(control.limit_events),
-        stopped_reason=stopped,
-        settings=st,
+        stopped_reason=stopped_reason,
+        settings=control.settings,
         tool_length_m=control.robot.tool_length_m,
         q_cmd=Q.copy(),
         phase_s=phase,
@@ -894,6 +918,6 @@ def reproduce_shared(
         learned_mahalanobis=maha,
         via_points=list(control.via_points),
         holds=list(control.holds),
-        shared=shared,
+        shared=control.shared_json(**(shared_meta or {})),
         events=control.events(),
     )

@@ -36,7 +36,7 @@ from study.robot import LWR4, SharedControl, SharedRun, SharedStep, ViaPointReco
 from study.robot.errors import ReproductionError
 from study.robot.rcm import rcm_distance
 from study.robot.runfile import next_run_number, run_path, write_run
-from study.robot.shared import learned_mahalanobis
+from study.robot.shared import shared_run_from_steps
 from study.session.review import LearnedTrajectory, load_learned, tube_outline_xy
 
 __all__ = ["AdjustPanel", "AdjustRun", "AdjustSource", "DEFAULT_CONDITION", "DEFAULT_LEARNED_FROM"]
@@ -212,42 +212,11 @@ class AdjustRun:
     def shared_run(self, *, gmr: str | None = None) -> SharedRun:
         """The run so far as a :class:`study.robot.SharedRun` (what :func:`study.robot.reproduce_shared`
         returns for a scripted run), for :func:`study.robot.runfile.write_run`."""
-        c, rows = self.control, self.steps
-        t = np.array([r.t_s for r in rows])
-        q = np.array([r.q for r in rows]).reshape(-1, 7)
-        qd = np.array([r.qd for r in rows]).reshape(-1, 7)
-        tip = np.array([r.tip_mm for r in rows]).reshape(-1, 3)
-        axis = np.array([r.axis for r in rows]).reshape(-1, 3)
-        xd = np.array([r.desired_mm for r in rows]).reshape(-1, 3)
-        phase = np.array([r.phase_s for r in rows])
-        if self.stopped_reason is not None and len(qd):
-            qd[-1] = 0.0
-        learned, maha = learned_mahalanobis(c.trajectory, phase, tip)
-        return SharedRun(
-            t_s=t,
-            q=q,
-            qd=qd,
-            tip_mm=tip,
-            axis=axis,
-            desired_mm=xd,
-            e_tra_mm=np.linalg.norm(tip - xd, axis=1),
-            e_rcm_mm=np.asarray(rcm_distance(c.rcm_mm / 1000.0, tip / 1000.0, axis)) * 1000.0,
-            rcm_mm=c.rcm_mm,
-            start=c.start,
-            saturated=np.array([r.saturated for r in rows], dtype=bool),
-            limit_events=list(c.limit_events),
+        return shared_run_from_steps(
+            self.control,
+            self.steps,
             stopped_reason=self.stopped_reason,
-            settings=c.settings,
-            tool_length_m=c.robot.tool_length_m,
-            q_cmd=q.copy(),
-            phase_s=phase,
-            rate=np.array([r.rate for r in rows]),
-            learned_mm=learned,
-            learned_mahalanobis=maha,
-            via_points=list(c.via_points),
-            holds=list(c.holds),
-            shared=c.shared_json(condition=self.source.condition, gmr=gmr),
-            events=c.events(),
+            shared_meta={"condition": self.source.condition, "gmr": gmr},
         )
 
     def save(self) -> Path:
