@@ -94,7 +94,7 @@ class SharedControlCondition:
     repetitions: int = 3
     via_point_sd_mm: float = 1.0
     tlx: bool = True
-    correction_threshold_mm: float = 2.0
+    correction_threshold_mm: float = 1.5
 
     def as_modality(self) -> Modality:
         """The condition as a :class:`Modality` record, for what treats it like one (its NASA-TLX)."""

@@ -187,7 +187,7 @@ def test_enabled_condition_is_parsed(tmp_path):
         repetitions=2,
         via_point_sd_mm=1.0,
         tlx=True,
-        correction_threshold_mm=2.0,
+        correction_threshold_mm=1.5,
     )
     assert cond.as_modality().id == "M3" and cond.as_modality().repetitions == 2
 
@@ -202,7 +202,7 @@ def test_condition_absent_is_none_and_can_be_enabled(tmp_path):
     assert p.shared_control is None  # a copy: the original is unchanged
     # from the shipped file: its (disabled) table's settings
     shipped = with_shared_control(load_protocol())
-    assert shipped.shared_control is not None and shipped.shared_control.correction_threshold_mm == 2.0
+    assert shipped.shared_control is not None and shipped.shared_control.correction_threshold_mm == 1.5
     with pytest.raises(ProtocolError, match="no setting 'speed'"):
         with_shared_control(p, speed=2)
     with pytest.raises(ProtocolError, match="must differ from the modality ids"):
@@ -216,7 +216,7 @@ def test_condition_absent_is_none_and_can_be_enabled(tmp_path):
         ('id = "M3"', 'id = "M1"', r"key 'shared_control.id': expected a condition id distinct from the modality"),
         ("repetitions = 3 ", "repetitions = 0 ", r"key 'shared_control.repetitions': expected an integer >= 1"),
         ("via_point_sd_mm = 1.0", "via_point_sd_mm = 0.0", r"key 'shared_control.via_point_sd_mm': expected a posi"),
-        ("correction_threshold_mm = 2.0", "correction_threshold_mm = -1", "shared_control.correction_threshold_mm"),
+        ("correction_threshold_mm = 1.5", "correction_threshold_mm = -1", "shared_control.correction_threshold_mm"),
         ("\nenabled = false\n", '\nenabled = "no"\n', r"key 'shared_control.enabled': expected true or false"),
         ("tlx = true", "tlx = 1", r"key 'shared_control.tlx': expected true or false"),
         (

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from study.learning import correlation_time_s
-from study.protocol import Protocol
+from study.protocol import Protocol, SharedControlCondition
 from study.robot.shared import SharedControl
 
 __all__ = ["OPERATOR_SOURCE", "SimulatedOperator", "nearest_on_polyline", "simulated_operator"]
@@ -203,13 +203,13 @@ def simulated_operator(
     hold_repetition : int, optional
         The repetition in which the operator holds once for about 1 s (none if None).
     """
-    cond = protocol.shared_control
+    settings = protocol.shared_control or SharedControlCondition()
     t = np.asarray(trajectory.t_s, dtype=float)
     hold_at = float(rng.uniform(t[0] + 0.25 * (t[-1] - t[0]), t[0] + 0.75 * (t[-1] - t[0])))
     return SimulatedOperator(
         contour_mm=protocol.contour.sample(CONTOUR_SAMPLES),
-        threshold_mm=threshold_mm if threshold_mm is not None else (cond.correction_threshold_mm if cond else 2.0),
-        sd_mm=sd_mm if sd_mm is not None else (cond.via_point_sd_mm if cond else 1.0),
+        threshold_mm=threshold_mm if threshold_mm is not None else settings.correction_threshold_mm,
+        sd_mm=sd_mm if sd_mm is not None else settings.via_point_sd_mm,
         max_per_run=max_per_run,
         hold_at_phase_s=hold_at if repetition == hold_repetition else None,
         hold_s=float(rng.uniform(0.9, 1.1)),

@@ -254,7 +254,7 @@ def test_kill_mid_condition_then_resume(m3_protocol, root, after_sidecar):
 # ---------------------------------------------------------------------------------- the simulated study
 @pytest.mark.timeout(300)
 def test_simulated_session_with_the_condition_end_to_end(tmp_path, make_protocol):
-    # a lower correction threshold than the protocol's 2 mm, so that the operator surely corrects
+    # a lower correction threshold than the protocol's 1.5 mm, so that the operator surely corrects
     proto = with_shared_control(make_protocol(tmp_path, repetitions=2), correction_threshold_mm=0.5)
     root = run_demo(
         tmp_path / "out", 1, 3, proto, demo_source="model", providers=lambda s: s.providers(reproduce=False)
