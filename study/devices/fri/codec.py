@@ -3,20 +3,29 @@
 The layouts are those of KUKA/DLR ``friComm.h`` (FRI_MAJOR_VERSION 1, rev 1.17): little-endian,
 4-byte aligned, ``float32`` values, ``uint16`` sequence counters that wrap at 65535.  No Python
 library speaks FRI 1.x (pyFRI and the ROS 2 stacks speak the iiwa's Sunrise FRI, another protocol),
-so the structs are packed here with :mod:`struct` from the formats of ``docs/fri.md``:
+so the structs are laid out here as numpy structured dtypes, :data:`MSR_DTYPE` and :data:`CMD_DTYPE`,
+one field per ``friComm.h`` member at its byte offset (the table of ``docs/fri.md``).  As
+:mod:`struct` formats the same layouts are:
 
 * measurement: ``<4H16f16i2Hf2H3f4fI4H7f175f``, 916 bytes, datagram id ``0x2006``;
 * command: ``<4H16f16i2HI58f``, 376 bytes, datagram id ``0x1005``.
 
+Decoding is a :func:`numpy.frombuffer` view of the datagram and field access: the scalars come out
+as Python numbers in one call, the ``float32`` arrays as one ``float64`` copy each region (so a
+decoded packet never aliases the receive buffer).  Encoding fills a buffer through the same views;
+:func:`pack_cmd_into` writes into a caller's preallocated buffer (the remote's answer path).
+The bytes are those of the ``struct`` formats above (the tests check it against a ``struct`` codec).
+
 Decoding rejects a datagram of the wrong size, with the wrong datagram id or with a ``packetSize``
 field that disagrees, with :class:`~study.devices.fri.errors.FriPacketError`.  ``intf.state`` and
 ``intf.quality`` travel as ``uint16``; their ``INVALID`` value (-1) is ``0xFFFF`` on the wire.
+Encoding rejects a field of the wrong shape or an integer out of range for its wire type with
+``ValueError``, and a finite value too large for ``float32`` with ``OverflowError``.
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 
@@ -26,10 +35,12 @@ from study.devices.fri.errors import FriPacketError
 
 __all__ = [
     "CMD_DATAGRAM_ID",
+    "CMD_DTYPE",
     "CMD_FORMAT",
     "CMD_SIZE",
     "DEFAULT_REMOTE_PORT",
     "MSR_DATAGRAM_ID",
+    "MSR_DTYPE",
     "MSR_FORMAT",
     "MSR_SIZE",
     "CmdData",
@@ -40,6 +51,7 @@ __all__ = [
     "MsrData",
     "measurement_problem",
     "pack_cmd",
+    "pack_cmd_into",
     "pack_msr",
     "seq_newer",
     "unpack_cmd",
@@ -54,9 +66,98 @@ CMD_SIZE = 376
 MSR_DATAGRAM_ID = 0x2006
 CMD_DATAGRAM_ID = 0x1005
 N_JOINTS = 7
-_MSR = struct.Struct(MSR_FORMAT)
-_CMD = struct.Struct(CMD_FORMAT)
-assert _MSR.size == MSR_SIZE and _CMD.size == CMD_SIZE
+
+
+def _layout(fields: list[tuple[str, str, int, int]], itemsize: int) -> np.dtype:
+    """A structured dtype from (name, wire type, count, byte offset) rows; count 1 is a scalar."""
+    return np.dtype(
+        {
+            "names": [f[0] for f in fields],
+            "formats": [f[1] if f[2] == 1 else (f[1], f[2]) for f in fields],
+            "offsets": [f[3] for f in fields],
+            "itemsize": itemsize,
+        }
+    )
+
+
+# tFriMsrData, friComm.h member by member (name as in MsrData where there is one)
+_MSR_FIELDS = [
+    ("send_seq", "<u2", 1, 0),  # head.sendSeqCount
+    ("refl_seq", "<u2", 1, 2),  # head.reflSeqCount
+    ("packet_size", "<u2", 1, 4),  # head.packetSize
+    ("datagram_id", "<u2", 1, 6),  # head.datagramId
+    ("krl_real", "<f4", 16, 8),  # krl.realData
+    ("krl_int", "<i4", 16, 72),  # krl.intData
+    ("krl_bool", "<u2", 1, 136),  # krl.boolData
+    ("krl_fill", "<u2", 1, 138),  # krl.fill
+    ("timestamp_s", "<f4", 1, 140),  # intf.timestamp
+    ("state", "<u2", 1, 144),  # intf.state
+    ("quality", "<u2", 1, 146),  # intf.quality
+    ("desired_msr_sample_time_s", "<f4", 1, 148),
+    ("desired_cmd_sample_time_s", "<f4", 1, 152),
+    ("safety_limits", "<f4", 1, 156),
+    ("answer_rate", "<f4", 1, 160),  # intf.stat
+    ("latency_s", "<f4", 1, 164),
+    ("jitter_s", "<f4", 1, 168),
+    ("miss_rate", "<f4", 1, 172),
+    ("miss_counter", "<u4", 1, 176),
+    ("power", "<u2", 1, 180),  # robot.*
+    ("control", "<u2", 1, 182),
+    ("error", "<u2", 1, 184),
+    ("warning", "<u2", 1, 186),
+    ("temperature", "<f4", 7, 188),
+    ("msr_jnt_pos", "<f4", 7, 216),  # data.*
+    ("msr_cart_pos", "<f4", 12, 244),
+    ("cmd_jnt_pos", "<f4", 7, 292),
+    ("cmd_jnt_pos_fri_offset", "<f4", 7, 320),
+    ("cmd_cart_pos", "<f4", 12, 348),
+    ("cmd_cart_pos_fri_offset", "<f4", 12, 396),
+    ("msr_jnt_trq", "<f4", 7, 444),
+    ("est_ext_jnt_trq", "<f4", 7, 472),
+    ("est_ext_tcp_ft", "<f4", 6, 500),
+    ("jacobian", "<f4", 42, 524),
+    ("mass_matrix", "<f4", 49, 692),
+    ("gravity", "<f4", 7, 888),
+]
+# tFriCmdData
+_CMD_FIELDS = [
+    ("send_seq", "<u2", 1, 0),
+    ("refl_seq", "<u2", 1, 2),
+    ("packet_size", "<u2", 1, 4),
+    ("datagram_id", "<u2", 1, 6),
+    ("krl_real", "<f4", 16, 8),
+    ("krl_int", "<i4", 16, 72),
+    ("krl_bool", "<u2", 1, 136),
+    ("krl_fill", "<u2", 1, 138),
+    ("cmd_flags", "<u4", 1, 140),
+    ("jnt_pos", "<f4", 7, 144),
+    ("cart_pos", "<f4", 12, 172),
+    ("add_jnt_trq", "<f4", 7, 220),
+    ("add_tcp_ft", "<f4", 6, 248),
+    ("jnt_stiffness", "<f4", 7, 272),
+    ("jnt_damping", "<f4", 7, 300),
+    ("cart_stiffness", "<f4", 6, 328),
+    ("cart_damping", "<f4", 6, 352),
+]
+#: the wire layout of ``tFriMsrData`` (916 bytes), one field per friComm.h member
+MSR_DTYPE = _layout(_MSR_FIELDS, MSR_SIZE)
+#: the wire layout of ``tFriCmdData`` (376 bytes)
+CMD_DTYPE = _layout(_CMD_FIELDS, CMD_SIZE)
+# the scalars alone (one ``tolist`` gives them all as Python numbers, in this order)
+_MSR_SCALARS = _layout([f for f in _MSR_FIELDS if f[2] == 1], MSR_SIZE)
+_CMD_SCALARS = _layout([f for f in _CMD_FIELDS if f[2] == 1], CMD_SIZE)
+# the float32 arrays after the scalars are contiguous: robot.temperature .. data.gravity, cmd.jntPos .. cartDamping
+_MSR_BLOCK = (188, 182)  # (byte offset, number of float32)
+_CMD_BLOCK = (144, 58)
+_KRL_REAL = (8, 16)
+_KRL_INT = (72, 16)
+assert MSR_DTYPE.itemsize == MSR_SIZE and CMD_DTYPE.itemsize == CMD_SIZE
+assert sum(f[2] for f in _MSR_FIELDS if f[3] >= _MSR_BLOCK[0]) == _MSR_BLOCK[1]
+assert sum(f[2] for f in _CMD_FIELDS if f[3] >= _CMD_BLOCK[0]) == _CMD_BLOCK[1]
+_I32 = (-(2**31), 2**31 - 1)
+_U32 = (0, 2**32 - 1)
+#: finite values at or beyond this round to inf as float32 (FLT_MAX plus half an ulp, ties to even)
+_F32_OVERFLOW = 3.4028235677973366e38
 
 
 class FriState(IntEnum):
@@ -107,10 +208,6 @@ def _enum_to_wire(value: int) -> int:
     return int(value) & 0xFFFF  # -1 (INVALID) -> 0xFFFF
 
 
-def _enum_from_wire(value: int) -> int:
-    return -1 if value == 0xFFFF else int(value)
-
-
 def seq_newer(a: int, b: int) -> bool:
     """True if u16 sequence counter ``a`` is newer than ``b`` (serial-number arithmetic, wraps at 65535)."""
     d = (int(a) - int(b)) & 0xFFFF
@@ -121,10 +218,6 @@ def _zeros(n: int) -> np.ndarray:
     return np.zeros(n)
 
 
-def _vec(name: str, value: np.ndarray, shape: tuple[int, ...]) -> list[float]:
-    return _array(name, value, shape).ravel().tolist()
-
-
 def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != shape:
@@ -132,10 +225,57 @@ def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-def _floats(obj: object, fields: tuple[tuple[str, tuple[int, ...]], ...]) -> list[float]:
-    """The named array fields of ``obj``, each checked for its shape, as one flat list (one
-    concatenation and one conversion instead of one per field: this runs every FRI cycle)."""
-    return np.concatenate([_array(name, getattr(obj, name), shape).ravel() for name, shape in fields]).tolist()
+def _floats(obj: object, fields: tuple[tuple[str, tuple[int, ...]], ...]) -> np.ndarray:
+    """The named array fields of ``obj``, each checked for its shape, as one flat float64 array (one
+    concatenation instead of one conversion per field: the virtual KRC packs every cycle)."""
+    parts = []
+    for name, shape in fields:
+        arr = np.asarray(getattr(obj, name), dtype=float)
+        if arr.shape != shape:
+            raise ValueError(f"{name}: expected shape {shape}, got shape {arr.shape}")
+        parts.append(arr if arr.ndim == 1 else arr.ravel())
+    return np.concatenate(parts)
+
+
+_F32_OVERFLOW_SQ = _F32_OVERFLOW * _F32_OVERFLOW
+
+
+def _check_f32(what: str, values: np.ndarray) -> None:
+    """OverflowError if a finite value would become inf as float32 (what ``struct``'s ``f`` refused)."""
+    if float(values @ values) < _F32_OVERFLOW_SQ:  # one reduction: every |x| is below the limit (False for NaN)
+        return
+    big = np.abs(values) >= _F32_OVERFLOW
+    if big.any() and np.isfinite(values[big]).any():
+        raise OverflowError(f"{what}: a value is too large for float32 (|x| > 3.4e38); send a finite value in range")
+
+
+def _check_f32_scalar(what: str, name: str, value: float) -> float:
+    if abs(value) >= _F32_OVERFLOW and math.isfinite(value):
+        raise OverflowError(f"{what}: {name} = {value} is too large for float32; send a finite value in range")
+    return value
+
+
+def _ints16(what: str, value: object) -> list[int]:
+    """``krl_int`` as 16 Python ints: ValueError for another count or a value out of int32's range."""
+    raw = np.asarray(value)
+    if raw.dtype.kind in "iub":
+        ints = raw.ravel().tolist()
+    else:  # floats, objects: truncated one by one as int() does
+        ints = [int(x) for x in raw.ravel().tolist()]
+    if len(ints) != 16:
+        raise ValueError(f"krl_int: expected 16 integers, got {len(ints)}")
+    if min(ints) < _I32[0] or max(ints) > _I32[1]:
+        raise ValueError(
+            f"{what}: a field is out of range for its wire type (krl_int must lie in {_I32[0]}..{_I32[1]})"
+        )
+    return ints
+
+
+def _u32(what: str, name: str, value: object) -> int:
+    v = int(value)
+    if not _U32[0] <= v <= _U32[1]:
+        raise ValueError(f"{what}: a field is out of range for its wire type ({name} = {v}, expected 0..{_U32[1]})")
+    return v
 
 
 _MSR_FLOAT_FIELDS = (
@@ -170,7 +310,9 @@ class MsrData:
     """One measurement packet ``tFriMsrData`` (KRC -> remote PC).
 
     Joint values are radians (positions), N m (torques); Cartesian frames are 3x4 row-major in metres,
-    the KRC's base frame; times are seconds.  Field names follow ``friComm.h`` in snake case.
+    the KRC's base frame; times are seconds.  Field names follow ``friComm.h`` in snake case.  A packet
+    from :func:`unpack_msr` holds a copy of its datagram and decodes each array field when it is first
+    read (then keeps it): the values are the same, the remote only pays for the fields it uses.
 
     Attributes
     ----------
@@ -242,6 +384,18 @@ class MsrData:
     mass_matrix: np.ndarray = field(default_factory=lambda: np.zeros((7, 7)))
     gravity: np.ndarray = field(default_factory=lambda: _zeros(7))
 
+    def __getattr__(self, name: str) -> np.ndarray:
+        # only for a decoded packet's array fields not read yet (unpack_msr leaves them in "_wire")
+        where = _MSR_ARRAYS.get(name)
+        wire = self.__dict__.get("_wire")
+        if where is None or wire is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        offset, count, shape = where
+        mv = memoryview(wire)
+        value = _i64(mv, offset, count) if name == "krl_int" else _f64(mv, offset, count).reshape(shape)
+        self.__dict__[name] = value
+        return value
+
     @property
     def handshake(self) -> int:
         """``$FRI_TO_INT[16]``: 10 monitor, 20 command, 30 closing (Stanford FRILibrary convention)."""
@@ -264,7 +418,8 @@ class MsrData:
 
 @dataclass(eq=False)
 class CmdData:
-    """One command packet ``tFriCmdData`` (remote PC -> KRC).
+    """One command packet ``tFriCmdData`` (remote PC -> KRC); from :func:`unpack_cmd`, its arrays are
+    decoded when first read, like :class:`MsrData`'s.
 
     Attributes
     ----------
@@ -305,6 +460,18 @@ class CmdData:
     cart_stiffness: np.ndarray = field(default_factory=lambda: _zeros(6))
     cart_damping: np.ndarray = field(default_factory=lambda: _zeros(6))
 
+    def __getattr__(self, name: str) -> np.ndarray:
+        # only for a decoded packet's array fields not read yet (unpack_cmd leaves them in "_wire")
+        where = _CMD_ARRAYS.get(name)
+        wire = self.__dict__.get("_wire")
+        if where is None or wire is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        offset, count, shape = where
+        mv = memoryview(wire)
+        value = _i64(mv, offset, count) if name == "krl_int" else _f64(mv, offset, count).reshape(shape)
+        self.__dict__[name] = value
+        return value
+
     @property
     def handshake(self) -> int:
         """``$FRI_FRM_INT[16]``: the remote's request (10 command, 20 stop, 30/40 close)."""
@@ -316,7 +483,7 @@ class CmdData:
         return int(self.krl_int[14])
 
 
-def _check_header(data: bytes, size: int, datagram_id: int, what: str) -> tuple[int, int]:
+def _check_size(data: object, size: int, what: str) -> None:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise FriPacketError(f"{what}: expected bytes, got {type(data).__name__}")
     n = len(data)
@@ -325,60 +492,91 @@ def _check_header(data: bytes, size: int, datagram_id: int, what: str) -> tuple[
             f"{what}: datagram of {n} bytes, expected {size}; the peer does not speak FRI 1.x "
             "(check that the KRC runs FRI 1.x and that nothing else sends to this port)"
         )
-    packet_size, dgram = struct.unpack_from("<2H", data, 4)
+
+
+def _check_ids(packet_size: int, dgram: int, size: int, datagram_id: int, what: str) -> None:
     if dgram != datagram_id:
         raise FriPacketError(f"{what}: datagram id 0x{dgram:04x}, expected 0x{datagram_id:04x}")
     if packet_size != size:
         raise FriPacketError(f"{what}: header packetSize {packet_size}, expected {size}")
-    return packet_size, dgram
 
 
-def unpack_msr(data: bytes) -> MsrData:
-    """Decode a 916-byte ``tFriMsrData`` datagram.
+_new = object.__new__
+
+
+def _f64(mv: memoryview, offset: int, count: int) -> np.ndarray:
+    """``count`` float32 at ``offset`` as a new float64 array.  Through Python floats (C's float -> double, as
+    ``struct`` did): numpy's own cast would warn on a signalling NaN, which noise may hold and a KRC never."""
+    return np.array(mv[offset : offset + 4 * count].cast("f").tolist(), dtype=np.float64)
+
+
+def _i64(mv: memoryview, offset: int, count: int) -> np.ndarray:
+    return np.array(mv[offset : offset + 4 * count].cast("i").tolist(), dtype=np.int64)
+
+
+# the array fields of a decoded measurement, decoded from its datagram when first read: name -> (offset, count, shape)
+_CMD_ARRAYS = {f[0]: (f[3], f[2], (f[2],)) for f in _CMD_FIELDS if f[2] > 1}
+_MSR_ARRAYS = {
+    f[0]: (f[3], f[2], (6, 7) if f[2] == 42 else (7, 7) if f[2] == 49 else (f[2],)) for f in _MSR_FIELDS if f[2] > 1
+}
+
+
+def unpack_msr(data: bytes | bytearray | memoryview) -> MsrData:
+    """Decode a 916-byte ``tFriMsrData`` datagram (the result owns its arrays: the buffer may be reused).
 
     Raises
     ------
     FriPacketError
         On a wrong size, datagram id or ``packetSize`` field.
     """
-    _check_header(data, MSR_SIZE, MSR_DATAGRAM_ID, "FRI measurement packet")
-    v = _MSR.unpack(data)
-    f = np.array(v[60:235], dtype=float)  # the 175-float data block after robot.temperature
-    return MsrData(
-        send_seq=v[0],
-        refl_seq=v[1],
-        krl_real=np.array(v[4:20], dtype=float),
-        krl_int=np.array(v[20:36], dtype=np.int64),
-        krl_bool=v[36],
-        timestamp_s=v[38],
-        state=_enum_from_wire(v[39]),
-        quality=_enum_from_wire(v[40]),
-        desired_msr_sample_time_s=v[41],
-        desired_cmd_sample_time_s=v[42],
-        safety_limits=v[43],
-        answer_rate=v[44],
-        latency_s=v[45],
-        jitter_s=v[46],
-        miss_rate=v[47],
-        miss_counter=v[48],
-        power=v[49],
-        control=v[50],
-        error=v[51],
-        warning=v[52],
-        temperature=np.array(v[53:60], dtype=float),
-        msr_jnt_pos=f[0:7],
-        msr_cart_pos=f[7:19],
-        cmd_jnt_pos=f[19:26],
-        cmd_jnt_pos_fri_offset=f[26:33],
-        cmd_cart_pos=f[33:45],
-        cmd_cart_pos_fri_offset=f[45:57],
-        msr_jnt_trq=f[57:64],
-        est_ext_jnt_trq=f[64:71],
-        est_ext_tcp_ft=f[71:77],
-        jacobian=f[77:119].reshape(6, 7),
-        mass_matrix=f[119:168].reshape(7, 7),
-        gravity=f[168:175],
-    )
+    _check_size(data, MSR_SIZE, "FRI measurement packet")
+    (
+        send_seq,
+        refl_seq,
+        packet_size,
+        datagram_id,
+        krl_bool,
+        _,
+        timestamp_s,
+        state,
+        quality,
+        msr_time,
+        cmd_time,
+        safety,
+        answer_rate,
+        latency,
+        jitter,
+        miss_rate,
+        miss_counter,
+        power,
+        control,
+        error,
+        warning,
+    ) = np.frombuffer(data, _MSR_SCALARS, 1).tolist()[0]
+    _check_ids(packet_size, datagram_id, MSR_SIZE, MSR_DATAGRAM_ID, "FRI measurement packet")
+    m = _new(MsrData)
+    m.__dict__ = {
+        "_wire": bytes(data),  # the arrays are decoded from it when first read (MsrData.__getattr__)
+        "send_seq": send_seq,
+        "refl_seq": refl_seq,
+        "krl_bool": krl_bool,
+        "timestamp_s": timestamp_s,
+        "state": -1 if state == 0xFFFF else state,
+        "quality": -1 if quality == 0xFFFF else quality,
+        "desired_msr_sample_time_s": msr_time,
+        "desired_cmd_sample_time_s": cmd_time,
+        "safety_limits": safety,
+        "answer_rate": answer_rate,
+        "latency_s": latency,
+        "jitter_s": jitter,
+        "miss_rate": miss_rate,
+        "miss_counter": miss_counter,
+        "power": power,
+        "control": control,
+        "error": error,
+        "warning": warning,
+    }
+    return m
 
 
 _STATES = frozenset(int(v) for v in FriState)
@@ -408,68 +606,108 @@ def measurement_problem(m: MsrData) -> str | None:
     return None
 
 
+_MSR_BLOCK_FIELDS = _MSR_FLOAT_FIELDS  # robot.temperature .. data.gravity, in wire order
+
+
 def pack_msr(m: MsrData) -> bytes:
-    """Encode a :class:`MsrData` as the 916-byte datagram (``packetSize`` and id are filled in)."""
-    try:
-        values = (
-            [m.send_seq & 0xFFFF, m.refl_seq & 0xFFFF, MSR_SIZE, MSR_DATAGRAM_ID]
-            + _vec("krl_real", m.krl_real, (16,))
-            + [int(x) for x in np.asarray(m.krl_int).ravel()]
-            + [int(m.krl_bool) & 0xFFFF, 0, float(m.timestamp_s), _enum_to_wire(m.state), _enum_to_wire(m.quality)]
-            + [float(m.desired_msr_sample_time_s), float(m.desired_cmd_sample_time_s), float(m.safety_limits)]
-            + [float(m.answer_rate), float(m.latency_s), float(m.jitter_s), float(m.miss_rate), int(m.miss_counter)]
-            + [int(m.power) & 0xFFFF, int(m.control) & 0xFFFF, int(m.error) & 0xFFFF, int(m.warning) & 0xFFFF]
-            + _floats(m, _MSR_FLOAT_FIELDS)
-        )
-        if len(np.asarray(m.krl_int).ravel()) != 16:
-            raise ValueError(f"krl_int: expected 16 integers, got {len(np.asarray(m.krl_int).ravel())}")
-        return _MSR.pack(*values)
-    except struct.error as exc:
-        raise ValueError(f"FRI measurement packet: a field is out of range for its wire type ({exc})") from None
+    """Encode a :class:`MsrData` as the 916-byte datagram (``packetSize`` and id are filled in).
+
+    Raises ValueError for a field of the wrong shape or an integer out of its wire range, OverflowError
+    for a finite value too large for float32.
+    """
+    what = "FRI measurement packet"
+    krl_real = _array("krl_real", m.krl_real, (16,))
+    krl_int = _ints16(what, m.krl_int)
+    scalars = (
+        m.send_seq & 0xFFFF,
+        m.refl_seq & 0xFFFF,
+        MSR_SIZE,
+        MSR_DATAGRAM_ID,
+        int(m.krl_bool) & 0xFFFF,
+        0,
+        _check_f32_scalar(what, "timestamp_s", float(m.timestamp_s)),
+        _enum_to_wire(m.state),
+        _enum_to_wire(m.quality),
+        _check_f32_scalar(what, "desired_msr_sample_time_s", float(m.desired_msr_sample_time_s)),
+        _check_f32_scalar(what, "desired_cmd_sample_time_s", float(m.desired_cmd_sample_time_s)),
+        _check_f32_scalar(what, "safety_limits", float(m.safety_limits)),
+        _check_f32_scalar(what, "answer_rate", float(m.answer_rate)),
+        _check_f32_scalar(what, "latency_s", float(m.latency_s)),
+        _check_f32_scalar(what, "jitter_s", float(m.jitter_s)),
+        _check_f32_scalar(what, "miss_rate", float(m.miss_rate)),
+        _u32(what, "miss_counter", m.miss_counter),
+        int(m.power) & 0xFFFF,
+        int(m.control) & 0xFFFF,
+        int(m.error) & 0xFFFF,
+        int(m.warning) & 0xFFFF,
+    )
+    block = _floats(m, _MSR_BLOCK_FIELDS)
+    _check_f32(what, krl_real)
+    _check_f32(what, block)
+    out = bytearray(MSR_SIZE)
+    np.frombuffer(out, _MSR_SCALARS, 1)[0] = scalars
+    np.frombuffer(out, "<f4", _KRL_REAL[1], _KRL_REAL[0])[:] = krl_real
+    np.frombuffer(out, "<i4", _KRL_INT[1], _KRL_INT[0])[:] = krl_int
+    np.frombuffer(out, "<f4", _MSR_BLOCK[1], _MSR_BLOCK[0])[:] = block
+    return bytes(out)
 
 
-def unpack_cmd(data: bytes) -> CmdData:
-    """Decode a 376-byte ``tFriCmdData`` datagram.
+def unpack_cmd(data: bytes | bytearray | memoryview) -> CmdData:
+    """Decode a 376-byte ``tFriCmdData`` datagram (the result owns its arrays).
 
     Raises
     ------
     FriPacketError
         On a wrong size, datagram id or ``packetSize`` field.
     """
-    _check_header(data, CMD_SIZE, CMD_DATAGRAM_ID, "FRI command packet")
-    v = _CMD.unpack(data)
-    f = np.array(v[39:97], dtype=float)
-    return CmdData(
-        send_seq=v[0],
-        refl_seq=v[1],
-        krl_real=np.array(v[4:20], dtype=float),
-        krl_int=np.array(v[20:36], dtype=np.int64),
-        krl_bool=v[36],
-        cmd_flags=v[38],
-        jnt_pos=f[0:7],
-        cart_pos=f[7:19],
-        add_jnt_trq=f[19:26],
-        add_tcp_ft=f[26:32],
-        jnt_stiffness=f[32:39],
-        jnt_damping=f[39:46],
-        cart_stiffness=f[46:52],
-        cart_damping=f[52:58],
+    _check_size(data, CMD_SIZE, "FRI command packet")
+    send_seq, refl_seq, packet_size, datagram_id, krl_bool, _, cmd_flags = np.frombuffer(
+        data, _CMD_SCALARS, 1
+    ).tolist()[0]
+    _check_ids(packet_size, datagram_id, CMD_SIZE, CMD_DATAGRAM_ID, "FRI command packet")
+    c = _new(CmdData)
+    c.__dict__ = {
+        "_wire": bytes(data),  # the arrays are decoded from it when first read (CmdData.__getattr__)
+        "send_seq": send_seq,
+        "refl_seq": refl_seq,
+        "krl_bool": krl_bool,
+        "cmd_flags": cmd_flags,
+    }
+    return c
+
+
+def pack_cmd_into(c: CmdData, out: bytearray | memoryview | np.ndarray) -> None:
+    """Encode a :class:`CmdData` into ``out``, a writable buffer of exactly 376 bytes (no allocation of
+    the datagram; ``pack_cmd`` is this into a fresh buffer).  Errors as :func:`pack_cmd`."""
+    what = "FRI command packet"
+    krl_int = _ints16(what, c.krl_int)
+    krl_real = _array("krl_real", c.krl_real, (16,))
+    scalars = (
+        c.send_seq & 0xFFFF,
+        c.refl_seq & 0xFFFF,
+        CMD_SIZE,
+        CMD_DATAGRAM_ID,
+        int(c.krl_bool) & 0xFFFF,
+        0,
+        _u32(what, "cmd_flags", c.cmd_flags),
     )
+    block = _floats(c, _CMD_FLOAT_FIELDS)
+    _check_f32(what, krl_real)
+    _check_f32(what, block)
+    if memoryview(out).nbytes != CMD_SIZE:
+        raise ValueError(f"{what}: the output buffer has {memoryview(out).nbytes} bytes, expected {CMD_SIZE}")
+    np.frombuffer(out, _CMD_SCALARS, 1)[0] = scalars
+    np.frombuffer(out, "<f4", _KRL_REAL[1], _KRL_REAL[0])[:] = krl_real
+    np.frombuffer(out, "<i4", _KRL_INT[1], _KRL_INT[0])[:] = krl_int
+    np.frombuffer(out, "<f4", _CMD_BLOCK[1], _CMD_BLOCK[0])[:] = block
 
 
 def pack_cmd(c: CmdData) -> bytes:
-    """Encode a :class:`CmdData` as the 376-byte datagram (``packetSize`` and id are filled in)."""
-    krl_int = [int(x) for x in np.asarray(c.krl_int).ravel()]
-    if len(krl_int) != 16:
-        raise ValueError(f"krl_int: expected 16 integers, got {len(krl_int)}")
-    try:
-        values = (
-            [c.send_seq & 0xFFFF, c.refl_seq & 0xFFFF, CMD_SIZE, CMD_DATAGRAM_ID]
-            + _vec("krl_real", c.krl_real, (16,))
-            + krl_int
-            + [int(c.krl_bool) & 0xFFFF, 0, int(c.cmd_flags)]
-            + _floats(c, _CMD_FLOAT_FIELDS)
-        )
-        return _CMD.pack(*values)
-    except struct.error as exc:
-        raise ValueError(f"FRI command packet: a field is out of range for its wire type ({exc})") from None
+    """Encode a :class:`CmdData` as the 376-byte datagram (``packetSize`` and id are filled in).
+
+    Raises ValueError for a field of the wrong shape or an integer out of its wire range, OverflowError
+    for a finite value too large for float32.
+    """
+    out = bytearray(CMD_SIZE)
+    pack_cmd_into(c, out)
+    return bytes(out)
