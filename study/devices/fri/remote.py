@@ -44,6 +44,9 @@ import numpy as np
 
 from study.devices.base import FrameStatus, PoseFrame
 from study.devices.fri.codec import (
+    CMD_DATAGRAM_ID,
+    CMD_DTYPE,
+    CMD_SIZE,
     DEFAULT_REMOTE_PORT,
     CmdData,
     CmdFlags,
@@ -51,7 +54,6 @@ from study.devices.fri.codec import (
     FriState,
     MsrData,
     measurement_problem,
-    pack_cmd,
     seq_newer,
     unpack_msr,
 )
@@ -59,11 +61,13 @@ from study.devices.fri.errors import FriError, FriPacketError, FriTimeoutError
 from study.protocol import KrlHandshake
 from study.robot.kinematics import LWR4
 
-__all__ = ["FriIntent", "FriRemote", "FriRobot", "Measurement", "RemoteCounters"]
+__all__ = ["CycleCpu", "FriIntent", "FriRemote", "FriRobot", "Measurement", "RemoteCounters"]
 
 log = logging.getLogger(__name__)
 
 GRAVITY_COMP_DAMPING = 0.7  # joint damping ratio while hand guiding
+RX_BUFFER_BYTES = 2048  # larger datagrams are truncated (and then rejected for their size)
+_F32_OVERFLOW = 3.4028235677973366e38  # finite values at or beyond this become inf as float32
 
 
 def check_krc_host(value: str | None) -> str | None:
@@ -120,6 +124,57 @@ class RemoteCounters:
     n_backlog: int = 0  # fresh measurements recorded but not answered (a newer one was queued)
 
 
+class CycleCpu:
+    """The remote's CPU time per answered cycle (``time.thread_time_ns`` of the thread that calls
+    :meth:`FriRemote.exchange`), in two preallocated rings of int64 nanoseconds (the last ``capacity``
+    cycles; the counts are totals).
+
+    ``answer_ns``: from the socket being readable to the answer sent (receive, decode, plausibility,
+    sequence, state machine, encode, send).  ``loop_ns``: from the socket being readable to the next
+    :meth:`~FriRemote.exchange` going back to wait, so it also holds what the caller did with the
+    measurements (the pose source's frames, the hand-off to the writer); it is complete one cycle later,
+    so it has one sample fewer than ``answer_ns`` while the loop runs.
+    """
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        if capacity < 1 or capacity & (capacity - 1):
+            raise ValueError(f"capacity: expected a power of two >= 1, got {capacity}")
+        self.capacity = capacity
+        self._mask = capacity - 1
+        self.answer_ns = np.zeros(capacity, dtype=np.int64)
+        self.loop_ns = np.zeros(capacity, dtype=np.int64)
+        self.n_answer = 0
+        self.n_loop = 0
+
+    def clear(self) -> None:
+        self.n_answer = self.n_loop = 0
+
+    def last_answer_ns(self) -> np.ndarray:
+        """The kept ``answer_ns`` samples, oldest first."""
+        return _ring(self.answer_ns, self.n_answer, self.capacity)
+
+    def last_loop_ns(self) -> np.ndarray:
+        return _ring(self.loop_ns, self.n_loop, self.capacity)
+
+    def summary(self) -> dict[str, float]:
+        """Median, 99th percentile and maximum of both figures in microseconds, and the counts."""
+        out: dict[str, float] = {"n_answer": self.n_answer, "n_loop": self.n_loop}
+        for name, values in (("answer", self.last_answer_ns()), ("loop", self.last_loop_ns())):
+            if len(values):
+                p50, p99 = np.percentile(values, [50, 99]) / 1e3
+                out.update({f"{name}_us_median": p50, f"{name}_us_p99": p99, f"{name}_us_max": values.max() / 1e3})
+            else:
+                out.update({f"{name}_us_median": math.nan, f"{name}_us_p99": math.nan, f"{name}_us_max": math.nan})
+        return out
+
+
+def _ring(buf: np.ndarray, n: int, capacity: int) -> np.ndarray:
+    if n <= capacity:
+        return buf[:n].copy()
+    k = n % capacity
+    return np.concatenate([buf[k:], buf[:k]])
+
+
 class FriRemote:
     """The FRI 1.x remote PC on a UDP port.
 
@@ -169,6 +224,22 @@ class FriRemote:
         self.min_quality_seen: int | None = None
         #: ask for CMD only once the link is this good (friStart itself needs OK; PERFECT leaves headroom)
         self.min_start_quality = FriQuality.PERFECT
+        #: CPU time per answered cycle (see :class:`CycleCpu`)
+        self.cpu = CycleCpu()
+        self._wake_ns: int | None = None  # thread CPU clock when the last answered cycle woke up
+        # preallocated receive and answer buffers; the answer is encoded in place through CMD_DTYPE's fields
+        self._rx = bytearray(RX_BUFFER_BYTES)
+        self._rx_view = memoryview(self._rx)
+        self._tx = bytearray(CMD_SIZE)
+        tx = np.frombuffer(self._tx, dtype=CMD_DTYPE, count=1)
+        tx["packet_size"], tx["datagram_id"] = CMD_SIZE, CMD_DATAGRAM_ID
+        self._tx_head = np.frombuffer(self._tx, dtype="<u2", count=2)  # sendSeqCount, reflSeqCount
+        self._tx_krl_real = tx["krl_real"][0]
+        self._tx_krl_int = tx["krl_int"][0]
+        self._tx_flags = tx["cmd_flags"]
+        self._tx_jnt_pos = tx["jnt_pos"][0]
+        self._tx_jnt_damping = tx["jnt_damping"][0]
+        self._tx_impedance = False  # jnt_damping holds GRAVITY_COMP_DAMPING (else zeros, as every other field)
 
     # --- socket -------------------------------------------------------------------------------------
     def open(self) -> FriRemote:
@@ -196,6 +267,7 @@ class FriRemote:
         if self.sock is not None:
             self.sock.close()
             self.sock = None
+        self._wake_ns = None
 
     def __enter__(self) -> FriRemote:
         return self.open()
@@ -212,15 +284,22 @@ class FriRemote:
         if self.sock is None:
             raise FriError("the FRI remote is not open; call open() first")
         sock = self.sock
+        cpu = self.cpu
+        if self._wake_ns is not None:  # the previous answered cycle's loop ends here: back to waiting
+            cpu.loop_ns[cpu.n_loop & cpu._mask] = time.thread_time_ns() - self._wake_ns
+            cpu.n_loop += 1
+            self._wake_ns = None
         r, _, _ = select.select([sock], [], [], max(0.0, timeout_s))
         if not r:
             return []
+        wake_ns = time.thread_time_ns()
         now = time.monotonic()
         fresh: list[Measurement] = []
         c = self.counters
+        rx, rx_view = self._rx, self._rx_view
         while True:
             try:
-                data, addr = sock.recvfrom(2048)
+                n, addr = sock.recvfrom_into(rx, RX_BUFFER_BYTES)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:  # e.g. ICMP errors surfacing on the socket
@@ -233,7 +312,7 @@ class FriRemote:
                 self._foreign(addr)
                 continue
             try:
-                msr = unpack_msr(data)
+                msr = unpack_msr(rx_view[:n])  # copies the datagram: the buffer is reused
                 problem = measurement_problem(msr)
                 if problem is not None:
                     raise FriPacketError(f"FRI measurement packet: {problem}")
@@ -261,14 +340,17 @@ class FriRemote:
         c.n_fresh += len(fresh)
         c.n_backlog += len(fresh) - 1
         newest = fresh[-1]
-        cmd = self._command_for(newest.msr)
+        self._encode_answer(newest.msr)
         address = self.krc_address
         assert address is not None
         try:
-            sock.sendto(pack_cmd(cmd), address)
+            sock.sendto(self._tx, address)
             c.n_answered += 1
         except OSError as exc:
             log.warning("could not answer the KRC at %s:%d: %s", address[0], address[1], exc)
+        cpu.answer_ns[cpu.n_answer & cpu._mask] = time.thread_time_ns() - wake_ns
+        cpu.n_answer += 1
+        self._wake_ns = wake_ns
         self.last = newest
         q = int(newest.msr.quality)
         self.min_quality_seen = q if self.min_quality_seen is None else min(self.min_quality_seen, q)
@@ -305,56 +387,103 @@ class FriRemote:
             parts.append(f"{c.n_bad_packets} datagram(s) that are not FRI measurements ignored")
         return "; ".join(parts)
 
-    def _finite_position(self, cmd: CmdData) -> None:
-        """Keep non-finite values out of ``cmd.jnt_pos``: the last finite position sent instead, or, before
-        any, no position at all (``JNTPOS`` cleared: the KRC keeps its own)."""
-        q = np.asarray(cmd.jnt_pos, dtype=float)
-        if all(math.isfinite(v) for v in q.tolist()):
+    def _decide(self, msr: MsrData) -> tuple[int | None, int, int, np.ndarray, bool]:
+        """The answer to ``msr``: (control scheme or None, handshake request, cmdFlags, joint positions (7,),
+        impedance), counting the answers that command motion.
+
+        The joint positions are never non-finite: where they would be, the last finite position sent,
+        or, before any, zeros with ``JNTPOS`` cleared (the KRC keeps its own).
+        """
+        intent, krl = self.intent, self.krl
+        state, quality = msr.state, msr.quality
+        commanding = state == FriState.CMD and quality >= FriQuality.OK
+        request = krl.request_start
+        if state != FriState.CMD and quality < self.min_start_quality:
+            request = krl.request_stop  # wait in MON until the link is good enough to start
+        scheme: int | None = None
+        flags = CmdFlags.JNTPOS
+        impedance = False
+        q: np.ndarray | None = None  # None: mirror cmdJntPos + cmdJntPosFriOffset
+        if intent is FriIntent.JOINT_POSITION:
+            scheme = krl.scheme_joint_position
+            if commanding and self.joint_target is not None:
+                target = self.joint_target(msr)
+                if target is not None:
+                    q = np.asarray(target, dtype=float)
+                    self.counters.n_commanded += 1
+        elif intent is FriIntent.GRAVITY_COMPENSATION:
+            scheme = krl.scheme_joint_impedance
+            flags = CmdFlags.JNTPOS | CmdFlags.JNTSTIFF | CmdFlags.JNTDAMP
+            impedance = True
+            if state == FriState.CMD:
+                q = np.asarray(msr.msr_jnt_pos, dtype=float).copy()  # zero stiffness: follow the hand
+                if commanding:
+                    self.counters.n_commanded += 1
+        elif intent is FriIntent.CLOSE:
+            request = krl.request_close[0]
+        else:
+            request = krl.request_stop
+        if q is None:
+            q = msr.commanded_jnt_pos()
+        if q.shape != (7,):
+            raise ValueError(f"jnt_pos: expected shape (7,), got shape {q.shape}")
+        values = q.tolist()
+        if all(math.isfinite(v) for v in values):
+            if max(values) >= _F32_OVERFLOW or min(values) <= -_F32_OVERFLOW:
+                raise OverflowError(
+                    "FRI command packet: a joint position is too large for float32 (|x| > 3.4e38); "
+                    "the joint target must return radians"
+                )
             self._last_pos = q
         elif self._last_pos is not None:
-            cmd.jnt_pos = self._last_pos.copy()
+            q = self._last_pos.copy()
         else:
-            cmd.jnt_pos = np.zeros(7)
-            cmd.cmd_flags = CmdFlags(int(cmd.cmd_flags) & ~int(CmdFlags.JNTPOS))
+            q = np.zeros(7)
+            flags = CmdFlags(int(flags) & ~int(CmdFlags.JNTPOS))
+        return scheme, request, flags, q, impedance
 
     def _command_for(self, msr: MsrData) -> CmdData:
+        """The answer to ``msr`` as a :class:`CmdData` (what :meth:`exchange` encodes in place)."""
         self._send_seq = (self._send_seq + 1) & 0xFFFF
         cmd = CmdData(send_seq=self._send_seq, refl_seq=msr.send_seq)
         cmd.krl_real = np.asarray(msr.krl_real, dtype=float).copy()
         cmd.krl_int = np.asarray(msr.krl_int).copy()
         cmd.krl_bool = msr.krl_bool
-        intent, krl = self.intent, self.krl
-        i_request, i_scheme = krl.request_index - 1, krl.scheme_index - 1  # KRL's indices are 1-based
-        commanding = msr.state == FriState.CMD and msr.quality >= FriQuality.OK
-        request = krl.request_start
-        if msr.state != FriState.CMD and msr.quality < self.min_start_quality:
-            request = krl.request_stop  # wait in MON until the link is good enough to start
-        cmd.jnt_pos = msr.commanded_jnt_pos()
-        cmd.cmd_flags = CmdFlags.JNTPOS
-        if intent is FriIntent.JOINT_POSITION:
-            cmd.krl_int[i_scheme] = krl.scheme_joint_position
-            cmd.krl_int[i_request] = request
-            if commanding and self.joint_target is not None:
-                target = self.joint_target(msr)
-                if target is not None:
-                    cmd.jnt_pos = np.asarray(target, dtype=float)
-                    self.counters.n_commanded += 1
-        elif intent is FriIntent.GRAVITY_COMPENSATION:
-            cmd.krl_int[i_scheme] = krl.scheme_joint_impedance
-            cmd.krl_int[i_request] = request
-            cmd.cmd_flags = CmdFlags.JNTPOS | CmdFlags.JNTSTIFF | CmdFlags.JNTDAMP
+        scheme, request, flags, q, impedance = self._decide(msr)
+        krl = self.krl
+        if scheme is not None:
+            cmd.krl_int[krl.scheme_index - 1] = scheme  # KRL's indices are 1-based
+        cmd.krl_int[krl.request_index - 1] = request
+        cmd.cmd_flags = flags
+        cmd.jnt_pos = q
+        if impedance:
             cmd.jnt_stiffness = np.zeros(7)
             cmd.jnt_damping = np.full(7, GRAVITY_COMP_DAMPING)
-            if msr.state == FriState.CMD:
-                cmd.jnt_pos = np.asarray(msr.msr_jnt_pos, dtype=float).copy()  # zero stiffness: follow the hand
-                if commanding:
-                    self.counters.n_commanded += 1
-        elif intent is FriIntent.CLOSE:
-            cmd.krl_int[i_request] = krl.request_close[0]
-        else:
-            cmd.krl_int[i_request] = krl.request_stop
-        self._finite_position(cmd)
         return cmd
+
+    def _encode_answer(self, msr: MsrData) -> None:
+        """Encode the answer to ``msr`` into the preallocated datagram: the bytes of
+        ``pack_cmd(_command_for(msr))``, without the CmdData."""
+        self._send_seq = seq = (self._send_seq + 1) & 0xFFFF
+        self._tx_head[0] = seq
+        self._tx_head[1] = msr.send_seq & 0xFFFF
+        wire = msr.__dict__.get("_wire")
+        self._tx_krl_real[:] = msr.krl_real  # through float64, as pack_cmd does (a signalling NaN is quieted)
+        if wire is not None:  # $FRI_TO_INT and $FRI_TO_BOOL echoed as they came (fill stays 0)
+            self._tx[72:138] = wire[72:138]
+        else:
+            self._tx_krl_int[:] = msr.krl_int
+            self._tx[136:138] = (int(msr.krl_bool) & 0xFFFF).to_bytes(2, "little")
+        scheme, request, flags, q, impedance = self._decide(msr)
+        krl = self.krl
+        if scheme is not None:
+            self._tx_krl_int[krl.scheme_index - 1] = scheme
+        self._tx_krl_int[krl.request_index - 1] = request
+        self._tx_flags[0] = flags
+        self._tx_jnt_pos[:] = q
+        if impedance != self._tx_impedance:
+            self._tx_jnt_damping[:] = GRAVITY_COMP_DAMPING if impedance else 0.0
+            self._tx_impedance = impedance
 
     @property
     def stat(self) -> dict[str, float]:
