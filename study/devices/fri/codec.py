@@ -386,13 +386,16 @@ class MsrData:
 
     def __getattr__(self, name: str) -> np.ndarray:
         # only for a decoded packet's array fields not read yet (unpack_msr leaves them in "_wire")
-        where = _MSR_ARRAYS.get(name)
-        wire = self.__dict__.get("_wire")
-        if where is None or wire is None:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        offset, count, shape = where
-        mv = memoryview(wire)
-        value = _i64(mv, offset, count) if name == "krl_int" else _f64(mv, offset, count).reshape(shape)
+        try:
+            wire = self.__dict__["_wire"]
+            start, end, code, shape = _MSR_ARRAYS[name]
+        except KeyError:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}") from None
+        # through Python numbers (C's float -> double, as struct did): numpy's cast would warn on a
+        # signalling NaN, which noise may hold and a KRC never sends
+        value = np.array(memoryview(wire)[start:end].cast(code).tolist(), dtype=np.int64 if code == "i" else np.float64)
+        if shape is not None:
+            value = value.reshape(shape)
         self.__dict__[name] = value
         return value
 
@@ -462,13 +465,16 @@ class CmdData:
 
     def __getattr__(self, name: str) -> np.ndarray:
         # only for a decoded packet's array fields not read yet (unpack_cmd leaves them in "_wire")
-        where = _CMD_ARRAYS.get(name)
-        wire = self.__dict__.get("_wire")
-        if where is None or wire is None:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        offset, count, shape = where
-        mv = memoryview(wire)
-        value = _i64(mv, offset, count) if name == "krl_int" else _f64(mv, offset, count).reshape(shape)
+        try:
+            wire = self.__dict__["_wire"]
+            start, end, code, shape = _CMD_ARRAYS[name]
+        except KeyError:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}") from None
+        # through Python numbers (C's float -> double, as struct did): numpy's cast would warn on a
+        # signalling NaN, which noise may hold and a KRC never sends
+        value = np.array(memoryview(wire)[start:end].cast(code).tolist(), dtype=np.int64 if code == "i" else np.float64)
+        if shape is not None:
+            value = value.reshape(shape)
         self.__dict__[name] = value
         return value
 
@@ -515,10 +521,18 @@ def _i64(mv: memoryview, offset: int, count: int) -> np.ndarray:
 
 
 # the array fields of a decoded measurement, decoded from its datagram when first read: name -> (offset, count, shape)
-_CMD_ARRAYS = {f[0]: (f[3], f[2], (f[2],)) for f in _CMD_FIELDS if f[2] > 1}
-_MSR_ARRAYS = {
-    f[0]: (f[3], f[2], (6, 7) if f[2] == 42 else (7, 7) if f[2] == 49 else (f[2],)) for f in _MSR_FIELDS if f[2] > 1
-}
+def _lazy_arrays(fields: list[tuple[str, str, int, int]]) -> dict[str, tuple[int, int, str, tuple[int, int] | None]]:
+    """name -> (first byte, end byte, memoryview format, 2-D shape or None) of each array field."""
+    shapes = {42: (6, 7), 49: (7, 7)}
+    return {
+        name: (offset, offset + 4 * count, "i" if wire == "<i4" else "f", shapes.get(count))
+        for name, wire, count, offset in fields
+        if count > 1
+    }
+
+
+_MSR_ARRAYS = _lazy_arrays(_MSR_FIELDS)
+_CMD_ARRAYS = _lazy_arrays(_CMD_FIELDS)
 
 
 def unpack_msr(data: bytes | bytearray | memoryview) -> MsrData:

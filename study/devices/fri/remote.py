@@ -68,6 +68,9 @@ log = logging.getLogger(__name__)
 GRAVITY_COMP_DAMPING = 0.7  # joint damping ratio while hand guiding
 RX_BUFFER_BYTES = 2048  # larger datagrams are truncated (and then rejected for their size)
 _F32_OVERFLOW = 3.4028235677973366e38  # finite values at or beyond this become inf as float32
+_FLAGS_POSITION = CmdFlags.JNTPOS
+_FLAGS_IMPEDANCE = CmdFlags.JNTPOS | CmdFlags.JNTSTIFF | CmdFlags.JNTDAMP
+_FLAGS_NO_POSITION = {f: CmdFlags(int(f) & ~int(CmdFlags.JNTPOS)) for f in (_FLAGS_POSITION, _FLAGS_IMPEDANCE)}
 
 
 def check_krc_host(value: str | None) -> str | None:
@@ -401,7 +404,7 @@ class FriRemote:
         if state != FriState.CMD and quality < self.min_start_quality:
             request = krl.request_stop  # wait in MON until the link is good enough to start
         scheme: int | None = None
-        flags = CmdFlags.JNTPOS
+        flags = _FLAGS_POSITION
         impedance = False
         q: np.ndarray | None = None  # None: mirror cmdJntPos + cmdJntPosFriOffset
         if intent is FriIntent.JOINT_POSITION:
@@ -413,10 +416,10 @@ class FriRemote:
                     self.counters.n_commanded += 1
         elif intent is FriIntent.GRAVITY_COMPENSATION:
             scheme = krl.scheme_joint_impedance
-            flags = CmdFlags.JNTPOS | CmdFlags.JNTSTIFF | CmdFlags.JNTDAMP
+            flags = _FLAGS_IMPEDANCE
             impedance = True
             if state == FriState.CMD:
-                q = np.asarray(msr.msr_jnt_pos, dtype=float).copy()  # zero stiffness: follow the hand
+                q = np.array(msr.msr_jnt_pos, dtype=float)  # a copy; zero stiffness: follow the hand
                 if commanding:
                     self.counters.n_commanded += 1
         elif intent is FriIntent.CLOSE:
@@ -428,7 +431,10 @@ class FriRemote:
         if q.shape != (7,):
             raise ValueError(f"jnt_pos: expected shape (7,), got shape {q.shape}")
         values = q.tolist()
-        if all(math.isfinite(v) for v in values):
+        total = sum(values)  # NaN or inf for a non-finite value (or an overflowing sum: the slow test decides)
+        if total - total == 0.0 and -_F32_OVERFLOW < min(values) and max(values) < _F32_OVERFLOW:
+            self._last_pos = q
+        elif all(math.isfinite(v) for v in values):
             if max(values) >= _F32_OVERFLOW or min(values) <= -_F32_OVERFLOW:
                 raise OverflowError(
                     "FRI command packet: a joint position is too large for float32 (|x| > 3.4e38); "
@@ -439,7 +445,7 @@ class FriRemote:
             q = self._last_pos.copy()
         else:
             q = np.zeros(7)
-            flags = CmdFlags(int(flags) & ~int(CmdFlags.JNTPOS))
+            flags = _FLAGS_NO_POSITION[flags]
         return scheme, request, flags, q, impedance
 
     def _command_for(self, msr: MsrData) -> CmdData:
@@ -468,10 +474,13 @@ class FriRemote:
         self._tx_head[0] = seq
         self._tx_head[1] = msr.send_seq & 0xFFFF
         wire = msr.__dict__.get("_wire")
-        self._tx_krl_real[:] = msr.krl_real  # through float64, as pack_cmd does (a signalling NaN is quieted)
-        if wire is not None:  # $FRI_TO_INT and $FRI_TO_BOOL echoed as they came (fill stays 0)
-            self._tx[72:138] = wire[72:138]
+        if wire is not None:  # $FRI_TO_REA, _INT and _BOOL echoed as they came (fill stays 0) ...
+            self._tx[8:138] = wire[8:138]
+            high = wire[11:72:4]  # ... unless a REAL may be a NaN (exponent's top bits all set): then
+            if b"\x7f" in high or b"\xff" in high:  # through float64 as pack_cmd does (a signalling NaN is quieted)
+                self._tx_krl_real[:] = msr.krl_real
         else:
+            self._tx_krl_real[:] = msr.krl_real
             self._tx_krl_int[:] = msr.krl_int
             self._tx[136:138] = (int(msr.krl_bool) & 0xFFFF).to_bytes(2, "little")
         scheme, request, flags, q, impedance = self._decide(msr)
