@@ -321,3 +321,45 @@ def test_a_non_finite_measurement_stops_a_replay():
         thread.join(10.0)
     assert not summary.completed
     assert summary.stop_reason == "stopped: the KRC sent a non-finite joint position at frame 20"
+
+
+# --- CPU per cycle (issue 21): the rings exist and are filled, one sample per answered cycle ----------------------
+
+
+def test_the_cpu_per_cycle_is_recorded_for_every_answered_cycle():
+    from study.devices.fri.remote import CycleCpu
+
+    n = 40
+    with FriRemote(0) as remote, _sender() as krc:
+        dest = ("127.0.0.1", remote.port)
+        assert isinstance(remote.cpu, CycleCpu) and remote.cpu.summary()["n_answer"] == 0
+        for seq in range(1, n + 1):
+            krc.sendto(_wire(seq), dest)
+            assert [m.frame_number for m in _drain(remote, seq)] == [seq]
+            assert unpack_cmd(krc.recv(2048)).refl_seq == seq
+        krc.sendto(_wire(5), dest)  # stale: received, not answered, no sample
+        _drain(remote, n + 1)
+        assert remote.exchange(0.0) == []  # going back to wait closes the last loop sample
+        cpu, c = remote.cpu, remote.counters
+        assert c.n_answered == n and c.n_stale_dropped == 1
+        assert cpu.n_answer == n and cpu.n_loop == n
+        answer, loop = cpu.last_answer_ns(), cpu.last_loop_ns()
+        assert answer.dtype == np.int64 and len(answer) == len(loop) == n
+        assert (answer > 0).all() and (loop >= answer).all()  # the loop holds the answer and what came after
+        s = cpu.summary()
+        assert s["n_answer"] == n and s["answer_us_median"] == pytest.approx(np.median(answer) / 1e3)
+        assert s["answer_us_p99"] == pytest.approx(np.percentile(answer, 99) / 1e3)
+        assert s["loop_us_max"] == pytest.approx(loop.max() / 1e3)
+
+
+def test_the_cpu_ring_keeps_the_newest_samples_in_order():
+    from study.devices.fri.remote import CycleCpu
+
+    ring = CycleCpu(capacity=8)
+    for k in range(1, 20):
+        ring.answer_ns[ring.n_answer & ring._mask] = k
+        ring.n_answer += 1
+    assert ring.last_answer_ns().tolist() == list(range(12, 20))
+    assert ring.summary()["answer_us_max"] == pytest.approx(19 / 1e3)
+    with pytest.raises(ValueError, match="power of two"):
+        CycleCpu(capacity=10)

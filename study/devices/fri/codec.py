@@ -242,7 +242,9 @@ _F32_OVERFLOW_SQ = _F32_OVERFLOW * _F32_OVERFLOW
 
 def _check_f32(what: str, values: np.ndarray) -> None:
     """OverflowError if a finite value would become inf as float32 (what ``struct``'s ``f`` refused)."""
-    if float(values @ values) < _F32_OVERFLOW_SQ:  # one reduction: every |x| is below the limit (False for NaN)
+    # one reduction: below the limit's square every |x| is below the limit (False for NaN and inf; numpy's
+    # overflow warning here only comes with |x| > 1e154, which is refused below)
+    if float(values @ values) < _F32_OVERFLOW_SQ:
         return
     big = np.abs(values) >= _F32_OVERFLOW
     if big.any() and np.isfinite(values[big]).any():
