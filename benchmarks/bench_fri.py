@@ -22,11 +22,23 @@ of on the recorder's background thread (which exists so that an fsync on a slow 
 an answer).  A run whose KRC drops out of command mode ends the recording early (flagged), which
 the table says.
 
-Run: ``python benchmarks/bench_fri.py`` (60 s per run) or ``main(quick=True)`` (10 s per run).
+Issue 21 (item 2) adds, in the same run: the codec per packet, the ``struct`` codec it replaced (kept
+as the tests' reference, ``tests/fri/fri_struct_reference.py``) beside the numpy one; the remote's CPU
+per cycle, measured inside its loop with ``time.thread_time_ns`` (``FriRemote.cpu``: "answer" from the
+socket being readable to the answer sent, "loop" up to the next wait, so with the frames handed to
+the writer) against 30 us median / 100 us p99; and the 1 ms recording with two CPU-bound processes
+(``python3 -c 'while True: pass'``, started and killed here) on the machine's cores, with normal
+scheduling and under ``SCHED_FIFO``, against >= 99.9 % of cycles answered in time.
+
+Run: ``python benchmarks/bench_fri.py`` (60 s per run) or ``main(quick=True)`` (10 s per run);
+``--busy-only`` runs the codec and the two busy-machine rows alone.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -43,6 +55,20 @@ from study.sim.krc import KrcProcess
 from study.sim.participant import ParticipantTraits
 
 TARGET_ANSWER_RATE = 0.995
+TARGET_ANSWER_RATE_BUSY = 0.999  # issue 21: with two CPU-bound processes on the cores
+TARGET_CPU_MEDIAN_US = 30.0
+TARGET_CPU_P99_US = 100.0
+N_BUSY = 2
+REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "fri" / "fri_struct_reference.py"
+
+
+def _struct_codec():
+    """The struct codec the numpy one replaced (the tests' reference), loaded from its file."""
+    spec = importlib.util.spec_from_file_location("fri_struct_reference", REFERENCE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def _numpy_msr_dtype() -> np.dtype:
@@ -78,32 +104,87 @@ def _numpy_msr_dtype() -> np.dtype:
     return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": 916})
 
 
-def bench_codec(n: int) -> list[tuple[str, float]]:
-    m = codec.MsrData(msr_jnt_pos=np.linspace(-1, 1, 7))
+def _per_packet_us(fn, n: int) -> float:
+    for _ in range(min(n, 200)):
+        fn()
+    t = time.thread_time_ns()
+    for _ in range(n):
+        fn()
+    return (time.thread_time_ns() - t) / n / 1e3
+
+
+def bench_codec(n: int) -> list[tuple[str, float, float | None]]:
+    """(operation, us per packet, the struct codec's us for the same operation or None)."""
+    from study.devices.fri.remote import FriIntent
+
+    ref = _struct_codec()
+    m = codec.MsrData(
+        msr_jnt_pos=np.linspace(-1, 1, 7), state=codec.FriState.CMD, quality=codec.FriQuality.PERFECT, control=3
+    )
     data = codec.pack_msr(m)
     c = codec.CmdData(jnt_pos=np.linspace(-1, 1, 7))
     dt = _numpy_msr_dtype()
-    rows = []
-    t = time.perf_counter()
-    for _ in range(n):
-        codec.unpack_msr(data)
-    rows.append(("struct: unpack tFriMsrData (to MsrData)", (time.perf_counter() - t) / n * 1e6))
-    t = time.perf_counter()
-    for _ in range(n):
-        codec.pack_cmd(c)
-    rows.append(("struct: pack tFriCmdData", (time.perf_counter() - t) / n * 1e6))
-    t = time.perf_counter()
-    for _ in range(n):
+    rx = bytearray(data)
+    remote = FriRemote(0)
+    remote.intent = FriIntent.GRAVITY_COMPENSATION
+    decoded = codec.unpack_msr(data)
+
+    def decode_new():  # as the remote does: from its receive buffer, then the joints read
+        codec.unpack_msr(memoryview(rx)).msr_jnt_pos
+
+    def decode_old():
+        ref.unpack_msr(bytes(rx)).msr_jnt_pos
+
+    def view_joints():
         r = np.frombuffer(data, dtype=dt)[0]
         r["data"][:7].astype(float)
-    rows.append(("numpy dtype: view tFriMsrData + joints", (time.perf_counter() - t) / n * 1e6))
+
     buf = np.zeros(1, dtype=dt)
-    t = time.perf_counter()
-    for _ in range(n):
+
+    def fill_joints():
         buf["data"][0, :7] = m.msr_jnt_pos
         buf.tobytes()
-    rows.append(("numpy dtype: fill joints + tobytes", (time.perf_counter() - t) / n * 1e6))
-    return rows
+
+    out = bytearray(codec.CMD_SIZE)
+    old_decode, old_pack_cmd = _per_packet_us(decode_old, n), _per_packet_us(lambda: ref.pack_cmd(c), n)
+    old_unpack_cmd = _per_packet_us(lambda: ref.unpack_cmd(ref.pack_cmd(c)), n) - old_pack_cmd
+    cmd_bytes = codec.pack_cmd(c)
+    return [
+        ("struct: unpack tFriMsrData (to MsrData)", _per_packet_us(lambda: ref.unpack_msr(data), n), None),
+        ("struct: pack tFriCmdData", old_pack_cmd, None),
+        ("numpy dtype: view tFriMsrData + joints", _per_packet_us(view_joints, n), None),
+        ("numpy dtype: fill joints + tobytes", _per_packet_us(fill_joints, n), None),
+        ("codec: unpack_msr + joints read (remote)", _per_packet_us(decode_new, n), old_decode),
+        ("codec: unpack_msr", _per_packet_us(lambda: codec.unpack_msr(data), n), None),
+        ("codec: pack_cmd", _per_packet_us(lambda: codec.pack_cmd(c), n), old_pack_cmd),
+        ("codec: pack_cmd_into a buffer", _per_packet_us(lambda: codec.pack_cmd_into(c, out), n), old_pack_cmd),
+        ("codec: unpack_cmd (virtual KRC)", _per_packet_us(lambda: codec.unpack_cmd(cmd_bytes), n), old_unpack_cmd),
+        (
+            "codec: pack_msr (virtual KRC)",
+            _per_packet_us(lambda: codec.pack_msr(m), n),
+            _per_packet_us(lambda: ref.pack_msr(m), n),
+        ),
+        ("remote: state + answer in place", _per_packet_us(lambda: remote._encode_answer(decoded), n), None),
+    ]
+
+
+class _Busy:
+    """``n`` CPU-bound processes (``python3 -c 'while True: pass'``), started here and killed on exit."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> _Busy:
+        for _ in range(self.n):
+            self.procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"]))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for p in self.procs:
+            p.kill()
+        for p in self.procs:
+            p.wait()
 
 
 class _ArStream:
@@ -228,9 +309,15 @@ def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, fifo: bo
 
 
 def run_link(
-    cycle_ms: float, seconds: float, *, ar_stream: str = "", inline_writer: bool = False, fifo: bool = False
+    cycle_ms: float,
+    seconds: float,
+    *,
+    ar_stream: str = "",
+    inline_writer: bool = False,
+    fifo: bool = False,
+    busy: int = 0,
 ) -> dict:
-    with tempfile.TemporaryDirectory() as tmp, FriRemote(0) as remote:
+    with tempfile.TemporaryDirectory() as tmp, FriRemote(0) as remote, _Busy(busy):
         ar = {"process": _ArStreamProcess, "thread": _ArStream, "": lambda: None}[ar_stream]()
         try:
             with KrcProcess(
@@ -254,6 +341,9 @@ def run_link(
                         close_krc=True,
                         synthetic=True,
                         scheduling=Scheduling.FIFO if fifo else Scheduling.NORMAL,
+                        # the busy processes slow the KRC process's start: a bound, not a measurement
+                        connect_timeout_s=60.0 if busy else 5.0,
+                        handshake_timeout_s=30.0 if busy else 5.0,
                     )
                     rows = summary.n_rows
                     report_reason = summary.stop_reason
@@ -265,6 +355,7 @@ def run_link(
     report["rows"] = rows
     report["stop_reason"] = report_reason
     report["ar_frames"] = ar.n_frames if ar is not None else 0
+    report["remote_cpu"] = remote.cpu.summary()
     return report
 
 
@@ -284,13 +375,86 @@ def bench_lockstep() -> dict[str, float]:
     return {"demo_s": float(t_s[-1] - t_s[0]), "wall_s": wall_s, "answer_rate": float(report["answer_rate"])}
 
 
-def main(quick: bool = False) -> None:
-    seconds = 10.0 if quick else 60.0
-    print("FRI 1.x codec (per packet, microseconds)")
-    print(f"{'operation':<44} {'us':>8}")
-    for name, us in bench_codec(2000 if quick else 20000):
-        print(f"{name:<44} {us:8.2f}")
+def _load() -> str:
+    la = os.getloadavg()
+    return f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} on {os.cpu_count()} cores"
+
+
+def _print_codec(quick: bool) -> None:
+    print("FRI 1.x codec (per packet, microseconds of thread CPU; the struct codec measured in the same run)")
+    print(f"{'operation':<44} {'us':>8} {'struct us':>10} {'ratio':>7}")
+    for name, us, old in bench_codec(2000 if quick else 20000):
+        extra = f"{old:10.2f} {us / old:6.2f}x" if old else ""
+        print(f"{name:<44} {us:8.2f} {extra}")
     print()
+
+
+def _print_link_head() -> None:
+    print(
+        f"{'run':<49} {'run s':>6} {'cycles':>7} {'answered':>9} {'miss':>6} {'late':>5} {'KRC ovr':>8} "
+        f"{'KRC late':>9} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} "
+        f"{'minQ CMD':>9} {'target':>7}"
+    )
+
+
+def _print_link_row(name: str, kw: dict, r: dict, target: float) -> None:
+    ok = r["answer_rate"] >= target
+    print(
+        f"{name:<49} {(r['n_cycles'] + r['krc_overruns']) * kw['cycle_ms'] / 1000:6.1f} {r['n_cycles']:7d} "
+        f"{100 * r['answer_rate']:8.3f}% {r['miss_counter']:6d} {r['n_cmd_late']:5d} {r['krc_overruns']:8d} "
+        f"{r['krc_late_max_ms']:7.2f}ms {r['latency_ms_p50']:7.3f} "
+        f"{r['latency_ms_p99']:7.3f} {r['latency_ms_max']:7.2f} "
+        f"{r.get('jitter_ms_window_median', float('nan')):8.3f} {r.get('jitter_ms_window_max', float('nan')):8.3f} "
+        f"{str(r['min_quality_in_cmd']):>9} {'met' if ok else 'MISSED':>7}"
+    )
+    if r["stop_reason"] not in ("stopped", "n/a (ablation)"):
+        print(f"    recording ended early: {r['stop_reason']}")
+    sys.stdout.flush()
+
+
+def _busy_rows(seconds: float) -> None:
+    runs = [
+        (f"1 ms, recording, {N_BUSY} busy processes", dict(cycle_ms=1.0, busy=N_BUSY)),
+        (f"1 ms, recording, {N_BUSY} busy processes, SCHED_FIFO", dict(cycle_ms=1.0, busy=N_BUSY, fifo=True)),
+    ]
+    print(f"Issue 21: 1 ms cycles with {N_BUSY} CPU-bound processes on the cores ({seconds:g} s per run; {_load()})")
+    _print_link_head()
+    results = []
+    for name, kw in runs:
+        r = run_link(seconds=seconds, **kw)
+        results.append((name, r))
+        _print_link_row(name, kw, r, TARGET_ANSWER_RATE_BUSY)
+    print(f"target: >= {100 * TARGET_ANSWER_RATE_BUSY:.1f} % of the 1 ms cycles answered in time")
+    print()
+    print("The remote's CPU per cycle inside its loop (time.thread_time_ns; FriRemote.cpu), same runs")
+    print(
+        f"{'run':<49} {'cycles':>7} {'answer p50':>11} {'answer p99':>11} {'loop p50':>9} {'loop p99':>9} "
+        f"{'loop max':>9} {'target p50/p99':>15} {'met':>5}"
+    )
+    for name, r in results:
+        c = r["remote_cpu"]
+        ok = c["loop_us_median"] <= TARGET_CPU_MEDIAN_US and c["loop_us_p99"] <= TARGET_CPU_P99_US
+        print(
+            f"{name:<49} {c['n_answer']:7d} {c['answer_us_median']:9.1f}us {c['answer_us_p99']:9.1f}us "
+            f"{c['loop_us_median']:7.1f}us {c['loop_us_p99']:7.1f}us {c['loop_us_max']:7.0f}us "
+            f"{TARGET_CPU_MEDIAN_US:6.0f}/{TARGET_CPU_P99_US:.0f} us {'met' if ok else 'MISSED':>6}"
+        )
+    print(
+        "answer: socket readable -> answer sent (receive, decode, state, encode, send); loop: up to the next wait\n"
+        "(the frames made and handed to the writer's queue too): the target is for the loop.  Baseline: the struct\n"
+        "codec's per-packet cost in the codec table above (the whole old loop: docs/fri.md, Performance)."
+    )
+    print(f"({_load()} at the end)")
+    sys.stdout.flush()
+
+
+def main(quick: bool = False, busy_only: bool = False) -> None:
+    seconds = 10.0 if quick else 60.0
+    print(f"({_load()} at the start)")
+    _print_codec(quick)
+    if busy_only:
+        _busy_rows(seconds)
+        return
     runs = [
         ("1 ms, recording", dict(cycle_ms=1.0)),
         ("1 ms, recording, SCHED_FIFO", dict(cycle_ms=1.0, fifo=True)),
@@ -300,32 +464,17 @@ def main(quick: bool = False) -> None:
         ("1 ms, DemoWriter inline (ablation), SCHED_FIFO", dict(cycle_ms=1.0, inline_writer=True, fifo=True)),
     ]
     print(f"FRI link on loopback, {seconds:g} s per run, figures from the virtual KRC's statistics")
-    head = (
-        f"{'run':<49} {'run s':>6} {'cycles':>7} {'answered':>9} {'miss':>6} {'late':>5} {'KRC ovr':>8} "
-        f"{'KRC late':>9} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} "
-        f"{'minQ CMD':>9} {'target':>7}"
-    )
-    print(head)
+    _print_link_head()
     for name, kw in runs:
-        r = run_link(seconds=seconds, **kw)
-        ok = r["answer_rate"] >= TARGET_ANSWER_RATE
-        print(
-            f"{name:<49} {(r['n_cycles'] + r['krc_overruns']) * kw['cycle_ms'] / 1000:6.1f} {r['n_cycles']:7d} "
-            f"{100 * r['answer_rate']:8.3f}% {r['miss_counter']:6d} {r['n_cmd_late']:5d} {r['krc_overruns']:8d} "
-            f"{r['krc_late_max_ms']:7.2f}ms {r['latency_ms_p50']:7.3f} "
-            f"{r['latency_ms_p99']:7.3f} {r['latency_ms_max']:7.2f} "
-            f"{r.get('jitter_ms_window_median', float('nan')):8.3f} {r.get('jitter_ms_window_max', float('nan')):8.3f} "
-            f"{str(r['min_quality_in_cmd']):>9} {'met' if ok else 'MISSED':>7}"
-        )
-        if r["stop_reason"] not in ("stopped", "n/a (ablation)"):
-            print(f"    recording ended early: {r['stop_reason']}")
-        sys.stdout.flush()
+        _print_link_row(name, kw, run_link(seconds=seconds, **kw), TARGET_ANSWER_RATE)
     print(
         f"\ntarget: >= {100 * TARGET_ANSWER_RATE:.1f} % of cycles "
         "answered in time (loopback, this machine's load included)"
     )
     print("miss: cycles the remote left unanswered; late: answers after their cycle; KRC ovr: send slots the")
     print("virtual KRC missed itself (never counted against the remote); KRC late: its worst send lateness")
+    print()
+    _busy_rows(seconds)
     lockstep = bench_lockstep()
     print(
         f"\nlock-step clock (the simulated study's M1): {lockstep['demo_s']:.1f} s of KRC time in "
@@ -338,4 +487,4 @@ if __name__ == "__main__":
     if "--ar-stream-child" in sys.argv:
         _ar_stream_child()
     else:
-        main(quick="--quick" in sys.argv)
+        main(quick="--quick" in sys.argv, busy_only="--busy-only" in sys.argv)

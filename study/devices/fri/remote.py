@@ -48,6 +48,7 @@ from study.devices.fri.codec import (
     CMD_DTYPE,
     CMD_SIZE,
     DEFAULT_REMOTE_PORT,
+    MSR_DTYPE,
     CmdData,
     CmdFlags,
     FriQuality,
@@ -70,6 +71,11 @@ RX_BUFFER_BYTES = 2048  # larger datagrams are truncated (and then rejected for 
 _F32_OVERFLOW = 3.4028235677973366e38  # finite values at or beyond this become inf as float32
 _FLAGS_POSITION = CmdFlags.JNTPOS
 _FLAGS_IMPEDANCE = CmdFlags.JNTPOS | CmdFlags.JNTSTIFF | CmdFlags.JNTDAMP
+_MSR_JNT_POS = slice(MSR_DTYPE.fields["msr_jnt_pos"][1], MSR_DTYPE.fields["msr_jnt_pos"][1] + 28)
+_MSR_JNT_POS_HIGH = slice(_MSR_JNT_POS.start + 3, _MSR_JNT_POS.stop, 4)  # the sign/exponent byte of each joint
+_TX_KRL_INT = CMD_DTYPE.fields["krl_int"][1]
+_TX_FLAGS = CMD_DTYPE.fields["cmd_flags"][1]
+_TX_JNT_POS = slice(CMD_DTYPE.fields["jnt_pos"][1], CMD_DTYPE.fields["jnt_pos"][1] + 28)
 _FLAGS_NO_POSITION = {f: CmdFlags(int(f) & ~int(CmdFlags.JNTPOS)) for f in (_FLAGS_POSITION, _FLAGS_IMPEDANCE)}
 
 
@@ -220,7 +226,8 @@ class FriRemote:
         #: the KRC's (address, port), locked onto at its first measurement; None until then
         self.krc_address: tuple[str, int] | None = None
         self._foreign_seen: set[tuple[str, int]] = set()
-        self._last_pos: np.ndarray | None = None  # the last finite joint position sent
+        self._last_pos_array: np.ndarray | None = None  # the last finite joint position sent (see _last_pos)
+        self._last_pos_wire: bytes | None = None  # ... or the measurement whose msrJntPos it was, not decoded yet
         self._send_seq = 0
         self._last_seq: int | None = None
         self._frame = 0
@@ -236,13 +243,25 @@ class FriRemote:
         self._tx = bytearray(CMD_SIZE)
         tx = np.frombuffer(self._tx, dtype=CMD_DTYPE, count=1)
         tx["packet_size"], tx["datagram_id"] = CMD_SIZE, CMD_DATAGRAM_ID
-        self._tx_head = np.frombuffer(self._tx, dtype="<u2", count=2)  # sendSeqCount, reflSeqCount
         self._tx_krl_real = tx["krl_real"][0]
         self._tx_krl_int = tx["krl_int"][0]
-        self._tx_flags = tx["cmd_flags"]
         self._tx_jnt_pos = tx["jnt_pos"][0]
         self._tx_jnt_damping = tx["jnt_damping"][0]
         self._tx_impedance = False  # jnt_damping holds GRAVITY_COMP_DAMPING (else zeros, as every other field)
+
+    @property
+    def _last_pos(self) -> np.ndarray | None:
+        """The last finite joint position sent, (7,) rad (decoded here if the answer echoed the wire's)."""
+        wire = self._last_pos_wire
+        if wire is not None:
+            self._last_pos_array = np.array(memoryview(wire)[_MSR_JNT_POS].cast("f").tolist(), dtype=np.float64)
+            self._last_pos_wire = None
+        return self._last_pos_array
+
+    @_last_pos.setter
+    def _last_pos(self, value: np.ndarray | None) -> None:
+        self._last_pos_array = value
+        self._last_pos_wire = None
 
     # --- socket -------------------------------------------------------------------------------------
     def open(self) -> FriRemote:
@@ -403,6 +422,7 @@ class FriRemote:
         request = krl.request_start
         if state != FriState.CMD and quality < self.min_start_quality:
             request = krl.request_stop  # wait in MON until the link is good enough to start
+        # (the hand-guiding cycle in CMD is also decided, identically, in _encode_answer's fast path)
         scheme: int | None = None
         flags = _FLAGS_POSITION
         impedance = False
@@ -471,25 +491,42 @@ class FriRemote:
         """Encode the answer to ``msr`` into the preallocated datagram: the bytes of
         ``pack_cmd(_command_for(msr))``, without the CmdData."""
         self._send_seq = seq = (self._send_seq + 1) & 0xFFFF
-        self._tx_head[0] = seq
-        self._tx_head[1] = msr.send_seq & 0xFFFF
+        tx = self._tx
+        tx[0:4] = (seq | (msr.send_seq & 0xFFFF) << 16).to_bytes(4, "little")  # sendSeqCount, reflSeqCount
         wire = msr.__dict__.get("_wire")
         if wire is not None:  # $FRI_TO_REA, _INT and _BOOL echoed as they came (fill stays 0) ...
-            self._tx[8:138] = wire[8:138]
+            tx[8:138] = wire[8:138]
             high = wire[11:72:4]  # ... unless a REAL may be a NaN (exponent's top bits all set): then
             if b"\x7f" in high or b"\xff" in high:  # through float64 as pack_cmd does (a signalling NaN is quieted)
                 self._tx_krl_real[:] = msr.krl_real
         else:
             self._tx_krl_real[:] = msr.krl_real
             self._tx_krl_int[:] = msr.krl_int
-            self._tx[136:138] = (int(msr.krl_bool) & 0xFFFF).to_bytes(2, "little")
-        scheme, request, flags, q, impedance = self._decide(msr)
+            tx[136:138] = (int(msr.krl_bool) & 0xFFFF).to_bytes(2, "little")
         krl = self.krl
+        if (
+            wire is not None
+            and self.intent is FriIntent.GRAVITY_COMPENSATION
+            and msr.state == FriState.CMD
+            and not (b"\x7f" in wire[_MSR_JNT_POS_HIGH] or b"\xff" in wire[_MSR_JNT_POS_HIGH])
+        ):
+            # hand guiding in CMD with every joint finite and below 2**127: _decide's answer is the measured
+            # position, whose float32 bytes are the measurement's own
+            if msr.quality >= FriQuality.OK:
+                self.counters.n_commanded += 1
+            tx[_TX_JNT_POS] = wire[_MSR_JNT_POS]
+            self._last_pos_wire = wire
+            scheme, request, flags, impedance = krl.scheme_joint_impedance, krl.request_start, _FLAGS_IMPEDANCE, True
+        else:
+            scheme, request, flags, q, impedance = self._decide(msr)
+            self._tx_jnt_pos[:] = q
+        # the words written per cycle as Python ints at their CMD_DTYPE offsets (cheaper than numpy scalars)
         if scheme is not None:
-            self._tx_krl_int[krl.scheme_index - 1] = scheme
-        self._tx_krl_int[krl.request_index - 1] = request
-        self._tx_flags[0] = flags
-        self._tx_jnt_pos[:] = q
+            at = _TX_KRL_INT + 4 * (krl.scheme_index - 1)
+            tx[at : at + 4] = int(scheme).to_bytes(4, "little", signed=True)
+        at = _TX_KRL_INT + 4 * (krl.request_index - 1)
+        tx[at : at + 4] = int(request).to_bytes(4, "little", signed=True)
+        tx[_TX_FLAGS : _TX_FLAGS + 4] = int(flags).to_bytes(4, "little")
         if impedance != self._tx_impedance:
             self._tx_jnt_damping[:] = GRAVITY_COMP_DAMPING if impedance else 0.0
             self._tx_impedance = impedance
