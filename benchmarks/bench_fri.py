@@ -291,9 +291,9 @@ def _inline_writer_record(out: Path, remote: FriRemote, seconds: float, fifo: bo
     maker, frames = RobotRows(300.0), FriSource(remote=remote)
     if fifo:
         fifo_scheduling(True)
-    remote.wait_first(5.0)
+    remote.wait_first(60.0)  # a bound for a slow KRC start on a loaded machine
     remote.intent = FriIntent.GRAVITY_COMPENSATION
-    remote.pump_until(lambda m: m.state == FriState.CMD, 5.0)
+    remote.pump_until(lambda m: m.state == FriState.CMD, 30.0)
     with DemoWriter(out, ROBOT_DEMO_COLUMNS, {"modality": "M1"}) as w:
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
@@ -341,9 +341,9 @@ def run_link(
                         close_krc=True,
                         synthetic=True,
                         scheduling=Scheduling.FIFO if fifo else Scheduling.NORMAL,
-                        # the busy processes slow the KRC process's start: a bound, not a measurement
-                        connect_timeout_s=60.0 if busy else 5.0,
-                        handshake_timeout_s=30.0 if busy else 5.0,
+                        # a loaded machine slows the KRC process's start: a bound, not a measurement
+                        connect_timeout_s=60.0,
+                        handshake_timeout_s=30.0,
                     )
                     rows = summary.n_rows
                     report_reason = summary.stop_reason
@@ -421,7 +421,11 @@ def _busy_rows(seconds: float) -> None:
     _print_link_head()
     results = []
     for name, kw in runs:
-        r = run_link(seconds=seconds, **kw)
+        try:
+            r = run_link(seconds=seconds, **kw)
+        except Exception as exc:  # noqa: BLE001 - one failed run must not hide the others
+            print(f"{name:<49} failed: {type(exc).__name__}: {exc}")
+            continue
         results.append((name, r))
         _print_link_row(name, kw, r, TARGET_ANSWER_RATE_BUSY)
     print(f"target: >= {100 * TARGET_ANSWER_RATE_BUSY:.1f} % of the 1 ms cycles answered in time")
@@ -466,7 +470,10 @@ def main(quick: bool = False, busy_only: bool = False) -> None:
     print(f"FRI link on loopback, {seconds:g} s per run, figures from the virtual KRC's statistics")
     _print_link_head()
     for name, kw in runs:
-        _print_link_row(name, kw, run_link(seconds=seconds, **kw), TARGET_ANSWER_RATE)
+        try:
+            _print_link_row(name, kw, run_link(seconds=seconds, **kw), TARGET_ANSWER_RATE)
+        except Exception as exc:  # noqa: BLE001 - one failed run must not hide the others
+            print(f"{name:<49} failed: {type(exc).__name__}: {exc}")
     print(
         f"\ntarget: >= {100 * TARGET_ANSWER_RATE:.1f} % of cycles "
         "answered in time (loopback, this machine's load included)"

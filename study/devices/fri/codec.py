@@ -625,6 +625,32 @@ def measurement_problem(m: MsrData) -> str | None:
 _MSR_BLOCK_FIELDS = _MSR_FLOAT_FIELDS  # robot.temperature .. data.gravity, in wire order
 
 
+def _check_f32_scalars(what: str, names: tuple[str, ...], values: list[float]) -> None:
+    if all(-_F32_OVERFLOW < v < _F32_OVERFLOW for v in values):  # False for NaN and inf: the precise test
+        return
+    for name, v in zip(names, values, strict=True):
+        _check_f32_scalar(what, name, v)
+
+
+_MSR_F32_SCALARS = (
+    "timestamp_s",
+    "desired_msr_sample_time_s",
+    "desired_cmd_sample_time_s",
+    "safety_limits",
+    "answer_rate",
+    "latency_s",
+    "jitter_s",
+    "miss_rate",
+)
+# float32 indices of the arrays in a whole-datagram float32 view
+_F32_KRL_REAL = slice(_KRL_REAL[0] // 4, _KRL_REAL[0] // 4 + _KRL_REAL[1])
+_I32_KRL_INT = slice(_KRL_INT[0] // 4, _KRL_INT[0] // 4 + _KRL_INT[1])
+_F32_MSR_BLOCK = slice(_MSR_BLOCK[0] // 4, _MSR_BLOCK[0] // 4 + _MSR_BLOCK[1])
+_F32_CMD_BLOCK = slice(_CMD_BLOCK[0] // 4, _CMD_BLOCK[0] // 4 + _CMD_BLOCK[1])
+_MSR_PACK_FIELDS = (("krl_real", (16,)), *_MSR_BLOCK_FIELDS)
+_CMD_PACK_FIELDS = (("krl_real", (16,)), *_CMD_FLOAT_FIELDS)
+
+
 def pack_msr(m: MsrData) -> bytes:
     """Encode a :class:`MsrData` as the 916-byte datagram (``packetSize`` and id are filled in).
 
@@ -632,39 +658,33 @@ def pack_msr(m: MsrData) -> bytes:
     for a finite value too large for float32.
     """
     what = "FRI measurement packet"
-    krl_real = _array("krl_real", m.krl_real, (16,))
+    floats = _floats(m, _MSR_PACK_FIELDS)  # $FRI_TO_REA, then robot.temperature .. data.gravity
     krl_int = _ints16(what, m.krl_int)
-    scalars = (
+    f32_scalars = [float(getattr(m, name)) for name in _MSR_F32_SCALARS]
+    _check_f32_scalars(what, _MSR_F32_SCALARS, f32_scalars)
+    _check_f32(what, floats)
+    out = bytearray(MSR_SIZE)
+    np.frombuffer(out, _MSR_SCALARS, 1)[0] = (
         m.send_seq & 0xFFFF,
         m.refl_seq & 0xFFFF,
         MSR_SIZE,
         MSR_DATAGRAM_ID,
         int(m.krl_bool) & 0xFFFF,
         0,
-        _check_f32_scalar(what, "timestamp_s", float(m.timestamp_s)),
+        f32_scalars[0],
         _enum_to_wire(m.state),
         _enum_to_wire(m.quality),
-        _check_f32_scalar(what, "desired_msr_sample_time_s", float(m.desired_msr_sample_time_s)),
-        _check_f32_scalar(what, "desired_cmd_sample_time_s", float(m.desired_cmd_sample_time_s)),
-        _check_f32_scalar(what, "safety_limits", float(m.safety_limits)),
-        _check_f32_scalar(what, "answer_rate", float(m.answer_rate)),
-        _check_f32_scalar(what, "latency_s", float(m.latency_s)),
-        _check_f32_scalar(what, "jitter_s", float(m.jitter_s)),
-        _check_f32_scalar(what, "miss_rate", float(m.miss_rate)),
+        *f32_scalars[1:],
         _u32(what, "miss_counter", m.miss_counter),
         int(m.power) & 0xFFFF,
         int(m.control) & 0xFFFF,
         int(m.error) & 0xFFFF,
         int(m.warning) & 0xFFFF,
     )
-    block = _floats(m, _MSR_BLOCK_FIELDS)
-    _check_f32(what, krl_real)
-    _check_f32(what, block)
-    out = bytearray(MSR_SIZE)
-    np.frombuffer(out, _MSR_SCALARS, 1)[0] = scalars
-    np.frombuffer(out, "<f4", _KRL_REAL[1], _KRL_REAL[0])[:] = krl_real
-    np.frombuffer(out, "<i4", _KRL_INT[1], _KRL_INT[0])[:] = krl_int
-    np.frombuffer(out, "<f4", _MSR_BLOCK[1], _MSR_BLOCK[0])[:] = block
+    f32 = np.frombuffer(out, "<f4")
+    f32[_F32_KRL_REAL] = floats[:16]
+    f32[_F32_MSR_BLOCK] = floats[16:]
+    f32.view("<i4")[_I32_KRL_INT] = krl_int
     return bytes(out)
 
 
@@ -697,25 +717,24 @@ def pack_cmd_into(c: CmdData, out: bytearray | memoryview | np.ndarray) -> None:
     the datagram; ``pack_cmd`` is this into a fresh buffer).  Errors as :func:`pack_cmd`."""
     what = "FRI command packet"
     krl_int = _ints16(what, c.krl_int)
-    krl_real = _array("krl_real", c.krl_real, (16,))
-    scalars = (
+    floats = _floats(c, _CMD_PACK_FIELDS)  # $FRI_FRM_REA, then jntPos .. cartDamping
+    flags = _u32(what, "cmd_flags", c.cmd_flags)
+    _check_f32(what, floats)
+    f32 = np.frombuffer(out, "<f4")
+    if f32.nbytes != CMD_SIZE:
+        raise ValueError(f"{what}: the output buffer has {f32.nbytes} bytes, expected {CMD_SIZE}")
+    np.frombuffer(out, _CMD_SCALARS, 1)[0] = (
         c.send_seq & 0xFFFF,
         c.refl_seq & 0xFFFF,
         CMD_SIZE,
         CMD_DATAGRAM_ID,
         int(c.krl_bool) & 0xFFFF,
         0,
-        _u32(what, "cmd_flags", c.cmd_flags),
+        flags,
     )
-    block = _floats(c, _CMD_FLOAT_FIELDS)
-    _check_f32(what, krl_real)
-    _check_f32(what, block)
-    if memoryview(out).nbytes != CMD_SIZE:
-        raise ValueError(f"{what}: the output buffer has {memoryview(out).nbytes} bytes, expected {CMD_SIZE}")
-    np.frombuffer(out, _CMD_SCALARS, 1)[0] = scalars
-    np.frombuffer(out, "<f4", _KRL_REAL[1], _KRL_REAL[0])[:] = krl_real
-    np.frombuffer(out, "<i4", _KRL_INT[1], _KRL_INT[0])[:] = krl_int
-    np.frombuffer(out, "<f4", _CMD_BLOCK[1], _CMD_BLOCK[0])[:] = block
+    f32[_F32_KRL_REAL] = floats[:16]
+    f32[_F32_CMD_BLOCK] = floats[16:]
+    f32.view("<i4")[_I32_KRL_INT] = krl_int
 
 
 def pack_cmd(c: CmdData) -> bytes:
