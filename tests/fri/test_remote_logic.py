@@ -363,3 +363,15 @@ def test_the_cpu_ring_keeps_the_newest_samples_in_order():
     assert ring.summary()["answer_us_max"] == pytest.approx(19 / 1e3)
     with pytest.raises(ValueError, match="power of two"):
         CycleCpu(capacity=10)
+
+
+def test_a_cycle_continued_in_another_thread_gives_no_loop_sample():
+    import threading
+
+    with FriRemote(0) as remote, _sender() as krc:
+        krc.sendto(_wire(1), ("127.0.0.1", remote.port))
+        _drain(remote, 1)
+        worker = threading.Thread(target=lambda: remote.exchange(0.0))
+        worker.start()
+        worker.join(10.0)
+        assert remote.cpu.n_answer == 1 and remote.cpu.n_loop == 0

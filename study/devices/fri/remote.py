@@ -39,6 +39,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
+from threading import get_ident
 
 import numpy as np
 
@@ -142,7 +143,8 @@ class CycleCpu:
     sequence, state machine, encode, send).  ``loop_ns``: from the socket being readable to the next
     :meth:`~FriRemote.exchange` going back to wait, so it also holds what the caller did with the
     measurements (the pose source's frames, the hand-off to the writer); it is complete one cycle later,
-    so it has one sample fewer than ``answer_ns`` while the loop runs.
+    so it has one sample fewer than ``answer_ns`` while the loop runs, and none for a cycle whose next
+    ``exchange`` is called from another thread (a handshake in one thread, the recording in another).
     """
 
     def __init__(self, capacity: int = 1 << 16) -> None:
@@ -236,7 +238,8 @@ class FriRemote:
         self.min_start_quality = FriQuality.PERFECT
         #: CPU time per answered cycle (see :class:`CycleCpu`)
         self.cpu = CycleCpu()
-        self._wake_ns: int | None = None  # thread CPU clock when the last answered cycle woke up
+        self._wake_ns: int | None = None  # thread CPU clock when the last answered cycle woke up ...
+        self._wake_thread = 0  # ... in this thread
         # preallocated receive and answer buffers; the answer is encoded in place through CMD_DTYPE's fields
         self._rx = bytearray(RX_BUFFER_BYTES)
         self._rx_view = memoryview(self._rx)
@@ -308,8 +311,9 @@ class FriRemote:
         sock = self.sock
         cpu = self.cpu
         if self._wake_ns is not None:  # the previous answered cycle's loop ends here: back to waiting
-            cpu.loop_ns[cpu.n_loop & cpu._mask] = time.thread_time_ns() - self._wake_ns
-            cpu.n_loop += 1
+            if get_ident() == self._wake_thread:  # (another thread's CPU clock would say nothing about it)
+                cpu.loop_ns[cpu.n_loop & cpu._mask] = time.thread_time_ns() - self._wake_ns
+                cpu.n_loop += 1
             self._wake_ns = None
         r, _, _ = select.select([sock], [], [], max(0.0, timeout_s))
         if not r:
@@ -372,7 +376,7 @@ class FriRemote:
             log.warning("could not answer the KRC at %s:%d: %s", address[0], address[1], exc)
         cpu.answer_ns[cpu.n_answer & cpu._mask] = time.thread_time_ns() - wake_ns
         cpu.n_answer += 1
-        self._wake_ns = wake_ns
+        self._wake_ns, self._wake_thread = wake_ns, get_ident()
         self.last = newest
         q = int(newest.msr.quality)
         self.min_quality_seen = q if self.min_quality_seen is None else min(self.min_quality_seen, q)
