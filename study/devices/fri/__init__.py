@@ -20,7 +20,7 @@ from study.devices.fri.codec import (
 )
 from study.devices.fri.errors import FriError, FriGuardError, FriPacketError, FriTimeoutError
 from study.devices.fri.remote import FriIntent, FriRemote, FriRobot, Measurement
-from study.devices.fri.shared import ImpedanceFriRemote, SharedFriSummary, run_shared_over_fri
+from study.devices.fri.shared import SharedFriSummary, run_shared_over_fri
 from study.devices.fri.source import FriSource, FriSourceSpec
 from study.devices.fri.stream import StreamSummary, check_joint_trajectory, rcm_error_function, stream_joint_trajectory
 
@@ -42,7 +42,6 @@ __all__ = [
     "FriSourceSpec",
     "FriState",
     "FriTimeoutError",
-    "ImpedanceFriRemote",
     "Measurement",
     "MsrData",
     "SharedFriSummary",

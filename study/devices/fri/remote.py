@@ -8,6 +8,9 @@ commands depends on :attr:`FriRemote.intent`:
   back to) MON (``$FRI_FRM_INT[16] = 20``);
 * ``JOINT_POSITION``: ask for CMD in joint position control (scheme 10, request 10); once in CMD with
   quality >= OK, command the joint positions returned by :attr:`FriRemote.joint_target`;
+* ``JOINT_IMPEDANCE``: as ``JOINT_POSITION``, but in joint impedance (scheme 30) with the stiffness
+  and damping of :attr:`FriRemote.joint_stiffness_nm_rad` and :attr:`FriRemote.joint_damping`
+  (shared control: the arm follows the targets and yields to a push);
 * ``GRAVITY_COMPENSATION``: ask for CMD in joint impedance (scheme 30) with zero stiffness and mirror
   the measured position (modality M1, hand guiding);
 * ``CLOSE``: ask the KRL program to end (``friClose``, request 30).
@@ -63,11 +66,26 @@ from study.devices.fri.errors import FriError, FriPacketError, FriTimeoutError
 from study.protocol import KrlHandshake
 from study.robot.kinematics import LWR4
 
-__all__ = ["CycleCpu", "FriIntent", "FriRemote", "FriRobot", "Measurement", "RemoteCounters"]
+__all__ = [
+    "DEFAULT_JOINT_DAMPING",
+    "DEFAULT_JOINT_STIFFNESS_NM_RAD",
+    "CycleCpu",
+    "FriIntent",
+    "FriRemote",
+    "FriRobot",
+    "Measurement",
+    "RemoteCounters",
+]
 
 log = logging.getLogger(__name__)
 
 GRAVITY_COMP_DAMPING = 0.7  # joint damping ratio while hand guiding
+#: joint stiffness commanded in joint impedance with stiffness (Nm/rad): stiff enough to follow, as KRL's default
+DEFAULT_JOINT_STIFFNESS_NM_RAD = 1000.0
+#: joint damping ratio commanded in joint impedance with stiffness
+DEFAULT_JOINT_DAMPING = 0.7
+# what an answer's stiffness and damping fields hold: zeros, hand guiding's, or the commanded impedance
+_IMP_NONE, _IMP_GRAVITY, _IMP_STIFF = 0, 1, 2
 RX_BUFFER_BYTES = 2048  # larger datagrams are truncated (and then rejected for their size)
 _F32_OVERFLOW = 3.4028235677973366e38  # finite values at or beyond this become inf as float32
 _FLAGS_POSITION = CmdFlags.JNTPOS
@@ -97,6 +115,7 @@ class FriIntent(str, Enum):
 
     MONITOR = "monitor"
     JOINT_POSITION = "joint_position"
+    JOINT_IMPEDANCE = "joint_impedance"
     GRAVITY_COMPENSATION = "gravity_compensation"
     CLOSE = "close"
 
@@ -249,8 +268,12 @@ class FriRemote:
         self._tx_krl_real = tx["krl_real"][0]
         self._tx_krl_int = tx["krl_int"][0]
         self._tx_jnt_pos = tx["jnt_pos"][0]
+        self._tx_jnt_stiffness = tx["jnt_stiffness"][0]
         self._tx_jnt_damping = tx["jnt_damping"][0]
-        self._tx_impedance = False  # jnt_damping holds GRAVITY_COMP_DAMPING (else zeros, as every other field)
+        self._tx_impedance = _IMP_NONE  # what jnt_stiffness and jnt_damping hold (else zeros, as every other field)
+        #: the stiffness (Nm/rad) and damping ratio of FriIntent.JOINT_IMPEDANCE, one per joint
+        self.joint_stiffness_nm_rad = np.full(7, DEFAULT_JOINT_STIFFNESS_NM_RAD)
+        self.joint_damping = np.full(7, DEFAULT_JOINT_DAMPING)
 
     @property
     def _last_pos(self) -> np.ndarray | None:
@@ -413,9 +436,10 @@ class FriRemote:
             parts.append(f"{c.n_bad_packets} datagram(s) that are not FRI measurements ignored")
         return "; ".join(parts)
 
-    def _decide(self, msr: MsrData) -> tuple[int | None, int, int, np.ndarray, bool]:
+    def _decide(self, msr: MsrData) -> tuple[int | None, int, int, np.ndarray, int]:
         """The answer to ``msr``: (control scheme or None, handshake request, cmdFlags, joint positions (7,),
-        impedance), counting the answers that command motion.
+        what the stiffness and damping fields hold: ``_IMP_NONE``, ``_IMP_GRAVITY`` or ``_IMP_STIFF``),
+        counting the answers that command motion.
 
         The joint positions are never non-finite: where they would be, the last finite position sent,
         or, before any, zeros with ``JNTPOS`` cleared (the KRC keeps its own).
@@ -429,10 +453,13 @@ class FriRemote:
         # (the hand-guiding cycle in CMD is also decided, identically, in _encode_answer's fast path)
         scheme: int | None = None
         flags = _FLAGS_POSITION
-        impedance = False
+        impedance = _IMP_NONE
         q: np.ndarray | None = None  # None: mirror cmdJntPos + cmdJntPosFriOffset
-        if intent is FriIntent.JOINT_POSITION:
-            scheme = krl.scheme_joint_position
+        if intent is FriIntent.JOINT_POSITION or intent is FriIntent.JOINT_IMPEDANCE:
+            if intent is FriIntent.JOINT_POSITION:
+                scheme = krl.scheme_joint_position
+            else:
+                scheme, flags, impedance = krl.scheme_joint_impedance, _FLAGS_IMPEDANCE, _IMP_STIFF
             if commanding and self.joint_target is not None:
                 target = self.joint_target(msr)
                 if target is not None:
@@ -441,7 +468,7 @@ class FriRemote:
         elif intent is FriIntent.GRAVITY_COMPENSATION:
             scheme = krl.scheme_joint_impedance
             flags = _FLAGS_IMPEDANCE
-            impedance = True
+            impedance = _IMP_GRAVITY
             if state == FriState.CMD:
                 q = np.array(msr.msr_jnt_pos, dtype=float)  # a copy; zero stiffness: follow the hand
                 if commanding:
@@ -486,9 +513,12 @@ class FriRemote:
         cmd.krl_int[krl.request_index - 1] = request
         cmd.cmd_flags = flags
         cmd.jnt_pos = q
-        if impedance:
+        if impedance == _IMP_GRAVITY:
             cmd.jnt_stiffness = np.zeros(7)
             cmd.jnt_damping = np.full(7, GRAVITY_COMP_DAMPING)
+        elif impedance == _IMP_STIFF:
+            cmd.jnt_stiffness = np.array(self.joint_stiffness_nm_rad, dtype=float)
+            cmd.jnt_damping = np.array(self.joint_damping, dtype=float)
         return cmd
 
     def _encode_answer(self, msr: MsrData) -> None:
@@ -520,7 +550,12 @@ class FriRemote:
                 self.counters.n_commanded += 1
             tx[_TX_JNT_POS] = wire[_MSR_JNT_POS]
             self._last_pos_wire = wire
-            scheme, request, flags, impedance = krl.scheme_joint_impedance, krl.request_start, _FLAGS_IMPEDANCE, True
+            scheme, request, flags, impedance = (
+                krl.scheme_joint_impedance,
+                krl.request_start,
+                _FLAGS_IMPEDANCE,
+                _IMP_GRAVITY,
+            )
         else:
             scheme, request, flags, q, impedance = self._decide(msr)
             self._tx_jnt_pos[:] = q
@@ -531,8 +566,13 @@ class FriRemote:
         at = _TX_KRL_INT + 4 * (krl.request_index - 1)
         tx[at : at + 4] = int(request).to_bytes(4, "little", signed=True)
         tx[_TX_FLAGS : _TX_FLAGS + 4] = int(flags).to_bytes(4, "little")
-        if impedance != self._tx_impedance:
-            self._tx_jnt_damping[:] = GRAVITY_COMP_DAMPING if impedance else 0.0
+        if impedance == _IMP_STIFF:  # the commanded impedance may change between cycles
+            self._tx_jnt_stiffness[:] = self.joint_stiffness_nm_rad
+            self._tx_jnt_damping[:] = self.joint_damping
+            self._tx_impedance = impedance
+        elif impedance != self._tx_impedance:
+            self._tx_jnt_stiffness[:] = 0.0
+            self._tx_jnt_damping[:] = GRAVITY_COMP_DAMPING if impedance == _IMP_GRAVITY else 0.0
             self._tx_impedance = impedance
 
     @property

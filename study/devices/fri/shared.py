@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from study.devices.fri.codec import DEFAULT_REMOTE_PORT, CmdData, CmdFlags, FriControl, FriQuality, FriState, MsrData
+from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError
-from study.devices.fri.remote import FriIntent, FriRemote
+from study.devices.fri.remote import DEFAULT_JOINT_STIFFNESS_NM_RAD, FriIntent, FriRemote
 from study.devices.fri.stream import _approach, rcm_error_function
 from study.devices.scheduling import fifo_scheduling
 from study.protocol import KrlHandshake
@@ -38,8 +38,6 @@ from study.robot.shared import OperatorEvent, SharedControl, SharedRun, learned_
 
 __all__ = [
     "CONTROL_MODES",
-    "DEFAULT_JOINT_STIFFNESS_NM_RAD",
-    "ImpedanceFriRemote",
     "SharedFriSummary",
     "run_shared_over_fri",
 ]
@@ -47,41 +45,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 CONTROL_MODES = ("joint_impedance", "joint_position")
-#: joint stiffness commanded in joint impedance (Nm/rad): stiff enough to follow, as KRL's default
-DEFAULT_JOINT_STIFFNESS_NM_RAD = 1000.0
-#: joint damping ratio commanded in joint impedance
-DEFAULT_JOINT_DAMPING = 0.7
-
-
-class ImpedanceFriRemote(FriRemote):
-    """A :class:`FriRemote` that commands the joint targets in joint impedance with stiffness.
-
-    With :attr:`FriIntent.JOINT_POSITION` it asks for the KRL's joint impedance scheme instead of
-    joint position and sends ``stiffness`` and ``damping`` with every commanded position (the
-    answer is otherwise the parent's, guards and all).
-    """
-
-    def __init__(
-        self,
-        *args: Any,
-        stiffness_nm_rad: float = DEFAULT_JOINT_STIFFNESS_NM_RAD,
-        damping: float = DEFAULT_JOINT_DAMPING,
-        **kwargs: Any,
-    ) -> None:
-        super().__init__(*args, **kwargs)
-        if not (np.isfinite(stiffness_nm_rad) and stiffness_nm_rad > 0):
-            raise ValueError(f"stiffness_nm_rad must be > 0 (zero stiffness is hand guiding), got {stiffness_nm_rad}")
-        self.stiffness = np.full(7, float(stiffness_nm_rad))
-        self.damping = np.full(7, float(damping))
-
-    def _command_for(self, msr: MsrData) -> CmdData:
-        cmd = super()._command_for(msr)
-        if self.intent is FriIntent.JOINT_POSITION:
-            cmd.krl_int[self.krl.scheme_index - 1] = self.krl.scheme_joint_impedance
-            cmd.cmd_flags = CmdFlags(int(cmd.cmd_flags) | int(CmdFlags.JNTSTIFF) | int(CmdFlags.JNTDAMP))
-            cmd.jnt_stiffness = self.stiffness.copy()
-            cmd.jnt_damping = self.damping.copy()
-        return cmd
 
 
 @dataclass
@@ -304,12 +267,11 @@ def run_shared_over_fri(
     """
     if control_mode not in CONTROL_MODES:
         raise ValueError(f"control_mode must be one of {', '.join(CONTROL_MODES)}, got {control_mode!r}")
+    if not (np.isfinite(stiffness_nm_rad) and stiffness_nm_rad > 0):
+        raise ValueError(f"stiffness_nm_rad must be > 0 (zero stiffness is hand guiding), got {stiffness_nm_rad}")
     impedance = control_mode == "joint_impedance"
-    remote: FriRemote
-    if impedance:
-        remote = ImpedanceFriRemote(remote_port, krc_host=krc_address, krl=krl, stiffness_nm_rad=stiffness_nm_rad)
-    else:
-        remote = FriRemote(remote_port, krc_host=krc_address, krl=krl)
+    remote = FriRemote(remote_port, krc_host=krc_address, krl=krl)
+    remote.joint_stiffness_nm_rad = np.full(7, float(stiffness_nm_rad))
     e_rcm_of = rcm_error_function(control.rcm_mm, control.robot.tool_length_m)
     summary = SharedFriSummary(control_mode=control_mode, port=int(remote_port), krc_address=krc_address)
     worker = _Operator(control, inputs, events)
@@ -346,7 +308,7 @@ def run_shared_over_fri(
         worker.start()
         start_commanded = remote.counters.n_commanded
         remote.joint_target = target
-        remote.intent = FriIntent.JOINT_POSITION
+        remote.intent = FriIntent.JOINT_IMPEDANCE if impedance else FriIntent.JOINT_POSITION
         want = FriControl.JNT_IMP if impedance else FriControl.POSITION
         remote.pump_until(
             lambda m: m.state == FriState.CMD and m.control == want, handshake_timeout_s, packet_timeout_s
