@@ -16,23 +16,50 @@ from typing import Any
 
 import numpy as np
 
-from analysis.metrics import DemoMetrics, ErrorSummary, demo_metrics, error_summary, rcm_error, tracking_error
+from analysis.metrics import (
+    DemoMetrics,
+    ErrorSummary,
+    SharedRunMetrics,
+    demo_metrics,
+    error_summary,
+    held_time,
+    hold_intervals,
+    rcm_error,
+    shared_run_metrics,
+    tracking_error,
+    via_point_windows,
+)
 from study.calibration.store import CalibrationSet, load_calibration
 from study.data import DemoSidecar, demo_files, read_demo, read_json
 from study.data.demo import recording_files, recording_problem, sidecar_path
 from study.data.layout import Participant, read_registry
+from study.data.records import (
+    check_object,
+    optional_bool,
+    optional_int,
+    optional_number,
+    optional_object,
+    optional_str,
+    optional_vector,
+    require,
+)
 from study.errors import DataFormatError, StudyError
 from study.questionnaires.errors import QuestionnaireError
 from study.questionnaires.tlx import SUBSCALE_IDS, check_rating, check_weights, tlx_equations
-from study.robot.runfile import RunSidecar, read_run_table
+from study.robot.runfile import RunSidecar, RunTable, read_run_table
 
 __all__ = [
+    "SHARED_COLUMNS",
     "TLX_SUBSCALES",
+    "AdaptedRunRecord",
     "DemoRecord",
+    "HoldEvent",
     "RunRecord",
+    "SharedControlLog",
     "Skipped",
     "StudyData",
     "TlxRecord",
+    "ViaPoint",
     "find_data_root",
     "load_study",
     "score_tlx",
@@ -126,6 +153,201 @@ class RunRecord:
     execution_model: str = ""
 
 
+#: The columns an adapted (shared-control) run adds to a reproduction run (docs/data-format.md)
+SHARED_COLUMNS = ("phase_s", "rate", "learned_x_mm", "learned_y_mm", "learned_z_mm", "learned_mahalanobis")
+_HOLD_ACTIONS = ("hold", "resume")
+
+
+@dataclass(frozen=True)
+class ViaPoint:
+    """One operator request for a via-point during an adapted run, accepted or refused.
+
+    Attributes
+    ----------
+    seq : int
+        Its number in the run (1, 2, ...).
+    added_at_s : float
+        Run time of the request (s).
+    t_s : float
+        Its phase on the learned trajectory's time axis (s).
+    point_mm : tuple of 3 float
+        Where the operator wanted the tip, in {B} (mm).
+    sd_mm : float
+        Its tolerance (standard deviation, mm).
+    source : str
+        ``console``, ``simulated_operator``, ``script`` or ``probe``.
+    accepted : bool
+    reason : str or None
+        Why it was refused.
+    undone_at_s : float or None
+        Run time it was undone, None if it never was.
+    """
+
+    seq: int
+    added_at_s: float
+    t_s: float
+    point_mm: tuple[float, float, float]
+    sd_mm: float
+    source: str
+    accepted: bool
+    reason: str | None
+    undone_at_s: float | None
+
+
+@dataclass(frozen=True)
+class HoldEvent:
+    """A hold or resume of an adapted run: run time, ``action`` (hold / resume), phase, who."""
+
+    at_s: float
+    action: str
+    phase_s: float | None
+    source: str
+
+
+@dataclass(frozen=True)
+class SharedControlLog:
+    """The ``shared_control`` object of an adapted run's sidecar (docs/data-format.md).
+
+    Attributes
+    ----------
+    condition : str
+        The protocol's condition id (``M3``).
+    gmr : str or None
+        The learned trajectory that was adapted (``sub-<id>/<modality>/gmr.tsv``).
+    correlation_time_s : float
+        Support radius of the adaptation's temporal correlation (s): the via-points' windows.
+    via_points : tuple of ViaPoint
+        Every request, in order.
+    holds : tuple of HoldEvent
+    n_accepted, n_refused : int or None
+        As the sidecar states them (checked against ``via_points``).
+    """
+
+    condition: str
+    gmr: str | None
+    correlation_time_s: float
+    min_lead_s: float | None
+    blend_s: float | None
+    hold_ramp_s: float | None
+    via_points: tuple[ViaPoint, ...]
+    holds: tuple[HoldEvent, ...]
+    n_accepted: int | None
+    n_refused: int | None
+
+    @classmethod
+    def from_json(cls, data: Any, where: str) -> SharedControlLog:
+        """Take the ``shared_control`` object apart.
+
+        Raises
+        ------
+        DataFormatError
+            Naming ``where`` and the key: a required key missing or of the wrong type.
+        """
+        obj = check_object(data, where, "the sidecar's shared_control object")
+        condition = optional_str(obj, "condition", where, required=True)
+        corr = optional_number(obj, "correlation_time_s", where, required=True)
+        if corr is None or corr <= 0:
+            raise DataFormatError(
+                f"{where}: key 'correlation_time_s' is {corr!r}, expected a positive number of seconds"
+            )
+        vps = require(obj, "via_points", where)
+        if not isinstance(vps, list):
+            raise DataFormatError(f"{where}: key 'via_points' is {vps!r}, expected a list of via-point objects")
+        holds = obj.get("holds", [])
+        if not isinstance(holds, list):
+            raise DataFormatError(f"{where}: key 'holds' is {holds!r}, expected a list of hold objects")
+        return cls(
+            condition=str(condition),
+            gmr=optional_str(obj, "gmr", where),
+            correlation_time_s=float(corr),
+            min_lead_s=optional_number(obj, "min_lead_s", where),
+            blend_s=optional_number(obj, "blend_s", where),
+            hold_ramp_s=optional_number(obj, "hold_ramp_s", where),
+            via_points=tuple(_via_point(v, f"{where}: via_points[{i}]") for i, v in enumerate(vps)),
+            holds=tuple(_hold(h, f"{where}: holds[{i}]") for i, h in enumerate(holds)),
+            n_accepted=optional_int(obj, "n_accepted", where),
+            n_refused=optional_int(obj, "n_refused", where),
+        )
+
+
+def _via_point(data: Any, where: str) -> ViaPoint:
+    obj = check_object(data, where, "a via-point")
+    point = optional_vector(obj, "point_mm", where, 3, required=True)
+    sd = optional_number(obj, "sd_mm", where, required=True)
+    if sd is None or sd <= 0:
+        raise DataFormatError(f"{where}: key 'sd_mm' is {sd!r}, expected a positive number of mm")
+    undone = optional_number(obj, "undone_at_s", where)
+    return ViaPoint(
+        seq=int(optional_int(obj, "seq", where, required=True, nullable=False) or 0),
+        added_at_s=float(optional_number(obj, "added_at_s", where, required=True) or 0.0),
+        t_s=float(optional_number(obj, "t_s", where, required=True) or 0.0),
+        point_mm=(float(point[0]), float(point[1]), float(point[2])) if point is not None else (0.0, 0.0, 0.0),
+        sd_mm=float(sd),
+        source=optional_str(obj, "source", where) or "unknown",
+        accepted=bool(optional_bool(obj, "accepted", where, required=True)),
+        reason=optional_str(obj, "reason", where),
+        undone_at_s=None if undone is None else float(undone),
+    )
+
+
+def _hold(data: Any, where: str) -> HoldEvent:
+    obj = check_object(data, where, "a hold")
+    action = optional_str(obj, "action", where, required=True)
+    if action not in _HOLD_ACTIONS:
+        raise DataFormatError(f"{where}: key 'action' is {action!r}, expected one of {', '.join(_HOLD_ACTIONS)}")
+    phase = optional_number(obj, "phase_s", where)
+    return HoldEvent(
+        at_s=float(optional_number(obj, "at_s", where, required=True) or 0.0),
+        action=str(action),
+        phase_s=None if phase is None else float(phase),
+        source=optional_str(obj, "source", where) or "unknown",
+    )
+
+
+@dataclass(frozen=True)
+class AdaptedRunRecord:
+    """One adapted (shared-control) run: the operator moved the learned trajectory while it ran.
+
+    Attributes
+    ----------
+    condition : str
+        The condition id (the sidecar's ``shared_control.condition``, ``M3``).
+    learned_from : str or None
+        The modality whose ``gmr.tsv`` was adapted (``M2``).
+    log : SharedControlLog
+        Via-points and holds as recorded.
+    metrics : SharedRunMetrics
+        Deviation from the learned mean, time in the 2-sigma tube, e_tra, e_rcm, time held.
+    """
+
+    participant_id: str
+    condition: str
+    run: int
+    path: Path
+    learned_from: str | None
+    source: str
+    target: str
+    log: SharedControlLog
+    metrics: SharedRunMetrics
+    e_tra_source: str
+    e_rcm_source: str
+    rcm_mm: tuple[float, float, float]
+    controller: str = ""
+    synthetic: bool = False
+
+    @property
+    def n_accepted(self) -> int:
+        return sum(v.accepted for v in self.log.via_points)
+
+    @property
+    def n_refused(self) -> int:
+        return sum(not v.accepted for v in self.log.via_points)
+
+    @property
+    def n_undone(self) -> int:
+        return sum(v.accepted and v.undone_at_s is not None for v in self.log.via_points)
+
+
 @dataclass
 class StudyData:
     """Everything usable in a data root, and what was skipped."""
@@ -138,6 +360,8 @@ class StudyData:
     calibration: dict[str, CalibrationSet] = field(default_factory=dict)
     gmr_paths: dict[tuple[str, str], Path] = field(default_factory=dict)
     runs: list[RunRecord] = field(default_factory=list)
+    adapted_runs: list[AdaptedRunRecord] = field(default_factory=list)
+    condition_tlx: dict[tuple[str, str], TlxRecord] = field(default_factory=dict)
     skipped: list[Skipped] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     synthetic_reasons: list[str] = field(default_factory=list)
@@ -160,6 +384,11 @@ class StudyData:
     def mark_synthetic(self, reason: str) -> None:
         if reason not in self.synthetic_reasons:
             self.synthetic_reasons.append(reason)
+
+    @property
+    def conditions(self) -> tuple[str, ...]:
+        """The shared-control conditions with at least one usable adapted run (``("M3",)``)."""
+        return tuple(sorted({r.condition for r in self.adapted_runs}))
 
     @property
     def comparison(self) -> tuple[str, str] | None:
@@ -320,6 +549,9 @@ def load_study(root: str | Path) -> StudyData:
             if sub.name == "reproduction":
                 _load_runs(data, pid, sub)
                 continue
+            if _is_condition_folder(sub):
+                _load_condition(data, pid, sub)
+                continue
             if not demo_files(sub) and not (sub / "tlx.json").exists() and not (sub / "gmr.tsv").exists():
                 data.notes.append(f"{data.rel(sub)}/: no demos, tlx.json or gmr.tsv; not a modality folder, ignored")
                 continue
@@ -424,7 +656,10 @@ def _stored_score(record: dict[str, Any], key: str) -> float | None:
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
-def _load_tlx(data: StudyData, pid: str, modality: str, path: Path) -> None:
+def _load_tlx(
+    data: StudyData, pid: str, modality: str, path: Path, into: dict[tuple[str, str], TlxRecord] | None = None
+) -> None:
+    """Score ``tlx.json`` into ``into`` (default ``data.tlx``), or skip it with the reason."""
     try:
         record = read_json(path)
         ratings, weights, raw, weighted, adjusted = score_tlx(record, data.rel(path))
@@ -441,7 +676,8 @@ def _load_tlx(data: StudyData, pid: str, modality: str, path: Path) -> None:
                 f"{data.rel(path)}: stored {key} score {record[key]} differs from the one "
                 f"recomputed from the answers ({ours:.3f}); the recomputed score is used"
             )
-    data.tlx[(pid, modality)] = TlxRecord(pid, modality, ratings, weights, raw, weighted, adjusted, synthetic)
+    target = data.tlx if into is None else into
+    target[(pid, modality)] = TlxRecord(pid, modality, ratings, weights, raw, weighted, adjusted, synthetic)
 
 
 def _load_calibration(data: StudyData, pid: str, path: Path) -> None:
@@ -491,6 +727,45 @@ def _run_facts(data: StudyData, path: Path, side: RunSidecar | None) -> tuple[st
     return facts[0], facts[1]
 
 
+def _run_errors(
+    data: StudyData, run: RunTable, xd: np.ndarray, ok: np.ndarray
+) -> tuple[np.ndarray, str, np.ndarray | None, str]:
+    """e_tra and e_rcm of a run's samples ``ok`` and where each came from.
+
+    The run's own columns (computed at full precision by the controller) are used when present and
+    checked against eq. (17) on the stored 6-decimal values (a note when they differ); without them
+    eq. (17) is evaluated here.
+    """
+    table, side, path = run.table, run.sidecar, run.path
+    x = table.points_mm
+    e_tra_eq = tracking_error(xd[ok], x[ok])
+    e_tra, e_tra_source = e_tra_eq, "recomputed (eq. 17)"
+    if table.has("e_tra_mm") and np.isfinite(table.column("e_tra_mm")[ok]).all():
+        e_tra, e_tra_source = table.column("e_tra_mm")[ok], "file column e_tra_mm"
+        worst = float(np.max(np.abs(e_tra - e_tra_eq)))
+        if worst > _ERROR_CHECK_MM:
+            data.notes.append(f"{data.rel(path)}: column e_tra_mm differs from ||X_d - X_r|| by up to {worst:.4f} mm")
+    rcm = np.asarray(side.rcm_mm, dtype=float) if side is not None else None
+    e_rcm_eq = None
+    axis_all = run.columns_mm(("ax", "ay", "az"))
+    if rcm is not None and axis_all is not None:
+        axis = axis_all[ok]
+        good = np.all(np.isfinite(axis), axis=1) & (np.linalg.norm(np.nan_to_num(axis), axis=1) > 1e-12)
+        if good.all():
+            e_rcm_eq = rcm_error(rcm, x[ok], axis)
+    e_rcm, e_rcm_source = None, "none (no RCM point and shaft axis, no e_rcm_mm column)"
+    if table.has("e_rcm_mm") and np.isfinite(table.column("e_rcm_mm")[ok]).all():
+        e_rcm, e_rcm_source = table.column("e_rcm_mm")[ok], "file column e_rcm_mm"
+        if e_rcm_eq is not None:
+            worst = float(np.max(np.abs(e_rcm - e_rcm_eq)))
+            e_rcm_source += f" (eq. (17) on the stored values agrees within {worst:.1e} mm)"
+            if worst > _ERROR_CHECK_MM:
+                data.notes.append(f"{data.rel(path)}: column e_rcm_mm differs from eq. (17) by up to {worst:.4f} mm")
+    elif e_rcm_eq is not None:
+        e_rcm, e_rcm_source = e_rcm_eq, "recomputed (eq. 17)"
+    return e_tra, e_tra_source, e_rcm, e_rcm_source
+
+
 def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
     runs, others = recording_files(folder, "run")
     for path, reason in others:
@@ -520,38 +795,8 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
         if ok.sum() == 0:
             data.skip(path, "no finite samples")
             continue
-        # e_tra and e_rcm: the run's own columns (computed at full precision by the controller) are
-        # used when present and checked against eq. (17) on the stored 6-decimal values; without
-        # them eq. (17) is evaluated here.
-        e_tra_eq = tracking_error(xd[ok], x[ok])
-        e_tra, e_tra_source = e_tra_eq, "recomputed (eq. 17)"
-        if table.has("e_tra_mm") and np.isfinite(table.column("e_tra_mm")[ok]).all():
-            e_tra, e_tra_source = table.column("e_tra_mm")[ok], "file column e_tra_mm"
-            worst = float(np.max(np.abs(e_tra - e_tra_eq)))
-            if worst > _ERROR_CHECK_MM:
-                data.notes.append(
-                    f"{data.rel(path)}: column e_tra_mm differs from ||X_d - X_r|| by up to {worst:.4f} mm"
-                )
+        e_tra, e_tra_source, e_rcm, e_rcm_source = _run_errors(data, run, xd, ok)
         rcm = np.asarray(side.rcm_mm, dtype=float) if side is not None else None
-        e_rcm_eq = None
-        axis_all = run.columns_mm(("ax", "ay", "az"))
-        if rcm is not None and axis_all is not None:
-            axis = axis_all[ok]
-            good = np.all(np.isfinite(axis), axis=1) & (np.linalg.norm(np.nan_to_num(axis), axis=1) > 1e-12)
-            if good.all():
-                e_rcm_eq = rcm_error(rcm, x[ok], axis)
-        e_rcm, e_rcm_source = None, "none (no RCM point and shaft axis, no e_rcm_mm column)"
-        if table.has("e_rcm_mm") and np.isfinite(table.column("e_rcm_mm")[ok]).all():
-            e_rcm, e_rcm_source = table.column("e_rcm_mm")[ok], "file column e_rcm_mm"
-            if e_rcm_eq is not None:
-                worst = float(np.max(np.abs(e_rcm - e_rcm_eq)))
-                e_rcm_source += f" (eq. (17) on the stored values agrees within {worst:.1e} mm)"
-                if worst > _ERROR_CHECK_MM:
-                    data.notes.append(
-                        f"{data.rel(path)}: column e_rcm_mm differs from eq. (17) by up to {worst:.4f} mm"
-                    )
-        elif e_rcm_eq is not None:
-            e_rcm, e_rcm_source = e_rcm_eq, "recomputed (eq. 17)"
         t = table.t_s[ok]
         controller, execution_model = _run_facts(data, path, side)
         data.runs.append(
@@ -572,3 +817,128 @@ def _load_runs(data: StudyData, pid: str, folder: Path) -> None:
                 execution_model=execution_model,
             )
         )
+
+
+def _is_condition_folder(folder: Path) -> bool:
+    """A shared-control condition's folder: run files (``run-<k>.tsv``) and no demonstrations.
+
+    Its name is the condition id of the protocol (``M3``); the runs' sidecars say it again
+    (``shared_control.condition``).  A modality folder has demonstrations and never run files.
+    """
+    return not demo_files(folder) and any(folder.glob("run-*.tsv"))
+
+
+def _load_condition(data: StudyData, pid: str, folder: Path) -> None:
+    """The adapted runs and NASA-TLX of one participant in a shared-control condition."""
+    runs, others = recording_files(folder, "run")
+    for path, reason in others:
+        data.skip(path, reason)
+    for k, path in runs:
+        _load_adapted_run(data, pid, folder.name, k, path)
+    tlx = folder / "tlx.json"
+    if tlx.exists() or tlx.is_symlink():
+        _load_tlx(data, pid, folder.name, tlx, into=data.condition_tlx)
+    else:
+        data.skip(tlx, "tlx.json missing: no NASA-TLX for this participant in the shared-control condition")
+
+
+def _load_adapted_run(data: StudyData, pid: str, folder_condition: str, k: int, path: Path) -> None:
+    """Read one adapted run and compute its metrics; anything unusable is skipped with the reason."""
+    try:
+        run = read_run_table(path)
+    except DataFormatError as exc:
+        data.skip(path, _without_path(exc, path))
+        return
+    table, side = run.table, run.sidecar
+    problem = recording_problem(table, "shared-control run")
+    if problem is not None:
+        data.skip(path, problem)
+        return
+    if side is None:
+        why = "; ".join(_without_path(_without_path(p, sidecar_path(path)), path) for p in run.problems)
+        data.skip(path, f"sidecar unusable ({why or 'missing'}): no RCM point or via-points, the run is not used")
+        return
+    where = data.rel(sidecar_path(path))
+    extra = side.recording.extra
+    try:
+        log_obj = optional_object(extra, "shared_control", where, required=True)
+        shared = SharedControlLog.from_json(log_obj, f"{where}: shared_control")
+        learned_from = optional_str(extra, "learned_from", where)
+    except DataFormatError as exc:
+        data.skip(path, f"not a usable shared-control run: {_without_path(exc, Path(where))}")
+        return
+    condition = shared.condition
+    if condition != folder_condition:
+        data.notes.append(
+            f"{data.rel(path)}: shared_control.condition is {condition!r} but the run lies in {folder_condition}/; "
+            f"the sidecar's {condition!r} is used"
+        )
+    needed = ("xd_mm", "yd_mm", "zd_mm", *SHARED_COLUMNS)
+    missing = [c for c in needed if not table.has(c)]
+    if missing:
+        data.skip(path, f"missing column(s) {' '.join(missing)}: the shared-control metrics cannot be computed")
+        return
+    if side.recording.synthetic or side.target == "simulation":
+        data.mark_synthetic("reproduction runs are simulated")
+    xd = run.columns_mm(("xd_mm", "yd_mm", "zd_mm"))
+    learned = run.columns_mm(("learned_x_mm", "learned_y_mm", "learned_z_mm"))
+    assert xd is not None and learned is not None  # the columns were checked above
+    x = table.points_mm
+    ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(xd), axis=1)
+    if ok.sum() == 0:
+        data.skip(path, "no finite samples")
+        return
+    e_tra, e_tra_source, e_rcm, e_rcm_source = _run_errors(data, run, xd, ok)
+    t = table.t_s[ok]
+    accepted = [v for v in shared.via_points if v.accepted]
+    nan = math.nan
+    try:
+        window = via_point_windows(
+            t,
+            table.column("phase_s")[ok],
+            np.array([v.t_s for v in accepted]),
+            np.array([v.added_at_s for v in accepted]),
+            np.array([nan if v.undone_at_s is None else v.undone_at_s for v in accepted]),
+            shared.correlation_time_s,
+        )
+        spans = hold_intervals([(h.at_s, h.action) for h in shared.holds], float(t[-1]))
+        metrics = shared_run_metrics(
+            t,
+            x[ok],
+            learned[ok],
+            table.column("learned_mahalanobis")[ok],
+            e_tra,
+            e_rcm,
+            window,
+            held_time(spans, float(t[0]), float(t[-1])),
+        )
+    except ValueError as exc:
+        data.skip(path, f"no shared-control metrics: {exc}")
+        return
+    for key, stated, counted in (
+        ("n_accepted", shared.n_accepted, sum(v.accepted for v in shared.via_points)),
+        ("n_refused", shared.n_refused, sum(not v.accepted for v in shared.via_points)),
+    ):
+        if stated is not None and stated != counted:
+            data.notes.append(
+                f"{data.rel(path)}: shared_control.{key} is {stated} but via_points lists {counted}; the list is used"
+            )
+    controller, _ = _run_facts(data, path, side)
+    data.adapted_runs.append(
+        AdaptedRunRecord(
+            participant_id=pid,
+            condition=condition,
+            run=k,
+            path=path,
+            learned_from=learned_from,
+            source=shared.gmr or side.source or "unknown",
+            target=side.target,
+            log=shared,
+            metrics=metrics,
+            e_tra_source=e_tra_source,
+            e_rcm_source=e_rcm_source,
+            rcm_mm=(float(side.rcm_mm[0]), float(side.rcm_mm[1]), float(side.rcm_mm[2])),
+            controller=controller,
+            synthetic=bool(side.recording.synthetic),
+        )
+    )

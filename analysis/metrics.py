@@ -28,6 +28,8 @@ Without invalid samples ``T_valid == T_tot`` and ``V_valid == V_avg``.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -45,17 +47,23 @@ __all__ = [
     "FILTER_CUTOFF_HZ",
     "FILTER_ORDER",
     "FILTER_RATE_HZ",
+    "SharedRunMetrics",
     "average_velocity",
     "demo_metrics",
     "error_summary",
     "filtered_length",
+    "held_time",
+    "hold_intervals",
     "rate_noise_table",
     "rcm_error",
+    "sample_durations",
+    "shared_run_metrics",
     "total_time",
     "tracking_error",
     "trajectory_length",
     "valid_segments",
     "valid_time",
+    "via_point_windows",
 ]
 
 
@@ -595,4 +603,233 @@ def error_summary(errors_mm: np.ndarray) -> ErrorSummary:
         raise ValueError("error_summary: no finite error values")
     return ErrorSummary(
         max_mm=float(e.max()), mean_mm=float(e.mean()), rms_mm=float(np.sqrt(np.mean(e**2))), n=int(e.size)
+    )
+
+
+# --- shared control (an adapted run: the operator moved the learned trajectory during reproduction) ---
+
+#: "Inside the learned 2-sigma tube": the Mahalanobis distance of the tip from N(learned mean, learned
+#: covariance) at the phase is at most this (docs/analysis.md)
+TUBE_MAHALANOBIS = 2.0
+
+
+def sample_durations(t_s: np.ndarray) -> np.ndarray:
+    """The time each sample stands for (s), shape (n,): half the interval to each neighbour.
+
+    The midpoint rule: sample i covers ``(t[i+1] - t[i-1]) / 2``, the first and last half an
+    interval; the durations add up to ``t[-1] - t[0]``.  A "fraction of time" is the sum of the
+    durations of the samples in question over the sum of all, so that an uneven sampling (a row
+    dropped, a decimated file) weighs time, not rows.
+
+    Raises
+    ------
+    ValueError
+        If the times are not finite or decrease.
+    """
+    t = np.asarray(t_s, dtype=float)
+    if t.ndim != 1:
+        raise ValueError(f"t_s: expected an array of shape (n,) in s, got shape {t.shape}")
+    if not np.isfinite(t).all():
+        raise ValueError("t_s: every time stamp must be finite")
+    _times(t)
+    if len(t) < 2:
+        return np.zeros(len(t))
+    dt = np.diff(t)
+    w = np.zeros(len(t))
+    w[:-1] += dt / 2
+    w[1:] += dt / 2
+    return w
+
+
+def via_point_windows(
+    t_s: np.ndarray,
+    phase_s: np.ndarray,
+    via_t_s: np.ndarray,
+    added_at_s: np.ndarray,
+    undone_at_s: np.ndarray,
+    correlation_time_s: float,
+) -> np.ndarray:
+    """Which samples lie in the window of an accepted via-point (where the operator said something).
+
+    Sample i is in the window of via-point j when its phase is within ``correlation_time_s`` of the
+    via-point's phase (the adaptation changes the trajectory only there, docs/shared-control.md)
+    and its run time is after the via-point was added and before it was undone.
+
+    Parameters
+    ----------
+    t_s, phase_s : array-like, shape (n,)
+        Run time and phase of each sample (s).
+    via_t_s, added_at_s : array-like, shape (k,)
+        Phase of each accepted via-point on the learned time axis, and the run time it was added (s).
+    undone_at_s : array-like, shape (k,)
+        The run time it was undone, NaN if it never was (s).
+    correlation_time_s : float
+        Support radius of the adaptation's temporal correlation (s), > 0.
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+    """
+    t = np.asarray(t_s, dtype=float)
+    ph = np.asarray(phase_s, dtype=float)
+    if t.shape != ph.shape or t.ndim != 1:
+        raise ValueError(f"t_s {t.shape} and phase_s {ph.shape} must both have shape (n,)")
+    vt, added, undone = (np.asarray(a, dtype=float).ravel() for a in (via_t_s, added_at_s, undone_at_s))
+    if not len(vt) == len(added) == len(undone):
+        raise ValueError(
+            f"via_t_s, added_at_s and undone_at_s must have one value per via-point, got {len(vt)}, {len(added)}, "
+            f"{len(undone)}"
+        )
+    if not (math.isfinite(correlation_time_s) and correlation_time_s > 0):
+        raise ValueError(f"correlation_time_s must be a positive number of seconds, got {correlation_time_s!r}")
+    inside = np.zeros(len(t), dtype=bool)
+    for v, a, u in zip(vt, added, undone):
+        active = (t >= a) & (np.isnan(u) | (t < u))
+        inside |= active & (np.abs(ph - v) <= correlation_time_s)
+    return inside
+
+
+def hold_intervals(actions: Sequence[tuple[float, str]], t_end_s: float) -> list[tuple[float, float]]:
+    """The spans of run time the operator held the robot: each ``hold`` to the next ``resume``.
+
+    Parameters
+    ----------
+    actions : sequence of (at_s, action)
+        In the order they were made; ``action`` is ``"hold"`` or ``"resume"``.  A hold while held
+        or a resume while running changes nothing.
+    t_end_s : float
+        The end of the run (s): a hold never resumed lasts until then.
+
+    Returns
+    -------
+    list of (start_s, end_s)
+    """
+    spans: list[tuple[float, float]] = []
+    start: float | None = None
+    for at_s, action in actions:
+        if action not in ("hold", "resume"):
+            raise ValueError(f"hold_intervals: action {action!r}, expected 'hold' or 'resume'")
+        if action == "hold" and start is None:
+            start = float(at_s)
+        elif action == "resume" and start is not None:
+            spans.append((start, float(at_s)))
+            start = None
+    if start is not None:
+        spans.append((start, max(start, float(t_end_s))))
+    return spans
+
+
+def held_time(spans: Sequence[tuple[float, float]], t_start_s: float, t_end_s: float) -> float:
+    """Total time of ``spans`` (s) within the run's ``[t_start_s, t_end_s]``."""
+    total = 0.0
+    for a, b in spans:
+        lo, hi = max(a, t_start_s), min(b, t_end_s)
+        total += max(0.0, hi - lo)
+    return total
+
+
+@dataclass(frozen=True)
+class SharedRunMetrics:
+    """What one adapted (shared-control) run did (docs/analysis.md, "Shared control").
+
+    Attributes
+    ----------
+    deviation_max_mm, deviation_rms_mm : float
+        Max and RMS of ``|tip - learned mean at the phase|`` (mm): how far the operator's
+        adaptations (and the tracking error) took the tool from what was learned.
+    tube_fraction : float
+        Fraction of the run's time with the tip inside the learned 2-sigma tube
+        (``learned_mahalanobis <= 2``), in [0, 1].
+    tube_fraction_outside : float
+        The same over the time outside every via-point's window (where the operator said nothing);
+        NaN when there is no such time.
+    time_outside_s : float
+        The time outside every via-point's window (s).
+    e_tra, e_rcm : ErrorSummary
+        e_tra to the adapted desired trajectory and e_rcm (eq. (17)); e_rcm None when the run has none.
+    held_s : float
+        Time the operator held the robot (s).
+    duration_s : float
+    n_samples : int
+        Samples used (tip, learned mean and Mahalanobis distance finite).
+    """
+
+    deviation_max_mm: float
+    deviation_rms_mm: float
+    tube_fraction: float
+    tube_fraction_outside: float
+    time_outside_s: float
+    e_tra: ErrorSummary
+    e_rcm: ErrorSummary | None
+    held_s: float
+    duration_s: float
+    n_samples: int
+
+
+def shared_run_metrics(
+    t_s: np.ndarray,
+    tip_mm: np.ndarray,
+    learned_mm: np.ndarray,
+    learned_mahalanobis: np.ndarray,
+    e_tra_mm: np.ndarray,
+    e_rcm_mm: np.ndarray | None,
+    in_window: np.ndarray,
+    held_s: float = 0.0,
+) -> SharedRunMetrics:
+    """The metrics of one adapted run from its samples.
+
+    Parameters
+    ----------
+    t_s : array-like, shape (n,)
+        Run time (s), finite and non-decreasing.
+    tip_mm, learned_mm : array-like, shape (n, 3)
+        Executed tip and the learned GMR mean at each sample's phase (mm).
+    learned_mahalanobis : array-like, shape (n,)
+        Mahalanobis distance of the tip from the learned distribution at the phase.
+    e_tra_mm : array-like, shape (n,)
+        e_tra to the adapted desired trajectory (eq. (17), mm).
+    e_rcm_mm : array-like, shape (n,), or None
+    in_window : array-like of bool, shape (n,)
+        :func:`via_point_windows`.
+    held_s : float
+        :func:`held_time`.
+
+    Raises
+    ------
+    ValueError
+        Shapes disagree, or no sample has a finite tip, learned mean and Mahalanobis distance.
+    """
+    t = np.asarray(t_s, dtype=float)
+    tip = _points(tip_mm, "tip_mm")
+    learned = _points(learned_mm, "learned_mm")
+    mahal = np.asarray(learned_mahalanobis, dtype=float)
+    window = np.asarray(in_window, dtype=bool)
+    for name, a in (("tip_mm", tip), ("learned_mm", learned), ("learned_mahalanobis", mahal), ("in_window", window)):
+        if len(a) != len(t):
+            raise ValueError(f"{name} has {len(a)} samples but t_s has {len(t)}; they must match row for row")
+    w = sample_durations(t)
+    ok = np.all(np.isfinite(tip), axis=1) & np.all(np.isfinite(learned), axis=1) & np.isfinite(mahal)
+    if not ok.any():
+        raise ValueError("shared_run_metrics: no sample with a finite tip, learned mean and learned_mahalanobis")
+    dev = np.linalg.norm(tip[ok] - learned[ok], axis=1)
+    inside = ok & (mahal <= TUBE_MAHALANOBIS)
+
+    def fraction(mask: np.ndarray) -> float:
+        total = float(w[mask & ok].sum())
+        if total <= 0.0:
+            return math.nan if not (mask & ok).any() else float((inside & mask).sum() / (mask & ok).sum())
+        return float(w[inside & mask].sum() / total)
+
+    outside = ~window
+    return SharedRunMetrics(
+        deviation_max_mm=float(dev.max()),
+        deviation_rms_mm=float(np.sqrt(np.mean(dev**2))),
+        tube_fraction=fraction(np.ones(len(t), dtype=bool)),
+        tube_fraction_outside=fraction(outside),
+        time_outside_s=float(w[outside].sum()),
+        e_tra=error_summary(e_tra_mm),
+        e_rcm=error_summary(e_rcm_mm) if e_rcm_mm is not None else None,
+        held_s=float(held_s),
+        duration_s=float(t[-1] - t[0]) if len(t) > 1 else 0.0,
+        n_samples=int(ok.sum()),
     )

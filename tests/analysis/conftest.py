@@ -286,3 +286,153 @@ def known():
     import sys
 
     return sys.modules[__name__]
+
+
+# --- shared control (issue #20): adapted runs in sub-<id>/M3/, the format of docs/data-format.md ---
+
+SHARED_N = 101  # samples, t = 0, 0.1, ..., 10 s
+SHARED_LEARNED_SD_MM = 0.5  # isotropic learned sd: learned_mahalanobis = |tip - learned| / 0.5
+SHARED_CORRELATION_S = 1.45
+SHARED_BUMP = range(65, 76)  # samples where the adapted desired trajectory is 3 mm off in y (the via-point)
+SHARED_EXCURSION = range(10, 15)  # samples 1.5 mm off in z where the operator said nothing
+SHARED_WINDOW = range(56, 85)  # phase within 1.45 s of the accepted via-point's 6.0 s (phase = t - 1 there)
+
+
+def shared_tlx_answers(i: int) -> tuple[dict[str, int], dict[str, int]]:
+    """The M3 NASA-TLX of participant i: M2's ratings lowered by 5 + 5 * (i % 2), same weights."""
+    ratings, weights = tlx_answers(i, "M2")
+    return {s: max(0, r - 5 - 5 * (i % 2)) for s, r in ratings.items()}, weights
+
+
+def shared_expected(e_tra_mm: float = E_TRA_MM) -> dict[str, float]:
+    """The metrics of :func:`write_adapted_run`'s run, computed by hand (docs in the function)."""
+    d2_bump, d2_exc, d2_rest = e_tra_mm**2 + 9.0, e_tra_mm**2 + 2.25, e_tra_mm**2
+    n_bump, n_exc = len(SHARED_BUMP), len(SHARED_EXCURSION)
+    n_rest = SHARED_N - n_bump - n_exc
+    # time weights: 0.1 s per interior sample (0.05 s at the ends); total 10 s.  Outside the tube:
+    # the excursion (0.5 s) and the bump (1.1 s); the window spans 29 samples = 2.9 s.
+    return {
+        "deviation_max_mm": math.sqrt(d2_bump),
+        "deviation_rms_mm": math.sqrt((n_bump * d2_bump + n_exc * d2_exc + n_rest * d2_rest) / SHARED_N),
+        "tube_fraction": (10.0 - 0.5 - 1.1) / 10.0,
+        "tube_fraction_outside": (7.1 - 0.5) / 7.1,
+        "time_outside_s": 7.1,
+        # the excursion is off the adapted desired trajectory too; the bump is not (it is the via-point)
+        "e_tra_max_mm": math.sqrt(d2_exc),
+        "e_tra_rms_mm": math.sqrt((n_exc * d2_exc + (SHARED_N - n_exc) * d2_rest) / SHARED_N),
+        "e_rcm_max_mm": 0.3,
+        "e_rcm_rms_mm": math.sqrt((51 * 0.04 + 50 * 0.09) / 101),
+        "held_s": 1.0,
+        "n_accepted": 2,
+        "n_refused": 1,
+        "duration_s": 10.0,
+    }
+
+
+def write_adapted_run(path: Path, pid: str = "sub-01", *, e_tra_mm: float = E_TRA_MM, synthetic: bool = True) -> Path:
+    """One adapted run with numbers known by construction (:func:`shared_expected`).
+
+    t = 0 .. 10 s every 0.1 s; a hold at 4 s, resumed at 5 s (phase 4 s meanwhile, then t - 1).
+    Learned mean: x = -360 + 3 * phase, y = 500, z = 102, sd 0.5 mm on each axis.  Via-points: #1
+    accepted at phase 6 s (added at 3 s); #2 refused; #3 accepted at 1.0 s and undone at 1.5 s
+    before its window began.  The adapted desired trajectory is the learned mean + 3 mm in y on
+    samples 65-75; the tip is the desired + ``e_tra_mm`` in x, and 1.5 mm off in z on samples 10-14
+    (outside the tube where the operator said nothing, and off the desired trajectory).  e_rcm alternates 0.2 / 0.3 mm (even / odd rows).
+    """
+    n = SHARED_N
+    i = np.arange(n)
+    t = 0.1 * i
+    phase = np.where(t <= 4.0, t, np.where(t <= 5.0, 4.0, t - 1.0))
+    rate = np.where((t > 4.0) & (t <= 5.0), 0.0, 1.0)
+    learned = np.column_stack([-360.0 + 3.0 * phase, np.full(n, 500.0), np.full(n, 102.0)])
+    xd = learned.copy()
+    xd[list(SHARED_BUMP), 1] += 3.0
+    x = xd + np.array([e_tra_mm, 0.0, 0.0])
+    x[list(SHARED_EXCURSION), 2] += 1.5
+    mahal = np.linalg.norm(x - learned, axis=1) / SHARED_LEARNED_SD_MM
+    e_rcm = np.where(i % 2 == 0, 0.2, 0.3)
+    r = RCM_MM - x
+    length = np.linalg.norm(r, axis=1, keepdims=True)
+    w = np.cross(r, [0.0, 0.0, 1.0])
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    sin_th = e_rcm[:, None] / length
+    axis = np.sqrt(1 - sin_th**2) * r / length + sin_th * w
+    e_tra = np.linalg.norm(xd - x, axis=1)
+    cols = (
+        ["t_s", "x_mm", "y_mm", "z_mm", "xd_mm", "yd_mm", "zd_mm", "e_tra_mm", "e_rcm_mm", "ax", "ay", "az"]
+        + [f"q{j}_rad" for j in range(1, 8)]
+        + ["phase_s", "rate", "learned_x_mm", "learned_y_mm", "learned_z_mm", "learned_mahalanobis"]
+    )
+    rows = np.column_stack([t, x, xd, e_tra, e_rcm, axis, np.zeros((n, 7)), phase, rate, learned, mahal])
+    vp = {"point_mm": [-342.0, 503.0, 102.0], "sd_mm": 1.0, "reason": None, "undone_at_s": None}
+    shared = {
+        "condition": "M3",
+        "gmr": f"{pid}/M2/gmr.tsv",
+        "correlation_time_s": SHARED_CORRELATION_S,
+        "min_lead_s": 0.3,
+        "blend_s": 0.3,
+        "hold_ramp_s": 0.3,
+        "via_points": [
+            {**vp, "seq": 1, "added_at_s": 3.0, "t_s": 6.0, "source": "simulated_operator", "accepted": True},
+            {
+                **vp,
+                "seq": 2,
+                "added_at_s": 6.0,
+                "t_s": 8.5,
+                "source": "console",
+                "accepted": False,
+                "point_mm": [-300.0, 700.0, 102.0],
+                "reason": "the adapted trajectory leaves the RCM-feasible set (insertion depth)",
+            },
+            {**vp, "seq": 3, "added_at_s": 1.0, "t_s": 3.0, "source": "console", "accepted": True, "undone_at_s": 1.5},
+        ],
+        "holds": [
+            {"at_s": 4.0, "action": "hold", "phase_s": 4.0, "source": "console"},
+            {"at_s": 5.0, "action": "resume", "phase_s": 4.0, "source": "console"},
+        ],
+        "n_accepted": 2,
+        "n_refused": 1,
+    }
+    _write_tsv(
+        path,
+        cols,
+        rows,
+        {
+            "kind": "reproduction",
+            "modality": "M3",
+            "learned_from": "M2",
+            "source": f"{pid}/M2/gmr.tsv",
+            "rcm_mm": RCM_MM.tolist(),
+            "target": "simulation",
+            "frame": "base",
+            "synthetic": synthetic,
+            "controller": {"secondary": "paper"},
+            "shared_control": shared,
+        },
+    )
+    return path
+
+
+def add_shared_condition(root: Path, *, n_participants: int, runs: int = 2, tlx: bool = True) -> Path:
+    """Add ``sub-<i>/M3/run-<k>.tsv`` (run k with e_tra 0.3 + 0.2 (k - 1) mm) and ``tlx.json``."""
+    for i in range(1, n_participants + 1):
+        pid = f"sub-{i:02d}"
+        for k in range(1, runs + 1):
+            write_adapted_run(root / pid / "M3" / f"run-{k}.tsv", pid, e_tra_mm=E_TRA_MM + 0.2 * (k - 1))
+        if tlx:
+            ratings, weights = shared_tlx_answers(i)
+            write_json_atomic(
+                root / pid / "M3" / "tlx.json",
+                {
+                    "format_version": 1,
+                    "modality": "M3",
+                    "variant": "weighted",
+                    "ratings": ratings,
+                    "comparisons": [],
+                    "weights": weights,
+                    "order": "ratings_then_weights",
+                    "completed_utc": "2026-01-01T00:00:00+00:00",
+                    "synthetic": True,
+                },
+            )
+    return root
