@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from analysis.dataset import TLX_SUBSCALES, RunRecord
+from analysis.dataset import TLX_SUBSCALES, AdaptedRunRecord, RunRecord
 from analysis.results import CONTROLLER_NAMES, MARK_RULE, Results, figure_mark
 from study.data import DemoTable, read_demo
 from study.errors import DataFormatError
@@ -27,12 +27,15 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FIGURES",
+    "SHARED_FIGURES",
     "figure_calibration",
     "figure_fig8ab",
     "figure_fig8c",
     "figure_fig9",
     "figure_fig10",
+    "figure_shared_control",
     "save_figure",
+    "select_shared_example",
     "select_example",
 ]
 
@@ -155,6 +158,26 @@ def _legend(ax: Axes, **kwargs: Any) -> None:
         ax.legend(**kwargs)
 
 
+def _gmr_sd(gmr: DemoTable) -> np.ndarray | None:
+    """The per-axis standard deviations (n, 3) of a ``gmr.tsv`` (mm), None without its covariance."""
+    cov_cols = ("cov_xx_mm2", "cov_yy_mm2", "cov_zz_mm2")
+    if not all(gmr.has(c) for c in cov_cols):
+        return None
+    sd: np.ndarray = np.sqrt(np.column_stack([gmr.column(c) for c in cov_cols]))
+    return sd
+
+
+def _plot_tube_xy(ax: Axes, mean_mm: np.ndarray, sd_mm: np.ndarray, label: str = "+-2 sigma") -> None:
+    """The outline of the +-2 sigma tube in the top view: +-2 sigma across the path in x-y."""
+    tang = np.gradient(mean_mm[:, :2], axis=0)
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+    normal = np.column_stack([-tang[:, 1], tang[:, 0]])
+    width = 2 * np.sqrt((normal[:, 0] * sd_mm[:, 0]) ** 2 + (normal[:, 1] * sd_mm[:, 1]) ** 2)
+    for sgn in (-1, 1):
+        edge = mean_mm[:, :2] + sgn * normal * width[:, None]
+        ax.plot(edge[:, 0], edge[:, 1], color="k", lw=0.6, ls="--", label=label if sgn > 0 else None)
+
+
 def figure_fig8ab(res: Results) -> Figure | None:
     """Fig. 8a-b: the demonstrations of one participant and modality, the GMR mean with its
     +-2 sigma tube, and the reproduced trajectory.  Returns None if there is nothing to show."""
@@ -188,21 +211,14 @@ def figure_fig8ab(res: Results) -> Figure | None:
         gp = gmr.points_mm
         ax_b.plot(gp[:, 0], gp[:, 1], gp[:, 2], color="k", lw=2, label="GMR mean X_d")
         ax_top.plot(gp[:, 0], gp[:, 1], color="k", lw=2, label="GMR mean X_d")
-        cov_cols = ("cov_xx_mm2", "cov_yy_mm2", "cov_zz_mm2")
-        sd = np.sqrt(np.column_stack([gmr.column(c) for c in cov_cols])) if all(gmr.has(c) for c in cov_cols) else None
+        sd = _gmr_sd(gmr)
         tn = _normalised(gmr.t_s)
         for k, axk in enumerate(axes_t):
             axk.plot(tn, gp[:, k], color="k", lw=1.5)
             if sd is not None:
                 axk.fill_between(tn, gp[:, k] - 2 * sd[:, k], gp[:, k] + 2 * sd[:, k], color="k", alpha=0.15, lw=0)
         if sd is not None:  # the tube's outline in the top view: +-2 sigma across the path in x-y
-            tang = np.gradient(gp[:, :2], axis=0)
-            tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
-            normal = np.column_stack([-tang[:, 1], tang[:, 0]])
-            width = 2 * np.sqrt((normal[:, 0] * sd[:, 0]) ** 2 + (normal[:, 1] * sd[:, 1]) ** 2)
-            for sgn in (-1, 1):
-                edge = gp[:, :2] + sgn * normal * width[:, None]
-                ax_top.plot(edge[:, 0], edge[:, 1], color="k", lw=0.6, ls="--", label="+-2 sigma" if sgn > 0 else None)
+            _plot_tube_xy(ax_top, gp, sd)
         every.append(gp)
     else:
         ax_b.text2D(0.05, 0.9, f"no gmr.tsv for {pid} {mod}", transform=ax_b.transAxes)
@@ -450,4 +466,92 @@ FIGURES = (
     ),
     ("fig10_tlx_subscales", f"Fig. 10: NASA-TLX subscales per modality. {MARK_RULE}.", figure_fig10),
     ("calibration_quality", "Calibration quality", figure_calibration),
+)
+
+
+def select_shared_example(res: Results) -> AdaptedRunRecord | None:
+    """The adapted run shown in the shared-control figure: the one with the most accepted via-points
+    (then the fewest refused, the first participant and run); None without adapted runs."""
+    runs = sorted(res.data.adapted_runs, key=lambda r: (-r.n_accepted, r.n_refused, r.participant_id, r.run))
+    return runs[0] if runs else None
+
+
+def figure_shared_control(res: Results) -> Figure | None:
+    """A shared-control run in the top view: the learned mean with its +-2 sigma tube (the adapted
+    modality's ``gmr.tsv``), the adapted desired trajectory the controller tracked, the executed tip,
+    and the via-points (accepted, undone, refused).  None without adapted runs."""
+    run = select_shared_example(res)
+    if run is None:
+        return None
+    table = _read_run(run.path)
+    if table is None:
+        return None
+    data = res.data
+    fig = _new_figure(8, 6.5)
+    ax = fig.subplots()
+    gmr_path = data.gmr_paths.get((run.participant_id, run.learned_from or ""))
+    if gmr_path is None and run.source:  # the gmr the sidecar names, relative to the data root
+        candidate = data.root / run.source
+        gmr_path = candidate if candidate.is_file() else None
+    gmr = _read(gmr_path) if gmr_path is not None else None
+    every = [table.points_mm]
+    if gmr is not None:
+        gp = gmr.points_mm
+        ax.plot(gp[:, 0], gp[:, 1], color="k", lw=1.5, label=f"learned mean X_d ({run.learned_from or 'gmr.tsv'})")
+        sd = _gmr_sd(gmr)
+        if sd is not None:
+            _plot_tube_xy(ax, gp, sd, label="learned +-2 sigma tube")
+        every.append(gp)
+    elif all(table.has(c) for c in ("learned_x_mm", "learned_y_mm")):
+        ax.plot(
+            table.column("learned_x_mm"),
+            table.column("learned_y_mm"),
+            color="k",
+            lw=1.5,
+            label="learned mean at the phase (no gmr.tsv: no tube)",
+        )
+    if all(table.has(c) for c in ("xd_mm", "yd_mm")):
+        ax.plot(table.column("xd_mm"), table.column("yd_mm"), color="#1b9e77", lw=1.5, label="adapted desired")
+    ax.plot(table.points_mm[:, 0], table.points_mm[:, 1], color="#e41a1c", lw=1.0, ls="--", label="executed tip")
+    styles = {
+        "accepted": {"marker": "o", "color": "#7570b3", "s": 50},
+        "undone": {"marker": "o", "facecolors": "none", "edgecolors": "#7570b3", "s": 50},
+        "refused": {"marker": "x", "color": "#d95f02", "s": 50},
+    }
+    for kind, style in styles.items():
+        pts = [
+            v
+            for v in run.log.via_points
+            if (kind == "refused" and not v.accepted)
+            or (kind == "undone" and v.accepted and v.undone_at_s is not None)
+            or (kind == "accepted" and v.accepted and v.undone_at_s is None)
+        ]
+        if not pts:
+            continue
+        xy = np.array([v.point_mm[:2] for v in pts])
+        ax.scatter(xy[:, 0], xy[:, 1], zorder=4, label=f"via-point {kind} ({len(pts)})", **style)
+        for v, (x, y) in zip(pts, xy):
+            ax.annotate(f"#{v.seq} t={v.t_s:g} s", (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_aspect("equal", adjustable="datalim")
+    m = run.metrics
+    ax.set_title(
+        f"{run.participant_id} {run.condition} run {run.run} (top view, robot base frame)\n"
+        f"{run.n_accepted} via-points accepted, {run.n_refused} refused; "
+        f"{100 * m.tube_fraction:.0f} % of the time inside the learned 2-sigma tube",
+        fontsize=9,
+    )
+    _legend(ax, fontsize=7)
+    return fig
+
+
+#: Drawn only when the data hold shared-control runs (the report's "Shared control" section).
+SHARED_FIGURES = (
+    (
+        "shared_control_run",
+        "Shared control: an adapted run's desired trajectory and executed tip beside the learned 2-sigma tube "
+        "(top view), with its via-points",
+        figure_shared_control,
+    ),
 )

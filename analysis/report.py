@@ -11,10 +11,13 @@ Written into ``out_dir``:
 ``mixed_model.csv``         the mixed model's fixed effects
 ``power.csv``               follow-up planning
 ``calibration.csv``         calibration errors per participant
+``shared_control_*.csv``    only with shared-control (M3) runs: per run, per participant,
+                            NASA-TLX and its tests (:mod:`analysis.results`)
 ``demo_quality.csv``        samples, invalid samples and gaps per demonstration
 ``skipped.csv``             every file or participant left out, and why
 ``report.html``             everything above, figures embedded (base64 PNG)
-``<figure>.png/.svg``       Figs. 8a-b, 8c, 9, 10 and calibration quality
+``<figure>.png/.svg``       Figs. 8a-b, 8c, 9, 10 and calibration quality (and, with
+                            shared-control runs, ``shared_control_run``)
 ``report.pdf``              optional: the figures and tables as PDF pages
 ==========================  ===========================================================
 
@@ -43,10 +46,10 @@ import numpy as np
 import pandas as pd
 
 from analysis.dataset import StudyData, find_data_root, load_study
-from analysis.figures import FIGURES, save_figure
+from analysis.figures import FIGURES, SHARED_FIGURES, save_figure
 from analysis.metrics import FILTER_CUTOFF_HZ, FILTER_ORDER, FILTER_RATE_HZ, rate_noise_table
 from analysis.paper import floor_note, paper_comparison
-from analysis.results import MARK_RULE, Results, compute_results
+from analysis.results import MARK_RULE, Results, compute_results, shared_min_pairs
 from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED
 from study.data.jsonio import fsync_dir
 from study.errors import StudyError
@@ -224,8 +227,61 @@ def _rate_noise() -> tuple[str, str]:
     return intro, _table(table, "")
 
 
+def _shared_section(res: Results, fig_files: list[tuple[str, str, dict[str, Path]]], missing_figs: list[str]) -> str:
+    """The "Shared control" section; "" when the data hold no shared-control runs."""
+    if not res.has_shared:
+        return ""
+    data = res.data
+    conditions = ", ".join(data.conditions)
+    refs = sorted({c.split(" vs ")[1] for c in res.shared_stats["comparison"]}) if len(res.shared_stats) else []
+    n_run_people = res.shared_runs["participant_id"].nunique()
+    n_tlx_people = len({pid for pid, _ in data.condition_tlx})
+    n_tests = int(np.isfinite(res.shared_stats["p_value"].to_numpy(float)).sum()) if len(res.shared_stats) else 0
+    tested = (
+        f"{n_tests} of {len(res.shared_stats)} tests run, Holm-corrected together"
+        if n_tests
+        else f"none tested: fewer than {shared_min_pairs()} participants have both questionnaires of a comparison"
+    )
+    tlx_summary = (
+        res.shared_tlx.groupby("condition")[["tlx_raw", "tlx_weighted"]]
+        .agg(["count", "median"])
+        .set_axis(["n_raw", "median_raw", "n_weighted", "median_weighted"], axis=1)
+        .reset_index()
+        if len(res.shared_tlx)
+        else pd.DataFrame()
+    )
+    return f"""
+
+<h2>Shared control ({html.escape(conditions)})</h2>
+<p class="note">The operator adjusted the learned trajectory while the robot followed it (via-points ahead of the
+phase, holds; <code>docs/analysis.md</code>). {len(res.shared_runs)} adapted runs of {n_run_people} participants.
+Per run (<code>shared_control_runs.csv</code>): <code>deviation_*_mm</code> = max and RMS of |tip &minus; learned
+mean at the phase|; <code>tube_fraction</code> = fraction of the run's time with the tip inside the learned 2&sigma;
+tube (<code>learned_mahalanobis</code> &le; 2), <code>tube_fraction_outside</code> the same outside every accepted
+via-point's window (phase within the correlation time of it, while it stood: where the operator said nothing);
+e_tra to the adapted desired trajectory and e_rcm (eq. (17)); via-points accepted, refused and undone; the time
+held (from each hold to its resume).</p>
+{_table(res.shared_runs, "No shared-control runs.", max_rows=100)}
+<h3>Per participant (median of the runs)</h3>
+{_table(res.shared_per_participant, "No shared-control runs.", max_rows=100)}
+<h3>NASA-TLX: {html.escape(conditions)} beside {html.escape(", ".join(refs) or "the modalities")}</h3>
+<p class="note">The same questionnaire and scoring as above (<code>shared_control_tlx.csv</code>); {n_tlx_people}
+participants have a {html.escape(conditions)} <code>tlx.json</code>. Wilcoxon signed-rank on the per-participant
+pairs, effect size the matched-pairs rank-biserial correlation, positive when {html.escape(conditions)} is larger
+(more workload), with a bootstrap 95 % CI ({res.n_boot} resamples, seed {res.seed}); <code>n</code> = the
+participants with both questionnaires. A comparison with fewer than {shared_min_pairs()} of them is not tested
+(the exact test cannot reach p &lt; 0.05). One Holm family: the tests of this section ({tested}).</p>
+{_table(tlx_summary, "No NASA-TLX for the condition.")}
+{_table(res.shared_stats, "No tests.")}
+{_figures_html(fig_files, missing_figs)}"""
+
+
 def render_html(
-    res: Results, fig_files: list[tuple[str, str, dict[str, Path]]], missing_figs: list[str], files: list[str]
+    res: Results,
+    fig_files: list[tuple[str, str, dict[str, Path]]],
+    missing_figs: list[str],
+    files: list[str],
+    shared_figs: tuple[list[tuple[str, str, dict[str, Path]]], list[str]] = ([], []),
 ) -> str:
     """Fill the report template (``analysis/templates/report.html``, :class:`string.Template`)."""
     from study import __version__
@@ -293,6 +349,7 @@ def render_html(
         reproduction_table=_table(
             res.reproduction, "No reproduction runs in the data (reproduction/run-<k>.tsv).", max_rows=100
         ),
+        shared_control=_shared_section(res, *shared_figs),
         calibration_table=_table(res.calibration, "No calibration.json in the data.", max_rows=100),
         quality=_quality(res),
         skipped=_table(
@@ -357,8 +414,8 @@ def _stage_folder(out: Path) -> Path:
 
 def _report_names() -> set[str]:
     """Every file name a report can have (so a new report removes what an earlier one left)."""
-    names = {f"{n}.csv" for n in _TABLES} | {"skipped.csv", "report.html", "report.pdf"}
-    names |= {f"{name}.{ext}" for name, _, _ in FIGURES for ext in ("png", "svg")}
+    names = {f"{n}.csv" for n in (*_TABLES, *_SHARED_TABLES)} | {"skipped.csv", "report.html", "report.pdf"}
+    names |= {f"{name}.{ext}" for name, _, _ in (*FIGURES, *SHARED_FIGURES) for ext in ("png", "svg")}
     return names
 
 
@@ -394,6 +451,13 @@ _TABLES = (
     "power",
     "calibration",
     "demo_quality",
+)
+#: Written only when the data hold shared-control runs.
+_SHARED_TABLES = (
+    "shared_control_runs",
+    "shared_control_per_participant",
+    "shared_control_tlx",
+    "shared_control_stats",
 )
 
 
@@ -441,9 +505,33 @@ def _write_report(out: Path, res: Results, *, pdf: bool, figures: bool) -> tuple
             figs.append(fig)
     else:
         missing.append("figures were not requested")
+    shared_files: list[tuple[str, str, dict[str, Path]]] = []
+    shared_missing: list[str] = []
+    if res.has_shared:  # nothing of this without shared-control runs: the report stays as it was
+        shared_frames = dict(
+            zip(_SHARED_TABLES, (res.shared_runs, res.shared_per_participant, res.shared_tlx, res.shared_stats))
+        )
+        for name in _SHARED_TABLES:
+            csv(shared_frames[name], f"{name}.csv")
+        for name, caption, make in SHARED_FIGURES if figures else ():
+            try:
+                fig = make(res)
+            except Exception as exc:  # as above: say what failed, keep the report
+                log.exception("figure %s failed", name)
+                shared_missing.append(f"{caption}: not drawn ({type(exc).__name__}: {exc})")
+                continue
+            if fig is None:
+                shared_missing.append(f"{caption}: not drawn, the data lack what it shows")
+                continue
+            paths = save_figure(fig, out, name, synthetic=data.synthetic)
+            written.extend(paths.values())
+            shared_files.append((name, caption, paths))
+            figs.append(fig)
+        if not figures:
+            shared_missing.append("figures were not requested")
     names = [p.name for p in written] + ["report.html"] + (["report.pdf"] if pdf else [])
     html_path = out / "report.html"
-    html_path.write_text(render_html(res, fig_files, missing, names), encoding="utf-8")
+    html_path.write_text(render_html(res, fig_files, missing, names, (shared_files, shared_missing)), encoding="utf-8")
     written.append(html_path)
     if pdf:
         _write_pdf(out / "report.pdf", res, figs)

@@ -13,6 +13,16 @@ Tables
 ``power``        follow-up planning per metric (``power.csv``).
 ``reproduction`` e_tra and e_rcm max/mean/RMS per run (``reproduction.csv``).
 ``calibration``  calibration errors per participant (``calibration.csv``).
+
+Only when the data hold shared-control (M3) runs (else these tables are empty and the report
+has no shared-control section):
+
+``shared_runs``  one row per adapted run (``shared_control_runs.csv``).
+``shared_per_participant``  per participant and condition: the medians of the runs
+                 (``shared_control_per_participant.csv``).
+``shared_tlx``   the NASA-TLX totals of each participant after M1, M2 and M3 (``shared_control_tlx.csv``).
+``shared_stats`` signed-rank tests of the TLX totals, M3 against each modality, Holm-corrected
+                 within the section (``shared_control_stats.csv``).
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ from analysis.stats import (
     DEFAULT_SEED,
     holm,
     mixed_model,
+    p_value_floor,
     power_analysis,
     rank_sum,
     signed_rank,
@@ -46,7 +57,11 @@ __all__ = [
     "MARK_TEST",
     "figure_mark",
     "REPRODUCTION_COLUMNS",
+    "SHARED_METRICS",
+    "SHARED_RUN_COLUMNS",
+    "SHARED_STATS_COLUMNS",
     "Results",
+    "shared_min_pairs",
     "compute_results",
 ]
 
@@ -96,6 +111,64 @@ REPRODUCTION_COLUMNS = (
     "e_tra_source",
     "e_rcm_source",
 )
+#: per-run shared-control metrics; the per-participant table holds their medians
+SHARED_METRICS = (
+    "deviation_max_mm",
+    "deviation_rms_mm",
+    "tube_fraction",
+    "tube_fraction_outside",
+    "e_tra_max_mm",
+    "e_tra_rms_mm",
+    "e_rcm_max_mm",
+    "e_rcm_rms_mm",
+    "n_accepted",
+    "n_refused",
+    "held_s",
+)
+SHARED_RUN_COLUMNS = (
+    "participant_id",
+    "condition",
+    "run",
+    "learned_from",
+    "source",
+    "target",
+    "controller",
+    "n_samples",
+    "duration_s",
+    "deviation_max_mm",
+    "deviation_rms_mm",
+    "tube_fraction",
+    "tube_fraction_outside",
+    "time_outside_s",
+    "e_tra_max_mm",
+    "e_tra_rms_mm",
+    "e_rcm_max_mm",
+    "e_rcm_rms_mm",
+    "n_accepted",
+    "n_refused",
+    "n_undone",
+    "held_s",
+    "e_tra_source",
+    "e_rcm_source",
+)
+SHARED_TLX_METRICS = ("tlx_raw", "tlx_weighted")
+SHARED_STATS_COLUMNS = (
+    "metric",
+    "comparison",
+    "test",
+    "n",
+    "statistic",
+    "p_value",
+    "p_holm",
+    "p_floor",
+    "effect_size",
+    "ci_low",
+    "ci_high",
+    "stars",
+    "median_condition",
+    "median_reference",
+    "note",
+)
 # Holm families: the tests within one family are corrected together (docs/analysis.md).
 FAMILIES = (
     {m: "demonstration" for m in ("L_tra_filtered_mm", "T_tot_s", "V_avg_mm_s")}
@@ -138,6 +211,15 @@ class Results:
     n_boot: int
     seed: int
     notes: list[str] = field(default_factory=list)
+    shared_runs: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=list(SHARED_RUN_COLUMNS)))
+    shared_per_participant: pd.DataFrame = field(default_factory=pd.DataFrame)
+    shared_tlx: pd.DataFrame = field(default_factory=pd.DataFrame)
+    shared_stats: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=list(SHARED_STATS_COLUMNS)))
+
+    @property
+    def has_shared(self) -> bool:
+        """The data hold usable shared-control runs (the report then has its section)."""
+        return len(self.shared_runs) > 0
 
 
 def _metrics_tables(data: StudyData) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -502,6 +584,136 @@ def _calibration_table(data: StudyData) -> pd.DataFrame:
     )
 
 
+def shared_min_pairs(alpha: float = 0.05) -> int:
+    """The fewest participant pairs with which the exact signed-rank test can reach p < ``alpha``.
+
+    Below it a test cannot reject whatever the data, so the shared-control section says "not tested"
+    (6 pairs at alpha 0.05: the floor :func:`analysis.stats.p_value_floor` is 2/2^n).
+    """
+    n = 1
+    while p_value_floor("signed_rank", n) >= alpha:
+        n += 1
+    return n
+
+
+def _shared_run_table(data: StudyData) -> pd.DataFrame:
+    rows = []
+    for r in data.adapted_runs:
+        m = r.metrics
+        rc = (m.e_rcm.max_mm, m.e_rcm.rms_mm) if m.e_rcm is not None else (math.nan, math.nan)
+        rows.append(
+            (
+                r.participant_id,
+                r.condition,
+                r.run,
+                r.learned_from or "",
+                r.source,
+                r.target,
+                r.controller,
+                m.n_samples,
+                m.duration_s,
+                m.deviation_max_mm,
+                m.deviation_rms_mm,
+                m.tube_fraction,
+                m.tube_fraction_outside,
+                m.time_outside_s,
+                m.e_tra.max_mm,
+                m.e_tra.rms_mm,
+                *rc,
+                r.n_accepted,
+                r.n_refused,
+                r.n_undone,
+                m.held_s,
+                r.e_tra_source,
+                r.e_rcm_source,
+            )
+        )
+    df = pd.DataFrame(rows, columns=list(SHARED_RUN_COLUMNS))
+    return df.sort_values(["participant_id", "condition", "run"], ignore_index=True)
+
+
+def _shared_per_participant(runs: pd.DataFrame) -> pd.DataFrame:
+    cols = ["participant_id", "condition", "n_runs", *SHARED_METRICS]
+    if len(runs) == 0:
+        return pd.DataFrame(columns=cols)
+    g = runs.groupby(["participant_id", "condition"])
+    med = g[list(SHARED_METRICS)].median()
+    med.insert(0, "n_runs", g.size())
+    return med.reset_index()[cols]
+
+
+def _shared_tlx(data: StudyData, references: tuple[str, ...]) -> pd.DataFrame:
+    rows = [
+        {"participant_id": t.participant_id, "condition": t.modality, "tlx_raw": t.raw, "tlx_weighted": t.weighted}
+        for t in [*(v for k, v in data.tlx.items() if k[1] in references), *data.condition_tlx.values()]
+    ]
+    df = pd.DataFrame(rows, columns=["participant_id", "condition", *SHARED_TLX_METRICS])
+    return df.sort_values(["participant_id", "condition"], ignore_index=True)
+
+
+def _shared_stats(
+    tlx: pd.DataFrame, conditions: tuple[str, ...], references: tuple[str, ...], n_boot: int, seed: int
+) -> pd.DataFrame:
+    """Signed-rank tests condition vs each reference modality on the TLX totals, one Holm family."""
+    minimum = shared_min_pairs()
+    rows = []
+    wide = tlx.pivot(index="participant_id", columns="condition") if len(tlx) else None
+    for metric in SHARED_TLX_METRICS:
+        for cond in conditions:
+            for ref in references:
+                have = wide is not None and (metric, cond) in wide.columns and (metric, ref) in wide.columns
+                x = wide[(metric, cond)].to_numpy(float) if have else np.array([])
+                y = wide[(metric, ref)].to_numpy(float) if have else np.array([])
+                complete = np.isfinite(x) & np.isfinite(y) if have else np.array([], dtype=bool)
+                n = int(complete.sum())
+                row: dict[str, object] = {
+                    "metric": metric,
+                    "comparison": f"{cond} vs {ref}",
+                    "test": "signed_rank",
+                    "n": n,
+                    "median_condition": float(np.median(x[complete])) if n else math.nan,
+                    "median_reference": float(np.median(y[complete])) if n else math.nan,
+                }
+                if n < minimum:
+                    row.update(
+                        statistic=math.nan,
+                        p_value=math.nan,
+                        p_floor=p_value_floor("signed_rank", n),
+                        effect_size=math.nan,
+                        ci_low=math.nan,
+                        ci_high=math.nan,
+                        note=f"not tested: {n} participant(s) with both questionnaires, the exact signed-rank test "
+                        f"needs at least {minimum} to reach p < 0.05",
+                    )
+                else:
+                    res = signed_rank(x[complete], y[complete], n_boot=n_boot, seed=seed)
+                    row.update(
+                        statistic=res.statistic,
+                        p_value=res.p_value,
+                        p_floor=res.p_floor,
+                        effect_size=res.effect_size,
+                        ci_low=res.ci_low,
+                        ci_high=res.ci_high,
+                        note=res.note,
+                    )
+                rows.append(row)
+    df = pd.DataFrame(rows, columns=[c for c in SHARED_STATS_COLUMNS if c not in ("p_holm", "stars")])
+    df["p_holm"] = holm(df["p_value"].to_numpy(float)) if len(df) else []
+    df["stars"] = [significance_stars(p) for p in df["p_holm"]]
+    return df[list(SHARED_STATS_COLUMNS)]
+
+
+def _shared_tables(
+    data: StudyData, n_boot: int, seed: int
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    runs = _shared_run_table(data)
+    per = _shared_per_participant(runs)
+    references = data.comparison or tuple(m for m in data.modalities)
+    tlx = _shared_tlx(data, references)
+    stats = _shared_stats(tlx, data.conditions, references, n_boot, seed)
+    return runs, per, tlx, stats
+
+
 def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> Results:
     """Compute every table of the report from a loaded study.
 
@@ -547,6 +759,10 @@ def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: i
             ]
         )
         power = pd.DataFrame(columns=POWER_COLUMNS)
+    shared: dict[str, pd.DataFrame] = {}
+    if data.adapted_runs:  # only then: without M3 runs nothing here changes the report
+        runs, per_s, tlx_s, stats_s = _shared_tables(data, n_boot, seed)
+        shared = {"shared_runs": runs, "shared_per_participant": per_s, "shared_tlx": tlx_s, "shared_stats": stats_s}
     return Results(
         data=data,
         pair=pair,
@@ -563,4 +779,5 @@ def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: i
         n_boot=n_boot,
         seed=seed,
         notes=notes,
+        **shared,
     )
