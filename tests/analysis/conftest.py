@@ -337,7 +337,8 @@ def write_adapted_run(path: Path, pid: str = "sub-01", *, e_tra_mm: float = E_TR
     accepted at phase 6 s (added at 3 s); #2 refused; #3 accepted at 1.0 s and undone at 1.5 s
     before its window began.  The adapted desired trajectory is the learned mean + 3 mm in y on
     samples 65-75; the tip is the desired + ``e_tra_mm`` in x, and 1.5 mm off in z on samples 10-14
-    (outside the tube where the operator said nothing, and off the desired trajectory).  e_rcm alternates 0.2 / 0.3 mm (even / odd rows).
+    (outside the tube where the operator said nothing, and off the desired trajectory).  e_rcm
+    alternates 0.2 / 0.3 mm (even / odd rows).
     """
     n = SHARED_N
     i = np.arange(n)
