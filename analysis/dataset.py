@@ -529,6 +529,9 @@ def load_study(root: str | Path) -> StudyData:
         if p.participant_id not in dirs:
             data.skip(f"{p.participant_id}/", "listed in participants.tsv but has no data folder")
     modalities: set[str] = set()
+    # a condition's folder name, once one participant's folder shows it (run files, no demos), marks
+    # it in every participant: a sub-02/M3/ with only its tlx.json is still M3, not a modality
+    condition_names = {sub.name for folder in dirs.values() for sub in folder.iterdir() if _is_condition_folder(sub)}
     for pid, folder in dirs.items():
         part = registry.get(pid)
         if part is None:
@@ -549,7 +552,7 @@ def load_study(root: str | Path) -> StudyData:
             if sub.name == "reproduction":
                 _load_runs(data, pid, sub)
                 continue
-            if _is_condition_folder(sub):
+            if sub.name in condition_names and not demo_files(sub):
                 _load_condition(data, pid, sub)
                 continue
             if not demo_files(sub) and not (sub / "tlx.json").exists() and not (sub / "gmr.tsv").exists():
@@ -825,7 +828,7 @@ def _is_condition_folder(folder: Path) -> bool:
     Its name is the condition id of the protocol (``M3``); the runs' sidecars say it again
     (``shared_control.condition``).  A modality folder has demonstrations and never run files.
     """
-    return not demo_files(folder) and any(folder.glob("run-*.tsv"))
+    return folder.is_dir() and not demo_files(folder) and any(folder.glob("run-*.tsv"))
 
 
 def _load_condition(data: StudyData, pid: str, folder: Path) -> None:
@@ -833,6 +836,8 @@ def _load_condition(data: StudyData, pid: str, folder: Path) -> None:
     runs, others = recording_files(folder, "run")
     for path, reason in others:
         data.skip(path, reason)
+    if not runs:
+        data.skip(folder, "no run-<k>.tsv files: no shared-control run of this participant")
     for k, path in runs:
         _load_adapted_run(data, pid, folder.name, k, path)
     tlx = folder / "tlx.json"
@@ -859,7 +864,8 @@ def _load_adapted_run(data: StudyData, pid: str, folder_condition: str, k: int, 
         data.skip(path, f"sidecar unusable ({why or 'missing'}): no RCM point or via-points, the run is not used")
         return
     where = data.rel(sidecar_path(path))
-    extra = side.recording.extra
+    # the raw sidecar: these keys are the shared-control format's, whichever typed record holds them
+    extra = table.meta if table.meta is not None else {}
     try:
         log_obj = optional_object(extra, "shared_control", where, required=True)
         shared = SharedControlLog.from_json(log_obj, f"{where}: shared_control")

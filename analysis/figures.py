@@ -513,7 +513,7 @@ def figure_shared_control(res: Results) -> Figure | None:
     if all(table.has(c) for c in ("xd_mm", "yd_mm")):
         ax.plot(table.column("xd_mm"), table.column("yd_mm"), color="#1b9e77", lw=1.5, label="adapted desired")
     ax.plot(table.points_mm[:, 0], table.points_mm[:, 1], color="#e41a1c", lw=1.0, ls="--", label="executed tip")
-    styles = {
+    styles: dict[str, dict[str, Any]] = {
         "accepted": {"marker": "o", "color": "#7570b3", "s": 50},
         "undone": {"marker": "o", "facecolors": "none", "edgecolors": "#7570b3", "s": 50},
         "refused": {"marker": "x", "color": "#d95f02", "s": 50},

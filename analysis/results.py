@@ -657,11 +657,11 @@ def _shared_stats(
     """Signed-rank tests condition vs each reference modality on the TLX totals, one Holm family."""
     minimum = shared_min_pairs()
     rows = []
-    wide = tlx.pivot(index="participant_id", columns="condition") if len(tlx) else None
+    wide = tlx.pivot(index="participant_id", columns="condition") if len(tlx) else pd.DataFrame()
     for metric in SHARED_TLX_METRICS:
         for cond in conditions:
             for ref in references:
-                have = wide is not None and (metric, cond) in wide.columns and (metric, ref) in wide.columns
+                have = (metric, cond) in wide.columns and (metric, ref) in wide.columns
                 x = wide[(metric, cond)].to_numpy(float) if have else np.array([])
                 y = wide[(metric, ref)].to_numpy(float) if have else np.array([])
                 complete = np.isfinite(x) & np.isfinite(y) if have else np.array([], dtype=bool)

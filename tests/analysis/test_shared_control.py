@@ -157,6 +157,20 @@ def test_adapted_run_metrics_against_pandas(make_tree, known):
     assert m.deviation_rms_mm == pytest.approx(np.sqrt(np.mean(dev**2)))
 
 
+def test_a_condition_folder_without_runs_is_still_the_condition(make_tree, known):
+    root = make_tree("participants", n_participants=2)
+    known.add_shared_condition(root, n_participants=2, runs=1)
+    for f in (root / "sub-02" / "M3").glob("run-*"):
+        f.unlink()  # sub-02 has only its M3 tlx.json
+    data = load_study(root)
+    assert data.modalities == ("M1", "M2")
+    assert [r.participant_id for r in data.adapted_runs] == ["sub-01"]
+    assert set(data.condition_tlx) == {("sub-01", "M3"), ("sub-02", "M3")}
+    assert [(s.what, s.reason) for s in data.skipped] == [
+        ("sub-02/M3", "no run-<k>.tsv files: no shared-control run of this participant")
+    ]
+
+
 def _break(root: Path, how: str) -> None:
     tsv, side = root / RUN, (root / RUN).with_suffix(".json")
     meta = json.loads(side.read_text(encoding="utf-8"))
