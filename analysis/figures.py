@@ -531,14 +531,14 @@ def figure_shared_control(res: Results) -> Figure | None:
         xy = np.array([v.point_mm[:2] for v in pts])
         ax.scatter(xy[:, 0], xy[:, 1], zorder=4, label=f"via-point {kind} ({len(pts)})", **style)
         for v, (x, y) in zip(pts, xy):
-            ax.annotate(f"#{v.seq} t={v.t_s:g} s", (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7)
+            ax.annotate(f"#{v.seq} t={v.t_s:.2f} s", (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_aspect("equal", adjustable="datalim")
     m = run.metrics
     ax.set_title(
         f"{run.participant_id} {run.condition} run {run.run} (top view, robot base frame)\n"
-        f"{run.n_accepted} via-points accepted, {run.n_refused} refused; "
+        f"via-points: {run.n_accepted} accepted, {run.n_refused} refused; "
         f"{100 * m.tube_fraction:.0f} % of the time inside the learned 2-sigma tube",
         fontsize=9,
     )

@@ -240,7 +240,7 @@ def m3_report(tmp_path_factory):
     base = tmp_path_factory.mktemp("m3")
     root = known.write_tree(base / "participants", n_participants=6)
     known.add_shared_condition(root, n_participants=6, runs=2)
-    summary = build_report(root, base / "report", n_boot=N_BOOT)
+    summary = build_report(root, base / "report", n_boot=N_BOOT, pdf=True)
     return known, base / "report", summary
 
 
@@ -292,6 +292,9 @@ def test_report_section_has_the_right_numbers(m3_report):
     with Image.open(out / "shared_control_run.png") as img:
         assert "SYNTHETIC" in img.info.get("Description", "")
     assert summary.figures_missing == []
+    # report.pdf: the summary page, the five figures of every report, and this one
+    pages = re.findall(rb"/Type\s*/Page[^s]", (out / "report.pdf").read_bytes())
+    assert len(pages) == 1 + 5 + 1
 
 
 def test_m3_tlx_stays_out_of_the_main_tables(m3_report):
