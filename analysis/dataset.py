@@ -245,8 +245,8 @@ class SharedControlLog:
         """
         obj = check_object(data, where, "the sidecar's shared_control object")
         condition = optional_str(obj, "condition", where, required=True)
-        corr = optional_number(obj, "correlation_time_s", where, required=True)
-        if corr is None or corr <= 0:
+        corr = _required_number(obj, "correlation_time_s", where)
+        if corr <= 0:
             raise DataFormatError(
                 f"{where}: key 'correlation_time_s' is {corr!r}, expected a positive number of seconds"
             )
@@ -270,17 +270,25 @@ class SharedControlLog:
         )
 
 
+def _required_number(obj: Any, key: str, where: str) -> float:
+    """A required, finite number of a shared-control record (null refused as well as absent)."""
+    value = optional_number(obj, key, where, required=True)
+    if value is None:
+        raise DataFormatError(f"{where}: key {key!r} is null, expected a number")
+    return float(value)
+
+
 def _via_point(data: Any, where: str) -> ViaPoint:
     obj = check_object(data, where, "a via-point")
     point = optional_vector(obj, "point_mm", where, 3, required=True)
-    sd = optional_number(obj, "sd_mm", where, required=True)
-    if sd is None or sd <= 0:
+    sd = _required_number(obj, "sd_mm", where)
+    if sd <= 0:
         raise DataFormatError(f"{where}: key 'sd_mm' is {sd!r}, expected a positive number of mm")
     undone = optional_number(obj, "undone_at_s", where)
     return ViaPoint(
         seq=int(optional_int(obj, "seq", where, required=True, nullable=False) or 0),
-        added_at_s=float(optional_number(obj, "added_at_s", where, required=True) or 0.0),
-        t_s=float(optional_number(obj, "t_s", where, required=True) or 0.0),
+        added_at_s=_required_number(obj, "added_at_s", where),
+        t_s=_required_number(obj, "t_s", where),
         point_mm=(float(point[0]), float(point[1]), float(point[2])) if point is not None else (0.0, 0.0, 0.0),
         sd_mm=float(sd),
         source=optional_str(obj, "source", where) or "unknown",
@@ -297,7 +305,7 @@ def _hold(data: Any, where: str) -> HoldEvent:
         raise DataFormatError(f"{where}: key 'action' is {action!r}, expected one of {', '.join(_HOLD_ACTIONS)}")
     phase = optional_number(obj, "phase_s", where)
     return HoldEvent(
-        at_s=float(optional_number(obj, "at_s", where, required=True) or 0.0),
+        at_s=_required_number(obj, "at_s", where),
         action=str(action),
         phase_s=None if phase is None else float(phase),
         source=optional_str(obj, "source", where) or "unknown",

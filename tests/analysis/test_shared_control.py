@@ -185,6 +185,10 @@ def _break(root: Path, how: str) -> None:
         del meta["shared_control"]
     elif how == "bad_via_point":
         del meta["shared_control"]["via_points"][0]["point_mm"]
+    elif how == "null_time":
+        meta["shared_control"]["via_points"][1]["added_at_s"] = None
+    elif how == "zero_correlation":
+        meta["shared_control"]["correlation_time_s"] = 0
     elif how == "bad_hold":
         meta["shared_control"]["holds"][0]["action"] = "pause"
     elif how == "no_mahalanobis":
@@ -202,6 +206,8 @@ def _break(root: Path, how: str) -> None:
         ("no_shared", r"not a usable shared-control run: .*'shared_control' is missing"),
         ("bad_via_point", r"via_points\[0\].*'point_mm' is missing"),
         ("bad_hold", r"holds\[0\].*'action' is 'pause'"),
+        ("null_time", r"via_points\[1\]: key 'added_at_s' is null, expected a number"),
+        ("zero_correlation", r"'correlation_time_s' is 0.0, expected a positive number of seconds"),
         ("no_mahalanobis", r"missing column\(s\) learned_mahalanobis"),
     ],
 )
@@ -319,6 +325,26 @@ def test_too_few_participants_are_not_tested(make_tree, known, tmp_path):
 
 def _normalised(html: str) -> str:
     return re.sub(r"generated [^<]*? by", "generated X by", html)
+
+
+def test_a_report_without_m3_removes_an_earlier_reports_shared_files(make_tree, known, tmp_path):
+    root = make_tree("participants", n_participants=2)
+    known.add_shared_condition(root, n_participants=2, runs=1)
+    out = tmp_path / "report"
+    build_report(root, out, n_boot=N_BOOT)
+    assert {p.name for p in out.glob("shared_control*")} == {
+        "shared_control_runs.csv",
+        "shared_control_per_participant.csv",
+        "shared_control_tlx.csv",
+        "shared_control_stats.csv",
+        "shared_control_run.png",
+        "shared_control_run.svg",
+    }
+    shutil.rmtree(root / "sub-01" / "M3")
+    shutil.rmtree(root / "sub-02" / "M3")
+    build_report(root, out, n_boot=N_BOOT)
+    assert not list(out.glob("shared_control*"))
+    assert "Shared control" not in (out / "report.html").read_text(encoding="utf-8")
 
 
 def test_no_section_without_m3_and_the_rest_is_unchanged(make_tree, known, tmp_path):
