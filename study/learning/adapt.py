@@ -91,7 +91,7 @@ class GaussianTrajectory:
     cov_mm2: np.ndarray
 
     def __post_init__(self) -> None:
-        for name, a in zip(("t_s", "mean_mm", "cov_mm2"), _check_trajectory(self)):
+        for name, a in zip(("t_s", "mean_mm", "cov_mm2"), check_trajectory(self)):
             a = np.array(a, dtype=float)  # an own, read-only copy: the cached square roots stay valid
             a.setflags(write=False)
             object.__setattr__(self, name, a)
@@ -143,7 +143,14 @@ def wendland(r: np.ndarray) -> np.ndarray:
     return s**4 * (4.0 * r + 1.0)
 
 
-def _check_trajectory(trajectory: TrajectoryLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def check_trajectory(trajectory: TrajectoryLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``t_s`` (m,), ``mean_mm`` (m, 3) and ``cov_mm2`` (m, 3, 3) of a trajectory as float arrays, checked.
+
+    Raises
+    ------
+    ValueError
+        Missing attributes, wrong shapes, NaN or infinite values, or times that do not increase.
+    """
     try:
         t = np.asarray(trajectory.t_s, dtype=float)
         mean = np.asarray(trajectory.mean_mm, dtype=float)
@@ -194,7 +201,7 @@ def correlation_time_s(trajectory: TrajectoryLike) -> float:
     float
         ``ell``, s.
     """
-    t, mean, _ = _check_trajectory(trajectory)
+    t, mean, _ = check_trajectory(trajectory)
     return _derived_correlation_time(trajectory, t, mean)
 
 
@@ -324,7 +331,7 @@ def condition_on_via_points(
         trajectory by more than :data:`MAX_OVERSHOOT` times the largest correction (the message names
         the pair).
     """
-    t_grid, mean, cov = _check_trajectory(trajectory)
+    t_grid, mean, cov = check_trajectory(trajectory)
     t_v, p_v, sd_v = _check_via_points(t_grid, t_s, points_mm, sd_mm)
     mean_out, cov_out = mean.copy(), cov.copy()
     n = t_v.size

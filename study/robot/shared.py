@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from study.learning.adapt import check_trajectory
 from study.robot.control import (
     DEFAULT_TOOL_LENGTH_M,
     MAX_REPRODUCTION_S,
@@ -58,6 +59,7 @@ __all__ = [
     "SharedRun",
     "SharedStep",
     "ViaPointRecord",
+    "apply_event",
     "learned_mahalanobis",
     "reproduce_shared",
     "shared_run_from_steps",
@@ -248,27 +250,11 @@ class _Change:
 
 
 def _check_trajectory(trajectory: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`study.learning.adapt.check_trajectory` as a ReproductionError, no longer than a reproduction."""
     try:
-        t = np.asarray(trajectory.t_s, dtype=float)
-        mean = np.asarray(trajectory.mean_mm, dtype=float)
-        cov = np.asarray(trajectory.cov_mm2, dtype=float)
-    except AttributeError as exc:
-        raise ReproductionError(
-            f"trajectory: expected an object with t_s (m,), mean_mm (m, 3) and cov_mm2 (m, 3, 3) "
-            f"(a LearnedTrajectory or GaussianTrajectory), got {type(trajectory).__name__} ({exc})"
-        ) from None
-    m = len(t)
-    if t.ndim != 1 or m < 2:
-        raise ReproductionError(f"trajectory.t_s: expected shape (m,) with m >= 2, got shape {t.shape}")
-    if mean.shape != (m, 3) or cov.shape != (m, 3, 3):
-        raise ReproductionError(
-            f"trajectory: expected mean_mm ({m}, 3) and cov_mm2 ({m}, 3, 3) to match t_s, "
-            f"got {mean.shape} and {cov.shape}"
-        )
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
-        raise ReproductionError("trajectory: t_s, mean_mm or cov_mm2 contain NaN or inf")
-    if np.any(np.diff(t) <= 0):
-        raise ReproductionError("trajectory.t_s must increase strictly")
+        t, mean, cov = check_trajectory(trajectory)
+    except ValueError as exc:
+        raise ReproductionError(str(exc)) from None
     if t[-1] - t[0] > MAX_REPRODUCTION_S:
         raise ReproductionError(
             f"trajectory lasts {t[-1] - t[0]:.3g} s; the longest reproduction is {MAX_REPRODUCTION_S:g} s"
@@ -786,7 +772,8 @@ class SharedRun(ReproductionRun):
     events: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _apply_event(control: SharedControl, ev: OperatorEvent) -> None:
+def apply_event(control: SharedControl, ev: OperatorEvent) -> None:
+    """Give ``control`` the operator input ``ev`` (a via-point, hold, resume or undo)."""
     if ev.kind == "via_point":
         control.add_via_point(float(ev.t_s), ev.point_mm, ev.sd_mm, source=ev.source)  # type: ignore[arg-type]
     elif ev.kind == "hold":
@@ -847,7 +834,7 @@ def reproduce_shared(
             stopped = f"the run lasted more than {limit_s:g} s (held and never resumed?)"
             break
         while i_ev < len(pending) and pending[i_ev].at_s <= control.t_s + 1e-9:
-            _apply_event(control, pending[i_ev])
+            apply_event(control, pending[i_ev])
             i_ev += 1
         if operator is not None:
             operator(control)

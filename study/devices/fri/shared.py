@@ -26,15 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
+from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriState, MsrData
 from study.devices.fri.errors import FriError
 from study.devices.fri.remote import DEFAULT_JOINT_STIFFNESS_NM_RAD, FriIntent, FriRemote
-from study.devices.fri.stream import _approach, rcm_error_function
+from study.devices.fri.stream import _approach, commanding_problem, rcm_error_function
 from study.devices.scheduling import fifo_scheduling
 from study.protocol import KrlHandshake
 from study.robot.control import ExecutionModel
 from study.robot.rcm import rcm_distance
-from study.robot.shared import OperatorEvent, SharedControl, SharedRun, learned_mahalanobis
+from study.robot.shared import OperatorEvent, SharedControl, SharedRun, apply_event, learned_mahalanobis
 
 __all__ = [
     "CONTROL_MODES",
@@ -185,15 +185,7 @@ class _Operator(threading.Thread):
         self.error: BaseException | None = None
 
     def _apply(self, ev: OperatorEvent) -> None:
-        c = self.control
-        if ev.kind == "via_point":
-            c.add_via_point(float(ev.t_s), ev.point_mm, ev.sd_mm, source=ev.source)  # type: ignore[arg-type]
-        elif ev.kind == "hold":
-            c.hold(source=ev.source)
-        elif ev.kind == "resume":
-            c.resume(source=ev.source)
-        else:
-            c.undo(source=ev.source)
+        apply_event(self.control, ev)
 
     def run(self) -> None:
         try:
@@ -327,16 +319,9 @@ def run_shared_over_fri(
                 continue
             last_rx = now
             msr = got[-1].msr
-            if msr.quality < FriQuality.OK or msr.state != FriState.CMD:
-                why = (
-                    f"quality {FriQuality(msr.quality).name}"
-                    if msr.quality < FriQuality.OK
-                    else f"state {FriState(msr.state).name}"
-                )
-                reason = f"stopped: the KRC left {control_mode.replace('_', ' ')} control ({why})"
-                break
-            if not np.isfinite(msr.msr_jnt_pos).all():
-                reason = f"stopped: the KRC sent a non-finite joint position at frame {got[-1].frame_number}"
+            problem = commanding_problem(got[-1], control_mode.replace("_", " "))
+            if problem is not None:
+                reason = problem
                 break
             if worker.error is not None:
                 reason = f"stopped: an operator input failed ({worker.error!r})"

@@ -21,13 +21,19 @@ import numpy as np
 
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError, FriGuardError
-from study.devices.fri.remote import FriIntent, FriRemote
+from study.devices.fri.remote import FriIntent, FriRemote, Measurement
 from study.devices.scheduling import fifo_scheduling
 from study.protocol import KrlHandshake
 from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S
 from study.robot.rcm import rcm_distance
 
-__all__ = ["StreamSummary", "check_joint_trajectory", "rcm_error_function", "stream_joint_trajectory"]
+__all__ = [
+    "StreamSummary",
+    "check_joint_trajectory",
+    "commanding_problem",
+    "rcm_error_function",
+    "stream_joint_trajectory",
+]
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +124,29 @@ def check_joint_trajectory(
                     "refusing to stream"
                 )
     return q
+
+
+def commanding_problem(measurement: Measurement, control: str) -> str | None:
+    """Why a commanded stream must stop at this measurement, or None: the guards every stream shares.
+
+    The KRC left CMD or its quality fell below OK, or it sent a non-finite joint position (the RCM
+    guard cannot judge that configuration).
+
+    Parameters
+    ----------
+    measurement : Measurement
+        The newest measurement of a cycle.
+    control : str
+        The control mode for the message (``"joint position"``, ``"joint impedance"``).
+    """
+    msr = measurement.msr
+    if msr.quality < FriQuality.OK or msr.state != FriState.CMD:
+        low = msr.quality < FriQuality.OK
+        why = f"quality {FriQuality(msr.quality).name}" if low else f"state {FriState(msr.state).name}"
+        return f"stopped: the KRC left {control} control ({why})"
+    if not np.isfinite(msr.msr_jnt_pos).all():
+        return f"stopped: the KRC sent a non-finite joint position at frame {measurement.frame_number}"
+    return None
 
 
 def _approach(q_from: np.ndarray, q_to: np.ndarray, cycle_s: float) -> np.ndarray:
@@ -291,16 +320,9 @@ def stream_joint_trajectory(
                 continue
             last_rx = now
             msr = got[-1].msr
-            if msr.quality < FriQuality.OK or msr.state != FriState.CMD:
-                why = (
-                    f"quality {FriQuality(msr.quality).name}"
-                    if msr.quality < FriQuality.OK
-                    else f"state {FriState(msr.state).name}"
-                )
-                reason = f"stopped: the KRC left joint position control ({why})"
-                break
-            if not np.isfinite(msr.msr_jnt_pos).all():  # the RCM guard cannot judge it: stop
-                reason = f"stopped: the KRC sent a non-finite joint position at frame {got[-1].frame_number}"
+            problem = commanding_problem(got[-1], "joint position")
+            if problem is not None:
+                reason = problem
                 break
             if rcm_error_mm is not None and state["t_start"] is not None:
                 e = rcm_error_mm(np.asarray(msr.msr_jnt_pos, dtype=float))
