@@ -529,7 +529,7 @@ def _tlx(exp: _Export, subjects: set[str]) -> int:
     """``phenotype/nasatlx_<modality>.tsv`` + ``.json``: one row per participant; returns the rows written."""
     data = exp.data
     by_modality: dict[str, list[TlxRecord]] = {}
-    for (pid, modality), rec in sorted(data.tlx.items()):
+    for (pid, modality), rec in sorted({**data.tlx, **data.condition_tlx}.items()):  # modalities and M3
         if pid not in subjects:
             exp.leave_out(f"{pid}/{modality}/tlx.json", "the participant has no exported demonstration")
             continue
@@ -553,6 +553,7 @@ def _tlx(exp: _Export, subjects: set[str]) -> int:
                 ]
             )
         _write_tsv(exp.out / "phenotype" / f"nasatlx_{modality}.tsv", header, rows)
+        after = f"modality {modality}" if modality in data.modalities else f"condition {modality}"
         names = {
             "MD": "mental demand",
             "PD": "physical demand",
@@ -563,7 +564,7 @@ def _tlx(exp: _Export, subjects: set[str]) -> int:
         }
         sidecar: dict[str, Any] = {
             "MeasurementToolMetadata": {
-                "Description": f"NASA Task Load Index (Hart & Staveland 1988), answered after modality {modality}",
+                "Description": f"NASA Task Load Index (Hart & Staveland 1988), answered after {after}",
             }
         }
         for s in SUBSCALE_IDS:
@@ -738,6 +739,12 @@ def export_bids(data_dir: str | Path, out_dir: str | Path) -> BidsSummary:
             if pid not in exp.scans:
                 exp.leave_out(f"{pid}/", "no usable demonstration: not a subject of the BIDS dataset")
         _export_runs(exp, set(subjects))
+        for rec in sorted(data.adapted_runs, key=lambda r: (r.participant_id, r.condition, r.run)):
+            exp.leave_out(
+                data.rel(rec.path),
+                f"shared-control ({rec.condition}) run: an adapted reproduction with its via-points has no BIDS "
+                "counterpart yet; it stays in the native layout (docs/data-format.md) and the MCAP export",
+            )
         tlx_rows = _tlx(exp, set(subjects))
         _leave_out_columns(exp)
         for what, reason in _NOT_EXPORTED:

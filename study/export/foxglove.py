@@ -745,21 +745,28 @@ def export_study_mcap(data_dir: str | Path, out_dir: str | Path, *, participant:
                 raise StudyError(f"{out_dir / name}: cannot write ({exc.strerror or exc})") from None
             log.info("wrote %s", written)
             result.paths.append(written)
-        for run in sorted((r for r in data.runs if r.participant_id == pid), key=lambda r: r.run):
-            name = f"{pid}_run-{run.run}.mcap"
+        # the reproductions, then the shared-control condition's adapted runs (the trajectory learned in learned_from)
+        runs = [(r.path, f"{pid}_run-{r.run}.mcap", r.modality) for r in data.runs if r.participant_id == pid]
+        runs.sort(key=lambda item: item[1])
+        runs += [
+            (a.path, f"{pid}_{a.condition}_run-{a.run}.mcap", a.learned_from)
+            for a in sorted(data.adapted_runs, key=lambda a: (a.condition, a.run))
+            if a.participant_id == pid
+        ]
+        for path, name, modality in runs:
             try:
                 written = _export_run(
-                    run.path,
+                    path,
                     out_dir / name,
                     pid=pid,
-                    rel=data.rel(run.path),
+                    rel=data.rel(path),
                     root=root,
                     calibration=calibration,
                     gmr_paths=data.gmr_paths,
-                    modality=run.modality,
+                    modality=modality,
                 )
             except (DataFormatError, ValueError) as exc:
-                result.skipped.append(Skipped(data.rel(run.path), f"not exported: {exc}"))
+                result.skipped.append(Skipped(data.rel(path), f"not exported: {exc}"))
                 continue
             except OSError as exc:
                 raise StudyError(f"{out_dir / name}: cannot write ({exc.strerror or exc})") from None
