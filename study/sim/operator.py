@@ -32,11 +32,14 @@ from study.learning import correlation_time_s
 from study.protocol import Protocol, SharedControlCondition
 from study.robot.shared import SharedControl
 
-__all__ = ["OPERATOR_SOURCE", "SimulatedOperator", "nearest_on_polyline", "simulated_operator"]
+__all__ = ["OPERATOR_SOURCE", "THRESHOLD_SPREAD", "SimulatedOperator", "nearest_on_polyline", "simulated_operator"]
 
 log = logging.getLogger(__name__)
 
 OPERATOR_SOURCE = "simulated_operator"
+#: the range of the factor on the protocol's correction threshold, drawn once per run (an assumption of
+#: the simulated operator, not a measured property of people)
+THRESHOLD_SPREAD = (0.75, 1.25)
 #: contour samples for the distance (about 0.3 mm apart on the paper's 180 mm contour)
 CONTOUR_SAMPLES = 600
 
@@ -193,11 +196,14 @@ def simulated_operator(
     ----------
     protocol : Protocol
         Its contour, and the condition's ``correction_threshold_mm`` and ``via_point_sd_mm`` (unless
-        given; defaults 2 mm and 1 mm without a condition).
+        given; defaults 1.5 mm and 1 mm without a condition).  The protocol's threshold is scaled per
+        run by a factor drawn from :data:`THRESHOLD_SPREAD` (an operator does not notice the same
+        deviation every time, so repetitions differ); a given ``threshold_mm`` is used as it is.
     trajectory : with t_s (m,)
         The trajectory of the run (for the hold's phase).
     rng : numpy.random.Generator
-        Draws where the hold happens (in the middle half of the trajectory).
+        Draws where the hold happens (in the middle half of the trajectory), how long it lasts, and
+        the run's threshold.
     repetition : int
         Which repetition this run is.
     hold_repetition : int, optional
@@ -206,11 +212,14 @@ def simulated_operator(
     settings = protocol.shared_control or SharedControlCondition()
     t = np.asarray(trajectory.t_s, dtype=float)
     hold_at = float(rng.uniform(t[0] + 0.25 * (t[-1] - t[0]), t[0] + 0.75 * (t[-1] - t[0])))
+    hold_s = float(rng.uniform(0.9, 1.1))
+    if threshold_mm is None:  # what the operator notices varies from run to run (THRESHOLD_SPREAD)
+        threshold_mm = settings.correction_threshold_mm * float(rng.uniform(*THRESHOLD_SPREAD))
     return SimulatedOperator(
         contour_mm=protocol.contour.sample(CONTOUR_SAMPLES),
-        threshold_mm=threshold_mm if threshold_mm is not None else settings.correction_threshold_mm,
+        threshold_mm=threshold_mm,
         sd_mm=sd_mm if sd_mm is not None else settings.via_point_sd_mm,
         max_per_run=max_per_run,
         hold_at_phase_s=hold_at if repetition == hold_repetition else None,
-        hold_s=float(rng.uniform(0.9, 1.1)),
+        hold_s=hold_s,
     )

@@ -113,3 +113,17 @@ def test_operator_settings_are_checked():
         SimulatedOperator(np.zeros((3, 3)), threshold_mm=0.0)
     with pytest.raises(ValueError, match="contour_mm"):
         SimulatedOperator(np.zeros((3, 2)))
+
+
+def test_each_run_draws_its_own_threshold_around_the_protocols(proto):
+    from study.sim.operator import THRESHOLD_SPREAD
+
+    traj = _trajectory(proto, 0.0)
+    base = proto.shared_control.correction_threshold_mm if proto.shared_control else 1.5
+    drawn = [simulated_operator(proto, traj, np.random.default_rng(seed)).threshold_mm for seed in range(20)]
+    lo, hi = THRESHOLD_SPREAD
+    assert all(lo * base <= d <= hi * base for d in drawn)
+    assert len(set(drawn)) == len(drawn)  # repetitions differ
+    again = simulated_operator(proto, traj, np.random.default_rng(3)).threshold_mm
+    assert again == drawn[3]  # and the same seed draws the same run
+    assert simulated_operator(proto, traj, np.random.default_rng(3), threshold_mm=0.7).threshold_mm == 0.7
