@@ -292,6 +292,7 @@ def _reproduce_shared(args: argparse.Namespace, proto) -> int:
     from study.learning import GaussianTrajectory
     from study.robot import LWR4, OperatorEvent, SharedControl, reproduce_shared
     from study.robot.runfile import next_run_number, write_run
+    from study.sim.scene import SceneGeometry, check_run
     from study.sim.scene_reproduce import settings_from_protocol
 
     if args.gmr is None:
@@ -322,7 +323,8 @@ def _reproduce_shared(args: argparse.Namespace, proto) -> int:
         run = reproduce_shared(
             trajectory, proto.rcm.point_mm, q0, robot=robot, settings=settings, events=events, shared_meta=shared_meta
         )
-        write_run(run, path, meta, decimate=args.record_every)
+        check = check_run(run, SceneGeometry.from_protocol(proto)).summary()
+        write_run(run, path, {**meta, "replay_check": check}, decimate=args.record_every)
         where = "simulation"
         completed, stopped, e_rcm = run.completed, run.stopped_reason, run.e_rcm_max_mm
         records = run.via_points
@@ -343,7 +345,8 @@ def _reproduce_shared(args: argparse.Namespace, proto) -> int:
             shared_meta=shared_meta,
         )
         run = summary.to_run(control)
-        write_run(run, path, {**meta, **summary.run_meta()}, decimate=args.record_every)
+        check = check_run(run, SceneGeometry.from_protocol(proto)).summary()  # what the arm did, checked after
+        write_run(run, path, {**meta, **summary.run_meta(), "replay_check": check}, decimate=args.record_every)
         where = "robot over FRI"
         completed, stopped, e_rcm = summary.completed, summary.stop_reason, summary.max_rcm_error_mm
         records = control.via_points
@@ -356,7 +359,14 @@ def _reproduce_shared(args: argparse.Namespace, proto) -> int:
         f"shared-control run ({where}) -> {path}: {len(run.t_s)} steps, e_tra max {run.e_tra_max_mm:.3g} mm, "
         f"e_rcm max {e_rcm:.3g} mm" + ("" if completed else f"; STOPPED: {stopped}")
     )
-    return 0 if completed else 1
+    print(
+        f"  replay check ({check['n_checked']} samples): {'ok' if check['ok'] else 'PROBLEMS'}; "
+        f"self-collision {'yes' if check['self_collision'] else 'no'}, "
+        f"phantom {'yes' if check['phantom_collision'] else 'no'}, wall {'yes' if check['wall_collision'] else 'no'}"
+    )
+    for line in check["joint_limit_violations"] + check["velocity_limit_violations"] + check["contacts"]:
+        print(f"    {line}")
+    return 0 if completed and check["ok"] else 1
 
 
 def _urdf(args: argparse.Namespace) -> int:

@@ -329,6 +329,7 @@ class SimulatedStudy:
         from study.robot.runfile import write_run
         from study.robot.shared import reproduce_shared
         from study.sim.operator import simulated_operator
+        from study.sim.scene import SceneGeometry, check_run
         from study.sim.scene_reproduce import settings_from_protocol
 
         cond = request.condition
@@ -353,6 +354,8 @@ class SimulatedStudy:
             sd_mm=cond.via_point_sd_mm,
             shared_meta={"condition": cond.id, "gmr": gmr},
         )
+        # the PyBullet check of every reproduction: joint and velocity limits, collisions, the wall
+        check = check_run(run, SceneGeometry.from_protocol(self.protocol)).summary()
         write_run(
             run,
             request.run_path,
@@ -366,6 +369,7 @@ class SimulatedStudy:
                 "protocol": self.protocol.name,
                 "home_deg": self.protocol.robot.home_deg,
                 "operator": "simulated_operator",
+                "replay_check": check,
             },
         )
         summary = {
@@ -373,6 +377,7 @@ class SimulatedStudy:
             for key, value in run.summary().items()
             if key in ("duration_s", "e_tra_max_mm", "e_rcm_max_mm", "completed", "stopped_reason")
         }
+        summary["replay_check_ok"] = check["ok"]
         return SharedRunResult(path=request.run_path, shared_control=run.shared, summary=summary)
 
     def record_demo(self, request: DemoRequest) -> Mapping[str, Any]:

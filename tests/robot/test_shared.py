@@ -346,6 +346,9 @@ def test_cli_reproduce_shared_control_on_the_simulated_arm(setup, tmp_path, caps
     assert side["shared_control"]["gmr"] == "sub-01/M2/gmr.tsv" and side["learned_from"] == "M2"
     assert [v["accepted"] for v in side["shared_control"]["via_points"]] == [True, False]
     assert [h["action"] for h in side["shared_control"]["holds"]] == ["hold", "resume"]
+    # the PyBullet check of every reproduction ran on the adapted run (the reproduction's own reader)
+    assert side["replay_check"]["ok"] is True and side["replay_check"]["n_checked"] > 0
+    assert "replay check (" in out and "): ok;" in out
     assert study_main(["reproduce", "--gmr", str(gmr), "--via-point", f"3.0:{near}"]) != 0
     captured = capsys.readouterr()
     assert "need --shared-control" in captured.out + captured.err

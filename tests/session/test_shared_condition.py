@@ -290,6 +290,10 @@ def test_simulated_session_with_the_condition_end_to_end(tmp_path, make_protocol
         # the e_rcm of the run stays tiny
         e_rcm = table.table.data[:, table.table.columns.index("e_rcm_mm")]
         assert e_rcm.max() < 0.5
+        # and every adapted run passed the PyBullet check of the reproductions (limits, collisions, wall)
+        check = side.replay_check
+        assert check is not None and check["ok"] is True and check["n_checked"] > 0
+        assert check["joint_limit_violations"] == [] and check["velocity_limit_violations"] == []
     assert n_vp >= 1  # the simulated operator corrected something
     holds = [r for r in shared_recs if r["action"] in ("hold", "resume")]
     assert [r["action"] for r in holds] == ["hold", "resume"]  # one repetition holds once
