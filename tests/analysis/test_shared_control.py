@@ -204,7 +204,7 @@ def _break(root: Path, how: str) -> None:
         ("cut", r"truncated last line.*not used as a complete one"),
         ("not_json", r"sidecar run-1.json missing or unreadable .*not valid JSON"),
         ("no_shared", r"not a usable shared-control run: .*'shared_control' is missing"),
-        ("bad_via_point", r"via_points\[0\].*'point_mm' is missing"),
+        ("bad_via_point", r"sidecar unusable .*via_points\[0\]' has no key 'point_mm'"),  # study.robot.runfile's check
         ("bad_hold", r"holds\[0\].*'action' is 'pause'"),
         ("null_time", r"via_points\[1\]: key 'added_at_s' is null, expected a number"),
         ("zero_correlation", r"'correlation_time_s' is 0.0, expected a positive number of seconds"),

@@ -23,6 +23,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -181,7 +182,10 @@ class ArStreamCommand:
             "PYTHONUNBUFFERED": "1",
             "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
         }
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        # stderr into a file, not a pipe nobody reads while it streams: a full pipe (64 KiB of warnings)
+        # would block the stream's logging, then the stream, and its exit
+        self.err = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.err, text=True, env=env)
         self.lines: queue.Queue[str] = queue.Queue()
         self.out: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -215,8 +219,10 @@ class ArStreamCommand:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-        assert self.proc.stderr is not None
-        return self.proc.returncode, self.proc.stderr.read()
+        self.err.seek(0)
+        err = self.err.read()
+        self.err.close()
+        return self.proc.returncode, err
 
 
 class PyigtlFrames:
