@@ -180,6 +180,7 @@ class ArStreamCommand:
         env = {
             **os.environ,
             "PYTHONUNBUFFERED": "1",
+            "PYTHONFAULTHANDLER": "1",  # a hung stream's threads are dumped to stderr on SIGABRT (stop())
             "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
         }
         # stderr into a file, not a pipe nobody reads while it streams: a full pipe (64 KiB of warnings)
@@ -216,9 +217,13 @@ class ArStreamCommand:
             self.proc.send_signal(signal.SIGINT)
         try:  # a bound for a hung process, not a speed requirement: a loaded 2-core machine is slow to stop
             self.proc.wait(timeout=120)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        except subprocess.TimeoutExpired:  # hung: SIGABRT makes the fault handler print every thread's stack
+            self.proc.send_signal(signal.SIGABRT)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
         self.err.seek(0)
         err = self.err.read()
         self.err.close()
@@ -315,7 +320,7 @@ def test_the_cpp_library_decodes_the_default_stream(cpp_client, units):
         pyigtl_frames.stop()
         code, err = stream.stop()
     assert run.returncode == 0, f"C++ client failed (exit {run.returncode}): {run.stdout[-2000:]} {run.stderr[-2000:]}"
-    assert code == 0, err[-2000:]
+    assert code == 0, err[-8000:]  # a hung stream's thread dump is at the end
     assert "header version 1" in "".join(stream.out)
 
     frames = parse_cpp_output(run.stdout)
@@ -362,7 +367,7 @@ def test_version_2_for_pyigtl_and_not_for_the_cpp_library(cpp_client):
     finally:
         pyigtl_frames.stop()
         code, err = stream.stop()
-    assert code == 0, err[-2000:]
+    assert code == 0, err[-8000:]  # a hung stream's thread dump is at the end
     assert "header version 2" in "".join(stream.out)
     for number, msgs in theirs.items():
         for m in msgs.values():
