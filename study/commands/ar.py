@@ -10,8 +10,12 @@ line and its ``--record`` sidecar is marked ``"synthetic": true``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -207,17 +211,18 @@ def _run_stream(args: argparse.Namespace) -> int:
         stream.start()
         side = None
         try:
-            print(
-                f"streaming {config.describe()} to OpenIGTLink {stream.server.bind_address}:{stream.port} "
-                f"(units {units}, header version {header_version}); Ctrl-C stops"
-            )
-            if args.record is not None:
-                stream.open_recording(
-                    args.record,
-                    {"source_device": config.describe(), "synthetic": sim is not None or simulated_calibration},
+            with _ctrl_c_stops():  # before the message that says so
+                print(
+                    f"streaming {config.describe()} to OpenIGTLink {stream.server.bind_address}:{stream.port} "
+                    f"(units {units}, header version {header_version}); Ctrl-C stops"
                 )
-                print(f"recording to {args.record}")
-            _report_until_done(stream, args.duration)
+                if args.record is not None:
+                    stream.open_recording(
+                        args.record,
+                        {"source_device": config.describe(), "synthetic": sim is not None or simulated_calibration},
+                    )
+                    print(f"recording to {args.record}")
+                _report_until_done(stream, args.duration)
         except KeyboardInterrupt:
             print("stopping")
         finally:
@@ -237,6 +242,23 @@ def _run_stream(args: argparse.Namespace) -> int:
         if sim is not None:
             sim.stop()
     return 0
+
+
+@contextlib.contextmanager
+def _ctrl_c_stops() -> Iterator[None]:
+    """Ctrl-C (SIGINT) stops the stream whatever this process inherited: a background job of a
+    non-interactive shell, or a process started by one, begins with SIGINT ignored, and then the
+    operator's (or a supervising program's) Ctrl-C would never reach it.  Only in the main thread
+    (where Python runs signal handlers); the previous disposition is restored afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if previous is not None:  # None: a handler not set from Python, which cannot be put back
+            signal.signal(signal.SIGINT, previous)
 
 
 def _report_until_done(stream, duration_s: float | None) -> None:

@@ -131,3 +131,51 @@ def test_recording_over_tcp_is_marked_synthetic_with_a_simulated_calibration(tmp
     else:
         assert table.meta["synthetic"] is True
         assert ("simulated calibration" if source == "simulated" else "come from the simulated rig (synthetic)") in text
+
+
+@pytest.mark.timeout(200)
+def test_ctrl_c_stops_a_stream_started_with_sigint_ignored(tmp_path):
+    """A background job of a non-interactive shell (and everything it starts) begins with SIGINT
+    ignored; ``study ar-stream`` still stops on Ctrl-C, cleanly (exit 0, "stopping")."""
+    import os
+    import signal
+    import time
+    from pathlib import Path
+
+    launcher = (
+        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+        "os.execv(sys.executable, [sys.executable, '-m', 'study', 'ar-stream', '--tracker', 'sim', "
+        "'--port', '0', '--duration', '120'])"
+    )
+    root = Path(__file__).resolve().parents[2]
+    path = f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
+    with open(tmp_path / "stderr.txt", "w+", encoding="utf-8") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", launcher], stdout=subprocess.PIPE, stderr=err, text=True, env=env
+        )
+        try:
+            lines = []
+            assert proc.stdout is not None
+            for line in proc.stdout:  # bounded by the test's timeout
+                lines.append(line)
+                if "Ctrl-C stops" in line:
+                    break
+            assert any("Ctrl-C stops" in line for line in lines), "".join(lines)
+            status = Path(f"/proc/{proc.pid}/status")
+            if status.exists():  # Linux: the command has caught SIGINT although it started with it ignored
+                caught = int(
+                    next(ln for ln in status.read_text().splitlines() if ln.startswith("SigCgt")).split()[1], 16
+                )
+                assert caught & (1 << (signal.SIGINT - 1))
+            started = time.monotonic()
+            proc.send_signal(signal.SIGINT)
+            rest, _ = proc.communicate(timeout=120)  # a bound for a hang, not a speed requirement
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        err.seek(0)
+        assert proc.returncode == 0, err.read()[-4000:]
+    assert "stopping" in rest
+    assert time.monotonic() - started < 120
