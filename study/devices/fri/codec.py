@@ -388,18 +388,7 @@ class MsrData:
 
     def __getattr__(self, name: str) -> np.ndarray:
         # only for a decoded packet's array fields not read yet (unpack_msr leaves them in "_wire")
-        try:
-            wire = self.__dict__["_wire"]
-            start, end, code, shape = _MSR_ARRAYS[name]
-        except KeyError:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}") from None
-        # through Python numbers (C's float -> double, as struct did): numpy's cast would warn on a
-        # signalling NaN, which noise may hold and a KRC never sends
-        value = np.array(memoryview(wire)[start:end].cast(code).tolist(), dtype=np.int64 if code == "i" else np.float64)
-        if shape is not None:
-            value = value.reshape(shape)
-        self.__dict__[name] = value
-        return value
+        return _decode_lazily(self, name, _MSR_ARRAYS)
 
     @property
     def handshake(self) -> int:
@@ -467,18 +456,7 @@ class CmdData:
 
     def __getattr__(self, name: str) -> np.ndarray:
         # only for a decoded packet's array fields not read yet (unpack_cmd leaves them in "_wire")
-        try:
-            wire = self.__dict__["_wire"]
-            start, end, code, shape = _CMD_ARRAYS[name]
-        except KeyError:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}") from None
-        # through Python numbers (C's float -> double, as struct did): numpy's cast would warn on a
-        # signalling NaN, which noise may hold and a KRC never sends
-        value = np.array(memoryview(wire)[start:end].cast(code).tolist(), dtype=np.int64 if code == "i" else np.float64)
-        if shape is not None:
-            value = value.reshape(shape)
-        self.__dict__[name] = value
-        return value
+        return _decode_lazily(self, name, _CMD_ARRAYS)
 
     @property
     def handshake(self) -> int:
@@ -523,7 +501,11 @@ def _i64(mv: memoryview, offset: int, count: int) -> np.ndarray:
 
 
 # the array fields of a decoded measurement, decoded from its datagram when first read: name -> (offset, count, shape)
-def _lazy_arrays(fields: list[tuple[str, str, int, int]]) -> dict[str, tuple[int, int, str, tuple[int, int] | None]]:
+#: (first byte, end byte, memoryview format, 2-D shape or None) of an array field in its datagram
+_LazyArray = tuple[int, int, str, tuple[int, int] | None]
+
+
+def _lazy_arrays(fields: list[tuple[str, str, int, int]]) -> dict[str, _LazyArray]:
     """name -> (first byte, end byte, memoryview format, 2-D shape or None) of each array field."""
     shapes = {42: (6, 7), 49: (7, 7)}
     return {
@@ -531,6 +513,22 @@ def _lazy_arrays(fields: list[tuple[str, str, int, int]]) -> dict[str, tuple[int
         for name, wire, count, offset in fields
         if count > 1
     }
+
+
+def _decode_lazily(packet: object, name: str, arrays: dict[str, _LazyArray]) -> np.ndarray:
+    """The array field ``name`` of a decoded packet, converted from its datagram on first read and kept."""
+    try:
+        wire = packet.__dict__["_wire"]
+        start, end, code, shape = arrays[name]
+    except KeyError:
+        raise AttributeError(f"{type(packet).__name__!r} object has no attribute {name!r}") from None
+    # through Python numbers (C's float -> double, as struct did): numpy's cast would warn on a
+    # signalling NaN, which noise may hold and a KRC never sends
+    value = np.array(memoryview(wire)[start:end].cast(code).tolist(), dtype=np.int64 if code == "i" else np.float64)
+    if shape is not None:
+        value = value.reshape(shape)
+    packet.__dict__[name] = value
+    return value
 
 
 _MSR_ARRAYS = _lazy_arrays(_MSR_FIELDS)
