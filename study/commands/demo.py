@@ -15,7 +15,9 @@ record names the condition, and its plan ends with ``shared:M3`` and ``tlx:M3``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,6 +32,7 @@ from study.session import (
     SessionRunner,
     SessionState,
     StageProviders,
+    StepKind,
     run_headless,
 )
 from study.sim.study import DEMO_FRI_CYCLE_MS, DEMO_SOURCES, SimulatedStudy, review_by_occlusion
@@ -89,7 +92,26 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
             "simulated operator, with its NASA-TLX), off in the paper's protocol"
         ),
     )
+    p.add_argument(
+        "--jobs",
+        type=types.positive_int,
+        default=None,
+        metavar="N",
+        help=(
+            "worker processes for the learning and reproductions, which then overlap the next "
+            "participant's recordings (default: one per CPU core, 1 with --device-clock wall); "
+            "the files are the same for any N"
+        ),
+    )
     p.set_defaults(func=_run)
+
+
+def default_jobs(device_clock: Clock) -> int:
+    """Workers of a ``study demo`` by default: one per usable core; none besides this process for
+    real-time recordings, which must not share the cores with another participant's reproductions."""
+    if device_clock is Clock.WALL:
+        return 1
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def run_demo(
@@ -104,6 +126,7 @@ def run_demo(
     demo_source: str = "devices",
     fri_cycle_ms: float | None = None,
     device_clock: Clock = Clock.LOCKSTEP,
+    jobs: int = 1,
 ) -> Path:
     """Run a simulated study into ``out/participants``; returns that data root.
 
@@ -131,6 +154,12 @@ def run_demo(
         :data:`~study.sim.study.DEMO_FRI_CYCLE_MS`).
     device_clock : Clock
         ``WALL``: record M1 over FRI in real time at the protocol's cycle (default ``LOCKSTEP``).
+    jobs : int
+        Worker processes for the learning and the reproductions (default 1: everything in this
+        process, one participant after the other).  With more, each participant's session starts
+        once the one before it has recorded its last demonstration, and its learning and
+        reproductions run in the workers while the next one records; the devices still serve one
+        participant at a time in enrolment order, so the files are the same for any ``jobs``.
 
     Raises
     ------
@@ -139,64 +168,123 @@ def run_demo(
     """
     if n_participants < 1:
         raise StudyError(f"--participants must be at least 1, got {n_participants}")
+    if jobs < 1:
+        raise StudyError(f"--jobs must be at least 1, got {jobs}")
     root = Path(out) / "participants"
     if root.exists() and any(root.iterdir()):
         raise StudyError(f"{root} already holds data; choose another --out folder (data is never overwritten)")
-    sim = SimulatedStudy(
-        proto,
-        seed=seed,
-        replay_videos=replay_videos,
-        demo_source=demo_source,
-        fri_cycle_ms=fri_cycle_ms,
-        device_clock=device_clock,
-    )
+    sim_options = {
+        "seed": seed,
+        "replay_videos": replay_videos,
+        "demo_source": demo_source,
+        "fri_cycle_ms": fri_cycle_ms,
+        "device_clock": device_clock,
+    }
+    sim = SimulatedStudy(proto, **sim_options, workers=jobs)
+    reg = ParticipantRegistry(root, proto)
+    people = [reg.enrol(consent=True, synthetic=True, **sim.demographics(i)) for i in range(n_participants)]
+    plan = _Plan([p.participant_id for p in people], progress)
     with sim:
-        _run_participants(root, proto, sim, n_participants, providers, progress)
+        if jobs == 1:
+            for pid in plan.ids:
+                _run_participant(root, proto, sim, pid, providers, plan.event)
+        else:
+            _run_overlapped(root, proto, sim, plan, providers)
     return root
 
 
-def _run_participants(
+class _Plan:
+    """Progress of the whole study: the step counts and the line each event prints (thread-safe)."""
+
+    def __init__(self, ids: list[str], progress: Callable[[str], None] | None) -> None:
+        self.ids = ids
+        self.progress = progress
+        self.total_steps = 0
+        self.done_steps = 0
+        self._lock = threading.Lock()
+
+    def event(self, pid: str, event: SessionEvent, n_steps: int) -> None:
+        r = event.record
+        i = f"{self.ids.index(pid) + 1}/{len(self.ids)} {pid}"
+        with self._lock:
+            self.total_steps = n_steps * len(self.ids)
+            if event.kind in ("step_completed", "step_skipped"):
+                self.done_steps += 1
+                text = f"{i} {r['step']} {event.kind[5:]}"
+            elif event.kind in ("demo_completed", "demo_discarded"):
+                text = f"{i} {r['modality']} demo {r['demo']} {event.kind[5:]}"
+            else:
+                return
+            if self.progress is not None:
+                self.progress(_bar(self.done_steps, self.total_steps, text))
+
+
+def _run_participant(
     root: Path,
     proto: Protocol,
     sim: SimulatedStudy,
-    n_participants: int,
+    pid: str,
     providers: Callable[[SimulatedStudy], StageProviders] | None,
-    progress: Callable[[str], None] | None,
+    event: Callable[[str, SessionEvent, int], None],
+    devices_done: threading.Event | None = None,
 ) -> None:
-    build = providers or (lambda s: s.providers())
-    reg = ParticipantRegistry(root, proto)
-    people = [reg.enrol(consent=True, synthetic=True, **sim.demographics(i)) for i in range(n_participants)]
-    total_steps = 0
-    done_steps = 0
-    for i, person in enumerate(people, start=1):
-        runner = SessionRunner(
-            root, proto, person.participant_id, build(sim), rng=sim.rng("tlx-form", person.participant_id)
-        )
-        total_steps = len(runner.steps) * n_participants
-        if progress is not None:
+    """Run one participant's whole session; set ``devices_done`` once its last demonstration step is over."""
+    try:
+        build = providers or (lambda s: s.providers())
+        runner = SessionRunner(root, proto, pid, build(sim), rng=sim.rng("tlx-form", pid))
+        n_steps = len(runner.steps)
+        ids = [step.id for step in runner.steps]
+        last_demos = max((i for i, step in enumerate(runner.steps) if step.kind is StepKind.DEMOS), default=-1)
 
-            def report(event: SessionEvent, i: int = i, pid: str = person.participant_id) -> None:
-                nonlocal done_steps
-                r = event.record
-                if event.kind in ("step_completed", "step_skipped"):
-                    done_steps += 1
-                    progress(_bar(done_steps, total_steps, f"{i}/{n_participants} {pid} {r['step']} {event.kind[5:]}"))
-                elif event.kind in ("demo_completed", "demo_discarded"):
-                    progress(
-                        _bar(
-                            done_steps,
-                            total_steps,
-                            f"{i}/{n_participants} {pid} {r['modality']} demo {r['demo']} {event.kind[5:]}",
-                        )
-                    )
+        def report(ev: SessionEvent) -> None:
+            event(pid, ev, n_steps)
+            if devices_done is not None and ev.kind in ("step_completed", "step_skipped"):
+                if ids.index(ev.record["step"]) >= last_demos:
+                    devices_done.set()
 
-            runner.subscribe(report)
+        runner.subscribe(report)
         runner.start()
         state = run_headless(runner, review=review_by_occlusion())
-        if state is not SessionState.COMPLETED:
-            raise StudyError(
-                f"{person.participant_id}: the simulated session ended {state.value}; see {runner.log.path}"
-            )
+    finally:
+        if devices_done is not None:
+            devices_done.set()
+    if state is not SessionState.COMPLETED:
+        raise StudyError(f"{pid}: the simulated session ended {state.value}; see {runner.log.path}")
+
+
+def _run_overlapped(
+    root: Path,
+    proto: Protocol,
+    sim: SimulatedStudy,
+    plan: _Plan,
+    providers: Callable[[SimulatedStudy], StageProviders] | None,
+) -> None:
+    """Run the sessions overlapped: each participant's session starts when the one before it has
+    recorded its last demonstration, so the simulated devices serve one participant at a time, in
+    enrolment order, exactly as one after the other; what overlaps is the next participant's
+    calibration and demonstrations with the previous ones' learning and reproductions, which
+    ``sim`` runs in its worker processes."""
+    threads: list[threading.Thread] = []
+    failures: list[BaseException] = []
+
+    def session(pid: str, devices_done: threading.Event) -> None:
+        try:
+            _run_participant(root, proto, sim, pid, providers, plan.event, devices_done)
+        except BaseException as exc:  # raised in the calling thread once every session has ended
+            failures.append(exc)
+
+    for pid in plan.ids:
+        devices_done = threading.Event()
+        thread = threading.Thread(target=session, args=(pid, devices_done), name=f"session-{pid}", daemon=True)
+        thread.start()
+        threads.append(thread)
+        devices_done.wait()
+        if failures:
+            break
+    for thread in threads:
+        thread.join()
+    if failures:
+        raise failures[0]
 
 
 def _bar(done: int, total: int, text: str, width: int = 30) -> str:
@@ -237,6 +325,7 @@ def _run(args: argparse.Namespace) -> int:
         demo_source=args.demo_source,
         fri_cycle_ms=args.fri_cycle_ms,
         device_clock=Clock(args.device_clock),
+        jobs=args.jobs or default_jobs(Clock(args.device_clock)),
     )
     if tty:
         print(file=sys.stderr)

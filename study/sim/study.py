@@ -51,9 +51,11 @@ the same AR stage); without it, a demonstration is written as fast as it goes.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import threading
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -126,6 +128,10 @@ class SimulatedStudy:
         time at the protocol's cycle (about 25 s per demo), one KRC process each.
     fri_cycle_ms : float, optional
         The FRI cycle of lock-step M1 recordings, 1--10 ms (default :data:`DEMO_FRI_CYCLE_MS`).
+    workers : int
+        1 (default): learn and reproduce in this process; more: in that many worker processes
+        (spawned at the first use, once per study), each reproduction's two runs at once.  The
+        results are the same (each is a pure function of its input files and the protocol).
 
     Call :meth:`close` (or use it as a context manager) to stop the virtual KRC it started; a KRC
     left running ends by itself when this process exits.  It records one demonstration at a time
@@ -140,11 +146,13 @@ class SimulatedStudy:
     demo_source: str = "devices"
     device_clock: Clock = Clock.LOCKSTEP
     fri_cycle_ms: float | None = None
+    workers: int = 1
     _contour: np.ndarray | None = field(default=None, init=False, repr=False)
     _krc: Any = field(default=None, init=False, repr=False)
     _krc_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
     _m2: Any = field(default=None, init=False, repr=False)
     _calibration_attempts: dict[str, int] = field(default_factory=dict, init=False, repr=False)
+    _pool: Any = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.demo_source not in DEMO_SOURCES:
@@ -152,6 +160,8 @@ class SimulatedStudy:
         self.device_clock = Clock(self.device_clock)
         if self.fri_cycle_ms is not None and not 1.0 <= float(self.fri_cycle_ms) <= 10.0:
             raise ValueError(f"fri_cycle_ms: the FRI cycle is 1-10 ms, got {self.fri_cycle_ms:g}")
+        if self.workers < 1:
+            raise ValueError(f"workers: at least 1, got {self.workers}")
 
     @property
     def demo_fri_cycle_ms(self) -> float:
@@ -169,8 +179,11 @@ class SimulatedStudy:
         return self.demo_source == "devices" and self.time_scale is None
 
     def close(self) -> None:
-        """Stop the virtual KRC server and the tracker simulator (safe to call twice)."""
+        """Stop the virtual KRC server, the tracker simulator and the workers (safe to call twice)."""
         with self._krc_lock:
+            if self._pool is not None:
+                self._pool.shutdown(cancel_futures=True)
+                self._pool = None
             if self._krc is not None:
                 self._krc.stop()
                 self._krc = None
@@ -225,6 +238,20 @@ class SimulatedStudy:
             return t.rate_hz, t.noise_rms_mm, f"{t.type} probe tip (simulated participant model, no CAPI link)"
         raise ValueError(f"modality {modality.id} records from neither the robot nor the tracker ({modality.devices})")
 
+    def _submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
+        """Run ``fn(*args, **kwargs)`` in a worker process (``workers > 1``) or here; a future of its result."""
+        if self.workers == 1:
+            done: Future = Future()
+            try:
+                done.set_result(fn(*args, **kwargs))
+            except Exception as exc:
+                done.set_exception(exc)
+            return done
+        with self._krc_lock:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+            return self._pool.submit(fn, *args, **kwargs)
+
     # -- providers ------------------------------------------------------------------------
     def providers(self, *, calibrate: bool = True, learn: bool = True, reproduce: bool = True) -> StageProviders:
         """The simulated setup; switch off the slower stages for quick runs (they are then skipped)."""
@@ -259,13 +286,14 @@ class SimulatedStudy:
         """Learn X_d by GMM/GMR from the accepted demos (a ``learn`` provider)."""
         from study.learning.store import learn_for_participant
 
-        summary = learn_for_participant(
+        summary = self._submit(
+            learn_for_participant,
             request.data_root,
             request.participant.participant_id,
             request.modality.id,
             plot=False,
             out_dir=request.out_dir,
-        )
+        ).result()
         used = set(summary.get("demos", []))
         expected = {p.relative_to(request.data_root).as_posix() for p in request.demo_paths}
         if used and used != expected:
@@ -286,16 +314,22 @@ class SimulatedStudy:
         from study.sim.scene_reproduce import STUDY_FORMS, reproduce_for_participant
 
         k = next_run_number(request.out_dir)
-        try:
-            summaries = reproduce_for_participant(
+        meta = {"participant_id": request.participant.participant_id, "modality": request.modality.id}
+        runs = [  # one run per form, run-<k+i>, as reproduce_for_participant(..., forms=STUDY_FORMS) writes them
+            self._submit(
+                reproduce_for_participant,
                 request.gmr_path,
                 request.out_dir,
                 self.protocol,
-                k=k,
+                k=k + i,
                 replay=self.replay_videos,
-                forms=STUDY_FORMS,
-                meta={"participant_id": request.participant.participant_id, "modality": request.modality.id},
+                forms=(form,),
+                meta=meta,
             )
+            for i, form in enumerate(STUDY_FORMS)
+        ]
+        try:
+            summaries = [summary for run in runs for summary in run.result()]
         except ReproductionError as exc:
             log.warning("%s: %s", request.gmr_path, exc)
             return {"reproduced": False, "reason": str(exc)}

@@ -1,6 +1,8 @@
 """The simulated setup: recordings at each device's rate, the arm model, the TLX answer model, the
 whole `study demo` tree against docs/data-format.md."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -9,6 +11,7 @@ from study.data import read_demo, read_json, read_participants
 from study.errors import StudyError
 from study.questionnaires import TlxForm, read_tlx_record
 from study.session import ParticipantRegistry, SessionRunner, read_session_log, run_headless
+from study.sim.compare import tree_differences
 from study.sim.participant import DemoMotion, arm_response
 from study.sim.study import DEMO_FRI_CYCLE_MS, SimulatedStudy
 from study.sim.tlx_model import TlxPerson, answer_tlx
@@ -82,6 +85,7 @@ def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, 
     assert again.traits("sub-51") == sim.traits("sub-51")
 
 
+@pytest.mark.timeout(900)  # two studies of two participants; on a busy machine each takes minutes
 def test_demo_tree_follows_the_data_format(tmp_path, protocol):
     root = run_demo(tmp_path / "out", 2, 4, protocol)
     people = read_participants(root)
@@ -138,3 +142,29 @@ def test_demo_tree_follows_the_data_format(tmp_path, protocol):
         run_demo(tmp_path / "out", 2, 4, protocol)
     with pytest.raises(StudyError, match="at least 1"):
         run_demo(tmp_path / "other", 0, 4, protocol)
+    # the same study with worker processes: sessions overlap, the devices still serve one participant
+    # at a time in order (sub-02's demos continue the simulators' frame counters), the same files
+    overlapped = run_demo(tmp_path / "jobs", 2, 4, protocol, jobs=2)
+    assert tree_differences(root, overlapped) == []
+    assert read_json(overlapped / "sub-02/M2/demo-1.json")["first_frame"] > 1000 + 4  # after sub-01's demos
+    with pytest.raises(StudyError, match="--jobs must be at least 1"):
+        run_demo(tmp_path / "other", 1, 4, protocol, jobs=0)
+
+
+def test_a_failing_session_among_overlapped_ones_is_reported(tmp_path, protocol):
+    def broken(sim):  # the first participant's learning fails while the second one records
+        providers = sim.providers(reproduce=False)
+        learn = providers.learn
+
+        def learn_or_fail(request):
+            if request.participant.participant_id == "sub-01":
+                raise RuntimeError("the learning of sub-01 broke")
+            return learn(request)
+
+        return replace(providers, learn=learn_or_fail)
+
+    with pytest.raises(StudyError, match="sub-01: the simulated session ended aborted"):
+        run_demo(tmp_path / "out", 2, 4, protocol, providers=broken, jobs=2)
+    records, _ = read_session_log(tmp_path / "out/participants/sub-02/session.jsonl")
+    assert records[-1]["event"] == "session_completed"  # the other session ran to its end
+    assert len(list((tmp_path / "out/participants/sub-01/M1").glob("demo-*.tsv"))) == 2  # nothing lost

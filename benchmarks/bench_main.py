@@ -1,0 +1,125 @@
+"""The main job against the baseline commit: ``study demo`` with its defaults, the two interleaved.
+
+Issue #21, targets 1 and 4 (second half): ``study demo`` (devices over their protocols, the report
+with figures) takes at most 0.4x the wall time of the baseline commit (:mod:`baseline`) on the same
+machine in the same run, at ``--participants 2`` and 10, with the same files and the same report
+numbers for the same seed; and its time per participant is constant from 2 to 20 participants.
+
+Each size runs the baseline, then today's code, each a fresh process in a folder of its own (so
+the machine's state at the time weighs on both alike).  The files are compared with
+:func:`study.sim.compare.tree_differences` (every sample, frame number and metric; wall-clock
+fields left out), the report's tables (``report/*.csv``) byte for byte.  The growth rows run today's
+code alone without the report (``--no-report``) and print the per-participant marginal cost, the
+extra time one more participant takes, between the sizes.
+
+Run: ``python benchmarks/bench_main.py`` (2 and 10 participants, growth to 20: about 25 minutes on
+2 cores) or ``--quick`` (2 participants, growth 2 -> 5); ``--baseline REV`` or
+``--baseline-path DIR`` choose the baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from baseline import BASELINE_REV, REPO, baseline_tree, env_for, imported_from  # noqa: E402
+
+from study.sim.compare import tree_differences  # noqa: E402
+
+TARGET_RATIO = 0.4
+TARGET_GROWTH = 0.15  # marginal cost per participant the same within 15 % from 2 to 20
+_WRITTEN = re.compile(r"simulated study written to .* synthetic data, ([0-9.]+) s\)")
+
+
+def _run(tree: Path, out: Path, n: int, report: bool = True) -> dict[str, float]:
+    """Time one ``study demo``; the study part is read from its own summary line."""
+    argv = [sys.executable, "-m", "study", "demo", "--participants", str(n), "--out", str(out)]
+    if not report:
+        argv.append("--no-report")
+    start = time.perf_counter()
+    proc = subprocess.run(argv, cwd=out.parent, env=env_for(tree), capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:])
+        raise RuntimeError(f"study demo --participants {n} with {tree} exited {proc.returncode}:\n{tail}")
+    found = _WRITTEN.search(proc.stdout)
+    return {"wall_s": wall, "study_s": float(found.group(1)) if found else float("nan")}
+
+
+def _same_report(a: Path, b: Path) -> list[str]:
+    names = sorted({p.name for p in a.glob("*.csv")} | {p.name for p in b.glob("*.csv")})
+    return [
+        n
+        for n in names
+        if not (a / n).is_file() or not (b / n).is_file() or (a / n).read_bytes() != (b / n).read_bytes()
+    ]
+
+
+def main(quick: bool = False, rev: str = BASELINE_REV, baseline_path: str | None = None, keep: bool = False) -> None:
+    base = baseline_tree(rev, baseline_path)
+    print(f"baseline {rev if baseline_path is None else base}: study imported from {imported_from(base)}")
+    print(f"today: study imported from {imported_from(REPO)}")
+    print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f} before")
+    sizes = (2,) if quick else (2, 10)
+    growth = (2, 5) if quick else (2, 10, 20)
+    work = Path(tempfile.mkdtemp(prefix="bench-main-"))
+    head = (
+        f"{'study demo (defaults, with the report)':<40} {'baseline s':>10} {'today s':>8} {'ratio':>6} {'target':>7}"
+    )
+    print(f"\n{head}  files, report tables")
+    study_s = {}
+    for n in sizes:
+        b = _run(base, work / f"base-{n}", n)
+        o = _run(REPO, work / f"ours-{n}", n)
+        study_s[n] = o["study_s"]
+        diffs = tree_differences(work / f"base-{n}" / "participants", work / f"ours-{n}" / "participants")
+        tables = _same_report(work / f"base-{n}" / "report", work / f"ours-{n}" / "report")
+        ratio = o["wall_s"] / b["wall_s"]
+        verdict = "met" if ratio <= TARGET_RATIO else "NOT met"
+        files = "same" if not diffs else f"{len(diffs)} differ"
+        tabs = "same" if not tables else "differ: " + ", ".join(tables)
+        row = f"{f'--participants {n}':<40} {b['wall_s']:>10.1f} {o['wall_s']:>8.1f} {ratio:>6.2f} {'<= 0.4':>7}"
+        print(f"{row}  {verdict}; files {files}, tables {tabs}")
+        for line in diffs[:5]:
+            print(f"    {line}")
+    head = f"{'growth (today; the study, not the report)':<40} {'study s':>10} {'s/part.':>8} {'marginal s/part.':>22}"
+    print(f"\n{head}")
+    for n in growth:
+        if n not in study_s:
+            study_s[n] = _run(REPO, work / f"growth-{n}", n, report=False)["study_s"]
+    marginals = []
+    for i, n in enumerate(growth):
+        marginal = ""
+        if i:
+            prev = growth[i - 1]
+            marginals.append((study_s[n] - study_s[prev]) / (n - prev))
+            marginal = f"{marginals[-1]:.1f} ({prev} -> {n})"
+        print(f"{f'--participants {n}':<40} {study_s[n]:>10.1f} {study_s[n] / n:>8.1f} {marginal:>22}")
+    if len(marginals) > 1:
+        spread = abs(marginals[-1] - marginals[0]) / marginals[0]
+        verdict = "met" if spread <= TARGET_GROWTH else "NOT met"
+        print(f"marginal cost, first against last step: {100 * spread:.0f} % apart (target <= 15 %): {verdict}")
+    print(f"load after: {os.getloadavg()[0]:.2f}")
+    if keep:
+        print(f"outputs kept in {work}")
+    else:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="2 participants; growth 2 -> 5")
+    parser.add_argument("--baseline", default=BASELINE_REV, help=f"baseline commit (default {BASELINE_REV})")
+    parser.add_argument("--baseline-path", default=None, help="a folder holding the baseline's source instead")
+    parser.add_argument("--keep", action="store_true", help="keep the studies written (in a temporary folder)")
+    args = parser.parse_args()
+    main(args.quick, args.baseline, args.baseline_path, args.keep)
