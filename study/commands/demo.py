@@ -20,7 +20,9 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from study.commands import args as types
 from study.errors import StudyError
@@ -156,10 +158,11 @@ def run_demo(
         ``WALL``: record M1 over FRI in real time at the protocol's cycle (default ``LOCKSTEP``).
     jobs : int
         Worker processes for the learning and the reproductions (default 1: everything in this
-        process, one participant after the other).  With more, each participant's session starts
-        once the one before it has recorded its last demonstration, and its learning and
-        reproductions run in the workers while the next one records; the devices still serve one
-        participant at a time in enrolment order, so the files are the same for any ``jobs``.
+        process, one participant after the other).  With more, the sessions overlap: each one's
+        calibration runs while the one before it records, its demonstrations start once the one
+        before it has recorded its last, and its learning and reproductions run in the workers
+        while the next one records.  The devices still serve one participant at a time in
+        enrolment order, so the files are the same for any ``jobs``.
 
     Raises
     ------
@@ -219,6 +222,48 @@ class _Plan:
                 self.progress(_bar(self.done_steps, self.total_steps, text))
 
 
+class _Turn:
+    """A participant's turn at the simulated devices in overlapped sessions.
+
+    ``recording`` is set when its first demonstration starts and ``done`` after its last
+    demonstration step (both also when its session ends, however it ends); ``after`` is the
+    turn before it, whose ``done`` its calibration result and its first demonstration wait for.
+    """
+
+    def __init__(self, after: _Turn | None) -> None:
+        self.after = after
+        self.recording = threading.Event()
+        self.done = threading.Event()
+
+    def wait(self) -> None:
+        if self.after is not None:
+            self.after.done.wait()
+
+    def gate(self, providers: StageProviders) -> StageProviders:
+        """``providers`` whose calibration returns and whose demonstrations start only in this turn."""
+        calibrate, record_demo = providers.calibrate, providers.record_demo
+
+        def calibrate_then_wait(request: Any) -> Any:
+            result = calibrate(request)
+            self.wait()
+            return result
+
+        def record_in_turn(request: Any) -> Any:
+            self.wait()
+            self.recording.set()
+            return record_demo(request)
+
+        return replace(
+            providers,
+            calibrate=None if calibrate is None else calibrate_then_wait,
+            record_demo=None if record_demo is None else record_in_turn,
+        )
+
+    def end(self) -> None:
+        self.recording.set()
+        self.done.set()
+
+
 def _run_participant(
     root: Path,
     proto: Protocol,
@@ -226,28 +271,30 @@ def _run_participant(
     pid: str,
     providers: Callable[[SimulatedStudy], StageProviders] | None,
     event: Callable[[str, SessionEvent, int], None],
-    devices_done: threading.Event | None = None,
+    turn: _Turn | None = None,
 ) -> None:
-    """Run one participant's whole session; set ``devices_done`` once its last demonstration step is over."""
+    """Run one participant's whole session, in its ``turn`` at the devices if given."""
     try:
-        build = providers or (lambda s: s.providers())
-        runner = SessionRunner(root, proto, pid, build(sim), rng=sim.rng("tlx-form", pid))
+        stages = (providers or (lambda s: s.providers()))(sim)
+        if turn is not None:
+            stages = turn.gate(stages)
+        runner = SessionRunner(root, proto, pid, stages, rng=sim.rng("tlx-form", pid))
         n_steps = len(runner.steps)
         ids = [step.id for step in runner.steps]
         last_demos = max((i for i, step in enumerate(runner.steps) if step.kind is StepKind.DEMOS), default=-1)
 
         def report(ev: SessionEvent) -> None:
             event(pid, ev, n_steps)
-            if devices_done is not None and ev.kind in ("step_completed", "step_skipped"):
+            if turn is not None and ev.kind in ("step_completed", "step_skipped"):
                 if ids.index(ev.record["step"]) >= last_demos:
-                    devices_done.set()
+                    turn.end()
 
         runner.subscribe(report)
         runner.start()
         state = run_headless(runner, review=review_by_occlusion())
     finally:
-        if devices_done is not None:
-            devices_done.set()
+        if turn is not None:
+            turn.end()
     if state is not SessionState.COMPLETED:
         raise StudyError(f"{pid}: the simulated session ended {state.value}; see {runner.log.path}")
 
@@ -259,26 +306,29 @@ def _run_overlapped(
     plan: _Plan,
     providers: Callable[[SimulatedStudy], StageProviders] | None,
 ) -> None:
-    """Run the sessions overlapped: each participant's session starts when the one before it has
-    recorded its last demonstration, so the simulated devices serve one participant at a time, in
-    enrolment order, exactly as one after the other; what overlaps is the next participant's
-    calibration and demonstrations with the previous ones' learning and reproductions, which
-    ``sim`` runs in its worker processes."""
+    """Run the sessions overlapped, each participant's demonstrations in its turn (:class:`_Turn`).
+
+    The simulated devices serve one participant at a time in enrolment order, exactly as one after
+    the other.  What overlaps: the next participant's calibration (started when the previous one
+    starts recording) with the previous one's demonstrations, and its demonstrations with the
+    previous ones' learning and reproductions, which ``sim`` runs in its worker processes.
+    """
     threads: list[threading.Thread] = []
     failures: list[BaseException] = []
 
-    def session(pid: str, devices_done: threading.Event) -> None:
+    def session(pid: str, turn: _Turn) -> None:
         try:
-            _run_participant(root, proto, sim, pid, providers, plan.event, devices_done)
+            _run_participant(root, proto, sim, pid, providers, plan.event, turn)
         except BaseException as exc:  # raised in the calling thread once every session has ended
             failures.append(exc)
 
+    turn = None
     for pid in plan.ids:
-        devices_done = threading.Event()
-        thread = threading.Thread(target=session, args=(pid, devices_done), name=f"session-{pid}", daemon=True)
+        turn = _Turn(after=turn)
+        thread = threading.Thread(target=session, args=(pid, turn), name=f"session-{pid}", daemon=True)
         thread.start()
         threads.append(thread)
-        devices_done.wait()
+        turn.recording.wait()
         if failures:
             break
     for thread in threads:

@@ -98,6 +98,10 @@ DEMO_FRI_CYCLE_MS = 5.0
 DEMO_SOURCES = ("devices", "model")
 
 
+#: PyBullet's client table is not documented as thread-safe: this process checks one run at a time
+_PYBULLET_LOCK = threading.Lock()
+
+
 def _key(text: str) -> int:
     return zlib.crc32(text.encode("utf-8"))
 
@@ -388,8 +392,10 @@ class SimulatedStudy:
             sd_mm=cond.via_point_sd_mm,
             shared_meta={"condition": cond.id, "gmr": gmr},
         )
-        # the PyBullet check of every reproduction: joint and velocity limits, collisions, the wall
-        check = check_run(run, SceneGeometry.from_protocol(self.protocol)).summary()
+        # the PyBullet check of every reproduction: joint and velocity limits, collisions, the wall (one
+        # at a time in this process: overlapped sessions may reach this step together)
+        with _PYBULLET_LOCK:
+            check = check_run(run, SceneGeometry.from_protocol(self.protocol)).summary()
         write_run(
             run,
             request.run_path,

@@ -45,6 +45,9 @@ import numpy as np
 
 from study.data.jsonio import write_json_atomic
 from study.devices.fri.codec import (
+    MSR_DATAGRAM_ID,
+    MSR_DTYPE,
+    MSR_SIZE,
     CmdData,
     CmdFlags,
     FriControl,
@@ -52,7 +55,6 @@ from study.devices.fri.codec import (
     FriQuality,
     FriState,
     MsrData,
-    pack_msr,
     unpack_cmd,
 )
 from study.protocol import KrlHandshake
@@ -200,6 +202,34 @@ class HandScript:
         return PHASE_FINISHED if t_s >= self.duration_s + self.settle_s else PHASE_GUIDING
 
 
+class MeasurementDatagram:
+    """The virtual KRC's measurement datagram, kept in one buffer and rewritten in place each cycle.
+
+    The same bytes as :func:`~study.devices.fri.codec.pack_msr` of :meth:`VirtualKrc.measurement`
+    (the tests compare the two every cycle of a demonstration) without building a
+    :class:`~study.devices.fri.codec.MsrData` and its arrays: the fields that never change (sizes,
+    sample times, temperatures, the zero torques and mass matrix) are written once, the rest as
+    float64 into the float32 fields, the conversion :func:`pack_msr` makes.  The virtual KRC's
+    values are bounded (joints within their limits, the hand's force capped), so the float32
+    overflow checks of :func:`pack_msr` have nothing to find here.
+    """
+
+    def __init__(self, cycle_s: float) -> None:
+        self.buffer = bytearray(MSR_SIZE)
+        rec = np.frombuffer(self.buffer, MSR_DTYPE, 1)
+        self.fields = {name: rec[name] if rec.dtype[name].shape == () else rec[name][0] for name in MSR_DTYPE.names}
+        f = self.fields
+        f["packet_size"][0] = MSR_SIZE
+        f["datagram_id"][0] = MSR_DATAGRAM_ID
+        f["desired_msr_sample_time_s"][0] = cycle_s
+        f["desired_cmd_sample_time_s"][0] = cycle_s
+        f["power"][0] = 0x7F
+        f["temperature"][:] = _TEMPERATURE
+        self.cart = f["msr_cart_pos"].reshape(3, 4)
+        self.cmd_cart = f["cmd_cart_pos"].reshape(3, 4)
+        self.jacobian = f["jacobian"].reshape(6, 7)
+
+
 class VirtualKrc:
     """One virtual KRC: socket, state machine, arm and statistics.
 
@@ -266,6 +296,7 @@ class VirtualKrc:
         self._log: list[tuple] = []
         self.sock: socket.socket | None = None
         self.link: FaultyLink | None = None
+        self._datagram = MeasurementDatagram(config.cycle_s)
 
     # --- the KRL program ---------------------------------------------------------------------------
     def _transition(self, t: float, new: FriState, reason: str) -> None:
@@ -338,14 +369,10 @@ class VirtualKrc:
             self.arm.follow(self.q_cmd, dt)
 
     # --- packets ------------------------------------------------------------------------------------
-    def _measurement(self, seq: int, refl: int, t: float) -> MsrData:
+    def _flange(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Flange rotation (3, 3), position (3,) m and Jacobian (6, 7), rows X Y Z RZ RY RX (friComm.h order)."""
         st = self.arm.state()  # one forward-kinematics pass, reused by the next cycle's arm step
-        R = st.flange_rotation
         flange_m = st.tip_m - st.axis * self.model.tool_length_m
-        frame = np.empty((3, 4))
-        frame[:, :3] = R
-        frame[:, 3] = flange_m
-        # the flange Jacobian, rows X Y Z RZ RY RX (friComm.h order)
         # z_i x (f - p_i) = z_i x (X - p_i) - L z_i x a: from the tip Jacobian the arm keeps for its next step
         ax, ay, az = st.axis.tolist()
         Zt = st.joint_axes.T
@@ -354,6 +381,14 @@ class VirtualKrc:
             np.array([[0.0, az, -ay], [-az, 0.0, ax], [ay, -ax, 0.0]]) @ Zt
         )
         J[3:] = Zt[::-1]
+        return st.flange_rotation, flange_m, J
+
+    def measurement(self, seq: int, refl: int, t: float) -> MsrData:
+        """This cycle's measurement as a :class:`MsrData` (what :meth:`measurement_datagram` encodes)."""
+        R, flange_m, J = self._flange()
+        frame = np.empty((3, 4))
+        frame[:, :3] = R
+        frame[:, 3] = flange_m
         krl_int = np.zeros(16, dtype=np.int64)
         krl_int[0] = self.phase
         krl_int[self.krl.state_index - 1] = self.handshake
@@ -393,6 +428,37 @@ class VirtualKrc:
             mass_matrix=_ZEROS_7x7,
             gravity=_ZEROS_7,
         )
+
+    def measurement_datagram(self, seq: int, refl: int, t: float) -> bytes:
+        """This cycle's measurement on the wire: ``pack_msr(self.measurement(seq, refl, t))``, written in place."""
+        R, flange_m, J = self._flange()
+        d = self._datagram
+        f = d.fields
+        s = self.stats
+        f["send_seq"][0] = seq & 0xFFFF
+        f["refl_seq"][0] = refl & 0xFFFF
+        f["krl_real"][0] = self.script_t
+        krl_int = f["krl_int"]
+        krl_int[0] = self.phase
+        krl_int[self.krl.state_index - 1] = self.handshake
+        f["timestamp_s"][0] = t
+        f["state"][0] = int(self.state) & 0xFFFF
+        f["quality"][0] = int(s.quality) & 0xFFFF
+        f["answer_rate"][0] = s.answer_rate
+        f["latency_s"][0] = s.latency_s
+        f["jitter_s"][0] = s.jitter_s
+        f["miss_rate"][0] = s.miss_rate
+        f["miss_counter"][0] = s.miss_counter
+        f["control"][0] = int(self.control) & 0xFFFF
+        f["msr_jnt_pos"][:] = self.arm.q
+        d.cart[:, :3] = R
+        d.cart[:, 3] = flange_m
+        d.cmd_cart[:] = d.cart
+        f["cmd_jnt_pos"][:] = self.q_krl
+        f["cmd_jnt_pos_fri_offset"][:] = self.q_cmd - self.q_krl
+        f["est_ext_tcp_ft"][:3] = self.arm.hand_force
+        d.jacobian[:] = J
+        return bytes(d.buffer)
 
     # --- the loop -----------------------------------------------------------------------------------
     def open(self) -> None:
@@ -517,8 +583,8 @@ class VirtualKrc:
             refl = (
                 fresh_cmd.send_seq if fresh_cmd is not None else (last_request_cmd.send_seq if last_request_cmd else 0)
             )
-            msr = self._measurement(seq, refl, t)
-            datagram = pack_msr(msr)
+            quality = int(self.stats.quality)  # as measured, before a missed slot below counts
+            datagram = self.measurement_datagram(seq, refl, t)
             if not cfg.lockstep:
                 # which tick this send takes is decided the moment it leaves, so that a stall anywhere in the
                 # cycle's work is the KRC's own overrun
@@ -551,7 +617,7 @@ class VirtualKrc:
             if sent:
                 self.counters["n_sent"] += 1
             if cfg.log_path is not None:
-                self._log.append((seq, t, int(sent), int(self.state), int(msr.quality), *self.arm.q.tolist(), 0))
+                self._log.append((seq, t, int(sent), int(self.state), quality, *self.arm.q.tolist(), 0))
             if cfg.lockstep:
                 next_send = sent_at + cfg.lockstep_timeout_s
             else:
