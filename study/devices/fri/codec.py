@@ -26,6 +26,7 @@ Encoding rejects a field of the wrong shape or an integer out of range for its w
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 
@@ -146,6 +147,23 @@ CMD_DTYPE = _layout(_CMD_FIELDS, CMD_SIZE)
 # the scalars alone (one ``tolist`` gives them all as Python numbers, in this order)
 _MSR_SCALARS = _layout([f for f in _MSR_FIELDS if f[2] == 1], MSR_SIZE)
 _CMD_SCALARS = _layout([f for f in _CMD_FIELDS if f[2] == 1], CMD_SIZE)
+
+
+def _scalar_struct(fields: list[tuple[str, str, int, int]]) -> struct.Struct:
+    """The scalars of a layout as one :class:`struct.Struct` (the arrays between them skipped as pad bytes):
+    decoding reads them in one call, several times cheaper than a structured view's ``tolist``."""
+    codes = {"<u2": "H", "<u4": "I", "<i4": "i", "<f4": "f"}
+    fmt, at = "<", 0
+    for _, wire, count, offset in fields:
+        if count == 1:
+            fmt += (f"{offset - at}x" if offset > at else "") + codes[wire]
+            at = offset + 4 if codes[wire] in "Iif" else offset + 2
+    return struct.Struct(fmt)
+
+
+# the same scalars, in the same order, as struct formats (what decoding reads)
+_MSR_SCALARS_STRUCT = _scalar_struct(_MSR_FIELDS)
+_CMD_SCALARS_STRUCT = _scalar_struct(_CMD_FIELDS)
 # the float32 arrays after the scalars are contiguous: robot.temperature .. data.gravity, cmd.jntPos .. cartDamping
 _MSR_BLOCK = (188, 182)  # (byte offset, number of float32)
 _CMD_BLOCK = (144, 58)
@@ -566,7 +584,7 @@ def unpack_msr(data: bytes | bytearray | memoryview) -> MsrData:
         control,
         error,
         warning,
-    ) = np.frombuffer(data, _MSR_SCALARS, 1).tolist()[0]
+    ) = _MSR_SCALARS_STRUCT.unpack_from(data)
     _check_ids(packet_size, datagram_id, MSR_SIZE, MSR_DATAGRAM_ID, "FRI measurement packet")
     m = _new(MsrData)
     m.__dict__ = {
@@ -695,9 +713,7 @@ def unpack_cmd(data: bytes | bytearray | memoryview) -> CmdData:
         On a wrong size, datagram id or ``packetSize`` field.
     """
     _check_size(data, CMD_SIZE, "FRI command packet")
-    send_seq, refl_seq, packet_size, datagram_id, krl_bool, _, cmd_flags = np.frombuffer(
-        data, _CMD_SCALARS, 1
-    ).tolist()[0]
+    send_seq, refl_seq, packet_size, datagram_id, krl_bool, _, cmd_flags = _CMD_SCALARS_STRUCT.unpack_from(data)
     _check_ids(packet_size, datagram_id, CMD_SIZE, CMD_DATAGRAM_ID, "FRI command packet")
     c = _new(CmdData)
     c.__dict__ = {
