@@ -38,6 +38,7 @@ import logging
 import math
 import select
 import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -59,7 +60,6 @@ from study.devices.fri.codec import (
     FriState,
     MsrData,
     measurement_problem,
-    seq_newer,
     unpack_msr,
 )
 from study.devices.fri.errors import FriError, FriPacketError, FriTimeoutError
@@ -96,6 +96,13 @@ _TX_KRL_INT = CMD_DTYPE.fields["krl_int"][1]
 _TX_FLAGS = CMD_DTYPE.fields["cmd_flags"][1]
 _TX_JNT_POS = slice(CMD_DTYPE.fields["jnt_pos"][1], CMD_DTYPE.fields["jnt_pos"][1] + 28)
 _FLAGS_NO_POSITION = {f: CmdFlags(int(f) & ~int(CmdFlags.JNTPOS)) for f in (_FLAGS_POSITION, _FLAGS_IMPEDANCE)}
+# the answer's words written per cycle, packed in place (cheaper than numpy scalars or int.to_bytes)
+_SEQ_COUNTS = struct.Struct("<2H")
+_U16 = struct.Struct("<H")
+_I32 = struct.Struct("<i")
+_U32 = struct.Struct("<I")
+# plain ints for the per-cycle comparisons (an IntEnum member is a slower operand)
+_CMD, _OK = int(FriState.CMD), int(FriQuality.OK)
 
 
 def check_krc_host(value: str | None) -> str | None:
@@ -239,6 +246,7 @@ class FriRemote:
         self.krc_host: str | None = check_krc_host(krc_host)
         self.krl = krl or KrlHandshake()
         self.sock: socket.socket | None = None
+        self._poller: select.poll | None = None  # the socket's readiness (cheaper than select.select per cycle)
         self.intent = FriIntent.MONITOR
         #: called with the newest measurement when commanding joint positions; returns (7,) rad or None (mirror)
         self.joint_target: Callable[[MsrData], np.ndarray | None] | None = None
@@ -271,6 +279,7 @@ class FriRemote:
         self._tx_jnt_stiffness = tx["jnt_stiffness"][0]
         self._tx_jnt_damping = tx["jnt_damping"][0]
         self._tx_impedance = _IMP_NONE  # what jnt_stiffness and jnt_damping hold (else zeros, as every other field)
+        self._tx_flags = 0  # what cmd_flags holds
         #: the stiffness (Nm/rad) and damping ratio of FriIntent.JOINT_IMPEDANCE, one per joint
         self.joint_stiffness_nm_rad = np.full(7, DEFAULT_JOINT_STIFFNESS_NM_RAD)
         self.joint_damping = np.full(7, DEFAULT_JOINT_DAMPING)
@@ -306,6 +315,8 @@ class FriRemote:
             ) from None
         s.setblocking(False)
         self.sock = s
+        self._poller = select.poll()
+        self._poller.register(s, select.POLLIN)
         self.port = s.getsockname()[1]
         self.krc_address = None  # a new socket: lock onto the KRC that talks to it
         return self
@@ -315,6 +326,7 @@ class FriRemote:
         if self.sock is not None:
             self.sock.close()
             self.sock = None
+            self._poller = None
         self._wake_ns = None
 
     def __enter__(self) -> FriRemote:
@@ -325,27 +337,27 @@ class FriRemote:
 
     # --- one exchange -------------------------------------------------------------------------------
     def exchange(self, timeout_s: float = 0.1) -> list[Measurement]:
-        """Wait up to ``timeout_s`` for measurements, answer the newest, return every fresh one in order.
+        """Wait up to ``timeout_s`` (to the millisecond, rounded up) for measurements, answer the newest,
+        return every fresh one in order.
 
         Returns an empty list on timeout (nothing is sent then).
         """
-        if self.sock is None:
+        sock, poller = self.sock, self._poller
+        if sock is None or poller is None:
             raise FriError("the FRI remote is not open; call open() first")
-        sock = self.sock
         cpu = self.cpu
         if self._wake_ns is not None:  # the previous answered cycle's loop ends here: back to waiting
             if get_ident() == self._wake_thread:  # (another thread's CPU clock would say nothing about it)
                 cpu.loop_ns[cpu.n_loop & cpu._mask] = time.thread_time_ns() - self._wake_ns
                 cpu.n_loop += 1
             self._wake_ns = None
-        r, _, _ = select.select([sock], [], [], max(0.0, timeout_s))
-        if not r:
+        if not poller.poll(max(0.0, timeout_s) * 1000.0):
             return []
         wake_ns = time.thread_time_ns()
         now = time.monotonic()
         fresh: list[Measurement] = []
         c = self.counters
-        rx, rx_view = self._rx, self._rx_view
+        rx = self._rx
         while True:
             try:
                 n, addr = sock.recvfrom_into(rx, RX_BUFFER_BYTES)
@@ -355,35 +367,12 @@ class FriRemote:
                 log.debug("FRI socket error ignored: %s", exc)
                 break
             c.n_received += 1
-            addr = (addr[0], addr[1])
-            locked = self.krc_address
-            if (locked is not None and addr != locked) or (locked is None and self.krc_host not in (None, addr[0])):
-                self._foreign(addr)
-                continue
-            try:
-                msr = unpack_msr(rx_view[:n])  # copies the datagram: the buffer is reused
-                problem = measurement_problem(msr)
-                if problem is not None:
-                    raise FriPacketError(f"FRI measurement packet: {problem}")
-            except FriPacketError as exc:
-                c.n_bad_packets += 1
-                level = logging.WARNING if c.n_bad_packets == 1 else logging.DEBUG
-                log.log(level, "ignored a datagram from %s:%d: %s", addr[0], addr[1], exc)
-                continue
-            if locked is None:
-                self.krc_address = addr
-                log.info("FRI: talking to the KRC at %s:%d", addr[0], addr[1])
-            if self._last_seq is not None:
-                if not seq_newer(msr.send_seq, self._last_seq):
-                    c.n_stale_dropped += 1
-                    continue
-                gap = ((msr.send_seq - self._last_seq) & 0xFFFF) - 1
-                c.n_missing += gap
-                self._frame += gap + 1
-            else:
-                self._frame = msr.send_seq
-            self._last_seq = msr.send_seq
-            fresh.append(Measurement(msr, self._frame, now))
+            msr = self._accept(n, addr) if addr == self.krc_address else self._accept_first(n, addr)
+            if msr is not None:
+                fresh.append(Measurement(msr, self._frame, now))
+            # a zero-time poll is several times cheaper than the failing receive that would end the loop
+            if not poller.poll(0):
+                break
         if not fresh:
             return []
         c.n_fresh += len(fresh)
@@ -401,9 +390,50 @@ class FriRemote:
         cpu.n_answer += 1
         self._wake_ns, self._wake_thread = wake_ns, get_ident()
         self.last = newest
-        q = int(newest.msr.quality)
-        self.min_quality_seen = q if self.min_quality_seen is None else min(self.min_quality_seen, q)
+        q = newest.msr.quality
+        if self.min_quality_seen is None or q < self.min_quality_seen:
+            self.min_quality_seen = int(q)
         return fresh
+
+    def _accept_first(self, n: int, addr: tuple[str, int]) -> MsrData | None:
+        """:meth:`_accept` for a datagram from another address than the KRC's: the first measurement from
+        the KRC (any sender, or the configured ``krc_host``) locks onto its address; any other is foreign."""
+        locked = self.krc_address
+        if locked is not None or self.krc_host not in (None, addr[0]):
+            self._foreign(addr)
+            return None
+        msr = self._accept(n, addr)
+        if msr is not None:
+            self.krc_address = addr
+            log.info("FRI: talking to the KRC at %s:%d", addr[0], addr[1])
+        return msr
+
+    def _accept(self, n: int, addr: tuple[str, int]) -> MsrData | None:
+        """The measurement in the first ``n`` bytes of the receive buffer if it is a fresh one, else None
+        (counted: not a measurement, or stale); moves the frame number on past any gap."""
+        c = self.counters
+        try:
+            msr = unpack_msr(self._rx_view[:n])  # copies the datagram: the buffer is reused
+            problem = measurement_problem(msr)
+            if problem is not None:
+                raise FriPacketError(f"FRI measurement packet: {problem}")
+        except FriPacketError as exc:
+            c.n_bad_packets += 1
+            level = logging.WARNING if c.n_bad_packets == 1 else logging.DEBUG
+            log.log(level, "ignored a datagram from %s:%d: %s", addr[0], addr[1], exc)
+            return None
+        seq, last = msr.send_seq, self._last_seq
+        if last is not None:
+            step = (seq - last) & 0xFFFF  # seq_newer(seq, last) is 0 < step < 0x8000
+            if not 0 < step < 0x8000:
+                c.n_stale_dropped += 1
+                return None
+            c.n_missing += step - 1
+            self._frame += step
+        else:
+            self._frame = seq
+        self._last_seq = seq
+        return msr
 
     def _foreign(self, addr: tuple[str, int]) -> None:
         self.counters.n_foreign += 1
@@ -526,27 +556,28 @@ class FriRemote:
         ``pack_cmd(_command_for(msr))``, without the CmdData."""
         self._send_seq = seq = (self._send_seq + 1) & 0xFFFF
         tx = self._tx
-        tx[0:4] = (seq | (msr.send_seq & 0xFFFF) << 16).to_bytes(4, "little")  # sendSeqCount, reflSeqCount
+        _SEQ_COUNTS.pack_into(tx, 0, seq, msr.send_seq & 0xFFFF)  # sendSeqCount, reflSeqCount
         wire = msr.__dict__.get("_wire")
         if wire is not None:  # $FRI_TO_REA, _INT and _BOOL echoed as they came (fill stays 0) ...
             tx[8:138] = wire[8:138]
             high = wire[11:72:4]  # ... unless a REAL may be a NaN (exponent's top bits all set): then
             if b"\x7f" in high or b"\xff" in high:  # through float64 as pack_cmd does (a signalling NaN is quieted)
                 self._tx_krl_real[:] = msr.krl_real
+            high = wire[_MSR_JNT_POS_HIGH]
         else:
             self._tx_krl_real[:] = msr.krl_real
             self._tx_krl_int[:] = msr.krl_int
-            tx[136:138] = (int(msr.krl_bool) & 0xFFFF).to_bytes(2, "little")
+            _U16.pack_into(tx, 136, int(msr.krl_bool) & 0xFFFF)
         krl = self.krl
         if (
             wire is not None
             and self.intent is FriIntent.GRAVITY_COMPENSATION
-            and msr.state == FriState.CMD
-            and not (b"\x7f" in wire[_MSR_JNT_POS_HIGH] or b"\xff" in wire[_MSR_JNT_POS_HIGH])
+            and msr.state == _CMD
+            and not (b"\x7f" in high or b"\xff" in high)
         ):
             # hand guiding in CMD with every joint finite and below 2**127: _decide's answer is the measured
             # position, whose float32 bytes are the measurement's own
-            if msr.quality >= FriQuality.OK:
+            if msr.quality >= _OK:
                 self.counters.n_commanded += 1
             tx[_TX_JNT_POS] = wire[_MSR_JNT_POS]
             self._last_pos_wire = wire
@@ -561,11 +592,11 @@ class FriRemote:
             self._tx_jnt_pos[:] = q
         # the words written per cycle as Python ints at their CMD_DTYPE offsets (cheaper than numpy scalars)
         if scheme is not None:
-            at = _TX_KRL_INT + 4 * (krl.scheme_index - 1)
-            tx[at : at + 4] = int(scheme).to_bytes(4, "little", signed=True)
-        at = _TX_KRL_INT + 4 * (krl.request_index - 1)
-        tx[at : at + 4] = int(request).to_bytes(4, "little", signed=True)
-        tx[_TX_FLAGS : _TX_FLAGS + 4] = int(flags).to_bytes(4, "little")
+            _I32.pack_into(tx, _TX_KRL_INT + 4 * (krl.scheme_index - 1), scheme)
+        _I32.pack_into(tx, _TX_KRL_INT + 4 * (krl.request_index - 1), request)
+        if flags != self._tx_flags:  # outside the echoed block: it keeps its value between cycles
+            _U32.pack_into(tx, _TX_FLAGS, flags)
+            self._tx_flags = flags
         if impedance == _IMP_STIFF:  # the commanded impedance may change between cycles
             self._tx_jnt_stiffness[:] = self.joint_stiffness_nm_rad
             self._tx_jnt_damping[:] = self.joint_damping
