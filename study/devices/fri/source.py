@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import time
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -35,12 +36,52 @@ from study.devices.fri.remote import FriIntent, FriRemote, Measurement, check_kr
 from study.errors import DeviceError
 from study.protocol import KrlHandshake
 
-__all__ = ["SCRIPT_PHASE_FINISHED", "FriSource", "FriSourceSpec"]
+__all__ = ["SCRIPT_PHASE_FINISHED", "FriFrame", "FriSource", "FriSourceSpec"]
 
 log = logging.getLogger(__name__)
 
 SCRIPT_PHASE_FINISHED = 2  # $FRI_TO_INT[1] of the virtual KRC
+# plain ints for the per-cycle comparisons (an IntEnum member is a slower operand)
+_CMD, _OK = int(FriState.CMD), int(FriQuality.OK)
 MODES = ("gravity_compensation", "monitor")
+
+
+class FriFrame(PoseFrame):
+    """A ``"flange"`` :class:`~study.devices.base.PoseFrame` of one measurement whose joints (and the status
+    they imply) are decoded from the datagram when first read.
+
+    The FRI loop makes one per cycle and queues it; the stage thread, which reads the joints, pays for
+    their conversion, so the answer path does not.  The values are those of an eagerly made frame:
+    ``joints_rad`` the measured joints as float64, ``status`` OK if every one is finite, else MISSING.
+    """
+
+    @classmethod
+    def of(cls, m: Measurement) -> FriFrame:
+        msr = m.msr
+        f = object.__new__(cls)
+        # the dataclass's __init__ and frozen __setattr__ are the costly part of a frame made per cycle
+        object.__setattr__(
+            f,
+            "__dict__",
+            {
+                "frame_number": m.frame_number,
+                "host_time_s": m.host_time_s,
+                "tool_id": "flange",
+                "pose_mm": None,
+                "quality": float(msr.quality),
+                "device_time_s": float(msr.timestamp_s),
+                "msr": msr,
+            },
+        )
+        return f
+
+    @cached_property
+    def joints_rad(self) -> np.ndarray:  # type: ignore[override]
+        return np.asarray(self.msr.msr_jnt_pos, dtype=float)
+
+    @cached_property
+    def status(self) -> FrameStatus:  # type: ignore[override]
+        return FrameStatus.OK if np.isfinite(self.joints_rad).all() else FrameStatus.MISSING
 
 
 def _stat_block(msr: MsrData) -> dict[str, float]:
@@ -150,18 +191,7 @@ class FriSource:
 
     def frame_of(self, m: Measurement) -> PoseFrame:
         """A ``"flange"`` frame carrying the measured joints (the stage computes the tool tip, eq. (12))."""
-        msr = m.msr
-        q = np.asarray(msr.msr_jnt_pos, dtype=float)
-        return PoseFrame(
-            m.frame_number,
-            m.host_time_s,
-            "flange",
-            None,
-            float(msr.quality),
-            FrameStatus.OK if np.isfinite(q).all() else FrameStatus.MISSING,
-            float(msr.timestamp_s),
-            q,
-        )
+        return FriFrame.of(m)
 
     def read(self, timeout_s: float = 1.0) -> list[PoseFrame]:
         """Answer the KRC until a measurement arrives; the frames of every fresh measurement (usually one)."""
@@ -183,9 +213,11 @@ class FriSource:
 
     def _frames(self, got: list[Measurement]) -> list[PoseFrame]:
         out: list[PoseFrame] = []
+        guiding = self.mode == "gravity_compensation"
         for m in got:
             msr = m.msr
-            if self.mode == "gravity_compensation" and (msr.quality < FriQuality.OK or msr.state != FriState.CMD):
+            quality = msr.quality
+            if guiding and (quality < _OK or msr.state != _CMD):
                 why = (
                     f"quality {FriQuality(msr.quality).name}"
                     if msr.quality < FriQuality.OK
@@ -200,8 +232,9 @@ class FriSource:
                 self.n_missing += m.frame_number - self._last_frame - 1
             self._last_frame = m.frame_number
             self.last_msr = msr
-            self.min_quality = int(msr.quality) if self.min_quality is None else min(self.min_quality, int(msr.quality))
-            out.append(self.frame_of(m))
+            if self.min_quality is None or quality < self.min_quality:
+                self.min_quality = int(quality)
+            out.append(FriFrame.of(m))
             if self.until_finished and int(msr.krl_int[0]) == SCRIPT_PHASE_FINISHED:
                 self._pending = SourceExhausted("the participant finished")
                 return out
