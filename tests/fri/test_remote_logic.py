@@ -375,3 +375,52 @@ def test_a_cycle_continued_in_another_thread_gives_no_loop_sample():
         worker.start()
         worker.join(10.0)
         assert remote.cpu.n_answer == 1 and remote.cpu.n_loop == 0
+
+
+def test_the_krc_is_answered_between_connect_and_the_first_read():
+    """Whoever connects the source still writes the sidecar and starts threads before it reads: the
+    measurements of that time are answered at once (nobody reads yet) and the first read returns them all."""
+    from study.devices.fri.source import FriSource
+
+    with FriRemote(0) as remote, _sender() as krc:
+        dest = ("127.0.0.1", remote.port)
+        source = FriSource(remote=remote, mode="monitor")
+        krc.sendto(_wire(1), dest)
+        source.connect()
+        assert unpack_cmd(krc.recv(2048)).refl_seq == 1  # the first measurement, answered by connect
+        answered = []
+        for seq in range(2, 6):
+            krc.sendto(_wire(seq, q=np.full(7, 0.1 * seq)), dest)
+            answered.append(unpack_cmd(krc.recv(2048)).refl_seq)
+        frames = source.read(1.0)
+        krc.sendto(_wire(6), dest)  # and from the first read on, read() answers
+        assert [f.frame_number for f in source.read(1.0)] == [6]
+        assert unpack_cmd(krc.recv(2048)).refl_seq == 6
+    assert answered == [2, 3, 4, 5]
+    assert [f.frame_number for f in frames] == [2, 3, 4, 5]
+    np.testing.assert_allclose([f.joints_rad for f in frames], [np.full(7, 0.1 * s) for s in range(2, 6)], atol=1e-7)
+
+
+def test_a_fri_frame_decodes_to_the_eager_frame():
+    """FriFrame decodes the joints when first read: the same values and status as a frame made at once."""
+    import dataclasses
+
+    from study.devices.base import FrameStatus, PoseFrame
+    from study.devices.fri.codec import unpack_msr
+    from study.devices.fri.remote import Measurement
+    from study.devices.fri.source import FriFrame
+
+    q = np.array([0.1, -0.2, 0.3, np.nan, 0.5, 1e-8, -3.0])
+    for joints, status in ((np.where(np.isnan(q), 0.4, q), FrameStatus.OK), (q, FrameStatus.MISSING)):
+        msr = unpack_msr(_wire(9, q=joints, state=FriState.CMD, timestamp_s=2.5))
+        frame = FriFrame.of(Measurement(msr, 70009, 12.0))
+        expected_q = np.array(joints, dtype=np.float32).astype(np.float64)
+        eager = PoseFrame(70009, 12.0, "flange", None, 3.0, status, 2.5, expected_q)
+        assert isinstance(frame, PoseFrame) and frame.status is status
+        for f in dataclasses.fields(PoseFrame):
+            got, want = getattr(frame, f.name), getattr(eager, f.name)
+            if f.name == "joints_rad":
+                np.testing.assert_array_equal(got, want)
+                assert got.dtype == np.float64
+            else:
+                assert got == want and type(got) is type(want), f.name

@@ -23,6 +23,7 @@ Only the KRC is recorded: the remote locks onto the first KRC's address and port
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from functools import cached_property
 from typing import Any
@@ -44,6 +45,7 @@ SCRIPT_PHASE_FINISHED = 2  # $FRI_TO_INT[1] of the virtual KRC
 # plain ints for the per-cycle comparisons (an IntEnum member is a slower operand)
 _CMD, _OK = int(FriState.CMD), int(FriQuality.OK)
 MODES = ("gravity_compensation", "monitor")
+_BRIDGE_WAIT_S = 0.005  # how long the bridge's loop may take to notice that the first read wants the socket
 
 
 class FriFrame(PoseFrame):
@@ -156,6 +158,7 @@ class FriSource:
         self._pending: BaseException | None = None
         self._last_rx = 0.0
         self._connected = False
+        self._bridge: _Bridge | None = None
 
     @property
     def connected(self) -> bool:
@@ -188,6 +191,10 @@ class FriSource:
         self._start_stale = self.remote.counters.n_stale_dropped
         self._last_rx = time.monotonic()
         self._connected = True
+        # whoever connected (the pipeline, before it starts its capture thread) still has to write the
+        # sidecar and start threads: milliseconds in which nobody would answer the KRC, which in CMD
+        # costs the cycles that take its quality below OK at the very start of a recording
+        self._bridge = _Bridge(self.remote)
 
     def frame_of(self, m: Measurement) -> PoseFrame:
         """A ``"flange"`` frame carrying the measured joints (the stage computes the tool tip, eq. (12))."""
@@ -197,6 +204,11 @@ class FriSource:
         """Answer the KRC until a measurement arrives; the frames of every fresh measurement (usually one)."""
         if self._pending is not None:
             raise self._pending
+        if self._bridge is not None:
+            got = self._end_bridge()
+            if got:
+                self._last_rx = time.monotonic()
+                return self._frames(got)
         while True:
             got = self.remote.exchange(min(0.05, self.packet_timeout_s))
             now = time.monotonic()
@@ -263,8 +275,19 @@ class FriSource:
             }
         }
 
+    def _end_bridge(self) -> list[Measurement]:
+        """Take the FRI loop back from the bridge: the measurements it answered (raises what it failed with)."""
+        bridge, self._bridge = self._bridge, None
+        assert bridge is not None
+        return bridge.stop()
+
     def close(self) -> None:
         """friStop (back to MON), then optionally friClose; a KRC that is gone is not an error here."""
+        if self._bridge is not None:
+            try:
+                self._end_bridge()
+            except (FriError, OSError) as exc:  # what close() does next finds out the same
+                log.info("the FRI loop before the first read: %s", exc)
         if self._connected:
             self._connected = False
             try:
@@ -273,6 +296,37 @@ class FriSource:
                 log.info("leaving command mode: %s", exc)
         if self._own:
             self.remote.close()
+
+
+class _Bridge:
+    """Answers the KRC in a thread of its own from the end of :meth:`FriSource.connect` to the first
+    :meth:`FriSource.read`, keeping what it received for that read (in order, as a backlog would be).
+
+    The thread inherits the connecting thread's scheduling (``SCHED_FIFO`` where the recording asked for it).
+    """
+
+    def __init__(self, remote: FriRemote) -> None:
+        self.remote = remote
+        self.got: list[Measurement] = []
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fri-bridge", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self.got.extend(self.remote.exchange(_BRIDGE_WAIT_S))
+        except BaseException as exc:  # handed to the reader, which would have met it
+            self.error = exc
+
+    def stop(self) -> list[Measurement]:
+        """Stop answering (within one wait) and return the measurements; raises what the loop failed with."""
+        self._stop.set()
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+        return self.got
 
 
 class FriSourceSpec:
