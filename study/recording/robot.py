@@ -12,17 +12,21 @@ interpolated.
 On the wall clock the FRI exchange runs in the pipeline's capture thread and the rows are made and
 written in its stage thread, so an answer never waits for a flush or an fsync; while recording, the
 interpreter's switch interval is bounded (0.2 ms) so that neither thread can hold the interpreter
-lock across an FRI cycle.  On the virtual KRC's lock-step clock one thread answers, stages and
-writes.  :func:`record_robot_demo_in_child` is the same in a process of its own (the console).
+lock across an FRI cycle, and the objects alive when it starts are frozen out of the garbage
+collector (a collection then scans only the recording's own).  On the virtual KRC's lock-step clock
+one thread answers, stages and writes.  :func:`record_robot_demo_in_child` is the same in a process
+of its own (the console).
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 import threading
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from math import isfinite, nan, sqrt
 from pathlib import Path
@@ -184,6 +188,26 @@ class RobotRowsSpec:
         return RobotRows(self.tool_length_mm)
 
 
+@contextmanager
+def _interpreter_for_fri_cycles() -> Iterator[None]:
+    """While recording: a bounded switch interval, so that the stage thread cannot hold the GIL across an
+    FRI cycle, and the objects alive at the start frozen out of the cyclic garbage collector.
+
+    Unfrozen, the first collection of an older generation during a recording scans everything the
+    imports and the handshake left (about 70 000 objects: 1.5 ms holding the GIL, a missed 1 ms cycle);
+    frozen, a collection only scans what the recording itself allocated.  Both are restored afterwards,
+    so nothing frozen is kept from the collector for longer than the recording.
+    """
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(_SWITCH_INTERVAL_S)
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        sys.setswitchinterval(switch)
+
+
 def _pipeline_spec(source: Any, proto: Protocol, clock: Clock) -> PipelineSpec:
     # the source's packet time-out bounds silence; the pipeline's read time-out is only its upper bound
     return PipelineSpec(
@@ -286,9 +310,7 @@ def record_robot_demo(
         krl=proto.robot.krl,
     )
     meta = _meta(modality, mode, synthetic, source.description, extra_meta)
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(_SWITCH_INTERVAL_S)  # bound how long the writer thread can hold the GIL
-    try:
+    with _interpreter_for_fri_cycles():
         result = record(
             _pipeline_spec(source, proto, clock),
             out,
@@ -297,8 +319,6 @@ def record_robot_demo(
             stop_event=stop_event,
             duration_s=seconds,
         )
-    finally:
-        sys.setswitchinterval(switch)
     summary = RobotDemoSummary.from_result(result)
     log.info("recorded %d rows to %s (%s)", summary.n_rows, summary.path, summary.stop_reason)
     return summary
