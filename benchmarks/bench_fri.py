@@ -168,6 +168,45 @@ def bench_codec(n: int) -> list[tuple[str, float, float | None]]:
     ]
 
 
+def bench_cycle(n: int) -> dict[str, float]:
+    """The remote's cycle in a warm loop, one thread, no recording: medians of thread CPU in microseconds.
+
+    A socket in this thread plays the KRC (its send and receive are outside the figures): ``answer`` is
+    the remote's own ring (socket readable -> answer sent), ``frames`` the source's frames and the queue
+    put that hand the measurement to the stage thread in a recording.
+    """
+    import queue
+    import socket
+
+    from study.devices.fri.remote import FriIntent
+    from study.devices.fri.source import FriSource
+
+    m = codec.MsrData(
+        msr_jnt_pos=np.linspace(-1, 1, 7), state=codec.FriState.CMD, quality=codec.FriQuality.PERFECT, control=3
+    )
+    packets = []
+    for k in range(n + 200):
+        m.send_seq, m.timestamp_s = (k + 1) & 0xFFFF, k * 0.001
+        packets.append(codec.pack_msr(m))
+    handed: queue.SimpleQueue = queue.SimpleQueue()
+    frames_ns = np.zeros(n + 200, dtype=np.int64)
+    with FriRemote(0) as remote, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as krc:
+        remote.intent = FriIntent.GRAVITY_COMPENSATION
+        source = FriSource(remote=remote)
+        dest = ("127.0.0.1", remote.port)
+        for k, packet in enumerate(packets):
+            krc.sendto(packet, dest)
+            got = remote.exchange(1.0)
+            t = time.thread_time_ns()
+            handed.put(source._frames(got))
+            frames_ns[k] = time.thread_time_ns() - t
+            krc.recv(2048)
+            if k == 199:
+                remote.cpu.clear()
+        answer = remote.cpu.last_answer_ns()
+    return {"answer_us": float(np.median(answer)) / 1e3, "frames_us": float(np.median(frames_ns[200:])) / 1e3}
+
+
 class _Busy:
     """``n`` CPU-bound processes (``python3 -c 'while True: pass'``), started here and killed on exit."""
 
@@ -386,6 +425,9 @@ def _print_codec(quick: bool) -> None:
     for name, us, old in bench_codec(2000 if quick else 20000):
         extra = f"{old:10.2f} {us / old:6.2f}x" if old else ""
         print(f"{name:<44} {us:8.2f} {extra}")
+    warm = bench_cycle(2000 if quick else 20000)
+    print(f"{'remote: one cycle, warm loop (answer ring)':<44} {warm['answer_us']:8.2f}")
+    print(f"{'source: frames + queue put, warm loop':<44} {warm['frames_us']:8.2f}")
     print()
 
 
@@ -395,6 +437,11 @@ def _print_link_head() -> None:
         f"{'KRC late':>9} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'jit med':>8} {'jit max':>8} "
         f"{'minQ CMD':>9} {'target':>7}"
     )
+
+
+def _recorded_to_the_end(r: dict) -> bool:
+    """True unless the recording ended early (a fault: ``device degraded: ...``, ``device lost: ...``)."""
+    return r["stop_reason"].startswith("stopped") or r["stop_reason"] == "n/a (ablation)"
 
 
 def _print_link_row(name: str, kw: dict, r: dict, target: float) -> None:
@@ -407,7 +454,7 @@ def _print_link_row(name: str, kw: dict, r: dict, target: float) -> None:
         f"{r.get('jitter_ms_window_median', float('nan')):8.3f} {r.get('jitter_ms_window_max', float('nan')):8.3f} "
         f"{str(r['min_quality_in_cmd']):>9} {'met' if ok else 'MISSED':>7}"
     )
-    if r["stop_reason"] not in ("stopped", "n/a (ablation)"):
+    if not _recorded_to_the_end(r):
         print(f"    recording ended early: {r['stop_reason']}")
     sys.stdout.flush()
 
@@ -448,7 +495,36 @@ def _busy_rows(seconds: float) -> None:
         "(the frames made and handed to the writer's queue too): the target is for the loop.  Baseline: the struct\n"
         "codec's per-packet cost in the codec table above (the whole old loop: docs/fri.md, Performance)."
     )
+    _print_targets(results)
     print(f"({_load()} at the end)")
+
+
+def _print_targets(results: list[tuple[str, dict]]) -> None:
+    """Each target of issue 21 item 2 beside its figure from the busy runs (which run: its name)."""
+    print()
+    print("Targets (issue 21, item 2), 1 ms cycles with the busy processes on the cores")
+    print(f"{'target':<30} {'run':<49} {'measured':>10} {'goal':>9} {'met':>6}")
+    for name, r in results:
+        c = r["remote_cpu"]
+        rows = (
+            (
+                "CPU per cycle (loop), median",
+                f"{c['loop_us_median']:.1f} us",
+                c["loop_us_median"],
+                TARGET_CPU_MEDIAN_US,
+            ),
+            ("CPU per cycle (loop), p99", f"{c['loop_us_p99']:.1f} us", c["loop_us_p99"], TARGET_CPU_P99_US),
+        )
+        for target, shown, value, goal in rows:
+            print(f"{target:<30} {name:<49} {shown:>10} {f'<= {goal:g}':>9} {'met' if value <= goal else 'MISSED':>6}")
+        rate = 100 * r["answer_rate"]
+        ok = r["answer_rate"] >= TARGET_ANSWER_RATE_BUSY and _recorded_to_the_end(r)
+        goal_pct = f">= {100 * TARGET_ANSWER_RATE_BUSY:g}%"
+        print(f"{'cycles answered in time':<30} {name:<49} {rate:9.3f}% {goal_pct:>9} {'met' if ok else 'MISSED':>6}")
+    print(
+        "(an answer rate counts as met only for a run that recorded to its end; the SCHED_FIFO run's figure is the\n"
+        "one that needs SCHED_FIFO: the normal-scheduling run is the same recording without it)"
+    )
     sys.stdout.flush()
 
 
