@@ -145,6 +145,13 @@ class Measurement:
     host_time_s: float
 
 
+def _measurement(msr: MsrData, frame_number: int, host_time_s: float) -> Measurement:
+    """``Measurement(msr, frame_number, host_time_s)`` without the frozen dataclass's ``__init__`` (one per cycle)."""
+    m = object.__new__(Measurement)
+    object.__setattr__(m, "__dict__", {"msr": msr, "frame_number": frame_number, "host_time_s": host_time_s})
+    return m
+
+
 @dataclass
 class RemoteCounters:
     """What the remote saw of the link."""
@@ -271,6 +278,7 @@ class FriRemote:
         self._rx = bytearray(RX_BUFFER_BYTES)
         self._rx_view = memoryview(self._rx)
         self._tx = bytearray(CMD_SIZE)
+        self._tx_view = memoryview(self._tx)  # its slices are copied into several times faster than the bytearray's
         tx = np.frombuffer(self._tx, dtype=CMD_DTYPE, count=1)
         tx["packet_size"], tx["datagram_id"] = CMD_SIZE, CMD_DATAGRAM_ID
         self._tx_krl_real = tx["krl_real"][0]
@@ -369,7 +377,7 @@ class FriRemote:
             c.n_received += 1
             msr = self._accept(n, addr) if addr == self.krc_address else self._accept_first(n, addr)
             if msr is not None:
-                fresh.append(Measurement(msr, self._frame, now))
+                fresh.append(_measurement(msr, self._frame, now))
             # a zero-time poll is several times cheaper than the failing receive that would end the loop
             if not poller.poll(0):
                 break
@@ -559,9 +567,9 @@ class FriRemote:
         _SEQ_COUNTS.pack_into(tx, 0, seq, msr.send_seq & 0xFFFF)  # sendSeqCount, reflSeqCount
         wire = msr.__dict__.get("_wire")
         if wire is not None:  # $FRI_TO_REA, _INT and _BOOL echoed as they came (fill stays 0) ...
-            tx[8:138] = wire[8:138]
+            self._tx_view[8:138] = wire[8:138]
             high = wire[11:72:4]  # ... unless a REAL may be a NaN (exponent's top bits all set): then
-            if b"\x7f" in high or b"\xff" in high:  # through float64 as pack_cmd does (a signalling NaN is quieted)
+            if 0x7F in high or 0xFF in high:  # through float64 as pack_cmd does (a signalling NaN is quieted)
                 self._tx_krl_real[:] = msr.krl_real
             high = wire[_MSR_JNT_POS_HIGH]
         else:
@@ -573,13 +581,13 @@ class FriRemote:
             wire is not None
             and self.intent is FriIntent.GRAVITY_COMPENSATION
             and msr.state == _CMD
-            and not (b"\x7f" in high or b"\xff" in high)
+            and not (0x7F in high or 0xFF in high)
         ):
             # hand guiding in CMD with every joint finite and below 2**127: _decide's answer is the measured
             # position, whose float32 bytes are the measurement's own
             if msr.quality >= _OK:
                 self.counters.n_commanded += 1
-            tx[_TX_JNT_POS] = wire[_MSR_JNT_POS]
+            self._tx_view[_TX_JNT_POS] = wire[_MSR_JNT_POS]
             self._last_pos_wire = wire
             scheme, request, flags, impedance = (
                 krl.scheme_joint_impedance,
