@@ -55,10 +55,16 @@ class FriFrame(PoseFrame):
     The FRI loop makes one per cycle and queues it; the stage thread, which reads the joints, pays for
     their conversion, so the answer path does not.  The values are those of an eagerly made frame:
     ``joints_rad`` the measured joints as float64, ``status`` OK if every one is finite, else MISSING.
+
+    Attributes
+    ----------
+    msr : MsrData
+        The measurement the frame is of.
     """
 
     @classmethod
     def of(cls, m: Measurement) -> FriFrame:
+        """The frame of measurement ``m`` (its joints not decoded yet)."""
         msr = m.msr
         f = object.__new__(cls)
         # the dataclass's __init__ and frozen __setattr__ are the costly part of a frame made per cycle
