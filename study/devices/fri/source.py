@@ -23,7 +23,9 @@ Only the KRC is recorded: the remote locks onto the first KRC's address and port
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -35,12 +37,59 @@ from study.devices.fri.remote import FriIntent, FriRemote, Measurement, check_kr
 from study.errors import DeviceError
 from study.protocol import KrlHandshake
 
-__all__ = ["SCRIPT_PHASE_FINISHED", "FriSource", "FriSourceSpec"]
+__all__ = ["SCRIPT_PHASE_FINISHED", "FriFrame", "FriSource", "FriSourceSpec"]
 
 log = logging.getLogger(__name__)
 
 SCRIPT_PHASE_FINISHED = 2  # $FRI_TO_INT[1] of the virtual KRC
+# plain ints for the per-cycle comparisons (an IntEnum member is a slower operand)
+_CMD, _OK = int(FriState.CMD), int(FriQuality.OK)
 MODES = ("gravity_compensation", "monitor")
+_BRIDGE_WAIT_S = 0.005  # how long the bridge's loop may take to notice that the first read wants the socket
+
+
+class FriFrame(PoseFrame):
+    """A ``"flange"`` :class:`~study.devices.base.PoseFrame` of one measurement whose joints (and the status
+    they imply) are decoded from the datagram when first read.
+
+    The FRI loop makes one per cycle and queues it; the stage thread, which reads the joints, pays for
+    their conversion, so the answer path does not.  The values are those of an eagerly made frame:
+    ``joints_rad`` the measured joints as float64, ``status`` OK if every one is finite, else MISSING.
+
+    Attributes
+    ----------
+    msr : MsrData
+        The measurement the frame is of.
+    """
+
+    @classmethod
+    def of(cls, m: Measurement) -> FriFrame:
+        """The frame of measurement ``m`` (its joints not decoded yet)."""
+        msr = m.msr
+        f = object.__new__(cls)
+        # the dataclass's __init__ and frozen __setattr__ are the costly part of a frame made per cycle
+        object.__setattr__(
+            f,
+            "__dict__",
+            {
+                "frame_number": m.frame_number,
+                "host_time_s": m.host_time_s,
+                "tool_id": "flange",
+                "pose_mm": None,
+                "quality": float(msr.quality),
+                "device_time_s": float(msr.timestamp_s),
+                "msr": msr,
+            },
+        )
+        return f
+
+    @cached_property
+    def joints_rad(self) -> np.ndarray:  # type: ignore[override]
+        return np.asarray(self.msr.msr_jnt_pos, dtype=float)
+
+    @cached_property
+    def status(self) -> FrameStatus:  # type: ignore[override]
+        return FrameStatus.OK if np.isfinite(self.joints_rad).all() else FrameStatus.MISSING
 
 
 def _stat_block(msr: MsrData) -> dict[str, float]:
@@ -115,6 +164,7 @@ class FriSource:
         self._pending: BaseException | None = None
         self._last_rx = 0.0
         self._connected = False
+        self._bridge: _Bridge | None = None
 
     @property
     def connected(self) -> bool:
@@ -147,26 +197,24 @@ class FriSource:
         self._start_stale = self.remote.counters.n_stale_dropped
         self._last_rx = time.monotonic()
         self._connected = True
+        # whoever connected (the pipeline, before it starts its capture thread) still has to write the
+        # sidecar and start threads: milliseconds in which nobody would answer the KRC, which in CMD
+        # costs the cycles that take its quality below OK at the very start of a recording
+        self._bridge = _Bridge(self.remote)
 
     def frame_of(self, m: Measurement) -> PoseFrame:
         """A ``"flange"`` frame carrying the measured joints (the stage computes the tool tip, eq. (12))."""
-        msr = m.msr
-        q = np.asarray(msr.msr_jnt_pos, dtype=float)
-        return PoseFrame(
-            m.frame_number,
-            m.host_time_s,
-            "flange",
-            None,
-            float(msr.quality),
-            FrameStatus.OK if np.isfinite(q).all() else FrameStatus.MISSING,
-            float(msr.timestamp_s),
-            q,
-        )
+        return FriFrame.of(m)
 
     def read(self, timeout_s: float = 1.0) -> list[PoseFrame]:
         """Answer the KRC until a measurement arrives; the frames of every fresh measurement (usually one)."""
         if self._pending is not None:
             raise self._pending
+        if self._bridge is not None:
+            got = self._end_bridge()
+            if got:
+                self._last_rx = time.monotonic()
+                return self._frames(got)
         while True:
             got = self.remote.exchange(min(0.05, self.packet_timeout_s))
             now = time.monotonic()
@@ -183,9 +231,11 @@ class FriSource:
 
     def _frames(self, got: list[Measurement]) -> list[PoseFrame]:
         out: list[PoseFrame] = []
+        guiding = self.mode == "gravity_compensation"
         for m in got:
             msr = m.msr
-            if self.mode == "gravity_compensation" and (msr.quality < FriQuality.OK or msr.state != FriState.CMD):
+            quality = msr.quality
+            if guiding and (quality < _OK or msr.state != _CMD):
                 why = (
                     f"quality {FriQuality(msr.quality).name}"
                     if msr.quality < FriQuality.OK
@@ -200,8 +250,9 @@ class FriSource:
                 self.n_missing += m.frame_number - self._last_frame - 1
             self._last_frame = m.frame_number
             self.last_msr = msr
-            self.min_quality = int(msr.quality) if self.min_quality is None else min(self.min_quality, int(msr.quality))
-            out.append(self.frame_of(m))
+            if self.min_quality is None or quality < self.min_quality:
+                self.min_quality = int(quality)
+            out.append(FriFrame.of(m))
             if self.until_finished and int(msr.krl_int[0]) == SCRIPT_PHASE_FINISHED:
                 self._pending = SourceExhausted("the participant finished")
                 return out
@@ -230,8 +281,19 @@ class FriSource:
             }
         }
 
+    def _end_bridge(self) -> list[Measurement]:
+        """Take the FRI loop back from the bridge: the measurements it answered (raises what it failed with)."""
+        bridge, self._bridge = self._bridge, None
+        assert bridge is not None
+        return bridge.stop()
+
     def close(self) -> None:
         """friStop (back to MON), then optionally friClose; a KRC that is gone is not an error here."""
+        if self._bridge is not None:
+            try:
+                self._end_bridge()
+            except (FriError, OSError) as exc:  # what close() does next finds out the same
+                log.info("the FRI loop before the first read: %s", exc)
         if self._connected:
             self._connected = False
             try:
@@ -240,6 +302,37 @@ class FriSource:
                 log.info("leaving command mode: %s", exc)
         if self._own:
             self.remote.close()
+
+
+class _Bridge:
+    """Answers the KRC in a thread of its own from the end of :meth:`FriSource.connect` to the first
+    :meth:`FriSource.read`, keeping what it received for that read (in order, as a backlog would be).
+
+    The thread inherits the connecting thread's scheduling (``SCHED_FIFO`` where the recording asked for it).
+    """
+
+    def __init__(self, remote: FriRemote) -> None:
+        self.remote = remote
+        self.got: list[Measurement] = []
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fri-bridge", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self.got.extend(self.remote.exchange(_BRIDGE_WAIT_S))
+        except BaseException as exc:  # handed to the reader, which would have met it
+            self.error = exc
+
+    def stop(self) -> list[Measurement]:
+        """Stop answering (within one wait) and return the measurements; raises what the loop failed with."""
+        self._stop.set()
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+        return self.got
 
 
 class FriSourceSpec:
