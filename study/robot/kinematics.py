@@ -9,7 +9,9 @@ The instrument is a straight shaft along the flange z axis; its tip is ``flange2
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from math import cos, sin
 
 import numpy as np
 
@@ -17,9 +19,13 @@ __all__ = [
     "JOINT_AXES",
     "JOINT_OFFSETS_M",
     "LWR4",
+    "ChainFloats",
     "ChainState",
     "WRIST_TO_FLANGE_M",
+    "chain_floats",
     "chain_state",
+    "state_from_floats",
+    "tip_and_wrist_jacobians",
     "POSITION_LIMITS_RAD",
     "SOFT_LIMITS_RAD",
     "TORQUE_LIMITS_NM",
@@ -175,8 +181,8 @@ class LWR4:
 
 #: distance (m) from the wrist point (A6 origin) to the flange along the flange z axis
 WRIST_TO_FLANGE_M = float(JOINT_OFFSETS_M[6] + FLANGE_OFFSET_M)
-# per joint: (axis letter, sign) of JOINT_AXES, for the scalar forward kinematics below
-_AXIS_KIND = tuple(("z" if a[2] != 0 else "y", float(a[2] if a[2] != 0 else a[1])) for a in JOINT_AXES)
+#: :func:`chain_floats`' answer: joint origins (21), joint axes (21), flange rotation (9), tip (3), shaft axis (3)
+ChainFloats = tuple[list[float], list[float], tuple[float, ...], tuple[float, float, float], tuple[float, float, float]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,15 +228,10 @@ class ChainState:
     def tip_and_wrist_jacobians(self, wrist_to_tip_m: float) -> tuple[np.ndarray, np.ndarray]:
         """``(J, J_w)``, both (3, 7): tip and wrist position Jacobians (the controller's pair).
 
-        The tip lies ``D = wrist_to_tip_m`` along the shaft from the wrist, so
-        ``z_i x (X - p_i) = z_i x (w - p_i) + D z_i x a``: one Jacobian gives the other.  The wrist
-        columns of A5-A7 vanish by geometry (their axes pass through the wrist point).
+        :func:`tip_and_wrist_jacobians` of this state's joint origins and axes.
         """
-        Jw = self.position_jacobian(self.wrist_m, 5)
-        ax, ay, az = (float(v) for v in self.axis)
-        S = np.array([[0.0, -az, ay], [az, 0.0, -ax], [-ay, ax, 0.0]])  # S @ v = a x v
-        J = Jw + wrist_to_tip_m * (self.joint_axes @ S).T  # rows of Z @ S are z_i x a
-        return J, Jw
+        positions, axes = self.joint_positions_m.ravel().tolist(), self.joint_axes.ravel().tolist()
+        return tip_and_wrist_jacobians(positions, axes, self.axis.tolist(), wrist_to_tip_m)
 
     def tip_jacobian(self) -> np.ndarray:
         """The 3x7 position Jacobian J of the tool tip (eq. 13)."""
@@ -262,26 +263,50 @@ def chain_state(q: np.ndarray, tool_length_m: float) -> ChainState:
     tool_length_m : float
         Shaft length from the flange to the tip (m).
     """
-    from math import cos, sin
+    return state_from_floats(*chain_floats(np.asarray(q, dtype=float).tolist(), tool_length_m))
 
+
+#: per joint: its z offset from the parent (m), whether it turns about its own z axis (else y), and
+#: the sign of that axis in :data:`JOINT_AXES`
+_JOINTS = tuple(
+    (float(d), bool(a[2] != 0), float(a[2] if a[2] != 0 else a[1])) for d, a in zip(JOINT_OFFSETS_M, JOINT_AXES)
+)
+
+
+def chain_floats(q: Sequence[float], tool_length_m: float) -> ChainFloats:
+    """:func:`chain_state` as plain Python floats, for loops that call it every control period.
+
+    Building the arrays and the dataclass of a :class:`ChainState` costs more than the arithmetic,
+    so the reproduction loop keeps the floats (:func:`state_from_floats` makes the state of them).
+
+    Parameters
+    ----------
+    q : sequence of 7 float
+        Joint angles (rad).
+    tool_length_m : float
+
+    Returns
+    -------
+    ChainFloats
+        ``(positions, axes, rotation, tip, axis)``: the joint origins and unit axes A1..A7 in {B},
+        row after row (21 floats each), the flange rotation row after row (9), the tip (3) and
+        the shaft direction (3).
+    """
     # columns of the running rotation R = [a | b | c]
     ax_, ay_, az_ = 1.0, 0.0, 0.0
     bx, by, bz = 0.0, 1.0, 0.0
     cx, cy, cz = 0.0, 0.0, 1.0
     px = py = pz = 0.0
-    pos = []
-    axes = []
-    for i in range(7):
-        d = _OFFSETS[i]
+    pos: list[float] = []
+    axes: list[float] = []
+    for (d, about_z, sign), qi in zip(_JOINTS, q):
         px += cx * d
         py += cy * d
         pz += cz * d
-        pos.append((px, py, pz))
-        kind, sign = _AXIS_KIND[i]
-        qi = float(q[i])
+        pos += (px, py, pz)
         c = cos(qi)
         s = sin(qi)
-        if kind == "z":  # R @ Rz(q): a' = c a + s b, b' = -s a + c b
+        if about_z:  # R @ Rz(q): a' = c a + s b, b' = -s a + c b
             ax_, ay_, az_, bx, by, bz = (
                 c * ax_ + s * bx,
                 c * ay_ + s * by,
@@ -290,7 +315,7 @@ def chain_state(q: np.ndarray, tool_length_m: float) -> ChainState:
                 c * by - s * ay_,
                 c * bz - s * az_,
             )
-            axes.append((cx, cy, cz))
+            axes += (cx, cy, cz)
         else:  # R @ Ry(sign q): a' = c a - s' c_, c' = s' a + c c_
             s *= sign
             ax_, ay_, az_, cx, cy, cz = (
@@ -301,19 +326,65 @@ def chain_state(q: np.ndarray, tool_length_m: float) -> ChainState:
                 s * ay_ + c * cy,
                 s * az_ + c * cz,
             )
-            axes.append((sign * bx, sign * by, sign * bz))
+            axes += (sign * bx, sign * by, sign * bz)
     fx = px + cx * FLANGE_OFFSET_M
     fy = py + cy * FLANGE_OFFSET_M
     fz = pz + cz * FLANGE_OFFSET_M
     L = tool_length_m
+    rotation = (ax_, bx, cx, ay_, by, cy, az_, bz, cz)
+    return pos, axes, rotation, (fx + cx * L, fy + cy * L, fz + cz * L), (cx, cy, cz)
+
+
+def state_from_floats(
+    positions: Sequence[float],
+    axes: Sequence[float],
+    rotation: Sequence[float],
+    tip: Sequence[float],
+    axis: Sequence[float],
+) -> ChainState:
+    """The :class:`ChainState` of :func:`chain_floats`' answer (its arrays)."""
     return ChainState(
-        joint_positions_m=np.array(pos),
-        joint_axes=np.array(axes),
-        flange_rotation=np.array([[ax_, bx, cx], [ay_, by, cy], [az_, bz, cz]]),
-        tip_m=np.array([fx + cx * L, fy + cy * L, fz + cz * L]),
-        axis=np.array([cx, cy, cz]),
-        wrist_m=np.array(pos[5]),
+        joint_positions_m=np.array(positions).reshape(7, 3),
+        joint_axes=np.array(axes).reshape(7, 3),
+        flange_rotation=np.array(rotation).reshape(3, 3),
+        tip_m=np.array(tip),
+        axis=np.array(axis),
+        wrist_m=np.array(positions[15:18]),
     )
 
 
-_OFFSETS = tuple(float(d) for d in JOINT_OFFSETS_M)
+def tip_and_wrist_jacobians(
+    positions: Sequence[float], axes: Sequence[float], axis: Sequence[float], wrist_to_tip_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(J, J_w)``, both (3, 7): tip and wrist position Jacobians from :func:`chain_floats`' floats.
+
+    Column i of ``J_w`` is ``z_i x (w - p_i)`` (as :meth:`ChainState.position_jacobian`
+    computes it); the wrist columns of A5-A7 vanish by geometry (their axes pass through the wrist
+    point).  The tip lies ``D = wrist_to_tip_m`` along the shaft ``a`` from the wrist, so
+    ``z_i x (X - p_i) = z_i x (w - p_i) + D z_i x a``: one Jacobian gives the other.
+
+    Parameters
+    ----------
+    positions, axes : sequence of 21 float
+        Joint origins and unit axes A1..A7, row after row.
+    axis : sequence of 3 float
+        Unit shaft direction.
+    wrist_to_tip_m : float
+    """
+    wx, wy, wz = positions[15:18]
+    row_x: list[float] = []
+    row_y: list[float] = []
+    row_z: list[float] = []
+    for i in range(0, 15, 3):  # A1..A5
+        zx, zy, zz = axes[i : i + 3]
+        rx, ry, rz = wx - positions[i], wy - positions[i + 1], wz - positions[i + 2]
+        row_x.append(zy * rz - zz * ry)
+        row_y.append(zz * rx - zx * rz)
+        row_z.append(zx * ry - zy * rx)
+    Jw = np.array((*row_x, 0.0, 0.0, *row_y, 0.0, 0.0, *row_z, 0.0, 0.0)).reshape(3, 7)
+    ax, ay, az = axis
+    St = np.array((0.0, az, -ay, -az, 0.0, ax, ay, -ax, 0.0)).reshape(3, 3)  # S^T, S @ v = a x v
+    # columns of (Z S)^T = S^T Z^T are z_i x a: a matrix product, not floats, for its rounding (a
+    # matrix product rounds as fused multiply-adds), which is the one the controller always had
+    J = Jw + wrist_to_tip_m * St.dot(np.array(axes).reshape(7, 3).T)
+    return J, Jw
