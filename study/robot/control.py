@@ -29,6 +29,7 @@ limits, and position limits enforced (and reported) at every step.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -36,7 +37,7 @@ import numpy as np
 from scipy.interpolate import make_interp_spline
 
 from study.robot.errors import ReproductionError
-from study.robot.kinematics import LWR4, ChainState, chain_state
+from study.robot.kinematics import LWR4, ChainState, chain_floats, state_from_floats, tip_and_wrist_jacobians
 from study.robot.rcm import RcmIkResult, perpendicular_basis, rcm_distance, solve_rcm_ik
 
 __all__ = [
@@ -274,7 +275,7 @@ class ExecutionModel:
 
 def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
     """:func:`damped_pinv` for a (2, n) matrix, with the 2x2 eigenvalue and inverse in closed form."""
-    (a, b), (_, c) = (T @ T.T).tolist()
+    (a, b), (_, c) = T.dot(T.T).tolist()
     h = 0.5 * (a - c)
     sigma2_min = max(0.5 * (a + c) - (h * h + b * b) ** 0.5, 0.0)
     t2 = threshold * threshold
@@ -282,7 +283,7 @@ def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple
     a += lam2
     c += lam2
     det = a * c - b * b
-    return T.T @ np.array([[c / det, -b / det], [-b / det, a / det]]), lam2**0.5
+    return T.T.dot(np.array([[c / det, -b / det], [-b / det, a / det]])), lam2**0.5
 
 
 def _damped_pinv_3(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
@@ -292,7 +293,7 @@ def _damped_pinv_3(J: np.ndarray, threshold: float, max_damping: float) -> tuple
     (``lambda_1 lambda_2 <= ((lambda_1 + lambda_2) / 2)^2``), so a well-conditioned ``J`` skips
     the eigenvalue solver.
     """
-    G = J @ J.T
+    G = J.dot(J.T)
     (a, b, c), (_, d, e), (_, _, f) = G.tolist()
     det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
     t2 = threshold * threshold
@@ -306,14 +307,24 @@ def _damped_pinv_3(J: np.ndarray, threshold: float, max_damping: float) -> tuple
             d += lam2
             f += lam2
             det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
-    inv = np.array(
-        [
-            [d * f - e * e, c * e - b * f, b * e - c * d],
-            [c * e - b * f, a * f - c * c, b * c - a * e],
-            [b * e - c * d, b * c - a * e, a * d - b * b],
-        ]
-    )
-    return J.T @ (inv / det), lam2**0.5
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    inv = (c00 / det, c01 / det, c02 / det, c01 / det, c11 / det, c12 / det, c02 / det, c12 / det, c22 / det)
+    return J.T.dot(np.array(inv).reshape(3, 3)), lam2**0.5
+
+
+def _surely_above(G: np.ndarray, t2: float) -> bool:
+    """Whether the smallest eigenvalue of the symmetric positive semi-definite 3x3 ``G`` is >= ``t2``, by a bound.
+
+    ``lambda_min >= det(G) / (tr(G) / 2)^2`` (as in :func:`_damped_pinv_3`); the bound must clear
+    ``t2`` by far more than the rounding of the determinant (``~1e-14 tr^3``) and of an eigenvalue
+    solver (``~1e-14 tr``), so that True is only ever said where ``eigvalsh`` would also say
+    ``>= t2``: the answer, not only the speed, stays that of the solver.  False means "don't know".
+    """
+    (a, b, c), (_, d, e), (_, _, f) = G.tolist()
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    tr = a + d + f
+    return det > t2 * (0.25 * tr * tr) + 1e-12 * tr * tr * tr
 
 
 def damped_pinv(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
@@ -335,9 +346,11 @@ def damped_pinv(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np
         The lambda used.
     """
     JJt = J @ J.T
-    sigma2_min = max(float(np.linalg.eigvalsh(JJt)[0]), 0.0)
     t2 = threshold * threshold
-    lam2 = 0.0 if sigma2_min >= t2 else (1.0 - sigma2_min / t2) * max_damping * max_damping
+    lam2 = 0.0
+    if JJt.shape != (3, 3) or not _surely_above(JJt, t2):
+        sigma2_min = max(float(np.linalg.eigvalsh(JJt)[0]), 0.0)
+        lam2 = 0.0 if sigma2_min >= t2 else (1.0 - sigma2_min / t2) * max_damping * max_damping
     if lam2 > 0.0:
         JJt = JJt + lam2 * np.eye(JJt.shape[0])
     return J.T @ np.linalg.inv(JJt), lam2**0.5
@@ -380,13 +393,29 @@ def control_step(
     state : ChainState, optional
         Forward kinematics of ``q`` if already computed.
     """
-    st = state if state is not None else chain_state(q, robot.tool_length_m)
+    if state is None:
+        chain = chain_floats(np.asarray(q, dtype=float).tolist(), robot.tool_length_m)
+        state = state_from_floats(*chain)
+        positions, axes, _, tip, axis = chain
+    else:
+        positions, axes = state.joint_positions_m.ravel().tolist(), state.joint_axes.ravel().tolist()
+        tip, axis = state.tip_m.tolist(), state.axis.tolist()
     D = robot.wrist_to_tip_m
-    J, Jw = st.tip_and_wrist_jacobians(D)
-    qd, lam, saturated, scale = control_command(
-        J, Jw, st.tip_m, st.wrist_m, st.axis, xd_m, vd_m_s, rcm_m, D, robot.velocity_limits_rad_s, settings
+    J, Jw = tip_and_wrist_jacobians(positions, axes, axis, D)
+    qd, lam, saturated, scale = _command(
+        J,
+        Jw,
+        tip,
+        positions[15:18],
+        axis,
+        xd_m.tolist(),
+        vd_m_s.tolist(),
+        rcm_m.tolist(),
+        D,
+        robot.velocity_limits_rad_s.tolist(),
+        settings,
     )
-    return StepResult(qd=qd, state=st, damping=lam, saturated=saturated, scale=scale)
+    return StepResult(qd=np.array(qd), state=state, damping=lam, saturated=saturated, scale=scale)
 
 
 def control_command(
@@ -423,20 +452,45 @@ def control_command(
     saturated : bool
     scale : float
     """
+    vectors = (tip_m, wrist_m, axis, xd_m, vd_m_s, rcm_m, velocity_limits_rad_s)
+    tip, wrist, a, xd, vd, rcm, limits = (np.asarray(v, dtype=float).tolist() for v in vectors)
+    qd, lam, saturated, scale = _command(J, Jw, tip, wrist, a, xd, vd, rcm, wrist_to_tip_m, limits, settings)
+    return np.array(qd), lam, saturated, scale
+
+
+def _command(
+    J: np.ndarray,
+    Jw: np.ndarray,
+    tip_m: Sequence[float],
+    wrist_m: Sequence[float],
+    axis: Sequence[float],
+    xd_m: Sequence[float],
+    vd_m_s: Sequence[float],
+    rcm_m: Sequence[float],
+    wrist_to_tip_m: float,
+    velocity_limits_rad_s: Sequence[float],
+    settings: ControllerSettings,
+) -> tuple[list[float], float, bool, float]:
+    """:func:`control_command` with the vectors as Python floats and ``qd`` as a list.
+
+    3-vector arithmetic in floats (cheaper than numpy calls on arrays this small); every matrix
+    product stays a BLAS one, each on the same operands as always, so that the command keeps its
+    rounding to the last bit (BLAS rounds as fused multiply-adds, which floats cannot; the written
+    runs are compared byte for byte).  Products are ``ndarray.dot``: the same BLAS routine as
+    ``@`` with half its dispatch cost on arrays this small.
+    """
     kp = settings.tip_gain_per_s
-    # 3-vector arithmetic in Python floats: cheaper than numpy calls on arrays this small
-    x0, x1, x2 = tip_m.tolist()
-    d0, d1, d2 = xd_m.tolist()
-    f0, f1, f2 = vd_m_s.tolist()
+    x0, x1, x2 = tip_m
+    d0, d1, d2 = xd_m
+    f0, f1, f2 = vd_m_s
     v0, v1, v2 = f0 + kp * (d0 - x0), f1 + kp * (d1 - x1), f2 + kp * (d2 - x2)
-    v = np.array((v0, v1, v2))
     J_pinv, lam = _damped_pinv_3(J, settings.singular_threshold_m, settings.max_damping_m)
-    qd1 = J_pinv @ v
-    N = _EYE7 - J_pinv @ J  # eq. (14)
+    qd1 = J_pinv.dot(np.array((v0, v1, v2)))
+    N = _EYE7 - J_pinv.dot(J)  # eq. (14)
 
     # wrist target on the line tip -> RCM, at the rigid distance D behind the tip
     D = wrist_to_tip_m
-    c0, c1, c2 = rcm_m.tolist()
+    c0, c1, c2 = rcm_m
     u0, u1, u2 = c0 - x0, c1 - x1, c2 - x2
     r = (u0 * u0 + u1 * u1 + u2 * u2) ** 0.5
     u0, u1, u2 = u0 / r, u1 / r, u2 / r
@@ -444,7 +498,7 @@ def control_command(
     uv = u0 * v0 + u1 * v1 + u2 * v2
     g = D / r
     kw = settings.rcm_gain_per_s
-    w0, w1, w2 = wrist_m.tolist()
+    w0, w1, w2 = wrist_m
     vw = np.array(
         (
             v0 - g * (v0 - u0 * uv) + kw * (x0 + D * u0 - w0),
@@ -454,20 +508,27 @@ def control_command(
     )
     if settings.secondary == "priority":
         B = perpendicular_basis(axis)
-        T = B @ (Jw @ N)  # (2, 7): the wrist motions the null space can make
+        T = B.dot(Jw.dot(N))  # (2, 7): the wrist motions the null space can make
         T_pinv, _ = _damped_pinv_2(T, settings.singular_threshold_m, settings.max_damping_m)
-        qd = qd1 + T_pinv @ (B @ (vw - Jw @ qd1))
+        qd = qd1 + T_pinv.dot(B.dot(vw - Jw.dot(qd1)))
     else:  # eq. (15) as printed: qdot_w = J_w^+ Xdot_w, projected by N
         Jw_pinv = np.zeros((7, 3))
         Jw_pinv[:5], _ = damped_pinv(Jw[:, :5], settings.singular_threshold_m, settings.max_damping_m)
-        qd = qd1 + N @ (Jw_pinv @ vw)
+        qd = qd1 + N.dot(Jw_pinv.dot(vw))
 
-    ratio = float(np.max(np.abs(qd) / velocity_limits_rad_s)) / settings.velocity_scale
+    out = qd.tolist()
+    ratio = _largest([abs(w) / m for w, m in zip(out, velocity_limits_rad_s)]) / settings.velocity_scale
     scale = 1.0
     if ratio > 1.0:
         scale = 1.0 / ratio
-        qd = qd * scale
-    return qd, lam, ratio > 1.0, scale
+        out = [w * scale for w in out]
+    return out, lam, ratio > 1.0, scale
+
+
+def _largest(values: list[float]) -> float:
+    """``max(values)`` that is NaN when any value is, as ``np.max`` (the values are >= 0 or NaN)."""
+    total = sum(values)  # a sum of values >= 0 is NaN exactly when one of them is
+    return total if total != total else max(values)
 
 
 @dataclass(frozen=True, eq=False)
@@ -651,19 +712,115 @@ def resample_desired(
     return t, spline(inside), vd
 
 
-def _rcm_distance_point(rcm_m: np.ndarray, tip_m: np.ndarray, axis: np.ndarray) -> float:
+def _rcm_distance_point(
+    rcm_m: Sequence[float] | np.ndarray, tip_m: Sequence[float] | np.ndarray, axis: Sequence[float] | np.ndarray
+) -> float:
     """:func:`~study.robot.rcm.rcm_distance` of one configuration in Python floats, for the per-step stop check.
 
     The same formula (``|u1 x u2| / |u2|``) without numpy's per-call overhead (``np.cross`` costs more
     than the whole control step's arithmetic at 1 kHz); it only decides whether to stop, so the
     recorded e_rcm stays the vectorised :func:`rcm_distance` of the whole run.
     """
-    r0, r1, r2 = rcm_m.tolist()
-    p0, p1, p2 = tip_m.tolist()
-    a0, a1, a2 = axis.tolist()
+    r0, r1, r2 = rcm_m
+    p0, p1, p2 = tip_m
+    a0, a1, a2 = axis
     u0, u1, u2 = p0 - r0, p1 - r1, p2 - r2
     c0, c1, c2 = u1 * a2 - u2 * a1, u2 * a0 - u0 * a2, u0 * a1 - u1 * a0
     return ((c0 * c0 + c1 * c1 + c2 * c2) / (a0 * a0 + a1 * a1 + a2 * a2)) ** 0.5
+
+
+@dataclass
+class _LoopRows:
+    """What :func:`_control_loop` recorded, one row per control period (lists of Python floats)."""
+
+    q: list[list[float]] = field(default_factory=list)
+    q_cmd: list[list[float]] = field(default_factory=list)
+    qd: list[list[float]] = field(default_factory=list)
+    tip: list[tuple[float, float, float]] = field(default_factory=list)
+    axis: list[tuple[float, float, float]] = field(default_factory=list)
+    saturated: list[bool] = field(default_factory=list)
+    events: list[str] = field(default_factory=list)
+    stopped: str | None = None
+
+
+def _control_loop(
+    t: np.ndarray,
+    xd: np.ndarray,
+    vd: np.ndarray,
+    rcm_m: np.ndarray,
+    q0: np.ndarray,
+    robot: LWR4,
+    settings: ControllerSettings,
+) -> _LoopRows:
+    """The control loop of :func:`reproduce` from ``q0``: command, integration, limits, execution model.
+
+    Every per-step vector is a list of Python floats (numpy's cost per call on 3- and 7-vectors is
+    larger than their arithmetic) and each float operation is the one the array code did, in the
+    same order, so the run is the same to the last bit; :func:`reproduce` makes the arrays.
+
+    Parameters
+    ----------
+    t, xd, vd : ndarray
+        The control grid and X_d, dX_d/dt on it (:func:`resample_desired`).
+    rcm_m, q0 : ndarray
+    robot : LWR4
+    settings : ControllerSettings
+    """
+    T = settings.period_s
+    # execution model: the joints follow the command `delay` periods late through a first-order lag
+    delay = settings.execution_delay_cycles
+    tau = settings.servo_time_constant_s
+    ideal = delay == 0 and tau == 0.0
+    alpha = 1.0 if tau == 0.0 else 1.0 - float(np.exp(-T / tau))
+    L = robot.tool_length_m
+    D = robot.wrist_to_tip_m
+    limits = robot.position_limits_rad.tolist()
+    velocity_limits = robot.velocity_limits_rad_s.tolist()
+    rcm = rcm_m.tolist()
+    xd_rows, vd_rows = xd.tolist(), vd.tolist()
+    stop_rcm = settings.stop_rcm_error_m
+    rows = _LoopRows()
+    at_limit = [False] * 7
+    q = q0.tolist()
+    q_act = q
+    for k in range(len(t)):
+        chain = chain_floats(q, L)
+        rows.q_cmd.append(q)
+        if ideal:
+            q_act, executed = q, chain
+        else:
+            q_act = [a + alpha * (c - a) for a, c in zip(q_act, rows.q_cmd[max(k - delay, 0)])]
+            executed = chain_floats(q_act, L)
+        rows.q.append(q_act)
+        rows.tip.append(executed[3])
+        rows.axis.append(executed[4])
+        if stop_rcm is not None:
+            e_rcm_m = _rcm_distance_point(rcm, executed[3], executed[4])
+            if e_rcm_m > stop_rcm:
+                rows.stopped = (
+                    f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
+                )
+                rows.qd.append([0.0] * 7)
+                rows.saturated.append(False)
+                break
+        positions, axes, _, tip, axis = chain
+        J, Jw = tip_and_wrist_jacobians(positions, axes, axis, D)
+        qd, _, saturated, _ = _command(
+            J, Jw, tip, positions[15:18], axis, xd_rows[k], vd_rows[k], rcm, D, velocity_limits, settings
+        )
+        rows.qd.append(qd)
+        rows.saturated.append(saturated)
+        q = [a + w * T for a, w in zip(q, qd)]
+        over = [abs(a) > m for a, m in zip(q, limits)]
+        if True in over:
+            for i, (now, before) in enumerate(zip(over, at_limit)):
+                if now and not before:
+                    rows.events.append(
+                        f"A{i + 1} reached its limit {np.degrees(limits[i]):.0f} deg at t = {t[k] + T:.3f} s"
+                    )
+            q = [min(max(a, -m), m) for a, m in zip(q, limits)]
+        at_limit = over
+    return rows
 
 
 def reproduce(
@@ -723,63 +880,13 @@ def reproduce(
             f"manual insertion impossible: no configuration puts the tip at X_d(0) = {np.round(X[0], 1).tolist()} mm "
             f"with the shaft through the RCM {np.round(rcm, 1).tolist()} mm ({start.status.value}: {start.message})"
         )
-    n = len(t)
-    T = settings.period_s
-    L = robot.tool_length_m
-    limits = robot.position_limits_rad
-    Q = np.empty((n, 7))
-    QD = np.empty((n, 7))
-    tip = np.empty((n, 3))
-    axis = np.empty((n, 3))
-    saturated = np.zeros(n, dtype=bool)
-    events: list[str] = []
-    at_limit = np.zeros(7, dtype=bool)
-    stopped = None
-    stop_rcm = settings.stop_rcm_error_m
-    q = start.q.copy()
-    # execution model: the joints follow the command `delay` periods late through a first-order lag
-    delay = settings.execution_delay_cycles
-    tau = settings.servo_time_constant_s
-    ideal = delay == 0 and tau == 0.0
-    alpha = 1.0 if tau == 0.0 else 1.0 - float(np.exp(-T / tau))
-    Q_cmd = np.empty((n, 7))
-    q_act = q.copy()
-    k_end = n
-    for k in range(n):
-        st = chain_state(q, L)
-        Q_cmd[k] = q
-        if ideal:
-            st_act = st
-            q_act = q
-        else:
-            q_act = q_act + alpha * (Q_cmd[max(k - delay, 0)] - q_act)
-            st_act = chain_state(q_act, L)
-        Q[k] = q_act
-        tip[k] = st_act.tip_m
-        axis[k] = st_act.axis
-        if stop_rcm is not None:
-            e_rcm_m = _rcm_distance_point(rcm_m, st_act.tip_m, st_act.axis)
-            if e_rcm_m > stop_rcm:
-                stopped = (
-                    f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
-                )
-                QD[k] = 0.0
-                k_end = k + 1
-                break
-        step = control_step(q, xd[k], vd[k], rcm_m, robot, settings, state=st)
-        QD[k] = step.qd
-        saturated[k] = step.saturated
-        q = q + step.qd * T
-        over = np.abs(q) > limits
-        if over.any():
-            new = over & ~at_limit
-            for i in np.flatnonzero(new):
-                events.append(f"A{i + 1} reached its limit {np.degrees(limits[i]):.0f} deg at t = {t[k] + T:.3f} s")
-            q = np.clip(q, -limits, limits)
-        at_limit = over
-    if stopped:
-        log.warning("reproduction stopped: %s", stopped)
-    t, Q, Q_cmd, QD, tip, axis, xd, saturated = (a[:k_end] for a in (t, Q, Q_cmd, QD, tip, axis, xd, saturated))
+    rows = _control_loop(t, xd, vd, rcm_m, start.q, robot, settings)
+    if rows.stopped:
+        log.warning("reproduction stopped: %s", rows.stopped)
+    k_end = len(rows.q)
+    t, xd = t[:k_end], xd[:k_end]
+    Q, Q_cmd, QD, tip, axis = (np.array(r, dtype=float) for r in (rows.q, rows.q_cmd, rows.qd, rows.tip, rows.axis))
+    saturated = np.array(rows.saturated, dtype=bool)
     e_tra = np.linalg.norm(tip - xd, axis=1) * 1000.0
     e_rcm_mm = np.asarray(rcm_distance(rcm_m, tip, axis)) * 1000.0
     return ReproductionRun(
@@ -794,9 +901,9 @@ def reproduce(
         rcm_mm=rcm,
         start=start,
         saturated=saturated,
-        limit_events=events,
-        stopped_reason=stopped,
+        limit_events=rows.events,
+        stopped_reason=rows.stopped,
         settings=settings,
-        tool_length_m=L,
+        tool_length_m=robot.tool_length_m,
         q_cmd=Q_cmd,
     )

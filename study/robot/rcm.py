@@ -14,6 +14,7 @@ Everything here is in metres and radians, in the robot base frame {B}.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -193,7 +194,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def perpendicular_basis(a: np.ndarray) -> np.ndarray:
+def perpendicular_basis(a: np.ndarray | Sequence[float]) -> np.ndarray:
     """Two unit vectors orthogonal to the unit shaft direction ``a`` and to each other.
 
     ``u = a x h / ||a x h||`` with the helper ``h = e_x`` (``e_y`` when ``a`` is within about 25
