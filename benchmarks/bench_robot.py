@@ -6,11 +6,20 @@ on the protocol's contour at realistic speed e_tra max <= 0.1 mm and e_rcm max <
 joint or velocity limit exceeded; the replay check >= 100x faster than real time.  The RCM solve
 of the live AR loop (60 Hz, warm start from the previous frame) is timed too.
 
-Run: ``python benchmarks/bench_robot.py`` or ``main(quick=True)``.
+Issue 21: the step and a reproduction's cost per control period against the baseline commit's
+code (``benchmarks/baseline.py``), measured in a child process that imports the baseline's
+``study`` in the same run, and whether the two reproduce the contour to the same bits.
+
+Run: ``python benchmarks/bench_robot.py [--quick] [--baseline REV | --baseline-path DIR]`` or
+``main(quick=True)``.
 """
 
 from __future__ import annotations
 
+import argparse
+import hashlib
+import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -146,6 +155,90 @@ def bench_step(proto, robot: LWR4, n: int, tmp: Path) -> list[tuple[str, str, st
     ]
 
 
+def step_costs(quick: bool) -> dict[str, object]:
+    """CPU cost of the controller step and of a reproduction per control period, with the run's digest.
+
+    Uses only what the baseline's ``study`` has too, so :func:`bench_against_baseline` can run it
+    there.  The digest (sha256 of the joints, commands, tip and axis of both forms' runs) tells
+    whether two versions reproduce the contour to the same bits.
+    """
+    import study
+
+    proto = load_protocol()
+    robot = LWR4(proto.tool.shaft_length_mm / 1000.0)
+    rcm = proto.rcm.point_mm / 1000.0
+    settings = ControllerSettings()
+    start = solve_rcm_ik(proto.contour.points_mm[0] / 1000.0, rcm, np.radians(proto.robot.home_deg), robot)
+    xd = proto.contour.points_mm[1] / 1000.0
+    vd = np.array([0.01, 0.0, 0.0])
+    out: dict[str, object] = {
+        "study": str(Path(study.__file__).resolve().parent),
+        "step_us": _time_us(lambda: control_step(start.q, xd, vd, rcm, robot, settings), 2000 if quick else 20000),
+    }
+    t, X = contour_trajectory(proto, 10.0)
+    if quick:  # the first quarter of the contour
+        t, X = t[: len(t) // 4], X[: len(t) // 4]
+    digest = hashlib.sha256()
+    for secondary in ("priority", "paper"):
+        best = np.inf
+        for _ in range(1 if quick else 3):
+            c0 = time.process_time()
+            run = reproduce(
+                t,
+                X,
+                proto.rcm.point_mm,
+                np.radians(proto.robot.home_deg),
+                robot=robot,
+                settings=ControllerSettings(secondary=secondary),
+            )
+            best = min(best, (time.process_time() - c0) / len(run.t_s))
+        out[f"reproduce_{secondary}_us"] = best * 1e6
+        for a in (run.q, run.qd, run.tip_mm, run.axis):
+            digest.update(np.ascontiguousarray(a).tobytes())
+    out["digest"] = digest.hexdigest()
+    return out
+
+
+def bench_against_baseline(quick: bool, rev: str, path: str | None) -> list[tuple[str, str, str]]:
+    """The step and the reproduction per control period, today's code against the baseline commit's."""
+    from baseline import baseline_tree, env_for
+
+    tree = baseline_tree(rev, path)
+    argv = [sys.executable, str(Path(__file__).resolve()), "--step-costs", *(["--quick"] if quick else [])]
+    child = subprocess.run(
+        argv, env=env_for(tree), cwd=tempfile.gettempdir(), capture_output=True, text=True, check=False
+    )
+    if child.returncode != 0:
+        raise RuntimeError(f"the baseline's step costs failed:\n{child.stderr.strip()[-2000:]}")
+    then = json.loads(child.stdout.strip().splitlines()[-1])
+    if Path(str(then["study"])) != tree / "study":
+        raise RuntimeError(f"the baseline child imported study from {then['study']}, not from {tree}")
+    now = step_costs(quick)
+    same = "bit for bit the same runs" if then["digest"] == now["digest"] else "THE RUNS DIFFER"
+    label = path or rev
+
+    def ratio(key: str) -> str:
+        return f"{float(then[key]) / float(now[key]):.2f}x"
+
+    return [
+        (
+            f"controller step, baseline {label} -> now (control_step with its FK)",
+            f"{float(then['step_us']):.1f} us -> {float(now['step_us']):.1f} us",
+            f"{ratio('step_us')} cheaper (CPU)",
+        ),
+        (
+            "  reproduction per control period, priority form",
+            f"{float(then['reproduce_priority_us']):.1f} us -> {float(now['reproduce_priority_us']):.1f} us",
+            f"{ratio('reproduce_priority_us')} cheaper (CPU, whole reproduce())",
+        ),
+        (
+            "  reproduction per control period, paper form",
+            f"{float(then['reproduce_paper_us']):.1f} us -> {float(now['reproduce_paper_us']):.1f} us",
+            f"{ratio('reproduce_paper_us')} cheaper; contour at 10 mm/s, both forms: {same}",
+        ),
+    ]
+
+
 def bench_ik(proto, robot: LWR4, quick: bool) -> list[tuple[str, str, str]]:
     rcm = proto.rcm.point_mm / 1000.0
     t, X = contour_trajectory(proto, 10.0, n=400)
@@ -272,12 +365,16 @@ def _print_table(rows: list[tuple[str, str, str]]) -> None:
         print(f"{a:<{w0}}  {b:<{w1}}  {c}")
 
 
-def main(quick: bool = False) -> None:
+def main(quick: bool = False, baseline_rev: str | None = None, baseline_path: str | None = None) -> None:
+    """Print the table; ``baseline_rev`` / ``baseline_path`` as ``--baseline`` / ``--baseline-path``."""
+    from baseline import BASELINE_REV
+
     proto = load_protocol()
     robot = LWR4(proto.tool.shaft_length_mm / 1000.0)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         rows = bench_step(proto, robot, 2000 if quick else 20000, tmp)
+        rows += bench_against_baseline(quick, baseline_rev or BASELINE_REV, baseline_path)
         rows += bench_ik(proto, robot, quick)
         repro_rows, run = bench_reproduction(proto, robot, quick)
         rows += repro_rows
@@ -287,4 +384,13 @@ def main(quick: bool = False) -> None:
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv[1:])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="shorter runs of the same measurements")
+    parser.add_argument("--baseline", default=None, help="the commit to compare the step with (default: issue 21's)")
+    parser.add_argument("--baseline-path", default=None, help="a folder that holds the baseline's source instead")
+    parser.add_argument("--step-costs", action="store_true", help=argparse.SUPPRESS)  # the baseline child
+    args = parser.parse_args()
+    if args.step_costs:
+        print(json.dumps(step_costs(args.quick)))
+    else:
+        main(quick=args.quick, baseline_rev=args.baseline, baseline_path=args.baseline_path)
