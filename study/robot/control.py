@@ -38,7 +38,7 @@ from scipy.interpolate import make_interp_spline
 
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_floats, state_from_floats, tip_and_wrist_jacobians
-from study.robot.rcm import RcmIkResult, perpendicular_basis, rcm_distance, solve_rcm_ik
+from study.robot.rcm import RcmIkResult, perpendicular_basis_floats, rcm_distance, solve_rcm_ik
 
 __all__ = [
     "SECONDARY_EQUATIONS",
@@ -484,9 +484,6 @@ def _command(
     d0, d1, d2 = xd_m
     f0, f1, f2 = vd_m_s
     v0, v1, v2 = f0 + kp * (d0 - x0), f1 + kp * (d1 - x1), f2 + kp * (d2 - x2)
-    J_pinv, lam = _damped_pinv_3(J, settings.singular_threshold_m, settings.max_damping_m)
-    qd1 = J_pinv.dot(np.array((v0, v1, v2)))
-    N = _EYE7 - J_pinv.dot(J)  # eq. (14)
 
     # wrist target on the line tip -> RCM, at the rigid distance D behind the tip
     D = wrist_to_tip_m
@@ -499,15 +496,19 @@ def _command(
     g = D / r
     kw = settings.rcm_gain_per_s
     w0, w1, w2 = wrist_m
-    vw = np.array(
-        (
-            v0 - g * (v0 - u0 * uv) + kw * (x0 + D * u0 - w0),
-            v1 - g * (v1 - u1 * uv) + kw * (x1 + D * u1 - w1),
-            v2 - g * (v2 - u2 * uv) + kw * (x2 + D * u2 - w2),
-        )
-    )
-    if settings.secondary == "priority":
-        B = perpendicular_basis(axis)
+    vw0 = v0 - g * (v0 - u0 * uv) + kw * (x0 + D * u0 - w0)
+    vw1 = v1 - g * (v1 - u1 * uv) + kw * (x1 + D * u1 - w1)
+    vw2 = v2 - g * (v2 - u2 * uv) + kw * (x2 + D * u2 - w2)
+    priority = settings.secondary == "priority"
+    # v, Xdot_w (and the shaft basis B) in one array: numpy's cost is per call, not per element
+    vectors = np.array((v0, v1, v2, vw0, vw1, vw2, *(perpendicular_basis_floats(axis) if priority else ())))
+    v, vw = vectors[:3], vectors[3:6]
+
+    J_pinv, lam = _damped_pinv_3(J, settings.singular_threshold_m, settings.max_damping_m)
+    qd1 = J_pinv.dot(v)
+    N = _EYE7 - J_pinv.dot(J)  # eq. (14)
+    if priority:
+        B = vectors[6:].reshape(2, 3)
         T = B.dot(Jw.dot(N))  # (2, 7): the wrist motions the null space can make
         T_pinv, _ = _damped_pinv_2(T, settings.singular_threshold_m, settings.max_damping_m)
         qd = qd1 + T_pinv.dot(B.dot(vw - Jw.dot(qd1)))
@@ -731,13 +732,17 @@ def _rcm_distance_point(
 
 @dataclass
 class _LoopRows:
-    """What :func:`_control_loop` recorded, one row per control period (lists of Python floats)."""
+    """What :func:`_control_loop` recorded, one row per control period.
 
-    q: list[list[float]] = field(default_factory=list)
-    q_cmd: list[list[float]] = field(default_factory=list)
-    qd: list[list[float]] = field(default_factory=list)
-    tip: list[tuple[float, float, float]] = field(default_factory=list)
-    axis: list[tuple[float, float, float]] = field(default_factory=list)
+    The vectors are flat lists of Python floats, row after row (7 joint values or 3 coordinates
+    per period): one array conversion of a flat list costs half of one of a list of rows.
+    """
+
+    q: list[float] = field(default_factory=list)
+    q_cmd: list[float] = field(default_factory=list)
+    qd: list[float] = field(default_factory=list)
+    tip: list[float] = field(default_factory=list)
+    axis: list[float] = field(default_factory=list)
     saturated: list[bool] = field(default_factory=list)
     events: list[str] = field(default_factory=list)
     stopped: str | None = None
@@ -785,22 +790,23 @@ def _control_loop(
     q_act = q
     for k in range(len(t)):
         chain = chain_floats(q, L)
-        rows.q_cmd.append(q)
+        rows.q_cmd += q
         if ideal:
             q_act, executed = q, chain
         else:
-            q_act = [a + alpha * (c - a) for a, c in zip(q_act, rows.q_cmd[max(k - delay, 0)])]
+            late = 7 * max(k - delay, 0)
+            q_act = [a + alpha * (c - a) for a, c in zip(q_act, rows.q_cmd[late : late + 7])]
             executed = chain_floats(q_act, L)
-        rows.q.append(q_act)
-        rows.tip.append(executed[3])
-        rows.axis.append(executed[4])
+        rows.q += q_act
+        rows.tip += executed[3]
+        rows.axis += executed[4]
         if stop_rcm is not None:
             e_rcm_m = _rcm_distance_point(rcm, executed[3], executed[4])
             if e_rcm_m > stop_rcm:
                 rows.stopped = (
                     f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"
                 )
-                rows.qd.append([0.0] * 7)
+                rows.qd += [0.0] * 7
                 rows.saturated.append(False)
                 break
         positions, axes, _, tip, axis = chain
@@ -808,7 +814,7 @@ def _control_loop(
         qd, _, saturated, _ = _command(
             J, Jw, tip, positions[15:18], axis, xd_rows[k], vd_rows[k], rcm, D, velocity_limits, settings
         )
-        rows.qd.append(qd)
+        rows.qd += qd
         rows.saturated.append(saturated)
         q = [a + w * T for a, w in zip(q, qd)]
         over = [abs(a) > m for a, m in zip(q, limits)]
@@ -883,9 +889,10 @@ def reproduce(
     rows = _control_loop(t, xd, vd, rcm_m, start.q, robot, settings)
     if rows.stopped:
         log.warning("reproduction stopped: %s", rows.stopped)
-    k_end = len(rows.q)
+    k_end = len(rows.saturated)
     t, xd = t[:k_end], xd[:k_end]
-    Q, Q_cmd, QD, tip, axis = (np.array(r, dtype=float) for r in (rows.q, rows.q_cmd, rows.qd, rows.tip, rows.axis))
+    Q, Q_cmd, QD = (np.array(r, dtype=float).reshape(k_end, 7) for r in (rows.q, rows.q_cmd, rows.qd))
+    tip, axis = (np.array(r, dtype=float).reshape(k_end, 3) for r in (rows.tip, rows.axis))
     saturated = np.array(rows.saturated, dtype=bool)
     e_tra = np.linalg.norm(tip - xd, axis=1) * 1000.0
     e_rcm_mm = np.asarray(rcm_distance(rcm_m, tip, axis)) * 1000.0

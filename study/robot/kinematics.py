@@ -381,10 +381,13 @@ def tip_and_wrist_jacobians(
         row_x.append(zy * rz - zz * ry)
         row_y.append(zz * rx - zx * rz)
         row_z.append(zx * ry - zy * rx)
-    Jw = np.array((*row_x, 0.0, 0.0, *row_y, 0.0, 0.0, *row_z, 0.0, 0.0)).reshape(3, 7)
     ax, ay, az = axis
-    St = np.array((0.0, az, -ay, -az, 0.0, ax, ay, -ax, 0.0)).reshape(3, 3)  # S^T, S @ v = a x v
-    # columns of (Z S)^T = S^T Z^T are z_i x a: a matrix product, not floats, for its rounding (a
-    # matrix product rounds as fused multiply-adds), which is the one the controller always had
-    J = Jw + wrist_to_tip_m * St.dot(np.array(axes).reshape(7, 3).T)
+    # J_w, S^T (S @ v = a x v) and the axes Z in one array: numpy's cost is per call, not per element
+    St = (0.0, az, -ay, -az, 0.0, ax, ay, -ax, 0.0)
+    buf = np.array((*row_x, 0.0, 0.0, *row_y, 0.0, 0.0, *row_z, 0.0, 0.0, *St, *axes))
+    Jw = buf[:21].reshape(3, 7)
+    Zt = buf[30:].reshape(7, 3).T
+    # columns of (Z S)^T = S^T Z^T are z_i x a: a matrix product, not floats, for its rounding (BLAS
+    # rounds as fused multiply-adds), which is the one the controller always had
+    J = Jw + wrist_to_tip_m * buf[21:30].reshape(3, 3).dot(Zt)
     return J, Jw

@@ -27,6 +27,7 @@ __all__ = [
     "RcmStatus",
     "insertion_depth",
     "perpendicular_basis",
+    "perpendicular_basis_floats",
     "rcm_distance",
     "rcm_offset",
     "reach_shell_m",
@@ -200,7 +201,7 @@ def perpendicular_basis(a: np.ndarray | Sequence[float]) -> np.ndarray:
     ``u = a x h / ||a x h||`` with the helper ``h = e_x`` (``e_y`` when ``a`` is within about 25
     degrees of x), and ``w = a x u``; ``(u, w, a)`` is right-handed.  The basis in which the RCM's
     two lateral task rows are written (the solver here, the controller, the virtual KRC's arm).
-    Written out in floats: it runs every control cycle.
+    Written out in floats (:func:`perpendicular_basis_floats`): it runs every control cycle.
 
     Parameters
     ----------
@@ -212,15 +213,19 @@ def perpendicular_basis(a: np.ndarray | Sequence[float]) -> np.ndarray:
     ndarray, shape (2, 3)
         Rows ``u`` and ``w``.
     """
+    return np.array(perpendicular_basis_floats(a)).reshape(2, 3)
+
+
+def perpendicular_basis_floats(a: np.ndarray | Sequence[float]) -> tuple[float, float, float, float, float, float]:
+    """:func:`perpendicular_basis` as six Python floats, ``u`` then ``w``."""
     x, y, z = float(a[0]), float(a[1]), float(a[2])
     if abs(x) < 0.9:  # u = a x e_x
         u = (0.0, z, -y)
     else:  # u = a x e_y
         u = (-z, 0.0, x)
     n = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) ** 0.5
-    u = (u[0] / n, u[1] / n, u[2] / n)
-    v = (y * u[2] - z * u[1], z * u[0] - x * u[2], x * u[1] - y * u[0])
-    return np.array([u, v])
+    u0, u1, u2 = u[0] / n, u[1] / n, u[2] / n
+    return u0, u1, u2, y * u2 - z * u1, z * u0 - x * u2, x * u1 - y * u0
 
 
 def solve_rcm_ik(
