@@ -155,7 +155,7 @@ def bench_step(proto, robot: LWR4, n: int, tmp: Path) -> list[tuple[str, str, st
     ]
 
 
-def step_costs(quick: bool) -> dict[str, object]:
+def step_costs(quick: bool) -> dict:
     """CPU cost of the controller step and of a reproduction per control period, with the run's digest.
 
     Uses only what the baseline's ``study`` has too, so :func:`bench_against_baseline` can run it
@@ -171,7 +171,7 @@ def step_costs(quick: bool) -> dict[str, object]:
     start = solve_rcm_ik(proto.contour.points_mm[0] / 1000.0, rcm, np.radians(proto.robot.home_deg), robot)
     xd = proto.contour.points_mm[1] / 1000.0
     vd = np.array([0.01, 0.0, 0.0])
-    out: dict[str, object] = {
+    out = {
         "study": str(Path(study.__file__).resolve().parent),
         "step_us": _time_us(lambda: control_step(start.q, xd, vd, rcm, robot, settings), 2000 if quick else 20000),
     }
@@ -199,41 +199,59 @@ def step_costs(quick: bool) -> dict[str, object]:
     return out
 
 
+def _best(rounds: list[dict]) -> dict:
+    """Per timing (``*_us``) the smallest of the rounds; the other entries from the first round."""
+    out = dict(rounds[0])
+    for key in out:
+        if key.endswith("_us"):
+            out[key] = min(float(r[key]) for r in rounds)
+    return out
+
+
 def bench_against_baseline(quick: bool, rev: str, path: str | None) -> list[tuple[str, str, str]]:
-    """The step and the reproduction per control period, today's code against the baseline commit's."""
+    """The step and the reproduction per control period, today's code against the baseline commit's.
+
+    The two alternate (baseline child, then this process; twice unless ``quick``) and each figure
+    is the best of its rounds: the machine's load changes over a run, and a figure's best is its
+    cost with the least interference.
+    """
     from baseline import baseline_tree, env_for
 
     tree = baseline_tree(rev, path)
     argv = [sys.executable, str(Path(__file__).resolve()), "--step-costs", *(["--quick"] if quick else [])]
-    child = subprocess.run(
-        argv, env=env_for(tree), cwd=tempfile.gettempdir(), capture_output=True, text=True, check=False
-    )
-    if child.returncode != 0:
-        raise RuntimeError(f"the baseline's step costs failed:\n{child.stderr.strip()[-2000:]}")
-    then = json.loads(child.stdout.strip().splitlines()[-1])
-    if Path(str(then["study"])) != tree / "study":
+    then_rounds, now_rounds = [], []
+    for _ in range(1 if quick else 2):
+        child = subprocess.run(
+            argv, env=env_for(tree), cwd=tempfile.gettempdir(), capture_output=True, text=True, check=False
+        )
+        if child.returncode != 0:
+            raise RuntimeError(f"the baseline's step costs failed:\n{child.stderr.strip()[-2000:]}")
+        then_rounds.append(json.loads(child.stdout.strip().splitlines()[-1]))
+        now_rounds.append(step_costs(quick))
+    then, now = _best(then_rounds), _best(now_rounds)
+    if Path(then["study"]) != tree / "study":
         raise RuntimeError(f"the baseline child imported study from {then['study']}, not from {tree}")
-    now = step_costs(quick)
-    same = "bit for bit the same runs" if then["digest"] == now["digest"] else "THE RUNS DIFFER"
+    digests = {r["digest"] for r in then_rounds + now_rounds}
+    same = "bit for bit the same runs" if len(digests) == 1 else "THE RUNS DIFFER"
     label = path or rev
 
     def ratio(key: str) -> str:
-        return f"{float(then[key]) / float(now[key]):.2f}x"
+        return f"{then[key] / now[key]:.2f}x"
 
     return [
         (
             f"controller step, baseline {label} -> now (control_step with its FK)",
-            f"{float(then['step_us']):.1f} us -> {float(now['step_us']):.1f} us",
+            f"{then['step_us']:.1f} us -> {now['step_us']:.1f} us",
             f"{ratio('step_us')} cheaper (CPU)",
         ),
         (
             "  reproduction per control period, priority form",
-            f"{float(then['reproduce_priority_us']):.1f} us -> {float(now['reproduce_priority_us']):.1f} us",
+            f"{then['reproduce_priority_us']:.1f} us -> {now['reproduce_priority_us']:.1f} us",
             f"{ratio('reproduce_priority_us')} cheaper (CPU, whole reproduce())",
         ),
         (
             "  reproduction per control period, paper form",
-            f"{float(then['reproduce_paper_us']):.1f} us -> {float(now['reproduce_paper_us']):.1f} us",
+            f"{then['reproduce_paper_us']:.1f} us -> {now['reproduce_paper_us']:.1f} us",
             f"{ratio('reproduce_paper_us')} cheaper; contour at 10 mm/s, both forms: {same}",
         ),
     ]
