@@ -226,3 +226,41 @@ def test_the_stop_checks_scalar_e_rcm_is_eq_17():
     rcm, tip, axis = rng.normal(size=(3, 200, 3))
     scalar = np.array([_rcm_distance_point(r, t, a) for r, t, a in zip(rcm, tip, axis, strict=True)])
     np.testing.assert_allclose(scalar, rcm_distance(rcm, tip, axis), rtol=1e-12, atol=0.0)
+
+
+def test_the_eigenvalue_bound_never_skips_a_damping():
+    """damped_pinv skips the eigenvalue solver only where the solver would not damp (3-row J near the threshold)."""
+    from study.robot.control import _surely_above
+
+    rng = np.random.default_rng(12)
+    t2 = 0.04 * 0.04
+    skipped = 0
+    for _ in range(2000):
+        J = rng.normal(size=(3, rng.choice([5, 7]))) * 0.3
+        U, S, Vt = np.linalg.svd(J, full_matrices=False)
+        S[-1] = 0.04 * rng.uniform(0.5, 2.0)  # sigma_min around the threshold
+        J = (U * S) @ Vt
+        G = J @ J.T
+        if _surely_above(G, t2):
+            skipped += 1
+            assert np.linalg.eigvalsh(G)[0] >= t2
+        s_min = np.linalg.svd(J, compute_uv=False)[-1]
+        lam_ref = np.sqrt(max(0.0, 1.0 - s_min**2 / t2)) * 0.04
+        _, lam = damped_pinv(J, 0.04, 0.04)
+        assert lam == pytest.approx(lam_ref, abs=1e-9)
+    assert skipped > 100  # the bound does decide cases, not only defer them
+
+
+def test_the_reproduction_loop_commands_what_control_step_commands(proto, robot, trajectory):
+    """The loop's float path gives control_step's command, to the bit, at every recorded configuration."""
+    t, X = trajectory(proto, n=40)
+    t, X = t[:15], X[:15]
+    for secondary in ("priority", "paper"):
+        settings = ControllerSettings(secondary=secondary)
+        run = reproduce(t, X, proto.rcm.point_mm, np.radians(proto.robot.home_deg), robot=robot, settings=settings)
+        _, xd, vd = resample_desired(t, X, settings.period_s)
+        rcm = np.asarray(proto.rcm.point_mm) / 1000.0
+        for k in np.linspace(0, len(run.t_s) - 1, 12).astype(int):
+            step = control_step(run.q_cmd[k], xd[k], vd[k], rcm, robot, settings)
+            np.testing.assert_array_equal(step.qd, run.qd[k])
+            np.testing.assert_array_equal(step.state.tip_m * 1000.0, run.tip_mm[k])

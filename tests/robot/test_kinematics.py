@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from study.robot import LWR4, chain_state
-from study.robot.kinematics import WRIST_TO_FLANGE_M
+from study.robot.kinematics import WRIST_TO_FLANGE_M, chain_floats, tip_and_wrist_jacobians
 
 L = 0.3
 
@@ -81,3 +81,18 @@ def test_state_validates_q(robot):
         robot.state(np.zeros(6))
     with pytest.raises(ValueError, match="finite"):
         robot.state(np.full(7, np.nan))
+
+
+def test_the_controllers_jacobian_pair_from_floats_against_numerical_differentiation(robot):
+    """chain_floats and tip_and_wrist_jacobians (the reproduction loop's kinematics) against the frames."""
+    for q in _random_qs(8, seed=5):
+        positions, axes, rotation, tip, axis = chain_floats(q.tolist(), L)
+        lf = robot.link_frames(q)
+        np.testing.assert_allclose(np.reshape(positions, (7, 3)), lf.joint_positions_m, atol=1e-12)
+        np.testing.assert_allclose(np.reshape(axes, (7, 3)), lf.joint_axes_in_base, atol=1e-12)
+        np.testing.assert_allclose(np.reshape(rotation, (3, 3)), lf.flange2base[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(tip, robot.tool_tip(q), atol=1e-12)
+        np.testing.assert_allclose(axis, robot.tool_axis(q), atol=1e-12)
+        J, Jw = tip_and_wrist_jacobians(positions, axes, axis, robot.wrist_to_tip_m)
+        np.testing.assert_allclose(J, _numerical(robot.tool_tip, q), atol=1e-8)
+        np.testing.assert_allclose(Jw, _numerical(robot.wrist_point, q), atol=1e-8)
