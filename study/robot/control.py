@@ -513,8 +513,9 @@ def _command(
         T_pinv, _ = _damped_pinv_2(T, settings.singular_threshold_m, settings.max_damping_m)
         qd = qd1 + T_pinv.dot(B.dot(vw - Jw.dot(qd1)))
     else:  # eq. (15) as printed: qdot_w = J_w^+ Xdot_w, projected by N
-        Jw_pinv = np.zeros((7, 3))
-        Jw_pinv[:5], _ = damped_pinv(Jw[:, :5], settings.singular_threshold_m, settings.max_damping_m)
+        # J_w's columns of A6, A7 are zero, so its pseudo-inverse is that of the columns of A1..A5 with
+        # zero rows below, to the last bit: each of their products adds an exact zero
+        Jw_pinv, _ = damped_pinv(Jw, settings.singular_threshold_m, settings.max_damping_m)
         qd = qd1 + N.dot(Jw_pinv.dot(vw))
 
     out = qd.tolist()
