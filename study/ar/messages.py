@@ -15,18 +15,24 @@ extended header with the tracker frame number as message id, and metadata on eve
 ``units`` (of the translations) and ``frame`` (the tracker frame number).  A 1.x client cannot read
 version 2: it finds no message type and loses the framing.
 
-pyigtl packs the messages (its ``PositionMessage`` is broken, so poses go as TRANSFORM).
+pyigtl packs the messages of :func:`build_messages` (its ``PositionMessage`` is broken, so poses go
+as TRANSFORM).  The live stream packs each frame with :func:`pack_frame` instead: the same bytes
+(``tests/ar/test_messages.py`` compares them), written straight from one array of the frame's
+transforms, without a pyigtl object per message (``docs/ar-stream.md``, Latency).
 """
 
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pyigtl
+from pyigtl.messages import CRC64
 
 from study.ar.feasibility import ArFrame
 from study.geometry import check_transform, invert
@@ -42,6 +48,7 @@ __all__ = [
     "HeadsetFrames",
     "build_messages",
     "format_state",
+    "pack_frame",
     "pack_messages",
     "parse_state",
     "scene_transforms_mm",
@@ -84,10 +91,23 @@ class HeadsetFrames:
         check_transform(self.tracker2base, name="tracker2base")
         check_transform(self.tracker2headset, name="tracker2headset")
 
-    @property
+    @cached_property
     def base2headset(self) -> np.ndarray:
-        """``tracker2headset @ base2tracker`` (4, 4), mm."""
-        return np.asarray(self.tracker2headset, dtype=float) @ invert(self.tracker2base)
+        """``tracker2headset @ base2tracker`` (4, 4), mm; computed once (read-only): the frames are fixed."""
+        return _read_only(np.asarray(self.tracker2headset, dtype=float) @ invert(self.tracker2base))
+
+    @cached_property
+    def rcm2headset(self) -> np.ndarray:
+        """The ``RcmPort`` pose (4, 4), mm: the RCM point with the axes of {B}; computed once (read-only)."""
+        rcm2base = np.eye(4)
+        rcm2base[:3, 3] = self.rcm_mm
+        return _read_only(self.base2headset @ rcm2base)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a``, made read-only: a cached pose handed to every frame must not be changed by one of them."""
+    a.setflags(write=False)
+    return a
 
 
 def scene_transforms_mm(frame: ArFrame, robot: LWR4, frames: HeadsetFrames) -> dict[str, np.ndarray]:
@@ -118,9 +138,7 @@ def scene_transforms_mm(frame: ArFrame, robot: LWR4, frames: HeadsetFrames) -> d
         tip2base = np.array(frame.stylus2base_mm, dtype=float)
         tip2base[:3, 3] = frame.tip_in_base_mm
         out[PROBE_DEVICE] = base2h @ tip2base
-    rcm2base = np.eye(4)
-    rcm2base[:3, 3] = frames.rcm_mm
-    out[RCM_DEVICE] = base2h @ rcm2base
+    out[RCM_DEVICE] = frames.rcm2headset
     return out
 
 
@@ -213,3 +231,95 @@ def build_messages(
 def pack_messages(messages: list[pyigtl.MessageBase]) -> bytes:
     """The wire bytes of a list of messages, concatenated (one frame is sent as one block)."""
     return b"".join(m.pack() for m in messages)
+
+
+#: the OpenIGTLink header after its first 34 bytes (version, type, device name): timestamp, body size, CRC64
+_HEADER_TAIL = struct.Struct(">IIQQ")
+_EXTENDED_HEADER = struct.Struct(">HHII")
+_EXTENDED_HEADER_SIZE = 12
+_IANA_US_ASCII = 3
+#: the metadata header of version 2 (keys ``units`` and ``frame``): entry count, then per entry key size,
+#: encoding and value size; the value sizes are filled in per frame
+_METADATA_HEADER = struct.Struct(">HHHIHHI")
+
+
+def _header_head(header_version: int, message_type: str, device_name: str) -> bytes:
+    """The constant first 34 bytes of a message's header: version, type and device name."""
+    return struct.pack(">H12s20s", header_version, message_type.encode("ascii"), device_name.encode("ascii"))
+
+
+_HEADS = {
+    (v, name): _header_head(v, "STRING" if name == STATE_DEVICE else "TRANSFORM", name)
+    for v in HEADER_VERSIONS
+    for name in DEVICE_NAMES
+}
+
+
+def _igtl_fraction(nanoseconds: int) -> int:
+    """Nanoseconds as the 32-bit fraction of a second of the OpenIGTLink timestamp.
+
+    The reference library's ``igtl_nanosec_to_frac`` (bit by bit, with its rounding of the halved
+    base), as pyigtl computes it, so the bytes equal those of :func:`pack_messages`.
+    """
+    base = 1_000_000_000
+    mask = 0x80000000
+    frac = 0
+    while mask:
+        base = (base + 1) >> 1
+        if nanoseconds >= base:
+            frac |= mask
+            nanoseconds -= base
+        mask >>= 1
+    return frac
+
+
+def pack_frame(
+    frame: ArFrame,
+    transforms_mm: Mapping[str, np.ndarray],
+    *,
+    units: str = "m",
+    timestamp: float | None = None,
+    header_version: int = DEFAULT_HEADER_VERSION,
+) -> bytes:
+    """The wire bytes of one frame: ``pack_messages(build_messages(frame, transforms_mm, ...))``, byte for byte.
+
+    Same parameters as :func:`build_messages`.  The translations are scaled in float64 and every
+    TRANSFORM body is converted to big-endian float32 in one array operation; the header fields that
+    do not change (version, type, device name) are prepared once per device.
+    """
+    if units not in UNITS:
+        raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
+    if header_version not in HEADER_VERSIONS or isinstance(header_version, bool):
+        raise ValueError(
+            f"header_version: expected 1 (every OpenIGTLink client) or 2 (extended header), got {header_version!r}"
+        )
+    ts = timestamp if timestamp is not None else time.time()
+    seconds = int(ts)
+    fraction = _igtl_fraction(int((ts - seconds) * 10**9))
+    names = [name for name in DEVICE_NAMES[:-1] if name in transforms_mm]
+    poses = np.array([transforms_mm[name] for name in names], dtype=float)
+    poses[:, :3, 3] *= UNITS[units]
+    # R11 R21 R31 R12 R22 R32 R13 R23 R33 TX TY TZ: the top three rows, column by column
+    bodies = np.ascontiguousarray(poses[:, :3, :].transpose(0, 2, 1), dtype=">f4").tobytes()
+    text = format_state(frame, units).encode("ascii")
+    contents = [bodies[48 * i : 48 * (i + 1)] for i in range(len(names))]
+    contents.append(struct.pack(">HH", _IANA_US_ASCII, len(text)) + text)
+    names.append(STATE_DEVICE)
+    if header_version == 2:
+        number = str(int(frame.frame_number)).encode("ascii")
+        unit = units.encode("ascii")
+        meta = _METADATA_HEADER.pack(2, 5, _IANA_US_ASCII, len(unit), 5, _IANA_US_ASCII, len(number))
+        meta += b"units" + unit + b"frame" + number
+        ext = _EXTENDED_HEADER.pack(
+            _EXTENDED_HEADER_SIZE,
+            _METADATA_HEADER.size,
+            len(meta) - _METADATA_HEADER.size,
+            int(frame.frame_number) & 0xFFFFFFFF,
+        )
+        contents = [ext + c + meta for c in contents]
+    out = []
+    for name, body in zip(names, contents):
+        out.append(_HEADS[header_version, name])
+        out.append(_HEADER_TAIL.pack(seconds, fraction, len(body), CRC64(body)))
+        out.append(body)
+    return b"".join(out)

@@ -34,8 +34,7 @@ from study.ar.messages import (
     DEFAULT_HEADER_VERSION,
     HEADER_VERSIONS,
     HeadsetFrames,
-    build_messages,
-    pack_messages,
+    pack_frame,
     scene_transforms_mm,
 )
 from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS
@@ -136,7 +135,7 @@ class ArStage:
     units : {"m", "mm"}
         Translation unit on the wire.
     header_version : {1, 2}
-        OpenIGTLink header version of the messages (:func:`~study.ar.messages.build_messages`).
+        OpenIGTLink header version of the messages (:func:`~study.ar.messages.pack_frame`).
     on_frame : callable, optional
         Called with every solved :class:`ArFrame` (keep it short).
     keep_latency : bool
@@ -190,11 +189,7 @@ class ArStage:
             transforms = scene_transforms_mm(frame, self.evaluator.robot, self.frames)
             stamp = newest.host_time_s + self._wall_minus_mono
             self.publish(
-                pack_messages(
-                    build_messages(
-                        frame, transforms, units=self.units, timestamp=stamp, header_version=self.header_version
-                    )
-                )
+                pack_frame(frame, transforms, units=self.units, timestamp=stamp, header_version=self.header_version)
             )
         if self.stats.latency_s is not None:
             self.stats.latency_s.append(time.monotonic() - newest.host_time_s)

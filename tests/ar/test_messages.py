@@ -10,6 +10,7 @@ view of the same stream is in ``test_igtl_cpp.py``.
 from __future__ import annotations
 
 import struct
+import time
 
 import numpy as np
 import pyigtl
@@ -20,6 +21,7 @@ from study.ar.messages import (
     DEVICE_NAMES,
     build_messages,
     format_state,
+    pack_frame,
     pack_messages,
     parse_state,
     scene_transforms_mm,
@@ -149,6 +151,60 @@ def test_wire_bytes_follow_the_spec(evaluator, headset_frames, feasible_frame, u
     assert fields["status"] == "feasible" and fields["frame"] == "4242" and fields["units"] == units
 
 
+def _probe_cases(proto, evaluator, aim, n: int):
+    """``n`` frames of every kind: on the contour, tilted off the port, out of reach, and the probe missing;
+    frame numbers up to past 2**32 (the v2 message id wraps)."""
+    rcm = proto.rcm.point_mm
+    far = rcm + np.array([0.0, 0.0, -1500.0])
+    out = []
+    for k, tip in enumerate(proto.contour.sample(n)):
+        pose = {0: None, 1: aim(tip, rcm, 30.0), 2: aim(far, rcm)}.get(k % 6, aim(tip, rcm))
+        out.append(evaluator.evaluate(pose, frame_number=k * 2**28 + 7, host_time_s=float(k)))
+    return out
+
+
+@pytest.mark.parametrize("version", [1, 2])
+@pytest.mark.parametrize("units", ["m", "mm"])
+def test_pack_frame_sends_the_bytes_pyigtl_packs(proto, evaluator, headset_frames, aim, version, units):
+    """The stream's own packer against pyigtl's messages packed by pyigtl, byte for byte, over frames of every
+    status and timestamps on, just after and just before a whole second."""
+    frames = _probe_cases(proto, evaluator, aim, 48)
+    assert {"feasible", "probe_off_rcm", "probe_missing"} <= {f.status for f in frames}
+    assert {"out_of_reach", "insertion_depth"} & {f.status for f in frames}
+    assert max(f.frame_number for f in frames) > 2**32
+    rng = np.random.default_rng(21)
+    stamps = [1_700_000_000.0, 1_700_000_000.000000001, 1_700_000_000.999999999]
+    stamps += list(1_700_000_000.0 + rng.random(len(frames) - len(stamps)) * 1e6)
+    for f, stamp in zip(frames, stamps):
+        tr = scene_transforms_mm(f, evaluator.robot, headset_frames)
+        expect = pack_messages(build_messages(f, tr, units=units, timestamp=stamp, header_version=version))
+        assert pack_frame(f, tr, units=units, timestamp=stamp, header_version=version) == expect
+
+
+def test_pack_frame_stamps_now_by_default(evaluator, headset_frames, feasible_frame):
+    tr = scene_transforms_mm(feasible_frame, evaluator.robot, headset_frames)
+    before = time.time()
+    msgs = parse_wire(pack_frame(feasible_frame, tr))
+    after = time.time()
+    assert [m["device"] for m in msgs] == list(DEVICE_NAMES)
+    assert len({m["time"] for m in msgs}) == 1  # one timestamp for the whole frame
+    assert before - 1e-6 <= msgs[0]["time"] <= after + 1e-6
+
+
+def test_the_fixed_poses_are_computed_once_and_cannot_be_changed(rig, evaluator, headset_frames, feasible_frame):
+    first = scene_transforms_mm(feasible_frame, evaluator.robot, headset_frames)
+    base2headset = rig.tracker2headset @ np.linalg.inv(rig.tracker2base)  # independent inverse
+    np.testing.assert_allclose(first["RobotBase"], base2headset, atol=1e-9)
+    for name in ("RobotBase", "RcmPort"):
+        with pytest.raises(ValueError, match="read-only"):
+            first[name][0, 3] += 1.0
+    again = scene_transforms_mm(feasible_frame, evaluator.robot, headset_frames)
+    assert again["RobotBase"] is first["RobotBase"] and again["RcmPort"] is first["RcmPort"]
+    a1 = again["RobotA1"].copy()
+    first["RobotA1"][0, 3] += 1.0  # the per-frame poses are the caller's own
+    np.testing.assert_array_equal(again["RobotA1"], a1)
+
+
 def test_version_1_is_the_default():
     assert DEFAULT_HEADER_VERSION == 1
 
@@ -213,6 +269,9 @@ def test_validation_messages(evaluator, headset_frames, feasible_frame):
         build_messages(feasible_frame, tr, units="cm")
     with pytest.raises(ValueError, match=r"header_version: expected 1 \(every OpenIGTLink client\) or 2"):
         build_messages(feasible_frame, tr, header_version=3)
+    for bad in ({"units": "cm"}, {"header_version": 3}, {"header_version": True}):
+        with pytest.raises(ValueError, match=f"{next(iter(bad))}: expected"):
+            pack_frame(feasible_frame, tr, **bad)
     with pytest.raises(ValueError, match="empty string"):
         parse_state("  ")
     with pytest.raises(ValueError, match="is not key=value"):
