@@ -214,14 +214,13 @@ class RcmEvaluator:
         quality: float = float("nan"),
     ) -> ArFrame:
         """Solve and judge one probe pose (None: the probe is not visible in this frame)."""
-        nan3 = np.full(3, np.nan)
         if stylus2tracker_mm is None:
             return ArFrame(
                 frame_number,
                 host_time_s,
                 False,
                 np.full((4, 4), np.nan),
-                nan3,
+                np.full(3, np.nan),
                 self.q_prev.copy(),
                 PROBE_MISSING,
                 np.nan,
