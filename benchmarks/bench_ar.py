@@ -1,31 +1,45 @@
-"""Tracker frame -> TRANSFORMs on the wire, at 60 Hz, RCM solve included (target: p99 <= 2 ms).
+"""Tracker frame -> TRANSFORMs on the wire, at 60 Hz, RCM solve included (target: p99 <= 2 ms under load).
 
 A replayed probe stream (the protocol's contour, the probe aimed at the RCM, on the simulated rig)
-runs through the live loop; a plain-socket OpenIGTLink client on loopback timestamps the arrival of
-each frame's last message (``ArState``), and the latency is arrival minus the host time at which
-the tracker frame was received.  The same frames are then sent through pyigtl's own
-``OpenIGTLinkServer`` (the peer library) with the same solve and the same packed messages.  The
+runs through the live loop; a plain-socket OpenIGTLink client on loopback, in a process of its own,
+notes the arrival of each frame's last message (``ArState``), and the latency is arrival minus the
+host time at which the tracker frame was received.  The same frames are then sent through pyigtl's
+own ``OpenIGTLinkServer`` (the peer library) with the same solve and the same packed messages.  The
 solve and the message building are timed on their own as well, and the CPU time the sending thread
 spends per frame (solve + pack + send) next to its wall time: on a machine whose cores are shared,
 the difference is time spent waiting for a core, not work.
 
-Run: ``python benchmarks/bench_ar.py`` (30 s per path) or ``main(quick=True)`` (5 s per path).
+The issue's target is under load: two CPU-bound processes (``while True: pass``, one per core of a
+two-core PC), started and killed by the benchmark, while the stream runs at 60 Hz.  Those rows are
+run under normal scheduling and with the stream's threads under ``SCHED_FIFO`` (where the OS allows
+it; the threads of this process that the server and the pipeline start inherit it from the thread
+that starts them), and count the frames lost: frames the source handed out that never arrived at the
+client, arrived out of order, or arrived twice.  The client itself stays under normal scheduling (it
+stands for the headset, a machine of its own).  pyigtl's server is run under the same load and
+scheduling as the target row.
+
+Run: ``python benchmarks/bench_ar.py`` (30 s per idle path, the target's loaded run 10 min, the other
+loaded runs 2 min) or ``--quick`` (5 s idle, 60 s for the target's run, 20 s for the others).
 """
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import struct
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
 from study.ar.feasibility import FeasibilityLimits, RcmEvaluator
-from study.ar.messages import HeadsetFrames, build_messages, pack_messages, scene_transforms_mm
+from study.ar.messages import HeadsetFrames, build_messages, pack_frame, pack_messages, scene_transforms_mm
 from study.ar.server import HeadsetServer
 from study.ar.stage import ArStage
+from study.devices.scheduling import fifo_scheduling
 from study.protocol import load_protocol
 from study.recording import Clock, Pipeline
 from study.sim.rig import SimulatedRig, stylus_pose_from_tip
@@ -33,18 +47,21 @@ from study.sim.sources import ReplaySource, frames_from_motion
 
 RATE_HZ = 60.0
 TARGET_P99_MS = 2.0
+#: one CPU-bound process per core of the issue's two-core PC
+N_BUSY_PROCESSES = 2
 
 
 def client_main(port: int) -> None:
     """The receiving end, in its own process (as a headset is): note when each frame's ``ArState`` arrived.
 
-    Prints ``frame arrival_s`` lines (``time.monotonic()``, which Linux shares between processes)
-    when the server closes the connection.
+    Prints one ``frame arrival_s`` line per ``ArState`` received, in the order received
+    (``time.monotonic()``, which Linux shares between processes), when the server closes the
+    connection.
     """
     sock = socket.create_connection(("127.0.0.1", port))
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     print("connected", flush=True)
-    arrival: dict[int, float] = {}
+    arrivals: list[tuple[int, float]] = []
     buf = b""
     while True:
         try:
@@ -62,15 +79,14 @@ def client_main(port: int) -> None:
             if device.rstrip(b"\0") == b"ArState":  # "... frame=<n> ...", in either header version
                 text = buf[58 : 58 + size]
                 start = text.index(b"frame=") + 6
-                frame = int(text[start : text.index(b" ", start)])
-                arrival.setdefault(frame, now)
+                arrivals.append((int(text[start : text.index(b" ", start)]), now))
             buf = buf[58 + size :]
     sock.close()
-    sys.stdout.write("".join(f"{k} {v!r}\n" for k, v in arrival.items()))
+    sys.stdout.write("".join(f"{k} {v!r}\n" for k, v in arrivals))
 
 
 class ArrivalClock:
-    """Starts :func:`client_main` in a child process and collects its arrival times."""
+    """Starts :func:`client_main` in a child process and collects its arrivals."""
 
     def __init__(self, port: int) -> None:
         self.proc = subprocess.Popen(
@@ -81,15 +97,81 @@ class ArrivalClock:
         if line.strip() != "connected":
             self.proc.kill()
             raise RuntimeError(f"benchmark client did not connect: {line!r}")
-        self.arrival: dict[int, float] = {}
 
-    def collect(self) -> dict[int, float]:
-        """After the server closed: the arrival times (the child exits on EOF)."""
-        out, _ = self.proc.communicate(timeout=30)
-        for line in out.splitlines():
-            k, v = line.split()
-            self.arrival[int(k)] = float(v)
-        return self.arrival
+    def collect(self) -> list[tuple[int, float]]:
+        """After the server closed: ``(frame, arrival_s)`` in the order received (the child exits on EOF)."""
+        out, _ = self.proc.communicate(timeout=60)
+        return [(int(k), float(v)) for k, v in (line.split() for line in out.splitlines())]
+
+
+@dataclass
+class Delivery:
+    """What one path delivered to the client process.
+
+    ``never`` counts the frames the source handed out that never arrived, ``out_of_order`` those
+    that arrived after a later frame, ``duplicated`` the repeated arrivals; each is a lost frame.
+    """
+
+    sent_ms: np.ndarray
+    at_client_ms: np.ndarray
+    n_source: int
+    never: int
+    out_of_order: int
+    duplicated: int
+
+    @property
+    def lost(self) -> int:
+        return self.never + self.out_of_order + self.duplicated
+
+    def loss_text(self) -> str:
+        return (
+            f"{self.lost} of {self.n_source} (never arrived {self.never}, out of order {self.out_of_order},"
+            f" twice {self.duplicated})"
+        )
+
+
+def _delivery(frames, received: dict[int, float], arrivals: list[tuple[int, float]], sent_ms) -> Delivery:
+    """Latency to the client (first arrival of each frame) and the frames lost, from the client's arrival list."""
+    first: dict[int, float] = {}
+    out_of_order = duplicated = 0
+    newest = -1
+    for k, t in arrivals:
+        if k in first:
+            duplicated += 1
+            continue
+        first[k] = t
+        if k < newest:
+            out_of_order += 1
+        newest = max(newest, k)
+    source = {fr[0].frame_number for fr in frames}
+    at_client = np.array([first[k] - received[k] for k in received if k in first]) * 1000.0
+    never = len(source - first.keys())
+    return Delivery(np.asarray(sent_ms, dtype=float), at_client, len(source), never, out_of_order, duplicated)
+
+
+@contextlib.contextmanager
+def busy_machine(n: int) -> Iterator[None]:
+    """``n`` CPU-bound processes (``while True: pass``) for the duration of the block; none if ``n`` is 0."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        time.sleep(0.5 if procs else 0.0)  # let them reach their loops before the stream starts
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
+@contextlib.contextmanager
+def scheduling(fifo: bool) -> Iterator[bool]:
+    """Threads started in the block run under ``SCHED_FIFO`` if ``fifo`` (and the OS allows it); yields whether."""
+    got = fifo and fifo_scheduling(True)
+    try:
+        yield got
+    finally:
+        if got:
+            fifo_scheduling(False)
 
 
 def _stream(proto, rig, n_frames: int):
@@ -105,17 +187,20 @@ def _evaluator(proto, rig):
     return RcmEvaluator(FeasibilityLimits.from_protocol(proto), rig.tracker2base, rig.tip_in_stylus_mm)
 
 
-def _latencies(received: dict[int, float], arrival: dict[int, float]) -> np.ndarray:
-    return np.array([arrival[k] - received[k] for k in received if k in arrival]) * 1000.0
+def _wait_for_clients(server, n: int) -> None:
+    while server.n_clients < n:
+        time.sleep(0.001)
 
 
-def run_ours(proto, rig, frames, headset) -> tuple[np.ndarray, np.ndarray, int]:
-    """Returns (frame -> bytes in the kernel's socket buffer, frame -> arrival at the client, frames), ms."""
+def run_ours(proto, rig, frames, headset, *, fifo: bool = False) -> Delivery:
+    """The live loop (pipeline + ``ArStage`` + ``HeadsetServer``), its threads under ``SCHED_FIFO`` if ``fifo``."""
     received: dict[int, float] = {}
-    with HeadsetServer(port=0) as server:
-        clock = ArrivalClock(server.port)
-        while server.n_clients < 1:
-            time.sleep(0.001)
+    server = HeadsetServer(port=0)
+    with scheduling(fifo):
+        server.start()
+    try:
+        clock = ArrivalClock(server.port)  # started outside the block: the client keeps normal scheduling
+        _wait_for_clients(server, 1)
         stage = ArStage(
             _evaluator(proto, rig),
             headset,
@@ -124,15 +209,17 @@ def run_ours(proto, rig, frames, headset) -> tuple[np.ndarray, np.ndarray, int]:
             on_frame=lambda f: received.__setitem__(f.frame_number, f.host_time_s),
         )
         loop = Pipeline(ReplaySource(frames, RATE_HZ), stage, clock=Clock.WALL)
-        loop.start()
+        with scheduling(fifo):
+            loop.start()
         loop.wait(len(frames) / RATE_HZ + 10.0)
         loop.stop()
         time.sleep(0.1)
-    sent = np.array(stage.stats.latency_s) * 1000.0
-    return sent, _latencies(received, clock.collect()), len(received)
+    finally:
+        server.stop()
+    return _delivery(frames, received, clock.collect(), np.array(stage.stats.latency_s) * 1000.0)
 
 
-def run_pyigtl(proto, rig, frames, headset) -> tuple[np.ndarray, int]:
+def run_pyigtl(proto, rig, frames, headset, *, fifo: bool = False) -> Delivery:
     """The peer: the same solve and messages through ``pyigtl.OpenIGTLinkServer``."""
     import pyigtl
 
@@ -140,7 +227,8 @@ def run_pyigtl(proto, rig, frames, headset) -> tuple[np.ndarray, int]:
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
-    server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
+    with scheduling(fifo):
+        server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
     clock = ArrivalClock(port)
     while not server.is_connected():
         time.sleep(0.001)
@@ -148,19 +236,20 @@ def run_pyigtl(proto, rig, frames, headset) -> tuple[np.ndarray, int]:
     received: dict[int, float] = {}
     source = ReplaySource(frames, RATE_HZ)
     source.connect()
-    try:
-        for _ in range(len(frames)):
-            probe_frame = source.read()[0]
-            f = ev.evaluate(
-                probe_frame.pose_mm, frame_number=probe_frame.frame_number, host_time_s=probe_frame.host_time_s
-            )
-            for m in build_messages(f, scene_transforms_mm(f, ev.robot, headset)):
-                server.send_message(m, wait=False)
-            received[f.frame_number] = f.host_time_s
-        time.sleep(0.2)
-    finally:
-        server.stop()
-    return _latencies(received, clock.collect()), len(received)
+    with scheduling(fifo):  # this thread solves and queues the messages: it runs under the policy too
+        try:
+            for _ in range(len(frames)):
+                probe_frame = source.read()[0]
+                f = ev.evaluate(
+                    probe_frame.pose_mm, frame_number=probe_frame.frame_number, host_time_s=probe_frame.host_time_s
+                )
+                for m in build_messages(f, scene_transforms_mm(f, ev.robot, headset)):
+                    server.send_message(m, wait=False)
+                received[f.frame_number] = f.host_time_s
+            time.sleep(0.2)
+        finally:
+            server.stop()
+    return _delivery(frames, received, clock.collect(), [])
 
 
 def time_cpu(proto, rig, frames, headset, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -173,15 +262,14 @@ def time_cpu(proto, rig, frames, headset, n: int) -> tuple[np.ndarray, np.ndarra
     wall, cpu = [], []
     with HeadsetServer(port=0) as server:
         clock = ArrivalClock(server.port)
-        while server.n_clients < 1:
-            time.sleep(0.001)
+        _wait_for_clients(server, 1)
         next_t = time.monotonic()
         for fr in frames[:n]:
             next_t += 1.0 / RATE_HZ
             time.sleep(max(0.0, next_t - time.monotonic()))
             t0, c0 = time.perf_counter(), time.thread_time()
             f = ev.evaluate(fr[0].pose_mm, frame_number=fr[0].frame_number)
-            server.publish(pack_messages(build_messages(f, scene_transforms_mm(f, ev.robot, headset))))
+            server.publish(pack_frame(f, scene_transforms_mm(f, ev.robot, headset)))
             wall.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
     clock.collect()
@@ -194,15 +282,14 @@ def time_publish_with_a_stalled_client(proto, rig, frames, headset, n: int) -> n
     blocks = []
     for fr in frames[:n]:
         f = ev.evaluate(fr[0].pose_mm, frame_number=fr[0].frame_number)
-        blocks.append(pack_messages(build_messages(f, scene_transforms_mm(f, ev.robot, headset))))
+        blocks.append(pack_frame(f, scene_transforms_mm(f, ev.robot, headset)))
     out = []
     with HeadsetServer(port=0, stall_timeout_s=3600.0) as server:
         stalled = socket.socket()
         stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         stalled.connect(("127.0.0.1", server.port))
         clock = ArrivalClock(server.port)
-        while server.n_clients < 2:
-            time.sleep(0.001)
+        _wait_for_clients(server, 2)
         next_t = time.monotonic()
         for block in blocks:
             next_t += 1.0 / RATE_HZ
@@ -215,52 +302,97 @@ def time_publish_with_a_stalled_client(proto, rig, frames, headset, n: int) -> n
     return np.array(out) * 1000.0
 
 
-def time_parts(proto, rig, frames, headset, n: int) -> tuple[np.ndarray, np.ndarray]:
+def time_parts(proto, rig, frames, headset, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Thread CPU time (ms) per frame of the solve, of the scene + :func:`pack_frame`, and of the same
+    messages as pyigtl objects packed by pyigtl (``build_messages`` + ``pack_messages``), interleaved."""
     ev = _evaluator(proto, rig)
-    solve, build = [], []
+    solve, ours, peer = [], [], []
     for fr in frames[:n]:
-        t0 = time.perf_counter()
+        t0 = time.thread_time_ns()
         f = ev.evaluate(fr[0].pose_mm, frame_number=fr[0].frame_number)
-        t1 = time.perf_counter()
-        pack_messages(build_messages(f, scene_transforms_mm(f, ev.robot, headset)))
-        t2 = time.perf_counter()
+        t1 = time.thread_time_ns()
+        pack_frame(f, scene_transforms_mm(f, ev.robot, headset), timestamp=1.0)
+        t2 = time.thread_time_ns()
+        pack_messages(build_messages(f, scene_transforms_mm(f, ev.robot, headset), timestamp=1.0))
+        t3 = time.thread_time_ns()
         solve.append(t1 - t0)
-        build.append(t2 - t1)
-    return np.array(solve) * 1000.0, np.array(build) * 1000.0
+        ours.append(t2 - t1)
+        peer.append(t3 - t2)
+    return np.array(solve) / 1e6, np.array(ours) / 1e6, np.array(peer) / 1e6
 
 
 def _row(name: str, ms: np.ndarray, n: int, target: str = "") -> str:
     if len(ms) == 0:
-        return f"{name:<44} {n:>7} {'-':>8} {'-':>8} {'-':>8}  {target}"
+        return f"{name:<56} {n:>7} {'-':>8} {'-':>8} {'-':>8}  {target}"
     p50, p99, mx = np.percentile(ms, 50), np.percentile(ms, 99), np.max(ms)
-    return f"{name:<44} {len(ms):>7} {p50:8.3f} {p99:8.3f} {mx:8.3f}  {target}"
+    return f"{name:<56} {len(ms):>7} {p50:8.3f} {p99:8.3f} {mx:8.3f}  {target}"
+
+
+def _fifo_allowed() -> bool:
+    return fifo_scheduling(True) and fifo_scheduling(False)
+
+
+def _p99(ms: np.ndarray) -> float:
+    return float(np.percentile(ms, 99)) if len(ms) else float("nan")
+
+
+def _verdict(ok: bool) -> str:
+    return "PASS" if ok else "FAIL"
 
 
 def main(quick: bool = False) -> None:
     proto = load_protocol()
     rig = SimulatedRig.default()
     headset = HeadsetFrames(rig.tracker2base, rig.tracker2headset, proto.rcm.point_mm)
-    seconds = 5.0 if quick else 30.0
-    frames = _stream(proto, rig, int(seconds * RATE_HZ))
-    solve, build = time_parts(proto, rig, frames, headset, min(len(frames), 600))
+    idle_s, target_s, busy_s = (5.0, 60.0, 20.0) if quick else (30.0, 600.0, 120.0)
+    frames = _stream(proto, rig, int(idle_s * RATE_HZ))
+    solve, build, build_peer = time_parts(proto, rig, frames, headset, min(len(frames), 600))
     wall, cpu = time_cpu(proto, rig, frames, headset, min(len(frames), 600))
     stalled = time_publish_with_a_stalled_client(proto, rig, frames, headset, min(len(frames), 600))
-    sent, ours, n_ours = run_ours(proto, rig, frames, headset)
-    peer, n_peer = run_pyigtl(proto, rig, frames, headset)
-    verdict = "PASS" if len(sent) and np.percentile(sent, 99) <= TARGET_P99_MS else "FAIL"
-    print(f"AR stream latency at {RATE_HZ:.0f} Hz over loopback, {seconds:.0f} s per path, ms")
-    print(f"{'path':<44} {'frames':>7} {'p50':>8} {'p99':>8} {'max':>8}  target")
-    print(_row("RCM solve (warm-started)", solve, len(solve)))
-    print(_row("build + pack 12 TRANSFORM + 1 STRING (v1)", build, len(build)))
+    ours = run_ours(proto, rig, frames, headset)
+    peer = run_pyigtl(proto, rig, frames, headset)
+    fifo = _fifo_allowed()
+    busy_frames = _stream(proto, rig, int(busy_s * RATE_HZ))
+    target_frames = _stream(proto, rig, int(target_s * RATE_HZ))
+    with busy_machine(N_BUSY_PROCESSES):
+        busy_normal = run_ours(proto, rig, busy_frames, headset)
+        busy_target = run_ours(proto, rig, target_frames, headset, fifo=fifo)
+        busy_peer = run_pyigtl(proto, rig, busy_frames, headset, fifo=fifo)
+    policy = "SCHED_FIFO" if fifo else "normal scheduling (SCHED_FIFO not allowed here)"
+    hogs = f"{N_BUSY_PROCESSES} CPU hogs"
+
+    target = f"p99 <= {TARGET_P99_MS} ms"
+    wire, at_client = "frame -> on the wire: study.ar", "frame -> at the client process: study.ar"
+    at_peer = "frame -> at the client process: pyigtl server"
+    print(f"AR stream latency at {RATE_HZ:.0f} Hz over loopback, ms")
+    print(f"{'path':<56} {'frames':>7} {'p50':>8} {'p99':>8} {'max':>8}  target")
+    print(f"-- idle machine (no load of ours), {idle_s:.0f} s per path")
+    print(_row("RCM solve (warm-started), CPU time", solve, len(solve)))
+    print(_row("scene + pack 12 TRANSFORM + 1 STRING (v1), CPU: pack_frame", build, len(build)))
+    print(_row("the same as pyigtl messages packed by pyigtl, CPU", build_peer, len(build_peer), "peer library"))
     print(_row("solve + pack + send, wall time", wall, len(wall)))
     print(_row("solve + pack + send, CPU time of the thread", cpu, len(cpu), "the work per frame"))
     print(_row("publish while another client stalls", stalled, len(stalled), "never waits for it"))
-    print(_row("frame -> on the wire (sent): study.ar", sent, n_ours, f"p99 <= {TARGET_P99_MS} ms: {verdict}"))
-    print(_row("frame -> at the client process: study.ar", ours, n_ours, "incl. receiver wake-up"))
-    print(_row("frame -> at the client process: pyigtl server", peer, n_peer, "peer library"))
-    lost_ours = n_ours - len(ours)
-    lost_peer = n_peer - len(peer)
-    print(f"frames that never arrived: study.ar {lost_ours}, pyigtl {lost_peer} (pyigtl's queue holds 100 messages)")
+    print(_row(wire, ours.sent_ms, ours.n_source, f"{target}: {_verdict(_p99(ours.sent_ms) <= TARGET_P99_MS)}"))
+    print(_row(at_client, ours.at_client_ms, ours.n_source, "incl. receiver wake-up"))
+    print(_row(at_peer, peer.at_client_ms, peer.n_source, "peer library"))
+    print(f"frames lost: study.ar {ours.loss_text()}; pyigtl {peer.loss_text()}")
+
+    print(f"-- {hogs}, normal scheduling, {busy_s:.0f} s")
+    ok = _p99(busy_normal.sent_ms) <= TARGET_P99_MS
+    print(_row(wire, busy_normal.sent_ms, busy_normal.n_source, f"{target}: {_verdict(ok)}"))
+    print(_row(at_client, busy_normal.at_client_ms, busy_normal.n_source))
+    print(f"frames lost: study.ar {busy_normal.loss_text()}")
+
+    print(f"-- {hogs}, the stream's threads under {policy}: the target's run, {target_s:.0f} s (pyigtl {busy_s:.0f} s)")
+    ok = _p99(busy_target.sent_ms) <= TARGET_P99_MS
+    peer_p99 = _p99(busy_peer.at_client_ms)
+    verdict = f"{target}: {_verdict(ok)} (pyigtl at its client: p99 {peer_p99:.3f})"
+    print(_row(wire, busy_target.sent_ms, busy_target.n_source, verdict))
+    print(_row(at_client, busy_target.at_client_ms, busy_target.n_source, "client under normal scheduling"))
+    print(_row(at_peer, busy_peer.at_client_ms, busy_peer.n_source, "peer library"))
+    lost = f"target 0: {_verdict(busy_target.lost == 0)}"
+    print(f"frames lost: study.ar {busy_target.loss_text()}, {lost}; pyigtl {busy_peer.loss_text()}")
 
 
 if __name__ == "__main__":
