@@ -118,6 +118,8 @@ class Delivery:
     never: int
     out_of_order: int
     duplicated: int
+    #: thread CPU time of the stage from a batch's arrival to its frame handed to the sockets (ours only)
+    cpu_ms: np.ndarray
 
     @property
     def lost(self) -> int:
@@ -130,7 +132,7 @@ class Delivery:
         )
 
 
-def _delivery(frames, received: dict[int, float], arrivals: list[tuple[int, float]], sent_ms) -> Delivery:
+def _delivery(frames, received: dict[int, float], arrivals: list[tuple[int, float]], sent_ms, cpu_ms) -> Delivery:
     """Latency to the client (first arrival of each frame) and the frames lost, from the client's arrival list."""
     first: dict[int, float] = {}
     out_of_order = duplicated = 0
@@ -146,7 +148,8 @@ def _delivery(frames, received: dict[int, float], arrivals: list[tuple[int, floa
     source = {fr[0].frame_number for fr in frames}
     at_client = np.array([first[k] - received[k] for k in received if k in first]) * 1000.0
     never = len(source - first.keys())
-    return Delivery(np.asarray(sent_ms, dtype=float), at_client, len(source), never, out_of_order, duplicated)
+    sent, cpu = np.asarray(sent_ms, dtype=float), np.asarray(cpu_ms, dtype=float)
+    return Delivery(sent, at_client, len(source), never, out_of_order, duplicated, cpu)
 
 
 @contextlib.contextmanager
@@ -187,6 +190,30 @@ def _evaluator(proto, rig):
     return RcmEvaluator(FeasibilityLimits.from_protocol(proto), rig.tracker2base, rig.tip_in_stylus_mm)
 
 
+class TimedStage(ArStage):
+    """The AR stage, noting per frame the thread CPU time from the batch's arrival to the frame handed to the sockets.
+
+    Next to the wall time of the same span it tells work from waiting for a core.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.cpu_ms: list[float] = []
+        self._cpu0 = 0.0
+        send = self.publish
+        assert send is not None
+
+        def publish(data: bytes) -> None:
+            send(data)
+            self.cpu_ms.append((time.thread_time() - self._cpu0) * 1000.0)
+
+        self.publish = publish
+
+    def rows(self, batch):
+        self._cpu0 = time.thread_time()
+        return super().rows(batch)
+
+
 def _wait_for_clients(server, n: int) -> None:
     while server.n_clients < n:
         time.sleep(0.001)
@@ -201,7 +228,7 @@ def run_ours(proto, rig, frames, headset, *, fifo: bool = False) -> Delivery:
     try:
         clock = ArrivalClock(server.port)  # started outside the block: the client keeps normal scheduling
         _wait_for_clients(server, 1)
-        stage = ArStage(
+        stage = TimedStage(
             _evaluator(proto, rig),
             headset,
             server.publish,
@@ -216,7 +243,7 @@ def run_ours(proto, rig, frames, headset, *, fifo: bool = False) -> Delivery:
         time.sleep(0.1)
     finally:
         server.stop()
-    return _delivery(frames, received, clock.collect(), np.array(stage.stats.latency_s) * 1000.0)
+    return _delivery(frames, received, clock.collect(), np.array(stage.stats.latency_s) * 1000.0, stage.cpu_ms)
 
 
 def run_pyigtl(proto, rig, frames, headset, *, fifo: bool = False) -> Delivery:
@@ -249,7 +276,7 @@ def run_pyigtl(proto, rig, frames, headset, *, fifo: bool = False) -> Delivery:
             time.sleep(0.2)
         finally:
             server.stop()
-    return _delivery(frames, received, clock.collect(), [])
+    return _delivery(frames, received, clock.collect(), [], [])
 
 
 def time_cpu(proto, rig, frames, headset, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -363,17 +390,19 @@ def main(quick: bool = False) -> None:
 
     target = f"p99 <= {TARGET_P99_MS} ms"
     wire, at_client = "frame -> on the wire: study.ar", "frame -> at the client process: study.ar"
+    wire_cpu = "  of which CPU time of the stage thread (solve .. send)"
     at_peer = "frame -> at the client process: pyigtl server"
     print(f"AR stream latency at {RATE_HZ:.0f} Hz over loopback, ms")
     print(f"{'path':<56} {'frames':>7} {'p50':>8} {'p99':>8} {'max':>8}  target")
     print(f"-- idle machine (no load of ours), {idle_s:.0f} s per path")
     print(_row("RCM solve (warm-started), CPU time", solve, len(solve)))
-    print(_row("scene + pack 12 TRANSFORM + 1 STRING (v1), CPU: pack_frame", build, len(build)))
+    print(_row("scene + pack_frame 12 TRANSFORM + 1 STRING (v1), CPU", build, len(build)))
     print(_row("the same as pyigtl messages packed by pyigtl, CPU", build_peer, len(build_peer), "peer library"))
     print(_row("solve + pack + send, wall time", wall, len(wall)))
     print(_row("solve + pack + send, CPU time of the thread", cpu, len(cpu), "the work per frame"))
     print(_row("publish while another client stalls", stalled, len(stalled), "never waits for it"))
     print(_row(wire, ours.sent_ms, ours.n_source, f"{target}: {_verdict(_p99(ours.sent_ms) <= TARGET_P99_MS)}"))
+    print(_row(wire_cpu, ours.cpu_ms, ours.n_source, "the work in it"))
     print(_row(at_client, ours.at_client_ms, ours.n_source, "incl. receiver wake-up"))
     print(_row(at_peer, peer.at_client_ms, peer.n_source, "peer library"))
     print(f"frames lost: study.ar {ours.loss_text()}; pyigtl {peer.loss_text()}")
@@ -381,6 +410,7 @@ def main(quick: bool = False) -> None:
     print(f"-- {hogs}, normal scheduling, {busy_s:.0f} s")
     ok = _p99(busy_normal.sent_ms) <= TARGET_P99_MS
     print(_row(wire, busy_normal.sent_ms, busy_normal.n_source, f"{target}: {_verdict(ok)}"))
+    print(_row(wire_cpu, busy_normal.cpu_ms, busy_normal.n_source, "the work in it"))
     print(_row(at_client, busy_normal.at_client_ms, busy_normal.n_source))
     print(f"frames lost: study.ar {busy_normal.loss_text()}")
 
@@ -389,6 +419,7 @@ def main(quick: bool = False) -> None:
     peer_p99 = _p99(busy_peer.at_client_ms)
     verdict = f"{target}: {_verdict(ok)} (pyigtl at its client: p99 {peer_p99:.3f})"
     print(_row(wire, busy_target.sent_ms, busy_target.n_source, verdict))
+    print(_row(wire_cpu, busy_target.cpu_ms, busy_target.n_source, "the work in it"))
     print(_row(at_client, busy_target.at_client_ms, busy_target.n_source, "client under normal scheduling"))
     print(_row(at_peer, busy_peer.at_client_ms, busy_peer.n_source, "peer library"))
     lost = f"target 0: {_verdict(busy_target.lost == 0)}"
