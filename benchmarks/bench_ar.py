@@ -110,6 +110,8 @@ class Delivery:
 
     ``never`` counts the frames the source handed out that never arrived, ``out_of_order`` those
     that arrived after a later frame, ``duplicated`` the repeated arrivals; each is a lost frame.
+    ``unsolved``, of ``never``: frames the stage did not solve because a newer one was already
+    waiting (it was late by a frame period), rather than frames lost on the way.
     """
 
     sent_ms: np.ndarray
@@ -118,6 +120,7 @@ class Delivery:
     never: int
     out_of_order: int
     duplicated: int
+    unsolved: int
     #: thread CPU time of the stage from a batch's arrival to its frame handed to the sockets (ours only)
     cpu_ms: np.ndarray
 
@@ -127,8 +130,8 @@ class Delivery:
 
     def loss_text(self) -> str:
         return (
-            f"{self.lost} of {self.n_source} (never arrived {self.never}, out of order {self.out_of_order},"
-            f" twice {self.duplicated})"
+            f"{self.lost} of {self.n_source} (never arrived {self.never}, of them not solved {self.unsolved};"
+            f" out of order {self.out_of_order}, twice {self.duplicated})"
         )
 
 
@@ -148,8 +151,9 @@ def _delivery(frames, received: dict[int, float], arrivals: list[tuple[int, floa
     source = {fr[0].frame_number for fr in frames}
     at_client = np.array([first[k] - received[k] for k in received if k in first]) * 1000.0
     never = len(source - first.keys())
+    unsolved = len(source - received.keys())
     sent, cpu = np.asarray(sent_ms, dtype=float), np.asarray(cpu_ms, dtype=float)
-    return Delivery(sent, at_client, len(source), never, out_of_order, duplicated, cpu)
+    return Delivery(sent, at_client, len(source), never, out_of_order, duplicated, unsolved, cpu)
 
 
 @contextlib.contextmanager
