@@ -179,6 +179,16 @@ def parse_state(text: str) -> dict[str, str]:
     return out
 
 
+def _check_options(units: str, header_version: int) -> None:
+    """Raise ValueError for a unit or a header version the stream cannot send."""
+    if units not in UNITS:
+        raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
+    if header_version not in HEADER_VERSIONS or isinstance(header_version, bool):
+        raise ValueError(
+            f"header_version: expected 1 (every OpenIGTLink client) or 2 (extended header), got {header_version!r}"
+        )
+
+
 def build_messages(
     frame: ArFrame,
     transforms_mm: Mapping[str, np.ndarray],
@@ -202,12 +212,7 @@ def build_messages(
         1: the 58-byte header only.  2: also the extended header (message id = tracker frame number)
         and the metadata ``units`` and ``frame``.
     """
-    if units not in UNITS:
-        raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
-    if header_version not in HEADER_VERSIONS or isinstance(header_version, bool):
-        raise ValueError(
-            f"header_version: expected 1 (every OpenIGTLink client) or 2 (extended header), got {header_version!r}"
-        )
+    _check_options(units, header_version)
     scale = UNITS[units]
     ts = timestamp if timestamp is not None else time.time()
     msg_id = int(frame.frame_number) & 0xFFFFFFFF
@@ -287,17 +292,12 @@ def pack_frame(
     TRANSFORM body is converted to big-endian float32 in one array operation; the header fields that
     do not change (version, type, device name) are prepared once per device.
     """
-    if units not in UNITS:
-        raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
-    if header_version not in HEADER_VERSIONS or isinstance(header_version, bool):
-        raise ValueError(
-            f"header_version: expected 1 (every OpenIGTLink client) or 2 (extended header), got {header_version!r}"
-        )
+    _check_options(units, header_version)
     ts = timestamp if timestamp is not None else time.time()
     seconds = int(ts)
     fraction = _igtl_fraction(int((ts - seconds) * 10**9))
     names = [name for name in DEVICE_NAMES[:-1] if name in transforms_mm]
-    poses = np.array([transforms_mm[name] for name in names], dtype=float)
+    poses = np.array([transforms_mm[name] for name in names], dtype=float).reshape(-1, 4, 4)
     poses[:, :3, 3] *= UNITS[units]
     # R11 R21 R31 R12 R22 R32 R13 R23 R33 TX TY TZ: the top three rows, column by column
     bodies = np.ascontiguousarray(poses[:, :3, :].transpose(0, 2, 1), dtype=">f4").tobytes()
@@ -306,7 +306,8 @@ def pack_frame(
     contents.append(struct.pack(">HH", _IANA_US_ASCII, len(text)) + text)
     names.append(STATE_DEVICE)
     if header_version == 2:
-        number = str(int(frame.frame_number)).encode("ascii")
+        frame_number = int(frame.frame_number)
+        number = str(frame_number).encode("ascii")
         unit = units.encode("ascii")
         meta = _METADATA_HEADER.pack(2, 5, _IANA_US_ASCII, len(unit), 5, _IANA_US_ASCII, len(number))
         meta += b"units" + unit + b"frame" + number
@@ -314,7 +315,7 @@ def pack_frame(
             _EXTENDED_HEADER_SIZE,
             _METADATA_HEADER.size,
             len(meta) - _METADATA_HEADER.size,
-            int(frame.frame_number) & 0xFFFFFFFF,
+            frame_number & 0xFFFFFFFF,
         )
         contents = [ext + c + meta for c in contents]
     out = []
