@@ -36,6 +36,9 @@ from baseline import BASELINE_REV, REPO, baseline_tree, env_for, imported_from  
 from study.sim.compare import tree_differences  # noqa: E402
 
 TARGET_RATIO = 0.4
+#: what the session logs gained after the baseline (issue 20: the ``session_started`` record names
+#: the shared-control condition, null in the paper's protocol); left out of the comparison, and said
+ADDED_SINCE_BASELINE = ("shared_control",)
 TARGET_GROWTH = 0.15  # marginal cost per participant the same within 15 % from 2 to 20
 _WRITTEN = re.compile(r"simulated study written to .* synthetic data, ([0-9.]+) s\)")
 
@@ -81,11 +84,13 @@ def main(quick: bool = False, rev: str = BASELINE_REV, baseline_path: str | None
         b = _run(base, work / f"base-{n}", n)
         o = _run(REPO, work / f"ours-{n}", n)
         study_s[n] = o["study_s"]
-        diffs = tree_differences(work / f"base-{n}" / "participants", work / f"ours-{n}" / "participants")
+        diffs = tree_differences(
+            work / f"base-{n}" / "participants", work / f"ours-{n}" / "participants", also_skip=ADDED_SINCE_BASELINE
+        )
         tables = _same_report(work / f"base-{n}" / "report", work / f"ours-{n}" / "report")
         ratio = o["wall_s"] / b["wall_s"]
         verdict = "met" if ratio <= TARGET_RATIO else "NOT met"
-        files = "same" if not diffs else f"{len(diffs)} differ"
+        files = "same (but the session log's shared_control: null)" if not diffs else f"{len(diffs)} differ"
         tabs = "same" if not tables else "differ: " + ", ".join(tables)
         row = f"{f'--participants {n}':<40} {b['wall_s']:>10.1f} {o['wall_s']:>8.1f} {ratio:>6.2f} {'<= 0.4':>7}"
         print(f"{row}  {verdict}; files {files}, tables {tabs}")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -44,11 +45,11 @@ WALL_CLOCK_COLUMNS = frozenset({"host_time_s", "enrolled_utc"})
 _PTY = re.compile(r"/dev/pts/\d+")
 
 
-def _without_clock(value: Any) -> Any:
+def _without_clock(value: Any, skip: frozenset[str] = WALL_CLOCK_KEYS) -> Any:
     if isinstance(value, dict):
-        return {k: _without_clock(v) for k, v in value.items() if k not in WALL_CLOCK_KEYS}
+        return {k: _without_clock(v, skip) for k, v in value.items() if k not in skip}
     if isinstance(value, list):
-        return [_without_clock(v) for v in value]
+        return [_without_clock(v, skip) for v in value]
     if isinstance(value, str):
         return _PTY.sub("/dev/pts/N", value)
     return value
@@ -93,18 +94,18 @@ def _tsv_difference(a: str, b: str) -> str | None:
     return None
 
 
-def _file_difference(fa: Path, fb: Path) -> str | None:
+def _file_difference(fa: Path, fb: Path, skip: frozenset[str]) -> str | None:
     data_a, data_b = fa.read_bytes(), fb.read_bytes()
     if data_a == data_b:
         return None
     if fa.suffix == ".json":
-        return _json_difference(_without_clock(json.loads(data_a)), _without_clock(json.loads(data_b)))
+        return _json_difference(_without_clock(json.loads(data_a), skip), _without_clock(json.loads(data_b), skip))
     if fa.suffix == ".jsonl":
         lines_a, lines_b = data_a.decode().splitlines(), data_b.decode().splitlines()
         if len(lines_a) != len(lines_b):
             return f"{len(lines_a)} against {len(lines_b)} records"
         for i, (la, lb) in enumerate(zip(lines_a, lines_b, strict=True)):
-            found = _json_difference(_without_clock(json.loads(la)), _without_clock(json.loads(lb)))
+            found = _json_difference(_without_clock(json.loads(la), skip), _without_clock(json.loads(lb), skip))
             if found:
                 return f"record {i + 1}{found}"
         return None
@@ -113,17 +114,19 @@ def _file_difference(fa: Path, fb: Path) -> str | None:
     return "the bytes differ"
 
 
-def tree_differences(a: str | Path, b: str | Path) -> list[str]:
+def tree_differences(a: str | Path, b: str | Path, also_skip: Iterable[str] = ()) -> list[str]:
     """Every file of two data roots whose data differ, with the first difference; [] if none.
 
     Files are compared by their relative paths; a file in one root only is a difference.
+    ``also_skip`` names further JSON keys to leave out (a field one version of the code adds).
     """
+    skip = WALL_CLOCK_KEYS | frozenset(also_skip)
     a, b = Path(a), Path(b)
     names_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
     names_b = {p.relative_to(b) for p in b.rglob("*") if p.is_file()}
     found = [f"{name}: only in {a if name in names_a else b}" for name in sorted(names_a ^ names_b)]
     for name in sorted(names_a & names_b):
-        diff = _file_difference(a / name, b / name)
+        diff = _file_difference(a / name, b / name, skip)
         if diff:
             found.append(f"{name}: {diff}")
     return found

@@ -34,6 +34,10 @@ def test_wall_clock_fields_are_left_out_and_data_are_not(tmp_path):
     _edit(b / "sub-01/M1/demo-1.json", "/dev/pts/3", "/dev/pts/11")
     _edit(b / "sub-01/session.jsonl", '"monotonic_s": 1.0', '"monotonic_s": 7.5')
     assert tree_differences(a, b) == []
+    # a key one version adds: a difference unless named
+    _edit(b / "sub-01/session.jsonl", '"event": "session_started"', '"event": "session_started", "extra": null')
+    assert tree_differences(a, b) == ["sub-01/session.jsonl: record 1.extra only in the second"]
+    assert tree_differences(a, b, also_skip=["extra"]) == []
     # data: a sample, a frame number, a count, a step, an extra file
     _edit(b / "sub-01/M1/demo-1.tsv", "\t1.6\t", "\t1.7\t")
     _edit(b / "sub-01/M1/demo-1.json", '"first_frame": 1000', '"first_frame": 1001')
@@ -43,5 +47,5 @@ def test_wall_clock_fields_are_left_out_and_data_are_not(tmp_path):
         f"sub-01/M1/demo-2.tsv: only in {b}",
         "sub-01/M1/demo-1.json: .first_frame: 1000 against 1001",
         "sub-01/M1/demo-1.tsv: row 2, column x_mm: ['1.6'] against ['1.7']",
-        "sub-01/session.jsonl: record 1.steps: 1 against 2 items",
+        "sub-01/session.jsonl: record 1.extra only in the second",
     ]
