@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import threading
 import zlib
 from collections.abc import Callable, Mapping
@@ -98,6 +99,10 @@ DEMO_FRI_CYCLE_MS = 5.0
 DEMO_SOURCES = ("devices", "model")
 
 
+#: niceness of the worker processes (``workers > 1``): their learning and reproductions fill the
+#: cores the devices' lock-step round trips leave idle, and never slow those down
+WORKER_NICENESS = 10
+
 #: PyBullet's client table is not documented as thread-safe: this process checks one run at a time
 _PYBULLET_LOCK = threading.Lock()
 
@@ -134,7 +139,8 @@ class SimulatedStudy:
         The FRI cycle of lock-step M1 recordings, 1--10 ms (default :data:`DEMO_FRI_CYCLE_MS`).
     workers : int
         1 (default): learn and reproduce in this process; more: in that many worker processes
-        (spawned at the first use, once per study), each reproduction's two runs at once.  The
+        (spawned at the first use, once per study, at :data:`WORKER_NICENESS`), each
+        reproduction's two runs at once.  The
         results are the same (each is a pure function of its input files and the protocol).
 
     Call :meth:`close` (or use it as a context manager) to stop the virtual KRC it started; a KRC
@@ -253,7 +259,12 @@ class SimulatedStudy:
             return done
         with self._krc_lock:
             if self._pool is None:
-                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+                self._pool = ProcessPoolExecutor(
+                    self.workers,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=os.nice,  # behind the devices' lock-step chain, which the study waits on
+                    initargs=(WORKER_NICENESS,),
+                )
             return self._pool.submit(fn, *args, **kwargs)
 
     # -- providers ------------------------------------------------------------------------
