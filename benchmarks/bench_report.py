@@ -7,12 +7,23 @@ times the phases of ``study report``: reading the tree and computing the metrics
 same demos with ``pandas.read_csv`` and computes L_tra and T_tot with plain numpy, a baseline for the
 reading phase.
 
-Run: ``python benchmarks/bench_report.py`` (``--quick`` for 10, 30 and 100 participants).
+Then the same ``study report`` (full report with figures) on the largest root is timed in a fresh
+process for the baseline commit of issue #21 (:mod:`baseline`) and for this tree, interleaved
+(baseline, ours, baseline, ours), with wall and CPU seconds, their ratio against the target of 0.5,
+and whether the two wrote the same report (every CSV and PNG byte for byte, the HTML and SVG apart
+from the time they were written and matplotlib's random SVG ids).
+
+Run: ``python benchmarks/bench_report.py`` (``--quick`` for 10, 30 and 100 participants;
+``--baseline REV`` or ``--baseline-path DIR`` for another baseline; ``--root DIR`` to race the
+two on an existing data root too, such as the one ``study demo`` writes).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import re
+import resource
 import sys
 import tempfile
 import time
@@ -20,7 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from study.questionnaires.tlx import PAIRS, weights_from_comparisons
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import baseline  # noqa: E402  (the benchmarks folder, whether run as a script or from run.py)
+
+from study.questionnaires.tlx import PAIRS, weights_from_comparisons  # noqa: E402
 
 N_DEMOS = 3
 N_SAMPLES = 60
@@ -103,8 +117,69 @@ def pandas_baseline(root: Path) -> float:
     return time.perf_counter() - t0
 
 
-def main(quick: bool = False) -> None:
-    """Print the timing table (seconds) for growing numbers of simulated participants."""
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of every child process waited for so far."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+#: What differs between two reports of the same data: when they were written, and the ids
+#: matplotlib draws at random for each SVG (clip paths, markers, glyphs).
+_WRITTEN_AT = re.compile(r"generated \d{4}-\d\d-\d\d \d\d:\d\d UTC|<dc:date>[^<]*</dc:date>")
+_SVG_ID = re.compile(r"(?<![0-9A-Za-z_])(m|p|C\d+_\d+_)([0-9a-f]{10})(?![0-9A-Za-z])")
+
+
+def _normalised(path: Path) -> bytes:
+    """A report file's bytes without what differs between two runs on the same data."""
+    data = path.read_bytes()
+    if path.suffix not in (".html", ".svg"):
+        return data
+    text = _WRITTEN_AT.sub("", data.decode("utf-8"))
+    ids: dict[str, str] = {}
+    text = _SVG_ID.sub(lambda m: m.group(1) + ids.setdefault(m.group(0), f"{len(ids):010d}"), text)
+    return text.encode("utf-8")
+
+
+def report_differences(a: Path, b: Path) -> list[str]:
+    """The files in which the reports in ``a`` and ``b`` differ (or that only one of them has)."""
+    names = sorted({p.name for p in a.iterdir()} | {p.name for p in b.iterdir()})
+    return [
+        n for n in names if not ((a / n).is_file() and (b / n).is_file() and _normalised(a / n) == _normalised(b / n))
+    ]
+
+
+def race(root: Path, tree: Path, work: Path, label: str, repeats: int = 2) -> None:
+    """Time ``study report ROOT`` for the baseline ``tree`` and this one, interleaved; print the ratio.
+
+    Each run is a fresh ``python -m study report`` (imports included, as a user runs it), in ``work``
+    so that no source tree is on the path but the one :func:`baseline.run_in` puts first.
+    """
+    sides = {"baseline": tree, "ours": baseline.REPO}
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in sides}
+    for k in range(repeats):
+        for name, src in sides.items():
+            out = work / f"{name}-{k}"
+            cpu = _children_cpu()
+            wall = baseline.run_in(src, ["-m", "study", "report", str(root), "--out", str(out)], cwd=work)
+            times[name].append((wall, _children_cpu() - cpu))
+    (wall_b, cpu_b), (wall_o, cpu_o) = (tuple(map(min, zip(*times[n]))) for n in sides)
+    differ = report_differences(work / "baseline-0", work / "ours-0")
+    print(
+        f"{label}: baseline {wall_b:.1f} s wall / {cpu_b:.1f} s CPU, ours {wall_o:.1f} s wall / {cpu_o:.1f} s CPU; "
+        f"ratio {wall_o / wall_b:.2f} wall, {cpu_o / cpu_b:.2f} CPU (target <= 0.5); best of {repeats} each"
+    )
+    every = ", ".join(f"{n} " + " ".join(f"{w:.1f}/{c:.1f}" for w, c in times[n]) for n in sides)
+    print(f"  every run (wall/CPU s): {every}")
+    print("  same report: " + ("yes" if not differ else "NO, these differ: " + ", ".join(differ)))
+
+
+def main(
+    quick: bool = False,
+    baseline_rev: str = baseline.BASELINE_REV,
+    baseline_path: str | None = None,
+    roots: tuple[Path, ...] = (),
+) -> None:
+    """Print the timing table (seconds) for growing numbers of simulated participants, then the race."""
     from analysis.dataset import load_study
     from analysis.report import build_report
     from analysis.results import compute_results
@@ -144,14 +219,36 @@ def main(quick: bool = False) -> None:
                 f"{n:>12d} {n_demos:>6d} {t_load:>13.2f} {t_peer:>12.2f} "
                 f"{t_stats:>11.2f} {t_full:>12.2f} {1000 * t_full / n:>15.1f}"
             )
-    totals = [p * s for p, s in zip(per, sizes)]
-    for (n0, t0_), (n1, t1_) in zip(zip(sizes, totals), zip(sizes[1:], totals[1:])):
-        print(f"marginal cost {n0} -> {n1} participants: {1000 * (t1_ - t0_) / (n1 - n0):.1f} ms per participant")
-    print(
-        "linear growth shows as a steady marginal cost; the fixed "
-        "cost (figures, HTML, model set-up) dominates small studies"
-    )
+        totals = [p * s for p, s in zip(per, sizes)]
+        for (n0, t0_), (n1, t1_) in zip(zip(sizes, totals), zip(sizes[1:], totals[1:])):
+            print(f"marginal cost {n0} -> {n1} participants: {1000 * (t1_ - t0_) / (n1 - n0):.1f} ms per participant")
+        print(
+            "linear growth shows as a steady marginal cost; the fixed "
+            "cost (figures, HTML, model set-up) dominates small studies"
+        )
+        try:
+            tree = baseline.baseline_tree(baseline_rev, baseline_path)
+        except RuntimeError as exc:
+            print(f"no race against the baseline: {exc}")
+            return
+        print(
+            f"\nstudy report, baseline {baseline_path or baseline_rev} ({baseline.imported_from(tree, 'analysis')}) "
+            f"against this tree ({baseline.imported_from(baseline.REPO, 'analysis')}):"
+        )
+        for k, (label, root) in enumerate(
+            [(f"{sizes[-1]} participants", Path(tmp) / f"n{sizes[-1]}" / "participants")]
+            + [(str(r), Path(r).resolve()) for r in roots]
+        ):
+            work = Path(tmp) / f"race-{k}"
+            work.mkdir()
+            race(root, tree, work, label)
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv[1:])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="10, 30 and 100 participants")
+    parser.add_argument("--baseline", default=baseline.BASELINE_REV, metavar="REV", help="the baseline commit")
+    parser.add_argument("--baseline-path", metavar="DIR", help="a folder holding the baseline's source instead")
+    parser.add_argument("--root", action="append", default=[], metavar="DIR", help="also race on this data root")
+    args = parser.parse_args()
+    main(args.quick, args.baseline, args.baseline_path, tuple(Path(r) for r in args.root))
