@@ -31,10 +31,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
+from scipy.signal import butter, sosfilt, sosfilt_zi
 
 from study.robot.rcm import rcm_distance
 
@@ -143,12 +144,18 @@ def trajectory_length(points_mm: np.ndarray, valid: np.ndarray | None = None) ->
         If the shape is wrong or fewer than two samples are valid.
     """
     p = _points(points_mm)
-    seg_ok = valid_segments(len(p), valid, p)
-    if _valid_mask(len(p), valid, p).sum() < 2:
-        raise ValueError(
-            "trajectory_length: needs at least 2 valid samples, got "
-            f"{int(_valid_mask(len(p), valid, p).sum())} of {len(p)}"
-        )
+    ok = _valid_mask(len(p), valid, p)
+    _need_two_valid("trajectory_length", ok)
+    return _segments_length(p, ok[1:] & ok[:-1])
+
+
+def _need_two_valid(who: str, ok: np.ndarray) -> None:
+    if ok.sum() < 2:
+        raise ValueError(f"{who}: needs at least 2 valid samples, got {int(ok.sum())} of {len(ok)}")
+
+
+def _segments_length(p: np.ndarray, seg_ok: np.ndarray) -> float:
+    """Eq. (16) over the segments ``seg_ok`` selects."""
     d = np.linalg.norm(np.diff(p, axis=0), axis=1)
     return float(np.sum(d[seg_ok]))
 
@@ -174,7 +181,10 @@ def total_time(t_s: np.ndarray) -> float:
     ValueError
         If the times decrease or fewer than two are finite.
     """
-    t = _times(t_s)
+    return _span(_times(t_s))
+
+
+def _span(t: np.ndarray) -> float:
     finite = t[np.isfinite(t)]
     if len(finite) < 2:
         raise ValueError(f"total_time: needs at least 2 finite time stamps, got {len(finite)} of {len(t)}")
@@ -212,10 +222,8 @@ def valid_time(t_s: np.ndarray, valid: np.ndarray | None = None, points_mm: np.n
         arrays.append(_points(points_mm))
         _times(t, len(arrays[1]))  # the row counts must match
     ok = _valid_mask(len(t), valid, *arrays)
-    if ok.sum() < 2:
-        raise ValueError(f"valid_time: needs at least 2 valid samples, got {int(ok.sum())} of {len(t)}")
-    seg_ok = ok[1:] & ok[:-1]
-    return float(np.sum(np.diff(t)[seg_ok]))
+    _need_two_valid("valid_time", ok)
+    return float(np.sum(np.diff(t)[ok[1:] & ok[:-1]]))
 
 
 def average_velocity(points_mm: np.ndarray, t_s: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -283,14 +291,42 @@ def _piece_length(t: np.ndarray, p: np.ndarray, rate_hz: float, cutoff_hz: float
         return float(np.linalg.norm(slope) * span)
     n = int(round(span * rate_hz)) + 1
     grid = np.linspace(t[0], t[-1], n)
-    q = np.column_stack([np.interp(grid, t, p[:, k]) for k in range(3)])
-    sos = butter(order, cutoff_hz, btype="low", fs=(n - 1) / span, output="sos")
+    q = np.stack([np.interp(grid, t, p[:, k]) for k in range(3)])
     # odd padding (point reflection about the end sample, sosfiltfilt's default) continues the
     # position and velocity across the ends, so the filter sees no artificial stop; one cut-off
     # period of padding lets the start-up transient decay outside the data
     pad = min(n - 1, int(np.ceil(rate_hz / cutoff_hz)))
-    q = sosfiltfilt(sos, q, axis=0, padtype="odd", padlen=pad)
-    return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=1)))
+    q = _filtfilt_odd(*_lowpass(order, cutoff_hz, (n - 1) / span), q, pad)
+    return float(np.sum(np.linalg.norm(np.diff(q.T, axis=0), axis=1)))
+
+
+@lru_cache(maxsize=4096)
+def _lowpass(order: int, cutoff_hz: float, fs: float) -> tuple[np.ndarray, np.ndarray]:
+    """The Butterworth low-pass of :func:`_piece_length` at ``fs`` and its steady-state ``zi``.
+
+    Cached: designing the filter costs more than filtering a short piece, and the pieces of one
+    device's recordings share a handful of rates.  The arrays are shared, never written to.
+    """
+    sos = butter(order, cutoff_hz, btype="low", fs=fs, output="sos")
+    return sos, sosfilt_zi(sos)
+
+
+def _filtfilt_odd(sos: np.ndarray, zi: np.ndarray, x: np.ndarray, pad: int) -> np.ndarray:
+    """``sosfiltfilt(sos, x, axis=-1, padtype="odd", padlen=pad)`` with the filter's ``zi`` given.
+
+    The same steps as scipy's (odd extension, a forward pass started in the steady state of the
+    first sample, a backward pass started in that of the last), so the result is the same to the
+    bit; only designing ``zi`` anew on every call is left out.
+    """
+    if pad > 0:
+        left = 2 * x[:, :1] - x[:, pad:0:-1]
+        right = 2 * x[:, -1:] - x[:, -2 : -(pad + 2) : -1]
+        x = np.concatenate((left, x, right), axis=1)
+    zi = zi[:, None, :]  # (sections, 1, 2): broadcast over the rows of x
+    y, _ = sosfilt(sos, x, axis=-1, zi=zi * x[:, :1])
+    y, _ = sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
+    y = y[:, ::-1]
+    return y[:, pad:-pad] if pad > 0 else y
 
 
 def filtered_length(
@@ -351,9 +387,13 @@ def filtered_length(
     if int(order) != order or order < 1:
         raise ValueError(f"filtered_length: order must be a positive integer, got {order!r}")
     ok = _valid_mask(len(p), valid, p, t)
-    if ok.sum() < 2:
-        raise ValueError(f"filtered_length: needs at least 2 valid samples, got {int(ok.sum())} of {len(p)}")
-    return float(sum(_piece_length(t[a:b], p[a:b], rate_hz, cutoff_hz, int(order)) for a, b in _valid_runs(ok)))
+    _need_two_valid("filtered_length", ok)
+    return _runs_length(t, p, ok, rate_hz, cutoff_hz, int(order))
+
+
+def _runs_length(t: np.ndarray, p: np.ndarray, ok: np.ndarray, rate_hz: float, cutoff_hz: float, order: int) -> float:
+    """The sum of :func:`_piece_length` over the runs of valid samples ``ok`` marks."""
+    return float(sum(_piece_length(t[a:b], p[a:b], rate_hz, cutoff_hz, order) for a, b in _valid_runs(ok)))
 
 
 def tracking_error(desired_mm: np.ndarray, actual_mm: np.ndarray) -> np.ndarray:
@@ -480,21 +520,24 @@ def demo_metrics(t_s: np.ndarray, points_mm: np.ndarray, valid: np.ndarray | Non
     """
     p = _points(points_mm)
     t = _times(t_s, len(p))
+    # the arrays are checked once here; the steps below are those of trajectory_length, total_time,
+    # valid_time and filtered_length on them, with the same messages
     ok = _valid_mask(len(p), valid, p, t)
-    length = trajectory_length(p, ok)
+    _need_two_valid("trajectory_length", ok)
     seg_ok = ok[1:] & ok[:-1]
+    length = _segments_length(p, seg_ok)
     if not seg_ok.any():
         raise ValueError(f"no two consecutive valid samples ({int(ok.sum())} valid of {len(p)}): no segment to measure")
-    duration = total_time(t)
-    seen = valid_time(t, ok)
+    duration = _span(t)
+    dt = np.diff(t)
+    seen = float(np.sum(dt[seg_ok]))
     if not (np.isfinite(length) and np.isfinite(duration)):
         raise ValueError(
             f"L_tra = {length!r} mm, T_tot = {duration!r} s: not finite (a coordinate or time stamp out of range)"
         )
     if duration <= 0 or seen <= 0:
         raise ValueError("T_tot is 0 s (every valid sample has the same time stamp)")
-    filtered = filtered_length(t, p, ok)
-    dt = np.diff(t)
+    filtered = _runs_length(t, p, ok, FILTER_RATE_HZ, FILTER_CUTOFF_HZ, FILTER_ORDER)
     gap_s = float(np.nansum(dt[~seg_ok])) if len(dt) else 0.0
     bad = ~ok
     n_gaps = int(np.sum(bad[1:] & ~bad[:-1]) + (1 if len(bad) and bad[0] else 0))

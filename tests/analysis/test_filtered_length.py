@@ -9,10 +9,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.signal import butter, sosfiltfilt
 from scipy.spatial.transform import Rotation
 
 from analysis.metrics import (
     FILTER_CUTOFF_HZ,
+    FILTER_ORDER,
+    FILTER_RATE_HZ,
     demo_metrics,
     filtered_length,
     rate_noise_table,
@@ -170,3 +173,38 @@ def test_rate_noise_table_meets_the_target():
     cell = df[(df.rate_hz == 200.0) & (df.noise_mm == 0.0)].iloc[0]
     assert cell.L_tra_raw_pct > 105.0 and abs(cell.L_tra_filtered_pct - 100.0) < 0.5
     assert rate_noise_table().equals(df)  # fixed seed: the same table every time
+
+
+def scipy_filtered_length(t: np.ndarray, p: np.ndarray, ok: np.ndarray) -> float:
+    """The documented steps with scipy's own calls: runs of valid samples, resampled, sosfiltfilt, eq. (16)."""
+    edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+    total = 0.0
+    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+        tt, pp = t[a:b], p[a:b]
+        span = float(tt[-1] - tt[0]) if len(tt) > 1 else 0.0
+        if len(tt) < 2 or span * FILTER_CUTOFF_HZ < 1.0:
+            total += filtered_length(tt, pp) if len(tt) > 1 else 0.0  # short runs: the chord, tested above
+            continue
+        n = int(round(span * FILTER_RATE_HZ)) + 1
+        grid = np.linspace(tt[0], tt[-1], n)
+        q = np.column_stack([np.interp(grid, tt, pp[:, k]) for k in range(3)])
+        sos = butter(FILTER_ORDER, FILTER_CUTOFF_HZ, btype="low", fs=(n - 1) / span, output="sos")
+        pad = min(n - 1, int(np.ceil(FILTER_RATE_HZ / FILTER_CUTOFF_HZ)))
+        q = sosfiltfilt(sos, q, axis=0, padtype="odd", padlen=pad)
+        total += float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=1)))
+    return total
+
+
+@pytest.mark.parametrize("rate_hz", [20.0, 60.0, 1000.0])
+def test_filtered_length_equals_scipy_sosfiltfilt_to_the_bit(rate_hz):
+    # jittered clocks (a new filter for every run) and repeated runs of one length (the cached filter)
+    rng = np.random.default_rng(int(rate_hz))
+    for _ in range(5):
+        n = int(rate_hz * rng.uniform(2.0, 6.0))
+        t = np.cumsum(rng.uniform(0.9, 1.1, n)) / rate_hz
+        p = circle(t) + rng.normal(0.0, 0.2, (n, 3))
+        ok = rng.random(n) > 0.03
+        assert filtered_length(t, p, ok) == scipy_filtered_length(t, p, ok)
+        assert filtered_length(t, p, ok) == filtered_length(t, p, ok)  # the cache returns what it designed
+        t_exact = np.arange(n) / rate_hz
+        assert filtered_length(t_exact, p, ok) == scipy_filtered_length(t_exact, p, ok)
