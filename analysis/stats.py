@@ -61,6 +61,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_BOOTSTRAP = 2000
 DEFAULT_SEED = 0
+#: Cells of one block of resample counts in the unpaired bootstrap (about 2 MB of int64).
+_BLOCK_CELLS = 2**18
 
 
 @dataclass(frozen=True)
@@ -156,10 +158,10 @@ def rank_biserial_paired(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def _counts(index: np.ndarray, n_values: int) -> np.ndarray:
-    """Per resample (row of ``index``), how often each of ``n_values`` values was drawn: (B, n_values)."""
+    """Per resample (row of ``index``), how often each of ``n_values`` values was drawn: (B, n_values) integers."""
     n_boot = index.shape[0]
     flat = (index + n_values * np.arange(n_boot)[:, None]).ravel()
-    return np.bincount(flat, minlength=n_boot * n_values).reshape(n_boot, n_values).astype(float)
+    return np.bincount(flat, minlength=n_boot * n_values).reshape(n_boot, n_values)
 
 
 def bootstrap_ci_rank_biserial_unpaired(
@@ -167,8 +169,9 @@ def bootstrap_ci_rank_biserial_unpaired(
 ) -> tuple[float, float]:
     """Percentile-bootstrap CI of :func:`rank_biserial_unpaired`, resampling x and y independently.
 
-    Each resample is summarised by how often it drew each distinct value, so U is a cumulative sum
-    over the sorted distinct values: O(n_boot * n) instead of a sort per resample.
+    Each resample of y is summarised by how often it drew each distinct value, so the y below each
+    drawn x are a cumulative sum over the sorted distinct values: O(n_boot * n) instead of a sort
+    per resample.  U is summed in whole numbers (twice U, ties counting one), exact in any order.
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -180,11 +183,15 @@ def bootstrap_ci_rank_biserial_unpaired(
     idx_y = rng.integers(0, ny, size=(n_boot, ny))
     values = np.unique(np.concatenate([x, y]))
     m = len(values)
-    cx = _counts(np.searchsorted(values, x)[idx_x], m)
-    cy = _counts(np.searchsorted(values, y)[idx_y], m)
-    y_below = np.cumsum(cy, axis=1) - cy  # drawn y strictly below each distinct value
-    u_x = np.sum(cx * (y_below + 0.5 * cy), axis=1)  # ties count half
-    r = 2.0 * u_x / (nx * ny) - 1.0
+    code_x = np.searchsorted(values, x)[idx_x]
+    code_y = np.searchsorted(values, y)[idx_y]
+    twice_u = np.empty(n_boot, dtype=np.int64)
+    block = max(1, _BLOCK_CELLS // m)  # resamples at a time: their (block, m) counts stay in cache
+    for a in range(0, n_boot, block):
+        cy = _counts(code_y[a : a + block], m)
+        twice_below = 2 * np.cumsum(cy, axis=1) - cy  # 2 x (drawn y strictly below) + drawn y equal
+        twice_u[a : a + block] = np.take_along_axis(twice_below, code_x[a : a + block], axis=1).sum(axis=1)
+    r = twice_u / (nx * ny) - 1.0  # 2 U / (nx ny) - 1
     alpha = (1.0 - level) / 2.0
     lo, hi = np.quantile(r, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
@@ -369,25 +376,34 @@ def signed_rank(
 
 
 def holm(p_values: list[float] | np.ndarray, alpha: float = 0.05) -> np.ndarray:
-    """Holm-corrected p-values of one family (statsmodels ``multipletests(method="holm")``).
+    """Holm-corrected p-values of one family, as statsmodels ``multipletests(method="holm")`` gives them.
 
-    NaN entries (tests that could not run) stay NaN and are not counted in the family.
+    NaN entries (tests that could not run) stay NaN and are not counted in the family.  The steps
+    are statsmodels' (sort, ``p_(i) * (m - i)``, running maximum, capped at 1), so the values are
+    the same to the bit (tested); statsmodels' function also runs a full garbage collection on
+    every call, which in a report of many participants cost more than the tests.
 
     Parameters
     ----------
     p_values : array-like, shape (m,)
+    alpha : float
+        The family's level; the corrected p-values do not depend on it.
 
     Returns
     -------
     ndarray, shape (m,)
     """
-    from statsmodels.stats.multitest import multipletests
-
     p = np.asarray(p_values, dtype=float)
     out = np.full(p.shape, math.nan)
     ok = np.isfinite(p)
     if ok.any():
-        out[ok] = multipletests(p[ok], alpha=alpha, method="holm")[1]
+        family = p[ok]
+        order = np.argsort(family)
+        corrected = np.maximum.accumulate(family[order] * np.arange(len(family), 0, -1))
+        corrected[corrected > 1] = 1
+        unsorted = np.empty_like(corrected)
+        unsorted[order] = corrected
+        out[ok] = unsorted
     return out
 
 
@@ -542,8 +558,10 @@ def signed_rank_pvalues(d: np.ndarray) -> np.ndarray:
     """
     d = np.atleast_2d(np.asarray(d, dtype=float))
     m, n = d.shape
-    ranks = np.argsort(np.argsort(np.abs(d), axis=1), axis=1) + 1.0
-    w_plus = np.sum(np.where(d > 0, ranks, 0.0), axis=1)
+    # W+ sums the ranks of the positive differences: rank j + 1 for the j-th smallest |d|
+    order = np.argsort(np.abs(d), axis=1)
+    positive = np.take_along_axis(d > 0, order, axis=1)
+    w_plus = np.sum(np.where(positive, np.arange(1.0, n + 1.0), 0.0), axis=1)
     total = n * (n + 1) / 2.0
     w = np.minimum(w_plus, total - w_plus)
     if n <= 50:

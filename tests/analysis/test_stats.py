@@ -119,6 +119,27 @@ def test_holm_equals_statsmodels_and_keeps_nan_out_of_the_family():
     np.testing.assert_allclose(out[[0, 2]], multipletests([0.01, 0.03], method="holm")[1])
 
 
+def test_holm_equals_statsmodels_to_the_bit():
+    rng = np.random.default_rng(11)
+    families = [np.array([0.3]), np.array([0.02, 0.02, 0.6, 0.02]), np.array([0.4, 0.9, 0.7])]  # ties; capped at 1
+    families += [rng.uniform(0, 0.2, size=n) for n in (2, 6, 12, 40)]
+    for p in families:
+        np.testing.assert_array_equal(holm(p), multipletests(p, method="holm")[1])
+
+
+def test_unpaired_bootstrap_over_many_blocks_equals_a_loop_reference_exactly():
+    # thousands of distinct values: the resamples are counted in several blocks
+    rng = np.random.default_rng(4)
+    x = rng.lognormal(3.0, 0.2, 1500)
+    y = np.round(rng.lognormal(3.1, 0.2, 1400), 2)  # ties within y and with x
+    n_boot = 230
+    rng = np.random.default_rng(9)
+    ix = rng.integers(0, len(x), size=(n_boot, len(x)))
+    iy = rng.integers(0, len(y), size=(n_boot, len(y)))
+    ru = np.array([rank_biserial_unpaired(x[a], y[b]) for a, b in zip(ix, iy)])
+    assert bootstrap_ci_rank_biserial_unpaired(x, y, n_boot=n_boot, seed=9) == tuple(np.quantile(ru, [0.025, 0.975]))
+
+
 def test_significance_stars():
     assert [significance_stars(p) for p in (0.0005, 0.005, 0.03, 0.2, math.nan)] == ["***", "**", "*", "n.s.", ""]
 
