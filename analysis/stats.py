@@ -21,7 +21,7 @@ Tests
   (zero differences dropped, no continuity correction, exact or normal approximation by n).
 * Effect sizes: rank-biserial correlations (Kerby 2014), positive when ``x`` (M1) tends to be larger
   than ``y`` (M2), each with a seeded percentile-bootstrap 95 % CI.
-* :func:`holm` -- Holm's step-down correction (statsmodels ``multipletests``) within a family.
+* :func:`holm` -- Holm's step-down correction within a family (statsmodels ``multipletests``' values).
 * :func:`power_analysis` -- sample size for a follow-up study from the observed effect.
 """
 
