@@ -2,7 +2,7 @@
 
 Issue #21 measures its targets as ratios against the commit it was filed at (:data:`BASELINE_REV`).
 :func:`baseline_tree` extracts that commit (``git archive``) of the repository the benchmarks live in
-into a temporary folder, or takes a folder that already holds it; :func:`run_in` runs a command with
+into a temporary folder (removed when the process exits), or takes a folder that already holds it; :func:`run_in` runs a command with
 that folder first on ``PYTHONPATH`` so that its ``study`` and ``analysis`` packages are the ones
 imported.  Both sides run with this interpreter and its third-party packages: the comparison is of
 our code alone, which is what a scratch venv of the baseline would measure, without its install time.
@@ -12,7 +12,9 @@ Flags for the benchmarks that use it: ``--baseline REV`` and ``--baseline-path D
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -41,6 +43,7 @@ def baseline_tree(rev: str = BASELINE_REV, path: str | Path | None = None) -> Pa
         return tree
     if rev not in _trees:
         tmp = Path(tempfile.mkdtemp(prefix=f"baseline-{rev}-"))
+        atexit.register(shutil.rmtree, tmp, ignore_errors=True)
         archive = subprocess.run(
             ["git", "-C", str(REPO), "archive", "--format=tar", rev], capture_output=True, check=False
         )
