@@ -2,10 +2,11 @@
 
 Issue #21 measures its targets as ratios against the commit it was filed at (:data:`BASELINE_REV`).
 :func:`baseline_tree` extracts that commit (``git archive``) of the repository the benchmarks live in
-into a temporary folder (removed when the process exits), or takes a folder that already holds it; :func:`run_in` runs a command with
-that folder first on ``PYTHONPATH`` so that its ``study`` and ``analysis`` packages are the ones
-imported.  Both sides run with this interpreter and its third-party packages: the comparison is of
-our code alone, which is what a scratch venv of the baseline would measure, without its install time.
+into a temporary folder (removed when the process exits), or takes a folder that already holds it;
+:func:`run_in` runs a command with that folder first on ``PYTHONPATH`` so that its ``study`` and
+``analysis`` packages are the ones imported.  Both sides run with this interpreter and its
+third-party packages: the comparison is of our code alone, which is what a scratch venv of the
+baseline would measure, without its install time.
 
 Flags for the benchmarks that use it: ``--baseline REV`` and ``--baseline-path DIR``.
 """
