@@ -176,14 +176,15 @@ def run_demo(
     root = Path(out) / "participants"
     if root.exists() and any(root.iterdir()):
         raise StudyError(f"{root} already holds data; choose another --out folder (data is never overwritten)")
-    sim_options = {
-        "seed": seed,
-        "replay_videos": replay_videos,
-        "demo_source": demo_source,
-        "fri_cycle_ms": fri_cycle_ms,
-        "device_clock": device_clock,
-    }
-    sim = SimulatedStudy(proto, **sim_options, workers=jobs)
+    sim = SimulatedStudy(
+        proto,
+        seed=seed,
+        replay_videos=replay_videos,
+        demo_source=demo_source,
+        fri_cycle_ms=fri_cycle_ms,
+        device_clock=device_clock,
+        workers=jobs,
+    )
     reg = ParticipantRegistry(root, proto)
     people = [reg.enrol(consent=True, synthetic=True, **sim.demographics(i)) for i in range(n_participants)]
     plan = _Plan([p.participant_id for p in people], progress)
