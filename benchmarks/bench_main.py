@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -43,19 +44,30 @@ TARGET_GROWTH = 0.15  # marginal cost per participant the same within 15 % from 
 _WRITTEN = re.compile(r"simulated study written to .* synthetic data, ([0-9.]+) s\)")
 
 
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def _run(tree: Path, out: Path, n: int, report: bool = True) -> dict[str, float]:
-    """Time one ``study demo``; the study part is read from its own summary line."""
+    """Time one ``study demo``; the study part is read from its own summary line.
+
+    ``cpu_s`` is the CPU of the whole process tree (the command, its simulators and workers: each
+    waits for its children, so their time is in the command's ``RUSAGE_CHILDREN`` share).
+    """
     argv = [sys.executable, "-m", "study", "demo", "--participants", str(n), "--out", str(out)]
     if not report:
         argv.append("--no-report")
+    cpu = _children_cpu_s()
     start = time.perf_counter()
     proc = subprocess.run(argv, cwd=out.parent, env=env_for(tree), capture_output=True, text=True, check=False)
     wall = time.perf_counter() - start
+    cpu = _children_cpu_s() - cpu
     if proc.returncode != 0:
         tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:])
         raise RuntimeError(f"study demo --participants {n} with {tree} exited {proc.returncode}:\n{tail}")
     found = _WRITTEN.search(proc.stdout)
-    return {"wall_s": wall, "study_s": float(found.group(1)) if found else float("nan")}
+    return {"wall_s": wall, "cpu_s": cpu, "study_s": float(found.group(1)) if found else float("nan")}
 
 
 def _same_report(a: Path, b: Path) -> list[str]:
@@ -78,7 +90,7 @@ def main(quick: bool = False, rev: str = BASELINE_REV, baseline_path: str | None
     head = (
         f"{'study demo (defaults, with the report)':<40} {'baseline s':>10} {'today s':>8} {'ratio':>6} {'target':>7}"
     )
-    print(f"\n{head}  files, report tables")
+    print(f"\n{head}  CPU s (baseline, today); files, report tables")
     study_s = {}
     for n in sizes:
         b = _run(base, work / f"base-{n}", n)
@@ -93,7 +105,8 @@ def main(quick: bool = False, rev: str = BASELINE_REV, baseline_path: str | None
         files = "same (but the session log's shared_control: null)" if not diffs else f"{len(diffs)} differ"
         tabs = "same" if not tables else "differ: " + ", ".join(tables)
         row = f"{f'--participants {n}':<40} {b['wall_s']:>10.1f} {o['wall_s']:>8.1f} {ratio:>6.2f} {'<= 0.4':>7}"
-        print(f"{row}  {verdict}; files {files}, tables {tabs}")
+        cpu = f"CPU {b['cpu_s']:.0f}, {o['cpu_s']:.0f} s"
+        print(f"{row}  {verdict}; {cpu}; files {files}, tables {tabs}")
         for line in diffs[:5]:
             print(f"    {line}")
     head = f"{'growth (today; the study, not the report)':<40} {'study s':>10} {'s/part.':>8} {'marginal s/part.':>22}"
