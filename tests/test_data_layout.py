@@ -432,3 +432,49 @@ def test_update_sidecar_keeps_the_other_keys_and_checks_the_change(tmp_path):
     with pytest.raises(DataFormatError, match=r"demo-1\.json: key 'interrupted' is 'yes', expected true or false"):
         update_sidecar(path, interrupted="yes")
     assert read_json(sidecar_path(path)) == on_disk  # nothing written
+
+
+def _cell_as_documented(value):
+    """docs/data-format.md: integers and flags as integers, every other number with 6 decimals, NaN as nan."""
+    if isinstance(value, (bool, np.bool_)):
+        return "1" if value else "0"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    v = float(value)
+    return "nan" if v != v else f"{v:.6f}"
+
+
+def test_rows_of_every_cell_type_are_written_as_documented(tmp_path):
+    rng = np.random.default_rng(5)
+    specials = [np.nan, -np.nan, np.inf, -np.inf, -0.0, 0.0, 5e-7, 1.5e-6, -2.5e-6, 1e300, -1e-300, 123456789.1234565]
+
+    def a_float():
+        return float(rng.choice(specials)) if rng.uniform() < 0.3 else float(rng.normal() * 10.0 ** rng.integers(-8, 9))
+
+    makers = [
+        a_float,
+        lambda: np.float64(rng.normal() * 1e3),
+        lambda: np.float32(rng.normal()),
+        lambda: int(rng.integers(-(2**40), 2**40)),
+        lambda: bool(rng.integers(0, 2)),
+        lambda: np.int64(rng.integers(-(2**62), 2**62)),
+        lambda: np.int32(rng.integers(-(2**31), 2**31)),
+        lambda: np.bool_(rng.integers(0, 2)),
+        lambda: np.uint16(rng.integers(0, 2**16)),
+    ]
+    columns = ("t_s", "x_mm", "y_mm", "z_mm", "a", "b", "c")
+    rows = []
+    for k in range(400):
+        # mostly rows of one type combination (the writer keeps a template per combination), some mixed
+        kinds = [0, 0, 3, 0, 4, 5, 1] if k % 2 else rng.integers(0, len(makers), len(columns))
+        rows.append(tuple(makers[kind]() for kind in kinds))
+    path = tmp_path / "demo-1.tsv"
+    with DemoWriter(path, columns) as w:
+        for i, row in enumerate(rows):
+            w.write_row(row if i % 3 else list(row))
+        w.write_row({"t_s": 1.0, "x_mm": 2, "y_mm": True})  # a dict row: missing cells are nan
+    lines = path.read_text(encoding="utf-8").split("\n")
+    assert lines[0] == "\t".join(columns) and lines[-1] == ""
+    expected = ["\t".join(_cell_as_documented(v) for v in row) for row in rows]
+    assert lines[1:-2] == expected
+    assert lines[-2] == "1.000000\t2\t1\tnan\tnan\tnan\tnan"

@@ -96,6 +96,26 @@ def _format_cell(value: Any) -> str:
     return f"{v:.6f}"  # 1e-6 mm, s or rad: far below any device's resolution
 
 
+#: the %-conversion that formats a value of these exact types as :func:`_format_cell` does ("%.6f"
+#: writes NaN as "nan", whatever its sign, and an infinity as "inf"; "%d" writes True as "1")
+_CELL_CONVERSIONS: dict[type, str] = {
+    float: "%.6f",
+    np.float64: "%.6f",
+    int: "%d",
+    bool: "%d",
+    np.int64: "%d",
+    np.int32: "%d",
+}
+
+
+def _row_template(types: tuple[type, ...]) -> str | None:
+    """The ``%`` template of a TSV line whose cells have these types, or None if one has no conversion."""
+    conversions = [_CELL_CONVERSIONS.get(t) for t in types]
+    if None in conversions:
+        return None
+    return "\t".join(conversions) + "\n"
+
+
 def _check_columns(columns: tuple[str, ...], where: str) -> None:
     missing = [c for c in REQUIRED_COLUMNS if c not in columns]
     if missing:
@@ -353,6 +373,7 @@ class DemoWriter:
         self._file.flush()
         self._last_fsync = time.monotonic()
         self._valid_index = self.columns.index("valid") if "valid" in self.columns else None
+        self._templates: dict[tuple[type, ...], str | None] = {}
         self.n_rows = 0
         self.n_invalid = 0
         self.closed = False
@@ -365,14 +386,14 @@ class DemoWriter:
             unknown = set(row) - set(self.columns)
             if unknown:
                 raise DataFormatError(f"{self.path}: row has columns not in the header: {sorted(unknown)}")
-            values = [row.get(c, math.nan) for c in self.columns]
+            values = tuple(row.get(c, math.nan) for c in self.columns)
         else:
-            values = list(row)
+            values = tuple(row)
             if len(values) != len(self.columns):
                 raise DataFormatError(
                     f"{self.path}: row has {len(values)} values, header has {len(self.columns)} columns"
                 )
-        self._file.write("\t".join(_format_cell(v) for v in values) + "\n")
+        self._file.write(self._line(values))
         self._file.flush()
         self.n_rows += 1
         if self._valid_index is not None and not values[self._valid_index]:
@@ -381,6 +402,18 @@ class DemoWriter:
         if now - self._last_fsync >= _FSYNC_PERIOD_S:
             os.fsync(self._file.fileno())
             self._last_fsync = now
+
+    def _line(self, values: tuple[Any, ...]) -> str:
+        """The TSV line of one row: one ``%`` formatting per row where its cells' types allow it (the
+        templates are kept per combination of types), else :func:`_format_cell` per cell; the same text."""
+        types = tuple(map(type, values))
+        try:
+            template = self._templates[types]
+        except KeyError:
+            template = self._templates[types] = _row_template(types)
+        if template is None:
+            return "\t".join(map(_format_cell, values)) + "\n"
+        return template % values
 
     def close(
         self, *, clean: bool = True, reason: str = "stopped", extra: dict[str, Any] | None = None
