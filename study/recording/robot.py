@@ -36,13 +36,13 @@ from study.data import JOINT_COLUMNS, QUATERNION_COLUMNS
 from study.devices.base import PoseFrame
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT
 from study.devices.fri.remote import FriRemote
-from study.devices.fri.source import FriSource, FriSourceSpec
+from study.devices.fri.source import FriFrame, FriSource, FriSourceSpec
 from study.errors import DeviceError
 from study.geometry import quaternion_from_rotation
 from study.protocol import Protocol, load_protocol
 from study.recording.pipeline import Clock, RecordingResult, Row
 from study.recording.placement import PipelineSpec, Placement, Scheduling, record
-from study.robot.kinematics import chain_state
+from study.robot.kinematics import chain_floats
 
 __all__ = [
     "ROBOT_DEMO_COLUMNS",
@@ -65,6 +65,13 @@ ROBOT_DEMO_COLUMNS = (
 _SWITCH_INTERVAL_S = 0.0002
 NON_FINITE_TAG = "non_finite"  # a measurement whose joints are not all finite: valid 0, pose NaN
 _NAN7 = (nan,) * 7
+
+
+def _all_finite(values: list[float]) -> bool:
+    """True if every value is finite: one sum decides (a NaN or an infinity makes it non-finite), the
+    exact test only where a finite sum overflowed."""
+    total = sum(values)
+    return total - total == 0.0 or all(isfinite(v) for v in values)
 
 
 @dataclass
@@ -131,7 +138,7 @@ class RobotRowStats:
 class RobotRows:
     """FRI frames -> M1 rows: tool tip and flange orientation by forward kinematics of the measured joints (eq. 12).
 
-    One pass of :func:`~study.robot.kinematics.chain_state` and the closed-form quaternion per row
+    One pass of :func:`~study.robot.kinematics.chain_floats` and the closed-form quaternion per row
     (this runs once per FRI cycle).
 
     Parameters
@@ -151,28 +158,31 @@ class RobotRows:
         return {"frame": "base", "tool_length_mm": self.tool_length_m * 1000.0}
 
     def rows(self, batch: Sequence[PoseFrame]) -> list[Row]:
-        out = []
-        for f in batch:
+        return [self.row(f) for f in batch]
+
+    def row(self, f: PoseFrame) -> Row:
+        """The row of one frame (after ``t_s``); a frame whose joints are not all finite gives a NaN pose, ``valid`` 0.
+
+        The chain in plain floats (:func:`~study.robot.kinematics.chain_floats`): the same numbers as
+        :func:`~study.robot.kinematics.chain_state`, without the arrays of a state no one else reads.
+        """
+        if isinstance(f, FriFrame):
+            qs = f.joint_values
+        else:
             q = f.joints_rad
             assert q is not None, "a robot frame carries its measured joints"
             qs = q.tolist()
-            if not all(isfinite(v) for v in qs):  # never a valid row from a non-finite joint value
-                out.append(
-                    Row(
-                        (*_NAN7, 0, f.frame_number, *qs, f.device_time_s, int(f.quality), f.host_time_s),
-                        NON_FINITE_TAG,
-                    )
-                )
-                continue
-            st = chain_state(q, self.tool_length_m)
-            x, y, z = (1000.0 * v for v in st.tip_m.tolist())
-            quat = quaternion_from_rotation(st.flange_rotation.tolist())
-            if self._last_tip is not None:
-                lx, ly, lz = self._last_tip
-                self.stats.tool_path_mm += sqrt((x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2)
-            self._last_tip = (x, y, z)
-            out.append(Row((x, y, z, *quat, 1, f.frame_number, *qs, f.device_time_s, int(f.quality), f.host_time_s)))
-        return out
+        tail = (f.frame_number, *qs, f.device_time_s, int(f.quality), f.host_time_s)
+        if not _all_finite(qs):  # never a valid row from a non-finite joint value
+            return Row((*_NAN7, 0, *tail), NON_FINITE_TAG)
+        rotation, (tx, ty, tz) = chain_floats(qs, self.tool_length_m)[2:4]
+        x, y, z = 1000.0 * tx, 1000.0 * ty, 1000.0 * tz
+        quat = quaternion_from_rotation((rotation[0:3], rotation[3:6], rotation[6:9]))
+        if self._last_tip is not None:
+            lx, ly, lz = self._last_tip
+            self.stats.tool_path_mm += sqrt((x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2)
+        self._last_tip = (x, y, z)
+        return Row((x, y, z, *quat, 1, *tail))
 
     def sidecar(self, tags: Counter[str], capture: Mapping[str, Any]) -> dict[str, Any]:
         return {"fri": {**capture.get("fri", {}), "n_non_finite": int(tags.get(NON_FINITE_TAG, 0))}}

@@ -276,3 +276,26 @@ def test_the_in_place_answer_is_the_struct_packing_of_the_decided_command(intent
     assert first_finite_seen
     flags = ref.unpack_cmd(bytes(fast._tx)).cmd_flags
     assert flags & CmdFlags.JNTPOS
+
+
+def test_one_krl_int_word_and_the_joints_read_from_the_datagram_are_the_decoded_values():
+    rng = np.random.default_rng(24)
+    for k in range(N_RANDOM):
+        data = _framed(rng, codec.MSR_SIZE, codec.MSR_DATAGRAM_ID)
+        if k % 3 == 0:  # signalling NaNs among the joints
+            data[216:220] = (0x7F800001).to_bytes(4, "little")
+        expected = ref.unpack_msr(bytes(data))
+        words = [codec.unpack_msr(bytes(data)).krl_int_value(i) for i in range(16)]
+        assert words == [int(v) for v in expected.krl_int]
+        joints = codec.unpack_msr(bytes(data)).msr_jnt_pos_values()
+        assert _bits(np.array(joints)) == _bits(expected.msr_jnt_pos)
+    # once the array is decoded (and perhaps changed), and on a packet made in code: the array's values
+    got = codec.unpack_msr(ref.pack_msr(_random_msr(rng)))
+    got.krl_int[0] = 2
+    got.msr_jnt_pos[6] = 0.5
+    assert got.krl_int_value(0) == 2 and got.msr_jnt_pos_values()[6] == 0.5
+    made = MsrData(krl_int=np.arange(16), msr_jnt_pos=np.linspace(-1.0, 1.0, 7))
+    assert [made.krl_int_value(i) for i in range(16)] == list(range(16))
+    assert made.msr_jnt_pos_values() == np.linspace(-1.0, 1.0, 7).tolist()
+    with pytest.raises(IndexError):
+        got.krl_int_value(16)

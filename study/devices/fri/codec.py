@@ -169,6 +169,8 @@ _MSR_BLOCK = (188, 182)  # (byte offset, number of float32)
 _CMD_BLOCK = (144, 58)
 _KRL_REAL = (8, 16)
 _KRL_INT = (72, 16)
+_I32_WORD = struct.Struct("<i")
+_MSR_JNT_POS_BYTES = slice(MSR_DTYPE.fields["msr_jnt_pos"][1], MSR_DTYPE.fields["msr_jnt_pos"][1] + 4 * N_JOINTS)
 assert MSR_DTYPE.itemsize == MSR_SIZE and CMD_DTYPE.itemsize == CMD_SIZE
 assert sum(f[2] for f in _MSR_FIELDS if f[3] >= _MSR_BLOCK[0]) == _MSR_BLOCK[1]
 assert sum(f[2] for f in _CMD_FIELDS if f[3] >= _CMD_BLOCK[0]) == _CMD_BLOCK[1]
@@ -416,6 +418,26 @@ class MsrData:
     @property
     def powered(self) -> bool:
         return self.power != 0
+
+    def krl_int_value(self, i: int) -> int:
+        """``krl_int[i]`` as a Python int (``0 <= i < 16``); a per-cycle check of one word reads it
+        from the datagram rather than decoding all sixteen."""
+        d = self.__dict__
+        wire = d.get("_wire")
+        if wire is None or "krl_int" in d or not 0 <= i < _KRL_INT[1]:
+            return int(self.krl_int[i])
+        value: int = _I32_WORD.unpack_from(wire, _KRL_INT[0] + 4 * i)[0]
+        return value
+
+    def msr_jnt_pos_values(self) -> list[float]:
+        """``msr_jnt_pos`` as 7 Python floats (the same numbers); a per-cycle reader takes them from the
+        datagram rather than through the array."""
+        d = self.__dict__
+        wire = d.get("_wire")
+        if wire is None or "msr_jnt_pos" in d:
+            values: list[float] = np.asarray(self.msr_jnt_pos, dtype=float).tolist()
+            return values
+        return memoryview(wire)[_MSR_JNT_POS_BYTES].cast("f").tolist()
 
     def commanded_jnt_pos(self) -> np.ndarray:
         """``cmdJntPos + cmdJntPosFriOffset`` (7,) rad: what the remote mirrors while monitoring."""

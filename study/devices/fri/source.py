@@ -88,6 +88,12 @@ class FriFrame(PoseFrame):
         return np.asarray(self.msr.msr_jnt_pos, dtype=float)
 
     @cached_property
+    def joint_values(self) -> list[float]:
+        """The measured joints as 7 Python floats (``joints_rad.tolist()``, without the array): what the
+        M1 stage computes with."""
+        return self.msr.msr_jnt_pos_values()
+
+    @cached_property
     def status(self) -> FrameStatus:  # type: ignore[override]
         return FrameStatus.OK if np.isfinite(self.joints_rad).all() else FrameStatus.MISSING
 
@@ -253,7 +259,7 @@ class FriSource:
             if self.min_quality is None or quality < self.min_quality:
                 self.min_quality = int(quality)
             out.append(FriFrame.of(m))
-            if self.until_finished and int(msr.krl_int[0]) == SCRIPT_PHASE_FINISHED:
+            if self.until_finished and msr.krl_int_value(0) == SCRIPT_PHASE_FINISHED:
                 self._pending = SourceExhausted("the participant finished")
                 return out
         return out
