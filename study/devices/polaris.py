@@ -13,6 +13,9 @@ What this class adds to the client:
 * error checking after every frame: ``NDITracker.get_frame`` does not look at ndicapi's error code
   and would hand back the previous frame's values after a lost connection or a bad CRC;
 * the port status of each tool (out of volume), read from ndicapi's reply buffer;
+* each frame read with the client's own ndicapi calls (its capture command, frame-number and
+  transform getters) but without its smoothing buffers, which with the buffer of one sample the
+  driver configures return the reply's values unchanged and cost more than the reply itself;
 * one :class:`~study.devices.base.PoseFrame` per tool and per *new* device frame, and dropped frames
   counted from gaps in the device frame number (NDI: "use the frame number, not the host clock");
 * a receive time-out on the TCP socket so that a device that stops answering raises instead of
@@ -52,6 +55,37 @@ _NDI_BAD_CRC = 0x100
 _PROBE_EVERY = 8
 _WARMUP_FRAMES = 30  # frames after connecting during which polling starts half a period early
 _KIND_NAMES = {"polaris": "polaris_vicra", "vega": "polaris_vega"}
+
+
+def _pose_from_row(row: tuple[float, ...]) -> np.ndarray:
+    """The 4x4 pose (mm) of a reported ``(qw, qx, qy, qz, x, y, z)``, the quaternion normalised.
+
+    The arithmetic of :func:`~study.geometry.matrix_from_quaternion` (scipy's ``from_quat`` and
+    ``as_matrix``) operation by operation in Python floats, so the pose is the same to the bit
+    (``tests/tracker`` checks it) without scipy's per-call set-up, twice per frame.
+    """
+    w, x, y, z, tx, ty, tz = row
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not n >= 1e-12:
+        return _pose_from_row_scipy(row)  # raises ValueError, as before
+    x, y, z, w = x / n, y / n, z / n, w / n
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array(
+        [
+            [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw), tx],
+            [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw), ty],
+            [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2, tz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def _pose_from_row_scipy(row: tuple[float, ...]) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = matrix_from_quaternion(np.asarray(row[:4], dtype=float))
+    pose[:3, 3] = row[4:7]
+    return pose
 
 
 class TrackerLostError(DeviceError):
@@ -445,7 +479,7 @@ class PolarisTracker:
         stats = self._stats
         stats.polls += 1
         try:
-            _, _, frame_numbers, tracking, quality = self._tracker.get_frame()
+            frame_numbers, tracking, quality = self._get_frame(ndicapy)
             err = int(ndicapy.ndiGetError(self._device))
         except OSError as exc:  # ndicapy raises for a failed command ("Error 0x0105: ...")
             m = re.search(r"0x([0-9A-Fa-f]+)", str(exc))
@@ -486,16 +520,13 @@ class PolarisTracker:
         get_status = ndicapy.ndiGetBXPortStatus if self._binary else ndicapy.ndiGetTXPortStatus
         out = []
         for (handle, handle_byte, tool), row, q in zip(self._handles, tracking, quality):
-            row = np.asarray(row, dtype=float).reshape(-1)
             port_status = int(get_status(self._device, handle_byte))
-            if not np.all(np.isfinite(row)):
+            if row is None or not all(map(math.isfinite, row)):
                 status, pose = FrameStatus.MISSING, None
             elif port_status & PORT_OUT_OF_VOLUME:
                 status, pose = FrameStatus.OUT_OF_VOLUME, None
             else:
-                pose = np.eye(4)
-                pose[:3, :3] = matrix_from_quaternion(row[:4])
-                pose[:3, 3] = row[4:7]
+                pose = _pose_from_row(row)
                 status = FrameStatus.OK
             out.append(
                 PoseFrame(
@@ -508,6 +539,32 @@ class PolarisTracker:
                 )
             )
         return out
+
+    def _get_frame(self, ndicapy: Any) -> tuple[list[Any], list[tuple[float, ...] | None], list[float]]:
+        """One TX/BX round trip (the client's capture command), then :meth:`_reply_values`."""
+        ndicapy.ndiCommand(self._device, self._tracker._capture_string)
+        return self._reply_values()
+
+    def _reply_values(self) -> tuple[list[Any], list[tuple[float, ...] | None], list[float]]:
+        """Per tool of the last TX/BX reply: its frame number, ``(qw, qx, qy, qz, x, y, z)`` (None: not
+        reported) and RMS error, as ``NDITracker.get_frame`` returns them.
+
+        The client's own getters of the reply; its smoothing buffers are left out: the driver never
+        configures a ``smoothing buffer``, so they hold one sample and hand its values back unchanged
+        (``tests/tracker/test_polaris.py`` compares the two), at a cost of a millisecond per frame.
+        """
+        tracker, device = self._tracker, self._device
+        frame_numbers, tracking, quality = [], [], []
+        for _, handle_byte, _ in self._handles:
+            frame_numbers.append(tracker._get_frame(device, handle_byte))
+            reply = tracker._get_transform(device, handle_byte)
+            if reply == "MISSING" or reply == "DISABLED":
+                tracking.append(None)
+                quality.append(math.nan)
+            else:
+                tracking.append(tuple(float(v) for v in reply[:7]))
+                quality.append(float(reply[7]))
+        return frame_numbers, tracking, quality
 
     def close(self) -> None:
         """Stop tracking and close the connection; safe to call twice and after a lost connection.

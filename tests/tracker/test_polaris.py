@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from study.devices.base import FrameStatus, PoseSource
-from study.devices.polaris import PolarisConfig, PolarisTracker, TrackerLostError
+from study.devices.polaris import PolarisConfig, PolarisTracker, TrackerLostError, _pose_from_row
 from study.errors import DeviceError
+from study.geometry import matrix_from_quaternion
 from study.protocol import load_protocol
 from study.sim.capi import ScenarioConfig, TrackerScenario
 
@@ -66,6 +67,50 @@ def test_driver_frames_follow_the_scenario_with_statuses(simulator, roms):
         tracker.close()
         tracker.close()  # safe twice
     assert statuses == {FrameStatus.OK, FrameStatus.MISSING, FrameStatus.OUT_OF_VOLUME}
+
+
+@pytest.mark.parametrize("transport", ["tcp", "pty"])
+def test_a_frame_read_without_the_clients_smoothing_buffer_has_the_clients_values(simulator, roms, transport):
+    # the driver reads each reply with the client's getters; the client's get_frame, on the same
+    # reply buffer, is the reference (its one-sample smoothing buffer changes nothing)
+    config = ScenarioConfig(
+        model="vicra", rate_hz=20.0, seed=5, clock="lockstep", occlusions_s=tuple((t, t + 0.2) for t in (0.5, 1.5))
+    )
+    sim = simulator(config, transport)
+    tracker = PolarisTracker(_config(sim, roms, 20.0))
+    tracker.connect()
+    n_missing = 0
+    try:
+        for _ in range(50):
+            _, _, frames, tracking, quality = tracker._tracker.get_frame()
+            numbers, rows, qualities = tracker._reply_values()
+            assert numbers == [int(f) for f in frames]
+            for row, reference, q, q_ref in zip(rows, tracking, qualities, quality):
+                reference = np.asarray(reference, dtype=float).reshape(-1)
+                if row is None:
+                    n_missing += 1
+                    assert np.isnan(reference).all() and np.isnan(q) and np.isnan(q_ref)
+                else:
+                    assert row == tuple(reference.tolist()) and q == q_ref
+    finally:
+        tracker.close()
+    assert 0 < n_missing < 50
+
+
+def test_the_pose_of_a_reported_row_is_scipys_to_the_bit():
+    rng = np.random.default_rng(8)
+    for k in range(2000):
+        q = rng.normal(size=4)
+        if k % 2:
+            q = q.astype(np.float32).astype(float)  # as a BX reply carries it
+        t = rng.normal(size=3) * 500.0
+        pose = _pose_from_row((*q.tolist(), *t.tolist()))
+        expected = np.eye(4)
+        expected[:3, :3] = matrix_from_quaternion(q)
+        expected[:3, 3] = t
+        assert pose.tobytes() == expected.tobytes()
+    with pytest.raises(ValueError, match="non-zero quaternion"):
+        _pose_from_row((0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0))
 
 
 def test_dropped_frames_are_counted_from_the_frame_number(simulator, roms):
