@@ -203,7 +203,7 @@ class ArStage:
             return _m2_row(f.frame_number, f.host_time_s, f.quality, f.status, feasible=f.feasible)
         return _m2_row(
             f.frame_number, f.host_time_s, f.quality, f.status, tip=f.tip_in_base_mm,
-            q_wxyz=quaternion_from_matrix(f.stylus2base_mm[:3, :3]), joints=f.q_rad, feasible=f.feasible,
+            q_wxyz=_quaternion(f.stylus2base_mm), joints=f.q_rad, feasible=f.feasible,
             errors=(f.tip_error_mm, f.rcm_error_mm, f.probe_rcm_distance_mm),
         )  # fmt: skip
 
@@ -215,10 +215,58 @@ class ArStage:
         s2b = ev.tracker2base @ np.asarray(f.pose_mm, dtype=float)
         tip = (s2b @ np.append(ev.tip_in_stylus_mm, 1.0))[:3]
         return _m2_row(f.frame_number, f.host_time_s, f.quality, NOT_EVALUATED, tip=tip,
-                       q_wxyz=quaternion_from_matrix(s2b[:3, :3]))  # fmt: skip
+                       q_wxyz=_quaternion(s2b))  # fmt: skip
 
     def sidecar(self, tags: Counter[str], capture: Mapping[str, Any]) -> dict[str, Any]:
         return {**tracker_facts(capture), "feasibility": feasibility_summary(tags)}
+
+
+def _quaternion(pose: np.ndarray) -> tuple[float, float, float, float]:
+    """The canonical ``(w, x, y, z)`` of a pose's rotation, as :func:`~study.geometry.quaternion_from_matrix`.
+
+    scipy's ``from_matrix`` (Markley's method: the largest of the diagonal and the trace picks the
+    formula) and ``as_quat(canonical=True)``, operation by operation in Python floats, so the row's
+    values are the same to the bit (``tests/ar/test_stage.py`` checks it) at a twentieth of scipy's
+    per-call cost.  scipy first orthogonalises a matrix that is not orthonormal within 1e-12; such
+    a matrix (never one of the pipeline's) goes to scipy itself.
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = pose[:3, :3].tolist()
+    if not _orthonormal(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+        return tuple(quaternion_from_matrix(pose[:3, :3]).tolist())  # type: ignore[return-value]
+    m = ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))
+    trace = r00 + r11 + r22
+    decision = (r00, r11, r22, trace)
+    choice = 0
+    for i in (1, 2, 3):  # the first maximum, as numpy's argmax
+        if decision[i] > decision[choice]:
+            choice = i
+    q = [0.0, 0.0, 0.0, 0.0]  # x, y, z, w
+    if choice != 3:
+        i, j, k = choice, (choice + 1) % 3, (choice + 2) % 3
+        q[i] = 1 - trace + 2 * m[i][i]
+        q[j] = m[j][i] + m[i][j]
+        q[k] = m[k][i] + m[i][k]
+        q[3] = m[k][j] - m[j][k]
+    else:
+        q = [r21 - r12, r02 - r20, r10 - r01, 1 + trace]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    x, y, z, w = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    if w < 0 or (w == 0 and (x < 0 or (x == 0 and (y < 0 or (y == 0 and z < 0))))):
+        x, y, z, w = -x, -y, -z, -w
+    return w, x, y, z
+
+
+def _orthonormal(*r: float) -> bool:
+    """True if the rows of the 3x3 matrix ``r`` (row after row) are orthonormal within 1e-13 and its determinant positive.
+
+    Tighter than scipy's test (1e-12), so that a matrix taken here is one scipy would not orthogonalise.
+    """
+    a, b, c = r[0:3], r[3:6], r[6:9]
+    for u, v, target in ((a, a, 1.0), (b, b, 1.0), (c, c, 1.0), (a, b, 0.0), (a, c, 0.0), (b, c, 0.0)):
+        if not abs(u[0] * v[0] + u[1] * v[1] + u[2] * v[2] - target) <= 1e-13:
+            return False
+    det = a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
+    return det > 0.5
 
 
 def _m2_row(

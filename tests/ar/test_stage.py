@@ -9,10 +9,11 @@ import pyigtl
 import pytest
 
 from study.ar.server import HeadsetServer
-from study.ar.stage import ArStage
+from study.ar.stage import ArStage, _quaternion
 from study.data import read_demo
 from study.devices.base import FrameStatus, PoseFrame
 from study.errors import DeviceError, StudyError
+from study.geometry import matrix_from_quaternion, quaternion_from_matrix
 from study.recording import Clock, Pipeline
 from study.robot.kinematics import LWR4
 from study.sim.rig import stylus_pose_from_tip
@@ -289,3 +290,18 @@ def test_ar_stream_service_streams_and_records(tmp_path, proto, rig):
     )  # metres on the wire
     assert not stream.pipeline.running and stream.server.n_clients == 0
     assert side["n_rows"] == 30  # 0.5 s of tracker time at 60 Hz
+
+
+def test_the_rows_quaternion_is_scipys_to_the_bit():
+    rng = np.random.default_rng(4)
+    half_turns = [np.diag(d) for d in ([1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0])]
+    rotations = [np.eye(3), *half_turns] + [
+        matrix_from_quaternion(rng.normal(size=4)) @ matrix_from_quaternion(rng.normal(size=4)) for _ in range(3000)
+    ]
+    for R in rotations:
+        pose = np.eye(4)
+        pose[:3, :3] = R
+        assert np.array(_quaternion(pose)).tobytes() == quaternion_from_matrix(R).tobytes()
+    skewed = np.eye(4)
+    skewed[:3, :3] = rotations[5] * 1.001  # scipy orthogonalises it first: so must the row
+    np.testing.assert_array_equal(_quaternion(skewed), quaternion_from_matrix(skewed[:3, :3]))
