@@ -14,6 +14,7 @@ Everything here is in metres and radians, in the robot base frame {B}.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -181,18 +182,29 @@ def reach_shell_m() -> tuple[float, float]:
     return inner, a + b
 
 
+#: :func:`reach_shell_m`, computed once: the solver asks for it every frame
+_REACH_SHELL_M = reach_shell_m()
+
+
 def _check_vec(name: str, v: np.ndarray, n: int) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     if v.shape != (n,):
         raise ValueError(f"solve_rcm_ik: {name} must have shape ({n},), got shape {v.shape}")
-    if not np.all(np.isfinite(v)):
+    if not math.isfinite(v.sum()) and not np.all(np.isfinite(v)):  # the sum of finite numbers may overflow
         raise ValueError(f"solve_rcm_ik: {name} must be finite, got {v.tolist()}")
     return v
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (np.cross is slow for a single pair)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+def _line_distance(point: Sequence[float], origin: Sequence[float], axis: Sequence[float]) -> float:
+    """:func:`rcm_distance` of one configuration in Python floats, the same operations in the same order.
+
+    ``||(origin - point) x axis|| / ||axis||``, as numpy evaluates it for 3-vectors (products and
+    sums from the first component on), so the value is the same to the bit.
+    """
+    ux, uy, uz = origin[0] - point[0], origin[1] - point[1], origin[2] - point[2]
+    ax, ay, az = axis
+    cx, cy, cz = uy * az - uz * ay, uz * ax - ux * az, ux * ay - uy * ax
+    return math.sqrt(cx * cx + cy * cy + cz * cz) / math.sqrt(ax * ax + ay * ay + az * az)
 
 
 def perpendicular_basis(a: np.ndarray | Sequence[float]) -> np.ndarray:
@@ -334,7 +346,7 @@ def solve_rcm_ik(
     if a_des is None:  # target on the RCM: any direction; keep the current one
         a_des = chain_state(np.clip(q, -limits, limits), L).axis
     wrist_wanted = target - robot.wrist_to_tip_m * a_des
-    inner, outer = reach_shell_m()
+    inner, outer = _REACH_SHELL_M
     reach = float(np.linalg.norm(wrist_wanted - _SHOULDER_M))
     if not inner <= reach <= outer:
         reasons.insert(
@@ -368,7 +380,7 @@ def solve_rcm_ik(
     d_tip = st.tip_m - target
     tip_err = float(np.sqrt(d_tip @ d_tip))
     u1 = st.tip_m - rcm
-    rcm_err = float(rcm_distance(rcm, st.tip_m, st.axis))  # eq. (17)
+    rcm_err = _line_distance(rcm.tolist(), st.tip_m.tolist(), st.axis.tolist())  # eq. (17), rcm_distance
     depth = float(u1 @ st.axis)
     # a stalled iteration whose answer presses against a limit (the damped steps shrink before they
     # reach it exactly) is the limit's doing, not a numerical failure
@@ -428,21 +440,31 @@ def _iterate(
     best_err, best_q, stalled = np.inf, q, 0
     it = 0
     st = chain_state(q, L)
+    # the 3-vector products in Python floats, in numpy's order of operations (the same bits, a
+    # fraction of the per-call cost); the matrix products and the solve stay numpy's
+    dx, dy, dz = a_des.tolist()
+    tx, ty, tz = target.tolist()
+    rx, ry, rz = rcm.tolist()
     for it in range(1, max_iterations + 1):
-        e_p = target - st.tip_m
-        a = st.axis
-        cross = _cross(a, a_des)
-        sin_t = float(np.sqrt(cross @ cross))
-        cos_t = float(a @ a_des)
+        px, py, pz = st.tip_m.tolist()
+        ax, ay, az = st.axis.tolist()
+        ex, ey, ez = tx - px, ty - py, tz - pz
+        cx, cy, cz = ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx  # a x a_des
+        sin_t = math.sqrt(cx * cx + cy * cy + cz * cz)
+        cos_t = ax * dx + ay * dy + az * dz
         if sin_t > 1e-12:
-            e_o = cross * (np.arctan2(sin_t, cos_t) / sin_t)  # rotation vector taking a to a_des
+            k = float(np.arctan2(sin_t, cos_t)) / sin_t
+            e_o = np.array([cx * k, cy * k, cz * k])  # rotation vector taking a to a_des
         elif cos_t < 0:
-            e_o = perpendicular_basis(a)[0] * np.pi
+            e_o = perpendicular_basis(st.axis)[0] * np.pi
         else:
             e_o = np.zeros(3)
-        off = _cross(st.tip_m - rcm, a)
-        if e_p @ e_p <= tol2 and off @ off <= tol2:
+        ux, uy, uz = px - rx, py - ry, pz - rz
+        ox, oy, oz = uy * az - uz * ay, uz * ax - ux * az, ux * ay - uy * ax  # (tip - rcm) x a
+        if ex * ex + ey * ey + ez * ez <= tol2 and ox * ox + oy * oy + oz * oz <= tol2:
             return q, st, True, it - 1, 0.0
+        e_p = np.array([ex, ey, ez])
+        a = st.axis
         B = perpendicular_basis(a)
         J = np.empty((5, 7))
         J[:3] = st.tip_jacobian()

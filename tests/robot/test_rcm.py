@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from study.robot import RcmStatus, rcm_distance, solve_rcm_ik
+from study.robot.rcm import _line_distance
 
 
 def _point_line_distance(p, a, d):
@@ -209,3 +210,10 @@ def test_every_layer_computes_e_rcm_with_rcm_distance(proto, robot):
     e, p_c = shaft_rcm_error_m(robot.flange_pose(q), rcm_m)
     np.testing.assert_allclose(e, 0.004 * u, atol=1e-12)
     np.testing.assert_allclose(p_c, st.tip_m - 0.12 * st.axis, atol=1e-12)
+
+
+def test_the_solvers_float_rcm_distance_is_rcm_distance_to_the_bit():
+    rng = np.random.default_rng(12)
+    for _ in range(5000):
+        rcm, tip, axis = rng.normal(size=(3, 3)) * rng.uniform(1e-3, 2.0, size=(3, 1))
+        assert _line_distance(rcm.tolist(), tip.tolist(), axis.tolist()) == rcm_distance(rcm, tip, axis)
