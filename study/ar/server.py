@@ -10,8 +10,10 @@ non-blocking send if the client is idle, otherwise it waits in that client's slo
 counting as dropped) any older frame still waiting there.  A frame that has started on the wire is
 always finished, so a client never sees a torn message.  A slow, stalled or vanished client costs at
 most two frames of memory and never delays the others.  A newly connected client receives the latest
-frame immediately.  Whatever clients send (e.g. 3D Slicer's STATUS or GET_ queries) is read and
-ignored.
+frame immediately.  A frame may be published as the function that packs it: it is packed only if
+a client needs it (at once while any is connected, else when one connects before the next frame),
+so a stream nobody watches (a simulated study's) costs no packing.  Whatever clients send (e.g. 3D
+Slicer's STATUS or GET_ queries) is read and ignored.
 
 A client that has not drained its socket for ``stall_timeout_s`` (protocol ``[headset]
 client_stall_timeout_s``, default 2 s) -- a frame started on the wire and not finished since, or a
@@ -123,7 +125,7 @@ class HeadsetServer:
         self.max_clients = max_clients
         self._lock = threading.Lock()
         self._clients: list[_Client] = []
-        self._latest: bytes | None = None
+        self._latest: bytes | Callable[[], bytes] | None = None  # the newest frame, or what packs it
         self._stats = ServerStats()
         self._selector: selectors.BaseSelector | None = None
         self._listener: socket.socket | None = None
@@ -220,21 +222,31 @@ class HeadsetServer:
                 clients=[ClientStats(**vars(c.stats)) for c in self._clients],
             )
 
-    def publish(self, frame: bytes) -> int:
+    def publish(self, frame: bytes | Callable[[], bytes]) -> int:
         """Hand one frame (the packed messages of one tracker frame) to every client; never blocks.
 
         Clients that have not drained their socket for ``stall_timeout_s`` are dropped first.
+
+        Parameters
+        ----------
+        frame : bytes or callable
+            The packed messages, or a function without arguments that returns them: it is called
+            (once) only if a client needs the frame, now or when one connects before the next frame.
 
         Returns
         -------
         int
             The number of connected clients the frame was handed to.
         """
-        if not frame:
+        if not callable(frame) and not frame:
             raise ValueError("publish: expected the packed bytes of at least one message, got nothing")
+        if callable(frame) and self.n_clients:  # packed outside the lock while someone watches
+            frame = self._packed(frame)
         need_wake = False
         with self._lock:
             need_wake = self._evict_stalled_locked() > 0
+            if callable(frame) and self._clients:  # a client connected meanwhile
+                frame = self._packed(frame)
             self._latest = frame
             self._stats.frames_published += 1
             n = len(self._clients)
@@ -253,6 +265,13 @@ class HeadsetServer:
         return n
 
     # -- internals -------------------------------------------------------------------------------
+    @staticmethod
+    def _packed(pack: Callable[[], bytes]) -> bytes:
+        frame = pack()
+        if not frame:
+            raise ValueError("publish: the frame packed to nothing; expected the bytes of at least one message")
+        return frame
+
     def _wake(self) -> None:
         try:
             if self._wake_w is not None:
@@ -342,6 +361,8 @@ class HeadsetServer:
                 self._clients.append(c)
                 self._stats.connections += 1
                 self._selector.register(sock, selectors.EVENT_READ, c)
+                if callable(self._latest):
+                    self._latest = self._packed(self._latest)
                 if self._latest is not None:
                     c.out = memoryview(self._latest)
                     self._send_locked(c)

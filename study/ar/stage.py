@@ -132,6 +132,10 @@ class ArStage:
     publish : callable, optional
         ``publish(data: bytes)``: where the packed OpenIGTLink messages of each solved frame go (a
         :meth:`HeadsetServer.publish`); None streams nothing.
+    pack_lazily : bool
+        Hand ``publish`` the function that packs the frame instead of the bytes (a
+        :meth:`HeadsetServer.publish` takes either and packs only for a client): a stream nobody
+        watches then costs no packing.
     units : {"m", "mm"}
         Translation unit on the wire.
     header_version : {1, 2}
@@ -154,6 +158,7 @@ class ArStage:
         header_version: int = DEFAULT_HEADER_VERSION,
         on_frame: Callable[[ArFrame], None] | None = None,
         keep_latency: bool = False,
+        pack_lazily: bool = False,
     ) -> None:
         if units not in ("m", "mm"):
             raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
@@ -165,6 +170,7 @@ class ArStage:
         self.publish = publish
         self.units = units
         self.on_frame = on_frame
+        self.pack_lazily = pack_lazily
         self.stats = ArStats(latency_s=[] if keep_latency else None)
         self.latest: ArFrame | None = None
         self._wall_minus_mono = time.time() - time.monotonic()
@@ -186,17 +192,22 @@ class ArStage:
         self.stats.frames_feasible += bool(frame.feasible)
         self.stats.frames_missing += not frame.probe_visible
         if self.publish is not None:
-            transforms = scene_transforms_mm(frame, self.evaluator.robot, self.frames)
             stamp = newest.host_time_s + self._wall_minus_mono
-            self.publish(
-                pack_frame(frame, transforms, units=self.units, timestamp=stamp, header_version=self.header_version)
-            )
+            self.publish(self._packer(frame, stamp) if self.pack_lazily else self._pack(frame, stamp))
         if self.stats.latency_s is not None:
             self.stats.latency_s.append(time.monotonic() - newest.host_time_s)
         self.latest = frame
         if self.on_frame is not None:
             self.on_frame(frame)
         return [*(self._unsolved_row(f) for f in batch[:-1]), self._row(frame)]
+
+    def _pack(self, frame: ArFrame, stamp: float) -> bytes:
+        """The OpenIGTLink messages of one solved frame, stamped ``stamp`` (seconds since 1970)."""
+        transforms = scene_transforms_mm(frame, self.evaluator.robot, self.frames)
+        return pack_frame(frame, transforms, units=self.units, timestamp=stamp, header_version=self.header_version)
+
+    def _packer(self, frame: ArFrame, stamp: float) -> Callable[[], bytes]:
+        return lambda: self._pack(frame, stamp)
 
     def _row(self, f: ArFrame) -> Row:
         if not f.probe_visible:
@@ -257,7 +268,7 @@ def _quaternion(pose: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def _orthonormal(*r: float) -> bool:
-    """True if the rows of the 3x3 matrix ``r`` (row after row) are orthonormal within 1e-13 and its determinant positive.
+    """True if the rows of the 3x3 matrix ``r`` (row after row) are orthonormal within 1e-13, its determinant positive.
 
     Tighter than scipy's test (1e-12), so that a matrix taken here is one scipy would not orthogonalise.
     """
@@ -303,9 +314,16 @@ class ArStageSpec:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def build(
-        self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[ArFrame], None] | None = None
+        self,
+        publish: Callable[[bytes], Any] | None = None,
+        on_frame: Callable[[ArFrame], None] | None = None,
+        *,
+        pack_lazily: bool = False,
     ) -> ArStage:
-        """The stage with the protocol's RCM, limits and headset units and this calibration."""
+        """The stage with the protocol's RCM, limits and headset units and this calibration.
+
+        ``pack_lazily``: ``publish`` takes the function that packs a frame (:class:`ArStage`).
+        """
         proto, cal = self.protocol, self.calibration
         evaluator = RcmEvaluator(FeasibilityLimits.from_protocol(proto), cal.tracker2base, cal.tip_in_stylus_mm)
         frames = HeadsetFrames(cal.tracker2base, cal.tracker2headset, proto.rcm.point_mm)
@@ -317,4 +335,5 @@ class ArStageSpec:
             header_version=self.header_version or proto.headset.header_version,
             on_frame=on_frame,
             keep_latency=self.keep_latency,
+            pack_lazily=pack_lazily,
         )

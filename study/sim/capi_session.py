@@ -224,7 +224,8 @@ class M2CapiSession:
         if cached is None:
             calibration = ArCalibration.from_file(calibration_path)
             publish = self.server.publish if self.server is not None else None
-            cached = (calibration, ArStageSpec(self.protocol, calibration).build(publish, self._on_frame))
+            spec = ArStageSpec(self.protocol, calibration)
+            cached = (calibration, spec.build(publish, self._on_frame, pack_lazily=True))  # packed for a client only
             self._stages = {key: cached}
         return cached
 
@@ -344,7 +345,7 @@ class M2CapiSession:
                 )
             else:
                 if stage is None:
-                    stage = ArStageSpec(self.protocol, ar_calibration).build(publish, self._on_frame)
+                    stage = ArStageSpec(self.protocol, ar_calibration).build(publish, self._on_frame, pack_lazily=True)
                 spec = PipelineSpec(self.tracker, stage, clock=Clock.LOCKSTEP, close_source=False)
                 result = record(spec, path, side_meta, stop_event=stop_event, n_frames=n_frames)
             side, error = result.sidecar, result.error

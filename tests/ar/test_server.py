@@ -268,6 +268,28 @@ def test_late_client_gets_the_latest_frame_at_once(server):
     late.close()
 
 
+def test_a_frame_published_as_its_packer_is_packed_only_for_a_client(server):
+    packed = []
+
+    def packer(frame_id):
+        def pack():
+            packed.append(frame_id)
+            return frame_bytes(frame_id)
+
+        return pack
+
+    server.publish(packer(7))
+    server.publish(packer(8))
+    assert packed == [] and server.stats().frames_published == 2  # nobody watches: nothing packed
+    late = RawClient(server.port)
+    assert late.pump_until(lambda: late.ids == [8])  # the latest frame, packed when the client came
+    assert wait_until(lambda: server.n_clients == 1)
+    server.publish(packer(9))  # with a client: packed at once
+    assert late.pump_until(lambda: late.ids == [8, 9])
+    assert packed == [8, 9]
+    late.close()
+
+
 def test_port_in_use_gives_a_clear_error(server):
     other = HeadsetServer(port=server.port)
     with pytest.raises(DeviceError, match=rf"cannot listen on 127.0.0.1:{server.port}.*pass another --port"):
@@ -278,6 +300,11 @@ def test_publish_validates_and_stop_is_idempotent():
     s = HeadsetServer(port=0).start()
     with pytest.raises(ValueError, match="at least one message"):
         s.publish(b"")
+    client = RawClient(s.port)
+    assert wait_until(lambda: s.n_clients == 1)
+    with pytest.raises(ValueError, match="packed to nothing"):
+        s.publish(lambda: b"")
+    client.close()
     s.stop()
     s.stop()
     with pytest.raises(ValueError, match="port: expected 0..65535"):

@@ -8,6 +8,7 @@ import numpy as np
 import pyigtl
 import pytest
 
+from study.ar.feasibility import FeasibilityLimits, RcmEvaluator
 from study.ar.server import HeadsetServer
 from study.ar.stage import ArStage, _quaternion
 from study.data import read_demo
@@ -305,3 +306,20 @@ def test_the_rows_quaternion_is_scipys_to_the_bit():
     skewed = np.eye(4)
     skewed[:3, :3] = rotations[5] * 1.001  # scipy orthogonalises it first: so must the row
     np.testing.assert_array_equal(_quaternion(skewed), quaternion_from_matrix(skewed[:3, :3]))
+
+
+def test_a_lazily_packed_frame_is_the_eagerly_packed_one(proto, rig, headset_frames):
+    frames, _, _, _ = scripted_stream(proto, rig, n_good=10)
+    eager, lazy = [], []
+    stages = [
+        ArStage(RcmEvaluator(FeasibilityLimits.from_protocol(proto), rig.tracker2base, rig.tip_in_stylus_mm),
+                headset_frames, out.append, pack_lazily=out is lazy)
+        for out in (eager, lazy)
+    ]  # fmt: skip
+    for stage in stages:
+        stage._wall_minus_mono = 1.7e9  # the same time stamps for both
+        for read in frames:
+            stage.rows(read)
+    assert len(eager) == len(lazy) == len(frames)
+    assert all(isinstance(b, bytes) for b in eager) and all(callable(pack) for pack in lazy)
+    assert [pack() for pack in lazy] == eager
