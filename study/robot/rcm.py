@@ -21,7 +21,7 @@ from enum import Enum
 
 import numpy as np
 
-from study.robot.kinematics import JOINT_OFFSETS_M, LWR4, ChainState, chain_state
+from study.robot.kinematics import JOINT_OFFSETS_M, LWR4, chain_floats, chain_state
 
 __all__ = [
     "RcmIkResult",
@@ -36,6 +36,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+Point = tuple[float, float, float]
 
 #: shoulder (A2) height above the base plate, and the upper / lower arm lengths (A2-A4, A4-A6)
 _SHOULDER_M = np.array([0.0, 0.0, float(JOINT_OFFSETS_M[0] + JOINT_OFFSETS_M[1])])
@@ -370,18 +372,18 @@ def solve_rcm_ik(
         max_step_rad=max_step_rad,
         damping=damping,
     )
-    q, st, converged, it, err = _iterate(np.clip(q, -limits, limits), **solve)
+    q, tip, axis, converged, it, err = _iterate(np.clip(q, -limits, limits), **solve)
     cold_start = False
     if not converged and not (reasons and reasons[0][0] is RcmStatus.OUT_OF_REACH):
-        q2, st2, converged2, it2, err2 = _iterate(_seed(wrist_wanted, a_des, limits), **solve)
+        q2, tip2, axis2, converged2, it2, err2 = _iterate(_seed(wrist_wanted, a_des, limits), **solve)
         it += it2
         if converged2 or err2 < err:
-            q, st, converged, cold_start = q2, st2, converged2, True
-    d_tip = st.tip_m - target
-    tip_err = float(np.sqrt(d_tip @ d_tip))
-    u1 = st.tip_m - rcm
-    rcm_err = _line_distance(rcm.tolist(), st.tip_m.tolist(), st.axis.tolist())  # eq. (17), rcm_distance
-    depth = float(u1 @ st.axis)
+            q, tip, axis, converged, cold_start = q2, tip2, axis2, converged2, True
+    # the residuals in floats, in numpy's order of operations (the same bits)
+    (px, py, pz), (ax, ay, az), (tx, ty, tz), (rx, ry, rz) = tip, axis, target.tolist(), rcm.tolist()
+    tip_err = math.sqrt((px - tx) * (px - tx) + (py - ty) * (py - ty) + (pz - tz) * (pz - tz))
+    rcm_err = _line_distance((rx, ry, rz), tip, axis)  # eq. (17), as rcm_distance
+    depth = (px - rx) * ax + (py - ry) * ay + (pz - rz) * az
     # a stalled iteration whose answer presses against a limit (the damped steps shrink before they
     # reach it exactly) is the limit's doing, not a numerical failure
     at_limit = np.abs(q) >= limits - LIMIT_STALL_RAD
@@ -432,22 +434,26 @@ def _iterate(
     max_iterations: int,
     max_step_rad: float,
     damping: float,
-) -> tuple[np.ndarray, ChainState, bool, int, float]:
-    """Damped Newton on [tip (3); shaft direction (2)] from ``q``; returns (q, state, converged, iterations, error)."""
+) -> tuple[np.ndarray, Point, Point, bool, int, float]:
+    """Damped Newton on [tip (3); shaft direction (2)] from ``q``.
+
+    Returns (q, tip, shaft direction, converged, iterations, error), the tip and the direction at
+    ``q`` as floats.  The forward kinematics, the tip Jacobian and the 3-vector products are Python
+    floats in numpy's order of operations (:func:`~study.robot.kinematics.chain_state`'s numbers,
+    the same bits, a fraction of the per-call cost); the matrix products and the solve stay numpy's.
+    """
     eye5 = damping * damping * np.eye(5)
     tol2 = tolerance_m * tolerance_m
     clamped = np.zeros(7, dtype=bool)
     best_err, best_q, stalled = np.inf, q, 0
     it = 0
-    st = chain_state(q, L)
-    # the 3-vector products in Python floats, in numpy's order of operations (the same bits, a
-    # fraction of the per-call cost); the matrix products and the solve stay numpy's
+    positions, axes, _, tip, axis = chain_floats(q.tolist(), L)
     dx, dy, dz = a_des.tolist()
     tx, ty, tz = target.tolist()
     rx, ry, rz = rcm.tolist()
     for it in range(1, max_iterations + 1):
-        px, py, pz = st.tip_m.tolist()
-        ax, ay, az = st.axis.tolist()
+        px, py, pz = tip
+        ax, ay, az = axis
         ex, ey, ez = tx - px, ty - py, tz - pz
         cx, cy, cz = ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx  # a x a_des
         sin_t = math.sqrt(cx * cx + cy * cy + cz * cz)
@@ -456,20 +462,18 @@ def _iterate(
             k = float(np.arctan2(sin_t, cos_t)) / sin_t
             e_o = np.array([cx * k, cy * k, cz * k])  # rotation vector taking a to a_des
         elif cos_t < 0:
-            e_o = perpendicular_basis(st.axis)[0] * np.pi
+            e_o = perpendicular_basis(axis)[0] * np.pi
         else:
             e_o = np.zeros(3)
         ux, uy, uz = px - rx, py - ry, pz - rz
         ox, oy, oz = uy * az - uz * ay, uz * ax - ux * az, ux * ay - uy * ax  # (tip - rcm) x a
         if ex * ex + ey * ey + ez * ez <= tol2 and ox * ox + oy * oy + oz * oz <= tol2:
-            return q, st, True, it - 1, 0.0
-        e_p = np.array([ex, ey, ez])
-        a = st.axis
-        B = perpendicular_basis(a)
+            return q, tip, axis, True, it - 1, 0.0
+        B = perpendicular_basis(axis)
         J = np.empty((5, 7))
-        J[:3] = st.tip_jacobian()
-        J[3:] = B @ st.joint_axes.T
-        e = np.concatenate([e_p, B @ e_o])
+        J[:3] = _tip_jacobian(positions, axes, tip)
+        J[3:] = B @ np.array(axes).reshape(7, 3).T
+        e = np.concatenate([np.array([ex, ey, ez]), B @ e_o])
         err = float(np.sqrt(e @ e))
         if err < best_err:
             best_q = q
@@ -486,7 +490,7 @@ def _iterate(
         for _ in range(7):
             dq = Jc.T @ np.linalg.solve(Jc @ Jc.T + eye5, e)
             q_new = q + dq
-            if np.all(np.abs(q_new) <= limits):
+            if (np.abs(q_new) <= limits).all():
                 break
             over = (~clamped) & (np.abs(q_new) > limits)  # q is inside: crossing means moving outwards
             if not over.any():
@@ -494,15 +498,33 @@ def _iterate(
             clamped |= over
             Jc = J.copy()
             Jc[:, clamped] = 0.0
-        step = np.max(np.abs(dq))
+        step = np.abs(dq).max()
         if step > max_step_rad:
             dq *= max_step_rad / step
-        q = np.clip(q + dq, -limits, limits)
-        st = chain_state(q, L)
+        q = np.minimum(np.maximum(q + dq, -limits), limits)  # np.clip, without its wrapper's cost
+        positions, axes, _, tip, axis = chain_floats(q.tolist(), L)
     if best_q is not q:  # keep the best configuration seen, for display
         q = best_q
-        st = chain_state(q, L)
-    return q, st, False, it, best_err
+        _, _, _, tip, axis = chain_floats(q.tolist(), L)
+    return q, tip, axis, False, it, best_err
+
+
+def _tip_jacobian(positions: Sequence[float], axes: Sequence[float], tip: Point) -> list[list[float]]:
+    """The rows of the 3x7 tip Jacobian ``z_i x (X - p_i)`` from :func:`chain_floats`' floats.
+
+    :meth:`ChainState.tip_jacobian`'s operations in floats, so the same bits.
+    """
+    px, py, pz = tip
+    row_x: list[float] = []
+    row_y: list[float] = []
+    row_z: list[float] = []
+    for i in range(0, 21, 3):
+        zx, zy, zz = axes[i : i + 3]
+        rx, ry, rz = px - positions[i], py - positions[i + 1], pz - positions[i + 2]
+        row_x.append(zy * rz - zz * ry)
+        row_y.append(zz * rx - zx * rz)
+        row_z.append(zx * ry - zy * rx)
+    return [row_x, row_y, row_z]
 
 
 def _seed(wrist_m: np.ndarray, a_des: np.ndarray, limits: np.ndarray) -> np.ndarray:
