@@ -17,6 +17,7 @@ Units: millimetres here and in every record (``_mm``), metres only across the ca
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -60,13 +61,17 @@ def probe_shaft_rcm_distance_mm(tip_mm: np.ndarray, shaft_dir: np.ndarray, rcm_m
     rcm_mm : ndarray, shape (3,)
         The RCM point in {B}, mm.
     """
-    d = np.asarray(rcm_mm, dtype=float) - np.asarray(tip_mm, dtype=float)
-    u = np.asarray(shaft_dir, dtype=float)
-    u = u / np.linalg.norm(u)
-    s = float(d @ u)
+    # in Python floats, numpy's operations in numpy's order (the same bits): it runs every frame
+    (rx, ry, rz), (tx, ty, tz) = (np.asarray(v, dtype=float).tolist() for v in (rcm_mm, tip_mm))
+    ux, uy, uz = np.asarray(shaft_dir, dtype=float).tolist()
+    dx, dy, dz = rx - tx, ry - ty, rz - tz
+    n = math.sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / n, uy / n, uz / n
+    s = dx * ux + dy * uy + dz * uz
     if s <= 0.0:
-        return float(np.linalg.norm(d))
-    return float(np.linalg.norm(d - s * u))
+        return math.sqrt(dx * dx + dy * dy + dz * dz)
+    ex, ey, ez = dx - s * ux, dy - s * uy, dz - s * uz
+    return math.sqrt(ex * ex + ey * ey + ez * ez)
 
 
 @dataclass(frozen=True)

@@ -105,3 +105,14 @@ def test_bad_calibration_is_refused(proto, rig):
     bad[3, 3] = 2.0
     with pytest.raises(ValueError, match="tracker2base: expected the bottom row"):
         RcmEvaluator(limits, bad, rig.tip_in_stylus_mm)
+
+
+def test_the_probe_shaft_distance_is_numpys_to_the_bit():
+    rng = np.random.default_rng(21)
+    for _ in range(5000):
+        tip, shaft, rcm = rng.normal(size=(3, 3)) * [[200.0], [1.0], [200.0]]
+        d = rcm - tip
+        u = shaft / np.linalg.norm(shaft)
+        s = float(d @ u)
+        expected = float(np.linalg.norm(d)) if s <= 0.0 else float(np.linalg.norm(d - s * u))
+        assert probe_shaft_rcm_distance_mm(tip, shaft, rcm) == expected
