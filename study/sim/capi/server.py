@@ -402,8 +402,8 @@ class CapiDevice:
             quat = (
                 sample.quaternion if sample.quaternion is not None else quaternion_from_matrix(sample.pose_mm[:3, :3])
             )
-            q = tuple(float(v) for v in quat)
-            t = tuple(float(v) for v in sample.pose_mm[:3, 3])
+            q = tuple(quat.tolist())
+            t = tuple(sample.pose_mm[:3, 3].tolist())
             out.append(HandleReport(n, HandleStatus.VALID, q, t, float(sample.rms_mm), bits, frame))  # type: ignore[arg-type]
         return out
 
