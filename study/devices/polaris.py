@@ -82,6 +82,7 @@ def _pose_from_row(row: tuple[float, ...]) -> np.ndarray:
 
 
 def _pose_from_row_scipy(row: tuple[float, ...]) -> np.ndarray:
+    """:func:`_pose_from_row` through scipy (which rejects a zero quaternion)."""
     pose = np.eye(4)
     pose[:3, :3] = matrix_from_quaternion(np.asarray(row[:4], dtype=float))
     pose[:3, 3] = row[4:7]
