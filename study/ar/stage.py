@@ -132,6 +132,10 @@ class ArStage:
     publish : callable, optional
         ``publish(data: bytes)``: where the packed OpenIGTLink messages of each solved frame go (a
         :meth:`HeadsetServer.publish`); None streams nothing.
+    pack_lazily : bool
+        Hand ``publish`` the function that packs the frame instead of the bytes (a
+        :meth:`HeadsetServer.publish` takes either and packs only for a client): a stream nobody
+        watches then costs no packing.
     units : {"m", "mm"}
         Translation unit on the wire.
     header_version : {1, 2}
@@ -154,6 +158,7 @@ class ArStage:
         header_version: int = DEFAULT_HEADER_VERSION,
         on_frame: Callable[[ArFrame], None] | None = None,
         keep_latency: bool = False,
+        pack_lazily: bool = False,
     ) -> None:
         if units not in ("m", "mm"):
             raise ValueError(f"units: expected 'm' or 'mm', got {units!r}")
@@ -165,6 +170,7 @@ class ArStage:
         self.publish = publish
         self.units = units
         self.on_frame = on_frame
+        self.pack_lazily = pack_lazily
         self.stats = ArStats(latency_s=[] if keep_latency else None)
         self.latest: ArFrame | None = None
         self._wall_minus_mono = time.time() - time.monotonic()
@@ -186,11 +192,8 @@ class ArStage:
         self.stats.frames_feasible += bool(frame.feasible)
         self.stats.frames_missing += not frame.probe_visible
         if self.publish is not None:
-            transforms = scene_transforms_mm(frame, self.evaluator.robot, self.frames)
             stamp = newest.host_time_s + self._wall_minus_mono
-            self.publish(
-                pack_frame(frame, transforms, units=self.units, timestamp=stamp, header_version=self.header_version)
-            )
+            self.publish(self._packer(frame, stamp) if self.pack_lazily else self._pack(frame, stamp))
         if self.stats.latency_s is not None:
             self.stats.latency_s.append(time.monotonic() - newest.host_time_s)
         self.latest = frame
@@ -198,12 +201,20 @@ class ArStage:
             self.on_frame(frame)
         return [*(self._unsolved_row(f) for f in batch[:-1]), self._row(frame)]
 
+    def _pack(self, frame: ArFrame, stamp: float) -> bytes:
+        """The OpenIGTLink messages of one solved frame, stamped ``stamp`` (seconds since 1970)."""
+        transforms = scene_transforms_mm(frame, self.evaluator.robot, self.frames)
+        return pack_frame(frame, transforms, units=self.units, timestamp=stamp, header_version=self.header_version)
+
+    def _packer(self, frame: ArFrame, stamp: float) -> Callable[[], bytes]:
+        return lambda: self._pack(frame, stamp)
+
     def _row(self, f: ArFrame) -> Row:
         if not f.probe_visible:
             return _m2_row(f.frame_number, f.host_time_s, f.quality, f.status, feasible=f.feasible)
         return _m2_row(
             f.frame_number, f.host_time_s, f.quality, f.status, tip=f.tip_in_base_mm,
-            q_wxyz=quaternion_from_matrix(f.stylus2base_mm[:3, :3]), joints=f.q_rad, feasible=f.feasible,
+            q_wxyz=_quaternion(f.stylus2base_mm), joints=f.q_rad, feasible=f.feasible,
             errors=(f.tip_error_mm, f.rcm_error_mm, f.probe_rcm_distance_mm),
         )  # fmt: skip
 
@@ -215,10 +226,58 @@ class ArStage:
         s2b = ev.tracker2base @ np.asarray(f.pose_mm, dtype=float)
         tip = (s2b @ np.append(ev.tip_in_stylus_mm, 1.0))[:3]
         return _m2_row(f.frame_number, f.host_time_s, f.quality, NOT_EVALUATED, tip=tip,
-                       q_wxyz=quaternion_from_matrix(s2b[:3, :3]))  # fmt: skip
+                       q_wxyz=_quaternion(s2b))  # fmt: skip
 
     def sidecar(self, tags: Counter[str], capture: Mapping[str, Any]) -> dict[str, Any]:
         return {**tracker_facts(capture), "feasibility": feasibility_summary(tags)}
+
+
+def _quaternion(pose: np.ndarray) -> tuple[float, float, float, float]:
+    """The canonical ``(w, x, y, z)`` of a pose's rotation, as :func:`~study.geometry.quaternion_from_matrix`.
+
+    scipy's ``from_matrix`` (Markley's method: the largest of the diagonal and the trace picks the
+    formula) and ``as_quat(canonical=True)``, operation by operation in Python floats, so the row's
+    values are the same to the bit (``tests/ar/test_stage.py`` checks it) at a twentieth of scipy's
+    per-call cost.  scipy first orthogonalises a matrix that is not orthonormal within 1e-12; such
+    a matrix (never one of the pipeline's) goes to scipy itself.
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = pose[:3, :3].tolist()
+    if not _orthonormal(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+        return tuple(quaternion_from_matrix(pose[:3, :3]).tolist())  # type: ignore[return-value]
+    m = ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))
+    trace = r00 + r11 + r22
+    decision = (r00, r11, r22, trace)
+    choice = 0
+    for i in (1, 2, 3):  # the first maximum, as numpy's argmax
+        if decision[i] > decision[choice]:
+            choice = i
+    q = [0.0, 0.0, 0.0, 0.0]  # x, y, z, w
+    if choice != 3:
+        i, j, k = choice, (choice + 1) % 3, (choice + 2) % 3
+        q[i] = 1 - trace + 2 * m[i][i]
+        q[j] = m[j][i] + m[i][j]
+        q[k] = m[k][i] + m[i][k]
+        q[3] = m[k][j] - m[j][k]
+    else:
+        q = [r21 - r12, r02 - r20, r10 - r01, 1 + trace]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    x, y, z, w = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    if w < 0 or (w == 0 and (x < 0 or (x == 0 and (y < 0 or (y == 0 and z < 0))))):
+        x, y, z, w = -x, -y, -z, -w
+    return w, x, y, z
+
+
+def _orthonormal(*r: float) -> bool:
+    """True if the rows of the 3x3 matrix ``r`` (row after row) are orthonormal within 1e-13, its determinant positive.
+
+    Tighter than scipy's test (1e-12), so that a matrix taken here is one scipy would not orthogonalise.
+    """
+    a, b, c = r[0:3], r[3:6], r[6:9]
+    for u, v, target in ((a, a, 1.0), (b, b, 1.0), (c, c, 1.0), (a, b, 0.0), (a, c, 0.0), (b, c, 0.0)):
+        if not abs(u[0] * v[0] + u[1] * v[1] + u[2] * v[2] - target) <= 1e-13:
+            return False
+    det = a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
+    return det > 0.5
 
 
 def _m2_row(
@@ -255,9 +314,16 @@ class ArStageSpec:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def build(
-        self, publish: Callable[[bytes], Any] | None = None, on_frame: Callable[[ArFrame], None] | None = None
+        self,
+        publish: Callable[[bytes], Any] | None = None,
+        on_frame: Callable[[ArFrame], None] | None = None,
+        *,
+        pack_lazily: bool = False,
     ) -> ArStage:
-        """The stage with the protocol's RCM, limits and headset units and this calibration."""
+        """The stage with the protocol's RCM, limits and headset units and this calibration.
+
+        ``pack_lazily``: ``publish`` takes the function that packs a frame (:class:`ArStage`).
+        """
         proto, cal = self.protocol, self.calibration
         evaluator = RcmEvaluator(FeasibilityLimits.from_protocol(proto), cal.tracker2base, cal.tip_in_stylus_mm)
         frames = HeadsetFrames(cal.tracker2base, cal.tracker2headset, proto.rcm.point_mm)
@@ -269,4 +335,5 @@ class ArStageSpec:
             header_version=self.header_version or proto.headset.header_version,
             on_frame=on_frame,
             keep_latency=self.keep_latency,
+            pack_lazily=pack_lazily,
         )

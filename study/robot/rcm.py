@@ -14,13 +14,14 @@ Everything here is in metres and radians, in the robot base frame {B}.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
 
-from study.robot.kinematics import JOINT_OFFSETS_M, LWR4, ChainState, chain_state
+from study.robot.kinematics import JOINT_OFFSETS_M, LWR4, chain_floats, chain_state
 
 __all__ = [
     "RcmIkResult",
@@ -35,6 +36,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+Point = tuple[float, float, float]
 
 #: shoulder (A2) height above the base plate, and the upper / lower arm lengths (A2-A4, A4-A6)
 _SHOULDER_M = np.array([0.0, 0.0, float(JOINT_OFFSETS_M[0] + JOINT_OFFSETS_M[1])])
@@ -181,18 +184,29 @@ def reach_shell_m() -> tuple[float, float]:
     return inner, a + b
 
 
+#: :func:`reach_shell_m`, computed once: the solver asks for it every frame
+_REACH_SHELL_M = reach_shell_m()
+
+
 def _check_vec(name: str, v: np.ndarray, n: int) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     if v.shape != (n,):
         raise ValueError(f"solve_rcm_ik: {name} must have shape ({n},), got shape {v.shape}")
-    if not np.all(np.isfinite(v)):
+    if not math.isfinite(v.sum()) and not np.all(np.isfinite(v)):  # the sum of finite numbers may overflow
         raise ValueError(f"solve_rcm_ik: {name} must be finite, got {v.tolist()}")
     return v
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (np.cross is slow for a single pair)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+def _line_distance(point: Sequence[float], origin: Sequence[float], axis: Sequence[float]) -> float:
+    """:func:`rcm_distance` of one configuration in Python floats, the same operations in the same order.
+
+    ``||(origin - point) x axis|| / ||axis||``, as numpy evaluates it for 3-vectors (products and
+    sums from the first component on), so the value is the same to the bit.
+    """
+    ux, uy, uz = origin[0] - point[0], origin[1] - point[1], origin[2] - point[2]
+    ax, ay, az = axis
+    cx, cy, cz = uy * az - uz * ay, uz * ax - ux * az, ux * ay - uy * ax
+    return math.sqrt(cx * cx + cy * cy + cz * cz) / math.sqrt(ax * ax + ay * ay + az * az)
 
 
 def perpendicular_basis(a: np.ndarray | Sequence[float]) -> np.ndarray:
@@ -334,7 +348,7 @@ def solve_rcm_ik(
     if a_des is None:  # target on the RCM: any direction; keep the current one
         a_des = chain_state(np.clip(q, -limits, limits), L).axis
     wrist_wanted = target - robot.wrist_to_tip_m * a_des
-    inner, outer = reach_shell_m()
+    inner, outer = _REACH_SHELL_M
     reach = float(np.linalg.norm(wrist_wanted - _SHOULDER_M))
     if not inner <= reach <= outer:
         reasons.insert(
@@ -358,18 +372,18 @@ def solve_rcm_ik(
         max_step_rad=max_step_rad,
         damping=damping,
     )
-    q, st, converged, it, err = _iterate(np.clip(q, -limits, limits), **solve)
+    q, tip, axis, converged, it, err = _iterate(np.clip(q, -limits, limits), **solve)
     cold_start = False
     if not converged and not (reasons and reasons[0][0] is RcmStatus.OUT_OF_REACH):
-        q2, st2, converged2, it2, err2 = _iterate(_seed(wrist_wanted, a_des, limits), **solve)
+        q2, tip2, axis2, converged2, it2, err2 = _iterate(_seed(wrist_wanted, a_des, limits), **solve)
         it += it2
         if converged2 or err2 < err:
-            q, st, converged, cold_start = q2, st2, converged2, True
-    d_tip = st.tip_m - target
-    tip_err = float(np.sqrt(d_tip @ d_tip))
-    u1 = st.tip_m - rcm
-    rcm_err = float(rcm_distance(rcm, st.tip_m, st.axis))  # eq. (17)
-    depth = float(u1 @ st.axis)
+            q, tip, axis, converged, cold_start = q2, tip2, axis2, converged2, True
+    # the residuals in floats, in numpy's order of operations (the same bits)
+    (px, py, pz), (ax, ay, az), (tx, ty, tz), (rx, ry, rz) = tip, axis, target.tolist(), rcm.tolist()
+    tip_err = math.sqrt((px - tx) * (px - tx) + (py - ty) * (py - ty) + (pz - tz) * (pz - tz))
+    rcm_err = _line_distance((rx, ry, rz), tip, axis)  # eq. (17), as rcm_distance
+    depth = (px - rx) * ax + (py - ry) * ay + (pz - rz) * az
     # a stalled iteration whose answer presses against a limit (the damped steps shrink before they
     # reach it exactly) is the limit's doing, not a numerical failure
     at_limit = np.abs(q) >= limits - LIMIT_STALL_RAD
@@ -420,34 +434,46 @@ def _iterate(
     max_iterations: int,
     max_step_rad: float,
     damping: float,
-) -> tuple[np.ndarray, ChainState, bool, int, float]:
-    """Damped Newton on [tip (3); shaft direction (2)] from ``q``; returns (q, state, converged, iterations, error)."""
+) -> tuple[np.ndarray, Point, Point, bool, int, float]:
+    """Damped Newton on [tip (3); shaft direction (2)] from ``q``.
+
+    Returns (q, tip, shaft direction, converged, iterations, error), the tip and the direction at
+    ``q`` as floats.  The forward kinematics, the tip Jacobian and the 3-vector products are Python
+    floats in numpy's order of operations (:func:`~study.robot.kinematics.chain_state`'s numbers,
+    the same bits, a fraction of the per-call cost); the matrix products and the solve stay numpy's.
+    """
     eye5 = damping * damping * np.eye(5)
     tol2 = tolerance_m * tolerance_m
     clamped = np.zeros(7, dtype=bool)
     best_err, best_q, stalled = np.inf, q, 0
     it = 0
-    st = chain_state(q, L)
+    positions, axes, _, tip, axis = chain_floats(q.tolist(), L)
+    dx, dy, dz = a_des.tolist()
+    tx, ty, tz = target.tolist()
+    rx, ry, rz = rcm.tolist()
     for it in range(1, max_iterations + 1):
-        e_p = target - st.tip_m
-        a = st.axis
-        cross = _cross(a, a_des)
-        sin_t = float(np.sqrt(cross @ cross))
-        cos_t = float(a @ a_des)
+        px, py, pz = tip
+        ax, ay, az = axis
+        ex, ey, ez = tx - px, ty - py, tz - pz
+        cx, cy, cz = ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx  # a x a_des
+        sin_t = math.sqrt(cx * cx + cy * cy + cz * cz)
+        cos_t = ax * dx + ay * dy + az * dz
         if sin_t > 1e-12:
-            e_o = cross * (np.arctan2(sin_t, cos_t) / sin_t)  # rotation vector taking a to a_des
+            k = float(np.arctan2(sin_t, cos_t)) / sin_t
+            e_o = np.array([cx * k, cy * k, cz * k])  # rotation vector taking a to a_des
         elif cos_t < 0:
-            e_o = perpendicular_basis(a)[0] * np.pi
+            e_o = perpendicular_basis(axis)[0] * np.pi
         else:
             e_o = np.zeros(3)
-        off = _cross(st.tip_m - rcm, a)
-        if e_p @ e_p <= tol2 and off @ off <= tol2:
-            return q, st, True, it - 1, 0.0
-        B = perpendicular_basis(a)
+        ux, uy, uz = px - rx, py - ry, pz - rz
+        ox, oy, oz = uy * az - uz * ay, uz * ax - ux * az, ux * ay - uy * ax  # (tip - rcm) x a
+        if ex * ex + ey * ey + ez * ez <= tol2 and ox * ox + oy * oy + oz * oz <= tol2:
+            return q, tip, axis, True, it - 1, 0.0
+        B = perpendicular_basis(axis)
         J = np.empty((5, 7))
-        J[:3] = st.tip_jacobian()
-        J[3:] = B @ st.joint_axes.T
-        e = np.concatenate([e_p, B @ e_o])
+        J[:3] = _tip_jacobian(positions, axes, tip)
+        J[3:] = B @ np.array(axes).reshape(7, 3).T
+        e = np.concatenate([np.array([ex, ey, ez]), B @ e_o])
         err = float(np.sqrt(e @ e))
         if err < best_err:
             best_q = q
@@ -464,7 +490,7 @@ def _iterate(
         for _ in range(7):
             dq = Jc.T @ np.linalg.solve(Jc @ Jc.T + eye5, e)
             q_new = q + dq
-            if np.all(np.abs(q_new) <= limits):
+            if (np.abs(q_new) <= limits).all():
                 break
             over = (~clamped) & (np.abs(q_new) > limits)  # q is inside: crossing means moving outwards
             if not over.any():
@@ -472,15 +498,33 @@ def _iterate(
             clamped |= over
             Jc = J.copy()
             Jc[:, clamped] = 0.0
-        step = np.max(np.abs(dq))
+        step = np.abs(dq).max()
         if step > max_step_rad:
             dq *= max_step_rad / step
-        q = np.clip(q + dq, -limits, limits)
-        st = chain_state(q, L)
+        q = np.minimum(np.maximum(q + dq, -limits), limits)  # np.clip, without its wrapper's cost
+        positions, axes, _, tip, axis = chain_floats(q.tolist(), L)
     if best_q is not q:  # keep the best configuration seen, for display
         q = best_q
-        st = chain_state(q, L)
-    return q, st, False, it, best_err
+        _, _, _, tip, axis = chain_floats(q.tolist(), L)
+    return q, tip, axis, False, it, best_err
+
+
+def _tip_jacobian(positions: Sequence[float], axes: Sequence[float], tip: Point) -> list[list[float]]:
+    """The rows of the 3x7 tip Jacobian ``z_i x (X - p_i)`` from :func:`chain_floats`' floats.
+
+    :meth:`ChainState.tip_jacobian`'s operations in floats, so the same bits.
+    """
+    px, py, pz = tip
+    row_x: list[float] = []
+    row_y: list[float] = []
+    row_z: list[float] = []
+    for i in range(0, 21, 3):
+        zx, zy, zz = axes[i : i + 3]
+        rx, ry, rz = px - positions[i], py - positions[i + 1], pz - positions[i + 2]
+        row_x.append(zy * rz - zz * ry)
+        row_y.append(zz * rx - zx * rz)
+        row_z.append(zx * ry - zy * rx)
+    return [row_x, row_y, row_z]
 
 
 def _seed(wrist_m: np.ndarray, a_des: np.ndarray, limits: np.ndarray) -> np.ndarray:
