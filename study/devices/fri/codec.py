@@ -476,6 +476,18 @@ class CmdData:
         # only for a decoded packet's array fields not read yet (unpack_cmd leaves them in "_wire")
         return _decode_lazily(self, name, _CMD_ARRAYS)
 
+    def values(self, name: str) -> tuple[float, ...] | tuple[int, ...]:
+        """The array field ``name`` as Python numbers (float, or int for ``krl_int``), flattened.
+
+        Of a decoded packet whose field was not read yet, straight from the datagram without making the
+        array (the virtual KRC reads a few fields of every command); the same numbers as the array's.
+        """
+        fields = self.__dict__
+        if name in fields or "_wire" not in fields:
+            dtype = np.int64 if _CMD_ARRAYS[name][2] == "i" else np.float64
+            return tuple(np.asarray(getattr(self, name), dtype=dtype).ravel().tolist())
+        return _CMD_VALUES[name].unpack_from(fields["_wire"], _CMD_ARRAYS[name][0])
+
     @property
     def handshake(self) -> int:
         """``$FRI_FRM_INT[16]``: the remote's request (10 command, 20 stop, 30/40 close)."""
@@ -551,6 +563,10 @@ def _decode_lazily(packet: object, name: str, arrays: dict[str, _LazyArray]) -> 
 
 _MSR_ARRAYS = _lazy_arrays(_MSR_FIELDS)
 _CMD_ARRAYS = _lazy_arrays(_CMD_FIELDS)
+# CmdData.values: struct's "f" widens float32 to float as the memoryview cast of _decode_lazily does
+_CMD_VALUES = {
+    name: struct.Struct(f"<{(end - start) // 4}{code}") for name, (start, end, code, _) in _CMD_ARRAYS.items()
+}
 
 
 def unpack_msr(data: bytes | bytearray | memoryview) -> MsrData:
