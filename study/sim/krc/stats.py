@@ -21,7 +21,6 @@ own overrun: the process was late) is counted in ``krc_overruns`` and enters nei
 
 from __future__ import annotations
 
-import math
 from collections import deque
 
 from study.devices.fri.codec import FriQuality
@@ -34,12 +33,25 @@ BAD_ANSWER_RATE = 0.80
 MAX_CONSECUTIVE_MISSES = 10
 
 
+#: every finite float is a whole number of these (2**-1074, the smallest subnormal): the window's latencies are
+#: summed exactly as whole numbers, and one correctly rounded division gives math.fsum's sum
+_FLOAT_UNITS = 1 << 1074
+
+
+def _units(x: float) -> int:
+    """``x`` as an exact whole number of 2**-1074 (``x`` finite)."""
+    numerator, denominator = x.as_integer_ratio()  # the denominator is a power of two up to 2**1074
+    return numerator * (_FLOAT_UNITS // denominator)
+
+
 class CommStats:
     """Sliding-window statistics of the remote's answers.
 
-    The KRC reads the rates, the latency, the jitter and the quality several times per cycle; they
-    are computed once after each :meth:`close_cycle` (a running count for the answer rate, one pass
-    over the window's latencies for the rest) and kept until the next one.
+    The KRC reads the rates, the latency, the jitter and the quality every cycle, so the window is kept
+    summarised as it slides: a running count for the answer rate, the exact sum of the answered
+    latencies (whole numbers of 2**-1074, so the mean is math.fsum's to the bit) and monotonic queues for
+    their maximum and minimum.  The summary is formed once after each :meth:`close_cycle` and kept until
+    the next one.
 
     Parameters
     ----------
@@ -54,9 +66,13 @@ class CommStats:
             raise ValueError(f"window must be at least 10 cycles, got {window}")
         self.cycle_s = float(cycle_s)
         self.window = int(window)
-        self._answered: deque[bool] = deque(maxlen=self.window)
-        self._latency: deque[float] = deque(maxlen=self.window)  # NaN for an unanswered cycle
+        self._latency: deque[float | None] = deque(maxlen=self.window)  # None for an unanswered cycle
         self._n_answered_in_window = 0
+        self._latency_units = 0  # the answered latencies in the window, summed exactly (see _units)
+        # (cycle number, latency) of the answered cycles that may still become the window's maximum / minimum:
+        # the latencies fall / rise from the front, the front is the window's extreme
+        self._highest: deque[tuple[int, float]] = deque()
+        self._lowest: deque[tuple[int, float]] = deque()
         self._summary: tuple[float, float, FriQuality] | None = None  # latency, jitter, quality
         self.miss_counter = 0
         self.consecutive_misses = 0
@@ -72,24 +88,41 @@ class CommStats:
         self.krc_overruns += int(n_slots)
 
     def close_cycle(self, answered: bool, latency_s: float | None) -> None:
-        """Account for one finished cycle."""
+        """Account for one finished cycle (``latency_s``: finite, s)."""
         self.n_cycles += 1
-        answered = bool(answered)
-        if len(self._answered) == self.window and self._answered[0]:
-            self._n_answered_in_window -= 1  # the oldest cycle leaves the window
-        self._answered.append(answered)
+        if len(self._latency) == self.window:
+            leaving = self._latency[0]
+            if leaving is not None:  # the oldest cycle leaves the window
+                self._n_answered_in_window -= 1
+                self._latency_units -= _units(leaving)
         if answered:
-            self._n_answered_in_window += 1
             lat = float(latency_s if latency_s is not None else 0.0)
             self._latency.append(lat)
+            self._n_answered_in_window += 1
+            self._latency_units += _units(lat)
+            self._enter_extremes(lat)
             self.latencies_s.append(lat)
             self.n_answered += 1
             self.consecutive_misses = 0
         else:
-            self._latency.append(float("nan"))
+            self._latency.append(None)
             self.miss_counter += 1
             self.consecutive_misses += 1
+        first_in_window = self.n_cycles - self.window + 1
+        for queue in (self._highest, self._lowest):
+            while queue and queue[0][0] < first_in_window:
+                queue.popleft()
         self._summary = None
+
+    def _enter_extremes(self, lat: float) -> None:
+        """Queue this cycle's latency for the window's maximum and minimum."""
+        highest, lowest = self._highest, self._lowest
+        while highest and highest[-1][1] <= lat:
+            highest.pop()
+        highest.append((self.n_cycles, lat))
+        while lowest and lowest[-1][1] >= lat:
+            lowest.pop()
+        lowest.append((self.n_cycles, lat))
 
     @property
     def answer_rate(self) -> float:
@@ -101,10 +134,11 @@ class CommStats:
 
     def _summarise(self) -> tuple[float, float, FriQuality]:
         if self._summary is None:
-            lat = [v for v in self._latency if v == v]  # the answered cycles (NaN != NaN)
-            if lat:
-                latency = math.fsum(lat) / len(lat)
-                jitter = max(lat) - min(lat)
+            n = self._n_answered_in_window
+            if n:
+                # math.fsum of the answered latencies (an int quotient is correctly rounded), then the mean
+                latency = self._latency_units / _FLOAT_UNITS / n
+                jitter = self._highest[0][1] - self._lowest[0][1]
             else:
                 latency = jitter = 0.0
             self._summary = (latency, jitter, self._quality(latency))
