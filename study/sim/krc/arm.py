@@ -24,14 +24,15 @@ tremor, as on the real robot.  Units: metres, radians, seconds, newtons.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S, ChainState, chain_state
-from study.robot.rcm import perpendicular_basis, rcm_offset
+from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S, chain_floats
+from study.robot.rcm import perpendicular_basis_floats, rcm_offset
 
-__all__ = ["AdmittanceParams", "SimulatedArm", "initial_configuration", "shaft_rcm_error_m"]
+__all__ = ["AdmittanceParams", "ArmPose", "SimulatedArm", "initial_configuration", "shaft_rcm_error_m"]
 
 
 @dataclass(frozen=True)
@@ -68,38 +69,78 @@ _NO_ROWS = np.zeros((0, 7))
 _NO_ROWS.flags.writeable = False
 _NO_ERROR = np.zeros(0)
 _NO_ERROR.flags.writeable = False
+_LOWER_RAD = tuple((-POSITION_LIMITS_RAD).tolist())
+_UPPER_RAD = tuple(POSITION_LIMITS_RAD.tolist())
+_VELOCITY_LIMITS = tuple(VELOCITY_LIMITS_RAD_S.tolist())
+_ZEROS_3 = (0.0, 0.0, 0.0)
+#: the hand's force is measured with its exact norm (one BLAS dot) only when the float sum of squares is this
+#: close to the cap or above it: that sum is within a few ulps of the dot's, so below the margin the cap cannot apply
+_CAP_MARGIN = 1e-9
 
 
-def _task(
-    model: LWR4,
-    q: np.ndarray,
-    rcm_m: np.ndarray | None,
-    state: ChainState | None = None,
-    J_tip: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, ChainState, np.ndarray, np.ndarray]:
-    """Tip position (3,), tip Jacobian (3, 7), the chain state and the 2-row RCM task (rows (2, 7), error (2,)).
+@dataclass(slots=True, eq=False)
+class ArmPose:
+    """Forward kinematics of one configuration, as the arm's every cycle needs it.
 
-    One pass of :func:`~study.robot.kinematics.chain_state` (pass ``state``, and ``J_tip``, if they
-    are already known for ``q``).  The tip Jacobian's columns are ``z_i x (X - p_i)``.  The RCM rows are the lateral
-    velocity, in the basis ``(u, w)`` perpendicular to the shaft axis ``a``, of the shaft point
-    ``p_c = X + d a`` nearest the RCM: its Jacobian is ``J_tip + d (z_i x a)``, and with
-    ``w = a x u`` the rows ``(u, w) (z_i x a)`` are ``(z_i . w, -z_i . u)``, so no second set of
-    cross products is needed (this runs every cycle of the virtual KRC).
+    Attributes
+    ----------
+    positions, axes : list of 21 float
+        Joint origins and unit axes A1..A7 in {B}, row after row (:func:`~study.robot.kinematics.chain_floats`).
+    rotation : tuple of 9 float
+        The flange rotation, row after row.
+    tip, axis : tuple of 3 float
+        The tool tip (m) and the unit shaft direction.
+    tip_jacobian : ndarray, shape (3, 7)
+        Position Jacobian of the tip, columns ``z_i x (X - p_i)``.
+    joint_axes : ndarray, shape (7, 3)
+        ``axes`` as an array (the matrix products take its transpose).
     """
-    s = state if state is not None else chain_state(q, model.tool_length_m)
-    tip = s.tip_m
-    if J_tip is None:
-        J_tip = s.position_jacobian(tip)
-    if rcm_m is None:
-        return tip, J_tip, s, _NO_ROWS, _NO_ERROR
-    a = s.axis
-    e, d = rcm_offset(rcm_m, tip, a)  # eq. (17) as a vector; p_c = tip + d a
+
+    positions: list[float]
+    axes: list[float]
+    rotation: tuple[float, ...]
+    tip: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    tip_jacobian: np.ndarray
+    joint_axes: np.ndarray
+
+
+def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
+    """:class:`ArmPose` of the joint angles ``q`` (7 floats, rad): one chain pass, the Jacobian in floats.
+
+    The tip Jacobian's cross products are elementwise, so floats give the bits numpy's would; the one array
+    holds both it and the joint axes (numpy's cost is per call, not per element).
+    """
+    positions, axes, rotation, tip, axis = chain_floats(q, tool_length_m)
+    tx, ty, tz = tip
+    row_x: list[float] = []
+    row_y: list[float] = []
+    row_z: list[float] = []
+    for i in range(0, 21, 3):
+        zx, zy, zz = axes[i : i + 3]
+        rx, ry, rz = tx - positions[i], ty - positions[i + 1], tz - positions[i + 2]
+        row_x.append(zy * rz - zz * ry)
+        row_y.append(zz * rx - zx * rz)
+        row_z.append(zx * ry - zy * rx)
+    buf = np.array((*row_x, *row_y, *row_z, *axes))
+    return ArmPose(positions, axes, rotation, tip, axis, buf[:21].reshape(3, 7), buf[21:].reshape(7, 3))
+
+
+def _rcm_task(pose: ArmPose, rcm_m: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+    """The 2-row RCM task: rows (2, 7) and error (2 floats).
+
+    The rows are the lateral velocity, in the basis ``(u, w)`` perpendicular to the shaft axis ``a``,
+    of the shaft point ``p_c = X + d a`` nearest the RCM: its Jacobian is ``J_tip + d (z_i x a)``, and
+    with ``w = a x u`` the rows ``(u, w) (z_i x a)`` are ``(z_i . w, -z_i . u)``, so no second set of
+    cross products is needed.  The two products stay matrix products (BLAS rounds them with fused
+    multiply-adds; floats would not give the same bits).
+    """
+    e, d = rcm_offset(rcm_m, pose.tip, pose.axis)  # eq. (17) as a vector; p_c = tip + d a
     ex, ey, ez = e.tolist()
-    basis = perpendicular_basis(a)
-    (ux, uy, uz), (wx, wy, wz) = basis.tolist()
-    e_rcm = np.array([ux * ex + uy * ey + uz * ez, wx * ex + wy * ey + wz * ez])
-    J_rcm = basis @ J_tip + d * (np.array([[wx, wy, wz], [-ux, -uy, -uz]]) @ s.joint_axes.T)
-    return tip, J_tip, s, J_rcm, e_rcm
+    ux, uy, uz, wx, wy, wz = perpendicular_basis_floats(pose.axis)
+    rows = np.array((ux, uy, uz, wx, wy, wz, wx, wy, wz, -ux, -uy, -uz))
+    J_rcm = rows[:6].reshape(2, 3) @ pose.tip_jacobian + d * (rows[6:].reshape(2, 3) @ pose.joint_axes.T)
+    return J_rcm, (ux * ex + uy * ey + uz * ez, wx * ex + wy * ey + wz * ez)
 
 
 def _solve(A: np.ndarray, b: np.ndarray, damping: float = 1e-4) -> np.ndarray:
@@ -140,12 +181,16 @@ def initial_configuration(
     tip_m = np.asarray(tip_m, dtype=float)
     err = np.inf
     for _ in range(iterations):
-        tip, J_tip, _, J_rcm, e_rcm = _task(model, q, rcm_m)
-        e_tip = tip_m - tip
+        pose = arm_pose(q.tolist(), model.tool_length_m)
+        J_rcm, e_rcm = _NO_ROWS, _NO_ERROR
+        if rcm_m is not None:
+            J_rcm, e = _rcm_task(pose, rcm_m)
+            e_rcm = np.array(e)
+        e_tip = tip_m - np.array(pose.tip)
         err = max(float(np.linalg.norm(e_tip)), float(np.linalg.norm(e_rcm)) if e_rcm.size else 0.0)
         if err < tol_m:
             break
-        A = np.vstack([J_tip, J_rcm])
+        A = np.vstack([pose.tip_jacobian, J_rcm])
         b = np.concatenate([e_tip, e_rcm])
         q = np.clip(q + _solve(A, b, 1e-3), -POSITION_LIMITS_RAD, POSITION_LIMITS_RAD)
     if err > 1e-4:
@@ -158,6 +203,12 @@ def initial_configuration(
 
 class SimulatedArm:
     """Joint state of the simulated arm and its two behaviours.
+
+    The state is kept in Python floats and every elementwise step (the hand's spring-damper, the
+    semi-implicit Euler, the velocity limit, the integration and the clipping) is written in floats in
+    numpy's operation order, so it gives numpy's bits; the matrix products, the norm and the solve stay
+    one numpy call each (their BLAS rounding is not a float loop's).  This runs every cycle of the
+    virtual KRC, where the arrays' per-call cost was most of the arm's time.
 
     Parameters
     ----------
@@ -173,86 +224,125 @@ class SimulatedArm:
         self, model: LWR4, q0: np.ndarray, rcm_m: np.ndarray | None = None, params: AdmittanceParams | None = None
     ) -> None:
         self.model = model
-        self._state: ChainState | None = None
-        self._tip_jacobian: np.ndarray | None = None
-        self.q = model.check_q(q0).copy()
-        self.qd = np.zeros(7)
+        self.q = model.check_q(q0)
         self.rcm_m = None if rcm_m is None else np.asarray(rcm_m, dtype=float)
         self.params = params or AdmittanceParams()
-        self.tip_velocity = np.zeros(3)
-        self.hand_force = np.zeros(3)
+        self._qd = (0.0,) * 7
+        self._tip_velocity = _ZEROS_3
+        self._hand_force = _ZEROS_3
         self.n_velocity_limited = 0
         self.n_position_limited = 0
 
     @property
     def q(self) -> np.ndarray:
-        """(7,) joint positions (rad)."""
-        return self._q
+        """(7,) joint positions (rad), a new array (:attr:`q_floats` without one)."""
+        return np.array(self._q)
 
     @q.setter
     def q(self, value: np.ndarray) -> None:
-        self._q = value
-        self._state = None
+        self._set_q(tuple(np.asarray(value, dtype=float).tolist()))
 
-    def state(self) -> ChainState:
+    def _set_q(self, q: tuple[float, ...]) -> None:
+        self._q = q
+        self._pose: ArmPose | None = None
+
+    @property
+    def q_floats(self) -> tuple[float, ...]:
+        """The joint positions (rad) as 7 floats."""
+        return self._q
+
+    @property
+    def qd(self) -> np.ndarray:
+        """(7,) joint velocities of the last cycle (rad/s)."""
+        return np.array(self._qd)
+
+    @property
+    def tip_velocity(self) -> np.ndarray:
+        """(3,) tip velocity of the last cycle (m/s)."""
+        return np.array(self._tip_velocity)
+
+    @property
+    def hand_force(self) -> np.ndarray:
+        """(3,) the hand's force on the tip in the last cycle (N)."""
+        return np.array(self._hand_force)
+
+    @property
+    def hand_force_floats(self) -> tuple[float, float, float]:
+        """:attr:`hand_force` as 3 floats."""
+        return self._hand_force
+
+    def pose(self) -> ArmPose:
         """Forward kinematics of the current ``q`` (one pass, kept until ``q`` changes)."""
-        if self._state is None:
-            self._state = chain_state(self._q, self.model.tool_length_m)
-            self._tip_jacobian = None
-        return self._state
-
-    def tip_jacobian(self) -> np.ndarray:
-        """(3, 7) position Jacobian of the tool tip at the current ``q`` (kept with :meth:`state`)."""
-        st = self.state()
-        if self._tip_jacobian is None:
-            self._tip_jacobian = st.position_jacobian(st.tip_m)
-        return self._tip_jacobian
+        if self._pose is None:
+            self._pose = arm_pose(self._q, self.model.tool_length_m)
+        return self._pose
 
     def tip_m(self) -> np.ndarray:
-        return self.state().tip_m.copy()
+        return np.array(self.pose().tip)
 
-    def _limit(self, qd: np.ndarray) -> np.ndarray:
-        ratio = float(np.max(np.abs(qd) / VELOCITY_LIMITS_RAD_S))
+    def _limit(self, qd: list[float]) -> list[float]:
+        ratio = max([abs(v) / limit for v, limit in zip(qd, _VELOCITY_LIMITS)])
         if ratio > 1.0:
             self.n_velocity_limited += 1
-            qd = qd / ratio
+            qd = [v / ratio for v in qd]
         return qd
 
-    def _integrate(self, qd: np.ndarray, dt: float) -> None:
-        q = self.q + qd * dt
-        clipped = np.clip(q, -POSITION_LIMITS_RAD, POSITION_LIMITS_RAD)
-        if np.any(clipped != q):
+    def _integrate(self, qd: list[float], dt: float) -> None:
+        q = self._q
+        moved = [qi + v * dt for qi, v in zip(q, qd)]
+        # np.clip's order (the upper bound last; a NaN stays NaN)
+        clipped = tuple(lo if x < lo else hi if x > hi else x for x, lo, hi in zip(moved, _LOWER_RAD, _UPPER_RAD))
+        if any(c != x for c, x in zip(clipped, moved)):
             self.n_position_limited += 1
-        self.qd = (clipped - self.q) / dt
-        self.q = clipped
+        self._qd = tuple((c - qi) / dt for c, qi in zip(clipped, q))
+        self._set_q(clipped)
 
     def hold(self, dt: float) -> None:
         """Brakes / KRL position hold: the arm stays where it is."""
-        self.qd[:] = 0.0
-        self.tip_velocity[:] = 0.0
-        self.hand_force[:] = 0.0
+        self._qd = (0.0,) * 7
+        self._tip_velocity = _ZEROS_3
+        self._hand_force = _ZEROS_3
 
-    def follow(self, q_cmd: np.ndarray, dt: float) -> None:
+    def follow(self, q_cmd: np.ndarray | Sequence[float], dt: float) -> None:
         """One cycle of joint position control towards ``q_cmd`` (7,) rad within the velocity limits."""
-        qd = self._limit((np.asarray(q_cmd, dtype=float) - self.q) / dt)
-        self._integrate(qd, dt)
-        self.tip_velocity[:] = 0.0
-        self.hand_force[:] = 0.0
+        cmd = np.asarray(q_cmd, dtype=float).tolist()
+        self._integrate(self._limit([(c - qi) / dt for c, qi in zip(cmd, self._q)]), dt)
+        self._tip_velocity = _ZEROS_3
+        self._hand_force = _ZEROS_3
 
-    def guide(self, hand_tip_m: np.ndarray, hand_velocity_m_s: np.ndarray, dt: float) -> None:
+    def _hand(self, hand_tip_m: Sequence[float], hand_velocity_m_s: Sequence[float]) -> tuple[float, float, float]:
+        """The hand's spring-damper force on the tip (N), capped at ``max_hand_force_n``."""
+        p = self.params
+        k, c = p.hand_stiffness_n_m, p.hand_damping_ns_m
+        (tx, ty, tz), (vx, vy, vz) = self.pose().tip, self._tip_velocity
+        hx, hy, hz = hand_tip_m
+        hvx, hvy, hvz = hand_velocity_m_s
+        fx, fy, fz = k * (hx - tx) + c * (hvx - vx), k * (hy - ty) + c * (hvy - vy), k * (hz - tz) + c * (hvz - vz)
+        cap = p.max_hand_force_n
+        if fx * fx + fy * fy + fz * fz < cap * cap * (1.0 - _CAP_MARGIN):
+            return fx, fy, fz
+        norm = float(np.linalg.norm(np.array((fx, fy, fz))))
+        if norm > cap:
+            s = cap / norm
+            return fx * s, fy * s, fz * s
+        return fx, fy, fz
+
+    def guide(self, hand_tip_m: Sequence[float], hand_velocity_m_s: Sequence[float], dt: float) -> None:
         """One cycle of gravity compensation with the hand pulling the tip towards ``hand_tip_m`` (3,)."""
         p = self.params
-        tip, J_tip, _, J_rcm, e_rcm = _task(self.model, self.q, self.rcm_m, self.state(), self.tip_jacobian())
-        v = self.tip_velocity
-        force = p.hand_stiffness_n_m * (hand_tip_m - tip) + p.hand_damping_ns_m * (hand_velocity_m_s - v)
-        norm = float(np.linalg.norm(force))
-        if norm > p.max_hand_force_n:
-            force *= p.max_hand_force_n / norm
-        self.hand_force = force
+        pose = self.pose()
+        J_tip = pose.tip_jacobian
+        self._hand_force = fx, fy, fz = self._hand(hand_tip_m, hand_velocity_m_s)
         # semi-implicit Euler of m dv/dt = F - b v (stable for any dt with the implicit damping term)
-        v_new = (v + dt * force / p.effective_mass_kg) / (1.0 + dt * p.damping_ns_m / p.effective_mass_kg)
-        A = np.vstack([J_tip, J_rcm])
-        b = np.concatenate([v_new, p.rcm_gain_1_s * e_rcm])
-        qd = self._limit(_solve(A, b))
-        self._integrate(qd, dt)
-        self.tip_velocity = J_tip @ self.qd
+        m = p.effective_mass_kg
+        denom = 1.0 + dt * p.damping_ns_m / m
+        vx, vy, vz = self._tip_velocity
+        v_new = ((vx + dt * fx / m) / denom, (vy + dt * fy / m) / denom, (vz + dt * fz / m) / denom)
+        if self.rcm_m is None:
+            A, b = J_tip, np.array(v_new)
+        else:
+            J_rcm, (e0, e1) = _rcm_task(pose, self.rcm_m)
+            gain = p.rcm_gain_1_s
+            A, b = np.concatenate((J_tip, J_rcm)), np.array((*v_new, gain * e0, gain * e1))
+        self._integrate(self._limit(_solve(A, b).tolist()), dt)
+        self._tip_velocity = tuple((J_tip @ np.array(self._qd)).tolist())

@@ -30,6 +30,7 @@ Simulator annotations in the KRL user block (a real KRL program is free to use t
 from __future__ import annotations
 
 import logging
+import math
 import select
 import signal
 import socket
@@ -59,7 +60,7 @@ from study.devices.fri.codec import (
 )
 from study.protocol import KrlHandshake
 from study.robot.kinematics import LWR4
-from study.sim.krc.arm import AdmittanceParams, SimulatedArm, initial_configuration
+from study.sim.krc.arm import AdmittanceParams, ArmPose, SimulatedArm, initial_configuration
 from study.sim.krc.faults import FaultConfig, FaultyLink
 from study.sim.krc.stats import CommStats
 from study.sim.participant import DemoMotion
@@ -172,34 +173,67 @@ class HandScript:
     def __init__(self, motion: DemoMotion, settle_s: float = 0.3) -> None:
         self.motion = motion
         self.settle_s = float(settle_s)
-        self._t = motion.t_s - motion.t_s[0]
-        self._t_list = self._t.tolist()  # bisect on a list: the lookup runs every cycle
-        self._tip_m = motion.tip_mm / 1000.0
-        self._vel_m_s = np.gradient(self._tip_m, self._t, axis=0) if len(self._t) > 1 else np.zeros_like(self._tip_m)
+        t = motion.t_s - motion.t_s[0]
+        tip_m = motion.tip_mm / 1000.0
+        vel_m_s = np.gradient(tip_m, t, axis=0) if len(t) > 1 else np.zeros_like(tip_m)
+        self._start_m = tip_m[0]
+        # the lookup and the interpolation run every cycle: on lists of floats (the arithmetic of the array rows)
+        self._t_list = t.tolist()
+        self._tip_rows = [tuple(row) for row in tip_m.tolist()]
+        self._vel_rows = [tuple(row) for row in vel_m_s.tolist()]
 
     @property
     def start_m(self) -> np.ndarray:
-        return self._tip_m[0].copy()
+        return self._start_m.copy()
 
     @property
     def duration_s(self) -> float:
-        return float(self._t[-1])
+        return self._t_list[-1]
 
-    def target(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Hand target position (3,) m and velocity (3,) m/s at script time ``t_s``."""
-        t = min(max(t_s, 0.0), self._t[-1])
-        i = bisect_left(self._t_list, t)  # == np.searchsorted(self._t, t)
+    def target(self, t_s: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Hand target position (3 floats, m) and velocity (3 floats, m/s) at script time ``t_s``."""
+        times = self._t_list
+        end = times[-1]
+        t = min(max(t_s, 0.0), end)
+        i = bisect_left(times, t)  # == np.searchsorted of the times
         if i <= 0:
-            return self._tip_m[0].copy(), self._vel_m_s[0].copy()
-        if i >= len(self._t):
-            return self._tip_m[-1].copy(), np.zeros(3)
-        w = (t - self._t[i - 1]) / (self._t[i] - self._t[i - 1])
-        p = (1 - w) * self._tip_m[i - 1] + w * self._tip_m[i]
-        v = (1 - w) * self._vel_m_s[i - 1] + w * self._vel_m_s[i] if t_s < self._t[-1] else np.zeros(3)
-        return p, v
+            return self._tip_rows[0], self._vel_rows[0]
+        if i >= len(times):
+            return self._tip_rows[-1], (0.0, 0.0, 0.0)
+        w = (t - times[i - 1]) / (times[i] - times[i - 1])
+        u = 1 - w
+        (ax, ay, az), (bx, by, bz) = self._tip_rows[i - 1], self._tip_rows[i]
+        p = (u * ax + w * bx, u * ay + w * by, u * az + w * bz)
+        if t_s >= end:
+            return p, (0.0, 0.0, 0.0)
+        (ax, ay, az), (bx, by, bz) = self._vel_rows[i - 1], self._vel_rows[i]
+        return p, (u * ax + w * bx, u * ay + w * by, u * az + w * bz)
 
     def phase(self, t_s: float) -> int:
         return PHASE_FINISHED if t_s >= self.duration_s + self.settle_s else PHASE_GUIDING
+
+
+def _msr_offset(name: str) -> int:
+    """Byte offset of a ``tFriMsrData`` field (the codec's layout)."""
+    return MSR_DTYPE.fields[name][1]
+
+
+# the fields of the measurement that change from cycle to cycle, each group one struct at its offset (struct's
+# "f" rounds a float to float32 as numpy's cast does)
+_HEAD = struct.Struct("<2H")  # head.sendSeqCount, reflSeqCount
+_F32 = struct.Struct("<f")
+_I32 = struct.Struct("<i")
+_INTF = struct.Struct("<f2H")  # intf.timestamp, state, quality
+_STAT = struct.Struct("<4fI")  # intf.stat: answerRate, latency, jitter, missRate, missCounter
+_U16 = struct.Struct("<H")
+_DATA = struct.Struct("<45f")  # data.msrJntPos, msrCartPos, cmdJntPos, cmdJntPosFriOffset, cmdCartPos
+_FT = struct.Struct("<3f")  # the force of data.estExtTcpFT
+_JACOBIAN = struct.Struct("<42f")
+_KRL_REAL_AT, _KRL_INT_AT = _msr_offset("krl_real"), _msr_offset("krl_int")
+_INTF_AT, _STAT_AT, _CONTROL_AT = _msr_offset("timestamp_s"), _msr_offset("answer_rate"), _msr_offset("control")
+_DATA_AT, _FT_AT, _JACOBIAN_AT = _msr_offset("msr_jnt_pos"), _msr_offset("est_ext_tcp_ft"), _msr_offset("jacobian")
+assert _msr_offset("state") == _INTF_AT + 4 and _msr_offset("miss_counter") == _STAT_AT + 16
+assert _msr_offset("cmd_cart_pos_fri_offset") == _DATA_AT + _DATA.size
 
 
 class MeasurementDatagram:
@@ -208,26 +242,28 @@ class MeasurementDatagram:
     The same bytes as :func:`~study.devices.fri.codec.pack_msr` of :meth:`VirtualKrc.measurement`
     (the tests compare the two every cycle of a demonstration) without building a
     :class:`~study.devices.fri.codec.MsrData` and its arrays: the fields that never change (sizes,
-    sample times, temperatures, the zero torques and mass matrix) are written once, the rest as
-    float64 into the float32 fields, the conversion :func:`pack_msr` makes.  The virtual KRC's
+    sample times, temperatures, the zero torques and mass matrix) are written once, the rest with
+    precompiled structs at their offsets (:meth:`VirtualKrc.measurement_datagram`).  The virtual KRC's
     values are bounded (joints within their limits, the hand's force capped), so the float32
     overflow checks of :func:`pack_msr` have nothing to find here.
+
+    Parameters
+    ----------
+    cycle_s : float
+    handshake_index : int
+        The ``$FRI_TO_INT`` (1--16) that carries the KRL handshake state.
     """
 
-    def __init__(self, cycle_s: float) -> None:
+    def __init__(self, cycle_s: float, handshake_index: int) -> None:
         self.buffer = bytearray(MSR_SIZE)
-        rec = np.frombuffer(self.buffer, MSR_DTYPE, 1)
-        self.fields = {name: rec[name] if rec.dtype[name].shape == () else rec[name][0] for name in MSR_DTYPE.names}
-        f = self.fields
-        f["packet_size"][0] = MSR_SIZE
-        f["datagram_id"][0] = MSR_DATAGRAM_ID
-        f["desired_msr_sample_time_s"][0] = cycle_s
-        f["desired_cmd_sample_time_s"][0] = cycle_s
-        f["power"][0] = 0x7F
-        f["temperature"][:] = _TEMPERATURE
-        self.cart = f["msr_cart_pos"].reshape(3, 4)
-        self.cmd_cart = f["cmd_cart_pos"].reshape(3, 4)
-        self.jacobian = f["jacobian"].reshape(6, 7)
+        rec = np.frombuffer(self.buffer, MSR_DTYPE, 1)[0]
+        rec["packet_size"] = MSR_SIZE
+        rec["datagram_id"] = MSR_DATAGRAM_ID
+        rec["desired_msr_sample_time_s"] = cycle_s
+        rec["desired_cmd_sample_time_s"] = cycle_s
+        rec["power"] = 0x7F
+        rec["temperature"] = _TEMPERATURE
+        self.handshake_at = _KRL_INT_AT + 4 * (handshake_index - 1)
 
 
 class VirtualKrc:
@@ -261,8 +297,8 @@ class VirtualKrc:
         self.state = FriState.MON
         self.handshake = self.krl.state_mon
         self.control = FriControl.POSITION
-        self.q_krl = self.arm.q.copy()  # the KRL-commanded position (cmdJntPos)
-        self.q_cmd = self.arm.q.copy()  # cmdJntPos + cmdJntPosFriOffset
+        self.q_krl = self.arm.q_floats  # the KRL-commanded position (cmdJntPos), 7 floats (rad)
+        self.q_cmd = self.arm.q_floats  # cmdJntPos + cmdJntPosFriOffset
         self.script_t = 0.0
         self.phase = PHASE_WAITING
         self.transitions: list[dict[str, Any]] = []
@@ -296,7 +332,8 @@ class VirtualKrc:
         self._log: list[tuple] = []
         self.sock: socket.socket | None = None
         self.link: FaultyLink | None = None
-        self._datagram = MeasurementDatagram(config.cycle_s)
+        self._datagram = MeasurementDatagram(config.cycle_s, self.krl.state_index)
+        self._flange_of: tuple[ArmPose, list[float], list[float]] | None = None  # _flange's, for one pose
 
     # --- the KRL program ---------------------------------------------------------------------------
     def _transition(self, t: float, new: FriState, reason: str) -> None:
@@ -307,7 +344,7 @@ class VirtualKrc:
     def _krl_step(self, t: float, cmd: CmdData | None) -> None:
         krl = self.krl
         quality = self.stats.quality
-        request = int(cmd.krl_int[krl.request_index - 1]) if cmd is not None else 0
+        request = cmd.values("krl_int")[krl.request_index - 1] if cmd is not None else 0
         if self._closing:
             return
         if request in krl.request_close:
@@ -325,12 +362,11 @@ class VirtualKrc:
                 self.handshake = krl.state_mon
         elif self.state is FriState.MON and request == krl.request_start and quality >= self._min_quality:
             assert cmd is not None
-            ctrl = self._scheme_to_ctrl.get(int(cmd.krl_int[krl.scheme_index - 1]))
+            ctrl = self._scheme_to_ctrl.get(cmd.values("krl_int")[krl.scheme_index - 1])
             if ctrl is None or ctrl is FriControl.CART_IMP:
                 return  # the virtual KRC implements joint position and joint impedance only
             self.control = ctrl
-            self.q_krl = self.arm.q.copy()
-            self.q_cmd = self.arm.q.copy()
+            self.q_krl = self.q_cmd = self.arm.q_floats
             self._transition(t, FriState.CMD, f"friStart ({ctrl.name})")
             self.handshake = krl.state_cmd
 
@@ -338,8 +374,7 @@ class VirtualKrc:
         dt = self.config.cycle_s
         if self.state is not FriState.CMD:
             self.arm.hold(dt)
-            self.q_krl = self.arm.q.copy()
-            self.q_cmd = self.arm.q.copy()
+            self.q_krl = self.q_cmd = self.arm.q_floats
             return
         self.counters["n_cycles_cmd"] += 1
         q = self.stats.quality
@@ -350,12 +385,12 @@ class VirtualKrc:
         self.counters["n_cmd_applied"] += 1
         flags = int(cmd.cmd_flags)
         if flags & CmdFlags.JNTPOS:
-            self.q_cmd = np.array(cmd.jnt_pos, dtype=float)
+            self.q_cmd = cmd.values("jnt_pos")
         # without JNTSTIFF the KRL program's joint stiffness stays in force (it is not zero)
         gravity_comp = (
             self.control is FriControl.JNT_IMP
             and bool(flags & CmdFlags.JNTSTIFF)
-            and all(abs(k) < ZERO_STIFFNESS_NM_RAD for k in np.asarray(cmd.jnt_stiffness, dtype=float).tolist())
+            and all(abs(k) < ZERO_STIFFNESS_NM_RAD for k in cmd.values("jnt_stiffness"))
         )
         if gravity_comp:
             if self.script is None:
@@ -365,30 +400,31 @@ class VirtualKrc:
             p, v = self.script.target(self.script_t)
             self.arm.guide(p, v, dt)
             self.script_t += dt
-        elif np.all(np.isfinite(self.q_cmd)):
+        elif all(math.isfinite(x) for x in self.q_cmd):
             self.arm.follow(self.q_cmd, dt)
 
     # --- packets ------------------------------------------------------------------------------------
-    def _flange(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Flange rotation (3, 3), position (3,) m and Jacobian (6, 7), rows X Y Z RZ RY RX (friComm.h order)."""
-        st = self.arm.state()  # one forward-kinematics pass, reused by the next cycle's arm step
-        flange_m = st.tip_m - st.axis * self.model.tool_length_m
-        # z_i x (f - p_i) = z_i x (X - p_i) - L z_i x a: from the tip Jacobian the arm keeps for its next step
-        ax, ay, az = st.axis.tolist()
-        Zt = st.joint_axes.T
-        J = np.empty((6, 7))
-        J[:3] = self.arm.tip_jacobian() - self.model.tool_length_m * (
-            np.array([[0.0, az, -ay], [-az, 0.0, ax], [ay, -ax, 0.0]]) @ Zt
-        )
-        J[3:] = Zt[::-1]
-        return st.flange_rotation, flange_m, J
+    def _flange(self) -> tuple[list[float], list[float]]:
+        """The flange frame (12 floats: ``msrCartPos``, rotation and position (m) row by row) and Jacobian
+        (42 floats: rows X Y Z RZ RY RX, friComm.h order), computed once per pose of the arm."""
+        pose = self.arm.pose()  # one forward-kinematics pass, reused by the next cycle's arm step
+        if self._flange_of is None or self._flange_of[0] is not pose:
+            L = self.model.tool_length_m
+            (tx, ty, tz), (ax, ay, az) = pose.tip, pose.axis
+            r = pose.rotation
+            frame = [r[0], r[1], r[2], tx - ax * L, r[3], r[4], r[5], ty - ay * L, r[6], r[7], r[8], tz - az * L]
+            # z_i x (f - p_i) = z_i x (X - p_i) - L z_i x a: from the tip Jacobian the arm keeps for its next
+            # step (a matrix product, for BLAS's rounding)
+            skew_t = np.array(((0.0, az, -ay), (-az, 0.0, ax), (ay, -ax, 0.0)))
+            top = (pose.tip_jacobian - L * (skew_t @ pose.joint_axes.T)).ravel().tolist()
+            axes = pose.axes
+            self._flange_of = (pose, frame, [*top, *axes[2::3], *axes[1::3], *axes[0::3]])
+        return self._flange_of[1], self._flange_of[2]
 
     def measurement(self, seq: int, refl: int, t: float) -> MsrData:
         """This cycle's measurement as a :class:`MsrData` (what :meth:`measurement_datagram` encodes)."""
-        R, flange_m, J = self._flange()
-        frame = np.empty((3, 4))
-        frame[:, :3] = R
-        frame[:, 3] = flange_m
+        frame_floats, jacobian = self._flange()
+        frame = np.array(frame_floats)
         krl_int = np.zeros(16, dtype=np.int64)
         krl_int[0] = self.phase
         krl_int[self.krl.state_index - 1] = self.handshake
@@ -416,49 +452,38 @@ class VirtualKrc:
             control=int(self.control),
             temperature=_TEMPERATURE,
             msr_jnt_pos=self.arm.q,
-            msr_cart_pos=frame.ravel(),
-            cmd_jnt_pos=self.q_krl,
-            cmd_jnt_pos_fri_offset=self.q_cmd - self.q_krl,
-            cmd_cart_pos=frame.ravel(),
+            msr_cart_pos=frame,
+            cmd_jnt_pos=np.array(self.q_krl),
+            cmd_jnt_pos_fri_offset=np.array(self.q_cmd) - np.array(self.q_krl),
+            cmd_cart_pos=frame.copy(),
             cmd_cart_pos_fri_offset=_ZEROS_12,
             msr_jnt_trq=_ZEROS_7,
             est_ext_jnt_trq=_ZEROS_7,
             est_ext_tcp_ft=ft,
-            jacobian=J,
+            jacobian=np.array(jacobian).reshape(6, 7),
             mass_matrix=_ZEROS_7x7,
             gravity=_ZEROS_7,
         )
 
     def measurement_datagram(self, seq: int, refl: int, t: float) -> bytes:
         """This cycle's measurement on the wire: ``pack_msr(self.measurement(seq, refl, t))``, written in place."""
-        R, flange_m, J = self._flange()
+        frame, jacobian = self._flange()
         d = self._datagram
-        f = d.fields
+        buf = d.buffer
         s = self.stats
-        f["send_seq"][0] = seq & 0xFFFF
-        f["refl_seq"][0] = refl & 0xFFFF
-        f["krl_real"][0] = self.script_t
-        krl_int = f["krl_int"]
-        krl_int[0] = self.phase
-        krl_int[self.krl.state_index - 1] = self.handshake
-        f["timestamp_s"][0] = t
-        f["state"][0] = int(self.state) & 0xFFFF
-        f["quality"][0] = int(s.quality) & 0xFFFF
-        f["answer_rate"][0] = s.answer_rate
-        f["latency_s"][0] = s.latency_s
-        f["jitter_s"][0] = s.jitter_s
-        f["miss_rate"][0] = s.miss_rate
-        f["miss_counter"][0] = s.miss_counter
-        f["control"][0] = int(self.control) & 0xFFFF
-        f["msr_jnt_pos"][:] = self.arm.q
-        d.cart[:, :3] = R
-        d.cart[:, 3] = flange_m
-        d.cmd_cart[:] = d.cart
-        f["cmd_jnt_pos"][:] = self.q_krl
-        f["cmd_jnt_pos_fri_offset"][:] = self.q_cmd - self.q_krl
-        f["est_ext_tcp_ft"][:3] = self.arm.hand_force
-        d.jacobian[:] = J
-        return bytes(d.buffer)
+        _HEAD.pack_into(buf, 0, seq & 0xFFFF, refl & 0xFFFF)
+        _F32.pack_into(buf, _KRL_REAL_AT, self.script_t)
+        _I32.pack_into(buf, _KRL_INT_AT, self.phase)
+        _I32.pack_into(buf, d.handshake_at, self.handshake)
+        _INTF.pack_into(buf, _INTF_AT, t, int(self.state) & 0xFFFF, int(s.quality) & 0xFFFF)
+        _STAT.pack_into(buf, _STAT_AT, s.answer_rate, s.latency_s, s.jitter_s, s.miss_rate, s.miss_counter)
+        _U16.pack_into(buf, _CONTROL_AT, int(self.control) & 0xFFFF)
+        q_krl = self.q_krl
+        offset = [c - k for c, k in zip(self.q_cmd, q_krl)]
+        _DATA.pack_into(buf, _DATA_AT, *self.arm.q_floats, *frame, *q_krl, *offset, *frame)
+        _FT.pack_into(buf, _FT_AT, *self.arm.hand_force_floats)
+        _JACOBIAN.pack_into(buf, _JACOBIAN_AT, *jacobian)
+        return bytes(buf)
 
     # --- the loop -----------------------------------------------------------------------------------
     def open(self) -> None:
@@ -597,7 +622,7 @@ class VirtualKrc:
                     self.stats.note_krc_overrun(missed)
                     self.counters["krc_overrun_events"] += 1
                     if cfg.log_path is not None:
-                        q = self.arm.q.tolist()
+                        q = self.arm.q_floats
                         for k in range(slot, slot + missed):
                             row = ((k + 1) & 0xFFFF, k * cycle, 0, int(self.state), int(self.stats.quality), *q, 1)
                             self._log.append(row)
@@ -617,7 +642,7 @@ class VirtualKrc:
             if sent:
                 self.counters["n_sent"] += 1
             if cfg.log_path is not None:
-                self._log.append((seq, t, int(sent), int(self.state), quality, *self.arm.q.tolist(), 0))
+                self._log.append((seq, t, int(sent), int(self.state), quality, *self.arm.q_floats, 0))
             if cfg.lockstep:
                 next_send = sent_at + cfg.lockstep_timeout_s
             else:
