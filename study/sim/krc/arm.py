@@ -73,6 +73,7 @@ _LOWER_RAD = tuple((-POSITION_LIMITS_RAD).tolist())
 _UPPER_RAD = tuple(POSITION_LIMITS_RAD.tolist())
 _VELOCITY_LIMITS = tuple(VELOCITY_LIMITS_RAD_S.tolist())
 _ZEROS_3 = (0.0, 0.0, 0.0)
+_RCM_ROWS = (0.0,) * 14  # ArmPose.task's rows 4 and 5 until the guiding step writes them
 #: the hand's force is measured with its exact norm (one BLAS dot) only when the float sum of squares is this
 #: close to the cap or above it: that sum is within a few ulps of the dot's, so below the margin the cap cannot apply
 _CAP_MARGIN = 1e-9
@@ -94,6 +95,9 @@ class ArmPose:
         Position Jacobian of the tip, columns ``z_i x (X - p_i)``.
     joint_axes : ndarray, shape (7, 3)
         ``axes`` as an array (the matrix products take its transpose).
+    task : ndarray, shape (5, 7)
+        The guiding task's rows: ``tip_jacobian`` (a view of its first three) and the two RCM rows, written
+        by the guiding step (the arm's only one at this pose).
     """
 
     positions: list[float]
@@ -103,13 +107,14 @@ class ArmPose:
     axis: tuple[float, float, float]
     tip_jacobian: np.ndarray
     joint_axes: np.ndarray
+    task: np.ndarray
 
 
 def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
     """:class:`ArmPose` of the joint angles ``q`` (7 floats, rad): one chain pass, the Jacobian in floats.
 
-    The tip Jacobian's cross products are elementwise, so floats give the bits numpy's would; the one array
-    holds both it and the joint axes (numpy's cost is per call, not per element).
+    The tip Jacobian's cross products are elementwise, so floats give the bits numpy's would; one array
+    holds it, room for the RCM rows and the joint axes (numpy's cost is per call, not per element).
     """
     positions, axes, rotation, tip, axis = chain_floats(q, tool_length_m)
     tx, ty, tz = tip
@@ -122,8 +127,9 @@ def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
         row_x.append(zy * rz - zz * ry)
         row_y.append(zz * rx - zx * rz)
         row_z.append(zx * ry - zy * rx)
-    buf = np.array((*row_x, *row_y, *row_z, *axes))
-    return ArmPose(positions, axes, rotation, tip, axis, buf[:21].reshape(3, 7), buf[21:].reshape(7, 3))
+    buf = np.array((*row_x, *row_y, *row_z, *_RCM_ROWS, *axes))
+    task = buf[:35].reshape(5, 7)
+    return ArmPose(positions, axes, rotation, tip, axis, task[:3], buf[35:].reshape(7, 3), task)
 
 
 def _rcm_task(pose: ArmPose, rcm_m: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
@@ -342,7 +348,9 @@ class SimulatedArm:
             A, b = J_tip, np.array(v_new)
         else:
             J_rcm, (e0, e1) = _rcm_task(pose, self.rcm_m)
+            A = pose.task
+            A[3:] = J_rcm
             gain = p.rcm_gain_1_s
-            A, b = np.concatenate((J_tip, J_rcm)), np.array((*v_new, gain * e0, gain * e1))
+            b = np.array((*v_new, gain * e0, gain * e1))
         self._integrate(self._limit(_solve(A, b).tolist()), dt)
         self._tip_velocity = tuple((J_tip @ np.array(self._qd)).tolist())

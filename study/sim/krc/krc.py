@@ -86,6 +86,7 @@ for _a in (_TEMPERATURE, _ZEROS_7, _ZEROS_12, _ZEROS_7x7):
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35) if sys.platform == "linux" else None
 _CMSG_SPACE = socket.CMSG_SPACE(16)
 _MSR_SEQ_OFFSET, _MSR_TIMESTAMP_OFFSET = 0, 140  # head.sendSeqCount (u16), intf.timestamp (f32) in tFriMsrData
+_JNTPOS, _JNTSTIFF = int(CmdFlags.JNTPOS), int(CmdFlags.JNTSTIFF)  # as ints: an IntFlag operation costs a microsecond
 LATE_ECHO_WINDOW = 1000  # an echo of one of the last this many measurements is a late answer; older: stale
 
 
@@ -223,17 +224,16 @@ def _msr_offset(name: str) -> int:
 _HEAD = struct.Struct("<2H")  # head.sendSeqCount, reflSeqCount
 _F32 = struct.Struct("<f")
 _I32 = struct.Struct("<i")
-_INTF = struct.Struct("<f2H")  # intf.timestamp, state, quality
-_STAT = struct.Struct("<4fI")  # intf.stat: answerRate, latency, jitter, missRate, missCounter
-_U16 = struct.Struct("<H")
+# intf.timestamp, state, quality, desiredMsrSampleTime, desiredCmdSampleTime, safetyLimits, the intf.stat block
+# (answerRate, latency, jitter, missRate, missCounter), robot.power, control, error, warning
+_INTF = struct.Struct("<f2H3f4fI4H")
 _DATA = struct.Struct("<45f")  # data.msrJntPos, msrCartPos, cmdJntPos, cmdJntPosFriOffset, cmdCartPos
-_FT = struct.Struct("<3f")  # the force of data.estExtTcpFT
-_JACOBIAN = struct.Struct("<42f")
-_KRL_REAL_AT, _KRL_INT_AT = _msr_offset("krl_real"), _msr_offset("krl_int")
-_INTF_AT, _STAT_AT, _CONTROL_AT = _msr_offset("timestamp_s"), _msr_offset("answer_rate"), _msr_offset("control")
-_DATA_AT, _FT_AT, _JACOBIAN_AT = _msr_offset("msr_jnt_pos"), _msr_offset("est_ext_tcp_ft"), _msr_offset("jacobian")
-assert _msr_offset("state") == _INTF_AT + 4 and _msr_offset("miss_counter") == _STAT_AT + 16
+_FT_JACOBIAN = struct.Struct("<48f")  # data.estExtTcpFT, data.jacobian
+_KRL_REAL_AT, _KRL_INT_AT, _INTF_AT = _msr_offset("krl_real"), _msr_offset("krl_int"), _msr_offset("timestamp_s")
+_DATA_AT, _FT_AT = _msr_offset("msr_jnt_pos"), _msr_offset("est_ext_tcp_ft")
+assert _msr_offset("temperature") == _INTF_AT + _INTF.size and _msr_offset("jacobian") == _FT_AT + 24
 assert _msr_offset("cmd_cart_pos_fri_offset") == _DATA_AT + _DATA.size
+_NO_TORQUES = (0.0, 0.0, 0.0)  # the moments of estExtTcpFT
 
 
 class MeasurementDatagram:
@@ -241,9 +241,9 @@ class MeasurementDatagram:
 
     The same bytes as :func:`~study.devices.fri.codec.pack_msr` of :meth:`VirtualKrc.measurement`
     (the tests compare the two every cycle of a demonstration) without building a
-    :class:`~study.devices.fri.codec.MsrData` and its arrays: the fields that never change (sizes,
-    sample times, temperatures, the zero torques and mass matrix) are written once, the rest with
-    precompiled structs at their offsets (:meth:`VirtualKrc.measurement_datagram`).  The virtual KRC's
+    :class:`~study.devices.fri.codec.MsrData` and its arrays: the blocks that never change (sizes,
+    temperatures, the zero torques and mass matrix) are written once, the rest with a few precompiled
+    structs at their offsets (:meth:`VirtualKrc.measurement_datagram`).  The virtual KRC's
     values are bounded (joints within their limits, the hand's force capped), so the float32
     overflow checks of :func:`pack_msr` have nothing to find here.
 
@@ -259,10 +259,8 @@ class MeasurementDatagram:
         rec = np.frombuffer(self.buffer, MSR_DTYPE, 1)[0]
         rec["packet_size"] = MSR_SIZE
         rec["datagram_id"] = MSR_DATAGRAM_ID
-        rec["desired_msr_sample_time_s"] = cycle_s
-        rec["desired_cmd_sample_time_s"] = cycle_s
-        rec["power"] = 0x7F
         rec["temperature"] = _TEMPERATURE
+        self.cycle_s = cycle_s
         self.handshake_at = _KRL_INT_AT + 4 * (handshake_index - 1)
 
 
@@ -384,12 +382,12 @@ class VirtualKrc:
             return
         self.counters["n_cmd_applied"] += 1
         flags = int(cmd.cmd_flags)
-        if flags & CmdFlags.JNTPOS:
+        if flags & _JNTPOS:
             self.q_cmd = cmd.values("jnt_pos")
         # without JNTSTIFF the KRL program's joint stiffness stays in force (it is not zero)
         gravity_comp = (
             self.control is FriControl.JNT_IMP
-            and bool(flags & CmdFlags.JNTSTIFF)
+            and bool(flags & _JNTSTIFF)
             and all(abs(k) < ZERO_STIFFNESS_NM_RAD for k in cmd.values("jnt_stiffness"))
         )
         if gravity_comp:
@@ -475,14 +473,29 @@ class VirtualKrc:
         _F32.pack_into(buf, _KRL_REAL_AT, self.script_t)
         _I32.pack_into(buf, _KRL_INT_AT, self.phase)
         _I32.pack_into(buf, d.handshake_at, self.handshake)
-        _INTF.pack_into(buf, _INTF_AT, t, int(self.state) & 0xFFFF, int(s.quality) & 0xFFFF)
-        _STAT.pack_into(buf, _STAT_AT, s.answer_rate, s.latency_s, s.jitter_s, s.miss_rate, s.miss_counter)
-        _U16.pack_into(buf, _CONTROL_AT, int(self.control) & 0xFFFF)
+        _INTF.pack_into(
+            buf,
+            _INTF_AT,
+            t,
+            int(self.state) & 0xFFFF,
+            int(s.quality) & 0xFFFF,
+            d.cycle_s,
+            d.cycle_s,
+            0.0,
+            s.answer_rate,
+            s.latency_s,
+            s.jitter_s,
+            s.miss_rate,
+            s.miss_counter,
+            0x7F,
+            int(self.control) & 0xFFFF,
+            0,
+            0,
+        )
         q_krl = self.q_krl
         offset = [c - k for c, k in zip(self.q_cmd, q_krl)]
         _DATA.pack_into(buf, _DATA_AT, *self.arm.q_floats, *frame, *q_krl, *offset, *frame)
-        _FT.pack_into(buf, _FT_AT, *self.arm.hand_force_floats)
-        _JACOBIAN.pack_into(buf, _JACOBIAN_AT, *jacobian)
+        _FT_JACOBIAN.pack_into(buf, _FT_AT, *self.arm.hand_force_floats, *_NO_TORQUES, *jacobian)
         return bytes(buf)
 
     # --- the loop -----------------------------------------------------------------------------------

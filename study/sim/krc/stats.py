@@ -40,8 +40,8 @@ _FLOAT_UNITS = 1 << 1074
 
 def _units(x: float) -> int:
     """``x`` as an exact whole number of 2**-1074 (``x`` finite)."""
-    numerator, denominator = x.as_integer_ratio()  # the denominator is a power of two up to 2**1074
-    return numerator * (_FLOAT_UNITS // denominator)
+    numerator, denominator = x.as_integer_ratio()  # the denominator is 2**k, k <= 1074
+    return numerator << (1075 - denominator.bit_length())  # numerator * 2**(1074 - k)
 
 
 class CommStats:
