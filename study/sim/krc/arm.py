@@ -81,7 +81,7 @@ _CAP_MARGIN = 1e-9
 
 @dataclass(slots=True, eq=False)
 class ArmPose:
-    """Forward kinematics of one configuration, as the arm's every cycle needs it.
+    """Forward kinematics of one configuration, as the arm's and the measurement's every cycle need it.
 
     Attributes
     ----------
@@ -90,14 +90,18 @@ class ArmPose:
     rotation : tuple of 9 float
         The flange rotation, row after row.
     tip, axis : tuple of 3 float
-        The tool tip (m) and the unit shaft direction.
+        The tool tip (m) and the unit shaft direction ``a``.
     tip_jacobian : ndarray, shape (3, 7)
         Position Jacobian of the tip, columns ``z_i x (X - p_i)``.
-    joint_axes : ndarray, shape (7, 3)
-        ``axes`` as an array (the matrix products take its transpose).
     task : ndarray, shape (5, 7)
         The guiding task's rows: ``tip_jacobian`` (a view of its first three) and the two RCM rows, written
         by the guiding step (the arm's only one at this pose).
+    axes_t : ndarray, shape (3, 7)
+        The joint axes as columns (the transpose of their (7, 3) rows).
+    rcm_basis, rcm_turned : ndarray, shape (2, 3)
+        Rows ``(u, w)`` perpendicular to ``a`` (:func:`~study.robot.rcm.perpendicular_basis`) and ``(w, -u)``.
+    axis_cross : ndarray, shape (3, 3)
+        Its product with ``axes_t`` has the columns ``z_i x a``.
     """
 
     positions: list[float]
@@ -106,15 +110,19 @@ class ArmPose:
     tip: tuple[float, float, float]
     axis: tuple[float, float, float]
     tip_jacobian: np.ndarray
-    joint_axes: np.ndarray
     task: np.ndarray
+    axes_t: np.ndarray
+    rcm_basis: np.ndarray
+    rcm_turned: np.ndarray
+    axis_cross: np.ndarray
 
 
 def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
     """:class:`ArmPose` of the joint angles ``q`` (7 floats, rad): one chain pass, the Jacobian in floats.
 
-    The tip Jacobian's cross products are elementwise, so floats give the bits numpy's would; one array
-    holds it, room for the RCM rows and the joint axes (numpy's cost is per call, not per element).
+    The tip Jacobian's cross products are elementwise, so floats give the bits numpy's would.  One array
+    holds it, room for the RCM rows, the joint axes and the small matrices of the cycle's products
+    (numpy's cost is per call, not per element).
     """
     positions, axes, rotation, tip, axis = chain_floats(q, tool_length_m)
     tx, ty, tz = tip
@@ -127,13 +135,38 @@ def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
         row_x.append(zy * rz - zz * ry)
         row_y.append(zz * rx - zx * rz)
         row_z.append(zx * ry - zy * rx)
-    buf = np.array((*row_x, *row_y, *row_z, *_RCM_ROWS, *axes))
+    ux, uy, uz, wx, wy, wz = perpendicular_basis_floats(axis)
+    ax, ay, az = axis
+    buf = np.array(
+        (
+            *row_x,
+            *row_y,
+            *row_z,
+            *_RCM_ROWS,
+            *axes,
+            *(ux, uy, uz, wx, wy, wz),
+            *(wx, wy, wz, -ux, -uy, -uz),
+            *(0.0, az, -ay, -az, 0.0, ax, ay, -ax, 0.0),
+        )
+    )
     task = buf[:35].reshape(5, 7)
-    return ArmPose(positions, axes, rotation, tip, axis, task[:3], buf[35:].reshape(7, 3), task)
+    return ArmPose(
+        positions,
+        axes,
+        rotation,
+        tip,
+        axis,
+        tip_jacobian=task[:3],
+        task=task,
+        axes_t=buf[35:56].reshape(7, 3).T,
+        rcm_basis=buf[56:62].reshape(2, 3),
+        rcm_turned=buf[62:68].reshape(2, 3),
+        axis_cross=buf[68:].reshape(3, 3),
+    )
 
 
-def _rcm_task(pose: ArmPose, rcm_m: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
-    """The 2-row RCM task: rows (2, 7) and error (2 floats).
+def _rcm_task(pose: ArmPose, rcm_m: np.ndarray, rows: np.ndarray) -> tuple[float, float]:
+    """The 2-row RCM task: its rows (2, 7) written into ``rows``, its error (2 floats) returned.
 
     The rows are the lateral velocity, in the basis ``(u, w)`` perpendicular to the shaft axis ``a``,
     of the shaft point ``p_c = X + d a`` nearest the RCM: its Jacobian is ``J_tip + d (z_i x a)``, and
@@ -143,10 +176,10 @@ def _rcm_task(pose: ArmPose, rcm_m: np.ndarray) -> tuple[np.ndarray, tuple[float
     """
     e, d = rcm_offset(rcm_m, pose.tip, pose.axis)  # eq. (17) as a vector; p_c = tip + d a
     ex, ey, ez = e.tolist()
-    ux, uy, uz, wx, wy, wz = perpendicular_basis_floats(pose.axis)
-    rows = np.array((ux, uy, uz, wx, wy, wz, wx, wy, wz, -ux, -uy, -uz))
-    J_rcm = rows[:6].reshape(2, 3) @ pose.tip_jacobian + d * (rows[6:].reshape(2, 3) @ pose.joint_axes.T)
-    return J_rcm, (ux * ex + uy * ey + uz * ez, wx * ex + wy * ey + wz * ez)
+    np.matmul(pose.rcm_basis, pose.tip_jacobian, out=rows)
+    rows += d * (pose.rcm_turned @ pose.axes_t)
+    (ux, uy, uz), (wx, wy, wz) = pose.rcm_basis.tolist()
+    return ux * ex + uy * ey + uz * ez, wx * ex + wy * ey + wz * ez
 
 
 def _solve(A: np.ndarray, b: np.ndarray, damping: float = 1e-4) -> np.ndarray:
@@ -190,8 +223,8 @@ def initial_configuration(
         pose = arm_pose(q.tolist(), model.tool_length_m)
         J_rcm, e_rcm = _NO_ROWS, _NO_ERROR
         if rcm_m is not None:
-            J_rcm, e = _rcm_task(pose, rcm_m)
-            e_rcm = np.array(e)
+            J_rcm = np.empty((2, 7))
+            e_rcm = np.array(_rcm_task(pose, rcm_m, J_rcm))
         e_tip = tip_m - np.array(pose.tip)
         err = max(float(np.linalg.norm(e_tip)), float(np.linalg.norm(e_rcm)) if e_rcm.size else 0.0)
         if err < tol_m:
@@ -347,9 +380,8 @@ class SimulatedArm:
         if self.rcm_m is None:
             A, b = J_tip, np.array(v_new)
         else:
-            J_rcm, (e0, e1) = _rcm_task(pose, self.rcm_m)
             A = pose.task
-            A[3:] = J_rcm
+            e0, e1 = _rcm_task(pose, self.rcm_m, A[3:])
             gain = p.rcm_gain_1_s
             b = np.array((*v_new, gain * e0, gain * e1))
         self._integrate(self._limit(_solve(A, b).tolist()), dt)

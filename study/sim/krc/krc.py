@@ -330,6 +330,9 @@ class VirtualKrc:
         self._log: list[tuple] = []
         self.sock: socket.socket | None = None
         self.link: FaultyLink | None = None
+        # the socket (registered by open), asked before each read: an empty socket's read raises, which costs
+        # several times a poll
+        self._waiting = select.poll()
         self._datagram = MeasurementDatagram(config.cycle_s, self.krl.state_index)
         self._flange_of: tuple[ArmPose, list[float], list[float]] | None = None  # _flange's, for one pose
 
@@ -413,8 +416,7 @@ class VirtualKrc:
             frame = [r[0], r[1], r[2], tx - ax * L, r[3], r[4], r[5], ty - ay * L, r[6], r[7], r[8], tz - az * L]
             # z_i x (f - p_i) = z_i x (X - p_i) - L z_i x a: from the tip Jacobian the arm keeps for its next
             # step (a matrix product, for BLAS's rounding)
-            skew_t = np.array(((0.0, az, -ay), (-az, 0.0, ax), (ay, -ax, 0.0)))
-            top = (pose.tip_jacobian - L * (skew_t @ pose.joint_axes.T)).ravel().tolist()
+            top = (pose.tip_jacobian - L * (pose.axis_cross @ pose.axes_t)).ravel().tolist()
             axes = pose.axes
             self._flange_of = (pose, frame, [*top, *axes[2::3], *axes[1::3], *axes[0::3]])
         return self._flange_of[1], self._flange_of[2]
@@ -509,6 +511,7 @@ class VirtualKrc:
             except OSError as exc:  # then the read time is the arrival time (docs/fri.md)
                 log.warning("no kernel receive time stamps (%s): answers are timed when read", exc)
         self.link = FaultyLink(self.sock, ("127.0.0.1", self.config.remote_port), self.config.faults)
+        self._waiting.register(self.sock, select.POLLIN)
 
     @property
     def port(self) -> int:
@@ -523,13 +526,12 @@ class VirtualKrc:
         sock, link = self.sock, self.link
         assert sock is not None and link is not None
         offset = None
-        while True:
+        waiting = self._waiting.poll
+        while waiting(0):
             try:
                 data, ancillary, _, _ = sock.recvmsg(2048, _CMSG_SPACE)
-            except BlockingIOError:
-                break
             except OSError:
-                break  # ICMP errors from a remote that went away
+                break  # nothing after all, or ICMP errors from a remote that went away
             t_arr = now
             for level, kind, payload in ancillary:
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
