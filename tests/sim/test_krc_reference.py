@@ -186,13 +186,14 @@ def _assert_same(arm, ref, k):
     assert (arm.n_velocity_limited, arm.n_position_limited) == (ref.n_velocity_limited, ref.n_position_limited)
 
 
-@pytest.mark.parametrize("seed, pull_m", [(3, 0.0), (11, 0.12)])
-def test_guiding_is_the_numpy_arm_bit_for_bit(proto, seed, pull_m):
+@pytest.mark.parametrize("seed, pull_m, port", [(3, 0.0, True), (11, 0.12, True), (7, 0.0, False)])
+def test_guiding_is_the_numpy_arm_bit_for_bit(proto, seed, pull_m, port):
     """A seeded participant's demonstration, 3,000 cycles of 5 ms; with ``pull_m`` the hand first pulls
-    12 cm off the tip, so the force cap and the velocity limit act too."""
+    12 cm off the tip, so the force cap and the velocity limit act too; without ``port`` no RCM holds the
+    shaft."""
     script = build_script(proto, ParticipantTraits(tremor_factor=2.0), seed=seed, contour_fraction=0.5)
     model = LWR4(proto.tool.shaft_length_mm / 1000)
-    rcm = proto.rcm.point_mm / 1000
+    rcm = proto.rcm.point_mm / 1000 if port else None
     q0 = initial_configuration(model, np.radians(proto.robot.home_deg), script.start_m, rcm)
     np.testing.assert_array_equal(
         q0, reference_initial_configuration(model, np.radians(proto.robot.home_deg), script.start_m, rcm)

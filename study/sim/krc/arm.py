@@ -129,9 +129,9 @@ def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
     row_x: list[float] = []
     row_y: list[float] = []
     row_z: list[float] = []
-    for i in range(0, 21, 3):
-        zx, zy, zz = axes[i : i + 3]
-        rx, ry, rz = tx - positions[i], ty - positions[i + 1], tz - positions[i + 2]
+    joint_axes, origins = iter(axes), iter(positions)  # three floats of each per joint
+    for zx, zy, zz, px, py, pz in zip(joint_axes, joint_axes, joint_axes, origins, origins, origins):
+        rx, ry, rz = tx - px, ty - py, tz - pz
         row_x.append(zy * rz - zz * ry)
         row_y.append(zz * rx - zx * rz)
         row_z.append(zx * ry - zy * rx)
@@ -165,8 +165,9 @@ def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
     )
 
 
-def _rcm_task(pose: ArmPose, rcm_m: np.ndarray, rows: np.ndarray) -> tuple[float, float]:
-    """The 2-row RCM task: its rows (2, 7) written into ``rows``, its error (2 floats) returned.
+def _rcm_task(pose: ArmPose, rcm_m: Sequence[float], rows: np.ndarray) -> tuple[float, float]:
+    """The 2-row RCM task for the RCM at ``rcm_m`` (3 floats): its rows (2, 7) written into ``rows``, its
+    error (2 floats) returned.
 
     The rows are the lateral velocity, in the basis ``(u, w)`` perpendicular to the shaft axis ``a``,
     of the shaft point ``p_c = X + d a`` nearest the RCM: its Jacobian is ``J_tip + d (z_i x a)``, and
@@ -174,8 +175,10 @@ def _rcm_task(pose: ArmPose, rcm_m: np.ndarray, rows: np.ndarray) -> tuple[float
     cross products is needed.  The two products stay matrix products (BLAS rounds them with fused
     multiply-adds; floats would not give the same bits).
     """
-    e, d = rcm_offset(rcm_m, pose.tip, pose.axis)  # eq. (17) as a vector; p_c = tip + d a
-    ex, ey, ez = e.tolist()
+    (rx, ry, rz), (tx, ty, tz), (ax, ay, az) = rcm_m, pose.tip, pose.axis
+    # eq. (17) as a vector, as rcm_offset writes it (without its array): p_c = tip + d a, e = P_rcm - p_c
+    d = (rx - tx) * ax + (ry - ty) * ay + (rz - tz) * az
+    ex, ey, ez = rx - (tx + d * ax), ry - (ty + d * ay), rz - (tz + d * az)
     np.matmul(pose.rcm_basis, pose.tip_jacobian, out=rows)
     rows += d * (pose.rcm_turned @ pose.axes_t)
     (ux, uy, uz), (wx, wy, wz) = pose.rcm_basis.tolist()
@@ -218,13 +221,14 @@ def initial_configuration(
     """
     q = model.check_q(q_home).copy()
     tip_m = np.asarray(tip_m, dtype=float)
+    rcm = None if rcm_m is None else np.asarray(rcm_m, dtype=float).tolist()
     err = np.inf
     for _ in range(iterations):
         pose = arm_pose(q.tolist(), model.tool_length_m)
         J_rcm, e_rcm = _NO_ROWS, _NO_ERROR
-        if rcm_m is not None:
+        if rcm is not None:
             J_rcm = np.empty((2, 7))
-            e_rcm = np.array(_rcm_task(pose, rcm_m, J_rcm))
+            e_rcm = np.array(_rcm_task(pose, rcm, J_rcm))
         e_tip = tip_m - np.array(pose.tip)
         err = max(float(np.linalg.norm(e_tip)), float(np.linalg.norm(e_rcm)) if e_rcm.size else 0.0)
         if err < tol_m:
@@ -265,6 +269,7 @@ class SimulatedArm:
         self.model = model
         self.q = model.check_q(q0)
         self.rcm_m = None if rcm_m is None else np.asarray(rcm_m, dtype=float)
+        self._rcm = None if rcm_m is None else tuple(self.rcm_m.tolist())
         self.params = params or AdmittanceParams()
         self._qd = (0.0,) * 7
         self._tip_velocity = _ZEROS_3
@@ -330,11 +335,11 @@ class SimulatedArm:
         q = self._q
         moved = [qi + v * dt for qi, v in zip(q, qd)]
         # np.clip's order (the upper bound last; a NaN stays NaN)
-        clipped = tuple(lo if x < lo else hi if x > hi else x for x, lo, hi in zip(moved, _LOWER_RAD, _UPPER_RAD))
-        if any(c != x for c, x in zip(clipped, moved)):
+        clipped = [lo if x < lo else hi if x > hi else x for x, lo, hi in zip(moved, _LOWER_RAD, _UPPER_RAD)]
+        if True in [c != x for c, x in zip(clipped, moved)]:  # != as np.any(clipped != q): a NaN counts
             self.n_position_limited += 1
-        self._qd = tuple((c - qi) / dt for c, qi in zip(clipped, q))
-        self._set_q(clipped)
+        self._qd = tuple([(c - qi) / dt for c, qi in zip(clipped, q)])
+        self._set_q(tuple(clipped))
 
     def hold(self, dt: float) -> None:
         """Brakes / KRL position hold: the arm stays where it is."""
@@ -377,11 +382,11 @@ class SimulatedArm:
         denom = 1.0 + dt * p.damping_ns_m / m
         vx, vy, vz = self._tip_velocity
         v_new = ((vx + dt * fx / m) / denom, (vy + dt * fy / m) / denom, (vz + dt * fz / m) / denom)
-        if self.rcm_m is None:
+        if self._rcm is None:
             A, b = J_tip, np.array(v_new)
         else:
             A = pose.task
-            e0, e1 = _rcm_task(pose, self.rcm_m, A[3:])
+            e0, e1 = _rcm_task(pose, self._rcm, A[3:])
             gain = p.rcm_gain_1_s
             b = np.array((*v_new, gain * e0, gain * e1))
         self._integrate(self._limit(_solve(A, b).tolist()), dt)
