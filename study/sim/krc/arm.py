@@ -1,4 +1,4 @@
-"""The simulated LWR 4+ behind the virtual KRC: position control and hand guiding (numpy model).
+"""The simulated LWR 4+ behind the virtual KRC: position control and hand guiding (floats and numpy).
 
 Two behaviours, chosen by the KRC's control scheme:
 
