@@ -32,7 +32,7 @@ import numpy as np
 from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S, chain_floats
 from study.robot.rcm import perpendicular_basis_floats, rcm_offset
 
-__all__ = ["AdmittanceParams", "ArmPose", "SimulatedArm", "initial_configuration", "shaft_rcm_error_m"]
+__all__ = ["AdmittanceParams", "ArmPose", "SimulatedArm", "arm_pose", "initial_configuration", "shaft_rcm_error_m"]
 
 
 @dataclass(frozen=True)
