@@ -268,8 +268,7 @@ class SimulatedArm:
     ) -> None:
         self.model = model
         self.q = model.check_q(q0)
-        self.rcm_m = None if rcm_m is None else np.asarray(rcm_m, dtype=float)
-        self._rcm = None if rcm_m is None else tuple(self.rcm_m.tolist())
+        self._rcm = None if rcm_m is None else tuple(np.asarray(rcm_m, dtype=float).tolist())
         self.params = params or AdmittanceParams()
         self._qd = (0.0,) * 7
         self._tip_velocity = _ZEROS_3
@@ -289,6 +288,11 @@ class SimulatedArm:
     def _set_q(self, q: tuple[float, ...]) -> None:
         self._q = q
         self._pose: ArmPose | None = None
+
+    @property
+    def rcm_m(self) -> np.ndarray | None:
+        """(3,) the port (m), or None."""
+        return None if self._rcm is None else np.array(self._rcm)
 
     @property
     def q_floats(self) -> tuple[float, ...]:
