@@ -33,6 +33,9 @@ __all__ = ["GaussianMixture", "fit_gmm", "kmeans_plusplus", "n_parameters"]
 logger = logging.getLogger(__name__)
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
+#: ``exp(x)`` rounds to exactly 0.0 for every double ``x`` below this (the smallest subnormal,
+#: 2**-1074, is exp(-744.44); exp(-745.14) already rounds to 0)
+_EXP_ZERO_BELOW = -746.0
 
 
 def n_parameters(n_components: int, n_features: int) -> int:
@@ -237,10 +240,18 @@ def _lloyd(XT: np.ndarray, centres: np.ndarray, max_iter: int, tol: float = 1e-4
 
 def _log_sum_exp_columns(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``log sum_k exp A[k, i]`` for each column, shape (n,); ``A`` (K, n) is overwritten by
-    ``exp(A - max)``, whose column sums are ``exp(lse - max)`` (so responsibilities are one division away)."""
+    ``exp(A - max)``, whose column sums are ``exp(lse - max)`` (so responsibilities are one division away).
+
+    Arguments below :data:`_EXP_ZERO_BELOW` are set to 0.0 without calling ``exp``: that is the value
+    ``exp`` gives them, and its underflow path costs several times a normal call (often 40 % of
+    the entries, for components far apart in time, so this halves the cost of the E-step's ``exp``).
+    NaN stays NaN (``NaN < x`` is False).
+    """
     top = np.maximum.reduce(A, axis=0)
     np.subtract(A, top, out=A)
-    np.exp(A, out=A)
+    zero = A < _EXP_ZERO_BELOW
+    np.exp(A, out=A, where=~zero)
+    A[zero] = 0.0
     total = np.add.reduce(A, axis=0)
     return top + np.log(total), total
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 from sklearn.mixture import GaussianMixture as SkGaussianMixture
 
 from study.learning import fit_gmm, n_parameters
-from study.learning.gmm import kmeans_plusplus
+from study.learning.gmm import _log_sum_exp_columns, kmeans_plusplus
 
 TRUE_PRIORS = np.array([0.5, 0.3, 0.2])
 TRUE_MEANS = np.array([[0.0, 0.0, 0.0], [8.0, 2.0, -3.0], [-4.0, 9.0, 5.0]])
@@ -107,3 +108,25 @@ def test_singular_without_floor_is_a_clear_error() -> None:
     X = np.repeat(np.array([[0.0, 0.0], [1.0, 1.0], [5.0, -2.0]]), 40, axis=0)
     with pytest.raises(ValueError, match="singular during EM.*positive reg_covar"):
         fit_gmm(X, 3, random_state=0, reg_covar=0.0)
+
+
+def test_log_sum_exp_columns_equals_plain_exp_to_the_bit() -> None:
+    """Entries whose exp underflows to 0 are set without exp: the same bits as exp of every entry."""
+    rng = np.random.default_rng(7)
+    A = rng.uniform(-2000.0, 0.0, size=(6, 400))
+    A[:, ::3] = rng.uniform(-30.0, 0.0, size=(6, 134))
+    # around the underflow threshold, the subnormal range, -inf (a zero prior) and NaN
+    A[1, :8] = [-744.4, -745.0, -745.1332, -745.1333, -745.2, -746.0, -746.0000001, -np.inf]
+    A[2, :4] = [-708.0, -709.0, -720.0, -740.0]
+    A[3, 5] = np.nan
+    top = A.max(axis=0)
+    expected_exp = np.exp(A - top)
+    expected_lse = top + np.log(expected_exp.sum(axis=0))
+    work = A.copy()
+    lse, total = _log_sum_exp_columns(work)
+    assert work.tobytes() == expected_exp.tobytes()
+    assert lse.tobytes() == expected_lse.tobytes()
+    assert total.tobytes() == expected_exp.sum(axis=0).tobytes()
+    assert np.isnan(lse[5]) and np.isfinite(np.delete(lse, 5)).all()
+    finite = np.isfinite(A).all(axis=0)
+    np.testing.assert_allclose(lse[finite], logsumexp(A[:, finite], axis=0), rtol=0, atol=1e-12)
