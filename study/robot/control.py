@@ -31,9 +31,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
+from operator import gt, truediv
 from typing import Any
 
 import numpy as np
+
+# np.linalg.inv's own gufunc (LAPACK gesv against the identity: the same call, the same bits); its
+# Python wrapper (type checks, an errstate context) costs twice the inversion of a 3x3 at 1 kHz
+from numpy.linalg._umath_linalg import inv as _lapack_inv
 from scipy.interpolate import make_interp_spline
 
 from study.robot.errors import ReproductionError
@@ -275,7 +280,8 @@ class ExecutionModel:
 
 def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
     """:func:`damped_pinv` for a (2, n) matrix, with the 2x2 eigenvalue and inverse in closed form."""
-    (a, b), (_, c) = T.dot(T.T).tolist()
+    Tt = T.T
+    (a, b), (_, c) = T.dot(Tt).tolist()
     h = 0.5 * (a - c)
     sigma2_min = max(0.5 * (a + c) - (h * h + b * b) ** 0.5, 0.0)
     t2 = threshold * threshold
@@ -283,7 +289,8 @@ def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple
     a += lam2
     c += lam2
     det = a * c - b * b
-    return T.T.dot(np.array([[c / det, -b / det], [-b / det, a / det]])), lam2**0.5
+    b = -b / det
+    return Tt.dot(np.array((c / det, b, b, a / det)).reshape(2, 2)), lam2**0.5
 
 
 def _damped_pinv_3(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:
@@ -353,7 +360,10 @@ def damped_pinv(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np
         lam2 = 0.0 if sigma2_min >= t2 else (1.0 - sigma2_min / t2) * max_damping * max_damping
     if lam2 > 0.0:
         JJt = JJt + lam2 * np.eye(JJt.shape[0])
-    return J.T @ np.linalg.inv(JJt), lam2**0.5
+    # positive definite when its smallest eigenvalue is >= t2 > 0 or it is damped: LAPACK needs no
+    # singularity check then (NaN, inf or t2 = 0 take np.linalg.inv, which raises as always)
+    definite = t2 > 0.0 and JJt.dtype == np.float64 and bool(np.isfinite(JJt).all())
+    return J.T @ (_lapack_inv(JJt, signature="d->d") if definite else np.linalg.inv(JJt)), lam2**0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -506,7 +516,8 @@ def _command(
 
     J_pinv, lam = _damped_pinv_3(J, settings.singular_threshold_m, settings.max_damping_m)
     qd1 = J_pinv.dot(v)
-    N = _EYE7 - J_pinv.dot(J)  # eq. (14)
+    N = J_pinv.dot(J)
+    np.subtract(_EYE7, N, out=N)  # eq. (14), in the product's buffer
     if priority:
         B = vectors[6:].reshape(2, 3)
         T = B.dot(Jw.dot(N))  # (2, 7): the wrist motions the null space can make
@@ -519,7 +530,7 @@ def _command(
         qd = qd1 + N.dot(Jw_pinv.dot(vw))
 
     out = qd.tolist()
-    ratio = _largest([abs(w) / m for w, m in zip(out, velocity_limits_rad_s)]) / settings.velocity_scale
+    ratio = _largest(list(map(truediv, map(abs, out), velocity_limits_rad_s))) / settings.velocity_scale
     scale = 1.0
     if ratio > 1.0:
         scale = 1.0 / ratio
@@ -818,7 +829,7 @@ def _control_loop(
         rows.qd += qd
         rows.saturated.append(saturated)
         q = [a + w * T for a, w in zip(q, qd)]
-        over = [abs(a) > m for a, m in zip(q, limits)]
+        over = list(map(gt, map(abs, q), limits))
         if True in over:
             for i, (now, before) in enumerate(zip(over, at_limit)):
                 if now and not before:

@@ -264,3 +264,22 @@ def test_the_reproduction_loop_commands_what_control_step_commands(proto, robot,
             step = control_step(run.q_cmd[k], xd[k], vd[k], rcm, robot, settings)
             np.testing.assert_array_equal(step.qd, run.qd[k])
             np.testing.assert_array_equal(step.state.tip_m * 1000.0, run.tip_mm[k])
+
+
+def test_damped_pinv_inverts_as_np_linalg_inv_to_the_bit():
+    """The direct LAPACK inversion gives np.linalg.inv's bits, damped or not; singular input still raises."""
+    rng = np.random.default_rng(11)
+    for i in range(3000):
+        rows = 2 + i % 2
+        J = rng.normal(scale=10.0 ** rng.uniform(-3, 0), size=(rows, 7))
+        if i % 3 == 0:  # near-singular: two rows almost parallel, so the damping is on
+            J[1] = J[0] + rng.normal(scale=1e-4, size=7)
+        J_pinv, lam = damped_pinv(J, 0.04, 0.04)
+        JJt = J @ J.T
+        sigma2_min = max(float(np.linalg.eigvalsh(JJt)[0]), 0.0)
+        t2 = 0.04 * 0.04
+        if sigma2_min < t2:
+            JJt = JJt + (1.0 - sigma2_min / t2) * 0.04 * 0.04 * np.eye(rows)
+        assert J_pinv.tobytes() == (J.T @ np.linalg.inv(JJt)).tobytes()
+    with pytest.raises(np.linalg.LinAlgError):
+        damped_pinv(np.zeros((3, 7)), 0.0, 0.04)  # no threshold, no damping: a singular J J^T
