@@ -372,22 +372,32 @@ def tip_and_wrist_jacobians(
     wrist_to_tip_m : float
     """
     wx, wy, wz = positions[15:18]
-    row_x: list[float] = []
-    row_y: list[float] = []
-    row_z: list[float] = []
-    for i in range(0, 15, 3):  # A1..A5
-        zx, zy, zz = axes[i : i + 3]
-        rx, ry, rz = wx - positions[i], wy - positions[i + 1], wz - positions[i + 2]
-        row_x.append(zy * rz - zz * ry)
-        row_y.append(zz * rx - zx * rz)
-        row_z.append(zx * ry - zy * rx)
+    # the five columns of A1..A5 written out: a loop over slices costs more than their arithmetic
+    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14 = positions[:15]
+    x0, y0, z0, x1, y1, z1, x2, y2, z2, x3, y3, z3, x4, y4, z4 = axes[:15]
+    r0, s0, t0 = wx - p0, wy - p1, wz - p2
+    r1, s1, t1 = wx - p3, wy - p4, wz - p5
+    r2, s2, t2 = wx - p6, wy - p7, wz - p8
+    r3, s3, t3 = wx - p9, wy - p10, wz - p11
+    r4, s4, t4 = wx - p12, wy - p13, wz - p14
     ax, ay, az = axis
-    # J_w, S^T (S @ v = a x v) and the axes Z in one array: numpy's cost is per call, not per element
-    St = (0.0, az, -ay, -az, 0.0, ax, ay, -ax, 0.0)
-    buf = np.array((*row_x, 0.0, 0.0, *row_y, 0.0, 0.0, *row_z, 0.0, 0.0, *St, *axes))
+    # J_w (column i: z_i x (w - p_i)), S^T (S @ v = a x v) and the axes Z in one array: numpy's cost
+    # is per call, not per element
+    buf = np.array(
+        (
+            *(y0 * t0 - z0 * s0, y1 * t1 - z1 * s1, y2 * t2 - z2 * s2, y3 * t3 - z3 * s3, y4 * t4 - z4 * s4, 0.0, 0.0),
+            *(z0 * r0 - x0 * t0, z1 * r1 - x1 * t1, z2 * r2 - x2 * t2, z3 * r3 - x3 * t3, z4 * r4 - x4 * t4, 0.0, 0.0),
+            *(x0 * s0 - y0 * r0, x1 * s1 - y1 * r1, x2 * s2 - y2 * r2, x3 * s3 - y3 * r3, x4 * s4 - y4 * r4, 0.0, 0.0),
+            *(0.0, az, -ay, -az, 0.0, ax, ay, -ax, 0.0),
+            *axes,
+        )
+    )
     Jw = buf[:21].reshape(3, 7)
     Zt = buf[30:].reshape(7, 3).T
     # columns of (Z S)^T = S^T Z^T are z_i x a: a matrix product, not floats, for its rounding (BLAS
-    # rounds as fused multiply-adds), which is the one the controller always had
-    J = Jw + wrist_to_tip_m * buf[21:30].reshape(3, 3).dot(Zt)
+    # rounds as fused multiply-adds), which is the one the controller always had; then D times it
+    # plus J_w in its buffer (elementwise, so the same bits as ``Jw + D * product``)
+    J = buf[21:30].reshape(3, 3).dot(Zt)
+    J *= wrist_to_tip_m
+    J += Jw
     return J, Jw
