@@ -161,9 +161,12 @@ class ReplayScene:
     ----------
     tool_length_m : float
     geometry : SceneGeometry
+    markers : bool
+        Add the drawn contour as visual-only spheres (default).  A scene that only checks needs
+        none: they have no collision shape, and making them is a third of the scene's set-up.
     """
 
-    def __init__(self, tool_length_m: float, geometry: SceneGeometry) -> None:
+    def __init__(self, tool_length_m: float, geometry: SceneGeometry, *, markers: bool = True) -> None:
         self.geometry = geometry
         self.tool_length_m = float(tool_length_m)
         self._tmp = tempfile.TemporaryDirectory(prefix="study-scene-")
@@ -189,7 +192,8 @@ class ReplayScene:
         # the COM frame of tool_tip is its link frame (zero inertial offset): read it exactly
         self._phantom = self._add_phantom()
         self._wall = self._add_wall()
-        self._add_contour_markers()
+        if markers:
+            self._add_contour_markers()
         self._kind = {self._phantom: "phantom", **{w: "wall" for w in self._wall}}
 
     # --- building -------------------------------------------------------------------------------
@@ -346,7 +350,7 @@ def check_run(
         raise ValueError(f"check_period_s must be > 0, got {check_period_s}")
     own = scene is None
     t0 = time.perf_counter()
-    scene = scene or ReplayScene(run.tool_length_m, geometry)
+    scene = scene or ReplayScene(run.tool_length_m, geometry, markers=False)
     try:
         report = ReplayCheck(
             check_period_s=check_period_s, duration_s=float(run.t_s[-1] - run.t_s[0]) if len(run.t_s) else 0.0
@@ -374,8 +378,8 @@ def check_run(
         seen: set[tuple[str, str, str]] = set()
         idx = _sample_indices(run.t_s, check_period_s)
         tips = np.empty((len(idx), 3))
-        for n, i in enumerate(idx):
-            scene.set_q(run.q[i])
+        for n, (i, q) in enumerate(zip(idx, run.q[idx].tolist())):  # rows as floats: one conversion
+            scene.set_q(q)
             tips[n] = pb.getLinkState(
                 scene.robot, TIP_LINK, computeForwardKinematics=True, physicsClientId=scene.client
             )[0]
