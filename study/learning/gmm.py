@@ -283,8 +283,7 @@ class _Lifted:
                 "a component covariance became singular during EM (components on repeated or collinear samples); "
                 "use a positive reg_covar (default 1e-6) or fewer components"
             ) from None
-        eye = np.broadcast_to(np.eye(d), covariances.shape)
-        Linv = np.linalg.solve(L, eye)  # (K, d, d)
+        Linv = np.linalg.inv(L)  # (K, d, d): the LAPACK gesv against the identity of solve(L, I), less wrapped
         P = np.swapaxes(Linv, 1, 2) @ Linv  # precision
         logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
         Pm = np.einsum("kij,kj->ki", P, means)
