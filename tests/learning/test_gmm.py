@@ -9,7 +9,7 @@ from scipy.stats import multivariate_normal
 from sklearn.mixture import GaussianMixture as SkGaussianMixture
 
 from study.learning import fit_gmm, n_parameters
-from study.learning.gmm import _log_sum_exp_columns, kmeans_plusplus
+from study.learning.gmm import _LOG_2PI, _Lifted, _log_sum_exp_columns, kmeans_plusplus
 
 TRUE_PRIORS = np.array([0.5, 0.3, 0.2])
 TRUE_MEANS = np.array([[0.0, 0.0, 0.0], [8.0, 2.0, -3.0], [-4.0, 9.0, 5.0]])
@@ -130,3 +130,42 @@ def test_log_sum_exp_columns_equals_plain_exp_to_the_bit() -> None:
     assert np.isnan(lse[5]) and np.isfinite(np.delete(lse, 5)).all()
     finite = np.isfinite(A).all(axis=0)
     np.testing.assert_allclose(lse[finite], logsumexp(A[:, finite], axis=0), rtol=0, atol=1e-12)
+
+
+def _reference_e_step(lifted: _Lifted, priors, means, covariances):
+    """The E-step written plainly: precisions by solve(L, I), exp of every entry."""
+    d = lifted.d
+    L = np.linalg.cholesky(covariances)
+    Linv = np.linalg.solve(L, np.broadcast_to(np.eye(d), covariances.shape))
+    P = np.swapaxes(Linv, 1, 2) @ Linv
+    logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+    Pm = np.einsum("kij,kj->ki", P, means)
+    quad = P[:, lifted.iu, lifted.ju]
+    W = np.column_stack(
+        [
+            np.where(lifted.offdiag[None, :], -quad, -0.5 * quad),
+            Pm,
+            np.log(priors) - 0.5 * (d * _LOG_2PI + logdet + np.einsum("ki,ki->k", Pm, means)),
+        ]
+    )
+    A = W @ lifted.ZT
+    top = A.max(axis=0)
+    E = np.exp(A - top)
+    total = E.sum(axis=0)
+    return float((top + np.log(total)).mean()), E / total
+
+
+def test_e_step_equals_the_plain_one_to_the_bit() -> None:
+    """Far-apart components (most densities underflow) and overlapping ones: the same bits as the plain E-step."""
+    rng = np.random.default_rng(3)
+    t = np.sort(rng.uniform(0.0, 30.0, 1200))
+    X = np.column_stack([t, 20.0 * np.sin(t / 3.0), 10.0 * np.cos(t / 5.0), t]) + rng.normal(scale=0.5, size=(1200, 4))
+    X = (X - X.mean(axis=0)) / X.std(axis=0)
+    lifted = _Lifted(X)
+    for K in (1, 4, 12):
+        g = fit_gmm(X, K, max_iter=5)
+        ll, resp = lifted.log_likelihood(g.priors, g.means, g.covariances)
+        ll_ref, resp_ref = _reference_e_step(lifted, g.priors, g.means, g.covariances)
+        assert ll == ll_ref and resp.tobytes() == resp_ref.tobytes()
+        if K == 12:
+            assert (resp == 0.0).mean() > 0.2  # the underflow shortcut was exercised
