@@ -289,8 +289,8 @@ def _damped_pinv_2(T: np.ndarray, threshold: float, max_damping: float) -> tuple
     a += lam2
     c += lam2
     det = a * c - b * b
-    b = -b / det
-    return Tt.dot(np.array((c / det, b, b, a / det)).reshape(2, 2)), lam2**0.5
+    off = -b / det
+    return Tt.dot(np.array((c / det, off, off, a / det)).reshape(2, 2)), lam2**0.5
 
 
 def _damped_pinv_3(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, float]:

@@ -144,3 +144,19 @@ def test_render_replay_writes_a_gif(tmp_path, robot, proto, geometry, scene):
             frames.append(np.asarray(im.convert("RGB"), dtype=float))
     assert frames[0].std() > 5.0  # a picture, not a blank frame
     assert np.abs(frames[0] - frames[2]).mean() > 0.1  # the arm moved
+
+
+def test_the_check_scene_without_markers_finds_the_same(robot, proto, geometry, scene):
+    """check_run's own scene has no contour markers (visual only): the same contacts and tips as the full scene."""
+    rcm = proto.rcm.point_mm / 1000.0
+    target = proto.contour.points_mm[0] / 1000.0
+    home = np.radians(proto.robot.home_deg)
+    folded = np.radians([0.0, -120.0, 0.0, 120.0, 0.0, 0.0, 0.0])
+    deep = solve_rcm_ik(target - [0.0, 0.0, 0.02], rcm, home, robot)
+    beside = solve_rcm_ik(target, rcm + [0.012, 0.0, 0.0], home, robot)
+    run = _static_run(robot, [home, folded, deep.q, beside.q, home], proto.rcm.point_mm)
+    full, own = check_run(run, geometry, scene=scene), check_run(run, geometry)
+    assert own.kinds() == full.kinds() == {"self", "phantom", "wall"}
+    assert [str(c) for c in own.contacts] == [str(c) for c in full.contacts]
+    assert own.n_contact_samples == full.n_contact_samples == 3
+    assert own.fk_max_deviation_mm == full.fk_max_deviation_mm
