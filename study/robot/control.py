@@ -35,15 +35,19 @@ from operator import gt, truediv
 from typing import Any
 
 import numpy as np
-
-# np.linalg.inv's own gufunc (LAPACK gesv against the identity: the same call, the same bits); its
-# Python wrapper (type checks, an errstate context) costs twice the inversion of a 3x3 at 1 kHz
-from numpy.linalg._umath_linalg import inv as _lapack_inv
 from scipy.interpolate import make_interp_spline
 
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_floats, state_from_floats, tip_and_wrist_jacobians
 from study.robot.rcm import RcmIkResult, perpendicular_basis_floats, rcm_distance, solve_rcm_ik
+
+try:
+    # np.linalg.inv's own gufunc (LAPACK gesv against the identity: the same call, the same bits); its
+    # Python wrapper (type checks, an errstate context) costs twice the inversion of a 3x3 at 1 kHz.
+    # A private module of numpy: where a numpy lacks it, the public wrapper does the same inversion.
+    from numpy.linalg._umath_linalg import inv as _lapack_inv
+except ImportError:  # pragma: no cover - depends on the numpy build
+    _lapack_inv = None
 
 __all__ = [
     "SECONDARY_EQUATIONS",
@@ -362,7 +366,7 @@ def damped_pinv(J: np.ndarray, threshold: float, max_damping: float) -> tuple[np
         JJt = JJt + lam2 * np.eye(JJt.shape[0])
     # positive definite when its smallest eigenvalue is >= t2 > 0 or it is damped: LAPACK needs no
     # singularity check then (NaN, inf or t2 = 0 take np.linalg.inv, which raises as always)
-    definite = t2 > 0.0 and JJt.dtype == np.float64 and bool(np.isfinite(JJt).all())
+    definite = _lapack_inv is not None and t2 > 0.0 and JJt.dtype == np.float64 and bool(np.isfinite(JJt).all())
     return J.T @ (_lapack_inv(JJt, signature="d->d") if definite else np.linalg.inv(JJt)), lam2**0.5
 
 
