@@ -1,11 +1,20 @@
 """How the study report's run time grows with the number of participants (target: linearly).
 
 Generates simulated data roots of 10, 100 and 999 participants (sub-001 to sub-999, the most
-pseudonyms allow; 2 modalities x 3 short demos of 60 samples each, a tlx.json per modality), then
-times the phases of ``study report``: reading the tree and computing the metrics, the statistics
-(bootstrap CIs, mixed models, power), and the whole report with figures.  The peer column reads the
-same demos with ``pandas.read_csv`` and computes L_tra and T_tot with plain numpy, a baseline for the
-reading phase.
+pseudonyms allow; 2 modalities x 3 short demos at 20 Hz, a tlx.json per modality), then times the
+phases of ``study report``: reading the tree and computing the metrics, the statistics (bootstrap
+CIs, mixed models, power), and the whole report with figures.  The peer column reads the same demos
+with ``pandas.read_csv`` and computes L_tra and T_tot with plain numpy, a baseline for the reading
+phase.
+
+The demos last as long as a participant takes, as in any real study: each participant has a pace
+(lognormal, the same in both modalities) and each demo lasts about 3 s times that pace, a little
+less with each repetition, with 10 % noise (30 to 120 samples), so T_tot varies between
+participants and demos and V_avg is not L_tra over a constant.  Until issue #21's report round every
+demo had exactly 60 samples: T_tot was 3.0 s everywhere, no study's data, and its mixed model
+fitted a flat likelihood (statsmodels' optimiser wandered over it for about 20 s of the
+999-participant report and warned of an invalid square root in the standard errors).  The
+baseline and this tree are timed on the same root, so the race stays fair.
 
 Then the same ``study report`` (full report with figures) on the largest root is timed in a fresh
 process for the baseline commit of issue #21 (:mod:`baseline`) and for this tree, interleaved
@@ -37,9 +46,17 @@ import baseline  # noqa: E402  (the benchmarks folder, whether run as a script o
 from study.questionnaires.tlx import PAIRS, weights_from_comparisons  # noqa: E402
 
 N_DEMOS = 3
-N_SAMPLES = 60
 RATE_HZ = 20.0
+#: a demo's typical duration (s) and the bounds of its length (samples): short, for a quick benchmark
+DURATION_S = 3.0
+MIN_SAMPLES, MAX_SAMPLES = 30, 120
 SUBSCALES = ("MD", "PD", "TD", "PE", "EF", "FR")
+
+
+def _demo_samples(rng: np.random.Generator, pace: float) -> int:
+    """A demo's number of samples: :data:`DURATION_S` times ``pace`` with 10 % noise, within the bounds."""
+    duration = DURATION_S * pace * rng.lognormal(0, 0.1)
+    return int(np.clip(round(duration * RATE_HZ), MIN_SAMPLES, MAX_SAMPLES))
 
 
 def write_tree(root: Path, n_participants: int, seed: int = 0) -> int:
@@ -56,14 +73,16 @@ def write_tree(root: Path, n_participants: int, seed: int = 0) -> int:
     n = 0
     for i in range(1, n_participants + 1):
         skill = rng.lognormal(0, 0.2)
+        pace = rng.lognormal(0, 0.15)  # how long this participant takes, whatever the modality
         for mod, speed in (("M1", 6.5), ("M2", 10.5)):
             folder = root / f"sub-{i:03d}" / mod
             folder.mkdir(parents=True)
             for k in range(1, N_DEMOS + 1):
-                t = np.arange(N_SAMPLES) / RATE_HZ
+                n_samples = _demo_samples(rng, pace * (1 - 0.05 * k))  # a little faster each repetition
+                t = np.arange(n_samples) / RATE_HZ
                 v = speed * skill * (1 + 0.03 * k)
-                p = np.column_stack([v * t, 5 * np.sin(t), np.zeros_like(t)]) + rng.normal(0, 0.2, (N_SAMPLES, 3))
-                valid = (rng.random(N_SAMPLES) > 0.02).astype(float)
+                p = np.column_stack([v * t, 5 * np.sin(t), np.zeros_like(t)]) + rng.normal(0, 0.2, (n_samples, 3))
+                valid = (rng.random(n_samples) > 0.02).astype(float)
                 p[valid == 0] = np.nan
                 body = "\n".join(
                     "\t".join("nan" if not np.isfinite(c) else f"{c:.6f}" for c in row)
@@ -79,7 +98,7 @@ def write_tree(root: Path, n_participants: int, seed: int = 0) -> int:
                     "clean_stop": True,
                     "source_device": "benchmark generator",
                     "columns": ["t_s", "x_mm", "y_mm", "z_mm", "valid"],
-                    "n_rows": N_SAMPLES,
+                    "n_rows": n_samples,
                 }
                 (folder / f"demo-{k}.json").write_text(json.dumps(meta), encoding="utf-8")
                 n += 1
@@ -186,7 +205,7 @@ def main(
 
     sizes = (10, 30, 100) if quick else (10, 100, 999)
     print(
-        f"study report: {N_DEMOS} demos x 2 modalities x {N_SAMPLES} samples per "
+        f"study report: {N_DEMOS} demos x 2 modalities of {MIN_SAMPLES} to {MAX_SAMPLES} samples per "
         "participant, bootstrap 2000; seconds (best of 3 up to 100 participants)"
     )
     print(
