@@ -16,6 +16,7 @@ discarded, or holding impossible values): the analysis and the XDF export use th
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import re
@@ -534,32 +535,13 @@ def read_demo(path: str | Path, *, strict: bool = False) -> DemoTable:
     body = lines[1:]
     if ends_with_newline:
         body = body[:-1]  # the empty string after the final newline
-    rows: list[list[float]] = []
+    data = _whole_table(body, len(columns)) if ends_with_newline and "\r" not in text else None
     fault = None
-    for i, line in enumerate(body, start=2):
-        is_last = i == len(body) + 1
-        if is_last and not ends_with_newline:
-            fault = (
-                f"{path}:{i}: truncated last line (no line end; the recording was cut); {len(rows)} rows before it kept"
-            )
-            break
-        cells = line.rstrip("\r").split("\t")
-        if len(cells) != len(columns):
-            fault = (
-                f"{path}:{i}: expected {len(columns)} tab-separated values, "
-                f"found {len(cells)}; {len(rows)} rows before it kept"
-            )
-            break
-        try:
-            rows.append([float(c) for c in cells])
-        except ValueError:
-            bad = next(c for c in cells if not _is_float(c))
-            col = columns[cells.index(bad)]
-            fault = f"{path}:{i}: column {col!r} has the non-numeric value {bad!r}; {len(rows)} rows before it kept"
-            break
-    if fault and strict:
-        raise DataFormatError(fault)
-    data = np.array(rows, dtype=float).reshape(len(rows), len(columns))
+    if data is None:
+        rows, fault = _rows_before_fault(path, body, columns, ends_with_newline)
+        if fault and strict:
+            raise DataFormatError(fault)
+        data = np.array(rows, dtype=float).reshape(len(rows), len(columns))
     meta = None
     sidecar = None
     problems = []
@@ -576,6 +558,50 @@ def read_demo(path: str | Path, *, strict: bool = False) -> DemoTable:
     return DemoTable(
         path=path, columns=columns, data=data, meta=meta, fault=fault, problems=tuple(problems), sidecar=sidecar
     )
+
+
+def _whole_table(body: list[str], n_columns: int) -> np.ndarray | None:
+    """Every row at once, or None if some row is not ``n_columns`` numbers (then the fault is sought row by row).
+
+    The common case, a complete recording, in one pass of ``float`` over all cells: the same
+    conversion the row-by-row reader makes, so the same values.
+    """
+    if not body or set(map(str.count, body, itertools.repeat("\t"))) != {n_columns - 1}:
+        return None
+    cells = "\t".join(body).split("\t")
+    try:
+        values = np.fromiter(map(float, cells), dtype=float, count=len(cells))
+    except ValueError:
+        return None
+    return values.reshape(len(body), n_columns)
+
+
+def _rows_before_fault(
+    path: Path, body: list[str], columns: tuple[str, ...], ends_with_newline: bool
+) -> tuple[list[list[float]], str | None]:
+    """The rows before the first truncated or corrupt line, and ``"<file>:<line>: <reason>"`` for it (or None)."""
+    rows: list[list[float]] = []
+    for i, line in enumerate(body, start=2):
+        is_last = i == len(body) + 1
+        if is_last and not ends_with_newline:
+            return rows, (
+                f"{path}:{i}: truncated last line (no line end; the recording was cut); {len(rows)} rows before it kept"
+            )
+        cells = line.rstrip("\r").split("\t")
+        if len(cells) != len(columns):
+            return rows, (
+                f"{path}:{i}: expected {len(columns)} tab-separated values, "
+                f"found {len(cells)}; {len(rows)} rows before it kept"
+            )
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            bad = next(c for c in cells if not _is_float(c))
+            col = columns[cells.index(bad)]
+            return rows, (
+                f"{path}:{i}: column {col!r} has the non-numeric value {bad!r}; {len(rows)} rows before it kept"
+            )
+    return rows, None
 
 
 def _is_float(text: str) -> bool:
