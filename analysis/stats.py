@@ -31,6 +31,7 @@ import logging
 import math
 import warnings
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy import stats as sps
@@ -558,10 +559,13 @@ def signed_rank_pvalues(d: np.ndarray) -> np.ndarray:
     """
     d = np.atleast_2d(np.asarray(d, dtype=float))
     m, n = d.shape
-    # W+ sums the ranks of the positive differences: rank j + 1 for the j-th smallest |d|
-    order = np.argsort(np.abs(d), axis=1)
-    positive = np.take_along_axis(d > 0, order, axis=1)
-    w_plus = np.sum(np.where(positive, np.arange(1.0, n + 1.0), 0.0), axis=1)
+    # W+ sums the ranks of the positive differences: rank j + 1 for the j-th smallest |d|.  The
+    # bits of a float >= 0 order as its value, so one sort of |d|'s bits shifted up by one, with the
+    # sign in the freed lowest bit, gives each |d| its rank with its sign beside it (one pass, not
+    # an argsort and a gather); the ranks are integers, summed exactly in any order.
+    key = (np.abs(d).view(np.uint64) << np.uint64(1)) | (d > 0)
+    key.sort(axis=1)
+    w_plus = (key & np.uint64(1)).astype(float) @ np.arange(1.0, n + 1.0)
     total = n * (n + 1) / 2.0
     w = np.minimum(w_plus, total - w_plus)
     if n <= 50:
@@ -584,9 +588,21 @@ def signed_rank_power(dz: float, n: int, *, alpha: float = 0.05, n_sim: int = 40
     """
     if n < 1:
         return 0.0
-    rng = np.random.default_rng(seed)
-    d = rng.normal(loc=dz, scale=1.0, size=(n_sim, n))
+    d = dz + _standard_normals(n_sim, n, seed)
     return float(np.mean(signed_rank_pvalues(d) < alpha))
+
+
+@lru_cache(maxsize=16)
+def _standard_normals(n_sim: int, n: int, seed: int) -> np.ndarray:
+    """``default_rng(seed).standard_normal((n_sim, n))``, read-only and kept for the next metric.
+
+    ``rng.normal(loc, 1.0, size)`` draws ``loc + 1.0 * z`` from the same stream, so ``dz + z`` is
+    the same array to the bit; the power analysis asks for the same (n_sim, n, seed) for every
+    metric (and its sample-size bisection visits the same n again and again).
+    """
+    z = np.random.default_rng(seed).standard_normal((n_sim, n))
+    z.flags.writeable = False
+    return z
 
 
 def signed_rank_sample_size(
