@@ -468,7 +468,7 @@ def mixed_model(
     participant: list[str],
     reference: str | None = None,
 ) -> MixedModelResult:
-    """Fit a linear mixed model over every demonstration (statsmodels ``mixedlm``).
+    """Fit a linear mixed model over every demonstration (statsmodels ``mixedlm``, :mod:`analysis.mixedlm`).
 
     ``value ~ modality + repetition``, random intercept per participant, REML.  Never raises for a
     fit that fails: the failure is returned in ``note`` with ``converged=False``.
@@ -486,7 +486,8 @@ def mixed_model(
         The reference modality (default: the first in sorted order).
     """
     import pandas as pd
-    import statsmodels.formula.api as smf
+
+    from analysis.mixedlm import MixedLM
 
     df = pd.DataFrame(
         {
@@ -513,7 +514,7 @@ def mixed_model(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            fit = smf.mixedlm(formula, df, groups=df["participant"]).fit(reml=True)
+            fit = MixedLM.from_formula(formula, df, groups=df["participant"]).fit(reml=True)
         except Exception as exc:  # singular design, failed optimisation: report, do not crash
             log.warning("mixed model for %s failed: %s", metric, exc)
             return MixedModelResult(metric, n_obs, n_groups, note=f"fit failed: {type(exc).__name__}: {exc}")

@@ -162,6 +162,31 @@ def test_mixed_model_recovers_seeded_effects():
     assert res.group_var == pytest.approx(64, rel=0.8)
 
 
+def test_mixed_model_fit_equals_statsmodels_own_to_the_bit():
+    import pandas as pd
+    import statsmodels.formula.api as smf
+
+    from analysis.mixedlm import MixedLM
+
+    rng = np.random.default_rng(7)
+    n_groups, per = 40, 6
+    df = pd.DataFrame(
+        {
+            "value": np.repeat(rng.normal(0, 3, n_groups), per) + rng.normal(0, 1, n_groups * per),
+            "modality": ["M1", "M2"] * (n_groups * per // 2),
+            "repetition": np.tile(np.arange(1.0, per + 1), n_groups),
+            "participant": np.repeat([f"sub-{i:02d}" for i in range(n_groups)], per),
+        }
+    )
+    formula = "value ~ C(modality) + repetition"
+    ours = MixedLM.from_formula(formula, df, groups=df["participant"]).fit(reml=True)
+    ref = smf.mixedlm(formula, df, groups=df["participant"]).fit(reml=True)
+    for name in ("params", "bse", "pvalues"):
+        np.testing.assert_array_equal(np.asarray(getattr(ours, name)), np.asarray(getattr(ref, name)))
+    assert float(ours.cov_re.iloc[0, 0]) == float(ref.cov_re.iloc[0, 0])
+    assert ours.scale == ref.scale
+
+
 def test_mixed_model_failure_is_reported_not_raised():
     # too little data, and a degenerate one (constant values): no exception either way
     small = mixed_model("T_tot_s", np.array([1.0, 2.0]), ["M1", "M2"], np.array([1, 1]), ["sub-01", "sub-01"])
@@ -220,6 +245,15 @@ def test_signed_rank_power_against_the_exact_null_and_a_hand_computed_floor():
     assert signed_rank_sample_size(0.0) == math.inf
     n_half = signed_rank_sample_size(0.5)
     assert signed_rank_power(0.5, int(n_half)) >= 0.8 > signed_rank_power(0.5, int(n_half) - 1)
+
+
+def test_signed_rank_power_equals_scipy_on_direct_normal_draws():
+    # the reference: the simulated studies as rng.normal draws them, each tested with scipy's wilcoxon
+    for dz, n in ((0.3, 12), (0.3, 60), (1.2, 60), (0.05, 200)):
+        d = np.random.default_rng(11).normal(loc=dz, scale=1.0, size=(300, n))
+        ref = np.mean([sps.wilcoxon(row).pvalue < 0.05 for row in d])
+        assert signed_rank_power(dz, n, n_sim=300, seed=11) == ref
+        assert signed_rank_power(dz, n, n_sim=300, seed=11) == ref  # again, from the draws kept
 
 
 def test_exact_floors_and_complete_separation():
