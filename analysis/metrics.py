@@ -35,7 +35,8 @@ from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.signal import butter, sosfilt, sosfilt_zi
+from scipy.signal import butter, sosfilt_zi
+from scipy.signal._sosfilt import _sosfilt  # the kernel of sosfilt: see _sosfilt_rows
 
 from study.robot.rcm import rcm_distance
 
@@ -322,11 +323,21 @@ def _filtfilt_odd(sos: np.ndarray, zi: np.ndarray, x: np.ndarray, pad: int) -> n
         left = 2 * x[:, :1] - x[:, pad:0:-1]
         right = 2 * x[:, -1:] - x[:, -2 : -(pad + 2) : -1]
         x = np.concatenate((left, x, right), axis=1)
-    zi = zi[:, None, :]  # (sections, 1, 2): broadcast over the rows of x
-    y, _ = sosfilt(sos, x, axis=-1, zi=zi * x[:, :1])
-    y, _ = sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
-    y = y[:, ::-1]
+    y = _sosfilt_rows(sos, zi, np.array(x, dtype=float, order="C"))
+    y = _sosfilt_rows(sos, zi, y[:, ::-1].copy())[:, ::-1]
     return y[:, pad:-pad] if pad > 0 else y
+
+
+def _sosfilt_rows(sos: np.ndarray, zi: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``sosfilt(sos, x, axis=-1, zi=zi * x[:, :1])[0]`` computed in place in ``x`` (C-ordered float rows).
+
+    scipy's compiled kernel, called as ``sosfilt`` calls it once its arguments are checked and laid
+    out: that checking and copying cost three times the filtering of a short run, and every demo
+    has a few runs of three coordinates; the arguments here are already in the kernel's layout.
+    """
+    state = np.ascontiguousarray(zi[None, :, :] * x[:, :1, None])  # (rows, sections, 2)
+    _sosfilt(sos, x, state)
+    return x
 
 
 def filtered_length(

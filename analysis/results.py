@@ -279,14 +279,16 @@ def _metrics_tables(data: StudyData) -> tuple[pd.DataFrame, pd.DataFrame]:
 def _per_participant(data: StudyData, metrics: pd.DataFrame, use_adjusted: bool) -> pd.DataFrame:
     cols = ["participant_id", "modality", "n_demos", *DEMO_METRICS, "tlx_raw", "tlx_weighted", *TLX_SUBSCALES]
     keys = sorted({(r.participant_id, r.modality) for r in metrics.itertuples()} | set(data.tlx))
-    med = metrics.groupby(["participant_id", "modality"])[list(DEMO_METRICS)].median() if len(metrics) else None
-    counts = metrics.groupby(["participant_id", "modality"]).size() if len(metrics) else None
+    # plain dicts: a pandas look-up per participant costs more than the medians themselves
+    groups = metrics.groupby(["participant_id", "modality"])
+    med = groups[list(DEMO_METRICS)].median().to_dict("index") if len(metrics) else {}
+    counts = groups.size().to_dict() if len(metrics) else {}
     rows = []
     for pid, mod in keys:
         row: dict[str, object] = {"participant_id": pid, "modality": mod}
-        if med is not None and counts is not None and (pid, mod) in med.index:
-            row.update(med.loc[(pid, mod)].to_dict())
-            row["n_demos"] = int(counts.loc[(pid, mod)])
+        if (pid, mod) in med:
+            row.update(med[(pid, mod)])
+            row["n_demos"] = int(counts[(pid, mod)])
         else:
             row.update({m: math.nan for m in DEMO_METRICS})
             row["n_demos"] = 0
