@@ -649,7 +649,7 @@ def _strip_path(message: str, path: Path) -> str:
 def _bad_value(table: DemoTable) -> str | None:
     """The first impossible value of a table: a non-finite time stamp, an infinity, an absurd coordinate."""
     data = table.data
-    if data.size == 0:
+    if data.size == 0 or not _may_hold_bad_value(data, table.columns):
         return None
     for j, name in enumerate(table.columns):
         col = data[:, j]
@@ -666,6 +666,21 @@ def _bad_value(table: DemoTable) -> str | None:
             i = int(np.argmax(bad))
             return f"line {i + 2}: column {name!r} is {float(col[i])!r}: {what}"
     return None
+
+
+def _may_hold_bad_value(data: np.ndarray, columns: tuple[str, ...]) -> bool:
+    """Whether :func:`_bad_value` could find anything: the same tests on the whole table at once.
+
+    Almost every recording passes; only one that fails is searched column by column for the first
+    bad value and its message.
+    """
+    times = [j for j, c in enumerate(columns) if c == "t_s" or c.endswith("time_s")]
+    coordinates = [j for j, c in enumerate(columns) if c.endswith("_mm") and j not in times]
+    return bool(
+        np.isinf(data).any()
+        or not np.isfinite(data[:, times]).all()
+        or (np.abs(data[:, coordinates]) > MAX_ABS_MM).any()  # NaN compares False, as nan_to_num's 0 does
+    )
 
 
 def recording_problem(table: DemoTable, what: str = "demonstration") -> str | None:
