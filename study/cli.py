@@ -63,7 +63,8 @@ def _leaf_parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentPars
     return out
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(modules: tuple[str, ...] = COMMAND_MODULES) -> argparse.ArgumentParser:
+    """The ``study`` parser with the sub-commands of ``modules`` (by default every topic's)."""
     parser = StudyArgumentParser(
         prog="study",
         description="Run and analyse AR-assisted robot learning-from-demonstration studies (simulated rig by default).",
@@ -79,15 +80,36 @@ def build_parser() -> argparse.ArgumentParser:
         "sim": sim.add_subparsers(dest="sim_command", metavar="DEVICE", required=True),
         "record": record.add_subparsers(dest="record_command", metavar="DEVICE", required=True),
     }
-    for name in COMMAND_MODULES:
+    for name in modules:
         importlib.import_module(name).register(sub, groups)
     for p in _leaf_parsers(parser):
         p.set_defaults(_prog=p.prog)  # the deepest sub-command's name wins: "study sim tracker"
     return parser
 
 
+def _commands(parser: argparse.ArgumentParser) -> set[str]:
+    """The top-level command names of ``parser``."""
+    return {name for a in parser._actions if isinstance(a, argparse._SubParsersAction) for name in a.choices}
+
+
+def parser_for(argv: list[str]) -> argparse.ArgumentParser:
+    """The parser ``argv`` needs: only the module named after its command if that module registers it.
+
+    A topic module imports what its commands run (``study demo`` the simulator, ``study ar`` the
+    AR stream); ``study report`` need not pay for them all.  Anything else (no command, an option
+    first, a command another module registers) gets the whole parser, so help and errors are the same.
+    """
+    name = f"study.commands.{argv[0]}" if argv else ""
+    if name in COMMAND_MODULES:
+        parser = build_parser((name,))
+        if argv[0] in _commands(parser):
+            return parser
+    return build_parser()
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = parser_for(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
