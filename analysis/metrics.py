@@ -35,10 +35,14 @@ from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.signal import butter, sosfilt_zi
-from scipy.signal._sosfilt import _sosfilt  # the kernel of sosfilt: see _sosfilt_rows
+from scipy.signal import butter, sosfilt, sosfilt_zi
 
 from study.robot.rcm import rcm_distance
+
+try:  # the kernel of sosfilt, a private module of scipy: see _sosfilt_rows
+    from scipy.signal._sosfilt import _sosfilt
+except ImportError:  # pragma: no cover - depends on the scipy release
+    _sosfilt = None
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -336,6 +340,9 @@ def _sosfilt_rows(sos: np.ndarray, zi: np.ndarray, x: np.ndarray) -> np.ndarray:
     has a few runs of three coordinates; the arguments here are already in the kernel's layout.
     """
     state = np.ascontiguousarray(zi[None, :, :] * x[:, :1, None])  # (rows, sections, 2)
+    if _sosfilt is None:  # a scipy without the private kernel: the public call, the same result
+        x[:] = sosfilt(sos, x, axis=-1, zi=state.transpose(1, 0, 2))[0]
+        return x
     _sosfilt(sos, x, state)
     return x
 

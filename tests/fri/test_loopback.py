@@ -5,8 +5,8 @@ of the recorded joints in joint position control, then friClose.  Then each link
 loss, reordering, late answers and a KRC that stops sending.  Then datagrams from other senders.
 
 The KRC runs on its lock-step clock: each cycle waits for the remote's answer (up to the KRC's
-``lockstep_timeout_s``, 0.25 s of wall time), so a busy machine slows the tests down but does not
-change what they check.  Real-time figures (answer rate, latency) are the benchmark's
+``lockstep_wait_s``: 0.25 s of wall time with injected faults, else 5 s), so a busy machine slows
+the tests down but does not change what they check.  Real-time figures (answer rate, latency) are the benchmark's
 (benchmarks/bench_fri.py).  Time-outs here are generous bounds for a failure, never a measurement.
 """
 
@@ -44,7 +44,7 @@ TRAITS = ParticipantTraits(speed_factor=3.0)
 FRACTION = 0.06
 # failure bounds, not measurements: a KRC process that starts slowly on a loaded machine is still waited for
 PATIENT = {"connect_timeout_s": 60.0, "handshake_timeout_s": 60.0, "packet_timeout_s": 5.0}
-LATE_S = 0.3  # "late" on the lock-step clock: after the KRC stopped waiting (its lockstep_timeout_s, 0.25 s)
+LATE_S = 0.3  # "late" on the lock-step clock: after the KRC stopped waiting (0.25 s with injected faults)
 
 
 @pytest.fixture(scope="module")

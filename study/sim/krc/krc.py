@@ -87,6 +87,14 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35) if sys.platform == "linu
 _CMSG_SPACE = socket.CMSG_SPACE(16)
 _MSR_SEQ_OFFSET, _MSR_TIMESTAMP_OFFSET = 0, 140  # head.sendSeqCount (u16), intf.timestamp (f32) in tFriMsrData
 _JNTPOS, _JNTSTIFF = int(CmdFlags.JNTPOS), int(CmdFlags.JNTSTIFF)  # as ints: an IntFlag operation costs a microsecond
+#: the lock-step cycle's wait for its answer when faults are injected (they may swallow or delay an answer; the
+#: tests' late answers come after it)
+LOCKSTEP_FAULT_TIMEOUT_S = 0.25
+#: the wait without injected faults: a remote answers every measurement, so on the simulated clock a cycle is
+#: missed only when its remote stalled this long or went away, however busy the machine (a wait for the
+#: scheduler must not change what the simulated arm does)
+LOCKSTEP_STALL_S = 5.0
+STOP_POLL_S = 0.1  # the longest the loop sleeps before it looks at a stop request again
 LATE_ECHO_WINDOW = 1000  # an echo of one of the last this many measurements is a late answer; older: stale
 
 
@@ -121,10 +129,11 @@ class KrcConfig:
     exit_if_unanswered_s : end the run once no command has arrived for this long after the first one
         (a remote that went away; in lock-step also if none came since the start; None: keep sending).
     lockstep : run on a simulated clock: each cycle starts as soon as the remote has answered the last
-        measurement (or after ``lockstep_timeout_s`` without an answer), and the time stamps, the
+        measurement (or after :attr:`lockstep_wait_s` without an answer), and the time stamps, the
         hand script and the arm advance by ``cycle_s`` per cycle.  The packets and the handshake are
         the same; a simulated study runs faster than real time this way.
-    lockstep_timeout_s : in lock-step, how long a cycle waits for its answer before it counts as missed.
+    lockstep_timeout_s : in lock-step, how long a cycle waits for its answer before it counts as missed
+        (None: :data:`LOCKSTEP_FAULT_TIMEOUT_S` with injected faults, else :data:`LOCKSTEP_STALL_S`).
     krl : the KRL program's handshake (the protocol's ``[robot.krl]``; default Stanford's ``FRIControl.src``).
     """
 
@@ -143,8 +152,15 @@ class KrcConfig:
     faults: FaultConfig = field(default_factory=FaultConfig)
     admittance: AdmittanceParams = field(default_factory=AdmittanceParams)
     lockstep: bool = False
-    lockstep_timeout_s: float = 0.25
+    lockstep_timeout_s: float | None = None
     krl: KrlHandshake = field(default_factory=KrlHandshake)
+
+    @property
+    def lockstep_wait_s(self) -> float:
+        """How long a lock-step cycle waits for its answer (s of wall time)."""
+        if self.lockstep_timeout_s is not None:
+            return self.lockstep_timeout_s
+        return LOCKSTEP_FAULT_TIMEOUT_S if self.faults.active else LOCKSTEP_STALL_S
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.cycle_s <= 0.010 + 1e-12:
@@ -546,7 +562,7 @@ class VirtualKrc:
         """Judge every answer that has arrived by ``now`` (fault delays applied) by its arrival time."""
         link = self.link
         assert link is not None
-        budget = self.config.lockstep_timeout_s if self.config.lockstep else self.config.cycle_s
+        budget = self.config.lockstep_wait_s if self.config.lockstep else self.config.cycle_s
         c = self.counters
         for t_arr, data in link.due(now):
             c["n_cmd_received"] += 1
@@ -597,7 +613,8 @@ class VirtualKrc:
             if now < next_send:
                 due = link.next_due()
                 wake = next_send if due is None else min(next_send, due)
-                r, _, _ = select.select([sock], [], [], max(0.0, wake - now))
+                # at most STOP_POLL_S at a time: a stop request (SIGTERM) is seen while a lock-step cycle waits
+                r, _, _ = select.select([sock], [], [], min(max(0.0, wake - now), STOP_POLL_S))
                 now = time.monotonic()
                 if r:
                     self._drain(now)
@@ -659,7 +676,7 @@ class VirtualKrc:
             if cfg.log_path is not None:
                 self._log.append((seq, t, int(sent), int(self.state), quality, *self.arm.q_floats, 0))
             if cfg.lockstep:
-                next_send = sent_at + cfg.lockstep_timeout_s
+                next_send = sent_at + cfg.lockstep_wait_s
             else:
                 # the next tick, but never less than half a cycle after this send: the remote always has
                 # that long to answer a measurement the KRC sent late (the KRC's clock falls behind instead)

@@ -23,6 +23,7 @@ from typing import Any
 from study.errors import DeviceError
 from study.protocol import default_protocol_path
 from study.sim.krc.faults import FaultConfig
+from study.sim.krc.krc import LOCKSTEP_STALL_S
 from study.sim.participant import ParticipantTraits
 
 __all__ = ["KrcProcess", "KrcServer", "free_udp_port", "simulated_robot_demo"]
@@ -468,6 +469,7 @@ def simulated_robot_demo(
     from study.recording import Clock, Scheduling
     from study.recording.robot import record_robot_demo
 
+    simulated_clock = server.lockstep if server is not None else lockstep
     meta = {"participant_seed": seed, "repetition": repetition}
     meta.update(extra_meta or {})
 
@@ -488,6 +490,9 @@ def simulated_robot_demo(
             # while the stage thread writes, so an answer never waits for the disk (a flush, the periodic fsync)
             clock=Clock.WALL,
             connect_timeout_s=60.0,  # the KRC process may still be importing on a busy machine
+            # on the simulated clock the KRC's next measurement comes once it has computed it: a busy machine
+            # may stall it, which must not end the recording (the lock-step KRC waits as long for an answer)
+            packet_timeout_s=LOCKSTEP_STALL_S if simulated_clock else 0.5,
         )
 
     with FriRemote(0) as remote:
