@@ -15,12 +15,10 @@ from collections import deque
 import numpy as np
 import pytest
 
-from study.devices.fri.codec import CmdData, CmdFlags, FriQuality, pack_cmd, unpack_cmd
-from study.protocol import default_protocol_path, load_protocol
+from study.devices.fri.codec import FriQuality, pack_cmd, unpack_cmd
 from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S, chain_state
 from study.robot.rcm import perpendicular_basis, rcm_offset
 from study.sim.krc.arm import SimulatedArm, initial_configuration
-from study.sim.krc.krc import KrcConfig, VirtualKrc
 from study.sim.krc.options import build_script
 from study.sim.krc.stats import CommStats
 from study.sim.participant import ParticipantTraits
@@ -170,11 +168,6 @@ class ReferenceStats:
 
 
 # --- the comparisons ----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def proto():
-    return load_protocol(default_protocol_path())
-
-
 def _same_bits(a, b):
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     return a.shape == b.shape and a.tobytes() == b.tobytes()
@@ -231,21 +224,11 @@ def test_following_is_the_numpy_arm_bit_for_bit():
     assert ref.n_velocity_limited > 100 and ref.n_position_limited > 100
 
 
-def test_the_krc_measures_the_numpy_flange_every_cycle(proto):
+def test_the_krc_measures_the_numpy_flange_every_cycle(guided_krc):
     """The measurement's flange frame and Jacobian in a lock-step guided session equal the numpy formulas."""
-    config = KrcConfig(
-        cycle_s=0.005,
-        tool_length_m=proto.tool.shaft_length_mm / 1000.0,
-        q_home_rad=tuple(np.radians(proto.robot.home_deg).tolist()),
-        rcm_m=tuple((proto.rcm.point_mm / 1000.0).tolist()),
-        lockstep=True,
-        krl=proto.robot.krl,
-    )
-    krc = VirtualKrc(config, build_script(proto, ParticipantTraits(), seed=5, contour_fraction=0.2))
-    krl = proto.robot.krl
-    start = np.zeros(16, dtype=np.int64)
-    start[krl.request_index - 1], start[krl.scheme_index - 1] = krl.request_start, krl.scheme_joint_impedance
-    wire = pack_cmd(CmdData(cmd_flags=CmdFlags.JNTPOS | CmdFlags.JNTSTIFF, jnt_pos=krc.arm.q, krl_int=start))
+    krc, start = guided_krc(5)
+    config = krc.config
+    wire = pack_cmd(start)
     ref = ReferenceArm(krc.model, krc.arm.q, krc.arm.rcm_m, krc.arm.params)
     hand = ReferenceScript(krc.script.motion)
     guided = 0
