@@ -28,11 +28,12 @@ Without invalid samples ``T_valid == T_tot`` and ``V_valid == V_avg``.
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.signal import butter, sosfilt, sosfilt_zi
@@ -40,8 +41,8 @@ from scipy.signal import butter, sosfilt, sosfilt_zi
 from study.robot.rcm import rcm_distance
 
 try:  # the kernel of sosfilt, a private module of scipy: see _sosfilt_rows
-    from scipy.signal._sosfilt import _sosfilt
-except ImportError:  # pragma: no cover - depends on the scipy release
+    _sosfilt: Any = importlib.import_module("scipy.signal._sosfilt")._sosfilt
+except (ImportError, AttributeError):  # pragma: no cover - depends on the scipy release
     _sosfilt = None
 
 if TYPE_CHECKING:

@@ -28,6 +28,7 @@ limits, and position limits enforced (and reported) at every step.
 
 from __future__ import annotations
 
+import importlib
 import logging
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -45,8 +46,8 @@ try:
     # np.linalg.inv's own gufunc (LAPACK gesv against the identity: the same call, the same bits); its
     # Python wrapper (type checks, an errstate context) costs twice the inversion of a 3x3 at 1 kHz.
     # A private module of numpy: where a numpy lacks it, the public wrapper does the same inversion.
-    from numpy.linalg._umath_linalg import inv as _lapack_inv
-except ImportError:  # pragma: no cover - depends on the numpy build
+    _lapack_inv: Any = importlib.import_module("numpy.linalg._umath_linalg").inv
+except (ImportError, AttributeError):  # pragma: no cover - depends on the numpy build
     _lapack_inv = None
 
 __all__ = [
