@@ -40,7 +40,7 @@ from scipy.interpolate import make_interp_spline
 
 from study.robot.errors import ReproductionError
 from study.robot.kinematics import LWR4, ChainState, chain_floats, state_from_floats, tip_and_wrist_jacobians
-from study.robot.rcm import RcmIkResult, perpendicular_basis_floats, rcm_distance, solve_rcm_ik
+from study.robot.rcm import RcmIkResult, line_distance_floats, perpendicular_basis_floats, rcm_distance, solve_rcm_ik
 
 try:
     # np.linalg.inv's own gufunc (LAPACK gesv against the identity: the same call, the same bits); its
@@ -730,23 +730,6 @@ def resample_desired(
     return t, spline(inside), vd
 
 
-def _rcm_distance_point(
-    rcm_m: Sequence[float] | np.ndarray, tip_m: Sequence[float] | np.ndarray, axis: Sequence[float] | np.ndarray
-) -> float:
-    """:func:`~study.robot.rcm.rcm_distance` of one configuration in Python floats, for the per-step stop check.
-
-    The same formula (``|u1 x u2| / |u2|``) without numpy's per-call overhead (``np.cross`` costs more
-    than the whole control step's arithmetic at 1 kHz); it only decides whether to stop, so the
-    recorded e_rcm stays the vectorised :func:`rcm_distance` of the whole run.
-    """
-    r0, r1, r2 = rcm_m
-    p0, p1, p2 = tip_m
-    a0, a1, a2 = axis
-    u0, u1, u2 = p0 - r0, p1 - r1, p2 - r2
-    c0, c1, c2 = u1 * a2 - u2 * a1, u2 * a0 - u0 * a2, u0 * a1 - u1 * a0
-    return ((c0 * c0 + c1 * c1 + c2 * c2) / (a0 * a0 + a1 * a1 + a2 * a2)) ** 0.5
-
-
 @dataclass
 class _LoopRows:
     """What :func:`_control_loop` recorded, one row per control period.
@@ -818,7 +801,7 @@ def _control_loop(
         rows.tip += executed[3]
         rows.axis += executed[4]
         if stop_rcm is not None:
-            e_rcm_m = _rcm_distance_point(rcm, executed[3], executed[4])
+            e_rcm_m = line_distance_floats(rcm, executed[3], executed[4])
             if e_rcm_m > stop_rcm:
                 rows.stopped = (
                     f"e_rcm {e_rcm_m * 1e3:.2f} mm exceeded the maximum {stop_rcm * 1e3:.2f} mm at t = {t[k]:.3f} s"

@@ -335,6 +335,26 @@ def chain_floats(q: Sequence[float], tool_length_m: float) -> ChainFloats:
     return pos, axes, rotation, (fx + cx * L, fy + cy * L, fz + cz * L), (cx, cy, cz)
 
 
+def tip_jacobian_rows(
+    positions: Sequence[float], axes: Sequence[float], tip: Sequence[float]
+) -> tuple[list[float], list[float], list[float]]:
+    """The rows of the 3x7 tip Jacobian, columns ``z_i x (X - p_i)``, from :func:`chain_floats`' floats.
+
+    :meth:`ChainState.position_jacobian`'s elementwise operations in floats, so the same bits.
+    """
+    tx, ty, tz = tip
+    row_x: list[float] = []
+    row_y: list[float] = []
+    row_z: list[float] = []
+    joint_axes, origins = iter(axes), iter(positions)  # three floats of each per joint
+    for zx, zy, zz, px, py, pz in zip(joint_axes, joint_axes, joint_axes, origins, origins, origins):
+        rx, ry, rz = tx - px, ty - py, tz - pz
+        row_x.append(zy * rz - zz * ry)
+        row_y.append(zz * rx - zx * rz)
+        row_z.append(zx * ry - zy * rx)
+    return row_x, row_y, row_z
+
+
 def state_from_floats(
     positions: Sequence[float],
     axes: Sequence[float],

@@ -21,7 +21,7 @@ from enum import Enum
 
 import numpy as np
 
-from study.robot.kinematics import JOINT_OFFSETS_M, LWR4, chain_floats, chain_state
+from study.robot.kinematics import JOINT_OFFSETS_M, LWR4, chain_floats, chain_state, tip_jacobian_rows
 
 __all__ = [
     "RcmIkResult",
@@ -197,7 +197,7 @@ def _check_vec(name: str, v: np.ndarray, n: int) -> np.ndarray:
     return v
 
 
-def _line_distance(point: Sequence[float], origin: Sequence[float], axis: Sequence[float]) -> float:
+def line_distance_floats(point: Sequence[float], origin: Sequence[float], axis: Sequence[float]) -> float:
     """:func:`rcm_distance` of one configuration in Python floats, the same operations in the same order.
 
     ``||(origin - point) x axis|| / ||axis||``, as numpy evaluates it for 3-vectors (products and
@@ -382,7 +382,7 @@ def solve_rcm_ik(
     # the residuals in floats, in numpy's order of operations (the same bits)
     (px, py, pz), (ax, ay, az), (tx, ty, tz), (rx, ry, rz) = tip, axis, target.tolist(), rcm.tolist()
     tip_err = math.sqrt((px - tx) * (px - tx) + (py - ty) * (py - ty) + (pz - tz) * (pz - tz))
-    rcm_err = _line_distance((rx, ry, rz), tip, axis)  # eq. (17), as rcm_distance
+    rcm_err = line_distance_floats((rx, ry, rz), tip, axis)  # eq. (17), as rcm_distance
     depth = (px - rx) * ax + (py - ry) * ay + (pz - rz) * az
     # a stalled iteration whose answer presses against a limit (the damped steps shrink before they
     # reach it exactly) is the limit's doing, not a numerical failure
@@ -471,7 +471,7 @@ def _iterate(
             return q, tip, axis, True, it - 1, 0.0
         B = perpendicular_basis(axis)
         J = np.empty((5, 7))
-        J[:3] = _tip_jacobian(positions, axes, tip)
+        J[:3] = tip_jacobian_rows(positions, axes, tip)
         J[3:] = B @ np.array(axes).reshape(7, 3).T
         e = np.concatenate([np.array([ex, ey, ez]), B @ e_o])
         err = float(np.sqrt(e @ e))
@@ -507,24 +507,6 @@ def _iterate(
         q = best_q
         _, _, _, tip, axis = chain_floats(q.tolist(), L)
     return q, tip, axis, False, it, best_err
-
-
-def _tip_jacobian(positions: Sequence[float], axes: Sequence[float], tip: Point) -> list[list[float]]:
-    """The rows of the 3x7 tip Jacobian ``z_i x (X - p_i)`` from :func:`chain_floats`' floats.
-
-    :meth:`ChainState.tip_jacobian`'s operations in floats, so the same bits.
-    """
-    px, py, pz = tip
-    row_x: list[float] = []
-    row_y: list[float] = []
-    row_z: list[float] = []
-    for i in range(0, 21, 3):
-        zx, zy, zz = axes[i : i + 3]
-        rx, ry, rz = px - positions[i], py - positions[i + 1], pz - positions[i + 2]
-        row_x.append(zy * rz - zz * ry)
-        row_y.append(zz * rx - zx * rz)
-        row_z.append(zx * ry - zy * rx)
-    return [row_x, row_y, row_z]
 
 
 def _seed(wrist_m: np.ndarray, a_des: np.ndarray, limits: np.ndarray) -> np.ndarray:

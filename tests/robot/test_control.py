@@ -217,7 +217,7 @@ def test_execution_model_lags_and_the_run_records_the_joints(proto, robot, traje
 
 def test_the_stop_checks_scalar_e_rcm_is_eq_17():
     """The per-step stop check's float form agrees with the vectorised e_rcm (and a hand case)."""
-    from study.robot.control import _rcm_distance_point
+    from study.robot.rcm import line_distance_floats as _rcm_distance_point
     from study.robot.rcm import rcm_distance
 
     # hand case: the RCM 3 m off a shaft along x through the origin

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from study.robot import RcmStatus, rcm_distance, solve_rcm_ik
-from study.robot.rcm import _line_distance
+from study.robot.rcm import line_distance_floats as _line_distance
 
 
 def _point_line_distance(p, a, d):

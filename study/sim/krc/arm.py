@@ -29,7 +29,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from study.robot.kinematics import LWR4, POSITION_LIMITS_RAD, VELOCITY_LIMITS_RAD_S, chain_floats
+from study.robot.kinematics import (
+    LWR4,
+    POSITION_LIMITS_RAD,
+    VELOCITY_LIMITS_RAD_S,
+    chain_floats,
+    tip_jacobian_rows,
+)
 from study.robot.rcm import perpendicular_basis_floats, rcm_offset
 
 __all__ = ["AdmittanceParams", "ArmPose", "SimulatedArm", "arm_pose", "initial_configuration", "shaft_rcm_error_m"]
@@ -125,16 +131,7 @@ def arm_pose(q: Sequence[float], tool_length_m: float) -> ArmPose:
     (numpy's cost is per call, not per element).
     """
     positions, axes, rotation, tip, axis = chain_floats(q, tool_length_m)
-    tx, ty, tz = tip
-    row_x: list[float] = []
-    row_y: list[float] = []
-    row_z: list[float] = []
-    joint_axes, origins = iter(axes), iter(positions)  # three floats of each per joint
-    for zx, zy, zz, px, py, pz in zip(joint_axes, joint_axes, joint_axes, origins, origins, origins):
-        rx, ry, rz = tx - px, ty - py, tz - pz
-        row_x.append(zy * rz - zz * ry)
-        row_y.append(zz * rx - zx * rz)
-        row_z.append(zx * ry - zy * rx)
+    row_x, row_y, row_z = tip_jacobian_rows(positions, axes, tip)
     ux, uy, uz, wx, wy, wz = perpendicular_basis_floats(axis)
     ax, ay, az = axis
     buf = np.array(
