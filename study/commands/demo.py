@@ -15,6 +15,7 @@ record names the condition, and its plan ends with ``shared:M3`` and ``tlx:M3``.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 import threading
@@ -129,6 +130,7 @@ def run_demo(
     fri_cycle_ms: float | None = None,
     device_clock: Clock = Clock.LOCKSTEP,
     jobs: int = 1,
+    devices_done: Callable[[], None] | None = None,
 ) -> Path:
     """Run a simulated study into ``out/participants``; returns that data root.
 
@@ -163,6 +165,9 @@ def run_demo(
         before it has recorded its last, and its learning and reproductions run in the workers
         while the next one records.  The devices still serve one participant at a time in
         enrolment order, so the files are the same for any ``jobs``.
+    devices_done : callable, optional
+        Called once, when the last participant has recorded the last demonstration (with ``jobs``
+        > 1 the learning and reproductions may still be running in the workers then).
 
     Raises
     ------
@@ -189,11 +194,14 @@ def run_demo(
     people = [reg.enrol(consent=True, synthetic=True, **sim.demographics(i)) for i in range(n_participants)]
     plan = _Plan([p.participant_id for p in people], progress)
     with sim:
+        sim.start_devices()
         if jobs == 1:
             for pid in plan.ids:
                 _run_participant(root, proto, sim, pid, providers, plan.event)
+            if devices_done is not None:
+                devices_done()
         else:
-            _run_overlapped(root, proto, sim, plan, providers)
+            _run_overlapped(root, proto, sim, plan, providers, devices_done)
     return root
 
 
@@ -306,6 +314,7 @@ def _run_overlapped(
     sim: SimulatedStudy,
     plan: _Plan,
     providers: Callable[[SimulatedStudy], StageProviders] | None,
+    devices_done: Callable[[], None] | None = None,
 ) -> None:
     """Run the sessions overlapped, each participant's demonstrations in its turn (:class:`_Turn`).
 
@@ -332,6 +341,9 @@ def _run_overlapped(
         turn.recording.wait()
         if failures:
             break
+    if devices_done is not None and turn is not None:
+        turn.done.wait()  # (set however the last session ends)
+        devices_done()
     for thread in threads:
         thread.join()
     if failures:
@@ -341,6 +353,25 @@ def _run_overlapped(
 def _bar(done: int, total: int, text: str, width: int = 30) -> str:
     filled = int(width * done / max(total, 1))
     return f"[{'#' * filled}{'.' * (width - filled)}] {100 * done / max(total, 1):3.0f}% {text}"
+
+
+#: what the report imports first (about a second of CPU): imported while the workers finish the study
+REPORT_MODULES = ("analysis.report", "analysis.mixedlm", "matplotlib.figure", "matplotlib.backends.backend_agg")
+
+
+def _import_report_ahead() -> None:
+    """Import :data:`REPORT_MODULES` on a thread of their own.
+
+    Called when the devices are done: this process then only waits for the last participant's
+    learning and reproductions in the workers, so the imports take the report's start off the
+    critical path (a report started meanwhile waits for a module being imported, as any import does).
+    """
+
+    def run() -> None:
+        for name in REPORT_MODULES:
+            importlib.import_module(name)
+
+    threading.Thread(target=run, name="report-imports", daemon=True).start()
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -377,6 +408,7 @@ def _run(args: argparse.Namespace) -> int:
         fri_cycle_ms=args.fri_cycle_ms,
         device_clock=Clock(args.device_clock),
         jobs=args.jobs or default_jobs(Clock(args.device_clock)),
+        devices_done=None if args.no_report else _import_report_ahead,
     )
     if tty:
         print(file=sys.stderr)

@@ -161,6 +161,8 @@ class SimulatedStudy:
     _krc: Any = field(default=None, init=False, repr=False)
     _krc_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
     _m2: Any = field(default=None, init=False, repr=False)
+    #: held while the tracker simulator starts (a second or two) or is replaced, not the KRC's lock
+    _m2_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
     _calibration_attempts: dict[str, int] = field(default_factory=dict, init=False, repr=False)
     _pool: Any = field(default=None, init=False, repr=False)
 
@@ -197,6 +199,7 @@ class SimulatedStudy:
             if self._krc is not None:
                 self._krc.stop()
                 self._krc = None
+        with self._m2_lock:  # (waits for a start in progress, so that no simulator outlives the study)
             if self._m2 is not None:
                 self._m2.close()
                 self._m2 = None
@@ -460,18 +463,44 @@ class SimulatedStudy:
         )
         return self._record_model(request, motion, traits, rng)
 
+    def start_devices(self) -> None:
+        """Start the simulated devices the study's demonstrations will use, before the first one asks.
+
+        The virtual KRC server's start (an interpreter and its imports) then overlaps the first
+        participant's calibration, and the tracker simulator's (started on a thread of its own) the
+        first recordings, instead of each delaying the first demonstration that needs it.  What they
+        record is the same: on the lock-step clock only the recordings move the devices' time.  A
+        simulator that fails to start here is logged and started again by its first demonstration,
+        which then reports the error.
+        """
+        devices = {d for m in self.protocol.modalities for d in m.devices}
+        if "robot" in devices and self.m1_over_fri() and self.device_clock is Clock.LOCKSTEP:
+            self._krc_server(self.demo_fri_cycle_ms)
+        if "tracker" in devices and self.m2_over_capi():
+            threading.Thread(target=self._start_m2_ahead, name="tracker-simulator-start", daemon=True).start()
+
+    def _start_m2_ahead(self) -> None:
+        try:
+            self._m2_session()
+        except Exception as exc:  # noqa: BLE001 - the first M2 demonstration starts it again and reports
+            log.info("the tracker simulator did not start ahead of the first M2 demonstration: %s", exc)
+
+    def _m2_session(self) -> Any:
+        """The running M2 CAPI session of this study (started here if there is none)."""
+        from study.sim.capi_session import M2CapiSession
+
+        with self._m2_lock:
+            if self._m2 is None:
+                self._m2 = M2CapiSession(self.protocol, seed=self.seed).start()
+            return self._m2
+
     def _record_over_capi(
         self, request: DemoRequest, traits: ParticipantTraits, rng: np.random.Generator
     ) -> Mapping[str, Any]:
         """M2 over the real tracker path: CAPI simulator process (lock-step clock) -> the Polaris
         driver on the unmodified NDI client -> the recording pipeline with the AR stage (eq. (1), RCM
         solve, OpenIGTLink).  One simulator process and tracker connection serve the whole study."""
-        from study.sim.capi_session import M2CapiSession
-
-        with self._krc_lock:
-            if self._m2 is None:
-                self._m2 = M2CapiSession(self.protocol, seed=self.seed).start()
-            session = self._m2
+        session = self._m2_session()
         meta = {
             **request.sidecar,
             "calibration": request.calibration_path.relative_to(request.data_root).as_posix(),
@@ -493,7 +522,7 @@ class SimulatedStudy:
                 stop_event=request.stop_event,
             )
         except Exception:
-            with self._krc_lock:  # a lost link: the next demo starts a fresh simulator
+            with self._m2_lock:  # a lost link: the next demo starts a fresh simulator
                 if self._m2 is session:
                     self._m2 = None
             session.close()

@@ -242,3 +242,54 @@ def _record_or_error(sim, request):
         return sim.record_demo(request)
     except Exception as exc:  # the runner flags a demo whose provider raised
         return exc
+
+
+@pytest.mark.timeout(120)
+def test_devices_started_ahead_serve_the_study_and_stop_with_it(tmp_path):
+    proto = _short_protocol(tmp_path)
+    root = tmp_path / "participants"
+    p = ParticipantRegistry(root, proto).enrol(consent=True, synthetic=True)
+    request = DemoRequest(
+        data_root=root,
+        participant=p,
+        protocol=proto,
+        modality=proto.modality("M1"),
+        repetition=1,
+        demo_number=1,
+        path=root / p.participant_id / "M1" / "demo-1.tsv",
+        stop_event=threading.Event(),
+        calibration_path=root / "none.json",
+        sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
+    )
+    with SimulatedStudy(proto, seed=3) as sim:
+        sim.start_devices()
+        krc = sim._krc
+        assert krc is not None and krc.running and krc.n_sessions == 0  # before any demonstration asked
+        for t in [t for t in threading.enumerate() if t.name == "tracker-simulator-start"]:
+            t.join(60)  # a bound for a slow start on a loaded machine
+        tracker = sim._m2
+        assert tracker is not None and tracker.sim is not None and tracker.sim.alive()
+        krc_process, tracker_process = krc.proc, tracker.sim.process
+        sim.record_demo(request)
+        assert sim._krc is krc and krc.n_sessions == 1  # the first demonstration used the KRC started ahead
+        assert sim._m2_session() is tracker  # and the M2 demonstrations will use this one
+    # the study's end stops both processes
+    assert krc_process.poll() is not None and tracker_process.poll() is not None
+    assert sim._krc is None and sim._m2 is None
+    assert read_demo(request.path).meta["clean_stop"] is True
+
+
+@pytest.mark.timeout(60)
+def test_a_tracker_simulator_that_cannot_start_ahead_is_reported_by_the_first_m2_demo(tmp_path, caplog):
+    from dataclasses import replace
+
+    proto = _short_protocol(tmp_path)
+    proto = replace(proto, tracker=replace(proto.tracker, type="optotrak"))  # no CAPI model of this tracker
+    with SimulatedStudy(proto, seed=3) as sim, caplog.at_level("INFO", logger="study.sim.study"):
+        sim.start_devices()
+        with pytest.raises(ValueError, match="protocol tracker type 'optotrak': the CAPI simulator knows"):
+            sim._m2_session()  # what the first M2 demonstration calls: the error is its own, not lost
+        for t in [t for t in threading.enumerate() if t.name == "tracker-simulator-start"]:
+            t.join(10)
+        assert sim._m2 is None
+    assert any("did not start ahead of the first M2 demonstration" in r.getMessage() for r in caplog.records)

@@ -86,8 +86,17 @@ def test_simulated_recordings_at_device_rates_through_the_calibration(protocol, 
 
 
 @pytest.mark.timeout(900)  # two studies of two participants; on a busy machine each takes minutes
+def _demos_when_called(folder, calls):
+    """A ``devices_done`` callback: notes the demonstrations already recorded under ``folder``."""
+    return lambda: calls.append(len(list((folder / "participants").glob("sub-*/M*/demo-*.tsv"))))
+
+
 def test_demo_tree_follows_the_data_format(tmp_path, protocol):
-    root = run_demo(tmp_path / "out", 2, 4, protocol)
+    calls = []
+    root = run_demo(tmp_path / "out", 2, 4, protocol, devices_done=_demos_when_called(tmp_path / "out", calls))
+    n_demos = sum(len(list(root.glob(f"sub-*/{m.id}/demo-*.tsv"))) for m in protocol.modalities)
+    assert n_demos >= 2 * sum(m.repetitions for m in protocol.modalities)
+    assert calls == [n_demos]  # once, with every demonstration recorded
     people = read_participants(root)
     assert [(p.participant_id, p.modality_order, p.synthetic, p.consent) for p in people] == [
         ("sub-01", ("M1", "M2"), True, True),
@@ -144,8 +153,12 @@ def test_demo_tree_follows_the_data_format(tmp_path, protocol):
         run_demo(tmp_path / "other", 0, 4, protocol)
     # the same study with worker processes: sessions overlap, the devices still serve one participant
     # at a time in order (sub-02's demos continue the simulators' frame counters), the same files
-    overlapped = run_demo(tmp_path / "jobs", 2, 4, protocol, jobs=2)
+    calls = []
+    overlapped = run_demo(
+        tmp_path / "jobs", 2, 4, protocol, jobs=2, devices_done=_demos_when_called(tmp_path / "jobs", calls)
+    )
     assert tree_differences(root, overlapped) == []
+    assert calls == [n_demos]  # once, when the last demonstration was recorded (the workers may still run)
     assert read_json(overlapped / "sub-02/M2/demo-1.json")["first_frame"] > 1000 + 4  # after sub-01's demos
     with pytest.raises(StudyError, match="--jobs must be at least 1"):
         run_demo(tmp_path / "other", 1, 4, protocol, jobs=0)
