@@ -37,6 +37,22 @@ def _short_protocol(folder, repetitions=1):
     return load_protocol(path)
 
 
+def _m1_request(root, proto, participant, k=1, stop=None):
+    """The session's request for M1 demonstration ``k`` of ``participant`` (no calibration: M1 needs none)."""
+    return DemoRequest(
+        data_root=root,
+        participant=participant,
+        protocol=proto,
+        modality=proto.modality("M1"),
+        repetition=1,
+        demo_number=k,
+        path=root / participant.participant_id / "M1" / f"demo-{k}.tsv",
+        stop_event=stop or threading.Event(),
+        calibration_path=root / "none.json",
+        sidecar={"participant_id": participant.participant_id, "modality": "M1", "repetition": 1},
+    )
+
+
 def _check_rows_are_forward_kinematics(table, tool_length_m):
     model = LWR4(tool_length_m)
     q = table.data[:, [table.columns.index(c) for c in JOINTS]]
@@ -145,18 +161,7 @@ def test_stop_event_ends_the_fri_recording_cleanly(tmp_path):
     p = ParticipantRegistry(root, proto).enrol(consent=True, synthetic=True)
     stop = threading.Event()
     with SimulatedStudy(proto, seed=2, fri_cycle_ms=5.0) as sim:
-        request = DemoRequest(
-            data_root=root,
-            participant=p,
-            protocol=proto,
-            modality=proto.modality("M1"),
-            repetition=1,
-            demo_number=1,
-            path=root / p.participant_id / "M1" / "demo-1.tsv",
-            stop_event=stop,
-            calibration_path=root / "none.json",
-            sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
-        )
+        request = _m1_request(root, proto, p, stop=stop)
         stop.set()  # the operator stops before the first CMD cycle
         notes = sim.record_demo(request)
         table = read_demo(request.path)
@@ -197,22 +202,8 @@ def test_a_krc_that_dies_mid_demo_leaves_a_cut_recording_and_the_next_demo_a_fre
     root = tmp_path / "participants"
     p = ParticipantRegistry(root, proto).enrol(consent=True, synthetic=True)
 
-    def request(k):
-        return DemoRequest(
-            data_root=root,
-            participant=p,
-            protocol=proto,
-            modality=proto.modality("M1"),
-            repetition=1,
-            demo_number=k,
-            path=root / p.participant_id / "M1" / f"demo-{k}.tsv",
-            stop_event=threading.Event(),
-            calibration_path=root / "none.json",
-            sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
-        )
-
     with SimulatedStudy(proto, seed=3, fri_cycle_ms=1.0) as sim:
-        first = request(1)
+        first = _m1_request(root, proto, p, 1)
         outcome = {}
         worker = threading.Thread(target=lambda: outcome.setdefault("result", _record_or_error(sim, first)))
         worker.start()
@@ -232,7 +223,7 @@ def test_a_krc_that_dies_mid_demo_leaves_a_cut_recording_and_the_next_demo_a_fre
             np.diff(cut.data[:, cut.columns.index("frame")]) == 1
         )  # the rows before the cut kept
         _check_rows_are_forward_kinematics(cut, proto.tool.shaft_length_mm / 1000.0)
-        second = request(2)
+        second = _m1_request(root, proto, p, 2)
         sim.record_demo(second)  # a fresh KRC server for the next demonstration
         assert sim._krc is not server and read_demo(second.path).meta["clean_stop"] is True
 
@@ -249,18 +240,7 @@ def test_devices_started_ahead_serve_the_study_and_stop_with_it(tmp_path):
     proto = _short_protocol(tmp_path)
     root = tmp_path / "participants"
     p = ParticipantRegistry(root, proto).enrol(consent=True, synthetic=True)
-    request = DemoRequest(
-        data_root=root,
-        participant=p,
-        protocol=proto,
-        modality=proto.modality("M1"),
-        repetition=1,
-        demo_number=1,
-        path=root / p.participant_id / "M1" / "demo-1.tsv",
-        stop_event=threading.Event(),
-        calibration_path=root / "none.json",
-        sidecar={"participant_id": p.participant_id, "modality": "M1", "repetition": 1},
-    )
+    request = _m1_request(root, proto, p)
     with SimulatedStudy(proto, seed=3) as sim:
         sim.start_devices()
         krc = sim._krc
