@@ -6,11 +6,12 @@ machine in the same run, at ``--participants 2`` and 10, with the same files and
 numbers for the same seed; and its time per participant is constant from 2 to 20 participants.
 
 Each size runs the baseline, then today's code, each a fresh process in a folder of its own (so
-the machine's state at the time weighs on both alike).  The files are compared with
-:func:`study.sim.compare.tree_differences` (every sample, frame number and metric; wall-clock
-fields left out), the report's tables (``report/*.csv``) byte for byte.  The growth rows run today's
-code alone without the report (``--no-report``) and print the per-participant marginal cost, the
-extra time one more participant takes, between the sizes.
+the machine's state at the time weighs on both alike); at 2 participants the pair runs twice
+(baseline, today, baseline, today) and the fastest run of each side counts (:data:`REPEATS`).
+The files are compared with :func:`study.sim.compare.tree_differences` (every sample, frame
+number and metric; wall-clock fields left out), the report's tables (``report/*.csv``) byte for
+byte.  The growth rows run today's code alone without the report (``--no-report``) and print the
+per-participant marginal cost, the extra time one more participant takes, between the sizes.
 
 Run: ``python benchmarks/bench_main.py`` (2 and 10 participants, growth to 20: about 25 minutes on
 2 cores) or ``--quick`` (2 participants, growth 2 -> 5); ``--baseline REV`` or
@@ -40,6 +41,9 @@ TARGET_RATIO = 0.4
 #: what the session logs gained after the baseline (issue 20: the ``session_started`` record names
 #: the shared-control condition, null in the paper's protocol); left out of the comparison, and said
 ADDED_SINCE_BASELINE = ("shared_control",)
+#: runs of each side at a size (best of them): the small study is short enough to run twice, and its
+#: ratio is the one a disturbance of a few seconds moves most
+REPEATS = {2: 2}
 TARGET_GROWTH = 0.15  # marginal cost per participant the same within 15 % from 2 to 20
 _WRITTEN = re.compile(r"simulated study written to .* synthetic data, ([0-9.]+) s\)")
 
@@ -70,6 +74,26 @@ def _run(tree: Path, out: Path, n: int, report: bool = True) -> dict[str, float]
     return {"wall_s": wall, "cpu_s": cpu, "study_s": float(found.group(1)) if found else float("nan")}
 
 
+def _best_of_interleaved(base: Path, work: Path, n: int, repeats: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Run the baseline and today's code ``repeats`` times in turn at ``n`` participants; the fastest
+    run of each (the one the machine disturbed least), its folders ``base-<n>`` and ``ours-<n>`` kept."""
+    best: dict[str, dict[str, float]] = {}
+    for k in range(repeats):
+        for name, tree in (("base", base), ("ours", REPO)):
+            out = work / f"{name}-{n}-{k}"
+            run = _run(tree, out, n)
+            if repeats > 1:
+                print(f"    {name} --participants {n}, run {k + 1} of {repeats}: {run['wall_s']:.1f} s", flush=True)
+            if name not in best or run["wall_s"] < best[name]["wall_s"]:
+                best[name] = run
+                keep = work / f"{name}-{n}"
+                shutil.rmtree(keep, ignore_errors=True)
+                out.rename(keep)
+            else:
+                shutil.rmtree(out, ignore_errors=True)
+    return best["base"], best["ours"]
+
+
 def _same_report(a: Path, b: Path) -> list[str]:
     names = sorted({p.name for p in a.glob("*.csv")} | {p.name for p in b.glob("*.csv")})
     return [
@@ -93,8 +117,7 @@ def main(quick: bool = False, rev: str = BASELINE_REV, baseline_path: str | None
     print(f"\n{head}  CPU s (baseline, today); files, report tables")
     study_s = {}
     for n in sizes:
-        b = _run(base, work / f"base-{n}", n)
-        o = _run(REPO, work / f"ours-{n}", n)
+        b, o = _best_of_interleaved(base, work, n, REPEATS.get(n, 1))
         study_s[n] = o["study_s"]
         diffs = tree_differences(
             work / f"base-{n}" / "participants", work / f"ours-{n}" / "participants", also_skip=ADDED_SINCE_BASELINE
