@@ -29,6 +29,7 @@ folder) leaves no partial report, and an earlier report in ``out_dir`` stays as 
 from __future__ import annotations
 
 import base64
+import contextlib
 import html
 import logging
 import math
@@ -36,6 +37,7 @@ import os
 import shutil
 import string
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import resources
@@ -51,6 +53,7 @@ from analysis.metrics import FILTER_CUTOFF_HZ, FILTER_ORDER, FILTER_RATE_HZ, rat
 from analysis.paper import floor_note, paper_comparison
 from analysis.results import MARK_RULE, Results, compute_results, shared_min_pairs
 from analysis.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED
+from analysis.workers import Job, Workers
 from study.data.jsonio import fsync_dir
 from study.errors import StudyError
 
@@ -461,8 +464,84 @@ _SHARED_TABLES = (
 )
 
 
-def _write_report(out: Path, res: Results, *, pdf: bool, figures: bool) -> tuple[list[Path], list[str]]:
-    """Write every report file into the (new, empty) folder ``out``; returns the files and the figures missing."""
+def _draw_figure(
+    make: Callable[[Results], Figure | None], res: Results, out: Path, name: str, synthetic: bool
+) -> tuple[dict[str, Path], Figure] | None:
+    """Draw one figure and write its PNG and SVG into ``out``; None when the data lack what it shows."""
+    fig = make(res)
+    if fig is None:
+        return None
+    return save_figure(fig, out, name, synthetic=synthetic), fig
+
+
+def _draw_figure_files(
+    make: Callable[[Results], Figure | None], res: Results, out: Path, name: str, synthetic: bool
+) -> tuple[dict[str, Path], None] | None:
+    """:func:`_draw_figure` in a worker: the files only (the figure itself stays there)."""
+    drawn = _draw_figure(make, res, out, name, synthetic)
+    return None if drawn is None else (drawn[0], None)
+
+
+FigureJobs = list[tuple[str, str, "Job[tuple[dict[str, Path], Figure | None] | None]"]]
+
+
+def _submit_figures(
+    table: tuple[tuple[str, str, Callable[[Results], Figure | None]], ...], res: Results, out: Path, workers: Workers
+) -> FigureJobs:
+    """One job per figure of ``table`` (name, caption, drawing function)."""
+    draw = _draw_figure_files if workers.n > 1 else _draw_figure  # the PDF pages need the figures here
+    return [
+        (name, caption, workers.submit(draw, make, res, out, name, res.data.synthetic)) for name, caption, make in table
+    ]
+
+
+def _collect_figures(
+    jobs: FigureJobs, written: list[Path], figs: list[Figure]
+) -> tuple[list[tuple[str, str, dict[str, Path]]], list[str]]:
+    """The figures drawn (name, caption, files) and a note for each one not drawn, in ``jobs`` order."""
+    files: list[tuple[str, str, dict[str, Path]]] = []
+    missing: list[str] = []
+    for name, caption, job in jobs:
+        try:
+            drawn = job.result()
+        except Exception as exc:  # a figure must never stop the report; say what failed
+            log.exception("figure %s failed", name)
+            missing.append(f"{caption}: not drawn ({type(exc).__name__}: {exc})")
+            continue
+        if drawn is None:
+            missing.append(f"{caption}: not drawn, the data lack what it shows")
+            continue
+        paths, fig = drawn
+        written.extend(paths.values())
+        files.append((name, caption, paths))
+        if fig is not None:
+            figs.append(fig)
+    return files, missing
+
+
+def _write_report(
+    out: Path, res: Results, *, pdf: bool, figures: bool, workers: Workers
+) -> tuple[list[Path], list[str]]:
+    """Write every report file into the (new, empty) folder ``out``; returns the files and the figures missing.
+
+    The figures are drawn by ``workers`` (here with one, or for a PDF, which needs them here) while
+    the tables are written.
+    """
+    figure_workers = workers if not pdf else Workers(1)
+    jobs = _submit_figures(FIGURES, res, out, figure_workers) if figures else []
+    shared_jobs = _submit_figures(SHARED_FIGURES, res, out, figure_workers) if figures and res.has_shared else []
+    try:
+        return _write_files(out, res, pdf=pdf, figures=figures, jobs=jobs, shared_jobs=shared_jobs)
+    except BaseException:
+        for _, _, job in (*jobs, *shared_jobs):  # none may write into ``out`` once this returns
+            job.abandon()
+        raise
+
+
+def _write_files(
+    out: Path, res: Results, *, pdf: bool, figures: bool, jobs: FigureJobs, shared_jobs: FigureJobs
+) -> tuple[list[Path], list[str]]:
+    """:func:`_write_report` once the figure jobs are submitted."""
     data = res.data
     written: list[Path] = []
 
@@ -485,25 +564,9 @@ def _write_report(out: Path, res: Results, *, pdf: bool, figures: bool) -> tuple
     for name in _TABLES:
         csv(frames[name], f"{name}.csv")
     csv(pd.DataFrame([(s.what, s.reason) for s in data.skipped], columns=["what", "reason"]), "skipped.csv")
-    fig_files: list[tuple[str, str, dict[str, Path]]] = []
-    missing: list[str] = []
-    figs = []
-    if figures:
-        for name, caption, make in FIGURES:
-            try:
-                fig = make(res)
-            except Exception as exc:  # a figure must never stop the report; say what failed
-                log.exception("figure %s failed", name)
-                missing.append(f"{caption}: not drawn ({type(exc).__name__}: {exc})")
-                continue
-            if fig is None:
-                missing.append(f"{caption}: not drawn, the data lack what it shows")
-                continue
-            paths = save_figure(fig, out, name, synthetic=data.synthetic)
-            written.extend(paths.values())
-            fig_files.append((name, caption, paths))
-            figs.append(fig)
-    else:
+    figs: list[Figure] = []
+    fig_files, missing = _collect_figures(jobs, written, figs)
+    if not figures:
         missing.append("figures were not requested")
     shared_files: list[tuple[str, str, dict[str, Path]]] = []
     shared_missing: list[str] = []
@@ -513,20 +576,7 @@ def _write_report(out: Path, res: Results, *, pdf: bool, figures: bool) -> tuple
         )
         for name in _SHARED_TABLES:
             csv(shared_frames[name], f"{name}.csv")
-        for name, caption, make in SHARED_FIGURES if figures else ():
-            try:
-                fig = make(res)
-            except Exception as exc:  # as above: say what failed, keep the report
-                log.exception("figure %s failed", name)
-                shared_missing.append(f"{caption}: not drawn ({type(exc).__name__}: {exc})")
-                continue
-            if fig is None:
-                shared_missing.append(f"{caption}: not drawn, the data lack what it shows")
-                continue
-            paths = save_figure(fig, out, name, synthetic=data.synthetic)
-            written.extend(paths.values())
-            shared_files.append((name, caption, paths))
-            figs.append(fig)
+        shared_files, shared_missing = _collect_figures(shared_jobs, written, figs)
         if not figures:
             shared_missing.append("figures were not requested")
     names = [p.name for p in written] + ["report.html"] + (["report.pdf"] if pdf else [])
@@ -550,6 +600,7 @@ def build_report(
     n_boot: int = DEFAULT_BOOTSTRAP,
     seed: int = DEFAULT_SEED,
     figures: bool = True,
+    workers: Workers | None = None,
 ) -> ReportSummary:
     """Analyse a data root and write the report files into ``out_dir``.
 
@@ -566,6 +617,11 @@ def build_report(
         Bootstrap resamples and seed of the effect-size CIs.
     figures : bool
         Draw the figures (False: tables and HTML only, for quick runs).
+    workers : Workers, optional
+        The worker processes for the mixed-model fits, the power table and the figures: the
+        caller's, started earlier, or (default) the report's own, one per usable core
+        (:class:`analysis.workers.Workers`); ``Workers(1)`` does all of it in this process.  The
+        report is the same for any number.
 
     Raises
     ------
@@ -577,22 +633,23 @@ def build_report(
     root = find_data_root(data_dir)
     out = Path(out_dir)
     _check_out_dir(root, out)
-    data = load_study(root)
-    res = compute_results(data, n_boot=n_boot, seed=seed)
-    stage = _stage_folder(out)
-    try:
-        written, missing = _write_report(stage, res, pdf=pdf, figures=figures)
-        _move_into_place(stage, out, [p.name for p in written])
-    except OSError as exc:
-        shutil.rmtree(stage, ignore_errors=True)
-        earlier = "the earlier report there is unchanged" if out.is_dir() else "nothing was written"
-        raise StudyError(
-            f"{out}: cannot write the report ({exc.strerror or exc}); {earlier}. "
-            "Free some space or choose a writable --out folder, then run the report again"
-        ) from None
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
+    with contextlib.nullcontext(workers) if workers is not None else Workers() as workers:
+        data = load_study(root)  # beside the workers' start
+        res = compute_results(data, n_boot=n_boot, seed=seed, workers=workers)
+        stage = _stage_folder(out)
+        try:
+            written, missing = _write_report(stage, res, pdf=pdf, figures=figures, workers=workers)
+            _move_into_place(stage, out, [p.name for p in written])
+        except OSError as exc:
+            shutil.rmtree(stage, ignore_errors=True)
+            earlier = "the earlier report there is unchanged" if out.is_dir() else "nothing was written"
+            raise StudyError(
+                f"{out}: cannot write the report ({exc.strerror or exc}); {earlier}. "
+                "Free some space or choose a writable --out folder, then run the report again"
+            ) from None
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
     written = [out / p.name for p in written]
     log.info("report of %d participants, %d demos written to %s", len(data.participants), len(data.demos), out)
     return ReportSummary(

@@ -38,6 +38,7 @@ from analysis.dataset import TLX_SUBSCALES, StudyData
 from analysis.stats import (
     DEFAULT_BOOTSTRAP,
     DEFAULT_SEED,
+    MixedModelResult,
     holm,
     mixed_model,
     p_value_floor,
@@ -46,6 +47,7 @@ from analysis.stats import (
     signed_rank,
     significance_stars,
 )
+from analysis.workers import Job, Workers
 
 __all__ = [
     "DEMO_METRICS",
@@ -434,18 +436,27 @@ def _stats_tables(
     return df[list(STATS_COLUMNS)].copy(), detail_df
 
 
-def _mixed_table(metrics: pd.DataFrame, pair: tuple[str, str]) -> pd.DataFrame:
-    rows = []
+def _submit_mixed(metrics: pd.DataFrame, pair: tuple[str, str], workers: Workers) -> list[Job[MixedModelResult]]:
+    """The mixed model of each demonstration metric, one job each (:data:`DEMO_METRICS` order)."""
     sub = metrics[metrics["modality"].isin(pair)]
-    for metric in DEMO_METRICS:
-        res = mixed_model(
+    return [
+        workers.submit_short(
+            mixed_model,
             metric,
             sub[metric].to_numpy(float),
             list(sub["modality"]),
             sub["demo"].to_numpy(float),
             list(sub["participant_id"]),
-            reference=pair[0],
+            pair[0],
         )
+        for metric in DEMO_METRICS
+    ]
+
+
+def _mixed_table(fits: list[MixedModelResult]) -> pd.DataFrame:
+    rows = []
+    for res in fits:
+        metric = res.metric
         if not res.terms:
             rows.append(
                 {
@@ -716,7 +727,9 @@ def _shared_tables(
     return runs, per, tlx, stats
 
 
-def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> Results:
+def compute_results(
+    data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED, workers: Workers | None = None
+) -> Results:
     """Compute every table of the report from a loaded study.
 
     Parameters
@@ -727,7 +740,11 @@ def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: i
         Bootstrap resamples for the effect-size CIs.
     seed : int
         Seed of the bootstrap (the same data and seed give the same CIs).
+    workers : Workers, optional
+        Where the mixed-model fits and the power table run, beside the tests here (default: here).
+        The tables are the same either way.
     """
+    workers = Workers(1) if workers is None else workers
     metrics, quality = _metrics_tables(data)
     pair = data.comparison
     tlx_pair = [t for t in data.tlx.values() if pair is None or t.modality in pair]
@@ -738,9 +755,11 @@ def compute_results(data: StudyData, *, n_boot: int = DEFAULT_BOOTSTRAP, seed: i
         notes.append("not every tlx.json has pairwise weights: subscales are compared on their raw ratings (0-100)")
     per = _per_participant(data, metrics, use_adjusted)
     if pair is not None:
+        fits = _submit_mixed(metrics, pair, workers)  # the longest jobs first
+        power_job = workers.submit_short(_power_table, per, pair)
         stats, detail = _stats_tables(per, metrics, pair, n_boot, seed, subscale_scale)
-        mixed = _mixed_table(metrics, pair)
-        power = _power_table(per, pair)
+        mixed = _mixed_table([job.result() for job in fits])
+        power = power_job.result()
     else:
         stats = pd.DataFrame(columns=list(STATS_COLUMNS))
         detail = pd.DataFrame(columns=list(STATS_COLUMNS))

@@ -38,18 +38,35 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     )
     p.add_argument("--seed", type=types.non_negative_int, default=0, help="seed of the bootstrap (default 0)")
     p.add_argument("--no-figures", action="store_true", help="tables and HTML only (faster)")
+    p.add_argument(
+        "--jobs",
+        type=types.positive_int,
+        default=None,
+        metavar="N",
+        help="worker processes for the mixed models and figures (default: one per CPU core, at most 4; "
+        "1: none); the report is the same for any N",
+    )
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from analysis.report import build_report
+    from analysis.workers import Workers
     from study.errors import StudyError
 
     if args.bootstrap < 100:
         raise StudyError(f"--bootstrap {args.bootstrap}: use at least 100 resamples for a 95 % CI (default 2000)")
-    summary = build_report(
-        args.data_dir, args.out, pdf=args.pdf, n_boot=args.bootstrap, seed=args.seed, figures=not args.no_figures
-    )
+    with Workers(args.jobs) as workers:  # started before the report's imports, which their start overlaps
+        from analysis.report import build_report
+
+        summary = build_report(
+            args.data_dir,
+            args.out,
+            pdf=args.pdf,
+            n_boot=args.bootstrap,
+            seed=args.seed,
+            figures=not args.no_figures,
+            workers=workers,
+        )
     res = summary.results
     print(
         f"report of {summary.n_participants} participants and "
