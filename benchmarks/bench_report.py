@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import resource
 import sys
@@ -142,6 +143,41 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+#: Linux's prctl option that makes this process the parent of its orphaned descendants
+PR_SET_CHILD_SUBREAPER = 36
+
+
+def _adopt_orphans() -> bool:
+    """Become the parent of orphaned descendants (Linux), so that :func:`_children_cpu` counts them.
+
+    A report's worker processes are children of its fork server, which the report's process
+    leaves running when it exits: without this, their CPU time would be nobody's.
+    """
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _children() -> set[int]:
+    """This process's child processes (Linux ``/proc``; empty elsewhere)."""
+    pids: set[int] = set()
+    for task in Path("/proc/self/task").glob("*/children"):
+        pids.update(int(p) for p in task.read_text().split())
+    return pids
+
+
+def _reap_adopted(before: set[int]) -> None:
+    """Wait for the children that were not there ``before`` (the orphans of a finished command)."""
+    for pid in _children() - before:
+        try:
+            os.waitpid(pid, 0)
+        except ChildProcessError:
+            pass
+
+
 #: What differs between two reports of the same data: when they were written, and the ids
 #: matplotlib draws at random for each SVG (clip paths, markers, glyphs).
 _WRITTEN_AT = re.compile(r"generated \d{4}-\d\d-\d\d \d\d:\d\d UTC|<dc:date>[^<]*</dc:date>")
@@ -178,8 +214,9 @@ def race(root: Path, tree: Path, work: Path, label: str, repeats: int = 2) -> No
     for k in range(repeats):
         for name, src in sides.items():
             out = work / f"{name}-{k}"
-            cpu = _children_cpu()
+            cpu, before = _children_cpu(), _children()
             wall = baseline.run_in(src, ["-m", "study", "report", str(root), "--out", str(out)], cwd=work)
+            _reap_adopted(before)
             times[name].append((wall, _children_cpu() - cpu))
     (wall_b, cpu_b), (wall_o, cpu_o) = (tuple(map(min, zip(*times[n]))) for n in sides)
     differ = report_differences(work / "baseline-0", work / "ours-0")
@@ -250,6 +287,8 @@ def main(
         except RuntimeError as exc:
             print(f"no race against the baseline: {exc}")
             return
+        if not _adopt_orphans():
+            print("(this system cannot adopt orphaned processes: the CPU of ours leaves out its workers)")
         print(
             f"\nstudy report, baseline {baseline_path or baseline_rev} ({baseline.imported_from(tree, 'analysis')}) "
             f"against this tree ({baseline.imported_from(baseline.REPO, 'analysis')}):"
