@@ -633,8 +633,9 @@ def build_report(
     root = find_data_root(data_dir)
     out = Path(out_dir)
     _check_out_dir(root, out)
-    with contextlib.nullcontext(workers) if workers is not None else Workers() as workers:
-        data = load_study(root)  # beside the workers' start
+    # the report's own workers unless given: started now, so that their start overlaps the reading
+    with Workers() if workers is None else contextlib.nullcontext(workers) as workers:
+        data = load_study(root)
         res = compute_results(data, n_boot=n_boot, seed=seed, workers=workers)
         stage = _stage_folder(out)
         try:

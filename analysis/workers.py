@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import logging.handlers
 import multiprocessing
 import os
 import re
@@ -86,6 +87,23 @@ def _context() -> Any:
     return multiprocessing.get_context("spawn")
 
 
+def _log_here(queue: Any, level: int) -> None:
+    """A worker's set-up: its log records at ``level`` and above go to ``queue``, to this process."""
+    root = logging.getLogger()
+    root.handlers[:] = [logging.handlers.QueueHandler(queue)]
+    root.setLevel(level)
+
+
+class _Relay(logging.Handler):
+    """Hands a worker's log record to this process's logger of the same name, as if logged here."""
+
+    def handle(self, record: logging.LogRecord) -> bool:
+        logger = logging.getLogger(record.name)
+        if logger.isEnabledFor(record.levelno):
+            logger.handle(record)
+        return True
+
+
 def _ready() -> None:
     """A worker's first job: the imports of :data:`PRELOAD` (already done in a fork of the server)."""
     for name in PRELOAD:
@@ -144,7 +162,13 @@ class Workers:
         self._pool: ProcessPoolExecutor | None = None
         self._ready = threading.Event()
         if self.n > 1:
-            self._pool = ProcessPoolExecutor(self.n, mp_context=_context())
+            ctx = _context()
+            # the workers' log records (a file a figure cannot read) reach this process's handlers
+            log_queue = ctx.Queue()
+            self._relay = logging.handlers.QueueListener(log_queue, _Relay())
+            self._relay.start()
+            level = logging.getLogger().getEffectiveLevel()
+            self._pool = ProcessPoolExecutor(self.n, mp_context=ctx, initializer=_log_here, initargs=(log_queue, level))
             # from a thread: the first start waits for the fork server's imports, this process need not
             self._starting = threading.Thread(target=self._start, name="report-workers-start", daemon=True)
             self._starting.start()
@@ -177,6 +201,7 @@ class Workers:
             self._starting.join()
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            self._relay.stop()
 
     def __enter__(self) -> Workers:
         return self

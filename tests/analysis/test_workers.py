@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import re
@@ -99,3 +100,17 @@ def test_a_main_script_without_guard_gets_no_pool(tmp_path, monkeypatch):
     assert Workers(2).n == 1
     monkeypatch.setitem(sys.modules, "__main__", main_module('if __name__ == "__main__":\n    pass\n'))
     assert not main_runs_again()
+
+
+def _log_a_warning(text: str) -> int:
+    logging.getLogger("analysis.figures").warning("cannot read %s", text)
+    return os.getpid()
+
+
+def test_a_workers_log_records_reach_this_process(caplog):
+    caplog.set_level(logging.WARNING)
+    with Workers(2) as workers:
+        assert workers.submit(_log_a_warning, "demo-1.tsv").result() != os.getpid()
+    assert [(r.name, r.levelno, r.getMessage()) for r in caplog.records] == [
+        ("analysis.figures", logging.WARNING, "cannot read demo-1.tsv")
+    ]
