@@ -29,6 +29,7 @@ from analysis.metrics import (
     tracking_error,
     via_point_windows,
 )
+from analysis.workers import Workers
 from study.calibration.store import CalibrationSet, load_calibration
 from study.data import DemoSidecar, demo_files, read_demo, read_json
 from study.data.demo import recording_files, recording_problem, sidecar_path
@@ -68,6 +69,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 TLX_SUBSCALES = SUBSCALE_IDS  # MD PD TD PE EF FR
+#: participants per job of :func:`load_study` when worker processes share the reading
+LOAD_CHUNK = 50
 _SCORE_TOL = 0.01  # tlx.json stores scores rounded to about 3 decimals
 _ERROR_CHECK_MM = 0.01  # stored vs recomputed e_tra/e_rcm: 6-decimal positions and unit axes allow ~1e-4 mm
 
@@ -508,13 +511,16 @@ def _participant_dirs(root: Path) -> list[Path]:
     return sorted((p for p in root.iterdir() if p.is_dir() and p.name.startswith("sub-")), key=lambda p: p.name)
 
 
-def load_study(root: str | Path) -> StudyData:
+def load_study(root: str | Path, *, workers: Workers | None = None) -> StudyData:
     """Read every participant, demonstration, TLX, calibration, learned trajectory and reproduction run.
 
     Parameters
     ----------
     root : path-like
         The data root, or the folder ``study demo --out`` wrote (its ``participants/`` is used).
+    workers : Workers, optional
+        Worker processes that read :data:`LOAD_CHUNK` participants each once one has started
+        (the chunks before that are read here); the data are the same either way.
 
     Returns
     -------
@@ -540,37 +546,30 @@ def load_study(root: str | Path) -> StudyData:
     # a condition's folder name, once one participant's folder shows it (run files, no demos), marks
     # it in every participant: a sub-02/M3/ with only its tlx.json is still M3, not a modality
     condition_names = {sub.name for folder in dirs.values() for sub in folder.iterdir() if _is_condition_folder(sub)}
+    people: list[tuple[str, Path, Participant | None, str]] = []
     for pid, folder in dirs.items():
         part = registry.get(pid)
+        refusal = ""
         if part is None:
             prob = registry.problem_for(pid)
-            data.skip(
-                folder,
+            refusal = (
                 f"its row in participants.tsv (line {prob.line}) cannot be used ({prob.reason}): not analysed"
                 if prob is not None
                 else "not listed in participants.tsv: only enrolled participants with consent yes are analysed; "
-                "not analysed",
+                "not analysed"
             )
-            continue
-        if not part.consent:
-            data.skip(folder, "participants.tsv says consent is 'no': the data are not analysed")
-            continue
-        data.participants[pid] = part
-        for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-            if sub.name == "reproduction":
-                _load_runs(data, pid, sub)
-                continue
-            if sub.name in condition_names and not demo_files(sub):
-                _load_condition(data, pid, sub)
-                continue
-            if not demo_files(sub) and not (sub / "tlx.json").exists() and not (sub / "gmr.tsv").exists():
-                data.notes.append(f"{data.rel(sub)}/: no demos, tlx.json or gmr.tsv; not a modality folder, ignored")
-                continue
-            modalities.add(sub.name)
-            _load_modality(data, pid, sub)
-        cal = folder / "calibration.json"
-        if cal.exists():
-            _load_calibration(data, pid, cal)
+        elif not part.consent:
+            refusal = "participants.tsv says consent is 'no': the data are not analysed"
+        people.append((pid, folder, None if refusal else part, refusal))
+    runner = Workers(1) if workers is None else workers
+    chunks = [
+        runner.submit_short(_read_participants, root, people[i : i + LOAD_CHUNK], condition_names)
+        for i in range(0, len(people), LOAD_CHUNK)
+    ]
+    for job in chunks:  # in order: the lists and tables are as one pass over the participants makes them
+        chunk, found = job.result()
+        _merge(data, chunk)
+        modalities |= found
     data.modalities = tuple(sorted(modalities))
     # participants without a usable demo in one of the compared modalities
     pair = data.comparison
@@ -592,6 +591,53 @@ def load_study(root: str | Path) -> StudyData:
             elif lacking:
                 data.skip(f"{pid}/", "no usable demonstration in any modality")
     return data
+
+
+def _read_participants(
+    root: Path, people: list[tuple[str, Path, Participant | None, str]], condition_names: set[str]
+) -> tuple[StudyData, set[str]]:
+    """Read some participants' folders (:func:`load_study`'s pass over them) into a :class:`StudyData` of
+    their own; also returns the modality folders found.  ``people``: id, folder, registry row (None:
+    not analysed) and why not."""
+    data = StudyData(root=root)
+    modalities: set[str] = set()
+    for pid, folder, part, refusal in people:
+        if part is None:
+            data.skip(folder, refusal)
+            continue
+        data.participants[pid] = part
+        for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+            if sub.name == "reproduction":
+                _load_runs(data, pid, sub)
+                continue
+            if sub.name in condition_names and not demo_files(sub):
+                _load_condition(data, pid, sub)
+                continue
+            if not demo_files(sub) and not (sub / "tlx.json").exists() and not (sub / "gmr.tsv").exists():
+                data.notes.append(f"{data.rel(sub)}/: no demos, tlx.json or gmr.tsv; not a modality folder, ignored")
+                continue
+            modalities.add(sub.name)
+            _load_modality(data, pid, sub)
+        cal = folder / "calibration.json"
+        if cal.exists():
+            _load_calibration(data, pid, cal)
+    return data, modalities
+
+
+def _merge(data: StudyData, part: StudyData) -> None:
+    """Append what :func:`_read_participants` read of the next participants to ``data``."""
+    data.participants.update(part.participants)
+    data.demos.extend(part.demos)
+    data.tlx.update(part.tlx)
+    data.calibration.update(part.calibration)
+    data.gmr_paths.update(part.gmr_paths)
+    data.runs.extend(part.runs)
+    data.adapted_runs.extend(part.adapted_runs)
+    data.condition_tlx.update(part.condition_tlx)
+    data.skipped.extend(part.skipped)
+    data.notes.extend(part.notes)
+    for reason in part.synthetic_reasons:
+        data.mark_synthetic(reason)
 
 
 def _load_modality(data: StudyData, pid: str, folder: Path) -> None:

@@ -618,8 +618,8 @@ def build_report(
     figures : bool
         Draw the figures (False: tables and HTML only, for quick runs).
     workers : Workers, optional
-        The worker processes for the mixed-model fits, the power table and the figures: the
-        caller's, started earlier, or (default) the report's own, one per usable core
+        The worker processes for the reading, the mixed-model fits, the power table and the
+        figures: the caller's, started earlier, or (default) the report's own, one per usable core
         (:class:`analysis.workers.Workers`); ``Workers(1)`` does all of it in this process.  The
         report is the same for any number.
 
@@ -635,7 +635,7 @@ def build_report(
     _check_out_dir(root, out)
     # the report's own workers unless given: started now, so that their start overlaps the reading
     with Workers() if workers is None else contextlib.nullcontext(workers) as workers:
-        data = load_study(root)
+        data = load_study(root, workers=workers)
         res = compute_results(data, n_boot=n_boot, seed=seed, workers=workers)
         stage = _stage_folder(out)
         try:

@@ -10,6 +10,7 @@ import sys
 import types
 from pathlib import Path
 
+import analysis.dataset
 import analysis.report
 from analysis.report import build_report
 from analysis.workers import Workers, default_workers, main_runs_again
@@ -31,8 +32,9 @@ def _report_files(out: Path) -> dict[str, bytes]:
     return files
 
 
-def test_the_report_is_the_same_with_one_process_and_with_two(make_tree, known, tmp_path):
+def test_the_report_is_the_same_with_one_process_and_with_two(make_tree, known, tmp_path, monkeypatch):
     root = known.add_shared_condition(make_tree(), n_participants=4)
+    monkeypatch.setattr(analysis.dataset, "LOAD_CHUNK", 1)  # each participant read by a worker
     here = build_report(root, tmp_path / "here", n_boot=200, workers=Workers(1))
     with _started(Workers(2)) as workers:
         pooled = build_report(root, tmp_path / "pooled", n_boot=200, workers=workers)
