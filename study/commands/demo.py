@@ -355,23 +355,38 @@ def _bar(done: int, total: int, text: str, width: int = 30) -> str:
     return f"[{'#' * filled}{'.' * (width - filled)}] {100 * done / max(total, 1):3.0f}% {text}"
 
 
-#: what the report imports first (about a second of CPU): imported while the workers finish the study
+#: what the report imports first (about a second of CPU), besides what its workers import themselves
 REPORT_MODULES = ("analysis.report", "analysis.mixedlm", "matplotlib.figure", "matplotlib.backends.backend_agg")
 
 
-def _import_report_ahead() -> None:
-    """Import :data:`REPORT_MODULES` on a thread of their own.
+class _ReportAhead:
+    """The report's start, made when the devices are done (:func:`run_demo`'s ``devices_done``).
 
-    Called when the devices are done: this process then only waits for the last participant's
-    learning and reproductions in the workers, so the imports take the report's start off the
-    critical path (a report started meanwhile waits for a module being imported, as any import does).
+    This process then only waits for the last participant's learning and reproductions in the
+    study's workers, so the report's imports (:data:`REPORT_MODULES`, on a thread of their own: a
+    report started meanwhile waits for a module being imported, as any import does) and its worker
+    processes (:class:`analysis.workers.Workers`, whose fork server imports what the fits and the
+    figures need) start then, beside that tail, instead of when the report begins.
     """
 
-    def run() -> None:
-        for name in REPORT_MODULES:
-            importlib.import_module(name)
+    def __init__(self) -> None:
+        self.workers: Any = None
 
-    threading.Thread(target=run, name="report-imports", daemon=True).start()
+    def __call__(self) -> None:
+        from analysis.workers import Workers
+
+        threading.Thread(target=_import_all, args=(REPORT_MODULES,), name="report-imports", daemon=True).start()
+        self.workers = Workers()
+
+    def close(self) -> None:
+        if self.workers is not None:
+            self.workers.close()
+            self.workers = None
+
+
+def _import_all(names: tuple[str, ...]) -> None:
+    for name in names:
+        importlib.import_module(name)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -397,31 +412,47 @@ def _run(args: argparse.Namespace) -> int:
             last[0] = now
 
     t0 = time.monotonic()
-    root = run_demo(
-        args.out,
-        args.participants,
-        args.seed,
-        proto,
-        progress=progress,
-        replay_videos=args.replay_videos,
-        demo_source=args.demo_source,
-        fri_cycle_ms=args.fri_cycle_ms,
-        device_clock=Clock(args.device_clock),
-        jobs=args.jobs or default_jobs(Clock(args.device_clock)),
-        devices_done=None if args.no_report else _import_report_ahead,
-    )
+    ahead = None if args.no_report else _ReportAhead()
+    try:
+        root = run_demo(
+            args.out,
+            args.participants,
+            args.seed,
+            proto,
+            progress=progress,
+            replay_videos=args.replay_videos,
+            demo_source=args.demo_source,
+            fri_cycle_ms=args.fri_cycle_ms,
+            device_clock=Clock(args.device_clock),
+            jobs=args.jobs or default_jobs(Clock(args.device_clock)),
+            devices_done=ahead,
+        )
+        if tty:
+            print(file=sys.stderr)
+        print(
+            f"simulated study written to {root} ({args.participants} "
+            f"participants, synthetic data, {time.monotonic() - t0:.1f} s)"
+        )
+        if ahead is None:
+            return 0
+        from analysis.report import build_report
+
+        progress("writing the study report")
+        summary = build_report(root, Path(args.out) / "report", figures=True, workers=ahead.workers)
+    finally:
+        if ahead is not None:
+            ahead.close()
     if tty:
         print(file=sys.stderr)
     print(
-        f"simulated study written to {root} ({args.participants} "
-        f"participants, synthetic data, {time.monotonic() - t0:.1f} s)"
+        f"study report written to {summary.out_dir / 'report.html'} "
+        f"(SYNTHETIC DATA: simulated participants), {time.monotonic() - t0:.1f} s in all"
     )
-    if args.no_report:
-        return 0
+    return 0
     from analysis.report import build_report
 
     progress("writing the study report")
-    summary = build_report(root, Path(args.out) / "report", figures=True)
+    summary = build_report(root, Path(args.out) / "report", figures=True, workers=ahead and ahead.workers)
     if tty:
         print(file=sys.stderr)
     print(
