@@ -273,3 +273,22 @@ def test_a_tracker_simulator_that_cannot_start_ahead_is_reported_by_the_first_m2
             t.join(10)
         assert sim._m2 is None
     assert any("did not start ahead of the first M2 demonstration" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.timeout(180)
+def test_study_demo_writes_the_report_its_workers_started_ahead_as_one_process_would(tmp_path, capsys):
+    from analysis.report import build_report
+    from analysis.workers import Workers
+    from study.cli import main as study_main
+
+    proto = _short_protocol(tmp_path, repetitions=2)  # (learning needs two demonstrations)
+    out = tmp_path / "study"
+    argv = ["demo", "--participants", "1", "--seed", "5", "--out", str(out), "--protocol", str(proto.path)]
+    assert study_main(argv) == 0
+    assert "study report written to" in capsys.readouterr().out
+    with Workers(1) as here:  # the same report, every part of it made in this process
+        build_report(out / "participants", tmp_path / "here", workers=here)
+    tables = sorted(p.name for p in (tmp_path / "here").glob("*.csv"))
+    assert "metrics.csv" in tables and "stats.csv" in tables
+    for name in tables + sorted(p.name for p in (tmp_path / "here").glob("*.png")):
+        assert (out / "report" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
