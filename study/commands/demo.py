@@ -355,18 +355,14 @@ def _bar(done: int, total: int, text: str, width: int = 30) -> str:
     return f"[{'#' * filled}{'.' * (width - filled)}] {100 * done / max(total, 1):3.0f}% {text}"
 
 
-#: what the report imports first (about a second of CPU), besides what its workers import themselves
-REPORT_MODULES = ("analysis.report", "analysis.mixedlm", "matplotlib.figure", "matplotlib.backends.backend_agg")
-
-
 class _ReportAhead:
     """The report's start, made when the devices are done (:func:`run_demo`'s ``devices_done``).
 
     This process then only waits for the last participant's learning and reproductions in the
-    study's workers, so the report's imports (:data:`REPORT_MODULES`, on a thread of their own: a
-    report started meanwhile waits for a module being imported, as any import does) and its worker
-    processes (:class:`analysis.workers.Workers`, whose fork server imports what the fits and the
-    figures need) start then, beside that tail, instead of when the report begins.
+    study's workers, so the report's import (on a thread of its own: a report started meanwhile
+    waits for the module being imported, as any import does) and its worker processes
+    (:class:`analysis.workers.Workers`, whose fork server imports what the fits and the figures
+    need) start then, beside that tail, instead of when the report begins.
     """
 
     def __init__(self) -> None:
@@ -375,18 +371,13 @@ class _ReportAhead:
     def __call__(self) -> None:
         from analysis.workers import Workers
 
-        threading.Thread(target=_import_all, args=(REPORT_MODULES,), name="report-imports", daemon=True).start()
+        threading.Thread(target=importlib.import_module, args=("analysis.report",), daemon=True).start()
         self.workers = Workers()
 
     def close(self) -> None:
         if self.workers is not None:
             self.workers.close()
             self.workers = None
-
-
-def _import_all(names: tuple[str, ...]) -> None:
-    for name in names:
-        importlib.import_module(name)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -442,17 +433,6 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         if ahead is not None:
             ahead.close()
-    if tty:
-        print(file=sys.stderr)
-    print(
-        f"study report written to {summary.out_dir / 'report.html'} "
-        f"(SYNTHETIC DATA: simulated participants), {time.monotonic() - t0:.1f} s in all"
-    )
-    return 0
-    from analysis.report import build_report
-
-    progress("writing the study report")
-    summary = build_report(root, Path(args.out) / "report", figures=True, workers=ahead and ahead.workers)
     if tty:
         print(file=sys.stderr)
     print(
