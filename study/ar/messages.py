@@ -36,7 +36,7 @@ from pyigtl.messages import CRC64
 
 from study.ar.feasibility import ArFrame
 from study.geometry import check_transform, invert
-from study.robot.kinematics import LWR4
+from study.robot.kinematics import LWR4, arm_frames_mm
 
 __all__ = [
     "DEVICE_NAMES",
@@ -121,19 +121,12 @@ def scene_transforms_mm(frame: ArFrame, robot: LWR4, frames: HeadsetFrames) -> d
     dict of str to ndarray, shape (4, 4)
     """
     base2h = frames.base2headset
-    lf = robot.link_frames(frame.q_rad)
+    arm_h = base2h @ arm_frames_mm(frame.q_rad.tolist(), robot.tool_length_m)  # A1..A7, flange, instrument
     out: dict[str, np.ndarray] = {BASE_DEVICE: base2h}
-    joints_mm = lf.joint2base.copy()
-    joints_mm[:, :3, 3] *= 1000.0
-    joints_h = base2h @ joints_mm
-    for name, T in zip(JOINT_DEVICES, joints_h):
+    for name, T in zip(JOINT_DEVICES, arm_h):
         out[name] = T
-    flange_mm = lf.flange2base.copy()
-    flange_mm[:3, 3] *= 1000.0
-    out[FLANGE_DEVICE] = base2h @ flange_mm
-    instrument = flange_mm.copy()
-    instrument[:3, 3] += flange_mm[:3, 2] * robot.tool_length_m * 1000.0
-    out[INSTRUMENT_DEVICE] = base2h @ instrument
+    out[FLANGE_DEVICE] = arm_h[7]
+    out[INSTRUMENT_DEVICE] = arm_h[8]
     if frame.probe_visible:
         tip2base = np.array(frame.stylus2base_mm, dtype=float)
         tip2base[:3, 3] = frame.tip_in_base_mm

@@ -20,6 +20,7 @@ __all__ = [
     "JOINT_OFFSETS_M",
     "LWR4",
     "ChainFloats",
+    "arm_frames_mm",
     "ChainState",
     "WRIST_TO_FLANGE_M",
     "chain_floats",
@@ -333,6 +334,53 @@ def chain_floats(q: Sequence[float], tool_length_m: float) -> ChainFloats:
     L = tool_length_m
     rotation = (ax_, bx, cx, ay_, by, cy, az_, bz, cz)
     return pos, axes, rotation, (fx + cx * L, fy + cy * L, fz + cz * L), (cx, cy, cz)
+
+
+def arm_frames_mm(q: Sequence[float], tool_length_m: float) -> np.ndarray:
+    """The frames of A1..A7, the flange and the instrument tip in {B}, millimetres, shape (9, 4, 4).
+
+    The joint frames and the flange are :meth:`LWR4.link_frames`' (``joint2base``, ``flange2base``);
+    the instrument's is the flange frame moved ``tool_length_m`` along its z axis.  The rotations are
+    :func:`chain_floats`' arithmetic in Python floats, every joint's frame kept: the same frames
+    as ``link_frames`` to within a few ulps (not the same bits: its 3x3 products are BLAS's), at a
+    tenth of its cost, for the headset's scene of every AR frame, which goes out as float32.
+
+    Parameters
+    ----------
+    q : sequence of 7 float
+        Joint angles (rad).
+    tool_length_m : float
+        Shaft length from the flange to the tip (m).
+    """
+    ax_, ay_, az_ = 1.0, 0.0, 0.0
+    bx, by, bz = 0.0, 1.0, 0.0
+    cx, cy, cz = 0.0, 0.0, 1.0
+    px = py = pz = 0.0
+    out: list[float] = []
+    for (d, about_z, sign), qi in zip(_JOINTS, q):
+        px += cx * d
+        py += cy * d
+        pz += cz * d
+        c = cos(qi)
+        s = sin(qi)
+        if about_z:
+            ax_, ay_, az_, bx, by, bz = (
+                c * ax_ + s * bx, c * ay_ + s * by, c * az_ + s * bz,
+                c * bx - s * ax_, c * by - s * ay_, c * bz - s * az_,
+            )  # fmt: skip
+        else:
+            s *= sign
+            ax_, ay_, az_, cx, cy, cz = (
+                c * ax_ - s * cx, c * ay_ - s * cy, c * az_ - s * cz,
+                s * ax_ + c * cx, s * ay_ + c * cy, s * az_ + c * cz,
+            )  # fmt: skip
+        out += (ax_, bx, cx, px * 1000.0, ay_, by, cy, py * 1000.0, az_, bz, cz, pz * 1000.0, 0.0, 0.0, 0.0, 1.0)
+    for length in (FLANGE_OFFSET_M, FLANGE_OFFSET_M + tool_length_m):  # the flange, then the instrument tip
+        out += (
+            ax_, bx, cx, (px + cx * length) * 1000.0, ay_, by, cy, (py + cy * length) * 1000.0,
+            az_, bz, cz, (pz + cz * length) * 1000.0, 0.0, 0.0, 0.0, 1.0,
+        )  # fmt: skip
+    return np.array(out).reshape(9, 4, 4)
 
 
 def tip_jacobian_rows(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from study.robot import LWR4, chain_state
-from study.robot.kinematics import WRIST_TO_FLANGE_M, chain_floats, tip_and_wrist_jacobians
+from study.robot.kinematics import WRIST_TO_FLANGE_M, arm_frames_mm, chain_floats, tip_and_wrist_jacobians
 
 L = 0.3
 
@@ -96,3 +96,16 @@ def test_the_controllers_jacobian_pair_from_floats_against_numerical_differentia
         J, Jw = tip_and_wrist_jacobians(positions, axes, axis, robot.wrist_to_tip_m)
         np.testing.assert_allclose(J, _numerical(robot.tool_tip, q), atol=1e-8)
         np.testing.assert_allclose(Jw, _numerical(robot.wrist_point, q), atol=1e-8)
+
+
+def test_arm_frames_mm_match_link_frames(robot):
+    for q in _random_qs(25, seed=3):
+        lf = robot.link_frames(q)
+        frames = arm_frames_mm(q.tolist(), L)
+        assert frames.shape == (9, 4, 4)
+        expected = np.concatenate([lf.joint2base, lf.flange2base[None], lf.flange2base[None]])
+        expected[:, :3, 3] *= 1000.0
+        expected[8, :3, 3] = robot.tool_tip(q) * 1000.0
+        np.testing.assert_allclose(frames[:, :3, :3], expected[:, :3, :3], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(frames[:, :3, 3], expected[:, :3, 3], rtol=0, atol=1e-11)  # mm
+        np.testing.assert_array_equal(frames[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (9, 1)))
