@@ -10,17 +10,20 @@ the machine's state at the time weighs on both alike); at 2 participants the pai
 (baseline, today, baseline, today) and the fastest run of each side counts (:data:`REPEATS`).
 The files are compared with :func:`study.sim.compare.tree_differences` (every sample, frame
 number and metric; wall-clock fields left out), the report's tables (``report/*.csv``) byte for
-byte.  The growth rows run today's code alone without the report (``--no-report``) and print the
-per-participant marginal cost, the extra time one more participant takes, between the sizes.
+byte.  The growth rows run today's code alone without the report (``--no-report``), each size
+twice in turn (2, 10, 20, 2, 10, 20; the fastest run of each counts, :data:`GROWTH_REPEATS`), and
+print the per-participant marginal cost, the extra time one more participant takes, between the
+sizes.
 
-Run: ``python benchmarks/bench_main.py`` (2 and 10 participants, growth to 20: about 25 minutes on
-2 cores) or ``--quick`` (2 participants, growth 2 -> 5); ``--baseline REV`` or
+Run: ``python benchmarks/bench_main.py`` (2 and 10 participants, growth to 20 twice: about 30 minutes
+on 2 cores) or ``--quick`` (2 participants, growth 2 -> 5); ``--baseline REV`` or
 ``--baseline-path DIR`` choose the baseline.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import resource
@@ -44,6 +47,8 @@ ADDED_SINCE_BASELINE = ("shared_control",)
 #: runs of each side at a size (best of them): the small study is short enough to run twice, and its
 #: ratio is the one a disturbance of a few seconds moves most
 REPEATS = {2: 2}
+#: runs of each growth size (today's code, no report), interleaved; the fastest of each counts
+GROWTH_REPEATS = 2
 TARGET_GROWTH = 0.15  # marginal cost per participant the same within 15 % from 2 to 20
 _WRITTEN = re.compile(r"simulated study written to .* synthetic data, ([0-9.]+) s\)")
 
@@ -115,10 +120,8 @@ def main(quick: bool = False, rev: str = BASELINE_REV, baseline_path: str | None
         f"{'study demo (defaults, with the report)':<40} {'baseline s':>10} {'today s':>8} {'ratio':>6} {'target':>7}"
     )
     print(f"\n{head}  CPU s (baseline, today); files, report tables")
-    study_s = {}
     for n in sizes:
         b, o = _best_of_interleaved(base, work, n, REPEATS.get(n, 1))
-        study_s[n] = o["study_s"]
         diffs = tree_differences(
             work / f"base-{n}" / "participants", work / f"ours-{n}" / "participants", also_skip=ADDED_SINCE_BASELINE
         )
@@ -134,9 +137,14 @@ def main(quick: bool = False, rev: str = BASELINE_REV, baseline_path: str | None
             print(f"    {line}")
     head = f"{'growth (today; the study, not the report)':<40} {'study s':>10} {'s/part.':>8} {'marginal s/part.':>22}"
     print(f"\n{head}")
-    for n in growth:
-        if n not in study_s:
-            study_s[n] = _run(REPO, work / f"growth-{n}", n, report=False)["study_s"]
+    growth_s: dict[int, float] = {}
+    for k in range(GROWTH_REPEATS):  # every size once, then again: a disturbance weighs on one run of a size
+        for n in growth:
+            run_s = _run(REPO, work / f"growth-{n}-{k}", n, report=False)["study_s"]
+            shutil.rmtree(work / f"growth-{n}-{k}", ignore_errors=True)
+            print(f"    --participants {n} --no-report, run {k + 1} of {GROWTH_REPEATS}: {run_s:.1f} s", flush=True)
+            growth_s[n] = min(run_s, growth_s.get(n, math.inf))
+    study_s = growth_s
     marginals = []
     for i, n in enumerate(growth):
         marginal = ""
