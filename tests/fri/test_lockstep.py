@@ -73,10 +73,14 @@ def _demo(out, remote: FriRemote | None):
         return read_demo(out), krc.wait(20.0)
 
 
-def test_a_stalled_remote_changes_nothing_on_the_simulated_clock(tmp_path):
+def test_a_stalled_remote_changes_nothing_on_the_simulated_clock(tmp_path, monkeypatch):
     """Without injected faults the lock-step KRC waits for every answer (``LOCKSTEP_STALL_S``): a remote
-    that stalls for longer than the faulted wait still answers in time, and the data are a quiet run's."""
+    that stalls for longer than the faulted wait still answers in time, and the data are a quiet run's.
+
+    The quiet run answers from the native cycle (where built), the stalled one from the Python remote,
+    whose ``exchange`` the stall is injected into: the two give the same rows."""
     quiet, quiet_report = _demo(tmp_path / "quiet.tsv", None)
+    monkeypatch.setenv("STUDY_FRI_NATIVE", "0")
     stalling = _StallingRemote(stall_before=300)
     stalled, stalled_report = _demo(tmp_path / "stalled.tsv", stalling)
     assert stalling.n_exchanges > 300  # the stall happened inside the recording

@@ -26,6 +26,7 @@ from study.devices.fri import (
     FriState,
     FriTimeoutError,
     MsrData,
+    native,
     pack_msr,
     rcm_error_function,
     stream_joint_trajectory,
@@ -246,12 +247,29 @@ class ForgedAfter(FriRemote):
         self.forger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.forger.bind(("127.0.0.1", 0))
 
-    def exchange(self, timeout_s=0.1):
+    def forge_if_due(self):
         if self.packets and self.counters.n_fresh >= self.after:
             for p in self.packets:
                 self.forger.sendto(p, ("127.0.0.1", self.port))
             self.packets = []
+
+    def exchange(self, timeout_s=0.1):  # the Python remote answers ...
+        self.forge_if_due()
         return super().exchange(timeout_s)
+
+
+@pytest.fixture
+def forging(monkeypatch):
+    """... or the native cycle does, and the recording takes its measurements with ``drain``: forge from there.
+    (The native thread answers the KRC meanwhile, so the forged datagrams meet the KRC's in the queue too.)"""
+    drain = native.NativeCycle.drain
+
+    def forging_drain(self, timeout_s):
+        if isinstance(self.remote, ForgedAfter):
+            self.remote.forge_if_due()
+        return drain(self, timeout_s)
+
+    monkeypatch.setattr(native.NativeCycle, "drain", forging_drain)
 
     def close(self):
         self.forger.close()
@@ -296,7 +314,7 @@ def _lockstep_record(tmp_path, remote, **kw):
 
 
 @pytest.mark.parametrize("q_forged", [0.1, np.nan], ids=["well-formed", "nan"])
-def test_forged_measurements_from_another_socket_are_counted_and_never_recorded(tmp_path, q_forged):
+def test_forged_measurements_from_another_socket_are_counted_and_never_recorded(tmp_path, q_forged, forging):
     remote = ForgedAfter(_forged(40, q_forged), after=150)
     forger = remote.forger.getsockname()
     summary, tab, report, krc = _lockstep_record(tmp_path, remote)

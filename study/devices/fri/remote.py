@@ -117,6 +117,16 @@ def check_krc_host(value: str | None) -> str | None:
         ) from None
 
 
+def checked_measurement(data: bytes | bytearray | memoryview) -> MsrData:
+    """The measurement in ``data``; :class:`FriPacketError` if it is not one a KRC sends (its size or
+    header, or :func:`~study.devices.fri.codec.measurement_problem`)."""
+    msr = unpack_msr(data)
+    problem = measurement_problem(msr)
+    if problem is not None:
+        raise FriPacketError(f"FRI measurement packet: {problem}")
+    return msr
+
+
 class FriIntent(str, Enum):
     """What the remote asks of the KRC."""
 
@@ -421,10 +431,7 @@ class FriRemote:
         (counted: not a measurement, or stale); moves the frame number on past any gap."""
         c = self.counters
         try:
-            msr = unpack_msr(self._rx_view[:n])  # copies the datagram: the buffer is reused
-            problem = measurement_problem(msr)
-            if problem is not None:
-                raise FriPacketError(f"FRI measurement packet: {problem}")
+            msr = checked_measurement(self._rx_view[:n])  # copies the datagram: the buffer is reused
         except FriPacketError as exc:
             c.n_bad_packets += 1
             level = logging.WARNING if c.n_bad_packets == 1 else logging.DEBUG
@@ -445,6 +452,10 @@ class FriRemote:
 
     def _foreign(self, addr: tuple[str, int]) -> None:
         self.counters.n_foreign += 1
+        self._warn_foreign(addr)
+
+    def _warn_foreign(self, addr: tuple[str, int]) -> None:
+        """Warn once about each of the first 16 other senders."""
         if addr not in self._foreign_seen and len(self._foreign_seen) < 16:
             self._foreign_seen.add(addr)
             krc = (

@@ -33,6 +33,8 @@ import numpy as np
 from study.devices.base import DeviceDegraded, FrameStatus, PoseFrame, SourceExhausted
 from study.devices.fri.codec import DEFAULT_REMOTE_PORT, FriControl, FriQuality, FriState, MsrData
 from study.devices.fri.errors import FriError
+from study.devices.fri.native import NativeCycle
+from study.devices.fri.native import wanted as native_wanted
 from study.devices.fri.remote import FriIntent, FriRemote, Measurement, check_krc_host
 from study.errors import DeviceError
 from study.protocol import KrlHandshake
@@ -130,6 +132,10 @@ class FriSource:
     krl : KrlHandshake, optional
         The KRL program's handshake (the protocol's ``[robot.krl]``; default Stanford's ``FRIControl.src``).
         Without it the remote locks onto the first KRC that sends.  Applied to ``remote`` too.
+    native : bool, optional
+        Answer from the compiled cycle's thread between :meth:`connect` and :meth:`close`
+        (:class:`~study.devices.fri.native.NativeCycle`); False: the Python remote answers in :meth:`read`.
+        Default: where the module was built, unless ``STUDY_FRI_NATIVE=0``.
     """
 
     def __init__(
@@ -145,6 +151,7 @@ class FriSource:
         remote: FriRemote | None = None,
         krc_address: str | None = None,
         krl: KrlHandshake | None = None,
+        native: bool | None = None,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode: expected 'gravity_compensation' or 'monitor', got {mode!r}")
@@ -171,6 +178,9 @@ class FriSource:
         self._last_rx = 0.0
         self._connected = False
         self._bridge: _Bridge | None = None
+        #: answer from the native thread (``study.devices.fri.native``) once connected; None: if it is built
+        self.native = native_wanted() if native is None else native
+        self._native: NativeCycle | None = None
 
     @property
     def connected(self) -> bool:
@@ -205,8 +215,16 @@ class FriSource:
         self._connected = True
         # whoever connected (the pipeline, before it starts its capture thread) still has to write the
         # sidecar and start threads: milliseconds in which nobody would answer the KRC, which in CMD
-        # costs the cycles that take its quality below OK at the very start of a recording
-        self._bridge = _Bridge(self.remote)
+        # costs the cycles that take its quality below OK at the very start of a recording.  The native
+        # thread answers from here on; without it a bridge thread answers until the first read.
+        if self.native:
+            self._native = NativeCycle(
+                self.remote,
+                end_krl_int=(0, SCRIPT_PHASE_FINISHED) if self.until_finished else None,
+                guarding=self.mode == "gravity_compensation",
+            ).start()
+        else:
+            self._bridge = _Bridge(self.remote)
 
     def frame_of(self, m: Measurement) -> PoseFrame:
         """A ``"flange"`` frame carrying the measured joints (the stage computes the tool tip, eq. (12))."""
@@ -221,8 +239,9 @@ class FriSource:
             if got:
                 self._last_rx = time.monotonic()
                 return self._frames(got)
+        exchange = self._native.drain if self._native is not None else self.remote.exchange
         while True:
-            got = self.remote.exchange(min(0.05, self.packet_timeout_s))
+            got = exchange(min(0.05, self.packet_timeout_s))
             now = time.monotonic()
             if got:
                 self._last_rx = now
@@ -295,6 +314,12 @@ class FriSource:
 
     def close(self) -> None:
         """friStop (back to MON), then optionally friClose; a KRC that is gone is not an error here."""
+        if self._native is not None:
+            native, self._native = self._native, None
+            try:
+                native.stop()  # the link's state back to the remote, which leaves command mode below
+            except (OverflowError, OSError) as exc:  # read() raised it already, if anyone read
+                log.info("the native FRI cycle ended with: %s", exc)
         if self._bridge is not None:
             try:
                 self._end_bridge()
