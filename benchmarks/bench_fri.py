@@ -28,10 +28,14 @@ per cycle, measured inside its loop with ``time.thread_time_ns`` (``FriRemote.cp
 socket being readable to the answer sent, "loop" up to the next wait, so with the frames handed to
 the writer) against 30 us median / 100 us p99; and the 1 ms recording with two CPU-bound processes
 (``python3 -c 'while True: pass'``, started and killed here) on the machine's cores, with normal
-scheduling and under ``SCHED_FIFO``, against >= 99.9 % of cycles answered in time.
+scheduling and under ``SCHED_FIFO``, against >= 99.9 % of cycles answered in time.  Those busy runs
+record twice each: answered by the native cycle (``study.devices.fri.native``, the default where it is
+built; its own thread's CPU clock, the same clock as ``time.thread_time_ns``) and by the Python remote
+it replaced while recording (``STUDY_FRI_NATIVE=0``), the peer in the same run.  The other runs use the
+default.
 
 Run: ``python benchmarks/bench_fri.py`` (60 s per run) or ``main(quick=True)`` (10 s per run);
-``--busy-only`` runs the codec and the two busy-machine rows alone.
+``--busy-only`` runs the codec and the four busy-machine rows alone.
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from study.devices.fri import codec
+from study.devices.fri import codec, native
 from study.devices.fri.remote import FriRemote
 from study.recording import Scheduling
 from study.recording.robot import record_robot_demo
@@ -355,6 +359,35 @@ def run_link(
     inline_writer: bool = False,
     fifo: bool = False,
     busy: int = 0,
+    remote_kind: str = "native",
+    krc_fifo: bool | None = None,
+) -> dict:
+    """One recording against a virtual KRC process; ``remote_kind`` "native" (the compiled cycle answers,
+    where built) or "python" (the Python remote answers: ``STUDY_FRI_NATIVE=0``); ``fifo`` puts the
+    recording under ``SCHED_FIFO``, ``krc_fifo`` (default: as ``fifo``) the virtual KRC's loop."""
+    if remote_kind == "native" and not native.available():
+        raise RuntimeError("the native FRI cycle is not built (pip install -e . with a C compiler)")
+    before = os.environ.get("STUDY_FRI_NATIVE")
+    os.environ["STUDY_FRI_NATIVE"] = "1" if remote_kind == "native" else "0"
+    try:
+        return _run_link(
+            cycle_ms,
+            seconds,
+            ar_stream=ar_stream,
+            inline_writer=inline_writer,
+            fifo=fifo,
+            busy=busy,
+            krc_fifo=fifo if krc_fifo is None else krc_fifo,
+        )
+    finally:
+        if before is None:
+            del os.environ["STUDY_FRI_NATIVE"]
+        else:
+            os.environ["STUDY_FRI_NATIVE"] = before
+
+
+def _run_link(
+    cycle_ms: float, seconds: float, *, ar_stream: str, inline_writer: bool, fifo: bool, busy: int, krc_fifo: bool
 ) -> dict:
     with tempfile.TemporaryDirectory() as tmp, FriRemote(0) as remote, _Busy(busy):
         ar = {"process": _ArStreamProcess, "thread": _ArStream, "": lambda: None}[ar_stream]()
@@ -365,7 +398,7 @@ def run_link(
                 traits=ParticipantTraits(),
                 seed=0,
                 max_seconds=seconds + 30,
-                fifo=fifo,
+                fifo=krc_fifo,
             ) as krc:
                 out = Path(tmp) / "demo-1.tsv"
                 if inline_writer:
@@ -460,9 +493,14 @@ def _print_link_row(name: str, kw: dict, r: dict, target: float) -> None:
 
 
 def _busy_rows(seconds: float) -> None:
+    # the virtual KRC stands for a controller of its own (a KRC's real-time OS): its loop runs under SCHED_FIFO in
+    # every busy run, so that "SCHED_FIFO" or not is the remote's scheduling alone
+    busy = dict(cycle_ms=1.0, busy=N_BUSY, krc_fifo=True)
     runs = [
-        (f"1 ms, recording, {N_BUSY} busy processes", dict(cycle_ms=1.0, busy=N_BUSY)),
-        (f"1 ms, recording, {N_BUSY} busy processes, SCHED_FIFO", dict(cycle_ms=1.0, busy=N_BUSY, fifo=True)),
+        (f"1 ms, {N_BUSY} busy, native cycle", busy),
+        (f"1 ms, {N_BUSY} busy, native cycle, SCHED_FIFO", dict(busy, fifo=True)),
+        (f"1 ms, {N_BUSY} busy, Python remote", dict(busy, remote_kind="python")),
+        (f"1 ms, {N_BUSY} busy, Python remote, SCHED_FIFO", dict(busy, fifo=True, remote_kind="python")),
     ]
     print(f"Issue 21: 1 ms cycles with {N_BUSY} CPU-bound processes on the cores ({seconds:g} s per run; {_load()})")
     _print_link_head()
@@ -491,9 +529,10 @@ def _busy_rows(seconds: float) -> None:
             f"{TARGET_CPU_MEDIAN_US:6.0f}/{TARGET_CPU_P99_US:.0f} us {'met' if ok else 'MISSED':>6}"
         )
     print(
-        "answer: socket readable -> answer sent (receive, decode, state, encode, send); loop: up to the next wait\n"
-        "(the frames made and handed to the writer's queue too): the target is for the loop.  Baseline: the struct\n"
-        "codec's per-packet cost in the codec table above (the whole old loop: docs/fri.md, Performance)."
+        "answer: socket readable -> answer sent (receive, check, state, encode, send); loop: up to the next wait.\n"
+        "Native cycle: its thread's clock; the loop ends with the measurements published to the ring the recording\n"
+        "drains (the hand-off to the writer).  Python remote (the peer, same run): the loop also makes the frames\n"
+        "and puts them in the writer's queue.  The target is for the loop."
     )
     _print_targets(results)
     print(f"({_load()} at the end)")

@@ -11,8 +11,11 @@
  *   Python remote's) -> each checked as FriRemote._accept / _accept_first do (size, header, the values
  *   codec.measurement_problem rejects, the KRC's address lock, stale and missing sequence numbers) and
  *   the fresh ones copied into the next slots of a ring -> the newest answered (FriRemote._encode_answer's
- *   bytes) -> the slots published to the consumer (one mutex, a condition variable signalled only when
- *   the consumer waits).
+ *   bytes) -> the slots published to the consumer.
+ * The thread never takes a lock the consumer could hold: the ring, the notes and the counts are
+ * single-producer single-consumer structures on atomic indices (the counts behind a sequence lock), and
+ * each side wakes the other through an eventfd only when it waits, so a consumer preempted by other work
+ * cannot hold up an answer.
  * The consumer (FriSource.read, in a Python thread) takes the published slots with drain().  The ring
  * never overwrites: when it is full the thread waits for the consumer before it receives again (the
  * KRC then sees late answers, which its quality reports), so nothing received is lost.
@@ -106,21 +109,20 @@ typedef struct {
     Py_buffer answer_buf, loop_buf;
     int have_bufs;
     int64_t mask;
-    /* the ring and what the consumer sees, under mu */
+    /* what the consumer sees: written by one side, read by the other through atomics */
     Slot *slots;
-    int64_t capacity, w, r;  /* slots [r, w) are published and not yet taken */
+    int64_t capacity, w, r;  /* slots [r, w) are published and not yet taken (w: the thread's, r: the consumer's) */
     int64_t generation;      /* publishes so far ... */
-    int64_t seen_generation; /* ... and as far as the last drain saw: a drain returns once there is a newer one */
-    Counts published;
+    int64_t seen_generation; /* ... and as far as the last drain saw (the consumer's): a drain returns at a newer one */
+    Counts published;        /* a copy of c at the last publish, behind counts_seq (odd while it is written) */
+    int64_t counts_seq;
     Note notes[N_NOTES];
-    int n_notes;
+    int64_t nw, nr;          /* notes [nr, nw) not yet taken */
     int64_t n_notes_lost;
     int consumer_waiting, producer_waiting;
     int stop, running, error, error_errno, error_reported;
-    pthread_mutex_t mu;
-    pthread_cond_t data_cv, space_cv;
     pthread_t thread;
-    int stop_fd;
+    int stop_fd, data_fd, space_fd; /* eventfds: stop the thread; data for the consumer; space for the thread */
 } Cycle;
 
 static int64_t thread_cpu_ns(void) {
@@ -143,25 +145,36 @@ static void wr32(unsigned char *p, uint32_t v) { memcpy(p, &v, 4); }
 static void wrf(unsigned char *p, float v) { memcpy(p, &v, 4); }
 static int signed16(uint16_t v) { return v == 0xFFFF ? -1 : (int)v; }
 
-/* called with mu held */
+#define LOAD(x) __atomic_load_n(&(x), __ATOMIC_SEQ_CST)
+#define STORE(x, v) __atomic_store_n(&(x), (v), __ATOMIC_SEQ_CST)
+
+static void wake(int fd) {
+    uint64_t one = 1;
+    ssize_t ignored = write(fd, &one, sizeof one);
+    (void)ignored;
+}
+
+static void clear(int fd) {
+    uint64_t value;
+    ssize_t ignored = read(fd, &value, sizeof value); /* non-blocking: nothing to clear is fine */
+    (void)ignored;
+}
+
+/* the thread's side of the notes ring (a full ring drops the note; the counts still count it) */
 static void add_note(Cycle *s, int kind, uint32_t ip, uint16_t port, int value, const unsigned char *data, size_t n) {
-    if (s->n_notes >= N_NOTES) {
+    int64_t nw = s->nw;
+    if (nw - LOAD(s->nr) >= N_NOTES) {
         s->n_notes_lost++;
         return;
     }
-    Note *note = &s->notes[s->n_notes++];
+    Note *note = &s->notes[nw % N_NOTES];
     note->kind = kind;
     note->ip = ip;
     note->port = port;
     note->value = value;
     if (data != NULL)
         memcpy(note->data, data, n);
-}
-
-static void note_locked(Cycle *s, int kind, uint32_t ip, uint16_t port, int value, const unsigned char *data, size_t n) {
-    pthread_mutex_lock(&s->mu);
-    add_note(s, kind, ip, port, value, data, n);
-    pthread_mutex_unlock(&s->mu);
+    STORE(s->nw, nw + 1);
 }
 
 /* codec.unpack_msr's checks and codec.measurement_problem: 1 if the datagram can be a KRC's measurement */
@@ -188,7 +201,7 @@ static void foreign(Cycle *s, uint32_t ip, uint16_t port) {
         return;
     s->foreign_ip[s->n_foreign_seen] = ip;
     s->foreign_port[s->n_foreign_seen++] = port;
-    note_locked(s, NOTE_FOREIGN, ip, port, 0, NULL, 0);
+    add_note(s, NOTE_FOREIGN, ip, port, 0, NULL, 0);
 }
 
 /* FriRemote._accept: 1 for a fresh measurement (the frame number moved on), 0 for a bad or stale one */
@@ -196,7 +209,7 @@ static int accept_msr(Cycle *s, ssize_t n, uint32_t ip, uint16_t port) {
     if (!plausible(s->rx, n)) {
         s->c.n_bad_packets++;
         if (s->c.n_bad_packets == 1) /* the Python remote warns about the first, in its words */
-            note_locked(s, NOTE_BAD, ip, port, (int)n, s->rx, (size_t)n);
+            add_note(s, NOTE_BAD, ip, port, (int)n, s->rx, (size_t)n);
         return 0;
     }
     uint16_t seq = rd16(s->rx);
@@ -285,34 +298,61 @@ static int encode(Cycle *s, const unsigned char *m) {
     return 0;
 }
 
-/* wait (mu held) until slot index `need` is free; 0 when asked to stop */
+/* wait until slot index `need` is free (the consumer took older ones); 0 when asked to stop */
 static int wait_space(Cycle *s, int64_t need) {
-    while (need - s->r >= s->capacity) {
-        if (s->stop)
-            return 0;
-        s->producer_waiting = 1;
-        pthread_cond_wait(&s->space_cv, &s->mu);
-        s->producer_waiting = 0;
+    struct pollfd pf[2] = {{s->space_fd, POLLIN, 0}, {s->stop_fd, POLLIN, 0}};
+    int ok = 1;
+    for (;;) {
+        STORE(s->producer_waiting, 1); /* before the check: the consumer's r then wakes us */
+        if (need - LOAD(s->r) < s->capacity)
+            break;
+        if (poll(pf, 2, -1) > 0 && pf[1].revents) {
+            ok = 0;
+            break;
+        }
+        clear(s->space_fd);
     }
-    return !s->stop;
+    STORE(s->producer_waiting, 0);
+    return ok;
+}
+
+static void fail(Cycle *s, int error, int error_errno) {
+    s->error_errno = error_errno;
+    STORE(s->error, error);
 }
 
 /* hand the slots up to w and the counts to the consumer, waking it if it waits */
+/* the counts for the consumer (a sequence lock: it retries a copy made while this one was written) */
 static void copy_counts(Cycle *s) {
     s->c.locked = s->locked;
     s->c.krc_ip = s->krc_ip;
     s->c.krc_port = s->krc_port;
+    __atomic_add_fetch(&s->counts_seq, 1, __ATOMIC_SEQ_CST);
+    __atomic_thread_fence(__ATOMIC_RELEASE);
     s->published = s->c;
+    __atomic_thread_fence(__ATOMIC_RELEASE);
+    __atomic_add_fetch(&s->counts_seq, 1, __ATOMIC_SEQ_CST);
+}
+
+static Counts read_counts(Cycle *s) {
+    Counts out;
+    int64_t before, after;
+    do {
+        before = LOAD(s->counts_seq);
+        __atomic_thread_fence(__ATOMIC_ACQUIRE);
+        out = s->published;
+        __atomic_thread_fence(__ATOMIC_ACQUIRE);
+        after = LOAD(s->counts_seq);
+    } while (before != after || (before & 1));
+    return out;
 }
 
 static void publish(Cycle *s, int64_t w) {
-    pthread_mutex_lock(&s->mu);
-    s->w = w;
     copy_counts(s);
-    s->generation++;
-    if (s->consumer_waiting)
-        pthread_cond_signal(&s->data_cv);
-    pthread_mutex_unlock(&s->mu);
+    STORE(s->w, w);
+    __atomic_add_fetch(&s->generation, 1, __ATOMIC_SEQ_CST);
+    if (LOAD(s->consumer_waiting)) /* (it set the flag before its last check: no wake-up is lost) */
+        wake(s->data_fd);
 }
 
 static void *run(void *arg) {
@@ -325,32 +365,23 @@ static void *run(void *arg) {
         if (r < 0) {
             if (errno == EINTR)
                 continue;
-            pthread_mutex_lock(&s->mu);
-            s->error = ERR_OS;
-            s->error_errno = errno;
-            pthread_mutex_unlock(&s->mu);
+            fail(s, ERR_OS, errno);
             break;
         }
         if (pf[1].revents)
             break;
         if (pf[0].revents & POLLNVAL) { /* the socket was closed under the thread */
-            pthread_mutex_lock(&s->mu);
-            s->error = ERR_OS;
-            s->error_errno = EBADF;
-            pthread_mutex_unlock(&s->mu);
+            fail(s, ERR_OS, EBADF);
             break;
         }
         int64_t wake_ns = thread_cpu_ns();
         double now = monotonic_s();
         int64_t n_new = 0;
         for (;;) {
-            if (w - __atomic_load_n(&s->r, __ATOMIC_ACQUIRE) >= s->capacity) { /* the ring is full */
+            if (w - LOAD(s->r) >= s->capacity) { /* the ring is full */
                 if (n_new > 0)
                     break; /* answer and publish what this wake took first, then wait on the next wake */
-                pthread_mutex_lock(&s->mu);
-                int ok = wait_space(s, w + 1);
-                pthread_mutex_unlock(&s->mu);
-                if (!ok)
+                if (!wait_space(s, w + 1))
                     goto out;
             }
             struct sockaddr_in from;
@@ -400,9 +431,7 @@ static void *run(void *arg) {
         s->c.n_backlog += n_new - 1;
         const unsigned char *newest = s->slots[(w - 1) & (s->capacity - 1)].data;
         if (encode(s, newest) < 0) { /* FriRemote raises before answering; that wake's measurements are not handed on */
-            pthread_mutex_lock(&s->mu);
-            s->error = ERR_OVERFLOW;
-            pthread_mutex_unlock(&s->mu);
+            fail(s, ERR_OVERFLOW, 0);
             break;
         }
         struct sockaddr_in to = {0};
@@ -420,20 +449,18 @@ static void *run(void *arg) {
             s->min_quality = quality;
         }
         if (!sent)
-            note_locked(s, NOTE_SEND, s->krc_ip, s->krc_port, send_errno, NULL, 0);
+            add_note(s, NOTE_SEND, s->krc_ip, s->krc_port, send_errno, NULL, 0);
         publish(s, w);
         loop_ns[s->c.n_loop++ & s->mask] = thread_cpu_ns() - wake_ns;
         if (end) {
-            s->ended = 1;
+            STORE(s->ended, 1);
             break;
         }
     }
 out:
-    pthread_mutex_lock(&s->mu);
     copy_counts(s);
-    s->running = 0;
-    pthread_cond_broadcast(&s->data_cv);
-    pthread_mutex_unlock(&s->mu);
+    STORE(s->running, 0);
+    wake(s->data_fd);
     return NULL;
 }
 
@@ -478,19 +505,15 @@ static void release_bufs(Cycle *s) {
 static void join(Cycle *s) {
     if (!s->running && s->thread == 0)
         return;
-    pthread_mutex_lock(&s->mu);
-    s->stop = 1;
-    pthread_cond_broadcast(&s->space_cv);
-    pthread_mutex_unlock(&s->mu);
-    uint64_t one = 1;
-    ssize_t ignored = write(s->stop_fd, &one, sizeof one);
-    (void)ignored;
+    STORE(s->stop, 1);
+    wake(s->stop_fd);
     Py_BEGIN_ALLOW_THREADS
     pthread_join(s->thread, NULL);
     Py_END_ALLOW_THREADS
     s->thread = 0;
-    uint64_t drained;
-    ignored = read(s->stop_fd, &drained, sizeof drained);
+    clear(s->stop_fd);
+    clear(s->data_fd);
+    clear(s->space_fd);
 }
 
 static PyObject *Cycle_start(Cycle *s, PyObject *args) {
@@ -592,8 +615,8 @@ static PyObject *Cycle_start(Cycle *s, PyObject *args) {
     wr16(s->tx + 4, CMD_SIZE);
     wr16(s->tx + 6, CMD_ID);
     s->w = s->r = 0;
-    s->generation = s->seen_generation = 0;
-    s->n_notes = 0;
+    s->generation = s->seen_generation = s->counts_seq = 0;
+    s->nw = s->nr = 0;
     s->n_notes_lost = 0;
     s->stop = s->error = s->error_errno = s->error_reported = s->ended = 0;
     copy_counts(s);
@@ -687,32 +710,31 @@ static PyObject *Cycle_drain(Cycle *s, PyObject *args) {
         PyErr_SetString(PyExc_RuntimeError, "native FRI cycle: not started");
         return NULL;
     }
-    int64_t r, w;
+    int64_t r = s->r, w;
     int error;
     Py_BEGIN_ALLOW_THREADS
-    struct timespec until;
-    clock_gettime(CLOCK_MONOTONIC, &until);
-    double t = (double)until.tv_nsec * 1e-9 + (timeout_s > 0 ? timeout_s : 0.0);
-    until.tv_sec += (time_t)t;
-    until.tv_nsec = (long)((t - (double)(time_t)t) * 1e9);
-    pthread_mutex_lock(&s->mu);
-    while (s->r == s->w && s->running && s->n_notes == 0 && s->generation == s->seen_generation && timeout_s > 0) {
-        s->consumer_waiting = 1;
-        int rc = pthread_cond_timedwait(&s->data_cv, &s->mu, &until);
-        s->consumer_waiting = 0;
-        if (rc == ETIMEDOUT)
+    double deadline = monotonic_s() + (timeout_s > 0 ? timeout_s : 0.0);
+    struct pollfd pf = {s->data_fd, POLLIN, 0};
+    for (;;) {
+        STORE(s->consumer_waiting, 1); /* before the checks: a publish after them wakes us */
+        if (LOAD(s->w) != r || LOAD(s->nw) != s->nr || LOAD(s->generation) != s->seen_generation || !LOAD(s->running))
             break;
+        double left = deadline - monotonic_s();
+        if (left <= 0)
+            break;
+        poll(&pf, 1, (int)(left * 1000.0) + 1);
+        clear(s->data_fd);
     }
-    r = s->r;
-    w = s->w;
-    error = s->error;
-    s->seen_generation = s->generation;
-    pthread_mutex_unlock(&s->mu);
+    STORE(s->consumer_waiting, 0);
+    w = LOAD(s->w);
+    s->seen_generation = LOAD(s->generation);
+    error = LOAD(s->error);
     Py_END_ALLOW_THREADS
     if (r == w && error != ERR_NONE) {
         s->error_reported = 1; /* stop() does not raise it again */
         return raise_error(error, s->error_errno);
     }
+    Counts published = read_counts(s); /* (after w: at least as new as the slots) */
     PyObject *got = PyList_New((Py_ssize_t)(w - r));
     if (got == NULL)
         return NULL;
@@ -726,16 +748,15 @@ static PyObject *Cycle_drain(Cycle *s, PyObject *args) {
         }
         PyList_SET_ITEM(got, (Py_ssize_t)(i - r), item);
     }
-    pthread_mutex_lock(&s->mu);
-    __atomic_store_n(&s->r, w, __ATOMIC_RELEASE);
-    if (s->producer_waiting)
-        pthread_cond_signal(&s->space_cv);
+    STORE(s->r, w);
+    if (LOAD(s->producer_waiting))
+        wake(s->space_fd);
     Note notes[N_NOTES];
-    int n_notes = s->n_notes;
-    memcpy(notes, s->notes, (size_t)n_notes * sizeof(Note));
-    s->n_notes = 0;
-    Counts published = s->published;
-    pthread_mutex_unlock(&s->mu);
+    int64_t nw = LOAD(s->nw);
+    int n_notes = (int)(nw - s->nr);
+    for (int i = 0; i < n_notes; i++)
+        notes[i] = s->notes[(s->nr + i) % N_NOTES];
+    STORE(s->nr, nw);
     PyObject *note_list = PyList_New(n_notes);
     for (int i = 0; note_list != NULL && i < n_notes; i++) {
         Note *n = &notes[i];
@@ -774,18 +795,13 @@ static int Cycle_init(Cycle *s, PyObject *args, PyObject *kwds) {
     static char *kwlist[] = {NULL};
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "", kwlist))
         return -1;
-    s->stop_fd = eventfd(0, EFD_CLOEXEC);
-    if (s->stop_fd < 0) {
+    s->stop_fd = eventfd(0, EFD_CLOEXEC | EFD_NONBLOCK);
+    s->data_fd = eventfd(0, EFD_CLOEXEC | EFD_NONBLOCK);
+    s->space_fd = eventfd(0, EFD_CLOEXEC | EFD_NONBLOCK);
+    if (s->stop_fd < 0 || s->data_fd < 0 || s->space_fd < 0) {
         PyErr_SetFromErrno(PyExc_OSError);
         return -1;
     }
-    pthread_mutex_init(&s->mu, NULL);
-    pthread_condattr_t attr;
-    pthread_condattr_init(&attr);
-    pthread_condattr_setclock(&attr, CLOCK_MONOTONIC); /* drain's time-out does not move with the wall clock */
-    pthread_cond_init(&s->data_cv, &attr);
-    pthread_condattr_destroy(&attr);
-    pthread_cond_init(&s->space_cv, NULL);
     return 0;
 }
 
@@ -794,12 +810,12 @@ static void Cycle_dealloc(Cycle *s) {
         join(s);
     release_bufs(s);
     PyMem_RawFree(s->slots);
-    if (s->stop_fd > 0) {
+    if (s->stop_fd > 0)
         close(s->stop_fd);
-        pthread_mutex_destroy(&s->mu);
-        pthread_cond_destroy(&s->data_cv);
-        pthread_cond_destroy(&s->space_cv);
-    }
+    if (s->data_fd > 0)
+        close(s->data_fd);
+    if (s->space_fd > 0)
+        close(s->space_fd);
     Py_TYPE(s)->tp_free((PyObject *)s);
 }
 
