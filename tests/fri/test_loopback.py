@@ -263,13 +263,16 @@ def forging(monkeypatch):
     """... or the native cycle does, and the recording takes its measurements with ``drain``: forge from there.
     (The native thread answers the KRC meanwhile, so the forged datagrams meet the KRC's in the queue too.)"""
     drain = native.NativeCycle.drain
+    calls = {"drain": 0}
 
     def forging_drain(self, timeout_s):
+        calls["drain"] += 1
         if isinstance(self.remote, ForgedAfter):
             self.remote.forge_if_due()
         return drain(self, timeout_s)
 
     monkeypatch.setattr(native.NativeCycle, "drain", forging_drain)
+    return calls
 
     def close(self):
         self.forger.close()
@@ -313,8 +316,12 @@ def _lockstep_record(tmp_path, remote, **kw):
     return summary, read_demo(summary.path, strict=True), report, krc
 
 
+@pytest.mark.parametrize("answering", ["native", "python"])
 @pytest.mark.parametrize("q_forged", [0.1, np.nan], ids=["well-formed", "nan"])
-def test_forged_measurements_from_another_socket_are_counted_and_never_recorded(tmp_path, q_forged, forging):
+def test_forged_measurements_from_another_socket_are_counted_and_never_recorded(
+    tmp_path, q_forged, answering, forging, monkeypatch
+):
+    monkeypatch.setenv("STUDY_FRI_NATIVE", "1" if answering == "native" else "0")
     remote = ForgedAfter(_forged(40, q_forged), after=150)
     forger = remote.forger.getsockname()
     summary, tab, report, krc = _lockstep_record(tmp_path, remote)
@@ -328,6 +335,7 @@ def test_forged_measurements_from_another_socket_are_counted_and_never_recorded(
     assert np.all(tab.column("valid") == 1) and np.all(np.isfinite(_joints(tab)))
     assert tab.meta["n_invalid"] == 0
     assert tab.meta["fri"]["krc_address"] == f"127.0.0.1:{krc.krc_port}" != f"{forger[0]}:{forger[1]}"
+    assert (forging["drain"] > 100) == (answering == "native")  # the recording read what answered
 
 
 def test_a_garbage_datagram_before_the_krc_starts_is_counted_and_the_recording_goes_on(tmp_path):

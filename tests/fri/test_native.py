@@ -12,6 +12,7 @@ moves), so no timing is involved.
 from __future__ import annotations
 
 import logging
+import os
 import re
 import socket
 import struct
@@ -331,3 +332,18 @@ def test_the_native_cycle_refuses_what_it_does_not_answer():
             native.NativeCycle(remote)
     with pytest.raises(native.FriError, match="not open"):
         native.NativeCycle(FriRemote(0))
+
+
+def test_under_the_fair_scheduler_the_thread_asks_for_a_short_slice():
+    """Linux >= 6.12 takes a per-thread EEVDF slice from sched_setattr, unprivileged; older kernels refuse it."""
+    import platform
+
+    major, minor = (int(x) for x in re.match(r"(\d+)\.(\d+)", platform.release()).groups())
+    side = _Side(FriIntent.GRAVITY_COMPENSATION, None, "127.0.0.1", "127.0.0.1", use_native=True)
+    try:
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the test's thread, whose policy the native one inherits
+        answer, got = side.step("krc", _scenario(6, 1)[0][1])  # one cycle: the thread has run
+        assert answer is not None and len(got) == 1
+        assert side.cycle.short_slice == ((major, minor) >= (6, 12))
+    finally:
+        side.close()

@@ -36,6 +36,7 @@
 #include <string.h>
 #include <sys/eventfd.h>
 #include <sys/socket.h>
+#include <sys/syscall.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -89,6 +90,8 @@ typedef struct {
      * one outside CMD or below quality OK */
     int end_index, end_value, guarding;
     int ended;
+    int64_t slice_ns; /* the EEVDF slice asked for under the fair scheduler (0: the default) ... */
+    int slice_set;    /* ... and whether the kernel took it */
     /* the link's state, the thread's own while it runs */
     int locked;
     uint32_t krc_ip;
@@ -321,7 +324,6 @@ static void fail(Cycle *s, int error, int error_errno) {
     STORE(s->error, error);
 }
 
-/* hand the slots up to w and the counts to the consumer, waking it if it waits */
 /* the counts for the consumer (a sequence lock: it retries a copy made while this one was written) */
 static void copy_counts(Cycle *s) {
     s->c.locked = s->locked;
@@ -347,6 +349,7 @@ static Counts read_counts(Cycle *s) {
     return out;
 }
 
+/* hand the slots up to w and the counts to the consumer, waking it if it waits */
 static void publish(Cycle *s, int64_t w) {
     copy_counts(s);
     STORE(s->w, w);
@@ -355,8 +358,34 @@ static void publish(Cycle *s, int64_t w) {
         wake(s->data_fd);
 }
 
+/* sched_attr of sched_setattr(2) */
+struct sched_attr_v1 {
+    uint32_t size, sched_policy;
+    uint64_t sched_flags;
+    int32_t sched_nice;
+    uint32_t sched_priority;
+    uint64_t sched_runtime, sched_deadline, sched_period;
+};
+
+/* Under the fair scheduler (not SCHED_FIFO) ask EEVDF for a short slice: the cycle runs some
+ * microseconds per millisecond, and a slice that short lets its wake-up preempt a CPU-bound task
+ * rather than wait for that task's slice to end (Linux >= 6.12; no privilege needed; clamped to
+ * 0.1-100 ms by the kernel).  1 if set; 0 under a real-time policy, where it does not apply, or where
+ * the kernel refuses it (the cycle then runs with the default slice). */
+static int short_slice(uint64_t slice_ns) {
+    struct sched_attr_v1 a;
+    memset(&a, 0, sizeof a);
+    if (slice_ns == 0 || syscall(SYS_sched_getattr, 0, &a, sizeof a, 0) != 0 || a.sched_policy != 0 /* SCHED_OTHER */)
+        return 0;
+    a.size = sizeof a;
+    a.sched_flags = 0;
+    a.sched_runtime = slice_ns;
+    return syscall(SYS_sched_setattr, 0, &a, 0) == 0;
+}
+
 static void *run(void *arg) {
     Cycle *s = (Cycle *)arg;
+    STORE(s->slice_set, short_slice(s->slice_ns));
     struct pollfd pf[2] = {{s->fd, POLLIN, 0}, {s->stop_fd, POLLIN, 0}};
     int64_t *answer_ns = (int64_t *)s->answer_buf.buf, *loop_ns = (int64_t *)s->loop_buf.buf;
     int64_t w = s->w; /* the next slot this thread fills (== s->w between cycles) */
@@ -537,7 +566,7 @@ static PyObject *Cycle_start(Cycle *s, PyObject *args) {
         get_i64(st, "frame", &s->frame) < 0 || get_int(st, "have_min_quality", &s->have_min_quality) < 0 ||
         get_int(st, "min_quality", &s->min_quality) < 0 || get_i64(st, "ring_slots", &ring) < 0 ||
         get_int(st, "end_index", &s->end_index) < 0 || get_int(st, "end_value", &s->end_value) < 0 ||
-        get_int(st, "guarding", &s->guarding) < 0)
+        get_int(st, "guarding", &s->guarding) < 0 || get_i64(st, "slice_ns", &s->slice_ns) < 0)
         return NULL;
     if (s->scheme_index < 1 || s->scheme_index > 16 || s->request_index < 1 || s->request_index > 16 ||
         s->end_index < -1 || s->end_index > 15 ||
@@ -618,7 +647,7 @@ static PyObject *Cycle_start(Cycle *s, PyObject *args) {
     s->generation = s->seen_generation = s->counts_seq = 0;
     s->nw = s->nr = 0;
     s->n_notes_lost = 0;
-    s->stop = s->error = s->error_errno = s->error_reported = s->ended = 0;
+    s->stop = s->error = s->error_errno = s->error_reported = s->ended = s->slice_set = 0;
     copy_counts(s);
     s->running = 1;
     int rc = pthread_create(&s->thread, NULL, run, s); /* inherits the caller's policy (SCHED_FIFO if set) */
@@ -791,6 +820,8 @@ static PyObject *Cycle_running(Cycle *s, void *Py_UNUSED(closure)) { return PyBo
 
 static PyObject *Cycle_ended(Cycle *s, void *Py_UNUSED(closure)) { return PyBool_FromLong(s->ended); }
 
+static PyObject *Cycle_slice_set(Cycle *s, void *Py_UNUSED(closure)) { return PyBool_FromLong(LOAD(s->slice_set)); }
+
 static int Cycle_init(Cycle *s, PyObject *args, PyObject *kwds) {
     static char *kwlist[] = {NULL};
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "", kwlist))
@@ -832,6 +863,7 @@ static PyMethodDef Cycle_methods[] = {
 static PyGetSetDef Cycle_getset[] = {
     {"running", (getter)Cycle_running, NULL, "the thread runs (False after stop() or an error)", NULL},
     {"ended", (getter)Cycle_ended, NULL, "the thread stopped answering at an end condition", NULL},
+    {"slice_set", (getter)Cycle_slice_set, NULL, "the thread runs with the short EEVDF slice it asked for", NULL},
     {NULL, NULL, NULL, NULL, NULL},
 };
 

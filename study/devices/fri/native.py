@@ -46,6 +46,8 @@ __all__ = ["DEFAULT_RING_SLOTS", "NATIVE_INTENTS", "NativeCycle", "available", "
 log = logging.getLogger(__name__)
 
 DEFAULT_RING_SLOTS = 1 << 13
+#: the EEVDF slice the thread asks for under the fair scheduler (it runs ~15 us per 1 ms cycle)
+DEFAULT_SLICE_US = 100.0
 #: the intents the native cycle answers (the others call back into Python: joint targets, friClose)
 NATIVE_INTENTS = frozenset({FriIntent.MONITOR, FriIntent.GRAVITY_COMPENSATION})
 _COUNTERS = (
@@ -92,6 +94,10 @@ class NativeCycle:
         ``(i, value)``: stop answering after a measurement whose ``krl_int[i]`` (0-based) is ``value``.
     guarding : bool
         Stop answering after a measurement outside CMD or below quality OK.
+    slice_us : float
+        Under the fair scheduler (no ``SCHED_FIFO``), the EEVDF slice the thread asks the kernel for
+        (``sched_setattr``'s ``sched_runtime``; Linux >= 6.12, no privilege needed; 0: the default slice).
+        A slice near what a cycle runs lets its wake-up preempt a CPU-bound process at once.
 
     Both end conditions are where :class:`~study.devices.fri.source.FriSource` stops reading (the
     participant finished; the KRC left gravity compensation), so that the KRC sees the same answers as
@@ -106,6 +112,7 @@ class NativeCycle:
         *,
         end_krl_int: tuple[int, int] | None = None,
         guarding: bool = False,
+        slice_us: float = DEFAULT_SLICE_US,
     ) -> None:
         if _cycle is None:
             raise FriError(
@@ -120,8 +127,14 @@ class NativeCycle:
         self.ring_slots = int(ring_slots)
         self.end_krl_int = end_krl_int
         self.guarding = guarding
+        self.slice_us = float(slice_us)
         self._cycle = _cycle.Cycle()
         self._running = False
+
+    @property
+    def short_slice(self) -> bool:
+        """True once the thread runs with the short EEVDF slice it asked for (never under ``SCHED_FIFO``)."""
+        return bool(self._cycle.slice_set)
 
     @property
     def running(self) -> bool:
@@ -163,6 +176,7 @@ class NativeCycle:
             "end_index": -1 if self.end_krl_int is None else int(self.end_krl_int[0]),
             "end_value": 0 if self.end_krl_int is None else int(self.end_krl_int[1]),
             "guarding": int(self.guarding),
+            "slice_ns": int(self.slice_us * 1000),
             **{name: getattr(c, name) for name in _COUNTERS},
         }
         r._wake_ns = None  # the Python loop's last cycle is not completed by this thread's clock
