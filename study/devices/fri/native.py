@@ -29,12 +29,20 @@ from __future__ import annotations
 import ipaddress
 import logging
 import os
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
 
 from study.devices.fri.errors import FriError, FriPacketError
-from study.devices.fri.remote import FriIntent, FriRemote, Measurement, _measurement, checked_measurement
+from study.devices.fri.remote import (
+    FriIntent,
+    FriRemote,
+    Measurement,
+    RemoteCounters,
+    _measurement,
+    checked_measurement,
+)
 
 try:  # the compiled module is optional: without a compiler the install goes on, the Python remote answers
     from study.devices.fri import _cycle
@@ -50,17 +58,8 @@ DEFAULT_RING_SLOTS = 1 << 13
 DEFAULT_SLICE_US = 100.0
 #: the intents the native cycle answers (the others call back into Python: joint targets, friClose)
 NATIVE_INTENTS = frozenset({FriIntent.MONITOR, FriIntent.GRAVITY_COMPENSATION})
-_COUNTERS = (
-    "n_received",
-    "n_fresh",
-    "n_answered",
-    "n_commanded",
-    "n_stale_dropped",
-    "n_bad_packets",
-    "n_foreign",
-    "n_missing",
-    "n_backlog",
-)
+#: the remote's counters, which the thread keeps under the same names (its COUNT_NAMES)
+_COUNTERS = tuple(f.name for f in fields(RemoteCounters))
 
 
 def available() -> bool:
@@ -215,12 +214,10 @@ class NativeCycle:
             r._warn_foreign(addr)
         elif kind == _cycle.NOTE_BAD:
             assert data is not None
-            try:
+            try:  # the Python remote's words for what the thread rejected (the same checks)
                 checked_measurement(data)
-                problem = "rejected by the native cycle"  # not reached: both apply the same checks
             except FriPacketError as exc:
-                problem = str(exc)
-            log.warning("ignored a datagram from %s:%d: %s", addr[0], addr[1], problem)
+                log.warning("ignored a datagram from %s:%d: %s", addr[0], addr[1], exc)
         else:
             log.warning("could not answer the KRC at %s:%d: %s", addr[0], addr[1], OSError(value, os.strerror(value)))
 
