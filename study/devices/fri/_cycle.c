@@ -730,7 +730,7 @@ static PyObject *raise_error(int error, int error_errno) {
     return NULL;
 }
 
-/* drain(timeout_s) -> (measurements [(datagram, frame, host_time_s)], notes, counts) */
+/* drain(timeout_s) -> (measurements [(datagram, frame, host_time_s)], notes, counts, running) */
 static PyObject *Cycle_drain(Cycle *s, PyObject *args) {
     double timeout_s;
     if (!PyArg_ParseTuple(args, "d", &timeout_s))
@@ -740,7 +740,7 @@ static PyObject *Cycle_drain(Cycle *s, PyObject *args) {
         return NULL;
     }
     int64_t r = s->r, w;
-    int error;
+    int error, running;
     Py_BEGIN_ALLOW_THREADS
     double deadline = monotonic_s() + (timeout_s > 0 ? timeout_s : 0.0);
     struct pollfd pf = {s->data_fd, POLLIN, 0};
@@ -755,6 +755,7 @@ static PyObject *Cycle_drain(Cycle *s, PyObject *args) {
         clear(s->data_fd);
     }
     STORE(s->consumer_waiting, 0);
+    running = LOAD(s->running); /* before w: a thread seen stopped has published all it will */
     w = LOAD(s->w);
     s->seen_generation = LOAD(s->generation);
     error = LOAD(s->error);
@@ -801,7 +802,7 @@ static PyObject *Cycle_drain(Cycle *s, PyObject *args) {
         Py_XDECREF(counts);
         return NULL;
     }
-    return Py_BuildValue("(NNN)", got, note_list, counts);
+    return Py_BuildValue("(NNNO)", got, note_list, counts, running ? Py_True : Py_False);
 }
 
 static PyObject *Cycle_stop(Cycle *s, PyObject *Py_UNUSED(ignored)) {
@@ -854,7 +855,7 @@ static PyMethodDef Cycle_methods[] = {
     {"start", (PyCFunction)Cycle_start, METH_VARARGS,
      "start(state, answer_ns, loop_ns): run the cycle in a thread of its own from the link's state"},
     {"drain", (PyCFunction)Cycle_drain, METH_VARARGS,
-     "drain(timeout_s) -> (measurements, notes, counts): wait up to timeout_s for published measurements"},
+     "drain(timeout_s) -> (measurements, notes, counts, running): wait up to timeout_s for published measurements"},
     {"stop", (PyCFunction)Cycle_stop, METH_NOARGS, "stop the thread (within one wait) and keep its state"},
     {"state", (PyCFunction)Cycle_state, METH_NOARGS, "the link's state after stop(), in start()'s keys"},
     {NULL, NULL, 0, NULL},

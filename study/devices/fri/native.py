@@ -190,7 +190,8 @@ class NativeCycle:
         Raises what the Python remote would have raised in that cycle (``OverflowError`` for a mirrored
         joint position too large for float32), once the measurements before it are taken.
         """
-        got, notes, counts = self._cycle.drain(max(0.0, float(timeout_s)))
+        # running: whether the thread ran when the slots were read (not after: it may stop in between)
+        got, notes, counts, running = self._cycle.drain(max(0.0, float(timeout_s)))
         r = self.remote
         if counts["locked"] and r.krc_address is None:  # the thread locked onto the KRC
             r.krc_address = _address(counts["krc_ip"], counts["krc_port"])
@@ -201,7 +202,7 @@ class NativeCycle:
             setattr(c, name, counts[name])
         r.cpu.n_answer, r.cpu.n_loop = counts["n_answer"], counts["n_loop"]
         if not got:
-            if not self._cycle.running:  # an end condition (or stop) came: nothing more will come
+            if not running:  # an end condition (or stop) came, and what it published was taken before
                 raise FriError("the native FRI cycle is not answering any more (it reached its end condition)")
             return []
         out = [_measurement(checked_measurement(data), frame, host_time_s) for data, frame, host_time_s in got]
